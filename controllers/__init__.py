@@ -1,0 +1,1 @@
+"""Control laws, registered under the ``taichi_cov.controllers`` entry-point group."""
