@@ -1,0 +1,22 @@
+"""User-facing errors: one clear message naming where, what and the allowed range."""
+from __future__ import annotations
+
+
+class TaichiCovError(Exception):
+    """Base class of errors caused by user input; the CLI prints them without a traceback."""
+
+
+class ScenarioError(TaichiCovError, ValueError):
+    """An invalid scenario value: names the source file, the field, the value and what is allowed."""
+
+    def __init__(self, source: str, field: str, value: object, allowed: str) -> None:
+        self.source, self.field, self.value, self.allowed = source, field, value, allowed
+        super().__init__(f"{source}: {field} = {value!r}: {allowed}")
+
+
+class PluginError(TaichiCovError):
+    """A controller plug-in could not be found, imported, or returned a malformed command."""
+
+
+class SimulationError(TaichiCovError):
+    """The simulation hit a state it must not continue from (e.g. NaN in an agent's state)."""

@@ -1,0 +1,180 @@
+"""Plain NumPy reference of the sensing and coverage equations (eq. 3–8, 12, 16–21, 24–29, 38).
+
+Small and readable on purpose: the Taichi kernels in :mod:`taichi_cov.kernels` are tested
+against these functions. Everything is float64. Agent derivatives are with respect to the
+agent's own state (x_i, y_i, z_i, Ψ_i, Θ_i); the body is held level (Φ_i = Θ_i = 0 unless given).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: below this sin(φ) the angular derivatives are set to zero (the centre line, a set of measure zero)
+SIN_PHI_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Agent position and 3-2-1 Euler angles [rad]."""
+
+    position: np.ndarray
+    yaw: float
+    pitch: float = 0.0
+    roll: float = 0.0
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """Spherical-sector footprint parameters of eq. 3–5."""
+
+    sensing_range: float  # R_i
+    half_angle: float  # α_i
+    mu: float  # μ_i
+
+
+def rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """R_1 of eq. 1: body-frame vectors to the global frame G (3-2-1 Euler angles)."""
+    cf, sf, ct, st, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.array([
+        [ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp],
+        [ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp],
+        [-st, sf * ct, cf * ct],
+    ])
+
+
+def heading(yaw: float, pitch: float = 0.0) -> np.ndarray:
+    """x̂_B resolved in G (the footprint's centre line)."""
+    return np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
+
+
+def sensing(points: np.ndarray, pose: Pose, sensor: Sensor) -> np.ndarray:
+    """S_i at each point (eq. 5); zero outside the footprint."""
+    return sensing_with_gradient(points, pose, sensor)[0]
+
+
+def sensing_with_gradient(points: np.ndarray, pose: Pose, sensor: Sensor):
+    """S_i and its analytic derivatives: (S, dS/dp_i (n,3), dS/dΨ_i, dS/dΘ_i)."""
+    P = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    d = P - np.asarray(pose.position, dtype=np.float64)
+    r2 = np.einsum("ij,ij->i", d, d)
+    r = np.sqrt(r2)
+    R2 = sensor.sensing_range ** 2
+    xb = heading(pose.yaw, pose.pitch)
+    dxb_dyaw = np.array([-np.sin(pose.yaw) * np.cos(pose.pitch), np.cos(pose.yaw) * np.cos(pose.pitch), 0.0])
+    dxb_dpitch = np.array([-np.cos(pose.yaw) * np.sin(pose.pitch), -np.sin(pose.yaw) * np.sin(pose.pitch),
+                           -np.cos(pose.pitch)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(r[:, None] > 0, d / np.where(r > 0, r, 1.0)[:, None], 0.0)
+    c = np.clip(u @ xb, -1.0, 1.0)
+    # eq. 3a with β = min{1, μ r²} (see README: the printed minus sign on the z term is read as a slip)
+    small = sensor.mu * r2 < 1.0
+    c1 = np.where(small, r2 * (sensor.mu * R2 - 1.0), R2 - r2)
+    dc1_dp = np.where(small[:, None], -2.0 * d * (sensor.mu * R2 - 1.0), 2.0 * d)
+    phi = np.arccos(c)  # eq. 4
+    c2 = sensor.half_angle - phi  # eq. 3b
+    inside = (c1 > 0) & (c2 > 0) & (r > 0)
+    C1 = np.where(inside, c1, 0.0)
+    C2 = np.where(inside, c2, 0.0)
+    tot = np.where(inside, C1 + C2, 1.0)
+    S = np.where(inside, C1 * C2 / tot, 0.0)  # eq. 5
+    dS_dC1 = np.where(inside, (C2 / tot) ** 2, 0.0)
+    dS_dC2 = np.where(inside, (C1 / tot) ** 2, 0.0)
+    sphi = np.sqrt(np.maximum(0.0, 1.0 - c * c))
+    ok = inside & (sphi > SIN_PHI_EPS)
+    inv = np.where(ok, 1.0 / np.where(ok, sphi, 1.0), 0.0)
+    rinv = np.where(ok, 1.0 / np.where(ok, r, 1.0), 0.0)
+    # c = u·x̂ ; ∂c/∂p_i = −(x̂ − c u)/r ; ∂c2/∂q = (∂c/∂q)/sin φ
+    dc2_dp = -(xb[None, :] - c[:, None] * u) * (rinv * inv)[:, None]
+    dc2_dyaw = (u @ dxb_dyaw) * inv
+    dc2_dpitch = (u @ dxb_dpitch) * inv
+    grad_p = dS_dC1[:, None] * dc1_dp + dS_dC2[:, None] * dc2_dp
+    grad_p = np.where(inside[:, None], grad_p, 0.0)
+    return S, grad_p, dS_dC2 * dc2_dyaw, dS_dC2 * dc2_dpitch
+
+
+def h(w: np.ndarray) -> np.ndarray:
+    """h(w) = max{0, w}³ (eq. 8)."""
+    return np.maximum(0.0, w) ** 3
+
+
+def h1(w: np.ndarray) -> np.ndarray:
+    """h'(w) = 3 max{0, w}²."""
+    return 3.0 * np.maximum(0.0, w) ** 2
+
+
+def h2(w: np.ndarray) -> np.ndarray:
+    """h''(w) = 6 max{0, w}."""
+    return 6.0 * np.maximum(0.0, w)
+
+
+def coverage_error(Q: np.ndarray, mask: np.ndarray, c_star: float, voxel_volume: float) -> float:
+    """E(t) = ∫_D h(C* − Q) (eq. 8), a volume integral over the domain voxels."""
+    return float(h(c_star - Q[mask]).sum() * voxel_volume)
+
+
+def shell_rho(points: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """Radius-like coordinate of the energy-aware partition: Euclidean, or axis-scaled ∞-norm."""
+    P = np.atleast_2d(points)
+    if scale is None:
+        return np.linalg.norm(P, axis=1)
+    return np.max(np.abs(P) * np.asarray(scale)[None, :], axis=1)
+
+
+def augmentation_weight(points: np.ndarray, i: int, positions: np.ndarray, sensing_range: np.ndarray,
+                        body_radius: np.ndarray, shell: tuple[float, float],
+                        shell_scale: np.ndarray | None = None) -> np.ndarray:
+    """True where agent i's augmented map Q̂_i equals Q, False where it is raised to ≥ C*.
+
+    Raised: inside another agent's avoidance ball of radius R_i + r_i + r_j (eq. 24–25) and
+    outside agent i's subdomain inner < ρ ≤ outer (masks M2, M3 of eq. 29, 38).
+    """
+    P = np.atleast_2d(points)
+    keep = np.ones(len(P), dtype=bool)
+    for j in range(len(positions)):
+        if j == i:
+            continue
+        rb = sensing_range[i] + body_radius[i] + body_radius[j]
+        keep &= np.linalg.norm(P - positions[j], axis=1) > rb
+    rho = shell_rho(P, shell_scale)
+    keep &= (rho > shell[0]) & (rho <= shell[1])
+    return keep
+
+
+def footprint_integrals(points: np.ndarray, Q: np.ndarray, weight: np.ndarray, pose: Pose, sensor: Sensor,
+                        c_star: float, voxel_volume: float) -> dict[str, float]:
+    """ê_i (eq. 12) and a_i0..a_i5 (eq. 16–21) as volume integrals over the given domain voxels.
+
+    ``Q`` is the coverage level at ``points``; ``weight`` is False where Q̂_i ≥ C* (augmentation).
+    ``e_hat`` uses Q (agent i's share of Ė, eq. 12); ``e_hat_aug`` and the a_ik use Q̂_i (eq. 26, 39).
+    """
+    S, gp, gyaw, gpitch = sensing_with_gradient(points, pose, sensor)
+    deficit = np.where(weight, c_star - Q, 0.0)
+    w1, w2 = h1(deficit), h2(deficit)
+    A = (w1[:, None] * gp).sum(axis=0)
+    a_yaw, a_pitch = (w1 * gyaw).sum(), (w1 * gpitch).sum()
+    R1 = rotation(pose.roll, pose.pitch, pose.yaw)
+    body = R1.T @ A  # eq. 17–19: projections on the body axes
+    sf, cf, sec = np.sin(pose.roll), np.cos(pose.roll), 1.0 / np.cos(pose.pitch)
+    v = voxel_volume
+    return {
+        "e_hat": float(-(h1(c_star - Q) * S).sum() * v),
+        "e_hat_aug": float(-(w1 * S).sum() * v),
+        "a0": float((w2 * S * S).sum() * v),  # eq. 16
+        "a1": float(body[0] * v), "a2": float(body[1] * v), "a3": float(body[2] * v),
+        "a4": float((a_yaw * sf * sec + a_pitch * cf) * v),  # eq. 20
+        "a5": float((a_yaw * cf * sec - a_pitch * sf) * v),  # eq. 21
+        "footprint_voxels": int((S > 0).sum()),
+    }
+
+
+def coverage_update(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, poses: list[Pose],
+                    sensors: list[Sensor], dt: float) -> np.ndarray:
+    """Q(t + dt) = Q(t) + dt Σ_i S_i (eq. 6–7, explicit Euler), on the domain voxels only."""
+    out = Q.copy()
+    pts = centres[mask]
+    total = np.zeros(len(pts))
+    for pose, sensor in zip(poses, sensors):
+        total += sensing(pts, pose, sensor)
+    out[mask] += dt * total
+    return out

@@ -1,0 +1,400 @@
+"""Scenarios: frozen parameter dataclasses, a TOML loader that rejects unknown keys, validation.
+
+A scenario is validated once, here, before any work starts; every later module trusts it.
+Angles are written in degrees in TOML (``*_deg`` keys) and held in radians.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ScenarioError
+
+BUILTIN_PACKAGE = "taichi_cov.scenarios"
+
+
+@dataclass(frozen=True)
+class DomainSpec:
+    """The volume to cover; the charging station O is the origin, the floor is z = 0."""
+
+    kind: str = "hemisphere"  #: "hemisphere", "cuboid" or "mesh"
+    radius: float = 40.0  #: hemisphere radius R_D [m]
+    size: tuple[float, float, float] = (2.55, 2.55, 2.3)  #: cuboid extents lx, ly, lz [m]
+    path: str = ""  #: mesh file (STL/OBJ/PLY, watertight), relative to the scenario file
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One quadrotor: initial pose, body, sensor (eq. 3–5), limits, local-law gains (eq. 23)."""
+
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: initial p_i [m]
+    yaw: float = 0.0  #: initial Ψ_i [rad]
+    body_radius: float = 0.5  #: r_i, radius of the sphere bounding the body [m]
+    sensing_range: float = 10.0  #: R_i [m]
+    half_angle: float = math.pi / 3  #: α_i [rad], π/4 ≤ α < π/2 (Theorem 5)
+    mu: float = 100.0  #: μ_i of β_i = min{1, μ r²} [1/m²], μ R² > 1
+    u_max: float = 1.0  #: U_max, linear speed limit [m/s]
+    yaw_rate_max: float = 1.0  #: |s| limit [rad/s]
+    k_u: float = 0.07  #: k_u^loc
+    k_v: float = 0.07  #: k_v^loc
+    k_w: float = 0.07  #: k_w^loc
+    k_s: float = 0.015  #: k_s^loc
+    lifespans: tuple[float, ...] = ()  #: battery lifespans T_i in order of use [s]; empty: scenario default
+    controller: str = ""  #: local-coverage law for this agent; empty: the scenario's [controllers].local
+
+
+@dataclass(frozen=True)
+class BatterySpec:
+    """Batteries and the charging station (§2.2)."""
+
+    t_star: float = 238.0  #: T*, upper bound on every lifespan [s]
+    v0: float = 12.6  #: V_0, fresh-battery voltage [V]
+    v_cutoff: float = 10.0  #: V^co [V]
+    curve: str = "lipo"  #: "lipo" or a CSV trace (time, volts) relative to the scenario file
+    lifespans: tuple[float, ...] = (238.0,)  #: default lifespans for agents that give none [s]
+
+
+@dataclass(frozen=True)
+class AutomatonSpec:
+    """Guards of appendix 6.1 and the scan / watchdog settings."""
+
+    eps1: float = 3.7  #: ε_1, |ê_i| threshold for leaving local coverage (eq. 47)
+    eps2: float = 0.2  #: ε_2, waypoint capture distance [m]
+    eps3: float = 0.3  #: ε_3, yaw capture tolerance [rad]
+    scan_yaw_rate: float = 0.5  #: s^wps, yaw rate of the 360° scan [rad/s]
+    yaw_gain: float = 1.0  #: proportional gain of eq. 56 [1/s]
+    kappa: float = 0.13  #: κ_icr of eq. 30 [m/V]
+    watchdog_time: float = 30.0  #: halt time that triggers a re-plan [s]
+    watchdog_speed: float = 1e-3  #: speed below which a global-mode agent counts as halted [m/s]
+
+
+@dataclass(frozen=True)
+class GlobalSpec:
+    """Waypoint choice (eq. 48–50) and the Lyapunov-barrier tracker (eq. 52–55)."""
+
+    lambda0: float = 40.0  #: Λ_i0
+    lambda1: float = 2.7e5  #: Λ_i1
+    gamma: tuple[float, float, float, float] = (7.8e-3,) * 4  #: γ_i1..γ_i4 of eq. 49
+    r_z_fraction: float = 0.5  #: R_z = r_i + r_j + fraction · (R_i − r_i − r_j), steepness of σ_ij
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a run needs; built by :func:`load_scenario`, never mutated."""
+
+    name: str
+    domain: DomainSpec
+    agents: tuple[AgentSpec, ...]
+    spacing: tuple[float, float, float]  #: voxel edge lengths [m]
+    dt: float  #: time step [s]
+    t_final: float  #: default run length [s]
+    c_star: float  #: C*, desired coverage level
+    seed: int = 0
+    description: str = ""
+    protocol: str = "local"  #: "local" (eq. 26 only, all agents airborne) or "hybrid" (appendix 6.1)
+    log_every: float = 1.0  #: time-series sampling period [s]
+    local_controller: str = "gradient"  #: default local-coverage law (entry-point name)
+    tracker: str = "lyapunov_barrier"  #: waypoint tracker for global / transfer / scan modes
+    dtype: str = "f32"  #: coverage field precision, "f32" or "f64"
+    battery: BatterySpec = field(default_factory=BatterySpec)
+    automaton: AutomatonSpec = field(default_factory=AutomatonSpec)
+    global_mode: GlobalSpec = field(default_factory=GlobalSpec)
+    source: str = "<memory>"  #: where it was loaded from (for messages)
+    base_dir: str = "."  #: directory relative paths in the scenario resolve against
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agents)
+
+    def with_overrides(self, **changes: Any) -> "Scenario":
+        """A validated copy with top-level fields replaced (e.g. ``t_final``, ``seed``)."""
+        out = replace(self, **changes)
+        validate(out)
+        return out
+
+
+# ----------------------------------------------------------------------------- loading
+
+_TOP_KEYS = {
+    "name", "description", "seed", "protocol", "dtype",
+    "domain", "grid", "time", "coverage", "controllers", "defaults", "agents",
+    "battery", "automaton", "global",
+}
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios that ship inside the package."""
+    root = resources.files(BUILTIN_PACKAGE)
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def builtin_path(name: str) -> Path:
+    return Path(str(resources.files(BUILTIN_PACKAGE).joinpath(f"{name}.toml")))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name, or a TOML file by path, and validate it."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml" and str(name_or_path) in builtin_names():
+        p = builtin_path(str(name_or_path))
+    if not p.is_file():
+        known = ", ".join(builtin_names())
+        raise ScenarioError(str(name_or_path), "scenario", str(name_or_path),
+                            f"not a file and not a built-in scenario (built-ins: {known})")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(str(p), "(file)", "", f"is not valid TOML: {exc}") from None
+    return scenario_from_dict(data, source=str(p), base_dir=str(p.parent))
+
+
+def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = ".") -> Scenario:
+    """Build and validate a scenario from parsed TOML."""
+    src = source
+    _reject_unknown(src, "", data, _TOP_KEYS)
+    domain = _section(src, "domain", data.get("domain", {}), DomainSpec, vectors={"size": 3})
+    grid = _table(src, "grid", data.get("grid", {}), {"spacing"})
+    time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every"})
+    cov = _table(src, "coverage", data.get("coverage", {}), {"c_star"})
+    ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker"})
+    defaults = data.get("defaults", {})
+    _reject_unknown(src, "defaults.", defaults, _agent_keys())
+    raw_agents = data.get("agents", [])
+    if not isinstance(raw_agents, list) or not raw_agents:
+        raise ScenarioError(src, "agents", raw_agents, "must be a non-empty array of [[agents]] tables")
+    agents = []
+    for k, raw in enumerate(raw_agents):
+        _reject_unknown(src, f"agents[{k}].", raw, _agent_keys())
+        agents.append(_agent(src, f"agents[{k}]", {**defaults, **raw}))
+    battery = _section(src, "battery", data.get("battery", {}), BatterySpec, vectors={"lifespans": None})
+    automaton = _section(src, "automaton", data.get("automaton", {}), AutomatonSpec)
+    glob = _section(src, "global", data.get("global", {}), GlobalSpec, vectors={"gamma": 4})
+
+    spacing = grid.get("spacing", 1.0)
+    spacing_t = _vector(src, "grid.spacing", spacing, 3) if isinstance(spacing, list) else (spacing,) * 3
+    sc = Scenario(
+        name=str(data.get("name", Path(source).stem)),
+        description=str(data.get("description", "")),
+        seed=data.get("seed", 0),
+        protocol=data.get("protocol", "local"),
+        dtype=data.get("dtype", "f32"),
+        domain=domain,
+        agents=tuple(agents),
+        spacing=tuple(float(_num(src, "grid.spacing", s)) for s in spacing_t),  # type: ignore[arg-type]
+        dt=_num(src, "time.dt", time.get("dt", 0.1)),
+        t_final=_num(src, "time.t_final", time.get("t_final", 300.0)),
+        log_every=_num(src, "time.log_every", time.get("log_every", 1.0)),
+        c_star=_num(src, "coverage.c_star", cov.get("c_star", 10.0)),
+        local_controller=str(ctl.get("local", "gradient")),
+        tracker=str(ctl.get("tracker", "lyapunov_barrier")),
+        battery=battery,
+        automaton=automaton,
+        global_mode=glob,
+        source=src,
+        base_dir=base_dir,
+    )
+    validate(sc)
+    return sc
+
+
+def _agent_keys() -> set[str]:
+    keys = {f.name for f in fields(AgentSpec)} - {"yaw", "half_angle"}
+    return keys | {"yaw_deg", "half_angle_deg"}
+
+
+def _agent(src: str, where: str, raw: dict) -> AgentSpec:
+    raw = dict(raw)
+    if "yaw_deg" in raw:
+        raw["yaw"] = math.radians(_num(src, f"{where}.yaw_deg", raw.pop("yaw_deg")))
+    if "half_angle_deg" in raw:
+        raw["half_angle"] = math.radians(_num(src, f"{where}.half_angle_deg", raw.pop("half_angle_deg")))
+    return _build(src, where, raw, AgentSpec, vectors={"position": 3, "lifespans": None})
+
+
+def _reject_unknown(src: str, prefix: str, table: Any, allowed: set[str]) -> None:
+    if not isinstance(table, dict):
+        raise ScenarioError(src, prefix.rstrip(".") or "(top level)", table, "must be a table")
+    for key in table:
+        if key not in allowed:
+            raise ScenarioError(src, f"{prefix}{key}", table[key],
+                                f"unknown key; allowed keys: {', '.join(sorted(allowed))}")
+
+
+def _table(src: str, name: str, table: Any, allowed: set[str]) -> dict:
+    _reject_unknown(src, f"{name}.", table, allowed)
+    return table
+
+
+def _section(src: str, name: str, table: Any, cls: type, vectors: dict | None = None) -> Any:
+    _reject_unknown(src, f"{name}.", table, {f.name for f in fields(cls)})
+    return _build(src, name, table, cls, vectors or {})
+
+
+def _build(src: str, where: str, raw: dict, cls: type, vectors: dict) -> Any:
+    kwargs: dict[str, Any] = {}
+    types = {f.name: f.type for f in fields(cls)}
+    for key, value in raw.items():
+        fname = f"{where}.{key}"
+        if key in vectors:
+            kwargs[key] = _vector(src, fname, value, vectors[key])
+        elif types[key] in ("float", float):
+            kwargs[key] = _num(src, fname, value)
+        elif types[key] in ("str", str):
+            if not isinstance(value, str):
+                raise ScenarioError(src, fname, value, "must be a string")
+            kwargs[key] = value
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def _num(src: str, fname: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(src, fname, value, "must be a number")
+    if not math.isfinite(value):
+        raise ScenarioError(src, fname, value, "must be finite")
+    return float(value)
+
+
+def _vector(src: str, fname: str, value: Any, n: int | None) -> tuple[float, ...]:
+    if not isinstance(value, list) or (n is not None and len(value) != n):
+        want = f"a list of {n} numbers" if n else "a list of numbers"
+        raise ScenarioError(src, fname, value, f"must be {want}")
+    return tuple(_num(src, f"{fname}[{k}]", v) for k, v in enumerate(value))
+
+
+# ----------------------------------------------------------------------------- validation
+
+def _check(ok: bool, src: str, fname: str, value: Any, allowed: str) -> None:
+    if not ok:
+        raise ScenarioError(src, fname, value, allowed)
+
+
+def validate(sc: Scenario) -> None:
+    """Check every value against its allowed range; raise :class:`ScenarioError` on the first bad one."""
+    s = sc.source
+    _check(isinstance(sc.seed, int) and not isinstance(sc.seed, bool) and sc.seed >= 0, s, "seed", sc.seed,
+           "must be an integer >= 0")
+    _check(sc.protocol in ("local", "hybrid"), s, "protocol", sc.protocol, 'must be "local" or "hybrid"')
+    _check(sc.dtype in ("f32", "f64"), s, "dtype", sc.dtype, 'must be "f32" or "f64"')
+    d = sc.domain
+    _check(d.kind in ("hemisphere", "cuboid", "mesh"), s, "domain.kind", d.kind,
+           'must be "hemisphere", "cuboid" or "mesh"')
+    if d.kind == "hemisphere":
+        _check(d.radius > 0, s, "domain.radius", d.radius, "must be > 0 m")
+    elif d.kind == "cuboid":
+        for k, v in enumerate(d.size):
+            _check(v > 0, s, f"domain.size[{k}]", v, "must be > 0 m")
+    else:
+        _check(bool(d.path), s, "domain.path", d.path, "must name a mesh file for kind = \"mesh\"")
+    for k, h in enumerate(sc.spacing):
+        _check(h > 0, s, f"grid.spacing[{k}]" if len(set(sc.spacing)) > 1 else "grid.spacing", h, "must be > 0 m")
+    _check(sc.dt > 0, s, "time.dt", sc.dt, "must be > 0 s")
+    _check(sc.t_final > 0, s, "time.t_final", sc.t_final, "must be > 0 s")
+    _check(sc.log_every >= sc.dt, s, "time.log_every", sc.log_every, f"must be >= time.dt = {sc.dt} s")
+    _check(sc.c_star > 0, s, "coverage.c_star", sc.c_star, "must be > 0")
+    for name, val in (("controllers.local", sc.local_controller), ("controllers.tracker", sc.tracker)):
+        _check(bool(val), s, name, val, "must name an installed controller (see `taichi-cov controllers`)")
+    h_max = max(sc.spacing)
+    for k, a in enumerate(sc.agents):
+        w = f"agents[{k}]"
+        _check(a.sensing_range > 0, s, f"{w}.sensing_range", a.sensing_range, "must be > 0 m")
+        _check(a.body_radius > 0, s, f"{w}.body_radius", a.body_radius, "must be > 0 m")
+        _check(math.pi / 4 - 1e-12 <= a.half_angle < math.pi / 2, s, f"{w}.half_angle_deg",
+               round(math.degrees(a.half_angle), 6), "must satisfy 45 <= α < 90 degrees (Theorem 5's scan guarantee)")
+        _check(a.mu * a.sensing_range ** 2 > 1, s, f"{w}.mu", a.mu,
+               f"must exceed 1/R² = {1 / a.sensing_range ** 2:.4g} 1/m² so the footprint is not empty (μ ≫ 1)")
+        _check(a.u_max > 0, s, f"{w}.u_max", a.u_max, "must be > 0 m/s")
+        _check(a.yaw_rate_max > 0, s, f"{w}.yaw_rate_max", a.yaw_rate_max, "must be > 0 rad/s")
+        for g in ("k_u", "k_v", "k_w", "k_s"):
+            _check(getattr(a, g) >= 0, s, f"{w}.{g}", getattr(a, g), "must be >= 0")
+        for j, life in enumerate(a.lifespans):
+            _check(life > 0, s, f"{w}.lifespans[{j}]", life, "must be > 0 s")
+        _check(a.sensing_range >= 4 * h_max, s, "grid.spacing", h_max,
+               f"must be <= R/4 = {a.sensing_range / 4:.4g} m for {w} so a footprint spans several voxels")
+    b = sc.battery
+    _check(b.t_star > 0, s, "battery.t_star", b.t_star, "must be > 0 s")
+    _check(b.v0 > b.v_cutoff > 0, s, "battery.v_cutoff", b.v_cutoff, f"must satisfy 0 < V^co < V_0 = {b.v0} V")
+    for k, a in enumerate(sc.agents):
+        for j, life in enumerate(a.lifespans or b.lifespans):
+            _check(0 < life <= b.t_star, s, f"agents[{k}].lifespans[{j}]" if a.lifespans else f"battery.lifespans[{j}]",
+                   life, f"must satisfy 0 < T_i <= T* = {b.t_star} s (T* bounds every lifespan)")
+    au = sc.automaton
+    for name in ("eps1", "eps2", "eps3", "scan_yaw_rate", "yaw_gain", "kappa", "watchdog_time"):
+        _check(getattr(au, name) > 0, s, f"automaton.{name}", getattr(au, name), "must be > 0")
+    _check(au.watchdog_speed >= 0, s, "automaton.watchdog_speed", au.watchdog_speed, "must be >= 0 m/s")
+    g = sc.global_mode
+    _check(g.lambda0 > 0, s, "global.lambda0", g.lambda0, "must be > 0 (eq. 50)")
+    _check(g.lambda1 > 0, s, "global.lambda1", g.lambda1, "must be > 0 (eq. 50)")
+    for k, v in enumerate(g.gamma):
+        _check(v > 0, s, f"global.gamma[{k}]", v, "must be > 0 (eq. 49)")
+    _check(0 < g.r_z_fraction < 1, s, "global.r_z_fraction", g.r_z_fraction, "must satisfy 0 < value < 1")
+    _validate_placement(sc)
+
+
+def _validate_placement(sc: Scenario) -> None:
+    """Agents start inside the domain and not overlapping each other."""
+    from .domain import build_domain  # local import: geometry loads trimesh
+
+    dom = build_domain(sc)
+    pos = np.array([a.position for a in sc.agents], dtype=np.float64)
+    inside = dom.contains(pos)
+    for k, ok in enumerate(inside):
+        _check(bool(ok), sc.source, f"agents[{k}].position", list(sc.agents[k].position),
+               f"must lie inside the domain ({dom.describe()})")
+    for i in range(len(pos)):
+        for j in range(i + 1, len(pos)):
+            dmin = sc.agents[i].body_radius + sc.agents[j].body_radius
+            dist = float(np.linalg.norm(pos[i] - pos[j]))
+            if sc.protocol == "local":
+                _check(dist > dmin, sc.source, f"agents[{j}].position", list(sc.agents[j].position),
+                       f"overlaps agents[{i}]: distance {dist:.3g} m must exceed r_i + r_j = {dmin:.3g} m")
+
+
+def to_toml(sc: Scenario) -> str:
+    """The resolved scenario as TOML (angles back in degrees), loadable by :func:`load_scenario`."""
+    def val(v: Any) -> str:
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (tuple, list)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(float(v)) if isinstance(v, float) else str(v)
+
+    lines = [f"name = {val(sc.name)}", f"description = {val(sc.description)}", f"seed = {sc.seed}",
+             f"protocol = {val(sc.protocol)}", f"dtype = {val(sc.dtype)}", ""]
+    dom = {f.name: getattr(sc.domain, f.name) for f in fields(DomainSpec)}
+    if dom["path"] and not Path(dom["path"]).is_absolute():
+        dom["path"] = str((Path(sc.base_dir) / dom["path"]).resolve())
+    lines += ["[domain]"] + [f"{k} = {val(v)}" for k, v in dom.items()] + [""]
+    lines += ["[grid]", f"spacing = {val(list(sc.spacing))}", ""]
+    lines += ["[time]", f"dt = {val(sc.dt)}", f"t_final = {val(sc.t_final)}", f"log_every = {val(sc.log_every)}", ""]
+    lines += ["[coverage]", f"c_star = {val(sc.c_star)}", ""]
+    lines += ["[controllers]", f"local = {val(sc.local_controller)}", f"tracker = {val(sc.tracker)}", ""]
+    bat = {f.name: getattr(sc.battery, f.name) for f in fields(BatterySpec)}
+    if bat["curve"] != "lipo" and not Path(bat["curve"]).is_absolute():
+        bat["curve"] = str((Path(sc.base_dir) / bat["curve"]).resolve())
+    for title, obj in (("battery", None), ("automaton", sc.automaton), ("global", sc.global_mode)):
+        items = bat if obj is None else {f.name: getattr(obj, f.name) for f in fields(obj)}
+        lines += [f"[{title}]"] + [f"{k} = {val(v)}" for k, v in items.items()] + [""]
+    for a in sc.agents:
+        lines.append("[[agents]]")
+        for f in fields(AgentSpec):
+            v = getattr(a, f.name)
+            if f.name == "yaw":
+                lines.append(f"yaw_deg = {val(math.degrees(v))}")
+            elif f.name == "half_angle":
+                lines.append(f"half_angle_deg = {val(math.degrees(v))}")
+            elif f.name in ("lifespans", "controller") and not v:
+                continue
+            else:
+                lines.append(f"{f.name} = {val(v)}")
+        lines.append("")
+    return "\n".join(lines)
