@@ -1,0 +1,233 @@
+"""Lyapunov-barrier waypoint tracker (eq. 52–57) for global coverage, subdomain transfer and waypoint scan.
+
+Pure NumPy, no state. All positions are world-frame (G) metres, angles in radians.
+
+Deviations from the paper, each documented where it is applied:
+
+* σ_ij (the bump of §3.2) uses the paper's cubic coefficients verbatim. That cubic is the
+  cubic Hermite step: it is C¹ at R_z and R_i, but **not C²** as the paper claims — its second
+  derivative jumps by ∓6/(R_i − R_z)² at both ends. ``kind="quintic"`` offers a C² alternative
+  (quintic smoothstep); the default is the paper's cubic.
+* c_4ij is clamped at a tiny positive floor (``c4_floor``) so the barrier never produces NaN/inf
+  at or inside contact; below the floor the gradient keeps the repulsive direction −(p_i − p_j).
+* eq. 55 flies at full speed U_max; :func:`tracker_velocity` scales the speed by
+  min(1, ‖p_i − p_*‖ / slow_radius) (arrival softening) so an Euler-integrated agent does not chatter
+  around p_* at U_max. slow_radius = 0 recovers eq. 55 exactly.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from taichi_cov.reference import rotation
+
+#: default floor on c_4ij = ‖p_i − p_j‖² − (r_i + r_j)² [m²]
+C4_FLOOR = 1e-12
+#: below this ‖∇ν‖ the tracker treats the agent as at a critical point and commands zero velocity
+GRAD_EPS = 1e-14
+
+SigmaKind = Literal["cubic", "quintic"]
+
+
+def _check_bump(r_sum, R_z, R_i) -> None:
+    """Raise unless r_sum < R_z < R_i (element-wise)."""
+    r_sum, R_z, R_i = np.broadcast_arrays(np.asarray(r_sum, float), np.asarray(R_z, float), np.asarray(R_i, float))
+    if np.any(~(r_sum < R_z)) or np.any(~(R_z < R_i)):
+        raise ValueError(f"bump needs r_i + r_j < R_z < R_i, got r_sum={r_sum}, R_z={R_z}, R_i={R_i}")
+
+
+def _cubic_coefficients(R_z, R_i):
+    """A, B, C, D of the σ_ij cubic (§3.2, below eq. 53)."""
+    k = (R_z - R_i) ** 3
+    A = -2.0 / k  # §3.2 bump coefficient A
+    B = 3.0 * (R_z + R_i) / k  # §3.2 bump coefficient B
+    C = -6.0 * R_z * R_i / k  # §3.2 bump coefficient C
+    D = R_i ** 2 * (3.0 * R_z - R_i) / k  # §3.2 bump coefficient D
+    return A, B, C, D
+
+
+def sigma(d, r_sum, R_z, R_i, kind: SigmaKind = "cubic") -> np.ndarray | float:
+    """σ_ij(d): 1 for d ≤ R_z, a smooth step on (R_z, R_i), 0 for d ≥ R_i (§3.2).
+
+    The paper's cubic (``kind="cubic"``, default) is only C¹: σ'' jumps at R_z and R_i.
+    ``kind="quintic"`` is 1 − (10t³ − 15t⁴ + 6t⁵), t = (d − R_z)/(R_i − R_z), which is C².
+    d < r_sum (interpenetration) also returns 1. Arrays broadcast.
+    """
+    _check_bump(r_sum, R_z, R_i)
+    d = np.asarray(d, dtype=np.float64)
+    R_z = np.asarray(R_z, dtype=np.float64)
+    R_i = np.asarray(R_i, dtype=np.float64)
+    if kind == "cubic":
+        A, B, C, D = _cubic_coefficients(R_z, R_i)
+        mid = A * d ** 3 + B * d ** 2 + C * d + D  # §3.2 σ_ij, R_z < d < R_i
+    elif kind == "quintic":
+        t = (d - R_z) / (R_i - R_z)
+        mid = 1.0 - t ** 3 * (10.0 - 15.0 * t + 6.0 * t * t)  # C² replacement of the §3.2 cubic
+    else:
+        raise ValueError(f"sigma kind must be 'cubic' or 'quintic', got {kind!r}")
+    out = np.where(d <= R_z, 1.0, np.where(d >= R_i, 0.0, mid))
+    return float(out) if out.ndim == 0 else out
+
+
+def sigma_derivative(d, r_sum, R_z, R_i, kind: SigmaKind = "cubic") -> np.ndarray | float:
+    """dσ_ij/dd; zero outside (R_z, R_i)."""
+    _check_bump(r_sum, R_z, R_i)
+    d = np.asarray(d, dtype=np.float64)
+    R_z = np.asarray(R_z, dtype=np.float64)
+    R_i = np.asarray(R_i, dtype=np.float64)
+    if kind == "cubic":
+        A, B, C, _ = _cubic_coefficients(R_z, R_i)
+        mid = 3.0 * A * d ** 2 + 2.0 * B * d + C  # d/dd of the §3.2 cubic
+    elif kind == "quintic":
+        L = R_i - R_z
+        t = (d - R_z) / L
+        mid = -30.0 * t * t * (1.0 - t) ** 2 / L
+    else:
+        raise ValueError(f"sigma kind must be 'cubic' or 'quintic', got {kind!r}")
+    out = np.where((d > R_z) & (d < R_i), mid, 0.0)
+    return float(out) if out.ndim == 0 else out
+
+
+def _pair_terms(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind):
+    """Per-neighbour quantities: diff (M,3), d, c4 (floored), q (eq. 53), σ, σ'."""
+    p_i = np.asarray(p_i, dtype=np.float64).reshape(3)
+    p_t = np.asarray(p_target, dtype=np.float64).reshape(3)
+    P = np.asarray(others, dtype=np.float64).reshape(-1, 3)
+    r_sum = float(r_i) + np.broadcast_to(np.asarray(r_others, dtype=np.float64), (len(P),))
+    R_z = np.broadcast_to(np.asarray(R_z, dtype=np.float64), (len(P),))
+    diff = p_i[None, :] - P
+    d2 = np.einsum("ij,ij->i", diff, diff)
+    d = np.sqrt(d2)
+    dt = p_t[None, :] - P
+    c4 = np.maximum(d2 - r_sum ** 2, c4_floor)  # c_4ij, floored
+    c4_star = np.maximum(np.einsum("ij,ij->i", dt, dt) - r_sum ** 2, c4_floor)  # c_4ij at p_*
+    q = -np.log(c4) + np.log(c4_star)  # eq. 53: q_ij = b_ij(p_i) − b_ij(p_*), b = −ln c_4ij
+    if len(P):
+        s = np.asarray(sigma(d, r_sum, R_z, R_i, kind), dtype=np.float64)
+        ds = np.asarray(sigma_derivative(d, r_sum, R_z, R_i, kind), dtype=np.float64)
+    else:
+        s = ds = np.zeros(0)
+    return p_i, p_t, diff, d, c4, q, s, ds
+
+
+def _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind):
+    """ν_i and ∂ν_i/∂p_i."""
+    p_i, p_t, diff, d, c4, q, s, ds = _pair_terms(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
+    e = p_i - p_t
+    nu = float(e @ e + np.sum(s * q * q))  # ν_i = V_i0 (eq. 52) + Σ_j σ_ij q_ij²
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = np.where(d[:, None] > 0, diff / np.where(d > 0, d, 1.0)[:, None], 0.0)
+    # ∂q/∂p_i = −2 (p_i − p_j) / c_4ij ; ∂σ/∂p_i = σ' (p_i − p_j)/d
+    grad = 2.0 * e + np.sum((ds * q * q)[:, None] * unit + (s * 2.0 * q)[:, None] * (-2.0 * diff / c4[:, None]),
+                            axis=0)
+    return nu, grad
+
+
+def lyapunov(p_i, p_target, others, r_i: float, r_others, R_i: float, R_z, *,
+             c4_floor: float = C4_FLOOR, kind: SigmaKind = "cubic") -> float:
+    """V_i = ν_i / (1 + ν_i) (eq. 54), ν_i = ‖p_i − p_*‖² + Σ_j σ_ij q_ij² (eq. 52–53).
+
+    ``others`` (M,3) and ``r_others`` (M,) are the neighbours; ``R_z`` is a float or (M,) per pair.
+    """
+    nu, _ = _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
+    return nu / (1.0 + nu)  # eq. 54
+
+
+def lyapunov_gradient(p_i, p_target, others, r_i: float, r_others, R_i: float, R_z, *,
+                      c4_floor: float = C4_FLOOR, kind: SigmaKind = "cubic") -> np.ndarray:
+    """Analytic ∂V_i/∂p_i (3,) = ∇ν_i / (1 + ν_i)²."""
+    nu, g = _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
+    return g / (1.0 + nu) ** 2  # d/dν of eq. 54
+
+
+def tracker_velocity(p_i, p_target, others, r_i: float, r_others, R_i: float, R_z, u_max: float, *,
+                     slow_radius: float, c4_floor: float = C4_FLOOR, kind: SigmaKind = "cubic") -> np.ndarray:
+    """World-frame velocity of eq. 55: −∇V_i U_max / ‖∇V_i‖, never NaN/inf.
+
+    Deviation (arrival softening): the speed is U_max · min(1, ‖p_i − p_*‖ / slow_radius); with
+    slow_radius ≥ U_max·dt an explicit-Euler step cannot overshoot p_* through the nominal term.
+    slow_radius = 0 gives eq. 55 unchanged. Zero is returned where ‖∇ν_i‖ vanishes (at p_*).
+    The direction is taken from ∇ν_i, parallel to ∇V_i (dV/dν > 0) but free of underflow.
+    """
+    nu, g = _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
+    n = float(np.linalg.norm(g))
+    if not np.isfinite(n) or n < GRAD_EPS:
+        return np.zeros(3)
+    dist = float(np.linalg.norm(np.asarray(p_i, float) - np.asarray(p_target, float)))
+    scale = 1.0 if slow_radius <= 0.0 else min(1.0, dist / slow_radius)
+    return -g * (float(u_max) * scale / n)  # eq. 55 (world frame, before R_1^{-1})
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap an angle to (−π, π]."""
+    w = float(np.mod(a + np.pi, 2.0 * np.pi) - np.pi)
+    return np.pi if w == -np.pi else w
+
+
+def yaw_command(psi: float, psi_target: float, gain: float, rate_max: float) -> float:
+    """Ψ̇ command of eq. 56: gain · wrap(Ψ_* − Ψ), saturated at ±rate_max (R_23,3 = 1 when level)."""
+    return float(np.clip(gain * wrap_angle(psi_target - psi), -rate_max, rate_max))  # eq. 56
+
+
+def transfer_yaw(p) -> float:
+    """Ψ_* of eq. 57: heading of the xy-projection of −p_i; 0 where x = y = 0."""
+    p = np.asarray(p, dtype=np.float64).reshape(3)
+    if p[0] == 0.0 and p[1] == 0.0:
+        return 0.0
+    return wrap_angle(float(np.arctan2(-p[1], -p[0])))  # eq. 57 (the positive ‖p_i‖ denominators cancel)
+
+
+@dataclass(frozen=True)
+class TrackerInput:
+    """What the waypoint tracker sees at one step (agent i and its M neighbours)."""
+
+    position: np.ndarray  # (3,) p_i
+    yaw: float  # Ψ_i
+    target: np.ndarray  # (3,) p_*
+    target_yaw: float | None  # Ψ_*, or None: do not steer yaw (s = 0)
+    others: np.ndarray  # (M, 3) neighbour positions p_j
+    r_self: float  # r_i
+    r_others: np.ndarray  # (M,) r_j
+    sensing_range: float  # R_i (bump support)
+    u_max: float  # U_max
+    yaw_rate_max: float
+    yaw_gain: float
+    r_z_fraction: float  # R_z = r_sum + r_z_fraction (R_i − r_sum), per pair, in (0, 1)
+    slow_radius: float  # arrival softening radius (0: pure eq. 55)
+    roll: float = 0.0  # Φ_i
+    pitch: float = 0.0  # Θ_i
+
+
+class LyapunovBarrierTracker:
+    """Body-frame (u, v, w, s) from eq. 55–56 (ζ1 global coverage, ζ2 transfer, ζ3 waypoint scan).
+
+    For ζ3 the caller zeroes s; for ζ4 the caller issues its own constant s.
+    """
+
+    role = "tracker"
+
+    def __init__(self, kind: SigmaKind = "cubic", c4_floor: float = C4_FLOOR) -> None:
+        self.kind = kind
+        self.c4_floor = c4_floor
+
+    def command(self, state: TrackerInput) -> np.ndarray:
+        """(u, v, w, s): world velocity of eq. 55 rotated by R_1^T, s from eq. 56."""
+        if not 0.0 < state.r_z_fraction < 1.0:
+            raise ValueError(f"r_z_fraction must lie in (0, 1), got {state.r_z_fraction}")
+        others = np.asarray(state.others, dtype=np.float64).reshape(-1, 3)
+        r_others = np.broadcast_to(np.asarray(state.r_others, dtype=np.float64), (len(others),))
+        r_sum = state.r_self + r_others
+        R_z = r_sum + state.r_z_fraction * (state.sensing_range - r_sum)
+        vel = tracker_velocity(state.position, state.target, others, state.r_self, r_others, state.sensing_range,
+                               R_z, state.u_max, slow_radius=state.slow_radius, c4_floor=self.c4_floor,
+                               kind=self.kind)
+        body = rotation(state.roll, state.pitch, state.yaw).T @ vel  # eq. 55: R_1^{-1} = R_1^T
+        s = 0.0
+        if state.target_yaw is not None:
+            psi_dot = yaw_command(state.yaw, state.target_yaw, state.yaw_gain, state.yaw_rate_max)
+            # eq. 56: s = R_23,3^{-1} Ψ̇ with R_23,3 = cos Φ sec Θ (eq. 2, q = r = 0)
+            s = float(np.clip(psi_dot * np.cos(state.pitch) / np.cos(state.roll),
+                              -state.yaw_rate_max, state.yaw_rate_max))
+        return np.array([body[0], body[1], body[2], s])

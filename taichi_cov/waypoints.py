@@ -1,0 +1,94 @@
+"""Global-coverage waypoint choice (eq. 49–51): actuation cost, cube selection, arrival yaw.
+
+Pure NumPy/SciPy, no state. Cube centroids W^j and coverage weights Ĉ_i^j (eq. 48, +inf for a
+fully covered cube) are taken as plain arrays so this module does not depend on the cube grid.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from .reference import Pose, Sensor, h1, sensing
+
+
+def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float) -> float:
+    """dt · (γ1|u| + γ2|v| + γ3|w| + γ4|s|): one Euler step of Γ_i (eq. 49)."""
+    g = np.asarray(gamma, dtype=np.float64).reshape(4)
+    if np.any(g < 0):
+        raise ValueError(f"actuation cost weights γ must be ≥ 0, got {g}")
+    return float(dt * (g @ np.abs(np.array([u, v, w, s], dtype=np.float64))))  # eq. 49 integrand × dt
+
+
+def waypoint_costs(p_i, centroids, cube_weights, gamma_acc: float, lambda0: float, lambda1: float,
+                   allowed=None) -> np.ndarray:
+    """(Λ0 + Γ_i)‖p_i − W^j‖ + Λ1 Ĉ_i^j per cube (eq. 50a); +inf for non-candidates."""
+    p = np.asarray(p_i, dtype=np.float64).reshape(3)
+    W = np.asarray(centroids, dtype=np.float64).reshape(-1, 3)
+    C = np.asarray(cube_weights, dtype=np.float64).reshape(-1)
+    if len(C) != len(W):
+        raise ValueError(f"{len(W)} centroids but {len(C)} cube weights")
+    if np.any(np.isnan(C)):
+        raise ValueError("cube weights contain NaN")
+    cost = (lambda0 + gamma_acc) * np.linalg.norm(W - p[None, :], axis=1) + lambda1 * C  # eq. 50a
+    cand = np.isfinite(C)  # eq. 48: Ĉ = ∞ marks a fully covered cube
+    if allowed is not None:
+        a = np.asarray(allowed, dtype=bool).reshape(-1)
+        if len(a) != len(C):
+            raise ValueError(f"allowed mask has {len(a)} entries, expected {len(C)}")
+        cand &= a
+    return np.where(cand, cost, np.inf)
+
+
+def choose_waypoint(p_i, centroids, cube_weights, gamma_acc: float, lambda0: float, lambda1: float,
+                    allowed=None) -> int:
+    """j̃ of eq. 50a (first index on ties); −1 when no cube is a candidate (all covered / not allowed).
+
+    ``allowed`` (Nc,) bool restricts the choice, e.g. to cubes inside the agent's subdomain.
+    """
+    cost = waypoint_costs(p_i, centroids, cube_weights, gamma_acc, lambda0, lambda1, allowed)
+    if cost.size == 0 or not np.any(np.isfinite(cost)):
+        return -1
+    return int(np.argmin(cost))  # eq. 50a–b: p_* = W^j̃
+
+
+def arrival_objective(psi: float, points: np.ndarray, weight: np.ndarray, p_star, sensor: Sensor) -> float:
+    """Σ_p w(p) S_i(q̃_*, p) with q̃_* = [p_*, 0, 0, Ψ] (the integral of eq. 51 up to the volume element)."""
+    return float(weight @ sensing(points, Pose(np.asarray(p_star, dtype=np.float64), float(psi)), sensor))
+
+
+def arrival_yaw(points, Qhat_at_points, c_star: float, p_star, sensor: Sensor, n_yaw: int = 72,
+                default: float = 0.0, volumes=None) -> float:
+    """Ψ_* of eq. 51: the heading at p_* whose footprint sees the largest h'(C* − Q̂_i) mass.
+
+    Grid search over ``n_yaw`` headings Ψ = −π + 2πk/n_yaw, then a bounded scalar refinement within
+    one grid step of the best. ``volumes`` (n,) weights each point (uniform voxels: leave None, the
+    argmax does not depend on a constant). Returns ``default`` when every heading scores zero.
+    Result wrapped to (−π, π].
+    """
+    if n_yaw < 1:
+        raise ValueError(f"n_yaw must be ≥ 1, got {n_yaw}")
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    Qh = np.asarray(Qhat_at_points, dtype=np.float64).reshape(-1)
+    if len(Qh) != len(P):
+        raise ValueError(f"{len(P)} points but {len(Qh)} coverage values")
+    w = h1(c_star - Qh)  # h'(C* − Q̂_i) of eq. 51
+    if volumes is not None:
+        w = w * np.asarray(volumes, dtype=np.float64).reshape(-1)
+    ps = np.asarray(p_star, dtype=np.float64).reshape(3)
+    near = (w > 0) & (np.linalg.norm(P - ps[None, :], axis=1) < sensor.sensing_range)
+    P, w = P[near], w[near]
+    if len(P) == 0:
+        return float(default)
+    grid = -np.pi + 2.0 * np.pi * np.arange(n_yaw) / n_yaw
+    vals = np.array([arrival_objective(g, P, w, ps, sensor) for g in grid])  # eq. 51 on the grid
+    k = int(np.argmax(vals))
+    best, best_val = float(grid[k]), float(vals[k])
+    if not best_val > 0.0:
+        return float(default)
+    step = 2.0 * np.pi / n_yaw
+    res = minimize_scalar(lambda a: -arrival_objective(a, P, w, ps, sensor), bounds=(best - step, best + step),
+                          method="bounded", options={"xatol": 1e-4})
+    if res.success and -res.fun > best_val:
+        best = float(res.x)
+    w_ = float(np.mod(best + np.pi, 2.0 * np.pi) - np.pi)
+    return np.pi if w_ == -np.pi else w_
