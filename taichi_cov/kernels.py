@@ -102,15 +102,15 @@ class CoverageField:
 
     @ti.kernel
     def _totals(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1)):
-        e = 0.0
-        cov = 0.0
-        n = 0.0
+        e = ti.f64(0.0)
+        cov = ti.f64(0.0)
+        n = ti.f64(0.0)
         for i, j, k in self.q:
             if self.m[i, j, k] != 0:
-                w = ti.max(0.0, ti.cast(self.c_star - self.q[i, j, k], ti.f64))
+                w = ti.max(0.0, ti.f64(self.c_star) - ti.cast(self.q[i, j, k], ti.f64))
                 e += w * w * w
                 n += 1.0
-                if self.q[i, j, k] >= self.c_star:
+                if ti.cast(self.q[i, j, k], ti.f64) >= ti.f64(self.c_star):
                     cov += 1.0
         out[0] = e
         out[1] = cov
@@ -199,9 +199,9 @@ class CoverageField:
         if self.m[i, j, k] != 0:
             inside_domain = 1
             qv = self.q[i, j, k]
-            px = real(self.origin[0] + (i + 0.5) * self.spacing[0])
-            py = real(self.origin[1] + (j + 0.5) * self.spacing[1])
-            pz = real(self.origin[2] + (k + 0.5) * self.spacing[2])
+            px = real(ti.f64(self.origin[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(self.spacing[0]))
+            py = real(ti.f64(self.origin[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(self.spacing[1]))
+            pz = real(ti.f64(self.origin[2]) + (ti.cast(k, ti.f64) + 0.5) * ti.f64(self.spacing[2]))
             ax = real(params[a, P_X])
             ay = real(params[a, P_Y])
             az = real(params[a, P_Z])
@@ -258,8 +258,8 @@ class CoverageField:
                         weight = real(1.0)
                         rho = real(0.0)
                         if ti.static(self.use_scale):
-                            rho = ti.max(ti.abs(px) * self.shell_scale[0], ti.abs(py) * self.shell_scale[1],
-                                         ti.abs(pz) * self.shell_scale[2])
+                            rho = ti.max(ti.abs(px) * ti.f64(self.shell_scale[0]), ti.abs(py) * ti.f64(self.shell_scale[1]),
+                                         ti.abs(pz) * ti.f64(self.shell_scale[2]))
                         else:
                             rho = ti.sqrt(px * px + py * py + pz * pz)
                         if rho <= real(params[a, P_INNER]) or rho > real(params[a, P_OUTER]):
@@ -278,25 +278,25 @@ class CoverageField:
     def step(self, params: ti.types.ndarray(dtype=ti.f64, ndim=2), iparams: ti.types.ndarray(dtype=ti.i32, ndim=2),
              nbr: ti.types.ndarray(dtype=ti.i32, ndim=2), chunk_agent: ti.types.ndarray(dtype=ti.i32, ndim=1),
              out: ti.types.ndarray(dtype=ti.f64, ndim=2), total_chunks: ti.i32, dt: ti.f64):
-        cstar = ti.static(self.c_star)
+        cstar = ti.f64(self.c_star)
         CH = ti.static(self.chunk)
         # 1. integrals at Q(t), one partial sum per (agent, chunk)
         for t in range(total_chunks):
             a = chunk_agent[t]
             base = (t - iparams[a, I_FIRST]) * CH
             nvox = iparams[a, I_DIM] * iparams[a, I_DIM + 1] * iparams[a, I_DIM + 2]
-            e_true = 0.0
-            e_aug = 0.0
-            a0 = 0.0
-            ax = 0.0
-            ay = 0.0
-            az = 0.0
-            ayaw = 0.0
-            apitch = 0.0
-            nfoot = 0.0
+            e_true = ti.f64(0.0)
+            e_aug = ti.f64(0.0)
+            a0 = ti.f64(0.0)
+            ax = ti.f64(0.0)
+            ay = ti.f64(0.0)
+            az = ti.f64(0.0)
+            ayaw = ti.f64(0.0)
+            apitch = ti.f64(0.0)
+            nfoot = ti.f64(0.0)
             for l in range(CH):
                 flat = base + l
-                s_dt = 0.0
+                s_dt = ti.f64(0.0)
                 if flat < nvox:
                     S, gx, gy, gz, gyaw, gpitch, weight, qv, ind, i, j, k = self._sample(params, iparams, nbr, a, flat)
                     if S > 0:
@@ -330,8 +330,8 @@ class CoverageField:
                 t = iparams[a, I_FIRST] + c
                 base = c * CH
                 nvox = iparams[a, I_DIM] * iparams[a, I_DIM + 1] * iparams[a, I_DIM + 2]
-                de = 0.0
-                dcov = 0.0
+                de = ti.f64(0.0)
+                dcov = ti.f64(0.0)
                 for l in range(CH):
                     flat = base + l
                     s = self.sbuf[t * CH + l]

@@ -1,0 +1,19 @@
+"""The paper's local-coverage law (eq. 23, on the augmented map: eq. 26 and 39)."""
+from __future__ import annotations
+
+import numpy as np
+
+from taichi_cov.control import LocalView
+from taichi_cov.scenario import AgentSpec
+
+
+class GradientLaw:
+    """u = k_u a_i1, v = k_v a_i2, w = k_w a_i3, s = k_s a_i5 on Q̂_i (eq. 39a–d)."""
+
+    role = "local"
+
+    def __init__(self, spec: AgentSpec) -> None:
+        self.gains = np.array([spec.k_u, spec.k_v, spec.k_w, spec.k_s], dtype=np.float64)
+
+    def command(self, view: LocalView) -> np.ndarray:
+        return self.gains * view.a[[1, 2, 3, 5]]

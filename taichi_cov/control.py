@@ -1,0 +1,70 @@
+"""The interfaces a controller plug-in implements, and the read-only views it is given.
+
+A view holds what the paper's Assumption 1 grants agent i: its own state, every agent's
+state and voltage, and its own augmented coverage integrals. Controllers return body-frame
+commands ``(u, v, w, s)``; the core saturates them at U_max and the yaw-rate limit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from .scenario import AgentSpec
+
+
+@dataclass(frozen=True)
+class LocalView:
+    """What a local-coverage law sees at one step (eq. 16–21 on agent i's augmented map Q̂_i)."""
+
+    agent: int
+    time: float
+    position: np.ndarray  # (3,)
+    yaw: float
+    a: np.ndarray  # (6,) a_i0 .. a_i5, volume integrals
+    e_hat: float  # ê_i on Q (eq. 12)
+    e_hat_aug: float  # ê_i on Q̂_i
+    positions: np.ndarray  # (N, 3) every agent
+    voltages: np.ndarray  # (N,)
+    spec: AgentSpec
+
+
+@runtime_checkable
+class LocalLaw(Protocol):
+    """Role ``"local"``: the local-coverage law (eq. 23 / 26 / 39)."""
+
+    role: str
+
+    def __init__(self, spec: AgentSpec) -> None: ...
+
+    def command(self, view: LocalView) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class TrackerView:
+    """What a waypoint tracker sees (global coverage, subdomain transfer, waypoint scan)."""
+
+    agent: int
+    time: float
+    position: np.ndarray
+    yaw: float
+    target: np.ndarray  # (3,) p_*,i
+    target_yaw: float | None  # Ψ_*,i, or None: leave yaw alone
+    others: np.ndarray  # (M, 3) airborne agents j ≠ i
+    r_others: np.ndarray  # (M,)
+    spec: AgentSpec
+    yaw_gain: float
+    r_z_fraction: float
+    dt: float
+
+
+@runtime_checkable
+class Tracker(Protocol):
+    """Role ``"tracker"``: drives the agent to a waypoint while avoiding the others (eq. 52–56)."""
+
+    role: str
+
+    def __init__(self, spec: AgentSpec) -> None: ...
+
+    def command(self, view: TrackerView) -> np.ndarray: ...

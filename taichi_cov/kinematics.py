@@ -1,0 +1,41 @@
+"""3-D rigid-body kinematics (eq. 1–2) with body-frame inputs u, v, w, s and q = r = 0."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotation_batch(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """R_1 of eq. 1 for N agents, shape (N, 3, 3): body vectors to the global frame."""
+    cf, sf, ct, st, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.stack([
+        np.stack([ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp], -1),
+        np.stack([ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp], -1),
+        np.stack([-st, sf * ct, cf * ct], -1),
+    ], -2)
+
+
+def saturate(cmd: np.ndarray, u_max: np.ndarray, yaw_rate_max: np.ndarray) -> np.ndarray:
+    """Scale (u, v, w) to |·| ≤ U_max and clip s to ±yaw-rate limit; NaN commands become zero."""
+    cmd = np.where(np.isfinite(cmd), cmd, 0.0)
+    lin = cmd[:, :3]
+    speed = np.linalg.norm(lin, axis=1)
+    scale = np.where(speed > u_max, u_max / np.maximum(speed, 1e-300), 1.0)
+    out = np.empty_like(cmd)
+    out[:, :3] = lin * scale[:, None]
+    out[:, 3] = np.clip(cmd[:, 3], -yaw_rate_max, yaw_rate_max)
+    return out
+
+
+def world_velocity(cmd: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """ṗ = R_1 [u v w]ᵀ (eq. 1)."""
+    return np.einsum("nij,nj->ni", rotation_batch(roll, pitch, yaw), cmd[:, :3])
+
+
+def euler_rates(s: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """(Φ̇, Θ̇, Ψ̇) = R_2 [0 0 s]ᵀ (eq. 2 with q = r = 0), shape (N, 3)."""
+    return np.stack([np.cos(roll) * np.tan(pitch) * s, -np.sin(roll) * s, np.cos(roll) / np.cos(pitch) * s], -1)
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Wrap to (−π, π]."""
+    return np.pi - np.mod(np.pi - np.asarray(a), 2 * np.pi)

@@ -1,0 +1,319 @@
+"""Orchestration: the step loop that sequences the footprint kernel, controllers and kinematics.
+
+No physics lives here: sensing and coverage are in :mod:`taichi_cov.kernels`, the control laws
+in ``controllers/``, the equations of motion in :mod:`taichi_cov.kinematics`.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import kernels as K
+from .arch import init_taichi
+from .automaton import Mode
+from .control import LocalView
+from .domain import build_domain, build_grid
+from .errors import PluginError, SimulationError
+from .kinematics import euler_rates, saturate, wrap_angle, world_velocity
+from .plugins import find
+from .results import RunResult, TimeSeries, crossing_times
+from .scenario import Scenario
+
+THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
+
+
+@dataclass(frozen=True)
+class AgentView:
+    """Read-only snapshot of one agent."""
+
+    index: int
+    position: np.ndarray
+    yaw: float
+    sensing_range: float
+    half_angle: float
+    mu: float
+    body_radius: float
+    mode: Mode
+    voltage: float
+    airborne: bool
+
+
+class Simulation:
+    """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
+
+    def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None):
+        self.scenario = sc = scenario
+        self.arch = init_taichi(arch, threads)
+        self.domain = build_domain(sc)
+        self.grid = build_grid(sc, self.domain)
+        if self.grid.n_domain == 0:
+            raise SimulationError("the domain contains no voxel centre: use a finer grid.spacing")
+        n = sc.n_agents
+        specs = sc.agents
+        self.rng = np.random.default_rng(sc.seed)
+        self.dt = sc.dt
+        self.time = 0.0
+        self.steps = 0
+        self.pos = np.array([a.position for a in specs], dtype=np.float64)
+        self.yaw = np.array([a.yaw for a in specs], dtype=np.float64)
+        self.pitch = np.zeros(n)
+        self.roll = np.zeros(n)
+        self.mode = np.full(n, int(Mode.LOCAL), dtype=np.int64)
+        self.voltage = np.full(n, np.nan)
+        self.airborne = np.ones(n, dtype=bool)
+        self.body = np.array([a.body_radius for a in specs])
+        self.R = np.array([a.sensing_range for a in specs])
+        self.u_max = np.array([a.u_max for a in specs])
+        self.yaw_rate_max = np.array([a.yaw_rate_max for a in specs])
+        self.shell = np.tile([-1.0, 1e30], (n, 1))
+        self._params = np.zeros((n, K.N_PARAMS))
+        self._params[:, K.P_R] = self.R
+        self._params[:, K.P_ALPHA] = [a.half_angle for a in specs]
+        self._params[:, K.P_MU] = [a.mu for a in specs]
+        self._params[:, K.P_BODY] = self.body
+        self.field = K.CoverageField(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
+                                     chunk=chunk or (256 if self.arch == "cpu" else 32))
+        self.vol = self.grid.voxel_volume
+        self.n_domain = self.grid.n_domain
+        self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0
+        self.E = self.E0
+        self.covered = 0
+        self.local_laws = [find(a.controller or sc.local_controller, "local")(a) for a in specs]
+        self._law_names = [a.controller or sc.local_controller for a in specs]
+        self.integrals = np.zeros((n, K.N_OUT))
+        self.min_pair_distance = math.inf
+        self.collisions = 0
+        self._in_collision = np.zeros((n, n), dtype=bool)
+        self.safety_interventions = 0
+        self.footprint_voxels = 0
+        self.series = TimeSeries(n)
+        self._next_log = 0.0
+        self._fraction_hist: list[tuple[float, float, float]] = []
+        self.wall_seconds = 0.0
+        self._log()
+
+    # ------------------------------------------------------------------ read-only views
+    @property
+    def coverage(self) -> np.ndarray:
+        """Q as a dense array on the grid (0 outside the domain)."""
+        return self.field.to_numpy()
+
+    @property
+    def covered_fraction(self) -> float:
+        """Volume fraction of the domain with Q ≥ C*."""
+        return self.covered / self.n_domain
+
+    @property
+    def error_reduction(self) -> float:
+        """1 − E(t)/E(0)."""
+        return 1.0 - self.E / self.E0
+
+    @property
+    def agents(self) -> tuple[AgentView, ...]:
+        sc = self.scenario
+        return tuple(AgentView(i, self.pos[i].copy(), float(self.yaw[i]), float(self.R[i]), sc.agents[i].half_angle,
+                               sc.agents[i].mu, float(self.body[i]), Mode(int(self.mode[i])), float(self.voltage[i]),
+                               bool(self.airborne[i])) for i in range(sc.n_agents))
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, n: int = 1) -> None:
+        """Advance n time steps."""
+        t0 = _time.perf_counter()
+        for _ in range(n):
+            self._step_once()
+        self.wall_seconds += _time.perf_counter() - t0
+
+    def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
+            progress_every: float = 1.0) -> RunResult:
+        """Step until ``t_final`` (default: the scenario's) and return the result."""
+        t_end = self.scenario.t_final if t_final is None else float(t_final)
+        n_total = int(round((t_end - self.time) / self.dt))
+        last = _time.perf_counter()
+        for _ in range(max(0, n_total)):
+            self.step(1)
+            if progress is not None and _time.perf_counter() - last >= progress_every:
+                progress(self)
+                last = _time.perf_counter()
+        if progress is not None:
+            progress(self)
+        return self.result()
+
+    def _step_once(self) -> None:
+        sc = self.scenario
+        p = self._params
+        p[:, K.P_X:K.P_Z + 1] = self.pos
+        p[:, K.P_YAW] = self.yaw
+        p[:, K.P_PITCH] = self.pitch
+        p[:, K.P_INNER] = self.shell[:, 0]
+        p[:, K.P_OUTER] = self.shell[:, 1]
+        active = self.airborne.copy()
+        nbrs = self._neighbours()
+        out = self.field.footprint_step(p, active, nbrs, self.dt)
+        self.integrals = out
+        self.footprint_voxels += int(out[:, K.O_NFOOT].sum())
+        self.E += float(out[:, K.O_DE].sum()) * self.vol
+        self.covered += int(round(out[:, K.O_DCOV].sum()))
+        cmd = self._commands(out)
+        self._move(cmd)
+        self.time = (self.steps + 1) * self.dt
+        self.steps += 1
+        self._check_state()
+        self._track_distances()
+        if self.time + 1e-9 >= self._next_log:
+            self._log()
+
+    def _neighbours(self) -> list[np.ndarray]:
+        """Agents j whose avoidance ball (radius R_i + r_i + r_j, eq. 24) can reach i's footprint."""
+        idx = np.flatnonzero(self.airborne)
+        d = np.linalg.norm(self.pos[:, None, :] - self.pos[None, :, :], axis=-1)
+        reach = 2 * self.R[:, None] + self.body[:, None] + self.body[None, :]
+        out = []
+        for i in range(len(self.pos)):
+            js = idx[(idx != i) & (d[i, idx] <= reach[i, idx])]
+            out.append(js.astype(np.int32))
+        return out
+
+    def local_integrals(self, out: np.ndarray) -> np.ndarray:
+        """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6)."""
+        n = len(out)
+        A = out[:, K.O_AX:K.O_AZ + 1]
+        cy, sy = np.cos(self.yaw), np.sin(self.yaw)
+        cp, sp = np.cos(self.pitch), np.sin(self.pitch)
+        cf, sf = np.cos(self.roll), np.sin(self.roll)
+        from .kinematics import rotation_batch
+
+        body = np.einsum("nji,nj->ni", rotation_batch(self.roll, self.pitch, self.yaw), A)  # R_1ᵀ A
+        a = np.zeros((n, 6))
+        a[:, 0] = out[:, K.O_A0]
+        a[:, 1:4] = body
+        a[:, 4] = out[:, K.O_AYAW] * sf / cp + out[:, K.O_APITCH] * cf  # eq. 20
+        a[:, 5] = out[:, K.O_AYAW] * cf / cp - out[:, K.O_APITCH] * sf  # eq. 21
+        del cy, sy, sp
+        return a * self.vol
+
+    def _commands(self, out: np.ndarray) -> np.ndarray:
+        a = self.local_integrals(out)
+        n = len(out)
+        cmd = np.zeros((n, 4))
+        for i in range(n):
+            if not self.airborne[i]:
+                continue
+            view = LocalView(i, self.time, self.pos[i].copy(), float(self.yaw[i]), a[i].copy(),
+                             float(out[i, K.O_E] * self.vol), float(out[i, K.O_EAUG] * self.vol),
+                             self.pos.copy(), self.voltage.copy(), self.scenario.agents[i])
+            cmd[i] = self._checked(self._law_names[i], self.local_laws[i].command(view))
+        return cmd
+
+    @staticmethod
+    def _checked(name: str, c) -> np.ndarray:
+        arr = np.asarray(c, dtype=np.float64) if c is not None else None
+        if arr is None or arr.shape != (4,) or not np.all(np.isfinite(arr)):
+            raise PluginError(f"controller {name!r} returned {c!r}: expected 4 finite numbers (u, v, w, s)")
+        return arr
+
+    def _move(self, cmd: np.ndarray) -> None:
+        cmd = saturate(cmd, self.u_max, self.yaw_rate_max)
+        vel = world_velocity(cmd, self.roll, self.pitch, self.yaw)
+        vel[~self.airborne] = 0.0
+        new = self._safe_positions(self.pos + vel * self.dt)
+        rates = euler_rates(cmd[:, 3], self.roll, self.pitch)
+        self.roll = self.roll + rates[:, 0] * self.dt
+        self.pitch = self.pitch + rates[:, 1] * self.dt
+        self.yaw = wrap_angle(self.yaw + np.where(self.airborne, rates[:, 2], 0.0) * self.dt)
+        self.pos = new
+
+    def _safe_positions(self, new: np.ndarray) -> np.ndarray:
+        """Keep agents in the domain and apart: a discrete-time guard on top of the paper's laws.
+
+        Positions are projected into the domain; a pair that would end closer than r_i + r_j
+        keeps its previous (safe) positions for this step. Counted as safety interventions.
+        """
+        new = np.where(self.airborne[:, None], self.domain.clamp(new, 0.0), self.pos)
+        air = np.flatnonzero(self.airborne)
+        for _ in range(len(air) + 1):
+            bad = False
+            for ii, i in enumerate(air):
+                for j in air[ii + 1:]:
+                    if np.linalg.norm(new[i] - new[j]) <= self.body[i] + self.body[j]:
+                        new[i], new[j] = self.pos[i], self.pos[j]
+                        bad = True
+            if not bad:
+                break
+            self.safety_interventions += 1
+        return new
+
+    def _check_state(self) -> None:
+        for name, arr in (("position", self.pos), ("yaw", self.yaw)):
+            bad = ~np.all(np.isfinite(arr.reshape(len(self.pos), -1)), axis=1)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise SimulationError(f"non-finite {name} for agent {i} in mode {Mode(int(self.mode[i])).name} "
+                                      f"at step {self.steps} (t = {self.time:.3f} s)")
+
+    def _track_distances(self) -> None:
+        air = np.flatnonzero(self.airborne)
+        if len(air) < 2:
+            self._in_collision[:] = False
+            return
+        d = np.linalg.norm(self.pos[air, None, :] - self.pos[None, air, :], axis=-1)
+        iu = np.triu_indices(len(air), 1)
+        self.min_pair_distance = min(self.min_pair_distance, float(d[iu].min()))
+        safe = self.body[air, None] + self.body[None, air]
+        now = d < safe
+        np.fill_diagonal(now, False)
+        sub = self._in_collision[np.ix_(air, air)]
+        self.collisions += int(np.triu(now & ~sub, 1).sum())
+        self._in_collision[:] = False
+        self._in_collision[np.ix_(air, air)] = now
+
+    def _log(self) -> None:
+        self.series.append(self.time, self.E, self.covered_fraction, self.error_reduction,
+                           self.pos, self.yaw, self.mode, self.voltage)
+        self._next_log = self.time + self.scenario.log_every - 1e-9
+
+    # ------------------------------------------------------------------ results
+    @property
+    def safe_distance(self) -> float:
+        """Smallest r_i + r_j over agent pairs."""
+        b = np.sort(self.body)
+        return float(b[0] + b[1]) if len(b) > 1 else float("nan")
+
+    def summary(self) -> dict:
+        ts = self.series
+        t = np.asarray(ts.t)
+        return {
+            "scenario": self.scenario.name,
+            "covered_fraction": self.covered_fraction,
+            "error_reduction": self.error_reduction,
+            "coverage_error": self.E,
+            "coverage_error_initial": self.E0,
+            "time_to": {
+                "covered_fraction": crossing_times(t, np.asarray(ts.covered_fraction), THRESHOLDS),
+                "error_reduction": crossing_times(t, np.asarray(ts.error_reduction), THRESHOLDS),
+            },
+            "min_pair_distance": None if math.isinf(self.min_pair_distance) else self.min_pair_distance,
+            "safe_distance": self.safe_distance,
+            "collisions": self.collisions,
+            "safety_interventions": self.safety_interventions,
+            "steps": self.steps,
+            "dt": self.dt,
+            "sim_seconds": self.time,
+            "wall_seconds": self.wall_seconds,
+            "real_time_factor": self.time / self.wall_seconds if self.wall_seconds > 0 else None,
+            "footprint_voxels": self.footprint_voxels,
+            "arch": self.arch,
+            "n_agents": self.scenario.n_agents,
+            "domain_voxels": self.n_domain,
+            "grid_shape": list(self.grid.shape),
+            "seed": self.scenario.seed,
+            "protocol": self.scenario.protocol,
+        }
+
+    def result(self) -> RunResult:
+        if self.series.t[-1] < self.time - 1e-9:
+            self._log()
+        return RunResult(self.scenario, self.summary(), self.series, self.coverage, self.grid)

@@ -1,0 +1,130 @@
+"""The Taichi footprint kernel against the NumPy reference of the same equations."""
+import numpy as np
+import pytest
+
+from geometry.grid import Grid
+from taichi_cov import kernels as K
+from taichi_cov import reference as ref
+
+C_STAR = 10.0
+
+
+def _setup(rng, dtype, n_agents=3, h=0.1, scale=None):
+    shape = (36, 34, 26)
+    origin = np.array([-1.8, -1.7, 0.0])
+    g0 = Grid(origin, [h] * 3, np.ones(shape, bool))
+    cent = g0.centres()
+    mask = (np.linalg.norm(cent, axis=-1) < 1.7) & (cent[..., 2] >= 0)
+    grid = Grid(origin, [h] * 3, mask)
+    field = K.CoverageField(grid, C_STAR, n_agents, max_range=1.0, dtype=dtype, chunk=64, shell_scale=scale)
+    Q0 = np.where(mask, rng.uniform(0, 1.2 * C_STAR, shape), 0.0)
+    field.load(Q0)
+    Q0 = field.to_numpy()  # as stored (rounded to f32 where applicable)
+    p = np.zeros((n_agents, K.N_PARAMS))
+    p[:, :3] = rng.uniform([-0.9, -0.9, 0.2], [0.9, 0.9, 1.4], (n_agents, 3))
+    p[:, K.P_YAW] = rng.uniform(-np.pi, np.pi, n_agents)
+    p[:, K.P_PITCH] = rng.uniform(-0.3, 0.3, n_agents)
+    p[:, K.P_R] = rng.uniform(0.6, 1.0, n_agents)
+    p[:, K.P_ALPHA] = rng.uniform(np.pi / 4, 0.49 * np.pi, n_agents)
+    p[:, K.P_MU] = rng.uniform(20, 200, n_agents)
+    p[:, K.P_BODY] = rng.uniform(0.05, 0.15, n_agents)
+    p[:, K.P_INNER] = rng.uniform(-1, 0.4, n_agents)
+    p[:, K.P_OUTER] = rng.uniform(0.9, 2.0, n_agents)
+    return grid, field, Q0, p
+
+
+def _reference(grid, Q0, p, i, scale=None):
+    pts = grid.centres()[grid.mask]
+    pose = ref.Pose(p[i, :3], p[i, K.P_YAW], p[i, K.P_PITCH])
+    sensor = ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU])
+    w = ref.augmentation_weight(pts, i, p[:, :3], p[:, K.P_R], p[:, K.P_BODY], (p[i, K.P_INNER], p[i, K.P_OUTER]),
+                                scale)
+    return ref.footprint_integrals(pts, Q0[grid.mask], w, pose, sensor, C_STAR, 1.0)
+
+
+def _kernel_integrals(out, p, i):
+    R1 = ref.rotation(0.0, p[i, K.P_PITCH], p[i, K.P_YAW])
+    body = R1.T @ out[i, K.O_AX:K.O_AZ + 1]
+    cp = np.cos(p[i, K.P_PITCH])
+    return {"e_hat": out[i, K.O_E], "e_hat_aug": out[i, K.O_EAUG], "a0": out[i, K.O_A0],
+            "a1": body[0], "a2": body[1], "a3": body[2],
+            "a4": out[i, K.O_APITCH], "a5": out[i, K.O_AYAW] / cp, "footprint_voxels": out[i, K.O_NFOOT]}
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("dtype,tol", [("f64", 1e-9), ("f32", 2e-3)])
+def test_kernel_integrals_match_reference_on_random_cases(arch, seed, dtype, tol):
+    rng = np.random.default_rng(seed)
+    scale = None if seed % 2 == 0 else np.array([1.3, 0.8, 1.0])
+    grid, field, Q0, p = _setup(rng, dtype, scale=scale)
+    nb = [np.array([j for j in range(3) if j != i], dtype=np.int32) for i in range(3)]
+    out = field.footprint_step(p, np.ones(3, bool), nb, dt=0.5)
+    for i in range(3):
+        want = _reference(grid, Q0, p, i, scale)
+        got = _kernel_integrals(out, p, i)
+        assert want["footprint_voxels"] > 100
+        assert got["footprint_voxels"] == pytest.approx(want["footprint_voxels"], abs=2 if dtype == "f32" else 0)
+        scale_ref = max(abs(want["e_hat"]), 1.0)
+        for key in ("e_hat", "e_hat_aug", "a0", "a1", "a2", "a3", "a4", "a5"):
+            assert abs(got[key] - want[key]) <= tol * max(abs(want[key]), 1e-3 * scale_ref), key
+
+
+@pytest.mark.parametrize("dtype,tol", [("f64", 1e-12), ("f32", 1e-5)])
+def test_coverage_update_and_incremental_error_match_reference(arch, rng, dtype, tol):
+    grid, field, Q0, p = _setup(rng, dtype)
+    nb = [np.zeros(0, np.int32)] * 3
+    dt = 0.7
+    out = field.footprint_step(p, np.ones(3, bool), nb, dt=dt)
+    poses = [ref.Pose(p[i, :3], p[i, K.P_YAW], p[i, K.P_PITCH]) for i in range(3)]
+    sensors = [ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU]) for i in range(3)]
+    Q1 = ref.coverage_update(Q0, grid.mask, grid.centres(), poses, sensors, dt)
+    got = field.to_numpy()
+    assert np.max(np.abs(got - Q1)) <= tol * C_STAR
+    dE_ref = ref.coverage_error(Q1, grid.mask, C_STAR, 1.0) - ref.coverage_error(Q0, grid.mask, C_STAR, 1.0)
+    assert out[:, K.O_DE].sum() == pytest.approx(dE_ref, rel=1e-9 if dtype == "f64" else 1e-4)
+    dcov = int(((Q1 >= C_STAR) & grid.mask).sum() - ((Q0 >= C_STAR) & grid.mask).sum())
+    assert abs(out[:, K.O_DCOV].sum() - dcov) <= (0 if dtype == "f64" else 2)
+    e_full, cov_full, n = field.totals()
+    assert e_full == pytest.approx(ref.coverage_error(got, grid.mask, C_STAR, 1.0), rel=1e-9)
+    assert n == grid.n_domain
+
+
+def test_every_domain_voxel_is_stored_and_counted(arch):
+    """Regression: a struct-for over 8³ sparse leaf blocks skipped cells in Taichi 1.7 on CPU."""
+    shape = (40, 40, 30)
+    grid = Grid(np.zeros(3), [0.1] * 3, np.ones(shape, bool))
+    field = K.CoverageField(grid, C_STAR, 1, max_range=1.0)
+    e, cov, n = field.totals()
+    assert n == grid.n_domain == 48000
+    assert e == pytest.approx(48000 * C_STAR ** 3)
+
+
+def test_inactive_agents_and_voxels_outside_the_domain_are_untouched(arch, rng):
+    grid, field, Q0, p = _setup(rng, "f64")
+    active = np.array([True, False, True])
+    field.footprint_step(p, active, [np.zeros(0, np.int32)] * 3, dt=1.0)
+    Q1 = field.to_numpy()
+    assert np.all(Q1[~grid.mask] == 0)
+    poses = [ref.Pose(p[i, :3], p[i, K.P_YAW], p[i, K.P_PITCH]) for i in (0, 2)]
+    sensors = [ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU]) for i in (0, 2)]
+    want = ref.coverage_update(Q0, grid.mask, grid.centres(), poses, sensors, 1.0)
+    assert np.allclose(Q1, want, atol=1e-12)
+
+
+def test_footprint_box_contains_every_sensed_voxel(rng):
+    grid = Grid(np.array([-2.0, -2.0, -2.0]), [0.1] * 3, np.ones((40, 40, 40), bool))
+    cent = grid.centres()
+    for _ in range(20):
+        p = np.zeros((1, K.N_PARAMS))
+        p[0, :3] = rng.uniform(-0.5, 0.5, 3)
+        p[0, K.P_YAW] = rng.uniform(-np.pi, np.pi)
+        p[0, K.P_PITCH] = rng.uniform(-1.2, 1.2)
+        p[0, K.P_R], p[0, K.P_ALPHA], p[0, K.P_MU] = 1.2, rng.uniform(np.pi / 4, 1.5), 50.0
+        S = ref.sensing(cent.reshape(-1, 3), ref.Pose(p[0, :3], p[0, K.P_YAW], p[0, K.P_PITCH]),
+                        ref.Sensor(1.2, p[0, K.P_ALPHA], 50.0)).reshape(grid.shape)
+        lo, dims = K.footprint_boxes(grid, p, np.array([True]))
+        idx = np.argwhere(S > 0)
+        assert len(idx) > 0
+        assert np.all(idx >= lo[0]) and np.all(idx < lo[0] + dims[0])
+        full = (2 * 1.2 / 0.1 + 1) ** 3
+        assert dims[0].prod() < full  # tighter than the sphere's cube
