@@ -21,6 +21,8 @@ from typing import Literal
 
 import numpy as np
 
+from taichi_cov.control import TrackerView
+
 from taichi_cov.reference import rotation
 
 #: default floor on c_4ij = ‖p_i − p_j‖² − (r_i + r_j)² [m²]
@@ -179,25 +181,7 @@ def transfer_yaw(p) -> float:
     return wrap_angle(float(np.arctan2(-p[1], -p[0])))  # eq. 57 (the positive ‖p_i‖ denominators cancel)
 
 
-@dataclass(frozen=True)
-class TrackerInput:
-    """What the waypoint tracker sees at one step (agent i and its M neighbours)."""
-
-    position: np.ndarray  # (3,) p_i
-    yaw: float  # Ψ_i
-    target: np.ndarray  # (3,) p_*
-    target_yaw: float | None  # Ψ_*, or None: do not steer yaw (s = 0)
-    others: np.ndarray  # (M, 3) neighbour positions p_j
-    r_self: float  # r_i
-    r_others: np.ndarray  # (M,) r_j
-    sensing_range: float  # R_i (bump support)
-    u_max: float  # U_max
-    yaw_rate_max: float
-    yaw_gain: float
-    r_z_fraction: float  # R_z = r_sum + r_z_fraction (R_i − r_sum), per pair, in (0, 1)
-    slow_radius: float  # arrival softening radius (0: pure eq. 55)
-    roll: float = 0.0  # Φ_i
-    pitch: float = 0.0  # Θ_i
+TrackerInput = TrackerView  # the tracker role's view, defined in the core
 
 
 class LyapunovBarrierTracker:
@@ -208,7 +192,7 @@ class LyapunovBarrierTracker:
 
     role = "tracker"
 
-    def __init__(self, kind: SigmaKind = "cubic", c4_floor: float = C4_FLOOR) -> None:
+    def __init__(self, spec: object = None, kind: SigmaKind = "cubic", c4_floor: float = C4_FLOOR) -> None:
         self.kind = kind
         self.c4_floor = c4_floor
 

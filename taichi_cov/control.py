@@ -43,20 +43,23 @@ class LocalLaw(Protocol):
 
 @dataclass(frozen=True)
 class TrackerView:
-    """What a waypoint tracker sees (global coverage, subdomain transfer, waypoint scan)."""
+    """What a waypoint tracker sees at one step: agent i, its target and its M airborne neighbours."""
 
-    agent: int
-    time: float
-    position: np.ndarray
-    yaw: float
-    target: np.ndarray  # (3,) p_*,i
-    target_yaw: float | None  # Ψ_*,i, or None: leave yaw alone
-    others: np.ndarray  # (M, 3) airborne agents j ≠ i
-    r_others: np.ndarray  # (M,)
-    spec: AgentSpec
+    position: np.ndarray  # (3,) p_i
+    yaw: float  # Ψ_i
+    target: np.ndarray  # (3,) p_*
+    target_yaw: float | None  # Ψ_*, or None: do not steer yaw (s = 0)
+    others: np.ndarray  # (M, 3) neighbour positions p_j
+    r_self: float  # r_i
+    r_others: np.ndarray  # (M,) r_j
+    sensing_range: float  # R_i (bump support)
+    u_max: float  # U_max
+    yaw_rate_max: float
     yaw_gain: float
-    r_z_fraction: float
-    dt: float
+    r_z_fraction: float  # R_z = r_sum + r_z_fraction (R_i − r_sum), per pair, in (0, 1)
+    slow_radius: float  # arrival softening radius (0: pure eq. 55)
+    roll: float = 0.0  # Φ_i
+    pitch: float = 0.0  # Θ_i
 
 
 @runtime_checkable
