@@ -1,0 +1,191 @@
+"""Energy-aware domain partitioning (§3.1.3, eq. 27–36).
+
+The hemisphere of radius ``R_D`` is split, in the shell norm (Euclidean or the ∞-norm the
+experiments used; the caller measures positions), into a core ``[0, R_cr]`` for the
+power-critical agent ``i_cr`` (eq. 27, 30) and ``N - 1`` concentric shells of equal volume
+(eq. 33–36), shell 1 outermost, assigned by decreasing voltage.
+
+Deviation from the printed eq. 36: as printed it divides by ``N - 1`` at every step, which does
+not give the equal volumes that eq. 34 demands (nor the ``R_{N-2} = R_D/(N-1)^{1/3}`` used in the
+proof of Theorem 4).  We use the closed form that does satisfy eq. 34:
+``R_rho^3 = R_D^3 - rho (R_D^3 - R_cr^3) / (N - 1)``, of which eq. 35 is the case rho = 1.
+
+Agents that are not airborne (on the pad at O: landed, waiting for the battery swap, or not
+yet deployed) never become ``i_cr``: eq. 27's argmin runs over airborne agents only (a
+just-landed agent has ``V ~ V^co`` and would otherwise keep the role while an airborne agent
+with a nearly flat battery sits in a far shell, breaking Remark 2).  Two policies place them:
+
+* ``grounded="hold"`` (default): ``N`` is the team size.  Grounded agents hold the outermost
+  shells (they will next fly on a fresh pack, Assumption 2, so they rank above every airborne
+  agent; ties by id) and those shells go unpatrolled while they wait; airborne agents fill the
+  inner shells and the core by decreasing voltage.  Then a take-off (a fresh pack joins at the
+  top of the airborne order) moves no airborne agent, and every agent steps one shell inward
+  only at a cutoff, i.e. once every ``T*/N`` (Theorem 3) — exactly the one-shell-per-period
+  motion the proof of Theorem 4 and its footnote 1 rely on.  A lone airborne agent is ``i_cr``
+  with ``R_cr = min((R_D^3/N)^{1/3}, kappa (V - V^co))``: it covers the core and retracts to O
+  as its pack drains (Theorem 2), which keeps Remark 2.
+* ``grounded="release"``: ``N`` is the number of airborne agents ``n_air`` and grounded agents
+  get an empty subdomain ``(0, 0)``.  More coverage (a lone agent is ``i_cr`` with the cap
+  ``R_D``, so it covers the whole domain while ``kappa (V - V^co) >= R_D``), but shells
+  re-expand while an agent waits on the pad and shrink at its take-off, so agents may face
+  more than one shell of inward transfer per period; Theorem 4's bound then does not cover
+  the worst case.
+
+With no airborne agent there is no ``i_cr``: every agent gets ``(0, 0)``.
+Ties in voltage are broken by agent id (the lower id is ``i_cr`` / the outer one).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Literal, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+#: shell index of the power-critical agent in :attr:`Partition.shell`
+CRITICAL = 0
+#: shell index of an agent that is not airborne
+GROUNDED = -1
+
+ShellRadiiFn = Callable[[float, float, int], Sequence[float]]
+
+
+def _shell_radii(R_D: float, R_cr: float, n: int) -> tuple[float, ...]:
+    """Interior radii (R_1, ..., R_{n-2}) of the n - 1 equal-volume shells between R_cr and R_D.
+
+    Eq. 35–36 in the closed form R_rho^3 = R_D^3 - rho (R_D^3 - R_cr^3)/(n - 1) that satisfies eq. 34.
+    """
+    if n < 2:
+        raise ValueError(f"n = {n!r} is out of range; allowed: >= 2 (one core and at least one shell)")
+    if not (0.0 <= R_cr <= R_D):
+        raise ValueError(f"R_cr = {R_cr!r} is out of range; allowed: 0 <= R_cr <= R_D = {R_D!r}")
+    d = (R_D**3 - R_cr**3) / (n - 1)  # common shell volume / (2π/3), eq. 34
+    return tuple(float(np.cbrt(R_D**3 - rho * d)) for rho in range(1, n - 1))  # eq. 35 (rho = 1), 36
+
+
+def power_critical(voltages: ArrayLike, v_cutoff: float, airborne: ArrayLike) -> int:
+    """i_cr = argmin over airborne agents of V_i - V^co (eq. 27); the lowest id on ties."""
+    v = np.asarray(voltages, dtype=np.float64)
+    air = np.asarray(airborne, dtype=bool)
+    if v.ndim != 1 or air.shape != v.shape:
+        raise ValueError(f"airborne has shape {air.shape}, voltages {v.shape}: allowed: two (N,) arrays")
+    if not air.any():
+        raise ValueError("airborne = all False: eq. 27 needs at least one airborne agent")
+    margin = np.where(air, v - v_cutoff, np.inf)  # eq. 27
+    return int(np.argmin(margin))
+
+
+@dataclass(frozen=True)
+class Partition:
+    """Subdomains of one instant: agent i patrols inner[i] <= r <= outer[i] (shell norm)."""
+
+    n: int  #: N used in eq. 30 and 34–36 (team size, or n_air under grounded="release")
+    n_air: int  #: number of airborne agents
+    i_cr: int | None  #: the power-critical agent (eq. 27), None when nobody flies
+    r_cr: float  #: R_cr of eq. 30
+    boundaries: tuple[float, ...]  #: (R_D, R_1, ..., R_{N-2}, R_cr) (N = 1: (R_D, R_cr)); () when nobody flies
+    order: tuple[int, ...]  #: agent ids of shells 1..N-1, outermost first
+    shell: tuple[int, ...]  #: per agent: CRITICAL (0), shell index l >= 1 (grounded agents too under "hold"), or GROUNDED (-1)
+    inner: tuple[float, ...]  #: per agent inner radius
+    outer: tuple[float, ...]  #: per agent outer radius
+    airborne: tuple[bool, ...]  #: per agent
+
+    def radii(self, agent: int) -> tuple[float, float]:
+        """(inner, outer) radius of the agent's subdomain."""
+        return self.inner[agent], self.outer[agent]
+
+    @property
+    def outer_agent(self) -> int | None:
+        """The agent of shell 1 (the paper's i = 1, whose domain is all of D), if it flies."""
+        if self.order and self.airborne[self.order[0]]:
+            return self.order[0]
+        return None
+
+    def in_subdomain(self, agent: int, r: float) -> bool:
+        """The appendix-6.1 domain test: r <= R_D for the outer agent, r <= its outer radius else.
+
+        One-sided, as in the paper: an agent inside its inner radius is "in" its subdomain (its
+        coverage mask M_3 pushes it outward).  False for an agent that is not airborne.
+        """
+        if not self.airborne[agent] or self.i_cr is None:
+            return False
+        if agent == self.outer_agent:
+            return r <= self.boundaries[0]
+        return r <= self.outer[agent]
+
+    def contains(self, agent: int, r: ArrayLike) -> np.ndarray:
+        """Two-sided membership inner <= r <= outer, e.g. for the masks M_2, M_3 (eq. 29, 38)."""
+        rr = np.asarray(r, dtype=np.float64)
+        return (rr >= self.inner[agent]) & (rr <= self.outer[agent])
+
+
+def _call_shell_fn(fn: ShellRadiiFn, R_D: float, R_cr: float, n: int) -> tuple[float, ...]:
+    radii = tuple(float(x) for x in fn(R_D, R_cr, n))
+    if len(radii) == n:  # the function returned (R_D, R_1, ..., R_cr): keep the interior
+        radii = radii[1:-1]
+    if len(radii) != n - 2:
+        raise ValueError(f"shell_radii_fn returned {len(radii)} radii for N = {n}; allowed: the N - 2 interior "
+                         "radii (R_1, ..., R_{N-2}) or all N boundaries (R_D, ..., R_cr)")
+    full = (R_D, *radii, R_cr)
+    if any(b > a for a, b in zip(full, full[1:])):
+        raise ValueError(f"shell_radii_fn returned {radii!r}; allowed: non-increasing from R_D = {R_D} to R_cr = {R_cr}")
+    return radii
+
+
+def partition(voltages: ArrayLike, airborne: ArrayLike, v_cutoff: float, kappa: float | ArrayLike, R_D: float,
+              shell_radii_fn: ShellRadiiFn | None = None, *,
+              grounded: Literal["hold", "release"] = "hold") -> Partition:
+    """Assign the core and the shells (eq. 27–36); see the module docstring for grounded agents.
+
+    ``kappa`` is kappa_icr of eq. 30 [m/V], one value or one per agent.  ``shell_radii_fn(R_D,
+    R_cr, N)`` may replace the built-in equal-volume radii.
+    """
+    v = np.asarray(voltages, dtype=np.float64)
+    air = np.asarray(airborne, dtype=bool)
+    if v.ndim != 1 or v.size < 1:
+        raise ValueError(f"voltages has shape {v.shape}; allowed: (N,) with N >= 1")
+    if air.shape != v.shape:
+        raise ValueError(f"airborne has shape {air.shape}; allowed: {v.shape}, like voltages")
+    if not np.all(np.isfinite(v[air])):
+        raise ValueError(f"voltages = {v.tolist()!r}; allowed: finite for every airborne agent")
+    if not math.isfinite(v_cutoff):
+        raise ValueError(f"v_cutoff = {v_cutoff!r} is out of range; allowed: finite")
+    if not (math.isfinite(R_D) and R_D > 0):
+        raise ValueError(f"R_D = {R_D!r} is out of range; allowed: finite and > 0 m")
+    k = np.broadcast_to(np.asarray(kappa, dtype=np.float64), v.shape)
+    if not np.all(np.isfinite(k) & (k > 0)):
+        raise ValueError(f"kappa = {kappa!r} is out of range; allowed: finite and > 0 m/V")
+    if grounded not in ("hold", "release"):
+        raise ValueError(f"grounded = {grounded!r} is out of range; allowed: 'hold' or 'release'")
+    n_agents, n_air = v.size, int(air.sum())
+    airborne_t = tuple(bool(a) for a in air)
+    if n_air == 0:
+        zeros = (0.0,) * n_agents
+        return Partition(n=n_agents if grounded == "hold" else 0, n_air=0, i_cr=None, r_cr=0.0, boundaries=(),
+                         order=(), shell=(GROUNDED,) * n_agents, inner=zeros, outer=zeros, airborne=airborne_t)
+
+    i_cr = power_critical(v, v_cutoff, air)  # eq. 27
+    n = n_agents if grounded == "hold" else n_air
+    cap = float(np.cbrt(R_D**3 / n))
+    r_cr = max(0.0, min(cap, float(k[i_cr] * (v[i_cr] - v_cutoff))))  # eq. 30, clipped at 0
+
+    ids = np.arange(n_agents)
+    fliers = [int(i) for i in sorted(ids[air & (ids != i_cr)], key=lambda i: (-v[i], i))]  # V_i1 > V_i2 > ...
+    on_pad = [int(i) for i in ids[~air]] if grounded == "hold" else []
+    order = tuple(on_pad + fliers)  # shells 1..N-1, outermost first
+
+    if n >= 2:
+        interior = _call_shell_fn(shell_radii_fn, R_D, r_cr, n) if shell_radii_fn else _shell_radii(R_D, r_cr, n)
+        boundaries = (float(R_D), *interior, r_cr)
+    else:  # a lone agent: the core only; r_cr < r <= R_D belongs to nobody
+        boundaries = (float(R_D), r_cr)
+    shell = [GROUNDED] * n_agents
+    inner = [0.0] * n_agents
+    outer = [0.0] * n_agents
+    shell[i_cr], outer[i_cr] = CRITICAL, r_cr
+    for ell, agent in enumerate(order, start=1):
+        shell[agent] = ell
+        outer[agent], inner[agent] = boundaries[ell - 1], boundaries[ell]
+    return Partition(n=n, n_air=n_air, i_cr=i_cr, r_cr=r_cr, boundaries=boundaries, order=order,
+                     shell=tuple(shell), inner=tuple(inner), outer=tuple(outer), airborne=airborne_t)
