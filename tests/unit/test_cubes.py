@@ -1,0 +1,124 @@
+"""Cube grid of §3.2: a partition of the domain voxels, shifted centroids, eq. 48 weights."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from geometry.cubes import CubeGrid
+from geometry.domains import Cuboid, Hemisphere
+
+R_SENSE = 0.5
+SIDE = math.sqrt(2.0) * R_SENSE
+
+
+@pytest.fixture(scope="module", params=["hemisphere", "cuboid"])
+def setup(request):
+    dom = Hemisphere(2.0) if request.param == "hemisphere" else Cuboid((2.55, 2.55, 2.3))
+    grid = dom.make_grid(0.05)
+    return dom, grid, CubeGrid.build(grid, SIDE)
+
+
+def test_every_domain_voxel_is_in_exactly_one_cube(setup):
+    _, grid, cubes = setup
+    assert cubes.labels.shape == grid.shape and cubes.labels.dtype == np.int32
+    assert np.array_equal(cubes.labels >= 0, grid.mask)
+    assert cubes.n_voxels.sum() == grid.n_domain
+    assert np.array_equal(np.bincount(cubes.labels[grid.mask], minlength=cubes.n_cubes), cubes.n_voxels)
+    assert np.all(cubes.n_voxels > 0)  # empty cubes are dropped
+    # and the cube a voxel is labelled with really is the cube around it
+    centres = grid.centres()[grid.mask]
+    lower = cubes.cube_centres[cubes.labels[grid.mask]] - SIDE / 2
+    assert np.all(centres >= lower - 1e-12) and np.all(centres < lower + SIDE + 1e-12)
+
+
+def test_cubes_start_at_the_domain_lower_corner(setup):
+    dom, _, cubes = setup
+    lo, _ = dom.bounds
+    corner = (cubes.cube_centres - SIDE / 2 - lo) / SIDE
+    assert np.allclose(corner, np.round(corner), atol=1e-9)
+    assert np.isclose((cubes.cube_centres - SIDE / 2).min(axis=0), lo).all()
+
+
+def test_volumes_are_voxel_counts_times_voxel_volume(setup):
+    dom, grid, cubes = setup
+    assert np.allclose(cubes.volumes, cubes.n_voxels * grid.voxel_volume)
+    assert cubes.volumes.sum() == pytest.approx(dom.volume, rel=0.02)
+    # a cube holds at most ceil(side / spacing) voxels per axis (side need not be a multiple)
+    per_axis = np.ceil(SIDE / grid.spacing)
+    assert np.all(cubes.n_voxels <= np.prod(per_axis))
+
+
+def test_centroids_lie_inside_convex_domains(setup):
+    dom, _, cubes = setup
+    assert dom.contains(cubes.centroids).all()
+
+
+def test_truncation_shifts_boundary_centroids_inward(setup):
+    dom, grid, cubes = setup
+    full = np.isclose(cubes.volumes, cubes.volumes.max())
+    truncated = ~full
+    assert truncated.any() and full.any()
+    shift = cubes.centroids - cubes.cube_centres
+    # untruncated cubes keep their geometric centre (up to the voxel lattice)
+    assert np.all(np.abs(shift[full]) <= grid.spacing / 2 + 1e-12)
+    # cubes whose centre lies outside D get a waypoint inside D
+    out = ~dom.contains(cubes.cube_centres)
+    assert out.any() and dom.contains(cubes.centroids[out]).all()
+    # and the shift points back toward the domain's interior
+    if isinstance(dom, Hemisphere):
+        moved = truncated & (np.linalg.norm(shift, axis=1) > grid.spacing.max())
+        assert moved.any()
+        assert np.all(np.linalg.norm(cubes.centroids[moved], axis=1) < np.linalg.norm(cubes.cube_centres[moved], axis=1))
+    else:
+        _, hi = dom.bounds
+        sticks_out = cubes.cube_centres + SIDE / 2 > hi + 1e-9
+        assert np.all(shift[sticks_out] < 0)  # pulled back below the far faces
+        assert np.all(np.abs(shift[~sticks_out]) <= grid.spacing.max() / 2 + 1e-12)
+
+
+def test_cube_sums_integrate_over_each_cube(setup):
+    _, grid, cubes = setup
+    ones = np.ones(grid.shape)
+    assert np.allclose(cubes.cube_sums(ones), cubes.volumes)
+    z = grid.centres()[..., 2]
+    assert np.allclose(cubes.cube_sums(z) / cubes.volumes, cubes.centroids[:, 2])
+    with pytest.raises(ValueError, match="shape"):
+        cubes.cube_sums(np.ones(5))
+
+
+def test_eq48_weights_are_infinite_exactly_for_fully_covered_cubes(setup):
+    _, grid, cubes = setup
+    c_star = 2.0
+    rng = np.random.default_rng(7)
+    q = rng.uniform(0.0, 4.0, grid.shape)
+    covered = np.zeros(cubes.n_cubes, bool)
+    covered[::3] = True  # make every third cube fully covered
+    vox_cov = covered[np.where(cubes.labels >= 0, cubes.labels, 0)] & (cubes.labels >= 0)
+    q[vox_cov] = np.maximum(q[vox_cov], c_star)
+    q[~vox_cov & (cubes.labels >= 0) & (q >= c_star)] = 0.0  # the others all have a gap
+    # one partly covered cube with exactly one voxel short
+    j = 1
+    q[cubes.labels == j] = c_star + 1.0
+    q[tuple(np.argwhere(cubes.labels == j)[0])] = c_star - 1e-9
+    w = cubes.weights(q, c_star)
+    assert np.array_equal(np.isinf(w), covered)
+    assert np.all(np.isfinite(w[~covered]))
+    expected = cubes.cube_sums(np.minimum(c_star, q))  # min{C*, Qhat} caps over-coverage
+    assert np.allclose(w[~covered], expected[~covered])
+    assert w[j] < c_star * cubes.volumes[j] and w[j] == pytest.approx(c_star * cubes.volumes[j], rel=1e-6)
+
+
+def test_weights_ignore_voxels_outside_the_domain(setup):
+    _, grid, cubes = setup
+    q = np.where(grid.mask, 5.0, 0.0)  # outside voxels are zero but must not matter
+    assert np.isinf(cubes.weights(q, 1.0)).all()
+
+
+def test_bad_side_and_c_star_raise(setup):
+    _, grid, cubes = setup
+    with pytest.raises(ValueError, match="side"):
+        CubeGrid.build(grid, 0.0)
+    with pytest.raises(ValueError, match="c_star"):
+        cubes.weights(np.zeros(grid.shape), -1.0)
