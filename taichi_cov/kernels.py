@@ -25,6 +25,9 @@ from geometry.grid import Grid
 # per-agent float parameters (columns of the ``params`` array)
 P_X, P_Y, P_Z, P_YAW, P_PITCH, P_R, P_ALPHA, P_MU, P_BODY, P_INNER, P_OUTER = range(11)
 N_PARAMS = 11
+# derived per-agent constants, filled by footprint_step: x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ, cos α
+D_HX, D_DYAW, D_DPITCH, D_COSA = 0, 3, 6, 9
+N_DERIVED = 10
 # per-agent integer parameters
 I_LO, I_DIM, I_FIRST, I_NCHUNK, I_NNBR = 0, 3, 6, 7, 8
 N_IPARAMS = 9
@@ -173,11 +176,11 @@ class CoverageField:
         if total == 0:
             return np.zeros((n, N_OUT))
         out = np.zeros((n, N_OUT), dtype=np.float64)
-        self.step(np.ascontiguousarray(params, dtype=np.float64), iparams, nbr, chunk_agent, out, total, float(dt))
+        self.step(np.ascontiguousarray(params, dtype=np.float64), derived_constants(params), iparams, nbr, chunk_agent, out, total, float(dt))
         return out
 
     @ti.func
-    def _sample(self, params: ti.template(), iparams: ti.template(), nbr: ti.template(),
+    def _sample(self, params: ti.template(), derived: ti.template(), iparams: ti.template(), nbr: ti.template(),
                 a: ti.i32, flat: ti.i32):
         """S_i, its derivatives and the augmented weight at one voxel of agent a's box."""
         real = self.real
@@ -211,17 +214,14 @@ class CoverageField:
             r2 = dxv * dxv + dyv * dyv + dzv * dzv
             R = real(params[a, P_R])
             R2 = R * R
-            yaw = real(params[a, P_YAW])
-            pitch = real(params[a, P_PITCH])
-            cp = ti.cos(pitch)
-            hx = ti.cos(yaw) * cp
-            hy = ti.sin(yaw) * cp
-            hz = -ti.sin(pitch)
+            hx = real(derived[a, D_HX])
+            hy = real(derived[a, D_HX + 1])
+            hz = real(derived[a, D_HX + 2])
             if r2 > 0 and r2 < R2:
                 r = ti.sqrt(r2)
                 c = (dxv * hx + dyv * hy + dzv * hz) / r
                 alpha = real(params[a, P_ALPHA])
-                if c > ti.cos(alpha):  # cheap rejection before arccos
+                if c > real(derived[a, D_COSA]):  # cheap rejection before arccos
                     c = ti.min(c, real(1.0))
                     mu = real(params[a, P_MU])
                     c1 = R2 - r2
@@ -248,10 +248,10 @@ class CoverageField:
                             gx -= f * (hx - c * ux)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
                             gy -= f * (hy - c * uy)
                             gz -= f * (hz - c * uz)
-                            # ∂x̂/∂Ψ = (−sinΨ cosΘ, cosΨ cosΘ, 0); ∂x̂/∂Θ = (−cosΨ sinΘ, −sinΨ sinΘ, −cosΘ)
-                            sp = ti.sin(pitch)
-                            dyaw = (-ux * ti.sin(yaw) * cp + uy * ti.cos(yaw) * cp)
-                            dpitch = (-ux * ti.cos(yaw) * sp - uy * ti.sin(yaw) * sp - uz * cp)
+                            dyaw = (ux * real(derived[a, D_DYAW]) + uy * real(derived[a, D_DYAW + 1])
+                                    + uz * real(derived[a, D_DYAW + 2]))
+                            dpitch = (ux * real(derived[a, D_DPITCH]) + uy * real(derived[a, D_DPITCH + 1])
+                                      + uz * real(derived[a, D_DPITCH + 2]))
                             gyaw = s2 * dyaw / sphi
                             gpitch = s2 * dpitch / sphi
                         # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
@@ -275,7 +275,8 @@ class CoverageField:
         return S, gx, gy, gz, gyaw, gpitch, weight, qv, inside_domain, i, j, k
 
     @ti.kernel
-    def step(self, params: ti.types.ndarray(dtype=ti.f64, ndim=2), iparams: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    def step(self, params: ti.types.ndarray(dtype=ti.f64, ndim=2), derived: ti.types.ndarray(dtype=ti.f64, ndim=2),
+             iparams: ti.types.ndarray(dtype=ti.i32, ndim=2),
              nbr: ti.types.ndarray(dtype=ti.i32, ndim=2), chunk_agent: ti.types.ndarray(dtype=ti.i32, ndim=1),
              out: ti.types.ndarray(dtype=ti.f64, ndim=2), total_chunks: ti.i32, dt: ti.f64):
         cstar = ti.f64(self.c_star)
@@ -298,7 +299,7 @@ class CoverageField:
                 flat = base + l
                 s_dt = ti.f64(0.0)
                 if flat < nvox:
-                    S, gx, gy, gz, gyaw, gpitch, weight, qv, ind, i, j, k = self._sample(params, iparams, nbr, a, flat)
+                    S, gx, gy, gz, gyaw, gpitch, weight, qv, ind, i, j, k = self._sample(params, derived, iparams, nbr, a, flat)
                     if S > 0:
                         dtrue = ti.max(0.0, ti.cast(cstar - qv, ti.f64))
                         dfa = dtrue * ti.cast(weight, ti.f64)
@@ -361,6 +362,18 @@ class CoverageField:
                 t = iparams[a, I_FIRST] + c
                 for col in ti.static(range(N_OUT)):
                     out[a, col] += self.partial[t, col]
+
+
+def derived_constants(params: np.ndarray) -> np.ndarray:
+    """Per-agent constants hoisted out of the voxel loop: x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ, cos α."""
+    yaw, pitch = params[:, P_YAW], params[:, P_PITCH]
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    d = np.zeros((len(params), N_DERIVED))
+    d[:, D_HX:D_HX + 3] = np.stack([cy * cp, sy * cp, -sp], 1)
+    d[:, D_DYAW:D_DYAW + 3] = np.stack([-sy * cp, cy * cp, 0 * cp], 1)
+    d[:, D_DPITCH:D_DPITCH + 3] = np.stack([-cy * sp, -sy * sp, -cp], 1)
+    d[:, D_COSA] = np.cos(params[:, P_ALPHA])
+    return d
 
 
 def footprint_boxes(grid: Grid, params: np.ndarray, active: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
