@@ -181,15 +181,9 @@ class CoverageField:
 
     @ti.func
     def _sample(self, params: ti.template(), derived: ti.template(), iparams: ti.template(), nbr: ti.template(),
-                a: ti.i32, flat: ti.i32):
-        """S_i, its derivatives and the augmented weight at one voxel of agent a's box."""
+                a: ti.i32, i: ti.i32, j: ti.i32, k: ti.i32):
+        """S_i, its derivatives and the augmented weight at voxel (i, j, k) of agent a's box."""
         real = self.real
-        dy = iparams[a, I_DIM + 1]
-        dz = iparams[a, I_DIM + 2]
-        i = iparams[a, I_LO] + flat // (dy * dz)
-        rem = flat % (dy * dz)
-        j = iparams[a, I_LO + 1] + rem // dz
-        k = iparams[a, I_LO + 2] + rem % dz
         S = real(0.0)
         gx = real(0.0)
         gy = real(0.0)
@@ -272,7 +266,27 @@ class CoverageField:
                             ez = pz - real(params[b, P_Z])
                             if ex * ex + ey * ey + ez * ez <= rb * rb:
                                 weight = real(0.0)
-        return S, gx, gy, gz, gyaw, gpitch, weight, qv, inside_domain, i, j, k
+        return S, gx, gy, gz, gyaw, gpitch, weight, qv, inside_domain
+
+    @ti.func
+    def _unflatten(self, iparams: ti.template(), a: ti.i32, flat: ti.i32):
+        """Voxel index of position ``flat`` in agent a's box (x slowest, z fastest)."""
+        dy = iparams[a, I_DIM + 1]
+        dz = iparams[a, I_DIM + 2]
+        rem = flat % (dy * dz)
+        return iparams[a, I_LO] + flat // (dy * dz), iparams[a, I_LO + 1] + rem // dz, iparams[a, I_LO + 2] + rem % dz
+
+    @ti.func
+    def _next(self, iparams: ti.template(), a: ti.i32, i: ti.i32, j: ti.i32, k: ti.i32):
+        """The voxel after (i, j, k) in agent a's box, without integer division."""
+        k += 1
+        if k == iparams[a, I_LO + 2] + iparams[a, I_DIM + 2]:
+            k = iparams[a, I_LO + 2]
+            j += 1
+            if j == iparams[a, I_LO + 1] + iparams[a, I_DIM + 1]:
+                j = iparams[a, I_LO + 1]
+                i += 1
+        return i, j, k
 
     @ti.kernel
     def step(self, params: ti.types.ndarray(dtype=ti.f64, ndim=2), derived: ti.types.ndarray(dtype=ti.f64, ndim=2),
@@ -295,11 +309,13 @@ class CoverageField:
             ayaw = ti.f64(0.0)
             apitch = ti.f64(0.0)
             nfoot = ti.f64(0.0)
+            i, j, k = self._unflatten(iparams, a, base)
             for l in range(CH):
                 flat = base + l
                 s_dt = ti.f64(0.0)
                 if flat < nvox:
-                    S, gx, gy, gz, gyaw, gpitch, weight, qv, ind, i, j, k = self._sample(params, derived, iparams, nbr, a, flat)
+                    S, gx, gy, gz, gyaw, gpitch, weight, qv, ind = self._sample(params, derived, iparams, nbr, a,
+                                                                                i, j, k)
                     if S > 0:
                         dtrue = ti.max(0.0, ti.cast(cstar - qv, ti.f64))
                         dfa = dtrue * ti.cast(weight, ti.f64)
@@ -315,6 +331,7 @@ class CoverageField:
                         apitch += w1 * gpitch
                         nfoot += 1.0
                         s_dt = Sd * dt
+                    i, j, k = self._next(iparams, a, i, j, k)
                 self.sbuf[t * CH + l] = s_dt
             self.partial[t, O_E] = e_true
             self.partial[t, O_EAUG] = e_aug
@@ -333,16 +350,11 @@ class CoverageField:
                 nvox = iparams[a, I_DIM] * iparams[a, I_DIM + 1] * iparams[a, I_DIM + 2]
                 de = ti.f64(0.0)
                 dcov = ti.f64(0.0)
+                i, j, k = self._unflatten(iparams, a, base)
                 for l in range(CH):
                     flat = base + l
                     s = self.sbuf[t * CH + l]
                     if flat < nvox and s > 0:
-                        dy = iparams[a, I_DIM + 1]
-                        dz = iparams[a, I_DIM + 2]
-                        i = iparams[a, I_LO] + flat // (dy * dz)
-                        rem = flat % (dy * dz)
-                        j = iparams[a, I_LO + 1] + rem // dz
-                        k = iparams[a, I_LO + 2] + rem % dz
                         old = self.q[i, j, k]
                         new = old + self.real(s)
                         self.q[i, j, k] = new
@@ -351,6 +363,7 @@ class CoverageField:
                         de += wn * wn * wn - wo * wo * wo
                         if old < cstar and new >= cstar:
                             dcov += 1.0
+                    i, j, k = self._next(iparams, a, i, j, k)
                 self.partial[t, O_DE] = de
                 self.partial[t, O_DCOV] = dcov
         # 3. per-agent sums in chunk order
