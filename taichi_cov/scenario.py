@@ -58,6 +58,7 @@ class BatterySpec:
     v_cutoff: float = 10.0  #: V^co [V]
     curve: str = "lipo"  #: "lipo" or a CSV trace (time, volts) relative to the scenario file
     lifespans: tuple[float, ...] = (238.0,)  #: default lifespans for agents that give none [s]
+    schedule: str = "theorem3"  #: "theorem3": take-off = virtual point + T_w; "virtual": take-off at the virtual point
 
 
 @dataclass(frozen=True)
@@ -321,6 +322,7 @@ def validate(sc: Scenario) -> None:
     b = sc.battery
     _check(b.t_star > 0, s, "battery.t_star", b.t_star, "must be > 0 s")
     _check(b.v0 > b.v_cutoff > 0, s, "battery.v_cutoff", b.v_cutoff, f"must satisfy 0 < V^co < V_0 = {b.v0} V")
+    _check(b.schedule in ("theorem3", "virtual"), s, "battery.schedule", b.schedule, 'must be "theorem3" or "virtual"')
     for k, a in enumerate(sc.agents):
         for j, life in enumerate(a.lifespans or b.lifespans):
             _check(0 < life <= b.t_star, s, f"agents[{k}].lifespans[{j}]" if a.lifespans else f"battery.lifespans[{j}]",
@@ -336,6 +338,33 @@ def validate(sc: Scenario) -> None:
         _check(v > 0, s, f"global.gamma[{k}]", v, "must be > 0 (eq. 49)")
     _check(0 < g.r_z_fraction < 1, s, "global.r_z_fraction", g.r_z_fraction, "must satisfy 0 < value < 1")
     _validate_placement(sc)
+    if sc.protocol == "hybrid":
+        _validate_energy(sc)
+
+
+def _validate_energy(sc: Scenario) -> None:
+    """Theorem 2's condition on κ (eq. 32) for the scenario's batteries."""
+    from .hybrid import battery_curve
+    from .bounds import kappa_limit
+
+    curve = battery_curve(sc)
+    u_slowest = min(a.u_max for a in sc.agents)
+    for k, a in enumerate(sc.agents):
+        for life in a.lifespans or sc.battery.lifespans:
+            limit = kappa_limit(u_slowest, curve.rate_at_cutoff(life))
+            _check(sc.automaton.kappa < limit, sc.source, "automaton.kappa", sc.automaton.kappa,
+                   f"must be < U_max/|dV/dt at cutoff| = {limit:.4g} m/V for a {life:g} s battery "
+                   f"(Theorem 2, eq. 32), or the critical agent cannot keep up with its shrinking subdomain")
+
+
+def team_size_check(sc: Scenario):
+    """Theorem 4 (eq. 40) for the scenario's domain, T* and slowest agent."""
+    from .bounds import check_team_size
+    from .domain import build_domain
+    from geometry.shells import domain_radius
+
+    u_slowest = min(a.u_max for a in sc.agents)
+    return check_team_size(sc.n_agents, u_slowest, sc.battery.t_star, domain_radius(build_domain(sc)))
 
 
 def _validate_placement(sc: Scenario) -> None:

@@ -17,10 +17,10 @@ from .arch import init_taichi
 from .automaton import Mode
 from .control import LocalView
 from .domain import build_domain, build_grid
-from .errors import PluginError, SimulationError
+from .errors import PluginError, ScenarioError, SimulationError
 from .kinematics import euler_rates, saturate, wrap_angle, world_velocity
 from .plugins import find
-from .results import RunResult, TimeSeries, crossing_times
+from .results import RunResult, TimeSeries
 from .scenario import Scenario
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
@@ -45,8 +45,19 @@ class AgentView:
 class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
 
-    def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None):
+    def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
+                 allow_unsafe: bool = False):
         self.scenario = sc = scenario
+        self.allow_unsafe = allow_unsafe
+        self.bound = None
+        if sc.protocol == "hybrid":
+            from .scenario import team_size_check
+
+            self.bound = team_size_check(sc)
+            if not self.bound.feasible and not allow_unsafe:
+                raise ScenarioError(sc.source, "agents", f"{sc.n_agents} agents",
+                                    f"exceed Theorem 4's bound (eq. 40): {self.bound.message}; "
+                                    "pass --allow-unsafe (allow_unsafe=True) to run anyway")
         self.arch = init_taichi(arch, threads)
         self.domain = build_domain(sc)
         self.grid = build_grid(sc, self.domain)
@@ -90,6 +101,12 @@ class Simulation:
         self._in_collision = np.zeros((n, n), dtype=bool)
         self.safety_interventions = 0
         self.footprint_voxels = 0
+        self.supervisor = None
+        if sc.protocol == "hybrid":
+            from .hybrid import HybridSupervisor
+
+            self.supervisor = HybridSupervisor(self)
+        self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in ("covered_fraction", "error_reduction")}
         self.series = TimeSeries(n)
         self._next_log = 0.0
         self._fraction_hist: list[tuple[float, float, float]] = []
@@ -150,6 +167,12 @@ class Simulation:
         p[:, K.P_PITCH] = self.pitch
         p[:, K.P_INNER] = self.shell[:, 0]
         p[:, K.P_OUTER] = self.shell[:, 1]
+        if self.supervisor is not None:
+            self.supervisor.before_kernel()
+            p[:, K.P_X:K.P_Z + 1] = self.pos
+            p[:, K.P_YAW] = self.yaw
+            p[:, K.P_INNER] = self.shell[:, 0]
+            p[:, K.P_OUTER] = self.shell[:, 1]
         active = self.airborne.copy()
         nbrs = self._neighbours()
         out = self.field.footprint_step(p, active, nbrs, self.dt)
@@ -158,9 +181,16 @@ class Simulation:
         self.E += float(out[:, K.O_DE].sum()) * self.vol
         self.covered += int(round(out[:, K.O_DCOV].sum()))
         cmd = self._commands(out)
+        old = self.pos.copy()
         self._move(cmd)
+        if self.supervisor is not None:
+            self.supervisor.after_move(cmd, old)
         self.time = (self.steps + 1) * self.dt
         self.steps += 1
+        for key, val in (("covered_fraction", self.covered_fraction), ("error_reduction", self.error_reduction)):
+            for thr, when in self._time_to[key].items():
+                if when is None and val >= float(thr):
+                    self._time_to[key][thr] = self.time
         self._check_state()
         self._track_distances()
         if self.time + 1e-9 >= self._next_log:
@@ -197,15 +227,18 @@ class Simulation:
 
     def _commands(self, out: np.ndarray) -> np.ndarray:
         a = self.local_integrals(out)
-        n = len(out)
-        cmd = np.zeros((n, 4))
-        for i in range(n):
-            if not self.airborne[i]:
-                continue
+
+        def local(i: int) -> np.ndarray:
             view = LocalView(i, self.time, self.pos[i].copy(), float(self.yaw[i]), a[i].copy(),
                              float(out[i, K.O_E] * self.vol), float(out[i, K.O_EAUG] * self.vol),
                              self.pos.copy(), self.voltage.copy(), self.scenario.agents[i])
-            cmd[i] = self._checked(self._law_names[i], self.local_laws[i].command(view))
+            return self._checked(self._law_names[i], self.local_laws[i].command(view))
+
+        if self.supervisor is not None:
+            return self.supervisor.commands(out, local)
+        cmd = np.zeros((len(out), 4))
+        for i in np.flatnonzero(self.airborne):
+            cmd[i] = local(int(i))
         return cmd
 
     @staticmethod
@@ -283,18 +316,13 @@ class Simulation:
         return float(b[0] + b[1]) if len(b) > 1 else float("nan")
 
     def summary(self) -> dict:
-        ts = self.series
-        t = np.asarray(ts.t)
         return {
             "scenario": self.scenario.name,
             "covered_fraction": self.covered_fraction,
             "error_reduction": self.error_reduction,
             "coverage_error": self.E,
             "coverage_error_initial": self.E0,
-            "time_to": {
-                "covered_fraction": crossing_times(t, np.asarray(ts.covered_fraction), THRESHOLDS),
-                "error_reduction": crossing_times(t, np.asarray(ts.error_reduction), THRESHOLDS),
-            },
+            "time_to": {k: dict(v) for k, v in self._time_to.items()},
             "min_pair_distance": None if math.isinf(self.min_pair_distance) else self.min_pair_distance,
             "safe_distance": self.safe_distance,
             "collisions": self.collisions,
@@ -311,7 +339,18 @@ class Simulation:
             "grid_shape": list(self.grid.shape),
             "seed": self.scenario.seed,
             "protocol": self.scenario.protocol,
-        }
+        } | self._hybrid_summary()
+
+    def _hybrid_summary(self) -> dict:
+        if self.supervisor is None:
+            return {}
+        out = self.supervisor.summary()
+        b = self.bound
+        out["team_size_bound"] = {"n_max": b.n_max, "f": b.f, "feasible": b.feasible, "message": b.message}
+        out["allow_unsafe"] = self.allow_unsafe
+        if not b.feasible:
+            out["unsafe"] = f"run with --allow-unsafe: {b.message}"
+        return out
 
     def result(self) -> RunResult:
         if self.series.t[-1] < self.time - 1e-9:

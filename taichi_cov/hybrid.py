@@ -1,0 +1,353 @@
+"""The paper's energy-aware hybrid protocol wired into the step loop (orchestration only).
+
+Each step, before the footprint kernel: take-offs and landings from the deployment schedule
+(Remark 3 / Theorem 3), battery voltages (§2.2), and the energy-aware partition (eq. 27–38) that
+sets every agent's subdomain. After the kernel: the guards of appendix 6.1 for every airborne
+agent, waypoint planning on mode entry (eq. 48–51, Fig. 6), and the command of each mode.
+The math lives in battery, deployment, partition, automaton, waypoints and geometry.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from geometry.cubes import CubeGrid
+from geometry.shells import domain_radius, shell_norm
+from geometry.subwaypoints import sub_waypoints
+
+from . import kernels as K
+from .automaton import Guards, GuardInput, Mode, Watchdog, next_mode, scan_counters_after
+from .battery import Battery, LipoCurve, TraceCurve
+from .control import TrackerView
+from .deployment import deployment_schedule
+from .errors import ScenarioError
+from .kinematics import wrap_angle
+from .partition import partition
+from .plugins import find
+from .reference import Sensor
+from .waypoints import actuation_increment, arrival_yaw, choose_waypoint
+
+N_MODES = 6
+
+
+def battery_curve(sc):
+    """The scenario's discharge curve (parametric LiPo or a CSV trace)."""
+    b = sc.battery
+    if b.curve == "lipo":
+        return LipoCurve(v0=b.v0, v_cutoff=b.v_cutoff)
+    from pathlib import Path
+
+    path = Path(b.curve)
+    if not path.is_absolute():
+        path = Path(sc.base_dir) / path
+    try:
+        return TraceCurve.from_csv(path, v_cutoff=b.v_cutoff)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(sc.source, "battery.curve", b.curve, f"must be 'lipo' or a valid CSV trace: {exc}") from None
+
+
+def lifespans_by_agent(sc) -> list[list[float]]:
+    return [list(a.lifespans or sc.battery.lifespans) for a in sc.agents]
+
+
+def schedule_for(sc, t_end: float):
+    """Sorties until ``t_end``: Theorem 3's (take-off = virtual point + T_w) or at the virtual points."""
+    sorties = deployment_schedule(lifespans_by_agent(sc), sc.battery.t_star, t_end)
+    if sc.battery.schedule == "virtual":
+        sorties = [replace(s, takeoff=s.nominal, cutoff=s.nominal + s.lifespan) for s in sorties]
+    return sorties
+
+
+class HybridSupervisor:
+    """Batteries, schedule, partition and the automaton of every agent of one simulation."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+        sc = sim.scenario
+        n = sc.n_agents
+        self.curve = battery_curve(sc)
+        self.guards = Guards(eps1=sc.automaton.eps1, eps2=sc.automaton.eps2, eps3=sc.automaton.eps3)
+        self.R_D = domain_radius(sim.domain)
+        self.sortie_queue = [[s for s in schedule_for(sc, sc.t_final + sc.battery.t_star) if s.agent == i]
+                             for i in range(n)]
+        self.battery: list[Battery | None] = [None] * n
+        self.stranded = np.zeros(n, dtype=bool)
+        self.trackers = [find(sc.tracker, "tracker")(a) for a in sc.agents]
+        self.target = np.zeros((n, 3))
+        self.target_yaw = np.zeros(n)
+        self.cube = np.full(n, -1)
+        self.subwp: list[np.ndarray | None] = [None] * n
+        self.wp_index = np.ones(n, dtype=np.int64)
+        self.yaw_swept = np.zeros(n)
+        self.gamma_acc = np.zeros(n)
+        self.mode_time = np.zeros((n, N_MODES))
+        self.landings: list[dict] = []
+        self.strandings: list[dict] = []
+        self.deployments: list[dict] = []
+        self.watchdog = Watchdog(sc.automaton.watchdog_time, sc.automaton.watchdog_speed)
+        self.watchdog_replans = 0
+        self.plans = 0
+        self.outer_agent: int | None = None
+        self.lone_override = 0
+        self._cubes: dict[float, CubeGrid] = {}
+        self._centres = None
+        self._rho_grid = None
+        self.partition = None
+        self.last_speed = np.zeros(n)
+        sim.airborne[:] = False
+        sim.mode[:] = int(Mode.GROUND)
+        sim.pos[:] = 0.0
+        sim.voltage[:] = sc.battery.v0
+
+    # ------------------------------------------------------------------ before the kernel
+    def before_kernel(self) -> None:
+        sim, sc = self.sim, self.sim.scenario
+        t = sim.time
+        for i in range(sc.n_agents):
+            bat = self.battery[i]
+            if bat is not None and t + 1e-9 >= bat.cutoff_time:
+                self._land(i, t)
+        for i in range(sc.n_agents):
+            if self.battery[i] is None and not self.stranded[i] and self.sortie_queue[i]:
+                s = self.sortie_queue[i][0]
+                if t + 1e-9 >= s.takeoff and self._pad_clear(i):
+                    self._take_off(i, s, t)
+        for i in np.flatnonzero(sim.airborne):
+            sim.voltage[i] = float(self.battery[i].voltage(t))
+        self._partition(t)
+
+    def _pad(self, i: int) -> np.ndarray:
+        return np.array([0.0, 0.0, self.sim.body[i]])
+
+    def _pad_clear(self, i: int) -> bool:
+        sim = self.sim
+        air = np.flatnonzero(sim.airborne)
+        if len(air) == 0:
+            return True
+        d = np.linalg.norm(sim.pos[air] - self._pad(i), axis=1)
+        return bool(np.all(d > sim.body[air] + sim.body[i] + 1e-6))
+
+    def _take_off(self, i: int, s, t: float) -> None:
+        sim = self.sim
+        self.sortie_queue[i].pop(0)
+        self.battery[i] = Battery(self.curve, s.lifespan, t)
+        sim.airborne[i] = True
+        sim.pos[i] = self._pad(i)
+        sim.yaw[i] = 0.0
+        sim.mode[i] = int(Mode.LOCAL)
+        self.gamma_acc[i] = 0.0
+        self.deployments.append({"agent": i, "sortie": s.sortie, "battery": s.battery_index, "virtual": s.nominal,
+                                 "nominal_takeoff": s.takeoff, "takeoff": t, "nominal_cutoff": s.cutoff,
+                                 "lifespan": s.lifespan, "landing": None})
+
+    def _land(self, i: int, t: float) -> None:
+        sim = self.sim
+        dist = float(np.linalg.norm(sim.pos[i]))
+        rec = {"agent": i, "time": t, "distance_from_O": dist, "voltage": float(self.battery[i].voltage(t))}
+        if dist <= self.guards.eps2:
+            self.landings.append(rec)
+            sim.pos[i] = 0.0
+        else:
+            self.strandings.append(rec)
+            self.stranded[i] = True
+        for d in reversed(self.deployments):
+            if d["agent"] == i and d["landing"] is None:
+                d["landing"] = t
+                d["landed_at_O"] = dist <= self.guards.eps2
+                break
+        self.battery[i] = None
+        sim.airborne[i] = False
+        sim.mode[i] = int(Mode.GROUND)
+        sim.voltage[i] = self.sim.scenario.battery.v0  # Assumption 2: swapped while waiting
+
+    def _partition(self, t: float) -> None:
+        sim, sc = self.sim, self.sim.scenario
+        air = sim.airborne.copy()
+        sim.shell[:] = [0.0, 0.0]  # grounded: no subdomain
+        self.outer_agent = None
+        if not air.any():
+            self.partition = None
+            return
+        p = partition(sim.voltage, air, sc.battery.v_cutoff, sc.automaton.kappa, self.R_D, grounded="release")
+        self.partition = p
+        for i in np.flatnonzero(air):
+            inner, outer = p.radii(int(i))
+            sim.shell[i] = [-1.0 if p.i_cr == i else inner, outer]
+        self.outer_agent = p.outer_agent
+        if self.outer_agent is not None:
+            sim.shell[self.outer_agent, 1] = 1e30  # the paper's i = 1 patrols up to ∂D
+        if p.n_air == 1:
+            # A lone flier patrols all of D while it still has time to fly home from anywhere
+            # (README: "Lone agent"); then it becomes i_cr and retracts by eq. 30.
+            i = int(p.i_cr)
+            remaining = self.battery[i].cutoff_time - t
+            home = 1.5 * self.R_D / float(sim.u_max[i]) + sc.battery.t_star / sc.n_agents
+            if remaining > home:
+                sim.shell[i] = [-1.0, 1e30]
+                self.outer_agent = i
+                self.lone_override += 1
+
+    def in_subdomain(self, i: int) -> bool:
+        """The appendix-6.1 domain condition (one-sided: ρ(p_i) ≤ outer radius)."""
+        if self.outer_agent == i:
+            return True
+        rho = float(shell_norm(self.sim.domain, self.sim.pos[i:i + 1])[0])
+        return rho <= self.sim.shell[i, 1]
+
+    # ------------------------------------------------------------------ after the kernel
+    def commands(self, out: np.ndarray, local_cmd) -> np.ndarray:
+        sim, sc = self.sim, self.sim.scenario
+        n = sc.n_agents
+        cmd = np.zeros((n, 4))
+        vol = sim.vol
+        for i in np.flatnonzero(sim.airborne):
+            i = int(i)
+            mode = Mode(int(sim.mode[i]))
+            x = GuardInput(
+                e_hat=float(out[i, K.O_EAUG] * vol), in_subdomain=self.in_subdomain(i),
+                dist_to_target=self._dist_to_target(i, mode), yaw_error=float(wrap_angle(sim.yaw[i] - self.target_yaw[i])),
+                wp_index=int(self.wp_index[i]), yaw_swept=float(self.yaw_swept[i]),
+                is_outer_agent=self.outer_agent == i)
+            new = next_mode(mode, x, self.guards)
+            if new != mode:
+                self._enter(i, mode, new)
+            mode = Mode(int(sim.mode[i]))
+            if mode == Mode.LOCAL:
+                cmd[i] = local_cmd(i)
+            elif mode == Mode.SCAN_YAW:
+                cmd[i] = [0.0, 0.0, 0.0, sc.automaton.scan_yaw_rate]
+            else:
+                target, yaw_t = self._target(i, mode)
+                cmd[i] = self._track(i, target, yaw_t)
+        speeds = [self.last_speed[i] for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL))]
+        if self.watchdog.update(sim.time, speeds):
+            self.watchdog_replans += 1
+            for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL)):
+                self._plan_global(int(i), exclude_current=True)
+        return cmd
+
+    def _dist_to_target(self, i: int, mode: Mode) -> float:
+        p = self.sim.pos[i]
+        if mode == Mode.GLOBAL:
+            return float(np.linalg.norm(p - self.target[i]))
+        if mode in (Mode.SCAN_MOVE, Mode.SCAN_YAW) and self.subwp[i] is not None:
+            k = min(int(self.wp_index[i]), len(self.subwp[i])) - 1
+            return float(np.linalg.norm(p - self.subwp[i][k]))
+        return math.inf
+
+    def _enter(self, i: int, old: Mode, new: Mode) -> None:
+        sim = self.sim
+        self.wp_index[i], self.yaw_swept[i] = scan_counters_after(old, new, int(self.wp_index[i]),
+                                                                  float(self.yaw_swept[i]))
+        sim.mode[i] = int(new)
+        if new == Mode.GLOBAL:
+            self._plan_global(i)
+        elif new == Mode.SCAN_MOVE and old == Mode.GLOBAL:
+            spec = sim.scenario.agents[i]
+            pts = sub_waypoints(self.target[i], spec.sensing_range, spec.half_angle)
+            self.subwp[i] = sim.domain.clamp(pts, float(sim.body[i]))
+
+    def _target(self, i: int, mode: Mode) -> tuple[np.ndarray, float | None]:
+        sim = self.sim
+        if mode == Mode.TRANSFER:
+            from controllers.lyapunov_barrier import transfer_yaw
+
+            return np.zeros(3), transfer_yaw(sim.pos[i])  # eq. 57, p_* = O
+        if mode == Mode.SCAN_MOVE:
+            k = min(int(self.wp_index[i]), len(self.subwp[i])) - 1
+            return self.subwp[i][k], None
+        return self.target[i], float(self.target_yaw[i])
+
+    def _track(self, i: int, target: np.ndarray, yaw_t: float | None) -> np.ndarray:
+        sim, sc = self.sim, self.sim.scenario
+        air = np.flatnonzero(sim.airborne)
+        others = air[air != i]
+        d = np.linalg.norm(sim.pos[others] - sim.pos[i], axis=1) if len(others) else np.zeros(0)
+        near = others[d < sim.R[i]]  # σ_ij vanishes beyond R_i
+        spec = sc.agents[i]
+        view = TrackerView(position=sim.pos[i].copy(), yaw=float(sim.yaw[i]), target=np.asarray(target, float),
+                           target_yaw=yaw_t, others=sim.pos[near].copy(), r_self=float(sim.body[i]),
+                           r_others=sim.body[near].copy(), sensing_range=float(sim.R[i]), u_max=float(sim.u_max[i]),
+                           yaw_rate_max=float(sim.yaw_rate_max[i]), yaw_gain=sc.automaton.yaw_gain,
+                           r_z_fraction=sc.global_mode.r_z_fraction, slow_radius=2.0 * spec.u_max * sc.dt)
+        return sim._checked(sc.tracker, self.trackers[i].command(view))
+
+    # ------------------------------------------------------------------ global-coverage planning
+    def _cube_grid(self, side: float) -> CubeGrid:
+        if side not in self._cubes:
+            self._cubes[side] = CubeGrid.build(self.sim.grid, side)
+        return self._cubes[side]
+
+    def augmented_map(self, i: int, Q: np.ndarray) -> np.ndarray:
+        """Q̂_i on the grid: Q, raised to C* in the avoidance balls and outside i's subdomain."""
+        sim = self.sim
+        if self._centres is None:
+            self._centres = sim.grid.centres()[sim.grid.mask]
+            self._rho_grid = shell_norm(sim.domain, self._centres)
+        pts = self._centres
+        keep = np.ones(len(pts), dtype=bool)
+        for j in np.flatnonzero(sim.airborne):
+            if j != i:  # avoidance ball of eq. 24, radius R_i + r_i + r_j
+                keep &= np.linalg.norm(pts - sim.pos[j], axis=1) > sim.R[i] + sim.body[i] + sim.body[j]
+        inner, outer = sim.shell[i]
+        keep &= (self._rho_grid > inner) & (self._rho_grid <= outer)
+        Qhat = np.full(sim.grid.shape, sim.scenario.c_star, dtype=np.float64)
+        vals = Q[sim.grid.mask]
+        Qhat[sim.grid.mask] = np.where(keep, vals, np.maximum(vals, sim.scenario.c_star))
+        return Qhat
+
+    def _plan_global(self, i: int, exclude_current: bool = False) -> None:
+        """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
+        sim, sc = self.sim, self.sim.scenario
+        self.plans += 1
+        spec = sc.agents[i]
+        cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
+        Q = sim.coverage
+        Qhat = self.augmented_map(i, Q)
+        w = cubes.weights(Qhat, sc.c_star)  # eq. 48
+        rho_c = shell_norm(sim.domain, cubes.centroids)
+        inner, outer = sim.shell[i]
+        allowed = (rho_c > inner) & (rho_c <= outer)
+        if exclude_current and self.cube[i] >= 0:
+            allowed[self.cube[i]] = False
+        g = sc.global_mode
+        j = choose_waypoint(sim.pos[i], cubes.centroids, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
+        if j < 0:  # nothing left to cover in this subdomain: hold position
+            self.target[i] = sim.pos[i].copy()
+            self.target_yaw[i] = float(sim.yaw[i])
+            self.cube[i] = -1
+            return
+        self.cube[i] = j
+        self.target[i] = sim.domain.clamp(cubes.centroids[j][None, :], float(sim.body[i]))[0]
+        near = np.linalg.norm(self._centres - self.target[i], axis=1) < spec.sensing_range
+        sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu)
+        self.target_yaw[i] = arrival_yaw(self._centres[near], Qhat[sim.grid.mask][near], sc.c_star, self.target[i],
+                                         sensor, default=float(sim.yaw[i]))
+
+    # ------------------------------------------------------------------ after the move
+    def after_move(self, cmd: np.ndarray, old_pos: np.ndarray) -> None:
+        sim, sc = self.sim, self.sim.scenario
+        dt = sim.dt
+        self.last_speed = np.linalg.norm(sim.pos - old_pos, axis=1) / dt
+        for i in np.flatnonzero(sim.airborne):
+            c = cmd[i]
+            self.gamma_acc[i] += actuation_increment(c[0], c[1], c[2], c[3], sc.global_mode.gamma, dt)  # eq. 49
+            if sim.mode[i] == int(Mode.SCAN_YAW):
+                self.yaw_swept[i] += abs(c[3]) * dt
+        for i in range(sc.n_agents):
+            self.mode_time[i, int(sim.mode[i])] += dt
+
+    # ------------------------------------------------------------------ summary
+    def summary(self) -> dict:
+        names = [m.name.lower() for m in Mode]
+        return {
+            "landings": self.landings,
+            "strandings": self.strandings,
+            "deployments": self.deployments,
+            "mode_time": [{names[k]: float(self.mode_time[i, k]) for k in range(N_MODES)}
+                          for i in range(self.sim.scenario.n_agents)],
+            "watchdog_replans": self.watchdog_replans,
+            "waypoint_plans": self.plans,
+        }
