@@ -19,9 +19,8 @@ from taichi_cov.reference import rotation
 
 
 def neighbours(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """n neighbours scattered off the straight path, with small random velocities."""
-    pos = np.column_stack([rng.uniform(-10, 10, n), rng.choice([-1, 1], n) * rng.uniform(1.6, 8, n),
-                           rng.uniform(2, 8, n)])
+    """n neighbours scattered around the straight path (some on it), with small random velocities."""
+    pos = np.column_stack([rng.uniform(-6, 6, n), rng.uniform(-4, 4, n), rng.uniform(3, 7, n)])
     vel = rng.normal(0.0, 0.2, (n, 3))
     return pos, vel
 

@@ -126,7 +126,8 @@ class MPCSettings:
     neighbour_speed_max: float = 10.0
     """A neighbour match implying a speed above this [m/s] is discarded (velocity unknown → stationary)."""
     deadlock_tilt: float = 0.3
-    """Tilt [rad] of the linearised separation normal towards the right for neighbours ahead (QP only)."""
+    """Tilt [rad] of the linearised separation normal towards the right for neighbours ahead (QP); for the
+    NLP, the initial guess is nudged right by 0.1·deadlock_tilt metres (at the horizon) instead. 0: off."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "solver_options", _freeze(self.solver_options or {}))
@@ -224,7 +225,8 @@ class MPCTracker:
 
     Public counters: ``fallbacks`` (steps answered by the Lyapunov-barrier tracker), ``builds`` (problem
     constructions, 1 per process), ``solve_times`` (seconds per ``command`` call, the one-off build excluded),
-    ``build_time`` (seconds), ``last_error`` (why the last fallback happened, or None).
+    ``build_time`` (seconds), ``last_error`` (why the last call fell back; None when it did not),
+    ``last_plan`` ((N+1, 3) world positions of the last accepted plan).
     """
 
     role = "tracker"
@@ -243,6 +245,7 @@ class MPCTracker:
         self.last_plan: np.ndarray | None = None  # (N+1, 3) positions of the last accepted plan, world frame
         self._reset_memory()
         self._solver = None
+        self._build_error: str | None = None
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict:
@@ -262,7 +265,6 @@ class MPCTracker:
         self._have_plan = False
         self._prev_others: np.ndarray | None = None
         self._prev_time: float | None = None
-        self._prev_position: np.ndarray | None = None
 
     def reset(self) -> None:
         """Forget the warm start and the neighbour history (e.g. on a new waypoint or after a landing)."""
@@ -354,19 +356,23 @@ class MPCTracker:
     def command(self, view: TrackerView) -> np.ndarray:
         """Body-frame (u, v, w, s); never raises, never NaN (falls back to eq. 55–56, counted in ``fallbacks``)."""
         if self._solver is None:
+            if self._build_error is not None:  # do not retry a build that failed (e.g. a bad option) every step
+                return self._fallback(view, self._build_error)
             try:
                 self._build()
             except Exception as exc:  # noqa: BLE001 - e.g. a bad solver option: fall back, keep flying
                 self._solver = None
-                return self._fallback(view, f"build failed: {type(exc).__name__}: {exc}")
+                self._build_error = f"build failed: {type(exc).__name__}: {exc}"
+                return self._fallback(view, self._build_error)
         t0 = time.perf_counter()
+        self.last_error = None
         try:
             out = self._solve(view)
         except Exception as exc:  # noqa: BLE001
             out = None
             reason = f"{type(exc).__name__}: {exc}"
         else:
-            reason = "solver failed or infeasible" if out is None else None
+            reason = (self.last_error or "solver failed or infeasible") if out is None else None
         if out is None:
             out = self._fallback(view, reason)
         self.solve_times.append(time.perf_counter() - t0)
@@ -404,7 +410,6 @@ class MPCTracker:
             vel_all[:] = 0.0
         # remember this call's neighbours (all of them) for the next finite difference
         self._prev_others, self._prev_time = others_w.copy(), (None if now is None else float(now))
-        self._prev_position = p0
 
         # nearest M neighbours into the fixed slots; the rest are padded far away and disabled
         order = np.argsort(np.linalg.norm(others_w - p0, axis=1))[:M]
@@ -425,6 +430,11 @@ class MPCTracker:
         P0 = np.cumsum(h * V0, axis=0)  # shifted plan re-integrated from the current position
         Y0 = np.cumsum(h * S0)
         x0 = np.concatenate([P0.reshape(-1), Y0, V0.reshape(-1), S0])
+        if st.solver == "ipopt" and m and st.deadlock_tilt > 0:
+            # symmetry breaker: a head-on, exactly collinear start is a saddle the NLP cannot leave
+            # (IPOPT's iterates stay on the line); nudge the initial positions towards the right
+            right = _unit(np.cross(target, [0.0, 0.0, 1.0])[None, :], np.array([0.0, -1.0, 0.0]))[0]
+            x0[:3 * N] += (st.deadlock_tilt * 0.1 * steps[:, None] / N * right[None, :]).reshape(-1)
 
         lbx = np.full(self._nx, -np.inf)
         ubx = np.full(self._nx, np.inf)
