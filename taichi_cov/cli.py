@@ -46,6 +46,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="overwrite a non-empty --out folder")
     r.add_argument("--no-plots", action="store_true")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--allow-unsafe", action="store_true",
+                   help="run even if the team exceeds Theorem 4's bound (the summary says so)")
+
+    pn = sub.add_parser("plan", help="print a scenario's deployment schedule (Remark 3, Theorem 3)")
+    pn.add_argument("scenario")
+    pn.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
+
+    bd = sub.add_parser("bound", help="largest team the station can serve (Theorem 4, eq. 40)")
+    bd.add_argument("--u-max", type=_positive_float("--u-max"), required=True, help="slowest agent's U_max [m/s]")
+    bd.add_argument("--t-star", type=_positive_float("--t-star"), required=True, help="T* [s]")
+    bd.add_argument("--radius", type=_positive_float("--radius"), required=True, help="domain radius R_D [m]")
 
     sub.add_parser("scenarios", help="list the built-in scenarios")
     sub.add_parser("controllers", help="list installed controllers (entry points)")
@@ -76,7 +87,7 @@ def _cmd_run(args) -> int:
     prepare_out_dir(out, args.force)  # refuse before any work starts
     from .simulation import Simulation
 
-    sim = Simulation(sc, arch=args.arch, threads=args.threads)
+    sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
     print(f"taichi-cov: {sc.name}: {sc.n_agents} agents, {sim.n_domain} domain voxels {sim.grid.shape}, "
           f"arch = {sim.arch}", file=sys.stderr)
     progress = None
@@ -102,6 +113,32 @@ def _cmd_run(args) -> int:
     print(f"taichi-cov: wrote {out}: covered {s['covered_fraction']:.1%}, error reduction "
           f"{s['error_reduction']:.1%}, collisions {s['collisions']}, {s['wall_seconds']:.1f} s wall", file=sys.stderr)
     return 0
+
+
+def _cmd_plan(args) -> int:
+    from .hybrid import schedule_for
+    from .scenario import load_scenario, team_size_check
+
+    sc = load_scenario(args.scenario)
+    t_end = args.t_final or sc.t_final
+    b = sc.battery
+    print(f"{sc.name}: N = {sc.n_agents}, T* = {b.t_star:g} s, virtual deployment points every T*/N = "
+          f"{b.t_star / sc.n_agents:g} s, schedule = {b.schedule}")
+    print(team_size_check(sc).message)
+    print(f"{'agent':>5s} {'battery':>7s} {'virtual':>9s} {'T_w':>7s} {'take-off':>9s} {'T_i':>7s} {'cutoff':>9s}")
+    for s in schedule_for(sc, t_end):
+        print(f"{s.agent:5d} {s.battery_index:7d} {s.nominal:9.1f} {s.takeoff - s.nominal:7.1f} {s.takeoff:9.1f} "
+              f"{s.lifespan:7.1f} {s.cutoff:9.1f}")
+    return 0
+
+
+def _cmd_bound(args) -> int:
+    from .bounds import bound_for
+
+    r = bound_for(args.u_max, args.t_star, args.radius)
+    print(f"f = U_max T*/R_D = {r.f:.6g}")
+    print(r.message)
+    return 0 if r.feasible else 1
 
 
 def _cmd_scenarios(args) -> int:
@@ -142,7 +179,7 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
+COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
             "export-domain": _cmd_export}
 
 

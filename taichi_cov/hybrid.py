@@ -53,11 +53,20 @@ def lifespans_by_agent(sc) -> list[list[float]]:
 
 
 def schedule_for(sc, t_end: float):
-    """Sorties until ``t_end``: Theorem 3's (take-off = virtual point + T_w) or at the virtual points."""
-    sorties = deployment_schedule(lifespans_by_agent(sc), sc.battery.t_star, t_end)
+    """Sorties until ``t_end``.
+
+    "theorem3": take-off = virtual point + T_w (Remark 3), the whole schedule shifted so the first
+    take-off is at t = 0 (a shift keeps Theorem 3's cutoff spacing). "virtual": take-off at the
+    virtual points (as the paper's trials did, Tables 2–3); a landing may then overlap a take-off.
+    """
+    sorties = deployment_schedule(lifespans_by_agent(sc), sc.battery.t_star, t_end + sc.battery.t_star)
     if sc.battery.schedule == "virtual":
         sorties = [replace(s, takeoff=s.nominal, cutoff=s.nominal + s.lifespan) for s in sorties]
-    return sorties
+    else:
+        shift = min(s.takeoff for s in sorties)
+        sorties = [replace(s, nominal=s.nominal - shift, takeoff=s.takeoff - shift, cutoff=s.cutoff - shift)
+                   for s in sorties]
+    return [s for s in sorties if s.takeoff < t_end]
 
 
 class HybridSupervisor:
@@ -70,7 +79,7 @@ class HybridSupervisor:
         self.curve = battery_curve(sc)
         self.guards = Guards(eps1=sc.automaton.eps1, eps2=sc.automaton.eps2, eps3=sc.automaton.eps3)
         self.R_D = domain_radius(sim.domain)
-        self.sortie_queue = [[s for s in schedule_for(sc, sc.t_final + sc.battery.t_star) if s.agent == i]
+        self.sortie_queue = [[s for s in schedule_for(sc, sc.t_final) if s.agent == i]
                              for i in range(n)]
         self.battery: list[Battery | None] = [None] * n
         self.stranded = np.zeros(n, dtype=bool)

@@ -1,0 +1,110 @@
+"""Short runs of the full hybrid protocol: schedule, partition, landing at O, no stranding."""
+import json
+
+import numpy as np
+import pytest
+
+from taichi_cov.automaton import Mode
+from taichi_cov.cli import main
+from taichi_cov.errors import ScenarioError
+from taichi_cov.scenario import scenario_from_dict
+from taichi_cov.simulation import Simulation
+
+
+def small_hybrid(**over):
+    d = {
+        "name": "small-hybrid", "protocol": "hybrid", "seed": 1,
+        "domain": {"kind": "hemisphere", "radius": 6.0},
+        "grid": {"spacing": 0.5},
+        "time": {"dt": 0.2, "t_final": 240.0, "log_every": 1.0},
+        "coverage": {"c_star": 3.0},
+        "battery": {"t_star": 60.0, "lifespans": [55.0, 60.0], "schedule": "theorem3"},
+        "automaton": {"eps1": 50.0, "eps2": 0.5, "eps3": 0.3, "kappa": 1.5, "scan_yaw_rate": 1.0},
+        "defaults": {"sensing_range": 2.5, "body_radius": 0.3, "mu": 20.0, "u_max": 1.0, "yaw_rate_max": 1.0,
+                     "k_u": 0.05, "k_v": 0.05, "k_w": 0.05, "k_s": 0.05},
+        "agents": [{}, {}, {}],
+    }
+    for k, v in over.items():
+        d[k] = v
+    return scenario_from_dict(d, source="small-hybrid")
+
+
+@pytest.fixture(scope="module")
+def hybrid_run(arch):
+    sim = Simulation(small_hybrid(), arch=arch)
+    modes = set()
+    min_d = np.inf
+    for _ in range(1200):
+        sim.step(1)
+        modes.update(int(m) for m in sim.mode)
+        air = np.flatnonzero(sim.airborne)
+        if len(air) > 1:
+            d = np.linalg.norm(sim.pos[air, None] - sim.pos[None, air], axis=-1)
+            min_d = min(min_d, d[np.triu_indices(len(air), 1)].min())
+    return sim, modes, min_d
+
+
+def test_every_cutoff_ends_in_a_landing_at_the_station(hybrid_run):
+    sim, _, _ = hybrid_run
+    s = sim.summary()
+    assert s["strandings"] == []
+    assert len(s["landings"]) >= 6  # three agents, 240 s, 60 s batteries
+    for rec in s["landings"]:
+        assert rec["distance_from_O"] <= sim.scenario.automaton.eps2
+
+
+def test_cutoffs_follow_theorem_3_spacing(hybrid_run):
+    sim, _, _ = hybrid_run
+    times = sorted(r["time"] for r in sim.summary()["landings"])
+    gaps = np.diff(times)
+    assert np.allclose(gaps, sim.scenario.battery.t_star / sim.scenario.n_agents, atol=sim.dt + 1e-9)
+
+
+def test_no_collision_and_coverage_progresses(hybrid_run):
+    sim, _, min_d = hybrid_run
+    assert sim.collisions == 0
+    assert min_d > 0.6
+    assert sim.error_reduction > 0.3
+
+
+def test_agents_use_the_paper_modes(hybrid_run):
+    _, modes, _ = hybrid_run
+    assert {int(Mode.LOCAL), int(Mode.GLOBAL), int(Mode.TRANSFER), int(Mode.GROUND)} <= modes
+
+
+def test_summary_has_deployments_and_mode_times(hybrid_run):
+    sim, _, _ = hybrid_run
+    s = sim.summary()
+    dep = s["deployments"]
+    assert dep[0]["takeoff"] == pytest.approx(dep[0]["nominal_takeoff"], abs=sim.dt)
+    assert all(d["takeoff"] >= d["virtual"] for d in dep)
+    total = sum(sum(m.values()) for m in s["mode_time"])
+    assert total == pytest.approx(sim.time * sim.scenario.n_agents, rel=1e-6)
+
+
+def test_team_above_the_bound_is_refused_unless_allowed(arch):
+    sc = small_hybrid(domain={"kind": "hemisphere", "radius": 6.0},
+                      battery={"t_star": 8.0, "lifespans": [8.0]}, automaton={"kappa": 0.3},
+                      defaults={"sensing_range": 2.5, "body_radius": 0.3, "mu": 20.0, "u_max": 1.0})
+    with pytest.raises(ScenarioError, match="Theorem 4"):
+        Simulation(sc, arch=arch)
+    sim = Simulation(sc, arch=arch, allow_unsafe=True)
+    sim.step(5)
+    s = sim.summary()
+    assert s["allow_unsafe"] is True and "unsafe" in s
+
+
+def test_kappa_violating_theorem_2_is_refused():
+    with pytest.raises(ScenarioError, match="Theorem 2"):
+        small_hybrid(automaton={"kappa": 500.0})
+
+
+def test_cli_bound_matches_the_paper_example(capsys):
+    assert main(["bound", "--u-max", "1", "--t-star", "1000", "--radius", "100"]) == 0
+    assert "31 agents" in capsys.readouterr().out
+
+
+def test_cli_plan_prints_the_schedule(capsys):
+    assert main(["plan", "experiment", "--t-final", "2000"]) == 0
+    out = capsys.readouterr().out
+    assert "330 s" in out and "1073.0" in out and "1403.0" in out  # cutoffs spaced T*/N
