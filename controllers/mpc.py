@@ -191,6 +191,8 @@ _DEFAULT_OPTIONS = {
 
 #: IPOPT statuses that count as a usable solution
 _IPOPT_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+#: OSQP statuses that count as a usable solution
+_OSQP_OK = {"solved", "solved inaccurate"}
 
 
 def _unit(a: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -243,6 +245,7 @@ class MPCTracker:
         self.solve_times: list[float] = []
         self.last_error: str | None = None
         self.last_plan: np.ndarray | None = None  # (N+1, 3) positions of the last accepted plan, world frame
+        self.last_yaw_plan: np.ndarray | None = None  # (N+1,) yaw of the last accepted plan (unwrapped)
         self._reset_memory()
         self._solver = None
         self._build_error: str | None = None
@@ -483,8 +486,9 @@ class MPCTracker:
         sol = self._solver(**args)
         stats = self._solver.stats()
         ok = bool(stats.get("success", False))
-        if st.solver == "ipopt":
-            ok = ok or stats.get("return_status") in _IPOPT_OK
+        # a loosely converged answer is still usable: only its first step is flown, and that step is checked
+        # below against the true separation and projected onto the speed bound
+        ok = ok or stats.get("return_status") in (_IPOPT_OK if st.solver == "ipopt" else _OSQP_OK)
         xs = np.asarray(sol["x"], dtype=np.float64).reshape(-1)
         if not ok or not np.all(np.isfinite(xs)):
             self.last_error = f"solver status {stats.get('return_status')!r}"

@@ -226,3 +226,19 @@ def test_settings_from_spec_argument_and_validation():
         MPCSettings(horizon=0)
     with pytest.raises(Exception):
         MPCSettings().horizon = 3  # frozen
+
+
+def test_neighbour_velocity_from_finite_differences():
+    tr = MPCTracker(mpc=settings("osqp", call_dt=0.1))
+    tr.command(make_view([0, 0, 5], 0.0, [5, 0, 5], others=[[3.0, 3.0, 5.0], [-3.0, 0.0, 5.0]]))
+    est = tr._neighbour_velocities(np.array([[-3.0, 0.05, 5.0], [3.1, 3.0, 5.0]]), None)  # order swapped
+    assert est == pytest.approx(np.array([[0.0, 0.5, 0.0], [1.0, 0.0, 0.0]]))
+    assert tr._neighbour_velocities(np.array([[30.0, 0.0, 5.0]]), None) == pytest.approx(np.zeros((1, 3)))  # no match
+    # a view that carries its time is used instead of call_dt
+    base = make_view([0, 0, 5], 0.0, [5, 0, 5], others=[[3.0, 3.0, 5.0]])
+    tr2 = MPCTracker(mpc=settings("osqp", call_dt=0.1))
+    tr2.command(SimpleNamespace(**{**base.__dict__, "time": 1.0}))
+    assert tr2._neighbour_velocities(np.array([[3.0, 3.5, 5.0]]), 1.5) == pytest.approx(np.array([[0.0, 1.0, 0.0]]))
+    off = MPCTracker(mpc=settings("osqp", predict_neighbours=False))
+    off.command(base)
+    assert off._neighbour_velocities(np.array([[3.1, 3.0, 5.0]]), None) == pytest.approx(np.zeros((1, 3)))
