@@ -128,7 +128,8 @@ class HybridSupervisor:
         self._partition(t)
 
     def _pad(self, i: int) -> np.ndarray:
-        return np.array([0.0, 0.0, self.sim.body[i]])
+        """Take-off hover point above O, clear of an agent landing on O itself."""
+        return np.array([0.0, 0.0, self.sim.body[i] + float(self.sim.body.max()) + 0.05])
 
     def _pad_clear(self, i: int) -> bool:
         sim = self.sim
