@@ -1,17 +1,31 @@
 """All Taichi code: the sparse coverage field Q and the one-launch-per-step footprint kernel.
 
-Layout: a pointer SNode over dense 8³ leaf blocks holding Q and the domain mask; only blocks
-that touch the domain are activated, so memory follows the domain's volume. Each step one
-kernel launch (for all agents) does, in order:
+Layout: a pointer SNode over dense 4³ leaf blocks holding Q; only blocks that touch the domain
+are activated, so memory follows the domain's volume (4 B per stored voxel at f32, plus the
+pointer table). There is no separate domain mask: a domain voxel stores −Q with the sign bit
+set (Q ≥ 0, so Q = 0 is stored as −0.0), while voxels outside the domain, in active or inactive
+blocks, read as +0.0. "Inside the domain" is the sign bit of the stored word.
 
-1. over (agent, chunk) pairs in parallel, each chunk a fixed run of voxels of the agent's tight
-   footprint bounding box: S_i and its derivatives, ê_i and the a_ik integrands reduced into a
-   per-chunk partial sum (no atomics, so the result does not depend on thread scheduling);
-2. per agent in a fixed order, over its chunks in parallel: Q += S_i dt and the exact change of
-   E and of the covered-voxel count (agents in sequence so overlapping footprints add in one order);
+Each step is one kernel launch for all agents, with a single parallel loop (on this CPU every
+parallel loop costs tens of µs of thread-pool wake-up, more than the work of a small one):
+
+0. a serial prologue: per-agent trigonometry, the tight footprint bounding box (as
+   :func:`footprint_boxes`), each agent's neighbour table and the chunk table. A chunk is
+   ``rows_per_chunk`` z-rows of one x-plane of one agent's box;
+1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere is
+   visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before S_i, its
+   derivatives and the augmented weight are evaluated, and Q is read only where S_i > 0.
+   Each chunk reduces ê_i and the a_ik integrands into its own partial sums (no atomics, so the
+   result does not depend on thread scheduling) and keeps a compact list of its footprint voxels
+   (index, S_i dt);
+2. Q += S_i dt over those lists, chunk by chunk in agent order (serial on the CPU; on a GPU in
+   "waves" of agents whose boxes are pairwise disjoint, an agent always in a later wave than
+   every lower-numbered agent whose box overlaps its own, so every voxel sees its additions in
+   agent order either way), with the exact change of E and of the covered count per chunk;
 3. a serial pass summing the partials of each agent in chunk order.
 
-The math is the same as :mod:`taichi_cov.reference`; tests compare the two.
+The math is the same as :mod:`taichi_cov.reference`; tests compare the two. Results are
+bitwise reproducible for the same inputs and the same ``rows_per_chunk``.
 """
 
 
@@ -25,62 +39,112 @@ from geometry.grid import Grid
 # per-agent float parameters (columns of the ``params`` array)
 P_X, P_Y, P_Z, P_YAW, P_PITCH, P_R, P_ALPHA, P_MU, P_BODY, P_INNER, P_OUTER = range(11)
 N_PARAMS = 11
-# derived per-agent constants, filled by footprint_step: x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ, cos α
+# derived per-agent constants (see derived_constants): x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ, cos α
 D_HX, D_DYAW, D_DPITCH, D_COSA = 0, 3, 6, 9
 N_DERIVED = 10
-# per-agent integer parameters
-I_LO, I_DIM, I_FIRST, I_NCHUNK, I_NNBR = 0, 3, 6, 7, 8
-N_IPARAMS = 9
 # per-agent outputs (columns of the ``out`` array)
 O_E, O_EAUG, O_A0, O_AX, O_AY, O_AZ, O_AYAW, O_APITCH, O_NFOOT, O_DE, O_DCOV = range(11)
 N_OUT = 11
 
 BLOCK = 4  # 8³ leaf blocks trip a Taichi 1.7 CPU struct-for bug (2 cells per block skipped)
+INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
+#: footprint boxes are widened by this fraction of R so rounding never drops a voxel with S > 0
+BOX_SLACK = 1e-9
+#: the cheap cone test uses cos α minus this, so it never rejects a voxel the exact test keeps
+COS_SLACK = 1e-6
+
+# per-agent constants written by the prologue (columns of ``ag``)
+A_X, A_HX, A_DYAW, A_DPITCH, A_CT, A_ALPHA, A_MU, A_R, A_BODY, A_INNER, A_OUTER = 0, 3, 6, 9, 12, 13, 14, 15, 16, 17, 18
+N_AG = 19
+# per-agent integers written by the prologue (columns of ``agi``)
+G_LO, G_DIM, G_FIRST, G_NCHUNK, G_NNBR, G_WAVE = 0, 3, 6, 7, 8, 9
+N_AGI = 10
+
+
+def check_index_limit(shape) -> None:
+    """Refuse a grid whose padded field would exceed Taichi's 32-bit index limit (2^31 cells)."""
+    nblocks = tuple(-(-int(n) // BLOCK) for n in shape)
+    cells = math.prod(n * BLOCK for n in nblocks)
+    if cells >= INDEX_LIMIT:
+        raise ValueError(
+            f"grid of {tuple(int(n) for n in shape)} voxels ({cells:.3g} cells padded to {BLOCK}³ blocks) exceeds "
+            f"Taichi's 32-bit field index limit of 2^31 = {INDEX_LIMIT:.3g} cells per field; "
+            "use a coarser grid.spacing or a smaller domain")
 
 
 @ti.data_oriented
 class CoverageField:
-    """Q(t, p̃) (eq. 6–7) on a sparse Taichi field, with the footprint kernel for ``n_agents``."""
+    """Q(t, p̃) (eq. 6–7) on a sparse Taichi field, with the footprint kernel for ``n_agents``.
+
+    ``chunk`` is the target number of box voxels per parallel work item (rounded to whole
+    z-rows); ``update`` is ``"serial"`` or ``"waves"`` for step 2 (default: serial on the CPU).
+    """
 
     def __init__(self, grid: Grid, c_star: float, n_agents: int, max_range: float,
-                 dtype: str = "f32", shell_scale: "np.ndarray | None" = None, chunk: int = 256) -> None:
+                 dtype: str = "f32", shell_scale: "np.ndarray | None" = None, chunk: int = 256,
+                 update: "str | None" = None) -> None:
+        check_index_limit(grid.shape)
         self.grid = grid
         self.c_star = float(c_star)
         self.n_agents = int(n_agents)
-        self.chunk = int(chunk)
+        self.max_range = float(max_range)
         self.real = ti.f32 if dtype == "f32" else ti.f64
+        self.itype = ti.i32 if dtype == "f32" else ti.i64
         self.origin = [float(v) for v in grid.origin]
         self.spacing = [float(v) for v in grid.spacing]
         self.shape = grid.shape
         self.use_scale = shell_scale is not None
         sc = np.ones(3) if shell_scale is None else np.asarray(shell_scale, dtype=np.float64)
         self.shell_scale = [float(v) for v in sc]
+        if update is None:
+            update = "serial" if ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64) else "waves"
+        if update not in ("serial", "waves"):
+            raise ValueError(f"update = {update!r}: must be 'serial' or 'waves'")
+        self.update = update
+        # scratch: the bounding box of one footprint has at most per_axis voxels along each axis
+        self.per_axis = [int(math.ceil(2 * self.max_range * (1 + BOX_SLACK) / h)) + 3 for h in self.spacing]
+        px, py, pz = self.per_axis
+        if max(py, pz) >= 2 ** 15:
+            raise ValueError(f"sensing range {max_range} spans {max(py, pz)} voxels: at most 32767 per axis")
+        self.rows_per_chunk = max(1, min(py, int(chunk) // pz))
+        self.chunk = self.rows_per_chunk * pz  # most voxels one chunk visits
+        self.max_chunks = self.n_agents * px * (-(-py // self.rows_per_chunk))
+        if self.max_chunks * self.chunk >= INDEX_LIMIT:
+            raise ValueError(f"footprint scratch of {self.max_chunks * self.chunk:.3g} voxels exceeds Taichi's 2^31 "
+                             "index limit: fewer agents, a shorter sensing range or a coarser grid")
         nblocks = tuple(-(-n // BLOCK) for n in self.shape)
-        for n in nblocks:
-            if n * BLOCK > 2 ** 31 // 2:
-                raise ValueError("grid axis too long for Taichi's 32-bit indices")
-        if math.prod(n * BLOCK for n in nblocks) >= 2 ** 31:
-            raise ValueError(
-                f"grid of {self.shape} voxels exceeds Taichi's 32-bit field index limit (2^31 cells); "
-                "use a coarser grid.spacing or a smaller domain")
+        self.nblocks = nblocks
+        n = max(self.n_agents, 1)
         self.q = ti.field(self.real)
-        self.m = ti.field(ti.u8)
         self.blocks = ti.root.pointer(ti.ijk, nblocks)
-        self.blocks.dense(ti.ijk, BLOCK).place(self.q, self.m)
-        # scratch: the bounding box of one footprint has at most this many voxels
-        per_axis = [int(math.ceil(2 * max_range / h)) + 2 for h in self.spacing]
-        self.max_box = int(np.prod(per_axis))
-        self.max_chunks_per_agent = -(-self.max_box // self.chunk)
-        self.max_chunks = self.max_chunks_per_agent * self.n_agents
+        self.blocks.dense(ti.ijk, BLOCK).place(self.q)
+        self.ag = ti.field(ti.f64, shape=(n, N_AG))
+        self.agi = ti.field(ti.i32, shape=(n, N_AGI))
+        self.nbt = ti.field(ti.f64, shape=(n, n, 4))
+        self.ch_agent = ti.field(ti.i32, shape=self.max_chunks)
+        self.ch_i = ti.field(ti.i32, shape=self.max_chunks)
+        self.ch_j = ti.field(ti.i32, shape=self.max_chunks)
+        self.ch_cnt = ti.field(ti.i32, shape=self.max_chunks)
+        self.ntot = ti.field(ti.i32, shape=())
         self.partial = ti.field(ti.f64, shape=(self.max_chunks, N_OUT))
-        self.sbuf = ti.field(self.real, shape=self.max_chunks * self.chunk)
-        self._activate(grid.mask.astype(np.uint8))
+        self.cidx = ti.field(ti.i32, shape=self.max_chunks * self.chunk)
+        self.cs = ti.field(self.real, shape=self.max_chunks * self.chunk)
+        # host-side I/O buffer: params | active | neighbour matrix | outputs
+        self.c_act = N_PARAMS
+        self.c_adj = N_PARAMS + 1
+        self.c_out = self.c_adj + n
+        self._io = np.zeros((n, self.c_out + N_OUT), dtype=np.float64)
+        self._activate(np.ascontiguousarray(grid.mask, dtype=np.uint8))
 
     # ------------------------------------------------------------------ set-up and I/O
+    @ti.func
+    def _inside(self, v):
+        return ti.bit_cast(v, self.itype) < 0
+
     @ti.kernel
     def _activate(self, mask: ti.types.ndarray(dtype=ti.u8, ndim=3)):
         # one thread per leaf block: parallel writes into one not-yet-active pointer block lose data
-        nb = ti.static([-(-n // BLOCK) for n in self.shape])
+        nb = ti.static(self.nblocks)
         for bi, bj, bk in ti.ndrange(nb[0], nb[1], nb[2]):
             for di, dj, dk in ti.ndrange(BLOCK, BLOCK, BLOCK):
                 i = bi * BLOCK + di
@@ -88,20 +152,20 @@ class CoverageField:
                 k = bk * BLOCK + dk
                 if i < self.shape[0] and j < self.shape[1] and k < self.shape[2]:
                     if mask[i, j, k] != 0:
-                        self.m[i, j, k] = ti.u8(1)
-                        self.q[i, j, k] = 0.0
+                        self.q[i, j, k] = -self.real(0.0)  # −0.0: inside the domain, Q = 0
 
     @ti.kernel
     def _to_dense(self, out: ti.types.ndarray(ndim=3)):
         for i, j, k in self.q:
-            if self.m[i, j, k] != 0:
-                out[i, j, k] = self.q[i, j, k]
+            v = self.q[i, j, k]
+            if self._inside(v):
+                out[i, j, k] = -v
 
     @ti.kernel
     def _from_dense(self, src: ti.types.ndarray(ndim=3)):
         for i, j, k in self.q:
-            if self.m[i, j, k] != 0:
-                self.q[i, j, k] = src[i, j, k]
+            if self._inside(self.q[i, j, k]):
+                self.q[i, j, k] = -src[i, j, k]  # src ≥ 0 (+0.0 gives −0.0)
 
     @ti.kernel
     def _totals(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1)):
@@ -109,11 +173,13 @@ class CoverageField:
         cov = ti.f64(0.0)
         n = ti.f64(0.0)
         for i, j, k in self.q:
-            if self.m[i, j, k] != 0:
-                w = ti.max(0.0, ti.f64(self.c_star) - ti.cast(self.q[i, j, k], ti.f64))
+            v = self.q[i, j, k]
+            if self._inside(v):
+                qv = -ti.cast(v, ti.f64)
+                w = ti.max(0.0, ti.f64(self.c_star) - qv)
                 e += w * w * w
                 n += 1.0
-                if ti.cast(self.q[i, j, k], ti.f64) >= ti.f64(self.c_star):
+                if qv >= ti.f64(self.c_star):
                     cov += 1.0
         out[0] = e
         out[1] = cov
@@ -126,9 +192,13 @@ class CoverageField:
         return out.astype(np.float64)
 
     def load(self, q: np.ndarray) -> None:
-        """Set Q on the domain voxels from a dense array (checkpoints, tests)."""
+        """Set Q on the domain voxels from a dense array (checkpoints, tests); Q must be ≥ 0 there."""
         src = np.ascontiguousarray(q, dtype=np.float64 if self.real == ti.f64 else np.float32)
-        self._from_dense(src)
+        if src.shape != tuple(self.shape):
+            raise ValueError(f"coverage array of shape {src.shape}, expected {tuple(self.shape)}")
+        if np.any(src[self.grid.mask] < 0):
+            raise ValueError("coverage levels must be >= 0 on the domain voxels")
+        self._from_dense(src + 0.0)  # + 0.0 turns −0.0 into +0.0
 
     def totals(self) -> "tuple[float, int, int]":
         """A full pass: (Σ h(C* − Q) over the domain voxels, covered count, domain count)."""
@@ -137,244 +207,370 @@ class CoverageField:
         return float(out[0]), int(out[1]), int(out[2])
 
     def memory_bytes(self) -> int:
-        """Bytes held by the active leaf blocks (Q and mask), excluding the pointer table."""
+        """Bytes held by the active leaf blocks (Q only), excluding the pointer table."""
         itemsize = 4 if self.real == ti.f32 else 8
-        nblocks = int(np.count_nonzero(self._active_blocks()))
-        return nblocks * BLOCK ** 3 * (itemsize + 1)
+        return int(np.count_nonzero(self._active_blocks())) * BLOCK ** 3 * itemsize
+
+    def pointer_table_bytes(self) -> int:
+        """Estimate of Taichi's pointer level: a lock and a pointer (8 B each) per block of the bounding box."""
+        return 16 * math.prod(self.nblocks)
 
     def _active_blocks(self) -> np.ndarray:
         m = self.grid.mask
-        nb = [-(-n // BLOCK) for n in self.shape]
+        nb = self.nblocks
         pad = np.zeros([n * BLOCK for n in nb], dtype=bool)
         pad[: m.shape[0], : m.shape[1], : m.shape[2]] = m
         return pad.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).any(axis=(1, 3, 5))
 
     # ------------------------------------------------------------------ the footprint step
-    def footprint_step(self, params: np.ndarray, active: np.ndarray, neighbours: "list[np.ndarray]",
-                       dt: float) -> np.ndarray:
+    def footprint_step(self, params: np.ndarray, active: np.ndarray, neighbours, dt: float) -> np.ndarray:
         """Advance Q by dt and return per-agent integrals at Q(t) (columns ``O_*``, unscaled sums).
 
         ``params`` is (N, N_PARAMS) float64; ``active`` marks agents that sense this step;
-        ``neighbours[i]`` lists the agents whose avoidance balls augment agent i's map.
+        ``neighbours[i]`` lists the agents whose avoidance balls augment agent i's map (a list of
+        index arrays, or an (N, N) boolean matrix with row i marking agent i's neighbours).
         """
         n = self.n_agents
-        lo, dims = footprint_boxes(self.grid, params, active)
-        nvox = dims.prod(axis=1)
-        nchunk = -(-nvox // self.chunk)
-        first = np.concatenate([[0], np.cumsum(nchunk)[:-1]])
-        iparams = np.zeros((n, N_IPARAMS), dtype=np.int32)
-        iparams[:, I_LO:I_LO + 3] = lo
-        iparams[:, I_DIM:I_DIM + 3] = dims
-        iparams[:, I_FIRST] = first
-        iparams[:, I_NCHUNK] = nchunk
-        nbr = np.zeros((n, max(n, 1)), dtype=np.int32)
-        for i, js in enumerate(neighbours):
-            iparams[i, I_NNBR] = len(js)
-            nbr[i, : len(js)] = js
-        chunk_agent = np.repeat(np.arange(n, dtype=np.int32), nchunk)
-        total = int(nchunk.sum())
-        if total == 0:
-            return np.zeros((n, N_OUT))
-        out = np.zeros((n, N_OUT), dtype=np.float64)
-        self.step(np.ascontiguousarray(params, dtype=np.float64), derived_constants(params), iparams, nbr, chunk_agent, out, total, float(dt))
-        return out
+        io = self._io
+        p = np.asarray(params, dtype=np.float64)
+        if p.shape != (n, N_PARAMS):
+            raise ValueError(f"params of shape {p.shape}, expected {(n, N_PARAMS)}")
+        if n == 0:
+            return np.zeros((0, N_OUT))
+        if p[:, P_R].max() > self.max_range:
+            raise ValueError(f"sensing range {p[:, P_R].max()} exceeds the field's max_range {self.max_range}")
+        io[:, :N_PARAMS] = p
+        io[:, self.c_act] = active
+        adj = io[:, self.c_adj:self.c_out]
+        if isinstance(neighbours, np.ndarray) and neighbours.ndim == 2:
+            adj[:] = neighbours
+        else:
+            adj[:] = 0.0
+            for i, js in enumerate(neighbours):
+                adj[i, js] = 1.0
+        self._step(io, float(dt))
+        return io[:, self.c_out:].copy()
 
     @ti.func
-    def _sample(self, params: ti.template(), derived: ti.template(), iparams: ti.template(), nbr: ti.template(),
-                a: ti.i32, i: ti.i32, j: ti.i32, k: ti.i32):
-        """S_i, its derivatives and the augmented weight at voxel (i, j, k) of agent a's box."""
-        real = self.real
-        S = real(0.0)
-        gx = real(0.0)
-        gy = real(0.0)
-        gz = real(0.0)
-        gyaw = real(0.0)
-        gpitch = real(0.0)
-        weight = real(0.0)
-        qv = real(0.0)
-        inside_domain = 0
-        if self.m[i, j, k] != 0:
-            inside_domain = 1
-            qv = self.q[i, j, k]
-            px = real(ti.f64(self.origin[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(self.spacing[0]))
-            py = real(ti.f64(self.origin[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(self.spacing[1]))
-            pz = real(ti.f64(self.origin[2]) + (ti.cast(k, ti.f64) + 0.5) * ti.f64(self.spacing[2]))
-            ax = real(params[a, P_X])
-            ay = real(params[a, P_Y])
-            az = real(params[a, P_Z])
-            dxv = px - ax
-            dyv = py - ay
-            dzv = pz - az
-            r2 = dxv * dxv + dyv * dyv + dzv * dzv
-            R = real(params[a, P_R])
-            R2 = R * R
-            hx = real(derived[a, D_HX])
-            hy = real(derived[a, D_HX + 1])
-            hz = real(derived[a, D_HX + 2])
-            if r2 > 0 and r2 < R2:
-                r = ti.sqrt(r2)
-                c = (dxv * hx + dyv * hy + dzv * hz) / r
-                alpha = real(params[a, P_ALPHA])
-                if c > real(derived[a, D_COSA]):  # cheap rejection before arccos
-                    c = ti.min(c, real(1.0))
-                    mu = real(params[a, P_MU])
-                    c1 = R2 - r2
-                    k1 = real(2.0)  # ∂c1/∂p = k1 · d
-                    if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
-                        c1 = r2 * (mu * R2 - 1)
-                        k1 = -2 * (mu * R2 - 1)
-                    phi = ti.acos(c)  # eq. 4
-                    c2 = alpha - phi  # eq. 3b
-                    if c1 > 0 and c2 > 0:
-                        tot = c1 + c2
-                        S = c1 * c2 / tot  # eq. 5
-                        s1 = (c2 / tot) * (c2 / tot)
-                        s2 = (c1 / tot) * (c1 / tot)
-                        sphi = ti.sqrt(ti.max(real(0.0), 1 - c * c))
-                        gx = s1 * k1 * dxv
-                        gy = s1 * k1 * dyv
-                        gz = s1 * k1 * dzv
-                        if sphi > 1e-9:
-                            f = s2 / (r * sphi)
-                            ux = dxv / r
-                            uy = dyv / r
-                            uz = dzv / r
-                            gx -= f * (hx - c * ux)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
-                            gy -= f * (hy - c * uy)
-                            gz -= f * (hz - c * uz)
-                            dyaw = (ux * real(derived[a, D_DYAW]) + uy * real(derived[a, D_DYAW + 1])
-                                    + uz * real(derived[a, D_DYAW + 2]))
-                            dpitch = (ux * real(derived[a, D_DPITCH]) + uy * real(derived[a, D_DPITCH + 1])
-                                      + uz * real(derived[a, D_DPITCH + 2]))
-                            gyaw = s2 * dyaw / sphi
-                            gpitch = s2 * dpitch / sphi
-                        # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
-                        weight = real(1.0)
-                        rho = real(0.0)
-                        if ti.static(self.use_scale):
-                            rho = ti.max(ti.abs(px) * ti.f64(self.shell_scale[0]), ti.abs(py) * ti.f64(self.shell_scale[1]),
-                                         ti.abs(pz) * ti.f64(self.shell_scale[2]))
-                        else:
-                            rho = ti.sqrt(px * px + py * py + pz * pz)
-                        if rho <= real(params[a, P_INNER]) or rho > real(params[a, P_OUTER]):
-                            weight = real(0.0)
-                        for n in range(iparams[a, I_NNBR]):
-                            b = nbr[a, n]
-                            rb = R + real(params[a, P_BODY]) + real(params[b, P_BODY])
-                            ex = px - real(params[b, P_X])
-                            ey = py - real(params[b, P_Y])
-                            ez = pz - real(params[b, P_Z])
-                            if ex * ex + ey * ey + ez * ez <= rb * rb:
-                                weight = real(0.0)
-        return S, gx, gy, gz, gyaw, gpitch, weight, qv, inside_domain
+    def _acos(self, c):
+        """arccos: libm at f64; at f32 Abramowitz & Stegun 4.4.46 (|error| ≤ 2e-8 rad, below f32's resolution)."""
+        phi = c
+        if ti.static(self.real == ti.f64):
+            phi = ti.acos(c)
+        else:
+            x = ti.abs(c)
+            p = ti.f32(-0.0012624911)
+            p = p * x + ti.f32(0.0066700901)
+            p = p * x + ti.f32(-0.0170881256)
+            p = p * x + ti.f32(0.0308918810)
+            p = p * x + ti.f32(-0.0501743046)
+            p = p * x + ti.f32(0.0889789874)
+            p = p * x + ti.f32(-0.2145988016)
+            p = p * x + ti.f32(1.5707963050)
+            r = ti.sqrt(ti.max(ti.f32(0.0), 1 - x)) * p
+            phi = r if c >= 0 else ti.f32(math.pi) - r
+        return phi
 
     @ti.func
-    def _unflatten(self, iparams: ti.template(), a: ti.i32, flat: ti.i32):
-        """Voxel index of position ``flat`` in agent a's box (x slowest, z fastest)."""
-        dy = iparams[a, I_DIM + 1]
-        dz = iparams[a, I_DIM + 2]
-        rem = flat % (dy * dz)
-        return iparams[a, I_LO] + flat // (dy * dz), iparams[a, I_LO + 1] + rem // dz, iparams[a, I_LO + 2] + rem % dz
-
-    @ti.func
-    def _next(self, iparams: ti.template(), a: ti.i32, i: ti.i32, j: ti.i32, k: ti.i32):
-        """The voxel after (i, j, k) in agent a's box, without integer division."""
-        k += 1
-        if k == iparams[a, I_LO + 2] + iparams[a, I_DIM + 2]:
-            k = iparams[a, I_LO + 2]
-            j += 1
-            if j == iparams[a, I_LO + 1] + iparams[a, I_DIM + 1]:
-                j = iparams[a, I_LO + 1]
-                i += 1
-        return i, j, k
+    def _update_chunk(self, t: ti.i32, dt_dummy: ti.f64):
+        """Q += S dt over chunk t's footprint list; its exact ΔE and Δcovered into the partials."""
+        cstar = ti.f64(self.c_star)
+        a = self.ch_agent[t]
+        i = self.ch_i[t]
+        j0 = self.ch_j[t]
+        k0 = self.agi[a, G_LO + 2]
+        base = t * self.chunk
+        de = ti.f64(0.0)
+        dcov = ti.f64(0.0)
+        for e in range(self.ch_cnt[t]):
+            code = self.cidx[base + e]
+            j = j0 + (code >> 16)
+            k = k0 + (code & 0xFFFF)
+            old = -self.q[i, j, k]
+            new = old + self.cs[base + e]
+            self.q[i, j, k] = -new
+            wo = ti.max(0.0, cstar - ti.cast(old, ti.f64))
+            wn = ti.max(0.0, cstar - ti.cast(new, ti.f64))
+            de += wn * wn * wn - wo * wo * wo
+            if old < cstar and new >= cstar:
+                dcov += 1.0
+        self.partial[t, O_DE] = de
+        self.partial[t, O_DCOV] = dcov
 
     @ti.kernel
-    def step(self, params: ti.types.ndarray(dtype=ti.f64, ndim=2), derived: ti.types.ndarray(dtype=ti.f64, ndim=2),
-             iparams: ti.types.ndarray(dtype=ti.i32, ndim=2),
-             nbr: ti.types.ndarray(dtype=ti.i32, ndim=2), chunk_agent: ti.types.ndarray(dtype=ti.i32, ndim=1),
-             out: ti.types.ndarray(dtype=ti.f64, ndim=2), total_chunks: ti.i32, dt: ti.f64):
-        cstar = ti.f64(self.c_star)
+    def _step(self, io: ti.types.ndarray(dtype=ti.f64, ndim=2), dt: ti.f64):
+        real = self.real
+        N = ti.static(self.n_agents)
+        JB = ti.static(self.rows_per_chunk)
         CH = ti.static(self.chunk)
-        # 1. integrals at Q(t), one partial sum per (agent, chunk)
-        for t in range(total_chunks):
-            a = chunk_agent[t]
-            base = (t - iparams[a, I_FIRST]) * CH
-            nvox = iparams[a, I_DIM] * iparams[a, I_DIM + 1] * iparams[a, I_DIM + 2]
+        CA = ti.static(self.c_act)
+        CJ = ti.static(self.c_adj)
+        CO = ti.static(self.c_out)
+        org = ti.static(self.origin)
+        sp = ti.static(self.spacing)
+        shape = ti.static(self.shape)
+        pa = ti.static(self.per_axis)
+        cstar = ti.f64(self.c_star)
+        # 0. serial prologue: per-agent constants, boxes, neighbour tables, chunk table, waves
+        ti.loop_config(serialize=True)
+        for a in range(N):
+            yaw = io[a, P_YAW]
+            pitch = io[a, P_PITCH]
+            alpha = io[a, P_ALPHA]
+            R = io[a, P_R]
+            cy, sy, cp, spi = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch)
+            h = ti.Vector([cy * cp, sy * cp, -spi])
+            for d in ti.static(range(3)):
+                self.ag[a, A_X + d] = io[a, P_X + d]
+                self.ag[a, A_HX + d] = h[d]
+            self.ag[a, A_DYAW] = -sy * cp
+            self.ag[a, A_DYAW + 1] = cy * cp
+            self.ag[a, A_DYAW + 2] = 0.0
+            self.ag[a, A_DPITCH] = -cy * spi
+            self.ag[a, A_DPITCH + 1] = -sy * spi
+            self.ag[a, A_DPITCH + 2] = -cp
+            ct = ti.cos(alpha) - ti.f64(COS_SLACK)
+            self.ag[a, A_CT] = ct * ti.abs(ct)
+            self.ag[a, A_ALPHA] = alpha
+            self.ag[a, A_MU] = io[a, P_MU]
+            self.ag[a, A_R] = R
+            self.ag[a, A_BODY] = io[a, P_BODY]
+            self.ag[a, A_INNER] = io[a, P_INNER]
+            self.ag[a, A_OUTER] = io[a, P_OUTER]
+            # tight box of the spherical sector (as footprint_boxes)
+            empty = 0
+            if io[a, CA] == 0:
+                empty = 1
+            for d in ti.static(range(3)):
+                ang = ti.acos(ti.min(1.0, ti.max(-1.0, h[d])))
+                hi_ext = R * ti.cos(ti.min(ti.max(0.0, ang - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
+                lo_ext = R * ti.cos(ti.min(ti.max(0.0, (ti.f64(math.pi) - ang) - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
+                flo = ti.ceil((io[a, P_X + d] - lo_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
+                fhi = ti.floor((io[a, P_X + d] + hi_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
+                lo = ti.cast(ti.min(ti.max(flo, 0.0), ti.f64(shape[d] - 1.0)), ti.i32)
+                hi = ti.cast(ti.min(ti.max(fhi, -1.0), ti.f64(shape[d] - 1.0)), ti.i32)
+                dim = ti.min(ti.max(0, hi - lo + 1), pa[d])
+                if dim == 0:
+                    empty = 1
+                self.agi[a, G_LO + d] = lo
+                self.agi[a, G_DIM + d] = dim
+            if empty == 1:
+                for d in ti.static(range(3)):
+                    self.agi[a, G_DIM + d] = 0
+            # neighbour table: position and avoidance radius R_a + r_a + r_b (eq. 24)
+            m = 0
+            for b in range(N):
+                if io[a, CJ + b] != 0:
+                    for d in ti.static(range(3)):
+                        self.nbt[a, m, d] = io[b, P_X + d]
+                    self.nbt[a, m, 3] = R + io[a, P_BODY] + io[b, P_BODY]
+                    m += 1
+            self.agi[a, G_NNBR] = m
+            # wave: after every lower-numbered agent whose box overlaps this one
+            w = 0
+            if empty == 0:
+                for b in range(a):
+                    if self.agi[b, G_DIM] > 0:
+                        ov = 1
+                        for d in ti.static(range(3)):
+                            if (self.agi[b, G_LO + d] >= self.agi[a, G_LO + d] + self.agi[a, G_DIM + d]
+                                    or self.agi[a, G_LO + d] >= self.agi[b, G_LO + d] + self.agi[b, G_DIM + d]):
+                                ov = 0
+                        if ov == 1:
+                            w = ti.max(w, self.agi[b, G_WAVE] + 1)
+            self.agi[a, G_WAVE] = w
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            total = 0
+            for a in range(N):
+                nrb = (self.agi[a, G_DIM + 1] + JB - 1) // JB
+                nch = self.agi[a, G_DIM] * nrb
+                self.agi[a, G_FIRST] = total
+                self.agi[a, G_NCHUNK] = nch
+                for c in range(nch):
+                    self.ch_agent[total + c] = a
+                    self.ch_i[total + c] = self.agi[a, G_LO] + c // nrb
+                    self.ch_j[total + c] = self.agi[a, G_LO + 1] + (c % nrb) * JB
+                total += nch
+            self.ntot[None] = total
+        # 1. integrals at Q(t), one partial sum and one footprint list per chunk
+        ti.loop_config(block_dim=1)
+        for t in range(self.ntot[None]):
+            a = self.ch_agent[t]
+            i = self.ch_i[t]
+            j0 = self.ch_j[t]
+            ax64 = self.ag[a, A_X]
+            ay64 = self.ag[a, A_X + 1]
+            az64 = self.ag[a, A_X + 2]
+            hx = real(self.ag[a, A_HX])
+            hy = real(self.ag[a, A_HX + 1])
+            hz = real(self.ag[a, A_HX + 2])
+            yx = real(self.ag[a, A_DYAW])
+            yy = real(self.ag[a, A_DYAW + 1])
+            tx = real(self.ag[a, A_DPITCH])
+            ty = real(self.ag[a, A_DPITCH + 1])
+            tz = real(self.ag[a, A_DPITCH + 2])
+            ctq = real(self.ag[a, A_CT])
+            alpha = real(self.ag[a, A_ALPHA])
+            mu = real(self.ag[a, A_MU])
+            R64 = self.ag[a, A_R]
+            R = real(R64)
+            R2 = R * R
+            muk = mu * R2 - 1
+            inner = real(self.ag[a, A_INNER])
+            outer = real(self.ag[a, A_OUTER])
+            nn = self.agi[a, G_NNBR]
+            klo = self.agi[a, G_LO + 2]
+            khi = klo + self.agi[a, G_DIM + 2] - 1
+            j1 = ti.min(j0 + JB, self.agi[a, G_LO + 1] + self.agi[a, G_DIM + 1])
+            base = t * CH
+            cnt = 0
             e_true = ti.f64(0.0)
             e_aug = ti.f64(0.0)
             a0 = ti.f64(0.0)
-            ax = ti.f64(0.0)
-            ay = ti.f64(0.0)
-            az = ti.f64(0.0)
-            ayaw = ti.f64(0.0)
-            apitch = ti.f64(0.0)
+            sx = ti.f64(0.0)
+            sy_ = ti.f64(0.0)
+            sz = ti.f64(0.0)
+            syaw = ti.f64(0.0)
+            spitch = ti.f64(0.0)
             nfoot = ti.f64(0.0)
-            i, j, k = self._unflatten(iparams, a, base)
-            for l in range(CH):
-                flat = base + l
-                s_dt = ti.f64(0.0)
-                if flat < nvox:
-                    S, gx, gy, gz, gyaw, gpitch, weight, qv, ind = self._sample(params, derived, iparams, nbr, a,
-                                                                                i, j, k)
-                    if S > 0:
-                        dtrue = ti.max(0.0, ti.cast(cstar - qv, ti.f64))
-                        dfa = dtrue * ti.cast(weight, ti.f64)
-                        w1 = 3.0 * dfa * dfa  # h'
-                        Sd = ti.cast(S, ti.f64)
-                        e_true -= 3.0 * dtrue * dtrue * Sd  # eq. 12
-                        e_aug -= w1 * Sd
-                        a0 += 6.0 * dfa * Sd * Sd  # eq. 16, h''
-                        ax += w1 * gx
-                        ay += w1 * gy
-                        az += w1 * gz
-                        ayaw += w1 * gyaw
-                        apitch += w1 * gpitch
-                        nfoot += 1.0
-                        s_dt = Sd * dt
-                    i, j, k = self._next(iparams, a, i, j, k)
-                self.sbuf[t * CH + l] = s_dt
+            rowl = ti.Vector([0] * N, dt=ti.i32)
+            px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
+            dx64 = px64 - ax64
+            px = real(px64)
+            dx = real(dx64)
+            for j in range(j0, j1):
+                py64 = ti.f64(org[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(sp[1])
+                dy64 = py64 - ay64
+                rem = R64 * R64 - dx64 * dx64 - dy64 * dy64
+                if rem > 0:
+                    py = real(py64)
+                    dy = real(dy64)
+                    half = ti.sqrt(rem)
+                    fk0 = ti.ceil((az64 - half - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) - 1.0
+                    fk1 = ti.floor((az64 + half - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) + 1.0
+                    k0 = ti.cast(ti.max(fk0, ti.cast(klo, ti.f64)), ti.i32)
+                    k1 = ti.cast(ti.min(fk1, ti.cast(khi, ti.f64)), ti.i32)
+                    rxy2 = dx * dx + dy * dy
+                    dxy = dx * hx + dy * hy
+                    # neighbours whose avoidance ball meets this row (exact: ex²+ey² ≤ rb² is implied by
+                    # ex²+ey²+ez² ≤ rb²), so the voxel test below loops over these only
+                    nrow = 0
+                    for m in range(nn):
+                        rb = real(self.nbt[a, m, 3])
+                        ex = px - real(self.nbt[a, m, 0])
+                        ey = py - real(self.nbt[a, m, 1])
+                        if ex * ex + ey * ey <= rb * rb:
+                            rowl[nrow] = m
+                            nrow += 1
+                    for k in range(k0, k1 + 1):
+                        pz64 = ti.f64(org[2]) + (ti.cast(k, ti.f64) + 0.5) * ti.f64(sp[2])
+                        dz = real(pz64 - az64)
+                        r2 = rxy2 + dz * dz
+                        dot = dxy + dz * hz
+                        if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
+                            r = ti.sqrt(r2)
+                            ir = 1 / r
+                            c = ti.min(dot * ir, real(1.0))
+                            c2 = alpha - self._acos(c)  # eq. 3b, 4
+                            c1 = R2 - r2
+                            k1c = real(2.0)  # ∂c1/∂p = k1c · d
+                            if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
+                                c1 = r2 * muk
+                                k1c = -2 * muk
+                            if c1 > 0 and c2 > 0:
+                                v = self.q[i, j, k]
+                                if self._inside(v):
+                                    qv = -v
+                                    itot = 1 / (c1 + c2)
+                                    S = c1 * c2 * itot  # eq. 5
+                                    f1 = c2 * itot
+                                    f2 = c1 * itot
+                                    s1 = f1 * f1 * k1c
+                                    s2 = f2 * f2
+                                    gx = s1 * dx
+                                    gy = s1 * dy
+                                    gz = s1 * dz
+                                    gyaw = real(0.0)
+                                    gpitch = real(0.0)
+                                    sphi = ti.sqrt(ti.max(real(0.0), 1 - c * c))
+                                    if sphi > 1e-9:
+                                        isp = 1 / sphi
+                                        ux = dx * ir
+                                        uy = dy * ir
+                                        uz = dz * ir
+                                        f = s2 * ir * isp
+                                        gx -= f * (hx - c * ux)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
+                                        gy -= f * (hy - c * uy)
+                                        gz -= f * (hz - c * uz)
+                                        gyaw = s2 * (ux * yx + uy * yy) * isp
+                                        gpitch = s2 * (ux * tx + uy * ty + uz * tz) * isp
+                                    # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
+                                    pz = real(pz64)
+                                    rho = real(0.0)
+                                    if ti.static(self.use_scale):
+                                        ss = ti.static(self.shell_scale)
+                                        rho = ti.max(ti.abs(px) * real(ss[0]), ti.abs(py) * real(ss[1]),
+                                                     ti.abs(pz) * real(ss[2]))
+                                    else:
+                                        rho = ti.sqrt(px * px + py * py + pz * pz)
+                                    weight = ti.f64(1.0)
+                                    if rho <= inner or rho > outer:
+                                        weight = 0.0
+                                    else:
+                                        for l in range(nrow):
+                                            m = rowl[l]
+                                            rb = real(self.nbt[a, m, 3])
+                                            ex = px - real(self.nbt[a, m, 0])
+                                            ey = py - real(self.nbt[a, m, 1])
+                                            ez = pz - real(self.nbt[a, m, 2])
+                                            if ex * ex + ey * ey + ez * ez <= rb * rb:
+                                                weight = 0.0
+                                    dtrue = ti.max(0.0, ti.cast(cstar - qv, ti.f64))
+                                    dfa = dtrue * weight
+                                    w1 = 3.0 * dfa * dfa  # h'
+                                    Sd = ti.cast(S, ti.f64)
+                                    e_true -= 3.0 * dtrue * dtrue * Sd  # eq. 12
+                                    e_aug -= w1 * Sd
+                                    a0 += 6.0 * dfa * Sd * Sd  # eq. 16, h''
+                                    sx += w1 * gx
+                                    sy_ += w1 * gy
+                                    sz += w1 * gz
+                                    syaw += w1 * gyaw
+                                    spitch += w1 * gpitch
+                                    nfoot += 1.0
+                                    self.cidx[base + cnt] = ((j - j0) << 16) | (k - klo)
+                                    self.cs[base + cnt] = real(Sd * dt)
+                                    cnt += 1
+            self.ch_cnt[t] = cnt
             self.partial[t, O_E] = e_true
             self.partial[t, O_EAUG] = e_aug
             self.partial[t, O_A0] = a0
-            self.partial[t, O_AX] = ax
-            self.partial[t, O_AY] = ay
-            self.partial[t, O_AZ] = az
-            self.partial[t, O_AYAW] = ayaw
-            self.partial[t, O_APITCH] = apitch
+            self.partial[t, O_AX] = sx
+            self.partial[t, O_AY] = sy_
+            self.partial[t, O_AZ] = sz
+            self.partial[t, O_AYAW] = syaw
+            self.partial[t, O_APITCH] = spitch
             self.partial[t, O_NFOOT] = nfoot
-        # 2. Q += S_i dt, agent by agent in a fixed order; exact ΔE and Δcovered per chunk
-        for a in ti.static(range(self.n_agents)):
-            for c in range(iparams[a, I_NCHUNK]):
-                t = iparams[a, I_FIRST] + c
-                base = c * CH
-                nvox = iparams[a, I_DIM] * iparams[a, I_DIM + 1] * iparams[a, I_DIM + 2]
-                de = ti.f64(0.0)
-                dcov = ti.f64(0.0)
-                i, j, k = self._unflatten(iparams, a, base)
-                for l in range(CH):
-                    flat = base + l
-                    s = self.sbuf[t * CH + l]
-                    if flat < nvox and s > 0:
-                        old = self.q[i, j, k]
-                        new = old + self.real(s)
-                        self.q[i, j, k] = new
-                        wo = ti.max(0.0, ti.cast(cstar - old, ti.f64))
-                        wn = ti.max(0.0, ti.cast(cstar - new, ti.f64))
-                        de += wn * wn * wn - wo * wo * wo
-                        if old < cstar and new >= cstar:
-                            dcov += 1.0
-                    i, j, k = self._next(iparams, a, i, j, k)
-                self.partial[t, O_DE] = de
-                self.partial[t, O_DCOV] = dcov
+        # 2. Q += S_i dt, every voxel's additions in agent order; exact ΔE and Δcovered per chunk
+        if ti.static(self.update == "serial"):
+            ti.loop_config(serialize=True)
+            for t in range(self.ntot[None]):  # chunks are numbered in agent order
+                self._update_chunk(t, dt)
+        else:
+            for w in ti.static(range(N)):
+                for t in range(self.ntot[None]):
+                    if self.agi[self.ch_agent[t], G_WAVE] == w:
+                        self._update_chunk(t, dt)
         # 3. per-agent sums in chunk order
         ti.loop_config(serialize=True)
-        for a in range(self.n_agents):
+        for a in range(N):
             for col in ti.static(range(N_OUT)):
-                out[a, col] = 0.0
-            for c in range(iparams[a, I_NCHUNK]):
-                t = iparams[a, I_FIRST] + c
+                io[a, CO + col] = 0.0
+            for c in range(self.agi[a, G_NCHUNK]):
+                t = self.agi[a, G_FIRST] + c
                 for col in ti.static(range(N_OUT)):
-                    out[a, col] += self.partial[t, col]
+                    io[a, CO + col] += self.partial[t, col]
 
 
 def derived_constants(params: np.ndarray) -> np.ndarray:
@@ -392,16 +588,16 @@ def derived_constants(params: np.ndarray) -> np.ndarray:
 def footprint_boxes(grid: Grid, params: np.ndarray, active: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
     """Tight voxel-index bounding box (lo (N,3), dims (N,3)) of each agent's spherical sector.
 
-    Along an axis e the sector reaches R·cos(max(0, ∠(e, x̂_B) − α)) (and the apex, 0).
-    Inactive agents get an empty box.
+    Along an axis e the sector reaches R·cos(max(0, ∠(e, x̂_B) − α)) (and the apex, 0), widened
+    by ``BOX_SLACK``·R. Inactive agents get an empty box. The kernel computes the same boxes.
     """
     yaw, pitch = params[:, P_YAW], params[:, P_PITCH]
     xb = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)], axis=1)
     ang = np.arccos(np.clip(xb, -1.0, 1.0))  # angle to +e for each axis
     alpha = params[:, P_ALPHA][:, None]
     R = params[:, P_R][:, None]
-    hi_ext = R * np.cos(np.minimum(np.maximum(0.0, ang - alpha), np.pi / 2))
-    lo_ext = R * np.cos(np.minimum(np.maximum(0.0, (np.pi - ang) - alpha), np.pi / 2))
+    hi_ext = R * np.cos(np.minimum(np.maximum(0.0, ang - alpha), np.pi / 2)) + BOX_SLACK * R
+    lo_ext = R * np.cos(np.minimum(np.maximum(0.0, (np.pi - ang) - alpha), np.pi / 2)) + BOX_SLACK * R
     pos = params[:, :3]
     lo = np.ceil((pos - lo_ext - grid.origin) / grid.spacing - 0.5).astype(np.int64)
     hi = np.floor((pos + hi_ext - grid.origin) / grid.spacing - 0.5).astype(np.int64)
