@@ -121,30 +121,36 @@ class HybridSupervisor:
         for i in range(sc.n_agents):
             if self.battery[i] is None and not self.stranded[i] and self.sortie_queue[i]:
                 s = self.sortie_queue[i][0]
-                if t + 1e-9 >= s.takeoff and self._pad_clear(i):
-                    self._take_off(i, s, t)
+                pad = self._pad(i) if t + 1e-9 >= s.takeoff else None
+                if pad is not None:
+                    self._take_off(i, s, t, pad)
         for i in np.flatnonzero(sim.airborne):
             sim.voltage[i] = float(self.battery[i].voltage(t))
         self._partition(t)
 
-    def _pad(self, i: int) -> np.ndarray:
-        """Take-off hover point above O, clear of an agent landing on O itself."""
-        return np.array([0.0, 0.0, self.sim.body[i] + float(self.sim.body.max()) + 0.05])
+    def _pad(self, i: int) -> np.ndarray | None:
+        """Where agent i hovers after take-off: the lowest point above O clear of every airborne agent.
 
-    def _pad_clear(self, i: int) -> bool:
+        None when the whole column above O is occupied (the take-off then waits).
+        """
         sim = self.sim
         air = np.flatnonzero(sim.airborne)
-        if len(air) == 0:
-            return True
-        d = np.linalg.norm(sim.pos[air] - self._pad(i), axis=1)
-        return bool(np.all(d > sim.body[air] + sim.body[i] + 1e-6))
+        r = float(sim.body[i])
+        z = r
+        while True:
+            p = np.array([0.0, 0.0, z])
+            if not sim.domain.contains(p[None, :])[0]:
+                return None
+            if len(air) == 0 or np.all(np.linalg.norm(sim.pos[air] - p, axis=1) > sim.body[air] + r + 1e-6):
+                return p
+            z += r
 
-    def _take_off(self, i: int, s, t: float) -> None:
+    def _take_off(self, i: int, s, t: float, pad: np.ndarray) -> None:
         sim = self.sim
         self.sortie_queue[i].pop(0)
         self.battery[i] = Battery(self.curve, s.lifespan, t)
         sim.airborne[i] = True
-        sim.pos[i] = self._pad(i)
+        sim.pos[i] = pad
         sim.yaw[i] = 0.0
         sim.mode[i] = int(Mode.LOCAL)
         self.gamma_acc[i] = 0.0

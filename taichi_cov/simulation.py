@@ -267,13 +267,24 @@ class Simulation:
         """
         new = np.where(self.airborne[:, None], self.domain.clamp(new, 0.0), self.pos)
         air = np.flatnonzero(self.airborne)
-        for _ in range(len(air) + 1):
+        for attempt in range(len(air) + 2):
             bad = False
             for ii, i in enumerate(air):
                 for j in air[ii + 1:]:
-                    if np.linalg.norm(new[i] - new[j]) <= self.body[i] + self.body[j]:
+                    if np.linalg.norm(new[i] - new[j]) > self.body[i] + self.body[j]:
+                        continue
+                    bad = True
+                    if attempt == 0:
+                        # remove each agent's approach component toward the other; sliding past is allowed
+                        n = self.pos[i] - self.pos[j]
+                        n /= max(np.linalg.norm(n), 1e-12)
+                        for k, sgn in ((i, -1.0), (j, 1.0)):
+                            step = new[k] - self.pos[k]
+                            approach = float(step @ (sgn * n))
+                            if approach > 0:
+                                new[k] = self.pos[k] + step - approach * sgn * n
+                    else:
                         new[i], new[j] = self.pos[i], self.pos[j]
-                        bad = True
             if not bad:
                 break
             self.safety_interventions += 1
