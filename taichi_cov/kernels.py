@@ -54,8 +54,9 @@ BOX_SLACK = 1e-9
 COS_SLACK = 1e-6
 
 # per-agent constants written by the prologue (columns of ``ag``)
-A_X, A_HX, A_DYAW, A_DPITCH, A_CT, A_ALPHA, A_MU, A_R, A_BODY, A_INNER, A_OUTER = 0, 3, 6, 9, 12, 13, 14, 15, 16, 17, 18
-N_AG = 19
+A_X, A_HX, A_DYAW, A_DPITCH, A_CT, A_ALPHA, A_MU, A_R, A_BODY, A_INNER, A_OUTER, A_COS = (
+    0, 3, 6, 9, 12, 13, 14, 15, 16, 17, 18, 19)
+N_AG = 20
 # per-agent integers written by the prologue (columns of ``agi``)
 G_LO, G_DIM, G_FIRST, G_NCHUNK, G_NNBR, G_WAVE = 0, 3, 6, 7, 8, 9
 N_AGI = 10
@@ -252,6 +253,35 @@ class CoverageField:
         return io[:, self.c_out:].copy()
 
     @ti.func
+    def _cone_clip(self, t_lo, t_hi, dx, dy, h, ct):
+        """Narrow [t_lo, t_hi] (dz offsets along a z-row at (dx, dy) from the apex) to a superset of
+        the cone d·x̂ > ct |d|, for ct > 0 (f64). The cone lies in d·x̂ > 0, and where |x̂_z| < ct the row
+        meets it between the roots of (d·x̂)² = ct² |d|²; near-degenerate cases keep the wider bound."""
+        if ct > 0:
+            L0 = dx * h[0] + dy * h[1]
+            hz = h[2]
+            if hz > 1e-12:
+                t_lo = ti.max(t_lo, -L0 / hz)
+            elif hz < -1e-12:
+                t_hi = ti.min(t_hi, -L0 / hz)
+            elif L0 <= 0:
+                t_hi = t_lo - 1.0
+            A = hz * hz - ct * ct
+            if A < -1e-3:
+                B = 2 * L0 * hz
+                C = L0 * L0 - ct * ct * (dx * dx + dy * dy)
+                D = B * B - 4 * A * C
+                if D < -1e-12 * (B * B + 4 * ti.abs(A * C)):
+                    t_hi = t_lo - 1.0
+                else:
+                    sq = ti.sqrt(ti.max(D, 0.0))
+                    r1 = (-B + sq) / (2 * A)
+                    r2 = (-B - sq) / (2 * A)
+                    t_lo = ti.max(t_lo, ti.min(r1, r2))
+                    t_hi = ti.min(t_hi, ti.max(r1, r2))
+        return t_lo, t_hi
+
+    @ti.func
     def _acos(self, c):
         """arccos: libm at f64; at f32 Abramowitz & Stegun 4.4.46 (|error| ≤ 2e-8 rad, below f32's resolution)."""
         phi = c
@@ -331,6 +361,7 @@ class CoverageField:
             self.ag[a, A_DPITCH + 2] = -cp
             ct = ti.cos(alpha) - ti.f64(COS_SLACK)
             self.ag[a, A_CT] = ct * ti.abs(ct)
+            self.ag[a, A_COS] = ct
             self.ag[a, A_ALPHA] = alpha
             self.ag[a, A_MU] = io[a, P_MU]
             self.ag[a, A_R] = R
@@ -411,6 +442,8 @@ class CoverageField:
             ty = real(self.ag[a, A_DPITCH + 1])
             tz = real(self.ag[a, A_DPITCH + 2])
             ctq = real(self.ag[a, A_CT])
+            ct64 = self.ag[a, A_COS]
+            h64 = ti.Vector([self.ag[a, A_HX], self.ag[a, A_HX + 1], self.ag[a, A_HX + 2]])
             alpha = real(self.ag[a, A_ALPHA])
             mu = real(self.ag[a, A_MU])
             R64 = self.ag[a, A_R]
@@ -447,8 +480,9 @@ class CoverageField:
                     py = real(py64)
                     dy = real(dy64)
                     half = ti.sqrt(rem)
-                    fk0 = ti.ceil((az64 - half - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) - 1.0
-                    fk1 = ti.floor((az64 + half - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) + 1.0
+                    t_lo, t_hi = self._cone_clip(-half, half, dx64, dy64, h64, ct64)
+                    fk0 = ti.ceil((az64 + t_lo - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) - 1.0
+                    fk1 = ti.floor((az64 + t_hi - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) + 1.0
                     k0 = ti.cast(ti.max(fk0, ti.cast(klo, ti.f64)), ti.i32)
                     k1 = ti.cast(ti.min(fk1, ti.cast(khi, ti.f64)), ti.i32)
                     rxy2 = dx * dx + dy * dy
@@ -456,7 +490,7 @@ class CoverageField:
                     # neighbours whose avoidance ball meets this row (exact: ex²+ey² ≤ rb² is implied by
                     # ex²+ey²+ez² ≤ rb²), so the voxel test below loops over these only
                     nrow = 0
-                    for m in range(nn):
+                    for m in range(nn if k0 <= k1 else 0):
                         rb = real(self.nbt[a, m, 3])
                         ex = px - real(self.nbt[a, m, 0])
                         ey = py - real(self.nbt[a, m, 1])
