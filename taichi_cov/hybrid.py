@@ -178,6 +178,10 @@ class HybridSupervisor:
         sim.mode[i] = int(Mode.GROUND)
         sim.voltage[i] = self.sim.scenario.battery.v0  # Assumption 2: swapped while waiting
 
+    def before_kernel_partition_only(self) -> None:
+        """Recompute the derived partition after a restore (no take-off or landing events)."""
+        self._partition(self.sim.time)
+
     def _partition(self, t: float) -> None:
         sim, sc = self.sim, self.sim.scenario
         air = sim.airborne.copy()

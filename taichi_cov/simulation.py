@@ -5,8 +5,11 @@ in ``controllers/``, the equations of motion in :mod:`taichi_cov.kinematics`.
 """
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 import time as _time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Callable
 
@@ -24,6 +27,7 @@ from .results import RunResult, TimeSeries
 from .scenario import Scenario
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
+CHECKPOINT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -145,16 +149,31 @@ class Simulation:
         self.wall_seconds += _time.perf_counter() - t0
 
     def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
-            progress_every: float = 1.0) -> RunResult:
-        """Step until ``t_final`` (default: the scenario's) and return the result."""
+            progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
+            checkpoint_every: float | None = None) -> RunResult:
+        """Step until ``t_final`` (default: the scenario's) and return the result.
+
+        With ``checkpoint_path``, the state is written atomically every ``checkpoint_every``
+        simulated seconds, and once more if the run is interrupted (Ctrl-C) before re-raising.
+        """
         t_end = self.scenario.t_final if t_final is None else float(t_final)
         n_total = int(round((t_end - self.time) / self.dt))
+        ck_steps = None
+        if checkpoint_path is not None and checkpoint_every:
+            ck_steps = max(1, int(round(checkpoint_every / self.dt)))
         last = _time.perf_counter()
-        for _ in range(max(0, n_total)):
-            self.step(1)
-            if progress is not None and _time.perf_counter() - last >= progress_every:
-                progress(self)
-                last = _time.perf_counter()
+        try:
+            for _ in range(max(0, n_total)):
+                self.step(1)
+                if ck_steps is not None and self.steps % ck_steps == 0:
+                    self.checkpoint(checkpoint_path)
+                if progress is not None and _time.perf_counter() - last >= progress_every:
+                    progress(self)
+                    last = _time.perf_counter()
+        except KeyboardInterrupt:
+            if checkpoint_path is not None:
+                self.checkpoint(checkpoint_path)
+            raise
         if progress is not None:
             progress(self)
         return self.result()
@@ -318,6 +337,51 @@ class Simulation:
         self.series.append(self.time, self.E, self.covered_fraction, self.error_reduction,
                            self.pos, self.yaw, self.mode, self.voltage)
         self._next_log = self.time + self.scenario.log_every - 1e-9
+
+    # ------------------------------------------------------------------ checkpoints
+    _STATE = ("time", "steps", "E", "covered", "pos", "yaw", "pitch", "roll", "mode", "voltage", "airborne", "shell",
+              "min_pair_distance", "collisions", "_in_collision", "safety_interventions", "footprint_voxels",
+              "series", "_next_log", "_time_to", "wall_seconds", "local_laws")
+    _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "_rho_grid", "partition")
+
+    def state(self) -> dict:
+        """Everything needed to continue this run exactly: field, agents, automaton, batteries, RNG."""
+        st = {name: copy.deepcopy(getattr(self, name)) for name in self._STATE}
+        st["Q"] = self.field.to_numpy()
+        st["rng"] = self.rng.bit_generator.state
+        if self.supervisor is not None:
+            st["supervisor"] = {k: copy.deepcopy(v) for k, v in vars(self.supervisor).items()
+                                if k not in self._SUPERVISOR_SKIP}
+        return st
+
+    def set_state(self, st: dict) -> None:
+        """Restore a state produced by :meth:`state` on a simulation of the same scenario."""
+        for name in self._STATE:
+            setattr(self, name, copy.deepcopy(st[name]))
+        self.field.load(st["Q"])
+        self.rng.bit_generator.state = st["rng"]
+        if self.supervisor is not None:
+            for k, v in st["supervisor"].items():
+                setattr(self.supervisor, k, copy.deepcopy(v))
+            self.supervisor.before_kernel_partition_only()
+
+    def checkpoint(self, path: str | Path) -> Path:
+        """Write the state atomically (temp file, fsync, rename)."""
+        from .results import atomic_write_bytes
+
+        path = Path(path)
+        payload = {"version": CHECKPOINT_VERSION, "scenario_name": self.scenario.name, "state": self.state()}
+        atomic_write_bytes(path, pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))
+        return path
+
+    def restore(self, path: str | Path) -> None:
+        """Continue from a checkpoint written by :meth:`checkpoint`."""
+        with open(path, "rb") as fh:
+            payload = pickle.load(fh)
+        if payload.get("version") != CHECKPOINT_VERSION:
+            raise SimulationError(f"{path}: checkpoint version {payload.get('version')!r} is not "
+                                  f"{CHECKPOINT_VERSION} (written by another taichi-cov version)")
+        self.set_state(payload["state"])
 
     # ------------------------------------------------------------------ results
     @property
