@@ -44,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=_seed, default=None)
     r.add_argument("--threads", type=int, default=None, help="CPU threads for Taichi")
     r.add_argument("--force", action="store_true", help="overwrite a non-empty --out folder")
-    r.add_argument("--no-plots", action="store_true")
+    r.add_argument("--no-plots", action="store_true",
+                   help="skip the figures and the exports (trajectories.mat, covered_*.ply)")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--allow-unsafe", action="store_true",
                    help="run even if the team exceeds Theorem 4's bound (the summary says so)")
@@ -63,6 +64,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plot", help="(re)draw the figures of a results folder")
     pl.add_argument("run_dir")
+    pl.add_argument("--export", action="store_true",
+                    help="also (re)write trajectories.mat, covered_points.ply and covered_voxels.ply")
+
+    rp = sub.add_parser("report", help="write RUN_DIR/report.html: scenario, summary, deployments, figures")
+    rp.add_argument("run_dir")
+    rp.add_argument("--force", action="store_true", help="overwrite an existing report.html")
+
+    an = sub.add_parser("animate", help="GIF of the agents over time (top and side view)")
+    an.add_argument("run_dir")
+    an.add_argument("--out", default=None, help="GIF file (default: RUN_DIR/agents.gif)")
+    an.add_argument("--frames", type=int, default=150, help="at most this many frames (default 150)")
+    an.add_argument("--force", action="store_true", help="overwrite an existing GIF")
 
     ex = sub.add_parser("export-domain", help="write a scenario's domain as a mesh file (STL/OBJ/PLY)")
     ex.add_argument("scenario")
@@ -109,6 +122,10 @@ def _cmd_run(args) -> int:
         if bar is not None:
             bar.close()
     result.save(out, force=True, plots=not args.no_plots)
+    if not args.no_plots:
+        from .export import export_all
+
+        export_all(out)
     s = result.summary
     print(f"taichi-cov: wrote {out}: covered {s['covered_fraction']:.1%}, error reduction "
           f"{s['error_reduction']:.1%}, collisions {s['collisions']}, {s['wall_seconds']:.1f} s wall", file=sys.stderr)
@@ -166,6 +183,40 @@ def _cmd_plot(args) -> int:
         raise TaichiCovError(f"{d}: not a results folder (no summary.json)")
     for f in plot_run(d):
         print(f)
+    if args.export:
+        from .export import export_all
+
+        for f in export_all(d):
+            print(f)
+    return 0
+
+
+def _results_dir(path: str) -> Path:
+    d = Path(path)
+    if not (d / "summary.json").is_file() or not (d / "timeseries.csv").is_file():
+        raise TaichiCovError(f"{d}: not a results folder (no summary.json / timeseries.csv)")
+    return d
+
+
+def _cmd_report(args) -> int:
+    from .report import write_report
+
+    print(write_report(_results_dir(args.run_dir), force=args.force))
+    return 0
+
+
+def _cmd_animate(args) -> int:
+    from .plots import animate_run
+
+    d = _results_dir(args.run_dir)
+    if not 1 <= args.frames <= 150:
+        raise TaichiCovError(f"--frames = {args.frames}: must be between 1 and 150")
+    out = Path(args.out) if args.out else d / "agents.gif"
+    if out.suffix.lower() != ".gif":
+        raise TaichiCovError(f"--out {out}: must end in .gif")
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out}: exists (use --force to overwrite)")
+    print(animate_run(d, out, max_frames=args.frames))
     return 0
 
 
@@ -180,7 +231,7 @@ def _cmd_export(args) -> int:
 
 
 COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
-            "export-domain": _cmd_export}
+            "export-domain": _cmd_export, "report": _cmd_report, "animate": _cmd_animate}
 
 
 def main(argv: list[str] | None = None) -> int:

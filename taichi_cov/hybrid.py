@@ -9,6 +9,7 @@ The math lives in battery, deployment, partition, automaton, waypoints and geome
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -25,7 +26,7 @@ from .deployment import deployment_schedule
 from .errors import ScenarioError
 from .kinematics import wrap_angle
 from .partition import partition
-from .plugins import find
+from .plugins import build as build_plugin
 from .reference import Sensor
 from .waypoints import actuation_increment, arrival_yaw, choose_waypoint
 
@@ -83,7 +84,9 @@ class HybridSupervisor:
                              for i in range(n)]
         self.battery: list[Battery | None] = [None] * n
         self.stranded = np.zeros(n, dtype=bool)
-        self.trackers = [find(sc.tracker, "tracker")(a) for a in sc.agents]
+        self.tracker_names = [a.tracker or sc.tracker for a in sc.agents]
+        self.trackers = [build_plugin(name, "tracker", a, sc.plugin_settings, sc.source)
+                         for name, a in zip(self.tracker_names, sc.agents)]
         self.target = np.zeros((n, 3))
         self.target_yaw = np.zeros(n)
         self.cube = np.full(n, -1)
@@ -292,7 +295,12 @@ class HybridSupervisor:
                            r_others=sim.body[near].copy(), sensing_range=float(sim.R[i]), u_max=float(sim.u_max[i]),
                            yaw_rate_max=float(sim.yaw_rate_max[i]), yaw_gain=sc.automaton.yaw_gain,
                            r_z_fraction=sc.global_mode.r_z_fraction, slow_radius=2.0 * spec.u_max * sc.dt)
-        return sim._checked(sc.tracker, self.trackers[i].command(view))
+        t0 = time.perf_counter()
+        c = self.trackers[i].command(view)
+        acc = sim.controller_time["tracker"]
+        acc[0] += time.perf_counter() - t0
+        acc[1] += 1
+        return sim._checked(self.tracker_names[i], c)
 
     # ------------------------------------------------------------------ global-coverage planning
     def _cube_grid(self, side: float) -> CubeGrid:

@@ -1,7 +1,28 @@
-"""Figures from a results folder (reads only the files a run wrote)."""
+"""Figures from a results folder (reads only the files a run wrote).
+
+:func:`plot_run` draws the paper's figures (§4, Figs. 9–20) from ``scenario.toml``,
+``summary.json``, ``timeseries.csv`` and ``coverage.npz``:
+
+============================  ===================================================================
+``coverage.png``              E(t), covered fraction and error reduction, 50/80/90 % times (Figs. 9–10, 15)
+``distances.png``             pairwise distances d_ij(t) of airborne agents and r_i + r_j (Figs. 9–10, 15)
+``battery_modes.png``         battery voltage per agent and the automaton-mode band (Figs. 11–12, 16–17)
+``trajectories.png``          3-D trajectories coloured by time, domain outline (Figs. 13–14, 18)
+``sensing.png``               Σ_i S_i on the plane y = 0 at chosen times (Fig. 19)
+``cross_section.png``         Q on the plane y = 0 at the end of the run, colour scale 0..C* (Fig. 20)
+============================  ===================================================================
+
+Runs save only the final field, so ``cross_section.png`` shows the final Q; Fig. 20's sequence
+over time needs Q snapshots the simulation does not log. :func:`animate_run` writes a GIF of
+the agents' positions (top and side view).
+
+Agents are numbered from 1 in figures, as in the paper (``summary.json`` counts from 0).
+"""
 from __future__ import annotations
 
 import json
+import math
+import tomllib
 from pathlib import Path
 
 import matplotlib
@@ -9,39 +30,530 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import BoundaryNorm, ListedColormap  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 
 from .results import load_timeseries  # noqa: E402
+
+#: mode names as timeseries.csv writes them, in automaton order (ζ0..ζ4, then ground)
+MODE_NAMES = ("LOCAL", "GLOBAL", "TRANSFER", "SCAN_MOVE", "SCAN_YAW", "GROUND")
+MODE_LABELS = {"LOCAL": "ζ0 local coverage", "GLOBAL": "ζ1 global coverage", "TRANSFER": "ζ2 subdomain transfer",
+               "SCAN_MOVE": "ζ3 waypoint scan (move)", "SCAN_YAW": "ζ4 waypoint scan (yaw sweep)",
+               "GROUND": "on the ground at O"}
+#: pastel (ColorBrewer Set2) so the bands do not read as the agents' line colours
+MODE_COLOURS = ("#66c2a5", "#8da0cb", "#fc8d62", "#e78ac3", "#ffd92f", "#e0e0e0")
+
+#: the figures :func:`plot_run` writes, in order, with a caption for the report
+FIGURES = (
+    ("coverage.png", "Coverage error E(t) and covered fraction / error reduction with the 50/80/90 % times "
+                     "(cf. Figs. 9–10, 15)."),
+    ("distances.png", "Pairwise distances d_ij(t) of airborne agents against the safe distance r_i + r_j "
+                      "(cf. Figs. 9–10, 15)."),
+    ("battery_modes.png", "Battery voltage per agent and the automaton mode band (cf. Figs. 11–12, 16–17)."),
+    ("trajectories.png", "3-D trajectories coloured by time, with the domain outline (cf. Figs. 13–14, 18)."),
+    ("sensing.png", "Sensing quality Σ_i S_i of all airborne agents on the plane y = 0 at chosen times (cf. Fig. 19)."),
+    ("cross_section.png", "Coverage level Q on the plane y = 0 at the end of the run, colour scale 0..C* "
+                          "(cf. Fig. 20; only the final field is saved by a run)."),
+)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+class RunData:
+    """Everything a figure needs from a results folder, loaded once."""
+
+    def __init__(self, run_dir: str | Path) -> None:
+        d = Path(run_dir)
+        self.dir = d
+        self.summary = json.loads((d / "summary.json").read_text())
+        self.ts = load_timeseries(d / "timeseries.csv")
+        self.scenario = read_scenario_toml(d / "scenario.toml") if (d / "scenario.toml").is_file() else {}
+        self.t = np.asarray(self.ts["t"], dtype=float)
+        n = 0
+        while f"x{n}" in self.ts:
+            n += 1
+        self.n = n
+        self.pos = np.stack([np.stack([self.ts[f"{c}{i}"] for c in "xyz"], axis=-1) for i in range(n)], axis=1) \
+            if n else np.zeros((len(self.t), 0, 3))
+        self.yaw = np.stack([self.ts[f"psi{i}"] for i in range(n)], axis=1) if n else np.zeros((len(self.t), 0))
+        self.voltage = np.stack([self.ts[f"voltage{i}"] for i in range(n)], axis=1) if n else np.zeros((len(self.t), 0))
+        self.mode_names = np.stack([self.ts[f"mode{i}"] for i in range(n)], axis=1) if n \
+            else np.zeros((len(self.t), 0), dtype=str)
+        self.mode = mode_codes(self.mode_names)
+        self.airborne = self.mode_names != "GROUND"
+        self.agents = agent_params(self.scenario, n)
+        self.c_star = float(self.scenario.get("coverage", {}).get("c_star", 10.0))
+        self.name = self.summary.get("scenario", self.scenario.get("name", d.name))
+        npz = d / "coverage.npz"
+        if npz.is_file():
+            with np.load(npz) as z:
+                self.Q = np.asarray(z["Q"], dtype=float)
+                self.origin = np.asarray(z["origin"], dtype=float)
+                self.spacing = np.asarray(z["spacing"], dtype=float)
+                self.mask = np.asarray(z["mask"], dtype=bool)
+        else:
+            self.Q = None
+
+    def axes(self):
+        """Voxel-centre coordinates along x, y, z."""
+        return tuple(self.origin[k] + (np.arange(self.Q.shape[k]) + 0.5) * self.spacing[k] for k in range(3))
+
+    def y0_index(self) -> int:
+        """Index of the voxel layer whose centres lie closest to the plane y = 0."""
+        return int(np.argmin(np.abs(self.axes()[1])))
+
+
+def read_scenario_toml(path: str | Path) -> dict:
+    with open(path, "rb") as fh:
+        return tomllib.load(fh)
+
+
+def agent_params(scenario: dict, n: int) -> list[dict]:
+    """Per-agent body and sensor parameters: ``[[agents]]`` entries over ``[defaults]``."""
+    base = {"body_radius": 0.5, "sensing_range": 10.0, "half_angle_deg": 60.0, "mu": 100.0}
+    base.update(scenario.get("defaults", {}))
+    listed = scenario.get("agents", [])
+    out = []
+    for i in range(n):
+        p = dict(base)
+        if i < len(listed):
+            p.update(listed[i])
+        out.append(p)
+    return out
+
+
+def mode_codes(names: np.ndarray) -> np.ndarray:
+    """Mode names (as in timeseries.csv) to integer codes 0..5 (-1 for anything unknown)."""
+    codes = np.full(names.shape, -1, dtype=np.int64)
+    for k, m in enumerate(MODE_NAMES):
+        codes[names == m] = k
+    return codes
+
+
+def domain_outline(scenario: dict, data: RunData | None = None) -> list[np.ndarray]:
+    """Polylines (each (n, 3)) tracing the domain's edges: box edges or hemisphere rim and meridians."""
+    dom = scenario.get("domain", {})
+    kind = dom.get("kind", "hemisphere")
+    lines: list[np.ndarray] = []
+    if kind == "hemisphere":
+        R = float(dom.get("radius", 40.0))
+        a = np.linspace(0, 2 * np.pi, 121)
+        lines.append(np.stack([R * np.cos(a), R * np.sin(a), 0 * a], axis=1))
+        e = np.linspace(0, np.pi, 61)
+        for phi in (0.0, np.pi / 2):
+            lines.append(np.stack([R * np.cos(e) * np.cos(phi), R * np.cos(e) * np.sin(phi), R * np.sin(e)], axis=1))
+        return lines
+    if kind == "cuboid":
+        lx, ly, lz = (float(v) for v in dom.get("size", (2.55, 2.55, 2.3)))
+        lo, hi = np.array([-lx / 2, -ly / 2, 0.0]), np.array([lx / 2, ly / 2, lz])
+    elif data is not None and data.Q is not None:  # mesh domain: the grid's bounding box
+        lo, hi = data.origin, data.origin + np.asarray(data.Q.shape) * data.spacing
+    else:
+        return lines
+    c = [np.array([hi[0] if b & 1 else lo[0], hi[1] if b & 2 else lo[1], hi[2] if b & 4 else lo[2]]) for b in range(8)]
+    for a in range(8):
+        for bit in (1, 2, 4):
+            if not a & bit:
+                lines.append(np.stack([c[a], c[a | bit]]))
+    return lines
+
+
+def outline_2d(scenario: dict, data: RunData | None, a: int, b: int) -> list[np.ndarray]:
+    """The domain outline projected on axes (a, b): the rim/arc for a hemisphere, projected edges otherwise."""
+    dom = scenario.get("domain", {})
+    if dom.get("kind", "hemisphere") == "hemisphere":
+        R = float(dom.get("radius", 40.0))
+        if b == 2:  # side view: the vertical half circle and the floor
+            e = np.linspace(0, np.pi, 61)
+            return [np.stack([R * np.cos(e), R * np.sin(e)], axis=1), np.array([[-R, 0.0], [R, 0.0]])]
+        e = np.linspace(0, 2 * np.pi, 121)
+        return [np.stack([R * np.cos(e), R * np.sin(e)], axis=1)]
+    return [line[:, [a, b]] for line in domain_outline(scenario, data)]
+
+
+def _domain_box(scenario: dict, data: RunData) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.concatenate(domain_outline(scenario, data) or [np.zeros((1, 3))])
+    return pts.min(axis=0), pts.max(axis=0)
+
+
+def _fmt_m(v: float) -> str:
+    """A coordinate for a title: 3 significant digits, no -0 or 1e-16."""
+    v = 0.0 if abs(v) < 1e-9 else float(v)
+    return f"{v:.3g}"
+
+
+def _agent_label(i: int) -> str:
+    return f"agent {i + 1}"
+
+
+def _agent_colours(n: int):
+    cmap = plt.get_cmap("tab10" if n <= 10 else "tab20")
+    return [cmap(i % cmap.N) for i in range(n)]
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- figures
 
 
 def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
     """E(t) and the covered fraction over time with the 50/80/90 % times marked (cf. Figs. 9–10, 15)."""
     t = ts["t"]
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
-    ax1.plot(t, ts["E"], color="tab:blue")
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
+    ax1.plot(t, ts["E"], color="tab:blue", label="E(t)")
+    e0 = summary.get("coverage_error_initial")
     ax1.set_ylabel("coverage error E(t) [m³]")
-    ax1.set_yscale("log" if np.all(ts["E"] > 0) else "linear")
-    ax1.grid(alpha=0.3)
-    ax2.plot(t, 100 * ts["covered_fraction"], label="covered fraction (Q ≥ C*)")
-    ax2.plot(t, 100 * ts["error_reduction"], label="error reduction 1 − E/E(0)")
+    E = np.asarray(ts["E"], dtype=float)
+    # log scale only when E spans more than a decade; otherwise it leaves the axis nearly unlabelled
+    ax1.set_yscale("log" if np.all(E > 0) and E.max() > 10 * E.min() else "linear")
+    ax1.grid(alpha=0.3, which="both")
+    if e0:
+        ax1.axhline(e0, color="gray", lw=0.8, ls=":", label=f"E(0) = {e0:.4g} m³")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax2.plot(t, 100 * ts["covered_fraction"], color="tab:green", label="covered fraction (Q ≥ C*)")
+    ax2.plot(t, 100 * ts["error_reduction"], color="tab:purple", label="error reduction 1 − E/E(0)")
+    time_to = summary.get("time_to", {})
     for thr, ls in ((0.5, ":"), (0.8, "--"), (0.9, "-.")):
-        when = summary["time_to"]["error_reduction"].get(f"{thr:g}")
+        when = time_to.get("error_reduction", {}).get(f"{thr:g}")
         if when is not None:
-            ax2.axvline(when, color="gray", ls=ls, lw=1, label=f"{thr:.0%} error reduction at {when:.0f} s")
-    ax2.set_xlabel("time [s]")
+            ax2.axvline(when, color="tab:purple", ls=ls, lw=1, alpha=0.8,
+                        label=f"{thr:.0%} error reduction at {when:.0f} s")
+        when = time_to.get("covered_fraction", {}).get(f"{thr:g}")
+        if when is not None:
+            ax2.plot([when], [100 * thr], marker="o", ls="none", color="tab:green", ms=5,
+                     label=f"{thr:.0%} covered at {when:.0f} s")
+    reached = [f"{thr:.0%}" for thr in (0.5, 0.8, 0.9)
+               if time_to.get("error_reduction", {}).get(f"{thr:g}") is None]
+    if reached:
+        ax2.plot([], [], ls="none", label="error reduction not reached: " + ", ".join(reached))
+    ax2.set_xlabel("time t [s]")
     ax2.set_ylabel("coverage [%]")
     ax2.set_ylim(0, 100)
+    ax2.set_xlim(t[0], t[-1])
     ax2.grid(alpha=0.3)
-    ax2.legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"{summary.get('scenario', '')}: coverage over time")
-    out = run_dir / "coverage.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    ax2.legend(loc="upper left", fontsize=8, ncol=2 if len(ax2.get_legend_handles_labels()[0]) > 5 else 1)
+    fig.suptitle(f"{summary.get('scenario', '')}: coverage over time "
+                 f"(final: {100 * ts['error_reduction'][-1]:.1f} % error reduction, "
+                 f"{100 * ts['covered_fraction'][-1]:.1f} % covered)")
+    return _save(fig, run_dir / "coverage.png")
+
+
+def pair_distances(data: RunData) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
+    """All pairs (i, j), their distances (T × pairs, NaN when either is on the ground) and r_i + r_j."""
+    pairs = [(i, j) for i in range(data.n) for j in range(i + 1, data.n)]
+    d = np.full((len(data.t), len(pairs)), np.nan)
+    safe = np.zeros(len(pairs))
+    for k, (i, j) in enumerate(pairs):
+        both = data.airborne[:, i] & data.airborne[:, j]
+        dist = np.linalg.norm(data.pos[:, i] - data.pos[:, j], axis=1)
+        d[both, k] = dist[both]
+        safe[k] = float(data.agents[i]["body_radius"]) + float(data.agents[j]["body_radius"])
+    return pairs, d, safe
+
+
+def plot_distances(data: RunData) -> Path:
+    """d_ij(t) for every pair of airborne agents with the safe distance r_i + r_j (cf. Figs. 9–10, 15)."""
+    pairs, d, safe = pair_distances(data)
+    fig, ax = plt.subplots(figsize=(8, 4.8), constrained_layout=True)
+    if not pairs:
+        ax.text(0.5, 0.5, "a single agent: no pairs", ha="center", va="center", transform=ax.transAxes)
+    many = len(pairs) > 10
+    cmap = plt.get_cmap("viridis")
+    for k, (i, j) in enumerate(pairs):
+        if many:
+            ax.plot(data.t, d[:, k], lw=0.6, alpha=0.5, color=cmap(k / max(1, len(pairs) - 1)))
+        else:
+            ax.plot(data.t, d[:, k], lw=1.1, label=f"d_{i + 1}{j + 1} (agents {i + 1}–{j + 1})")
+    if pairs:
+        with np.errstate(all="ignore"):
+            dmin = np.where(np.all(np.isnan(d), axis=1), np.nan, np.nanmin(np.where(np.isnan(d), np.inf, d), axis=1))
+        if many:
+            ax.plot(data.t, dmin, color="black", lw=1.4, label=f"minimum over all {len(pairs)} pairs")
+            ax.plot([], [], color=cmap(0.5), lw=0.8, label="d_ij, each pair (thin lines)")
+        for s in np.unique(np.round(safe, 9)):
+            ax.axhline(s, color="red", ls="--", lw=1.3, label=f"safe distance r_i + r_j = {s:g} m")
+        if np.all(np.isnan(d)):
+            ax.text(0.5, 0.5, "never two agents airborne at once", ha="center", va="center", transform=ax.transAxes)
+        else:
+            k_min = int(np.nanargmin(np.nanmin(np.where(np.isnan(d), np.inf, d), axis=0)))
+            t_min = data.t[int(np.nanargmin(np.where(np.isnan(d[:, k_min]), np.inf, d[:, k_min])))]
+            ax.set_title(f"{data.name}: pairwise distances of airborne agents "
+                         f"(minimum {np.nanmin(d):.3g} m, agents {pairs[k_min][0] + 1}–{pairs[k_min][1] + 1} "
+                         f"at {t_min:.0f} s)", fontsize=10)
+        ax.set_ylim(bottom=0)
+        ax.legend(loc="upper right", fontsize=8, ncol=2 if len(pairs) > 4 else 1, framealpha=0.85)
+    ax.set_xlim(data.t[0], data.t[-1])
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("distance d_ij [m]")
+    ax.grid(alpha=0.3)
+    return _save(fig, data.dir / "distances.png")
+
+
+def plot_battery_modes(data: RunData) -> Path:
+    """Battery voltage per agent with the automaton mode band underneath (cf. Figs. 11–12, 16–17)."""
+    n = data.n
+    band_h = 0.32
+    fig = plt.figure(figsize=(9, 3.6 + band_h * n + 0.8), constrained_layout=True)
+    gs = fig.add_gridspec(1 + n, 1, height_ratios=[3.2] + [band_h] * n, hspace=0.02)
+    ax = fig.add_subplot(gs[0])
+    colours = _agent_colours(n)
+    for i in range(n):
+        v = np.where(data.airborne[:, i], data.voltage[:, i], np.nan)
+        ax.plot(data.t, v, color=colours[i], lw=1.2, label=_agent_label(i))
+    bat = data.scenario.get("battery", {})
+    if "v_cutoff" in bat:
+        vco = float(bat["v_cutoff"])
+        ax.axhline(vco, color="black", ls="--", lw=1, label=f"cutoff V_co = {vco:g} V")
+        vmax = np.nanmax(data.voltage) if np.any(np.isfinite(data.voltage)) else vco + 1
+        ax.set_ylim(vco - 0.15 * (vmax - vco) - 0.05, vmax + 0.05 * (vmax - vco) + 0.05)
+    ax.set_ylabel("battery voltage V_i [V]")
+    ax.set_title(f"{data.name}: battery voltage in flight and automaton modes", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.set_xlim(data.t[0], data.t[-1])
+    ax.legend(loc="best", fontsize=8, ncol=min(4, n + 1), framealpha=0.85)
+    ax.tick_params(labelbottom=False)
+    cmap = ListedColormap(MODE_COLOURS)
+    norm = BoundaryNorm(np.arange(-0.5, len(MODE_NAMES)), cmap.N)
+    # band pixels span the sample intervals: extend by half a step at both ends
+    dt = np.diff(data.t).mean() if len(data.t) > 1 else 1.0
+    extent = (data.t[0] - dt / 2, data.t[-1] + dt / 2, 0, 1)
+    last = ax
+    for i in range(n):
+        b = fig.add_subplot(gs[1 + i], sharex=ax)
+        b.imshow(np.ma.masked_less(data.mode[:, i][None, :], 0), aspect="auto", cmap=cmap, norm=norm,
+                 extent=extent, interpolation="nearest")
+        b.set_yticks([0.5])
+        b.set_yticklabels([_agent_label(i)], fontsize=8)
+        b.tick_params(labelbottom=(i == n - 1), left=False)
+        last = b
+    ax.set_xlim(data.t[0], data.t[-1])
+    last.set_xlabel("time t [s]")
+    handles = [Patch(color=c, label=MODE_LABELS[m]) for m, c in zip(MODE_NAMES, MODE_COLOURS)]
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, title="automaton mode",
+               title_fontsize=8)
+    return _save(fig, data.dir / "battery_modes.png")
+
+
+def _set_equal_3d(ax, lo, hi) -> None:
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(np.maximum(hi - lo, 1e-9))
+
+
+def plot_trajectories(data: RunData) -> Path:
+    """3-D trajectory of each agent coloured by time, domain outline (cf. Figs. 13–14, 18)."""
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    n = max(1, data.n)
+    ncols = n if n <= 3 else (4 if n <= 8 else 5)
+    nrows = math.ceil(n / ncols)
+    fig = plt.figure(figsize=(3.6 * ncols + 0.8, 3.6 * nrows + 0.6), constrained_layout=True)
+    lo, hi = _domain_box(data.scenario, data)
+    outline = domain_outline(data.scenario, data)
+    norm = plt.Normalize(data.t[0], data.t[-1])
+    cmap = plt.get_cmap("viridis")
+    axes = []
+    for i in range(data.n):
+        ax = fig.add_subplot(nrows, ncols, i + 1, projection="3d")
+        axes.append(ax)
+        for line in outline:
+            ax.plot(line[:, 0], line[:, 1], line[:, 2], color="gray", lw=0.6, alpha=0.6)
+        p = np.where(data.airborne[:, i, None], data.pos[:, i], np.nan)
+        seg = np.stack([p[:-1], p[1:]], axis=1)
+        ok = np.all(np.isfinite(seg), axis=(1, 2))
+        lc = Line3DCollection(seg[ok], cmap=cmap, norm=norm, lw=1.0)
+        lc.set_array(0.5 * (data.t[:-1] + data.t[1:])[ok])
+        ax.add_collection(lc)
+        ax.scatter([0], [0], [0], marker="^", color="red", s=25, label="charging station O")
+        _set_equal_3d(ax, lo, hi)
+        ax.set_title(_agent_label(i), fontsize=10)
+        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+            axis.set_major_locator(plt.MaxNLocator(4))
+        ax.set_xlabel("x [m]", fontsize=8, labelpad=-2)
+        ax.set_ylabel("y [m]", fontsize=8, labelpad=-2)
+        ax.set_zlabel("z [m]", fontsize=8, labelpad=-2)
+        ax.tick_params(labelsize=7, pad=0)
+    if axes:
+        sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+        fig.colorbar(sm, ax=axes, shrink=0.7, label="time t [s]", location="right")
+        axes[0].legend(loc="upper left", fontsize=7)
+    fig.suptitle(f"{data.name}: agent trajectories (airborne only)")
+    return _save(fig, data.dir / "trajectories.png")
+
+
+def chosen_times(t: np.ndarray, k: int = 6) -> np.ndarray:
+    """k sample times spread over the run (skipping t = 0, when no footprint is out yet)."""
+    if len(t) == 0:
+        return t
+    idx = np.unique(np.round(np.linspace(0, len(t) - 1, k + 1)[1:]).astype(int))
+    return t[idx]
+
+
+def sensing_slice(data: RunData, k_time: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Σ_i S_i over airborne agents at sample ``k_time`` on the voxel layer nearest y = 0: (x, z, S[x, z])."""
+    from .reference import Pose, Sensor, sensing
+
+    x, y, z = data.axes()
+    j = data.y0_index()
+    X, Z = np.meshgrid(x, z, indexing="ij")
+    pts = np.stack([X.ravel(), np.full(X.size, y[j]), Z.ravel()], axis=1)
+    S = np.zeros(X.size)
+    for i in range(data.n):
+        if not data.airborne[k_time, i]:
+            continue
+        a = data.agents[i]
+        sensor = Sensor(float(a["sensing_range"]), math.radians(float(a["half_angle_deg"])), float(a["mu"]))
+        if abs(data.pos[k_time, i, 1] - y[j]) > sensor.sensing_range:
+            continue
+        S += sensing(pts, Pose(data.pos[k_time, i], float(data.yaw[k_time, i])), sensor)
+    S = S.reshape(X.shape)
+    return x, z, np.ma.masked_where(~data.mask[:, j, :], S)
+
+
+def plot_sensing(data: RunData, times: np.ndarray | None = None) -> Path:
+    """Σ_i S_i of all airborne agents on the plane y = 0 at a few times (cf. Fig. 19)."""
+    times = chosen_times(data.t) if times is None else np.asarray(times, dtype=float)
+    ks = [int(np.argmin(np.abs(data.t - tt))) for tt in times]
+    slices = [sensing_slice(data, k) for k in ks]
+    vmax = max([float(s.max()) for *_, s in slices if s.count() and s.max() > 0] or [1.0])
+    ncols = min(3, len(ks))
+    nrows = math.ceil(len(ks) / ncols)
+    x, z, _ = slices[0]
+    aspect_h = (z[-1] - z[0]) / max(x[-1] - x[0], 1e-9)
+    fig, axs = plt.subplots(nrows, ncols, figsize=(4.2 * ncols + 1, 4.2 * aspect_h * nrows + 1.2),
+                            constrained_layout=True, squeeze=False, sharex=True, sharey=True)
+    yj = data.axes()[1][data.y0_index()]
+    im = None
+    for ax, k, (x, z, S) in zip(axs.flat, ks, slices):
+        ext = (x[0] - data.spacing[0] / 2, x[-1] + data.spacing[0] / 2, z[0] - data.spacing[2] / 2,
+               z[-1] + data.spacing[2] / 2)
+        im = ax.imshow(S.T, origin="lower", extent=ext, cmap="magma", vmin=0, vmax=vmax, interpolation="nearest")
+        ax.set_facecolor("#dddddd")
+        near = [i for i in range(data.n) if data.airborne[k, i]
+                and abs(data.pos[k, i, 1] - yj) <= float(data.agents[i]["sensing_range"])]
+        for i in near:
+            ax.plot(data.pos[k, i, 0], data.pos[k, i, 2], "o", ms=3, color="cyan")
+            ax.annotate(str(i + 1), (data.pos[k, i, 0], data.pos[k, i, 2]), color="cyan", fontsize=7,
+                        xytext=(3, 3), textcoords="offset points")
+        n_air = int(data.airborne[k].sum())
+        ax.set_title(f"t = {data.t[k]:.0f} s: {n_air} airborne, {len(near)} within R_i of the plane", fontsize=9)
+        ax.set_aspect("equal")
+    for ax in axs.flat[len(ks):]:
+        ax.set_visible(False)
+    for ax in axs[-1]:
+        ax.set_xlabel("x [m]")
+    for ax in axs[:, 0]:
+        ax.set_ylabel("z [m]")
+    fig.colorbar(im, ax=axs, shrink=0.8, label="sensing quality Σ_i S_i [–]")
+    fig.suptitle(f"{data.name}: sensing quality of all agents on the plane y = {_fmt_m(yj)} m "
+                 f"(cyan: agents within R_i of it, projected)")
+    return _save(fig, data.dir / "sensing.png")
+
+
+def plot_cross_section(data: RunData) -> Path:
+    """The final Q on the plane y = 0, colour scale 0..C* (cf. Fig. 20)."""
+    x, y, z = data.axes()
+    j = data.y0_index()
+    Qs = np.ma.masked_where(~data.mask[:, j, :], data.Q[:, j, :])
+    aspect_h = (z[-1] - z[0]) / max(x[-1] - x[0], 1e-9)
+    fig, ax = plt.subplots(figsize=(7.5, 7.5 * aspect_h * 0.85 + 1.2), constrained_layout=True)
+    ext = (x[0] - data.spacing[0] / 2, x[-1] + data.spacing[0] / 2, z[0] - data.spacing[2] / 2,
+           z[-1] + data.spacing[2] / 2)
+    im = ax.imshow(Qs.T, origin="lower", extent=ext, cmap="viridis", vmin=0, vmax=data.c_star,
+                   interpolation="nearest")
+    ax.set_facecolor("#dddddd")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    covered = float((Qs >= data.c_star).sum()) / max(1, Qs.count())
+    ax.set_title(f"{data.name}: coverage level Q on the plane y = {_fmt_m(y[j])} m at t = {data.t[-1]:.0f} s\n"
+                 f"(final field; {100 * covered:.1f} % of the slice's voxels at Q ≥ C*)", fontsize=10)
+    fig.colorbar(im, ax=ax, shrink=0.9, extend="max", label=f"coverage level Q [–] (C* = {data.c_star:g})")
+    return _save(fig, data.dir / "cross_section.png")
+
+
+# --------------------------------------------------------------------------- entry points
 
 
 def plot_run(run_dir: str | Path) -> list[Path]:
-    """All figures for a results folder."""
-    d = Path(run_dir)
-    summary = json.loads((d / "summary.json").read_text())
-    ts = load_timeseries(d / "timeseries.csv")
-    return [plot_coverage(d, ts, summary)]
+    """All figures for a results folder; returns the paths written (see :data:`FIGURES`)."""
+    data = RunData(run_dir)
+    out = [plot_coverage(data.dir, data.ts, data.summary)]
+    if data.n:
+        out += [plot_distances(data), plot_battery_modes(data), plot_trajectories(data)]
+    if data.Q is not None and data.n:
+        out.append(plot_sensing(data))
+    if data.Q is not None:
+        out.append(plot_cross_section(data))
+    return out
+
+
+def animate_run(run_dir: str | Path, out: str | Path | None = None, max_frames: int = 150, fps: int = 10) -> Path:
+    """A GIF of the agents' positions over time: top view (x–y) and side view (x–z) with the domain outline.
+
+    The Q cross-section is not animated: runs save only the final field (it would need Q snapshots).
+    """
+    from matplotlib.animation import PillowWriter
+
+    data = RunData(run_dir)
+    path = Path(out) if out is not None else data.dir / "agents.gif"
+    T = len(data.t)
+    frames = np.unique(np.round(np.linspace(0, T - 1, min(max_frames, T))).astype(int))
+    lo, hi = _domain_box(data.scenario, data)
+    pad = 0.04 * np.max(hi - lo)
+    fig, (ax_top, ax_side) = plt.subplots(1, 2, figsize=(9, 4.4), constrained_layout=True,
+                                          gridspec_kw={"width_ratios": [1, (hi[0] - lo[0]) / max(hi[1] - lo[1], 1e-9)]})
+    for ax, (a, b), (la, lb) in ((ax_top, (0, 1), ("x [m]", "y [m]")), (ax_side, (0, 2), ("x [m]", "z [m]"))):
+        for line in outline_2d(data.scenario, data, a, b):
+            ax.plot(line[:, 0], line[:, 1], color="gray", lw=0.7, alpha=0.7)
+        ax.plot(0, 0, "^", color="red", ms=6)
+        ax.set_xlim(lo[a] - pad, hi[a] + pad)
+        ax.set_ylim(lo[b] - pad, hi[b] + pad)
+        ax.set_aspect("equal")
+        ax.set_xlabel(la)
+        ax.set_ylabel(lb)
+        ax.grid(alpha=0.3)
+    ax_top.set_title("top view")
+    ax_side.set_title("side view")
+    colours = _agent_colours(data.n)
+    tail = max(1, T // 20)
+    artists = []
+    for i in range(data.n):
+        row = []
+        for ax, (a, b) in ((ax_top, (0, 1)), (ax_side, (0, 2))):
+            (trail,) = ax.plot([], [], "-", color=colours[i], lw=1, alpha=0.6)
+            (dot,) = ax.plot([], [], "o", color=colours[i], ms=5, label=_agent_label(i) if a == 0 and b == 1 else None)
+            row.append((trail, dot, a, b))
+        artists.append(row)
+    if data.n <= 10:
+        ax_top.legend(loc="upper right", fontsize=6, framealpha=0.7, markerscale=0.8)
+    title = fig.suptitle("")
+
+    def draw(k):
+        s = max(0, k - tail)
+        for i, row in enumerate(artists):
+            p = np.where(data.airborne[s:k + 1, i, None], data.pos[s:k + 1, i], np.nan)
+            for trail, dot, a, b in row:
+                trail.set_data(p[:, a], p[:, b])
+                dot.set_data(data.pos[k:k + 1, i, a], data.pos[k:k + 1, i, b])
+                dot.set_alpha(1.0 if data.airborne[k, i] else 0.25)
+        title.set_text(f"{data.name}: t = {data.t[k]:.0f} s, {int(data.airborne[k].sum())} of {data.n} airborne")
+        return [x for row in artists for t_, d_, *_ in row for x in (t_, d_)] + [title]
+
+    draw(frames[-1])
+    fig.canvas.draw()
+    fig.set_layout_engine("none")  # freeze the layout: constrained layout per frame is slow
+    # the writer's own loop: FuncAnimation.save would draw every frame once more (draw_idle)
+    writer = PillowWriter(fps=fps)
+    with writer.saving(fig, str(path), dpi=70):
+        for k in frames:
+            draw(k)
+            writer.grab_frame()
+    plt.close(fig)
+    return path

@@ -62,3 +62,15 @@ def find(name: str, role: str):
     if got != role:
         raise PluginError(f"controller {name!r} has role {got!r}, but it was selected for role {role!r}")
     return obj
+
+
+def build(name: str, role: str, spec, settings: dict | None = None, source: str = "<scenario>"):
+    """An instance of controller ``name`` for one agent, given the scenario's ``[settings.<name>]`` table."""
+    from .errors import ScenarioError
+
+    cls = find(name, role)
+    table = (settings or {}).get(name)
+    try:
+        return cls(spec, table) if table is not None else cls(spec)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ScenarioError(source, f"settings.{name}", table, f"rejected by plug-in {name!r}: {exc}") from None

@@ -47,6 +47,7 @@ class AgentSpec:
     k_s: float = 0.015  #: k_s^loc
     lifespans: tuple[float, ...] = ()  #: battery lifespans T_i in order of use [s]; empty: scenario default
     controller: str = ""  #: local-coverage law for this agent; empty: the scenario's [controllers].local
+    tracker: str = ""  #: waypoint tracker for this agent; empty: the scenario's [controllers].tracker
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,7 @@ class Scenario:
     battery: BatterySpec = field(default_factory=BatterySpec)
     automaton: AutomatonSpec = field(default_factory=AutomatonSpec)
     global_mode: GlobalSpec = field(default_factory=GlobalSpec)
+    plugin_settings: dict = field(default_factory=dict)  #: [settings.<controller>] tables, handed to that plug-in
     source: str = "<memory>"  #: where it was loaded from (for messages)
     base_dir: str = "."  #: directory relative paths in the scenario resolve against
 
@@ -125,7 +127,7 @@ class Scenario:
 _TOP_KEYS = {
     "name", "description", "seed", "protocol", "dtype",
     "domain", "grid", "time", "coverage", "controllers", "defaults", "agents",
-    "battery", "automaton", "global",
+    "battery", "automaton", "global", "settings",
 }
 
 
@@ -176,6 +178,9 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     battery = _section(src, "battery", data.get("battery", {}), BatterySpec, vectors={"lifespans": None})
     automaton = _section(src, "automaton", data.get("automaton", {}), AutomatonSpec)
     glob = _section(src, "global", data.get("global", {}), GlobalSpec, vectors={"gamma": 4})
+    settings = data.get("settings", {})
+    if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
+        raise ScenarioError(src, "settings", settings, "must hold one [settings.<controller name>] table per plug-in")
 
     spacing = grid.get("spacing", 1.0)
     spacing_t = _vector(src, "grid.spacing", spacing, 3) if isinstance(spacing, list) else (spacing,) * 3
@@ -197,6 +202,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         battery=battery,
         automaton=automaton,
         global_mode=glob,
+        plugin_settings=settings,
         source=src,
         base_dir=base_dir,
     )
@@ -407,6 +413,8 @@ def to_toml(sc: Scenario) -> str:
     lines += ["[time]", f"dt = {val(sc.dt)}", f"t_final = {val(sc.t_final)}", f"log_every = {val(sc.log_every)}", ""]
     lines += ["[coverage]", f"c_star = {val(sc.c_star)}", ""]
     lines += ["[controllers]", f"local = {val(sc.local_controller)}", f"tracker = {val(sc.tracker)}", ""]
+    for plugin, table in sc.plugin_settings.items():
+        lines += [f"[settings.{plugin}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items()] + [""]
     bat = {f.name: getattr(sc.battery, f.name) for f in fields(BatterySpec)}
     if bat["curve"] != "lipo" and not Path(bat["curve"]).is_absolute():
         bat["curve"] = str((Path(sc.base_dir) / bat["curve"]).resolve())
@@ -421,9 +429,24 @@ def to_toml(sc: Scenario) -> str:
                 lines.append(f"yaw_deg = {val(math.degrees(v))}")
             elif f.name == "half_angle":
                 lines.append(f"half_angle_deg = {val(math.degrees(v))}")
-            elif f.name in ("lifespans", "controller") and not v:
+            elif f.name in ("lifespans", "controller", "tracker") and not v:
                 continue
             else:
                 lines.append(f"{f.name} = {val(v)}")
         lines.append("")
     return "\n".join(lines)
+
+
+def _toml_value(v: Any) -> str:
+    """A TOML literal for plug-in settings (numbers, strings, booleans, lists, inline tables)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {v!r} as TOML")

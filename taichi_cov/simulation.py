@@ -22,7 +22,7 @@ from .control import LocalView
 from .domain import build_domain, build_grid
 from .errors import PluginError, ScenarioError, SimulationError
 from .kinematics import euler_rates, saturate, wrap_angle, world_velocity
-from .plugins import find
+from .plugins import build as build_plugin
 from .results import RunResult, TimeSeries
 from .scenario import Scenario
 
@@ -97,7 +97,9 @@ class Simulation:
         self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0
         self.E = self.E0
         self.covered = 0
-        self.local_laws = [find(a.controller or sc.local_controller, "local")(a) for a in specs]
+        self.local_laws = [build_plugin(a.controller or sc.local_controller, "local", a, sc.plugin_settings, sc.source)
+                           for a in specs]
+        self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
         self._law_names = [a.controller or sc.local_controller for a in specs]
         self.integrals = np.zeros((n, K.N_OUT))
         self.min_pair_distance = math.inf
@@ -251,7 +253,12 @@ class Simulation:
             view = LocalView(i, self.time, self.pos[i].copy(), float(self.yaw[i]), a[i].copy(),
                              float(out[i, K.O_E] * self.vol), float(out[i, K.O_EAUG] * self.vol),
                              self.pos.copy(), self.voltage.copy(), self.scenario.agents[i])
-            return self._checked(self._law_names[i], self.local_laws[i].command(view))
+            t0 = _time.perf_counter()
+            c = self.local_laws[i].command(view)
+            acc = self.controller_time["local"]
+            acc[0] += _time.perf_counter() - t0
+            acc[1] += 1
+            return self._checked(self._law_names[i], c)
 
         if self.supervisor is not None:
             return self.supervisor.commands(out, local)
@@ -341,7 +348,7 @@ class Simulation:
     # ------------------------------------------------------------------ checkpoints
     _STATE = ("time", "steps", "E", "covered", "pos", "yaw", "pitch", "roll", "mode", "voltage", "airborne", "shell",
               "min_pair_distance", "collisions", "_in_collision", "safety_interventions", "footprint_voxels",
-              "series", "_next_log", "_time_to", "wall_seconds", "local_laws")
+              "series", "_next_log", "_time_to", "wall_seconds", "local_laws", "controller_time")
     _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "_rho_grid", "partition")
 
     def state(self) -> dict:
@@ -414,7 +421,19 @@ class Simulation:
             "grid_shape": list(self.grid.shape),
             "seed": self.scenario.seed,
             "protocol": self.scenario.protocol,
+            "controllers": self._controller_summary(),
         } | self._hybrid_summary()
+
+    def _controller_summary(self) -> dict:
+        sc = self.scenario
+        out = {"local": sorted(set(self._law_names))}
+        for role, (total, calls) in self.controller_time.items():
+            out[f"{role}_mean_ms"] = 1e3 * total / calls if calls else None
+            out[f"{role}_calls"] = calls
+        if self.supervisor is not None:
+            out["tracker"] = sorted({a.tracker or sc.tracker for a in sc.agents})
+            out["mpc_fallbacks"] = int(sum(getattr(t, "fallbacks", 0) for t in self.supervisor.trackers))
+        return out
 
     def _hybrid_summary(self) -> dict:
         if self.supervisor is None:
