@@ -1,0 +1,111 @@
+"""Figures, report, animation and exports from one short `taichi-cov run experiment`."""
+import base64
+import re
+
+import numpy as np
+import pytest
+import scipy.io
+
+from taichi_cov.cli import main
+from taichi_cov.plots import FIGURES
+from taichi_cov.results import load_timeseries
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, arch):
+    out = tmp_path_factory.mktemp("plots") / "exp"
+    assert main(["run", "experiment", "--out", str(out), "--t-final", "60", "--no-progress"]) == 0
+    return out
+
+
+def _is_png(path):
+    data = path.read_bytes()
+    return len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_run_writes_every_figure_and_the_exports(run_dir):
+    for name, _ in FIGURES:
+        assert _is_png(run_dir / name), name
+    for name in ("trajectories.mat", "covered_points.ply", "covered_voxels.ply"):
+        assert (run_dir / name).stat().st_size > 0, name
+
+
+def test_plot_command_redraws_the_figures(run_dir, capsys):
+    for name, _ in FIGURES:
+        (run_dir / name).unlink()
+    assert main(["plot", str(run_dir), "--export"]) == 0
+    printed = capsys.readouterr().out.split()
+    for name, _ in FIGURES:
+        assert _is_png(run_dir / name)
+        assert str(run_dir / name) in printed
+    assert str(run_dir / "trajectories.mat") in printed
+
+
+def test_plot_refuses_a_folder_that_is_not_a_run(tmp_path, capsys):
+    assert main(["plot", str(tmp_path)]) == 2
+    assert "not a results folder" in capsys.readouterr().err
+
+
+def test_no_plots_skips_figures(tmp_path, arch):
+    out = tmp_path / "np"
+    assert main(["run", "experiment", "--out", str(out), "--t-final", "2", "--no-progress", "--no-plots"]) == 0
+    assert (out / "summary.json").is_file()
+    assert not list(out.glob("*.png")) and not (out / "trajectories.mat").exists()
+
+
+def test_report_embeds_every_figure_and_refuses_to_overwrite(run_dir, capsys):
+    assert main(["report", str(run_dir)]) == 0
+    html = (run_dir / "report.html").read_text()
+    imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
+    assert len(imgs) == len(FIGURES)
+    assert all(base64.b64decode(b)[:4] == b"\x89PNG" for b in imgs)
+    assert "Deployments" in html and "nominal launch" in html and "true launch" in html
+    assert 'name = "experiment"' in html.replace("&quot;", '"')  # the scenario TOML
+    assert "src=\"http" not in html and "href=" not in html  # self-contained
+    capsys.readouterr()
+    assert main(["report", str(run_dir)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["report", str(run_dir), "--force"]) == 0
+
+
+def test_animate_writes_a_gif(run_dir):
+    out = run_dir / "small.gif"
+    assert main(["animate", str(run_dir), "--out", str(out), "--frames", "8"]) == 0
+    from PIL import Image
+
+    with Image.open(out) as im:
+        assert im.format == "GIF"
+        assert im.n_frames == 8
+    assert main(["animate", str(run_dir), "--out", str(out), "--frames", "8"]) == 2  # exists, no --force
+
+
+def test_mat_export_matches_the_timeseries(run_dir):
+    m = scipy.io.loadmat(run_dir / "trajectories.mat")
+    ts = load_timeseries(run_dir / "timeseries.csv")
+    names = [str(c[0]) for c in m["mode_names"].ravel()]
+    for key in ("t", "E", "covered_fraction", "error_reduction"):
+        np.testing.assert_array_equal(m[key].ravel(), ts[key])
+    n = m["pos"].shape[1]
+    assert n == 3 and m["pos"].shape == (len(ts["t"]), 3, 3)
+    for i in range(n):
+        np.testing.assert_array_equal(m["pos"][:, i], np.stack([ts[f"x{i}"], ts[f"y{i}"], ts[f"z{i}"]], axis=1))
+        np.testing.assert_array_equal(m["yaw"][:, i], ts[f"psi{i}"])
+        np.testing.assert_array_equal(m["voltage"][:, i], ts[f"voltage{i}"])
+        assert [names[c] for c in m["mode"][:, i]] == list(ts[f"mode{i}"])
+
+
+def test_point_cloud_has_as_many_points_as_covered_voxels(run_dir):
+    import tomllib
+
+    import trimesh
+
+    with np.load(run_dir / "coverage.npz") as z:
+        Q, mask = z["Q"], z["mask"]
+    with open(run_dir / "scenario.toml", "rb") as fh:
+        c_star = tomllib.load(fh)["coverage"]["c_star"]
+    n_covered = int((mask & (Q >= c_star)).sum())
+    loaded = trimesh.load(run_dir / "covered_points.ply")
+    if n_covered:
+        assert isinstance(loaded, trimesh.PointCloud) and len(loaded.vertices) == n_covered
+    else:  # a 60 s run may cover no voxel fully: a valid empty PLY
+        assert b"element vertex 0" in (run_dir / "covered_points.ply").read_bytes()
