@@ -8,7 +8,7 @@ figures); ``taichi-cov plot RUN_DIR --export`` (re)writes them for an existing f
 
 =================  ========  ==============================================================
 ``t``              T×1       time [s]
-``E``              T×1       coverage error E(t) [m³]
+``E``              T×1       coverage error E(t) [m³·Q³]
 ``covered_fraction``  T×1    fraction of domain voxels with Q ≥ C*
 ``error_reduction``   T×1    1 − E(t)/E(0)
 ``pos``            T×N×3     agent positions x, y, z [m]

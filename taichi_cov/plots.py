@@ -204,16 +204,16 @@ def _save(fig, path: Path) -> Path:
 def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
     """E(t) and the covered fraction over time with the 50/80/90 % times marked (cf. Figs. 9–10, 15)."""
     t = ts["t"]
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True, constrained_layout=True)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7.2), sharex=True, constrained_layout=True)
     ax1.plot(t, ts["E"], color="tab:blue", label="E(t)")
     e0 = summary.get("coverage_error_initial")
-    ax1.set_ylabel("coverage error E(t) [m³]")
+    ax1.set_ylabel("coverage error E(t) [m³·Q³]")  # ∫ h(C* − Q) dp̃ with h cubic
     E = np.asarray(ts["E"], dtype=float)
     # log scale only when E spans more than a decade; otherwise it leaves the axis nearly unlabelled
     ax1.set_yscale("log" if np.all(E > 0) and E.max() > 10 * E.min() else "linear")
     ax1.grid(alpha=0.3, which="both")
     if e0:
-        ax1.axhline(e0, color="gray", lw=0.8, ls=":", label=f"E(0) = {e0:.4g} m³")
+        ax1.axhline(e0, color="gray", lw=0.8, ls=":", label=f"E(0) = {e0:.4g} m³·Q³")
     ax1.legend(loc="upper right", fontsize=8)
     ax2.plot(t, 100 * ts["covered_fraction"], color="tab:green", label="covered fraction (Q ≥ C*)")
     ax2.plot(t, 100 * ts["error_reduction"], color="tab:purple", label="error reduction 1 − E/E(0)")
@@ -236,7 +236,8 @@ def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
     ax2.set_ylim(0, 100)
     ax2.set_xlim(t[0], t[-1])
     ax2.grid(alpha=0.3)
-    ax2.legend(loc="upper left", fontsize=8, ncol=2 if len(ax2.get_legend_handles_labels()[0]) > 5 else 1)
+    # below the axes: the markers sit anywhere in 0..100 %, a legend inside would hide some
+    ax2.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=8, ncol=2, frameon=False)
     fig.suptitle(f"{summary.get('scenario', '')}: coverage over time "
                  f"(final: {100 * ts['error_reduction'][-1]:.1f} % error reduction, "
                  f"{100 * ts['covered_fraction'][-1]:.1f} % covered)")
@@ -343,7 +344,7 @@ def _set_equal_3d(ax, lo, hi) -> None:
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(np.maximum(hi - lo, 1e-9))
+    ax.set_box_aspect(np.maximum(hi - lo, 1e-9), zoom=0.82)  # zoom < 1 keeps the z label inside the panel
 
 
 def plot_trajectories(data: RunData) -> Path:

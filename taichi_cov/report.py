@@ -70,7 +70,7 @@ def summary_rows(s: dict) -> list[list[str]]:
         ["final error reduction 1 − E/E(0)", pct(s.get("error_reduction"))],
         ["final covered fraction (Q ≥ C*)", pct(s.get("covered_fraction"))],
         ["coverage error E(0) → E(end)", f"{_num(s.get('coverage_error_initial'), '{:.4g}')} → "
-                                         f"{_num(s.get('coverage_error'), '{:.4g}')} m³"],
+                                         f"{_num(s.get('coverage_error'), '{:.4g}')} m³·Q³"],
     ]
     for key, label in (("error_reduction", "error reduction"), ("covered_fraction", "covered fraction")):
         tt = s.get("time_to", {}).get(key, {})
