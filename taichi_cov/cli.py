@@ -8,6 +8,8 @@ from pathlib import Path
 
 from .errors import TaichiCovError
 
+CHECKPOINT = "checkpoint.pkl"
+
 
 def _positive_float(name: str):
     def conv(s: str) -> float:
@@ -49,6 +51,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--allow-unsafe", action="store_true",
                    help="run even if the team exceeds Theorem 4's bound (the summary says so)")
+    r.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"), default=60.0,
+                   help="simulated seconds between checkpoints (default 60)")
+
+    rs = sub.add_parser("resume", help="continue a run from its last checkpoint")
+    rs.add_argument("run_dir")
+    rs.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
+    rs.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
+    rs.add_argument("--threads", type=int, default=None)
+    rs.add_argument("--no-plots", action="store_true")
+    rs.add_argument("--no-progress", action="store_true")
+    rs.add_argument("--allow-unsafe", action="store_true")
+    rs.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"), default=60.0)
+
+    sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
+    sc_.add_argument("study", help="study TOML (base, steps, radius, spacing, agents, arch, executor)")
+    sc_.add_argument("--out", required=True)
+    sc_.add_argument("--force", action="store_true")
 
     pn = sub.add_parser("plan", help="print a scenario's deployment schedule (Remark 3, Theorem 3)")
     pn.add_argument("scenario")
@@ -98,37 +117,86 @@ def _cmd_run(args) -> int:
         sc = sc.with_overrides(**changes)
     out = Path(args.out or Path("runs") / sc.name)
     prepare_out_dir(out, args.force)  # refuse before any work starts
+    from .results import atomic_write_bytes
+    from .scenario import to_toml
     from .simulation import Simulation
 
     sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
+    atomic_write_bytes(out / "scenario.toml", to_toml(sc).encode())  # resume needs it from the start
+    (out / CHECKPOINT).unlink(missing_ok=True)
+    return _drive(sim, out, args)
+
+
+def _drive(sim, out: Path, args) -> int:
+    """Run to the scenario's t_final with checkpoints; write results (partial ones on Ctrl-C)."""
+    sc = sim.scenario
     print(f"taichi-cov: {sc.name}: {sc.n_agents} agents, {sim.n_domain} domain voxels {sim.grid.shape}, "
-          f"arch = {sim.arch}", file=sys.stderr)
+          f"arch = {sim.arch}, t = {sim.time:g} -> {sc.t_final:g} s", file=sys.stderr)
     progress = None
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=round(sc.t_final, 3), unit="sim s", file=sys.stderr, dynamic_ncols=True,
-                   bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]")
+        bar = tqdm(total=round(sc.t_final, 3), initial=round(sim.time, 3), unit="sim s", file=sys.stderr,
+                   dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]")
 
         def progress(s) -> None:
             bar.n = round(s.time, 3)
             sps = s.steps / s.wall_seconds if s.wall_seconds > 0 else 0.0
             bar.set_postfix_str(f"covered {s.covered_fraction:.1%}, E red. {s.error_reduction:.1%}, "
                                 f"{sps:.0f} steps/s", refresh=True)
+    interrupted = False
     try:
-        result = sim.run(sc.t_final, progress=progress)
+        result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
+                         checkpoint_every=args.checkpoint_every)
+    except KeyboardInterrupt:
+        interrupted = True
+        result = sim.result(complete=False)
     finally:
         if bar is not None:
             bar.close()
-    result.save(out, force=True, plots=not args.no_plots)
-    if not args.no_plots:
+    result.save(out, force=True, plots=not args.no_plots and not interrupted)
+    if not args.no_plots and not interrupted:
         from .export import export_all
 
         export_all(out)
     s = result.summary
+    if interrupted:
+        print(f"taichi-cov: interrupted at t = {sim.time:g} s; partial results (complete: false) and a checkpoint "
+              f"are in {out}; continue with `taichi-cov resume {out}`", file=sys.stderr)
+        return 130
     print(f"taichi-cov: wrote {out}: covered {s['covered_fraction']:.1%}, error reduction "
           f"{s['error_reduction']:.1%}, collisions {s['collisions']}, {s['wall_seconds']:.1f} s wall", file=sys.stderr)
+    return 0
+
+
+def _cmd_resume(args) -> int:
+    from .scenario import load_scenario
+    from .simulation import Simulation
+
+    d = Path(args.run_dir)
+    ck = d / CHECKPOINT
+    if not (d / "scenario.toml").is_file() or not ck.is_file():
+        raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
+    sc = load_scenario(d / "scenario.toml")
+    if args.t_final is not None:
+        sc = sc.with_overrides(t_final=args.t_final)
+    sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
+    sim.restore(ck)
+    return _drive(sim, d, args)
+
+
+def _cmd_scale(args) -> int:
+    from .studies import load_study, run_study
+
+    res = run_study(load_study(args.study), args.out, force=args.force)
+    for r in res["points"]:
+        print(f"R = {r['radius']:g} m, h = {r['spacing']:g} m, N = {r['agents']}, {r['arch_used']}: "
+              f"{r['domain_voxels']} voxels, {r['step_ms']:.3f} ms/step, {r['bytes_per_voxel']:.2f} B/voxel, "
+              f"real-time x{r['real_time_factor']:.0f}")
+    for axis, sl in res["slopes"].items():
+        print(f"log-log slope along {axis}: " + ", ".join(f"{k} {v:.2f}" for k, v in sl.items()))
+    print(f"wrote {args.out}")
     return 0
 
 
@@ -230,7 +298,7 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
+COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
             "export-domain": _cmd_export, "report": _cmd_report, "animate": _cmd_animate}
 
 

@@ -75,6 +75,9 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results are for sharing
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -91,6 +94,8 @@ class RunResult:
     series: TimeSeries
     coverage: np.ndarray
     grid: Grid
+    snapshots: list = field(default_factory=list)  #: (t, Q on the plane y index ``slice_index``)
+    slice_index: int = 0
 
     def save(self, out_dir: str | Path, force: bool = False, plots: bool = True) -> Path:
         """Write scenario.toml, summary.json, timeseries.csv, coverage.npz and coverage.png."""
@@ -106,6 +111,14 @@ class RunResult:
         np.savez_compressed(buf, Q=self.coverage.astype(np.float32), origin=self.grid.origin,
                             spacing=self.grid.spacing, mask=self.grid.mask)
         atomic_write_bytes(out / "coverage.npz", buf.getvalue())
+        if self.snapshots:
+            buf = io.BytesIO()
+            np.savez_compressed(buf, t=np.array([t for t, _ in self.snapshots]),
+                                Q=np.stack([q for _, q in self.snapshots]), j=self.slice_index,
+                                y=self.grid.origin[1] + (self.slice_index + 0.5) * self.grid.spacing[1],
+                                origin=self.grid.origin, spacing=self.grid.spacing,
+                                mask=self.grid.mask[:, self.slice_index, :])
+            atomic_write_bytes(out / "slices.npz", buf.getvalue())
         if plots:
             from .plots import plot_run
 

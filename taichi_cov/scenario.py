@@ -101,6 +101,7 @@ class Scenario:
     description: str = ""
     protocol: str = "local"  #: "local" (eq. 26 only, all agents airborne) or "hybrid" (appendix 6.1)
     log_every: float = 1.0  #: time-series sampling period [s]
+    snapshot_every: float = 60.0  #: period of the saved y = 0 cross-sections of Q [s] (0: none)
     local_controller: str = "gradient"  #: default local-coverage law (entry-point name)
     tracker: str = "lyapunov_barrier"  #: waypoint tracker for global / transfer / scan modes
     dtype: str = "f32"  #: coverage field precision, "f32" or "f64"
@@ -163,7 +164,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     _reject_unknown(src, "", data, _TOP_KEYS)
     domain = _section(src, "domain", data.get("domain", {}), DomainSpec, vectors={"size": 3})
     grid = _table(src, "grid", data.get("grid", {}), {"spacing"})
-    time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every"})
+    time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every", "snapshot_every"})
     cov = _table(src, "coverage", data.get("coverage", {}), {"c_star"})
     ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker"})
     defaults = data.get("defaults", {})
@@ -196,6 +197,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         dt=_num(src, "time.dt", time.get("dt", 0.1)),
         t_final=_num(src, "time.t_final", time.get("t_final", 300.0)),
         log_every=_num(src, "time.log_every", time.get("log_every", 1.0)),
+        snapshot_every=_num(src, "time.snapshot_every", time.get("snapshot_every", 60.0)),
         c_star=_num(src, "coverage.c_star", cov.get("c_star", 10.0)),
         local_controller=str(ctl.get("local", "gradient")),
         tracker=str(ctl.get("tracker", "lyapunov_barrier")),
@@ -305,6 +307,8 @@ def validate(sc: Scenario) -> None:
     _check(sc.dt > 0, s, "time.dt", sc.dt, "must be > 0 s")
     _check(sc.t_final > 0, s, "time.t_final", sc.t_final, "must be > 0 s")
     _check(sc.log_every >= sc.dt, s, "time.log_every", sc.log_every, f"must be >= time.dt = {sc.dt} s")
+    _check(sc.snapshot_every == 0 or sc.snapshot_every >= sc.dt, s, "time.snapshot_every", sc.snapshot_every,
+           f"must be 0 (none) or >= time.dt = {sc.dt} s")
     _check(sc.c_star > 0, s, "coverage.c_star", sc.c_star, "must be > 0")
     for name, val in (("controllers.local", sc.local_controller), ("controllers.tracker", sc.tracker)):
         _check(bool(val), s, name, val, "must name an installed controller (see `taichi-cov controllers`)")
@@ -410,7 +414,8 @@ def to_toml(sc: Scenario) -> str:
         dom["path"] = str((Path(sc.base_dir) / dom["path"]).resolve())
     lines += ["[domain]"] + [f"{k} = {val(v)}" for k, v in dom.items()] + [""]
     lines += ["[grid]", f"spacing = {val(list(sc.spacing))}", ""]
-    lines += ["[time]", f"dt = {val(sc.dt)}", f"t_final = {val(sc.t_final)}", f"log_every = {val(sc.log_every)}", ""]
+    lines += ["[time]", f"dt = {val(sc.dt)}", f"t_final = {val(sc.t_final)}", f"log_every = {val(sc.log_every)}",
+              f"snapshot_every = {val(sc.snapshot_every)}", ""]
     lines += ["[coverage]", f"c_star = {val(sc.c_star)}", ""]
     lines += ["[controllers]", f"local = {val(sc.local_controller)}", f"tracker = {val(sc.tracker)}", ""]
     for plugin, table in sc.plugin_settings.items():

@@ -114,10 +114,16 @@ class Simulation:
             self.supervisor = HybridSupervisor(self)
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in ("covered_fraction", "error_reduction")}
         self.series = TimeSeries(n)
+        self.snapshots: list[tuple[float, np.ndarray]] = []  # (t, Q on the y = 0 plane)
+        self._slice_j = int(np.clip(np.floor((0.0 - self.grid.origin[1]) / self.grid.spacing[1]), 0,
+                                    self.grid.shape[1] - 1))
+        self._next_snapshot = 0.0
         self._next_log = 0.0
         self._fraction_hist: list[tuple[float, float, float]] = []
         self.wall_seconds = 0.0
         self._log()
+        if sc.snapshot_every:
+            self._snapshot()
 
     # ------------------------------------------------------------------ read-only views
     @property
@@ -216,6 +222,8 @@ class Simulation:
         self._track_distances()
         if self.time + 1e-9 >= self._next_log:
             self._log()
+        if sc.snapshot_every and self.time + 1e-9 >= self._next_snapshot:
+            self._snapshot()
 
     def _neighbours(self) -> list[np.ndarray]:
         """Agents j whose avoidance ball (radius R_i + r_i + r_j, eq. 24) can reach i's footprint."""
@@ -340,6 +348,11 @@ class Simulation:
         self._in_collision[:] = False
         self._in_collision[np.ix_(air, air)] = now
 
+    def _snapshot(self) -> None:
+        """Keep the y = 0 cross-section of Q (for Fig. 20 and the animation)."""
+        self.snapshots.append((self.time, self.field.to_numpy()[:, self._slice_j, :].astype(np.float32)))
+        self._next_snapshot = self.time + self.scenario.snapshot_every - 1e-9
+
     def _log(self) -> None:
         self.series.append(self.time, self.E, self.covered_fraction, self.error_reduction,
                            self.pos, self.yaw, self.mode, self.voltage)
@@ -348,7 +361,8 @@ class Simulation:
     # ------------------------------------------------------------------ checkpoints
     _STATE = ("time", "steps", "E", "covered", "pos", "yaw", "pitch", "roll", "mode", "voltage", "airborne", "shell",
               "min_pair_distance", "collisions", "_in_collision", "safety_interventions", "footprint_voxels",
-              "series", "_next_log", "_time_to", "wall_seconds", "local_laws", "controller_time")
+              "series", "_next_log", "_time_to", "wall_seconds", "local_laws", "controller_time",
+              "snapshots", "_next_snapshot")
     _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "_rho_grid", "partition")
 
     def state(self) -> dict:
@@ -446,7 +460,10 @@ class Simulation:
             out["unsafe"] = f"run with --allow-unsafe: {b.message}"
         return out
 
-    def result(self) -> RunResult:
+    def result(self, complete: bool = True) -> RunResult:
         if self.series.t[-1] < self.time - 1e-9:
             self._log()
-        return RunResult(self.scenario, self.summary(), self.series, self.coverage, self.grid)
+        summary = self.summary()
+        summary["complete"] = complete
+        return RunResult(self.scenario, summary, self.series, self.coverage, self.grid, self.snapshots,
+                         self._slice_j)

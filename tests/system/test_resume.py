@@ -1,0 +1,114 @@
+"""A run killed with SIGKILL and resumed gives the same summary and bitwise the same final Q."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+SCENARIO = """
+name = "resume-test"
+protocol = "hybrid"
+seed = 3
+[domain]
+kind = "hemisphere"
+radius = 6.0
+[grid]
+spacing = 0.5
+[time]
+dt = 0.2
+t_final = 150.0
+log_every = 1.0
+snapshot_every = 30.0
+[coverage]
+c_star = 3.0
+[battery]
+t_star = 60.0
+lifespans = [55.0, 60.0]
+[automaton]
+eps1 = 50.0
+eps2 = 0.5
+kappa = 1.5
+scan_yaw_rate = 1.0
+[defaults]
+sensing_range = 2.5
+body_radius = 0.3
+mu = 20.0
+u_max = 1.0
+[[agents]]
+[[agents]]
+[[agents]]
+"""
+
+WALL = ("wall_seconds", "real_time_factor", "controllers")
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "taichi_cov.cli", *args], capture_output=True, text=True, **kw)
+
+
+def _same_summary(a: dict, b: dict) -> None:
+    for k in a:
+        if k not in WALL:
+            assert a[k] == b[k], k
+
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text(SCENARIO)
+    ref_dir, kill_dir = tmp_path / "ref", tmp_path / "killed"
+    r = _cli("run", str(sc), "--out", str(ref_dir), "--no-progress", "--no-plots", "--checkpoint-every", "20")
+    assert r.returncode == 0, r.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_cov.cli", "run", str(sc), "--out", str(kill_dir),
+                             "--no-progress", "--no-plots", "--checkpoint-every", "20"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck = kill_dir / "checkpoint.pkl"
+    deadline = time.time() + 300
+    while not ck.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    if proc.poll() is not None:
+        pytest.skip("the run finished before it could be killed (machine too fast)")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (kill_dir / "summary.json").exists()  # nothing partial presented as complete
+    r = _cli("resume", str(kill_dir), "--no-progress", "--no-plots", "--checkpoint-every", "20")
+    assert r.returncode == 0, r.stderr
+    a = json.loads((ref_dir / "summary.json").read_text())
+    b = json.loads((kill_dir / "summary.json").read_text())
+    assert a["complete"] and b["complete"]
+    _same_summary(a, b)
+    qa, qb = np.load(ref_dir / "coverage.npz")["Q"], np.load(kill_dir / "coverage.npz")["Q"]
+    assert np.array_equal(qa, qb)
+    assert (ref_dir / "timeseries.csv").read_text() == (kill_dir / "timeseries.csv").read_text()
+
+
+def test_resume_of_a_folder_without_checkpoint_is_a_clear_error(tmp_path):
+    r = _cli("resume", str(tmp_path), "--no-progress")
+    assert r.returncode == 2 and "checkpoint" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_ctrl_c_writes_partial_results_and_a_checkpoint(tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text(SCENARIO)
+    out = tmp_path / "int"
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_cov.cli", "run", str(sc), "--out", str(out),
+                             "--no-progress", "--no-plots", "--checkpoint-every", "20"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while not (out / "checkpoint.pkl").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    if proc.poll() is not None:
+        pytest.skip("the run finished before it could be interrupted")
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] is False and s["sim_seconds"] < 150.0
+    r = _cli("resume", str(out), "--no-progress", "--no-plots")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "summary.json").read_text())["complete"] is True
