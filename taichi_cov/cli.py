@@ -64,6 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--allow-unsafe", action="store_true")
     rs.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"), default=60.0)
 
+    cp = sub.add_parser("compare", help="run one scenario with each controller and tabulate the results")
+    cp.add_argument("scenario")
+    cp.add_argument("--controllers", required=True, help="comma-separated controller names, e.g. lyapunov_barrier,mpc")
+    cp.add_argument("--out", required=True)
+    cp.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
+    cp.add_argument("--force", action="store_true")
+
     sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
     sc_.add_argument("study", help="study TOML (base, steps, radius, spacing, agents, arch, executor)")
     sc_.add_argument("--out", required=True)
@@ -186,6 +193,17 @@ def _cmd_resume(args) -> int:
     return _drive(sim, d, args)
 
 
+def _cmd_compare(args) -> int:
+    from .studies import compare_controllers
+
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    if not names:
+        raise TaichiCovError("--controllers: give at least one controller name")
+    compare_controllers(args.scenario, names, args.out, t_final=args.t_final, force=args.force)
+    print(Path(args.out, "compare.md").read_text(), end="")
+    return 0
+
+
 def _cmd_scale(args) -> int:
     from .studies import load_study, run_study
 
@@ -298,7 +316,7 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
+COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compare": _cmd_compare, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
             "export-domain": _cmd_export, "report": _cmd_report, "animate": _cmd_animate}
 
 

@@ -107,6 +107,7 @@ class Simulation:
         self._in_collision = np.zeros((n, n), dtype=bool)
         self.safety_interventions = 0
         self.footprint_voxels = 0
+        self.energy = np.zeros(n)  # Γ accumulated over the whole run (eq. 49), per agent
         self.supervisor = None
         if sc.protocol == "hybrid":
             from .hybrid import HybridSupervisor
@@ -284,6 +285,7 @@ class Simulation:
 
     def _move(self, cmd: np.ndarray) -> None:
         cmd = saturate(cmd, self.u_max, self.yaw_rate_max)
+        self.energy += np.abs(cmd) @ np.asarray(self.scenario.global_mode.gamma) * self.dt  # eq. 49 integrand
         vel = world_velocity(cmd, self.roll, self.pitch, self.yaw)
         vel[~self.airborne] = 0.0
         new = self._safe_positions(self.pos + vel * self.dt)
@@ -362,7 +364,7 @@ class Simulation:
     _STATE = ("time", "steps", "E", "covered", "pos", "yaw", "pitch", "roll", "mode", "voltage", "airborne", "shell",
               "min_pair_distance", "collisions", "_in_collision", "safety_interventions", "footprint_voxels",
               "series", "_next_log", "_time_to", "wall_seconds", "local_laws", "controller_time",
-              "snapshots", "_next_snapshot")
+              "snapshots", "_next_snapshot", "energy")
     _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "_rho_grid", "partition")
 
     def state(self) -> dict:
@@ -423,6 +425,8 @@ class Simulation:
             "safe_distance": self.safe_distance,
             "collisions": self.collisions,
             "safety_interventions": self.safety_interventions,
+            "energy_used": float(self.energy.sum()),
+            "energy_used_per_agent": [float(e) for e in self.energy],
             "steps": self.steps,
             "dt": self.dt,
             "sim_seconds": self.time,
