@@ -12,7 +12,7 @@ from taichi_cov.studies import controller_variant
 def test_compare_writes_table_and_plot(tmp_path, capsys):
     out = tmp_path / "cmp"
     rc = main(["compare", "experiment", "--controllers", "lyapunov_barrier,mpc", "--out", str(out),
-               "--t-final", "20"])
+               "--t-final", "120"])
     assert rc == 0
     rows = list(csv.DictReader(open(out / "compare.csv")))
     assert [r["controller"] for r in rows] == ["lyapunov_barrier", "mpc"]
