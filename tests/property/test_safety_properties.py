@@ -13,8 +13,8 @@ every step:
 
 and at the end of the run: no stranding, every landing within ε_2 of O, ``collisions == 0``.
 
-Fast suite: ``FAST_PER_CASE`` examples for each of the 4 (protocol, domain) cases (8 scenarios in
-all, ~30 s on 2 cores). Slow suite (``-m slow``): ``SLOW_PER_CASE`` per case (60 scenarios).
+Fast suite: ``FAST_PER_CASE`` (3) examples for each of the 4 (protocol, domain) cases, 12 scenarios
+in all (~20 s on 2 cores). Slow suite (``-m slow``): ``SLOW_PER_CASE`` (15) per case, 60 scenarios.
 Both are derandomized, so a run is reproducible; the environment variables
 ``TAICHI_COV_PROPERTY_FAST`` / ``TAICHI_COV_PROPERTY_SLOW`` change the per-case counts.
 """
@@ -33,7 +33,7 @@ from taichi_cov.bounds import kappa_limit, max_agents
 from taichi_cov.scenario import scenario_from_dict
 from taichi_cov.simulation import Simulation
 
-FAST_PER_CASE = int(os.environ.get("TAICHI_COV_PROPERTY_FAST", "2"))
+FAST_PER_CASE = int(os.environ.get("TAICHI_COV_PROPERTY_FAST", "3"))
 SLOW_PER_CASE = int(os.environ.get("TAICHI_COV_PROPERTY_SLOW", "15"))
 CASES = [("hybrid", "hemisphere"), ("hybrid", "cuboid"), ("local", "hemisphere"), ("local", "cuboid")]
 DT = 0.2
@@ -128,11 +128,20 @@ def random_scenario(draw, protocol: str, kind: str) -> dict:
     }
 
 
-def check_safety(data: dict) -> dict:
-    """Run the scenario step by step, asserting every invariant; return a few counts."""
-    note(repr(data))
+def check_safety(data: dict, notes: bool = True) -> dict:
+    """Run the scenario step by step, asserting every invariant; return the summary."""
+    if notes:  # hypothesis notes exist only inside a test (not in a worker process)
+        note(repr(data))
     sc = scenario_from_dict(data, source=data["name"])
     sim = Simulation(sc, arch="cpu")
+    try:
+        return _check_run(sim, sc)
+    finally:
+        if hasattr(sim, "close"):  # free the Taichi field now: a process holds only so many SNode trees
+            sim.close()
+
+
+def _check_run(sim: Simulation, sc) -> dict:
     n_steps = int(round(sc.t_final / sc.dt))
     safe = sim.body[:, None] + sim.body[None, :]
     iu = np.triu_indices(sc.n_agents, 1)
@@ -189,15 +198,41 @@ def test_safety_properties_hold_on_random_scenarios(arch, protocol, kind):
     run()
 
 
+def _check_in_worker(data: dict) -> dict:
+    from taichi_cov.arch import init_taichi
+
+    init_taichi("cpu")
+    return check_safety(data, notes=False)
+
+
+@pytest.fixture(scope="module")
+def worker_pool():
+    """Spawned worker processes, each recycled after WORKER_TASKS scenarios.
+
+    Taichi 1.7 never recycles SNode ids, and a process segfaults when it builds its 46th
+    Simulation (see the report); the slow suite builds 60, so it runs them in recycled workers.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
+                             max_tasks_per_child=WORKER_TASKS) as pool:
+        yield pool
+
+
+WORKER_TASKS = 20
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("protocol,kind", CASES)
-def test_safety_properties_hold_on_many_random_scenarios(arch, protocol, kind):
-    """Slow suite (``-m slow``): SLOW_PER_CASE random scenarios per case."""
+def test_safety_properties_hold_on_many_random_scenarios(worker_pool, protocol, kind):
+    """Slow suite (``-m slow``): SLOW_PER_CASE random scenarios per case, each in a worker process."""
 
     @settings(settings.get_profile("safety-slow"))
     @given(random_scenario(protocol, kind))
     def run_many(data):
-        check_safety(data)
+        note(repr(data))
+        worker_pool.submit(_check_in_worker, data).result()
 
     run_many()
 
