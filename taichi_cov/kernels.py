@@ -116,26 +116,53 @@ class CoverageField:
         nblocks = tuple(-(-n // BLOCK) for n in self.shape)
         self.nblocks = nblocks
         n = max(self.n_agents, 1)
+        # every field of this object lives in one SNode tree that close() frees: Taichi 1.7 allows
+        # a few hundred trees per process, and a test session builds many simulations
+        fb = ti.FieldsBuilder()
+        axes = {1: ti.i, 2: ti.ij, 3: ti.ijk}
+
+        def dense(dtype, shape):
+            f = ti.field(dtype)
+            shape = (shape,) if isinstance(shape, int) else tuple(shape)
+            if shape:
+                fb.dense(axes[len(shape)], shape).place(f)
+            else:
+                fb.place(f)
+            return f
+
         self.q = ti.field(self.real)
-        self.blocks = ti.root.pointer(ti.ijk, nblocks)
+        self.blocks = fb.pointer(ti.ijk, nblocks)
         self.blocks.dense(ti.ijk, BLOCK).place(self.q)
-        self.ag = ti.field(ti.f64, shape=(n, N_AG))
-        self.agi = ti.field(ti.i32, shape=(n, N_AGI))
-        self.nbt = ti.field(ti.f64, shape=(n, n, 4))
-        self.ch_agent = ti.field(ti.i32, shape=self.max_chunks)
-        self.ch_i = ti.field(ti.i32, shape=self.max_chunks)
-        self.ch_j = ti.field(ti.i32, shape=self.max_chunks)
-        self.ch_cnt = ti.field(ti.i32, shape=self.max_chunks)
-        self.ntot = ti.field(ti.i32, shape=())
-        self.partial = ti.field(ti.f64, shape=(self.max_chunks, N_OUT))
-        self.cidx = ti.field(ti.i32, shape=self.max_chunks * self.chunk)
-        self.cs = ti.field(self.real, shape=self.max_chunks * self.chunk)
+        self.ag = dense(ti.f64, (n, N_AG))
+        self.agi = dense(ti.i32, (n, N_AGI))
+        self.nbt = dense(ti.f64, (n, n, 4))
+        self.ch_agent = dense(ti.i32, self.max_chunks)
+        self.ch_i = dense(ti.i32, self.max_chunks)
+        self.ch_j = dense(ti.i32, self.max_chunks)
+        self.ch_cnt = dense(ti.i32, self.max_chunks)
+        self.ntot = dense(ti.i32, ())
+        self.partial = dense(ti.f64, (self.max_chunks, N_OUT))
+        self.cidx = dense(ti.i32, self.max_chunks * self.chunk)
+        self.cs = dense(self.real, self.max_chunks * self.chunk)
+        self._tree = fb.finalize()
         # host-side I/O buffer: params | active | neighbour matrix | outputs
         self.c_act = N_PARAMS
         self.c_adj = N_PARAMS + 1
         self.c_out = self.c_adj + n
         self._io = np.zeros((n, self.c_out + N_OUT), dtype=np.float64)
         self._activate(np.ascontiguousarray(grid.mask, dtype=np.uint8))
+
+    def close(self) -> None:
+        """Free the Taichi memory of this field (it cannot be used afterwards)."""
+        tree, self._tree = getattr(self, "_tree", None), None
+        if tree is not None:
+            try:
+                tree.destroy()
+            except Exception:  # noqa: BLE001 - the runtime may already be gone (interpreter exit, ti.reset)
+                pass
+
+    def __del__(self) -> None:
+        self.close()
 
     # ------------------------------------------------------------------ set-up and I/O
     @ti.func
@@ -157,14 +184,14 @@ class CoverageField:
 
     @ti.kernel
     def _to_dense(self, out: ti.types.ndarray(ndim=3)):
-        for i, j, k in self.q:
+        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             v = self.q[i, j, k]
             if self._inside(v):
                 out[i, j, k] = -v
 
     @ti.kernel
     def _from_dense(self, src: ti.types.ndarray(ndim=3)):
-        for i, j, k in self.q:
+        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             if self._inside(self.q[i, j, k]):
                 self.q[i, j, k] = -src[i, j, k]  # src ≥ 0 (+0.0 gives −0.0)
 
@@ -173,7 +200,7 @@ class CoverageField:
         e = ti.f64(0.0)
         cov = ti.f64(0.0)
         n = ti.f64(0.0)
-        for i, j, k in self.q:
+        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             v = self.q[i, j, k]
             if self._inside(v):
                 qv = -ti.cast(v, ti.f64)

@@ -126,6 +126,16 @@ class Simulation:
         if sc.snapshot_every:
             self._snapshot()
 
+    def close(self) -> None:
+        """Free the coverage field's Taichi memory now (also done when the object is collected)."""
+        self.field.close()
+
+    def __enter__(self) -> "Simulation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     # ------------------------------------------------------------------ read-only views
     @property
     def coverage(self) -> np.ndarray:

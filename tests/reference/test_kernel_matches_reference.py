@@ -128,3 +128,16 @@ def test_footprint_box_contains_every_sensed_voxel(rng):
         assert np.all(idx >= lo[0]) and np.all(idx < lo[0] + dims[0])
         full = (2 * 1.2 / 0.1 + 1) ** 3
         assert dims[0].prod() < full  # tighter than the sphere's cube
+
+
+@pytest.mark.slow
+def test_many_fields_in_one_process_do_not_corrupt_memory(arch):
+    """Regression: struct-for kernels over pointer SNodes corrupted the heap after ~90 fields (Taichi 1.7)."""
+    grid = Grid(np.zeros(3), [0.5] * 3, np.ones((12, 12, 8), bool))
+    for k in range(130):
+        f = K.CoverageField(grid, C_STAR, 2, max_range=2.0)
+        q = np.full(grid.shape, float(k % 7))
+        f.load(q)
+        assert np.array_equal(f.to_numpy(), q)
+        assert f.totals()[2] == grid.n_domain
+        f.close()
