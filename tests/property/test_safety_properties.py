@@ -174,14 +174,22 @@ def _check_run(sim: Simulation, sc) -> dict:
             Q_prev = Q
     s = sim.summary()
     assert s["collisions"] == 0
-    assert s.get("strandings", []) == [], f"stranded: {s['strandings']}"
+    if sc.protocol == "hybrid" and sc.battery.schedule == "virtual":
+        # "virtual" launches at the virtual points (README, choice 11): cutoffs may then fall closer
+        # than Theorem 3's T*/N, which voids the no-stranding guarantee (see
+        # test_the_virtual_schedule_can_strand_and_says_so); a stranding must still be recorded, never hidden
+        for rec in s["strandings"]:
+            assert rec["distance_from_O"] > sc.automaton.eps2 and not sim.airborne[rec["agent"]], rec
+    else:
+        assert s.get("strandings", []) == [], f"stranded: {s['strandings']}"
     if sc.protocol == "hybrid":
         eps2 = sc.automaton.eps2
         for rec in s["landings"]:
             assert rec["distance_from_O"] <= eps2, rec
         for dep in s["deployments"]:
             if dep["landing"] is not None:
-                assert dep["landed_at_O"], dep
+                stranded = any(r["agent"] == dep["agent"] and r["time"] == dep["landing"] for r in s["strandings"])
+                assert dep["landed_at_O"] != stranded, dep
         assert all(0.0 <= v for v in sim.voltage[sim.airborne])
     return s
 
@@ -254,3 +262,32 @@ def test_the_generator_respects_theorem_4_and_t_star():
             assert all(0 < x <= sc.battery.t_star for x in (a.lifespans or sc.battery.lifespans))
 
     gen()
+
+
+VIRTUAL_STRANDING = {  # found by the fast suite (hybrid-cuboid, 3rd example), shrunk by hypothesis
+    "name": "virtual-strands", "protocol": "hybrid", "seed": 0,
+    "domain": {"kind": "cuboid", "size": [4.0, 4.0, 4.0]}, "grid": {"spacing": 0.5},
+    "time": {"dt": 0.2, "t_final": 61.0, "log_every": 1.0}, "coverage": {"c_star": 2.0},
+    "battery": {"t_star": 40.0, "v0": 12.6, "v_cutoff": 10.0, "lifespans": [37.0, 20.0], "schedule": "virtual"},
+    "automaton": {"eps1": 20.0, "eps2": 0.5, "eps3": 0.3, "kappa": 0.7256849401462122, "scan_yaw_rate": 1.0},
+    "defaults": {"sensing_range": 2.0, "body_radius": 0.25, "mu": 20.0, "u_max": 1.0, "yaw_rate_max": 1.0,
+                 "k_u": 0.05, "k_v": 0.05, "k_w": 0.05, "k_s": 0.05},
+    "agents": [{}, {}],
+}
+
+
+def test_the_virtual_schedule_can_strand_and_says_so(arch):
+    """With ``schedule = "virtual"`` and mixed lifespans, agent 1's cutoff (57 s) and agent 0's (60 s) are
+    3 s apart instead of T*/N = 20 s: agent 0 becomes power-critical only at 57 s, 3.9 m from O, and is
+    stranded. The run records it (strandings, landed_at_O = False); the same scenario with
+    ``"theorem3"`` lands every battery at O."""
+    s = check_safety({**VIRTUAL_STRANDING, "battery": {**VIRTUAL_STRANDING["battery"], "schedule": "theorem3"}},
+                     notes=False)
+    assert s["strandings"] == [] and len(s["landings"]) == 2
+    s = check_safety(VIRTUAL_STRANDING, notes=False)
+    assert [r["agent"] for r in s["strandings"]] == [0]
+    assert s["strandings"][0]["time"] == pytest.approx(60.0)
+    dep = [d for d in s["deployments"] if d["agent"] == 0 and d["sortie"] == 1][0]
+    assert dep["landed_at_O"] is False and dep["lifespan"] == 20.0
+    cutoffs = sorted(d["nominal_cutoff"] for d in s["deployments"] if d["nominal_cutoff"] <= 61.0)
+    assert min(np.diff(cutoffs)) < 40.0 / 2  # closer than Theorem 3's T*/N
