@@ -217,8 +217,8 @@ def _check_in_worker(data: dict) -> dict:
 def worker_pool():
     """Spawned worker processes, each recycled after WORKER_TASKS scenarios.
 
-    Taichi 1.7 never recycles SNode ids, and a process segfaults when it builds its 46th
-    Simulation (see the report); the slow suite builds 60, so it runs them in recycled workers.
+    Before 4ee5918 a process segfaulted while building its 46th Simulation (Taichi 1.7 heap
+    corruption); the slow suite builds 60, so it keeps them in recycled workers regardless.
     """
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
