@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import replace
 
 import numpy as np
@@ -74,7 +75,7 @@ class HybridSupervisor:
     """Batteries, schedule, partition and the automaton of every agent of one simulation."""
 
     def __init__(self, sim) -> None:
-        self.sim = sim
+        self.sim = weakref.proxy(sim)  # no reference cycle: a dropped Simulation frees its field at once
         sc = sim.scenario
         n = sc.n_agents
         self.curve = battery_curve(sc)

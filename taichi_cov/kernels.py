@@ -667,3 +667,62 @@ def footprint_boxes(grid: Grid, params: np.ndarray, active: np.ndarray) -> "tupl
     dims = np.maximum(0, hi - lo + 1)
     dims[~active] = 0
     return lo.astype(np.int32), dims.astype(np.int32)
+
+
+# ----------------------------------------------------------------------------- reuse across simulations
+
+POOL_PER_LAYOUT = 2  # idle fields kept per layout
+
+
+def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str, shell_scale, chunk: int,
+                update) -> tuple:
+    import hashlib
+
+    digest = hashlib.sha1(np.packbits(grid.mask).tobytes()).hexdigest()
+    scale = None if shell_scale is None else tuple(float(v) for v in np.asarray(shell_scale).ravel())
+    return (tuple(grid.origin.tolist()), tuple(grid.spacing.tolist()), grid.shape, digest, float(c_star),
+            int(n_agents), float(max_range), dtype, scale, int(chunk), update)
+
+
+def _pool() -> dict:
+    """Idle fields by layout, kept on Taichi's runtime object so a re-initialised runtime starts empty.
+
+    Each CoverageField compiles its own kernels, and Taichi 1.7 corrupts its heap after a few hundred
+    compiled field kernels in one process; reusing a field of the same layout avoids that and the compile.
+    """
+    rt = ti.lang.impl.get_runtime()
+    prog = id(rt.prog)
+    cached = getattr(rt, "_taichi_cov_pool", None)
+    if cached is None or cached[0] != prog:
+        cached = (prog, {})
+        rt._taichi_cov_pool = cached
+    return cached[1]
+
+
+def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
+                  shell_scale=None, chunk: int = 256, update=None) -> CoverageField:
+    """A CoverageField for this layout with Q = 0: an idle one from the pool, or a new one."""
+    key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update)
+    idle = _pool().get(key)
+    if idle:
+        field = idle.pop()
+        field.load(np.zeros(grid.shape))
+        field.grid = grid
+        return field
+    field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
+                          update=update)
+    field._pool_key = key
+    return field
+
+
+def release_field(field: CoverageField) -> None:
+    """Give a field back for reuse (or free it when the pool for its layout is full)."""
+    key = getattr(field, "_pool_key", None)
+    if key is None or getattr(field, "_tree", None) is None:
+        return
+    idle = _pool().setdefault(key, [])
+    if field not in idle:
+        if len(idle) < POOL_PER_LAYOUT:
+            idle.append(field)
+        else:
+            field.close()

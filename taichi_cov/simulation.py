@@ -90,7 +90,7 @@ class Simulation:
         self._params[:, K.P_ALPHA] = [a.half_angle for a in specs]
         self._params[:, K.P_MU] = [a.mu for a in specs]
         self._params[:, K.P_BODY] = self.body
-        self.field = K.CoverageField(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
+        self.field = K.acquire_field(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
                                      chunk=chunk or (256 if self.arch == "cpu" else 32))
         self.vol = self.grid.voxel_volume
         self.n_domain = self.grid.n_domain
@@ -127,8 +127,16 @@ class Simulation:
             self._snapshot()
 
     def close(self) -> None:
-        """Free the coverage field's Taichi memory now (also done when the object is collected)."""
-        self.field.close()
+        """Hand the coverage field back for reuse by a later simulation of the same layout."""
+        field, self.field = getattr(self, "field", None), None
+        if field is not None:
+            K.release_field(field)
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - never raise from a finaliser (e.g. at interpreter exit)
+            pass
 
     def __enter__(self) -> "Simulation":
         return self
