@@ -152,7 +152,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         raise ScenarioError(str(name_or_path), "scenario", str(name_or_path),
                             f"not a file and not a built-in scenario (built-ins: {known})")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ScenarioError(str(p), "(file)", "", "is not UTF-8 text (a TOML scenario file is expected)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(str(p), "(file)", "", f"is not valid TOML: {exc}") from None
     return scenario_from_dict(data, source=str(p), base_dir=str(p.parent))
@@ -167,6 +169,9 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every", "snapshot_every"})
     cov = _table(src, "coverage", data.get("coverage", {}), {"c_star"})
     ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker"})
+    for key, value in ctl.items():
+        if not isinstance(value, str):
+            raise ScenarioError(src, f"controllers.{key}", value, "must be a string naming an installed controller")
     defaults = data.get("defaults", {})
     _reject_unknown(src, "defaults.", defaults, _agent_keys())
     raw_agents = data.get("agents", [])
@@ -333,6 +338,15 @@ def validate(sc: Scenario) -> None:
     _check(b.t_star > 0, s, "battery.t_star", b.t_star, "must be > 0 s")
     _check(b.v0 > b.v_cutoff > 0, s, "battery.v_cutoff", b.v_cutoff, f"must satisfy 0 < V^co < V_0 = {b.v0} V")
     _check(b.schedule in ("theorem3", "virtual"), s, "battery.schedule", b.schedule, 'must be "theorem3" or "virtual"')
+    _check(all(a.lifespans or b.lifespans for a in sc.agents), s, "battery.lifespans", list(b.lifespans),
+           "must list at least one lifespan (or every agent must give its own)")
+    if sc.plugin_settings:
+        from .plugins import available
+
+        known = {p.name for p in available(load=False)}
+        for name in sc.plugin_settings:
+            _check(name in known, s, f"settings.{name}", sc.plugin_settings[name],
+                   f"names no installed controller (installed: {', '.join(sorted(known))})")
     for k, a in enumerate(sc.agents):
         for j, life in enumerate(a.lifespans or b.lifespans):
             _check(0 < life <= b.t_star, s, f"agents[{k}].lifespans[{j}]" if a.lifespans else f"battery.lifespans[{j}]",

@@ -189,24 +189,39 @@ class Simulation:
         if checkpoint_path is not None and checkpoint_every:
             ck_steps = max(1, int(round(checkpoint_every / self.dt)))
         last = _time.perf_counter()
+        stop = {"now": False}
+
+        def on_sigint(signum, frame) -> None:  # finish the current step, then stop between steps
+            stop["now"] = True
+
+        import signal
+        import threading
+
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGINT, on_sigint)
         try:
             for _ in range(max(0, n_total)):
+                if stop["now"]:
+                    if checkpoint_path is not None:
+                        self.checkpoint(checkpoint_path)
+                    raise KeyboardInterrupt
                 self.step(1)
                 if ck_steps is not None and self.steps % ck_steps == 0:
                     self.checkpoint(checkpoint_path)
                 if progress is not None and _time.perf_counter() - last >= progress_every:
                     progress(self)
                     last = _time.perf_counter()
-        except KeyboardInterrupt:
-            if checkpoint_path is not None:
-                self.checkpoint(checkpoint_path)
-            raise
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
         if progress is not None:
             progress(self)
         return self.result()
 
     def _step_once(self) -> None:
         sc = self.scenario
+        self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
         p = self._params
         p[:, K.P_X:K.P_Z + 1] = self.pos
         p[:, K.P_YAW] = self.yaw
@@ -296,7 +311,10 @@ class Simulation:
 
     @staticmethod
     def _checked(name: str, c) -> np.ndarray:
-        arr = np.asarray(c, dtype=np.float64) if c is not None else None
+        try:
+            arr = np.asarray(c, dtype=np.float64) if c is not None else None
+        except (TypeError, ValueError):
+            arr = None
         if arr is None or arr.shape != (4,) or not np.all(np.isfinite(arr)):
             raise PluginError(f"controller {name!r} returned {c!r}: expected 4 finite numbers (u, v, w, s)")
         return arr
@@ -344,13 +362,13 @@ class Simulation:
             self.safety_interventions += 1
         return new
 
-    def _check_state(self) -> None:
+    def _check_state(self, step: int | None = None) -> None:
         for name, arr in (("position", self.pos), ("yaw", self.yaw)):
             bad = ~np.all(np.isfinite(arr.reshape(len(self.pos), -1)), axis=1)
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
                 raise SimulationError(f"non-finite {name} for agent {i} in mode {Mode(int(self.mode[i])).name} "
-                                      f"at step {self.steps} (t = {self.time:.3f} s)")
+                                      f"at step {self.steps if step is None else step} (t = {self.time:.3f} s)")
 
     def _track_distances(self) -> None:
         air = np.flatnonzero(self.airborne)

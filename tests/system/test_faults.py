@@ -199,8 +199,6 @@ def test_a_tracker_returning_a_bad_command_raises_plugin_error_naming_it(warm, k
     FAULTS_INJECTED.append(f"tracker returns {kind}")
 
 
-@pytest.mark.xfail(strict=True, reason="Simulation._checked lets np.asarray's ValueError/TypeError escape for "
-                                       "non-numeric plug-in output instead of raising PluginError naming the plug-in")
 @pytest.mark.parametrize("bad", ["fast", [0.1, 0.0, 0.0, "x"], {"u": 0.1}, object()],
                          ids=["string", "list-with-string", "dict", "object"])
 def test_a_local_law_returning_non_numbers_raises_plugin_error_naming_it(warm, bad):
@@ -462,13 +460,10 @@ def test_checkpoint_refused_keeps_the_previous_checkpoint(arch, tmp_path, monkey
 
 
 # ============================================================================ NaN in the state
-NAN_YAW_BUG = pytest.mark.xfail(strict=True, reason="a NaN yaw reaches the plug-ins before _check_state runs: "
-                                "the run stops with PluginError blaming the controller, not SimulationError naming "
-                                "the agent, the mode and the step")
 
 
 @pytest.mark.parametrize("protocol", ["local", "hybrid"])
-@pytest.mark.parametrize("what", ["position", pytest.param("yaw", marks=NAN_YAW_BUG)])
+@pytest.mark.parametrize("what", ["position", "yaw"])
 def test_a_nan_in_an_agents_state_names_agent_mode_and_step(warm, protocol, what):
     sim = warm(protocol)
     air = np.flatnonzero(sim.airborne)
@@ -555,9 +550,6 @@ def test_a_checkpoint_of_another_version_is_refused(warm, tmp_path):
         sim.restore(p)
 
 
-@pytest.mark.xfail(strict=True, reason="Ctrl-C arriving inside a step (kernel or plug-in) makes run() checkpoint a "
-                                       "half-advanced state: Q and E already include the step's footprint but "
-                                       "time/steps do not, so a resumed run applies that footprint twice")
 def test_ctrl_c_inside_a_step_checkpoints_a_resumable_state(arch, tmp_path, monkeypatch):
     sc = scenario("local", time={"dt": 0.2, "t_final": 30.0, "log_every": 1.0})
     ref = open_sim(sc, arch=arch)
@@ -721,8 +713,6 @@ def test_corrupt_toml_is_refused_naming_the_file(tmp_path, kind):
     assert str(p) in str(err.value)
 
 
-@pytest.mark.xfail(strict=True, reason="load_scenario reads with Path.read_text(): a non-UTF-8 file raises a bare "
-                                       "UnicodeDecodeError instead of ScenarioError naming the file")
 def test_a_binary_scenario_file_is_refused_naming_the_file(tmp_path):
     p = tmp_path / "binary.toml"
     p.write_bytes(b"\xff\xfe\x00\x81 not text")
@@ -746,24 +736,18 @@ def test_unknown_plugin_settings_for_a_used_plugin_are_refused(arch):
         open_sim(sc, arch=arch)
 
 
-@pytest.mark.xfail(strict=True, reason="controllers.local / controllers.tracker are str()-coerced at load: a "
-                                       "number is accepted and only fails later as PluginError('5' not installed)")
 @pytest.mark.parametrize("key", ["local", "tracker"])
 def test_a_non_string_controller_name_is_refused_at_load(key):
     with pytest.raises(ScenarioError, match=f"controllers.{key}"):
         scenario("hybrid", controllers={key: 5})
 
 
-@pytest.mark.xfail(strict=True, reason="an empty battery.lifespans passes validation; the hybrid Simulation then "
-                                       "fails with a bare ValueError from deployment_schedule")
 def test_an_empty_battery_pack_is_refused_at_load(arch):
     with pytest.raises(ScenarioError, match="battery.lifespans"):
         sc = scenario("hybrid", battery={"t_star": 60.0, "lifespans": []})
         open_sim(sc, arch=arch)
 
 
-@pytest.mark.xfail(strict=True, reason="a [settings.<name>] table for a controller that is not installed (a typo "
-                                       "such as [settings.mcp]) is silently ignored, unlike every other unknown key")
 def test_settings_for_an_uninstalled_controller_are_refused(arch):
     with pytest.raises(ScenarioError, match="settings.mcp"):
         sc = scenario("hybrid", controllers={"tracker": "mpc"}, settings={"mcp": {"horizon": 5}})
