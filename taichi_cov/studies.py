@@ -11,6 +11,7 @@ import itertools
 import json
 import math
 import tomllib
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -21,6 +22,8 @@ from .errors import ScenarioError
 from .scenario import AgentSpec, DomainSpec, Scenario, load_scenario, validate
 
 AXES = ("radius", "spacing", "agents", "arch")
+# a forked child of a process running Taichi threads can deadlock: start workers fresh
+_SPAWN = multiprocessing.get_context("spawn")
 
 
 @dataclass(frozen=True)
@@ -148,7 +151,7 @@ def _run_points(st: ScaleStudy) -> list[dict]:
         return ray.get([remote.remote(st.base, p, st.steps) for p in pts])
     out = []
     for p in pts:  # one fresh process per point: each may use another arch
-        with ProcessPoolExecutor(max_workers=1) as ex:
+        with ProcessPoolExecutor(max_workers=1, mp_context=_SPAWN) as ex:
             out.append(ex.submit(measure_point, st.base, p, st.steps).result())
     return out
 
@@ -270,7 +273,7 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
     out = prepare_out_dir(out_dir, force)
     rows = []
     for name in names:
-        with ProcessPoolExecutor(max_workers=1) as ex:  # a fresh process each: fair timing, clean Taichi
+        with ProcessPoolExecutor(max_workers=1, mp_context=_SPAWN) as ex:  # a fresh process each: fair timing, clean Taichi
             rows.append(ex.submit(_compare_one, str(scenario), name, t_final, str(out)).result())
     cols = [k for k in rows[0] if not k.startswith("_")]
     with open(out / "compare.csv", "w", newline="") as fh:
