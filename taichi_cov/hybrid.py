@@ -351,7 +351,7 @@ class HybridSupervisor:
         self.cube[i] = j
         self.target[i] = sim.domain.clamp(cubes.centroids[j][None, :], float(sim.body[i]))[0]
         near = np.linalg.norm(self._centres - self.target[i], axis=1) < spec.sensing_range
-        sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu)
+        sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
         self.target_yaw[i] = arrival_yaw(self._centres[near], Qhat[sim.grid.mask][near], sc.c_star, self.target[i],
                                          sensor, default=float(sim.yaw[i]))
 

@@ -83,8 +83,9 @@ class CoverageField:
 
     def __init__(self, grid: Grid, c_star: float, n_agents: int, max_range: float,
                  dtype: str = "f32", shell_scale: "np.ndarray | None" = None, chunk: int = 256,
-                 update: "str | None" = None) -> None:
+                 update: "str | None" = None, c1_normalised: bool = False) -> None:
         check_index_limit(grid.shape)
+        self.c1_normalised = bool(c1_normalised)
         self.grid = grid
         self.c_star = float(c_star)
         self.n_agents = int(n_agents)
@@ -539,6 +540,9 @@ class CoverageField:
                             if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
                                 c1 = r2 * muk
                                 k1c = -2 * muk
+                            if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
+                                c1 /= R2
+                                k1c /= R2
                             if c1 > 0 and c2 > 0:
                                 v = self.q[i, j, k]
                                 if self._inside(v):
@@ -675,13 +679,13 @@ POOL_PER_LAYOUT = 2  # idle fields kept per layout
 
 
 def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str, shell_scale, chunk: int,
-                update) -> tuple:
+                update, c1_normalised: bool = False) -> tuple:
     import hashlib
 
     digest = hashlib.sha1(np.packbits(grid.mask).tobytes()).hexdigest()
     scale = None if shell_scale is None else tuple(float(v) for v in np.asarray(shell_scale).ravel())
     return (tuple(grid.origin.tolist()), tuple(grid.spacing.tolist()), grid.shape, digest, float(c_star),
-            int(n_agents), float(max_range), dtype, scale, int(chunk), update)
+            int(n_agents), float(max_range), dtype, scale, int(chunk), update, bool(c1_normalised))
 
 
 def _pool() -> dict:
@@ -700,9 +704,9 @@ def _pool() -> dict:
 
 
 def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
-                  shell_scale=None, chunk: int = 256, update=None) -> CoverageField:
+                  shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False) -> CoverageField:
     """A CoverageField for this layout with Q = 0: an idle one from the pool, or a new one."""
-    key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update)
+    key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised)
     idle = _pool().get(key)
     if idle:
         field = idle.pop()
@@ -710,7 +714,7 @@ def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dt
         field.grid = grid
         return field
     field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                          update=update)
+                          update=update, c1_normalised=c1_normalised)
     field._pool_key = key
     return field
 

@@ -409,7 +409,8 @@ def sensing_slice(data: RunData, k_time: int) -> tuple[np.ndarray, np.ndarray, n
         if not data.airborne[k_time, i]:
             continue
         a = data.agents[i]
-        sensor = Sensor(float(a["sensing_range"]), math.radians(float(a["half_angle_deg"])), float(a["mu"]))
+        sensor = Sensor(float(a["sensing_range"]), math.radians(float(a["half_angle_deg"])), float(a["mu"]),
+                        data.scenario.get("coverage", {}).get("c1_units", "m2") == "normalised")
         if abs(data.pos[k_time, i, 1] - y[j]) > sensor.sensing_range:
             continue
         S += sensing(pts, Pose(data.pos[k_time, i], float(data.yaw[k_time, i])), sensor)

@@ -31,6 +31,7 @@ class Sensor:
     sensing_range: float  # R_i
     half_angle: float  # α_i
     mu: float  # μ_i
+    c1_normalised: bool = False  # use c_1i / R_i² (dimensionless) in eq. 5; see README
 
 
 def rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -71,6 +72,8 @@ def sensing_with_gradient(points: np.ndarray, pose: Pose, sensor: Sensor):
     small = sensor.mu * r2 < 1.0
     c1 = np.where(small, r2 * (sensor.mu * R2 - 1.0), R2 - r2)
     dc1_dp = np.where(small[:, None], -2.0 * d * (sensor.mu * R2 - 1.0), 2.0 * d)
+    if sensor.c1_normalised:
+        c1, dc1_dp = c1 / R2, dc1_dp / R2
     phi = np.arccos(c)  # eq. 4
     c2 = sensor.half_angle - phi  # eq. 3b
     inside = (c1 > 0) & (c2 > 0) & (r > 0)

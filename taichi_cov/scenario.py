@@ -97,6 +97,7 @@ class Scenario:
     dt: float  #: time step [s]
     t_final: float  #: default run length [s]
     c_star: float  #: C*, desired coverage level
+    c1_units: str = "m2"  #: "m2": eq. 3a as printed (C_1 in m²); "normalised": C_1 / R_i², dimensionless like C_2
     seed: int = 0
     description: str = ""
     protocol: str = "local"  #: "local" (eq. 26 only, all agents airborne) or "hybrid" (appendix 6.1)
@@ -167,7 +168,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     domain = _section(src, "domain", data.get("domain", {}), DomainSpec, vectors={"size": 3})
     grid = _table(src, "grid", data.get("grid", {}), {"spacing"})
     time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every", "snapshot_every"})
-    cov = _table(src, "coverage", data.get("coverage", {}), {"c_star"})
+    cov = _table(src, "coverage", data.get("coverage", {}), {"c_star", "c1_units"})
     ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker"})
     for key, value in ctl.items():
         if not isinstance(value, str):
@@ -204,6 +205,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         log_every=_num(src, "time.log_every", time.get("log_every", 1.0)),
         snapshot_every=_num(src, "time.snapshot_every", time.get("snapshot_every", 60.0)),
         c_star=_num(src, "coverage.c_star", cov.get("c_star", 10.0)),
+        c1_units=cov.get("c1_units", "m2"),
         local_controller=str(ctl.get("local", "gradient")),
         tracker=str(ctl.get("tracker", "lyapunov_barrier")),
         battery=battery,
@@ -315,6 +317,7 @@ def validate(sc: Scenario) -> None:
     _check(sc.snapshot_every == 0 or sc.snapshot_every >= sc.dt, s, "time.snapshot_every", sc.snapshot_every,
            f"must be 0 (none) or >= time.dt = {sc.dt} s")
     _check(sc.c_star > 0, s, "coverage.c_star", sc.c_star, "must be > 0")
+    _check(sc.c1_units in ("m2", "normalised"), s, "coverage.c1_units", sc.c1_units, 'must be "m2" or "normalised"')
     for name, val in (("controllers.local", sc.local_controller), ("controllers.tracker", sc.tracker)):
         _check(bool(val), s, name, val, "must name an installed controller (see `taichi-cov controllers`)")
     h_max = max(sc.spacing)
@@ -430,7 +433,7 @@ def to_toml(sc: Scenario) -> str:
     lines += ["[grid]", f"spacing = {val(list(sc.spacing))}", ""]
     lines += ["[time]", f"dt = {val(sc.dt)}", f"t_final = {val(sc.t_final)}", f"log_every = {val(sc.log_every)}",
               f"snapshot_every = {val(sc.snapshot_every)}", ""]
-    lines += ["[coverage]", f"c_star = {val(sc.c_star)}", ""]
+    lines += ["[coverage]", f"c_star = {val(sc.c_star)}", f"c1_units = {val(sc.c1_units)}", ""]
     lines += ["[controllers]", f"local = {val(sc.local_controller)}", f"tracker = {val(sc.tracker)}", ""]
     for plugin, table in sc.plugin_settings.items():
         lines += [f"[settings.{plugin}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items()] + [""]

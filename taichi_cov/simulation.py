@@ -91,7 +91,8 @@ class Simulation:
         self._params[:, K.P_MU] = [a.mu for a in specs]
         self._params[:, K.P_BODY] = self.body
         self.field = K.acquire_field(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
-                                     chunk=chunk or (256 if self.arch == "cpu" else 32))
+                                     chunk=chunk or (256 if self.arch == "cpu" else 32),
+                                     c1_normalised=sc.c1_units == "normalised")
         self.vol = self.grid.voxel_volume
         self.n_domain = self.grid.n_domain
         self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0

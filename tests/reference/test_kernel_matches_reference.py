@@ -9,14 +9,15 @@ from taichi_cov import reference as ref
 C_STAR = 10.0
 
 
-def _setup(rng, dtype, n_agents=3, h=0.1, scale=None):
+def _setup(rng, dtype, n_agents=3, h=0.1, scale=None, normalised=False):
     shape = (36, 34, 26)
     origin = np.array([-1.8, -1.7, 0.0])
     g0 = Grid(origin, [h] * 3, np.ones(shape, bool))
     cent = g0.centres()
     mask = (np.linalg.norm(cent, axis=-1) < 1.7) & (cent[..., 2] >= 0)
     grid = Grid(origin, [h] * 3, mask)
-    field = K.CoverageField(grid, C_STAR, n_agents, max_range=1.0, dtype=dtype, chunk=64, shell_scale=scale)
+    field = K.CoverageField(grid, C_STAR, n_agents, max_range=1.0, dtype=dtype, chunk=64, shell_scale=scale,
+                            c1_normalised=normalised)
     Q0 = np.where(mask, rng.uniform(0, 1.2 * C_STAR, shape), 0.0)
     field.load(Q0)
     Q0 = field.to_numpy()  # as stored (rounded to f32 where applicable)
@@ -33,10 +34,10 @@ def _setup(rng, dtype, n_agents=3, h=0.1, scale=None):
     return grid, field, Q0, p
 
 
-def _reference(grid, Q0, p, i, scale=None):
+def _reference(grid, Q0, p, i, scale=None, normalised=False):
     pts = grid.centres()[grid.mask]
     pose = ref.Pose(p[i, :3], p[i, K.P_YAW], p[i, K.P_PITCH])
-    sensor = ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU])
+    sensor = ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU], normalised)
     w = ref.augmentation_weight(pts, i, p[:, :3], p[:, K.P_R], p[:, K.P_BODY], (p[i, K.P_INNER], p[i, K.P_OUTER]),
                                 scale)
     return ref.footprint_integrals(pts, Q0[grid.mask], w, pose, sensor, C_STAR, 1.0)
@@ -56,11 +57,12 @@ def _kernel_integrals(out, p, i):
 def test_kernel_integrals_match_reference_on_random_cases(arch, seed, dtype, tol):
     rng = np.random.default_rng(seed)
     scale = None if seed % 2 == 0 else np.array([1.3, 0.8, 1.0])
-    grid, field, Q0, p = _setup(rng, dtype, scale=scale)
+    normalised = seed % 3 == 2
+    grid, field, Q0, p = _setup(rng, dtype, scale=scale, normalised=normalised)
     nb = [np.array([j for j in range(3) if j != i], dtype=np.int32) for i in range(3)]
     out = field.footprint_step(p, np.ones(3, bool), nb, dt=0.5)
     for i in range(3):
-        want = _reference(grid, Q0, p, i, scale)
+        want = _reference(grid, Q0, p, i, scale, normalised)
         got = _kernel_integrals(out, p, i)
         assert want["footprint_voxels"] > 100
         assert got["footprint_voxels"] == pytest.approx(want["footprint_voxels"], abs=2 if dtype == "f32" else 0)

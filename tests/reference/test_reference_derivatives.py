@@ -5,10 +5,11 @@ import pytest
 from taichi_cov import reference as ref
 
 
+@pytest.mark.parametrize("normalised", [False, True])
 @pytest.mark.parametrize("seed", range(5))
-def test_analytic_derivatives_match_finite_differences(seed):
+def test_analytic_derivatives_match_finite_differences(seed, normalised):
     rng = np.random.default_rng(seed)
-    sensor = ref.Sensor(rng.uniform(1, 3), rng.uniform(np.pi / 4, 1.5), rng.uniform(5, 50))
+    sensor = ref.Sensor(rng.uniform(1, 3), rng.uniform(np.pi / 4, 1.5), rng.uniform(5, 50), normalised)
     pos = rng.normal(size=3)
     yaw, pitch = rng.uniform(-np.pi, np.pi), rng.uniform(-0.5, 0.5)
     pose = ref.Pose(pos, yaw, pitch)
@@ -52,3 +53,13 @@ def test_sensing_vanishes_continuously_toward_the_apex():
     r = np.array([1e-1, 1e-2, 1e-3, 1e-4])
     S = ref.sensing(np.stack([r, 0 * r, 0 * r], 1), pose, sensor)
     assert np.all(np.diff(S) < 0) and S[-1] < 1e-6
+
+
+def test_normalised_c1_makes_the_footprint_independent_of_the_length_unit():
+    """With C_1 / R² the sensing quality of a scaled scene is unchanged (eq. 3a as printed is not)."""
+    pts = np.random.default_rng(1).uniform(-1, 1, (4000, 3))
+    pose = ref.Pose(np.zeros(3), 0.3)
+    for normalised, same in ((True, True), (False, False)):
+        a = ref.sensing(pts, pose, ref.Sensor(1.0, np.pi / 3, 50.0, normalised))
+        b = ref.sensing(pts * 100, ref.Pose(np.zeros(3), 0.3), ref.Sensor(100.0, np.pi / 3, 50.0 / 100 ** 2, normalised))
+        assert np.allclose(a, b) == same
