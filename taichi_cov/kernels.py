@@ -676,6 +676,7 @@ def footprint_boxes(grid: Grid, params: np.ndarray, active: np.ndarray) -> "tupl
 # ----------------------------------------------------------------------------- reuse across simulations
 
 POOL_PER_LAYOUT = 2  # idle fields kept per layout
+MAX_LAYOUTS_PER_PROCESS = 40  # Taichi 1.7 crashes after ~45-100 pointer-SNode fields in one process
 
 
 def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str, shell_scale, chunk: int,
@@ -713,8 +714,19 @@ def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dt
         field.load(np.zeros(grid.shape))
         field.grid = grid
         return field
+    rt = ti.lang.impl.get_runtime()
+    made = getattr(rt, "_taichi_cov_fields_made", (None, 0))
+    made = made if made[0] == id(rt.prog) else (id(rt.prog), 0)
+    if made[1] >= MAX_LAYOUTS_PER_PROCESS:
+        from .errors import SimulationError
+
+        raise SimulationError(
+            f"this process has built {made[1]} coverage fields of distinct layouts; Taichi 1.7 corrupts its memory "
+            f"beyond about {MAX_LAYOUTS_PER_PROCESS + 5} sparse fields per process. Run further layouts in a new "
+            "process (taichi-cov scale and compare do); simulations of one layout reuse their field")
     field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
                           update=update, c1_normalised=c1_normalised)
+    rt._taichi_cov_fields_made = (made[0], made[1] + 1)
     field._pool_key = key
     return field
 

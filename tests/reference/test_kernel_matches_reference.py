@@ -16,7 +16,7 @@ def _setup(rng, dtype, n_agents=3, h=0.1, scale=None, normalised=False):
     cent = g0.centres()
     mask = (np.linalg.norm(cent, axis=-1) < 1.7) & (cent[..., 2] >= 0)
     grid = Grid(origin, [h] * 3, mask)
-    field = K.CoverageField(grid, C_STAR, n_agents, max_range=1.0, dtype=dtype, chunk=64, shell_scale=scale,
+    field = K.acquire_field(grid, C_STAR, n_agents, max_range=1.0, dtype=dtype, chunk=64, shell_scale=scale,
                             c1_normalised=normalised)
     Q0 = np.where(mask, rng.uniform(0, 1.2 * C_STAR, shape), 0.0)
     field.load(Q0)
@@ -61,6 +61,7 @@ def test_kernel_integrals_match_reference_on_random_cases(arch, seed, dtype, tol
     grid, field, Q0, p = _setup(rng, dtype, scale=scale, normalised=normalised)
     nb = [np.array([j for j in range(3) if j != i], dtype=np.int32) for i in range(3)]
     out = field.footprint_step(p, np.ones(3, bool), nb, dt=0.5)
+    K.release_field(field)
     for i in range(3):
         want = _reference(grid, Q0, p, i, scale, normalised)
         got = _kernel_integrals(out, p, i)
