@@ -1,0 +1,45 @@
+"""`taichi-cov scale` times a grid of short runs and fits log-log slopes."""
+import json
+
+import pytest
+
+from taichi_cov.cli import main
+from taichi_cov.errors import ScenarioError
+from taichi_cov.studies import fit_slope, load_study
+
+
+def _study(tmp_path, extra="", steps=3):
+    p = tmp_path / "study.toml"
+    p.write_text(f'base = "hemisphere-10"\nsteps = {steps}\nradius = [20.0, 30.0]\nagents = [2]\n' + extra)
+    return p
+
+
+def test_scale_writes_csv_json_and_plots(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["scale", str(_study(tmp_path)), "--out", str(out)]) == 0
+    res = json.loads((out / "scale.json").read_text())
+    assert len(res["points"]) == 2
+    small, large = res["points"]
+    assert large["domain_voxels"] > 3 * small["domain_voxels"]
+    assert large["memory_bytes"] > 2 * small["memory_bytes"]
+    assert 0.8 < res["slopes"]["radius"]["memory_bytes"] < 1.2  # memory follows the domain volume
+    assert (out / "scale.csv").is_file() and (out / "scale_radius.png").stat().st_size > 0
+    assert "slope" in capsys.readouterr().out
+
+
+def test_fit_slope_recovers_a_power_law():
+    assert fit_slope([1, 2, 4, 8], [3, 12, 48, 192]) == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("extra,steps,field", [("", 0, "steps"), ('arch = ["tpu"]\n', 3, "arch"),
+                                               ("bogus = 1\n", 3, "bogus"), ('executor = "mpi"\n', 3, "executor")])
+def test_bad_study_values_are_refused(tmp_path, extra, steps, field):
+    with pytest.raises(ScenarioError, match=field):
+        load_study(_study(tmp_path, extra, steps))
+
+
+def test_scale_runs_on_ray_when_installed(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    assert main(["scale", str(_study(tmp_path, 'executor = "ray"\n')), "--out", str(out)]) == 0
+    assert len(json.loads((out / "scale.json").read_text())["points"]) == 2
