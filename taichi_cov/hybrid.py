@@ -9,7 +9,6 @@ The math lives in battery, deployment, partition, automaton, waypoints and geome
 from __future__ import annotations
 
 import math
-import time
 import weakref
 from dataclasses import replace
 
@@ -296,12 +295,7 @@ class HybridSupervisor:
                            r_others=sim.body[near].copy(), sensing_range=float(sim.R[i]), u_max=float(sim.u_max[i]),
                            yaw_rate_max=float(sim.yaw_rate_max[i]), yaw_gain=sc.automaton.yaw_gain,
                            r_z_fraction=sc.global_mode.r_z_fraction, slow_radius=2.0 * spec.u_max * sc.dt)
-        t0 = time.perf_counter()
-        c = self.trackers[i].command(view)
-        acc = sim.controller_time["tracker"]
-        acc[0] += time.perf_counter() - t0
-        acc[1] += 1
-        return sim._checked(self.tracker_names[i], c)
+        return sim.call_controller("tracker", self.tracker_names[i], self.trackers[i], view)
 
     # ------------------------------------------------------------------ global-coverage planning
     def _cube_grid(self, side: float) -> CubeGrid:

@@ -296,12 +296,7 @@ class Simulation:
             view = LocalView(i, self.time, self.pos[i].copy(), float(self.yaw[i]), a[i].copy(),
                              float(out[i, K.O_E] * self.vol), float(out[i, K.O_EAUG] * self.vol),
                              self.pos.copy(), self.voltage.copy(), self.scenario.agents[i])
-            t0 = _time.perf_counter()
-            c = self.local_laws[i].command(view)
-            acc = self.controller_time["local"]
-            acc[0] += _time.perf_counter() - t0
-            acc[1] += 1
-            return self._checked(self._law_names[i], c)
+            return self.call_controller("local", self._law_names[i], self.local_laws[i], view)
 
         if self.supervisor is not None:
             return self.supervisor.commands(out, local)
@@ -309,6 +304,15 @@ class Simulation:
         for i in np.flatnonzero(self.airborne):
             cmd[i] = local(int(i))
         return cmd
+
+    def call_controller(self, role: str, name: str, controller, view) -> np.ndarray:
+        """One timed, checked call of a plug-in's ``command``."""
+        t0 = _time.perf_counter()
+        c = controller.command(view)
+        acc = self.controller_time[role]
+        acc[0] += _time.perf_counter() - t0
+        acc[1] += 1
+        return self._checked(name, c)
 
     @staticmethod
     def _checked(name: str, c) -> np.ndarray:
