@@ -71,6 +71,15 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
     cp.add_argument("--force", action="store_true")
 
+    sw = sub.add_parser("sweep", help="one full run per seed, in fresh processes or on Ray")
+    sw.add_argument("scenario")
+    sw.add_argument("--seeds", required=True, help="comma-separated seeds, e.g. 0,1,2")
+    sw.add_argument("--executor", default="process", choices=["process", "ray"])
+    sw.add_argument("--workers", type=int, default=1, help="parallel processes for the process executor")
+    sw.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
+    sw.add_argument("--out", required=True)
+    sw.add_argument("--force", action="store_true")
+
     sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
     sc_.add_argument("study", help="study TOML (base, steps, radius, spacing, agents, arch, executor)")
     sc_.add_argument("--out", required=True)
@@ -204,6 +213,27 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    import json
+
+    from .results import prepare_out_dir
+    from .studies import run_sweep
+
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        raise TaichiCovError(f"--seeds = {args.seeds!r}: must be comma-separated integers >= 0") from None
+    if not seeds or min(seeds) < 0:
+        raise TaichiCovError(f"--seeds = {args.seeds!r}: must be comma-separated integers >= 0")
+    out = prepare_out_dir(args.out, args.force)
+    sums = run_sweep(args.scenario, seeds, args.executor, args.t_final, out, args.workers)
+    (out / "sweep.json").write_text(json.dumps([{"seed": s, **m} for s, m in zip(seeds, sums)], indent=2) + "\n")
+    for s, m in zip(seeds, sums):
+        print(f"seed {s}: error reduction {m['error_reduction']:.1%}, covered {m['covered_fraction']:.1%}, "
+              f"collisions {m['collisions']}, strandings {len(m.get('strandings', []))}")
+    return 0
+
+
 def _cmd_scale(args) -> int:
     from .studies import load_study, run_study
 
@@ -316,7 +346,7 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compare": _cmd_compare, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
+COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compare": _cmd_compare, "sweep": _cmd_sweep, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
             "export-domain": _cmd_export, "report": _cmd_report, "animate": _cmd_animate}
 
 

@@ -303,3 +303,47 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
     fig.savefig(out / "compare.png", dpi=110)
     plt.close(fig)
     return rows
+
+
+# ----------------------------------------------------------------------------- seed / parameter sweeps
+
+WALL_CLOCK_KEYS = ("wall_seconds", "real_time_factor", "controllers")
+
+
+def _sweep_one(scenario_path: str, seed: int, t_final: float | None, out_dir: str | None) -> dict:
+    from .simulation import Simulation
+
+    sc = load_scenario(scenario_path).with_overrides(seed=int(seed))
+    if t_final is not None:
+        sc = sc.with_overrides(t_final=float(t_final))
+    with Simulation(sc) as sim:
+        res = sim.run(sc.t_final)
+    if out_dir is not None:
+        res.save(Path(out_dir) / f"seed-{seed}", force=True, plots=False)
+    return res.summary
+
+
+def run_sweep(scenario: str, seeds: list[int], executor: str = "process", t_final: float | None = None,
+              out_dir: str | Path | None = None, workers: int = 1) -> list[dict]:
+    """One full run per seed; each in a fresh process ("process", ``workers`` at a time) or a Ray task."""
+    load_scenario(scenario)  # refuse a bad scenario before any work starts
+    out = None if out_dir is None else str(out_dir)
+    if executor == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise ScenarioError(str(scenario), "executor", "ray",
+                                "needs Ray installed (pip install 'taichi-cov[sweep]')") from None
+        ray.init(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
+        remote = ray.remote(_sweep_one)
+        return ray.get([remote.remote(str(scenario), s, t_final, out) for s in seeds])
+    if executor != "process":
+        raise ScenarioError(str(scenario), "executor", executor, 'must be "process" or "ray"')
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=_SPAWN) as ex:
+        return list(ex.map(_sweep_one, [str(scenario)] * len(seeds), seeds, [t_final] * len(seeds),
+                           [out] * len(seeds)))
+
+
+def comparable(summary: dict) -> dict:
+    """A summary without its wall-clock figures (what identical seeds must reproduce exactly)."""
+    return {k: v for k, v in summary.items() if k not in WALL_CLOCK_KEYS}
