@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 
 from taichi_cov.control import TrackerView
+from taichi_cov.kinematics import wrap_angle  # re-exported for plug-in authors
 
 from taichi_cov.reference import rotation
 
@@ -162,10 +163,6 @@ def tracker_velocity(p_i, p_target, others, r_i: float, r_others, R_i: float, R_
     return -g * (float(u_max) * scale / n)  # eq. 55 (world frame, before R_1^{-1})
 
 
-def wrap_angle(a: float) -> float:
-    """Wrap an angle to (−π, π]."""
-    w = float(np.mod(a + np.pi, 2.0 * np.pi) - np.pi)
-    return np.pi if w == -np.pi else w
 
 
 def yaw_command(psi: float, psi_target: float, gain: float, rate_max: float) -> float:

@@ -26,6 +26,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .kinematics import wrap_angle  # re-exported: guards take wrapped yaw errors
+
 TWO_PI = 2.0 * math.pi
 
 
@@ -40,10 +42,6 @@ class Mode(enum.IntEnum):
     GROUND = 5  #: on the pad at O (landed, battery swap, waiting); outside the paper's automaton
 
 
-def wrap_angle(a: float) -> float:
-    """a wrapped to (-π, π]."""
-    w = math.remainder(a, TWO_PI)  # in [-π, π]
-    return math.pi if w == -math.pi else w
 
 
 @dataclass(frozen=True)

@@ -56,12 +56,9 @@ def _shell_radii(R_D: float, R_cr: float, n: int) -> tuple[float, ...]:
 
     Eq. 35–36 in the closed form R_rho^3 = R_D^3 - rho (R_D^3 - R_cr^3)/(n - 1) that satisfies eq. 34.
     """
-    if n < 2:
-        raise ValueError(f"n = {n!r} is out of range; allowed: >= 2 (one core and at least one shell)")
-    if not (0.0 <= R_cr <= R_D):
-        raise ValueError(f"R_cr = {R_cr!r} is out of range; allowed: 0 <= R_cr <= R_D = {R_D!r}")
-    d = (R_D**3 - R_cr**3) / (n - 1)  # common shell volume / (2π/3), eq. 34
-    return tuple(float(np.cbrt(R_D**3 - rho * d)) for rho in range(1, n - 1))  # eq. 35 (rho = 1), 36
+    from geometry.shells import shell_radii
+
+    return tuple(float(r) for r in shell_radii(R_D, R_cr, n))
 
 
 def power_critical(voltages: ArrayLike, v_cutoff: float, airborne: ArrayLike) -> int:

@@ -47,15 +47,6 @@ class TimeSeries:
                 "voltage": np.asarray(self.voltage).reshape(-1, self.n_agents)}
 
 
-def crossing_times(t: np.ndarray, values: np.ndarray, thresholds) -> dict[str, float | None]:
-    """First time each threshold is reached (None if never)."""
-    out: dict[str, float | None] = {}
-    for thr in thresholds:
-        hit = np.flatnonzero(values >= thr)
-        out[f"{thr:g}"] = float(t[hit[0]]) if len(hit) else None
-    return out
-
-
 def prepare_out_dir(path: str | Path, force: bool = False) -> Path:
     """Create the results folder; refuse a non-empty existing one unless ``force``."""
     p = Path(path)

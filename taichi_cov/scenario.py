@@ -415,14 +415,7 @@ def _validate_placement(sc: Scenario) -> None:
 
 def to_toml(sc: Scenario) -> str:
     """The resolved scenario as TOML (angles back in degrees), loadable by :func:`load_scenario`."""
-    def val(v: Any) -> str:
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, (tuple, list)):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(float(v)) if isinstance(v, float) else str(v)
+    val = _toml_value
 
     lines = [f"name = {val(sc.name)}", f"description = {val(sc.description)}", f"seed = {sc.seed}",
              f"protocol = {val(sc.protocol)}", f"dtype = {val(sc.dtype)}", ""]

@@ -21,7 +21,7 @@ from .automaton import Mode
 from .control import LocalView
 from .domain import build_domain, build_grid
 from .errors import PluginError, ScenarioError, SimulationError
-from .kinematics import euler_rates, saturate, wrap_angle, world_velocity
+from .kinematics import euler_rates, rotation_batch, saturate, wrap_angle, world_velocity
 from .plugins import build as build_plugin
 from .results import RunResult, TimeSeries
 from .scenario import Scenario
@@ -273,20 +273,14 @@ class Simulation:
 
     def local_integrals(self, out: np.ndarray) -> np.ndarray:
         """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6)."""
-        n = len(out)
         A = out[:, K.O_AX:K.O_AZ + 1]
-        cy, sy = np.cos(self.yaw), np.sin(self.yaw)
-        cp, sp = np.cos(self.pitch), np.sin(self.pitch)
+        cp = np.cos(self.pitch)
         cf, sf = np.cos(self.roll), np.sin(self.roll)
-        from .kinematics import rotation_batch
-
-        body = np.einsum("nji,nj->ni", rotation_batch(self.roll, self.pitch, self.yaw), A)  # R_1ᵀ A
-        a = np.zeros((n, 6))
+        a = np.zeros((len(out), 6))
         a[:, 0] = out[:, K.O_A0]
-        a[:, 1:4] = body
+        a[:, 1:4] = np.einsum("nji,nj->ni", rotation_batch(self.roll, self.pitch, self.yaw), A)  # R_1ᵀ A
         a[:, 4] = out[:, K.O_AYAW] * sf / cp + out[:, K.O_APITCH] * cf  # eq. 20
         a[:, 5] = out[:, K.O_AYAW] * cf / cp - out[:, K.O_APITCH] * sf  # eq. 21
-        del cy, sy, sp
         return a * self.vol
 
     def _commands(self, out: np.ndarray) -> np.ndarray:
@@ -344,6 +338,12 @@ class Simulation:
         """
         new = np.where(self.airborne[:, None], self.domain.clamp(new, 0.0), self.pos)
         air = np.flatnonzero(self.airborne)
+        if len(air) < 2:
+            return new
+        d = np.linalg.norm(new[air, None, :] - new[None, air, :], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        if np.all(d > self.body[air, None] + self.body[None, air]):
+            return new  # the usual case: nobody too close, no per-pair Python loop
         for attempt in range(len(air) + 2):
             bad = False
             for ii, i in enumerate(air):
