@@ -16,6 +16,7 @@ Deviations from the paper, each documented where it is applied:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -117,6 +118,9 @@ def _pair_terms(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind):
 
 def _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind):
     """ν_i and ∂ν_i/∂p_i."""
+    if len(others) == 0:  # no neighbour: ν_i = V_i0 (eq. 52), the same numbers as the general path
+        e = np.asarray(p_i, dtype=np.float64).reshape(3) - np.asarray(p_target, dtype=np.float64).reshape(3)
+        return float(e @ e), 2.0 * e
     p_i, p_t, diff, d, c4, q, s, ds = _pair_terms(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
     e = p_i - p_t
     nu = float(e @ e + np.sum(s * q * q))  # ν_i = V_i0 (eq. 52) + Σ_j σ_ij q_ij²
@@ -155,10 +159,11 @@ def tracker_velocity(p_i, p_target, others, r_i: float, r_others, R_i: float, R_
     The direction is taken from ∇ν_i, parallel to ∇V_i (dV/dν > 0) but free of underflow.
     """
     nu, g = _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
-    n = float(np.linalg.norm(g))
-    if not np.isfinite(n) or n < GRAD_EPS:
+    n = math.sqrt(float(g @ g))
+    if not math.isfinite(n) or n < GRAD_EPS:
         return np.zeros(3)
-    dist = float(np.linalg.norm(np.asarray(p_i, float) - np.asarray(p_target, float)))
+    e = np.asarray(p_i, float).reshape(3) - np.asarray(p_target, float).reshape(3)
+    dist = math.sqrt(float(e @ e))
     scale = 1.0 if slow_radius <= 0.0 else min(1.0, dist / slow_radius)
     return -g * (float(u_max) * scale / n)  # eq. 55 (world frame, before R_1^{-1})
 

@@ -92,10 +92,26 @@ class CubeGrid:
         sums.
         """
         q = self._check(Qhat, "Qhat")
+        return self.weights_on_domain(q[self.labels >= 0], c_star)
+
+    def weights_on_domain(self, qhat: np.ndarray, c_star: float) -> np.ndarray:
+        """As :meth:`weights`, from Q̂ at the domain voxels only (in the grid's C order, ``grid.mask``)."""
         c_star = float(c_star)
         if not math.isfinite(c_star) or c_star <= 0:
             raise ValueError(f"c_star must be a finite number > 0, got {c_star!r}")
-        capped = self.cube_sums(np.minimum(c_star, q))  # eq. 48, first term
-        inside = self.labels >= 0
-        short = np.bincount(self.labels[inside], weights=(q[inside] < c_star).astype(np.float64), minlength=self.n_cubes)
+        q = np.asarray(qhat, dtype=np.float64).reshape(-1)
+        lab = self.domain_labels
+        if q.shape != lab.shape:
+            raise ValueError(f"qhat must have one value per domain voxel ({lab.size}), got {q.size}")
+        capped = np.bincount(lab, weights=np.minimum(c_star, q), minlength=self.n_cubes) * self.voxel_volume  # eq. 48
+        short = np.bincount(lab, weights=(q < c_star).astype(np.float64), minlength=self.n_cubes)
         return np.where(short == 0, np.inf, capped)  # eq. 48, delta term
+
+    @property
+    def domain_labels(self) -> np.ndarray:
+        """Cube index of each domain voxel, in the grid's C order."""
+        lab = self.__dict__.get("_domain_labels")
+        if lab is None:
+            lab = self.labels[self.labels >= 0]
+            object.__setattr__(self, "_domain_labels", lab)
+        return lab

@@ -66,3 +66,31 @@ class Grid:
         out = np.zeros(len(idx), dtype=bool)
         out[ok] = self.mask[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
         return out
+
+    def domain_order(self) -> np.ndarray:
+        """int64 array of the grid's shape: each domain voxel's position in ``mask`` order (C order), −1 outside."""
+        order = self.__dict__.get("_domain_order")
+        if order is None:
+            order = np.full(self.shape, -1, dtype=np.int64)
+            order[self.mask] = np.arange(int(self.mask.sum()))
+            order.flags.writeable = False
+            object.__setattr__(self, "_domain_order", order)
+        return order
+
+    def domain_voxels_in_ball(self, centre, radius: float) -> np.ndarray:
+        """Ascending positions (in ``mask`` order) of the domain voxels whose centre is within ``radius`` of ``centre``.
+
+        Visits only the ball's bounding box of voxels, so the cost follows the ball, not the grid.
+        """
+        c = np.asarray(centre, dtype=np.float64).reshape(3)
+        r = float(radius)
+        if not r >= 0:
+            return np.zeros(0, dtype=np.int64)
+        lo = np.maximum(np.floor((c - r - self.origin) / self.spacing).astype(np.int64), 0)
+        hi = np.minimum(np.ceil((c + r - self.origin) / self.spacing).astype(np.int64) + 1, self.shape)
+        if np.any(hi <= lo):
+            return np.zeros(0, dtype=np.int64)
+        ax = [self.origin[d] + (np.arange(lo[d], hi[d]) + 0.5) * self.spacing[d] - c[d] for d in range(3)]
+        d2 = ax[0][:, None, None] ** 2 + ax[1][None, :, None] ** 2 + ax[2][None, None, :] ** 2
+        sub = self.domain_order()[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        return sub[(d2 <= r * r) & (sub >= 0)]

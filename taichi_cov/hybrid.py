@@ -106,6 +106,7 @@ class HybridSupervisor:
         self._cubes: dict[float, CubeGrid] = {}
         self._centres = None
         self._rho_grid = None
+        self._q_domain = None  # Q at the domain voxels, valid within one commands() call
         self.partition = None
         self.last_speed = np.zeros(n)
         sim.airborne[:] = False
@@ -225,6 +226,7 @@ class HybridSupervisor:
         n = sc.n_agents
         cmd = np.zeros((n, 4))
         vol = sim.vol
+        self._q_domain = None
         for i in np.flatnonzero(sim.airborne):
             i = int(i)
             mode = Mode(int(sim.mode[i]))
@@ -249,6 +251,7 @@ class HybridSupervisor:
             self.watchdog_replans += 1
             for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL)):
                 self._plan_global(int(i), exclude_current=True)
+        self._q_domain = None
         return cmd
 
     def _dist_to_target(self, i: int, mode: Mode) -> float:
@@ -303,23 +306,32 @@ class HybridSupervisor:
             self._cubes[side] = CubeGrid.build(self.sim.grid, side)
         return self._cubes[side]
 
-    def augmented_map(self, i: int, Q: np.ndarray) -> np.ndarray:
-        """Q̂_i on the grid: Q, raised to C* in the avoidance balls and outside i's subdomain."""
-        sim = self.sim
+    def _domain_index(self):
+        """Domain voxel centres (grid.mask order) and their shell norms (computed once)."""
         if self._centres is None:
+            sim = self.sim
             self._centres = sim.grid.centres()[sim.grid.mask]
             self._rho_grid = shell_norm(sim.domain, self._centres)
-        pts = self._centres
-        keep = np.ones(len(pts), dtype=bool)
-        for j in np.flatnonzero(sim.airborne):
-            if j != i:  # avoidance ball of eq. 24, radius R_i + r_i + r_j
-                keep &= np.linalg.norm(pts - sim.pos[j], axis=1) > sim.R[i] + sim.body[i] + sim.body[j]
+        return self._centres, self._rho_grid
+
+    def _coverage_on_domain(self) -> np.ndarray:
+        """Q at the domain voxels (grid.mask order), read from the field once per ``commands`` call."""
+        if self._q_domain is None:
+            self._q_domain = self.sim.coverage[self.sim.grid.mask]
+        return self._q_domain
+
+    def augmented_map(self, i: int, q: np.ndarray) -> np.ndarray:
+        """Q̂_i at the domain voxels (grid.mask order): Q, raised to C* in the avoidance balls of the
+        other airborne agents (eq. 24, radius R_i + r_i + r_j) and outside i's subdomain."""
+        sim = self.sim
+        _, rho = self._domain_index()
         inner, outer = sim.shell[i]
-        keep &= (self._rho_grid > inner) & (self._rho_grid <= outer)
-        Qhat = np.full(sim.grid.shape, sim.scenario.c_star, dtype=np.float64)
-        vals = Q[sim.grid.mask]
-        Qhat[sim.grid.mask] = np.where(keep, vals, np.maximum(vals, sim.scenario.c_star))
-        return Qhat
+        keep = (rho > inner) & (rho <= outer)
+        for j in np.flatnonzero(sim.airborne):
+            if j != i:
+                keep[sim.grid.domain_voxels_in_ball(sim.pos[j], sim.R[i] + sim.body[i] + sim.body[j])] = False
+        c_star = sim.scenario.c_star
+        return np.where(keep, q, np.maximum(q, c_star))
 
     def _plan_global(self, i: int, exclude_current: bool = False) -> None:
         """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
@@ -327,9 +339,9 @@ class HybridSupervisor:
         self.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
-        Q = sim.coverage
-        Qhat = self.augmented_map(i, Q)
-        w = cubes.weights(Qhat, sc.c_star)  # eq. 48
+        centres, _ = self._domain_index()
+        qhat = self.augmented_map(i, self._coverage_on_domain())
+        w = cubes.weights_on_domain(qhat, sc.c_star)  # eq. 48
         rho_c = shell_norm(sim.domain, cubes.centroids)
         inner, outer = sim.shell[i]
         allowed = (rho_c > inner) & (rho_c <= outer)
@@ -344,9 +356,9 @@ class HybridSupervisor:
             return
         self.cube[i] = j
         self.target[i] = sim.domain.clamp(cubes.centroids[j][None, :], float(sim.body[i]))[0]
-        near = np.linalg.norm(self._centres - self.target[i], axis=1) < spec.sensing_range
+        near = sim.grid.domain_voxels_in_ball(self.target[i], spec.sensing_range)  # arrival_yaw keeps r < R_i
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
-        self.target_yaw[i] = arrival_yaw(self._centres[near], Qhat[sim.grid.mask][near], sc.c_star, self.target[i],
+        self.target_yaw[i] = arrival_yaw(centres[near], qhat[near], sc.c_star, self.target[i],
                                          sensor, default=float(sim.yaw[i]))
 
     # ------------------------------------------------------------------ after the move

@@ -96,6 +96,32 @@ def sensing_with_gradient(points: np.ndarray, pose: Pose, sensor: Sensor):
     return S, grad_p, dS_dC2 * dc2_dyaw, dS_dC2 * dc2_dpitch
 
 
+def sensing_over_headings(points: np.ndarray, position, yaws, sensor: Sensor) -> np.ndarray:
+    """S_i (eq. 5) at each point for a level pose at each heading in ``yaws``: shape (len(yaws), n).
+
+    The same equations as :func:`sensing` with Θ = Φ = 0; c_1i and the unit vectors do not depend
+    on Ψ, so they are computed once (eq. 51's grid search over headings needs only this).
+    """
+    P = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    d = P - np.asarray(position, dtype=np.float64).reshape(3)
+    r2 = np.einsum("ij,ij->i", d, d)
+    r = np.sqrt(r2)
+    R2 = sensor.sensing_range ** 2
+    small = sensor.mu * r2 < 1.0
+    c1 = np.where(small, r2 * (sensor.mu * R2 - 1.0), R2 - r2)  # eq. 3a
+    if sensor.c1_normalised:
+        c1 = c1 / R2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(r[:, None] > 0, d / np.where(r > 0, r, 1.0)[:, None], 0.0)
+    psi = np.atleast_1d(np.asarray(yaws, dtype=np.float64))
+    c = np.clip(np.cos(psi)[:, None] * u[None, :, 0] + np.sin(psi)[:, None] * u[None, :, 1], -1.0, 1.0)
+    c2 = sensor.half_angle - np.arccos(c)  # eq. 3b, 4
+    inside = (c1 > 0)[None, :] & (c2 > 0) & (r > 0)[None, :]
+    C1 = np.where(inside, c1[None, :], 0.0)
+    C2 = np.where(inside, c2, 0.0)
+    return np.where(inside, C1 * C2 / np.where(inside, C1 + C2, 1.0), 0.0)  # eq. 5
+
+
 def h(w: np.ndarray) -> np.ndarray:
     """h(w) = max{0, w}³ (eq. 8)."""
     return np.maximum(0.0, w) ** 3

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from .reference import Pose, Sensor, h1, sensing
+from .reference import Pose, Sensor, h1, sensing, sensing_over_headings
 
 
 def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float) -> float:
@@ -80,14 +80,14 @@ def arrival_yaw(points, Qhat_at_points, c_star: float, p_star, sensor: Sensor, n
     if len(P) == 0:
         return float(default)
     grid = -np.pi + 2.0 * np.pi * np.arange(n_yaw) / n_yaw
-    vals = np.array([arrival_objective(g, P, w, ps, sensor) for g in grid])  # eq. 51 on the grid
+    vals = sensing_over_headings(P, ps, grid, sensor) @ w  # eq. 51 on the grid, all headings at once
     k = int(np.argmax(vals))
     best, best_val = float(grid[k]), float(vals[k])
     if not best_val > 0.0:
         return float(default)
     step = 2.0 * np.pi / n_yaw
-    res = minimize_scalar(lambda a: -arrival_objective(a, P, w, ps, sensor), bounds=(best - step, best + step),
-                          method="bounded", options={"xatol": 1e-4})
+    res = minimize_scalar(lambda a: -float(sensing_over_headings(P, ps, a, sensor)[0] @ w),
+                          bounds=(best - step, best + step), method="bounded", options={"xatol": 1e-4})
     if res.success and -res.fun > best_val:
         best = float(res.x)
     w_ = float(np.mod(best + np.pi, 2.0 * np.pi) - np.pi)

@@ -63,3 +63,20 @@ def test_normalised_c1_makes_the_footprint_independent_of_the_length_unit():
         a = ref.sensing(pts, pose, ref.Sensor(1.0, np.pi / 3, 50.0, normalised))
         b = ref.sensing(pts * 100, ref.Pose(np.zeros(3), 0.3), ref.Sensor(100.0, np.pi / 3, 50.0 / 100 ** 2, normalised))
         assert np.allclose(a, b) == same
+
+
+@pytest.mark.parametrize("normalised", [False, True])
+def test_sensing_over_headings_equals_sensing_at_each_heading(normalised):
+    """The batched-heading S of eq. 5 (used by eq. 51's search) is the reference S, heading by heading."""
+    rng = np.random.default_rng(7)
+    pos = rng.uniform(-1, 1, 3)
+    pts = pos + rng.uniform(-2.5, 2.5, (3000, 3))
+    pts[0] = pos  # r = 0 is outside the footprint
+    sensor = ref.Sensor(2.0, 0.9, 50.0, normalised)
+    yaws = rng.uniform(-np.pi, np.pi, 9)
+    got = ref.sensing_over_headings(pts, pos, yaws, sensor)
+    assert got.shape == (9, 3000)
+    for k, psi in enumerate(yaws):
+        want = ref.sensing(pts, ref.Pose(pos, float(psi)), sensor)
+        assert np.count_nonzero(want) > 60
+        np.testing.assert_allclose(got[k], want, rtol=1e-12, atol=1e-15)

@@ -220,3 +220,16 @@ def test_domains_are_frozen_and_reject_unknown_keywords():
     with pytest.raises(TypeError):
         dom.make_grid(0.1, padding=1)  # type: ignore[call-arg]
     assert "hemisphere" in dom.describe() and "cuboid" in Cuboid((1, 2, 3)).describe()
+
+
+def test_domain_voxels_in_ball_match_a_full_scan():
+    """The bounding-box ball query returns exactly the domain voxels a brute-force scan finds, in mask order."""
+    grid = Hemisphere(radius=6.0).make_grid(0.5)
+    pts = grid.centres()[grid.mask]
+    rng = np.random.default_rng(3)
+    for centre, radius in [(rng.uniform(-7, 7, 3), rng.uniform(0.3, 4.0)) for _ in range(25)] + [((0, 0, 0), 20.0),
+                                                                                               ((50, 0, 0), 1.0)]:
+        want = np.flatnonzero(np.sum((pts - np.asarray(centre)) ** 2, axis=1) <= radius ** 2)
+        got = grid.domain_voxels_in_ball(centre, radius)
+        assert np.array_equal(got, want)
+    assert grid.domain_voxels_in_ball((0, 0, 1), 20.0).size == grid.n_domain
