@@ -71,14 +71,16 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
     cp.add_argument("--force", action="store_true")
 
-    sw = sub.add_parser("sweep", help="one full run per seed, in fresh processes or on Ray")
-    sw.add_argument("scenario")
-    sw.add_argument("--seeds", required=True, help="comma-separated seeds, e.g. 0,1,2")
-    sw.add_argument("--executor", default="process", choices=["process", "ray"])
-    sw.add_argument("--workers", type=int, default=1, help="parallel processes for the process executor")
-    sw.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
-    sw.add_argument("--out", required=True)
-    sw.add_argument("--force", action="store_true")
+    sw = sub.add_parser("sweep", help="parameter sweep: every combination of a sweep file's parameter values "
+                        "times its seeds, in local processes or as Ray tasks, gathered into one table")
+    sw.add_argument("sweep", help="sweep TOML (scenario, seeds, t_final, arch, workers, cpus_per_task, [parameters])")
+    sw.add_argument("--backend", default="local", choices=["local", "ray"],
+                    help="local: `workers` processes on this machine (default); ray: one Ray task per run")
+    sw.add_argument("--address", default=None,
+                    help="Ray cluster address for ray.init(address=...); default: start a local Ray")
+    sw.add_argument("--out", default=None, help="sweep folder (default runs/<sweep file name>); "
+                    "re-running into it skips the runs already done")
+    sw.add_argument("--force", action="store_true", help="start over: run every point again, overwrite the tables")
 
     sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
     sc_.add_argument("study", help="study TOML (base, steps, radius, spacing, agents, arch, executor)")
@@ -214,24 +216,17 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    import json
+    from .studies import format_sweep_table, load_sweep, run_sweep
 
-    from .results import prepare_out_dir
-    from .studies import run_sweep
-
-    try:
-        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
-    except ValueError:
-        raise TaichiCovError(f"--seeds = {args.seeds!r}: must be comma-separated integers >= 0") from None
-    if not seeds or min(seeds) < 0:
-        raise TaichiCovError(f"--seeds = {args.seeds!r}: must be comma-separated integers >= 0")
-    out = prepare_out_dir(args.out, args.force)
-    sums = run_sweep(args.scenario, seeds, args.executor, args.t_final, out, args.workers)
-    (out / "sweep.json").write_text(json.dumps([{"seed": s, **m} for s, m in zip(seeds, sums)], indent=2) + "\n")
-    for s, m in zip(seeds, sums):
-        print(f"seed {s}: error reduction {m['error_reduction']:.1%}, covered {m['covered_fraction']:.1%}, "
-              f"collisions {m['collisions']}, strandings {len(m.get('strandings', []))}")
-    return 0
+    spec = load_sweep(args.sweep)
+    out = Path(args.out or Path("runs") / Path(args.sweep).stem)
+    rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
+                     log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+    print(format_sweep_table(rows))
+    count = {s: sum(r["status"] == s for r in rows) for s in ("ok", "skipped", "failed")}
+    print(f"{len(rows)} runs: {count['ok']} ok, {count['skipped']} skipped (results already in {out}), "
+          f"{count['failed']} failed; table in {out / 'sweep.csv'}")
+    return 1 if count["failed"] else 0
 
 
 def _cmd_scale(args) -> int:
