@@ -54,7 +54,7 @@ class CubeGrid:
         centroids = sums / counts[:, None]  # shifted centroid of the truncated cube
         ijk = np.stack(np.unravel_index(used, tuple(n_cubes)), axis=1)
         cube_centres = grid.origin + (ijk + 0.5) * side
-        return cls(
+        cubes = cls(
             labels=labels,
             centroids=centroids,
             volumes=counts * grid.voxel_volume,
@@ -63,6 +63,9 @@ class CubeGrid:
             side=side,
             voxel_volume=grid.voxel_volume,
         )
+        pts.flags.writeable = False
+        object.__setattr__(cubes, "_centres", pts)  # domain voxel centres, for truncated_centroids
+        return cubes
 
     @property
     def n_cubes(self) -> int:
@@ -106,6 +109,32 @@ class CubeGrid:
         capped = np.bincount(lab, weights=np.minimum(c_star, q), minlength=self.n_cubes) * self.voxel_volume  # eq. 48
         short = np.bincount(lab, weights=(q < c_star).astype(np.float64), minlength=self.n_cubes)
         return np.where(short == 0, np.inf, capped)  # eq. 48, delta term
+
+    def truncated_centroids(self, keep: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+        """Cubes truncated further to the domain voxels marked in ``keep`` (one bool per domain voxel,
+        ``grid.mask`` order): the centroid of each truncated cube (N_c, 3) and whether it is non-empty (N_c,).
+
+        The paper shifts W^j to the centroid of D^j ∩ D; this applies the same rule to D^j ∩ D_i.
+        Empty cubes get their untruncated centroid (they are never candidates).
+        """
+        k = np.asarray(keep, dtype=bool).reshape(-1)
+        lab = self.domain_labels
+        if k.shape != lab.shape:
+            raise ValueError(f"keep must have one value per domain voxel ({lab.size}), got {k.size}")
+        lab_k = lab[k]
+        counts = np.bincount(lab_k, minlength=self.n_cubes)
+        pts = self._domain_centres()[k]
+        sums = np.stack([np.bincount(lab_k, weights=pts[:, d], minlength=self.n_cubes) for d in range(3)], axis=1)
+        nonempty = counts > 0
+        out = self.centroids.copy()
+        out[nonempty] = sums[nonempty] / counts[nonempty, None]
+        return out, nonempty
+
+    def _domain_centres(self) -> np.ndarray:
+        pts = self.__dict__.get("_centres")
+        if pts is None:
+            raise ValueError("this CubeGrid was not built from a grid (no voxel centres)")
+        return pts
 
     @property
     def domain_labels(self) -> np.ndarray:

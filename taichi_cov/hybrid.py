@@ -339,23 +339,27 @@ class HybridSupervisor:
         self.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
-        centres, _ = self._domain_index()
+        centres, rho = self._domain_index()
         qhat = self.augmented_map(i, self._coverage_on_domain())
-        w = cubes.weights_on_domain(qhat, sc.c_star)  # eq. 48
-        rho_c = shell_norm(sim.domain, cubes.centroids)
+        w = cubes.weights_on_domain(qhat, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
         inner, outer = sim.shell[i]
-        allowed = (rho_c > inner) & (rho_c <= outer)
+        g = sc.global_mode
+        if g.waypoint_cubes == "subdomain":  # W^j: centroid of D^j ∩ D_i (README deviation 16)
+            W, allowed = cubes.truncated_centroids((rho > inner) & (rho <= outer))
+        else:  # W^j: centroid of D^j ∩ D, a candidate when it lies in D_i
+            W = cubes.centroids
+            rho_c = shell_norm(sim.domain, W)
+            allowed = (rho_c > inner) & (rho_c <= outer)
         if exclude_current and self.cube[i] >= 0:
             allowed[self.cube[i]] = False
-        g = sc.global_mode
-        j = choose_waypoint(sim.pos[i], cubes.centroids, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
+        j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
         if j < 0:  # nothing left to cover in this subdomain: hold position
             self.target[i] = sim.pos[i].copy()
             self.target_yaw[i] = float(sim.yaw[i])
             self.cube[i] = -1
             return
         self.cube[i] = j
-        self.target[i] = sim.domain.clamp(cubes.centroids[j][None, :], float(sim.body[i]))[0]
+        self.target[i] = sim.domain.clamp(W[j][None, :], float(sim.body[i]))[0]
         near = sim.grid.domain_voxels_in_ball(self.target[i], spec.sensing_range)  # arrival_yaw keeps r < R_i
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
         self.target_yaw[i] = arrival_yaw(centres[near], qhat[near], sc.c_star, self.target[i],

@@ -52,6 +52,8 @@ INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
 BOX_SLACK = 1e-9
 #: the cheap cone test uses cos α minus this, so it never rejects a voxel the exact test keeps
 COS_SLACK = 1e-6
+#: sin² φ below which the angular derivatives are zero (the reference's SIN_PHI_EPS, squared)
+SIN2_EPS = 1e-18
 
 # per-agent constants written by the prologue (columns of ``ag``)
 A_X, A_HX, A_DYAW, A_DPITCH, A_CT, A_ALPHA, A_MU, A_R, A_BODY, A_INNER, A_OUTER, A_COS = (
@@ -478,8 +480,10 @@ class CoverageField:
             R = real(R64)
             R2 = R * R
             muk = mu * R2 - 1
-            inner = real(self.ag[a, A_INNER])
-            outer = real(self.ag[a, A_OUTER])
+            inner64 = self.ag[a, A_INNER]
+            outer64 = self.ag[a, A_OUTER]
+            inner2 = real(inner64 * ti.abs(inner64))  # ρ ≤ inner ⇔ ρ² ≤ inner·|inner| (ρ ≥ 0)
+            outer2 = real(outer64 * ti.abs(outer64))
             nn = self.agi[a, G_NNBR]
             klo = self.agi[a, G_LO + 2]
             khi = klo + self.agi[a, G_DIM + 2] - 1
@@ -558,29 +562,27 @@ class CoverageField:
                                     gz = s1 * dz
                                     gyaw = real(0.0)
                                     gpitch = real(0.0)
-                                    sphi = ti.sqrt(ti.max(real(0.0), 1 - c * c))
-                                    if sphi > 1e-9:
-                                        isp = 1 / sphi
-                                        ux = dx * ir
-                                        uy = dy * ir
-                                        uz = dz * ir
-                                        f = s2 * ir * isp
-                                        gx -= f * (hx - c * ux)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
-                                        gy -= f * (hy - c * uy)
-                                        gz -= f * (hz - c * uz)
-                                        gyaw = s2 * (ux * yx + uy * yy) * isp
-                                        gpitch = s2 * (ux * tx + uy * ty + uz * tz) * isp
+                                    q2 = r2 - dot * dot  # r² sin² φ
+                                    if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
+                                        f = s2 / ti.sqrt(q2)  # s2 / (r sin φ)
+                                        cr = c * ir
+                                        gx -= f * (hx - cr * dx)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
+                                        gy -= f * (hy - cr * dy)
+                                        gz -= f * (hz - cr * dz)
+                                        gyaw = f * (dx * yx + dy * yy)  # (∂c/∂Ψ)/sin φ = (û·∂x̂/∂Ψ)/sin φ
+                                        gpitch = f * (dx * tx + dy * ty + dz * tz)
                                     # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
                                     pz = real(pz64)
-                                    rho = real(0.0)
+                                    rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
                                     if ti.static(self.use_scale):
                                         ss = ti.static(self.shell_scale)
                                         rho = ti.max(ti.abs(px) * real(ss[0]), ti.abs(py) * real(ss[1]),
                                                      ti.abs(pz) * real(ss[2]))
+                                        rho2 = rho * rho
                                     else:
-                                        rho = ti.sqrt(px * px + py * py + pz * pz)
+                                        rho2 = px * px + py * py + pz * pz
                                     weight = ti.f64(1.0)
-                                    if rho <= inner or rho > outer:
+                                    if rho2 <= inner2 or rho2 > outer2:
                                         weight = 0.0
                                     else:
                                         for l in range(nrow):

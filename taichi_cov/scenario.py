@@ -84,6 +84,9 @@ class GlobalSpec:
     lambda1: float = 2.7e5  #: Λ_i1
     gamma: tuple[float, float, float, float] = (7.8e-3,) * 4  #: γ_i1..γ_i4 of eq. 49
     r_z_fraction: float = 0.5  #: R_z = r_i + r_j + fraction · (R_i − r_i − r_j), steepness of σ_ij
+    #: "subdomain": cubes truncated at ∂D and at agent i's shell, W^j their centroids (README deviation 16);
+    #: "domain": cubes truncated at ∂D only, candidates those whose centroid lies in the shell
+    waypoint_cubes: str = "subdomain"
 
 
 @dataclass(frozen=True)
@@ -364,6 +367,8 @@ def validate(sc: Scenario) -> None:
     for k, v in enumerate(g.gamma):
         _check(v > 0, s, f"global.gamma[{k}]", v, "must be > 0 (eq. 49)")
     _check(0 < g.r_z_fraction < 1, s, "global.r_z_fraction", g.r_z_fraction, "must satisfy 0 < value < 1")
+    _check(g.waypoint_cubes in ("subdomain", "domain"), s, "global.waypoint_cubes", g.waypoint_cubes,
+           'must be "subdomain" or "domain"')
     _validate_placement(sc)
     if sc.protocol == "hybrid":
         _validate_energy(sc)

@@ -123,6 +123,7 @@ class Simulation:
         self._next_log = 0.0
         self._fraction_hist: list[tuple[float, float, float]] = []
         self.wall_seconds = 0.0
+        self.kernel_seconds = 0.0  # wall time inside footprint_step (the Taichi launch and its I/O)
         self._log()
         if sc.snapshot_every:
             self._snapshot()
@@ -237,7 +238,9 @@ class Simulation:
             p[:, K.P_OUTER] = self.shell[:, 1]
         active = self.airborne.copy()
         nbrs = self._neighbours()
+        t_k = _time.perf_counter()
         out = self.field.footprint_step(p, active, nbrs, self.dt)
+        self.kernel_seconds += _time.perf_counter() - t_k
         self.integrals = out
         self.footprint_voxels += int(out[:, K.O_NFOOT].sum())
         self.E += float(out[:, K.O_DE].sum()) * self.vol
@@ -260,16 +263,14 @@ class Simulation:
         if sc.snapshot_every and self.time + 1e-9 >= self._next_snapshot:
             self._snapshot()
 
-    def _neighbours(self) -> list[np.ndarray]:
-        """Agents j whose avoidance ball (radius R_i + r_i + r_j, eq. 24) can reach i's footprint."""
-        idx = np.flatnonzero(self.airborne)
+    def _neighbours(self) -> np.ndarray:
+        """(N, N) bool: row i marks the airborne agents j ≠ i whose avoidance ball (radius R_i + r_i + r_j,
+        eq. 24) can reach i's footprint."""
         d = np.linalg.norm(self.pos[:, None, :] - self.pos[None, :, :], axis=-1)
         reach = 2 * self.R[:, None] + self.body[:, None] + self.body[None, :]
-        out = []
-        for i in range(len(self.pos)):
-            js = idx[(idx != i) & (d[i, idx] <= reach[i, idx])]
-            out.append(js.astype(np.int32))
-        return out
+        adj = (d <= reach) & self.airborne[None, :]
+        np.fill_diagonal(adj, False)
+        return adj
 
     def local_integrals(self, out: np.ndarray) -> np.ndarray:
         """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6)."""
@@ -404,7 +405,7 @@ class Simulation:
     # ------------------------------------------------------------------ checkpoints
     _STATE = ("time", "steps", "E", "covered", "pos", "yaw", "pitch", "roll", "mode", "voltage", "airborne", "shell",
               "min_pair_distance", "collisions", "_in_collision", "safety_interventions", "footprint_voxels",
-              "series", "_next_log", "_time_to", "wall_seconds", "local_laws", "controller_time",
+              "series", "_next_log", "_time_to", "wall_seconds", "kernel_seconds", "local_laws", "controller_time",
               "snapshots", "_next_snapshot", "energy")
     _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "_rho_grid", "partition")
 
@@ -473,6 +474,7 @@ class Simulation:
             "sim_seconds": self.time,
             "wall_seconds": self.wall_seconds,
             "real_time_factor": self.time / self.wall_seconds if self.wall_seconds > 0 else None,
+            "wall_breakdown": self._wall_breakdown(),
             "footprint_voxels": self.footprint_voxels,
             "arch": self.arch,
             "n_agents": self.scenario.n_agents,
@@ -482,6 +484,15 @@ class Simulation:
             "protocol": self.scenario.protocol,
             "controllers": self._controller_summary(),
         } | self._hybrid_summary()
+
+    def _wall_breakdown(self) -> dict:
+        """Where the stepping time went: the footprint kernel, the plug-ins, and the rest (Python)."""
+        ctl = sum(total for total, _ in self.controller_time.values())
+        wall = self.wall_seconds
+        rest = max(0.0, wall - self.kernel_seconds - ctl)
+        return {"kernel_seconds": self.kernel_seconds, "controller_seconds": ctl, "other_seconds": rest,
+                "python_share": (wall - self.kernel_seconds) / wall if wall > 0 else None,
+                "ms_per_step": 1e3 * wall / self.steps if self.steps else None}
 
     def _controller_summary(self) -> dict:
         sc = self.scenario

@@ -82,7 +82,7 @@ def scenario(protocol: str = "hybrid", **over):
     return scenario_from_dict(base(protocol, **over), source=f"faults-{protocol}")
 
 
-WALL_CLOCK = ("wall_seconds", "real_time_factor")
+WALL_CLOCK = ("wall_seconds", "real_time_factor", "wall_breakdown")
 
 
 def comparable(summary: dict) -> dict:

@@ -1,5 +1,6 @@
 """Short runs of the full hybrid protocol: schedule, partition, landing at O, no stranding."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -108,3 +109,24 @@ def test_cli_plan_prints_the_schedule(capsys):
     assert main(["plan", "experiment", "--t-final", "2000"]) == 0
     out = capsys.readouterr().out
     assert "330 s" in out and "1073.0" in out and "1403.0" in out  # cutoffs spaced T*/N
+
+
+@pytest.mark.parametrize("rule", ["subdomain", "domain"])
+def test_global_planning_in_a_thin_outer_shell(arch, rule):
+    """README deviation 16: with cubes truncated at the agent's shell, an agent whose shell is a thin
+    uncovered rind under ∂D still gets a waypoint there; the centroid rule finds none and holds."""
+    sc = small_hybrid()
+    sc = sc.with_overrides(global_mode=replace(sc.global_mode, waypoint_cubes=rule))
+    sim = Simulation(sc, arch=arch)
+    sim.step(3)
+    i = int(np.flatnonzero(sim.airborne)[0])
+    sim.shell[i] = [5.75, 1e30]  # ρ ∈ (5.75, 6]: a quarter metre under the hemisphere's surface
+    sup = sim.supervisor
+    sup._plan_global(i)
+    rho_t = float(np.linalg.norm(sup.target[i]))
+    if rule == "subdomain":
+        assert sup.cube[i] >= 0
+        assert 5.75 - 1.0 < rho_t <= 6.0
+    else:
+        assert sup.cube[i] == -1
+        np.testing.assert_array_equal(sup.target[i], sim.pos[i])

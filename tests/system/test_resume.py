@@ -43,7 +43,7 @@ u_max = 1.0
 [[agents]]
 """
 
-WALL = ("wall_seconds", "real_time_factor", "controllers")
+WALL = ("wall_seconds", "real_time_factor", "wall_breakdown", "controllers")
 
 
 def _cli(*args, **kw):

@@ -122,3 +122,40 @@ def test_bad_side_and_c_star_raise(setup):
         CubeGrid.build(grid, 0.0)
     with pytest.raises(ValueError, match="c_star"):
         cubes.weights(np.zeros(grid.shape), -1.0)
+
+
+def test_truncated_centroids_are_the_centroids_of_the_kept_voxels():
+    grid = Hemisphere(radius=8.0).make_grid(0.5)
+    cubes = CubeGrid.build(grid, 3.0)
+    pts = grid.centres()[grid.mask]
+    rho = np.linalg.norm(pts, axis=1)
+    keep = (rho > 6.5) & (rho <= 7.5)
+    W, nonempty = cubes.truncated_centroids(keep)
+    lab = cubes.labels[grid.mask]
+    for j in range(cubes.n_cubes):
+        sel = keep & (lab == j)
+        assert nonempty[j] == sel.any()
+        if sel.any():
+            np.testing.assert_allclose(W[j], pts[sel].mean(axis=0), rtol=0, atol=1e-9)
+        else:
+            np.testing.assert_array_equal(W[j], cubes.centroids[j])
+    with pytest.raises(ValueError, match="one value per domain voxel"):
+        cubes.truncated_centroids(keep[:-1])
+
+
+def test_a_thin_outer_shell_has_waypoints_only_when_cubes_are_truncated_to_it():
+    """README deviation 16: with R-sized cubes few ∂D-truncated centroids fall in a thin outer shell;
+    truncating the cubes at the shell gives every cube that meets the shell a waypoint near it."""
+    grid = Hemisphere(radius=40.0).make_grid(1.0)
+    cubes = CubeGrid.build(grid, np.sqrt(2) * 10.0)
+    pts = grid.centres()[grid.mask]
+    rho = np.linalg.norm(pts, axis=1)
+    inner = 39.0
+    keep = rho > inner
+    W, nonempty = cubes.truncated_centroids(keep)
+    old = np.linalg.norm(cubes.centroids, axis=1) > inner
+    assert 4 * old.sum() < nonempty.sum()
+    assert nonempty.sum() >= 40
+    # the waypoints sit in or just under the 1 m thick shell (a chord sags below a curved shell)
+    r_w = np.linalg.norm(W[nonempty], axis=1)
+    assert r_w.max() <= 40.0 and r_w.min() > inner - 3.0
