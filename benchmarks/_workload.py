@@ -65,13 +65,14 @@ def hemisphere_grid(radius: float, spacing: float = 1.0):
     return Hemisphere(radius=radius).make_grid(spacing)
 
 
-def neighbours(params: np.ndarray, active: np.ndarray) -> "list[np.ndarray]":
-    """As Simulation._neighbours: agents whose avoidance ball can reach agent i's footprint."""
+def neighbours(params: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """As Simulation._neighbours: (N, N) bool, row i the active agents whose avoidance ball can reach i's footprint."""
     pos, R, body = params[:, :3], params[:, K.P_R], params[:, K.P_BODY]
-    idx = np.flatnonzero(active)
     d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
     reach = 2 * R[:, None] + body[:, None] + body[None, :]
-    return [idx[(idx != i) & (d[i, idx] <= reach[i, idx])].astype(np.int32) for i in range(len(pos))]
+    adj = (d <= reach) & np.asarray(active, bool)[None, :]
+    np.fill_diagonal(adj, False)
+    return adj
 
 
 def make_field(grid, c_star: float, params: np.ndarray, dtype: str = "f32", seed: int = 0, **kw) -> K.CoverageField:
@@ -133,8 +134,8 @@ def time_numpy(grid, Q, params, active, c_star: float, steps: int, dt: float = 1
             w = ref.augmentation_weight(pts, i, params[:, :3], params[:, K.P_R], params[:, K.P_BODY], (-1.0, 1e30))
             pose = ref.Pose(params[i, :3], params[i, K.P_YAW], params[i, K.P_PITCH])
             sensor = ref.Sensor(params[i, K.P_R], params[i, K.P_ALPHA], params[i, K.P_MU])
-            r = ref.footprint_integrals(pts, qv, w, pose, sensor, c_star, grid.voxel_volume)
-            S = ref.sensing(pts, pose, sensor)
-            Q[sl][m] = qv + S * dt
+            sensed = ref.sensing_with_gradient(pts, pose, sensor)  # S_i once, for the integrals and the update
+            r = ref.footprint_integrals(pts, qv, w, pose, sensor, c_star, grid.voxel_volume, sensed=sensed)
+            Q[sl][m] = qv + sensed[0] * dt
             foot += r["footprint_voxels"]
     return (time.perf_counter() - t0) / steps, foot

@@ -50,6 +50,13 @@ BLOCK = 4  # 8³ leaf blocks trip a Taichi 1.7 CPU struct-for bug (2 cells per b
 INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
 #: footprint boxes are widened by this fraction of R so rounding never drops a voxel with S > 0
 BOX_SLACK = 1e-9
+#: iterations per task of a Taichi 1.7 CPU range-for (its adaptive block size is never below 512)
+TASK_ITEMS = 512
+#: tasks per CPU thread in the footprint loop, for load balance (each costs ~1 µs of empty items)
+MIN_TASKS_PER_THREAD = 4
+#: on the CPU the footprint loop runs on Taichi's thread pool only once a step has this many footprint
+#: voxels: waking the pool costs 50–150 µs on a small VM, more than it saves below that
+PARALLEL_MIN_VOXELS = 60_000
 #: the cheap cone test uses cos α minus this, so it never rejects a voxel the exact test keeps
 COS_SLACK = 1e-6
 #: sin² φ below which the angular derivatives are zero (the reference's SIN_PHI_EPS, squared)
@@ -105,6 +112,16 @@ class CoverageField:
         if update not in ("serial", "waves"):
             raise ValueError(f"update = {update!r}: must be 'serial' or 'waves'")
         self.update = update
+        cfg = ti.lang.impl.current_cfg()
+        #: on the CPU, spread the chunks over several 512-item tasks (see _step); on a GPU one item per chunk
+        self.interleave = cfg.arch in (ti.x64, ti.arm64)
+        self.threads = int(cfg.cpu_max_num_threads) if self.interleave else 1
+        #: footprint voxels (of the previous step) from which the CPU loop goes parallel (GPUs: always).
+        #: Serial and parallel steps give bitwise the same results (each chunk sums on its own).
+        self.parallel_min_voxels = PARALLEL_MIN_VOXELS if self.interleave else 0
+        if self.interleave and self.threads == 1:
+            self.parallel_min_voxels = math.inf  # one thread: the pool would only add its wake-up cost
+        self._last_footprint = 0.0
         # scratch: the bounding box of one footprint has at most per_axis voxels along each axis
         self.per_axis = [int(math.ceil(2 * self.max_range * (1 + BOX_SLACK) / h)) + 3 for h in self.spacing]
         px, py, pz = self.per_axis
@@ -144,6 +161,8 @@ class CoverageField:
         self.ch_j = dense(ti.i32, self.max_chunks)
         self.ch_cnt = dense(ti.i32, self.max_chunks)
         self.ntot = dense(ti.i32, ())
+        self.n_tasks = dense(ti.i32, ())
+        self.n_items = dense(ti.i32, ())
         self.partial = dense(ti.f64, (self.max_chunks, N_OUT))
         self.cidx = dense(ti.i32, self.max_chunks * self.chunk)
         self.cs = dense(self.real, self.max_chunks * self.chunk)
@@ -263,7 +282,7 @@ class CoverageField:
         """
         n = self.n_agents
         io = self._io
-        p = np.asarray(params, dtype=np.float64)
+        p = params if isinstance(params, np.ndarray) and params.dtype == np.float64 else np.asarray(params, np.float64)
         if p.shape != (n, N_PARAMS):
             raise ValueError(f"params of shape {p.shape}, expected {(n, N_PARAMS)}")
         if n == 0:
@@ -279,8 +298,10 @@ class CoverageField:
             adj[:] = 0.0
             for i, js in enumerate(neighbours):
                 adj[i, js] = 1.0
-        self._step(io, float(dt))
-        return io[:, self.c_out:].copy()
+        self._step(io, float(dt), self._last_footprint >= self.parallel_min_voxels)
+        out = io[:, self.c_out:].copy()
+        self._last_footprint = float(out[:, O_NFOOT].sum())
+        return out
 
     @ti.func
     def _cone_clip(self, t_lo, t_hi, dx, dy, h, ct):
@@ -313,20 +334,20 @@ class CoverageField:
 
     @ti.func
     def _acos(self, c):
-        """arccos: libm at f64; at f32 Abramowitz & Stegun 4.4.46 (|error| ≤ 2e-8 rad, below f32's resolution)."""
+        """arccos: libm at f64; at f32 Abramowitz & Stegun 4.4.46 (|error| ≤ 2e-8 rad; 4.6e-7 rad once
+        evaluated in f32), its polynomial in Estrin's scheme: a shorter dependency chain than Horner's."""
         phi = c
         if ti.static(self.real == ti.f64):
             phi = ti.acos(c)
         else:
             x = ti.abs(c)
-            p = ti.f32(-0.0012624911)
-            p = p * x + ti.f32(0.0066700901)
-            p = p * x + ti.f32(-0.0170881256)
-            p = p * x + ti.f32(0.0308918810)
-            p = p * x + ti.f32(-0.0501743046)
-            p = p * x + ti.f32(0.0889789874)
-            p = p * x + ti.f32(-0.2145988016)
-            p = p * x + ti.f32(1.5707963050)
+            x2 = x * x
+            x4 = x2 * x2
+            p01 = ti.f32(1.5707963050) + ti.f32(-0.2145988016) * x
+            p23 = ti.f32(0.0889789874) + ti.f32(-0.0501743046) * x
+            p45 = ti.f32(0.0308918810) + ti.f32(-0.0170881256) * x
+            p67 = ti.f32(0.0066700901) + ti.f32(-0.0012624911) * x
+            p = (p01 + x2 * p23) + x4 * (p45 + x2 * p67)
             r = ti.sqrt(ti.max(ti.f32(0.0), 1 - x)) * p
             phi = r if c >= 0 else ti.f32(math.pi) - r
         return phi
@@ -358,7 +379,7 @@ class CoverageField:
         self.partial[t, O_DCOV] = dcov
 
     @ti.kernel
-    def _step(self, io: ti.types.ndarray(dtype=ti.f64, ndim=2), dt: ti.f64):
+    def _step(self, io: ti.types.ndarray(dtype=ti.f64, ndim=2), dt: ti.f64, parallel: ti.template()):
         real = self.real
         N = ti.static(self.n_agents)
         JB = ti.static(self.rows_per_chunk)
@@ -454,171 +475,187 @@ class CoverageField:
                     self.ch_j[total + c] = self.agi[a, G_LO + 1] + (c % nrb) * JB
                 total += nch
             self.ntot[None] = total
+            if ti.static(self.interleave):
+                tasks = ti.max(MIN_TASKS_PER_THREAD * self.threads, (total + TASK_ITEMS - 1) // TASK_ITEMS)
+                self.n_tasks[None] = tasks
+                self.n_items[None] = tasks * TASK_ITEMS
+            else:
+                self.n_tasks[None] = 1
+                self.n_items[None] = total
         # 1. integrals at Q(t), one partial sum and one footprint list per chunk
-        ti.loop_config(block_dim=1)
-        for t in range(self.ntot[None]):
-            a = self.ch_agent[t]
-            i = self.ch_i[t]
-            j0 = self.ch_j[t]
-            ax64 = self.ag[a, A_X]
-            ay64 = self.ag[a, A_X + 1]
-            az64 = self.ag[a, A_X + 2]
-            hx = real(self.ag[a, A_HX])
-            hy = real(self.ag[a, A_HX + 1])
-            hz = real(self.ag[a, A_HX + 2])
-            yx = real(self.ag[a, A_DYAW])
-            yy = real(self.ag[a, A_DYAW + 1])
-            tx = real(self.ag[a, A_DPITCH])
-            ty = real(self.ag[a, A_DPITCH + 1])
-            tz = real(self.ag[a, A_DPITCH + 2])
-            ctq = real(self.ag[a, A_CT])
-            ct64 = self.ag[a, A_COS]
-            h64 = ti.Vector([self.ag[a, A_HX], self.ag[a, A_HX + 1], self.ag[a, A_HX + 2]])
-            alpha = real(self.ag[a, A_ALPHA])
-            mu = real(self.ag[a, A_MU])
-            R64 = self.ag[a, A_R]
-            R = real(R64)
-            R2 = R * R
-            muk = mu * R2 - 1
-            inner64 = self.ag[a, A_INNER]
-            outer64 = self.ag[a, A_OUTER]
-            inner2 = real(inner64 * ti.abs(inner64))  # ρ ≤ inner ⇔ ρ² ≤ inner·|inner| (ρ ≥ 0)
-            outer2 = real(outer64 * ti.abs(outer64))
-            nn = self.agi[a, G_NNBR]
-            klo = self.agi[a, G_LO + 2]
-            khi = klo + self.agi[a, G_DIM + 2] - 1
-            j1 = ti.min(j0 + JB, self.agi[a, G_LO + 1] + self.agi[a, G_DIM + 1])
-            base = t * CH
-            cnt = 0
-            e_true = ti.f64(0.0)
-            e_aug = ti.f64(0.0)
-            a0 = ti.f64(0.0)
-            sx = ti.f64(0.0)
-            sy_ = ti.f64(0.0)
-            sz = ti.f64(0.0)
-            syaw = ti.f64(0.0)
-            spitch = ti.f64(0.0)
-            nfoot = ti.f64(0.0)
-            rowl = ti.Vector([0] * N, dt=ti.i32)
-            px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
-            dx64 = px64 - ax64
-            px = real(px64)
-            dx = real(dx64)
-            for j in range(j0, j1):
-                py64 = ti.f64(org[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(sp[1])
-                dy64 = py64 - ay64
-                rem = R64 * R64 - dx64 * dx64 - dy64 * dy64
-                if rem > 0:
-                    py = real(py64)
-                    dy = real(dy64)
-                    half = ti.sqrt(rem)
-                    t_lo, t_hi = self._cone_clip(-half, half, dx64, dy64, h64, ct64)
-                    fk0 = ti.ceil((az64 + t_lo - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) - 1.0
-                    fk1 = ti.floor((az64 + t_hi - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) + 1.0
-                    k0 = ti.cast(ti.max(fk0, ti.cast(klo, ti.f64)), ti.i32)
-                    k1 = ti.cast(ti.min(fk1, ti.cast(khi, ti.f64)), ti.i32)
-                    rxy2 = dx * dx + dy * dy
-                    dxy = dx * hx + dy * hy
-                    # neighbours whose avoidance ball meets this row (exact: ex²+ey² ≤ rb² is implied by
-                    # ex²+ey²+ez² ≤ rb²), so the voxel test below loops over these only
-                    nrow = 0
-                    for m in range(nn if k0 <= k1 else 0):
-                        rb = real(self.nbt[a, m, 3])
-                        ex = px - real(self.nbt[a, m, 0])
-                        ey = py - real(self.nbt[a, m, 1])
-                        if ex * ex + ey * ey <= rb * rb:
-                            rowl[nrow] = m
-                            nrow += 1
-                    for k in range(k0, k1 + 1):
-                        pz64 = ti.f64(org[2]) + (ti.cast(k, ti.f64) + 0.5) * ti.f64(sp[2])
-                        dz = real(pz64 - az64)
-                        r2 = rxy2 + dz * dz
-                        dot = dxy + dz * hz
-                        if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
-                            r = ti.sqrt(r2)
-                            ir = 1 / r
-                            c = ti.min(dot * ir, real(1.0))
-                            c2 = alpha - self._acos(c)  # eq. 3b, 4
-                            c1 = R2 - r2
-                            k1c = real(2.0)  # ∂c1/∂p = k1c · d
-                            if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
-                                c1 = r2 * muk
-                                k1c = -2 * muk
-                            if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
-                                c1 /= R2
-                                k1c /= R2
-                            if c1 > 0 and c2 > 0:
-                                v = self.q[i, j, k]
-                                if self._inside(v):
-                                    qv = -v
-                                    itot = 1 / (c1 + c2)
-                                    S = c1 * c2 * itot  # eq. 5
-                                    f1 = c2 * itot
-                                    f2 = c1 * itot
-                                    s1 = f1 * f1 * k1c
-                                    s2 = f2 * f2
-                                    gx = s1 * dx
-                                    gy = s1 * dy
-                                    gz = s1 * dz
-                                    gyaw = real(0.0)
-                                    gpitch = real(0.0)
-                                    q2 = r2 - dot * dot  # r² sin² φ
-                                    if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
-                                        f = s2 / ti.sqrt(q2)  # s2 / (r sin φ)
-                                        cr = c * ir
-                                        gx -= f * (hx - cr * dx)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
-                                        gy -= f * (hy - cr * dy)
-                                        gz -= f * (hz - cr * dz)
-                                        gyaw = f * (dx * yx + dy * yy)  # (∂c/∂Ψ)/sin φ = (û·∂x̂/∂Ψ)/sin φ
-                                        gpitch = f * (dx * tx + dy * ty + dz * tz)
-                                    # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
-                                    pz = real(pz64)
-                                    rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
-                                    if ti.static(self.use_scale):
-                                        ss = ti.static(self.shell_scale)
-                                        rho = ti.max(ti.abs(px) * real(ss[0]), ti.abs(py) * real(ss[1]),
-                                                     ti.abs(pz) * real(ss[2]))
-                                        rho2 = rho * rho
-                                    else:
-                                        rho2 = px * px + py * py + pz * pz
-                                    weight = ti.f64(1.0)
-                                    if rho2 <= inner2 or rho2 > outer2:
-                                        weight = 0.0
-                                    else:
-                                        for l in range(nrow):
-                                            m = rowl[l]
-                                            rb = real(self.nbt[a, m, 3])
-                                            ex = px - real(self.nbt[a, m, 0])
-                                            ey = py - real(self.nbt[a, m, 1])
-                                            ez = pz - real(self.nbt[a, m, 2])
-                                            if ex * ex + ey * ey + ez * ez <= rb * rb:
+        # Taichi 1.7 on the CPU runs a range-for in tasks of at least 512 iterations (loop_config's
+        # block_dim is not honoured), so a loop over a few hundred chunks would run on one thread. We
+        # loop over ``n_tasks`` blocks of 512 items instead; item (task p, slot l) is chunk l·n_tasks + p,
+        # a bijection onto the chunks whatever block size Taichi picks, so results never depend on it.
+        ti.loop_config(serialize=not parallel, block_dim=TASK_ITEMS)
+        for item in range(self.n_items[None]):
+            t = item
+            if ti.static(self.interleave):
+                t = (item % TASK_ITEMS) * self.n_tasks[None] + item // TASK_ITEMS
+            if t < self.ntot[None]:
+                a = self.ch_agent[t]
+                i = self.ch_i[t]
+                j0 = self.ch_j[t]
+                ax64 = self.ag[a, A_X]
+                ay64 = self.ag[a, A_X + 1]
+                az64 = self.ag[a, A_X + 2]
+                hx = real(self.ag[a, A_HX])
+                hy = real(self.ag[a, A_HX + 1])
+                hz = real(self.ag[a, A_HX + 2])
+                yx = real(self.ag[a, A_DYAW])
+                yy = real(self.ag[a, A_DYAW + 1])
+                tx = real(self.ag[a, A_DPITCH])
+                ty = real(self.ag[a, A_DPITCH + 1])
+                tz = real(self.ag[a, A_DPITCH + 2])
+                ctq = real(self.ag[a, A_CT])
+                ct64 = self.ag[a, A_COS]
+                h64 = ti.Vector([self.ag[a, A_HX], self.ag[a, A_HX + 1], self.ag[a, A_HX + 2]])
+                alpha = real(self.ag[a, A_ALPHA])
+                mu = real(self.ag[a, A_MU])
+                R64 = self.ag[a, A_R]
+                R = real(R64)
+                R2 = R * R
+                muk = mu * R2 - 1
+                inner64 = self.ag[a, A_INNER]
+                outer64 = self.ag[a, A_OUTER]
+                inner2 = real(inner64 * ti.abs(inner64))  # ρ ≤ inner ⇔ ρ² ≤ inner·|inner| (ρ ≥ 0)
+                outer2 = real(outer64 * ti.abs(outer64))
+                nn = self.agi[a, G_NNBR]
+                klo = self.agi[a, G_LO + 2]
+                khi = klo + self.agi[a, G_DIM + 2] - 1
+                j1 = ti.min(j0 + JB, self.agi[a, G_LO + 1] + self.agi[a, G_DIM + 1])
+                base = t * CH
+                cnt = 0
+                e_true = ti.f64(0.0)
+                e_aug = ti.f64(0.0)
+                a0 = ti.f64(0.0)
+                sx = ti.f64(0.0)
+                sy_ = ti.f64(0.0)
+                sz = ti.f64(0.0)
+                syaw = ti.f64(0.0)
+                spitch = ti.f64(0.0)
+                nfoot = ti.f64(0.0)
+                rowl = ti.Vector([0] * N, dt=ti.i32)
+                px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
+                dx64 = px64 - ax64
+                px = real(px64)
+                dx = real(dx64)
+                for j in range(j0, j1):
+                    py64 = ti.f64(org[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(sp[1])
+                    dy64 = py64 - ay64
+                    rem = R64 * R64 - dx64 * dx64 - dy64 * dy64
+                    if rem > 0:
+                        py = real(py64)
+                        dy = real(dy64)
+                        half = ti.sqrt(rem)
+                        t_lo, t_hi = self._cone_clip(-half, half, dx64, dy64, h64, ct64)
+                        fk0 = ti.ceil((az64 + t_lo - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) - 1.0
+                        fk1 = ti.floor((az64 + t_hi - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) + 1.0
+                        k0 = ti.cast(ti.max(fk0, ti.cast(klo, ti.f64)), ti.i32)
+                        k1 = ti.cast(ti.min(fk1, ti.cast(khi, ti.f64)), ti.i32)
+                        rxy2 = dx * dx + dy * dy
+                        dxy = dx * hx + dy * hy
+                        # neighbours whose avoidance ball meets this row (exact: ex²+ey² ≤ rb² is implied by
+                        # ex²+ey²+ez² ≤ rb²), so the voxel test below loops over these only
+                        nrow = 0
+                        for m in range(nn if k0 <= k1 else 0):
+                            rb = real(self.nbt[a, m, 3])
+                            ex = px - real(self.nbt[a, m, 0])
+                            ey = py - real(self.nbt[a, m, 1])
+                            if ex * ex + ey * ey <= rb * rb:
+                                rowl[nrow] = m
+                                nrow += 1
+                        for k in range(k0, k1 + 1):
+                            pz64 = ti.f64(org[2]) + (ti.cast(k, ti.f64) + 0.5) * ti.f64(sp[2])
+                            dz = real(pz64 - az64)
+                            r2 = rxy2 + dz * dz
+                            dot = dxy + dz * hz
+                            if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
+                                ir = ti.rsqrt(r2)  # 1 / r
+                                c = ti.min(dot * ir, real(1.0))
+                                c2 = alpha - self._acos(c)  # eq. 3b, 4
+                                c1 = R2 - r2
+                                k1c = real(2.0)  # ∂c1/∂p = k1c · d
+                                if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
+                                    c1 = r2 * muk
+                                    k1c = -2 * muk
+                                if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
+                                    c1 /= R2
+                                    k1c /= R2
+                                if c1 > 0 and c2 > 0:
+                                    v = self.q[i, j, k]
+                                    if self._inside(v):
+                                        qv = -v
+                                        itot = 1 / (c1 + c2)
+                                        S = c1 * c2 * itot  # eq. 5
+                                        # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
+                                        if ti.cast(qv, ti.f64) < cstar:
+                                            f1 = c2 * itot
+                                            f2 = c1 * itot
+                                            s1 = f1 * f1 * k1c
+                                            s2 = f2 * f2
+                                            gx = s1 * dx
+                                            gy = s1 * dy
+                                            gz = s1 * dz
+                                            gyaw = real(0.0)
+                                            gpitch = real(0.0)
+                                            q2 = r2 - dot * dot  # r² sin² φ
+                                            if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
+                                                f = s2 * ti.rsqrt(q2)  # s2 / (r sin φ)
+                                                cr = c * ir
+                                                gx -= f * (hx - cr * dx)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
+                                                gy -= f * (hy - cr * dy)
+                                                gz -= f * (hz - cr * dz)
+                                                gyaw = f * (dx * yx + dy * yy)  # (∂c/∂Ψ)/sin φ = (û·∂x̂/∂Ψ)/sin φ
+                                                gpitch = f * (dx * tx + dy * ty + dz * tz)
+                                            # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
+                                            pz = real(pz64)
+                                            rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
+                                            if ti.static(self.use_scale):
+                                                ss = ti.static(self.shell_scale)
+                                                rho = ti.max(ti.abs(px) * real(ss[0]), ti.abs(py) * real(ss[1]),
+                                                             ti.abs(pz) * real(ss[2]))
+                                                rho2 = rho * rho
+                                            else:
+                                                rho2 = px * px + py * py + pz * pz
+                                            weight = ti.f64(1.0)
+                                            if rho2 <= inner2 or rho2 > outer2:
                                                 weight = 0.0
-                                    dtrue = ti.max(0.0, ti.cast(cstar - qv, ti.f64))
-                                    dfa = dtrue * weight
-                                    w1 = 3.0 * dfa * dfa  # h'
-                                    Sd = ti.cast(S, ti.f64)
-                                    e_true -= 3.0 * dtrue * dtrue * Sd  # eq. 12
-                                    e_aug -= w1 * Sd
-                                    a0 += 6.0 * dfa * Sd * Sd  # eq. 16, h''
-                                    sx += w1 * gx
-                                    sy_ += w1 * gy
-                                    sz += w1 * gz
-                                    syaw += w1 * gyaw
-                                    spitch += w1 * gpitch
-                                    nfoot += 1.0
-                                    self.cidx[base + cnt] = ((j - j0) << 16) | (k - klo)
-                                    self.cs[base + cnt] = real(Sd * dt)
-                                    cnt += 1
-            self.ch_cnt[t] = cnt
-            self.partial[t, O_E] = e_true
-            self.partial[t, O_EAUG] = e_aug
-            self.partial[t, O_A0] = a0
-            self.partial[t, O_AX] = sx
-            self.partial[t, O_AY] = sy_
-            self.partial[t, O_AZ] = sz
-            self.partial[t, O_AYAW] = syaw
-            self.partial[t, O_APITCH] = spitch
-            self.partial[t, O_NFOOT] = nfoot
+                                            else:
+                                                for l in range(nrow):
+                                                    m = rowl[l]
+                                                    rb = real(self.nbt[a, m, 3])
+                                                    ex = px - real(self.nbt[a, m, 0])
+                                                    ey = py - real(self.nbt[a, m, 1])
+                                                    ez = pz - real(self.nbt[a, m, 2])
+                                                    if ex * ex + ey * ey + ez * ez <= rb * rb:
+                                                        weight = 0.0
+                                            dtrue = ti.max(0.0, ti.cast(cstar - qv, ti.f64))
+                                            dfa = dtrue * weight
+                                            w1 = 3.0 * dfa * dfa  # h'
+                                            Sd = ti.cast(S, ti.f64)
+                                            e_true -= 3.0 * dtrue * dtrue * Sd  # eq. 12
+                                            e_aug -= w1 * Sd
+                                            a0 += 6.0 * dfa * Sd * Sd  # eq. 16, h''
+                                            sx += w1 * gx
+                                            sy_ += w1 * gy
+                                            sz += w1 * gz
+                                            syaw += w1 * gyaw
+                                            spitch += w1 * gpitch
+                                        nfoot += 1.0
+                                        self.cidx[base + cnt] = ((j - j0) << 16) | (k - klo)
+                                        self.cs[base + cnt] = real(ti.cast(S, ti.f64) * dt)
+                                        cnt += 1
+                self.ch_cnt[t] = cnt
+                self.partial[t, O_E] = e_true
+                self.partial[t, O_EAUG] = e_aug
+                self.partial[t, O_A0] = a0
+                self.partial[t, O_AX] = sx
+                self.partial[t, O_AY] = sy_
+                self.partial[t, O_AZ] = sz
+                self.partial[t, O_AYAW] = syaw
+                self.partial[t, O_APITCH] = spitch
+                self.partial[t, O_NFOOT] = nfoot
         # 2. Q += S_i dt, every voxel's additions in agent order; exact ΔE and Δcovered per chunk
         if ti.static(self.update == "serial"):
             ti.loop_config(serialize=True)

@@ -171,13 +171,14 @@ def augmentation_weight(points: np.ndarray, i: int, positions: np.ndarray, sensi
 
 
 def footprint_integrals(points: np.ndarray, Q: np.ndarray, weight: np.ndarray, pose: Pose, sensor: Sensor,
-                        c_star: float, voxel_volume: float) -> dict[str, float]:
+                        c_star: float, voxel_volume: float, sensed=None) -> dict[str, float]:
     """ê_i (eq. 12) and a_i0..a_i5 (eq. 16–21) as volume integrals over the given domain voxels.
 
     ``Q`` is the coverage level at ``points``; ``weight`` is False where Q̂_i ≥ C* (augmentation).
     ``e_hat`` uses Q (agent i's share of Ė, eq. 12); ``e_hat_aug`` and the a_ik use Q̂_i (eq. 26, 39).
+    ``sensed`` is :func:`sensing_with_gradient` at these points, when the caller has it already.
     """
-    S, gp, gyaw, gpitch = sensing_with_gradient(points, pose, sensor)
+    S, gp, gyaw, gpitch = sensing_with_gradient(points, pose, sensor) if sensed is None else sensed
     deficit = np.where(weight, c_star - Q, 0.0)
     w1, w2 = h1(deficit), h2(deficit)
     A = (w1[:, None] * gp).sum(axis=0)

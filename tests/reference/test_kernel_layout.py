@@ -60,3 +60,22 @@ def test_storage_is_q_only_and_rejects_bad_input(arch, rng):
     p[0, K.P_R] = 1.5
     with pytest.raises(ValueError, match="max_range"):
         field.footprint_step(p, np.ones(3, bool), [np.zeros(0, np.int32)] * 3, 0.1)
+
+
+def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arch):
+    """The CPU loop runs serially below ``parallel_min_voxels`` and on the thread pool above it; each
+    chunk sums on its own, so the choice never changes a bit of the result."""
+    for dtype in ("f32", "f64"):
+        grid, _, Q0, p = _setup(np.random.default_rng(11), dtype, n_agents=4)
+        p[:, :3] = [[0.0, 0.0, 0.6], [0.2, 0.1, 0.7], [0.1, -0.2, 0.5], [-0.8, -0.8, 1.2]]
+        nb = ~np.eye(4, dtype=bool)
+        res = []
+        for threshold in (0.0, float("inf")):
+            f = K.CoverageField(grid, C_STAR, 4, max_range=1.0, dtype=dtype, chunk=64)
+            f.parallel_min_voxels = threshold
+            f.load(Q0)
+            outs = [f.footprint_step(p, np.ones(4, bool), nb, dt=0.3) for _ in range(3)]
+            res.append((np.array(outs), f.to_numpy()))
+        assert res[0][0][:, :, K.O_NFOOT].sum() > 100
+        assert np.array_equal(res[0][0], res[1][0]) and np.array_equal(res[0][1], res[1][1])
+
