@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 
 from taichi_cov.control import TrackerView
-from taichi_cov.kinematics import wrap_angle  # re-exported for plug-in authors
+from taichi_cov.kinematics import rotation_batch, wrap_angle  # wrap_angle re-exported for plug-in authors
 
 from taichi_cov.reference import rotation
 
@@ -217,3 +217,66 @@ class LyapunovBarrierTracker:
             s = float(np.clip(psi_dot * np.cos(state.pitch) / np.cos(state.roll),
                               -state.yaw_rate_max, state.yaw_rate_max))
         return np.array([body[0], body[1], body[2], s])
+
+    def command_batch(self, states: "list[TrackerInput]") -> np.ndarray:
+        """(M, 4): :meth:`command` for M agents at once, every neighbour pair in one array (the
+        same equations; sums per agent in pair order, so results agree with ``command`` to rounding)."""
+        m = len(states)
+        if m == 0:
+            return np.zeros((0, 4))
+        frac = np.array([st.r_z_fraction for st in states], dtype=np.float64)
+        if np.any(~((frac > 0.0) & (frac < 1.0))):
+            raise ValueError(f"r_z_fraction must lie in (0, 1), got {frac[~((frac > 0.0) & (frac < 1.0))][0]}")
+        P = np.array([np.asarray(st.position, dtype=np.float64).reshape(3) for st in states])
+        T = np.array([np.asarray(st.target, dtype=np.float64).reshape(3) for st in states])
+        others = [np.asarray(st.others, dtype=np.float64).reshape(-1, 3) for st in states]
+        counts = np.array([len(o) for o in others])
+        own = np.repeat(np.arange(m), counts)
+        r_self = np.array([st.r_self for st in states], dtype=np.float64)
+        R_i = np.array([st.sensing_range for st in states], dtype=np.float64)
+        e = P - T
+        nu = np.einsum("ij,ij->i", e, e)  # V_i0 (eq. 52)
+        grad = 2.0 * e
+        if len(own):
+            O = np.concatenate(others)
+            r_o = np.concatenate([np.broadcast_to(np.asarray(st.r_others, dtype=np.float64), (k,))
+                                  for st, k in zip(states, counts)])
+            r_sum = r_self[own] + r_o
+            R_z = r_sum + frac[own] * (R_i[own] - r_sum)
+            diff = P[own] - O
+            d2 = np.einsum("ij,ij->i", diff, diff)
+            d = np.sqrt(d2)
+            dt = T[own] - O
+            c4 = np.maximum(d2 - r_sum ** 2, self.c4_floor)  # c_4ij, floored
+            c4_star = np.maximum(np.einsum("ij,ij->i", dt, dt) - r_sum ** 2, self.c4_floor)
+            q = -np.log(c4) + np.log(c4_star)  # eq. 53
+            sg = np.asarray(sigma(d, r_sum, R_z, R_i[own], self.kind), dtype=np.float64)
+            dsg = np.asarray(sigma_derivative(d, r_sum, R_z, R_i[own], self.kind), dtype=np.float64)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                unit = np.where(d[:, None] > 0, diff / np.where(d > 0, d, 1.0)[:, None], 0.0)
+            pair = (dsg * q * q)[:, None] * unit + (sg * 2.0 * q)[:, None] * (-2.0 * diff / c4[:, None])
+            nu = nu + np.bincount(own, weights=sg * q * q, minlength=m)  # + Σ_j σ_ij q_ij²
+            grad = grad + np.stack([np.bincount(own, weights=pair[:, k], minlength=m) for k in range(3)], axis=1)
+        n = np.sqrt(np.einsum("ij,ij->i", grad, grad))
+        dist = np.sqrt(np.einsum("ij,ij->i", e, e))
+        slow = np.array([st.slow_radius for st in states], dtype=np.float64)
+        u_max = np.array([st.u_max for st in states], dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(slow <= 0.0, 1.0, np.minimum(1.0, dist / np.where(slow > 0.0, slow, 1.0)))
+            ok = np.isfinite(n) & (n >= GRAD_EPS)
+            vel = np.where(ok[:, None], -grad * (u_max * scale / np.where(ok, n, 1.0))[:, None], 0.0)  # eq. 55
+        roll = np.array([st.roll for st in states], dtype=np.float64)
+        pitch = np.array([st.pitch for st in states], dtype=np.float64)
+        yaw = np.array([st.yaw for st in states], dtype=np.float64)
+        body = np.einsum("nji,nj->ni", rotation_batch(roll, pitch, yaw), vel)  # R_1^T v
+        out = np.zeros((m, 4))
+        out[:, :3] = body
+        steer = np.array([st.target_yaw is not None for st in states])
+        if steer.any():
+            psi_t = np.array([st.target_yaw if st.target_yaw is not None else 0.0 for st in states])
+            gain = np.array([st.yaw_gain for st in states], dtype=np.float64)
+            rate = np.array([st.yaw_rate_max for st in states], dtype=np.float64)
+            psi_dot = np.clip(gain * wrap_angle(psi_t - yaw), -rate, rate)  # eq. 56
+            s_cmd = np.clip(psi_dot * np.cos(pitch) / np.cos(roll), -rate, rate)
+            out[:, 3] = np.where(steer, s_cmd, 0.0)
+        return out

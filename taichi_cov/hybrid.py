@@ -227,6 +227,7 @@ class HybridSupervisor:
         cmd = np.zeros((n, 4))
         vol = sim.vol
         self._q_domain = None
+        tracking: dict[int, TrackerView] = {}  # agents in global / transfer / scan-move mode, and their views
         for i in np.flatnonzero(sim.airborne):
             i = int(i)
             mode = Mode(int(sim.mode[i]))
@@ -245,7 +246,8 @@ class HybridSupervisor:
                 cmd[i] = [0.0, 0.0, 0.0, sc.automaton.scan_yaw_rate]
             else:
                 target, yaw_t = self._target(i, mode)
-                cmd[i] = self._track(i, target, yaw_t)
+                tracking[i] = self._tracker_view(i, target, yaw_t)
+        self._run_trackers(tracking, cmd)
         speeds = [self.last_speed[i] for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL))]
         if self.watchdog.update(sim.time, speeds):
             self.watchdog_replans += 1
@@ -286,19 +288,33 @@ class HybridSupervisor:
             return self.subwp[i][k], None
         return self.target[i], float(self.target_yaw[i])
 
-    def _track(self, i: int, target: np.ndarray, yaw_t: float | None) -> np.ndarray:
+    def _run_trackers(self, tracking: "dict[int, TrackerView]", cmd: np.ndarray) -> None:
+        """Tracker commands into ``cmd``: one ``command_batch`` call per group of agents whose trackers
+        are the same plug-in with the same settings (vectorised over agents), else one call each."""
+        sim = self.sim
+        groups: dict[tuple, list[int]] = {}
+        for i in tracking:
+            tr = self.trackers[i]
+            if hasattr(tr, "command_batch"):
+                key = (self.tracker_names[i], type(tr), repr(sorted(vars(tr).items())))
+                groups.setdefault(key, []).append(i)
+            else:
+                cmd[i] = sim.call_controller("tracker", self.tracker_names[i], tr, tracking[i])
+        for (name, _, _), idx in groups.items():
+            cmd[idx] = sim.call_controller_batch("tracker", name, self.trackers[idx[0]], [tracking[i] for i in idx])
+
+    def _tracker_view(self, i: int, target: np.ndarray, yaw_t: float | None) -> TrackerView:
         sim, sc = self.sim, self.sim.scenario
         air = np.flatnonzero(sim.airborne)
         others = air[air != i]
         d = np.linalg.norm(sim.pos[others] - sim.pos[i], axis=1) if len(others) else np.zeros(0)
         near = others[d < sim.R[i]]  # σ_ij vanishes beyond R_i
         spec = sc.agents[i]
-        view = TrackerView(position=sim.pos[i].copy(), yaw=float(sim.yaw[i]), target=np.asarray(target, float),
+        return TrackerView(position=sim.pos[i].copy(), yaw=float(sim.yaw[i]), target=np.asarray(target, float),
                            target_yaw=yaw_t, others=sim.pos[near].copy(), r_self=float(sim.body[i]),
                            r_others=sim.body[near].copy(), sensing_range=float(sim.R[i]), u_max=float(sim.u_max[i]),
                            yaw_rate_max=float(sim.yaw_rate_max[i]), yaw_gain=sc.automaton.yaw_gain,
                            r_z_fraction=sc.global_mode.r_z_fraction, slow_radius=2.0 * spec.u_max * sc.dt)
-        return sim.call_controller("tracker", self.tracker_names[i], self.trackers[i], view)
 
     # ------------------------------------------------------------------ global-coverage planning
     def _cube_grid(self, side: float) -> CubeGrid:
@@ -317,7 +333,7 @@ class HybridSupervisor:
     def _coverage_on_domain(self) -> np.ndarray:
         """Q at the domain voxels (grid.mask order), read from the field once per ``commands`` call."""
         if self._q_domain is None:
-            self._q_domain = self.sim.coverage[self.sim.grid.mask]
+            self._q_domain = self.sim.field.domain_values()
         return self._q_domain
 
     def augmented_map(self, i: int, q: np.ndarray) -> np.ndarray:

@@ -212,6 +212,11 @@ class CoverageField:
                 out[i, j, k] = -v
 
     @ti.kernel
+    def _gather(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1)):
+        for n in range(ijk.shape[0]):
+            out[n] = -self.q[ijk[n, 0], ijk[n, 1], ijk[n, 2]]
+
+    @ti.kernel
     def _from_dense(self, src: ti.types.ndarray(ndim=3)):
         for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             if self._inside(self.q[i, j, k]):
@@ -239,6 +244,15 @@ class CoverageField:
         """Q as a dense float64 array on the grid's shape (0 outside the domain)."""
         out = np.zeros(self.shape, dtype=np.float64 if self.real == ti.f64 else np.float32)
         self._to_dense(out)
+        return out.astype(np.float64)
+
+    def domain_values(self) -> np.ndarray:
+        """Q at the domain voxels, in ``grid.mask`` (C) order, float64: one gather, no dense grid."""
+        if getattr(self, "_domain_ijk", None) is None:
+            self._domain_ijk = np.ascontiguousarray(np.argwhere(self.grid.mask), dtype=np.int32)
+        out = np.empty(len(self._domain_ijk), dtype=np.float64 if self.real == ti.f64 else np.float32)
+        if len(out):
+            self._gather(self._domain_ijk, out)
         return out.astype(np.float64)
 
     def load(self, q: np.ndarray) -> None:

@@ -309,6 +309,22 @@ class Simulation:
         acc[1] += 1
         return self._checked(name, c)
 
+    def call_controller_batch(self, role: str, name: str, controller, views: list) -> np.ndarray:
+        """One timed, checked call of a plug-in's ``command_batch`` for several agents: (M, 4)."""
+        t0 = _time.perf_counter()
+        c = controller.command_batch(views)
+        acc = self.controller_time[role]
+        acc[0] += _time.perf_counter() - t0
+        acc[1] += len(views)
+        try:
+            arr = np.asarray(c, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or arr.shape != (len(views), 4):
+            raise PluginError(f"controller {name!r} returned {c!r} from command_batch: expected a "
+                              f"({len(views)}, 4) array of (u, v, w, s)")
+        return np.array([self._checked(name, row) for row in arr])
+
     @staticmethod
     def _checked(name: str, c) -> np.ndarray:
         try:

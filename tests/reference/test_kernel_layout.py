@@ -79,3 +79,12 @@ def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arc
         assert res[0][0][:, :, K.O_NFOOT].sum() > 100
         assert np.array_equal(res[0][0], res[1][0]) and np.array_equal(res[0][1], res[1][1])
 
+
+
+def test_domain_values_are_the_dense_field_at_the_mask(arch, rng):
+    grid, field, Q0, p = _setup(rng, "f32")
+    field.footprint_step(p, np.ones(len(p), bool), ~np.eye(len(p), dtype=bool), dt=0.5)
+    dense = field.to_numpy()
+    got = field.domain_values()
+    assert got.dtype == np.float64 and got.shape == (grid.n_domain,)
+    assert np.array_equal(got, dense[grid.mask]) and np.any(got != Q0[grid.mask])

@@ -156,8 +156,9 @@ def test_a_tracker_that_raises_propagates_unchanged(warm):
     def exploding(view):
         raise RuntimeError("tracker exploded (injected)")
 
-    for tr in sim.supervisor.trackers:
+    for tr in sim.supervisor.trackers:  # both the one-agent and the batched entry point
         tr.command = exploding
+        tr.command_batch = lambda views: exploding(views[0])
     with pytest.raises(RuntimeError, match="tracker exploded"):
         sim.step(int(60 / sim.dt))  # some agent leaves LOCAL mode well within a minute
     FAULTS_INJECTED.append("tracker raises")
@@ -192,11 +193,30 @@ def test_a_local_law_returning_a_bad_command_raises_plugin_error_naming_it(warm,
 def test_a_tracker_returning_a_bad_command_raises_plugin_error_naming_it(warm, kind):
     sim = warm("hybrid")
     bad = BAD_COMMANDS[kind]
-    for tr in sim.supervisor.trackers:
+    for tr in sim.supervisor.trackers:  # both the one-agent and the batched entry point
         tr.command = lambda view, bad=bad: bad
+        tr.command_batch = lambda views, bad=bad: [bad] * len(views)
     with pytest.raises(PluginError, match=r"controller 'lyapunov_barrier' returned"):
         sim.step(int(60 / sim.dt))
     FAULTS_INJECTED.append(f"tracker returns {kind}")
+
+
+def test_a_tracker_without_command_batch_is_called_once_per_agent(warm):
+    """command_batch is optional: a tracker plug-in with only command still drives every agent."""
+    class OneAtATime:
+        role = "tracker"
+
+        def __init__(self, inner):
+            self.inner, self.calls = inner, 0
+
+        def command(self, view):
+            self.calls += 1
+            return self.inner.command(view)
+
+    sim = warm("hybrid")
+    sim.supervisor.trackers = [OneAtATime(t) for t in sim.supervisor.trackers]
+    sim.step(int(60 / sim.dt))
+    assert sum(t.calls for t in sim.supervisor.trackers) > 0
 
 
 @pytest.mark.parametrize("bad", ["fast", [0.1, 0.0, 0.0, "x"], {"u": 0.1}, object()],

@@ -1,6 +1,8 @@
 """The Lyapunov-barrier waypoint tracker (eq. 52–57)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -239,3 +241,32 @@ def test_tracker_command_frames_and_yaw():
     cmd = LyapunovBarrierTracker().command(state)
     np.testing.assert_allclose(rotation(0, 0, yaw) @ cmd[:3], [-1.5, 0, 0], atol=1e-12)
     assert cmd[3] == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("kind", ["cubic", "quintic"])
+def test_batched_commands_equal_one_call_per_agent(kind):
+    """command_batch (used by the supervisor for every tracking agent at once) is command, agent by agent."""
+    from taichi_cov.control import TrackerView
+
+    rng = np.random.default_rng(5)
+    tr = LyapunovBarrierTracker(kind=kind)
+    views = []
+    for m in range(12):
+        k = int(rng.integers(0, 4))
+        p = rng.uniform(-3, 3, 3)
+        others = p + rng.uniform(-2.0, 2.0, (k, 3))
+        others[np.linalg.norm(others - p, axis=1) < 0.8] += 1.0  # keep pairs apart (r_i + r_j = 0.6)
+        views.append(TrackerView(
+            position=p, yaw=float(rng.uniform(-3, 3)), target=rng.uniform(-3, 3, 3),
+            target_yaw=None if m % 3 == 0 else float(rng.uniform(-3, 3)), others=others, r_self=0.3,
+            r_others=np.full(k, 0.3), sensing_range=2.5, u_max=1.0, yaw_rate_max=1.0, yaw_gain=1.5,
+            r_z_fraction=0.5, slow_radius=0.4 if m % 2 else 0.0, pitch=float(rng.uniform(-0.2, 0.2)),
+            roll=float(rng.uniform(-0.2, 0.2))))
+    views.append(replace(views[1], target=views[1].position.copy()))  # at the target: zero velocity
+    got = tr.command_batch(views)
+    want = np.array([tr.command(v) for v in views])
+    assert np.any(np.abs(want[:, :3]) > 0.1) and np.any(want[:, 3] != 0)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+    assert tr.command_batch([]).shape == (0, 4)
+    with pytest.raises(ValueError, match="r_z_fraction"):
+        tr.command_batch([replace(views[0], r_z_fraction=1.0)])
