@@ -516,11 +516,11 @@ class CoverageField:
                 hx = real(self.ag[a, A_HX])
                 hy = real(self.ag[a, A_HX + 1])
                 hz = real(self.ag[a, A_HX + 2])
-                yx = real(self.ag[a, A_DYAW])
-                yy = real(self.ag[a, A_DYAW + 1])
-                tx = real(self.ag[a, A_DPITCH])
-                ty = real(self.ag[a, A_DPITCH + 1])
-                tz = real(self.ag[a, A_DPITCH + 2])
+                yx64 = self.ag[a, A_DYAW]
+                yy64 = self.ag[a, A_DYAW + 1]
+                tx64 = self.ag[a, A_DPITCH]
+                ty64 = self.ag[a, A_DPITCH + 1]
+                tz64 = self.ag[a, A_DPITCH + 2]
                 ctq = real(self.ag[a, A_CT])
                 ct64 = self.ag[a, A_COS]
                 h64 = ti.Vector([self.ag[a, A_HX], self.ag[a, A_HX + 1], self.ag[a, A_HX + 2]])
@@ -535,6 +535,8 @@ class CoverageField:
                 inner2 = real(inner64 * ti.abs(inner64))  # ρ ≤ inner ⇔ ρ² ≤ inner·|inner| (ρ ≥ 0)
                 outer2 = real(outer64 * ti.abs(outer64))
                 nn = self.agi[a, G_NNBR]
+                hz_step = real(sp[2])
+                cstar_r = real(cstar)
                 klo = self.agi[a, G_LO + 2]
                 khi = klo + self.agi[a, G_DIM + 2] - 1
                 j1 = ti.min(j0 + JB, self.agi[a, G_LO + 1] + self.agi[a, G_DIM + 1])
@@ -548,8 +550,8 @@ class CoverageField:
                 sz = ti.f64(0.0)
                 syaw = ti.f64(0.0)
                 spitch = ti.f64(0.0)
-                nfoot = ti.f64(0.0)
-                rowl = ti.Vector([0] * N, dt=ti.i32)
+                row_nz = ti.Vector([0.0] * N, dt=real)  # per row: neighbour balls' z and rb² − e_xy²
+                row_left = ti.Vector([0.0] * N, dt=real)
                 px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
                 dx64 = px64 - ax64
                 px = real(px64)
@@ -577,11 +579,22 @@ class CoverageField:
                             ex = px - real(self.nbt[a, m, 0])
                             ey = py - real(self.nbt[a, m, 1])
                             if ex * ex + ey * ey <= rb * rb:
-                                rowl[nrow] = m
+                                row_nz[nrow] = real(self.nbt[a, m, 2])  # the ball test per voxel is
+                                row_left[nrow] = rb * rb - (ex * ex + ey * ey)  # (p_z − z_b)² ≤ rb² − e_xy²
                                 nrow += 1
+                        pxy2 = px * px + py * py
+                        pz0 = ti.f64(org[2]) + (ti.cast(k0, ti.f64) + 0.5) * ti.f64(sp[2])
+                        dz0 = real(pz0 - az64)
+                        pz0_r = real(pz0)
+                        r_e = real(0.0)  # this row's sums (at most per_axis voxels, at the field's precision)
+                        r_eaug = real(0.0)
+                        r_a0 = real(0.0)
+                        r_g = real(0.0)
+                        r_gz = real(0.0)
+                        r_f = real(0.0)
+                        r_fz = real(0.0)
                         for k in range(k0, k1 + 1):
-                            pz64 = ti.f64(org[2]) + (ti.cast(k, ti.f64) + 0.5) * ti.f64(sp[2])
-                            dz = real(pz64 - az64)
+                            dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
                             r2 = rxy2 + dz * dz
                             dot = dxy + dz * hz
                             if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
@@ -606,24 +619,15 @@ class CoverageField:
                                         if ti.cast(qv, ti.f64) < cstar:
                                             f1 = c2 * itot
                                             f2 = c1 * itot
-                                            s1 = f1 * f1 * k1c
-                                            s2 = f2 * f2
-                                            gx = s1 * dx
-                                            gy = s1 * dy
-                                            gz = s1 * dz
-                                            gyaw = real(0.0)
-                                            gpitch = real(0.0)
+                                            s1 = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
+                                            f = real(0.0)  # ∂S/∂c2 / (r sin φ)
+                                            cr = real(0.0)
                                             q2 = r2 - dot * dot  # r² sin² φ
                                             if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
-                                                f = s2 * ti.rsqrt(q2)  # s2 / (r sin φ)
+                                                f = f2 * f2 * ti.rsqrt(q2)
                                                 cr = c * ir
-                                                gx -= f * (hx - cr * dx)  # ∂c2/∂p = −(x̂ − c û)/(r sin φ)
-                                                gy -= f * (hy - cr * dy)
-                                                gz -= f * (hz - cr * dz)
-                                                gyaw = f * (dx * yx + dy * yy)  # (∂c/∂Ψ)/sin φ = (û·∂x̂/∂Ψ)/sin φ
-                                                gpitch = f * (dx * tx + dy * ty + dz * tz)
                                             # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
-                                            pz = real(pz64)
+                                            pz = pz0_r + ti.cast(k - k0, real) * hz_step
                                             rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
                                             if ti.static(self.use_scale):
                                                 ss = ti.static(self.shell_scale)
@@ -631,35 +635,43 @@ class CoverageField:
                                                              ti.abs(pz) * real(ss[2]))
                                                 rho2 = rho * rho
                                             else:
-                                                rho2 = px * px + py * py + pz * pz
-                                            weight = ti.f64(1.0)
+                                                rho2 = pxy2 + pz * pz
+                                            weight = real(1.0)
                                             if rho2 <= inner2 or rho2 > outer2:
-                                                weight = 0.0
+                                                weight = real(0.0)
                                             else:
                                                 for l in range(nrow):
-                                                    m = rowl[l]
-                                                    rb = real(self.nbt[a, m, 3])
-                                                    ex = px - real(self.nbt[a, m, 0])
-                                                    ey = py - real(self.nbt[a, m, 1])
-                                                    ez = pz - real(self.nbt[a, m, 2])
-                                                    if ex * ex + ey * ey + ez * ez <= rb * rb:
-                                                        weight = 0.0
-                                            dtrue = ti.max(0.0, ti.cast(cstar - qv, ti.f64))
+                                                    ez = pz - row_nz[l]
+                                                    if ez * ez <= row_left[l]:
+                                                        weight = real(0.0)
+                                            dtrue = cstar_r - qv
                                             dfa = dtrue * weight
-                                            w1 = 3.0 * dfa * dfa  # h'
-                                            Sd = ti.cast(S, ti.f64)
-                                            e_true -= 3.0 * dtrue * dtrue * Sd  # eq. 12
-                                            e_aug -= w1 * Sd
-                                            a0 += 6.0 * dfa * Sd * Sd  # eq. 16, h''
-                                            sx += w1 * gx
-                                            sy_ += w1 * gy
-                                            sz += w1 * gz
-                                            syaw += w1 * gyaw
-                                            spitch += w1 * gpitch
-                                        nfoot += 1.0
+                                            w1 = 3 * dfa * dfa  # h'
+                                            r_e -= 3 * dtrue * dtrue * S  # eq. 12
+                                            r_eaug -= w1 * S
+                                            r_a0 += 6 * dfa * S * S  # eq. 16, h''
+                                            # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
+                                            # along a row d_x, d_y are fixed, so four sums carry all five a_ik
+                                            gw = w1 * (s1 + f * cr)
+                                            fw = w1 * f
+                                            r_g += gw
+                                            r_gz += gw * dz
+                                            r_f += fw
+                                            r_fz += fw * dz
                                         self.cidx[base + cnt] = ((j - j0) << 16) | (k - klo)
                                         self.cs[base + cnt] = real(ti.cast(S, ti.f64) * dt)
                                         cnt += 1
+                        # the row's sums into the chunk's (f64): eq. 16–21 integrands, see above
+                        e_true += ti.cast(r_e, ti.f64)
+                        e_aug += ti.cast(r_eaug, ti.f64)
+                        a0 += ti.cast(r_a0, ti.f64)
+                        g64 = ti.cast(r_g, ti.f64)
+                        f64_ = ti.cast(r_f, ti.f64)
+                        sx += dx64 * g64 - h64[0] * f64_
+                        sy_ += dy64 * g64 - h64[1] * f64_
+                        sz += ti.cast(r_gz, ti.f64) - h64[2] * f64_
+                        syaw += (dx64 * yx64 + dy64 * yy64) * f64_
+                        spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
                 self.ch_cnt[t] = cnt
                 self.partial[t, O_E] = e_true
                 self.partial[t, O_EAUG] = e_aug
@@ -669,7 +681,7 @@ class CoverageField:
                 self.partial[t, O_AZ] = sz
                 self.partial[t, O_AYAW] = syaw
                 self.partial[t, O_APITCH] = spitch
-                self.partial[t, O_NFOOT] = nfoot
+                self.partial[t, O_NFOOT] = ti.cast(cnt, ti.f64)
         # 2. Q += S_i dt, every voxel's additions in agent order; exact ΔE and Δcovered per chunk
         if ti.static(self.update == "serial"):
             ti.loop_config(serialize=True)
