@@ -40,10 +40,12 @@ def _bad(owner: str, name: str, value: object, allowed: str) -> ValueError:
     return ValueError(f"{owner}.{name} = {value!r} is out of range; allowed: {allowed}")
 
 
-def _positive_lifespan(owner: str, lifespan: float) -> float:
-    if not (math.isfinite(lifespan) and lifespan > 0):
+def _positive_lifespan(owner: str, lifespan):
+    """The lifespan as a float, or as an array for one value per battery (curves are element-wise)."""
+    T = np.asarray(lifespan, dtype=np.float64)
+    if not np.all(np.isfinite(T) & (T > 0)):
         raise _bad(owner, "lifespan", lifespan, "finite and > 0 s")
-    return float(lifespan)
+    return float(T) if T.ndim == 0 else T
 
 
 @runtime_checkable
@@ -297,7 +299,7 @@ class TraceCurve:
     def rate_at_cutoff(self, lifespan: float) -> float:
         """|dV/dt| at tau = T [V/s]: the slope of the last segment (Theorem 2, eq. 32)."""
         T = _positive_lifespan(type(self).__name__, lifespan)
-        return float((self._v[-2] - self._v[-1]) / (self._s[-1] - self._s[-2]) / T)
+        return (self._v[-2] - self._v[-1]) / (self._s[-1] - self._s[-2]) / T
 
 
 # ---------------------------------------------------------------------------------------------

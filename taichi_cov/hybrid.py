@@ -28,7 +28,7 @@ from .kinematics import wrap_angle
 from .partition import partition
 from .plugins import build as build_plugin
 from .reference import Sensor
-from .waypoints import actuation_increment, arrival_yaw, choose_waypoint
+from .waypoints import actuation_increments, arrival_yaw, choose_waypoint
 
 N_MODES = 6
 
@@ -107,6 +107,7 @@ class HybridSupervisor:
         self._centres = None
         self._rho_grid = None
         self._q_domain = None  # Q at the domain voxels, valid within one commands() call
+        self._pair_dist = None  # (N, N) distances between agents, valid within one commands() call
         self.partition = None
         self.last_speed = np.zeros(n)
         sim.airborne[:] = False
@@ -128,8 +129,11 @@ class HybridSupervisor:
                 pad = self._pad(i) if t + 1e-9 >= s.takeoff else None
                 if pad is not None:
                     self._take_off(i, s, t, pad)
-        for i in np.flatnonzero(sim.airborne):
-            sim.voltage[i] = float(self.battery[i].voltage(t))
+        air = np.flatnonzero(sim.airborne)
+        if len(air):  # every battery shares the curve, which is element-wise in (tau, lifespan)
+            bats = [self.battery[i] for i in air]
+            taus = t - np.array([b.t_deploy for b in bats])
+            sim.voltage[air] = self.curve.voltage(taus, np.array([b.lifespan for b in bats]))
         self._partition(t)
 
     def _pad(self, i: int) -> np.ndarray | None:
@@ -227,6 +231,7 @@ class HybridSupervisor:
         cmd = np.zeros((n, 4))
         vol = sim.vol
         self._q_domain = None
+        self._pair_dist = None
         tracking: dict[int, TrackerView] = {}  # agents in global / transfer / scan-move mode, and their views
         for i in np.flatnonzero(sim.airborne):
             i = int(i)
@@ -254,15 +259,16 @@ class HybridSupervisor:
             for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL)):
                 self._plan_global(int(i), exclude_current=True)
         self._q_domain = None
+        self._pair_dist = None
         return cmd
 
     def _dist_to_target(self, i: int, mode: Mode) -> float:
         p = self.sim.pos[i]
         if mode == Mode.GLOBAL:
-            return float(np.linalg.norm(p - self.target[i]))
+            return math.dist(p, self.target[i])
         if mode in (Mode.SCAN_MOVE, Mode.SCAN_YAW) and self.subwp[i] is not None:
             k = min(int(self.wp_index[i]), len(self.subwp[i])) - 1
-            return float(np.linalg.norm(p - self.subwp[i][k]))
+            return math.dist(p, self.subwp[i][k])
         return math.inf
 
     def _enter(self, i: int, old: Mode, new: Mode) -> None:
@@ -305,10 +311,10 @@ class HybridSupervisor:
 
     def _tracker_view(self, i: int, target: np.ndarray, yaw_t: float | None) -> TrackerView:
         sim, sc = self.sim, self.sim.scenario
-        air = np.flatnonzero(sim.airborne)
-        others = air[air != i]
-        d = np.linalg.norm(sim.pos[others] - sim.pos[i], axis=1) if len(others) else np.zeros(0)
-        near = others[d < sim.R[i]]  # σ_ij vanishes beyond R_i
+        if self._pair_dist is None:  # positions do not change within one commands() call
+            self._pair_dist = np.linalg.norm(sim.pos[:, None, :] - sim.pos[None, :, :], axis=-1)
+        near = np.flatnonzero(sim.airborne & (self._pair_dist[i] < sim.R[i]))  # σ_ij vanishes beyond R_i
+        near = near[near != i]
         spec = sc.agents[i]
         return TrackerView(position=sim.pos[i].copy(), yaw=float(sim.yaw[i]), target=np.asarray(target, float),
                            target_yaw=yaw_t, others=sim.pos[near].copy(), r_self=float(sim.body[i]),
@@ -386,13 +392,11 @@ class HybridSupervisor:
         sim, sc = self.sim, self.sim.scenario
         dt = sim.dt
         self.last_speed = np.linalg.norm(sim.pos - old_pos, axis=1) / dt
-        for i in np.flatnonzero(sim.airborne):
-            c = cmd[i]
-            self.gamma_acc[i] += actuation_increment(c[0], c[1], c[2], c[3], sc.global_mode.gamma, dt)  # eq. 49
-            if sim.mode[i] == int(Mode.SCAN_YAW):
-                self.yaw_swept[i] += abs(c[3]) * dt
-        for i in range(sc.n_agents):
-            self.mode_time[i, int(sim.mode[i])] += dt
+        air = sim.airborne
+        self.gamma_acc[air] += actuation_increments(cmd[air], sc.global_mode.gamma, dt)  # eq. 49
+        scan = air & (sim.mode == int(Mode.SCAN_YAW))
+        self.yaw_swept[scan] += np.abs(cmd[scan, 3]) * dt
+        self.mode_time[np.arange(sc.n_agents), sim.mode.astype(np.int64)] += dt
 
     # ------------------------------------------------------------------ summary
     def summary(self) -> dict:

@@ -19,6 +19,14 @@ def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float
     return float(dt * (g @ np.abs(np.array([u, v, w, s], dtype=np.float64))))  # eq. 49 integrand × dt
 
 
+def actuation_increments(cmd: np.ndarray, gamma, dt: float) -> np.ndarray:
+    """:func:`actuation_increment` for (M, 4) commands at once: (M,)."""
+    g = np.asarray(gamma, dtype=np.float64).reshape(4)
+    if np.any(g < 0):
+        raise ValueError(f"actuation cost weights γ must be ≥ 0, got {g}")
+    return dt * (np.abs(np.asarray(cmd, dtype=np.float64).reshape(-1, 4)) @ g)  # eq. 49 integrand × dt
+
+
 def waypoint_costs(p_i, centroids, cube_weights, gamma_acc: float, lambda0: float, lambda1: float,
                    allowed=None) -> np.ndarray:
     """(Λ0 + Γ_i)‖p_i − W^j‖ + Λ1 Ĉ_i^j per cube (eq. 50a); +inf for non-candidates."""

@@ -159,3 +159,17 @@ def test_battery_in_flight_reaches_cutoff_at_deploy_plus_lifespan():
     with pytest.raises(ValueError, match="Battery.lifespan"):
         Battery(LipoCurve(), 0.0, 0.0)
     assert math.isclose(float(b.voltage(618.5)), float(LipoCurve().voltage(371.5, 743.0)))
+
+
+def test_curves_evaluate_many_batteries_at_once_as_one_at_a_time(tmp_path):
+    """The supervisor reads every airborne battery in one call: (tau, lifespan) arrays, element-wise."""
+    p = tmp_path / "trace.csv"
+    p.write_text("t,v\n0,12.6\n50,12.0\n100,11.6\n150,10.9\n200,10.0\n")
+    taus = np.array([0.0, 30.0, 120.0, 250.0, 500.0])
+    lifespans = np.array([200.0, 180.0, 240.0, 238.0, 300.0])
+    for curve in (LipoCurve(), TraceCurve.from_csv(p, v_cutoff=10.0)):
+        many = curve.voltage(taus, lifespans)
+        one = [float(curve.voltage(t, T)) for t, T in zip(taus, lifespans)]
+        np.testing.assert_allclose(many, one, rtol=1e-15)
+        with pytest.raises(ValueError, match="lifespan"):
+            curve.voltage(taus, np.array([200.0, 0.0, 1.0, 1.0, 1.0]))

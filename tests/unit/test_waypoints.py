@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from taichi_cov.reference import Sensor
-from taichi_cov.waypoints import actuation_increment, arrival_yaw, choose_waypoint, waypoint_costs
+from taichi_cov.waypoints import actuation_increment, actuation_increments, arrival_yaw, choose_waypoint, waypoint_costs
 
 CENTROIDS = np.array([[1.0, 0, 0], [4.0, 0, 0], [0, -4.0, 0]])
 
@@ -118,3 +118,13 @@ def test_arrival_yaw_refines_off_grid(target):
     q = np.zeros(len(pts))
     got = arrival_yaw(pts, q, C_STAR, P_STAR, Sensor(1.5, np.pi / 4, 100.0))
     assert _angdiff(got, target) < 2e-3
+
+
+def test_actuation_increments_are_the_per_agent_increments():
+    rng = np.random.default_rng(2)
+    cmd = rng.normal(size=(7, 4))
+    gamma = (0.1, 0.2, 0.3, 0.4)
+    want = [actuation_increment(*c, gamma, 0.2) for c in cmd]
+    np.testing.assert_allclose(actuation_increments(cmd, gamma, 0.2), want, rtol=1e-15)
+    with pytest.raises(ValueError, match="≥ 0"):
+        actuation_increments(cmd, (-1, 0, 0, 0), 0.2)
