@@ -99,32 +99,44 @@ class CubeGrid:
 
     def weights_on_domain(self, qhat: np.ndarray, c_star: float) -> np.ndarray:
         """As :meth:`weights`, from Q̂ at the domain voxels only (in the grid's C order, ``grid.mask``)."""
+        q = np.asarray(qhat, dtype=np.float64).reshape(-1)
+        if q.shape != self.domain_labels.shape:
+            raise ValueError(f"qhat must have one value per domain voxel ({self.domain_labels.size}), got {q.size}")
+        return self.weights_on_voxels(np.arange(q.size), q, c_star)
+
+    def weights_on_voxels(self, voxels: np.ndarray, qhat: np.ndarray, c_star: float) -> np.ndarray:
+        """Eq. 48 with Q̂ given at the listed domain voxels (``grid.mask`` indices) and Q̂ ≥ C* at every
+        other one — as on agent i's augmented map outside its shell — so the work follows the list."""
         c_star = float(c_star)
         if not math.isfinite(c_star) or c_star <= 0:
             raise ValueError(f"c_star must be a finite number > 0, got {c_star!r}")
         q = np.asarray(qhat, dtype=np.float64).reshape(-1)
-        lab = self.domain_labels
+        lab = self.domain_labels[np.asarray(voxels, dtype=np.int64).reshape(-1)]
         if q.shape != lab.shape:
-            raise ValueError(f"qhat must have one value per domain voxel ({lab.size}), got {q.size}")
-        capped = np.bincount(lab, weights=np.minimum(c_star, q), minlength=self.n_cubes) * self.voxel_volume  # eq. 48
+            raise ValueError(f"{lab.size} voxels but {q.size} coverage values")
+        listed = np.bincount(lab, minlength=self.n_cubes)
+        capped = (np.bincount(lab, weights=np.minimum(c_star, q), minlength=self.n_cubes)
+                  + c_star * (self.n_voxels - listed)) * self.voxel_volume  # eq. 48, first term
         short = np.bincount(lab, weights=(q < c_star).astype(np.float64), minlength=self.n_cubes)
         return np.where(short == 0, np.inf, capped)  # eq. 48, delta term
 
-    def truncated_centroids(self, keep: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
-        """Cubes truncated further to the domain voxels marked in ``keep`` (one bool per domain voxel,
-        ``grid.mask`` order): the centroid of each truncated cube (N_c, 3) and whether it is non-empty (N_c,).
+    def truncated_centroids(self, voxels: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+        """Cubes truncated further to the given domain voxels (``grid.mask`` indices, or one bool per
+        domain voxel): the centroid of each truncated cube (N_c, 3) and whether it is non-empty (N_c,).
 
         The paper shifts W^j to the centroid of D^j ∩ D; this applies the same rule to D^j ∩ D_i.
         Empty cubes get their untruncated centroid (they are never candidates).
         """
-        k = np.asarray(keep, dtype=bool).reshape(-1)
-        lab = self.domain_labels
-        if k.shape != lab.shape:
-            raise ValueError(f"keep must have one value per domain voxel ({lab.size}), got {k.size}")
-        lab_k = lab[k]
-        counts = np.bincount(lab_k, minlength=self.n_cubes)
-        pts = self._domain_centres()[k]
-        sums = np.stack([np.bincount(lab_k, weights=pts[:, d], minlength=self.n_cubes) for d in range(3)], axis=1)
+        v = np.asarray(voxels)
+        if v.dtype == bool:
+            if v.shape != self.domain_labels.shape:
+                raise ValueError(f"keep must have one value per domain voxel ({self.domain_labels.size}), got {v.size}")
+            v = np.flatnonzero(v)
+        v = v.astype(np.int64).reshape(-1)
+        lab = self.domain_labels[v]
+        counts = np.bincount(lab, minlength=self.n_cubes)
+        pts = self._domain_centres()[v]
+        sums = np.stack([np.bincount(lab, weights=pts[:, d], minlength=self.n_cubes) for d in range(3)], axis=1)
         nonempty = counts > 0
         out = self.centroids.copy()
         out[nonempty] = sums[nonempty] / counts[nonempty, None]

@@ -106,7 +106,7 @@ class HybridSupervisor:
         self._cubes: dict[float, CubeGrid] = {}
         self._centres = None
         self._rho_grid = None
-        self._q_domain = None  # Q at the domain voxels, valid within one commands() call
+        self._by_rho = None
         self._pair_dist = None  # (N, N) distances between agents, valid within one commands() call
         self.partition = None
         self.last_speed = np.zeros(n)
@@ -230,7 +230,6 @@ class HybridSupervisor:
         n = sc.n_agents
         cmd = np.zeros((n, 4))
         vol = sim.vol
-        self._q_domain = None
         self._pair_dist = None
         tracking: dict[int, TrackerView] = {}  # agents in global / transfer / scan-move mode, and their views
         for i in np.flatnonzero(sim.airborne):
@@ -258,7 +257,6 @@ class HybridSupervisor:
             self.watchdog_replans += 1
             for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL)):
                 self._plan_global(int(i), exclude_current=True)
-        self._q_domain = None
         self._pair_dist = None
         return cmd
 
@@ -329,31 +327,43 @@ class HybridSupervisor:
         return self._cubes[side]
 
     def _domain_index(self):
-        """Domain voxel centres (grid.mask order) and their shell norms (computed once)."""
+        """Domain voxel centres (grid.mask order), their shell norms ρ, and the voxels sorted by ρ
+        (``order``, with ``rank`` its inverse): a shell inner < ρ ≤ outer is one slice of ``order``."""
         if self._centres is None:
             sim = self.sim
             self._centres = sim.grid.centres()[sim.grid.mask]
             self._rho_grid = shell_norm(sim.domain, self._centres)
+            order = np.argsort(self._rho_grid, kind="stable")
+            rank = np.empty_like(order)
+            rank[order] = np.arange(len(order))
+            ijk = np.ascontiguousarray(np.argwhere(sim.grid.mask)[order], dtype=np.int32)
+            self._by_rho = (order, rank, self._rho_grid[order], ijk)
         return self._centres, self._rho_grid
 
-    def _coverage_on_domain(self) -> np.ndarray:
-        """Q at the domain voxels (grid.mask order), read from the field once per ``commands`` call."""
-        if self._q_domain is None:
-            self._q_domain = self.sim.field.domain_values()
-        return self._q_domain
+    def _shell_voxels(self, i: int) -> "tuple[int, int]":
+        """Agent i's shell D_i as the slice [lo, hi) of the ρ-sorted domain voxels."""
+        self._domain_index()
+        rho_sorted = self._by_rho[2]
+        inner, outer = self.sim.shell[i]
+        return (int(np.searchsorted(rho_sorted, inner, side="right")),
+                int(np.searchsorted(rho_sorted, outer, side="right")))
 
-    def augmented_map(self, i: int, q: np.ndarray) -> np.ndarray:
-        """Q̂_i at the domain voxels (grid.mask order): Q, raised to C* in the avoidance balls of the
-        other airborne agents (eq. 24, radius R_i + r_i + r_j) and outside i's subdomain."""
+    def augmented_map(self, i: int) -> "tuple[np.ndarray, np.ndarray]":
+        """Q̂_i on agent i's shell: the shell's domain voxels (grid.mask indices, by ρ) and Q there,
+        raised to C* in the avoidance balls of the other airborne agents (eq. 24, radius
+        R_i + r_i + r_j). Everywhere else Q̂_i ≥ C* (eq. 29, 38), so nothing else is needed."""
         sim = self.sim
-        _, rho = self._domain_index()
-        inner, outer = sim.shell[i]
-        keep = (rho > inner) & (rho <= outer)
+        self._domain_index()
+        order, rank, _, ijk = self._by_rho
+        lo, hi = self._shell_voxels(i)
+        voxels = order[lo:hi]
+        q = sim.field.values_at(ijk[lo:hi])
+        keep = np.ones(hi - lo, dtype=bool)
         for j in np.flatnonzero(sim.airborne):
             if j != i:
-                keep[sim.grid.domain_voxels_in_ball(sim.pos[j], sim.R[i] + sim.body[i] + sim.body[j])] = False
-        c_star = sim.scenario.c_star
-        return np.where(keep, q, np.maximum(q, c_star))
+                r = rank[sim.grid.domain_voxels_in_ball(sim.pos[j], sim.R[i] + sim.body[i] + sim.body[j])]
+                keep[r[(r >= lo) & (r < hi)] - lo] = False
+        return voxels, np.where(keep, q, np.maximum(q, sim.scenario.c_star))
 
     def _plan_global(self, i: int, exclude_current: bool = False) -> None:
         """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
@@ -361,13 +371,13 @@ class HybridSupervisor:
         self.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
-        centres, rho = self._domain_index()
-        qhat = self.augmented_map(i, self._coverage_on_domain())
-        w = cubes.weights_on_domain(qhat, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
+        centres, _ = self._domain_index()
+        voxels, qhat = self.augmented_map(i)
+        w = cubes.weights_on_voxels(voxels, qhat, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
         inner, outer = sim.shell[i]
         g = sc.global_mode
         if g.waypoint_cubes == "subdomain":  # W^j: centroid of D^j ∩ D_i (README deviation 16)
-            W, allowed = cubes.truncated_centroids((rho > inner) & (rho <= outer))
+            W, allowed = cubes.truncated_centroids(voxels)
         else:  # W^j: centroid of D^j ∩ D, a candidate when it lies in D_i
             W = cubes.centroids
             rho_c = shell_norm(sim.domain, W)
@@ -382,9 +392,12 @@ class HybridSupervisor:
             return
         self.cube[i] = j
         self.target[i] = sim.domain.clamp(W[j][None, :], float(sim.body[i]))[0]
-        near = sim.grid.domain_voxels_in_ball(self.target[i], spec.sensing_range)  # arrival_yaw keeps r < R_i
+        # eq. 51 weighs h'(C* − Q̂_i), zero outside the shell: the shell's voxels within R_i of p_*
+        lo, hi = self._shell_voxels(i)
+        r = self._by_rho[1][sim.grid.domain_voxels_in_ball(self.target[i], spec.sensing_range)]
+        r = np.sort(r[(r >= lo) & (r < hi)]) - lo
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
-        self.target_yaw[i] = arrival_yaw(centres[near], qhat[near], sc.c_star, self.target[i],
+        self.target_yaw[i] = arrival_yaw(centres[voxels[r]], qhat[r], sc.c_star, self.target[i],
                                          sensor, default=float(sim.yaw[i]))
 
     # ------------------------------------------------------------------ after the move

@@ -250,9 +250,14 @@ class CoverageField:
         """Q at the domain voxels, in ``grid.mask`` (C) order, float64: one gather, no dense grid."""
         if getattr(self, "_domain_ijk", None) is None:
             self._domain_ijk = np.ascontiguousarray(np.argwhere(self.grid.mask), dtype=np.int32)
-        out = np.empty(len(self._domain_ijk), dtype=np.float64 if self.real == ti.f64 else np.float32)
+        return self.values_at(self._domain_ijk)
+
+    def values_at(self, ijk: np.ndarray) -> np.ndarray:
+        """Q at the voxels ``ijk`` ((M, 3) int32 indices of domain voxels), float64."""
+        ijk = np.ascontiguousarray(ijk, dtype=np.int32)
+        out = np.empty(len(ijk), dtype=np.float64 if self.real == ti.f64 else np.float32)
         if len(out):
-            self._gather(self._domain_ijk, out)
+            self._gather(ijk, out)
         return out.astype(np.float64)
 
     def load(self, q: np.ndarray) -> None:

@@ -159,3 +159,20 @@ def test_a_thin_outer_shell_has_waypoints_only_when_cubes_are_truncated_to_it():
     # the waypoints sit in or just under the 1 m thick shell (a chord sags below a curved shell)
     r_w = np.linalg.norm(W[nonempty], axis=1)
     assert r_w.max() <= 40.0 and r_w.min() > inner - 3.0
+
+
+def test_weights_on_listed_voxels_equal_eq_48_with_c_star_elsewhere():
+    grid = Hemisphere(radius=8.0).make_grid(0.5)
+    cubes = CubeGrid.build(grid, 3.0)
+    rng = np.random.default_rng(4)
+    c_star = 2.0
+    q = rng.uniform(0, 2.5, grid.n_domain)
+    voxels = np.flatnonzero(rng.uniform(size=grid.n_domain) < 0.3)
+    full = np.full(grid.n_domain, c_star)
+    full[voxels] = q[voxels]
+    want = cubes.weights_on_domain(full, c_star)
+    got = cubes.weights_on_voxels(voxels, q[voxels], c_star)
+    assert np.array_equal(np.isinf(got), np.isinf(want)) and np.isfinite(got).sum() > 5
+    np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=1e-12)
+    with pytest.raises(ValueError, match="coverage values"):
+        cubes.weights_on_voxels(voxels, q[:3], c_star)
