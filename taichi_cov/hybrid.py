@@ -384,7 +384,16 @@ class HybridSupervisor:
             allowed = (rho_c > inner) & (rho_c <= outer)
         if exclude_current and self.cube[i] >= 0:
             allowed[self.cube[i]] = False
-        j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
+        # a cube another agent is flying to or scanning is not offered again while a free one is left
+        # (README deviation 22): agents sent to one waypoint block each other there and none arrives
+        busy = (sim.airborne & np.isin(sim.mode, (int(Mode.GLOBAL), int(Mode.SCAN_MOVE), int(Mode.SCAN_YAW)))
+                & (self.cube >= 0))
+        busy[i] = False
+        free = allowed.copy()
+        free[self.cube[busy]] = False
+        j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, free)
+        if j < 0:
+            j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
         if j < 0:  # nothing left to cover in this subdomain: hold position
             self.target[i] = sim.pos[i].copy()
             self.target_yaw[i] = float(sim.yaw[i])

@@ -130,3 +130,24 @@ def test_global_planning_in_a_thin_outer_shell(arch, rule):
     else:
         assert sup.cube[i] == -1
         np.testing.assert_array_equal(sup.target[i], sim.pos[i])
+
+
+def test_a_waypoint_cube_another_agent_flies_to_is_not_offered_again(arch):
+    """README deviation 22: agents sent to one waypoint block each other; a busy cube is skipped
+    while a free candidate is left, and is a candidate again once its agent has moved on."""
+    sim = Simulation(small_hybrid(), arch=arch)
+    while np.count_nonzero(sim.airborne) < 2:
+        sim.step(1)
+    i, k = (int(a) for a in np.flatnonzero(sim.airborne)[:2])
+    sup = sim.supervisor
+    sim.shell[[i, k]] = [-1.0, 1e30]
+    sup._plan_global(i)
+    first = int(sup.cube[i])
+    assert first >= 0
+    sim.mode[k] = int(Mode.GLOBAL)
+    sup.cube[k] = first
+    sup._plan_global(i)
+    assert sup.cube[i] not in (-1, first)
+    sim.mode[k] = int(Mode.LOCAL)  # k no longer flies there: the cube is free again
+    sup._plan_global(i)
+    assert sup.cube[i] == first
