@@ -64,7 +64,11 @@ class TrackerView:
 
 @runtime_checkable
 class Tracker(Protocol):
-    """Role ``"tracker"``: drives the agent to a waypoint while avoiding the others (eq. 52–56)."""
+    """Role ``"tracker"``: drives the agent to a waypoint while avoiding the others (eq. 52–56).
+
+    Optionally ``command_batch(views: list[TrackerView]) -> (M, 4)``, the same for M agents at once:
+    the supervisor uses it for all agents whose tracker is this plug-in with the same settings.
+    """
 
     role: str
 
