@@ -108,8 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("run_dir")
     rp.add_argument("--force", action="store_true", help="overwrite an existing report.html")
 
-    an = sub.add_parser("animate", help="GIF of the agents over time (top and side view)")
+    an = sub.add_parser("animate", help="GIF of the agents over time (top and side view), or of Q on y = 0")
     an.add_argument("run_dir")
+    an.add_argument("--cross-section", action="store_true",
+                    help="animate Q on the plane y = 0 from slices.npz instead (default out: cross_section.gif)")
     an.add_argument("--out", default=None, help="GIF file (default: RUN_DIR/agents.gif)")
     an.add_argument("--frames", type=int, default=150, help="at most this many frames (default 150)")
     an.add_argument("--force", action="store_true", help="overwrite an existing GIF")
@@ -317,17 +319,23 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_animate(args) -> int:
-    from .plots import animate_run
+    from .plots import animate_cross_section, animate_run
 
     d = _results_dir(args.run_dir)
     if not 1 <= args.frames <= 150:
         raise TaichiCovError(f"--frames = {args.frames}: must be between 1 and 150")
-    out = Path(args.out) if args.out else d / "agents.gif"
+    out = Path(args.out) if args.out else d / ("cross_section.gif" if args.cross_section else "agents.gif")
     if out.suffix.lower() != ".gif":
         raise TaichiCovError(f"--out {out}: must end in .gif")
     if out.exists() and not args.force:
         raise FileExistsError(f"{out}: exists (use --force to overwrite)")
-    print(animate_run(d, out, max_frames=args.frames))
+    if args.cross_section:
+        if not (d / "slices.npz").is_file():
+            raise TaichiCovError(f"{d / 'slices.npz'}: no cross-section snapshots in this run "
+                                 "(time.snapshot_every must be > 0)")
+        print(animate_cross_section(d, out, max_frames=args.frames))
+    else:
+        print(animate_run(d, out, max_frames=args.frames))
     return 0
 
 

@@ -480,6 +480,59 @@ def plot_cross_section(data: RunData) -> Path:
     return _save(fig, data.dir / "cross_section.png")
 
 
+def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, max_frames: int = 150,
+                          fps: int = 5) -> Path:
+    """A GIF of Q on the plane y = 0 over time (cf. Fig. 20), from ``slices.npz`` (one frame per
+    snapshot, at most ``max_frames``), with the airborne agents within R_i of the plane projected."""
+    from matplotlib.animation import PillowWriter
+
+    data = RunData(run_dir)
+    src = data.dir / "slices.npz"
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
+    with np.load(src) as z:
+        t, Q, mask = np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool)
+        origin, spacing, y0 = np.asarray(z["origin"], float), np.asarray(z["spacing"], float), float(z["y"])
+    path = Path(out) if out is not None else data.dir / "cross_section.gif"
+    frames = np.unique(np.round(np.linspace(0, len(t) - 1, min(max_frames, len(t)))).astype(int))
+    nx, nz = Q.shape[1], Q.shape[2]
+    ext = (origin[0], origin[0] + nx * spacing[0], origin[2], origin[2] + nz * spacing[2])
+    aspect_h = (ext[3] - ext[2]) / max(ext[1] - ext[0], 1e-9)
+    fig, ax = plt.subplots(figsize=(7.0, 7.0 * aspect_h * 0.85 + 1.2), constrained_layout=True)
+    im = ax.imshow(np.ma.masked_where(~mask, Q[frames[0]]).T, origin="lower", extent=ext, cmap="viridis",
+                   vmin=0, vmax=data.c_star, interpolation="nearest")
+    ax.set_facecolor("#dddddd")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    fig.colorbar(im, ax=ax, shrink=0.9, extend="max", label=f"coverage level Q [–] (C* = {data.c_star:g})")
+    (dots,) = ax.plot([], [], "o", color="cyan", ms=5, mec="black", mew=0.5)
+    title = ax.set_title("", fontsize=10)
+    R = np.array([a.get("sensing_range", 0.0) for a in data.agents]) if data.n else np.zeros(0)
+
+    def draw(k):
+        im.set_data(np.ma.masked_where(~mask, Q[k]).T)
+        covered = float((Q[k][mask] >= data.c_star).mean()) if mask.any() else 0.0
+        if data.n:
+            row = min(int(np.searchsorted(data.t, t[k], side="right")) - 1, len(data.t) - 1)
+            p = data.pos[max(row, 0)]
+            near = data.airborne[max(row, 0)] & (np.abs(p[:, 1] - y0) <= R)
+            dots.set_data(p[near, 0], p[near, 2])
+        title.set_text(f"{data.name}: Q on the plane y = {_fmt_m(y0)} m, t = {t[k]:.0f} s "
+                       f"({100 * covered:.1f} % of the slice at Q ≥ C*)")
+
+    draw(frames[-1])
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+    writer = PillowWriter(fps=fps)
+    with writer.saving(fig, str(path), dpi=70):
+        for k in frames:
+            draw(k)
+            writer.grab_frame()
+    plt.close(fig)
+    return path
+
+
 # --------------------------------------------------------------------------- entry points
 
 
@@ -499,7 +552,7 @@ def plot_run(run_dir: str | Path) -> list[Path]:
 def animate_run(run_dir: str | Path, out: str | Path | None = None, max_frames: int = 150, fps: int = 10) -> Path:
     """A GIF of the agents' positions over time: top view (x–y) and side view (x–z) with the domain outline.
 
-    The Q cross-section is not animated: runs save only the final field (it would need Q snapshots).
+    The Q cross-section over time is :func:`animate_cross_section` (``taichi-cov animate --cross-section``).
     """
     from matplotlib.animation import PillowWriter
 

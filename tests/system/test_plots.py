@@ -79,6 +79,30 @@ def test_animate_writes_a_gif(run_dir):
     assert main(["animate", str(run_dir), "--out", str(out), "--frames", "8"]) == 2  # exists, no --force
 
 
+def test_cross_section_animation_has_one_frame_per_snapshot(run_dir, tmp_path, capsys):
+    from PIL import Image
+
+    snaps = np.load(run_dir / "slices.npz")
+    n = len(snaps["t"])
+    assert n >= 2 and np.any(snaps["Q"][-1] > snaps["Q"][0])
+    assert main(["animate", str(run_dir), "--cross-section", "--frames", "150"]) == 0
+    out = run_dir / "cross_section.gif"
+    with Image.open(out) as im:
+        assert im.format == "GIF" and im.n_frames == n
+        im.seek(0)
+        first = np.asarray(im.convert("RGB"), dtype=int)
+        im.seek(n - 1)
+        last = np.asarray(im.convert("RGB"), dtype=int)
+    assert np.abs(first - last).sum() > 0  # Q grew between the first and the last snapshot
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for name in ("summary.json", "timeseries.csv", "scenario.toml"):
+        (bare / name).write_bytes((run_dir / name).read_bytes())
+    capsys.readouterr()
+    assert main(["animate", str(bare), "--cross-section"]) == 2
+    assert "slices.npz" in capsys.readouterr().err
+
+
 def test_mat_export_matches_the_timeseries(run_dir):
     m = scipy.io.loadmat(run_dir / "trajectories.mat")
     ts = load_timeseries(run_dir / "timeseries.csv")
