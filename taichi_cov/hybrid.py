@@ -217,11 +217,12 @@ class HybridSupervisor:
                 self.outer_agent = i
                 self.lone_override += 1
 
-    def in_subdomain(self, i: int) -> bool:
-        """The appendix-6.1 domain condition (one-sided: ρ(p_i) ≤ outer radius)."""
+    def in_subdomain(self, i: int, rho: float | None = None) -> bool:
+        """The appendix-6.1 domain condition (one-sided: ρ(p_i) ≤ outer radius); ``rho`` is ρ(p_i) if known."""
         if self.outer_agent == i:
             return True
-        rho = float(shell_norm(self.sim.domain, self.sim.pos[i:i + 1])[0])
+        if rho is None:
+            rho = float(shell_norm(self.sim.domain, self.sim.pos[i:i + 1])[0])
         return rho <= self.sim.shell[i, 1]
 
     # ------------------------------------------------------------------ after the kernel
@@ -232,12 +233,14 @@ class HybridSupervisor:
         vol = sim.vol
         self._pair_dist = None
         tracking: dict[int, TrackerView] = {}  # agents in global / transfer / scan-move mode, and their views
+        rho = shell_norm(sim.domain, sim.pos)  # positions are fixed during this call
+        yaw_err = wrap_angle(sim.yaw - self.target_yaw)
         for i in np.flatnonzero(sim.airborne):
             i = int(i)
             mode = Mode(int(sim.mode[i]))
             x = GuardInput(
-                e_hat=float(out[i, K.O_EAUG] * vol), in_subdomain=self.in_subdomain(i),
-                dist_to_target=self._dist_to_target(i, mode), yaw_error=float(wrap_angle(sim.yaw[i] - self.target_yaw[i])),
+                e_hat=float(out[i, K.O_EAUG] * vol), in_subdomain=self.in_subdomain(i, float(rho[i])),
+                dist_to_target=self._dist_to_target(i, mode), yaw_error=float(yaw_err[i]),
                 wp_index=int(self.wp_index[i]), yaw_swept=float(self.yaw_swept[i]),
                 is_outer_agent=self.outer_agent == i)
             new = next_mode(mode, x, self.guards)
