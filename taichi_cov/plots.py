@@ -4,7 +4,7 @@
 ``summary.json``, ``timeseries.csv`` and ``coverage.npz``:
 
 ============================  ===================================================================
-``coverage.png``              E(t), covered fraction and error reduction, 50/80/90 % times (Figs. 9–10, 15)
+``coverage.png``              E(t), covered fraction and error reduction, 50/80/90/95 % times (Figs. 9–10, 15)
 ``distances.png``             pairwise distances d_ij(t) of airborne agents and r_i + r_j (Figs. 9–10, 15)
 ``battery_modes.png``         battery voltage per agent and the automaton-mode band (Figs. 11–12, 16–17)
 ``trajectories.png``          3-D trajectories coloured by time, domain outline (Figs. 13–14, 18)
@@ -45,7 +45,7 @@ MODE_COLOURS = ("#66c2a5", "#8da0cb", "#fc8d62", "#e78ac3", "#ffd92f", "#e0e0e0"
 
 #: the figures :func:`plot_run` writes, in order, with a caption for the report
 FIGURES = (
-    ("coverage.png", "Coverage error E(t) and covered fraction / error reduction with the 50/80/90 % times "
+    ("coverage.png", "Coverage error E(t) and covered fraction / error reduction with the 50/80/90/95 % times "
                      "(cf. Figs. 9–10, 15)."),
     ("distances.png", "Pairwise distances d_ij(t) of airborne agents against the safe distance r_i + r_j "
                       "(cf. Figs. 9–10, 15)."),
@@ -202,7 +202,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
-    """E(t) and the covered fraction over time with the 50/80/90 % times marked (cf. Figs. 9–10, 15)."""
+    """E(t) and the covered fraction over time with the 50/80/90/95 % times marked (cf. Figs. 9–10, 15)."""
     t = ts["t"]
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7.2), sharex=True, constrained_layout=True)
     ax1.plot(t, ts["E"], color="tab:blue", label="E(t)")
@@ -218,16 +218,16 @@ def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
     ax2.plot(t, 100 * ts["covered_fraction"], color="tab:green", label="covered fraction (Q ≥ C*)")
     ax2.plot(t, 100 * ts["error_reduction"], color="tab:purple", label="error reduction 1 − E/E(0)")
     time_to = summary.get("time_to", {})
-    for thr, ls in ((0.5, ":"), (0.8, "--"), (0.9, "-.")):
+    for thr, ls in ((0.5, ":"), (0.8, "--"), (0.9, "-."), (0.95, (0, (1, 3)))):
         when = time_to.get("error_reduction", {}).get(f"{thr:g}")
         if when is not None:
             ax2.axvline(when, color="tab:purple", ls=ls, lw=1, alpha=0.8,
-                        label=f"{thr:.0%} error reduction at {when:.0f} s")
+                        label=f"{100 * thr:g}% error reduction at {when:.0f} s")
         when = time_to.get("covered_fraction", {}).get(f"{thr:g}")
         if when is not None:
             ax2.plot([when], [100 * thr], marker="o", ls="none", color="tab:green", ms=5,
-                     label=f"{thr:.0%} covered at {when:.0f} s")
-    reached = [f"{thr:.0%}" for thr in (0.5, 0.8, 0.9)
+                     label=f"{100 * thr:g}% covered at {when:.0f} s")
+    reached = [f"{100 * thr:g}%" for thr in (0.5, 0.8, 0.9, 0.95)
                if time_to.get("error_reduction", {}).get(f"{thr:g}") is None]
     if reached:
         ax2.plot([], [], ls="none", label="error reduction not reached: " + ", ".join(reached))
