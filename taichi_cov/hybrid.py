@@ -361,12 +361,15 @@ class HybridSupervisor:
         lo, hi = self._shell_voxels(i)
         voxels = order[lo:hi]
         q = sim.field.values_at(ijk[lo:hi])
+        c_star = sim.scenario.c_star
+        if not np.any(q < c_star):  # the shell is covered: raising Q to C* anywhere changes nothing
+            return voxels, q
         keep = np.ones(hi - lo, dtype=bool)
         for j in np.flatnonzero(sim.airborne):
             if j != i:
                 r = rank[sim.grid.domain_voxels_in_ball(sim.pos[j], sim.R[i] + sim.body[i] + sim.body[j])]
                 keep[r[(r >= lo) & (r < hi)] - lo] = False
-        return voxels, np.where(keep, q, np.maximum(q, sim.scenario.c_star))
+        return voxels, np.where(keep, q, np.maximum(q, c_star))
 
     def _plan_global(self, i: int, exclude_current: bool = False) -> None:
         """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
@@ -379,6 +382,9 @@ class HybridSupervisor:
         w = cubes.weights_on_voxels(voxels, qhat, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
         inner, outer = sim.shell[i]
         g = sc.global_mode
+        if not np.isfinite(w).any():  # nothing left to cover in this subdomain: hold position
+            self._hold(i)
+            return
         if g.waypoint_cubes == "subdomain":  # W^j: centroid of D^j ∩ D_i (README deviation 16)
             W, allowed = cubes.truncated_centroids(voxels)
         else:  # W^j: centroid of D^j ∩ D, a candidate when it lies in D_i
@@ -397,10 +403,8 @@ class HybridSupervisor:
         j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, free)
         if j < 0:
             j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
-        if j < 0:  # nothing left to cover in this subdomain: hold position
-            self.target[i] = sim.pos[i].copy()
-            self.target_yaw[i] = float(sim.yaw[i])
-            self.cube[i] = -1
+        if j < 0:  # no candidate cube: hold position
+            self._hold(i)
             return
         self.cube[i] = j
         self.target[i] = sim.domain.clamp(W[j][None, :], float(sim.body[i]))[0]
@@ -411,6 +415,12 @@ class HybridSupervisor:
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
         self.target_yaw[i] = arrival_yaw(centres[voxels[r]], qhat[r], sc.c_star, self.target[i],
                                          sensor, default=float(sim.yaw[i]))
+
+    def _hold(self, i: int) -> None:
+        """No waypoint for agent i: its target is where it is, facing as it does."""
+        self.target[i] = self.sim.pos[i].copy()
+        self.target_yaw[i] = float(self.sim.yaw[i])
+        self.cube[i] = -1
 
     # ------------------------------------------------------------------ after the move
     def after_move(self, cmd: np.ndarray, old_pos: np.ndarray) -> None:
