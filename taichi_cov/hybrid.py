@@ -105,7 +105,6 @@ class HybridSupervisor:
         self.lone_override = 0
         self._cubes: dict[float, CubeGrid] = {}
         self._centres = None
-        self._rho_grid = None
         self._by_rho = None
         self._pair_dist = None  # (N, N) distances between agents, valid within one commands() call
         self.partition = None
@@ -329,19 +328,19 @@ class HybridSupervisor:
             self._cubes[side] = CubeGrid.build(self.sim.grid, side)
         return self._cubes[side]
 
-    def _domain_index(self):
-        """Domain voxel centres (grid.mask order), their shell norms ρ, and the voxels sorted by ρ
+    def _domain_index(self) -> np.ndarray:
+        """Domain voxel centres (grid.mask order); builds once the voxels sorted by their shell norm ρ
         (``order``, with ``rank`` its inverse): a shell inner < ρ ≤ outer is one slice of ``order``."""
         if self._centres is None:
             sim = self.sim
             self._centres = sim.grid.centres()[sim.grid.mask]
-            self._rho_grid = shell_norm(sim.domain, self._centres)
-            order = np.argsort(self._rho_grid, kind="stable")
+            rho = shell_norm(sim.domain, self._centres)
+            order = np.argsort(rho, kind="stable")
             rank = np.empty_like(order)
             rank[order] = np.arange(len(order))
             ijk = np.ascontiguousarray(np.argwhere(sim.grid.mask)[order], dtype=np.int32)
-            self._by_rho = (order, rank, self._rho_grid[order], ijk)
-        return self._centres, self._rho_grid
+            self._by_rho = (order, rank, rho[order], ijk)
+        return self._centres
 
     def _shell_voxels(self, i: int) -> "tuple[int, int]":
         """Agent i's shell D_i as the slice [lo, hi) of the ρ-sorted domain voxels."""
@@ -377,7 +376,7 @@ class HybridSupervisor:
         self.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
-        centres, _ = self._domain_index()
+        centres = self._domain_index()
         voxels, qhat = self.augmented_map(i)
         w = cubes.weights_on_voxels(voxels, qhat, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
         inner, outer = sim.shell[i]

@@ -246,12 +246,6 @@ class CoverageField:
         self._to_dense(out)
         return out.astype(np.float64)
 
-    def domain_values(self) -> np.ndarray:
-        """Q at the domain voxels, in ``grid.mask`` (C) order, float64: one gather, no dense grid."""
-        if getattr(self, "_domain_ijk", None) is None:
-            self._domain_ijk = np.ascontiguousarray(np.argwhere(self.grid.mask), dtype=np.int32)
-        return self.values_at(self._domain_ijk)
-
     def values_at(self, ijk: np.ndarray) -> np.ndarray:
         """Q at the voxels ``ijk`` ((M, 3) int32 indices of domain voxels), float64."""
         ijk = np.ascontiguousarray(ijk, dtype=np.int32)

@@ -484,8 +484,6 @@ def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, ma
                           fps: int = 5) -> Path:
     """A GIF of Q on the plane y = 0 over time (cf. Fig. 20), from ``slices.npz`` (one frame per
     snapshot, at most ``max_frames``), with the airborne agents within R_i of the plane projected."""
-    from matplotlib.animation import PillowWriter
-
     data = RunData(run_dir)
     src = data.dir / "slices.npz"
     if not src.is_file():
@@ -494,7 +492,7 @@ def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, ma
         t, Q, mask = np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool)
         origin, spacing, y0 = np.asarray(z["origin"], float), np.asarray(z["spacing"], float), float(z["y"])
     path = Path(out) if out is not None else data.dir / "cross_section.gif"
-    frames = np.unique(np.round(np.linspace(0, len(t) - 1, min(max_frames, len(t)))).astype(int))
+    frames = _frame_indices(len(t), max_frames)
     nx, nz = Q.shape[1], Q.shape[2]
     ext = (origin[0], origin[0] + nx * spacing[0], origin[2], origin[2] + nz * spacing[2])
     aspect_h = (ext[3] - ext[2]) / max(ext[1] - ext[0], 1e-9)
@@ -521,16 +519,7 @@ def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, ma
         title.set_text(f"{data.name}: Q on the plane y = {_fmt_m(y0)} m, t = {t[k]:.0f} s "
                        f"({100 * covered:.1f} % of the slice at Q ≥ C*)")
 
-    draw(frames[-1])
-    fig.canvas.draw()
-    fig.set_layout_engine("none")
-    writer = PillowWriter(fps=fps)
-    with writer.saving(fig, str(path), dpi=70):
-        for k in frames:
-            draw(k)
-            writer.grab_frame()
-    plt.close(fig)
-    return path
+    return _write_gif(fig, draw, frames, path, fps)
 
 
 # --------------------------------------------------------------------------- entry points
@@ -549,17 +538,37 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     return out
 
 
+def _frame_indices(n: int, max_frames: int) -> np.ndarray:
+    """At most ``max_frames`` indices spread evenly over 0..n−1, first and last included."""
+    return np.unique(np.round(np.linspace(0, n - 1, min(max_frames, n))).astype(int))
+
+
+def _write_gif(fig, draw, frames, path: Path, fps: int) -> Path:
+    """Draw ``frames`` one by one with ``draw(k)`` into a GIF at ``path`` and close the figure."""
+    from matplotlib.animation import PillowWriter
+
+    draw(frames[-1])
+    fig.canvas.draw()
+    fig.set_layout_engine("none")  # freeze the layout: constrained layout per frame is slow
+    # the writer's own loop: FuncAnimation.save would draw every frame once more (draw_idle)
+    writer = PillowWriter(fps=fps)
+    with writer.saving(fig, str(path), dpi=70):
+        for k in frames:
+            draw(k)
+            writer.grab_frame()
+    plt.close(fig)
+    return path
+
+
 def animate_run(run_dir: str | Path, out: str | Path | None = None, max_frames: int = 150, fps: int = 10) -> Path:
     """A GIF of the agents' positions over time: top view (x–y) and side view (x–z) with the domain outline.
 
     The Q cross-section over time is :func:`animate_cross_section` (``taichi-cov animate --cross-section``).
     """
-    from matplotlib.animation import PillowWriter
-
     data = RunData(run_dir)
     path = Path(out) if out is not None else data.dir / "agents.gif"
     T = len(data.t)
-    frames = np.unique(np.round(np.linspace(0, T - 1, min(max_frames, T))).astype(int))
+    frames = _frame_indices(T, max_frames)
     lo, hi = _domain_box(data.scenario, data)
     pad = 0.04 * np.max(hi - lo)
     fig, (ax_top, ax_side) = plt.subplots(1, 2, figsize=(9, 4.4), constrained_layout=True,
@@ -601,14 +610,4 @@ def animate_run(run_dir: str | Path, out: str | Path | None = None, max_frames: 
         title.set_text(f"{data.name}: t = {data.t[k]:.0f} s, {int(data.airborne[k].sum())} of {data.n} airborne")
         return [x for row in artists for t_, d_, *_ in row for x in (t_, d_)] + [title]
 
-    draw(frames[-1])
-    fig.canvas.draw()
-    fig.set_layout_engine("none")  # freeze the layout: constrained layout per frame is slow
-    # the writer's own loop: FuncAnimation.save would draw every frame once more (draw_idle)
-    writer = PillowWriter(fps=fps)
-    with writer.saving(fig, str(path), dpi=70):
-        for k in frames:
-            draw(k)
-            writer.grab_frame()
-    plt.close(fig)
-    return path
+    return _write_gif(fig, draw, frames, path, fps)

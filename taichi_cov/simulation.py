@@ -423,7 +423,7 @@ class Simulation:
               "min_pair_distance", "collisions", "_in_collision", "safety_interventions", "footprint_voxels",
               "series", "_next_log", "_time_to", "wall_seconds", "kernel_seconds", "local_laws", "controller_time",
               "snapshots", "_next_snapshot", "energy")
-    _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "_rho_grid", "partition", "_by_rho", "_pair_dist")
+    _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "partition", "_by_rho", "_pair_dist")
 
     def state(self) -> dict:
         """Everything needed to continue this run exactly: field, agents, automaton, batteries, RNG."""

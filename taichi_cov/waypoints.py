@@ -13,10 +13,7 @@ from .reference import Pose, Sensor, h1, sensing, sensing_over_headings
 
 def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float) -> float:
     """dt · (γ1|u| + γ2|v| + γ3|w| + γ4|s|): one Euler step of Γ_i (eq. 49)."""
-    g = np.asarray(gamma, dtype=np.float64).reshape(4)
-    if np.any(g < 0):
-        raise ValueError(f"actuation cost weights γ must be ≥ 0, got {g}")
-    return float(dt * (g @ np.abs(np.array([u, v, w, s], dtype=np.float64))))  # eq. 49 integrand × dt
+    return float(actuation_increments([[u, v, w, s]], gamma, dt)[0])
 
 
 def actuation_increments(cmd: np.ndarray, gamma, dt: float) -> np.ndarray:

@@ -81,10 +81,10 @@ def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arc
 
 
 
-def test_domain_values_are_the_dense_field_at_the_mask(arch, rng):
+def test_values_at_the_domain_voxels_are_the_dense_field_at_the_mask(arch, rng):
     grid, field, Q0, p = _setup(rng, "f32")
     field.footprint_step(p, np.ones(len(p), bool), ~np.eye(len(p), dtype=bool), dt=0.5)
     dense = field.to_numpy()
-    got = field.domain_values()
+    got = field.values_at(np.argwhere(grid.mask))
     assert got.dtype == np.float64 and got.shape == (grid.n_domain,)
     assert np.array_equal(got, dense[grid.mask]) and np.any(got != Q0[grid.mask])

@@ -522,11 +522,8 @@ def test_a_nan_mid_run_keeps_the_last_good_checkpoint(arch, tmp_path):
 
 
 # ============================================================================ checkpoint round trip
-@pytest.mark.parametrize("protocol", ["local", "hybrid"])
-def test_checkpoint_round_trip_is_bitwise(arch, protocol, tmp_path):
-    """Checkpoint at step k, continue to 2k; a fresh Simulation restored at k and stepped k more agrees bitwise."""
-    sc = scenario(protocol)
-    k = 160  # 32 s: take-offs, mode switches and (hybrid) the first cutoffs lie on both sides
+def _checkpoint_round_trip(sc, k: int, arch, tmp_path):
+    """Run a to step 2k with a checkpoint at k; restore it into a fresh b and step b to 2k."""
     a = open_sim(sc, arch=arch)
     a.step(k)
     ck = a.checkpoint(tmp_path / "ck.pkl")
@@ -535,6 +532,14 @@ def test_checkpoint_round_trip_is_bitwise(arch, protocol, tmp_path):
     b.restore(ck)
     assert b.steps == k
     b.step(k)
+    return a, b
+
+
+@pytest.mark.parametrize("protocol", ["local", "hybrid"])
+def test_checkpoint_round_trip_is_bitwise(arch, protocol, tmp_path):
+    """Checkpoint at step k, continue to 2k; a fresh Simulation restored at k and stepped k more agrees bitwise."""
+    k = 160  # 32 s: take-offs, mode switches and (hybrid) the first cutoffs lie on both sides
+    a, b = _checkpoint_round_trip(scenario(protocol), k, arch, tmp_path)
     assert np.array_equal(a.coverage, b.coverage)
     assert np.array_equal(a.pos, b.pos) and np.array_equal(a.yaw, b.yaw)
     assert np.array_equal(a.mode, b.mode) and np.array_equal(a.airborne, b.airborne)
@@ -549,15 +554,7 @@ def test_checkpoint_round_trip_is_bitwise(arch, protocol, tmp_path):
 
 
 def test_checkpoint_round_trip_with_the_mpc_tracker(arch, tmp_path):
-    sc = scenario("hybrid", controllers={"tracker": "mpc"})
-    k = 100
-    a = open_sim(sc, arch=arch)
-    a.step(k)
-    ck = a.checkpoint(tmp_path / "ck.pkl")
-    a.step(k)
-    b = open_sim(sc, arch=arch)
-    b.restore(ck)
-    b.step(k)
+    a, b = _checkpoint_round_trip(scenario("hybrid", controllers={"tracker": "mpc"}), 100, arch, tmp_path)
     assert np.array_equal(a.coverage, b.coverage) and np.array_equal(a.pos, b.pos)
     assert comparable(a.summary()) == comparable(b.summary())
 
