@@ -11,6 +11,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from .errors import PluginError
 from .scenario import AgentSpec
 
 
@@ -32,7 +33,11 @@ class LocalView:
 
 @runtime_checkable
 class LocalLaw(Protocol):
-    """Role ``"local"``: the local-coverage law (eq. 23 / 26 / 39)."""
+    """Role ``"local"``: the local-coverage law (eq. 23 / 26 / 39).
+
+    Optionally ``command_batch(views: list[LocalView]) -> (M, 4)``, the same for M agents at once:
+    the step uses it for all local-mode agents whose law is this plug-in with the same settings.
+    """
 
     role: str
 
@@ -67,7 +72,7 @@ class Tracker(Protocol):
     """Role ``"tracker"``: drives the agent to a waypoint while avoiding the others (eq. 52–56).
 
     Optionally ``command_batch(views: list[TrackerView]) -> (M, 4)``, the same for M agents at once:
-    the supervisor uses it for all agents whose tracker is this plug-in with the same settings.
+    the step uses it for all agents whose tracker is this plug-in with the same settings.
     """
 
     role: str
@@ -75,3 +80,31 @@ class Tracker(Protocol):
     def __init__(self, spec: AgentSpec) -> None: ...
 
     def command(self, view: TrackerView) -> np.ndarray: ...
+
+
+def checked_command(name: str, c) -> np.ndarray:
+    """A plug-in's ``command`` result as 4 finite float64 numbers, or a PluginError naming the plug-in."""
+    try:
+        arr = np.asarray(c, dtype=np.float64) if c is not None else None
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (4,) or not np.all(np.isfinite(arr)):
+        raise PluginError(f"controller {name!r} returned {c!r}: expected 4 finite numbers (u, v, w, s)")
+    return arr
+
+
+def checked_commands(name: str, c, m: int) -> np.ndarray:
+    """A plug-in's ``command_batch`` result as an (m, 4) finite float64 array, or a PluginError."""
+    try:
+        arr = np.asarray(c, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (m, 4):
+        raise PluginError(f"controller {name!r} returned {c!r} from command_batch: expected a "
+                          f"({m}, 4) array of (u, v, w, s)")
+    bad = ~np.all(np.isfinite(arr), axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise PluginError(f"controller {name!r} returned {arr[k]!r} from command_batch (row {k}): expected 4 "
+                          "finite numbers (u, v, w, s)")
+    return arr
