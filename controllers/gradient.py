@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from taichi_cov.control import LocalView
+from taichi_cov.control import LocalView, LocalViews
 from taichi_cov.scenario import AgentSpec
 
 
@@ -17,3 +17,7 @@ class GradientLaw:
 
     def command(self, view: LocalView) -> np.ndarray:
         return self.gains * view.a[[1, 2, 3, 5]]
+
+    def command_batch(self, views: LocalViews) -> np.ndarray:
+        """(M, 4): :meth:`command` for M agents with these gains at once."""
+        return self.gains * LocalViews.of(views).a[:, [1, 2, 3, 5]]

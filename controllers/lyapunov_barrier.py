@@ -22,10 +22,11 @@ from typing import Literal
 
 import numpy as np
 
-from taichi_cov.control import TrackerView
+from taichi_cov.control import TrackerView, TrackerViews
 from taichi_cov.kinematics import rotation_batch, wrap_angle  # wrap_angle re-exported for plug-in authors
 
 from taichi_cov.reference import rotation
+from taichi_cov.waypoints import transfer_yaw  # noqa: F401 - eq. 57 lives in the core; re-exported
 
 #: default floor on c_4ij = ‖p_i − p_j‖² − (r_i + r_j)² [m²]
 C4_FLOOR = 1e-12
@@ -175,14 +176,6 @@ def yaw_command(psi: float, psi_target: float, gain: float, rate_max: float) -> 
     return float(np.clip(gain * wrap_angle(psi_target - psi), -rate_max, rate_max))  # eq. 56
 
 
-def transfer_yaw(p) -> float:
-    """Ψ_* of eq. 57: heading of the xy-projection of −p_i; 0 where x = y = 0."""
-    p = np.asarray(p, dtype=np.float64).reshape(3)
-    if p[0] == 0.0 and p[1] == 0.0:
-        return 0.0
-    return wrap_angle(float(np.arctan2(-p[1], -p[0])))  # eq. 57 (the positive ‖p_i‖ denominators cancel)
-
-
 TrackerInput = TrackerView  # the tracker role's view, defined in the core
 
 
@@ -199,49 +192,27 @@ class LyapunovBarrierTracker:
         self.c4_floor = c4_floor
 
     def command(self, state: TrackerInput) -> np.ndarray:
-        """(u, v, w, s): world velocity of eq. 55 rotated by R_1^T, s from eq. 56."""
-        if not 0.0 < state.r_z_fraction < 1.0:
-            raise ValueError(f"r_z_fraction must lie in (0, 1), got {state.r_z_fraction}")
-        others = np.asarray(state.others, dtype=np.float64).reshape(-1, 3)
-        r_others = np.broadcast_to(np.asarray(state.r_others, dtype=np.float64), (len(others),))
-        r_sum = state.r_self + r_others
-        R_z = r_sum + state.r_z_fraction * (state.sensing_range - r_sum)
-        vel = tracker_velocity(state.position, state.target, others, state.r_self, r_others, state.sensing_range,
-                               R_z, state.u_max, slow_radius=state.slow_radius, c4_floor=self.c4_floor,
-                               kind=self.kind)
-        body = rotation(state.roll, state.pitch, state.yaw).T @ vel  # eq. 55: R_1^{-1} = R_1^T
-        s = 0.0
-        if state.target_yaw is not None:
-            psi_dot = yaw_command(state.yaw, state.target_yaw, state.yaw_gain, state.yaw_rate_max)
-            # eq. 56: s = R_23,3^{-1} Ψ̇ with R_23,3 = cos Φ sec Θ (eq. 2, q = r = 0)
-            s = float(np.clip(psi_dot * np.cos(state.pitch) / np.cos(state.roll),
-                              -state.yaw_rate_max, state.yaw_rate_max))
-        return np.array([body[0], body[1], body[2], s])
+        """(u, v, w, s): world velocity of eq. 55 rotated by R_1^T, s from eq. 56 (a batch of one)."""
+        return self.command_batch(TrackerViews.of([state]))[0]
 
-    def command_batch(self, states: "list[TrackerInput]") -> np.ndarray:
-        """(M, 4): :meth:`command` for M agents at once, every neighbour pair in one array (the
-        same equations; sums per agent in pair order, so results agree with ``command`` to rounding)."""
-        m = len(states)
+    def command_batch(self, states: "TrackerViews | list[TrackerInput]") -> np.ndarray:
+        """(M, 4): eq. 55–56 for M agents at once, every neighbour pair in one array (sums per agent
+        in pair order)."""
+        vs = TrackerViews.of(states)
+        m = len(vs)
         if m == 0:
             return np.zeros((0, 4))
-        frac = np.array([st.r_z_fraction for st in states], dtype=np.float64)
+        frac = vs.r_z_fraction
         if np.any(~((frac > 0.0) & (frac < 1.0))):
             raise ValueError(f"r_z_fraction must lie in (0, 1), got {frac[~((frac > 0.0) & (frac < 1.0))][0]}")
-        P = np.array([np.asarray(st.position, dtype=np.float64).reshape(3) for st in states])
-        T = np.array([np.asarray(st.target, dtype=np.float64).reshape(3) for st in states])
-        others = [np.asarray(st.others, dtype=np.float64).reshape(-1, 3) for st in states]
-        counts = np.array([len(o) for o in others])
-        own = np.repeat(np.arange(m), counts)
-        r_self = np.array([st.r_self for st in states], dtype=np.float64)
-        R_i = np.array([st.sensing_range for st in states], dtype=np.float64)
+        P, T, own = vs.position, vs.target, vs.owner
+        r_self, R_i = vs.r_self, vs.sensing_range
         e = P - T
         nu = np.einsum("ij,ij->i", e, e)  # V_i0 (eq. 52)
         grad = 2.0 * e
         if len(own):
-            O = np.concatenate(others)
-            r_o = np.concatenate([np.broadcast_to(np.asarray(st.r_others, dtype=np.float64), (k,))
-                                  for st, k in zip(states, counts)])
-            r_sum = r_self[own] + r_o
+            O = vs.others
+            r_sum = r_self[own] + vs.r_others
             R_z = r_sum + frac[own] * (R_i[own] - r_sum)
             diff = P[own] - O
             d2 = np.einsum("ij,ij->i", diff, diff)
@@ -259,24 +230,19 @@ class LyapunovBarrierTracker:
             grad = grad + np.stack([np.bincount(own, weights=pair[:, k], minlength=m) for k in range(3)], axis=1)
         n = np.sqrt(np.einsum("ij,ij->i", grad, grad))
         dist = np.sqrt(np.einsum("ij,ij->i", e, e))
-        slow = np.array([st.slow_radius for st in states], dtype=np.float64)
-        u_max = np.array([st.u_max for st in states], dtype=np.float64)
+        slow, u_max = vs.slow_radius, vs.u_max
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = np.where(slow <= 0.0, 1.0, np.minimum(1.0, dist / np.where(slow > 0.0, slow, 1.0)))
             ok = np.isfinite(n) & (n >= GRAD_EPS)
             vel = np.where(ok[:, None], -grad * (u_max * scale / np.where(ok, n, 1.0))[:, None], 0.0)  # eq. 55
-        roll = np.array([st.roll for st in states], dtype=np.float64)
-        pitch = np.array([st.pitch for st in states], dtype=np.float64)
-        yaw = np.array([st.yaw for st in states], dtype=np.float64)
+        roll, pitch, yaw = vs.roll, vs.pitch, vs.yaw
         body = np.einsum("nji,nj->ni", rotation_batch(roll, pitch, yaw), vel)  # R_1^T v
         out = np.zeros((m, 4))
         out[:, :3] = body
-        steer = np.array([st.target_yaw is not None for st in states])
+        steer = vs.steer
         if steer.any():
-            psi_t = np.array([st.target_yaw if st.target_yaw is not None else 0.0 for st in states])
-            gain = np.array([st.yaw_gain for st in states], dtype=np.float64)
-            rate = np.array([st.yaw_rate_max for st in states], dtype=np.float64)
-            psi_dot = np.clip(gain * wrap_angle(psi_t - yaw), -rate, rate)  # eq. 56
+            rate = vs.yaw_rate_max
+            psi_dot = np.clip(vs.yaw_gain * wrap_angle(vs.target_yaw - yaw), -rate, rate)  # eq. 56
             s_cmd = np.clip(psi_dot * np.cos(pitch) / np.cos(roll), -rate, rate)
             out[:, 3] = np.where(steer, s_cmd, 0.0)
         return out

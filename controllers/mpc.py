@@ -250,6 +250,10 @@ class MPCTracker:
         self._solver = None
         self._build_error: str | None = None
 
+    def counters(self) -> dict[str, int]:
+        """Summed over agents into ``summary["controllers"]`` by the simulation."""
+        return {"mpc_fallbacks": int(self.fallbacks)}
+
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)

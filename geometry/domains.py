@@ -228,9 +228,11 @@ class Hemisphere(Domain):
         p = _as_points(points).copy()
         r = self.radius - m
         norm = np.linalg.norm(p, axis=1)
-        rho = np.hypot(p[:, 0], p[:, 1])
         below = p[:, 2] < m
         far = norm > r
+        if not (far.any() or below.any()):
+            return p  # every point is inside: none moves (the usual case in a step)
+        rho = np.hypot(p[:, 0], p[:, 1])
         # Points on the sphere-plane circle: horizontal radius sqrt(r^2 - m^2) at height m.
         rc = math.sqrt(r * r - m * m)
         safe = np.where(rho > 0, rho, 1.0)

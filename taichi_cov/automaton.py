@@ -42,6 +42,7 @@ class Mode(enum.IntEnum):
     GROUND = 5  #: on the pad at O (landed, battery swap, waiting); outside the paper's automaton
 
 
+N_MODES = len(Mode)
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,11 @@ class Guards:
 
 @dataclass(frozen=True)
 class GuardInput:
-    """What the guards of agent i read at one instant."""
+    """What the guards of agent i read at one instant; or, with (N,) arrays, of N agents at once.
+
+    Every guard is written with element-wise operators, so the same function evaluates one agent
+    (scalars) or the whole team in one pass (arrays of equal length).
+    """
 
     e_hat: float  #: ê_i(t) of eq. 12
     in_subdomain: bool  #: the paper's domain condition (module docstring)
@@ -76,32 +81,34 @@ class GuardInput:
     is_outer_agent: bool = False  #: the paper's i = 1, whose domain is all of D
 
     def __post_init__(self) -> None:
-        if not math.isfinite(self.e_hat):
+        if not np.all(np.isfinite(self.e_hat)):
             raise ValueError(f"GuardInput.e_hat = {self.e_hat!r} is out of range; allowed: finite")
-        if not (self.dist_to_target >= 0):
+        if not np.all(np.asarray(self.dist_to_target) >= 0):
             raise ValueError(f"GuardInput.dist_to_target = {self.dist_to_target!r} is out of range; allowed: >= 0 m")
-        if not (-math.pi < self.yaw_error <= math.pi):
+        ye = np.asarray(self.yaw_error)
+        if not np.all((-math.pi < ye) & (ye <= math.pi)):
             raise ValueError(f"GuardInput.yaw_error = {self.yaw_error!r} is out of range; allowed: (-π, π] "
                              "(wrap it with wrap_angle)")
         if self.n_subwaypoints < 1:
             raise ValueError(f"GuardInput.n_subwaypoints = {self.n_subwaypoints!r} is out of range; allowed: >= 1")
-        if self.wp_index < 1:
+        if not np.all(np.asarray(self.wp_index) >= 1):
             raise ValueError(f"GuardInput.wp_index = {self.wp_index!r} is out of range; allowed: >= 1 (1-based)")
-        if not (self.yaw_swept >= 0 and math.isfinite(self.yaw_swept)):
+        ys = np.asarray(self.yaw_swept)
+        if not np.all((ys >= 0) & np.isfinite(ys)):
             raise ValueError(f"GuardInput.yaw_swept = {self.yaw_swept!r} is out of range; allowed: finite and >= 0 rad")
 
 
 def _outside(x: GuardInput) -> bool:
     # (i ∈ {2..N-1} ∧ ‖p_i‖ > R_{i-1}) ∨ (i = i_cr ∧ ‖p_i‖ > R_cr): never for i = 1
-    return (not x.is_outer_agent) and (not x.in_subdomain)
+    return np.logical_not(x.is_outer_agent) & np.logical_not(x.in_subdomain)
 
 
 def _at_pose(x: GuardInput, g: Guards) -> bool:
-    return x.dist_to_target < g.eps2 and abs(x.yaw_error) < g.eps3
+    return (x.dist_to_target < g.eps2) & (np.abs(x.yaw_error) < g.eps3)
 
 
 def _slow(x: GuardInput, g: Guards) -> bool:
-    return abs(x.e_hat) < g.eps1  # eq. 47
+    return np.abs(x.e_hat) < g.eps1  # eq. 47
 
 
 def _scan_done(x: GuardInput) -> bool:
@@ -110,12 +117,12 @@ def _scan_done(x: GuardInput) -> bool:
 
 def g_local_to_global(x: GuardInput, g: Guards) -> bool:
     """G(ζ0,ζ1): |ê_i| < ε1 inside the subdomain."""
-    return _slow(x, g) and x.in_subdomain
+    return _slow(x, g) & x.in_subdomain
 
 
 def g_global_to_local(x: GuardInput, g: Guards) -> bool:
     """G(ζ1,ζ0): at the waypoint pose, |ê_i| >= ε1, inside the subdomain."""
-    return _at_pose(x, g) and not _slow(x, g) and x.in_subdomain
+    return _at_pose(x, g) & np.logical_not(_slow(x, g)) & x.in_subdomain
 
 
 def g_global_to_transfer(x: GuardInput, g: Guards) -> bool:
@@ -135,12 +142,12 @@ def g_transfer_to_local(x: GuardInput, g: Guards) -> bool:
 
 def g_global_to_scan_move(x: GuardInput, g: Guards) -> bool:
     """G(ζ1,ζ3): at the waypoint pose, |ê_i| < ε1, inside the subdomain."""
-    return _at_pose(x, g) and _slow(x, g) and x.in_subdomain
+    return _at_pose(x, g) & _slow(x, g) & x.in_subdomain
 
 
 def g_scan_move_to_global(x: GuardInput, g: Guards) -> bool:
     """G(ζ3,ζ1): all sub-waypoints scanned, |ê_i| < ε1, inside the subdomain."""
-    return _scan_done(x) and _slow(x, g) and x.in_subdomain
+    return _scan_done(x) & _slow(x, g) & x.in_subdomain
 
 
 def g_scan_move_to_transfer(x: GuardInput, g: Guards) -> bool:
@@ -150,17 +157,17 @@ def g_scan_move_to_transfer(x: GuardInput, g: Guards) -> bool:
 
 def g_scan_move_to_local(x: GuardInput, g: Guards) -> bool:
     """G(ζ3,ζ0): all sub-waypoints scanned, |ê_i| >= ε1, inside the subdomain."""
-    return _scan_done(x) and not _slow(x, g) and x.in_subdomain
+    return _scan_done(x) & np.logical_not(_slow(x, g)) & x.in_subdomain
 
 
 def g_scan_move_to_scan_yaw(x: GuardInput, g: Guards) -> bool:
     """G(ζ3,ζ4): within ε2 of the current sub-waypoint, inside the subdomain."""
-    return x.dist_to_target < g.eps2 and x.in_subdomain
+    return (x.dist_to_target < g.eps2) & x.in_subdomain
 
 
 def g_scan_yaw_to_scan_move(x: GuardInput, g: Guards) -> bool:
     """G(ζ4,ζ3): one revolution done, Ψ = Ψ(t_G(ζ3,ζ4)) - dΨ, i.e. swept >= 2π - dΨ; inside."""
-    return x.yaw_swept >= TWO_PI - g.dpsi and x.in_subdomain
+    return (x.yaw_swept >= TWO_PI - g.dpsi) & x.in_subdomain
 
 
 def g_scan_yaw_to_transfer(x: GuardInput, g: Guards) -> bool:
@@ -191,6 +198,25 @@ def next_mode(mode: Mode, x: GuardInput, guards: Guards) -> Mode:
     return Mode(mode)
 
 
+def next_modes(mode: np.ndarray, x: GuardInput, guards: Guards) -> np.ndarray:
+    """:func:`next_mode` for N agents at once: ``mode`` (N,) ints, ``x`` a GuardInput of (N,) arrays.
+
+    Each source mode's guards are evaluated once, on the whole team, in the same priority order.
+    """
+    mode = np.asarray(mode)
+    new = mode.copy()
+    for src in np.unique(mode):
+        edges = EDGES[Mode(int(src))]
+        if not edges:
+            continue
+        todo = mode == src
+        for target, guard in edges:
+            hit = todo & guard(x, guards)
+            new[hit] = int(target)
+            todo &= ~hit
+    return new
+
+
 def scan_counters_after(old: Mode, new: Mode, wp_index: int, yaw_swept: float) -> tuple[int, float]:
     """(wp_index, yaw_swept) after the edge old -> new (§3.4): reset on entry, advance per sub-waypoint."""
     if old == Mode.GLOBAL and new == Mode.SCAN_MOVE:
@@ -200,6 +226,21 @@ def scan_counters_after(old: Mode, new: Mode, wp_index: int, yaw_swept: float) -
     if old == Mode.SCAN_YAW and new == Mode.SCAN_MOVE:
         return wp_index + 1, 0.0
     return wp_index, yaw_swept
+
+
+def watchdog_update(since: float | None, last_t: float, t: float, speeds_of_global_agents: ArrayLike,
+                    hold_time: float, min_speed: float, min_agents: int = 2) -> tuple[bool, float | None, float]:
+    """One watchdog tick as a pure function: (re-plan due, new ``since``, new ``last_t``); see :class:`Watchdog`."""
+    if not t >= last_t:
+        raise ValueError(f"Watchdog.update: t = {t!r} is out of range; allowed: >= the previous t = {last_t!r}")
+    sp = np.asarray(speeds_of_global_agents, dtype=np.float64).ravel()
+    if sp.size < min_agents or not np.all(sp < min_speed):
+        return False, None, t
+    if since is None:
+        since = t
+    if t - since >= hold_time:
+        return True, t, t  # re-arm
+    return False, since, t
 
 
 class Watchdog:
@@ -232,16 +273,6 @@ class Watchdog:
 
     def update(self, t: float, speeds_of_global_agents: ArrayLike | Sequence[float]) -> bool:
         """Feed time t and the speeds of the agents now in global mode; True when a re-plan is due."""
-        if not t >= self._last_t:
-            raise ValueError(f"Watchdog.update: t = {t!r} is out of range; allowed: >= the previous t = {self._last_t!r}")
-        self._last_t = t
-        sp = np.asarray(speeds_of_global_agents, dtype=np.float64).ravel()
-        if sp.size < self.min_agents or not np.all(sp < self.min_speed):
-            self._since = None
-            return False
-        if self._since is None:
-            self._since = t
-        if t - self._since >= self.hold_time:
-            self._since = t  # re-arm
-            return True
-        return False
+        fire, self._since, self._last_t = watchdog_update(self._since, self._last_t, t, speeds_of_global_agents,
+                                                          self.hold_time, self.min_speed, self.min_agents)
+        return fire

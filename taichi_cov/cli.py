@@ -246,7 +246,7 @@ def _cmd_scale(args) -> int:
 
 
 def _cmd_plan(args) -> int:
-    from .hybrid import schedule_for
+    from .deployment import schedule_for
     from .scenario import load_scenario, team_size_check
 
     sc = load_scenario(args.scenario)

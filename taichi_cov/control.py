@@ -7,7 +7,7 @@ commands ``(u, v, w, s)``; the core saturates them at U_max and the yaw-rate lim
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Iterator, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -31,12 +31,66 @@ class LocalView:
     spec: AgentSpec
 
 
+def _frozen(a) -> np.ndarray:
+    a = np.array(a, dtype=np.float64)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class LocalViews(Sequence[LocalView]):
+    """M local-mode agents' views as arrays (what ``command_batch`` gets); ``views[k]`` is agent k's LocalView.
+
+    A plug-in may index or iterate it like a list of views, or read the arrays at once.
+    """
+
+    agent: np.ndarray  # (M,) agent indices
+    time: float
+    position: np.ndarray  # (M, 3)
+    yaw: np.ndarray  # (M,)
+    a: np.ndarray  # (M, 6)
+    e_hat: np.ndarray  # (M,)
+    e_hat_aug: np.ndarray  # (M,)
+    positions: np.ndarray  # (N, 3) every agent
+    voltages: np.ndarray  # (N,)
+    specs: tuple  # (M,) AgentSpec
+
+    def __len__(self) -> int:
+        return len(self.agent)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[j] for j in range(*k.indices(len(self)))]
+        return LocalView(int(self.agent[k]), self.time, self.position[k], float(self.yaw[k]), self.a[k],
+                         float(self.e_hat[k]), float(self.e_hat_aug[k]), self.positions, self.voltages, self.specs[k])
+
+    def __iter__(self) -> Iterator[LocalView]:
+        return (self[k] for k in range(len(self)))
+
+    @classmethod
+    def of(cls, views: "Sequence[LocalView]") -> "LocalViews":
+        """The batch for a list of views (or the batch itself)."""
+        if isinstance(views, cls):
+            return views
+        views = list(views)
+        if not views:
+            return cls(np.zeros(0, dtype=np.int64), 0.0, np.zeros((0, 3)), np.zeros(0), np.zeros((0, 6)), np.zeros(0),
+                       np.zeros(0), np.zeros((0, 3)), np.zeros(0), ())
+        v0 = views[0]
+        return cls(np.array([v.agent for v in views], dtype=np.int64), float(v0.time),
+                   _frozen([v.position for v in views]).reshape(-1, 3), _frozen([v.yaw for v in views]),
+                   _frozen([v.a for v in views]).reshape(-1, 6), _frozen([v.e_hat for v in views]),
+                   _frozen([v.e_hat_aug for v in views]), _frozen(v0.positions), _frozen(v0.voltages),
+                   tuple(v.spec for v in views))
+
+
 @runtime_checkable
 class LocalLaw(Protocol):
     """Role ``"local"``: the local-coverage law (eq. 23 / 26 / 39).
 
-    Optionally ``command_batch(views: list[LocalView]) -> (M, 4)``, the same for M agents at once:
-    the step uses it for all local-mode agents whose law is this plug-in with the same settings.
+    Optionally ``command_batch(views: LocalViews) -> (M, 4)``, the same for M agents at once: the step
+    uses it for all local-mode agents whose law is this plug-in with the same settings. ``LocalViews``
+    behaves as a list of views and also holds them as arrays.
     """
 
     role: str
@@ -67,12 +121,82 @@ class TrackerView:
     pitch: float = 0.0  # Θ_i
 
 
+@dataclass(frozen=True)
+class TrackerViews(Sequence[TrackerView]):
+    """M tracking agents' views as arrays (what ``command_batch`` gets); ``views[k]`` is agent k's TrackerView.
+
+    Neighbours are stored flat: agent k's are rows ``offsets[k]:offsets[k + 1]`` of ``others`` and
+    ``r_others`` (``owner`` gives each row's k). ``steer[k]`` is False where ``target_yaw`` is None.
+    """
+
+    position: np.ndarray  # (M, 3)
+    yaw: np.ndarray  # (M,)
+    target: np.ndarray  # (M, 3)
+    target_yaw: np.ndarray  # (M,), 0 where not steering
+    steer: np.ndarray  # (M,) bool
+    others: np.ndarray  # (P, 3)
+    r_others: np.ndarray  # (P,)
+    owner: np.ndarray  # (P,) int
+    offsets: np.ndarray  # (M + 1,) int
+    r_self: np.ndarray  # (M,)
+    sensing_range: np.ndarray
+    u_max: np.ndarray
+    yaw_rate_max: np.ndarray
+    yaw_gain: np.ndarray
+    r_z_fraction: np.ndarray
+    slow_radius: np.ndarray
+    roll: np.ndarray
+    pitch: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.yaw)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[j] for j in range(*k.indices(len(self)))]
+        a, b = int(self.offsets[k]), int(self.offsets[k + 1])
+        return TrackerView(position=self.position[k], yaw=float(self.yaw[k]), target=self.target[k],
+                           target_yaw=float(self.target_yaw[k]) if self.steer[k] else None,
+                           others=self.others[a:b], r_self=float(self.r_self[k]), r_others=self.r_others[a:b],
+                           sensing_range=float(self.sensing_range[k]), u_max=float(self.u_max[k]),
+                           yaw_rate_max=float(self.yaw_rate_max[k]), yaw_gain=float(self.yaw_gain[k]),
+                           r_z_fraction=float(self.r_z_fraction[k]), slow_radius=float(self.slow_radius[k]),
+                           roll=float(self.roll[k]), pitch=float(self.pitch[k]))
+
+    def __iter__(self) -> Iterator[TrackerView]:
+        return (self[k] for k in range(len(self)))
+
+    @classmethod
+    def of(cls, views: "Sequence[TrackerView]") -> "TrackerViews":
+        """The batch for a list of views (or the batch itself)."""
+        if isinstance(views, cls):
+            return views
+        views = list(views)
+        others = [np.asarray(v.others, dtype=np.float64).reshape(-1, 3) for v in views]
+        counts = np.array([len(o) for o in others], dtype=np.int64)
+        r_o = [np.broadcast_to(np.asarray(v.r_others, dtype=np.float64), (k,)) for v, k in zip(views, counts)]
+        col = lambda name: _frozen([getattr(v, name) for v in views])  # noqa: E731
+        steer = np.array([v.target_yaw is not None for v in views], dtype=bool)
+        return cls(position=_frozen([np.asarray(v.position, dtype=np.float64).reshape(3) for v in views]).reshape(-1, 3),
+                   yaw=col("yaw"),
+                   target=_frozen([np.asarray(v.target, dtype=np.float64).reshape(3) for v in views]).reshape(-1, 3),
+                   target_yaw=_frozen([v.target_yaw if v.target_yaw is not None else 0.0 for v in views]),
+                   steer=steer, others=_frozen(np.concatenate(others) if others else np.zeros((0, 3))),
+                   r_others=_frozen(np.concatenate(r_o) if r_o else np.zeros(0)),
+                   owner=np.repeat(np.arange(len(views)), counts),
+                   offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                   r_self=col("r_self"), sensing_range=col("sensing_range"), u_max=col("u_max"),
+                   yaw_rate_max=col("yaw_rate_max"), yaw_gain=col("yaw_gain"), r_z_fraction=col("r_z_fraction"),
+                   slow_radius=col("slow_radius"), roll=col("roll"), pitch=col("pitch"))
+
+
 @runtime_checkable
 class Tracker(Protocol):
     """Role ``"tracker"``: drives the agent to a waypoint while avoiding the others (eq. 52–56).
 
-    Optionally ``command_batch(views: list[TrackerView]) -> (M, 4)``, the same for M agents at once:
-    the step uses it for all agents whose tracker is this plug-in with the same settings.
+    Optionally ``command_batch(views: TrackerViews) -> (M, 4)``, the same for M agents at once: the
+    step uses it for all agents whose tracker is this plug-in with the same settings. ``TrackerViews``
+    behaves as a list of views and also holds them as arrays (``TrackerViews.of(list)`` converts).
     """
 
     role: str

@@ -1,16 +1,24 @@
-"""The paper's energy-aware hybrid protocol wired into the step loop (orchestration only).
+"""The paper's energy-aware hybrid protocol (appendix 6.1) as functions of the team's state.
 
-Each step, before the footprint kernel: take-offs and landings from the deployment schedule
-(Remark 3 / Theorem 3), battery voltages (§2.2), and the energy-aware partition (eq. 27–38) that
-sets every agent's subdomain. After the kernel: the guards of appendix 6.1 for every airborne
-agent, waypoint planning on mode entry (eq. 48–51, Fig. 6), and the command of each mode.
-The math lives in battery, deployment, partition, automaton, waypoints and geometry.
+:class:`HybridProtocol` holds only what is fixed for a run (the scenario, the domain, the battery
+curve, the schedule, caches derived from the grid); the state lives in an
+:class:`~taichi_cov.state.AgentState` and a :class:`~taichi_cov.state.TeamState` that the caller
+owns and passes in. Each stage updates those arrays and returns what the step loop needs:
+
+* :meth:`before_kernel` — landings at cutoff, take-offs from the schedule (Remark 3 / Theorem 3),
+  battery voltages (§2.2) and the energy-aware partition (eq. 27–38) that sets every shell;
+* :meth:`plan_commands` — the twelve guards for the whole team in one pass, mode entries
+  (waypoint planning, eq. 48–51, Fig. 6) and which agent needs which controller with which target;
+* :meth:`watchdog` — the deadlock re-plan (§3.2), after the commands;
+* :meth:`after_move` — Γ_i (eq. 49), the scan's swept yaw, mode times.
+
+The math lives in battery, deployment, partition, automaton, waypoints and geometry; the
+controllers are called by the step loop, never from here.
 """
 from __future__ import annotations
 
 import math
-import weakref
-from dataclasses import replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,429 +26,348 @@ from geometry.cubes import CubeGrid
 from geometry.shells import domain_radius, shell_norm
 from geometry.subwaypoints import sub_waypoints
 
-from . import kernels as K
-from .automaton import Guards, GuardInput, Mode, Watchdog, next_mode, scan_counters_after
-from .battery import Battery, LipoCurve, TraceCurve
-from .control import TrackerView
-from .deployment import deployment_schedule
-from .errors import ScenarioError
+from .automaton import Guards, GuardInput, Mode, N_MODES, next_modes, scan_counters_after, watchdog_update
+from .battery import battery_curve
+from .deployment import schedule_for
 from .kinematics import wrap_angle
-from .partition import partition
-from .plugins import build as build_plugin
+from .partition import shell_bounds
 from .reference import Sensor
-from .waypoints import actuation_increments, arrival_yaw, choose_waypoint
+from .state import AgentState, TeamState
+from .waypoints import actuation_increments, arrival_yaw, choose_waypoint, transfer_yaws
 
-N_MODES = 6
-
-
-def battery_curve(sc):
-    """The scenario's discharge curve (parametric LiPo or a CSV trace)."""
-    b = sc.battery
-    if b.curve == "lipo":
-        return LipoCurve(v0=b.v0, v_cutoff=b.v_cutoff)
-    from pathlib import Path
-
-    path = Path(b.curve)
-    if not path.is_absolute():
-        path = Path(sc.base_dir) / path
-    try:
-        return TraceCurve.from_csv(path, v_cutoff=b.v_cutoff)
-    except (OSError, ValueError) as exc:
-        raise ScenarioError(sc.source, "battery.curve", b.curve, f"must be 'lipo' or a valid CSV trace: {exc}") from None
+_TRACKING = (int(Mode.GLOBAL), int(Mode.TRANSFER), int(Mode.SCAN_MOVE))
+_WAYPOINT_MODES = (int(Mode.GLOBAL), int(Mode.SCAN_MOVE), int(Mode.SCAN_YAW))
 
 
-def lifespans_by_agent(sc) -> list[list[float]]:
-    return [list(a.lifespans or sc.battery.lifespans) for a in sc.agents]
+@dataclass(frozen=True)
+class CommandPlan:
+    """Who needs which command this step: local-law agents, tracker agents with their targets, fixed ones."""
+
+    local: np.ndarray  #: (L,) agents in local coverage (ζ0)
+    track: np.ndarray  #: (M,) agents in global coverage, transfer or scan-move (ζ1, ζ2, ζ3)
+    target: np.ndarray  #: (M, 3) their targets p_*
+    target_yaw: np.ndarray  #: (M,) Ψ_* (0 where not steering)
+    steer: np.ndarray  #: (M,) bool: steer the yaw (False in ζ3: s = 0)
+    fixed: np.ndarray  #: (K,) agents with a fixed command (ζ4: yaw sweep)
+    fixed_command: np.ndarray  #: (K, 4)
 
 
-def schedule_for(sc, t_end: float):
-    """Sorties until ``t_end``.
+class HybridProtocol:
+    """Batteries, schedule, partition and the automaton of a team (the fixed part; see the module doc)."""
 
-    "theorem3": take-off = virtual point + T_w (Remark 3), the whole schedule shifted so the first
-    take-off is at t = 0 (a shift keeps Theorem 3's cutoff spacing). "virtual": take-off at the
-    virtual points (as the paper's trials did, Tables 2–3); a landing may then overlap a take-off.
-    """
-    sorties = deployment_schedule(lifespans_by_agent(sc), sc.battery.t_star, t_end + sc.battery.t_star)
-    if sc.battery.schedule == "virtual":
-        sorties = [replace(s, takeoff=s.nominal, cutoff=s.nominal + s.lifespan) for s in sorties]
-    else:
-        shift = min(s.takeoff for s in sorties)
-        sorties = [replace(s, nominal=s.nominal - shift, takeoff=s.takeoff - shift, cutoff=s.cutoff - shift)
-                   for s in sorties]
-    return [s for s in sorties if s.takeoff < t_end]
-
-
-class HybridSupervisor:
-    """Batteries, schedule, partition and the automaton of every agent of one simulation."""
-
-    def __init__(self, sim) -> None:
-        self.sim = weakref.proxy(sim)  # no reference cycle: a dropped Simulation frees its field at once
-        sc = sim.scenario
+    def __init__(self, scenario, domain, grid) -> None:
+        sc = self.scenario = scenario
+        self.domain = domain
+        self.grid = grid
         n = sc.n_agents
         self.curve = battery_curve(sc)
         self.guards = Guards(eps1=sc.automaton.eps1, eps2=sc.automaton.eps2, eps3=sc.automaton.eps3)
-        self.R_D = domain_radius(sim.domain)
-        self.sortie_queue = [[s for s in schedule_for(sc, sc.t_final) if s.agent == i]
-                             for i in range(n)]
-        self.battery: list[Battery | None] = [None] * n
-        self.stranded = np.zeros(n, dtype=bool)
-        self.tracker_names = [a.tracker or sc.tracker for a in sc.agents]
-        self.trackers = [build_plugin(name, "tracker", a, sc.plugin_settings, sc.source)
-                         for name, a in zip(self.tracker_names, sc.agents)]
-        self.target = np.zeros((n, 3))
-        self.target_yaw = np.zeros(n)
-        self.cube = np.full(n, -1)
-        self.subwp: list[np.ndarray | None] = [None] * n
-        self.wp_index = np.ones(n, dtype=np.int64)
-        self.yaw_swept = np.zeros(n)
-        self.gamma_acc = np.zeros(n)
-        self.mode_time = np.zeros((n, N_MODES))
-        self.landings: list[dict] = []
-        self.strandings: list[dict] = []
-        self.deployments: list[dict] = []
-        self.watchdog = Watchdog(sc.automaton.watchdog_time, sc.automaton.watchdog_speed)
-        self.watchdog_replans = 0
-        self.plans = 0
-        self.outer_agent: int | None = None
-        self.lone_override = 0
+        self.R_D = domain_radius(domain)
+        self.sorties = [[s for s in schedule_for(sc, sc.t_final) if s.agent == i] for i in range(n)]
+        most = max((len(q) for q in self.sorties), default=0)
+        #: (N, sorties + 1) take-off times, +inf past an agent's last sortie
+        self.takeoffs = np.full((n, most + 1), np.inf)
+        for i, q in enumerate(self.sorties):
+            self.takeoffs[i, :len(q)] = [s.takeoff for s in q]
+        specs = sc.agents
+        self.body = np.array([a.body_radius for a in specs], dtype=np.float64)
+        self.R = np.array([a.sensing_range for a in specs], dtype=np.float64)
+        self.u_max = np.array([a.u_max for a in specs], dtype=np.float64)
+        self.gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
         self._cubes: dict[float, CubeGrid] = {}
         self._centres = None
         self._by_rho = None
-        self._pair_dist = None  # (N, N) distances between agents, valid within one commands() call
-        self.partition = None
-        self.last_speed = np.zeros(n)
-        sim.airborne[:] = False
-        sim.mode[:] = int(Mode.GROUND)
-        sim.pos[:] = 0.0
-        sim.voltage[:] = sc.battery.v0
+
+    def reset(self, st: AgentState) -> None:
+        """The protocol's initial state: every agent on the pad at O with a fresh pack."""
+        st.airborne[:] = False
+        st.mode[:] = int(Mode.GROUND)
+        st.position[:] = 0.0
+        st.voltage[:] = self.scenario.battery.v0
 
     # ------------------------------------------------------------------ before the kernel
-    def before_kernel(self) -> None:
-        sim, sc = self.sim, self.sim.scenario
-        t = sim.time
-        for i in range(sc.n_agents):
-            bat = self.battery[i]
-            if bat is not None and t + 1e-9 >= bat.cutoff_time:
-                self._land(i, t)
-        for i in range(sc.n_agents):
-            if self.battery[i] is None and not self.stranded[i] and self.sortie_queue[i]:
-                s = self.sortie_queue[i][0]
-                pad = self._pad(i) if t + 1e-9 >= s.takeoff else None
-                if pad is not None:
-                    self._take_off(i, s, t, pad)
-        air = np.flatnonzero(sim.airborne)
+    def before_kernel(self, st: AgentState, team: TeamState, t: float) -> None:
+        """Landings at cutoff, take-offs from the schedule, voltages and the partition at time t."""
+        for i in np.flatnonzero(st.airborne & (t + 1e-9 >= st.t_deploy + st.lifespan)):
+            self._land(st, team, int(i), t)
+        nxt = self.takeoffs[np.arange(st.n), np.minimum(st.next_sortie, self.takeoffs.shape[1] - 1)]
+        for i in np.flatnonzero(~st.airborne & ~st.stranded & (t + 1e-9 >= nxt)):
+            pad = self._pad(st, int(i))
+            if pad is not None:
+                self._take_off(st, team, int(i), t, pad)
+        air = np.flatnonzero(st.airborne)
         if len(air):  # every battery shares the curve, which is element-wise in (tau, lifespan)
-            bats = [self.battery[i] for i in air]
-            taus = t - np.array([b.t_deploy for b in bats])
-            sim.voltage[air] = self.curve.voltage(taus, np.array([b.lifespan for b in bats]))
-        self._partition(t)
+            st.voltage[air] = self.curve.voltage(t - st.t_deploy[air], st.lifespan[air])
+        self._partition(st, team, t)
 
-    def _pad(self, i: int) -> np.ndarray | None:
+    def _pad(self, st: AgentState, i: int) -> np.ndarray | None:
         """Where agent i hovers after take-off: the lowest point above O clear of every airborne agent.
 
         None when the whole column above O is occupied (the take-off then waits).
         """
-        sim = self.sim
-        air = np.flatnonzero(sim.airborne)
-        r = float(sim.body[i])
+        air = np.flatnonzero(st.airborne)
+        r = float(self.body[i])
         z = r
         while True:
             p = np.array([0.0, 0.0, z])
-            if not sim.domain.contains(p[None, :])[0]:
+            if not self.domain.contains(p[None, :])[0]:
                 return None
-            if len(air) == 0 or np.all(np.linalg.norm(sim.pos[air] - p, axis=1) > sim.body[air] + r + 1e-6):
+            if len(air) == 0 or np.all(np.linalg.norm(st.position[air] - p, axis=1) > self.body[air] + r + 1e-6):
                 return p
             z += r
 
-    def _take_off(self, i: int, s, t: float, pad: np.ndarray) -> None:
-        sim = self.sim
-        self.sortie_queue[i].pop(0)
-        self.battery[i] = Battery(self.curve, s.lifespan, t)
-        sim.airborne[i] = True
-        sim.pos[i] = pad
-        sim.yaw[i] = 0.0
-        sim.mode[i] = int(Mode.LOCAL)
-        self.gamma_acc[i] = 0.0
-        self.deployments.append({"agent": i, "sortie": s.sortie, "battery": s.battery_index, "virtual": s.nominal,
+    def _take_off(self, st: AgentState, team: TeamState, i: int, t: float, pad: np.ndarray) -> None:
+        s = self.sorties[i][int(st.next_sortie[i])]
+        st.next_sortie[i] += 1
+        st.t_deploy[i], st.lifespan[i] = t, s.lifespan
+        st.airborne[i] = True
+        st.position[i] = pad
+        st.yaw[i] = 0.0
+        st.mode[i] = int(Mode.LOCAL)
+        st.gamma_acc[i] = 0.0
+        team.deployments.append({"agent": i, "sortie": s.sortie, "battery": s.battery_index, "virtual": s.nominal,
                                  "nominal_takeoff": s.takeoff, "takeoff": t, "nominal_cutoff": s.cutoff,
                                  "lifespan": s.lifespan, "landing": None})
 
-    def _land(self, i: int, t: float) -> None:
-        sim = self.sim
-        dist = float(np.linalg.norm(sim.pos[i]))
-        rec = {"agent": i, "time": t, "distance_from_O": dist, "voltage": float(self.battery[i].voltage(t))}
-        if dist <= self.guards.eps2:
-            self.landings.append(rec)
-            sim.pos[i] = 0.0
+    def _land(self, st: AgentState, team: TeamState, i: int, t: float) -> None:
+        dist = float(np.linalg.norm(st.position[i]))
+        volts = float(self.curve.voltage(np.asarray(t, dtype=np.float64) - st.t_deploy[i], float(st.lifespan[i])))
+        rec = {"agent": i, "time": t, "distance_from_O": dist, "voltage": volts}
+        home = dist <= self.guards.eps2
+        if home:
+            team.landings.append(rec)
+            st.position[i] = 0.0
         else:
-            self.strandings.append(rec)
-            self.stranded[i] = True
-        for d in reversed(self.deployments):
+            team.strandings.append(rec)
+            st.stranded[i] = True
+        for d in reversed(team.deployments):
             if d["agent"] == i and d["landing"] is None:
                 d["landing"] = t
-                d["landed_at_O"] = dist <= self.guards.eps2
+                d["landed_at_O"] = home
                 break
-        self.battery[i] = None
-        sim.airborne[i] = False
-        sim.mode[i] = int(Mode.GROUND)
-        sim.voltage[i] = self.sim.scenario.battery.v0  # Assumption 2: swapped while waiting
+        st.t_deploy[i] = st.lifespan[i] = np.nan
+        st.airborne[i] = False
+        st.mode[i] = int(Mode.GROUND)
+        st.voltage[i] = self.scenario.battery.v0  # Assumption 2: swapped while waiting
 
-    def before_kernel_partition_only(self) -> None:
-        """Recompute the derived partition after a restore (no take-off or landing events)."""
-        self._partition(self.sim.time)
-
-    def _partition(self, t: float) -> None:
-        sim, sc = self.sim, self.sim.scenario
-        air = sim.airborne.copy()
-        sim.shell[:] = [0.0, 0.0]  # grounded: no subdomain
-        self.outer_agent = None
-        if not air.any():
-            self.partition = None
+    def _partition(self, st: AgentState, team: TeamState, t: float) -> None:
+        sc = self.scenario
+        st.shell[:] = 0.0  # grounded: no subdomain
+        team.outer_agent = -1
+        b = shell_bounds(st.voltage, st.airborne, sc.battery.v_cutoff, sc.automaton.kappa, self.R_D,
+                         grounded="release")
+        if b.i_cr is None:
             return
-        p = partition(sim.voltage, air, sc.battery.v_cutoff, sc.automaton.kappa, self.R_D, grounded="release")
-        self.partition = p
-        for i in np.flatnonzero(air):
-            inner, outer = p.radii(int(i))
-            sim.shell[i] = [-1.0 if p.i_cr == i else inner, outer]
-        self.outer_agent = p.outer_agent
-        if self.outer_agent is not None:
-            sim.shell[self.outer_agent, 1] = 1e30  # the paper's i = 1 patrols up to ∂D
-        if p.n_air == 1:
+        air = st.airborne
+        st.shell[air, 0] = b.inner[air]
+        st.shell[air, 1] = b.outer[air]
+        st.shell[b.i_cr, 0] = -1.0
+        if b.outer_agent is not None:
+            team.outer_agent = b.outer_agent
+            st.shell[b.outer_agent, 1] = 1e30  # the paper's i = 1 patrols up to ∂D
+        if b.n_air == 1:
             # A lone flier patrols all of D while it still has time to fly home from anywhere
             # (README: "Lone agent"); then it becomes i_cr and retracts by eq. 30.
-            i = int(p.i_cr)
-            remaining = self.battery[i].cutoff_time - t
-            home = 1.5 * self.R_D / float(sim.u_max[i]) + sc.battery.t_star / sc.n_agents
+            i = b.i_cr
+            remaining = (st.t_deploy[i] + st.lifespan[i]) - t
+            home = 1.5 * self.R_D / float(self.u_max[i]) + sc.battery.t_star / sc.n_agents
             if remaining > home:
-                sim.shell[i] = [-1.0, 1e30]
-                self.outer_agent = i
-                self.lone_override += 1
-
-    def in_subdomain(self, i: int, rho: float | None = None) -> bool:
-        """The appendix-6.1 domain condition (one-sided: ρ(p_i) ≤ outer radius); ``rho`` is ρ(p_i) if known."""
-        if self.outer_agent == i:
-            return True
-        if rho is None:
-            rho = float(shell_norm(self.sim.domain, self.sim.pos[i:i + 1])[0])
-        return rho <= self.sim.shell[i, 1]
+                st.shell[i] = [-1.0, 1e30]
+                team.outer_agent = i
+                team.lone_override += 1
 
     # ------------------------------------------------------------------ after the kernel
-    def commands(self, out: np.ndarray, local_cmd) -> np.ndarray:
-        sim, sc = self.sim, self.sim.scenario
-        n = sc.n_agents
-        cmd = np.zeros((n, 4))
-        vol = sim.vol
-        self._pair_dist = None
-        tracking: dict[int, TrackerView] = {}  # agents in global / transfer / scan-move mode, and their views
-        rho = shell_norm(sim.domain, sim.pos)  # positions are fixed during this call
-        yaw_err = wrap_angle(sim.yaw - self.target_yaw)
-        for i in np.flatnonzero(sim.airborne):
-            i = int(i)
-            mode = Mode(int(sim.mode[i]))
-            x = GuardInput(
-                e_hat=float(out[i, K.O_EAUG] * vol), in_subdomain=self.in_subdomain(i, float(rho[i])),
-                dist_to_target=self._dist_to_target(i, mode), yaw_error=float(yaw_err[i]),
-                wp_index=int(self.wp_index[i]), yaw_swept=float(self.yaw_swept[i]),
-                is_outer_agent=self.outer_agent == i)
-            new = next_mode(mode, x, self.guards)
-            if new != mode:
-                self._enter(i, mode, new)
-            mode = Mode(int(sim.mode[i]))
-            if mode == Mode.LOCAL:
-                cmd[i] = local_cmd(i)
-            elif mode == Mode.SCAN_YAW:
-                cmd[i] = [0.0, 0.0, 0.0, sc.automaton.scan_yaw_rate]
-            else:
-                target, yaw_t = self._target(i, mode)
-                tracking[i] = self._tracker_view(i, target, yaw_t)
-        self._run_trackers(tracking, cmd)
-        speeds = [self.last_speed[i] for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL))]
-        if self.watchdog.update(sim.time, speeds):
-            self.watchdog_replans += 1
-            for i in np.flatnonzero(sim.mode == int(Mode.GLOBAL)):
-                self._plan_global(int(i), exclude_current=True)
-        self._pair_dist = None
-        return cmd
+    def guard_input(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray, agents: np.ndarray) -> GuardInput:
+        """What the guards of ``agents`` read now, as arrays (appendix 6.1); ``e_hat_aug`` is theirs."""
+        p = st.position[agents]
+        mode = st.mode[agents]
+        is_outer = agents == team.outer_agent
+        in_sub = is_outer | (shell_norm(self.domain, p) <= st.shell[agents, 1])  # the one-sided domain condition
+        dist = np.full(len(agents), np.inf)
+        g = mode == int(Mode.GLOBAL)
+        if g.any():
+            dist[g] = np.sqrt(np.sum((p[g] - st.target[agents[g]]) ** 2, axis=1))
+        sc = ((mode == int(Mode.SCAN_MOVE)) | (mode == int(Mode.SCAN_YAW))) & st.has_subwaypoints[agents]
+        if sc.any():
+            j = agents[sc]
+            k = np.minimum(st.wp_index[j], st.subwaypoints.shape[1]) - 1
+            dist[sc] = np.sqrt(np.sum((p[sc] - st.subwaypoints[j, k]) ** 2, axis=1))
+        return GuardInput(e_hat=e_hat_aug, in_subdomain=in_sub, dist_to_target=dist,
+                          yaw_error=wrap_angle(st.yaw[agents] - st.target_yaw[agents]), wp_index=st.wp_index[agents],
+                          yaw_swept=st.yaw_swept[agents], is_outer_agent=is_outer)
 
-    def _dist_to_target(self, i: int, mode: Mode) -> float:
-        p = self.sim.pos[i]
-        if mode == Mode.GLOBAL:
-            return math.dist(p, self.target[i])
-        if mode in (Mode.SCAN_MOVE, Mode.SCAN_YAW) and self.subwp[i] is not None:
-            k = min(int(self.wp_index[i]), len(self.subwp[i])) - 1
-            return math.dist(p, self.subwp[i][k])
-        return math.inf
+    def plan_commands(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray, read_q) -> CommandPlan:
+        """Take the guards' edges for every airborne agent, then say which command each needs.
 
-    def _enter(self, i: int, old: Mode, new: Mode) -> None:
-        sim = self.sim
-        self.wp_index[i], self.yaw_swept[i] = scan_counters_after(old, new, int(self.wp_index[i]),
-                                                                  float(self.yaw_swept[i]))
-        sim.mode[i] = int(new)
+        ``e_hat_aug`` is ê_i on Q̂_i (eq. 12) for every agent, ``read_q(ijk)`` reads Q at voxels.
+        Mode entries are applied in agent order, so a plan sees the entries of lower ids.
+        """
+        air = np.flatnonzero(st.airborne)
+        if len(air):
+            old = st.mode[air]
+            new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
+            for k in np.flatnonzero(new != old):
+                self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q)
+        mode = st.mode
+        local = np.flatnonzero(st.airborne & (mode == int(Mode.LOCAL)))
+        fixed = np.flatnonzero(st.airborne & (mode == int(Mode.SCAN_YAW)))
+        fixed_cmd = np.zeros((len(fixed), 4))
+        fixed_cmd[:, 3] = self.scenario.automaton.scan_yaw_rate
+        track = np.flatnonzero(st.airborne & np.isin(mode, _TRACKING))
+        target = st.target[track].copy()
+        target_yaw = st.target_yaw[track].copy()
+        steer = np.ones(len(track), dtype=bool)
+        m = mode[track]
+        tr = m == int(Mode.TRANSFER)
+        if tr.any():  # eq. 57, p_* = O
+            target[tr] = 0.0
+            target_yaw[tr] = transfer_yaws(st.position[track[tr]])
+        sm = m == int(Mode.SCAN_MOVE)
+        if sm.any():
+            j = track[sm]
+            k = np.minimum(st.wp_index[j], st.subwaypoints.shape[1]) - 1
+            target[sm] = st.subwaypoints[j, k]
+            target_yaw[sm] = 0.0
+            steer[sm] = False
+        return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
+
+    def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q) -> None:
+        st.wp_index[i], st.yaw_swept[i] = scan_counters_after(old, new, int(st.wp_index[i]), float(st.yaw_swept[i]))
+        st.mode[i] = int(new)
         if new == Mode.GLOBAL:
-            self._plan_global(i)
+            self._plan_global(st, team, i, read_q)
         elif new == Mode.SCAN_MOVE and old == Mode.GLOBAL:
-            spec = sim.scenario.agents[i]
-            pts = sub_waypoints(self.target[i], spec.sensing_range, spec.half_angle)
-            self.subwp[i] = sim.domain.clamp(pts, float(sim.body[i]))
+            spec = self.scenario.agents[i]
+            pts = sub_waypoints(st.target[i], spec.sensing_range, spec.half_angle)
+            st.subwaypoints[i] = self.domain.clamp(pts, float(self.body[i]))
+            st.has_subwaypoints[i] = True
 
-    def _target(self, i: int, mode: Mode) -> tuple[np.ndarray, float | None]:
-        sim = self.sim
-        if mode == Mode.TRANSFER:
-            from controllers.lyapunov_barrier import transfer_yaw
-
-            return np.zeros(3), transfer_yaw(sim.pos[i])  # eq. 57, p_* = O
-        if mode == Mode.SCAN_MOVE:
-            k = min(int(self.wp_index[i]), len(self.subwp[i])) - 1
-            return self.subwp[i][k], None
-        return self.target[i], float(self.target_yaw[i])
-
-    def _run_trackers(self, tracking: "dict[int, TrackerView]", cmd: np.ndarray) -> None:
-        """Tracker commands into ``cmd``: one ``command_batch`` call per group of agents whose trackers
-        are the same plug-in with the same settings (vectorised over agents), else one call each."""
-        sim = self.sim
-        groups: dict[tuple, list[int]] = {}
-        for i in tracking:
-            tr = self.trackers[i]
-            if hasattr(tr, "command_batch"):
-                key = (self.tracker_names[i], type(tr), repr(sorted(vars(tr).items())))
-                groups.setdefault(key, []).append(i)
-            else:
-                cmd[i] = sim.call_controller("tracker", self.tracker_names[i], tr, tracking[i])
-        for (name, _, _), idx in groups.items():
-            cmd[idx] = sim.call_controller_batch("tracker", name, self.trackers[idx[0]], [tracking[i] for i in idx])
-
-    def _tracker_view(self, i: int, target: np.ndarray, yaw_t: float | None) -> TrackerView:
-        sim, sc = self.sim, self.sim.scenario
-        if self._pair_dist is None:  # positions do not change within one commands() call
-            self._pair_dist = np.linalg.norm(sim.pos[:, None, :] - sim.pos[None, :, :], axis=-1)
-        near = np.flatnonzero(sim.airborne & (self._pair_dist[i] < sim.R[i]))  # σ_ij vanishes beyond R_i
-        near = near[near != i]
-        spec = sc.agents[i]
-        return TrackerView(position=sim.pos[i].copy(), yaw=float(sim.yaw[i]), target=np.asarray(target, float),
-                           target_yaw=yaw_t, others=sim.pos[near].copy(), r_self=float(sim.body[i]),
-                           r_others=sim.body[near].copy(), sensing_range=float(sim.R[i]), u_max=float(sim.u_max[i]),
-                           yaw_rate_max=float(sim.yaw_rate_max[i]), yaw_gain=sc.automaton.yaw_gain,
-                           r_z_fraction=sc.global_mode.r_z_fraction, slow_radius=2.0 * spec.u_max * sc.dt)
+    def watchdog(self, st: AgentState, team: TeamState, t: float, read_q) -> bool:
+        """The deadlock watchdog (§3.2): re-plan every global-mode agent when all have halted."""
+        a = self.scenario.automaton
+        glob = np.flatnonzero(st.mode == int(Mode.GLOBAL))
+        fire, team.watchdog_since, team.watchdog_last_t = watchdog_update(
+            team.watchdog_since, team.watchdog_last_t, t, st.last_speed[glob], a.watchdog_time, a.watchdog_speed)
+        if fire:
+            team.watchdog_replans += 1
+            for i in glob:
+                self._plan_global(st, team, int(i), read_q, exclude_current=True)
+        return fire
 
     # ------------------------------------------------------------------ global-coverage planning
     def _cube_grid(self, side: float) -> CubeGrid:
         if side not in self._cubes:
-            self._cubes[side] = CubeGrid.build(self.sim.grid, side)
+            self._cubes[side] = CubeGrid.build(self.grid, side)
         return self._cubes[side]
 
     def _domain_index(self) -> np.ndarray:
         """Domain voxel centres (grid.mask order); builds once the voxels sorted by their shell norm ρ
         (``order``, with ``rank`` its inverse): a shell inner < ρ ≤ outer is one slice of ``order``."""
         if self._centres is None:
-            sim = self.sim
-            self._centres = sim.grid.centres()[sim.grid.mask]
-            rho = shell_norm(sim.domain, self._centres)
+            self._centres = self.grid.centres()[self.grid.mask]
+            rho = shell_norm(self.domain, self._centres)
             order = np.argsort(rho, kind="stable")
             rank = np.empty_like(order)
             rank[order] = np.arange(len(order))
-            ijk = np.ascontiguousarray(np.argwhere(sim.grid.mask)[order], dtype=np.int32)
+            ijk = np.ascontiguousarray(np.argwhere(self.grid.mask)[order], dtype=np.int32)
             self._by_rho = (order, rank, rho[order], ijk)
         return self._centres
 
-    def _shell_voxels(self, i: int) -> "tuple[int, int]":
-        """Agent i's shell D_i as the slice [lo, hi) of the ρ-sorted domain voxels."""
+    def _shell_voxels(self, shell: np.ndarray) -> "tuple[int, int]":
+        """The shell (inner, outer] as the slice [lo, hi) of the ρ-sorted domain voxels."""
         self._domain_index()
         rho_sorted = self._by_rho[2]
-        inner, outer = self.sim.shell[i]
+        inner, outer = shell
         return (int(np.searchsorted(rho_sorted, inner, side="right")),
                 int(np.searchsorted(rho_sorted, outer, side="right")))
 
-    def augmented_map(self, i: int) -> "tuple[np.ndarray, np.ndarray]":
+    def augmented_map(self, st: AgentState, i: int, read_q) -> "tuple[np.ndarray, np.ndarray]":
         """Q̂_i on agent i's shell: the shell's domain voxels (grid.mask indices, by ρ) and Q there,
         raised to C* in the avoidance balls of the other airborne agents (eq. 24, radius
         R_i + r_i + r_j). Everywhere else Q̂_i ≥ C* (eq. 29, 38), so nothing else is needed."""
-        sim = self.sim
         self._domain_index()
         order, rank, _, ijk = self._by_rho
-        lo, hi = self._shell_voxels(i)
+        lo, hi = self._shell_voxels(st.shell[i])
         voxels = order[lo:hi]
-        q = sim.field.values_at(ijk[lo:hi])
-        c_star = sim.scenario.c_star
+        q = read_q(ijk[lo:hi])
+        c_star = self.scenario.c_star
         if not np.any(q < c_star):  # the shell is covered: raising Q to C* anywhere changes nothing
             return voxels, q
         keep = np.ones(hi - lo, dtype=bool)
-        for j in np.flatnonzero(sim.airborne):
+        for j in np.flatnonzero(st.airborne):
             if j != i:
-                r = rank[sim.grid.domain_voxels_in_ball(sim.pos[j], sim.R[i] + sim.body[i] + sim.body[j])]
+                r = rank[self.grid.domain_voxels_in_ball(st.position[j], self.R[i] + self.body[i] + self.body[j])]
                 keep[r[(r >= lo) & (r < hi)] - lo] = False
         return voxels, np.where(keep, q, np.maximum(q, c_star))
 
-    def _plan_global(self, i: int, exclude_current: bool = False) -> None:
+    def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False) -> None:
         """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
-        sim, sc = self.sim, self.sim.scenario
-        self.plans += 1
+        sc = self.scenario
+        team.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
         centres = self._domain_index()
-        voxels, qhat = self.augmented_map(i)
+        voxels, qhat = self.augmented_map(st, i, read_q)
         w = cubes.weights_on_voxels(voxels, qhat, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
-        inner, outer = sim.shell[i]
+        inner, outer = st.shell[i]
         g = sc.global_mode
         if not np.isfinite(w).any():  # nothing left to cover in this subdomain: hold position
-            self._hold(i)
+            self._hold(st, i)
             return
         if g.waypoint_cubes == "subdomain":  # W^j: centroid of D^j ∩ D_i (README deviation 16)
             W, allowed = cubes.truncated_centroids(voxels)
         else:  # W^j: centroid of D^j ∩ D, a candidate when it lies in D_i
             W = cubes.centroids
-            rho_c = shell_norm(sim.domain, W)
+            rho_c = shell_norm(self.domain, W)
             allowed = (rho_c > inner) & (rho_c <= outer)
-        if exclude_current and self.cube[i] >= 0:
-            allowed[self.cube[i]] = False
+        if exclude_current and st.cube[i] >= 0:
+            allowed[st.cube[i]] = False
         # a cube another agent is flying to or scanning is not offered again while a free one is left
         # (README deviation 22): agents sent to one waypoint block each other there and none arrives
-        busy = (sim.airborne & np.isin(sim.mode, (int(Mode.GLOBAL), int(Mode.SCAN_MOVE), int(Mode.SCAN_YAW)))
-                & (self.cube >= 0))
+        busy = st.airborne & np.isin(st.mode, _WAYPOINT_MODES) & (st.cube >= 0)
         busy[i] = False
         free = allowed.copy()
-        free[self.cube[busy]] = False
-        j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, free)
+        free[st.cube[busy]] = False
+        j = choose_waypoint(st.position[i], W, w, float(st.gamma_acc[i]), g.lambda0, g.lambda1, free)
         if j < 0:
-            j = choose_waypoint(sim.pos[i], W, w, float(self.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
+            j = choose_waypoint(st.position[i], W, w, float(st.gamma_acc[i]), g.lambda0, g.lambda1, allowed)
         if j < 0:  # no candidate cube: hold position
-            self._hold(i)
+            self._hold(st, i)
             return
-        self.cube[i] = j
-        self.target[i] = sim.domain.clamp(W[j][None, :], float(sim.body[i]))[0]
+        st.cube[i] = j
+        st.target[i] = self.domain.clamp(W[j][None, :], float(self.body[i]))[0]
         # eq. 51 weighs h'(C* − Q̂_i), zero outside the shell: the shell's voxels within R_i of p_*
-        lo, hi = self._shell_voxels(i)
-        r = self._by_rho[1][sim.grid.domain_voxels_in_ball(self.target[i], spec.sensing_range)]
+        lo, hi = self._shell_voxels(st.shell[i])
+        r = self._by_rho[1][self.grid.domain_voxels_in_ball(st.target[i], spec.sensing_range)]
         r = np.sort(r[(r >= lo) & (r < hi)]) - lo
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
-        self.target_yaw[i] = arrival_yaw(centres[voxels[r]], qhat[r], sc.c_star, self.target[i],
-                                         sensor, default=float(sim.yaw[i]))
+        st.target_yaw[i] = arrival_yaw(centres[voxels[r]], qhat[r], sc.c_star, st.target[i], sensor,
+                                       default=float(st.yaw[i]))
 
-    def _hold(self, i: int) -> None:
+    def _hold(self, st: AgentState, i: int) -> None:
         """No waypoint for agent i: its target is where it is, facing as it does."""
-        self.target[i] = self.sim.pos[i].copy()
-        self.target_yaw[i] = float(self.sim.yaw[i])
-        self.cube[i] = -1
+        st.target[i] = st.position[i]
+        st.target_yaw[i] = float(st.yaw[i])
+        st.cube[i] = -1
 
     # ------------------------------------------------------------------ after the move
-    def after_move(self, cmd: np.ndarray, old_pos: np.ndarray) -> None:
-        sim, sc = self.sim, self.sim.scenario
-        dt = sim.dt
-        self.last_speed = np.linalg.norm(sim.pos - old_pos, axis=1) / dt
-        air = sim.airborne
-        self.gamma_acc[air] += actuation_increments(cmd[air], sc.global_mode.gamma, dt)  # eq. 49
-        scan = air & (sim.mode == int(Mode.SCAN_YAW))
-        self.yaw_swept[scan] += np.abs(cmd[scan, 3]) * dt
-        self.mode_time[np.arange(sc.n_agents), sim.mode.astype(np.int64)] += dt
+    def after_move(self, st: AgentState, cmd: np.ndarray, old_position: np.ndarray, dt: float) -> None:
+        """Speeds (watchdog), Γ_i (eq. 49), the swept yaw of ζ4 and the time in each mode."""
+        st.last_speed[:] = np.linalg.norm(st.position - old_position, axis=1) / dt
+        air = st.airborne
+        st.gamma_acc[air] += actuation_increments(cmd[air], self.gamma, dt)  # eq. 49
+        scan = air & (st.mode == int(Mode.SCAN_YAW))
+        st.yaw_swept[scan] += np.abs(cmd[scan, 3]) * dt
+        st.mode_time[np.arange(st.n), st.mode] += dt
 
     # ------------------------------------------------------------------ summary
-    def summary(self) -> dict:
+    def summary(self, st: AgentState, team: TeamState) -> dict:
         names = [m.name.lower() for m in Mode]
         return {
-            "landings": self.landings,
-            "strandings": self.strandings,
-            "deployments": self.deployments,
-            "mode_time": [{names[k]: float(self.mode_time[i, k]) for k in range(N_MODES)}
-                          for i in range(self.sim.scenario.n_agents)],
-            "watchdog_replans": self.watchdog_replans,
-            "waypoint_plans": self.plans,
+            "landings": team.landings,
+            "strandings": team.strandings,
+            "deployments": team.deployments,
+            "mode_time": [{names[k]: float(st.mode_time[i, k]) for k in range(N_MODES)} for i in range(st.n)],
+            "watchdog_replans": team.watchdog_replans,
+            "waypoint_plans": team.plans,
         }

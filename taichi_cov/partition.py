@@ -186,3 +186,42 @@ def partition(voltages: ArrayLike, airborne: ArrayLike, v_cutoff: float, kappa: 
         outer[agent], inner[agent] = boundaries[ell - 1], boundaries[ell]
     return Partition(n=n, n_air=n_air, i_cr=i_cr, r_cr=r_cr, boundaries=boundaries, order=order,
                      shell=tuple(shell), inner=tuple(inner), outer=tuple(outer), airborne=airborne_t)
+
+
+@dataclass(frozen=True)
+class ShellBounds:
+    """:func:`partition` as arrays (what the step loop needs every step), without per-agent Python."""
+
+    inner: np.ndarray  #: (N,) inner radius per agent (0 for grounded agents and i_cr)
+    outer: np.ndarray  #: (N,) outer radius per agent (0 for grounded agents)
+    i_cr: int | None  #: the power-critical agent (eq. 27), None when nobody flies
+    outer_agent: int | None  #: the agent of shell 1 if it flies (the paper's i = 1)
+    n_air: int
+
+
+def shell_bounds(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, kappa: float, R_D: float, *,
+                 grounded: Literal["hold", "release"] = "hold") -> ShellBounds:
+    """The same subdomains as :func:`partition` (bitwise), for inputs it has already validated."""
+    v = np.asarray(voltages, dtype=np.float64)
+    air = np.asarray(airborne, dtype=bool)
+    n_agents = v.size
+    n_air = int(np.count_nonzero(air))
+    inner = np.zeros(n_agents)
+    outer = np.zeros(n_agents)
+    if n_air == 0:
+        return ShellBounds(inner, outer, None, None, 0)
+    i_cr = int(np.argmin(np.where(air, v - v_cutoff, np.inf)))  # eq. 27
+    n = n_agents if grounded == "hold" else n_air
+    cap = float(np.cbrt(R_D**3 / n))
+    r_cr = max(0.0, min(cap, float(kappa * (v[i_cr] - v_cutoff))))  # eq. 30, clipped at 0
+    ids = np.arange(n_agents)
+    fliers = ids[air & (ids != i_cr)]
+    fliers = fliers[np.lexsort((fliers, -v[fliers]))]  # V_i1 > V_i2 > ..., ties by id
+    order = np.concatenate([ids[~air], fliers]) if grounded == "hold" else fliers
+    if n >= 2:
+        b = np.array((float(R_D), *_shell_radii(R_D, r_cr, n), r_cr))
+        outer[order] = b[:len(order)]
+        inner[order] = b[1:len(order) + 1]
+    outer[i_cr] = r_cr
+    outer_agent = int(order[0]) if len(order) and air[order[0]] else None
+    return ShellBounds(inner, outer, i_cr, outer_agent, n_air)

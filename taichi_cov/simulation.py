@@ -1,7 +1,9 @@
-"""Orchestration: the step loop that sequences the footprint kernel, controllers and kinematics.
+"""Orchestration: the step loop that sequences protocol, footprint kernel, controllers and kinematics.
 
 No physics lives here: sensing and coverage are in :mod:`taichi_cov.kernels`, the control laws
-in ``controllers/``, the equations of motion in :mod:`taichi_cov.kinematics`.
+in ``controllers/``, the equations of motion in :mod:`taichi_cov.kinematics`, the hybrid protocol
+in :mod:`taichi_cov.hybrid`. The team's state is one :class:`~taichi_cov.state.AgentState` owned
+here; :meth:`Simulation._step_once` is the whole step, one stage per line.
 """
 from __future__ import annotations
 
@@ -18,13 +20,14 @@ import numpy as np
 from . import kernels as K
 from .arch import init_taichi
 from .automaton import Mode
-from .control import LocalView
+from .control import LocalView, LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
-from .errors import PluginError, ScenarioError, SimulationError
+from .errors import ScenarioError, SimulationError
 from .kinematics import euler_rates, rotation_batch, saturate, wrap_angle, world_velocity
 from .plugins import build as build_plugin
 from .results import RunResult, TimeSeries
 from .scenario import Scenario
+from .state import AgentState, TeamState
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 CHECKPOINT_VERSION = 1
@@ -73,23 +76,19 @@ class Simulation:
         self.dt = sc.dt
         self.time = 0.0
         self.steps = 0
-        self.pos = np.array([a.position for a in specs], dtype=np.float64)
-        self.yaw = np.array([a.yaw for a in specs], dtype=np.float64)
-        self.pitch = np.zeros(n)
-        self.roll = np.zeros(n)
-        self.mode = np.full(n, int(Mode.LOCAL), dtype=np.int64)
-        self.voltage = np.full(n, np.nan)
-        self.airborne = np.ones(n, dtype=bool)
+        self.state = AgentState.initial(specs)
+        self.team = TeamState()
+        # fixed per-agent parameters
         self.body = np.array([a.body_radius for a in specs])
         self.R = np.array([a.sensing_range for a in specs])
         self.u_max = np.array([a.u_max for a in specs])
         self.yaw_rate_max = np.array([a.yaw_rate_max for a in specs])
-        self.shell = np.tile([-1.0, 1e30], (n, 1))
-        self._params = np.zeros((n, K.N_PARAMS))
-        self._params[:, K.P_R] = self.R
-        self._params[:, K.P_ALPHA] = [a.half_angle for a in specs]
-        self._params[:, K.P_MU] = [a.mu for a in specs]
-        self._params[:, K.P_BODY] = self.body
+        self._gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
+        self._kernel_in = np.zeros(n, dtype=K_AGENT_DTYPE)
+        self._kernel_in["sensing_range"] = self.R
+        self._kernel_in["half_angle"] = [a.half_angle for a in specs]
+        self._kernel_in["mu"] = [a.mu for a in specs]
+        self._kernel_in["body_radius"] = self.body
         self.field = K.acquire_field(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
                                      chunk=chunk or (256 if self.arch == "cpu" else 32),
                                      c1_normalised=sc.c1_units == "normalised")
@@ -98,22 +97,27 @@ class Simulation:
         self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0
         self.E = self.E0
         self.covered = 0
-        self.local_laws = [build_plugin(a.controller or sc.local_controller, "local", a, sc.plugin_settings, sc.source)
-                           for a in specs]
-        self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
+        # controller plug-ins, one instance per agent and role
         self._law_names = [a.controller or sc.local_controller for a in specs]
-        self.integrals = np.zeros((n, K.N_OUT))
+        self.local_laws = [build_plugin(name, "local", a, sc.plugin_settings, sc.source)
+                           for name, a in zip(self._law_names, specs)]
+        self._tracker_names = [a.tracker or sc.tracker for a in specs]
+        self.trackers = []
+        self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
+        self.integrals = np.zeros(n, dtype=K_FOOTPRINT_DTYPE)
         self.min_pair_distance = math.inf
         self.collisions = 0
         self._in_collision = np.zeros((n, n), dtype=bool)
         self.safety_interventions = 0
         self.footprint_voxels = 0
-        self.energy = np.zeros(n)  # Γ accumulated over the whole run (eq. 49), per agent
-        self.supervisor = None
+        self.protocol = None
         if sc.protocol == "hybrid":
-            from .hybrid import HybridSupervisor
+            from .hybrid import HybridProtocol
 
-            self.supervisor = HybridSupervisor(self)
+            self.trackers = [build_plugin(name, "tracker", a, sc.plugin_settings, sc.source)
+                             for name, a in zip(self._tracker_names, specs)]
+            self.protocol = HybridProtocol(sc, self.domain, self.grid)
+            self.protocol.reset(self.state)
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in ("covered_fraction", "error_reduction")}
         self.series = TimeSeries(n)
         self.snapshots: list[tuple[float, np.ndarray]] = []  # (t, Q on the y = 0 plane)
@@ -121,7 +125,6 @@ class Simulation:
                                     self.grid.shape[1] - 1))
         self._next_snapshot = 0.0
         self._next_log = 0.0
-        self._fraction_hist: list[tuple[float, float, float]] = []
         self.wall_seconds = 0.0
         self.kernel_seconds = 0.0  # wall time inside footprint_step (the Taichi launch and its I/O)
         self._log()
@@ -164,10 +167,21 @@ class Simulation:
 
     @property
     def agents(self) -> tuple[AgentView, ...]:
-        sc = self.scenario
-        return tuple(AgentView(i, self.pos[i].copy(), float(self.yaw[i]), float(self.R[i]), sc.agents[i].half_angle,
-                               sc.agents[i].mu, float(self.body[i]), Mode(int(self.mode[i])), float(self.voltage[i]),
-                               bool(self.airborne[i])) for i in range(sc.n_agents))
+        sc, st = self.scenario, self.state
+        return tuple(AgentView(i, st.position[i].copy(), float(st.yaw[i]), float(self.R[i]), sc.agents[i].half_angle,
+                               sc.agents[i].mu, float(self.body[i]), Mode(int(st.mode[i])), float(st.voltage[i]),
+                               bool(st.airborne[i])) for i in range(sc.n_agents))
+
+    # the state's arrays under their short names (live: writing into them changes the state)
+    pos = property(lambda self: self.state.position, lambda self, v: self.state.position.__setitem__(..., v))
+    yaw = property(lambda self: self.state.yaw, lambda self, v: self.state.yaw.__setitem__(..., v))
+    pitch = property(lambda self: self.state.pitch)
+    roll = property(lambda self: self.state.roll)
+    mode = property(lambda self: self.state.mode)
+    airborne = property(lambda self: self.state.airborne)
+    voltage = property(lambda self: self.state.voltage)
+    shell = property(lambda self: self.state.shell)
+    energy = property(lambda self: self.state.energy)
 
     # ------------------------------------------------------------------ stepping
     def step(self, n: int = 1) -> None:
@@ -222,83 +236,137 @@ class Simulation:
         return self.result()
 
     def _step_once(self) -> None:
-        sc = self.scenario
+        """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
+        st, proto = self.state, self.protocol
         self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
-        p = self._params
-        p[:, K.P_X:K.P_Z + 1] = self.pos
-        p[:, K.P_YAW] = self.yaw
-        p[:, K.P_PITCH] = self.pitch
-        p[:, K.P_INNER] = self.shell[:, 0]
-        p[:, K.P_OUTER] = self.shell[:, 1]
-        if self.supervisor is not None:
-            self.supervisor.before_kernel()
-            p[:, K.P_X:K.P_Z + 1] = self.pos
-            p[:, K.P_YAW] = self.yaw
-            p[:, K.P_INNER] = self.shell[:, 0]
-            p[:, K.P_OUTER] = self.shell[:, 1]
-        active = self.airborne.copy()
-        nbrs = self._neighbours()
+        if proto is not None:
+            proto.before_kernel(st, self.team, self.time)  # take-offs, landings, voltages, partition
+        out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
+        cmd = self._commands(out)  # guards for the whole team, then the controllers
+        old = st.position.copy()
+        self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
+        if proto is not None:
+            proto.after_move(st, cmd, old, self.dt)
+        self._advance_clock()
+        self._check_state()
+        self._track_distances()
+        if self.time + 1e-9 >= self._next_log:
+            self._log()
+        if self.scenario.snapshot_every and self.time + 1e-9 >= self._next_snapshot:
+            self._snapshot()
+
+    def _sense(self) -> np.ndarray:
+        """Run the footprint kernel for the current poses and shells; accumulate E and the covered count."""
+        st, kin = self.state, self._kernel_in
+        kin["position"] = st.position
+        kin["yaw"] = st.yaw
+        kin["pitch"] = st.pitch
+        kin["shell_inner"] = st.shell[:, 0]
+        kin["shell_outer"] = st.shell[:, 1]
         t_k = _time.perf_counter()
-        out = self.field.footprint_step(p, active, nbrs, self.dt)
+        out = _footprint_step(self.field, kin, st.airborne.copy(), self._neighbours(), self.dt)
         self.kernel_seconds += _time.perf_counter() - t_k
         self.integrals = out
-        self.footprint_voxels += int(out[:, K.O_NFOOT].sum())
-        self.E += float(out[:, K.O_DE].sum()) * self.vol
-        self.covered += int(round(out[:, K.O_DCOV].sum()))
-        cmd = self._commands(out)
-        old = self.pos.copy()
-        self._move(cmd)
-        if self.supervisor is not None:
-            self.supervisor.after_move(cmd, old)
+        self.footprint_voxels += int(out["n_footprint"].sum())
+        self.E += float(out["delta_E"].sum()) * self.vol
+        self.covered += int(round(out["delta_covered"].sum()))
+        return out
+
+    def _advance_clock(self) -> None:
         self.time = (self.steps + 1) * self.dt
         self.steps += 1
         for key, val in (("covered_fraction", self.covered_fraction), ("error_reduction", self.error_reduction)):
             for thr, when in self._time_to[key].items():
                 if when is None and val >= float(thr):
                     self._time_to[key][thr] = self.time
-        self._check_state()
-        self._track_distances()
-        if self.time + 1e-9 >= self._next_log:
-            self._log()
-        if sc.snapshot_every and self.time + 1e-9 >= self._next_snapshot:
-            self._snapshot()
 
     def _neighbours(self) -> np.ndarray:
         """(N, N) bool: row i marks the airborne agents j ≠ i whose avoidance ball (radius R_i + r_i + r_j,
         eq. 24) can reach i's footprint."""
-        d = np.linalg.norm(self.pos[:, None, :] - self.pos[None, :, :], axis=-1)
+        pos = self.state.position
+        d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
         reach = 2 * self.R[:, None] + self.body[:, None] + self.body[None, :]
-        adj = (d <= reach) & self.airborne[None, :]
+        adj = (d <= reach) & self.state.airborne[None, :]
         np.fill_diagonal(adj, False)
         return adj
 
     def local_integrals(self, out: np.ndarray) -> np.ndarray:
         """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6)."""
-        A = out[:, K.O_AX:K.O_AZ + 1]
-        cp = np.cos(self.pitch)
-        cf, sf = np.cos(self.roll), np.sin(self.roll)
+        st = self.state
+        cp = np.cos(st.pitch)
+        cf, sf = np.cos(st.roll), np.sin(st.roll)
         a = np.zeros((len(out), 6))
-        a[:, 0] = out[:, K.O_A0]
-        a[:, 1:4] = np.einsum("nji,nj->ni", rotation_batch(self.roll, self.pitch, self.yaw), A)  # R_1ᵀ A
-        a[:, 4] = out[:, K.O_AYAW] * sf / cp + out[:, K.O_APITCH] * cf  # eq. 20
-        a[:, 5] = out[:, K.O_AYAW] * cf / cp - out[:, K.O_APITCH] * sf  # eq. 21
+        a[:, 0] = out["a0"]
+        a[:, 1:4] = np.einsum("nji,nj->ni", rotation_batch(st.roll, st.pitch, st.yaw), out["a_position"])  # R_1ᵀ A
+        a[:, 4] = out["a_yaw"] * sf / cp + out["a_pitch"] * cf  # eq. 20
+        a[:, 5] = out["a_yaw"] * cf / cp - out["a_pitch"] * sf  # eq. 21
         return a * self.vol
 
+    # ------------------------------------------------------------------ controllers
     def _commands(self, out: np.ndarray) -> np.ndarray:
-        a = self.local_integrals(out)
-
-        def local(i: int) -> np.ndarray:
-            view = LocalView(i, self.time, self.pos[i].copy(), float(self.yaw[i]), a[i].copy(),
-                             float(out[i, K.O_E] * self.vol), float(out[i, K.O_EAUG] * self.vol),
-                             self.pos.copy(), self.voltage.copy(), self.scenario.agents[i])
-            return self.call_controller("local", self._law_names[i], self.local_laws[i], view)
-
-        if self.supervisor is not None:
-            return self.supervisor.commands(out, local)
-        cmd = np.zeros((len(out), 4))
-        for i in np.flatnonzero(self.airborne):
-            cmd[i] = local(int(i))
+        """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins compute them."""
+        st, proto = self.state, self.protocol
+        cmd = np.zeros((st.n, 4))
+        e_aug = out["e_hat_aug"] * self.vol
+        if proto is None:
+            local = np.flatnonzero(st.airborne)
+        else:
+            plan = proto.plan_commands(st, self.team, e_aug, self.field.values_at)
+            local = plan.local
+        if len(local):
+            cmd[local] = self._local_commands(local, out, e_aug)
+        if proto is not None:
+            cmd[plan.fixed] = plan.fixed_command
+            if len(plan.track):
+                cmd[plan.track] = self._tracker_commands(plan)
+            proto.watchdog(st, self.team, self.time, self.field.values_at)
         return cmd
+
+    def _local_commands(self, idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray) -> np.ndarray:
+        st = self.state
+        a = self.local_integrals(out)
+        views = LocalViews(agent=idx, time=self.time, position=_ro(st.position[idx]), yaw=_ro(st.yaw[idx]),
+                           a=_ro(a[idx]), e_hat=_ro(out["e_hat"][idx] * self.vol), e_hat_aug=_ro(e_aug[idx]),
+                           positions=_ro(st.position), voltages=_ro(st.voltage),
+                           specs=tuple(self.scenario.agents[i] for i in idx))
+        return self._call_grouped("local", idx, views, self._law_names, self.local_laws)
+
+    def _tracker_commands(self, plan) -> np.ndarray:
+        st, sc = self.state, self.scenario
+        idx = plan.track
+        pos = st.position
+        d = np.linalg.norm(pos[idx, None, :] - pos[None, :, :], axis=-1)
+        near = st.airborne[None, :] & (d < self.R[idx, None])  # σ_ij vanishes beyond R_i
+        near[np.arange(len(idx)), idx] = False
+        owner, j = np.nonzero(near)
+        counts = np.bincount(owner, minlength=len(idx))
+        m = len(idx)
+        views = TrackerViews(position=_ro(pos[idx]), yaw=_ro(st.yaw[idx]), target=_ro(plan.target),
+                             target_yaw=_ro(plan.target_yaw), steer=_ro(plan.steer), others=_ro(pos[j]),
+                             r_others=_ro(self.body[j]), owner=_ro(owner),
+                             offsets=_ro(np.concatenate([[0], np.cumsum(counts)])), r_self=_ro(self.body[idx]),
+                             sensing_range=_ro(self.R[idx]), u_max=_ro(self.u_max[idx]),
+                             yaw_rate_max=_ro(self.yaw_rate_max[idx]), yaw_gain=_ro(np.full(m, sc.automaton.yaw_gain)),
+                             r_z_fraction=_ro(np.full(m, sc.global_mode.r_z_fraction)),
+                             slow_radius=_ro(2.0 * self.u_max[idx] * sc.dt), roll=_ro(st.roll[idx]),
+                             pitch=_ro(st.pitch[idx]))
+        return self._call_grouped("tracker", idx, views, self._tracker_names, self.trackers)
+
+    def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
+        """Commands for the agents ``idx``: one ``command_batch`` call per group of agents whose plug-ins
+        are the same class with the same settings, else one ``command`` call per agent (in agent order)."""
+        out = np.zeros((len(idx), 4))
+        groups: dict[tuple, list[int]] = {}
+        for k, i in enumerate(idx):
+            plug = plugins[i]
+            if hasattr(plug, "command_batch"):
+                groups.setdefault((names[i], type(plug), _settings_key(plug)), []).append(k)
+            else:
+                out[k] = self.call_controller(role, names[i], plug, views[k])
+        for (name, _, _), ks in groups.items():
+            sub = views if len(ks) == len(idx) else _take(views, np.asarray(ks))
+            out[ks] = self.call_controller_batch(role, name, plugins[idx[ks[0]]], sub)
+        return out
 
     def call_controller(self, role: str, name: str, controller, view) -> np.ndarray:
         """One timed, checked call of a plug-in's ``command``."""
@@ -307,45 +375,30 @@ class Simulation:
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += 1
-        return self._checked(name, c)
+        return checked_command(name, c)
 
-    def call_controller_batch(self, role: str, name: str, controller, views: list) -> np.ndarray:
+    def call_controller_batch(self, role: str, name: str, controller, views) -> np.ndarray:
         """One timed, checked call of a plug-in's ``command_batch`` for several agents: (M, 4)."""
         t0 = _time.perf_counter()
         c = controller.command_batch(views)
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += len(views)
-        try:
-            arr = np.asarray(c, dtype=np.float64)
-        except (TypeError, ValueError):
-            arr = None
-        if arr is None or arr.shape != (len(views), 4):
-            raise PluginError(f"controller {name!r} returned {c!r} from command_batch: expected a "
-                              f"({len(views)}, 4) array of (u, v, w, s)")
-        return np.array([self._checked(name, row) for row in arr])
+        return checked_commands(name, c, len(views))
 
-    @staticmethod
-    def _checked(name: str, c) -> np.ndarray:
-        try:
-            arr = np.asarray(c, dtype=np.float64) if c is not None else None
-        except (TypeError, ValueError):
-            arr = None
-        if arr is None or arr.shape != (4,) or not np.all(np.isfinite(arr)):
-            raise PluginError(f"controller {name!r} returned {c!r}: expected 4 finite numbers (u, v, w, s)")
-        return arr
-
+    # ------------------------------------------------------------------ kinematics and safety
     def _move(self, cmd: np.ndarray) -> None:
+        st = self.state
         cmd = saturate(cmd, self.u_max, self.yaw_rate_max)
-        self.energy += np.abs(cmd) @ np.asarray(self.scenario.global_mode.gamma) * self.dt  # eq. 49 integrand
-        vel = world_velocity(cmd, self.roll, self.pitch, self.yaw)
-        vel[~self.airborne] = 0.0
-        new = self._safe_positions(self.pos + vel * self.dt)
-        rates = euler_rates(cmd[:, 3], self.roll, self.pitch)
-        self.roll = self.roll + rates[:, 0] * self.dt
-        self.pitch = self.pitch + rates[:, 1] * self.dt
-        self.yaw = wrap_angle(self.yaw + np.where(self.airborne, rates[:, 2], 0.0) * self.dt)
-        self.pos = new
+        st.energy += np.abs(cmd) @ self._gamma * self.dt  # eq. 49 integrand
+        vel = world_velocity(cmd, st.roll, st.pitch, st.yaw)
+        vel[~st.airborne] = 0.0
+        new = self._safe_positions(st.position + vel * self.dt)
+        rates = euler_rates(cmd[:, 3], st.roll, st.pitch)
+        st.roll[:] = st.roll + rates[:, 0] * self.dt
+        st.pitch[:] = st.pitch + rates[:, 1] * self.dt
+        st.yaw[:] = wrap_angle(st.yaw + np.where(st.airborne, rates[:, 2], 0.0) * self.dt)
+        st.position[:] = new
 
     def _safe_positions(self, new: np.ndarray) -> np.ndarray:
         """Keep agents in the domain and apart: a discrete-time guard on top of the paper's laws.
@@ -353,51 +406,60 @@ class Simulation:
         Positions are projected into the domain; a pair that would end closer than r_i + r_j
         keeps its previous (safe) positions for this step. Counted as safety interventions.
         """
-        new = np.where(self.airborne[:, None], self.domain.clamp(new, 0.0), self.pos)
-        air = np.flatnonzero(self.airborne)
+        st = self.state
+        pos, body = st.position, self.body
+        new = np.where(st.airborne[:, None], self.domain.clamp(new, 0.0), pos)
+        air = np.flatnonzero(st.airborne)
         if len(air) < 2:
             return new
         d = np.linalg.norm(new[air, None, :] - new[None, air, :], axis=-1)
         np.fill_diagonal(d, np.inf)
-        if np.all(d > self.body[air, None] + self.body[None, air]):
-            return new  # the usual case: nobody too close, no per-pair Python loop
+        if np.all(d > body[air, None] + body[None, air]):
+            return new  # the usual case: nobody too close
+        # Only pairs that can come closer than r_i + r_j while each agent stays within its step of its
+        # old position can ever fail the test below; the others are skipped, with the same result.
+        reach = np.linalg.norm(new - pos, axis=1)
+        d0 = np.linalg.norm(pos[air, None, :] - pos[None, air, :], axis=-1)
+        cand = np.triu(d0 - reach[air, None] - reach[None, air] <= body[air, None] + body[None, air], 1)
+        pairs = [(int(air[a]), int(air[b])) for a, b in zip(*np.nonzero(cand))]
         for attempt in range(len(air) + 2):
             bad = False
-            for ii, i in enumerate(air):
-                for j in air[ii + 1:]:
-                    if np.linalg.norm(new[i] - new[j]) > self.body[i] + self.body[j]:
-                        continue
-                    bad = True
-                    if attempt == 0:
-                        # remove each agent's approach component toward the other; sliding past is allowed
-                        n = self.pos[i] - self.pos[j]
-                        n /= max(np.linalg.norm(n), 1e-12)
-                        for k, sgn in ((i, -1.0), (j, 1.0)):
-                            step = new[k] - self.pos[k]
-                            approach = float(step @ (sgn * n))
-                            if approach > 0:
-                                new[k] = self.pos[k] + step - approach * sgn * n
-                    else:
-                        new[i], new[j] = self.pos[i], self.pos[j]
+            for i, j in pairs:
+                if np.linalg.norm(new[i] - new[j]) > body[i] + body[j]:
+                    continue
+                bad = True
+                if attempt == 0:
+                    # remove each agent's approach component toward the other; sliding past is allowed
+                    n = pos[i] - pos[j]
+                    n /= max(np.linalg.norm(n), 1e-12)
+                    for k, sgn in ((i, -1.0), (j, 1.0)):
+                        step = new[k] - pos[k]
+                        approach = float(step @ (sgn * n))
+                        if approach > 0:
+                            new[k] = pos[k] + step - approach * sgn * n
+                else:
+                    new[i], new[j] = pos[i], pos[j]
             if not bad:
                 break
             self.safety_interventions += 1
         return new
 
     def _check_state(self, step: int | None = None) -> None:
-        for name, arr in (("position", self.pos), ("yaw", self.yaw)):
-            bad = ~np.all(np.isfinite(arr.reshape(len(self.pos), -1)), axis=1)
+        st = self.state
+        for name, arr in (("position", st.position), ("yaw", st.yaw)):
+            bad = ~np.all(np.isfinite(arr.reshape(st.n, -1)), axis=1)
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
-                raise SimulationError(f"non-finite {name} for agent {i} in mode {Mode(int(self.mode[i])).name} "
+                raise SimulationError(f"non-finite {name} for agent {i} in mode {Mode(int(st.mode[i])).name} "
                                       f"at step {self.steps if step is None else step} (t = {self.time:.3f} s)")
 
     def _track_distances(self) -> None:
-        air = np.flatnonzero(self.airborne)
+        st = self.state
+        air = np.flatnonzero(st.airborne)
         if len(air) < 2:
             self._in_collision[:] = False
             return
-        d = np.linalg.norm(self.pos[air, None, :] - self.pos[None, air, :], axis=-1)
+        d = np.linalg.norm(st.position[air, None, :] - st.position[None, air, :], axis=-1)
         iu = np.triu_indices(len(air), 1)
         self.min_pair_distance = min(self.min_pair_distance, float(d[iu].min()))
         safe = self.body[air, None] + self.body[None, air]
@@ -414,44 +476,40 @@ class Simulation:
         self._next_snapshot = self.time + self.scenario.snapshot_every - 1e-9
 
     def _log(self) -> None:
+        st = self.state
         self.series.append(self.time, self.E, self.covered_fraction, self.error_reduction,
-                           self.pos, self.yaw, self.mode, self.voltage)
+                           st.position, st.yaw, st.mode, st.voltage)
         self._next_log = self.time + self.scenario.log_every - 1e-9
 
     # ------------------------------------------------------------------ checkpoints
-    _STATE = ("time", "steps", "E", "covered", "pos", "yaw", "pitch", "roll", "mode", "voltage", "airborne", "shell",
-              "min_pair_distance", "collisions", "_in_collision", "safety_interventions", "footprint_voxels",
-              "series", "_next_log", "_time_to", "wall_seconds", "kernel_seconds", "local_laws", "controller_time",
-              "snapshots", "_next_snapshot", "energy")
-    _SUPERVISOR_SKIP = ("sim", "curve", "_cubes", "_centres", "partition", "_by_rho", "_pair_dist")
+    _STATE = ("time", "steps", "E", "covered", "min_pair_distance", "collisions", "_in_collision",
+              "safety_interventions", "footprint_voxels", "series", "_next_log", "_time_to", "wall_seconds",
+              "kernel_seconds", "local_laws", "trackers", "controller_time", "snapshots", "_next_snapshot")
 
-    def state(self) -> dict:
-        """Everything needed to continue this run exactly: field, agents, automaton, batteries, RNG."""
+    def state_dict(self) -> dict:
+        """Everything needed to continue this run exactly: field, agents, protocol, metrics, RNG."""
         st = {name: copy.deepcopy(getattr(self, name)) for name in self._STATE}
+        st["agents"] = self.state.arrays()
+        st["team"] = self.team.to_dict()
         st["Q"] = self.field.to_numpy()
         st["rng"] = self.rng.bit_generator.state
-        if self.supervisor is not None:
-            st["supervisor"] = {k: copy.deepcopy(v) for k, v in vars(self.supervisor).items()
-                                if k not in self._SUPERVISOR_SKIP}
         return st
 
     def set_state(self, st: dict) -> None:
-        """Restore a state produced by :meth:`state` on a simulation of the same scenario."""
+        """Restore a state produced by :meth:`state_dict` on a simulation of the same scenario."""
         for name in self._STATE:
             setattr(self, name, copy.deepcopy(st[name]))
+        self.state.load(st["agents"])
+        self.team.load(st["team"])
         self.field.load(st["Q"])
         self.rng.bit_generator.state = st["rng"]
-        if self.supervisor is not None:
-            for k, v in st["supervisor"].items():
-                setattr(self.supervisor, k, copy.deepcopy(v))
-            self.supervisor.before_kernel_partition_only()
 
     def checkpoint(self, path: str | Path) -> Path:
         """Write the state atomically (temp file, fsync, rename)."""
         from .results import atomic_write_bytes
 
         path = Path(path)
-        payload = {"version": CHECKPOINT_VERSION, "scenario_name": self.scenario.name, "state": self.state()}
+        payload = {"version": CHECKPOINT_VERSION, "scenario_name": self.scenario.name, "state": self.state_dict()}
         atomic_write_bytes(path, pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))
         return path
 
@@ -511,20 +569,23 @@ class Simulation:
                 "ms_per_step": 1e3 * wall / self.steps if self.steps else None}
 
     def _controller_summary(self) -> dict:
-        sc = self.scenario
+        """Names, call counts and mean times per role, plus the counters plug-ins report (``counters()``)."""
         out = {"local": sorted(set(self._law_names))}
         for role, (total, calls) in self.controller_time.items():
             out[f"{role}_mean_ms"] = 1e3 * total / calls if calls else None
             out[f"{role}_calls"] = calls
-        if self.supervisor is not None:
-            out["tracker"] = sorted({a.tracker or sc.tracker for a in sc.agents})
-            out["mpc_fallbacks"] = int(sum(getattr(t, "fallbacks", 0) for t in self.supervisor.trackers))
+        if self.protocol is not None:
+            out["tracker"] = sorted(set(self._tracker_names))
+        for plug in (*self.local_laws, *self.trackers):
+            counters = getattr(plug, "counters", None)
+            for key, val in (counters() if callable(counters) else {}).items():
+                out[key] = out.get(key, 0) + val
         return out
 
     def _hybrid_summary(self) -> dict:
-        if self.supervisor is None:
+        if self.protocol is None:
             return {}
-        out = self.supervisor.summary()
+        out = self.protocol.summary(self.state, self.team)
         b = self.bound
         out["team_size_bound"] = {"n_max": b.n_max, "f": b.f, "feasible": b.feasible, "message": b.message}
         out["allow_unsafe"] = self.allow_unsafe
@@ -539,3 +600,47 @@ class Simulation:
         summary["complete"] = complete
         return RunResult(self.scenario, summary, self.series, self.coverage, self.grid, self.snapshots,
                          self._slice_j)
+
+
+def _ro(a) -> np.ndarray:
+    """A read-only copy for a plug-in's view."""
+    a = np.array(a)
+    a.setflags(write=False)
+    return a
+
+
+def _take(views, ks: np.ndarray):
+    """The sub-batch of ``views`` (LocalViews or TrackerViews) for the rows ``ks``."""
+    if isinstance(views, TrackerViews):
+        sub = [views[int(k)] for k in ks]
+        return TrackerViews.of(sub)
+    return LocalViews(agent=views.agent[ks], time=views.time, position=_ro(views.position[ks]),
+                      yaw=_ro(views.yaw[ks]), a=_ro(views.a[ks]), e_hat=_ro(views.e_hat[ks]),
+                      e_hat_aug=_ro(views.e_hat_aug[ks]), positions=views.positions, voltages=views.voltages,
+                      specs=tuple(views.specs[int(k)] for k in ks))
+
+
+def _settings_key(plugin) -> str:
+    """Plug-ins of one class whose attributes print the same are one batch group."""
+    try:
+        return repr(sorted(vars(plugin).items()))
+    except TypeError:  # no __dict__ (slots): one group per instance
+        return str(id(plugin))
+
+
+# ----------------------------------------------------------------------------- kernel I/O (named columns)
+K_AGENT_DTYPE = getattr(K, "AGENT_DTYPE", None) or np.dtype([
+    ("position", np.float64, (3,)), ("yaw", np.float64), ("pitch", np.float64), ("sensing_range", np.float64),
+    ("half_angle", np.float64), ("mu", np.float64), ("body_radius", np.float64), ("shell_inner", np.float64),
+    ("shell_outer", np.float64)])
+K_FOOTPRINT_DTYPE = getattr(K, "FOOTPRINT_DTYPE", None) or np.dtype([
+    ("e_hat", np.float64), ("e_hat_aug", np.float64), ("a0", np.float64), ("a_position", np.float64, (3,)),
+    ("a_yaw", np.float64), ("a_pitch", np.float64), ("n_footprint", np.float64), ("delta_E", np.float64),
+    ("delta_covered", np.float64)])
+
+
+def _footprint_step(field, agents: np.ndarray, active: np.ndarray, neighbours: np.ndarray, dt: float) -> np.ndarray:
+    if hasattr(K, "AGENT_DTYPE"):
+        return field.footprint_step(agents, active, neighbours, dt)
+    out = field.footprint_step(agents.view(np.float64).reshape(len(agents), -1), active, neighbours, dt)
+    return np.ascontiguousarray(out).view(K_FOOTPRINT_DTYPE).reshape(len(agents))

@@ -8,7 +8,23 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from .kinematics import wrap_angle
 from .reference import Pose, Sensor, h1, sensing, sensing_over_headings
+
+
+def transfer_yaw(p) -> float:
+    """Ψ_* of eq. 57: heading of the xy-projection of −p_i; 0 where x = y = 0."""
+    p = np.asarray(p, dtype=np.float64).reshape(3)
+    if p[0] == 0.0 and p[1] == 0.0:
+        return 0.0
+    return wrap_angle(float(np.arctan2(-p[1], -p[0])))  # eq. 57 (the positive ‖p_i‖ denominators cancel)
+
+
+def transfer_yaws(p: np.ndarray) -> np.ndarray:
+    """:func:`transfer_yaw` for (M, 3) positions at once: (M,)."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    at_axis = (p[:, 0] == 0.0) & (p[:, 1] == 0.0)
+    return np.where(at_axis, 0.0, wrap_angle(np.arctan2(-p[:, 1], -p[:, 0])))  # eq. 57
 
 
 def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float) -> float:

@@ -177,3 +177,19 @@ def test_partition_validates_inputs():
         partition([11.0, 12.0], [True], V_CO, 1.0, 10.0)
     with pytest.raises(ValueError, match="grounded"):
         partition([11.0], [True], V_CO, 1.0, 10.0, grounded="maybe")
+
+
+@pytest.mark.parametrize("grounded", ["hold", "release"])
+def test_shell_bounds_equal_the_partition_bitwise_on_random_teams(grounded):
+    from taichi_cov.partition import shell_bounds
+
+    rng = np.random.default_rng(7)
+    for case in range(300):
+        n = int(rng.integers(1, 40))
+        v = np.round(rng.uniform(10.0, 12.6, n), int(rng.integers(1, 4)))  # rounding makes voltage ties
+        air = rng.random(n) < rng.uniform(0.1, 1.0)
+        kappa, R_D = float(rng.uniform(0.5, 20.0)), float(rng.uniform(1.0, 50.0))
+        p = partition(v, air, 10.0, kappa, R_D, grounded=grounded)
+        b = shell_bounds(v, air, 10.0, kappa, R_D, grounded=grounded)
+        assert (b.i_cr, b.outer_agent, b.n_air) == (p.i_cr, p.outer_agent, p.n_air), case
+        assert np.array_equal(b.inner, np.array(p.inner)) and np.array_equal(b.outer, np.array(p.outer)), case
