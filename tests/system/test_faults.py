@@ -104,7 +104,7 @@ def _shared(arch):
     for protocol in ("local", "hybrid"):
         sim = Simulation(scenario(protocol), arch=arch)
         sim.step(30)
-        out[protocol] = (sim, sim.state())
+        out[protocol] = (sim, sim.state_dict())
     yield out
     for sim, _ in out.values():
         if hasattr(sim, "close"):
@@ -138,6 +138,7 @@ def test_a_local_law_that_raises_propagates_unchanged(arch, protocol, tmp_path, 
         return real(self, view)
 
     monkeypatch.setattr(cls, "command", exploding)
+    monkeypatch.delattr(cls, "command_batch")  # one call per agent, so the 40th call is one agent's
     ck = tmp_path / "ck.pkl"
     with pytest.raises(RuntimeError, match=r"plug-in exploded \(injected\)") as err:
         sim.run(checkpoint_path=ck, checkpoint_every=1.0)
@@ -156,7 +157,7 @@ def test_a_tracker_that_raises_propagates_unchanged(warm):
     def exploding(view):
         raise RuntimeError("tracker exploded (injected)")
 
-    for tr in sim.supervisor.trackers:  # both the one-agent and the batched entry point
+    for tr in sim.trackers:  # both the one-agent and the batched entry point
         tr.command = exploding
         tr.command_batch = lambda views: exploding(views[0])
     with pytest.raises(RuntimeError, match="tracker exploded"):
@@ -182,9 +183,11 @@ BAD_COMMANDS = {
 def test_a_local_law_returning_a_bad_command_raises_plugin_error_naming_it(warm, protocol, kind):
     sim = warm(protocol)
     bad = BAD_COMMANDS[kind]
-    for law in sim.local_laws:
+    for law in sim.local_laws:  # both the one-agent and the batched entry point
         law.command = lambda view, bad=bad: bad
-    with pytest.raises(PluginError, match=r"controller 'gradient' returned .*expected 4 finite numbers"):
+        law.command_batch = lambda views, bad=bad: [bad] * len(views)
+    with pytest.raises(PluginError, match=r"controller 'gradient' returned .*expected (4 finite numbers|a \(\d+, 4\) "
+                                          r"array)"):
         sim.step(5)
     FAULTS_INJECTED.append(f"local law returns {kind} ({protocol})")
 
@@ -193,7 +196,7 @@ def test_a_local_law_returning_a_bad_command_raises_plugin_error_naming_it(warm,
 def test_a_tracker_returning_a_bad_command_raises_plugin_error_naming_it(warm, kind):
     sim = warm("hybrid")
     bad = BAD_COMMANDS[kind]
-    for tr in sim.supervisor.trackers:  # both the one-agent and the batched entry point
+    for tr in sim.trackers:  # both the one-agent and the batched entry point
         tr.command = lambda view, bad=bad: bad
         tr.command_batch = lambda views, bad=bad: [bad] * len(views)
     with pytest.raises(PluginError, match=r"controller 'lyapunov_barrier' returned"):
@@ -214,9 +217,9 @@ def test_a_tracker_without_command_batch_is_called_once_per_agent(warm):
             return self.inner.command(view)
 
     sim = warm("hybrid")
-    sim.supervisor.trackers = [OneAtATime(t) for t in sim.supervisor.trackers]
+    sim.trackers = [OneAtATime(t) for t in sim.trackers]
     sim.step(int(60 / sim.dt))
-    assert sum(t.calls for t in sim.supervisor.trackers) > 0
+    assert sum(t.calls for t in sim.trackers) > 0
 
 
 @pytest.mark.parametrize("bad", ["fast", [0.1, 0.0, 0.0, "x"], {"u": 0.1}, object()],
@@ -224,6 +227,7 @@ def test_a_tracker_without_command_batch_is_called_once_per_agent(warm):
 def test_a_local_law_returning_non_numbers_raises_plugin_error_naming_it(warm, bad):
     sim = warm("local")
     sim.local_laws[0].command = lambda view: bad
+    sim.local_laws[0].command_batch = lambda views: [bad] * len(views)
     with pytest.raises(PluginError, match="controller 'gradient' returned"):
         sim.step(1)
 
@@ -582,6 +586,7 @@ def test_ctrl_c_inside_a_step_checkpoints_a_resumable_state(arch, tmp_path, monk
         return real(self, view)
 
     monkeypatch.setattr(cls, "command", interrupted)
+    monkeypatch.delattr(cls, "command_batch")  # one call per agent: call 181 is agent 0's in step 61
     ck = tmp_path / "ck.pkl"
     with pytest.raises(KeyboardInterrupt):
         sim.run(checkpoint_path=ck, checkpoint_every=5.0)

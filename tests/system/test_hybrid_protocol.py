@@ -121,15 +121,15 @@ def test_global_planning_in_a_thin_outer_shell(arch, rule):
     sim.step(3)
     i = int(np.flatnonzero(sim.airborne)[0])
     sim.shell[i] = [5.75, 1e30]  # ρ ∈ (5.75, 6]: a quarter metre under the hemisphere's surface
-    sup = sim.supervisor
-    sup._plan_global(i)
-    rho_t = float(np.linalg.norm(sup.target[i]))
+    st = sim.state
+    sim.protocol._plan_global(st, sim.team, i, sim.field.values_at)
+    rho_t = float(np.linalg.norm(st.target[i]))
     if rule == "subdomain":
-        assert sup.cube[i] >= 0
+        assert st.cube[i] >= 0
         assert 5.75 - 1.0 < rho_t <= 6.0
     else:
-        assert sup.cube[i] == -1
-        np.testing.assert_array_equal(sup.target[i], sim.pos[i])
+        assert st.cube[i] == -1
+        np.testing.assert_array_equal(st.target[i], sim.pos[i])
 
 
 def test_a_waypoint_cube_another_agent_flies_to_is_not_offered_again(arch):
@@ -139,15 +139,16 @@ def test_a_waypoint_cube_another_agent_flies_to_is_not_offered_again(arch):
     while np.count_nonzero(sim.airborne) < 2:
         sim.step(1)
     i, k = (int(a) for a in np.flatnonzero(sim.airborne)[:2])
-    sup = sim.supervisor
+    st = sim.state
+    plan = lambda: sim.protocol._plan_global(st, sim.team, i, sim.field.values_at)  # noqa: E731
     sim.shell[[i, k]] = [-1.0, 1e30]
-    sup._plan_global(i)
-    first = int(sup.cube[i])
+    plan()
+    first = int(st.cube[i])
     assert first >= 0
     sim.mode[k] = int(Mode.GLOBAL)
-    sup.cube[k] = first
-    sup._plan_global(i)
-    assert sup.cube[i] not in (-1, first)
+    st.cube[k] = first
+    plan()
+    assert st.cube[i] not in (-1, first)
     sim.mode[k] = int(Mode.LOCAL)  # k no longer flies there: the cube is free again
-    sup._plan_global(i)
-    assert sup.cube[i] == first
+    plan()
+    assert st.cube[i] == first
