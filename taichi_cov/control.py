@@ -53,7 +53,7 @@ class LocalViews(Sequence[LocalView]):
     e_hat_aug: np.ndarray  # (M,)
     positions: np.ndarray  # (N, 3) every agent
     voltages: np.ndarray  # (N,)
-    specs: tuple  # (M,) AgentSpec
+    specs: tuple  # (N,) every agent's AgentSpec: agent k's is specs[agent[k]]
 
     def __len__(self) -> int:
         return len(self.agent)
@@ -62,7 +62,8 @@ class LocalViews(Sequence[LocalView]):
         if isinstance(k, slice):
             return [self[j] for j in range(*k.indices(len(self)))]
         return LocalView(int(self.agent[k]), self.time, self.position[k], float(self.yaw[k]), self.a[k],
-                         float(self.e_hat[k]), float(self.e_hat_aug[k]), self.positions, self.voltages, self.specs[k])
+                         float(self.e_hat[k]), float(self.e_hat_aug[k]), self.positions, self.voltages,
+                         self.specs[int(self.agent[k])])
 
     def __iter__(self) -> Iterator[LocalView]:
         return (self[k] for k in range(len(self)))
@@ -77,11 +78,15 @@ class LocalViews(Sequence[LocalView]):
             return cls(np.zeros(0, dtype=np.int64), 0.0, np.zeros((0, 3)), np.zeros(0), np.zeros((0, 6)), np.zeros(0),
                        np.zeros(0), np.zeros((0, 3)), np.zeros(0), ())
         v0 = views[0]
-        return cls(np.array([v.agent for v in views], dtype=np.int64), float(v0.time),
+        agents = np.array([v.agent for v in views], dtype=np.int64)
+        specs = [None] * max(len(v0.positions), int(agents.max()) + 1)
+        for v in views:
+            specs[v.agent] = v.spec
+        return cls(agents, float(v0.time),
                    _frozen([v.position for v in views]).reshape(-1, 3), _frozen([v.yaw for v in views]),
                    _frozen([v.a for v in views]).reshape(-1, 6), _frozen([v.e_hat for v in views]),
                    _frozen([v.e_hat_aug for v in views]), _frozen(v0.positions), _frozen(v0.voltages),
-                   tuple(v.spec for v in views))
+                   tuple(specs))
 
 
 @runtime_checkable

@@ -75,6 +75,8 @@ class HybridProtocol:
         self.u_max = np.array([a.u_max for a in specs], dtype=np.float64)
         self.gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
         self._cubes: dict[float, CubeGrid] = {}
+        #: |ρ(p) − ρ(q)| <= L |p − q| for the shell norm (1 for Euclidean; the largest axis scale for the ∞-norm)
+        self._rho_lipschitz = float(max(1.0, *(shell_norm(domain, np.eye(3)))))
         self._centres = None
         self._by_rho = None
 
@@ -293,11 +295,25 @@ class HybridProtocol:
         c_star = self.scenario.c_star
         if not np.any(q < c_star):  # the shell is covered: raising Q to C* anywhere changes nothing
             return voxels, q
+        others = np.flatnonzero(st.airborne)
+        others = others[others != i]
+        rb = self.R[i] + self.body[i] + self.body[others]  # avoidance radii R_i + r_i + r_j (eq. 24)
+        # only balls that can reach the shell matter: ρ is L-Lipschitz in the Euclidean distance
+        rho_j = shell_norm(self.domain, st.position[others])
+        slack = self._rho_lipschitz * rb * (1 + 1e-9) + 1e-9
+        inner, outer = st.shell[i]
+        reach = (rho_j - slack <= outer) & (rho_j + slack > inner)
+        others, rb = others[reach], rb[reach]
         keep = np.ones(hi - lo, dtype=bool)
-        for j in np.flatnonzero(st.airborne):
-            if j != i:
-                r = rank[self.grid.domain_voxels_in_ball(st.position[j], self.R[i] + self.body[i] + self.body[j])]
-                keep[r[(r >= lo) & (r < hi)] - lo] = False
+        if len(others):
+            g = self.grid
+            cen = [g.origin[d] + (ijk[lo:hi, d] + 0.5) * g.spacing[d] for d in range(3)]  # as domain_voxels_in_ball
+            for a in range(0, len(others), 64):  # (voxels x 64 agents) at a time
+                c = st.position[others[a:a + 64]]
+                d2 = ((cen[0][:, None] - c[None, :, 0]) ** 2 + (cen[1][:, None] - c[None, :, 1]) ** 2
+                      + (cen[2][:, None] - c[None, :, 2]) ** 2)
+                r = rb[a:a + 64]
+                keep &= ~np.any(d2 <= (r * r)[None, :], axis=1)
         return voxels, np.where(keep, q, np.maximum(q, c_star))
 
     def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False) -> None:

@@ -104,6 +104,8 @@ class Simulation:
         self._tracker_names = [a.tracker or sc.tracker for a in specs]
         self.trackers = []
         self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
+        self._distances: tuple | None = None  # (positions, their pair distances)
+        self._group_cache: dict[str, tuple] = {}  # role -> (plug-in ids, group per agent, group keys)
         self.integrals = np.zeros(n, dtype=K_FOOTPRINT_DTYPE)
         self.min_pair_distance = math.inf
         self.collisions = 0
@@ -283,12 +285,19 @@ class Simulation:
     def _neighbours(self) -> np.ndarray:
         """(N, N) bool: row i marks the airborne agents j ≠ i whose avoidance ball (radius R_i + r_i + r_j,
         eq. 24) can reach i's footprint."""
-        pos = self.state.position
-        d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+        d = self._pair_distances()
         reach = 2 * self.R[:, None] + self.body[:, None] + self.body[None, :]
         adj = (d <= reach) & self.state.airborne[None, :]
         np.fill_diagonal(adj, False)
         return adj
+
+    def _pair_distances(self) -> np.ndarray:
+        """(N, N) distances between the agents' current positions, computed once per set of positions."""
+        pos = self.state.position
+        cached = self._distances
+        if cached is None or not np.array_equal(cached[0], pos):
+            self._distances = cached = (pos.copy(), pair_distances(pos))
+        return cached[1]
 
     def local_integrals(self, out: np.ndarray) -> np.ndarray:
         """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6)."""
@@ -327,15 +336,14 @@ class Simulation:
         a = self.local_integrals(out)
         views = LocalViews(agent=idx, time=self.time, position=_ro(st.position[idx]), yaw=_ro(st.yaw[idx]),
                            a=_ro(a[idx]), e_hat=_ro(out["e_hat"][idx] * self.vol), e_hat_aug=_ro(e_aug[idx]),
-                           positions=_ro(st.position), voltages=_ro(st.voltage),
-                           specs=tuple(self.scenario.agents[i] for i in idx))
+                           positions=_ro(st.position), voltages=_ro(st.voltage), specs=self.scenario.agents)
         return self._call_grouped("local", idx, views, self._law_names, self.local_laws)
 
     def _tracker_commands(self, plan) -> np.ndarray:
         st, sc = self.state, self.scenario
         idx = plan.track
         pos = st.position
-        d = np.linalg.norm(pos[idx, None, :] - pos[None, :, :], axis=-1)
+        d = self._pair_distances()[idx]
         near = st.airborne[None, :] & (d < self.R[idx, None])  # σ_ij vanishes beyond R_i
         near[np.arange(len(idx)), idx] = False
         owner, j = np.nonzero(near)
@@ -356,17 +364,31 @@ class Simulation:
         """Commands for the agents ``idx``: one ``command_batch`` call per group of agents whose plug-ins
         are the same class with the same settings, else one ``command`` call per agent (in agent order)."""
         out = np.zeros((len(idx), 4))
-        groups: dict[tuple, list[int]] = {}
-        for k, i in enumerate(idx):
-            plug = plugins[i]
-            if hasattr(plug, "command_batch"):
-                groups.setdefault((names[i], type(plug), _settings_key(plug)), []).append(k)
-            else:
-                out[k] = self.call_controller(role, names[i], plug, views[k])
-        for (name, _, _), ks in groups.items():
-            sub = views if len(ks) == len(idx) else _take(views, np.asarray(ks))
-            out[ks] = self.call_controller_batch(role, name, plugins[idx[ks[0]]], sub)
+        gid, reps = self._batch_groups(role, names, plugins)
+        g = gid[idx]
+        for k in np.flatnonzero(g < 0):
+            i = int(idx[k])
+            out[k] = self.call_controller(role, names[i], plugins[i], views[int(k)])
+        for group in np.unique(g[g >= 0]):
+            ks = np.flatnonzero(g == group)
+            sub = views if len(ks) == len(idx) else _take(views, ks)
+            out[ks] = self.call_controller_batch(role, names[idx[ks[0]]], plugins[idx[ks[0]]], sub)
         return out
+
+    def _batch_groups(self, role: str, names: list, plugins: list) -> "tuple[np.ndarray, list]":
+        """Per agent, the index of its ``command_batch`` group (−1: no batch entry point); recomputed only
+        when the plug-in instances change (their settings are compared by repr, which is slow)."""
+        ident = tuple(map(id, plugins))
+        cached = self._group_cache.get(role)
+        if cached is not None and cached[0] == ident:
+            return cached[1], cached[2]
+        keys: dict[tuple, int] = {}
+        gid = np.full(len(plugins), -1, dtype=np.int64)
+        for i, plug in enumerate(plugins):
+            if hasattr(plug, "command_batch"):
+                gid[i] = keys.setdefault((names[i], type(plug), _settings_key(plug)), len(keys))
+        self._group_cache[role] = (ident, gid, list(keys))
+        return gid, list(keys)
 
     def call_controller(self, role: str, name: str, controller, view) -> np.ndarray:
         """One timed, checked call of a plug-in's ``command``."""
@@ -412,14 +434,16 @@ class Simulation:
         air = np.flatnonzero(st.airborne)
         if len(air) < 2:
             return new
-        d = np.linalg.norm(new[air, None, :] - new[None, air, :], axis=-1)
+        d_new = pair_distances(new)
+        d = d_new[np.ix_(air, air)]
         np.fill_diagonal(d, np.inf)
         if np.all(d > body[air, None] + body[None, air]):
+            self._distances = (new, d_new)  # the positions of the next step, unless a protocol event moves one
             return new  # the usual case: nobody too close
         # Only pairs that can come closer than r_i + r_j while each agent stays within its step of its
         # old position can ever fail the test below; the others are skipped, with the same result.
         reach = np.linalg.norm(new - pos, axis=1)
-        d0 = np.linalg.norm(pos[air, None, :] - pos[None, air, :], axis=-1)
+        d0 = self._pair_distances()[np.ix_(air, air)]
         cand = np.triu(d0 - reach[air, None] - reach[None, air] <= body[air, None] + body[None, air], 1)
         pairs = [(int(air[a]), int(air[b])) for a, b in zip(*np.nonzero(cand))]
         for attempt in range(len(air) + 2):
@@ -459,7 +483,7 @@ class Simulation:
         if len(air) < 2:
             self._in_collision[:] = False
             return
-        d = np.linalg.norm(st.position[air, None, :] - st.position[None, air, :], axis=-1)
+        d = self._pair_distances()[np.ix_(air, air)]
         iu = np.triu_indices(len(air), 1)
         self.min_pair_distance = min(self.min_pair_distance, float(d[iu].min()))
         safe = self.body[air, None] + self.body[None, air]
@@ -602,6 +626,15 @@ class Simulation:
                          self._slice_j)
 
 
+def pair_distances(p: np.ndarray) -> np.ndarray:
+    """(N, N) Euclidean distances, bitwise as ``np.linalg.norm(p[:, None] - p[None], axis=-1)``, without the
+    (N, N, 3) temporary."""
+    dx = p[:, None, 0] - p[None, :, 0]
+    dy = p[:, None, 1] - p[None, :, 1]
+    dz = p[:, None, 2] - p[None, :, 2]
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
 def _ro(a) -> np.ndarray:
     """A read-only copy for a plug-in's view."""
     a = np.array(a)
@@ -617,7 +650,7 @@ def _take(views, ks: np.ndarray):
     return LocalViews(agent=views.agent[ks], time=views.time, position=_ro(views.position[ks]),
                       yaw=_ro(views.yaw[ks]), a=_ro(views.a[ks]), e_hat=_ro(views.e_hat[ks]),
                       e_hat_aug=_ro(views.e_hat_aug[ks]), positions=views.positions, voltages=views.voltages,
-                      specs=tuple(views.specs[int(k)] for k in ks))
+                      specs=views.specs)
 
 
 def _settings_key(plugin) -> str:
