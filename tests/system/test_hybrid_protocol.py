@@ -152,3 +152,37 @@ def test_a_waypoint_cube_another_agent_flies_to_is_not_offered_again(arch):
     sim.mode[k] = int(Mode.LOCAL)  # k no longer flies there: the cube is free again
     plan()
     assert st.cube[i] == first
+
+
+def test_the_augmented_map_raises_q_in_exactly_the_avoidance_balls_of_the_other_agents(arch):
+    """eq. 24 on the shell: one vectorised pass over the shell's voxels marks the same voxels as a ball
+    query (Grid.domain_voxels_in_ball) around every other airborne agent."""
+    sim = Simulation(small_hybrid(), arch=arch)
+    rng = np.random.default_rng(5)
+    sim.step(200)  # every agent has flown; Q is partly covered
+    st, proto = sim.state, sim.protocol
+    for case in range(20):
+        st.airborne[:] = rng.random(st.n) < 0.8
+        st.position[:] = proto.domain.clamp(rng.uniform(-6, 6, (st.n, 3)) * [1, 1, 0.5] + [0, 0, 3], 0.3)
+        i = int(rng.integers(st.n))
+        inner = float(rng.uniform(-1, 4))
+        st.shell[i] = [inner, inner + float(rng.uniform(0.5, 4))]
+        voxels, qhat = proto.augmented_map(st, i, sim.field.values_at)
+        q = sim.field.values_at(np.argwhere(sim.grid.mask)[voxels].astype(np.int32))
+        raised = np.zeros(sim.grid.n_domain, dtype=bool)
+        for j in np.flatnonzero(st.airborne):
+            if j != i:
+                raised[sim.grid.domain_voxels_in_ball(st.position[j], proto.R[i] + proto.body[i] + proto.body[j])] = True
+        expect = np.where(raised[voxels], np.maximum(q, sim.scenario.c_star), q)
+        if np.any(q < sim.scenario.c_star):
+            np.testing.assert_array_equal(qhat, expect)
+
+
+def test_the_protocol_holds_no_reference_to_the_simulation(arch):
+    """The protocol's state is the simulation's AgentState/TeamState, passed in: it keeps none of its own."""
+    import gc
+
+    sim = Simulation(small_hybrid(), arch=arch)
+    sim.step(5)
+    assert not any(r is sim for r in gc.get_referents(*vars(sim.protocol).values()))
+    assert all(not hasattr(v, "step") for v in vars(sim.protocol).values())

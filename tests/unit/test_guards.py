@@ -169,3 +169,37 @@ def test_watchdog_needs_multiple_global_agents_and_monotone_time():
     with pytest.raises(ValueError, match="previous t"):
         w.update(1.0, [0.0, 0.0])
     assert Watchdog(hold_time=1.0, min_speed=0.01, min_agents=1).update(0.0, [0.0]) is False
+
+
+def test_guards_on_team_arrays_take_the_same_edges_as_agent_by_agent():
+    """next_modes evaluates the twelve guards on (N,) arrays in one pass: the same edge per agent as
+    next_mode on that agent's scalars, for random teams in every mode."""
+    import numpy as np
+
+    from taichi_cov.automaton import next_modes
+
+    rng = np.random.default_rng(3)
+    for case in range(50):
+        n = int(rng.integers(1, 60))
+        x = GuardInput(e_hat=rng.uniform(-3, 3, n), in_subdomain=rng.random(n) < 0.7,
+                       dist_to_target=rng.choice([0.05, 0.15, 0.25, 3.0, math.inf], n),
+                       yaw_error=rng.uniform(-math.pi + 1e-9, math.pi, n) * rng.choice([1.0, 0.05], n),
+                       wp_index=rng.integers(1, 16, n), yaw_swept=rng.uniform(0, 7, n),
+                       is_outer_agent=rng.random(n) < 0.2)
+        mode = rng.integers(0, len(Mode), n)
+        got = next_modes(mode, x, G)
+        for i in range(n):
+            xi = GuardInput(e_hat=float(x.e_hat[i]), in_subdomain=bool(x.in_subdomain[i]),
+                            dist_to_target=float(x.dist_to_target[i]), yaw_error=float(x.yaw_error[i]),
+                            wp_index=int(x.wp_index[i]), yaw_swept=float(x.yaw_swept[i]),
+                            is_outer_agent=bool(x.is_outer_agent[i]))
+            assert got[i] == next_mode(Mode(int(mode[i])), xi, G), (case, i)
+
+
+def test_a_bad_value_in_a_team_guard_input_is_refused_naming_the_field():
+    import numpy as np
+
+    with pytest.raises(ValueError, match="GuardInput.e_hat"):
+        GuardInput(e_hat=np.array([0.0, np.nan]), in_subdomain=np.array([True, True]))
+    with pytest.raises(ValueError, match="GuardInput.wp_index"):
+        GuardInput(e_hat=np.zeros(2), in_subdomain=np.ones(2, bool), wp_index=np.array([1, 0]))

@@ -106,3 +106,19 @@ def test_head_on_crossing_of_two_mpc_agents_and_two_paper_agents_is_collision_fr
             pa, pb = pa + 0.1 * cmds[0], pb + 0.1 * cmds[1]
             dmin = min(dmin, float(np.linalg.norm(pa - pb)))
         assert dmin > 1.0
+
+
+def test_the_batched_local_law_gives_each_agent_its_own_command_bitwise():
+    """GradientLaw.command_batch on LocalViews equals command on each agent's LocalView, bit for bit."""
+    from taichi_cov.control import LocalView, LocalViews
+    from taichi_cov.scenario import load_scenario
+
+    rng = np.random.default_rng(11)
+    specs = load_scenario("experiment").agents
+    law = GradientLaw(specs[0])
+    views = [LocalView(i, 1.0, rng.normal(size=3), float(rng.normal()), rng.normal(size=6) * 10, -1.0, -2.0,
+                       rng.normal(size=(3, 3)), np.full(3, 12.0), specs[i]) for i in range(3)]
+    batch = law.command_batch(LocalViews.of(views))
+    for k, v in enumerate(views):
+        assert np.array_equal(batch[k], law.command(v))
+        assert LocalViews.of(views)[k].spec is v.spec and np.array_equal(LocalViews.of(views)[k].a, v.a)
