@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 
 from taichi_cov.control import TrackerView, TrackerViews
-from taichi_cov.kinematics import rotation_batch, wrap_angle  # wrap_angle re-exported for plug-in authors
+from taichi_cov.kinematics import to_body, wrap_angle  # wrap_angle re-exported for plug-in authors
 
 from taichi_cov.reference import rotation
 from taichi_cov.waypoints import transfer_yaw  # noqa: F401 - eq. 57 lives in the core; re-exported
@@ -236,7 +236,7 @@ class LyapunovBarrierTracker:
             ok = np.isfinite(n) & (n >= GRAD_EPS)
             vel = np.where(ok[:, None], -grad * (u_max * scale / np.where(ok, n, 1.0))[:, None], 0.0)  # eq. 55
         roll, pitch, yaw = vs.roll, vs.pitch, vs.yaw
-        body = np.einsum("nji,nj->ni", rotation_batch(roll, pitch, yaw), vel)  # R_1^T v
+        body = to_body(vel, roll, pitch, yaw)  # R_1^T v
         out = np.zeros((m, 4))
         out[:, :3] = body
         steer = vs.steer

@@ -23,7 +23,7 @@ from .automaton import Mode
 from .control import LocalView, LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
 from .errors import ScenarioError, SimulationError
-from .kinematics import euler_rates, rotation_batch, saturate, wrap_angle, world_velocity
+from .kinematics import euler_rates, saturate, to_body, wrap_angle, world_velocity
 from .plugins import build as build_plugin
 from .results import RunResult, TimeSeries
 from .scenario import Scenario
@@ -109,7 +109,9 @@ class Simulation:
         self.integrals = np.zeros(n, dtype=K_FOOTPRINT_DTYPE)
         self.min_pair_distance = math.inf
         self.collisions = 0
-        self._in_collision = np.zeros((n, n), dtype=bool)
+        self._in_collision = np.zeros((n, n), dtype=bool)  # airborne pairs i < j closer than r_i + r_j
+        self._upper = np.triu(np.ones((n, n), dtype=bool), 1)
+        self._safe_pair = self.body[:, None] + self.body[None, :]
         self.safety_interventions = 0
         self.footprint_voxels = 0
         self.protocol = None
@@ -306,7 +308,7 @@ class Simulation:
         cf, sf = np.cos(st.roll), np.sin(st.roll)
         a = np.zeros((len(out), 6))
         a[:, 0] = out["a0"]
-        a[:, 1:4] = np.einsum("nji,nj->ni", rotation_batch(st.roll, st.pitch, st.yaw), out["a_position"])  # R_1ᵀ A
+        a[:, 1:4] = to_body(out["a_position"], st.roll, st.pitch, st.yaw)  # R_1ᵀ A
         a[:, 4] = out["a_yaw"] * sf / cp + out["a_pitch"] * cf  # eq. 20
         a[:, 5] = out["a_yaw"] * cf / cp - out["a_pitch"] * sf  # eq. 21
         return a * self.vol
@@ -478,21 +480,17 @@ class Simulation:
                                       f"at step {self.steps if step is None else step} (t = {self.time:.3f} s)")
 
     def _track_distances(self) -> None:
+        """Minimum pair distance and collision onsets (pairs newly closer than r_i + r_j), airborne pairs only."""
         st = self.state
-        air = np.flatnonzero(st.airborne)
-        if len(air) < 2:
+        pairs = self._upper & st.airborne[:, None] & st.airborne[None, :]
+        if not pairs.any():
             self._in_collision[:] = False
             return
-        d = self._pair_distances()[np.ix_(air, air)]
-        iu = np.triu_indices(len(air), 1)
-        self.min_pair_distance = min(self.min_pair_distance, float(d[iu].min()))
-        safe = self.body[air, None] + self.body[None, air]
-        now = d < safe
-        np.fill_diagonal(now, False)
-        sub = self._in_collision[np.ix_(air, air)]
-        self.collisions += int(np.triu(now & ~sub, 1).sum())
-        self._in_collision[:] = False
-        self._in_collision[np.ix_(air, air)] = now
+        d = self._pair_distances()
+        self.min_pair_distance = min(self.min_pair_distance, float(d[pairs].min()))
+        now = pairs & (d < self._safe_pair)
+        self.collisions += int(np.count_nonzero(now & ~self._in_collision))
+        self._in_collision = now
 
     def _snapshot(self) -> None:
         """Keep the y = 0 cross-section of Q (for Fig. 20 and the animation)."""
