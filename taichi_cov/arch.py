@@ -1,29 +1,42 @@
-"""Choosing and starting the Taichi backend."""
+"""Choosing and starting the Taichi backend; the one list of arch names.
+
+Importing this module does not import Taichi (the CLI and the study files read :data:`ARCHS`).
+"""
 from __future__ import annotations
 
 import os
 import warnings
 
-import taichi as ti
-
+#: every value ``--arch`` and the study / sweep files accept
 ARCHS = ("cpu", "cuda", "vulkan", "auto")
-_TI = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
+#: the archs that need a GPU (a Ray task then asks for one)
+GPU_ARCHS = ("cuda", "vulkan")
+
+
+def _ti_archs() -> dict:
+    import taichi as ti
+
+    return {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
 
 
 def current_arch() -> str | None:
     """The arch Taichi's runtime is running on, or None before ``ti.init``."""
+    import taichi as ti
+
     rt = ti.lang.impl.get_runtime()
     if rt.prog is None:
         return None
     arch = ti.lang.impl.current_cfg().arch
-    for name, value in _TI.items():
+    for name, value in _ti_archs().items():
         if arch == value:
             return name
     return "cpu" if arch in (ti.x64, ti.arm64) else str(arch)
 
 
 def _try(name: str, **kw) -> bool:
-    ti.init(arch=_TI[name], offline_cache=True, log_level=ti.ERROR, **kw)
+    import taichi as ti
+
+    ti.init(arch=_ti_archs()[name], offline_cache=True, log_level=ti.ERROR, **kw)
     return current_arch() == name
 
 
@@ -44,7 +57,7 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
     if arch == "auto":
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            for name in ("cuda", "vulkan"):
+            for name in GPU_ARCHS:
                 try:
                     if _try(name):
                         return name

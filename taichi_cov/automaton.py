@@ -42,6 +42,11 @@ class Mode(enum.IntEnum):
     GROUND = 5  #: on the pad at O (landed, battery swap, waiting); outside the paper's automaton
 
 
+#: the mode names in code order, as timeseries.csv, the .mat export and the figures write them
+#: (``summary.json``'s ``mode_time`` keys are these in lower case)
+MODE_NAMES: tuple[str, ...] = tuple(m.name for m in Mode)
+
+
 
 
 @dataclass(frozen=True)

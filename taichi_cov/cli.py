@@ -6,6 +6,7 @@ import sys
 import traceback
 from pathlib import Path
 
+from .arch import ARCHS
 from .errors import TaichiCovError
 
 CHECKPOINT = "checkpoint.pkl"
@@ -41,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a scenario and write a results folder")
     r.add_argument("scenario", help="built-in scenario name or path to a .toml file")
     r.add_argument("--out", default=None, help="results folder (default: runs/<scenario>)")
-    r.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
+    r.add_argument("--arch", default="cpu", choices=ARCHS)
     r.add_argument("--t-final", type=_positive_float("--t-final"), default=None, help="simulated seconds")
     r.add_argument("--seed", type=_seed, default=None)
     r.add_argument("--threads", type=int, default=None, help="CPU threads for Taichi")
@@ -57,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     rs = sub.add_parser("resume", help="continue a run from its last checkpoint")
     rs.add_argument("run_dir")
     rs.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
-    rs.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
+    rs.add_argument("--arch", default="cpu", choices=ARCHS)
     rs.add_argument("--threads", type=int, default=None)
     rs.add_argument("--no-plots", action="store_true")
     rs.add_argument("--no-progress", action="store_true")
@@ -175,10 +176,12 @@ def _drive(sim, out: Path, args) -> int:
     finally:
         if bar is not None:
             bar.close()
-    result.save(out, force=True, plots=not args.no_plots and not interrupted)
+    result.save(out, force=True)
     if not args.no_plots and not interrupted:
         from .export import export_all
+        from .plots import plot_run
 
+        plot_run(out)
         export_all(out)
     s = result.summary
     if interrupted:
@@ -218,12 +221,19 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from .studies import format_sweep_table, load_sweep, run_sweep
+    from .studies import SweepInterrupted, format_sweep_table, load_sweep, run_sweep
 
     spec = load_sweep(args.sweep)
     out = Path(args.out or Path("runs") / Path(args.sweep).stem)
-    rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
-                     log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+    try:
+        rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
+                         log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+    except SweepInterrupted as stop:
+        print(format_sweep_table(stop.rows), flush=True)
+        done = sum(r["status"] in ("ok", "skipped", "failed") for r in stop.rows)
+        print(f"taichi-cov: interrupted: {done} of {len(stop.rows)} runs finished, the rest not run; table in "
+              f"{out / 'sweep.csv'}; run the same command again to do the rest", file=sys.stderr)
+        return 130
     print(format_sweep_table(rows))
     count = {s: sum(r["status"] == s for r in rows) for s in ("ok", "skipped", "failed")}
     print(f"{len(rows)} runs: {count['ok']} ok, {count['skipped']} skipped (results already in {out}), "

@@ -14,7 +14,7 @@ figures); ``taichi-cov plot RUN_DIR --export`` (re)writes them for an existing f
 ``pos``            T×N×3     agent positions x, y, z [m]
 ``yaw``            T×N       yaw Ψ_i [rad]
 ``mode``           T×N       automaton mode code (int32): index into ``mode_names``, 0-based
-``mode_names``     1×6 cell  LOCAL, GLOBAL, TRANSFER, SCAN_MOVE, SCAN_YAW, GROUND
+``mode_names``     1×6 cell  ``automaton.MODE_NAMES``: LOCAL, GLOBAL, TRANSFER, SCAN_MOVE, SCAN_YAW, GROUND
 ``voltage``        T×N       battery voltage [V] (NaN where the CSV has none)
 ``c_star``         scalar    C*
 =================  ========  ==============================================================
@@ -28,14 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .plots import MODE_NAMES, RunData
-from .results import atomic_write_bytes as _atomic
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Atomic write, readable by everyone (mkstemp's temp files are 0600)."""
-    _atomic(path, data)
-    path.chmod(0o644)
+from .automaton import MODE_NAMES
+from .results import RunData, atomic_write_bytes
 
 #: files the exporters write into the results folder
 MAT_NAME = "trajectories.mat"

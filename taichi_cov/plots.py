@@ -20,26 +20,38 @@ Agents are numbered from 1 in figures, as in the paper (``summary.json`` counts 
 """
 from __future__ import annotations
 
-import json
 import math
-import tomllib
+import sys
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.colors import BoundaryNorm, ListedColormap
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.colors import BoundaryNorm, ListedColormap  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
+from .automaton import MODE_NAMES  # noqa: F401 - re-exported: the names timeseries.csv writes
+from .results import RunData, agent_params, mode_codes, read_scenario_toml  # noqa: F401 - the one reader
 
-from .results import load_timeseries  # noqa: E402
-
-#: mode names as timeseries.csv writes them, in automaton order (ζ0..ζ4, then ground)
-MODE_NAMES = ("LOCAL", "GLOBAL", "TRANSFER", "SCAN_MOVE", "SCAN_YAW", "GROUND")
 MODE_LABELS = {"LOCAL": "ζ0 local coverage", "GLOBAL": "ζ1 global coverage", "TRANSFER": "ζ2 subdomain transfer",
                "SCAN_MOVE": "ζ3 waypoint scan (move)", "SCAN_YAW": "ζ4 waypoint scan (yaw sweep)",
                "GROUND": "on the ground at O"}
+
+
+class _Pyplot:
+    """``matplotlib.pyplot``, imported on first use: with the file-only Agg backend unless pyplot is
+    already imported (then the caller's backend is kept). Importing this module selects no backend."""
+
+    def __getattr__(self, name: str):
+        if "matplotlib.pyplot" not in sys.modules:
+            import matplotlib
+
+            matplotlib.use("Agg")
+        import matplotlib.pyplot
+
+        return getattr(matplotlib.pyplot, name)
+
+
+plt = _Pyplot()
+
 #: pastel (ColorBrewer Set2) so the bands do not read as the agents' line colours
 MODE_COLOURS = ("#66c2a5", "#8da0cb", "#fc8d62", "#e78ac3", "#ffd92f", "#e0e0e0")
 
@@ -55,80 +67,6 @@ FIGURES = (
     ("cross_section.png", "Coverage level Q on the plane y = 0 at the end of the run, colour scale 0..C* "
                           "(cf. Fig. 20; only the final field is saved by a run)."),
 )
-
-
-# --------------------------------------------------------------------------- loading
-
-
-class RunData:
-    """Everything a figure needs from a results folder, loaded once."""
-
-    def __init__(self, run_dir: str | Path) -> None:
-        d = Path(run_dir)
-        self.dir = d
-        self.summary = json.loads((d / "summary.json").read_text())
-        self.ts = load_timeseries(d / "timeseries.csv")
-        self.scenario = read_scenario_toml(d / "scenario.toml") if (d / "scenario.toml").is_file() else {}
-        self.t = np.asarray(self.ts["t"], dtype=float)
-        n = 0
-        while f"x{n}" in self.ts:
-            n += 1
-        self.n = n
-        self.pos = np.stack([np.stack([self.ts[f"{c}{i}"] for c in "xyz"], axis=-1) for i in range(n)], axis=1) \
-            if n else np.zeros((len(self.t), 0, 3))
-        self.yaw = np.stack([self.ts[f"psi{i}"] for i in range(n)], axis=1) if n else np.zeros((len(self.t), 0))
-        self.voltage = np.stack([self.ts[f"voltage{i}"] for i in range(n)], axis=1) if n else np.zeros((len(self.t), 0))
-        self.mode_names = np.stack([self.ts[f"mode{i}"] for i in range(n)], axis=1) if n \
-            else np.zeros((len(self.t), 0), dtype=str)
-        self.mode = mode_codes(self.mode_names)
-        self.airborne = self.mode_names != "GROUND"
-        self.agents = agent_params(self.scenario, n)
-        self.c_star = float(self.scenario.get("coverage", {}).get("c_star", 10.0))
-        self.name = self.summary.get("scenario", self.scenario.get("name", d.name))
-        npz = d / "coverage.npz"
-        if npz.is_file():
-            with np.load(npz) as z:
-                self.Q = np.asarray(z["Q"], dtype=float)
-                self.origin = np.asarray(z["origin"], dtype=float)
-                self.spacing = np.asarray(z["spacing"], dtype=float)
-                self.mask = np.asarray(z["mask"], dtype=bool)
-        else:
-            self.Q = None
-
-    def axes(self):
-        """Voxel-centre coordinates along x, y, z."""
-        return tuple(self.origin[k] + (np.arange(self.Q.shape[k]) + 0.5) * self.spacing[k] for k in range(3))
-
-    def y0_index(self) -> int:
-        """Index of the voxel layer whose centres lie closest to the plane y = 0."""
-        return int(np.argmin(np.abs(self.axes()[1])))
-
-
-def read_scenario_toml(path: str | Path) -> dict:
-    with open(path, "rb") as fh:
-        return tomllib.load(fh)
-
-
-def agent_params(scenario: dict, n: int) -> list[dict]:
-    """Per-agent body and sensor parameters: ``[[agents]]`` entries over ``[defaults]``."""
-    base = {"body_radius": 0.5, "sensing_range": 10.0, "half_angle_deg": 60.0, "mu": 100.0}
-    base.update(scenario.get("defaults", {}))
-    listed = scenario.get("agents", [])
-    out = []
-    for i in range(n):
-        p = dict(base)
-        if i < len(listed):
-            p.update(listed[i])
-        out.append(p)
-    return out
-
-
-def mode_codes(names: np.ndarray) -> np.ndarray:
-    """Mode names (as in timeseries.csv) to integer codes 0..5 (-1 for anything unknown)."""
-    codes = np.full(names.shape, -1, dtype=np.int64)
-    for k, m in enumerate(MODE_NAMES):
-        codes[names == m] = k
-    return codes
 
 
 def domain_outline(scenario: dict, data: RunData | None = None) -> list[np.ndarray]:

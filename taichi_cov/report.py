@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 from pathlib import Path
 
 from .plots import FIGURES, plot_run
+from .results import RunData, atomic_write_bytes
 
 REPORT_NAME = "report.html"
 
@@ -119,10 +119,11 @@ def deployment_rows(s: dict) -> list[list[str]]:
 def build_report(run_dir: str | Path) -> str:
     """The report as an HTML string (draws missing figures into the folder first)."""
     d = Path(run_dir)
-    s = json.loads((d / "summary.json").read_text())
+    data = RunData(d)
+    s = data.summary
     if any(not (d / name).is_file() for name, _ in FIGURES):
         plot_run(d)
-    toml_text = (d / "scenario.toml").read_text() if (d / "scenario.toml").is_file() else "(no scenario.toml)"
+    toml_text = data.scenario_text()
     parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>taichi-cov report: "
              f"{_e(s.get('scenario', d.name))}</title><style>{_CSS}</style></head><body>",
              f"<h1>taichi-cov report: {_e(s.get('scenario', d.name))}</h1>",
@@ -175,8 +176,5 @@ def write_report(run_dir: str | Path, force: bool = False) -> Path:
     if out.exists() and not force:
         raise FileExistsError(f"{out}: exists (use --force to overwrite)")
     text = build_report(d)
-    from .results import atomic_write_bytes
-
     atomic_write_bytes(out, text.encode("utf-8"))
-    out.chmod(0o644)
     return out

@@ -470,3 +470,37 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, dict):
         return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
     raise TypeError(f"cannot write {v!r} as TOML")
+
+
+# ----------------------------------------------------------------------------- public helpers for other TOML files
+# (study and sweep files are read and written only through these)
+
+def read_toml(path: str | Path) -> dict:
+    """Parse a TOML file; a missing, non-UTF-8 or invalid file is a ScenarioError naming it."""
+    p = Path(path)
+    src = str(p)
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise ScenarioError(src, "(file)", src, "does not exist") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(src, "(file)", "", "is not UTF-8 text (a TOML file is expected)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(src, "(file)", "", f"is not valid TOML: {exc}") from None
+
+
+def number(source: str, field_name: str, value: Any) -> float:
+    """``value`` as a finite float, or a ScenarioError naming ``source`` and ``field_name``."""
+    return _num(source, field_name, value)
+
+
+def toml_dumps(data: dict) -> str:
+    """A TOML document of ``data`` (nested dicts, lists, strings, numbers, booleans) that tomllib reads back."""
+    import tomli_w
+
+    return tomli_w.dumps(data)
+
+
+def scenario_data(sc: Scenario) -> dict:
+    """The resolved scenario as the parsed TOML table :func:`scenario_from_dict` builds it from."""
+    return tomllib.loads(to_toml(sc))

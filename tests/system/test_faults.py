@@ -385,7 +385,7 @@ def test_save_refused_on_the_second_rename_leaves_no_partial_file(small_result, 
     out = tmp_path / "run"
     _fail_nth(monkeypatch, "replace", 2)
     with pytest.raises(OSError, match="No space left"):
-        small_result.save(out, plots=False)
+        small_result.save(out)
     monkeypatch.undo()
     names = sorted(p.name for p in out.iterdir())
     assert names == ["scenario.toml"], names  # the first file is complete; nothing else carries a final name
@@ -398,7 +398,7 @@ def test_save_refused_on_fsync_leaves_no_partial_file(small_result, tmp_path, mo
     out = tmp_path / "run"
     _fail_nth(monkeypatch, "fsync", 3)  # scenario.toml, summary.json ok; timeseries.csv refused
     with pytest.raises(OSError, match="No space left"):
-        small_result.save(out, plots=False)
+        small_result.save(out)
     monkeypatch.undo()
     assert sorted(p.name for p in out.iterdir()) == ["scenario.toml", "summary.json"]
     json.loads((out / "summary.json").read_text())
@@ -435,7 +435,7 @@ def test_save_refused_mid_write_leaves_no_partial_file(small_result, tmp_path, m
 
     monkeypatch.setattr(results_mod.os, "fdopen", fdopen)
     with pytest.raises(OSError, match="No space left"):
-        small_result.save(out, plots=False)
+        small_result.save(out)
     monkeypatch.undo()
     assert sorted(p.name for p in out.iterdir()) == ["scenario.toml"]
     FAULTS_INJECTED.append("save: write cut short")
@@ -443,14 +443,14 @@ def test_save_refused_mid_write_leaves_no_partial_file(small_result, tmp_path, m
 
 def test_resave_refused_keeps_the_previous_complete_files(small_result, tmp_path, monkeypatch):
     out = tmp_path / "run"
-    small_result.save(out, plots=False)
+    small_result.save(out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     assert {"scenario.toml", "summary.json", "timeseries.csv", "coverage.npz"} <= set(before)
     changed = copy.copy(small_result)
     changed.summary = dict(small_result.summary, covered_fraction=-1.0)  # so a rewrite would differ
     _fail_nth(monkeypatch, "replace", 2)
     with pytest.raises(OSError):
-        changed.save(out, force=True, plots=False)
+        changed.save(out, force=True)
     monkeypatch.undo()
     after = {p.name: p.read_bytes() for p in out.iterdir()}
     assert set(after) == set(before)

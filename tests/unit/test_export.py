@@ -7,7 +7,7 @@ import scipy.io
 import trimesh
 
 from taichi_cov.export import covered_voxels, export_field_mesh, export_mat
-from taichi_cov.plots import MODE_NAMES
+from taichi_cov.automaton import MODE_NAMES
 from taichi_cov.results import load_timeseries
 
 C_STAR = 10.0

@@ -1,0 +1,205 @@
+"""Scaling studies: step time, memory and real-time factor over a grid of radius, spacing, team size, arch.
+
+Every point runs in a fresh process of its own (:mod:`.runner`), serially by default so timings
+do not disturb each other, or as Ray tasks (``executor = "ray"``).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..arch import ARCHS
+from ..errors import ScenarioError
+from ..scenario import AgentSpec, DomainSpec, Scenario, load_scenario, read_toml, validate
+from .runner import require_ray, run_all
+from .tables import write_table
+
+AXES = ("radius", "spacing", "agents", "arch")
+EXECUTORS = ("process", "ray")
+
+
+@dataclass(frozen=True)
+class ScaleStudy:
+    """A grid of (domain radius, grid spacing, number of agents, arch) values to time."""
+
+    base: str = "hemisphere-10"  #: built-in scenario name or path the points start from
+    steps: int = 50  #: timed steps per point (after one untimed warm-up step that compiles)
+    radius: tuple[float, ...] = ()  #: hemisphere radii R_D [m]; empty: the base scenario's
+    spacing: tuple[float, ...] = ()  #: grid spacings [m]; empty: the base scenario's
+    agents: tuple[int, ...] = ()  #: team sizes; empty: the base scenario's
+    arch: tuple[str, ...] = ("cpu",)  #: Taichi backends
+    executor: str = "process"  #: "process" (one fresh process per point, serial) or "ray"
+    source: str = "<memory>"
+
+    @property
+    def points(self) -> list[dict]:
+        axes = [self.radius or (None,), self.spacing or (None,), self.agents or (None,), self.arch]
+        return [dict(zip(AXES, combo)) for combo in itertools.product(*axes)]
+
+
+
+def load_study(path: str | Path) -> ScaleStudy:
+    """Read and validate a study TOML file."""
+    p = Path(path)
+    src = str(p)
+    data = read_toml(p)
+    allowed = {f.name for f in fields(ScaleStudy)} - {"source"}
+    for key in data:
+        if key not in allowed:
+            raise ScenarioError(src, key, data[key], f"unknown key; allowed keys: {', '.join(sorted(allowed))}")
+    kw = dict(data)
+    for key in ("radius", "spacing", "agents", "arch"):
+        if key in kw:
+            v = kw[key]
+            if not isinstance(v, list) or not v:
+                raise ScenarioError(src, key, v, "must be a non-empty list")
+            kw[key] = tuple(v)
+    st = ScaleStudy(**kw, source=src)
+    _check_study(st)
+    return st
+
+
+def _check_study(st: ScaleStudy) -> None:
+    s = st.source
+    if not isinstance(st.steps, int) or st.steps < 1:
+        raise ScenarioError(s, "steps", st.steps, "must be an integer >= 1")
+    for r in st.radius:
+        if not (isinstance(r, (int, float)) and r > 0):
+            raise ScenarioError(s, "radius", r, "every radius must be > 0 m")
+    for h in st.spacing:
+        if not (isinstance(h, (int, float)) and h > 0):
+            raise ScenarioError(s, "spacing", h, "every spacing must be > 0 m")
+    for n in st.agents:
+        if not (isinstance(n, int) and 1 <= n <= 1000):
+            raise ScenarioError(s, "agents", n, "every team size must be an integer in [1, 1000]")
+    for a in st.arch:
+        if a not in ARCHS:
+            raise ScenarioError(s, "arch", a, f"must be one of {', '.join(ARCHS)}")
+    if st.executor not in EXECUTORS:
+        raise ScenarioError(s, "executor", st.executor, 'must be "process" or "ray"')
+    for pt in st.points:  # every point must be a valid scenario before any work starts
+        scenario_variant(load_scenario(st.base), pt["radius"], pt["spacing"], pt["agents"])
+
+
+def _ring_positions(n: int, R_D: float, z: float) -> list[tuple[float, float, float]]:
+    """n start positions on concentric rings inside a hemisphere of radius R_D, at height z."""
+    out: list[tuple[float, float, float]] = []
+    ring = 1
+    while len(out) < n:
+        r = R_D * 0.7 * ring / (1 + math.ceil(math.sqrt(n)))
+        k = min(n - len(out), 6 * ring)
+        out += [(r * math.cos(2 * math.pi * j / k), r * math.sin(2 * math.pi * j / k), z) for j in range(k)]
+        ring += 1
+    return out
+
+
+def scenario_variant(base: Scenario, radius: float | None, spacing: float | None, agents: int | None) -> Scenario:
+    """The base scenario with a new hemisphere radius, spacing and team size, all agents airborne (local)."""
+    dom = base.domain if radius is None else DomainSpec(kind="hemisphere", radius=float(radius))
+    R_D = dom.radius if dom.kind == "hemisphere" else max(dom.size)
+    n = base.n_agents if agents is None else int(agents)
+    template: AgentSpec = base.agents[0]
+    z = min(0.25 * R_D, template.sensing_range)
+    agents_t = tuple(replace(template, position=p, yaw=math.atan2(p[1], p[0])) for p in _ring_positions(n, R_D, z))
+    sp = base.spacing if spacing is None else (float(spacing),) * 3
+    sc = replace(base, domain=dom, agents=agents_t, spacing=sp, protocol="local",
+                 name=f"{base.name}-R{R_D:g}-h{sp[0]:g}-N{n}")
+    validate(sc)
+    return sc
+
+
+def measure_point(base: str, point: dict, steps: int) -> dict:
+    """Time one point in this process: per-step wall time, memory, real-time factor."""
+    import time
+
+    from ..simulation import Simulation
+
+    sc = scenario_variant(load_scenario(base), point["radius"], point["spacing"], point["agents"])
+    sim = Simulation(sc, arch=point["arch"])
+    sim.step(1)  # compile
+    t0 = time.perf_counter()
+    sim.step(steps)
+    wall = (time.perf_counter() - t0) / steps
+    return {**point, "radius": sc.domain.radius, "spacing": sc.spacing[0], "agents": sc.n_agents,
+            "arch_used": sim.arch, "domain_voxels": sim.n_domain, "step_ms": 1e3 * wall,
+            "memory_bytes": sim.field.memory_bytes(), "bytes_per_voxel": sim.field.memory_bytes() / sim.n_domain,
+            "real_time_factor": sc.dt / wall, "footprint_voxels_per_step": sim.footprint_voxels / (steps + 1)}
+
+
+
+def _run_points(st: ScaleStudy) -> list[dict]:
+    tasks = [(st.base, p, st.steps) for p in st.points]
+    if st.executor == "ray":
+        try:
+            require_ray()
+        except Exception:  # noqa: BLE001 - restated for the study file's field
+            raise ScenarioError(st.source, "executor", "ray",
+                                "needs Ray installed (pip install -e '.[distributed]')") from None
+        return run_all(measure_point, tasks, "ray")
+    return run_all(measure_point, tasks, "local", workers=1)  # serial: timings must not disturb each other
+
+
+def fit_slope(x, y) -> float:
+    """Slope of log y against log x (least squares), NaN with fewer than two distinct x."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = (x > 0) & (y > 0)
+    if len(np.unique(x[ok])) < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(x[ok]), np.log(y[ok]), 1)[0])
+
+
+
+def run_study(st: ScaleStudy, out_dir: str | Path, force: bool = False) -> dict:
+    """Run every point and write ``scale.csv``, ``scale.json`` and log-log plots into ``out_dir``."""
+    from ..results import prepare_out_dir
+
+    out = prepare_out_dir(out_dir, force)
+    rows = _run_points(st)
+    write_table(out / "scale.csv", rows)
+    slopes = {}
+    axis_x = {"radius": "domain_voxels", "spacing": "domain_voxels", "agents": "agents"}
+    for axis, xkey in axis_x.items():
+        if len(getattr(st, axis)) < 2:
+            continue
+        sel = _along(rows, st, axis)
+        x = [r[xkey] for r in sel]
+        slopes[axis] = {y: fit_slope(x, [r[y] for r in sel]) for y in ("step_ms", "memory_bytes", "real_time_factor")}
+    summary = {"study": asdict(st), "points": rows, "slopes": slopes}
+    write_table(out / "scale.json", rows, doc=summary)
+    _plot(rows, slopes, axis_x, st, out)
+    return summary
+
+
+def _along(rows: list[dict], st: ScaleStudy, axis: str) -> list[dict]:
+    """The rows that vary only ``axis``, the other axes held at their first value."""
+    pts = st.points
+    first = pts[0]
+    return [r for r, p in zip(rows, pts) if all(p[a] == first[a] for a in AXES if a != axis)]
+
+
+def _plot(rows, slopes, axis_x, st, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for axis, xkey in axis_x.items():
+        if axis not in slopes:
+            continue
+        fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
+        for ax, (ykey, label) in zip(axes, (("step_ms", "step time [ms]"), ("memory_bytes", "field memory [B]"),
+                                            ("real_time_factor", "real-time factor [sim s / wall s]"))):
+            sel = _along(rows, st, axis)
+            ax.loglog([r[xkey] for r in sel], [r[ykey] for r in sel], "o-")
+            ax.set_xlabel("domain voxels" if xkey == "domain_voxels" else "agents")
+            ax.set_ylabel(label)
+            ax.set_title(f"slope {slopes[axis][ykey]:.2f}")
+            ax.grid(alpha=0.3, which="both")
+        fig.suptitle(f"scaling with {axis} (base {st.base})")
+        fig.savefig(out / f"scale_{axis}.png", dpi=100)
+        plt.close(fig)
+
