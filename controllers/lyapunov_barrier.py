@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, Mapping
 
 import numpy as np
 
-from taichi_cov.control import TrackerView
+from taichi_cov.control import SettingsError, TrackerView
 from taichi_cov.kinematics import rotation_batch, wrap_angle  # wrap_angle re-exported for plug-in authors
-
-from taichi_cov.reference import rotation
 
 #: default floor on c_4ij = ‖p_i − p_j‖² − (r_i + r_j)² [m²]
 C4_FLOOR = 1e-12
@@ -194,33 +192,32 @@ class LyapunovBarrierTracker:
 
     role = "tracker"
 
-    def __init__(self, spec: object = None, kind: SigmaKind = "cubic", c4_floor: float = C4_FLOOR) -> None:
+    #: the keys a ``[settings.lyapunov_barrier]`` table may hold
+    SETTINGS = ("kind", "c4_floor")
+
+    def __init__(self, spec: object = None, settings: Mapping[str, Any] | None = None, *,
+                 kind: SigmaKind | None = None, c4_floor: float | None = None) -> None:
+        table = dict(settings or {})
+        unknown = sorted(set(table) - set(self.SETTINGS))
+        if unknown:
+            raise SettingsError(f"unknown key(s) {', '.join(unknown)}; allowed keys: {', '.join(self.SETTINGS)}")
+        kind = table.get("kind", "cubic") if kind is None else kind
+        c4_floor = table.get("c4_floor", C4_FLOOR) if c4_floor is None else c4_floor
+        if kind not in ("cubic", "quintic"):
+            raise SettingsError(f"kind = {kind!r}: must be \"cubic\" (the paper's) or \"quintic\"")
+        if isinstance(c4_floor, bool) or not isinstance(c4_floor, (int, float)) or not (
+                math.isfinite(c4_floor) and c4_floor > 0):
+            raise SettingsError(f"c4_floor = {c4_floor!r}: must be a finite number > 0 [m²]")
         self.kind = kind
-        self.c4_floor = c4_floor
+        self.c4_floor = float(c4_floor)
 
     def command(self, state: TrackerInput) -> np.ndarray:
-        """(u, v, w, s): world velocity of eq. 55 rotated by R_1^T, s from eq. 56."""
-        if not 0.0 < state.r_z_fraction < 1.0:
-            raise ValueError(f"r_z_fraction must lie in (0, 1), got {state.r_z_fraction}")
-        others = np.asarray(state.others, dtype=np.float64).reshape(-1, 3)
-        r_others = np.broadcast_to(np.asarray(state.r_others, dtype=np.float64), (len(others),))
-        r_sum = state.r_self + r_others
-        R_z = r_sum + state.r_z_fraction * (state.sensing_range - r_sum)
-        vel = tracker_velocity(state.position, state.target, others, state.r_self, r_others, state.sensing_range,
-                               R_z, state.u_max, slow_radius=state.slow_radius, c4_floor=self.c4_floor,
-                               kind=self.kind)
-        body = rotation(state.roll, state.pitch, state.yaw).T @ vel  # eq. 55: R_1^{-1} = R_1^T
-        s = 0.0
-        if state.target_yaw is not None:
-            psi_dot = yaw_command(state.yaw, state.target_yaw, state.yaw_gain, state.yaw_rate_max)
-            # eq. 56: s = R_23,3^{-1} Ψ̇ with R_23,3 = cos Φ sec Θ (eq. 2, q = r = 0)
-            s = float(np.clip(psi_dot * np.cos(state.pitch) / np.cos(state.roll),
-                              -state.yaw_rate_max, state.yaw_rate_max))
-        return np.array([body[0], body[1], body[2], s])
+        """(u, v, w, s): world velocity of eq. 55 rotated by R_1^T, s from eq. 56 (:meth:`command_batch` of one)."""
+        return self.command_batch([state])[0]
 
     def command_batch(self, states: "list[TrackerInput]") -> np.ndarray:
-        """(M, 4): :meth:`command` for M agents at once, every neighbour pair in one array (the
-        same equations; sums per agent in pair order, so results agree with ``command`` to rounding)."""
+        """(M, 4): eq. 55–56 for M agents at once, every neighbour pair in one array (sums per agent in
+        pair order); :meth:`command` is this for one agent, so both give bitwise the same commands."""
         m = len(states)
         if m == 0:
             return np.zeros((0, 4))

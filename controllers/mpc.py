@@ -29,7 +29,8 @@ the long way round. Two formulations (``MPCSettings.solver``):
 ``"ipopt"`` — the full nonconvex NLP: ``v_k·v_k ≤ U_max²`` and ``‖p_k − p_j,k‖² ≥ (r_i + r_j + margin)²``,
 solved by IPOPT (print_level 0).
 
-Both problems are built once per tracker (lazily, on the first :meth:`MPCTracker.command`, with a fixed
+Both problems are built once per tracker (in the constructor, so settings that cannot be built are refused as
+a :class:`~taichi_cov.errors.SettingsError` before a run starts; after unpickling, on the next command; with a fixed
 ``max_neighbours``; absent neighbours are padded far away with an inactive constraint) and reused every call,
 warm-started from the previous plan shifted by one step. CasADi objects do not pickle: ``__getstate__`` drops
 them and the next ``command`` in the receiving process rebuilds.
@@ -57,7 +58,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from taichi_cov.control import TrackerView
+from taichi_cov.control import SettingsError, TrackerView
 from taichi_cov.reference import rotation
 
 from .lyapunov_barrier import LyapunovBarrierTracker, wrap_angle
@@ -132,23 +133,23 @@ class MPCSettings:
     def __post_init__(self) -> None:
         object.__setattr__(self, "solver_options", _freeze(self.solver_options or {}))
         if not (isinstance(self.horizon, int) and not isinstance(self.horizon, bool) and self.horizon >= 1):
-            raise ValueError(f"mpc.horizon = {self.horizon!r}: must be an integer >= 1")
+            raise SettingsError(f"mpc.horizon = {self.horizon!r}: must be an integer >= 1")
         if not (isinstance(self.max_neighbours, int) and self.max_neighbours >= 0):
-            raise ValueError(f"mpc.max_neighbours = {self.max_neighbours!r}: must be an integer >= 0")
+            raise SettingsError(f"mpc.max_neighbours = {self.max_neighbours!r}: must be an integer >= 0")
         if self.solver not in SOLVERS:
-            raise ValueError(f"mpc.solver = {self.solver!r}: must be one of {', '.join(SOLVERS)}")
+            raise SettingsError(f"mpc.solver = {self.solver!r}: must be one of {', '.join(SOLVERS)}")
         for name in ("dt", "call_dt", "neighbour_speed_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"mpc.{name} = {v!r}: must be a finite number > 0")
+                raise SettingsError(f"mpc.{name} = {v!r}: must be a finite number > 0")
         for name in ("w_position", "w_yaw", "w_velocity", "w_yaw_rate", "margin", "deadlock_tilt"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"mpc.{name} = {v!r}: must be a finite number >= 0")
+                raise SettingsError(f"mpc.{name} = {v!r}: must be a finite number >= 0")
         if not (isinstance(self.w_terminal, (int, float)) and self.w_terminal >= 1):
-            raise ValueError(f"mpc.w_terminal = {self.w_terminal!r}: must be >= 1")
+            raise SettingsError(f"mpc.w_terminal = {self.w_terminal!r}: must be >= 1")
         if self.w_velocity + self.w_position == 0:
-            raise ValueError("mpc.w_position and mpc.w_velocity must not both be 0")
+            raise SettingsError("mpc.w_position and mpc.w_velocity must not both be 0")
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any] | "MPCSettings" | None) -> "MPCSettings":
@@ -160,7 +161,7 @@ class MPCSettings:
         allowed = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - allowed)
         if unknown:
-            raise ValueError(f"mpc: unknown key(s) {', '.join(unknown)}; allowed keys: {', '.join(sorted(allowed))}")
+            raise SettingsError(f"mpc: unknown key(s) {', '.join(unknown)}; allowed keys: {', '.join(sorted(allowed))}")
         return cls(**dict(data))
 
     def options(self) -> dict:
@@ -248,7 +249,11 @@ class MPCTracker:
         self.last_yaw_plan: np.ndarray | None = None  # (N+1,) yaw of the last accepted plan (unwrapped)
         self._reset_memory()
         self._solver = None
-        self._build_error: str | None = None
+        try:  # built now, so a tracker that cannot be built is an error before the run starts
+            self._build()
+        except Exception as exc:  # noqa: BLE001 - e.g. a bad solver option
+            raise SettingsError(f"the {self.settings.solver} problem cannot be built with these settings: "
+                                f"{type(exc).__name__}: {exc}") from exc
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict:
@@ -357,16 +362,9 @@ class MPCTracker:
 
     # ------------------------------------------------------------------ the role
     def command(self, view: TrackerView) -> np.ndarray:
-        """Body-frame (u, v, w, s); never raises, never NaN (falls back to eq. 55–56, counted in ``fallbacks``)."""
-        if self._solver is None:
-            if self._build_error is not None:  # do not retry a build that failed (e.g. a bad option) every step
-                return self._fallback(view, self._build_error)
-            try:
-                self._build()
-            except Exception as exc:  # noqa: BLE001 - e.g. a bad solver option: fall back, keep flying
-                self._solver = None
-                self._build_error = f"build failed: {type(exc).__name__}: {exc}"
-                return self._fallback(view, self._build_error)
+        """Body-frame (u, v, w, s); never NaN: a failed *solve* falls back to eq. 55–56 (counted in ``fallbacks``)."""
+        if self._solver is None:  # unpickled: rebuild here (it built once already, with these settings)
+            self._build()
         t0 = time.perf_counter()
         self.last_error = None
         try:

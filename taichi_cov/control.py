@@ -3,15 +3,22 @@
 A view holds what the paper's Assumption 1 grants agent i: its own state, every agent's
 state and voltage, and its own augmented coverage integrals. Controllers return body-frame
 commands ``(u, v, w, s)``; the core saturates them at U_max and the yaw-rate limit.
+
+How a plug-in is constructed (both roles; :func:`taichi_cov.plugins.construct`): once per agent,
+as ``cls(spec)`` when the scenario has no ``[settings.<name>]`` table, and as ``cls(spec, settings)``
+with the table (a dict of TOML values) when it has one — a plug-in without settings may declare
+``__init__(self, spec)`` only, and a settings table for it is then refused. To reject its settings a
+plug-in raises :class:`SettingsError` (a ``ValueError``); anything else its constructor raises is
+reported as the plug-in's own error. ``taichi_cov.check_controller(name)`` checks all of this.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from .errors import PluginError
+from .errors import PluginError, SettingsError  # noqa: F401 - SettingsError re-exported for plug-in authors
 from .scenario import AgentSpec
 
 
@@ -35,13 +42,15 @@ class LocalView:
 class LocalLaw(Protocol):
     """Role ``"local"``: the local-coverage law (eq. 23 / 26 / 39).
 
-    Optionally ``command_batch(views: list[LocalView]) -> (M, 4)``, the same for M agents at once:
-    the step uses it for all local-mode agents whose law is this plug-in with the same settings.
+    Constructed as ``cls(spec)`` or ``cls(spec, settings)`` (see the module docstring). Optionally
+    ``command_batch(views: list[LocalView]) -> (M, 4)``, the same as ``command`` for M agents at once
+    (to 1e-9 relative): the step uses it for all local-mode agents whose law is this plug-in with the
+    same settings.
     """
 
-    role: str
+    role: str  #: "local"
 
-    def __init__(self, spec: AgentSpec) -> None: ...
+    def __init__(self, spec: AgentSpec, settings: Mapping[str, Any] | None = None) -> None: ...
 
     def command(self, view: LocalView) -> np.ndarray: ...
 
@@ -71,13 +80,15 @@ class TrackerView:
 class Tracker(Protocol):
     """Role ``"tracker"``: drives the agent to a waypoint while avoiding the others (eq. 52–56).
 
-    Optionally ``command_batch(views: list[TrackerView]) -> (M, 4)``, the same for M agents at once:
-    the step uses it for all agents whose tracker is this plug-in with the same settings.
+    Constructed as ``cls(spec)`` or ``cls(spec, settings)`` (see the module docstring). Optionally
+    ``command_batch(views: list[TrackerView]) -> (M, 4)``, the same as ``command`` for M agents at
+    once (to 1e-9 relative): the step uses it for all agents whose tracker is this plug-in with the
+    same settings.
     """
 
-    role: str
+    role: str  #: "tracker"
 
-    def __init__(self, spec: AgentSpec) -> None: ...
+    def __init__(self, spec: AgentSpec, settings: Mapping[str, Any] | None = None) -> None: ...
 
     def command(self, view: TrackerView) -> np.ndarray: ...
 

@@ -20,3 +20,11 @@ class PluginError(TaichiCovError):
 
 class SimulationError(TaichiCovError):
     """The simulation hit a state it must not continue from (e.g. NaN in an agent's state)."""
+
+
+class SettingsError(ValueError):
+    """Raised by a plug-in's constructor to reject its ``[settings.<name>]`` table (the one deliberate refusal).
+
+    The core reports it as a scenario error on ``settings.<name>``; any other exception from a
+    plug-in's constructor is that plug-in's bug and is reported as a :class:`PluginError` naming it.
+    """

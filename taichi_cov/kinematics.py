@@ -3,15 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .reference import rotation
+
 
 def rotation_batch(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """R_1 of eq. 1 for N agents, shape (N, 3, 3): body vectors to the global frame."""
-    cf, sf, ct, st, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    return np.stack([
-        np.stack([ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp], -1),
-        np.stack([ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp], -1),
-        np.stack([-st, sf * ct, cf * ct], -1),
-    ], -2)
+    """R_1 of eq. 1 for N agents, shape (N, 3, 3): body vectors to the global frame (``reference.rotation``)."""
+    return rotation(np.asarray(roll), np.asarray(pitch), np.asarray(yaw))
 
 
 def saturate(cmd: np.ndarray, u_max: np.ndarray, yaw_rate_max: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Finding controllers by name through ``importlib.metadata`` entry points.
+"""Finding and constructing controllers by name through ``importlib.metadata`` entry points.
 
 Built-in control laws are registered exactly like third-party ones, under the group
 ``taichi_cov.controllers`` in a package's ``pyproject.toml``::
@@ -8,13 +8,22 @@ Built-in control laws are registered exactly like third-party ones, under the gr
 
 The object must have a ``role`` attribute ("local" or "tracker"). Entry points are read at
 lookup time, so installing a plug-in needs no change here.
+
+Construction (the contract the Protocols in :mod:`taichi_cov.control` state): one instance per
+agent, ``cls(spec)`` when the scenario has no ``[settings.<name>]`` table and ``cls(spec, settings)``
+(the table as a dict) when it has one. A plug-in rejects its settings by raising
+:class:`~taichi_cov.errors.SettingsError` (reported as a scenario error on ``settings.<name>``);
+anything else its constructor raises is reported as that plug-in's error (a :class:`PluginError`
+naming it, the original exception chained: ``--debug`` shows its traceback).
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from importlib.metadata import entry_points
+from typing import Any, Mapping
 
-from .errors import PluginError
+from .errors import PluginError, ScenarioError, SettingsError
 
 GROUP = "taichi_cov.controllers"
 ROLES = ("local", "tracker")
@@ -47,30 +56,55 @@ def available(load: bool = True) -> list[PluginInfo]:
     return out
 
 
-def find(name: str, role: str):
-    """The controller class registered as ``name``; it must fill ``role``."""
+def load(name: str):
+    """The object registered as ``name`` (any role), or a PluginError naming it."""
     eps = _eps()
     if name not in eps:
         known = ", ".join(sorted(eps)) or "none installed"
         raise PluginError(f"controller {name!r} is not installed (entry-point group {GROUP}; known: {known})")
     try:
-        obj = eps[name].load()
+        return eps[name].load()
     except Exception as exc:  # noqa: BLE001
         raise PluginError(f"controller {name!r} ({eps[name].value}) failed to import: "
                           f"{type(exc).__name__}: {exc}") from exc
+
+
+def find(name: str, role: str):
+    """The controller class registered as ``name``; it must fill ``role``."""
+    obj = load(name)
     got = getattr(obj, "role", None)
     if got != role:
         raise PluginError(f"controller {name!r} has role {got!r}, but it was selected for role {role!r}")
     return obj
 
 
+def construct(cls, name: str, spec, table: Mapping[str, Any] | None = None, source: str = "<scenario>"):
+    """``cls(spec)`` or ``cls(spec, table)`` as the contract says, with its errors reported as above."""
+    args = (spec,) if table is None else (spec, table)
+    try:
+        sig = inspect.signature(cls)
+    except (TypeError, ValueError):  # no introspectable signature: let the call decide
+        sig = None
+    if sig is not None:
+        try:
+            sig.bind(*args)
+        except TypeError as exc:
+            if table is not None:
+                raise ScenarioError(source, f"settings.{name}", table,
+                                    f"controller {name!r} takes no settings (its constructor is "
+                                    f"{getattr(cls, '__name__', cls)}{sig})") from None
+            raise PluginError(f"controller {name!r}: its constructor {getattr(cls, '__name__', cls)}{sig} cannot "
+                              f"be called as (spec): {exc}") from None
+    try:
+        return cls(*args)
+    except SettingsError as exc:
+        raise ScenarioError(source, f"settings.{name}", table, f"rejected by plug-in {name!r}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - the plug-in's own bug: name it, keep its traceback chained
+        raise PluginError(f"controller {name!r} failed to build: {type(exc).__name__}: {exc} "
+                          "(an error in the plug-in's constructor; --debug shows its traceback)") from exc
+
+
 def build(name: str, role: str, spec, settings: dict | None = None, source: str = "<scenario>"):
     """An instance of controller ``name`` for one agent, given the scenario's ``[settings.<name>]`` table."""
-    from .errors import ScenarioError
-
     cls = find(name, role)
-    table = (settings or {}).get(name)
-    try:
-        return cls(spec, table) if table is not None else cls(spec)
-    except (ValueError, TypeError, KeyError) as exc:
-        raise ScenarioError(source, f"settings.{name}", table, f"rejected by plug-in {name!r}: {exc}") from None
+    return construct(cls, name, spec, (settings or {}).get(name), source)

@@ -34,14 +34,17 @@ class Sensor:
     c1_normalised: bool = False  # use c_1i / R_i² (dimensionless) in eq. 5; see README
 
 
-def rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R_1 of eq. 1: body-frame vectors to the global frame G (3-2-1 Euler angles)."""
+def rotation(roll, pitch, yaw) -> np.ndarray:
+    """R_1 of eq. 1: body-frame vectors to the global frame G (3-2-1 Euler angles).
+
+    Scalars give (3, 3); arrays of shape S give (*S, 3, 3) (``kinematics.rotation_batch`` is this).
+    """
     cf, sf, ct, st, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    return np.array([
-        [ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp],
-        [ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp],
-        [-st, sf * ct, cf * ct],
-    ])
+    return np.stack([
+        np.stack([ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp], -1),
+        np.stack([ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp], -1),
+        np.stack([-st, sf * ct, cf * ct], -1),
+    ], -2)
 
 
 def heading(yaw: float, pitch: float = 0.0) -> np.ndarray:

@@ -131,13 +131,22 @@ def test_solver_exception_falls_back_to_barrier(monkeypatch):
     assert tr.fallbacks == 1 and "injected" in tr.last_error
 
 
-@pytest.mark.parametrize("options", [{"osqp": {"max_iter": 1}}, {"no_such_option": 1}])
-def test_failing_or_bad_solver_options_fall_back(options):
-    tr = MPCTracker(mpc=settings("osqp", solver_options=options))
+def test_failing_solves_fall_back():
+    tr = MPCTracker(mpc=settings("osqp", solver_options={"osqp": {"max_iter": 1}}))
     view = make_view([0, 0, 5], 0.0, [3, 1, 5], target_yaw=1.0, others=[[1.5, 0.5, 5.0]])
     for k in range(3):
         assert tr.command(view) == pytest.approx(_barrier(view))
         assert tr.fallbacks == k + 1
+
+
+def test_a_tracker_that_cannot_be_built_is_refused_before_the_run():
+    from taichi_cov import plugins
+    from taichi_cov.errors import ScenarioError, SettingsError
+
+    with pytest.raises(SettingsError, match="cannot be built.*no_such_option"):
+        MPCTracker(mpc=settings("osqp", solver_options={"no_such_option": 1}))
+    with pytest.raises(ScenarioError, match=r"settings\.mpc .*rejected by plug-in 'mpc'.*no_such_option"):
+        plugins.build("mpc", "tracker", None, {"mpc": {"solver_options": {"no_such_option": 1}}}, "s.toml")
 
 
 def test_ipopt_iteration_limit_falls_back():
@@ -184,7 +193,7 @@ def test_problem_built_once_and_reused(solver, monkeypatch):
         real = getattr(casadi, name)
         monkeypatch.setattr(casadi, name, lambda *a, _r=real, **k: calls.append(a[0]) or _r(*a, **k))
     tr = MPCTracker(mpc=settings(solver))
-    assert tr.builds == 0  # lazy
+    assert tr.builds == 1 and len(calls) == 1  # built by the constructor
     fly(tr, [0, 0, 5], 0.0, [2, 2, 5], others=[[1.0, 2.5, 5.0], [3.0, 0.0, 5.0], [9.0, 9.0, 9.0]], steps=30)
     assert tr.builds == 1 and len(calls) == 1
     assert len(tr.solve_times) == 30 and all(t > 0 for t in tr.solve_times)
