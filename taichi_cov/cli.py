@@ -100,6 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("scenarios", help="list the built-in scenarios")
     sub.add_parser("controllers", help="list installed controllers (entry points)")
 
+    ck = sub.add_parser("check-controller", help="check a controller plug-in on generated views "
+                        "(taichi_cov.check_controller); exit 1 listing every problem")
+    ck.add_argument("name", help="entry-point name of the plug-in (see `taichi-cov controllers`)")
+    ck.add_argument("--role", default=None, choices=["local", "tracker"], help="the role it must fill "
+                    "(default: the one it declares)")
+    ck.add_argument("--scenario", default=None,
+                    help="take the plug-in's settings from this scenario's [settings.NAME] table")
+
     pl = sub.add_parser("plot", help="(re)draw the figures of a results folder")
     pl.add_argument("run_dir")
     pl.add_argument("--export", action="store_true",
@@ -298,6 +306,30 @@ def _cmd_controllers(args) -> int:
     return 0
 
 
+def _cmd_check_controller(args) -> int:
+    from .checker import PluginCheckError, check_controller
+
+    settings = None
+    if args.scenario is not None:
+        from .scenario import load_scenario
+
+        settings = load_scenario(args.scenario).plugin_settings.get(args.name)
+    try:
+        check_controller(args.name, settings=settings, role=args.role)
+    except PluginCheckError as exc:
+        print(f"taichi-cov: {exc}", file=sys.stderr)
+        return 1
+    print(f"controller {args.name!r}: every check passed (construction, settings, command"
+          f"{', command_batch' if _has_batch(args.name) else ''} on generated views)")
+    return 0
+
+
+def _has_batch(name: str) -> bool:
+    from .plugins import load
+
+    return callable(getattr(load(name), "command_batch", None))
+
+
 def _cmd_plot(args) -> int:
     from .plots import plot_run
 
@@ -359,7 +391,8 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compare": _cmd_compare, "sweep": _cmd_sweep, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
+COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compare": _cmd_compare, "sweep": _cmd_sweep, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers,
+            "check-controller": _cmd_check_controller, "plot": _cmd_plot,
             "export-domain": _cmd_export, "report": _cmd_report, "animate": _cmd_animate}
 
 
