@@ -361,7 +361,7 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_animate(args) -> int:
-    from .plots import animate_cross_section, animate_run
+    from .animate import animate_cross_section, animate_run
 
     d = _results_dir(args.run_dir)
     if not 1 <= args.frames <= 150:

@@ -238,6 +238,16 @@ class RunData:
         else:
             self.Q = None
 
+    def slices(self) -> dict[str, np.ndarray | float]:
+        """``slices.npz``: ``t`` (T,), ``Q`` (T, nx, nz) on the plane y = ``y``, ``mask``, ``origin``, ``spacing``."""
+        src = self.dir / "slices.npz"
+        if not src.is_file():
+            raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
+        with np.load(src) as z:
+            return {"t": np.asarray(z["t"], float), "Q": np.asarray(z["Q"], float),
+                    "mask": np.asarray(z["mask"], bool), "origin": np.asarray(z["origin"], float),
+                    "spacing": np.asarray(z["spacing"], float), "y": float(z["y"])}
+
     def scenario_text(self) -> str:
         """The saved ``scenario.toml`` as written, or a note that the folder has none."""
         p = self.dir / "scenario.toml"
