@@ -98,3 +98,19 @@ def test_empty_covered_volume_gives_a_valid_empty_ply(run_dir):
 def test_unknown_kind_is_refused(run_dir):
     with pytest.raises(ValueError, match="points"):
         export_field_mesh(run_dir, "stl")
+
+
+def test_every_file_follows_one_permission_policy(run_dir):
+    """0o666 less the umask, for the results writer and the exporters alike (no chmod of their own)."""
+    import os
+    import stat
+
+    from taichi_cov.results import atomic_write_bytes
+
+    old = os.umask(0o027)
+    try:
+        atomic_write_bytes(run_dir / "plain.bin", b"x")
+        written = [run_dir / "plain.bin", export_mat(run_dir), export_field_mesh(run_dir, "points")]
+    finally:
+        os.umask(old)
+    assert {oct(stat.S_IMODE(p.stat().st_mode)) for p in written} == {oct(0o640)}
