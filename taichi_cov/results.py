@@ -10,7 +10,6 @@ import csv
 import json
 import os
 import tempfile
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -177,8 +176,9 @@ def load_timeseries(path: str | Path) -> dict[str, np.ndarray]:
 
 def read_scenario_toml(path: str | Path) -> dict:
     """The saved ``scenario.toml`` as a parsed table (what the figures read; not re-validated)."""
-    with open(path, "rb") as fh:
-        return tomllib.load(fh)
+    from .scenario import read_toml
+
+    return read_toml(path)
 
 
 def agent_params(scenario: dict, n: int) -> list[dict]:
