@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, Mapping
 
 import numpy as np
 
-from taichi_cov.control import TrackerView, TrackerViews
+from taichi_cov.control import SettingsError, TrackerView, TrackerViews
 from taichi_cov.kinematics import to_body, wrap_angle  # wrap_angle re-exported for plug-in authors
-
-from taichi_cov.reference import rotation
 from taichi_cov.waypoints import transfer_yaw  # noqa: F401 - eq. 57 lives in the core; re-exported
 
 #: default floor on c_4ij = ‖p_i − p_j‖² − (r_i + r_j)² [m²]
@@ -187,9 +185,24 @@ class LyapunovBarrierTracker:
 
     role = "tracker"
 
-    def __init__(self, spec: object = None, kind: SigmaKind = "cubic", c4_floor: float = C4_FLOOR) -> None:
+    #: the keys a ``[settings.lyapunov_barrier]`` table may hold
+    SETTINGS = ("kind", "c4_floor")
+
+    def __init__(self, spec: object = None, settings: Mapping[str, Any] | None = None, *,
+                 kind: SigmaKind | None = None, c4_floor: float | None = None) -> None:
+        table = dict(settings or {})
+        unknown = sorted(set(table) - set(self.SETTINGS))
+        if unknown:
+            raise SettingsError(f"unknown key(s) {', '.join(unknown)}; allowed keys: {', '.join(self.SETTINGS)}")
+        kind = table.get("kind", "cubic") if kind is None else kind
+        c4_floor = table.get("c4_floor", C4_FLOOR) if c4_floor is None else c4_floor
+        if kind not in ("cubic", "quintic"):
+            raise SettingsError(f"kind = {kind!r}: must be \"cubic\" (the paper's) or \"quintic\"")
+        if isinstance(c4_floor, bool) or not isinstance(c4_floor, (int, float)) or not (
+                math.isfinite(c4_floor) and c4_floor > 0):
+            raise SettingsError(f"c4_floor = {c4_floor!r}: must be a finite number > 0 [m²]")
         self.kind = kind
-        self.c4_floor = c4_floor
+        self.c4_floor = float(c4_floor)
 
     def command(self, state: TrackerInput) -> np.ndarray:
         """(u, v, w, s): world velocity of eq. 55 rotated by R_1^T, s from eq. 56 (a batch of one)."""

@@ -44,6 +44,12 @@ class Mode(enum.IntEnum):
 
 N_MODES = len(Mode)
 
+#: the mode names in code order, as timeseries.csv, the .mat export and the figures write them
+#: (``summary.json``'s ``mode_time`` keys are these in lower case)
+MODE_NAMES: tuple[str, ...] = tuple(m.name for m in Mode)
+
+
+
 
 @dataclass(frozen=True)
 class Guards:

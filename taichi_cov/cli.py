@@ -6,6 +6,7 @@ import sys
 import traceback
 from pathlib import Path
 
+from .arch import ARCHS
 from .errors import TaichiCovError
 
 CHECKPOINT = "checkpoint.pkl"
@@ -41,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a scenario and write a results folder")
     r.add_argument("scenario", help="built-in scenario name or path to a .toml file")
     r.add_argument("--out", default=None, help="results folder (default: runs/<scenario>)")
-    r.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
+    r.add_argument("--arch", default="cpu", choices=ARCHS)
     r.add_argument("--t-final", type=_positive_float("--t-final"), default=None, help="simulated seconds")
     r.add_argument("--seed", type=_seed, default=None)
     r.add_argument("--threads", type=int, default=None, help="CPU threads for Taichi")
@@ -57,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     rs = sub.add_parser("resume", help="continue a run from its last checkpoint")
     rs.add_argument("run_dir")
     rs.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
-    rs.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
+    rs.add_argument("--arch", default="cpu", choices=ARCHS)
     rs.add_argument("--threads", type=int, default=None)
     rs.add_argument("--no-plots", action="store_true")
     rs.add_argument("--no-progress", action="store_true")
@@ -98,6 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenarios", help="list the built-in scenarios")
     sub.add_parser("controllers", help="list installed controllers (entry points)")
+
+    ck = sub.add_parser("check-controller", help="check a controller plug-in on generated views "
+                        "(taichi_cov.check_controller); exit 1 listing every problem")
+    ck.add_argument("name", help="entry-point name of the plug-in (see `taichi-cov controllers`)")
+    ck.add_argument("--role", default=None, choices=["local", "tracker"], help="the role it must fill "
+                    "(default: the one it declares)")
+    ck.add_argument("--scenario", default=None,
+                    help="take the plug-in's settings from this scenario's [settings.NAME] table")
 
     pl = sub.add_parser("plot", help="(re)draw the figures of a results folder")
     pl.add_argument("run_dir")
@@ -175,10 +184,12 @@ def _drive(sim, out: Path, args) -> int:
     finally:
         if bar is not None:
             bar.close()
-    result.save(out, force=True, plots=not args.no_plots and not interrupted)
+    result.save(out, force=True)
     if not args.no_plots and not interrupted:
         from .export import export_all
+        from .plots import plot_run
 
+        plot_run(out)
         export_all(out)
     s = result.summary
     if interrupted:
@@ -218,12 +229,19 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from .studies import format_sweep_table, load_sweep, run_sweep
+    from .studies import SweepInterrupted, format_sweep_table, load_sweep, run_sweep
 
     spec = load_sweep(args.sweep)
     out = Path(args.out or Path("runs") / Path(args.sweep).stem)
-    rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
-                     log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+    try:
+        rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
+                         log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+    except SweepInterrupted as stop:
+        print(format_sweep_table(stop.rows), flush=True)
+        done = sum(r["status"] in ("ok", "skipped", "failed") for r in stop.rows)
+        print(f"taichi-cov: interrupted: {done} of {len(stop.rows)} runs finished, the rest not run; table in "
+              f"{out / 'sweep.csv'}; run the same command again to do the rest", file=sys.stderr)
+        return 130
     print(format_sweep_table(rows))
     count = {s: sum(r["status"] == s for r in rows) for s in ("ok", "skipped", "failed")}
     print(f"{len(rows)} runs: {count['ok']} ok, {count['skipped']} skipped (results already in {out}), "
@@ -288,6 +306,30 @@ def _cmd_controllers(args) -> int:
     return 0
 
 
+def _cmd_check_controller(args) -> int:
+    from .checker import PluginCheckError, check_controller
+
+    settings = None
+    if args.scenario is not None:
+        from .scenario import load_scenario
+
+        settings = load_scenario(args.scenario).plugin_settings.get(args.name)
+    try:
+        check_controller(args.name, settings=settings, role=args.role)
+    except PluginCheckError as exc:
+        print(f"taichi-cov: {exc}", file=sys.stderr)
+        return 1
+    print(f"controller {args.name!r}: every check passed (construction, settings, command"
+          f"{', command_batch' if _has_batch(args.name) else ''} on generated views)")
+    return 0
+
+
+def _has_batch(name: str) -> bool:
+    from .plugins import load
+
+    return callable(getattr(load(name), "command_batch", None))
+
+
 def _cmd_plot(args) -> int:
     from .plots import plot_run
 
@@ -319,7 +361,7 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_animate(args) -> int:
-    from .plots import animate_cross_section, animate_run
+    from .animate import animate_cross_section, animate_run
 
     d = _results_dir(args.run_dir)
     if not 1 <= args.frames <= 150:
@@ -349,7 +391,8 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compare": _cmd_compare, "sweep": _cmd_sweep, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers, "plot": _cmd_plot,
+COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compare": _cmd_compare, "sweep": _cmd_sweep, "plan": _cmd_plan, "bound": _cmd_bound, "scenarios": _cmd_scenarios, "controllers": _cmd_controllers,
+            "check-controller": _cmd_check_controller, "plot": _cmd_plot,
             "export-domain": _cmd_export, "report": _cmd_report, "animate": _cmd_animate}
 
 

@@ -26,7 +26,7 @@ from geometry.cubes import CubeGrid
 from geometry.shells import domain_radius, shell_norm
 from geometry.subwaypoints import sub_waypoints
 
-from .automaton import Guards, GuardInput, Mode, N_MODES, next_modes, scan_counters_after, watchdog_update
+from .automaton import MODE_NAMES, Guards, GuardInput, Mode, N_MODES, next_modes, scan_counters_after, watchdog_update
 from .battery import battery_curve
 from .deployment import schedule_for
 from .kinematics import wrap_angle
@@ -378,7 +378,7 @@ class HybridProtocol:
 
     # ------------------------------------------------------------------ summary
     def summary(self, st: AgentState, team: TeamState) -> dict:
-        names = [m.name.lower() for m in Mode]
+        names = [n.lower() for n in MODE_NAMES]
         return {
             "landings": team.landings,
             "strandings": team.strandings,

@@ -20,26 +20,38 @@ Agents are numbered from 1 in figures, as in the paper (``summary.json`` counts 
 """
 from __future__ import annotations
 
-import json
 import math
-import tomllib
+import sys
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.colors import BoundaryNorm, ListedColormap
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.colors import BoundaryNorm, ListedColormap  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
+from .automaton import MODE_NAMES
+from .results import RunData  # the one reader of a results folder
 
-from .results import load_timeseries  # noqa: E402
-
-#: mode names as timeseries.csv writes them, in automaton order (ζ0..ζ4, then ground)
-MODE_NAMES = ("LOCAL", "GLOBAL", "TRANSFER", "SCAN_MOVE", "SCAN_YAW", "GROUND")
 MODE_LABELS = {"LOCAL": "ζ0 local coverage", "GLOBAL": "ζ1 global coverage", "TRANSFER": "ζ2 subdomain transfer",
                "SCAN_MOVE": "ζ3 waypoint scan (move)", "SCAN_YAW": "ζ4 waypoint scan (yaw sweep)",
                "GROUND": "on the ground at O"}
+
+
+class _Pyplot:
+    """``matplotlib.pyplot``, imported on first use: with the file-only Agg backend unless pyplot is
+    already imported (then the caller's backend is kept). Importing this module selects no backend."""
+
+    def __getattr__(self, name: str):
+        if "matplotlib.pyplot" not in sys.modules:
+            import matplotlib
+
+            matplotlib.use("Agg")
+        import matplotlib.pyplot
+
+        return getattr(matplotlib.pyplot, name)
+
+
+plt = _Pyplot()
+
 #: pastel (ColorBrewer Set2) so the bands do not read as the agents' line colours
 MODE_COLOURS = ("#66c2a5", "#8da0cb", "#fc8d62", "#e78ac3", "#ffd92f", "#e0e0e0")
 
@@ -55,80 +67,6 @@ FIGURES = (
     ("cross_section.png", "Coverage level Q on the plane y = 0 at the end of the run, colour scale 0..C* "
                           "(cf. Fig. 20; only the final field is saved by a run)."),
 )
-
-
-# --------------------------------------------------------------------------- loading
-
-
-class RunData:
-    """Everything a figure needs from a results folder, loaded once."""
-
-    def __init__(self, run_dir: str | Path) -> None:
-        d = Path(run_dir)
-        self.dir = d
-        self.summary = json.loads((d / "summary.json").read_text())
-        self.ts = load_timeseries(d / "timeseries.csv")
-        self.scenario = read_scenario_toml(d / "scenario.toml") if (d / "scenario.toml").is_file() else {}
-        self.t = np.asarray(self.ts["t"], dtype=float)
-        n = 0
-        while f"x{n}" in self.ts:
-            n += 1
-        self.n = n
-        self.pos = np.stack([np.stack([self.ts[f"{c}{i}"] for c in "xyz"], axis=-1) for i in range(n)], axis=1) \
-            if n else np.zeros((len(self.t), 0, 3))
-        self.yaw = np.stack([self.ts[f"psi{i}"] for i in range(n)], axis=1) if n else np.zeros((len(self.t), 0))
-        self.voltage = np.stack([self.ts[f"voltage{i}"] for i in range(n)], axis=1) if n else np.zeros((len(self.t), 0))
-        self.mode_names = np.stack([self.ts[f"mode{i}"] for i in range(n)], axis=1) if n \
-            else np.zeros((len(self.t), 0), dtype=str)
-        self.mode = mode_codes(self.mode_names)
-        self.airborne = self.mode_names != "GROUND"
-        self.agents = agent_params(self.scenario, n)
-        self.c_star = float(self.scenario.get("coverage", {}).get("c_star", 10.0))
-        self.name = self.summary.get("scenario", self.scenario.get("name", d.name))
-        npz = d / "coverage.npz"
-        if npz.is_file():
-            with np.load(npz) as z:
-                self.Q = np.asarray(z["Q"], dtype=float)
-                self.origin = np.asarray(z["origin"], dtype=float)
-                self.spacing = np.asarray(z["spacing"], dtype=float)
-                self.mask = np.asarray(z["mask"], dtype=bool)
-        else:
-            self.Q = None
-
-    def axes(self):
-        """Voxel-centre coordinates along x, y, z."""
-        return tuple(self.origin[k] + (np.arange(self.Q.shape[k]) + 0.5) * self.spacing[k] for k in range(3))
-
-    def y0_index(self) -> int:
-        """Index of the voxel layer whose centres lie closest to the plane y = 0."""
-        return int(np.argmin(np.abs(self.axes()[1])))
-
-
-def read_scenario_toml(path: str | Path) -> dict:
-    with open(path, "rb") as fh:
-        return tomllib.load(fh)
-
-
-def agent_params(scenario: dict, n: int) -> list[dict]:
-    """Per-agent body and sensor parameters: ``[[agents]]`` entries over ``[defaults]``."""
-    base = {"body_radius": 0.5, "sensing_range": 10.0, "half_angle_deg": 60.0, "mu": 100.0}
-    base.update(scenario.get("defaults", {}))
-    listed = scenario.get("agents", [])
-    out = []
-    for i in range(n):
-        p = dict(base)
-        if i < len(listed):
-            p.update(listed[i])
-        out.append(p)
-    return out
-
-
-def mode_codes(names: np.ndarray) -> np.ndarray:
-    """Mode names (as in timeseries.csv) to integer codes 0..5 (-1 for anything unknown)."""
-    codes = np.full(names.shape, -1, dtype=np.int64)
-    for k, m in enumerate(MODE_NAMES):
-        codes[names == m] = k
-    return codes
 
 
 def domain_outline(scenario: dict, data: RunData | None = None) -> list[np.ndarray]:
@@ -480,48 +418,6 @@ def plot_cross_section(data: RunData) -> Path:
     return _save(fig, data.dir / "cross_section.png")
 
 
-def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, max_frames: int = 150,
-                          fps: int = 5) -> Path:
-    """A GIF of Q on the plane y = 0 over time (cf. Fig. 20), from ``slices.npz`` (one frame per
-    snapshot, at most ``max_frames``), with the airborne agents within R_i of the plane projected."""
-    data = RunData(run_dir)
-    src = data.dir / "slices.npz"
-    if not src.is_file():
-        raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
-    with np.load(src) as z:
-        t, Q, mask = np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool)
-        origin, spacing, y0 = np.asarray(z["origin"], float), np.asarray(z["spacing"], float), float(z["y"])
-    path = Path(out) if out is not None else data.dir / "cross_section.gif"
-    frames = _frame_indices(len(t), max_frames)
-    nx, nz = Q.shape[1], Q.shape[2]
-    ext = (origin[0], origin[0] + nx * spacing[0], origin[2], origin[2] + nz * spacing[2])
-    aspect_h = (ext[3] - ext[2]) / max(ext[1] - ext[0], 1e-9)
-    fig, ax = plt.subplots(figsize=(7.0, 7.0 * aspect_h * 0.85 + 1.2), constrained_layout=True)
-    im = ax.imshow(np.ma.masked_where(~mask, Q[frames[0]]).T, origin="lower", extent=ext, cmap="viridis",
-                   vmin=0, vmax=data.c_star, interpolation="nearest")
-    ax.set_facecolor("#dddddd")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("z [m]")
-    fig.colorbar(im, ax=ax, shrink=0.9, extend="max", label=f"coverage level Q [–] (C* = {data.c_star:g})")
-    (dots,) = ax.plot([], [], "o", color="cyan", ms=5, mec="black", mew=0.5)
-    title = ax.set_title("", fontsize=10)
-    R = np.array([a.get("sensing_range", 0.0) for a in data.agents]) if data.n else np.zeros(0)
-
-    def draw(k):
-        im.set_data(np.ma.masked_where(~mask, Q[k]).T)
-        covered = float((Q[k][mask] >= data.c_star).mean()) if mask.any() else 0.0
-        if data.n:
-            row = min(int(np.searchsorted(data.t, t[k], side="right")) - 1, len(data.t) - 1)
-            p = data.pos[max(row, 0)]
-            near = data.airborne[max(row, 0)] & (np.abs(p[:, 1] - y0) <= R)
-            dots.set_data(p[near, 0], p[near, 2])
-        title.set_text(f"{data.name}: Q on the plane y = {_fmt_m(y0)} m, t = {t[k]:.0f} s "
-                       f"({100 * covered:.1f} % of the slice at Q ≥ C*)")
-
-    return _write_gif(fig, draw, frames, path, fps)
-
-
 # --------------------------------------------------------------------------- entry points
 
 
@@ -536,78 +432,3 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     if data.Q is not None:
         out.append(plot_cross_section(data))
     return out
-
-
-def _frame_indices(n: int, max_frames: int) -> np.ndarray:
-    """At most ``max_frames`` indices spread evenly over 0..n−1, first and last included."""
-    return np.unique(np.round(np.linspace(0, n - 1, min(max_frames, n))).astype(int))
-
-
-def _write_gif(fig, draw, frames, path: Path, fps: int) -> Path:
-    """Draw ``frames`` one by one with ``draw(k)`` into a GIF at ``path`` and close the figure."""
-    from matplotlib.animation import PillowWriter
-
-    draw(frames[-1])
-    fig.canvas.draw()
-    fig.set_layout_engine("none")  # freeze the layout: constrained layout per frame is slow
-    # the writer's own loop: FuncAnimation.save would draw every frame once more (draw_idle)
-    writer = PillowWriter(fps=fps)
-    with writer.saving(fig, str(path), dpi=70):
-        for k in frames:
-            draw(k)
-            writer.grab_frame()
-    plt.close(fig)
-    return path
-
-
-def animate_run(run_dir: str | Path, out: str | Path | None = None, max_frames: int = 150, fps: int = 10) -> Path:
-    """A GIF of the agents' positions over time: top view (x–y) and side view (x–z) with the domain outline.
-
-    The Q cross-section over time is :func:`animate_cross_section` (``taichi-cov animate --cross-section``).
-    """
-    data = RunData(run_dir)
-    path = Path(out) if out is not None else data.dir / "agents.gif"
-    T = len(data.t)
-    frames = _frame_indices(T, max_frames)
-    lo, hi = _domain_box(data.scenario, data)
-    pad = 0.04 * np.max(hi - lo)
-    fig, (ax_top, ax_side) = plt.subplots(1, 2, figsize=(9, 4.4), constrained_layout=True,
-                                          gridspec_kw={"width_ratios": [1, (hi[0] - lo[0]) / max(hi[1] - lo[1], 1e-9)]})
-    for ax, (a, b), (la, lb) in ((ax_top, (0, 1), ("x [m]", "y [m]")), (ax_side, (0, 2), ("x [m]", "z [m]"))):
-        for line in outline_2d(data.scenario, data, a, b):
-            ax.plot(line[:, 0], line[:, 1], color="gray", lw=0.7, alpha=0.7)
-        ax.plot(0, 0, "^", color="red", ms=6)
-        ax.set_xlim(lo[a] - pad, hi[a] + pad)
-        ax.set_ylim(lo[b] - pad, hi[b] + pad)
-        ax.set_aspect("equal")
-        ax.set_xlabel(la)
-        ax.set_ylabel(lb)
-        ax.grid(alpha=0.3)
-    ax_top.set_title("top view")
-    ax_side.set_title("side view")
-    colours = _agent_colours(data.n)
-    tail = max(1, T // 20)
-    artists = []
-    for i in range(data.n):
-        row = []
-        for ax, (a, b) in ((ax_top, (0, 1)), (ax_side, (0, 2))):
-            (trail,) = ax.plot([], [], "-", color=colours[i], lw=1, alpha=0.6)
-            (dot,) = ax.plot([], [], "o", color=colours[i], ms=5, label=_agent_label(i) if a == 0 and b == 1 else None)
-            row.append((trail, dot, a, b))
-        artists.append(row)
-    if data.n <= 10:
-        ax_top.legend(loc="upper right", fontsize=6, framealpha=0.7, markerscale=0.8)
-    title = fig.suptitle("")
-
-    def draw(k):
-        s = max(0, k - tail)
-        for i, row in enumerate(artists):
-            p = np.where(data.airborne[s:k + 1, i, None], data.pos[s:k + 1, i], np.nan)
-            for trail, dot, a, b in row:
-                trail.set_data(p[:, a], p[:, b])
-                dot.set_data(data.pos[k:k + 1, i, a], data.pos[k:k + 1, i, b])
-                dot.set_alpha(1.0 if data.airborne[k, i] else 0.25)
-        title.set_text(f"{data.name}: t = {data.t[k]:.0f} s, {int(data.airborne[k].sum())} of {data.n} airborne")
-        return [x for row in artists for t_, d_, *_ in row for x in (t_, d_)] + [title]
-
-    return _write_gif(fig, draw, frames, path, fps)
