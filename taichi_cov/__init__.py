@@ -1,5 +1,11 @@
 """taichi-cov: complete 3-D dynamic coverage by energy-constrained multi-UAV sensor networks."""
-from .scenario import Scenario, load_scenario
+import os
+
+# Taichi prints a banner at import unless this is false; set before anything imports Taichi.
+# `taichi-cov --verbose` (or ENABLE_TAICHI_HEADER_PRINT=1 in the environment) shows it.
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+
+from .scenario import Scenario, load_scenario  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["Scenario", "Simulation", "load_scenario", "__version__"]

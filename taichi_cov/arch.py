@@ -1,6 +1,16 @@
-"""Choosing and starting the Taichi backend."""
+"""Choosing and starting the Taichi backend, quietly.
+
+Taichi prints a banner at ``import taichi`` and ``[Taichi] Starting on arch=...`` at every
+``ti.init``. ``taichi_cov/__init__.py`` sets ``ENABLE_TAICHI_HEADER_PRINT=0`` (unless already set)
+before anything imports Taichi, and :func:`init_taichi` swallows the start line unless the
+``taichi_cov`` logger is enabled for INFO (``taichi-cov --verbose``). A requested GPU arch that
+is not available falls back to the CPU with one notice on the ``taichi_cov`` logger (WARNING).
+"""
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import os
 import warnings
 
@@ -8,6 +18,7 @@ import taichi as ti
 
 ARCHS = ("cpu", "cuda", "vulkan", "auto")
 _TI = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
+log = logging.getLogger("taichi_cov")
 
 
 def current_arch() -> str | None:
@@ -23,7 +34,12 @@ def current_arch() -> str | None:
 
 
 def _try(name: str, **kw) -> bool:
-    ti.init(arch=_TI[name], offline_cache=True, log_level=ti.ERROR, **kw)
+    verbose = log.isEnabledFor(logging.INFO)
+    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
+    with quiet, warnings.catch_warnings():
+        if not verbose:
+            warnings.simplefilter("ignore")
+        ti.init(arch=_TI[name], offline_cache=True, log_level=ti.INFO if verbose else ti.ERROR, **kw)
     return current_arch() == name
 
 
@@ -34,6 +50,7 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
     ``ti.gpu`` probes OpenGL and can crash a headless machine. An already running runtime on the
     requested arch is reused (re-initialising would free every existing field). ``TI_ARCH`` in the
     environment overrides the argument inside Taichi; the returned name says what really runs.
+    A GPU arch that is not available here runs on the CPU, with one notice (logger ``taichi_cov``).
     """
     if arch not in ARCHS:
         raise ValueError(f"--arch = {arch!r}: must be one of {', '.join(ARCHS)}")
@@ -42,20 +59,20 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
         return running
     kw = {"cpu_max_num_threads": threads} if threads else {}
     if arch == "auto":
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            for name in ("cuda", "vulkan"):
-                try:
-                    if _try(name):
-                        return name
-                except Exception:  # noqa: BLE001 - a missing driver must not stop the CPU fallback
-                    pass
+        for name in ("cuda", "vulkan"):
+            try:
+                if _try(name):
+                    return name
+            except Exception:  # noqa: BLE001 - a missing driver must not stop the CPU fallback
+                pass
         _try("cpu", **kw)
+        log.info("--arch auto: no CUDA or Vulkan device here; running on the CPU")
         return "cpu"
     _try(arch, **kw)
     got = current_arch() or "cpu"
     if got != arch:
         env = os.environ.get("TI_ARCH")
-        why = f" (TI_ARCH={env} overrides the argument)" if env else " (not available here)"
-        warnings.warn(f"requested arch {arch!r} but Taichi runs on {got!r}{why}", RuntimeWarning, stacklevel=2)
+        why = f"TI_ARCH={env} overrides it" if env else f"no {arch} device is available here"
+        log.warning("taichi-cov: notice: --arch %s requested but %s; running on %s", arch, why,
+                    "the CPU" if got == "cpu" else got)
     return got

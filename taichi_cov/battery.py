@@ -21,7 +21,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from taichi_cov.errors import TaichiCovError
+from taichi_cov.errors import ScenarioError, TaichiCovError
 
 #: The six battery lifespans of the paper's experiment (§4.1, Fig. 8) [s].
 PAPER_LIFESPANS: tuple[float, ...] = (743.0, 758.0, 759.0, 755.0, 786.0, 563.0)
@@ -382,3 +382,16 @@ class Battery:
         """Time left until the cutoff, t^co - t [s]; negative once past the cutoff."""
         return self.cutoff_time - np.asarray(t, dtype=np.float64)
 
+
+def battery_curve(sc) -> "LipoCurve | TraceCurve":
+    """The scenario's discharge curve (parametric LiPo or a CSV trace); a bad trace is a ScenarioError."""
+    b = sc.battery
+    if b.curve == "lipo":
+        return LipoCurve(v0=b.v0, v_cutoff=b.v_cutoff)
+    path = Path(b.curve)
+    if not path.is_absolute():
+        path = Path(sc.base_dir) / path
+    try:
+        return TraceCurve.from_csv(path, v_cutoff=b.v_cutoff)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(sc.source, "battery.curve", b.curve, f"must be 'lipo' or a valid CSV trace: {exc}") from None

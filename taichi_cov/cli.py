@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 import traceback
+import warnings
 from pathlib import Path
 
 from .errors import TaichiCovError
@@ -33,10 +36,30 @@ def _seed(s: str) -> int:
     return v
 
 
+def _common(defaults: bool) -> argparse.ArgumentParser:
+    """``--debug`` and ``--verbose``, accepted before and after the subcommand.
+
+    The subcommands' copies default to SUPPRESS so they do not reset a flag given before them.
+    """
+    c = argparse.ArgumentParser(add_help=False)
+    kw = {} if defaults else {"default": argparse.SUPPRESS}
+    c.add_argument("--debug", action="store_true", help="show tracebacks for errors (implies --verbose)", **kw)
+    c.add_argument("--verbose", action="store_true", help="show Taichi's banner and log, and Python warnings", **kw)
+    return c
+
+
+class _SubParsers(argparse._SubParsersAction):
+    """Every subcommand parser gets the common flags."""
+
+    def add_parser(self, name, **kwargs):  # noqa: ANN001, ANN201 - argparse's signature
+        kwargs.setdefault("parents", [_common(defaults=False)])
+        return super().add_parser(name, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="taichi-cov", description=__doc__)
-    p.add_argument("--debug", action="store_true", help="show tracebacks for errors")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = argparse.ArgumentParser(prog="taichi-cov", description=__doc__, parents=[_common(defaults=True)])
+    p.register("action", "parsers", _SubParsers)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="run a scenario and write a results folder")
     r.add_argument("scenario", help="built-in scenario name or path to a .toml file")
@@ -246,7 +269,7 @@ def _cmd_scale(args) -> int:
 
 
 def _cmd_plan(args) -> int:
-    from .hybrid import schedule_for
+    from .deployment import schedule_for
     from .scenario import load_scenario, team_size_check
 
     sc = load_scenario(args.scenario)
@@ -283,9 +306,19 @@ def _cmd_scenarios(args) -> int:
 def _cmd_controllers(args) -> int:
     from .plugins import available
 
+    rows = []
     for info in available():
-        print(f"{info.name:20s} role={info.role!s:8s} package={info.package:14s} {info.target}")
+        role, _, why = str(info.role).partition(": ")  # a plug-in that fails to load: "broken: <error>"
+        rows.append((info.name, role, info.package, info.target + (f"  ({why})" if why else "")))
+    print(_aligned(("name", "role", "package", "entry point"), rows))
     return 0
+
+
+def _aligned(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
+    """A plain-text table: columns padded to their widest cell, the last one left free."""
+    widths = [max(len(r[k]) for r in [header, *rows]) for k in range(len(header) - 1)]
+    lines = ["  ".join([c.ljust(w) for c, w in zip(r[:-1], widths)] + [r[-1]]).rstrip() for r in [header, *rows]]
+    return "\n".join(lines)
 
 
 def _cmd_plot(args) -> int:
@@ -354,17 +387,45 @@ COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compar
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; errors are one line on stderr and exit status 2 (``--debug``: with a traceback)."""
     args = build_parser().parse_args(argv)
-    try:
-        return COMMANDS[args.command](args)
-    except (TaichiCovError, FileExistsError) as exc:
-        if args.debug:
-            traceback.print_exc()
-        print(f"taichi-cov: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("taichi-cov: interrupted", file=sys.stderr)
-        return 130
+    verbose = args.verbose or args.debug
+    log = logging.getLogger("taichi_cov")
+    if verbose:
+        os.environ["ENABLE_TAICHI_HEADER_PRINT"] = "1"  # read at `import taichi`, which comes later
+        if not log.handlers:
+            h = logging.StreamHandler(sys.stderr)
+            h.setFormatter(logging.Formatter("%(message)s"))
+            log.addHandler(h)
+        log.setLevel(logging.DEBUG if args.debug else logging.INFO)
+    with warnings.catch_warnings():
+        if not verbose:
+            warnings.simplefilter("ignore")
+        try:
+            return COMMANDS[args.command](args)
+        except KeyboardInterrupt:
+            print("taichi-cov: interrupted", file=sys.stderr)
+            return 130
+        except (TaichiCovError, OSError, ValueError) as exc:
+            if args.debug:
+                traceback.print_exc()
+            print(f"taichi-cov: error: {_one_line(exc)}", file=sys.stderr)
+            return 2
+        except Exception as exc:  # noqa: BLE001 - a bug: still one line, the traceback with --debug
+            if args.debug:
+                traceback.print_exc()
+            print(f"taichi-cov: internal error: {type(exc).__name__}: {_one_line(exc)} "
+                  "(run with --debug for the traceback)", file=sys.stderr)
+            return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (OSError: 'file: reason')."""
+    if isinstance(exc, OSError) and exc.filename and not isinstance(exc, FileExistsError):
+        msg = f"{exc.filename}: {exc.strerror or exc}"
+    else:
+        msg = str(exc) or type(exc).__name__
+    return " ".join(msg.split())
 
 
 if __name__ == "__main__":

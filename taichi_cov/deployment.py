@@ -16,7 +16,7 @@ battery ``k mod len(lifespans_by_agent[agent])``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -114,3 +114,25 @@ def active_sortie(schedule: Sequence[Sortie], agent: int, t: float) -> Sortie | 
         if s.agent == agent and s.airborne(t):
             return s
     return None
+
+
+def lifespans_by_agent(sc) -> list[list[float]]:
+    """Each agent's battery lifespans in order of use (its own, or the scenario default)."""
+    return [list(a.lifespans or sc.battery.lifespans) for a in sc.agents]
+
+
+def schedule_for(sc, t_end: float) -> list[Sortie]:
+    """Sorties until ``t_end``.
+
+    "theorem3": take-off = virtual point + T_w (Remark 3), the whole schedule shifted so the first
+    take-off is at t = 0 (a shift keeps Theorem 3's cutoff spacing). "virtual": take-off at the
+    virtual points (as the paper's trials did, Tables 2–3); a landing may then overlap a take-off.
+    """
+    sorties = deployment_schedule(lifespans_by_agent(sc), sc.battery.t_star, t_end + sc.battery.t_star)
+    if sc.battery.schedule == "virtual":
+        sorties = [replace(s, takeoff=s.nominal, cutoff=s.nominal + s.lifespan) for s in sorties]
+    else:
+        shift = min(s.takeoff for s in sorties)
+        sorties = [replace(s, nominal=s.nominal - shift, takeoff=s.takeoff - shift, cutoff=s.cutoff - shift)
+                   for s in sorties]
+    return [s for s in sorties if s.takeoff < t_end]

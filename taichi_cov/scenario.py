@@ -376,7 +376,7 @@ def validate(sc: Scenario) -> None:
 
 def _validate_energy(sc: Scenario) -> None:
     """Theorem 2's condition on κ (eq. 32) for the scenario's batteries."""
-    from .hybrid import battery_curve
+    from .battery import battery_curve
     from .bounds import kappa_limit
 
     curve = battery_curve(sc)
