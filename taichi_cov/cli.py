@@ -12,6 +12,8 @@ from pathlib import Path
 from .errors import TaichiCovError
 
 CHECKPOINT = "checkpoint.pkl"
+DESCRIPTION = ("Simulate battery-limited quadrotor teams covering a 3-D volume (Bentz, Hoang & Panagou). "
+               "Start with: taichi-cov run demo")
 
 
 def _positive_float(name: str):
@@ -57,7 +59,7 @@ class _SubParsers(argparse._SubParsersAction):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="taichi-cov", description=__doc__, parents=[_common(defaults=True)])
+    p = argparse.ArgumentParser(prog="taichi-cov", description=DESCRIPTION, parents=[_common(defaults=True)])
     p.register("action", "parsers", _SubParsers)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -98,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "times its seeds, in local processes or as Ray tasks, gathered into one table")
     sw.add_argument("sweep", help="sweep TOML (scenario, seeds, t_final, arch, workers, cpus_per_task, [parameters])")
     sw.add_argument("--backend", default="local", choices=["local", "ray"],
-                    help="local: `workers` processes on this machine (default); ray: one Ray task per run")
+                    help="local: the sweep file's workers processes on this machine (default); ray: one Ray task per run")
     sw.add_argument("--address", default=None,
                     help="Ray cluster address for ray.init(address=...); default: start a local Ray")
     sw.add_argument("--out", default=None, help="sweep folder (default runs/<sweep file name>); "
@@ -173,7 +175,7 @@ def _cmd_run(args) -> int:
 def _drive(sim, out: Path, args) -> int:
     """Run to the scenario's t_final with checkpoints; write results (partial ones on Ctrl-C)."""
     sc = sim.scenario
-    print(f"taichi-cov: {sc.name}: {sc.n_agents} agents, {sim.n_domain} domain voxels {sim.grid.shape}, "
+    print(f"taichi-cov: {sc.name}: {_count(sc.n_agents, 'agent')}, {sim.n_domain} domain voxels {sim.grid.shape}, "
           f"arch = {sim.arch}, t = {sim.time:g} -> {sc.t_final:g} s", file=sys.stderr)
     progress = None
     bar = None
@@ -208,9 +210,40 @@ def _drive(sim, out: Path, args) -> int:
         print(f"taichi-cov: interrupted at t = {sim.time:g} s; partial results (complete: false) and a checkpoint "
               f"are in {out}; continue with `taichi-cov resume {out}`", file=sys.stderr)
         return 130
-    print(f"taichi-cov: wrote {out}: covered {s['covered_fraction']:.1%}, error reduction "
-          f"{s['error_reduction']:.1%}, collisions {s['collisions']}, {s['wall_seconds']:.1f} s wall", file=sys.stderr)
+    print(run_summary_text(s, out, plots=not args.no_plots))
     return 0
+
+
+def _count(n: int, noun: str) -> str:
+    """'1 agent', '3 agents'."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def run_summary_text(s: dict, out: Path, plots: bool = True) -> str:
+    """The few lines ``run`` prints at the end: headline figures of ``summary.json`` and where the files are."""
+    def pct(v) -> str:
+        return "—" if v is None else f"{100 * v:.1f} %"
+
+    def when(key: str, thr: str) -> str:
+        v = s.get("time_to", {}).get(key, {}).get(thr)
+        return f"{float(thr):.0%} not reached" if v is None else f"{float(thr):.0%} at {v:.0f} s"
+
+    mpd = s.get("min_pair_distance")
+    dist = ("never two agents airborne at once" if mpd is None
+            else f"{mpd:.3f} m (safe distance {s['safe_distance']:g} m)")
+    lines = [
+        f"{s.get('scenario', '')}: {s.get('sim_seconds', 0):.0f} s simulated in {s.get('wall_seconds', 0):.1f} s "
+        f"of wall time, {_count(int(s.get('n_agents', 0)), 'agent')}",
+        f"  error reduction   {pct(s.get('error_reduction'))}  ({when('error_reduction', '0.5')}, "
+        f"{when('error_reduction', '0.9')})",
+        f"  covered (Q >= C*) {pct(s.get('covered_fraction'))}  ({when('covered_fraction', '0.5')}, "
+        f"{when('covered_fraction', '0.9')})",
+        f"  safety            {_count(int(s.get('collisions', 0)), 'collision')}, "
+        f"{_count(len(s.get('strandings', [])), 'stranding')}, minimum pair distance {dist}",
+        f"  results in {out}/ (summary.json, timeseries.csv" + (", *.png figures" if plots else "") + "); "
+        f"next: taichi-cov report {out}",
+    ]
+    return "\n".join(lines)
 
 
 def _cmd_resume(args) -> int:
@@ -299,7 +332,7 @@ def _cmd_scenarios(args) -> int:
 
     for name in builtin_names():
         sc = load_scenario(name)
-        print(f"{name:16s} {sc.n_agents:3d} agents  {sc.domain.kind:10s} {sc.description}")
+        print(f"{name:16s} {_count(sc.n_agents, 'agent'):>9s}  {sc.domain.kind:10s} {sc.description}")
     return 0
 
 
@@ -372,12 +405,21 @@ def _cmd_animate(args) -> int:
     return 0
 
 
+#: mesh formats trimesh writes for a solid (its "xyz", "dict", ... are for point clouds or Python)
+MESH_FORMATS = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf", ".dae")
+
+
 def _cmd_export(args) -> int:
     from .domain import build_domain
     from .scenario import load_scenario
 
+    path = Path(args.path)
+    if path.suffix.lower() not in MESH_FORMATS:
+        raise TaichiCovError(f"{path}: the file name must end in one of {', '.join(MESH_FORMATS)}")
+    if path.exists() and not args.force:
+        raise FileExistsError(f"{path}: exists (use --force to overwrite)")
     dom = build_domain(load_scenario(args.scenario))
-    dom.export(args.path, overwrite=args.force)
+    dom.export(path, overwrite=args.force)
     print(args.path)
     return 0
 
