@@ -8,13 +8,14 @@
 ``distances.png``             pairwise distances d_ij(t) of airborne agents and r_i + r_j (Figs. 9–10, 15)
 ``battery_modes.png``         battery voltage per agent and the automaton-mode band (Figs. 11–12, 16–17)
 ``trajectories.png``          3-D trajectories coloured by time, domain outline (Figs. 13–14, 18)
-``sensing.png``               Σ_i S_i on the plane y = 0 at chosen times (Fig. 19)
-``cross_section.png``         Q on the plane y = 0 at the end of the run, colour scale 0..C* (Fig. 20)
+``sensing.png``               Σ_i S_i on the cross-section plane at chosen times (Fig. 19)
+``cross_section.png``         Q on the cross-section plane at the end of the run, colour scale 0..C* (Fig. 20)
 ============================  ===================================================================
 
-Runs save only the final field, so ``cross_section.png`` shows the final Q; Fig. 20's sequence
-over time needs Q snapshots the simulation does not log. :func:`animate_run` writes a GIF of
-the agents' positions (top and side view).
+The cross-section plane is the voxel layer containing y = 0 (:func:`cross_section_index`), the
+same in ``slices.npz`` (Q on it every ``time.snapshot_every``) and :func:`animate_cross_section`;
+figures name it by its voxel centres' true y. :func:`animate_run` writes a GIF of the agents'
+positions (top and side view).
 
 Agents are numbered from 1 in figures, as in the paper (``summary.json`` counts from 0).
 """
@@ -47,13 +48,14 @@ MODE_COLOURS = ("#66c2a5", "#8da0cb", "#fc8d62", "#e78ac3", "#ffd92f", "#e0e0e0"
 FIGURES = (
     ("coverage.png", "Coverage error E(t) and covered fraction / error reduction with the 50/80/90/95 % times "
                      "(cf. Figs. 9–10, 15)."),
-    ("distances.png", "Pairwise distances d_ij(t) of airborne agents against the safe distance r_i + r_j "
-                      "(cf. Figs. 9–10, 15)."),
+    ("distances.png", "Pairwise distances d_ij(t) of airborne agents against the safe distance r_i + r_j, "
+                      "sampled every log_every; the title gives the minimum over every step (cf. Figs. 9–10, 15)."),
     ("battery_modes.png", "Battery voltage per agent and the automaton mode band (cf. Figs. 11–12, 16–17)."),
     ("trajectories.png", "3-D trajectories coloured by time, with the domain outline (cf. Figs. 13–14, 18)."),
-    ("sensing.png", "Sensing quality Σ_i S_i of all airborne agents on the plane y = 0 at chosen times (cf. Fig. 19)."),
-    ("cross_section.png", "Coverage level Q on the plane y = 0 at the end of the run, colour scale 0..C* "
-                          "(cf. Fig. 20; only the final field is saved by a run)."),
+    ("sensing.png", "Sensing quality Σ_i S_i of all airborne agents on the cross-section plane (the voxel layer "
+                    "containing y = 0; its true y in the title) at chosen times (cf. Fig. 19)."),
+    ("cross_section.png", "Coverage level Q on the same plane at the end of the run, colour scale 0..C* "
+                          "(cf. Fig. 20; its evolution is in slices.npz and `taichi-cov animate --cross-section`)."),
 )
 
 
@@ -258,40 +260,52 @@ def pair_distances(data: RunData) -> tuple[list[tuple[int, int]], np.ndarray, np
 
 
 def plot_distances(data: RunData) -> Path:
-    """d_ij(t) for every pair of airborne agents with the safe distance r_i + r_j (cf. Figs. 9–10, 15)."""
+    """d_ij(t) for every pair of airborne agents with the safe distance r_i + r_j (cf. Figs. 9–10, 15).
+
+    The lines are the logged samples (every ``time.log_every``); the title also gives the summary's
+    ``min_pair_distance``, tracked at every step, which the samples can miss. A figure without two
+    agents airborne at once says so in its middle and draws no pair lines.
+    """
     pairs, d, safe = pair_distances(data)
     fig, ax = plt.subplots(figsize=(8, 4.8), constrained_layout=True)
+    ax.set_xlim(data.t[0], data.t[-1])
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("distance d_ij [m]")
+    ax.grid(alpha=0.3)
+    dt_log = float(np.median(np.diff(data.t))) if len(data.t) > 1 else 0.0
+    empty = None
     if not pairs:
-        ax.text(0.5, 0.5, "a single agent: no pairs", ha="center", va="center", transform=ax.transAxes)
+        empty = "a single agent: no pairs to show"
+    elif np.all(np.isnan(d)):
+        empty = "never two agents airborne at once: no distances to show"
+    if empty:
+        ax.text(0.5, 0.5, empty, ha="center", va="center", transform=ax.transAxes, fontsize=12, color="0.3")
+        ax.set_title(f"{data.name}: pairwise distances of airborne agents", fontsize=10)
+        ax.set_yticks([])
+        return _save(fig, data.dir / "distances.png")
     many = len(pairs) > 10
     cmap = plt.get_cmap("viridis")
     for k, (i, j) in enumerate(pairs):
         if many:
             ax.plot(data.t, d[:, k], lw=0.6, alpha=0.5, color=cmap(k / max(1, len(pairs) - 1)))
-        else:
+        elif not np.all(np.isnan(d[:, k])):  # a pair never airborne together has no line and no legend entry
             ax.plot(data.t, d[:, k], lw=1.1, label=f"d_{i + 1}{j + 1} (agents {i + 1}–{j + 1})")
-    if pairs:
-        with np.errstate(all="ignore"):
-            dmin = np.where(np.all(np.isnan(d), axis=1), np.nan, np.nanmin(np.where(np.isnan(d), np.inf, d), axis=1))
-        if many:
-            ax.plot(data.t, dmin, color="black", lw=1.4, label=f"minimum over all {len(pairs)} pairs")
-            ax.plot([], [], color=cmap(0.5), lw=0.8, label="d_ij, each pair (thin lines)")
-        for s in np.unique(np.round(safe, 9)):
-            ax.axhline(s, color="red", ls="--", lw=1.3, label=f"safe distance r_i + r_j = {s:g} m")
-        if np.all(np.isnan(d)):
-            ax.text(0.5, 0.5, "never two agents airborne at once", ha="center", va="center", transform=ax.transAxes)
-        else:
-            k_min = int(np.nanargmin(np.nanmin(np.where(np.isnan(d), np.inf, d), axis=0)))
-            t_min = data.t[int(np.nanargmin(np.where(np.isnan(d[:, k_min]), np.inf, d[:, k_min])))]
-            ax.set_title(f"{data.name}: pairwise distances of airborne agents "
-                         f"(minimum {np.nanmin(d):.3g} m, agents {pairs[k_min][0] + 1}–{pairs[k_min][1] + 1} "
-                         f"at {t_min:.0f} s)", fontsize=10)
-        ax.set_ylim(bottom=0)
-        ax.legend(loc="upper right", fontsize=8, ncol=2 if len(pairs) > 4 else 1, framealpha=0.85)
-    ax.set_xlim(data.t[0], data.t[-1])
-    ax.set_xlabel("time t [s]")
-    ax.set_ylabel("distance d_ij [m]")
-    ax.grid(alpha=0.3)
+    with np.errstate(all="ignore"):
+        dmin = np.where(np.all(np.isnan(d), axis=1), np.nan, np.nanmin(np.where(np.isnan(d), np.inf, d), axis=1))
+    if many:
+        ax.plot(data.t, dmin, color="black", lw=1.4, label=f"minimum over all {len(pairs)} pairs")
+        ax.plot([], [], color=cmap(0.5), lw=0.8, label="d_ij, each pair (thin lines)")
+    for sd in np.unique(np.round(safe, 9)):
+        ax.axhline(sd, color="red", ls="--", lw=1.3, label=f"safe distance r_i + r_j = {sd:g} m")
+    k_min = int(np.nanargmin(np.nanmin(np.where(np.isnan(d), np.inf, d), axis=0)))
+    t_min = data.t[int(np.nanargmin(np.where(np.isnan(d[:, k_min]), np.inf, d[:, k_min])))]
+    true_min = data.summary.get("min_pair_distance")
+    head = (f"minimum {true_min:.3f} m over every step (summary.json); " if true_min is not None else "")
+    ax.set_title(f"{data.name}: pairwise distances of airborne agents, sampled every {dt_log:g} s\n{head}"
+                 f"sampled minimum {np.nanmin(d):.3f} m (agents {pairs[k_min][0] + 1}–{pairs[k_min][1] + 1} "
+                 f"at {t_min:.0f} s)", fontsize=10)
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="upper right", fontsize=8, ncol=2 if len(pairs) > 4 else 1, framealpha=0.85)
     return _save(fig, data.dir / "distances.png")
 
 
@@ -396,12 +410,25 @@ def chosen_times(t: np.ndarray, k: int = 6) -> np.ndarray:
     return t[idx]
 
 
+def cross_section_index(data: RunData) -> int:
+    """The y index of the run's one cross-section plane: ``slices.npz``'s ``j`` when the run saved
+    snapshots, else the simulation's rule (the voxel layer that contains y = 0, the upper one when
+    y = 0 is a layer boundary), so ``cross_section.png``, ``sensing.png``, ``slices.npz`` and the
+    GIF show the same plane, named by its voxel centres' true y = origin + (j + 0.5) h."""
+    src = data.dir / "slices.npz"
+    if src.is_file():
+        with np.load(src) as z:
+            return int(z["j"])
+    j = np.floor((0.0 - data.origin[1]) / data.spacing[1])
+    return int(np.clip(j, 0, data.Q.shape[1] - 1))
+
+
 def sensing_slice(data: RunData, k_time: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Σ_i S_i over airborne agents at sample ``k_time`` on the voxel layer nearest y = 0: (x, z, S[x, z])."""
     from .reference import Pose, Sensor, sensing
 
     x, y, z = data.axes()
-    j = data.y0_index()
+    j = cross_section_index(data)
     X, Z = np.meshgrid(x, z, indexing="ij")
     pts = np.stack([X.ravel(), np.full(X.size, y[j]), Z.ravel()], axis=1)
     S = np.zeros(X.size)
@@ -430,7 +457,7 @@ def plot_sensing(data: RunData, times: np.ndarray | None = None) -> Path:
     aspect_h = (z[-1] - z[0]) / max(x[-1] - x[0], 1e-9)
     fig, axs = plt.subplots(nrows, ncols, figsize=(4.2 * ncols + 1, 4.2 * aspect_h * nrows + 1.2),
                             constrained_layout=True, squeeze=False, sharex=True, sharey=True)
-    yj = data.axes()[1][data.y0_index()]
+    yj = data.axes()[1][cross_section_index(data)]
     im = None
     for ax, k, (x, z, S) in zip(axs.flat, ks, slices):
         ext = (x[0] - data.spacing[0] / 2, x[-1] + data.spacing[0] / 2, z[0] - data.spacing[2] / 2,
@@ -461,7 +488,7 @@ def plot_sensing(data: RunData, times: np.ndarray | None = None) -> Path:
 def plot_cross_section(data: RunData) -> Path:
     """The final Q on the plane y = 0, colour scale 0..C* (cf. Fig. 20)."""
     x, y, z = data.axes()
-    j = data.y0_index()
+    j = cross_section_index(data)
     Qs = np.ma.masked_where(~data.mask[:, j, :], data.Q[:, j, :])
     aspect_h = (z[-1] - z[0]) / max(x[-1] - x[0], 1e-9)
     fig, ax = plt.subplots(figsize=(7.5, 7.5 * aspect_h * 0.85 + 1.2), constrained_layout=True)
