@@ -2,7 +2,8 @@
 
 ``RUN_DIR/report.html`` holds the scenario (the saved TOML), the summary's key figures, the
 deployment table laid out like the paper's Tables 2–3 (agent, nominal launch, true launch,
-landing per sortie), landings and strandings, the time per automaton mode, and every figure of
+landing per sortie), landings and strandings, the time per automaton mode, an interactive 3-D
+view (:mod:`taichi_cov.view3d`, plotly with plotly.js inlined), and every figure of
 :func:`taichi_cov.plots.plot_run` embedded as base64 PNG (plus ``agents.gif`` if the folder has
 one). Missing figures are drawn first. Nothing outside the file is referenced.
 """
@@ -129,6 +130,15 @@ def build_report(run_dir: str | Path) -> str:
              f'<p class="note">Results folder <code>{_e(d.resolve())}</code>. Agents are numbered from 1 as in the '
              "paper (summary.json counts from 0).</p>",
              "<h2>Summary</h2>", _table(["quantity", "value"], summary_rows(s), left=2)]
+    if (d / "coverage.npz").is_file():
+        from .view3d import view_html
+
+        parts += ["<h2>Interactive 3-D view</h2>",
+                  '<p class="note">Drag to rotate, scroll to zoom, click legend entries to show or hide them. Green: '
+                  "the final covered volume (Q ≥ C*; the partly covered voxels 0 &lt; Q &lt; C* are a second layer). "
+                  "The slider steps through the cross-section snapshots: each agent's trajectory up to that time, "
+                  "coloured by automaton mode, its position, and Q on the cross-section plane then.</p>",
+                  view_html(d)]
     if s.get("deployments"):
         parts += ["<h2>Deployments (cf. Tables 2–3)</h2>",
                   '<p class="note">Times in seconds. Nominal launch: the schedule\'s take-off (virtual deployment '
@@ -160,10 +170,11 @@ def build_report(run_dir: str | Path) -> str:
     if gif.is_file():
         parts.append(f"<figure>{_img(gif, 'image/gif')}<figcaption>Agents over time, top and side view "
                      "(taichi-cov animate).</figcaption></figure>")
-    parts.append('<p class="note">Fig. 20 of the paper shows the cross-section of Q at several times; a run saves '
-                 "only the final field (coverage.npz), so the cross-section above and any animation of it would "
-                 "need Q snapshots logged during the run. The sensing-quality panels are recomputed from the logged "
-                 "poses.</p>")
+    if (d / "slices.npz").is_file():
+        parts.append('<p class="note">Fig. 20 of the paper shows the cross-section of Q at several times: '
+                     "slices.npz holds it every snapshot_every seconds (the slider above, and "
+                     "<code>taichi-cov animate --cross-section</code>). The sensing-quality panels are recomputed "
+                     "from the logged poses.</p>")
     parts += ["<h2>Scenario</h2>", f"<pre>{_e(toml_text)}</pre>", "</body></html>"]
     return "\n".join(parts)
 

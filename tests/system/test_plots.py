@@ -56,12 +56,13 @@ def test_no_plots_skips_figures(tmp_path, arch):
 def test_report_embeds_every_figure_and_refuses_to_overwrite(run_dir, capsys):
     assert main(["report", str(run_dir)]) == 0
     html = (run_dir / "report.html").read_text()
-    imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
+    imgs = re.findall(r'<img alt="[^"]*" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
     assert len(imgs) == len(FIGURES)
     assert all(base64.b64decode(b)[:4] == b"\x89PNG" for b in imgs)
     assert "Deployments" in html and "nominal launch" in html and "true launch" in html
     assert 'name = "experiment"' in html.replace("&quot;", '"')  # the scenario TOML
-    assert "src=\"http" not in html and "href=" not in html  # self-contained
+    # self-contained: no tag loads anything from outside (the inlined plotly.js mentions URLs in its code)
+    assert not re.findall(r'<(?:script|link|img|iframe)\b[^>]*\b(?:src|href)="(?!data:)', html)
     capsys.readouterr()
     assert main(["report", str(run_dir)]) == 2
     assert "--force" in capsys.readouterr().err
