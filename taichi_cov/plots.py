@@ -546,7 +546,7 @@ def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, ma
         title.set_text(f"{data.name}: Q on the plane y = {_fmt_m(y0)} m, t = {t[k]:.0f} s "
                        f"({100 * covered:.1f} % of the slice at Q ≥ C*)")
 
-    return _write_gif(fig, draw, frames, path, fps)
+    return _write_gif(fig, draw, frames, path, fps, [im, dots, title])
 
 
 # --------------------------------------------------------------------------- entry points
@@ -570,21 +570,45 @@ def _frame_indices(n: int, max_frames: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n - 1, min(max_frames, n))).astype(int))
 
 
-def _write_gif(fig, draw, frames, path: Path, fps: int) -> Path:
-    """Draw ``frames`` one by one with ``draw(k)`` into a GIF at ``path`` and close the figure."""
-    from matplotlib.animation import PillowWriter
+def _write_gif(fig, draw, frames, path: Path, fps: int, moving: list, dpi: int = 70) -> Path:
+    """Draw ``frames`` one by one with ``draw(k)`` into a GIF at ``path`` and close the figure.
 
+    Blitted: everything but the ``moving`` artists (the ones ``draw`` changes) is rendered once,
+    each frame restores that background and draws only the moving artists, and the frames share
+    one 256-colour palette taken from the last frame, so a frame costs a few milliseconds instead
+    of a full figure draw and a GIF quantisation.
+    """
+    from PIL import Image
+
+    fig.set_dpi(dpi)
     draw(frames[-1])
     fig.canvas.draw()
     fig.set_layout_engine("none")  # freeze the layout: constrained layout per frame is slow
-    # the writer's own loop: FuncAnimation.save would draw every frame once more (draw_idle)
-    writer = PillowWriter(fps=fps)
-    with writer.saving(fig, str(path), dpi=70):
-        for k in frames:
-            draw(k)
-            writer.grab_frame()
+    for a in moving:
+        a.set_animated(True)
+    canvas = fig.canvas
+    canvas.draw()  # the background, without the moving artists
+    background = canvas.copy_from_bbox(fig.bbox)
+
+    def render(k) -> Image.Image:
+        draw(k)
+        canvas.restore_region(background)
+        for a in moving:
+            fig.draw_artist(a)
+        return Image.frombuffer("RGBA", canvas.get_width_height(), bytes(canvas.buffer_rgba()), "raw", "RGBA", 0, 1
+                                ).convert("RGB")
+
+    palette = render(frames[-1]).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+    images = [render(k).quantize(palette=palette, dither=Image.Dither.NONE) for k in frames]
     plt.close(fig)
-    return path
+    import io
+
+    from .results import atomic_write_bytes
+
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
 
 
 def animate_run(run_dir: str | Path, out: str | Path | None = None, max_frames: int = 150, fps: int = 10) -> Path:
@@ -635,6 +659,5 @@ def animate_run(run_dir: str | Path, out: str | Path | None = None, max_frames: 
                 dot.set_data(data.pos[k:k + 1, i, a], data.pos[k:k + 1, i, b])
                 dot.set_alpha(1.0 if data.airborne[k, i] else 0.25)
         title.set_text(f"{data.name}: t = {data.t[k]:.0f} s, {int(data.airborne[k].sum())} of {data.n} airborne")
-        return [x for row in artists for t_, d_, *_ in row for x in (t_, d_)] + [title]
-
-    return _write_gif(fig, draw, frames, path, fps)
+    moving = [x for row in artists for t_, d_, *_ in row for x in (t_, d_)] + [title]
+    return _write_gif(fig, draw, frames, path, fps, moving)
