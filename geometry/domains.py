@@ -331,8 +331,19 @@ class MeshDomain(Domain):
         object.__setattr__(self, "_scale", float(np.ptp(mesh.bounds, axis=0).max()))
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike) -> "MeshDomain":
-        """Load ``path`` with trimesh; ValueError naming the file if unreadable, empty or not closed."""
+    def from_file(cls, path: str | os.PathLike, scale: float | Sequence[float] = 1.0,
+                  offset: Sequence[float] = (0.0, 0.0, 0.0)) -> "MeshDomain":
+        """Load ``path`` with trimesh; ValueError naming the file if unreadable, empty or not closed.
+
+        Vertices are mapped to ``p * scale + offset`` (scale: one factor or one per axis, each > 0;
+        e.g. 0.001 for a file in millimetres), so the result is in metres in the project frame.
+        """
+        sc = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,)).copy()
+        off = np.asarray(offset, dtype=np.float64).reshape(3)
+        if not (np.all(np.isfinite(sc)) and np.all(sc > 0)):
+            raise ValueError(f"mesh scale must be one number or three numbers, each > 0, got {scale!r}")
+        if not np.all(np.isfinite(off)):
+            raise ValueError(f"mesh offset must be three finite numbers, got {offset!r}")
         name = str(path)
         if not Path(path).is_file():
             raise ValueError(f"cannot read mesh file {name!r}: no such file")
@@ -342,6 +353,8 @@ class MeshDomain(Domain):
             raise ValueError(f"cannot read mesh file {name!r}: {exc}") from exc
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ValueError(f"mesh file {name!r} contains no triangles")
+        if np.any(sc != 1.0) or np.any(off != 0.0):
+            mesh = trimesh.Trimesh(np.asarray(mesh.vertices) * sc + off, mesh.faces, process=False)
         return cls(mesh, name=name)
 
     def contains(self, points: np.ndarray) -> np.ndarray:

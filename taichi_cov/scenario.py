@@ -27,6 +27,11 @@ class DomainSpec:
     radius: float = 40.0  #: hemisphere radius R_D [m]
     size: tuple[float, float, float] = (2.55, 2.55, 2.3)  #: cuboid extents lx, ly, lz [m]
     path: str = ""  #: mesh file (STL/OBJ/PLY, watertight), relative to the scenario file
+    #: mesh only: file units to metres per axis (TOML: one number, three, or ``units = "mm" | "cm" | "m"``)
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: mesh only: added after scaling [m]
+    #: mesh only: the charging station in the scaled, offset mesh frame [m]; the mesh is translated so it is O
+    station: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -168,7 +173,8 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     """Build and validate a scenario from parsed TOML."""
     src = source
     _reject_unknown(src, "", data, _TOP_KEYS)
-    domain = _section(src, "domain", data.get("domain", {}), DomainSpec, vectors={"size": 3})
+    domain = _section(src, "domain", _domain_table(src, data.get("domain", {})), DomainSpec,
+                      vectors={"size": 3, "scale": 3, "offset": 3, "station": 3})
     grid = _table(src, "grid", data.get("grid", {}), {"spacing"})
     time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every", "snapshot_every"})
     cov = _table(src, "coverage", data.get("coverage", {}), {"c_star", "c1_units"})
@@ -220,6 +226,27 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     )
     validate(sc)
     return sc
+
+
+#: ``domain.units``: metres per file unit
+UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+
+
+def _domain_table(src: str, table: Any) -> Any:
+    """``domain.units`` and a scalar ``domain.scale`` as the three-number ``scale`` DomainSpec holds."""
+    if not isinstance(table, dict):
+        return table
+    t = dict(table)
+    if "units" in t:
+        units = t.pop("units")
+        if "scale" in t:
+            raise ScenarioError(src, "domain.units", units, "give domain.units or domain.scale, not both")
+        if units not in UNITS:
+            raise ScenarioError(src, "domain.units", units, f"must be one of {', '.join(map(repr, UNITS))}")
+        t["scale"] = [UNITS[units]] * 3
+    if "scale" in t and not isinstance(t["scale"], list):
+        t["scale"] = [t["scale"]] * 3  # one number: the same factor on every axis
+    return t
 
 
 def _agent_keys() -> set[str]:
@@ -310,8 +337,11 @@ def validate(sc: Scenario) -> None:
     elif d.kind == "cuboid":
         for k, v in enumerate(d.size):
             _check(v > 0, s, f"domain.size[{k}]", v, "must be > 0 m")
-    else:
+    else:  # only the mesh's own fields are checked: radius and size do not apply to it
         _check(bool(d.path), s, "domain.path", d.path, "must name a mesh file for kind = \"mesh\"")
+        for k, v in enumerate(d.scale):
+            _check(v > 0, s, f"domain.scale[{k}]" if len(set(d.scale)) > 1 else "domain.scale", v,
+                   "must be > 0 (metres per file unit: one number or three)")
     for k, h in enumerate(sc.spacing):
         _check(h > 0, s, f"grid.spacing[{k}]" if len(set(sc.spacing)) > 1 else "grid.spacing", h, "must be > 0 m")
     _check(sc.dt > 0, s, "time.dt", sc.dt, "must be > 0 s")
@@ -400,10 +430,20 @@ def team_size_check(sc: Scenario):
 
 
 def _validate_placement(sc: Scenario) -> None:
-    """Agents start inside the domain and not overlapping each other."""
-    from .domain import build_domain  # local import: geometry loads trimesh
+    """The station O lies in the domain (inside or on its floor); in the local protocol the agents
+    start inside the domain and do not overlap. The hybrid protocol starts every agent at O, so
+    its agents' ``position`` is not used and not checked."""
+    from .domain import STATION_TOLERANCE, build_domain, station_ok  # local import: geometry loads trimesh
 
     dom = build_domain(sc)
+    if sc.domain.kind == "mesh":
+        lo, hi = dom.bounds
+        st = np.asarray(sc.domain.station)
+        _check(station_ok(dom), sc.source, "domain.station", list(sc.domain.station),
+               f"must lie inside the mesh or on its floor (within {STATION_TOLERANCE:g} m); after scale and offset "
+               f"the mesh spans {np.round(lo + st, 4).tolist()} .. {np.round(hi + st, 4).tolist()} m")
+    if sc.protocol == "hybrid":
+        return
     pos = np.array([a.position for a in sc.agents], dtype=np.float64)
     inside = dom.contains(pos)
     for k, ok in enumerate(inside):
