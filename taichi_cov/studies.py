@@ -268,6 +268,34 @@ def _compare_one(scenario_path: str, name: str, t_final: float | None, out_dir: 
             "_t": ts["t"].tolist(), "_er": ts["error_reduction"].tolist()}
 
 
+def format_compare_table(rows: list[dict]) -> str:
+    """``compare``'s rows as a Markdown table with readable headers, times in s and percentages
+    (compare.csv keeps the raw keys and fractions)."""
+    def sec(v):
+        return "—" if v is None else f"{v:.0f} s"
+
+    def pct(v):
+        return "—" if v is None else f"{100 * v:.1f} %"
+
+    def num(v, f="{:.3f}"):
+        return "—" if v is None else f.format(v)
+
+    role = rows[0]["role"] if len({r["role"] for r in rows}) == 1 else "controller"
+    cols = [("controller", lambda r: r["controller"])]
+    cols += [(f"{k} % error reduction", lambda r, k=k: sec(r[f"t_error_reduction_{k / 100:g}"]))
+             for k in (50, 80, 90, 95)]
+    cols += [("final error reduction", lambda r: pct(r["error_reduction"])),
+             ("covered fraction", lambda r: pct(r["covered_fraction"])),
+             ("min pair distance [m]", lambda r: num(r["min_pair_distance"])),
+             ("collisions", lambda r: str(r["collisions"])), ("strandings", lambda r: str(r["strandings"])),
+             ("energy Γ", lambda r: num(r["energy_used"], "{:.2f}")),
+             (f"{role} ms/call", lambda r: num(r["mean_controller_ms"], "{:.2f}")),
+             ("MPC fallbacks", lambda r: "—" if r.get("mpc_fallbacks") is None else str(r["mpc_fallbacks"]))]
+    lines = ["| " + " | ".join(h for h, _ in cols) + " |", "|" + " --- |" * len(cols)]
+    lines += ["| " + " | ".join(f(r) for _, f in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
 def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_final: float | None = None,
                         force: bool = False) -> list[dict]:
     """Run the same scenario (same seed) once per controller; write compare.csv, compare.md, compare.png."""
@@ -287,12 +315,7 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
         w.writeheader()
         w.writerows(rows)
 
-    def fmt(v):
-        return "—" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
-
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
-    (out / "compare.md").write_text("\n".join(lines) + "\n")
+    (out / "compare.md").write_text(format_compare_table(rows) + "\n")
     import matplotlib
 
     matplotlib.use("Agg")

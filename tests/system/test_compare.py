@@ -20,7 +20,8 @@ def test_compare_writes_table_and_plot(tmp_path, capsys):
         assert r["role"] == "tracker" and r["collisions"] == "0" and r["strandings"] == "0"
         assert float(r["mean_controller_ms"]) > 0
     assert (out / "compare.png").stat().st_size > 0 and (out / "compare.md").is_file()
-    assert "mpc" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| mpc |" in printed and "final error reduction" in printed and "t_error_reduction" not in printed
 
 
 def test_controller_variant_replaces_the_right_role():
@@ -29,3 +30,17 @@ def test_controller_variant_replaces_the_right_role():
     assert controller_variant(base, "gradient").local_controller == "gradient"
     with pytest.raises(PluginError, match="not installed"):
         controller_variant(base, "no-such-law")
+
+
+def test_the_printed_comparison_has_readable_headers_times_and_percentages():
+    from taichi_cov.studies import format_compare_table
+
+    row = {"controller": "paper", "role": "tracker", "t_error_reduction_0.5": 1473.2, "t_error_reduction_0.8": None,
+           "t_error_reduction_0.9": None, "t_error_reduction_0.95": None, "error_reduction": 0.589,
+           "covered_fraction": 0.181, "min_pair_distance": 0.8114, "collisions": 0, "strandings": 0,
+           "energy_used": 9.921, "mean_controller_ms": 0.0912, "mpc_fallbacks": None}
+    lines = format_compare_table([row]).splitlines()
+    assert lines[0] == ("| controller | 50 % error reduction | 80 % error reduction | 90 % error reduction "
+                        "| 95 % error reduction | final error reduction | covered fraction | min pair distance [m] "
+                        "| collisions | strandings | energy Γ | tracker ms/call | MPC fallbacks |")
+    assert lines[2] == "| paper | 1473 s | — | — | — | 58.9 % | 18.1 % | 0.811 | 0 | 0 | 9.92 | 0.09 | — |"
