@@ -134,3 +134,73 @@ def test_point_cloud_has_as_many_points_as_covered_voxels(run_dir):
         assert isinstance(loaded, trimesh.PointCloud) and len(loaded.vertices) == n_covered
     else:  # a 60 s run may cover no voxel fully: a valid empty PLY
         assert b"element vertex 0" in (run_dir / "covered_points.ply").read_bytes()
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory, arch):
+    out = tmp_path_factory.mktemp("plots") / "demo"
+    assert main(["run", "demo", "--out", str(out), "--t-final", "60", "--no-progress"]) == 0
+    return out
+
+
+def _figures_drawn(monkeypatch):
+    """Record every figure plots.py saves (its axes stay readable after the file is written)."""
+    import taichi_cov.plots as P
+
+    drawn = {}
+
+    def keep(fig, path):
+        drawn[path.name] = fig
+        fig.savefig(path, dpi=40)
+        return path
+
+    monkeypatch.setattr(P, "_save", keep)
+    monkeypatch.setattr(P.plt, "close", lambda *a, **k: None)
+    return drawn
+
+
+def test_distances_without_two_agents_airborne_says_so_and_has_no_pair_legend(run_dir, monkeypatch):
+    from taichi_cov.plots import RunData, plot_distances
+
+    data = RunData(run_dir)
+    assert data.airborne.sum(axis=1).max() < 2  # experiment, 60 s: only the first agent has taken off
+    drawn = _figures_drawn(monkeypatch)
+    plot_distances(data)
+    ax = drawn["distances.png"].axes[0]
+    assert ax.get_legend() is None and not ax.get_lines()
+    assert [t.get_text() for t in ax.texts] == ["never two agents airborne at once: no distances to show"]
+
+
+def test_distances_title_gives_the_every_step_minimum_and_says_the_lines_are_sampled(demo_dir, monkeypatch):
+    import json
+
+    from taichi_cov.plots import RunData, plot_distances
+
+    s = json.loads((demo_dir / "summary.json").read_text())
+    drawn = _figures_drawn(monkeypatch)
+    plot_distances(RunData(demo_dir))
+    title = drawn["distances.png"].axes[0].get_title()
+    assert f"minimum {s['min_pair_distance']:.3f} m over every step" in title
+    assert "sampled every 1 s" in title
+
+
+def test_one_cross_section_plane_named_by_its_true_y_everywhere(demo_dir, monkeypatch):
+    from taichi_cov.plots import RunData, cross_section_index, plot_cross_section, plot_sensing
+
+    z = np.load(demo_dir / "slices.npz")
+    data = RunData(demo_dir)
+    j = int(z["j"])
+    # the demo's 1 m grid has a layer boundary at y = 0: the plane is the layer above it, as the simulation keeps
+    assert float(z["y"]) == pytest.approx(data.origin[1] + (j + 0.5) * data.spacing[1]) == pytest.approx(0.5)
+    assert cross_section_index(data) == j
+    assert np.allclose(z["Q"][-1], data.Q[:, j, :], atol=1e-4)  # the last snapshot is the final field's plane
+    drawn = _figures_drawn(monkeypatch)
+    plot_cross_section(data)
+    plot_sensing(data)
+    assert "plane y = 0.5 m" in drawn["cross_section.png"].axes[0].get_title()
+    assert "plane y = 0.5 m" in drawn["sensing.png"]._suptitle.get_text()
+    (demo_dir / "slices.npz").rename(demo_dir / "slices.bak")
+    try:  # without snapshots the same rule picks the same layer
+        assert cross_section_index(RunData(demo_dir)) == j
+    finally:
+        (demo_dir / "slices.bak").rename(demo_dir / "slices.npz")
