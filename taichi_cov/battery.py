@@ -383,8 +383,9 @@ class Battery:
         return self.cutoff_time - np.asarray(t, dtype=np.float64)
 
 
-def battery_curve(sc) -> "LipoCurve | TraceCurve":
-    """The scenario's discharge curve (parametric LiPo or a CSV trace); a bad trace is a ScenarioError."""
+
+def battery_curve(sc) -> DischargeCurve:
+    """The scenario's discharge curve: the parametric LiPo or a CSV trace (relative to the scenario file)."""
     b = sc.battery
     if b.curve == "lipo":
         return LipoCurve(v0=b.v0, v_cutoff=b.v_cutoff)

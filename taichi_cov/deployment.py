@@ -116,19 +116,19 @@ def active_sortie(schedule: Sequence[Sortie], agent: int, t: float) -> Sortie | 
     return None
 
 
-def lifespans_by_agent(sc) -> list[list[float]]:
-    """Each agent's battery lifespans in order of use (its own, or the scenario default)."""
+def agent_lifespans(sc) -> list[list[float]]:
+    """Each agent's battery lifespans: its own ``lifespans`` or the scenario's."""
     return [list(a.lifespans or sc.battery.lifespans) for a in sc.agents]
 
 
 def schedule_for(sc, t_end: float) -> list[Sortie]:
-    """Sorties until ``t_end``.
+    """The scenario's sorties until ``t_end``.
 
     "theorem3": take-off = virtual point + T_w (Remark 3), the whole schedule shifted so the first
     take-off is at t = 0 (a shift keeps Theorem 3's cutoff spacing). "virtual": take-off at the
     virtual points (as the paper's trials did, Tables 2–3); a landing may then overlap a take-off.
     """
-    sorties = deployment_schedule(lifespans_by_agent(sc), sc.battery.t_star, t_end + sc.battery.t_star)
+    sorties = deployment_schedule(agent_lifespans(sc), sc.battery.t_star, t_end + sc.battery.t_star)
     if sc.battery.schedule == "virtual":
         sorties = [replace(s, takeoff=s.nominal, cutoff=s.nominal + s.lifespan) for s in sorties]
     else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import weakref
+from dataclasses import replace
 
 import numpy as np
 
@@ -19,9 +20,10 @@ from geometry.subwaypoints import sub_waypoints
 
 from . import kernels as K
 from .automaton import Guards, GuardInput, Mode, Watchdog, next_mode, scan_counters_after
-from .battery import Battery, battery_curve
+from .battery import Battery, LipoCurve, TraceCurve
 from .control import TrackerView
-from .deployment import schedule_for
+from .deployment import deployment_schedule
+from .errors import ScenarioError
 from .kinematics import wrap_angle
 from .partition import partition
 from .plugins import build as build_plugin
@@ -29,6 +31,43 @@ from .reference import Sensor
 from .waypoints import actuation_increments, arrival_yaw, choose_waypoint
 
 N_MODES = 6
+
+
+def battery_curve(sc):
+    """The scenario's discharge curve (parametric LiPo or a CSV trace)."""
+    b = sc.battery
+    if b.curve == "lipo":
+        return LipoCurve(v0=b.v0, v_cutoff=b.v_cutoff)
+    from pathlib import Path
+
+    path = Path(b.curve)
+    if not path.is_absolute():
+        path = Path(sc.base_dir) / path
+    try:
+        return TraceCurve.from_csv(path, v_cutoff=b.v_cutoff)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(sc.source, "battery.curve", b.curve, f"must be 'lipo' or a valid CSV trace: {exc}") from None
+
+
+def lifespans_by_agent(sc) -> list[list[float]]:
+    return [list(a.lifespans or sc.battery.lifespans) for a in sc.agents]
+
+
+def schedule_for(sc, t_end: float):
+    """Sorties until ``t_end``.
+
+    "theorem3": take-off = virtual point + T_w (Remark 3), the whole schedule shifted so the first
+    take-off is at t = 0 (a shift keeps Theorem 3's cutoff spacing). "virtual": take-off at the
+    virtual points (as the paper's trials did, Tables 2–3); a landing may then overlap a take-off.
+    """
+    sorties = deployment_schedule(lifespans_by_agent(sc), sc.battery.t_star, t_end + sc.battery.t_star)
+    if sc.battery.schedule == "virtual":
+        sorties = [replace(s, takeoff=s.nominal, cutoff=s.nominal + s.lifespan) for s in sorties]
+    else:
+        shift = min(s.takeoff for s in sorties)
+        sorties = [replace(s, nominal=s.nominal - shift, takeoff=s.takeoff - shift, cutoff=s.cutoff - shift)
+                   for s in sorties]
+    return [s for s in sorties if s.takeoff < t_end]
 
 
 class HybridSupervisor:
