@@ -2,14 +2,19 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 import traceback
+import warnings
 from pathlib import Path
 
 from .arch import ARCHS
 from .errors import TaichiCovError
 
 CHECKPOINT = "checkpoint.pkl"
+DESCRIPTION = ("Simulate battery-limited quadrotor teams covering a 3-D volume (Bentz, Hoang & Panagou). "
+               "Start with: taichi-cov run demo")
 
 
 def _positive_float(name: str):
@@ -34,10 +39,30 @@ def _seed(s: str) -> int:
     return v
 
 
+def _common(defaults: bool) -> argparse.ArgumentParser:
+    """``--debug`` and ``--verbose``, accepted before and after the subcommand.
+
+    The subcommands' copies default to SUPPRESS so they do not reset a flag given before them.
+    """
+    c = argparse.ArgumentParser(add_help=False)
+    kw = {} if defaults else {"default": argparse.SUPPRESS}
+    c.add_argument("--debug", action="store_true", help="show tracebacks for errors (implies --verbose)", **kw)
+    c.add_argument("--verbose", action="store_true", help="show Taichi's banner and log, and Python warnings", **kw)
+    return c
+
+
+class _SubParsers(argparse._SubParsersAction):
+    """Every subcommand parser gets the common flags."""
+
+    def add_parser(self, name, **kwargs):  # noqa: ANN001, ANN201 - argparse's signature
+        kwargs.setdefault("parents", [_common(defaults=False)])
+        return super().add_parser(name, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="taichi-cov", description=__doc__)
-    p.add_argument("--debug", action="store_true", help="show tracebacks for errors")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = argparse.ArgumentParser(prog="taichi-cov", description=DESCRIPTION, parents=[_common(defaults=True)])
+    p.register("action", "parsers", _SubParsers)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="run a scenario and write a results folder")
     r.add_argument("scenario", help="built-in scenario name or path to a .toml file")
@@ -76,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "times its seeds, in local processes or as Ray tasks, gathered into one table")
     sw.add_argument("sweep", help="sweep TOML (scenario, seeds, t_final, arch, workers, cpus_per_task, [parameters])")
     sw.add_argument("--backend", default="local", choices=["local", "ray"],
-                    help="local: `workers` processes on this machine (default); ray: one Ray task per run")
+                    help="local: the sweep file's workers processes on this machine (default); ray: one Ray task per run")
     sw.add_argument("--address", default=None,
                     help="Ray cluster address for ray.init(address=...); default: start a local Ray")
     sw.add_argument("--out", default=None, help="sweep folder (default runs/<sweep file name>); "
@@ -159,7 +184,7 @@ def _cmd_run(args) -> int:
 def _drive(sim, out: Path, args) -> int:
     """Run to the scenario's t_final with checkpoints; write results (partial ones on Ctrl-C)."""
     sc = sim.scenario
-    print(f"taichi-cov: {sc.name}: {sc.n_agents} agents, {sim.n_domain} domain voxels {sim.grid.shape}, "
+    print(f"taichi-cov: {sc.name}: {_count(sc.n_agents, 'agent')}, {sim.n_domain} domain voxels {sim.grid.shape}, "
           f"arch = {sim.arch}, t = {sim.time:g} -> {sc.t_final:g} s", file=sys.stderr)
     progress = None
     bar = None
@@ -196,9 +221,40 @@ def _drive(sim, out: Path, args) -> int:
         print(f"taichi-cov: interrupted at t = {sim.time:g} s; partial results (complete: false) and a checkpoint "
               f"are in {out}; continue with `taichi-cov resume {out}`", file=sys.stderr)
         return 130
-    print(f"taichi-cov: wrote {out}: covered {s['covered_fraction']:.1%}, error reduction "
-          f"{s['error_reduction']:.1%}, collisions {s['collisions']}, {s['wall_seconds']:.1f} s wall", file=sys.stderr)
+    print(run_summary_text(s, out, plots=not args.no_plots))
     return 0
+
+
+def _count(n: int, noun: str) -> str:
+    """'1 agent', '3 agents'."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def run_summary_text(s: dict, out: Path, plots: bool = True) -> str:
+    """The few lines ``run`` prints at the end: headline figures of ``summary.json`` and where the files are."""
+    def pct(v) -> str:
+        return "—" if v is None else f"{100 * v:.1f} %"
+
+    def when(key: str, thr: str) -> str:
+        v = s.get("time_to", {}).get(key, {}).get(thr)
+        return f"{float(thr):.0%} not reached" if v is None else f"{float(thr):.0%} at {v:.0f} s"
+
+    mpd = s.get("min_pair_distance")
+    dist = ("never two agents airborne at once" if mpd is None
+            else f"{mpd:.3f} m (safe distance {s['safe_distance']:g} m)")
+    lines = [
+        f"{s.get('scenario', '')}: {s.get('sim_seconds', 0):.0f} s simulated in {s.get('wall_seconds', 0):.1f} s "
+        f"of wall time, {_count(int(s.get('n_agents', 0)), 'agent')}",
+        f"  error reduction   {pct(s.get('error_reduction'))}  ({when('error_reduction', '0.5')}, "
+        f"{when('error_reduction', '0.9')})",
+        f"  covered (Q >= C*) {pct(s.get('covered_fraction'))}  ({when('covered_fraction', '0.5')}, "
+        f"{when('covered_fraction', '0.9')})",
+        f"  safety            {_count(int(s.get('collisions', 0)), 'collision')}, "
+        f"{_count(len(s.get('strandings', [])), 'stranding')}, minimum pair distance {dist}",
+        f"  results in {out}/ (summary.json, timeseries.csv" + (", *.png figures" if plots else "") + "); "
+        f"next: taichi-cov report {out}",
+    ]
+    return "\n".join(lines)
 
 
 def _cmd_resume(args) -> int:
@@ -294,15 +350,18 @@ def _cmd_scenarios(args) -> int:
 
     for name in builtin_names():
         sc = load_scenario(name)
-        print(f"{name:16s} {sc.n_agents:3d} agents  {sc.domain.kind:10s} {sc.description}")
+        print(f"{name:16s} {_count(sc.n_agents, 'agent'):>9s}  {sc.domain.kind:10s} {sc.description}")
     return 0
 
 
 def _cmd_controllers(args) -> int:
     from .plugins import available
 
+    rows = []
     for info in available():
-        print(f"{info.name:20s} role={info.role!s:8s} package={info.package:14s} {info.target}")
+        role, _, why = str(info.role).partition(": ")  # a plug-in that fails to load: "broken: <error>"
+        rows.append((info.name, role, info.package, info.target + (f"  ({why})" if why else "")))
+    print(_aligned(("name", "role", "package", "entry point"), rows))
     return 0
 
 
@@ -328,6 +387,13 @@ def _has_batch(name: str) -> bool:
     from .plugins import load
 
     return callable(getattr(load(name), "command_batch", None))
+
+
+def _aligned(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
+    """A plain-text table: columns padded to their widest cell, the last one left free."""
+    widths = [max(len(r[k]) for r in [header, *rows]) for k in range(len(header) - 1)]
+    lines = ["  ".join([c.ljust(w) for c, w in zip(r[:-1], widths)] + [r[-1]]).rstrip() for r in [header, *rows]]
+    return "\n".join(lines)
 
 
 def _cmd_plot(args) -> int:
@@ -381,12 +447,21 @@ def _cmd_animate(args) -> int:
     return 0
 
 
+#: mesh formats trimesh writes for a solid (its "xyz", "dict", ... are for point clouds or Python)
+MESH_FORMATS = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf", ".dae")
+
+
 def _cmd_export(args) -> int:
     from .domain import build_domain
     from .scenario import load_scenario
 
+    path = Path(args.path)
+    if path.suffix.lower() not in MESH_FORMATS:
+        raise TaichiCovError(f"{path}: the file name must end in one of {', '.join(MESH_FORMATS)}")
+    if path.exists() and not args.force:
+        raise FileExistsError(f"{path}: exists (use --force to overwrite)")
     dom = build_domain(load_scenario(args.scenario))
-    dom.export(args.path, overwrite=args.force)
+    dom.export(path, overwrite=args.force)
     print(args.path)
     return 0
 
@@ -397,17 +472,45 @@ COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compar
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; errors are one line on stderr and exit status 2 (``--debug``: with a traceback)."""
     args = build_parser().parse_args(argv)
-    try:
-        return COMMANDS[args.command](args)
-    except (TaichiCovError, FileExistsError) as exc:
-        if args.debug:
-            traceback.print_exc()
-        print(f"taichi-cov: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("taichi-cov: interrupted", file=sys.stderr)
-        return 130
+    verbose = args.verbose or args.debug
+    log = logging.getLogger("taichi_cov")
+    if verbose:
+        os.environ["ENABLE_TAICHI_HEADER_PRINT"] = "1"  # read at `import taichi`, which comes later
+        if not log.handlers:
+            h = logging.StreamHandler(sys.stderr)
+            h.setFormatter(logging.Formatter("%(message)s"))
+            log.addHandler(h)
+        log.setLevel(logging.DEBUG if args.debug else logging.INFO)
+    with warnings.catch_warnings():
+        if not verbose:
+            warnings.simplefilter("ignore")
+        try:
+            return COMMANDS[args.command](args)
+        except KeyboardInterrupt:
+            print("taichi-cov: interrupted", file=sys.stderr)
+            return 130
+        except (TaichiCovError, OSError, ValueError) as exc:
+            if args.debug:
+                traceback.print_exc()
+            print(f"taichi-cov: error: {_one_line(exc)}", file=sys.stderr)
+            return 2
+        except Exception as exc:  # noqa: BLE001 - a bug: still one line, the traceback with --debug
+            if args.debug:
+                traceback.print_exc()
+            print(f"taichi-cov: internal error: {type(exc).__name__}: {_one_line(exc)} "
+                  "(run with --debug for the traceback)", file=sys.stderr)
+            return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (OSError: 'file: reason')."""
+    if isinstance(exc, OSError) and exc.filename and not isinstance(exc, FileExistsError):
+        msg = f"{exc.filename}: {exc.strerror or exc}"
+    else:
+        msg = str(exc) or type(exc).__name__
+    return " ".join(msg.split())
 
 
 if __name__ == "__main__":
