@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ck = sub.add_parser("check-controller", help="check a controller plug-in on generated views "
                         "(taichi_cov.check_controller); exit 1 listing every problem")
-    ck.add_argument("name", help="entry-point name of the plug-in (see `taichi-cov controllers`)")
+    ck.add_argument("name", help="entry-point name of the plug-in (see: taichi-cov controllers)")
     ck.add_argument("--role", default=None, choices=["local", "tracker"], help="the role it must fill "
                     "(default: the one it declares)")
     ck.add_argument("--scenario", default=None,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import operator
 import pickle
 import time as _time
 from pathlib import Path
@@ -380,16 +381,15 @@ class Simulation:
     def _batch_groups(self, role: str, names: list, plugins: list) -> "tuple[np.ndarray, list]":
         """Per agent, the index of its ``command_batch`` group (−1: no batch entry point); recomputed only
         when the plug-in instances change (their settings are compared by repr, which is slow)."""
-        ident = tuple(map(id, plugins))
-        cached = self._group_cache.get(role)
-        if cached is not None and cached[0] == ident:
+        cached = self._group_cache.get(role)  # holds the instances: their ids cannot be reused meanwhile
+        if cached is not None and len(cached[0]) == len(plugins) and all(map(operator.is_, cached[0], plugins)):
             return cached[1], cached[2]
         keys: dict[tuple, int] = {}
         gid = np.full(len(plugins), -1, dtype=np.int64)
         for i, plug in enumerate(plugins):
             if hasattr(plug, "command_batch"):
                 gid[i] = keys.setdefault((names[i], type(plug), _settings_key(plug)), len(keys))
-        self._group_cache[role] = (ident, gid, list(keys))
+        self._group_cache[role] = (tuple(plugins), gid, list(keys))
         return gid, list(keys)
 
     def call_controller(self, role: str, name: str, controller, view) -> np.ndarray:
