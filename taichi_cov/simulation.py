@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import copy
 import math
-import pickle
 import time as _time
 from pathlib import Path
 from dataclasses import dataclass
@@ -27,7 +26,6 @@ from .results import RunResult, TimeSeries
 from .scenario import Scenario
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
-CHECKPOINT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -447,22 +445,20 @@ class Simulation:
             self.supervisor.before_kernel_partition_only()
 
     def checkpoint(self, path: str | Path) -> Path:
-        """Write the state atomically (temp file, fsync, rename)."""
-        from .results import atomic_write_bytes
+        """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`."""
+        from .checkpoint import scenario_digest, write_checkpoint
 
-        path = Path(path)
-        payload = {"version": CHECKPOINT_VERSION, "scenario_name": self.scenario.name, "state": self.state()}
-        atomic_write_bytes(path, pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))
-        return path
+        return write_checkpoint(path, self.state(), scenario_digest(self.scenario))
 
     def restore(self, path: str | Path) -> None:
-        """Continue from a checkpoint written by :meth:`checkpoint`."""
-        with open(path, "rb") as fh:
-            payload = pickle.load(fh)
-        if payload.get("version") != CHECKPOINT_VERSION:
-            raise SimulationError(f"{path}: checkpoint version {payload.get('version')!r} is not "
-                                  f"{CHECKPOINT_VERSION} (written by another taichi-cov version)")
-        self.set_state(payload["state"])
+        """Continue from a checkpoint written by :meth:`checkpoint` for this scenario (else CheckpointError)."""
+        from .checkpoint import CheckpointError, read_checkpoint, scenario_digest
+
+        st = read_checkpoint(path, scenario_digest(self.scenario))
+        try:
+            self.set_state(st)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            raise CheckpointError(f"{path}: the state does not fit this simulation: {type(exc).__name__}: {exc}") from None
 
     # ------------------------------------------------------------------ results
     @property

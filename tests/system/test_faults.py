@@ -138,7 +138,7 @@ def test_a_local_law_that_raises_propagates_unchanged(arch, protocol, tmp_path, 
         return real(self, view)
 
     monkeypatch.setattr(cls, "command", exploding)
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     with pytest.raises(RuntimeError, match=r"plug-in exploded \(injected\)") as err:
         sim.run(checkpoint_path=ck, checkpoint_every=1.0)
     frames = [f.name for f in traceback.extract_tb(err.value.__traceback__)]
@@ -463,7 +463,7 @@ def test_resave_refused_keeps_the_previous_complete_files(small_result, tmp_path
 def test_checkpoint_refused_keeps_the_previous_checkpoint(arch, tmp_path, monkeypatch):
     sim = open_sim(scenario("hybrid"), arch=arch)
     sim.step(20)
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     sim.checkpoint(ck)
     good = ck.read_bytes()
     sim.step(20)
@@ -512,7 +512,7 @@ def test_a_nan_mid_run_keeps_the_last_good_checkpoint(arch, tmp_path):
             sim.pos[int(np.flatnonzero(sim.airborne)[0])] = np.nan
 
     sim._move = poisoned
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     with pytest.raises(SimulationError, match="at step 58"):
         sim.run(checkpoint_path=ck, checkpoint_every=2.0)
     good = open_sim(sim.scenario, arch=arch)
@@ -526,7 +526,7 @@ def _checkpoint_round_trip(sc, k: int, arch, tmp_path):
     """Run a to step 2k with a checkpoint at k; restore it into a fresh b and step b to 2k."""
     a = open_sim(sc, arch=arch)
     a.step(k)
-    ck = a.checkpoint(tmp_path / "ck.pkl")
+    ck = a.checkpoint(tmp_path / "ck.npz")
     a.step(k)
     b = open_sim(sc, arch=arch)
     b.restore(ck)
@@ -559,11 +559,25 @@ def test_checkpoint_round_trip_with_the_mpc_tracker(arch, tmp_path):
     assert comparable(a.summary()) == comparable(b.summary())
 
 
-def test_a_checkpoint_of_another_version_is_refused(warm, tmp_path):
+def test_a_checkpoint_of_another_scenario_is_refused(warm, tmp_path):
+    from taichi_cov.checkpoint import CheckpointError
+
+    sim = warm("local")
+    other = Simulation(scenario("local", seed=sim.scenario.seed + 1))
+    ck = other.checkpoint(tmp_path / "other.npz")
+    other.close()
+    with pytest.raises(CheckpointError, match="another scenario or grid"):
+        sim.restore(ck)
+    assert sim.steps == 30  # untouched
+
+
+def test_an_old_pickle_checkpoint_is_refused_unread(warm, tmp_path):
+    from taichi_cov.checkpoint import CheckpointError
+
     sim = warm("local")
     p = tmp_path / "old.pkl"
-    p.write_bytes(pickle.dumps({"version": 0, "state": {}}))
-    with pytest.raises(SimulationError, match="checkpoint version 0"):
+    p.write_bytes(pickle.dumps({"version": 1, "state": {}}))
+    with pytest.raises(CheckpointError, match="pickle file"):
         sim.restore(p)
 
 
@@ -582,7 +596,7 @@ def test_ctrl_c_inside_a_step_checkpoints_a_resumable_state(arch, tmp_path, monk
         return real(self, view)
 
     monkeypatch.setattr(cls, "command", interrupted)
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     with pytest.raises(KeyboardInterrupt):
         sim.run(checkpoint_path=ck, checkpoint_every=5.0)
     monkeypatch.undo()
