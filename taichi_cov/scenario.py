@@ -418,55 +418,86 @@ def _validate_placement(sc: Scenario) -> None:
                        f"overlaps agents[{i}]: distance {dist:.3g} m must exceed r_i + r_j = {dmin:.3g} m")
 
 
-def to_toml(sc: Scenario) -> str:
-    """The resolved scenario as TOML (angles back in degrees), loadable by :func:`load_scenario`."""
-    val = _toml_value
+def _degrees(rad: float) -> float:
+    """``rad`` in degrees, chosen so that ``math.radians`` of it gives ``rad`` back bitwise where any float does.
 
-    lines = [f"name = {val(sc.name)}", f"description = {val(sc.description)}", f"seed = {sc.seed}",
-             f"protocol = {val(sc.protocol)}", f"dtype = {val(sc.dtype)}", ""]
-    dom = {f.name: getattr(sc.domain, f.name) for f in fields(DomainSpec)}
-    if dom["path"] and not Path(dom["path"]).is_absolute():
-        dom["path"] = str((Path(sc.base_dir) / dom["path"]).resolve())
-    lines += ["[domain]"] + [f"{k} = {val(v)}" for k, v in dom.items()] + [""]
-    lines += ["[grid]", f"spacing = {val(list(sc.spacing))}", ""]
-    lines += ["[time]", f"dt = {val(sc.dt)}", f"t_final = {val(sc.t_final)}", f"log_every = {val(sc.log_every)}",
-              f"snapshot_every = {val(sc.snapshot_every)}", ""]
-    lines += ["[coverage]", f"c_star = {val(sc.c_star)}", f"c1_units = {val(sc.c1_units)}", ""]
-    lines += ["[controllers]", f"local = {val(sc.local_controller)}", f"tracker = {val(sc.tracker)}", ""]
-    for plugin, table in sc.plugin_settings.items():
-        lines += [f"[settings.{plugin}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items()] + [""]
+    The 12-significant-digit rounding is preferred (60° is written ``60.0``, not 59.99999999999999),
+    then the plain conversion and its neighbours a few ulps away; if none converts back exactly
+    (degrees -> radians is not onto), the plain conversion is kept (at most an ulp or two off).
+    """
+    deg = math.degrees(rad)
+    candidates = [float(f"{deg:.12g}"), deg]
+    up = down = deg
+    for _ in range(4):
+        up, down = math.nextafter(up, math.inf), math.nextafter(down, -math.inf)
+        candidates += [up, down]
+    for c in candidates:
+        if math.radians(c) == rad:
+            return c
+    return deg
+
+
+def to_toml(sc: Scenario) -> str:
+    """The resolved scenario as TOML (angles back in degrees), loadable by :func:`load_scenario`.
+
+    Written with ``tomli-w``, so any name or description (newlines, quotes, control characters,
+    unicode) is escaped correctly. Fields that the domain kind does not use are left out.
+    """
+    import tomli_w
+
+    doc: dict[str, Any] = {"name": sc.name, "description": sc.description, "seed": sc.seed,
+                           "protocol": sc.protocol, "dtype": sc.dtype}
+    d = sc.domain
+    if d.kind == "hemisphere":
+        doc["domain"] = {"kind": d.kind, "radius": d.radius}
+    elif d.kind == "cuboid":
+        doc["domain"] = {"kind": d.kind, "size": list(d.size)}
+    else:
+        path = d.path if Path(d.path).is_absolute() else str((Path(sc.base_dir) / d.path).resolve())
+        doc["domain"] = {"kind": d.kind, "path": path}
+    doc["grid"] = {"spacing": list(sc.spacing)}
+    doc["time"] = {"dt": sc.dt, "t_final": sc.t_final, "log_every": sc.log_every, "snapshot_every": sc.snapshot_every}
+    doc["coverage"] = {"c_star": sc.c_star, "c1_units": sc.c1_units}
+    doc["controllers"] = {"local": sc.local_controller, "tracker": sc.tracker}
+    if sc.plugin_settings:
+        doc["settings"] = {name: dict(table) for name, table in sc.plugin_settings.items()}
     bat = {f.name: getattr(sc.battery, f.name) for f in fields(BatterySpec)}
     if bat["curve"] != "lipo" and not Path(bat["curve"]).is_absolute():
         bat["curve"] = str((Path(sc.base_dir) / bat["curve"]).resolve())
-    for title, obj in (("battery", None), ("automaton", sc.automaton), ("global", sc.global_mode)):
-        items = bat if obj is None else {f.name: getattr(obj, f.name) for f in fields(obj)}
-        lines += [f"[{title}]"] + [f"{k} = {val(v)}" for k, v in items.items()] + [""]
+    doc["battery"] = _plain(bat)
+    doc["automaton"] = _plain({f.name: getattr(sc.automaton, f.name) for f in fields(AutomatonSpec)})
+    doc["global"] = _plain({f.name: getattr(sc.global_mode, f.name) for f in fields(GlobalSpec)})
+    agents = []
     for a in sc.agents:
-        lines.append("[[agents]]")
+        row: dict[str, Any] = {}
         for f in fields(AgentSpec):
             v = getattr(a, f.name)
             if f.name == "yaw":
-                lines.append(f"yaw_deg = {val(math.degrees(v))}")
+                row["yaw_deg"] = _degrees(v)
             elif f.name == "half_angle":
-                lines.append(f"half_angle_deg = {val(math.degrees(v))}")
+                row["half_angle_deg"] = _degrees(v)
             elif f.name in ("lifespans", "controller", "tracker") and not v:
                 continue
             else:
-                lines.append(f"{f.name} = {val(v)}")
-        lines.append("")
-    return "\n".join(lines)
+                row[f.name] = list(v) if isinstance(v, tuple) else v
+        agents.append(row)
+    doc["agents"] = agents
+    return tomli_w.dumps(doc)
+
+
+def _plain(table: dict) -> dict:
+    """Tuples as lists (TOML arrays)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in table.items()}
 
 
 def _toml_value(v: Any) -> str:
-    """A TOML literal for plug-in settings (numbers, strings, booleans, lists, inline tables)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    """One TOML literal (numbers, strings, booleans, arrays, inline tables), escaped by ``tomli-w``."""
+    import tomli_w
+
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {v!r} as TOML")
+        return "{ " + ", ".join(f"{_toml_value(str(k))} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, (list, tuple)) and any(isinstance(x, dict) for x in v):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if not isinstance(v, (bool, int, float, str, list, tuple)):
+        raise TypeError(f"cannot write {v!r} as TOML")
+    return tomli_w.dumps({"v": list(v) if isinstance(v, tuple) else v}).strip()[len("v = "):]
