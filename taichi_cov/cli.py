@@ -8,7 +8,10 @@ from pathlib import Path
 
 from .errors import TaichiCovError
 
-CHECKPOINT = "checkpoint.pkl"
+CHECKPOINT = "checkpoint.npz"
+OLD_CHECKPOINT = "checkpoint.pkl"  #: the pickle format of taichi-cov 0.1, refused (it can run code)
+_UNITS = {"": 1, "b": 1, "k": 1024, "kb": 1000, "kib": 1024, "m": 1024 ** 2, "mb": 1000 ** 2, "mib": 1024 ** 2,
+          "g": 1024 ** 3, "gb": 1000 ** 3, "gib": 1024 ** 3, "t": 1024 ** 4, "tb": 1000 ** 4, "tib": 1024 ** 4}
 
 
 def _positive_float(name: str):
@@ -21,6 +24,27 @@ def _positive_float(name: str):
             raise argparse.ArgumentTypeError(f"{name} = {s!r}: must be a finite number > 0")
         return v
     return conv
+
+
+def _threads(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--threads = {s!r}: must be an integer >= 1") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"--threads = {s!r}: must be an integer >= 1")
+    return v
+
+
+def _memory(s: str) -> float:
+    """``2GiB``, ``512MB``, ``1.5G``, ``100000000`` (bytes): binary units for K/M/G/T and KiB..., decimal for KB..."""
+    import re
+
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([A-Za-z]*)\s*", s)
+    unit = m.group(2).lower() if m else None
+    if m is None or unit not in _UNITS or not float(m.group(1)) > 0:
+        raise argparse.ArgumentTypeError(f"--max-memory = {s!r}: must be a size > 0 such as 2GiB, 512MB or 1.5G")
+    return float(m.group(1)) * _UNITS[unit]
 
 
 def _seed(s: str) -> int:
@@ -44,8 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
     r.add_argument("--t-final", type=_positive_float("--t-final"), default=None, help="simulated seconds")
     r.add_argument("--seed", type=_seed, default=None)
-    r.add_argument("--threads", type=int, default=None, help="CPU threads for Taichi")
-    r.add_argument("--force", action="store_true", help="overwrite a non-empty --out folder")
+    r.add_argument("--threads", type=_threads, default=None, help="CPU threads for Taichi")
+    r.add_argument("--force", action="store_true",
+                   help="reuse a results folder: delete the files an earlier run wrote there (its manifest), "
+                        "never other files")
+    r.add_argument("--max-memory", type=_memory, default=None,
+                   help="refuse a run whose estimated peak memory exceeds this (e.g. 2GiB; default and upper "
+                        "bound: the machine's available memory)")
     r.add_argument("--no-plots", action="store_true",
                    help="skip the figures and the exports (trajectories.mat, covered_*.ply)")
     r.add_argument("--no-progress", action="store_true")
@@ -58,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("run_dir")
     rs.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
     rs.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
-    rs.add_argument("--threads", type=int, default=None)
+    rs.add_argument("--threads", type=_threads, default=None)
+    rs.add_argument("--max-memory", type=_memory, default=None)
     rs.add_argument("--no-plots", action="store_true")
     rs.add_argument("--no-progress", action="store_true")
     rs.add_argument("--allow-unsafe", action="store_true")
@@ -124,7 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_run(args) -> int:
-    from .results import prepare_out_dir
+    from .domain import check_memory
+    from .results import FolderLock, check_out_dir, default_out_dir, prepare_out_dir, record_files, \
+        remove_previous_run
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
@@ -135,16 +167,22 @@ def _cmd_run(args) -> int:
         changes["seed"] = args.seed
     if changes:
         sc = sc.with_overrides(**changes)
-    out = Path(args.out or Path("runs") / sc.name)
-    prepare_out_dir(out, args.force)  # refuse before any work starts
-    from .results import atomic_write_bytes
-    from .scenario import to_toml
-    from .simulation import Simulation
+    check_memory(sc, args.max_memory)  # before anything grid-sized exists
+    out = Path(args.out) if args.out else default_out_dir(sc.name)
+    check_out_dir(out)
+    with FolderLock(out):  # exclusive from here on: a second run into `out` is refused
+        if args.force:
+            remove_previous_run(out)
+        prepare_out_dir(out, args.force)  # refuse a non-empty folder before any work starts
+        from .results import atomic_write_bytes
+        from .scenario import to_toml
+        from .simulation import Simulation
 
-    sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
-    atomic_write_bytes(out / "scenario.toml", to_toml(sc).encode())  # resume needs it from the start
-    (out / CHECKPOINT).unlink(missing_ok=True)
-    return _drive(sim, out, args)
+        sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
+        record_files(out, [out / "scenario.toml", out / CHECKPOINT])
+        atomic_write_bytes(out / "scenario.toml", to_toml(sc).encode())  # resume needs it from the start
+        (out / CHECKPOINT).unlink(missing_ok=True)
+        return _drive(sim, out, args)
 
 
 def _drive(sim, out: Path, args) -> int:
@@ -167,19 +205,27 @@ def _drive(sim, out: Path, args) -> int:
                                 f"{sps:.0f} steps/s", refresh=True)
     interrupted = False
     try:
-        result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
-                         checkpoint_every=args.checkpoint_every)
-    except KeyboardInterrupt:
-        interrupted = True
-        result = sim.result(complete=False)
-    finally:
-        if bar is not None:
-            bar.close()
-    result.save(out, force=True, plots=not args.no_plots and not interrupted)
-    if not args.no_plots and not interrupted:
-        from .export import export_all
+        try:
+            result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
+                             checkpoint_every=args.checkpoint_every)
+        except KeyboardInterrupt:
+            interrupted = True
+            result = sim.result(complete=False)
+        finally:
+            if bar is not None:
+                bar.close()
+        result.save(out, force=True, plots=not args.no_plots and not interrupted)
+        if not args.no_plots and not interrupted:
+            from .export import MAT_NAME, POINTS_NAME, VOXELS_NAME, export_all
+            from .results import record_files
 
-        export_all(out)
+            record_files(out, [out / MAT_NAME, out / POINTS_NAME, out / VOXELS_NAME])
+            export_all(out)
+    except OSError as exc:
+        kept = (f"the last checkpoint {out / CHECKPOINT} is kept; free space or fix the folder, then "
+                f"`taichi-cov resume {out}`") if (out / CHECKPOINT).is_file() else "no checkpoint was written yet"
+        raise TaichiCovError(f"{getattr(exc, 'filename', None) or out}: cannot write results: "
+                             f"{exc.strerror or exc}; {kept}") from None
     s = result.summary
     if interrupted:
         print(f"taichi-cov: interrupted at t = {sim.time:g} s; partial results (complete: false) and a checkpoint "
@@ -191,19 +237,33 @@ def _drive(sim, out: Path, args) -> int:
 
 
 def _cmd_resume(args) -> int:
+    from .domain import check_memory
+    from .results import FolderLock
     from .scenario import load_scenario
-    from .simulation import Simulation
 
     d = Path(args.run_dir)
     ck = d / CHECKPOINT
+    if not ck.is_file() and (d / OLD_CHECKPOINT).is_file():
+        raise TaichiCovError(f"{d / OLD_CHECKPOINT}: a checkpoint in the old pickle format, which can run code "
+                             "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
     if not (d / "scenario.toml").is_file() or not ck.is_file():
         raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
-    sc = load_scenario(d / "scenario.toml")
-    if args.t_final is not None:
-        sc = sc.with_overrides(t_final=args.t_final)
-    sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
-    sim.restore(ck)
-    return _drive(sim, d, args)
+    with FolderLock(d):
+        sc = load_scenario(d / "scenario.toml")
+        if args.t_final is not None:
+            sc = sc.with_overrides(t_final=args.t_final)
+        check_memory(sc, args.max_memory)
+        from .checkpoint import read_checkpoint, scenario_digest
+
+        read_checkpoint(ck, scenario_digest(sc))  # damaged or foreign: refused before Taichi starts
+        from .simulation import Simulation
+
+        sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
+        sim.restore(ck)
+        if sc.t_final < sim.time - 1e-9:
+            raise TaichiCovError(f"--t-final = {sc.t_final:g}: must be >= the checkpoint's time t = {sim.time:g} s "
+                                 f"({ck})")
+        return _drive(sim, d, args)
 
 
 def _cmd_compare(args) -> int:
@@ -212,18 +272,25 @@ def _cmd_compare(args) -> int:
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     if not names:
         raise TaichiCovError("--controllers: give at least one controller name")
-    compare_controllers(args.scenario, names, args.out, t_final=args.t_final, force=args.force)
+    from .results import FolderLock, check_out_dir
+
+    check_out_dir(args.out)
+    with FolderLock(args.out):
+        compare_controllers(args.scenario, names, args.out, t_final=args.t_final, force=args.force)
     print(Path(args.out, "compare.md").read_text(), end="")
     return 0
 
 
 def _cmd_sweep(args) -> int:
+    from .results import FolderLock, check_out_dir, default_out_dir
     from .studies import format_sweep_table, load_sweep, run_sweep
 
     spec = load_sweep(args.sweep)
-    out = Path(args.out or Path("runs") / Path(args.sweep).stem)
-    rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
-                     log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+    out = Path(args.out) if args.out else default_out_dir(Path(args.sweep).stem)
+    check_out_dir(out)
+    with FolderLock(out):
+        rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
+                         log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
     print(format_sweep_table(rows))
     count = {s: sum(r["status"] == s for r in rows) for s in ("ok", "skipped", "failed")}
     print(f"{len(rows)} runs: {count['ok']} ok, {count['skipped']} skipped (results already in {out}), "
@@ -234,7 +301,12 @@ def _cmd_sweep(args) -> int:
 def _cmd_scale(args) -> int:
     from .studies import load_study, run_study
 
-    res = run_study(load_study(args.study), args.out, force=args.force)
+    from .results import FolderLock, check_out_dir
+
+    study = load_study(args.study)
+    check_out_dir(args.out)
+    with FolderLock(args.out):
+        res = run_study(study, args.out, force=args.force)
     for r in res["points"]:
         print(f"R = {r['radius']:g} m, h = {r['spacing']:g} m, N = {r['agents']}, {r['arch_used']}: "
               f"{r['domain_voxels']} voxels, {r['step_ms']:.3f} ms/step, {r['bytes_per_voxel']:.2f} B/voxel, "
@@ -294,12 +366,16 @@ def _cmd_plot(args) -> int:
     d = Path(args.run_dir)
     if not (d / "summary.json").is_file():
         raise TaichiCovError(f"{d}: not a results folder (no summary.json)")
+    from .results import record_files
+
     for f in plot_run(d):
+        record_files(d, [f])
         print(f)
     if args.export:
         from .export import export_all
 
         for f in export_all(d):
+            record_files(d, [f])
             print(f)
     return 0
 
@@ -314,7 +390,12 @@ def _results_dir(path: str) -> Path:
 def _cmd_report(args) -> int:
     from .report import write_report
 
-    print(write_report(_results_dir(args.run_dir), force=args.force))
+    from .results import record_files
+
+    d = _results_dir(args.run_dir)
+    path = write_report(d, force=args.force)
+    record_files(d, [path])
+    print(path)
     return 0
 
 
@@ -329,13 +410,17 @@ def _cmd_animate(args) -> int:
         raise TaichiCovError(f"--out {out}: must end in .gif")
     if out.exists() and not args.force:
         raise FileExistsError(f"{out}: exists (use --force to overwrite)")
+    from .results import record_files
+
     if args.cross_section:
         if not (d / "slices.npz").is_file():
             raise TaichiCovError(f"{d / 'slices.npz'}: no cross-section snapshots in this run "
                                  "(time.snapshot_every must be > 0)")
-        print(animate_cross_section(d, out, max_frames=args.frames))
+        path = animate_cross_section(d, out, max_frames=args.frames)
     else:
-        print(animate_run(d, out, max_frames=args.frames))
+        path = animate_run(d, out, max_frames=args.frames)
+    record_files(d, [path])  # listed only when it lies in the results folder
+    print(path)
     return 0
 
 
@@ -361,6 +446,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             traceback.print_exc()
         print(f"taichi-cov: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a disk or folder problem outside a run's own handling
+        if args.debug:
+            traceback.print_exc()
+        where = exc.filename or ""
+        print(f"taichi-cov: error: {where}{': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("taichi-cov: interrupted", file=sys.stderr)

@@ -1,12 +1,20 @@
 """Build the geometry objects a scenario describes (domain, grid)."""
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from pathlib import Path
 
 from geometry.domains import Cuboid, Hemisphere, MeshDomain
 from geometry.grid import Grid
 
-from .errors import ScenarioError
+from .errors import ScenarioError, TaichiCovError
+
+#: peak bytes per voxel of the grid's bounding box: voxel centres while the mask is built (48 B),
+#: the mask, dense copies of Q for results and checkpoints (measured: 53 B over the start-up RSS)
+BYTES_PER_BOX_VOXEL = 64
+BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh face (rough)
+BASE_BYTES = 256 * 2 ** 20  #: the Taichi runtime, its kernels and the Python modules
 
 
 def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
@@ -25,7 +33,71 @@ def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
         raise ScenarioError(sc.source, "domain.path", d.path, f"must be a readable watertight mesh: {exc}") from None
 
 
-def build_grid(sc, domain=None) -> Grid:
-    """The voxel grid over the scenario's domain."""
+def build_grid(sc, domain=None, max_memory: float | None = None) -> Grid:
+    """The voxel grid over the scenario's domain, after :func:`check_memory` (refused if it cannot fit)."""
     domain = domain or build_domain(sc)
+    check_memory(sc, max_memory, domain)
     return domain.make_grid(sc.spacing)
+
+
+class MemoryLimitError(TaichiCovError):
+    """A run whose estimated peak memory exceeds the limit (available memory or ``--max-memory``)."""
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """Estimated peak bytes of a run, from the grid's bounding box and the mesh's face count."""
+
+    bytes: float
+    shape: tuple[float, float, float]  #: voxels along x, y, z of the bounding box (may be huge)
+    faces: int = 0
+
+    @property
+    def voxels(self) -> float:
+        return math.prod(self.shape)
+
+    def describe(self) -> str:
+        dims = " x ".join(f"{n:.4g}" for n in self.shape)
+        mesh = f" and {self.faces} mesh faces" if self.faces else ""
+        return f"~{format_bytes(self.bytes)} for a {dims} voxel grid ({self.voxels:.4g} voxels){mesh}"
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes in binary units (``1.5 GiB``)."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if abs(n) < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}" if unit != "B" else f"{n:.0f} B"
+        n /= 1024
+    return f"{n:.3g} PiB"  # pragma: no cover
+
+
+def estimate_memory(sc, domain=None) -> MemoryEstimate:
+    """Peak bytes of a run of ``sc``, computed before anything grid-sized is allocated."""
+    domain = domain or build_domain(sc)
+    lo, hi = domain.bounds
+    shape = tuple(max(1.0, math.ceil((float(hi[d]) - float(lo[d])) / float(sc.spacing[d]) - 1e-9))
+                  if math.isfinite((float(hi[d]) - float(lo[d])) / float(sc.spacing[d])) else math.inf
+                  for d in range(3))
+    faces = int(len(domain.mesh.faces)) if isinstance(domain, MeshDomain) else 0
+    total = BASE_BYTES + BYTES_PER_BOX_VOXEL * math.prod(shape) + BYTES_PER_MESH_FACE * faces
+    return MemoryEstimate(total, shape, faces)  # type: ignore[arg-type]
+
+
+def available_memory() -> int:
+    """Bytes this machine can give a new allocation without swapping (psutil's ``available``)."""
+    import psutil
+
+    return int(psutil.virtual_memory().available)
+
+
+def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEstimate:
+    """Refuse (:class:`MemoryLimitError`) a run whose estimate exceeds ``max_memory`` or the available memory."""
+    est = estimate_memory(sc, domain)
+    avail = available_memory()
+    limit = avail if max_memory is None else min(float(max_memory), avail)
+    if not est.bytes <= limit:
+        why = (f"the --max-memory limit {format_bytes(limit)}" if max_memory is not None and limit < avail
+               else f"the available memory {format_bytes(limit)}")
+        raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}, above "
+                               f"{why}: use a coarser grid.spacing or a smaller domain")
+    return est

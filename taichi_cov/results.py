@@ -4,13 +4,20 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
+import socket
+import sys
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from geometry.grid import Grid
+
+from .errors import TaichiCovError
 
 
 @dataclass
@@ -47,15 +54,252 @@ class TimeSeries:
                 "voltage": np.asarray(self.voltage).reshape(-1, self.n_agents)}
 
 
+LOCK_NAME = ".taichi-cov.lock"  #: the exclusive claim on a results folder while a command writes to it
+MANIFEST_NAME = ".taichi-cov-manifest.json"  #: the files a run of ours wrote into its folder
+#: what taichi-cov wrote into a results folder before manifests existed (``--force`` may remove these)
+KNOWN_NAMES = ("scenario.toml", "summary.json", "timeseries.csv", "coverage.npz", "slices.npz", "coverage.png",
+               "distances.png", "battery_modes.png", "trajectories.png", "sensing.png", "cross_section.png",
+               "trajectories.mat", "covered_points.ply", "covered_voxels.ply", "checkpoint.pkl", "checkpoint.npz",
+               "report.html", "agents.gif", "cross_section.gif")
+_OURS = frozenset((LOCK_NAME, MANIFEST_NAME))
+
+
+class ResultsFolderError(TaichiCovError):
+    """A results folder that cannot be used: held by another run, not a folder, or holding foreign files."""
+
+
+def default_out_dir(name: str, root: str | Path = "runs") -> Path:
+    """``runs/<safe name>``: one path component from the scenario name, always inside ``root``."""
+    return Path(root) / safe_name(name)
+
+
+def safe_name(name: str) -> str:
+    """``name`` as a single, harmless folder name: letters, digits, ``-``, ``_``, ``.`` (never ``.`` or ``..``)."""
+    chars = [c if (c.isalnum() and c.isprintable()) or c in "-_." else "_" for c in str(name)]
+    out = re.sub(r"_+", "_", "".join(chars)).lstrip("._-").rstrip(". ")[:100].rstrip(".")
+    return out or "unnamed"
+
+
+def check_out_dir(path: str | Path, flag: str = "--out") -> Path:
+    """Refuse (:class:`ResultsFolderError`) a results folder that cannot be one: a file, under a file, read-only."""
+    p = Path(path)
+    for parent in [p, *p.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ResultsFolderError(f"{flag} {p}: {parent} exists and is not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise ResultsFolderError(f"{flag} {p}: {parent} is not writable")
+            break
+    return p
+
+
 def prepare_out_dir(path: str | Path, force: bool = False) -> Path:
-    """Create the results folder; refuse a non-empty existing one unless ``force``."""
+    """Create the results folder; refuse a non-empty existing one unless ``force`` (nothing is deleted here)."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise FileExistsError(f"--out {p}: exists and is not a directory")
-    if p.is_dir() and any(p.iterdir()) and not force:
+    if p.is_dir() and any(e.name not in _OURS for e in p.iterdir()) and not force:
         raise FileExistsError(f"--out {p}: directory exists and is not empty (use --force to overwrite)")
     p.mkdir(parents=True, exist_ok=True)
     return p
+
+
+# ----------------------------------------------------------------------------- exclusive claim
+
+def _process_start(pid: int) -> float | None:
+    """When process ``pid`` started (seconds since the epoch), or None if it does not run."""
+    import psutil
+
+    try:
+        return psutil.Process(pid).create_time()
+    except (psutil.NoSuchProcess, psutil.ZombieProcess):
+        return None
+    except psutil.Error:
+        return -1.0  # exists but unreadable: treat as alive
+
+
+class FolderLock:
+    """An exclusive claim on a results folder: ``FOLDER/.taichi-cov.lock``, created with ``O_EXCL``.
+
+    The file holds the owner's pid, host and process start time. A lock whose process no longer
+    runs on this host (or whose pid now belongs to a newer process) is stale and taken over, with
+    a notice. Released (the file removed, if still ours) on :meth:`release` / leaving the ``with``.
+    """
+
+    def __init__(self, folder: str | Path, notice: Callable[[str], None] | None = None) -> None:
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_NAME
+        self.notice = notice or (lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+        self._token: str | None = None
+        self._created: list[Path] = []  # folders this lock made (removed again if left empty)
+
+    def _make_folder(self) -> None:
+        missing = [d for d in [self.folder, *self.folder.parents] if not d.exists()]
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ResultsFolderError(f"{self.folder}: cannot create the folder: {exc.strerror or exc}") from None
+        self._created = missing  # deepest first
+
+    def __enter__(self) -> "FolderLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def _record(self) -> dict:
+        pid = os.getpid()
+        return {"pid": pid, "host": socket.gethostname(), "started": _process_start(pid),
+                "token": os.urandom(8).hex(), "command": " ".join(sys.argv[:3])}
+
+    def acquire(self) -> "FolderLock":
+        check_out_dir(self.folder, "results folder")
+        self._make_folder()
+        rec = self._record()
+        for _ in range(5):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                try:
+                    self._take_over_if_stale()
+                except ResultsFolderError:
+                    self._remove_created()
+                    raise
+                continue
+            except OSError as exc:
+                self._remove_created()
+                raise ResultsFolderError(f"{self.folder}: cannot create {LOCK_NAME}: {exc.strerror or exc}") from None
+            with os.fdopen(fd, "w") as fh:
+                json.dump(rec, fh)
+                fh.flush()
+                os.fsync(fh.fileno())
+            self._token = rec["token"]
+            return self
+        self._remove_created()
+        raise ResultsFolderError(f"{self.folder}: could not claim the folder ({LOCK_NAME} keeps reappearing)")
+
+    def _take_over_if_stale(self) -> None:
+        try:
+            text = self.path.read_text()
+            age = time.time() - self.path.stat().st_mtime
+        except FileNotFoundError:
+            return  # released meanwhile: try again
+        try:
+            rec = json.loads(text)
+            pid, host, started = int(rec["pid"]), str(rec["host"]), rec.get("started")
+        except (ValueError, KeyError, TypeError):
+            if age < 10.0:  # another process is between creating and filling it
+                time.sleep(0.2)
+                raise ResultsFolderError(f"{self.folder}: is being claimed by another taichi-cov command "
+                                         f"({LOCK_NAME} is empty)") from None
+            pid, host, started = None, socket.gethostname(), None
+        if host != socket.gethostname():
+            raise ResultsFolderError(f"{self.folder}: in use by taichi-cov pid {pid} on host {host} ({LOCK_NAME}); "
+                                     "wait for it, or delete that file if that run is gone")
+        if pid is not None:
+            now = _process_start(pid)
+            alive = now is not None and (started is None or now < 0 or abs(now - float(started)) < 1.0)
+            if alive:
+                raise ResultsFolderError(f"{self.folder}: in use by another taichi-cov command (pid {pid}, "
+                                         f"{rec.get('command', '?')}); wait for it to finish or choose another --out")
+        stale = self.path.with_name(f"{LOCK_NAME}.stale-{os.getpid()}")
+        try:
+            os.replace(self.path, stale)  # only one of several racing processes wins this rename
+        except FileNotFoundError:
+            return
+        stale.unlink(missing_ok=True)
+        self.notice(f"{self.folder}: took over a stale lock of pid {pid} (that process no longer runs)")
+
+    def release(self) -> None:
+        if self._token is None:
+            return
+        try:
+            if json.loads(self.path.read_text()).get("token") == self._token:
+                self.path.unlink()
+        except (OSError, ValueError):
+            pass
+        self._token = None
+        self._remove_created()
+
+    def _remove_created(self) -> None:
+        """Remove the folders this lock created if nothing was written into them (a refused command)."""
+        for d in self._created:
+            try:
+                d.rmdir()  # only succeeds on an empty folder
+            except OSError:
+                break
+        self._created = []
+
+
+# ----------------------------------------------------------------------------- manifest
+
+def read_manifest(folder: str | Path) -> list[str] | None:
+    """The file names the manifest of ``folder`` lists (None without a readable manifest)."""
+    p = Path(folder) / MANIFEST_NAME
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    files = doc.get("files") if isinstance(doc, dict) else None
+    if not isinstance(files, list):
+        return None
+    return [f for f in files if isinstance(f, str)]
+
+
+def record_files(folder: str | Path, paths) -> None:
+    """Add ``paths`` (inside ``folder``) to its manifest, written atomically."""
+    folder = Path(folder)
+    names = read_manifest(folder) or []
+    root = folder.resolve()
+    for p in paths:
+        p = Path(p)
+        if p.resolve().parent != root:
+            continue  # outside the folder (e.g. animate --out elsewhere): not ours to list
+        if p.name not in names and p.name not in _OURS:
+            names.append(p.name)
+    doc = {"tool": "taichi-cov", "files": names}
+    atomic_write_bytes(folder / MANIFEST_NAME, (json.dumps(doc, indent=1) + "\n").encode())
+
+
+def _plain_name(name: str) -> bool:
+    """One path component: no separator, not ``.`` / ``..``, no NUL."""
+    return bool(name) and name not in (".", "..") and not any(c in name for c in "/\\\0")
+
+
+def _ours_by_pattern(name: str) -> bool:
+    """Leftovers of our own writers: atomic-write temp files and stale lock renames."""
+    return (name.startswith(".") and name.endswith(".tmp")) or name.startswith(f"{LOCK_NAME}.stale-")
+
+
+def remove_previous_run(folder: str | Path, flag: str = "--force") -> list[Path]:
+    """Delete the files an earlier run of ours wrote into ``folder`` (its manifest, else the known names).
+
+    A user's other files are never touched; a folder without a manifest that holds files we did not
+    write is refused. Returns the deleted paths.
+    """
+    folder = Path(folder)
+    listed = read_manifest(folder)
+    entries = [e for e in folder.iterdir() if e.name not in _OURS]
+    ours = set(KNOWN_NAMES) | set(listed or [])
+    foreign = [e.name for e in entries if e.name not in ours and not _ours_by_pattern(e.name)]
+    if listed is None and foreign:
+        shown = ", ".join(sorted(foreign)[:5]) + (", ..." if len(foreign) > 5 else "")
+        raise ResultsFolderError(f"{flag}: {folder} holds files taichi-cov did not write ({shown}) and no "
+                                 f"{MANIFEST_NAME}; refusing to delete anything there: choose another --out")
+    removed = []
+    for name in sorted(ours):
+        if not _plain_name(name):
+            continue  # a manifest never sends us outside the folder
+        p = folder / name
+        if p.is_symlink() or p.is_file():
+            p.unlink()
+            removed.append(p)
+    for e in entries:
+        if _ours_by_pattern(e.name) and e.is_file():
+            e.unlink()
+            removed.append(e)
+    (folder / MANIFEST_NAME).unlink(missing_ok=True)
+    return removed
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -93,6 +337,8 @@ class RunResult:
         from .scenario import to_toml
 
         out = prepare_out_dir(out_dir, force)
+        written = [out / "scenario.toml", out / "summary.json", out / "timeseries.csv", out / "coverage.npz"]
+        record_files(out, written + ([out / "slices.npz"] if self.snapshots else []))  # listed before written
         atomic_write_bytes(out / "scenario.toml", to_toml(self.scenario).encode())
         atomic_write_bytes(out / "summary.json", (json.dumps(self.summary, indent=2) + "\n").encode())
         self._write_csv(out / "timeseries.csv")
@@ -111,8 +357,9 @@ class RunResult:
                                 mask=self.grid.mask[:, self.slice_index, :])
             atomic_write_bytes(out / "slices.npz", buf.getvalue())
         if plots:
-            from .plots import plot_run
+            from .plots import FIGURES, plot_run
 
+            record_files(out, [out / name for name, _ in FIGURES])
             plot_run(out)
         return out
 

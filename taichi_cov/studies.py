@@ -655,11 +655,11 @@ def sweep_to_toml(spec: SweepSpec) -> str:
 
 def prepare_sweep_dir(path: str | Path, spec: SweepSpec, force: bool = False) -> Path:
     """Create or reuse the sweep's folder: a non-empty one must hold this same sweep, unless ``force``."""
-    from .results import atomic_write_bytes, prepare_out_dir
+    from .results import LOCK_NAME, atomic_write_bytes, prepare_out_dir
 
     p = Path(path)
     base_toml = to_toml(load_scenario(spec.scenario))
-    reuse = p.is_dir() and any(p.iterdir())
+    reuse = p.is_dir() and any(e.name != LOCK_NAME for e in p.iterdir())  # the CLI's claim is not content
     if reuse and not force:
         why = _other_sweep(p, spec, base_toml)
         if why:

@@ -66,7 +66,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "taichi_cov.cli", "run", str(sc), "--out", str(kill_dir),
                              "--no-progress", "--no-plots", "--checkpoint-every", "20"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ck = kill_dir / "checkpoint.pkl"
+    ck = kill_dir / "checkpoint.npz"
     deadline = time.time() + 300
     while not ck.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
@@ -100,7 +100,7 @@ def test_ctrl_c_writes_partial_results_and_a_checkpoint(tmp_path):
                              "--no-progress", "--no-plots", "--checkpoint-every", "20"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
-    while not (out / "checkpoint.pkl").exists() and time.time() < deadline and proc.poll() is None:
+    while not (out / "checkpoint.npz").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
     if proc.poll() is not None:
         pytest.skip("the run finished before it could be interrupted")
