@@ -239,8 +239,11 @@ class TraceCurve:
             cells = [c.strip() for c in row]
             if not cells or all(c == "" for c in cells) or cells[0].startswith("#"):
                 continue
-            if len(cells) < 2:
-                raise TraceFileError(f"{p}: line {lineno}: {row!r}: expected two columns, time (s), volts")
+            while len(cells) > 2 and cells[-1] == "":
+                cells.pop()  # a trailing comma
+            if len(cells) != 2:
+                raise TraceFileError(f"{p}: line {lineno}: {row!r}: expected two columns, time (s), volts; "
+                                     f"found {len(cells)}")
             try:
                 t, v = float(cells[0]), float(cells[1])
             except ValueError:

@@ -17,6 +17,7 @@ import numpy as np
 from .errors import ScenarioError
 
 BUILTIN_PACKAGE = "taichi_cov.scenarios"
+MAX_STEPS = 100_000_000  #: largest t_final / dt accepted (about 11 h of stepping at 0.4 ms per step)
 
 
 @dataclass(frozen=True)
@@ -316,6 +317,9 @@ def validate(sc: Scenario) -> None:
         _check(h > 0, s, f"grid.spacing[{k}]" if len(set(sc.spacing)) > 1 else "grid.spacing", h, "must be > 0 m")
     _check(sc.dt > 0, s, "time.dt", sc.dt, "must be > 0 s")
     _check(sc.t_final > 0, s, "time.t_final", sc.t_final, "must be > 0 s")
+    _check(sc.t_final / sc.dt <= MAX_STEPS, s, "time.dt", sc.dt,
+           f"must be >= t_final / {MAX_STEPS:.0e} = {sc.t_final / MAX_STEPS:.3g} s: a run is limited to "
+           f"{MAX_STEPS:.0e} steps (t_final = {sc.t_final:g} s)")
     _check(sc.log_every >= sc.dt, s, "time.log_every", sc.log_every, f"must be >= time.dt = {sc.dt} s")
     _check(sc.snapshot_every == 0 or sc.snapshot_every >= sc.dt, s, "time.snapshot_every", sc.snapshot_every,
            f"must be 0 (none) or >= time.dt = {sc.dt} s")
@@ -328,6 +332,8 @@ def validate(sc: Scenario) -> None:
         w = f"agents[{k}]"
         _check(a.sensing_range > 0, s, f"{w}.sensing_range", a.sensing_range, "must be > 0 m")
         _check(a.body_radius > 0, s, f"{w}.body_radius", a.body_radius, "must be > 0 m")
+        _check(a.sensing_range > a.body_radius, s, f"{w}.sensing_range", a.sensing_range,
+               f"must exceed the body radius r_i = {a.body_radius:g} m (the sensor sees beyond the body)")
         _check(math.pi / 4 - 1e-12 <= a.half_angle < math.pi / 2, s, f"{w}.half_angle_deg",
                round(math.degrees(a.half_angle), 6), "must satisfy 45 <= α < 90 degrees (Theorem 5's scan guarantee)")
         _check(a.mu * a.sensing_range ** 2 > 1, s, f"{w}.mu", a.mu,
@@ -353,6 +359,7 @@ def validate(sc: Scenario) -> None:
         for name in sc.plugin_settings:
             _check(name in known, s, f"settings.{name}", sc.plugin_settings[name],
                    f"names no installed controller (installed: {', '.join(sorted(known))})")
+        _validate_plugin_settings(sc)
     for k, a in enumerate(sc.agents):
         for j, life in enumerate(a.lifespans or b.lifespans):
             _check(0 < life <= b.t_star, s, f"agents[{k}].lifespans[{j}]" if a.lifespans else f"battery.lifespans[{j}]",
@@ -372,6 +379,32 @@ def validate(sc: Scenario) -> None:
     _validate_placement(sc)
     if sc.protocol == "hybrid":
         _validate_energy(sc)
+
+
+def _validate_plugin_settings(sc: Scenario) -> None:
+    """Every ``[settings.<name>]`` table is handed to its plug-in's constructor once, whatever the protocol.
+
+    The instance is discarded; a table the plug-in rejects (unknown keys, bad values) is a ScenarioError
+    at load time instead of a surprise when (or if) that controller is first used.
+    """
+    from .errors import PluginError
+    from .plugins import ROLES, build, find
+
+    for name in sc.plugin_settings:
+        role = None
+        for r in ROLES:
+            try:
+                find(name, r)
+                role = r
+                break
+            except PluginError:
+                continue
+        if role is None:
+            try:
+                find(name, ROLES[0])
+            except PluginError as exc:
+                raise ScenarioError(sc.source, f"settings.{name}", sc.plugin_settings[name], str(exc)) from None
+        build(name, role, sc.agents[0], sc.plugin_settings, sc.source)
 
 
 def _validate_energy(sc: Scenario) -> None:
