@@ -87,7 +87,7 @@ class RunData:
         self.name = self.summary.get("scenario", self.scenario.get("name", d.name))
         npz = d / "coverage.npz"
         if npz.is_file():
-            with np.load(npz) as z:
+            with np.load(npz, allow_pickle=False) as z:
                 self.Q = np.asarray(z["Q"], dtype=float)
                 self.origin = np.asarray(z["origin"], dtype=float)
                 self.spacing = np.asarray(z["spacing"], dtype=float)
@@ -488,7 +488,7 @@ def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, ma
     src = data.dir / "slices.npz"
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
-    with np.load(src) as z:
+    with np.load(src, allow_pickle=False) as z:
         t, Q, mask = np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool)
         origin, spacing, y0 = np.asarray(z["origin"], float), np.asarray(z["spacing"], float), float(z["y"])
     path = Path(out) if out is not None else data.dir / "cross_section.gif"

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 import math
-import pickle
+import pickle  # only to build hostile test files; nothing unpickles what a user hands us
 import struct
 import zipfile
 from dataclasses import replace
