@@ -21,6 +21,9 @@ import math
 from dataclasses import dataclass
 
 _OMEGA = complex(-0.5, math.sqrt(3.0) / 2.0)  # primitive cube root of unity
+#: above this f the bound (about f^1.5 agents) is taken as floor(f^1.5): floats no longer resolve
+#: the integer N in eq. 45, and f^3 overflows for f > 5e102
+F_EXACT_MAX = 1e4
 
 
 def _positive(name: str, value: float) -> float:
@@ -30,8 +33,9 @@ def _positive(name: str, value: float) -> float:
 
 
 def f_parameter(u_max: float, t_star: float, radius: float) -> float:
-    """f = U_max T* / R_D (§3.1.4)."""
-    return _positive("u_max", u_max) * _positive("t_star", t_star) / _positive("radius", radius)
+    """f = U_max T* / R_D (§3.1.4), kept inside the positive finite floats when the product over- or underflows."""
+    f = _positive("u_max", u_max) * _positive("t_star", t_star) / _positive("radius", radius)
+    return min(max(f, 5e-324), 1.7976931348623157e308)
 
 
 def bound_eq40(f: float) -> float:
@@ -40,7 +44,14 @@ def bound_eq40(f: float) -> float:
     Negative when f^3 < 27/4 (the cubic then has no positive root).
     """
     f = _positive("f", f)
+    if f > F_EXACT_MAX:
+        return f ** 1.5 if f < 1e200 else math.inf  # N^3 ≈ F N: eq. 40 would overflow; rel. error < 1e-6
+    if f < 1e-10:
+        return -f  # N^3 ≈ -F: eq. 40 would underflow to 0 / 0
     F = f**3
+    if F < 27.0 / 4.0:  # one real root: Cardano with the cancellation-free branch v^3 = -q/2 - sqrt(D)
+        v = -((F / 2.0 + math.sqrt(F * F / 4.0 - F**3 / 27.0)) ** (1.0 / 3.0))
+        return v + (F / 3.0) / v  # u = (F/3) / v since u v = F/3
     g3 = math.sqrt(3.0) * cmath.sqrt(27.0 * F**2 - 4.0 * F**3) - 9.0 * F  # g^3 of eq. 40
     g0 = g3 ** (1.0 / 3.0)  # principal cube root (g3 is never 0 for f > 0)
     best = -math.inf
@@ -73,6 +84,10 @@ class BoundResult:
 
 def _bound(f: float) -> BoundResult:
     root = bound_eq40(f)
+    if f > F_EXACT_MAX:
+        n = int(min(root, 1e18))
+        return BoundResult(f=f, n_max=n, n_real_root=root, feasible=True,
+                           message=f"Theorem 4: at most about {n:.3g} agents for f = {f:g} (f^1.5: any practical team)")
     if f**3 < 8.0:
         msg = (f"no team of N >= 2 satisfies N^3/(N-1) <= f^3 (eq. 45): f = {f:g} gives f^3 = {f**3:g} < 8, "
                "the minimum of N^3/(N-1) over integers N >= 2 (at N = 2); raise U_max or T*, or shrink R_D")

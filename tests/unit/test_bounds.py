@@ -102,3 +102,22 @@ def test_with_kappa_below_the_limit_the_core_shrinks_no_faster_than_u_max():
     t = np.linspace(0.5 * T, T, 5001)  # Theorem 2's window near the cutoff
     r_cr = kappa * (curve.voltage(t, T) - curve.v_cutoff)  # eq. 30 below its cap
     assert np.max(-np.diff(r_cr) / np.diff(t)) <= u_max
+
+
+@pytest.mark.parametrize("u_max,t_star,radius", [(1.0, 1e-8, 1.0), (1.0, 1e-300, 1e300), (1e300, 1e300, 1e-300),
+                                                 (1.0, 1e5, 1.0), (1.0, 1e300, 1.0), (1.0, 0.01, 1.0)])
+def test_extreme_f_gives_an_answer_not_an_arithmetic_error(u_max, t_star, radius):
+    """Found by the CLI fuzz: f = 1e-8 divided by zero in eq. 40's cancelling branch; huge f overflowed."""
+    r = bound_for(u_max, t_star, radius)
+    f = r.f
+    assert 0 < f < math.inf
+    if f < 2:
+        assert not r.feasible and r.n_max == 0 and r.n_real_root < 0
+    else:
+        assert r.feasible and r.n_max >= 2
+
+
+@pytest.mark.parametrize("f", [1e-9, 1e-5, 0.01, 0.5, 1.0, 1.5, 1.88])
+def test_the_single_real_root_below_27_4_is_a_root(f):
+    n, F = bound_eq40(f), f ** 3
+    assert n < 0 and abs(n ** 3 - F * n + F) <= 1e-12 * max(1.0, F, abs(n) ** 3)
