@@ -32,6 +32,7 @@ import pytest
 from taichi_cov import results as results_mod
 from taichi_cov.automaton import Mode
 from taichi_cov.errors import PluginError, ScenarioError, SimulationError
+from taichi_cov.results import MANIFEST_NAME
 from taichi_cov.scenario import load_scenario, scenario_from_dict
 from taichi_cov.simulation import Simulation
 
@@ -383,12 +384,12 @@ def _fail_nth(monkeypatch, name: str, n: int):
 
 def test_save_refused_on_the_second_rename_leaves_no_partial_file(small_result, tmp_path, monkeypatch):
     out = tmp_path / "run"
-    _fail_nth(monkeypatch, "replace", 2)
+    _fail_nth(monkeypatch, "replace", 3)  # 1: the manifest (written first), 2: scenario.toml
     with pytest.raises(OSError, match="No space left"):
         small_result.save(out, plots=False)
     monkeypatch.undo()
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["scenario.toml"], names  # the first file is complete; nothing else carries a final name
+    assert names == [MANIFEST_NAME, "scenario.toml"], names  # complete files only; none carries a partial one
     tomllib.loads((out / "scenario.toml").read_text())  # and it is complete
     assert _no_temp_files(out) == []
     FAULTS_INJECTED.append("save: rename refused")
@@ -396,11 +397,11 @@ def test_save_refused_on_the_second_rename_leaves_no_partial_file(small_result, 
 
 def test_save_refused_on_fsync_leaves_no_partial_file(small_result, tmp_path, monkeypatch):
     out = tmp_path / "run"
-    _fail_nth(monkeypatch, "fsync", 3)  # scenario.toml, summary.json ok; timeseries.csv refused
+    _fail_nth(monkeypatch, "fsync", 4)  # manifest, scenario.toml, summary.json ok; timeseries.csv refused
     with pytest.raises(OSError, match="No space left"):
         small_result.save(out, plots=False)
     monkeypatch.undo()
-    assert sorted(p.name for p in out.iterdir()) == ["scenario.toml", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "scenario.toml", "summary.json"]
     json.loads((out / "summary.json").read_text())
     FAULTS_INJECTED.append("save: fsync refused")
 
@@ -431,13 +432,13 @@ def test_save_refused_mid_write_leaves_no_partial_file(small_result, tmp_path, m
     def fdopen(fd, *a, **k):
         count["n"] += 1
         fh = real_fdopen(fd, *a, **k)
-        return HalfWriter(fh) if count["n"] == 2 else fh
+        return HalfWriter(fh) if count["n"] == 3 else fh  # 1: the manifest, 2: scenario.toml
 
     monkeypatch.setattr(results_mod.os, "fdopen", fdopen)
     with pytest.raises(OSError, match="No space left"):
         small_result.save(out, plots=False)
     monkeypatch.undo()
-    assert sorted(p.name for p in out.iterdir()) == ["scenario.toml"]
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "scenario.toml"]
     FAULTS_INJECTED.append("save: write cut short")
 
 
@@ -762,9 +763,8 @@ def test_a_mesh_that_is_not_a_closed_volume_is_refused(tmp_path):
 
 
 def test_unknown_plugin_settings_for_a_used_plugin_are_refused(arch):
-    sc = scenario("hybrid", controllers={"tracker": "mpc"}, settings={"mpc": {"horizn": 5}})
-    with pytest.raises(ScenarioError, match=r"settings\.mpc.*horizn"):
-        open_sim(sc, arch=arch)
+    with pytest.raises(ScenarioError, match=r"settings\.mpc.*horizn"):  # at load now, before any Simulation
+        scenario("hybrid", controllers={"tracker": "mpc"}, settings={"mpc": {"horizn": 5}})
 
 
 @pytest.mark.parametrize("key", ["local", "tracker"])
