@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -52,10 +53,10 @@ def _cli(*args, **kw):
 
 # ----------------------------------------------------------------------------- exclusive claim
 def test_a_second_run_into_the_same_out_is_refused_while_the_first_runs(tmp_path):
-    sc = _scenario(tmp_path, t_final=4000.0)
+    sc = _scenario(tmp_path, t_final=1e5)  # runs until interrupted below
     out = tmp_path / "out"
     first = subprocess.Popen([sys.executable, "-m", "taichi_cov.cli", "run", str(sc), "--out", str(out),
-                              "--no-progress", "--no-plots", "--t-final", "400"],
+                              "--no-progress", "--no-plots"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 120
@@ -69,11 +70,13 @@ def test_a_second_run_into_the_same_out_is_refused_while_the_first_runs(tmp_path
         assert "Traceback" not in second.stderr
         resumed = _cli("resume", str(out), "--no-progress", "--no-plots")
         assert resumed.returncode == 2 and "in use" in resumed.stderr
+        assert first.poll() is None  # the first run was running all along
     finally:
+        first.send_signal(signal.SIGINT)  # Ctrl-C: partial results, a checkpoint, exit 130
         _, err = first.communicate(timeout=600)
-    assert first.returncode == 0, err
+    assert first.returncode == 130, err
     assert not (out / LOCK_NAME).exists()  # released on exit
-    assert json.loads((out / "summary.json").read_text())["sim_seconds"] == pytest.approx(400.0)
+    assert json.loads((out / "summary.json").read_text())["complete"] is False
 
 
 def test_a_stale_lock_of_a_dead_process_is_taken_over_with_a_notice(tmp_path):

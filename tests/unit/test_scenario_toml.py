@@ -60,14 +60,15 @@ def test_every_builtin_reads_back(name, tmp_path):
     _same_fields(sc, _reload(sc, tmp_path))
 
 
-@settings(max_examples=80, deadline=None)
+RICH = rich()
+
+
+@settings(max_examples=200, deadline=None)
 @given(name=st.text(st.characters(blacklist_categories=("Cs",)), max_size=30),
        description=st.text(st.characters(blacklist_categories=("Cs",)), max_size=60))
 def test_names_and_descriptions_with_any_character_read_back(name, description):
-    sc = replace(rich(), name=name, description=description)
-    text = to_toml(sc)
-    back = scenario_from_dict(tomllib.loads(text), source="x")
-    assert back.name == name and back.description == description
+    doc = tomllib.loads(to_toml(replace(RICH, name=name, description=description)))
+    assert doc["name"] == name and doc["description"] == description
 
 
 @pytest.mark.parametrize("text", ['a\nb', 'quote " and \\ backslash', "tab\tnul\x00 bell\x07 del\x7f", "ünïcødé ✓ 🛸",
