@@ -259,7 +259,10 @@ class _Decoder:
                     raise self.bad(f"unhashable dict key {key!r}") from None
             return out
         if "__int__" in v:
-            return self.cls(v["__int__"])(v.get("value"))
+            cls = self.cls(v["__int__"])
+            if not (issubclass(cls, int) and isinstance(v.get("value"), int)):
+                raise self.bad(f"{v['__int__']} is not an integer type")
+            return cls(v["value"])
         if "__object__" in v:
             cls = self.cls(v["__object__"])
             state = self.node(v.get("state"))
@@ -319,16 +322,17 @@ def decode_checkpoint(data: bytes, scenario_digest: str | None, source: str = "<
     if scenario_digest is not None and meta.get("scenario_digest") != scenario_digest:
         raise CheckpointError(f"{src}: belongs to another scenario or grid (scenario digest "
                               f"{str(meta.get('scenario_digest'))[:12]}... is not {scenario_digest[:12]}...); refused")
-    names = meta.get("arrays")
-    if not isinstance(names, list) or sorted(names) != sorted(members):
-        raise CheckpointError(f"{src}: damaged checkpoint: its array list does not match the archive")
-    if meta.get("content_sha256") != _content_hash(meta.get("tree"), members):
-        raise CheckpointError(f"{src}: damaged checkpoint: the content SHA-256 does not match")
-    try:
+    try:  # from here on only a crafted file (the whole-file hash matched) can be wrong: one error for anything
+        names = meta.get("arrays")
+        if not isinstance(names, list) or sorted(map(str, names)) != sorted(members) or \
+                not all(isinstance(k, str) and k[:1] == "a" and k[1:].isdigit() for k in members):
+            raise CheckpointError(f"{src}: damaged checkpoint: its array list does not match the archive")
+        if meta.get("content_sha256") != _content_hash(meta.get("tree"), members):
+            raise CheckpointError(f"{src}: damaged checkpoint: the content SHA-256 does not match")
         return _Decoder(src, members).node(meta.get("tree"))
     except CheckpointError:
         raise
-    except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
+    except Exception as exc:  # noqa: BLE001 - whatever a crafted tree makes the decoder raise
         raise CheckpointError(f"{src}: damaged checkpoint: {type(exc).__name__}: {exc}") from None
 
 

@@ -232,3 +232,17 @@ def test_digest_ignores_t_final_and_nothing_else():
     assert scenario_digest(sc.with_overrides(seed=sc.seed + 1)) != d
     assert scenario_digest(replace(sc, spacing=tuple(h * 0.5 for h in sc.spacing))) != d
     assert scenario_digest(replace(sc, name=sc.name + "x")) != d
+
+
+@pytest.mark.parametrize("tree", [
+    {"__int__": "taichi_cov.automaton:Watchdog", "value": 5},  # an allowed class, but not an integer type
+    {"__float__": "zz"}, {"__array__": "a9"}, {"__dict__": [[[1], 2]]}, {"__object__": 5, "state": {}},
+    {"__tuple__": 3}, {"a": 1, "b": 2, "c": 3}, float("nan"),
+    {"__object__": "taichi_cov.automaton:Watchdog", "state": {"__dict__": [[{"__float__": "00"}, 1]]}},
+])
+def test_a_crafted_tree_is_one_checkpoint_error(tmp_path, tree):
+    def craft(m):
+        m["tree"] = tree
+        m["content_sha256"] = C._content_hash(tree, {"a0": np.ones(2)}) if tree == tree else "x"
+
+    _refused(tmp_path, _resealed(craft), "damaged checkpoint|content SHA-256")
