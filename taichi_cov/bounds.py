@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import cmath
 import math
+from fractions import Fraction
 from dataclasses import dataclass
 
 _OMEGA = complex(-0.5, math.sqrt(3.0) / 2.0)  # primitive cube root of unity
@@ -67,7 +68,7 @@ def satisfies_eq45(n: int, f: float) -> bool:
     """N^3 / (N - 1) <= f^3 (eq. 45), for an integer N >= 2."""
     if n < 2:
         raise ValueError(f"n = {n!r} is out of range; allowed: an integer >= 2 (eq. 45 assumes N >= 2)")
-    return float(n) ** 3 <= f**3 * (n - 1)  # eq. 45, multiplied out
+    return Fraction(n) ** 3 <= Fraction(f) ** 3 * (n - 1)  # eq. 45 multiplied out, exact: no overflow, no rounding
 
 
 @dataclass(frozen=True)

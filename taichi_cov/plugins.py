@@ -72,5 +72,6 @@ def build(name: str, role: str, spec, settings: dict | None = None, source: str 
     table = (settings or {}).get(name)
     try:
         return cls(spec, table) if table is not None else cls(spec)
-    except (ValueError, TypeError, KeyError) as exc:
-        raise ScenarioError(source, f"settings.{name}", table, f"rejected by plug-in {name!r}: {exc}") from None
+    except (ValueError, TypeError, KeyError, OverflowError, MemoryError) as exc:
+        raise ScenarioError(source, f"settings.{name}", table, f"rejected by plug-in {name!r}: "
+                            f"{exc or type(exc).__name__}") from None

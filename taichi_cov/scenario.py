@@ -18,6 +18,7 @@ from .errors import ScenarioError
 
 BUILTIN_PACKAGE = "taichi_cov.scenarios"
 MAX_STEPS = 100_000_000  #: largest t_final / dt accepted (about 11 h of stepping at 0.4 ms per step)
+MAX_MAGNITUDE = 1e15  #: largest |value| of a scenario number: beyond it cubes of lengths or times overflow
 
 
 @dataclass(frozen=True)
@@ -277,8 +278,10 @@ def _build(src: str, where: str, raw: dict, cls: type, vectors: dict) -> Any:
 def _num(src: str, fname: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(src, fname, value, "must be a number")
-    if not math.isfinite(value):
+    if isinstance(value, float) and not math.isfinite(value):
         raise ScenarioError(src, fname, value, "must be finite")
+    if not abs(value) <= MAX_MAGNITUDE:  # also keeps 10**400 from overflowing float()
+        raise ScenarioError(src, fname, value, f"must be at most {MAX_MAGNITUDE:g} in magnitude")
     return float(value)
 
 

@@ -121,3 +121,9 @@ def test_extreme_f_gives_an_answer_not_an_arithmetic_error(u_max, t_star, radius
 def test_the_single_real_root_below_27_4_is_a_root(f):
     n, F = bound_eq40(f), f ** 3
     assert n < 0 and abs(n ** 3 - F * n + F) <= 1e-12 * max(1.0, F, abs(n) ** 3)
+
+
+def test_eq45_is_exact_for_huge_f_and_teams():
+    """Found by the CLI fuzz: f^3 overflowed float for u_max = 1e300."""
+    assert satisfies_eq45(10 ** 6, 1e300) and not satisfies_eq45(3, 1.88)
+    assert check_team_size(3, 1e300, 1e300, 1e-300).feasible

@@ -111,3 +111,11 @@ def test_overrides_are_validated():
 def test_scenario_from_dict_requires_agents():
     with pytest.raises(ScenarioError, match="agents"):
         scenario_from_dict({"name": "x"})
+
+
+@pytest.mark.parametrize("value", ["1e300", "10000000000000000000000000000000000000000", "-1e16"])
+def test_numbers_beyond_the_magnitude_limit_are_refused(tmp_path, value):
+    """Found by the CLI fuzz: u_max = 1e300 overflowed Theorem 4's f^3; a huge integer overflowed float()."""
+    p = _write(tmp_path, f"u_max = {value}")
+    with pytest.raises(ScenarioError, match=r"agents\[0\].u_max = .*must be at most 1e\+15 in magnitude"):
+        load_scenario(p)
