@@ -226,3 +226,18 @@ def test_an_old_pickle_checkpoint_folder_is_refused(finished_run, capsys):
     ck.rename(finished_run / "checkpoint.pkl")
     code, err = run_cli(capsys, "resume", str(finished_run), "--no-progress")
     assert code == 2 and "old pickle format" in err
+
+
+def test_the_estimate_counts_mesh_faces(tmp_path):
+    import trimesh
+
+    from taichi_cov.domain import BASE_BYTES, BYTES_PER_BOX_VOXEL, BYTES_PER_MESH_FACE, estimate_memory
+
+    mesh = tmp_path / "ball.stl"
+    trimesh.creation.icosphere(subdivisions=3, radius=3.0).apply_translation([0, 0, 3.0]).export(mesh)
+    p = write(tmp_path)
+    p.write_text(p.read_text().replace('kind = "hemisphere"\nradius = 4.0', f'kind = "mesh"\npath = "{mesh}"')
+                 .replace("[1.0, 0.0, 1.0]", "[1.0, 0.0, 3.0]").replace("[-1.0, 0.0, 1.0]", "[-1.0, 0.0, 3.0]"))
+    est = estimate_memory(load_scenario(p))
+    assert est.faces == 1280
+    assert est.bytes == BASE_BYTES + BYTES_PER_BOX_VOXEL * est.voxels + BYTES_PER_MESH_FACE * 1280
