@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import os
 import shutil
 import tempfile
 import tomllib
@@ -247,7 +248,9 @@ def fuzz_checkpoint(work, finished, ops) -> None:
 _FAST = settings(max_examples=150, deadline=None, derandomize=True,
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
                                         HealthCheck.data_too_large])
-_SLOW = settings(max_examples=1100, deadline=None,
+#: cases per slow fuzz test (at least 1000; more with TAICHI_COV_FUZZ_EXAMPLES=N)
+SLOW_EXAMPLES = max(1100, int(os.environ.get("TAICHI_COV_FUZZ_EXAMPLES", "1100")))
+_SLOW = settings(max_examples=SLOW_EXAMPLES, deadline=None,
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
                                         HealthCheck.data_too_large])
 
