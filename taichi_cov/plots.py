@@ -355,7 +355,7 @@ def cross_section_index(data: RunData) -> int:
     GIF show the same plane, named by its voxel centres' true y = origin + (j + 0.5) h."""
     src = data.dir / "slices.npz"
     if src.is_file():
-        with np.load(src) as z:
+        with np.load(src, allow_pickle=False) as z:
             return int(z["j"])
     j = np.floor((0.0 - data.origin[1]) / data.spacing[1])
     return int(np.clip(j, 0, data.Q.shape[1] - 1))
@@ -449,8 +449,11 @@ def plot_cross_section(data: RunData) -> Path:
 
 
 def plot_run(run_dir: str | Path) -> list[Path]:
-    """All figures for a results folder; returns the paths written (see :data:`FIGURES`)."""
+    """All figures for a results folder, listed in its manifest first; returns the paths written (see :data:`FIGURES`)."""
+    from .results import record_files
+
     data = RunData(run_dir)
+    record_files(data.dir, [data.dir / name for name, _ in FIGURES])
     out = [plot_coverage(data.dir, data.ts, data.summary)]
     if data.n:
         out += [plot_distances(data), plot_battery_modes(data), plot_trajectories(data)]

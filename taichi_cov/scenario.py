@@ -17,6 +17,8 @@ import numpy as np
 from .errors import ScenarioError
 
 BUILTIN_PACKAGE = "taichi_cov.scenarios"
+MAX_STEPS = 100_000_000  #: largest t_final / dt accepted (about 11 h of stepping at 0.4 ms per step)
+MAX_MAGNITUDE = 1e15  #: largest |value| of a scenario number: beyond it cubes of lengths or times overflow
 
 
 @dataclass(frozen=True)
@@ -303,8 +305,10 @@ def _build(src: str, where: str, raw: dict, cls: type, vectors: dict) -> Any:
 def _num(src: str, fname: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(src, fname, value, "must be a number")
-    if not math.isfinite(value):
+    if isinstance(value, float) and not math.isfinite(value):
         raise ScenarioError(src, fname, value, "must be finite")
+    if not abs(value) <= MAX_MAGNITUDE:  # also keeps 10**400 from overflowing float()
+        raise ScenarioError(src, fname, value, f"must be at most {MAX_MAGNITUDE:g} in magnitude")
     return float(value)
 
 
@@ -346,6 +350,9 @@ def validate(sc: Scenario) -> None:
         _check(h > 0, s, f"grid.spacing[{k}]" if len(set(sc.spacing)) > 1 else "grid.spacing", h, "must be > 0 m")
     _check(sc.dt > 0, s, "time.dt", sc.dt, "must be > 0 s")
     _check(sc.t_final > 0, s, "time.t_final", sc.t_final, "must be > 0 s")
+    _check(sc.t_final / sc.dt <= MAX_STEPS, s, "time.dt", sc.dt,
+           f"must be >= t_final / {MAX_STEPS:.0e} = {sc.t_final / MAX_STEPS:.3g} s: a run is limited to "
+           f"{MAX_STEPS:.0e} steps (t_final = {sc.t_final:g} s)")
     _check(sc.log_every >= sc.dt, s, "time.log_every", sc.log_every, f"must be >= time.dt = {sc.dt} s")
     _check(sc.snapshot_every == 0 or sc.snapshot_every >= sc.dt, s, "time.snapshot_every", sc.snapshot_every,
            f"must be 0 (none) or >= time.dt = {sc.dt} s")
@@ -358,6 +365,8 @@ def validate(sc: Scenario) -> None:
         w = f"agents[{k}]"
         _check(a.sensing_range > 0, s, f"{w}.sensing_range", a.sensing_range, "must be > 0 m")
         _check(a.body_radius > 0, s, f"{w}.body_radius", a.body_radius, "must be > 0 m")
+        _check(a.sensing_range > a.body_radius, s, f"{w}.sensing_range", a.sensing_range,
+               f"must exceed the body radius r_i = {a.body_radius:g} m (the sensor sees beyond the body)")
         _check(math.pi / 4 - 1e-12 <= a.half_angle < math.pi / 2, s, f"{w}.half_angle_deg",
                round(math.degrees(a.half_angle), 6), "must satisfy 45 <= α < 90 degrees (Theorem 5's scan guarantee)")
         _check(a.mu * a.sensing_range ** 2 > 1, s, f"{w}.mu", a.mu,
@@ -383,6 +392,7 @@ def validate(sc: Scenario) -> None:
         for name in sc.plugin_settings:
             _check(name in known, s, f"settings.{name}", sc.plugin_settings[name],
                    f"names no installed controller (installed: {', '.join(sorted(known))})")
+        _validate_plugin_settings(sc)
     for k, a in enumerate(sc.agents):
         for j, life in enumerate(a.lifespans or b.lifespans):
             _check(0 < life <= b.t_star, s, f"agents[{k}].lifespans[{j}]" if a.lifespans else f"battery.lifespans[{j}]",
@@ -402,6 +412,32 @@ def validate(sc: Scenario) -> None:
     _validate_placement(sc)
     if sc.protocol == "hybrid":
         _validate_energy(sc)
+
+
+def _validate_plugin_settings(sc: Scenario) -> None:
+    """Every ``[settings.<name>]`` table is handed to its plug-in's constructor once, whatever the protocol.
+
+    The instance is discarded; a table the plug-in rejects (unknown keys, bad values) is a ScenarioError
+    at load time instead of a surprise when (or if) that controller is first used.
+    """
+    from .errors import PluginError
+    from .plugins import ROLES, build, find
+
+    for name in sc.plugin_settings:
+        role = None
+        for r in ROLES:
+            try:
+                find(name, r)
+                role = r
+                break
+            except PluginError:
+                continue
+        if role is None:
+            try:
+                find(name, ROLES[0])
+            except PluginError as exc:
+                raise ScenarioError(sc.source, f"settings.{name}", sc.plugin_settings[name], str(exc)) from None
+        build(name, role, sc.agents[0], sc.plugin_settings, sc.source)
 
 
 def _validate_energy(sc: Scenario) -> None:
@@ -458,58 +494,90 @@ def _validate_placement(sc: Scenario) -> None:
                        f"overlaps agents[{i}]: distance {dist:.3g} m must exceed r_i + r_j = {dmin:.3g} m")
 
 
-def to_toml(sc: Scenario) -> str:
-    """The resolved scenario as TOML (angles back in degrees), loadable by :func:`load_scenario`."""
-    val = _toml_value
+def _degrees(rad: float) -> float:
+    """``rad`` in degrees, chosen so that ``math.radians`` of it gives ``rad`` back bitwise where any float does.
 
-    lines = [f"name = {val(sc.name)}", f"description = {val(sc.description)}", f"seed = {sc.seed}",
-             f"protocol = {val(sc.protocol)}", f"dtype = {val(sc.dtype)}", ""]
-    dom = {f.name: getattr(sc.domain, f.name) for f in fields(DomainSpec)}
-    if dom["path"] and not Path(dom["path"]).is_absolute():
-        dom["path"] = str((Path(sc.base_dir) / dom["path"]).resolve())
-    lines += ["[domain]"] + [f"{k} = {val(v)}" for k, v in dom.items()] + [""]
-    lines += ["[grid]", f"spacing = {val(list(sc.spacing))}", ""]
-    lines += ["[time]", f"dt = {val(sc.dt)}", f"t_final = {val(sc.t_final)}", f"log_every = {val(sc.log_every)}",
-              f"snapshot_every = {val(sc.snapshot_every)}", ""]
-    lines += ["[coverage]", f"c_star = {val(sc.c_star)}", f"c1_units = {val(sc.c1_units)}", ""]
-    lines += ["[controllers]", f"local = {val(sc.local_controller)}", f"tracker = {val(sc.tracker)}", ""]
-    for plugin, table in sc.plugin_settings.items():
-        lines += [f"[settings.{plugin}]"] + [f"{k} = {_toml_value(v)}" for k, v in table.items()] + [""]
+    The 12-significant-digit rounding is preferred (60° is written ``60.0``, not 59.99999999999999),
+    then the plain conversion and its neighbours a few ulps away; if none converts back exactly
+    (degrees -> radians is not onto), the plain conversion is kept (at most an ulp or two off).
+    """
+    deg = math.degrees(rad)
+    candidates = [float(f"{deg:.12g}"), deg]
+    up = down = deg
+    for _ in range(4):
+        up, down = math.nextafter(up, math.inf), math.nextafter(down, -math.inf)
+        candidates += [up, down]
+    for c in candidates:
+        if math.radians(c) == rad:
+            return c
+    return deg
+
+
+def to_toml(sc: Scenario) -> str:
+    """The resolved scenario as TOML (angles back in degrees), loadable by :func:`load_scenario`.
+
+    Written with ``tomli-w``, so any name or description (newlines, quotes, control characters,
+    unicode) is escaped correctly. Fields that the domain kind does not use are left out.
+    """
+    import tomli_w
+
+    doc: dict[str, Any] = {"name": sc.name, "description": sc.description, "seed": sc.seed,
+                           "protocol": sc.protocol, "dtype": sc.dtype}
+    d = sc.domain
+    if d.kind == "hemisphere":
+        doc["domain"] = {"kind": d.kind, "radius": d.radius}
+    elif d.kind == "cuboid":
+        doc["domain"] = {"kind": d.kind, "size": list(d.size)}
+    else:
+        path = d.path if Path(d.path).is_absolute() else str((Path(sc.base_dir) / d.path).resolve())
+        doc["domain"] = {"kind": d.kind, "path": path, "scale": list(d.scale), "offset": list(d.offset),
+                         "station": list(d.station)}
+    doc["grid"] = {"spacing": list(sc.spacing)}
+    doc["time"] = {"dt": sc.dt, "t_final": sc.t_final, "log_every": sc.log_every, "snapshot_every": sc.snapshot_every}
+    doc["coverage"] = {"c_star": sc.c_star, "c1_units": sc.c1_units}
+    doc["controllers"] = {"local": sc.local_controller, "tracker": sc.tracker}
+    if sc.plugin_settings:
+        doc["settings"] = {name: dict(table) for name, table in sc.plugin_settings.items()}
     bat = {f.name: getattr(sc.battery, f.name) for f in fields(BatterySpec)}
     if bat["curve"] != "lipo" and not Path(bat["curve"]).is_absolute():
         bat["curve"] = str((Path(sc.base_dir) / bat["curve"]).resolve())
-    for title, obj in (("battery", None), ("automaton", sc.automaton), ("global", sc.global_mode)):
-        items = bat if obj is None else {f.name: getattr(obj, f.name) for f in fields(obj)}
-        lines += [f"[{title}]"] + [f"{k} = {val(v)}" for k, v in items.items()] + [""]
+    doc["battery"] = _plain(bat)
+    doc["automaton"] = _plain({f.name: getattr(sc.automaton, f.name) for f in fields(AutomatonSpec)})
+    doc["global"] = _plain({f.name: getattr(sc.global_mode, f.name) for f in fields(GlobalSpec)})
+    agents = []
     for a in sc.agents:
-        lines.append("[[agents]]")
+        row: dict[str, Any] = {}
         for f in fields(AgentSpec):
             v = getattr(a, f.name)
             if f.name == "yaw":
-                lines.append(f"yaw_deg = {val(math.degrees(v))}")
+                row["yaw_deg"] = _degrees(v)
             elif f.name == "half_angle":
-                lines.append(f"half_angle_deg = {val(math.degrees(v))}")
+                row["half_angle_deg"] = _degrees(v)
             elif f.name in ("lifespans", "controller", "tracker") and not v:
                 continue
             else:
-                lines.append(f"{f.name} = {val(v)}")
-        lines.append("")
-    return "\n".join(lines)
+                row[f.name] = list(v) if isinstance(v, tuple) else v
+        agents.append(row)
+    doc["agents"] = agents
+    return tomli_w.dumps(doc)
+
+
+def _plain(table: dict) -> dict:
+    """Tuples as lists (TOML arrays)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in table.items()}
 
 
 def _toml_value(v: Any) -> str:
-    """A TOML literal for plug-in settings (numbers, strings, booleans, lists, inline tables)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    """One TOML literal (numbers, strings, booleans, arrays, inline tables), escaped by ``tomli-w``."""
+    import tomli_w
+
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {v!r} as TOML")
+        return "{ " + ", ".join(f"{_toml_value(str(k))} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, (list, tuple)) and any(isinstance(x, dict) for x in v):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if not isinstance(v, (bool, int, float, str, list, tuple)):
+        raise TypeError(f"cannot write {v!r} as TOML")
+    return tomli_w.dumps({"v": list(v) if isinstance(v, tuple) else v}).strip()[len("v = "):]
 
 
 # ----------------------------------------------------------------------------- public helpers for other TOML files

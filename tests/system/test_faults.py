@@ -32,6 +32,7 @@ import pytest
 from taichi_cov import results as results_mod
 from taichi_cov.automaton import Mode
 from taichi_cov.errors import PluginError, ScenarioError, SimulationError
+from taichi_cov.results import MANIFEST_NAME
 from taichi_cov.scenario import load_scenario, scenario_from_dict
 from taichi_cov.simulation import Simulation
 
@@ -139,7 +140,7 @@ def test_a_local_law_that_raises_propagates_unchanged(arch, protocol, tmp_path, 
 
     monkeypatch.setattr(cls, "command", exploding)
     monkeypatch.delattr(cls, "command_batch")  # one call per agent, so the 40th call is one agent's
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     with pytest.raises(RuntimeError, match=r"plug-in exploded \(injected\)") as err:
         sim.run(checkpoint_path=ck, checkpoint_every=1.0)
     frames = [f.name for f in traceback.extract_tb(err.value.__traceback__)]
@@ -387,12 +388,12 @@ def _fail_nth(monkeypatch, name: str, n: int):
 
 def test_save_refused_on_the_second_rename_leaves_no_partial_file(small_result, tmp_path, monkeypatch):
     out = tmp_path / "run"
-    _fail_nth(monkeypatch, "replace", 2)
+    _fail_nth(monkeypatch, "replace", 3)  # 1: the manifest (written first), 2: scenario.toml
     with pytest.raises(OSError, match="No space left"):
         small_result.save(out)
     monkeypatch.undo()
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["scenario.toml"], names  # the first file is complete; nothing else carries a final name
+    assert names == [MANIFEST_NAME, "scenario.toml"], names  # complete files only; none carries a partial one
     tomllib.loads((out / "scenario.toml").read_text())  # and it is complete
     assert _no_temp_files(out) == []
     FAULTS_INJECTED.append("save: rename refused")
@@ -400,11 +401,11 @@ def test_save_refused_on_the_second_rename_leaves_no_partial_file(small_result, 
 
 def test_save_refused_on_fsync_leaves_no_partial_file(small_result, tmp_path, monkeypatch):
     out = tmp_path / "run"
-    _fail_nth(monkeypatch, "fsync", 3)  # scenario.toml, summary.json ok; timeseries.csv refused
+    _fail_nth(monkeypatch, "fsync", 4)  # manifest, scenario.toml, summary.json ok; timeseries.csv refused
     with pytest.raises(OSError, match="No space left"):
         small_result.save(out)
     monkeypatch.undo()
-    assert sorted(p.name for p in out.iterdir()) == ["scenario.toml", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "scenario.toml", "summary.json"]
     json.loads((out / "summary.json").read_text())
     FAULTS_INJECTED.append("save: fsync refused")
 
@@ -435,13 +436,13 @@ def test_save_refused_mid_write_leaves_no_partial_file(small_result, tmp_path, m
     def fdopen(fd, *a, **k):
         count["n"] += 1
         fh = real_fdopen(fd, *a, **k)
-        return HalfWriter(fh) if count["n"] == 2 else fh
+        return HalfWriter(fh) if count["n"] == 3 else fh  # 1: the manifest, 2: scenario.toml
 
     monkeypatch.setattr(results_mod.os, "fdopen", fdopen)
     with pytest.raises(OSError, match="No space left"):
         small_result.save(out)
     monkeypatch.undo()
-    assert sorted(p.name for p in out.iterdir()) == ["scenario.toml"]
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "scenario.toml"]
     FAULTS_INJECTED.append("save: write cut short")
 
 
@@ -467,7 +468,7 @@ def test_resave_refused_keeps_the_previous_complete_files(small_result, tmp_path
 def test_checkpoint_refused_keeps_the_previous_checkpoint(arch, tmp_path, monkeypatch):
     sim = open_sim(scenario("hybrid"), arch=arch)
     sim.step(20)
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     sim.checkpoint(ck)
     good = ck.read_bytes()
     sim.step(20)
@@ -516,7 +517,7 @@ def test_a_nan_mid_run_keeps_the_last_good_checkpoint(arch, tmp_path):
             sim.pos[int(np.flatnonzero(sim.airborne)[0])] = np.nan
 
     sim._move = poisoned
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     with pytest.raises(SimulationError, match="at step 58"):
         sim.run(checkpoint_path=ck, checkpoint_every=2.0)
     good = open_sim(sim.scenario, arch=arch)
@@ -530,7 +531,7 @@ def _checkpoint_round_trip(sc, k: int, arch, tmp_path):
     """Run a to step 2k with a checkpoint at k; restore it into a fresh b and step b to 2k."""
     a = open_sim(sc, arch=arch)
     a.step(k)
-    ck = a.checkpoint(tmp_path / "ck.pkl")
+    ck = a.checkpoint(tmp_path / "ck.npz")
     a.step(k)
     b = open_sim(sc, arch=arch)
     b.restore(ck)
@@ -563,11 +564,25 @@ def test_checkpoint_round_trip_with_the_mpc_tracker(arch, tmp_path):
     assert comparable(a.summary()) == comparable(b.summary())
 
 
-def test_a_checkpoint_of_another_version_is_refused(warm, tmp_path):
+def test_a_checkpoint_of_another_scenario_is_refused(warm, tmp_path):
+    from taichi_cov.checkpoint import CheckpointError
+
+    sim = warm("local")
+    other = Simulation(scenario("local", seed=sim.scenario.seed + 1))
+    ck = other.checkpoint(tmp_path / "other.npz")
+    other.close()
+    with pytest.raises(CheckpointError, match="another scenario or grid"):
+        sim.restore(ck)
+    assert sim.steps == 30  # untouched
+
+
+def test_an_old_pickle_checkpoint_is_refused_unread(warm, tmp_path):
+    from taichi_cov.checkpoint import CheckpointError
+
     sim = warm("local")
     p = tmp_path / "old.pkl"
-    p.write_bytes(pickle.dumps({"version": 0, "state": {}}))
-    with pytest.raises(SimulationError, match="checkpoint version 0"):
+    p.write_bytes(pickle.dumps({"version": 1, "state": {}}))
+    with pytest.raises(CheckpointError, match="pickle file"):
         sim.restore(p)
 
 
@@ -587,7 +602,7 @@ def test_ctrl_c_inside_a_step_checkpoints_a_resumable_state(arch, tmp_path, monk
 
     monkeypatch.setattr(cls, "command", interrupted)
     monkeypatch.delattr(cls, "command_batch")  # one call per agent: call 181 is agent 0's in step 61
-    ck = tmp_path / "ck.pkl"
+    ck = tmp_path / "ck.npz"
     with pytest.raises(KeyboardInterrupt):
         sim.run(checkpoint_path=ck, checkpoint_every=5.0)
     monkeypatch.undo()
@@ -753,9 +768,8 @@ def test_a_mesh_that_is_not_a_closed_volume_is_refused(tmp_path):
 
 
 def test_unknown_plugin_settings_for_a_used_plugin_are_refused(arch):
-    sc = scenario("hybrid", controllers={"tracker": "mpc"}, settings={"mpc": {"horizn": 5}})
-    with pytest.raises(ScenarioError, match=r"settings\.mpc.*horizn"):
-        open_sim(sc, arch=arch)
+    with pytest.raises(ScenarioError, match=r"settings\.mpc.*horizn"):  # at load now, before any Simulation
+        scenario("hybrid", controllers={"tracker": "mpc"}, settings={"mpc": {"horizn": 5}})
 
 
 @pytest.mark.parametrize("key", ["local", "tracker"])

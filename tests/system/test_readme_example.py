@@ -57,6 +57,5 @@ def test_the_readme_law_flies_as_a_registered_plug_in(climb_law):
             sim.run(sc.t_final)
             z[climb] = float(sim.agents[0].position[2])
     assert z[0.05] > z[0.0] + 0.05  # 2 s at 0.05 m/s more climb, less what saturation takes
-    bad = scenario_from_dict(_scenario({"climb": 5.0}), source="readme.toml")
     with pytest.raises(ScenarioError, match=r"settings\.climb .*rejected by plug-in 'climb': climb = 5.0"):
-        Simulation(bad)
+        scenario_from_dict(_scenario({"climb": 5.0}), source="readme.toml")  # refused at load, before any run
