@@ -204,6 +204,9 @@ def next_mode(mode: Mode, x: GuardInput, guards: Guards) -> Mode:
     return Mode(mode)
 
 
+_EDGE_LIST = tuple((int(m), e) for m, e in EDGES.items())
+
+
 def next_modes(mode: np.ndarray, x: GuardInput, guards: Guards) -> np.ndarray:
     """:func:`next_mode` for N agents at once: ``mode`` (N,) ints, ``x`` a GuardInput of (N,) arrays.
 
@@ -211,9 +214,9 @@ def next_modes(mode: np.ndarray, x: GuardInput, guards: Guards) -> np.ndarray:
     """
     mode = np.asarray(mode)
     new = mode.copy()
-    for src in np.unique(mode):
-        edges = EDGES[Mode(int(src))]
-        if not edges:
+    present = np.bincount(mode, minlength=N_MODES)
+    for src, edges in _EDGE_LIST:
+        if not edges or not present[src]:
             continue
         todo = mode == src
         for target, guard in edges:

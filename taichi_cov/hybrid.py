@@ -35,8 +35,10 @@ from .reference import Sensor
 from .state import AgentState, TeamState
 from .waypoints import actuation_increments, arrival_yaw, choose_waypoint, transfer_yaws
 
-_TRACKING = (int(Mode.GLOBAL), int(Mode.TRANSFER), int(Mode.SCAN_MOVE))
-_WAYPOINT_MODES = (int(Mode.GLOBAL), int(Mode.SCAN_MOVE), int(Mode.SCAN_YAW))
+#: per mode code: does an agent in it fly to a target with the tracker (ζ1, ζ2, ζ3)?
+_TRACKING = np.isin(np.arange(N_MODES), (int(Mode.GLOBAL), int(Mode.TRANSFER), int(Mode.SCAN_MOVE)))
+#: per mode code: does an agent in it hold a waypoint cube (ζ1, ζ3, ζ4)?
+_WAYPOINT_MODES = np.isin(np.arange(N_MODES), (int(Mode.GLOBAL), int(Mode.SCAN_MOVE), int(Mode.SCAN_YAW)))
 
 
 @dataclass(frozen=True)
@@ -210,12 +212,12 @@ class HybridProtocol:
             new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
             for k in np.flatnonzero(new != old):
                 self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q)
-        mode = st.mode
-        local = np.flatnonzero(st.airborne & (mode == int(Mode.LOCAL)))
-        fixed = np.flatnonzero(st.airborne & (mode == int(Mode.SCAN_YAW)))
+        mode = np.where(st.airborne, st.mode, int(Mode.GROUND))
+        local = np.flatnonzero(mode == int(Mode.LOCAL))
+        fixed = np.flatnonzero(mode == int(Mode.SCAN_YAW))
         fixed_cmd = np.zeros((len(fixed), 4))
         fixed_cmd[:, 3] = self.scenario.automaton.scan_yaw_rate
-        track = np.flatnonzero(st.airborne & np.isin(mode, _TRACKING))
+        track = np.flatnonzero(_TRACKING[mode])
         target = st.target[track].copy()
         target_yaw = st.target_yaw[track].copy()
         steer = np.ones(len(track), dtype=bool)
@@ -340,7 +342,7 @@ class HybridProtocol:
             allowed[st.cube[i]] = False
         # a cube another agent is flying to or scanning is not offered again while a free one is left
         # (README deviation 22): agents sent to one waypoint block each other there and none arrives
-        busy = st.airborne & np.isin(st.mode, _WAYPOINT_MODES) & (st.cube >= 0)
+        busy = st.airborne & _WAYPOINT_MODES[st.mode] & (st.cube >= 0)
         busy[i] = False
         free = allowed.copy()
         free[st.cube[busy]] = False

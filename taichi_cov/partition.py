@@ -36,6 +36,7 @@ Ties in voltage are broken by agent id (the lower id is ``i_cr`` / the outer one
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Literal, Sequence
@@ -199,6 +200,14 @@ class ShellBounds:
     n_air: int
 
 
+@functools.lru_cache(maxsize=64)
+def _boundaries(R_D: float, r_cr: float, n: int) -> np.ndarray:
+    """(R_D, R_1, ..., R_{n-2}, R_cr) as a read-only array; R_cr is often capped, so it repeats step to step."""
+    b = np.array((R_D, *_shell_radii(R_D, r_cr, n), r_cr))
+    b.setflags(write=False)
+    return b
+
+
 def shell_bounds(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, kappa: float, R_D: float, *,
                  grounded: Literal["hold", "release"] = "hold") -> ShellBounds:
     """The same subdomains as :func:`partition` (bitwise), for inputs it has already validated."""
@@ -219,7 +228,7 @@ def shell_bounds(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, ka
     fliers = fliers[np.lexsort((fliers, -v[fliers]))]  # V_i1 > V_i2 > ..., ties by id
     order = np.concatenate([ids[~air], fliers]) if grounded == "hold" else fliers
     if n >= 2:
-        b = np.array((float(R_D), *_shell_radii(R_D, r_cr, n), r_cr))
+        b = _boundaries(float(R_D), r_cr, n)
         outer[order] = b[:len(order)]
         inner[order] = b[1:len(order) + 1]
     outer[i_cr] = r_cr

@@ -335,8 +335,8 @@ class Simulation:
     def _local_commands(self, idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray) -> np.ndarray:
         st = self.state
         a = self.local_integrals(out)
-        views = LocalViews(agent=idx, time=self.time, position=_ro(st.position[idx]), yaw=_ro(st.yaw[idx]),
-                           a=_ro(a[idx]), e_hat=_ro(out["e_hat"][idx] * self.vol), e_hat_aug=_ro(e_aug[idx]),
+        views = LocalViews(agent=idx, time=self.time, position=_fresh(st.position[idx]), yaw=_fresh(st.yaw[idx]),
+                           a=_fresh(a[idx]), e_hat=_fresh(out["e_hat"][idx] * self.vol), e_hat_aug=_fresh(e_aug[idx]),
                            positions=_ro(st.position), voltages=_ro(st.voltage), specs=self.scenario.agents)
         return self._call_grouped("local", idx, views, self._law_names, self.local_laws)
 
@@ -350,15 +350,16 @@ class Simulation:
         owner, j = np.nonzero(near)
         counts = np.bincount(owner, minlength=len(idx))
         m = len(idx)
-        views = TrackerViews(position=_ro(pos[idx]), yaw=_ro(st.yaw[idx]), target=_ro(plan.target),
-                             target_yaw=_ro(plan.target_yaw), steer=_ro(plan.steer), others=_ro(pos[j]),
-                             r_others=_ro(self.body[j]), owner=_ro(owner),
-                             offsets=_ro(np.concatenate([[0], np.cumsum(counts)])), r_self=_ro(self.body[idx]),
-                             sensing_range=_ro(self.R[idx]), u_max=_ro(self.u_max[idx]),
-                             yaw_rate_max=_ro(self.yaw_rate_max[idx]), yaw_gain=_ro(np.full(m, sc.automaton.yaw_gain)),
-                             r_z_fraction=_ro(np.full(m, sc.global_mode.r_z_fraction)),
-                             slow_radius=_ro(2.0 * self.u_max[idx] * sc.dt), roll=_ro(st.roll[idx]),
-                             pitch=_ro(st.pitch[idx]))
+        views = TrackerViews(position=_fresh(pos[idx]), yaw=_fresh(st.yaw[idx]), target=_fresh(plan.target),
+                             target_yaw=_fresh(plan.target_yaw), steer=_fresh(plan.steer), others=_fresh(pos[j]),
+                             r_others=_fresh(self.body[j]), owner=_fresh(owner),
+                             offsets=_fresh(np.concatenate([[0], np.cumsum(counts)])), r_self=_fresh(self.body[idx]),
+                             sensing_range=_fresh(self.R[idx]), u_max=_fresh(self.u_max[idx]),
+                             yaw_rate_max=_fresh(self.yaw_rate_max[idx]),
+                             yaw_gain=_fresh(np.full(m, sc.automaton.yaw_gain)),
+                             r_z_fraction=_fresh(np.full(m, sc.global_mode.r_z_fraction)),
+                             slow_radius=_fresh(2.0 * self.u_max[idx] * sc.dt), roll=_fresh(st.roll[idx]),
+                             pitch=_fresh(st.pitch[idx]))
         return self._call_grouped("tracker", idx, views, self._tracker_names, self.trackers)
 
     def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
@@ -632,6 +633,12 @@ def pair_distances(p: np.ndarray) -> np.ndarray:
 def _ro(a) -> np.ndarray:
     """A read-only copy for a plug-in's view."""
     a = np.array(a)
+    a.setflags(write=False)
+    return a
+
+
+def _fresh(a: np.ndarray) -> np.ndarray:
+    """Mark an array nobody else holds (a fancy-indexing or arithmetic result) read-only, without a copy."""
     a.setflags(write=False)
     return a
 
