@@ -23,7 +23,7 @@ def saturate(cmd: np.ndarray, u_max: np.ndarray, yaw_rate_max: np.ndarray) -> np
     return out
 
 
-def _level(roll: np.ndarray, pitch: np.ndarray) -> bool:
+def level_flight(roll: np.ndarray, pitch: np.ndarray) -> bool:
     """True when every agent flies level (Φ = Θ = 0: eq. 2 with q = r = 0 keeps them so)."""
     return not (np.any(roll) or np.any(pitch))
 
@@ -31,7 +31,7 @@ def _level(roll: np.ndarray, pitch: np.ndarray) -> bool:
 def to_world(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """R_1 v for N body-frame vectors (N, 3) (eq. 1). Level flight skips the zero terms of R_1: the same
     numbers (up to the sign of an exact zero)."""
-    if _level(roll, pitch):
+    if level_flight(roll, pitch):
         cy, sy = np.cos(yaw), np.sin(yaw)
         out = np.empty((len(yaw), 3))
         out[:, 0] = cy * v[:, 0] - sy * v[:, 1]
@@ -43,7 +43,7 @@ def to_world(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray
 
 def to_body(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """R_1ᵀ v for N world-frame vectors (N, 3); level flight as in :func:`to_world`."""
-    if _level(roll, pitch):
+    if level_flight(roll, pitch):
         cy, sy = np.cos(yaw), np.sin(yaw)
         out = np.empty((len(yaw), 3))
         out[:, 0] = cy * v[:, 0] + sy * v[:, 1]

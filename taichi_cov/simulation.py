@@ -23,7 +23,7 @@ from .automaton import Mode
 from .control import LocalView, LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
 from .errors import ScenarioError, SimulationError
-from .kinematics import euler_rates, saturate, to_body, wrap_angle, world_velocity
+from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity
 from .plugins import build as build_plugin
 from .results import RunResult, TimeSeries
 from .scenario import Scenario
@@ -417,10 +417,14 @@ class Simulation:
         vel = world_velocity(cmd, st.roll, st.pitch, st.yaw)
         vel[~st.airborne] = 0.0
         new = self._safe_positions(st.position + vel * self.dt)
-        rates = euler_rates(cmd[:, 3], st.roll, st.pitch)
-        st.roll[:] = st.roll + rates[:, 0] * self.dt
-        st.pitch[:] = st.pitch + rates[:, 1] * self.dt
-        st.yaw[:] = wrap_angle(st.yaw + np.where(st.airborne, rates[:, 2], 0.0) * self.dt)
+        if level_flight(st.roll, st.pitch):  # eq. 2 with Φ = Θ = 0: Φ̇ = Θ̇ = 0, Ψ̇ = s (the same numbers)
+            yaw_rate = cmd[:, 3]
+        else:
+            rates = euler_rates(cmd[:, 3], st.roll, st.pitch)
+            st.roll[:] = st.roll + rates[:, 0] * self.dt
+            st.pitch[:] = st.pitch + rates[:, 1] * self.dt
+            yaw_rate = rates[:, 2]
+        st.yaw[:] = wrap_angle(st.yaw + np.where(st.airborne, yaw_rate, 0.0) * self.dt)
         st.position[:] = new
 
     def _safe_positions(self, new: np.ndarray) -> np.ndarray:
@@ -471,6 +475,8 @@ class Simulation:
 
     def _check_state(self, step: int | None = None) -> None:
         st = self.state
+        if np.isfinite(st.position).all() and np.isfinite(st.yaw).all():
+            return
         for name, arr in (("position", st.position), ("yaw", st.yaw)):
             bad = ~np.all(np.isfinite(arr.reshape(st.n, -1)), axis=1)
             if bad.any():
