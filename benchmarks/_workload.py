@@ -36,28 +36,29 @@ def machine_info(arch: str) -> dict:
 
 
 def params_from_specs(specs) -> np.ndarray:
-    """(N, N_PARAMS) from a scenario's agent specs (initial pose, whole shell)."""
-    p = np.zeros((len(specs), K.N_PARAMS))
+    """(N,) AGENT_DTYPE from a scenario's agent specs (initial pose, whole shell)."""
+    p = np.zeros(len(specs), dtype=K.AGENT_DTYPE)
     for i, a in enumerate(specs):
-        p[i, :3] = a.position
-        p[i, K.P_YAW] = a.yaw
-        p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU], p[i, K.P_BODY] = a.sensing_range, a.half_angle, a.mu, a.body_radius
-    p[:, K.P_INNER], p[:, K.P_OUTER] = -1.0, 1e30
+        p["position"][i] = a.position
+        p["yaw"][i] = a.yaw
+        p["sensing_range"][i], p["half_angle"][i], p["mu"][i] = a.sensing_range, a.half_angle, a.mu
+        p["body_radius"][i] = a.body_radius
+    p["shell_inner"], p["shell_outer"] = -1.0, 1e30
     return p
 
 
 def ring_params(n: int, R: float = 10.0, alpha: float = math.pi / 3, mu: float = 100.0, body: float = 0.5) -> np.ndarray:
     """n agents on rings of 10 per ring (radii 10, 20, 30, ... m; heights 5, 12, 19, ... m), looking outwards."""
-    p = np.zeros((n, K.N_PARAMS))
+    p = np.zeros(n, dtype=K.AGENT_DTYPE)
     for i in range(n):
         ring, slot = divmod(i, 10)
         per = min(10, n - 10 * ring)
         yaw = 2 * math.pi * slot / per + 0.3 * ring
         rad, z = 10.0 * (ring + 1), 5.0 + 7.0 * ring
-        p[i, :3] = rad * math.cos(yaw), rad * math.sin(yaw), z
-        p[i, K.P_YAW] = yaw
-    p[:, K.P_R], p[:, K.P_ALPHA], p[:, K.P_MU], p[:, K.P_BODY] = R, alpha, mu, body
-    p[:, K.P_INNER], p[:, K.P_OUTER] = -1.0, 1e30
+        p["position"][i] = rad * math.cos(yaw), rad * math.sin(yaw), z
+        p["yaw"][i] = yaw
+    p["sensing_range"], p["half_angle"], p["mu"], p["body_radius"] = R, alpha, mu, body
+    p["shell_inner"], p["shell_outer"] = -1.0, 1e30
     return p
 
 
@@ -67,7 +68,7 @@ def hemisphere_grid(radius: float, spacing: float = 1.0):
 
 def neighbours(params: np.ndarray, active: np.ndarray) -> np.ndarray:
     """As Simulation._neighbours: (N, N) bool, row i the active agents whose avoidance ball can reach i's footprint."""
-    pos, R, body = params[:, :3], params[:, K.P_R], params[:, K.P_BODY]
+    pos, R, body = params["position"], params["sensing_range"], params["body_radius"]
     d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
     reach = 2 * R[:, None] + body[:, None] + body[None, :]
     adj = (d <= reach) & np.asarray(active, bool)[None, :]
@@ -76,7 +77,7 @@ def neighbours(params: np.ndarray, active: np.ndarray) -> np.ndarray:
 
 
 def make_field(grid, c_star: float, params: np.ndarray, dtype: str = "f32", seed: int = 0, **kw) -> K.CoverageField:
-    field = K.CoverageField(grid, c_star, len(params), max_range=float(params[:, K.P_R].max()), dtype=dtype, **kw)
+    field = K.CoverageField(grid, c_star, len(params), max_range=float(params["sensing_range"].max()), dtype=dtype, **kw)
     rng = np.random.default_rng(seed)
     field.load(np.where(grid.mask, rng.uniform(0, c_star, grid.shape), 0.0))
     return field
@@ -131,9 +132,10 @@ def time_numpy(grid, Q, params, active, c_star: float, steps: int, dt: float = 1
             if not len(pts):
                 continue
             qv = Q[sl][m]
-            w = ref.augmentation_weight(pts, i, params[:, :3], params[:, K.P_R], params[:, K.P_BODY], (-1.0, 1e30))
-            pose = ref.Pose(params[i, :3], params[i, K.P_YAW], params[i, K.P_PITCH])
-            sensor = ref.Sensor(params[i, K.P_R], params[i, K.P_ALPHA], params[i, K.P_MU])
+            w = ref.augmentation_weight(pts, i, params["position"], params["sensing_range"], params["body_radius"],
+                                        (-1.0, 1e30))
+            pose = ref.Pose(params["position"][i], params["yaw"][i], params["pitch"][i])
+            sensor = ref.Sensor(params["sensing_range"][i], params["half_angle"][i], params["mu"][i])
             sensed = ref.sensing_with_gradient(pts, pose, sensor)  # S_i once, for the integrals and the update
             r = ref.footprint_integrals(pts, qv, w, pose, sensor, c_star, grid.voxel_volume, sensed=sensed)
             Q[sl][m] = qv + sensed[0] * dt

@@ -55,7 +55,7 @@ def main() -> None:
         t_ti = min(t_ti, t)
         t, foot_ref = W.time_numpy(grid, Q0, p, active, sc.c_star, 1)
         t_np = min(t_np, t)
-    foot = int(out[:, K.O_NFOOT].sum())
+    foot = int(out["n_footprint"].sum())
 
     res = {
         "scenario": sc.name, **W.machine_info(arch), "n_agents": n, "dtype": dtype,

@@ -60,7 +60,7 @@ def main() -> None:
     prev = None
     for rad, t, out in zip(args.radii, times, outs):
         grid = fields[rad].grid
-        foot = int(out[:, K.O_NFOOT].sum())
+        foot = int(out["n_footprint"].sum())
         change = None if prev is None else t / prev - 1
         prev = t
         print(f"{rad:9.1f} {grid.n_domain:11d} {math.prod(grid.shape):11d} {1e3 * t:9.3f} {foot:9d} "
@@ -83,7 +83,7 @@ def main() -> None:
         cases.append((W.make_field(grid, c_star, p, dtype=args.dtype), p, a, W.neighbours(p, a)))
     times, outs = W.time_many(cases, args.steps, args.rounds)
     for n, t, out in zip(args.agents, times, outs):
-        foot = int(out[:, K.O_NFOOT].sum())
+        foot = int(out["n_footprint"].sum())
         print(f"{n:7d} {1e3 * t:9.3f} {foot:9d} {foot / t / 1e6:8.2f} {1e6 * t / n:9.1f}")
         res["agents"].append({"n_agents": n, "step_ms": 1e3 * t, "footprint_voxels": foot,
                               "voxels_per_s": foot / t, "us_per_agent": 1e6 * t / n})

@@ -18,7 +18,6 @@ from geometry.cubes import CubeGrid
 from geometry.shells import domain_radius, shell_norm
 from geometry.subwaypoints import sub_waypoints
 
-from . import kernels as K
 from .automaton import Guards, GuardInput, Mode, Watchdog, next_mode, scan_counters_after
 from .battery import Battery, LipoCurve, TraceCurve
 from .control import TrackerView
@@ -238,7 +237,7 @@ class HybridSupervisor:
             i = int(i)
             mode = Mode(int(sim.mode[i]))
             x = GuardInput(
-                e_hat=float(out[i, K.O_EAUG] * vol), in_subdomain=self.in_subdomain(i, float(rho[i])),
+                e_hat=float(out["e_hat_aug"][i] * vol), in_subdomain=self.in_subdomain(i, float(rho[i])),
                 dist_to_target=self._dist_to_target(i, mode), yaw_error=float(yaw_err[i]),
                 wp_index=int(self.wp_index[i]), yaw_swept=float(self.yaw_swept[i]),
                 is_outer_agent=self.outer_agent == i)

@@ -30,21 +30,65 @@ bitwise reproducible for the same inputs and the same ``rows_per_chunk``.
 
 
 import math
+import weakref
+from collections import namedtuple
 
 import numpy as np
 import taichi as ti
 
 from geometry.grid import Grid
 
-# per-agent float parameters (columns of the ``params`` array)
-P_X, P_Y, P_Z, P_YAW, P_PITCH, P_R, P_ALPHA, P_MU, P_BODY, P_INNER, P_OUTER = range(11)
-N_PARAMS = 11
-# derived per-agent constants (see derived_constants): x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ, cos α
-D_HX, D_DYAW, D_DPITCH, D_COSA = 0, 3, 6, 9
-N_DERIVED = 10
-# per-agent outputs (columns of the ``out`` array)
-O_E, O_EAUG, O_A0, O_AX, O_AY, O_AZ, O_AYAW, O_APITCH, O_NFOOT, O_DE, O_DCOV = range(11)
-N_OUT = 11
+from .errors import SimulationError
+
+_F8 = np.float64
+#: one agent's input to the footprint step (all float64; angles in rad, lengths in m)
+AGENT_DTYPE = np.dtype([
+    ("position", _F8, (3,)),  # x, y, z
+    ("yaw", _F8), ("pitch", _F8),  # Ψ, Θ
+    ("sensing_range", _F8), ("half_angle", _F8), ("mu", _F8),  # R, α, μ (eq. 3)
+    ("body_radius", _F8),  # r_i (eq. 24)
+    ("shell_inner", _F8), ("shell_outer", _F8),  # the shell ρ ∈ (inner, outer] the augmented map keeps
+])
+#: one agent's output of the footprint step: voxel sums at Q(t) (multiply by the voxel volume for
+#: integrals), a_position/a_yaw/a_pitch in the world frame as README's deviation 2 describes, and the
+#: exact change of E (unscaled) and of the covered count that the step's Q update made
+FOOTPRINT_DTYPE = np.dtype([
+    ("e_hat", _F8), ("e_hat_aug", _F8),  # ê_i (eq. 12) on Q and on the augmented map Q̂_i
+    ("a0", _F8), ("a_position", _F8, (3,)), ("a_yaw", _F8), ("a_pitch", _F8),  # eq. 16–21 integrands
+    ("n_footprint", _F8),  # voxels with S_i > 0
+    ("delta_E", _F8), ("delta_covered", _F8),
+])
+
+
+def _columns(dtype: np.dtype, start: int = 0) -> tuple:
+    """The first float64 column of each field of ``dtype`` in a row of float64 words from ``start``
+    (a named tuple: a compile-time constant inside a kernel)."""
+    for name in dtype.names:
+        if dtype.fields[name][0].base != np.float64:
+            raise TypeError(f"{name} is not float64")
+    cols = namedtuple("Columns", dtype.names)
+    return cols(*(start + dtype.fields[name][1] // 8 for name in dtype.names))
+
+
+AGENT_WORDS = AGENT_DTYPE.itemsize // 8
+FOOTPRINT_WORDS = FOOTPRINT_DTYPE.itemsize // 8
+#: columns of a chunk's partial sums (``CoverageField.partial``): one FOOTPRINT_DTYPE record per chunk
+_PART = _columns(FOOTPRINT_DTYPE)
+
+_vec3 = ti.types.vector(3, ti.f64)
+_ivec3 = ti.types.vector(3, ti.i32)
+#: per-agent constants of one step, written by the prologue (``CoverageField.ag``)
+_AGENT_CONSTANTS = ti.types.struct(
+    x=_vec3, hx=_vec3, dyaw=_vec3, dpitch=_vec3,  # position, x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ
+    cos_test=ti.f64, cos_test_sq=ti.f64,  # ct = cos α − COS_SLACK and ct·|ct| (the cone tests)
+    alpha=ti.f64, mu=ti.f64, R=ti.f64, body=ti.f64, inner=ti.f64, outer=ti.f64)
+#: per-agent integers of one step (``CoverageField.agi``): footprint box, its chunks, neighbours, wave
+_AGENT_INDEX = ti.types.struct(lo=_ivec3, dim=_ivec3, first=ti.i32, n_chunks=ti.i32, n_neighbours=ti.i32,
+                               wave=ti.i32)
+#: one entry of an agent's neighbour table (``CoverageField.nbt``): a ball its augmented map excludes
+_NEIGHBOUR = ti.types.struct(centre=_vec3, radius=ti.f64)  # radius R_a + r_a + r_b (eq. 24)
+#: one chunk (``CoverageField.chunks``): ``rows_per_chunk`` z-rows of plane i of one agent's box
+_CHUNK = ti.types.struct(agent=ti.i32, i=ti.i32, j0=ti.i32, count=ti.i32)  # count: its footprint voxels
 
 BLOCK = 4  # 8³ leaf blocks trip a Taichi 1.7 CPU struct-for bug (2 cells per block skipped)
 INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
@@ -61,14 +105,6 @@ PARALLEL_MIN_VOXELS = 60_000
 COS_SLACK = 1e-6
 #: sin² φ below which the angular derivatives are zero (the reference's SIN_PHI_EPS, squared)
 SIN2_EPS = 1e-18
-
-# per-agent constants written by the prologue (columns of ``ag``)
-A_X, A_HX, A_DYAW, A_DPITCH, A_CT, A_ALPHA, A_MU, A_R, A_BODY, A_INNER, A_OUTER, A_COS = (
-    0, 3, 6, 9, 12, 13, 14, 15, 16, 17, 18, 19)
-N_AG = 20
-# per-agent integers written by the prologue (columns of ``agi``)
-G_LO, G_DIM, G_FIRST, G_NCHUNK, G_NNBR, G_WAVE = 0, 3, 6, 7, 8, 9
-N_AGI = 10
 
 
 def check_index_limit(shape) -> None:
@@ -153,25 +189,29 @@ class CoverageField:
         self.q = ti.field(self.real)
         self.blocks = fb.pointer(ti.ijk, nblocks)
         self.blocks.dense(ti.ijk, BLOCK).place(self.q)
-        self.ag = dense(ti.f64, (n, N_AG))
-        self.agi = dense(ti.i32, (n, N_AGI))
-        self.nbt = dense(ti.f64, (n, n, 4))
-        self.ch_agent = dense(ti.i32, self.max_chunks)
-        self.ch_i = dense(ti.i32, self.max_chunks)
-        self.ch_j = dense(ti.i32, self.max_chunks)
-        self.ch_cnt = dense(ti.i32, self.max_chunks)
+        self.ag = _AGENT_CONSTANTS.field()
+        fb.dense(ti.i, n).place(self.ag)
+        self.agi = _AGENT_INDEX.field()
+        fb.dense(ti.i, n).place(self.agi)
+        self.nbt = _NEIGHBOUR.field()
+        fb.dense(ti.ij, (n, n)).place(self.nbt)
+        self.chunks = _CHUNK.field()
+        fb.dense(ti.i, self.max_chunks).place(self.chunks)
         self.ntot = dense(ti.i32, ())
         self.n_tasks = dense(ti.i32, ())
         self.n_items = dense(ti.i32, ())
-        self.partial = dense(ti.f64, (self.max_chunks, N_OUT))
+        self.partial = dense(ti.f64, (self.max_chunks, FOOTPRINT_WORDS))  # columns _PART
         self.cidx = dense(ti.i32, self.max_chunks * self.chunk)
         self.cs = dense(self.real, self.max_chunks * self.chunk)
         self._tree = fb.finalize()
-        # host-side I/O buffer: params | active | neighbour matrix | outputs
-        self.c_act = N_PARAMS
-        self.c_adj = N_PARAMS + 1
-        self.c_out = self.c_adj + n
-        self._io = np.zeros((n, self.c_out + N_OUT), dtype=np.float64)
+        # host-side I/O buffer, one row per agent: AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
+        # passed to the kernel as one float64 array (one argument: each one costs launch time)
+        io = np.dtype([("agent", AGENT_DTYPE), ("active", _F8), ("neighbours", _F8, (n,)),
+                       ("out", FOOTPRINT_DTYPE)])
+        col = {name: io.fields[name][1] // 8 for name in io.names}
+        self._io = np.zeros((n, io.itemsize // 8), dtype=np.float64)
+        self._c_agent, self._c_active, self._c_nbr, self._c_out = (col[k] for k in io.names)
+        self._cin = _columns(AGENT_DTYPE, self._c_agent)  # the agent's fields, by name, in the kernel
         self._activate(np.ascontiguousarray(grid.mask, dtype=np.uint8))
 
     def close(self) -> None:
@@ -286,34 +326,38 @@ class CoverageField:
         return pad.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).any(axis=(1, 3, 5))
 
     # ------------------------------------------------------------------ the footprint step
-    def footprint_step(self, params: np.ndarray, active: np.ndarray, neighbours, dt: float) -> np.ndarray:
-        """Advance Q by dt and return per-agent integrals at Q(t) (columns ``O_*``, unscaled sums).
+    def footprint_step(self, agents: np.ndarray, active: np.ndarray, neighbours: np.ndarray,
+                       dt: float) -> np.ndarray:
+        """Advance Q by dt and return each agent's integrals at Q(t): a new (N,) FOOTPRINT_DTYPE array.
 
-        ``params`` is (N, N_PARAMS) float64; ``active`` marks agents that sense this step;
-        ``neighbours[i]`` lists the agents whose avoidance balls augment agent i's map (a list of
-        index arrays, or an (N, N) boolean matrix with row i marking agent i's neighbours).
+        ``agents`` is an (N,) AGENT_DTYPE array, ``active`` an (N,) bool array (agents that sense this
+        step) and ``neighbours`` an (N, N) bool matrix whose row i marks the agents whose avoidance balls
+        augment agent i's map. The sums are unscaled (multiply by the voxel volume for integrals).
         """
         n = self.n_agents
-        io = self._io
-        p = params if isinstance(params, np.ndarray) and params.dtype == np.float64 else np.asarray(params, np.float64)
-        if p.shape != (n, N_PARAMS):
-            raise ValueError(f"params of shape {p.shape}, expected {(n, N_PARAMS)}")
+        if not isinstance(agents, np.ndarray) or agents.dtype is not AGENT_DTYPE and agents.dtype != AGENT_DTYPE:
+            raise TypeError(f"agents: expected a NumPy array of AGENT_DTYPE, got "
+                            f"{getattr(agents, 'dtype', type(agents).__name__)}")
+        if agents.shape != (n,):
+            raise ValueError(f"agents of shape {agents.shape}, expected ({n},): one record per agent of this field")
+        if not isinstance(active, np.ndarray) or active.dtype != np.bool_ or active.shape != (n,):
+            raise ValueError(f"active: expected an ({n},) bool array, got {_describe(active)}")
+        if not isinstance(neighbours, np.ndarray) or neighbours.dtype != np.bool_ or neighbours.shape != (n, n):
+            raise ValueError(f"neighbours: expected an ({n}, {n}) bool matrix, got {_describe(neighbours)}")
         if n == 0:
-            return np.zeros((0, N_OUT))
-        if p[:, P_R].max() > self.max_range:
-            raise ValueError(f"sensing range {p[:, P_R].max()} exceeds the field's max_range {self.max_range}")
-        io[:, :N_PARAMS] = p
-        io[:, self.c_act] = active
-        adj = io[:, self.c_adj:self.c_out]
-        if isinstance(neighbours, np.ndarray) and neighbours.ndim == 2:
-            adj[:] = neighbours
-        else:
-            adj[:] = 0.0
-            for i, js in enumerate(neighbours):
-                adj[i, js] = 1.0
+            return np.zeros(0, dtype=FOOTPRINT_DTYPE)
+        r_max = agents["sensing_range"].max()
+        if not r_max <= self.max_range:
+            raise ValueError(f"sensing_range {r_max} exceeds the field's max_range {self.max_range}")
+        if not agents.flags.c_contiguous:
+            agents = np.ascontiguousarray(agents)
+        io = self._io
+        io[:, self._c_agent:self._c_active] = agents.view(np.float64).reshape(n, AGENT_WORDS)
+        io[:, self._c_active] = active
+        io[:, self._c_nbr:self._c_out] = neighbours
         self._step(io, float(dt), self._last_footprint >= self.parallel_min_voxels)
-        out = io[:, self.c_out:].copy()
-        self._last_footprint = float(out[:, O_NFOOT].sum())
+        out = io[:, self._c_out:].copy().view(FOOTPRINT_DTYPE).reshape(n)
+        self._last_footprint = float(out["n_footprint"].sum())
         return out
 
     @ti.func
@@ -365,18 +409,328 @@ class CoverageField:
             phi = r if c >= 0 else ti.f32(math.pi) - r
         return phi
 
+    # ------------------------------------------------------------------ the kernel's stages
+    # Each stage is an inlined @ti.func: _step below is still one launch with the same operations in
+    # the same order as before the split (results are bitwise those of the one-body kernel).
     @ti.func
-    def _update_chunk(self, t: ti.i32, dt_dummy: ti.f64):
-        """Q += S dt over chunk t's footprint list; its exact ΔE and Δcovered into the partials."""
+    def _agent_prologue(self, io: ti.template(), a):
+        """Stage 0, agent a: its constants (ag), tight footprint box (agi), neighbour table and wave."""
+        P = ti.static(self._cin)
+        org = ti.static(self.origin)
+        sp = ti.static(self.spacing)
+        shape = ti.static(self.shape)
+        pa = ti.static(self.per_axis)
+        yaw = io[a, P.yaw]
+        pitch = io[a, P.pitch]
+        alpha = io[a, P.half_angle]
+        R = io[a, P.sensing_range]
+        cy, sy, cp, spi = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch)
+        h = ti.Vector([cy * cp, sy * cp, -spi])
+        ag = ti.static(self.ag)
+        ag[a].x = ti.Vector([io[a, P.position + d] for d in ti.static(range(3))])
+        ag[a].hx = h
+        ag[a].dyaw = ti.Vector([-sy * cp, cy * cp, 0.0])
+        ag[a].dpitch = ti.Vector([-cy * spi, -sy * spi, -cp])
+        ct = ti.cos(alpha) - ti.f64(COS_SLACK)
+        ag[a].cos_test_sq = ct * ti.abs(ct)
+        ag[a].cos_test = ct
+        ag[a].alpha = alpha
+        ag[a].mu = io[a, P.mu]
+        ag[a].R = R
+        ag[a].body = io[a, P.body_radius]
+        ag[a].inner = io[a, P.shell_inner]
+        ag[a].outer = io[a, P.shell_outer]
+        # tight box of the spherical sector (as footprint_boxes); empty for an inactive agent
+        agi = ti.static(self.agi)
+        empty = 0
+        if io[a, self._c_active] == 0:
+            empty = 1
+        for d in ti.static(range(3)):
+            ang = ti.acos(ti.min(1.0, ti.max(-1.0, h[d])))
+            hi_ext = R * ti.cos(ti.min(ti.max(0.0, ang - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
+            lo_ext = R * ti.cos(ti.min(ti.max(0.0, (ti.f64(math.pi) - ang) - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
+            flo = ti.ceil((io[a, P.position + d] - lo_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
+            fhi = ti.floor((io[a, P.position + d] + hi_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
+            lo = ti.cast(ti.min(ti.max(flo, 0.0), ti.f64(shape[d] - 1.0)), ti.i32)
+            hi = ti.cast(ti.min(ti.max(fhi, -1.0), ti.f64(shape[d] - 1.0)), ti.i32)
+            dim = ti.min(ti.max(0, hi - lo + 1), pa[d])
+            if dim == 0:
+                empty = 1
+            agi[a].lo[d] = lo
+            agi[a].dim[d] = dim
+        if empty == 1:
+            agi[a].dim = ti.Vector([0, 0, 0])
+        # neighbour table: position and avoidance radius R_a + r_a + r_b (eq. 24)
+        m = 0
+        for b in range(ti.static(self.n_agents)):
+            if io[a, self._c_nbr + b] != 0:
+                self.nbt[a, m].centre = ti.Vector([io[b, P.position + d] for d in ti.static(range(3))])
+                self.nbt[a, m].radius = R + io[a, P.body_radius] + io[b, P.body_radius]
+                m += 1
+        agi[a].n_neighbours = m
+        # wave: after every lower-numbered agent whose box overlaps this one
+        w = 0
+        if empty == 0:
+            for b in range(a):
+                if agi[b].dim[0] > 0:
+                    ov = 1
+                    for d in ti.static(range(3)):
+                        if (agi[b].lo[d] >= agi[a].lo[d] + agi[a].dim[d]
+                                or agi[a].lo[d] >= agi[b].lo[d] + agi[b].dim[d]):
+                            ov = 0
+                    if ov == 1:
+                        w = ti.max(w, agi[b].wave + 1)
+        agi[a].wave = w
+
+    @ti.func
+    def _chunk_table(self):
+        """Stage 0, all agents: number the chunks in agent order; the work items of the chunk loop."""
+        JB = ti.static(self.rows_per_chunk)
+        agi = ti.static(self.agi)
+        total = 0
+        for a in range(ti.static(self.n_agents)):
+            nrb = (agi[a].dim[1] + JB - 1) // JB
+            nch = agi[a].dim[0] * nrb
+            agi[a].first = total
+            agi[a].n_chunks = nch
+            for c in range(nch):
+                self.chunks[total + c].agent = a
+                self.chunks[total + c].i = agi[a].lo[0] + c // nrb
+                self.chunks[total + c].j0 = agi[a].lo[1] + (c % nrb) * JB
+            total += nch
+        self.ntot[None] = total
+        if ti.static(self.interleave):
+            tasks = ti.max(MIN_TASKS_PER_THREAD * self.threads, (total + TASK_ITEMS - 1) // TASK_ITEMS)
+            self.n_tasks[None] = tasks
+            self.n_items[None] = tasks * TASK_ITEMS
+        else:
+            self.n_tasks[None] = 1
+            self.n_items[None] = total
+
+    @ti.func
+    def _chunk_of(self, item):
+        """The chunk of work item ``item``: on the CPU item (task p, slot l) is chunk l·n_tasks + p."""
+        t = item
+        if ti.static(self.interleave):
+            t = (item % TASK_ITEMS) * self.n_tasks[None] + item // TASK_ITEMS
+        return t
+
+    @ti.func
+    def _row_neighbours(self, a, count, px, py, row_nz: ti.template(), row_left: ti.template()):
+        """The first ``count`` of agent a's neighbour balls that meet the z-row at (px, py) into row_nz
+        (their z) and row_left (rb² − e_xy²); returns how many. Exact: ex²+ey² ≤ rb² is implied by
+        ex²+ey²+ez² ≤ rb², so the voxel test loops over these only."""
+        real = self.real
+        nrow = 0
+        for m in range(count):
+            rb = real(self.nbt[a, m].radius)
+            ex = px - real(self.nbt[a, m].centre[0])
+            ey = py - real(self.nbt[a, m].centre[1])
+            if ex * ex + ey * ey <= rb * rb:
+                row_nz[nrow] = real(self.nbt[a, m].centre[2])  # the ball test per voxel is
+                row_left[nrow] = rb * rb - (ex * ex + ey * ey)  # (p_z − z_b)² ≤ rb² − e_xy²
+                nrow += 1
+        return nrow
+
+    @ti.func
+    def _augmented_weight(self, px, py, pz, pxy2, inner2, outer2, nrow, row_nz: ti.template(),
+                          row_left: ti.template()):
+        """Eq. 24–25, 29, 38: 0 outside the agent's shell or inside a neighbour's ball, else 1."""
+        real = self.real
+        rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
+        if ti.static(self.use_scale):
+            ss = ti.static(self.shell_scale)
+            rho = ti.max(ti.abs(px) * real(ss[0]), ti.abs(py) * real(ss[1]), ti.abs(pz) * real(ss[2]))
+            rho2 = rho * rho
+        else:
+            rho2 = pxy2 + pz * pz
+        weight = real(1.0)
+        if rho2 <= inner2 or rho2 > outer2:
+            weight = real(0.0)
+        else:
+            for l in range(nrow):
+                ez = pz - row_nz[l]
+                if ez * ez <= row_left[l]:
+                    weight = real(0.0)
+        return weight
+
+    @ti.func
+    def _chunk_integrals(self, t, dt: ti.f64):
+        """Stage 1, chunk t: its partial sums of ê_i and the a_ik integrands at Q(t) (no atomics) and its
+        footprint list (index, S_i dt). Along each z-row only the k-range inside the sensing sphere
+        and cone is visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before
+        S_i, its derivatives and the augmented weight are evaluated; Q is read only where S_i > 0."""
+        real = self.real
+        N = ti.static(self.n_agents)
+        JB = ti.static(self.rows_per_chunk)
+        org = ti.static(self.origin)
+        sp = ti.static(self.spacing)
         cstar = ti.f64(self.c_star)
-        a = self.ch_agent[t]
-        i = self.ch_i[t]
-        j0 = self.ch_j[t]
-        k0 = self.agi[a, G_LO + 2]
-        base = t * self.chunk
+        ch = self.chunks[t]
+        a = ch.agent
+        i = ch.i
+        j0 = ch.j0
+        ag = ti.static(self.ag)
+        agi = ti.static(self.agi)
+        ax64 = ag[a].x[0]
+        ay64 = ag[a].x[1]
+        az64 = ag[a].x[2]
+        hx = real(ag[a].hx[0])
+        hy = real(ag[a].hx[1])
+        hz = real(ag[a].hx[2])
+        yx64 = ag[a].dyaw[0]
+        yy64 = ag[a].dyaw[1]
+        tx64 = ag[a].dpitch[0]
+        ty64 = ag[a].dpitch[1]
+        tz64 = ag[a].dpitch[2]
+        ctq = real(ag[a].cos_test_sq)
+        ct64 = ag[a].cos_test
+        h64 = ti.Vector([ag[a].hx[0], ag[a].hx[1], ag[a].hx[2]])
+        alpha = real(ag[a].alpha)
+        mu = real(ag[a].mu)
+        R64 = ag[a].R
+        R = real(R64)
+        R2 = R * R
+        muk = mu * R2 - 1
+        inner64 = ag[a].inner
+        outer64 = ag[a].outer
+        inner2 = real(inner64 * ti.abs(inner64))  # ρ ≤ inner ⇔ ρ² ≤ inner·|inner| (ρ ≥ 0)
+        outer2 = real(outer64 * ti.abs(outer64))
+        nn = agi[a].n_neighbours
+        hz_step = real(sp[2])
+        cstar_r = real(cstar)
+        klo = agi[a].lo[2]
+        khi = klo + agi[a].dim[2] - 1
+        j1 = ti.min(j0 + JB, agi[a].lo[1] + agi[a].dim[1])
+        base = t * ti.static(self.chunk)
+        cnt = 0
+        e_true = ti.f64(0.0)
+        e_aug = ti.f64(0.0)
+        a0 = ti.f64(0.0)
+        sx = ti.f64(0.0)
+        sy_ = ti.f64(0.0)
+        sz = ti.f64(0.0)
+        syaw = ti.f64(0.0)
+        spitch = ti.f64(0.0)
+        row_nz = ti.Vector([0.0] * N, dt=real)  # per row: neighbour balls' z and rb² − e_xy²
+        row_left = ti.Vector([0.0] * N, dt=real)
+        px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
+        dx64 = px64 - ax64
+        px = real(px64)
+        dx = real(dx64)
+        for j in range(j0, j1):
+            py64 = ti.f64(org[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(sp[1])
+            dy64 = py64 - ay64
+            rem = R64 * R64 - dx64 * dx64 - dy64 * dy64
+            if rem > 0:
+                py = real(py64)
+                dy = real(dy64)
+                half = ti.sqrt(rem)
+                t_lo, t_hi = self._cone_clip(-half, half, dx64, dy64, h64, ct64)
+                fk0 = ti.ceil((az64 + t_lo - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) - 1.0
+                fk1 = ti.floor((az64 + t_hi - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) + 1.0
+                k0 = ti.cast(ti.max(fk0, ti.cast(klo, ti.f64)), ti.i32)
+                k1 = ti.cast(ti.min(fk1, ti.cast(khi, ti.f64)), ti.i32)
+                rxy2 = dx * dx + dy * dy
+                dxy = dx * hx + dy * hy
+                nrow = self._row_neighbours(a, nn if k0 <= k1 else 0, px, py, row_nz, row_left)
+                pxy2 = px * px + py * py
+                pz0 = ti.f64(org[2]) + (ti.cast(k0, ti.f64) + 0.5) * ti.f64(sp[2])
+                dz0 = real(pz0 - az64)
+                pz0_r = real(pz0)
+                r_e = real(0.0)  # this row's sums (at most per_axis voxels, at the field's precision)
+                r_eaug = real(0.0)
+                r_a0 = real(0.0)
+                r_g = real(0.0)
+                r_gz = real(0.0)
+                r_f = real(0.0)
+                r_fz = real(0.0)
+                for k in range(k0, k1 + 1):
+                    dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
+                    r2 = rxy2 + dz * dz
+                    dot = dxy + dz * hz
+                    if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
+                        ir = ti.rsqrt(r2)  # 1 / r
+                        c = ti.min(dot * ir, real(1.0))
+                        c2 = alpha - self._acos(c)  # eq. 3b, 4
+                        c1 = R2 - r2
+                        k1c = real(2.0)  # ∂c1/∂p = k1c · d
+                        if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
+                            c1 = r2 * muk
+                            k1c = -2 * muk
+                        if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
+                            c1 /= R2
+                            k1c /= R2
+                        if c1 > 0 and c2 > 0:
+                            v = self.q[i, j, k]
+                            if self._inside(v):
+                                qv = -v
+                                itot = 1 / (c1 + c2)
+                                S = c1 * c2 * itot  # eq. 5
+                                # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
+                                if ti.cast(qv, ti.f64) < cstar:
+                                    f1 = c2 * itot
+                                    f2 = c1 * itot
+                                    s1 = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
+                                    f = real(0.0)  # ∂S/∂c2 / (r sin φ)
+                                    cr = real(0.0)
+                                    q2 = r2 - dot * dot  # r² sin² φ
+                                    if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
+                                        f = f2 * f2 * ti.rsqrt(q2)
+                                        cr = c * ir
+                                    pz = pz0_r + ti.cast(k - k0, real) * hz_step
+                                    weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
+                                                                    row_nz, row_left)
+                                    dtrue = cstar_r - qv
+                                    dfa = dtrue * weight
+                                    w1 = 3 * dfa * dfa  # h'
+                                    r_e -= 3 * dtrue * dtrue * S  # eq. 12
+                                    r_eaug -= w1 * S
+                                    r_a0 += 6 * dfa * S * S  # eq. 16, h''
+                                    # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
+                                    # along a row d_x, d_y are fixed, so four sums carry all five a_ik
+                                    gw = w1 * (s1 + f * cr)
+                                    fw = w1 * f
+                                    r_g += gw
+                                    r_gz += gw * dz
+                                    r_f += fw
+                                    r_fz += fw * dz
+                                self.cidx[base + cnt] = ((j - j0) << 16) | (k - klo)
+                                self.cs[base + cnt] = real(ti.cast(S, ti.f64) * dt)
+                                cnt += 1
+                # the row's sums into the chunk's (f64): eq. 16–21 integrands, see above
+                e_true += ti.cast(r_e, ti.f64)
+                e_aug += ti.cast(r_eaug, ti.f64)
+                a0 += ti.cast(r_a0, ti.f64)
+                g64 = ti.cast(r_g, ti.f64)
+                f64_ = ti.cast(r_f, ti.f64)
+                sx += dx64 * g64 - h64[0] * f64_
+                sy_ += dy64 * g64 - h64[1] * f64_
+                sz += ti.cast(r_gz, ti.f64) - h64[2] * f64_
+                syaw += (dx64 * yx64 + dy64 * yy64) * f64_
+                spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
+        self.chunks[t].count = cnt
+        self.partial[t, _PART.e_hat] = e_true
+        self.partial[t, _PART.e_hat_aug] = e_aug
+        self.partial[t, _PART.a0] = a0
+        self.partial[t, _PART.a_position] = sx
+        self.partial[t, _PART.a_position + 1] = sy_
+        self.partial[t, _PART.a_position + 2] = sz
+        self.partial[t, _PART.a_yaw] = syaw
+        self.partial[t, _PART.a_pitch] = spitch
+        self.partial[t, _PART.n_footprint] = ti.cast(cnt, ti.f64)
+
+    @ti.func
+    def _update_chunk(self, t):
+        """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE and Δcovered into the partials."""
+        cstar = ti.f64(self.c_star)
+        i = self.chunks[t].i
+        j0 = self.chunks[t].j0
+        k0 = self.agi[self.chunks[t].agent].lo[2]
+        base = t * ti.static(self.chunk)
         de = ti.f64(0.0)
         dcov = ti.f64(0.0)
-        for e in range(self.ch_cnt[t]):
+        for e in range(self.chunks[t].count):
             code = self.cidx[base + e]
             j = j0 + (code >> 16)
             k = k0 + (code & 0xFFFF)
@@ -388,346 +742,78 @@ class CoverageField:
             de += wn * wn * wn - wo * wo * wo
             if old < cstar and new >= cstar:
                 dcov += 1.0
-        self.partial[t, O_DE] = de
-        self.partial[t, O_DCOV] = dcov
+        self.partial[t, _PART.delta_E] = de
+        self.partial[t, _PART.delta_covered] = dcov
+
+    @ti.func
+    def _reduce_agent(self, io: ti.template(), a):
+        """Stage 3, agent a: its FOOTPRINT_DTYPE record is the sum of its chunks' partials, in chunk order."""
+        CO = ti.static(self._c_out)
+        for col in ti.static(range(FOOTPRINT_WORDS)):
+            io[a, CO + col] = 0.0
+        for c in range(self.agi[a].n_chunks):
+            t = self.agi[a].first + c
+            for col in ti.static(range(FOOTPRINT_WORDS)):
+                io[a, CO + col] += self.partial[t, col]
 
     @ti.kernel
     def _step(self, io: ti.types.ndarray(dtype=ti.f64, ndim=2), dt: ti.f64, parallel: ti.template()):
-        real = self.real
         N = ti.static(self.n_agents)
-        JB = ti.static(self.rows_per_chunk)
-        CH = ti.static(self.chunk)
-        CA = ti.static(self.c_act)
-        CJ = ti.static(self.c_adj)
-        CO = ti.static(self.c_out)
-        org = ti.static(self.origin)
-        sp = ti.static(self.spacing)
-        shape = ti.static(self.shape)
-        pa = ti.static(self.per_axis)
-        cstar = ti.f64(self.c_star)
-        # 0. serial prologue: per-agent constants, boxes, neighbour tables, chunk table, waves
+        # 0. serial prologue: per-agent constants, boxes, neighbour tables and waves; the chunk table
         ti.loop_config(serialize=True)
         for a in range(N):
-            yaw = io[a, P_YAW]
-            pitch = io[a, P_PITCH]
-            alpha = io[a, P_ALPHA]
-            R = io[a, P_R]
-            cy, sy, cp, spi = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch)
-            h = ti.Vector([cy * cp, sy * cp, -spi])
-            for d in ti.static(range(3)):
-                self.ag[a, A_X + d] = io[a, P_X + d]
-                self.ag[a, A_HX + d] = h[d]
-            self.ag[a, A_DYAW] = -sy * cp
-            self.ag[a, A_DYAW + 1] = cy * cp
-            self.ag[a, A_DYAW + 2] = 0.0
-            self.ag[a, A_DPITCH] = -cy * spi
-            self.ag[a, A_DPITCH + 1] = -sy * spi
-            self.ag[a, A_DPITCH + 2] = -cp
-            ct = ti.cos(alpha) - ti.f64(COS_SLACK)
-            self.ag[a, A_CT] = ct * ti.abs(ct)
-            self.ag[a, A_COS] = ct
-            self.ag[a, A_ALPHA] = alpha
-            self.ag[a, A_MU] = io[a, P_MU]
-            self.ag[a, A_R] = R
-            self.ag[a, A_BODY] = io[a, P_BODY]
-            self.ag[a, A_INNER] = io[a, P_INNER]
-            self.ag[a, A_OUTER] = io[a, P_OUTER]
-            # tight box of the spherical sector (as footprint_boxes)
-            empty = 0
-            if io[a, CA] == 0:
-                empty = 1
-            for d in ti.static(range(3)):
-                ang = ti.acos(ti.min(1.0, ti.max(-1.0, h[d])))
-                hi_ext = R * ti.cos(ti.min(ti.max(0.0, ang - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
-                lo_ext = R * ti.cos(ti.min(ti.max(0.0, (ti.f64(math.pi) - ang) - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
-                flo = ti.ceil((io[a, P_X + d] - lo_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
-                fhi = ti.floor((io[a, P_X + d] + hi_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
-                lo = ti.cast(ti.min(ti.max(flo, 0.0), ti.f64(shape[d] - 1.0)), ti.i32)
-                hi = ti.cast(ti.min(ti.max(fhi, -1.0), ti.f64(shape[d] - 1.0)), ti.i32)
-                dim = ti.min(ti.max(0, hi - lo + 1), pa[d])
-                if dim == 0:
-                    empty = 1
-                self.agi[a, G_LO + d] = lo
-                self.agi[a, G_DIM + d] = dim
-            if empty == 1:
-                for d in ti.static(range(3)):
-                    self.agi[a, G_DIM + d] = 0
-            # neighbour table: position and avoidance radius R_a + r_a + r_b (eq. 24)
-            m = 0
-            for b in range(N):
-                if io[a, CJ + b] != 0:
-                    for d in ti.static(range(3)):
-                        self.nbt[a, m, d] = io[b, P_X + d]
-                    self.nbt[a, m, 3] = R + io[a, P_BODY] + io[b, P_BODY]
-                    m += 1
-            self.agi[a, G_NNBR] = m
-            # wave: after every lower-numbered agent whose box overlaps this one
-            w = 0
-            if empty == 0:
-                for b in range(a):
-                    if self.agi[b, G_DIM] > 0:
-                        ov = 1
-                        for d in ti.static(range(3)):
-                            if (self.agi[b, G_LO + d] >= self.agi[a, G_LO + d] + self.agi[a, G_DIM + d]
-                                    or self.agi[a, G_LO + d] >= self.agi[b, G_LO + d] + self.agi[b, G_DIM + d]):
-                                ov = 0
-                        if ov == 1:
-                            w = ti.max(w, self.agi[b, G_WAVE] + 1)
-            self.agi[a, G_WAVE] = w
+            self._agent_prologue(io, a)
         ti.loop_config(serialize=True)
         for _ in range(1):
-            total = 0
-            for a in range(N):
-                nrb = (self.agi[a, G_DIM + 1] + JB - 1) // JB
-                nch = self.agi[a, G_DIM] * nrb
-                self.agi[a, G_FIRST] = total
-                self.agi[a, G_NCHUNK] = nch
-                for c in range(nch):
-                    self.ch_agent[total + c] = a
-                    self.ch_i[total + c] = self.agi[a, G_LO] + c // nrb
-                    self.ch_j[total + c] = self.agi[a, G_LO + 1] + (c % nrb) * JB
-                total += nch
-            self.ntot[None] = total
-            if ti.static(self.interleave):
-                tasks = ti.max(MIN_TASKS_PER_THREAD * self.threads, (total + TASK_ITEMS - 1) // TASK_ITEMS)
-                self.n_tasks[None] = tasks
-                self.n_items[None] = tasks * TASK_ITEMS
-            else:
-                self.n_tasks[None] = 1
-                self.n_items[None] = total
+            self._chunk_table()
         # 1. integrals at Q(t), one partial sum and one footprint list per chunk
         # Taichi 1.7 on the CPU runs a range-for in tasks of at least 512 iterations (loop_config's
         # block_dim is not honoured), so a loop over a few hundred chunks would run on one thread. We
-        # loop over ``n_tasks`` blocks of 512 items instead; item (task p, slot l) is chunk l·n_tasks + p,
-        # a bijection onto the chunks whatever block size Taichi picks, so results never depend on it.
+        # loop over ``n_tasks`` blocks of 512 items instead (see _chunk_of): a bijection onto the
+        # chunks whatever block size Taichi picks, so results never depend on it.
         ti.loop_config(serialize=not parallel, block_dim=TASK_ITEMS)
         for item in range(self.n_items[None]):
-            t = item
-            if ti.static(self.interleave):
-                t = (item % TASK_ITEMS) * self.n_tasks[None] + item // TASK_ITEMS
+            t = self._chunk_of(item)
             if t < self.ntot[None]:
-                a = self.ch_agent[t]
-                i = self.ch_i[t]
-                j0 = self.ch_j[t]
-                ax64 = self.ag[a, A_X]
-                ay64 = self.ag[a, A_X + 1]
-                az64 = self.ag[a, A_X + 2]
-                hx = real(self.ag[a, A_HX])
-                hy = real(self.ag[a, A_HX + 1])
-                hz = real(self.ag[a, A_HX + 2])
-                yx64 = self.ag[a, A_DYAW]
-                yy64 = self.ag[a, A_DYAW + 1]
-                tx64 = self.ag[a, A_DPITCH]
-                ty64 = self.ag[a, A_DPITCH + 1]
-                tz64 = self.ag[a, A_DPITCH + 2]
-                ctq = real(self.ag[a, A_CT])
-                ct64 = self.ag[a, A_COS]
-                h64 = ti.Vector([self.ag[a, A_HX], self.ag[a, A_HX + 1], self.ag[a, A_HX + 2]])
-                alpha = real(self.ag[a, A_ALPHA])
-                mu = real(self.ag[a, A_MU])
-                R64 = self.ag[a, A_R]
-                R = real(R64)
-                R2 = R * R
-                muk = mu * R2 - 1
-                inner64 = self.ag[a, A_INNER]
-                outer64 = self.ag[a, A_OUTER]
-                inner2 = real(inner64 * ti.abs(inner64))  # ρ ≤ inner ⇔ ρ² ≤ inner·|inner| (ρ ≥ 0)
-                outer2 = real(outer64 * ti.abs(outer64))
-                nn = self.agi[a, G_NNBR]
-                hz_step = real(sp[2])
-                cstar_r = real(cstar)
-                klo = self.agi[a, G_LO + 2]
-                khi = klo + self.agi[a, G_DIM + 2] - 1
-                j1 = ti.min(j0 + JB, self.agi[a, G_LO + 1] + self.agi[a, G_DIM + 1])
-                base = t * CH
-                cnt = 0
-                e_true = ti.f64(0.0)
-                e_aug = ti.f64(0.0)
-                a0 = ti.f64(0.0)
-                sx = ti.f64(0.0)
-                sy_ = ti.f64(0.0)
-                sz = ti.f64(0.0)
-                syaw = ti.f64(0.0)
-                spitch = ti.f64(0.0)
-                row_nz = ti.Vector([0.0] * N, dt=real)  # per row: neighbour balls' z and rb² − e_xy²
-                row_left = ti.Vector([0.0] * N, dt=real)
-                px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
-                dx64 = px64 - ax64
-                px = real(px64)
-                dx = real(dx64)
-                for j in range(j0, j1):
-                    py64 = ti.f64(org[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(sp[1])
-                    dy64 = py64 - ay64
-                    rem = R64 * R64 - dx64 * dx64 - dy64 * dy64
-                    if rem > 0:
-                        py = real(py64)
-                        dy = real(dy64)
-                        half = ti.sqrt(rem)
-                        t_lo, t_hi = self._cone_clip(-half, half, dx64, dy64, h64, ct64)
-                        fk0 = ti.ceil((az64 + t_lo - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) - 1.0
-                        fk1 = ti.floor((az64 + t_hi - ti.f64(org[2])) / ti.f64(sp[2]) - 0.5) + 1.0
-                        k0 = ti.cast(ti.max(fk0, ti.cast(klo, ti.f64)), ti.i32)
-                        k1 = ti.cast(ti.min(fk1, ti.cast(khi, ti.f64)), ti.i32)
-                        rxy2 = dx * dx + dy * dy
-                        dxy = dx * hx + dy * hy
-                        # neighbours whose avoidance ball meets this row (exact: ex²+ey² ≤ rb² is implied by
-                        # ex²+ey²+ez² ≤ rb²), so the voxel test below loops over these only
-                        nrow = 0
-                        for m in range(nn if k0 <= k1 else 0):
-                            rb = real(self.nbt[a, m, 3])
-                            ex = px - real(self.nbt[a, m, 0])
-                            ey = py - real(self.nbt[a, m, 1])
-                            if ex * ex + ey * ey <= rb * rb:
-                                row_nz[nrow] = real(self.nbt[a, m, 2])  # the ball test per voxel is
-                                row_left[nrow] = rb * rb - (ex * ex + ey * ey)  # (p_z − z_b)² ≤ rb² − e_xy²
-                                nrow += 1
-                        pxy2 = px * px + py * py
-                        pz0 = ti.f64(org[2]) + (ti.cast(k0, ti.f64) + 0.5) * ti.f64(sp[2])
-                        dz0 = real(pz0 - az64)
-                        pz0_r = real(pz0)
-                        r_e = real(0.0)  # this row's sums (at most per_axis voxels, at the field's precision)
-                        r_eaug = real(0.0)
-                        r_a0 = real(0.0)
-                        r_g = real(0.0)
-                        r_gz = real(0.0)
-                        r_f = real(0.0)
-                        r_fz = real(0.0)
-                        for k in range(k0, k1 + 1):
-                            dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
-                            r2 = rxy2 + dz * dz
-                            dot = dxy + dz * hz
-                            if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
-                                ir = ti.rsqrt(r2)  # 1 / r
-                                c = ti.min(dot * ir, real(1.0))
-                                c2 = alpha - self._acos(c)  # eq. 3b, 4
-                                c1 = R2 - r2
-                                k1c = real(2.0)  # ∂c1/∂p = k1c · d
-                                if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
-                                    c1 = r2 * muk
-                                    k1c = -2 * muk
-                                if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
-                                    c1 /= R2
-                                    k1c /= R2
-                                if c1 > 0 and c2 > 0:
-                                    v = self.q[i, j, k]
-                                    if self._inside(v):
-                                        qv = -v
-                                        itot = 1 / (c1 + c2)
-                                        S = c1 * c2 * itot  # eq. 5
-                                        # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
-                                        if ti.cast(qv, ti.f64) < cstar:
-                                            f1 = c2 * itot
-                                            f2 = c1 * itot
-                                            s1 = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
-                                            f = real(0.0)  # ∂S/∂c2 / (r sin φ)
-                                            cr = real(0.0)
-                                            q2 = r2 - dot * dot  # r² sin² φ
-                                            if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
-                                                f = f2 * f2 * ti.rsqrt(q2)
-                                                cr = c * ir
-                                            # augmented map (eq. 24–25, 29, 38): weight 0 where Q̂_i ≥ C*
-                                            pz = pz0_r + ti.cast(k - k0, real) * hz_step
-                                            rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
-                                            if ti.static(self.use_scale):
-                                                ss = ti.static(self.shell_scale)
-                                                rho = ti.max(ti.abs(px) * real(ss[0]), ti.abs(py) * real(ss[1]),
-                                                             ti.abs(pz) * real(ss[2]))
-                                                rho2 = rho * rho
-                                            else:
-                                                rho2 = pxy2 + pz * pz
-                                            weight = real(1.0)
-                                            if rho2 <= inner2 or rho2 > outer2:
-                                                weight = real(0.0)
-                                            else:
-                                                for l in range(nrow):
-                                                    ez = pz - row_nz[l]
-                                                    if ez * ez <= row_left[l]:
-                                                        weight = real(0.0)
-                                            dtrue = cstar_r - qv
-                                            dfa = dtrue * weight
-                                            w1 = 3 * dfa * dfa  # h'
-                                            r_e -= 3 * dtrue * dtrue * S  # eq. 12
-                                            r_eaug -= w1 * S
-                                            r_a0 += 6 * dfa * S * S  # eq. 16, h''
-                                            # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
-                                            # along a row d_x, d_y are fixed, so four sums carry all five a_ik
-                                            gw = w1 * (s1 + f * cr)
-                                            fw = w1 * f
-                                            r_g += gw
-                                            r_gz += gw * dz
-                                            r_f += fw
-                                            r_fz += fw * dz
-                                        self.cidx[base + cnt] = ((j - j0) << 16) | (k - klo)
-                                        self.cs[base + cnt] = real(ti.cast(S, ti.f64) * dt)
-                                        cnt += 1
-                        # the row's sums into the chunk's (f64): eq. 16–21 integrands, see above
-                        e_true += ti.cast(r_e, ti.f64)
-                        e_aug += ti.cast(r_eaug, ti.f64)
-                        a0 += ti.cast(r_a0, ti.f64)
-                        g64 = ti.cast(r_g, ti.f64)
-                        f64_ = ti.cast(r_f, ti.f64)
-                        sx += dx64 * g64 - h64[0] * f64_
-                        sy_ += dy64 * g64 - h64[1] * f64_
-                        sz += ti.cast(r_gz, ti.f64) - h64[2] * f64_
-                        syaw += (dx64 * yx64 + dy64 * yy64) * f64_
-                        spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
-                self.ch_cnt[t] = cnt
-                self.partial[t, O_E] = e_true
-                self.partial[t, O_EAUG] = e_aug
-                self.partial[t, O_A0] = a0
-                self.partial[t, O_AX] = sx
-                self.partial[t, O_AY] = sy_
-                self.partial[t, O_AZ] = sz
-                self.partial[t, O_AYAW] = syaw
-                self.partial[t, O_APITCH] = spitch
-                self.partial[t, O_NFOOT] = ti.cast(cnt, ti.f64)
+                self._chunk_integrals(t, dt)
         # 2. Q += S_i dt, every voxel's additions in agent order; exact ΔE and Δcovered per chunk
         if ti.static(self.update == "serial"):
             ti.loop_config(serialize=True)
             for t in range(self.ntot[None]):  # chunks are numbered in agent order
-                self._update_chunk(t, dt)
+                self._update_chunk(t)
         else:
             for w in ti.static(range(N)):
                 for t in range(self.ntot[None]):
-                    if self.agi[self.ch_agent[t], G_WAVE] == w:
-                        self._update_chunk(t, dt)
+                    if self.agi[self.chunks[t].agent].wave == w:
+                        self._update_chunk(t)
         # 3. per-agent sums in chunk order
         ti.loop_config(serialize=True)
         for a in range(N):
-            for col in ti.static(range(N_OUT)):
-                io[a, CO + col] = 0.0
-            for c in range(self.agi[a, G_NCHUNK]):
-                t = self.agi[a, G_FIRST] + c
-                for col in ti.static(range(N_OUT)):
-                    io[a, CO + col] += self.partial[t, col]
+            self._reduce_agent(io, a)
 
 
-def derived_constants(params: np.ndarray) -> np.ndarray:
-    """Per-agent constants hoisted out of the voxel loop: x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ, cos α."""
-    yaw, pitch = params[:, P_YAW], params[:, P_PITCH]
-    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
-    d = np.zeros((len(params), N_DERIVED))
-    d[:, D_HX:D_HX + 3] = np.stack([cy * cp, sy * cp, -sp], 1)
-    d[:, D_DYAW:D_DYAW + 3] = np.stack([-sy * cp, cy * cp, 0 * cp], 1)
-    d[:, D_DPITCH:D_DPITCH + 3] = np.stack([-cy * sp, -sy * sp, -cp], 1)
-    d[:, D_COSA] = np.cos(params[:, P_ALPHA])
-    return d
+def _describe(x) -> str:
+    """A short description of an array argument for error messages."""
+    if isinstance(x, np.ndarray):
+        return f"shape {x.shape}, dtype {x.dtype}"
+    return type(x).__name__
 
 
-def footprint_boxes(grid: Grid, params: np.ndarray, active: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+def footprint_boxes(grid: Grid, agents: np.ndarray, active: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
     """Tight voxel-index bounding box (lo (N,3), dims (N,3)) of each agent's spherical sector.
 
-    Along an axis e the sector reaches R·cos(max(0, ∠(e, x̂_B) − α)) (and the apex, 0), widened
-    by ``BOX_SLACK``·R. Inactive agents get an empty box. The kernel computes the same boxes.
+    ``agents`` is an (N,) AGENT_DTYPE array. Along an axis e the sector reaches
+    R·cos(max(0, ∠(e, x̂_B) − α)) (and the apex, 0), widened by ``BOX_SLACK``·R. Inactive agents
+    get an empty box. The kernel computes the same boxes.
     """
-    yaw, pitch = params[:, P_YAW], params[:, P_PITCH]
+    yaw, pitch = agents["yaw"], agents["pitch"]
     xb = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)], axis=1)
     ang = np.arccos(np.clip(xb, -1.0, 1.0))  # angle to +e for each axis
-    alpha = params[:, P_ALPHA][:, None]
-    R = params[:, P_R][:, None]
+    alpha = agents["half_angle"][:, None]
+    R = agents["sensing_range"][:, None]
     hi_ext = R * np.cos(np.minimum(np.maximum(0.0, ang - alpha), np.pi / 2)) + BOX_SLACK * R
     lo_ext = R * np.cos(np.minimum(np.maximum(0.0, (np.pi - ang) - alpha), np.pi / 2)) + BOX_SLACK * R
-    pos = params[:, :3]
+    pos = agents["position"]
     lo = np.ceil((pos - lo_ext - grid.origin) / grid.spacing - 0.5).astype(np.int64)
     hi = np.floor((pos + hi_ext - grid.origin) / grid.spacing - 0.5).astype(np.int64)
     lo = np.clip(lo, 0, np.asarray(grid.shape) - 1)
@@ -753,56 +839,96 @@ def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtyp
             int(n_agents), float(max_range), dtype, scale, int(chunk), update, bool(c1_normalised))
 
 
-def _pool() -> dict:
-    """Idle fields by layout, kept on Taichi's runtime object so a re-initialised runtime starts empty.
+class FieldPool:
+    """Idle CoverageFields by layout, for the Taichi program that is running now.
 
-    Each CoverageField compiles its own kernels, and Taichi 1.7 corrupts its heap after a few hundred
-    compiled field kernels in one process; reusing a field of the same layout avoids that and the compile.
+    Each CoverageField compiles its own kernels, and Taichi 1.7 corrupts its heap after a few
+    dozen sparse fields (and a few hundred compiled field kernels) in one process; reusing an idle
+    field of the same layout avoids that and the compile, and ``max_layouts`` turns the crash
+    into a clear error. The fields belong to one Taichi program: every call compares the running
+    program with the one this pool's fields were made in (by identity, through a weak reference:
+    never an address that a new program could reuse) and forgets all of them when it has changed,
+    so a re-initialised runtime starts empty. Nothing is stored on Taichi's objects.
     """
-    rt = ti.lang.impl.get_runtime()
-    prog = id(rt.prog)
-    cached = getattr(rt, "_taichi_cov_pool", None)
-    if cached is None or cached[0] != prog:
-        cached = (prog, {})
-        rt._taichi_cov_pool = cached
-    return cached[1]
+
+    def __init__(self, per_layout: int = POOL_PER_LAYOUT, max_layouts: int = MAX_LAYOUTS_PER_PROCESS) -> None:
+        self.per_layout = int(per_layout)
+        self.max_layouts = int(max_layouts)
+        self._program: "weakref.ref | None" = None
+        self._idle: "dict[tuple, list[CoverageField]]" = {}
+        self._made = 0
+
+    def _sync(self) -> "weakref.ref | None":
+        """The running program (a weak reference); forget every field when it is not the pool's."""
+        prog = ti.lang.impl.get_runtime().prog
+        if prog is None or self._program is None or self._program() is not prog:
+            self._program = None if prog is None else weakref.ref(prog)
+            self._idle = {}
+            self._made = 0
+        return self._program
+
+    @property
+    def fields_made(self) -> int:
+        """Fields this pool has built in the running Taichi program."""
+        self._sync()
+        return self._made
+
+    def idle(self) -> int:
+        """Idle fields held for the running Taichi program."""
+        self._sync()
+        return sum(len(v) for v in self._idle.values())
+
+    def acquire(self, grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
+                shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False) -> CoverageField:
+        """A CoverageField for this layout with Q = 0: an idle one, or a new one (at most ``max_layouts``)."""
+        key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised)
+        self._sync()
+        idle = self._idle.get(key)
+        if idle:
+            field = idle.pop()
+            field.load(np.zeros(grid.shape))
+            field.grid = grid
+            return field
+        if self._made >= self.max_layouts:
+            raise SimulationError(
+                f"this process has built {self._made} coverage fields of distinct layouts; Taichi 1.7 corrupts its "
+                f"memory beyond about {MAX_LAYOUTS_PER_PROCESS + 5} sparse fields per process. Run further layouts in "
+                "a new process (taichi-cov scale and compare do); simulations of one layout reuse their field")
+        field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
+                              update=update, c1_normalised=c1_normalised)
+        program = self._sync()  # building the first field may have started Taichi
+        self._made += 1
+        field._pool_slot = (self, program, key)
+        return field
+
+    def release(self, field: CoverageField) -> None:
+        """Give a field back for reuse (or free it when its layout has ``per_layout`` idle fields already).
+        A field of an earlier Taichi program, or of another pool, is left alone."""
+        pool, program, key = getattr(field, "_pool_slot", (None, None, None))
+        if pool is not self or getattr(field, "_tree", None) is None or self._sync() is not program:
+            return
+        idle = self._idle.setdefault(key, [])
+        if field not in idle:
+            if len(idle) < self.per_layout:
+                idle.append(field)
+            else:
+                field.close()
+
+
+#: the process's pool. Module-level on purpose, and the only such state: the limits it guards are
+#: those of Taichi's runtime, which is itself one per process, so simulations made independently
+#: (tests, studies, the CLI) must share it; it holds nothing beyond the running Taichi program's
+#: fields and empties itself when that program is replaced (README deviation 19).
+FIELD_POOL = FieldPool()
 
 
 def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
                   shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False) -> CoverageField:
-    """A CoverageField for this layout with Q = 0: an idle one from the pool, or a new one."""
-    key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised)
-    idle = _pool().get(key)
-    if idle:
-        field = idle.pop()
-        field.load(np.zeros(grid.shape))
-        field.grid = grid
-        return field
-    rt = ti.lang.impl.get_runtime()
-    made = getattr(rt, "_taichi_cov_fields_made", (None, 0))
-    made = made if made[0] == id(rt.prog) else (id(rt.prog), 0)
-    if made[1] >= MAX_LAYOUTS_PER_PROCESS:
-        from .errors import SimulationError
-
-        raise SimulationError(
-            f"this process has built {made[1]} coverage fields of distinct layouts; Taichi 1.7 corrupts its memory "
-            f"beyond about {MAX_LAYOUTS_PER_PROCESS + 5} sparse fields per process. Run further layouts in a new "
-            "process (taichi-cov scale and compare do); simulations of one layout reuse their field")
-    field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                          update=update, c1_normalised=c1_normalised)
-    rt._taichi_cov_fields_made = (made[0], made[1] + 1)
-    field._pool_key = key
-    return field
+    """A CoverageField for this layout with Q = 0, from the process's pool (see :class:`FieldPool`)."""
+    return FIELD_POOL.acquire(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
+                              update=update, c1_normalised=c1_normalised)
 
 
 def release_field(field: CoverageField) -> None:
-    """Give a field back for reuse (or free it when the pool for its layout is full)."""
-    key = getattr(field, "_pool_key", None)
-    if key is None or getattr(field, "_tree", None) is None:
-        return
-    idle = _pool().setdefault(key, [])
-    if field not in idle:
-        if len(idle) < POOL_PER_LAYOUT:
-            idle.append(field)
-        else:
-            field.close()
+    """Give a field back to the process's pool for reuse."""
+    FIELD_POOL.release(field)

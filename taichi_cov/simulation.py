@@ -85,11 +85,11 @@ class Simulation:
         self.u_max = np.array([a.u_max for a in specs])
         self.yaw_rate_max = np.array([a.yaw_rate_max for a in specs])
         self.shell = np.tile([-1.0, 1e30], (n, 1))
-        self._params = np.zeros((n, K.N_PARAMS))
-        self._params[:, K.P_R] = self.R
-        self._params[:, K.P_ALPHA] = [a.half_angle for a in specs]
-        self._params[:, K.P_MU] = [a.mu for a in specs]
-        self._params[:, K.P_BODY] = self.body
+        self._params = np.zeros(n, dtype=K.AGENT_DTYPE)
+        self._params["sensing_range"] = self.R
+        self._params["half_angle"] = [a.half_angle for a in specs]
+        self._params["mu"] = [a.mu for a in specs]
+        self._params["body_radius"] = self.body
         self.field = K.acquire_field(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
                                      chunk=chunk or (256 if self.arch == "cpu" else 32),
                                      c1_normalised=sc.c1_units == "normalised")
@@ -102,7 +102,7 @@ class Simulation:
                            for a in specs]
         self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
         self._law_names = [a.controller or sc.local_controller for a in specs]
-        self.integrals = np.zeros((n, K.N_OUT))
+        self.integrals = np.zeros(n, dtype=K.FOOTPRINT_DTYPE)
         self.min_pair_distance = math.inf
         self.collisions = 0
         self._in_collision = np.zeros((n, n), dtype=bool)
@@ -225,26 +225,26 @@ class Simulation:
         sc = self.scenario
         self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
         p = self._params
-        p[:, K.P_X:K.P_Z + 1] = self.pos
-        p[:, K.P_YAW] = self.yaw
-        p[:, K.P_PITCH] = self.pitch
-        p[:, K.P_INNER] = self.shell[:, 0]
-        p[:, K.P_OUTER] = self.shell[:, 1]
+        p["position"] = self.pos
+        p["yaw"] = self.yaw
+        p["pitch"] = self.pitch
+        p["shell_inner"] = self.shell[:, 0]
+        p["shell_outer"] = self.shell[:, 1]
         if self.supervisor is not None:
             self.supervisor.before_kernel()
-            p[:, K.P_X:K.P_Z + 1] = self.pos
-            p[:, K.P_YAW] = self.yaw
-            p[:, K.P_INNER] = self.shell[:, 0]
-            p[:, K.P_OUTER] = self.shell[:, 1]
+            p["position"] = self.pos
+            p["yaw"] = self.yaw
+            p["shell_inner"] = self.shell[:, 0]
+            p["shell_outer"] = self.shell[:, 1]
         active = self.airborne.copy()
         nbrs = self._neighbours()
         t_k = _time.perf_counter()
         out = self.field.footprint_step(p, active, nbrs, self.dt)
         self.kernel_seconds += _time.perf_counter() - t_k
         self.integrals = out
-        self.footprint_voxels += int(out[:, K.O_NFOOT].sum())
-        self.E += float(out[:, K.O_DE].sum()) * self.vol
-        self.covered += int(round(out[:, K.O_DCOV].sum()))
+        self.footprint_voxels += int(out["n_footprint"].sum())
+        self.E += float(out["delta_E"].sum()) * self.vol
+        self.covered += int(round(out["delta_covered"].sum()))
         cmd = self._commands(out)
         old = self.pos.copy()
         self._move(cmd)
@@ -274,14 +274,14 @@ class Simulation:
 
     def local_integrals(self, out: np.ndarray) -> np.ndarray:
         """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6)."""
-        A = out[:, K.O_AX:K.O_AZ + 1]
+        A = out["a_position"]
         cp = np.cos(self.pitch)
         cf, sf = np.cos(self.roll), np.sin(self.roll)
         a = np.zeros((len(out), 6))
-        a[:, 0] = out[:, K.O_A0]
+        a[:, 0] = out["a0"]
         a[:, 1:4] = np.einsum("nji,nj->ni", rotation_batch(self.roll, self.pitch, self.yaw), A)  # R_1ᵀ A
-        a[:, 4] = out[:, K.O_AYAW] * sf / cp + out[:, K.O_APITCH] * cf  # eq. 20
-        a[:, 5] = out[:, K.O_AYAW] * cf / cp - out[:, K.O_APITCH] * sf  # eq. 21
+        a[:, 4] = out["a_yaw"] * sf / cp + out["a_pitch"] * cf  # eq. 20
+        a[:, 5] = out["a_yaw"] * cf / cp - out["a_pitch"] * sf  # eq. 21
         return a * self.vol
 
     def _commands(self, out: np.ndarray) -> np.ndarray:
@@ -289,7 +289,7 @@ class Simulation:
 
         def local(i: int) -> np.ndarray:
             view = LocalView(i, self.time, self.pos[i].copy(), float(self.yaw[i]), a[i].copy(),
-                             float(out[i, K.O_E] * self.vol), float(out[i, K.O_EAUG] * self.vol),
+                             float(out["e_hat"][i] * self.vol), float(out["e_hat_aug"][i] * self.vol),
                              self.pos.copy(), self.voltage.copy(), self.scenario.agents[i])
             return self.call_controller("local", self._law_names[i], self.local_laws[i], view)
 

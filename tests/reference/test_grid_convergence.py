@@ -16,14 +16,14 @@ def _integrals(h: float, pose_xyz, yaw) -> np.ndarray:
     Q = C_STAR * (0.3 + 0.25 * np.sin(1.3 * c[..., 0]) * np.cos(0.9 * c[..., 1]) + 0.1 * c[..., 2])  # smooth
     field = K.CoverageField(grid, C_STAR, 1, max_range=1.2, dtype="f64")
     field.load(Q)
-    p = np.zeros((1, K.N_PARAMS))
-    p[0, :3], p[0, K.P_YAW] = pose_xyz, yaw
-    p[0, K.P_R], p[0, K.P_ALPHA], p[0, K.P_MU] = 1.2, np.pi / 3, 30.0
-    p[0, K.P_INNER], p[0, K.P_OUTER] = -1.0, 1e30
-    out = field.footprint_step(p, np.array([True]), [np.zeros(0, np.int32)], dt=1e-9)
+    p = np.zeros(1, dtype=K.AGENT_DTYPE)
+    p["position"], p["yaw"] = pose_xyz, yaw
+    p["sensing_range"], p["half_angle"], p["mu"] = 1.2, np.pi / 3, 30.0
+    p["shell_inner"], p["shell_outer"] = -1.0, 1e30
+    out = field.footprint_step(p, np.array([True]), np.zeros((1, 1), bool), dt=1e-9)[0]
     field.close()
-    body = ref.rotation(0.0, 0.0, yaw).T @ out[0, K.O_AX:K.O_AZ + 1]
-    return h ** 3 * np.array([out[0, K.O_E], out[0, K.O_A0], *body, out[0, K.O_AYAW]])
+    body = ref.rotation(0.0, 0.0, yaw).T @ out["a_position"]
+    return h ** 3 * np.array([out["e_hat"], out["a0"], *body, out["a_yaw"]])
 
 
 @pytest.mark.parametrize("pose,yaw", [((0.1, -0.2, 1.0), 0.4), ((-0.5, 0.3, 0.9), 2.5)])

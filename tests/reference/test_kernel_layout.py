@@ -24,8 +24,8 @@ def test_grid_past_taichis_32_bit_index_limit_is_refused_with_the_limit_named():
 def test_waves_update_gives_bitwise_the_serial_result(arch, rng):
     for dtype in ("f32", "f64"):
         grid, _, Q0, p = _setup(np.random.default_rng(3), dtype, n_agents=4)
-        p[:, :3] = [[0.0, 0.0, 0.6], [0.2, 0.1, 0.7], [0.1, -0.2, 0.5], [-0.8, -0.8, 1.2]]  # overlapping boxes
-        nb = [np.array([j for j in range(4) if j != i], np.int32) for i in range(4)]
+        p["position"] = [[0.0, 0.0, 0.6], [0.2, 0.1, 0.7], [0.1, -0.2, 0.5], [-0.8, -0.8, 1.2]]  # overlapping boxes
+        nb = ~np.eye(4, dtype=bool)
         res = []
         for update in ("serial", "waves"):
             f = K.CoverageField(grid, C_STAR, 4, max_range=1.0, dtype=dtype, chunk=64, update=update)
@@ -35,17 +35,71 @@ def test_waves_update_gives_bitwise_the_serial_result(arch, rng):
         assert np.array_equal(res[0][0], res[1][0]) and np.array_equal(res[0][1], res[1][1])
 
 
-def test_repeated_runs_are_bitwise_identical_and_neighbour_matrix_equals_lists(arch):
+def test_repeated_runs_are_bitwise_identical(arch):
     grid, _, Q0, p = _setup(np.random.default_rng(7), "f32")
-    nb = [np.array([j for j in range(3) if j != i], np.int32) for i in range(3)]
-    mat = ~np.eye(3, dtype=bool)
+    nb = ~np.eye(3, dtype=bool)
     res = []
-    for nbrs in (nb, nb, mat):
+    for _ in range(2):
         f = K.CoverageField(grid, C_STAR, 3, max_range=1.0, chunk=64)
         f.load(Q0)
-        res.append((np.array([f.footprint_step(p, np.ones(3, bool), nbrs, dt=0.5) for _ in range(3)]), f.to_numpy()))
-    for r in res[1:]:
-        assert np.array_equal(r[0], res[0][0]) and np.array_equal(r[1], res[0][1])
+        res.append((np.array([f.footprint_step(p, np.ones(3, bool), nb, dt=0.5) for _ in range(3)]), f.to_numpy()))
+    assert np.array_equal(res[0][0], res[1][0]) and np.array_equal(res[0][1], res[1][1])
+
+
+def test_io_dtypes_are_named_float64_records_of_the_documented_fields():
+    assert K.AGENT_DTYPE.names == ("position", "yaw", "pitch", "sensing_range", "half_angle", "mu", "body_radius",
+                                   "shell_inner", "shell_outer")
+    assert K.FOOTPRINT_DTYPE.names == ("e_hat", "e_hat_aug", "a0", "a_position", "a_yaw", "a_pitch", "n_footprint",
+                                       "delta_E", "delta_covered")
+    for dt in (K.AGENT_DTYPE, K.FOOTPRINT_DTYPE):
+        assert all(dt.fields[n][0].base == np.float64 for n in dt.names)
+    assert K.AGENT_DTYPE["position"].shape == (3,) and K.FOOTPRINT_DTYPE["a_position"].shape == (3,)
+
+
+def test_footprint_step_returns_a_new_record_array_per_call_and_reads_agents_by_name(arch, rng):
+    grid, field, Q0, p = _setup(rng, "f64")
+    nb = ~np.eye(3, dtype=bool)
+    first = field.footprint_step(p, np.ones(3, bool), nb, dt=0.0)
+    assert first.dtype == K.FOOTPRINT_DTYPE and first.shape == (3,)
+    assert np.all(first["n_footprint"] > 100) and np.all(first["e_hat"] < 0)
+    # a strided view of the same records (and a record array with the agents reordered) read the same fields
+    wide = np.zeros(6, dtype=K.AGENT_DTYPE)
+    wide[::2] = p
+    again = field.footprint_step(wide[::2], np.ones(3, bool), nb, dt=0.0)
+    assert again is not first and np.array_equal(again.view(np.float64), first.view(np.float64))
+    perm = [2, 0, 1]
+    moved = field.footprint_step(p[perm], np.ones(3, bool), nb[np.ix_(perm, perm)], dt=0.0)
+    assert np.array_equal(moved.view(np.float64), first[perm].view(np.float64))
+    first["e_hat"] = 0.0  # the caller owns the result: the next step is unaffected
+    assert np.array_equal(field.footprint_step(p, np.ones(3, bool), nb, dt=0.0)["e_hat"], again["e_hat"])
+
+
+@pytest.mark.parametrize("what", ["agents_dtype", "agents_plain", "agents_shape", "active_dtype", "active_shape",
+                                  "neighbours_list", "neighbours_shape", "range"])
+def test_footprint_step_rejects_malformed_input_naming_it(arch, rng, what):
+    grid, field, Q0, p = _setup(rng, "f32")
+    args = {"agents": p, "active": np.ones(3, bool), "neighbours": np.zeros((3, 3), bool)}
+    name = what.split("_")[0]
+    if what == "agents_dtype":
+        args["agents"] = p.astype([(n, np.float32, p.dtype[n].shape) for n in p.dtype.names])
+    elif what == "agents_plain":
+        args["agents"] = p.view(np.float64).reshape(3, -1)
+    elif what == "agents_shape":
+        args["agents"] = p[:2]
+    elif what == "active_dtype":
+        args["active"] = np.ones(3)
+    elif what == "active_shape":
+        args["active"] = np.ones(4, bool)
+    elif what == "neighbours_list":
+        args["neighbours"] = [np.zeros(0, np.int32)] * 3
+    elif what == "neighbours_shape":
+        args["neighbours"] = np.zeros((3, 2), bool)
+    else:
+        p["sensing_range"][0] = 1.5
+        name = "max_range"
+    with pytest.raises((TypeError, ValueError), match=name):
+        field.footprint_step(dt=0.1, **args)
+    assert np.array_equal(field.to_numpy(), Q0)  # refused before any work
 
 
 def test_storage_is_q_only_and_rejects_bad_input(arch, rng):
@@ -57,9 +111,9 @@ def test_storage_is_q_only_and_rejects_bad_input(arch, rng):
     assert fresh.totals()[2] == grid.n_domain
     with pytest.raises(ValueError, match=">= 0"):
         field.load(-Q0 - 1.0)
-    p[0, K.P_R] = 1.5
+    p["sensing_range"][0] = 1.5
     with pytest.raises(ValueError, match="max_range"):
-        field.footprint_step(p, np.ones(3, bool), [np.zeros(0, np.int32)] * 3, 0.1)
+        field.footprint_step(p, np.ones(3, bool), np.zeros((3, 3), bool), 0.1)
 
 
 def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arch):
@@ -67,7 +121,7 @@ def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arc
     chunk sums on its own, so the choice never changes a bit of the result."""
     for dtype in ("f32", "f64"):
         grid, _, Q0, p = _setup(np.random.default_rng(11), dtype, n_agents=4)
-        p[:, :3] = [[0.0, 0.0, 0.6], [0.2, 0.1, 0.7], [0.1, -0.2, 0.5], [-0.8, -0.8, 1.2]]
+        p["position"] = [[0.0, 0.0, 0.6], [0.2, 0.1, 0.7], [0.1, -0.2, 0.5], [-0.8, -0.8, 1.2]]
         nb = ~np.eye(4, dtype=bool)
         res = []
         for threshold in (0.0, float("inf")):
@@ -76,7 +130,7 @@ def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arc
             f.load(Q0)
             outs = [f.footprint_step(p, np.ones(4, bool), nb, dt=0.3) for _ in range(3)]
             res.append((np.array(outs), f.to_numpy()))
-        assert res[0][0][:, :, K.O_NFOOT].sum() > 100
+        assert res[0][0]["n_footprint"].sum() > 100
         assert np.array_equal(res[0][0], res[1][0]) and np.array_equal(res[0][1], res[1][1])
 
 

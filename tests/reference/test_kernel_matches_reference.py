@@ -21,35 +21,50 @@ def _setup(rng, dtype, n_agents=3, h=0.1, scale=None, normalised=False):
     Q0 = np.where(mask, rng.uniform(0, 1.2 * C_STAR, shape), 0.0)
     field.load(Q0)
     Q0 = field.to_numpy()  # as stored (rounded to f32 where applicable)
-    p = np.zeros((n_agents, K.N_PARAMS))
-    p[:, :3] = rng.uniform([-0.9, -0.9, 0.2], [0.9, 0.9, 1.4], (n_agents, 3))
-    p[:, K.P_YAW] = rng.uniform(-np.pi, np.pi, n_agents)
-    p[:, K.P_PITCH] = rng.uniform(-0.3, 0.3, n_agents)
-    p[:, K.P_R] = rng.uniform(0.6, 1.0, n_agents)
-    p[:, K.P_ALPHA] = rng.uniform(np.pi / 4, 0.49 * np.pi, n_agents)
-    p[:, K.P_MU] = rng.uniform(20, 200, n_agents)
-    p[:, K.P_BODY] = rng.uniform(0.05, 0.15, n_agents)
-    p[:, K.P_INNER] = rng.uniform(-1, 0.4, n_agents)
-    p[:, K.P_OUTER] = rng.uniform(0.9, 2.0, n_agents)
+    p = np.zeros(n_agents, dtype=K.AGENT_DTYPE)
+    p["position"] = rng.uniform([-0.9, -0.9, 0.2], [0.9, 0.9, 1.4], (n_agents, 3))
+    p["yaw"] = rng.uniform(-np.pi, np.pi, n_agents)
+    p["pitch"] = rng.uniform(-0.3, 0.3, n_agents)
+    p["sensing_range"] = rng.uniform(0.6, 1.0, n_agents)
+    p["half_angle"] = rng.uniform(np.pi / 4, 0.49 * np.pi, n_agents)
+    p["mu"] = rng.uniform(20, 200, n_agents)
+    p["body_radius"] = rng.uniform(0.05, 0.15, n_agents)
+    p["shell_inner"] = rng.uniform(-1, 0.4, n_agents)
+    p["shell_outer"] = rng.uniform(0.9, 2.0, n_agents)
     return grid, field, Q0, p
+
+
+def _pose(p, i):
+    return ref.Pose(p["position"][i], p["yaw"][i], p["pitch"][i])
+
+
+def _sensor(p, i, normalised=False):
+    return ref.Sensor(p["sensing_range"][i], p["half_angle"][i], p["mu"][i], normalised)
+
+
+def _no_neighbours(n):
+    return np.zeros((n, n), dtype=bool)
+
+
+def _all_neighbours(n):
+    return ~np.eye(n, dtype=bool)
 
 
 def _reference(grid, Q0, p, i, scale=None, normalised=False):
     pts = grid.centres()[grid.mask]
-    pose = ref.Pose(p[i, :3], p[i, K.P_YAW], p[i, K.P_PITCH])
-    sensor = ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU], normalised)
-    w = ref.augmentation_weight(pts, i, p[:, :3], p[:, K.P_R], p[:, K.P_BODY], (p[i, K.P_INNER], p[i, K.P_OUTER]),
-                                scale)
-    return ref.footprint_integrals(pts, Q0[grid.mask], w, pose, sensor, C_STAR, 1.0)
+    w = ref.augmentation_weight(pts, i, p["position"], p["sensing_range"], p["body_radius"],
+                                (p["shell_inner"][i], p["shell_outer"][i]), scale)
+    return ref.footprint_integrals(pts, Q0[grid.mask], w, _pose(p, i), _sensor(p, i, normalised), C_STAR, 1.0)
 
 
 def _kernel_integrals(out, p, i):
-    R1 = ref.rotation(0.0, p[i, K.P_PITCH], p[i, K.P_YAW])
-    body = R1.T @ out[i, K.O_AX:K.O_AZ + 1]
-    cp = np.cos(p[i, K.P_PITCH])
-    return {"e_hat": out[i, K.O_E], "e_hat_aug": out[i, K.O_EAUG], "a0": out[i, K.O_A0],
+    R1 = ref.rotation(0.0, p["pitch"][i], p["yaw"][i])
+    o = out[i]
+    body = R1.T @ o["a_position"]
+    cp = np.cos(p["pitch"][i])
+    return {"e_hat": o["e_hat"], "e_hat_aug": o["e_hat_aug"], "a0": o["a0"],
             "a1": body[0], "a2": body[1], "a3": body[2],
-            "a4": out[i, K.O_APITCH], "a5": out[i, K.O_AYAW] / cp, "footprint_voxels": out[i, K.O_NFOOT]}
+            "a4": o["a_pitch"], "a5": o["a_yaw"] / cp, "footprint_voxels": o["n_footprint"]}
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -59,8 +74,7 @@ def test_kernel_integrals_match_reference_on_random_cases(arch, seed, dtype, tol
     scale = None if seed % 2 == 0 else np.array([1.3, 0.8, 1.0])
     normalised = seed % 3 == 2
     grid, field, Q0, p = _setup(rng, dtype, scale=scale, normalised=normalised)
-    nb = [np.array([j for j in range(3) if j != i], dtype=np.int32) for i in range(3)]
-    out = field.footprint_step(p, np.ones(3, bool), nb, dt=0.5)
+    out = field.footprint_step(p, np.ones(3, bool), _all_neighbours(3), dt=0.5)
     K.release_field(field)
     for i in range(3):
         want = _reference(grid, Q0, p, i, scale, normalised)
@@ -75,18 +89,17 @@ def test_kernel_integrals_match_reference_on_random_cases(arch, seed, dtype, tol
 @pytest.mark.parametrize("dtype,tol", [("f64", 1e-12), ("f32", 1e-5)])
 def test_coverage_update_and_incremental_error_match_reference(arch, rng, dtype, tol):
     grid, field, Q0, p = _setup(rng, dtype)
-    nb = [np.zeros(0, np.int32)] * 3
     dt = 0.7
-    out = field.footprint_step(p, np.ones(3, bool), nb, dt=dt)
-    poses = [ref.Pose(p[i, :3], p[i, K.P_YAW], p[i, K.P_PITCH]) for i in range(3)]
-    sensors = [ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU]) for i in range(3)]
+    out = field.footprint_step(p, np.ones(3, bool), _no_neighbours(3), dt=dt)
+    poses = [_pose(p, i) for i in range(3)]
+    sensors = [_sensor(p, i) for i in range(3)]
     Q1 = ref.coverage_update(Q0, grid.mask, grid.centres(), poses, sensors, dt)
     got = field.to_numpy()
     assert np.max(np.abs(got - Q1)) <= tol * C_STAR
     dE_ref = ref.coverage_error(Q1, grid.mask, C_STAR, 1.0) - ref.coverage_error(Q0, grid.mask, C_STAR, 1.0)
-    assert out[:, K.O_DE].sum() == pytest.approx(dE_ref, rel=1e-9 if dtype == "f64" else 1e-4)
+    assert out["delta_E"].sum() == pytest.approx(dE_ref, rel=1e-9 if dtype == "f64" else 1e-4)
     dcov = int(((Q1 >= C_STAR) & grid.mask).sum() - ((Q0 >= C_STAR) & grid.mask).sum())
-    assert abs(out[:, K.O_DCOV].sum() - dcov) <= (0 if dtype == "f64" else 2)
+    assert abs(out["delta_covered"].sum() - dcov) <= (0 if dtype == "f64" else 2)
     e_full, cov_full, n = field.totals()
     assert e_full == pytest.approx(ref.coverage_error(got, grid.mask, C_STAR, 1.0), rel=1e-9)
     assert n == grid.n_domain
@@ -105,11 +118,11 @@ def test_every_domain_voxel_is_stored_and_counted(arch):
 def test_inactive_agents_and_voxels_outside_the_domain_are_untouched(arch, rng):
     grid, field, Q0, p = _setup(rng, "f64")
     active = np.array([True, False, True])
-    field.footprint_step(p, active, [np.zeros(0, np.int32)] * 3, dt=1.0)
+    field.footprint_step(p, active, _no_neighbours(3), dt=1.0)
     Q1 = field.to_numpy()
     assert np.all(Q1[~grid.mask] == 0)
-    poses = [ref.Pose(p[i, :3], p[i, K.P_YAW], p[i, K.P_PITCH]) for i in (0, 2)]
-    sensors = [ref.Sensor(p[i, K.P_R], p[i, K.P_ALPHA], p[i, K.P_MU]) for i in (0, 2)]
+    poses = [_pose(p, i) for i in (0, 2)]
+    sensors = [_sensor(p, i) for i in (0, 2)]
     want = ref.coverage_update(Q0, grid.mask, grid.centres(), poses, sensors, 1.0)
     assert np.allclose(Q1, want, atol=1e-12)
 
@@ -118,13 +131,12 @@ def test_footprint_box_contains_every_sensed_voxel(rng):
     grid = Grid(np.array([-2.0, -2.0, -2.0]), [0.1] * 3, np.ones((40, 40, 40), bool))
     cent = grid.centres()
     for _ in range(20):
-        p = np.zeros((1, K.N_PARAMS))
-        p[0, :3] = rng.uniform(-0.5, 0.5, 3)
-        p[0, K.P_YAW] = rng.uniform(-np.pi, np.pi)
-        p[0, K.P_PITCH] = rng.uniform(-1.2, 1.2)
-        p[0, K.P_R], p[0, K.P_ALPHA], p[0, K.P_MU] = 1.2, rng.uniform(np.pi / 4, 1.5), 50.0
-        S = ref.sensing(cent.reshape(-1, 3), ref.Pose(p[0, :3], p[0, K.P_YAW], p[0, K.P_PITCH]),
-                        ref.Sensor(1.2, p[0, K.P_ALPHA], 50.0)).reshape(grid.shape)
+        p = np.zeros(1, dtype=K.AGENT_DTYPE)
+        p["position"] = rng.uniform(-0.5, 0.5, 3)
+        p["yaw"] = rng.uniform(-np.pi, np.pi)
+        p["pitch"] = rng.uniform(-1.2, 1.2)
+        p["sensing_range"], p["half_angle"], p["mu"] = 1.2, rng.uniform(np.pi / 4, 1.5), 50.0
+        S = ref.sensing(cent.reshape(-1, 3), _pose(p, 0), _sensor(p, 0)).reshape(grid.shape)
         lo, dims = K.footprint_boxes(grid, p, np.array([True]))
         idx = np.argwhere(S > 0)
         assert len(idx) > 0

@@ -4,7 +4,6 @@ import pytest
 
 from controllers.gradient import GradientLaw
 from controllers.lyapunov_barrier import LyapunovBarrierTracker, lyapunov, tracker_velocity
-from taichi_cov import kernels as K
 from taichi_cov import load_scenario
 from taichi_cov import reference as ref
 from taichi_cov.control import LocalView
