@@ -24,6 +24,15 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
    agent order either way), with the exact change of E and of the covered count per chunk;
 3. a serial pass summing the partials of each agent in chunk order.
 
+Each stage is an inlined ``@ti.func`` (``_agent_prologue``, ``_chunk_table``, ``_chunk_integrals``,
+``_update_chunk``, ``_reduce_agent``), so a step is still one launch.
+
+I/O is by name: :meth:`CoverageField.footprint_step` takes an (N,) array of :data:`AGENT_DTYPE`
+records, an (N,) bool ``active`` and an (N, N) bool neighbour matrix, and returns a new (N,) array
+of :data:`FOOTPRINT_DTYPE` records. Inside, the per-agent and per-chunk tables are Taichi structs;
+the host packs the inputs into one float64 buffer (a kernel argument costs launch time) whose
+columns, like those of the per-chunk partial sums, are the dtypes' field offsets.
+
 The math is the same as :mod:`taichi_cov.reference`; tests compare the two. Results are
 bitwise reproducible for the same inputs and the same ``rows_per_chunk``.
 """
@@ -75,13 +84,14 @@ FOOTPRINT_WORDS = FOOTPRINT_DTYPE.itemsize // 8
 #: columns of a chunk's partial sums (``CoverageField.partial``): one FOOTPRINT_DTYPE record per chunk
 _PART = _columns(FOOTPRINT_DTYPE)
 
+_vec2 = ti.types.vector(2, ti.f64)
 _vec3 = ti.types.vector(3, ti.f64)
 _ivec3 = ti.types.vector(3, ti.i32)
 #: per-agent constants of one step, written by the prologue (``CoverageField.ag``)
 _AGENT_CONSTANTS = ti.types.struct(
-    x=_vec3, hx=_vec3, dyaw=_vec3, dpitch=_vec3,  # position, x̂_B, ∂x̂_B/∂Ψ, ∂x̂_B/∂Θ
+    x=_vec3, hx=_vec3, dyaw_xy=_vec2, dpitch=_vec3,  # position, x̂_B, ∂x̂_B/∂Ψ (its z is 0), ∂x̂_B/∂Θ
     cos_test=ti.f64, cos_test_sq=ti.f64,  # ct = cos α − COS_SLACK and ct·|ct| (the cone tests)
-    alpha=ti.f64, mu=ti.f64, R=ti.f64, body=ti.f64, inner=ti.f64, outer=ti.f64)
+    alpha=ti.f64, mu=ti.f64, R=ti.f64, inner=ti.f64, outer=ti.f64)
 #: per-agent integers of one step (``CoverageField.agi``): footprint box, its chunks, neighbours, wave
 _AGENT_INDEX = ti.types.struct(lo=_ivec3, dim=_ivec3, first=ti.i32, n_chunks=ti.i32, n_neighbours=ti.i32,
                                wave=ti.i32)
@@ -187,8 +197,7 @@ class CoverageField:
             return f
 
         self.q = ti.field(self.real)
-        self.blocks = fb.pointer(ti.ijk, nblocks)
-        self.blocks.dense(ti.ijk, BLOCK).place(self.q)
+        fb.pointer(ti.ijk, nblocks).dense(ti.ijk, BLOCK).place(self.q)
         self.ag = _AGENT_CONSTANTS.field()
         fb.dense(ti.i, n).place(self.ag)
         self.agi = _AGENT_INDEX.field()
@@ -222,6 +231,11 @@ class CoverageField:
                 tree.destroy()
             except Exception:  # noqa: BLE001 - the runtime may already be gone (interpreter exit, ti.reset)
                 pass
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` has freed this field's Taichi memory."""
+        return getattr(self, "_tree", None) is None
 
     def __del__(self) -> None:
         self.close()
@@ -429,7 +443,7 @@ class CoverageField:
         ag = ti.static(self.ag)
         ag[a].x = ti.Vector([io[a, P.position + d] for d in ti.static(range(3))])
         ag[a].hx = h
-        ag[a].dyaw = ti.Vector([-sy * cp, cy * cp, 0.0])
+        ag[a].dyaw_xy = ti.Vector([-sy * cp, cy * cp])
         ag[a].dpitch = ti.Vector([-cy * spi, -sy * spi, -cp])
         ct = ti.cos(alpha) - ti.f64(COS_SLACK)
         ag[a].cos_test_sq = ct * ti.abs(ct)
@@ -437,7 +451,6 @@ class CoverageField:
         ag[a].alpha = alpha
         ag[a].mu = io[a, P.mu]
         ag[a].R = R
-        ag[a].body = io[a, P.body_radius]
         ag[a].inner = io[a, P.shell_inner]
         ag[a].outer = io[a, P.shell_outer]
         # tight box of the spherical sector (as footprint_boxes); empty for an inactive agent
@@ -578,8 +591,8 @@ class CoverageField:
         hx = real(ag[a].hx[0])
         hy = real(ag[a].hx[1])
         hz = real(ag[a].hx[2])
-        yx64 = ag[a].dyaw[0]
-        yy64 = ag[a].dyaw[1]
+        yx64 = ag[a].dyaw_xy[0]
+        yy64 = ag[a].dyaw_xy[1]
         tx64 = ag[a].dpitch[0]
         ty64 = ag[a].dpitch[1]
         tz64 = ag[a].dpitch[2]
@@ -905,7 +918,7 @@ class FieldPool:
         """Give a field back for reuse (or free it when its layout has ``per_layout`` idle fields already).
         A field of an earlier Taichi program, or of another pool, is left alone."""
         pool, program, key = getattr(field, "_pool_slot", (None, None, None))
-        if pool is not self or getattr(field, "_tree", None) is None or self._sync() is not program:
+        if pool is not self or field.closed or self._sync() is not program:
             return
         idle = self._idle.setdefault(key, [])
         if field not in idle:
