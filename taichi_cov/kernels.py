@@ -29,9 +29,10 @@ Each stage is an inlined ``@ti.func`` (``_agent_prologue``, ``_chunk_table``, ``
 
 I/O is by name: :meth:`CoverageField.footprint_step` takes an (N,) array of :data:`AGENT_DTYPE`
 records, an (N,) bool ``active`` and an (N, N) bool neighbour matrix, and returns a new (N,) array
-of :data:`FOOTPRINT_DTYPE` records. Inside, the per-agent and per-chunk tables are Taichi structs;
-the host packs the inputs into one float64 buffer (a kernel argument costs launch time) whose
-columns, like those of the per-chunk partial sums, are the dtypes' field offsets.
+of :data:`FOOTPRINT_DTYPE` records. Inside, the per-agent and per-chunk tables have named columns (``_AG``,
+``_AGI``, ``_NBR``, ``_CH``); the host packs the inputs into one float64 buffer (a kernel argument
+costs launch time) whose columns, like those of the per-chunk partial sums, are the dtypes' field
+offsets.
 
 The math is the same as :mod:`taichi_cov.reference`; tests compare the two. Results are
 bitwise reproducible for the same inputs and the same ``rows_per_chunk``.
@@ -84,21 +85,31 @@ FOOTPRINT_WORDS = FOOTPRINT_DTYPE.itemsize // 8
 #: columns of a chunk's partial sums (``CoverageField.partial``): one FOOTPRINT_DTYPE record per chunk
 _PART = _columns(FOOTPRINT_DTYPE)
 
-_vec2 = ti.types.vector(2, ti.f64)
-_vec3 = ti.types.vector(3, ti.f64)
-_ivec3 = ti.types.vector(3, ti.i32)
-#: per-agent constants of one step, written by the prologue (``CoverageField.ag``)
-_AGENT_CONSTANTS = ti.types.struct(
-    x=_vec3, hx=_vec3, dyaw_xy=_vec2, dpitch=_vec3,  # position, x̂_B, ∂x̂_B/∂Ψ (its z is 0), ∂x̂_B/∂Θ
-    cos_test=ti.f64, cos_test_sq=ti.f64,  # ct = cos α − COS_SLACK and ct·|ct| (the cone tests)
-    alpha=ti.f64, mu=ti.f64, R=ti.f64, inner=ti.f64, outer=ti.f64)
+
+
+def _table(**widths: int) -> tuple:
+    """Named first columns of a flat table whose rows hold these fields, of these widths, in this
+    order, and the row width as ``width`` (a named tuple: a compile-time constant in a kernel)."""
+    starts = np.cumsum([0, *widths.values()]).tolist()
+    return namedtuple("Table", (*widths, "width"))(*starts)
+
+
+# The kernel's own tables are flat 2-D fields with these named columns rather than Taichi struct
+# fields: every scalar member of a struct field is a place SNode of its own, and Taichi 1.7 corrupts
+# its heap after a process-wide number of SNodes (struct tables cut the fields one process could
+# build from 49 to 30, below MAX_LAYOUTS_PER_PROCESS).
+#: per-agent constants of one step, written by the prologue (``CoverageField.ag``, float64)
+_AG = _table(x=3, hx=3, dyaw_xy=2, dpitch=3,  # position, x̂_B, ∂x̂_B/∂Ψ (its z is 0), ∂x̂_B/∂Θ
+             cos_test=1, cos_test_sq=1,  # ct = cos α − COS_SLACK and ct·|ct| (the cone tests)
+             alpha=1, mu=1, R=1, inner=1, outer=1)
 #: per-agent integers of one step (``CoverageField.agi``): footprint box, its chunks, neighbours, wave
-_AGENT_INDEX = ti.types.struct(lo=_ivec3, dim=_ivec3, first=ti.i32, n_chunks=ti.i32, n_neighbours=ti.i32,
-                               wave=ti.i32)
+_AGI = _table(lo=3, dim=3, first=1, n_chunks=1, n_neighbours=1, wave=1)
 #: one entry of an agent's neighbour table (``CoverageField.nbt``): a ball its augmented map excludes
-_NEIGHBOUR = ti.types.struct(centre=_vec3, radius=ti.f64)  # radius R_a + r_a + r_b (eq. 24)
+_NBR = _table(centre=3, radius=1)  # radius R_a + r_a + r_b (eq. 24)
 #: one chunk (``CoverageField.chunks``): ``rows_per_chunk`` z-rows of plane i of one agent's box
-_CHUNK = ti.types.struct(agent=ti.i32, i=ti.i32, j0=ti.i32, count=ti.i32)  # count: its footprint voxels
+_CH = _table(agent=1, i=1, j0=1, count=1)  # count: its footprint voxels
+#: the step's counters (``CoverageField.counts``): chunks, CPU tasks and work items of the chunk loop
+_CNT = _table(chunks=1, tasks=1, items=1)
 
 BLOCK = 4  # 8³ leaf blocks trip a Taichi 1.7 CPU struct-for bug (2 cells per block skipped)
 INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
@@ -198,17 +209,11 @@ class CoverageField:
 
         self.q = ti.field(self.real)
         fb.pointer(ti.ijk, nblocks).dense(ti.ijk, BLOCK).place(self.q)
-        self.ag = _AGENT_CONSTANTS.field()
-        fb.dense(ti.i, n).place(self.ag)
-        self.agi = _AGENT_INDEX.field()
-        fb.dense(ti.i, n).place(self.agi)
-        self.nbt = _NEIGHBOUR.field()
-        fb.dense(ti.ij, (n, n)).place(self.nbt)
-        self.chunks = _CHUNK.field()
-        fb.dense(ti.i, self.max_chunks).place(self.chunks)
-        self.ntot = dense(ti.i32, ())
-        self.n_tasks = dense(ti.i32, ())
-        self.n_items = dense(ti.i32, ())
+        self.ag = dense(ti.f64, (n, _AG.width))
+        self.agi = dense(ti.i32, (n, _AGI.width))
+        self.nbt = dense(ti.f64, (n, n, _NBR.width))
+        self.chunks = dense(ti.i32, (self.max_chunks, _CH.width))
+        self.counts = dense(ti.i32, _CNT.width)
         self.partial = dense(ti.f64, (self.max_chunks, FOOTPRINT_WORDS))  # columns _PART
         self.cidx = dense(ti.i32, self.max_chunks * self.chunk)
         self.cs = dense(self.real, self.max_chunks * self.chunk)
@@ -350,7 +355,7 @@ class CoverageField:
         """
         n = self.n_agents
         if not isinstance(agents, np.ndarray) or agents.dtype is not AGENT_DTYPE and agents.dtype != AGENT_DTYPE:
-            raise TypeError(f"agents: expected a NumPy array of AGENT_DTYPE, got "
+            raise ValueError(f"agents: expected a NumPy array of AGENT_DTYPE, got "
                             f"{getattr(agents, 'dtype', type(agents).__name__)}")
         if agents.shape != (n,):
             raise ValueError(f"agents of shape {agents.shape}, expected ({n},): one record per agent of this field")
@@ -358,6 +363,9 @@ class CoverageField:
             raise ValueError(f"active: expected an ({n},) bool array, got {_describe(active)}")
         if not isinstance(neighbours, np.ndarray) or neighbours.dtype != np.bool_ or neighbours.shape != (n, n):
             raise ValueError(f"neighbours: expected an ({n}, {n}) bool matrix, got {_describe(neighbours)}")
+        dt = float(dt)
+        if not 0.0 <= dt < math.inf:
+            raise ValueError(f"dt = {dt}: must be finite and >= 0")
         if n == 0:
             return np.zeros(0, dtype=FOOTPRINT_DTYPE)
         r_max = agents["sensing_range"].max()
@@ -369,7 +377,7 @@ class CoverageField:
         io[:, self._c_agent:self._c_active] = agents.view(np.float64).reshape(n, AGENT_WORDS)
         io[:, self._c_active] = active
         io[:, self._c_nbr:self._c_out] = neighbours
-        self._step(io, float(dt), self._last_footprint >= self.parallel_min_voxels)
+        self._step(io, dt, self._last_footprint >= self.parallel_min_voxels)
         out = io[:, self._c_out:].copy().view(FOOTPRINT_DTYPE).reshape(n)
         self._last_footprint = float(out["n_footprint"].sum())
         return out
@@ -441,18 +449,22 @@ class CoverageField:
         cy, sy, cp, spi = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch)
         h = ti.Vector([cy * cp, sy * cp, -spi])
         ag = ti.static(self.ag)
-        ag[a].x = ti.Vector([io[a, P.position + d] for d in ti.static(range(3))])
-        ag[a].hx = h
-        ag[a].dyaw_xy = ti.Vector([-sy * cp, cy * cp])
-        ag[a].dpitch = ti.Vector([-cy * spi, -sy * spi, -cp])
+        for d in ti.static(range(3)):
+            ag[a, _AG.x + d] = io[a, P.position + d]
+            ag[a, _AG.hx + d] = h[d]
+        ag[a, _AG.dyaw_xy] = -sy * cp
+        ag[a, _AG.dyaw_xy + 1] = cy * cp
+        ag[a, _AG.dpitch] = -cy * spi
+        ag[a, _AG.dpitch + 1] = -sy * spi
+        ag[a, _AG.dpitch + 2] = -cp
         ct = ti.cos(alpha) - ti.f64(COS_SLACK)
-        ag[a].cos_test_sq = ct * ti.abs(ct)
-        ag[a].cos_test = ct
-        ag[a].alpha = alpha
-        ag[a].mu = io[a, P.mu]
-        ag[a].R = R
-        ag[a].inner = io[a, P.shell_inner]
-        ag[a].outer = io[a, P.shell_outer]
+        ag[a, _AG.cos_test_sq] = ct * ti.abs(ct)
+        ag[a, _AG.cos_test] = ct
+        ag[a, _AG.alpha] = alpha
+        ag[a, _AG.mu] = io[a, P.mu]
+        ag[a, _AG.R] = R
+        ag[a, _AG.inner] = io[a, P.shell_inner]
+        ag[a, _AG.outer] = io[a, P.shell_outer]
         # tight box of the spherical sector (as footprint_boxes); empty for an inactive agent
         agi = ti.static(self.agi)
         empty = 0
@@ -469,31 +481,33 @@ class CoverageField:
             dim = ti.min(ti.max(0, hi - lo + 1), pa[d])
             if dim == 0:
                 empty = 1
-            agi[a].lo[d] = lo
-            agi[a].dim[d] = dim
+            agi[a, _AGI.lo + d] = lo
+            agi[a, _AGI.dim + d] = dim
         if empty == 1:
-            agi[a].dim = ti.Vector([0, 0, 0])
+            for d in ti.static(range(3)):
+                agi[a, _AGI.dim + d] = 0
         # neighbour table: position and avoidance radius R_a + r_a + r_b (eq. 24)
         m = 0
         for b in range(ti.static(self.n_agents)):
             if io[a, self._c_nbr + b] != 0:
-                self.nbt[a, m].centre = ti.Vector([io[b, P.position + d] for d in ti.static(range(3))])
-                self.nbt[a, m].radius = R + io[a, P.body_radius] + io[b, P.body_radius]
+                for d in ti.static(range(3)):
+                    self.nbt[a, m, _NBR.centre + d] = io[b, P.position + d]
+                self.nbt[a, m, _NBR.radius] = R + io[a, P.body_radius] + io[b, P.body_radius]
                 m += 1
-        agi[a].n_neighbours = m
+        agi[a, _AGI.n_neighbours] = m
         # wave: after every lower-numbered agent whose box overlaps this one
         w = 0
         if empty == 0:
             for b in range(a):
-                if agi[b].dim[0] > 0:
+                if agi[b, _AGI.dim] > 0:
                     ov = 1
                     for d in ti.static(range(3)):
-                        if (agi[b].lo[d] >= agi[a].lo[d] + agi[a].dim[d]
-                                or agi[a].lo[d] >= agi[b].lo[d] + agi[b].dim[d]):
+                        if (agi[b, _AGI.lo + d] >= agi[a, _AGI.lo + d] + agi[a, _AGI.dim + d]
+                                or agi[a, _AGI.lo + d] >= agi[b, _AGI.lo + d] + agi[b, _AGI.dim + d]):
                             ov = 0
                     if ov == 1:
-                        w = ti.max(w, agi[b].wave + 1)
-        agi[a].wave = w
+                        w = ti.max(w, agi[b, _AGI.wave] + 1)
+        agi[a, _AGI.wave] = w
 
     @ti.func
     def _chunk_table(self):
@@ -502,30 +516,30 @@ class CoverageField:
         agi = ti.static(self.agi)
         total = 0
         for a in range(ti.static(self.n_agents)):
-            nrb = (agi[a].dim[1] + JB - 1) // JB
-            nch = agi[a].dim[0] * nrb
-            agi[a].first = total
-            agi[a].n_chunks = nch
+            nrb = (agi[a, _AGI.dim + 1] + JB - 1) // JB
+            nch = agi[a, _AGI.dim] * nrb
+            agi[a, _AGI.first] = total
+            agi[a, _AGI.n_chunks] = nch
             for c in range(nch):
-                self.chunks[total + c].agent = a
-                self.chunks[total + c].i = agi[a].lo[0] + c // nrb
-                self.chunks[total + c].j0 = agi[a].lo[1] + (c % nrb) * JB
+                self.chunks[total + c, _CH.agent] = a
+                self.chunks[total + c, _CH.i] = agi[a, _AGI.lo] + c // nrb
+                self.chunks[total + c, _CH.j0] = agi[a, _AGI.lo + 1] + (c % nrb) * JB
             total += nch
-        self.ntot[None] = total
+        self.counts[_CNT.chunks] = total
         if ti.static(self.interleave):
             tasks = ti.max(MIN_TASKS_PER_THREAD * self.threads, (total + TASK_ITEMS - 1) // TASK_ITEMS)
-            self.n_tasks[None] = tasks
-            self.n_items[None] = tasks * TASK_ITEMS
+            self.counts[_CNT.tasks] = tasks
+            self.counts[_CNT.items] = tasks * TASK_ITEMS
         else:
-            self.n_tasks[None] = 1
-            self.n_items[None] = total
+            self.counts[_CNT.tasks] = 1
+            self.counts[_CNT.items] = total
 
     @ti.func
     def _chunk_of(self, item):
         """The chunk of work item ``item``: on the CPU item (task p, slot l) is chunk l·n_tasks + p."""
         t = item
         if ti.static(self.interleave):
-            t = (item % TASK_ITEMS) * self.n_tasks[None] + item // TASK_ITEMS
+            t = (item % TASK_ITEMS) * self.counts[_CNT.tasks] + item // TASK_ITEMS
         return t
 
     @ti.func
@@ -536,11 +550,11 @@ class CoverageField:
         real = self.real
         nrow = 0
         for m in range(count):
-            rb = real(self.nbt[a, m].radius)
-            ex = px - real(self.nbt[a, m].centre[0])
-            ey = py - real(self.nbt[a, m].centre[1])
+            rb = real(self.nbt[a, m, _NBR.radius])
+            ex = px - real(self.nbt[a, m, _NBR.centre])
+            ey = py - real(self.nbt[a, m, _NBR.centre + 1])
             if ex * ex + ey * ey <= rb * rb:
-                row_nz[nrow] = real(self.nbt[a, m].centre[2])  # the ball test per voxel is
+                row_nz[nrow] = real(self.nbt[a, m, _NBR.centre + 2])  # the ball test per voxel is
                 row_left[nrow] = rb * rb - (ex * ex + ey * ey)  # (p_z − z_b)² ≤ rb² − e_xy²
                 nrow += 1
         return nrow
@@ -579,42 +593,41 @@ class CoverageField:
         org = ti.static(self.origin)
         sp = ti.static(self.spacing)
         cstar = ti.f64(self.c_star)
-        ch = self.chunks[t]
-        a = ch.agent
-        i = ch.i
-        j0 = ch.j0
+        a = self.chunks[t, _CH.agent]
+        i = self.chunks[t, _CH.i]
+        j0 = self.chunks[t, _CH.j0]
         ag = ti.static(self.ag)
         agi = ti.static(self.agi)
-        ax64 = ag[a].x[0]
-        ay64 = ag[a].x[1]
-        az64 = ag[a].x[2]
-        hx = real(ag[a].hx[0])
-        hy = real(ag[a].hx[1])
-        hz = real(ag[a].hx[2])
-        yx64 = ag[a].dyaw_xy[0]
-        yy64 = ag[a].dyaw_xy[1]
-        tx64 = ag[a].dpitch[0]
-        ty64 = ag[a].dpitch[1]
-        tz64 = ag[a].dpitch[2]
-        ctq = real(ag[a].cos_test_sq)
-        ct64 = ag[a].cos_test
-        h64 = ti.Vector([ag[a].hx[0], ag[a].hx[1], ag[a].hx[2]])
-        alpha = real(ag[a].alpha)
-        mu = real(ag[a].mu)
-        R64 = ag[a].R
+        ax64 = ag[a, _AG.x]
+        ay64 = ag[a, _AG.x + 1]
+        az64 = ag[a, _AG.x + 2]
+        hx = real(ag[a, _AG.hx])
+        hy = real(ag[a, _AG.hx + 1])
+        hz = real(ag[a, _AG.hx + 2])
+        yx64 = ag[a, _AG.dyaw_xy]
+        yy64 = ag[a, _AG.dyaw_xy + 1]
+        tx64 = ag[a, _AG.dpitch]
+        ty64 = ag[a, _AG.dpitch + 1]
+        tz64 = ag[a, _AG.dpitch + 2]
+        ctq = real(ag[a, _AG.cos_test_sq])
+        ct64 = ag[a, _AG.cos_test]
+        h64 = ti.Vector([ag[a, _AG.hx], ag[a, _AG.hx + 1], ag[a, _AG.hx + 2]])
+        alpha = real(ag[a, _AG.alpha])
+        mu = real(ag[a, _AG.mu])
+        R64 = ag[a, _AG.R]
         R = real(R64)
         R2 = R * R
         muk = mu * R2 - 1
-        inner64 = ag[a].inner
-        outer64 = ag[a].outer
+        inner64 = ag[a, _AG.inner]
+        outer64 = ag[a, _AG.outer]
         inner2 = real(inner64 * ti.abs(inner64))  # ρ ≤ inner ⇔ ρ² ≤ inner·|inner| (ρ ≥ 0)
         outer2 = real(outer64 * ti.abs(outer64))
-        nn = agi[a].n_neighbours
+        nn = agi[a, _AGI.n_neighbours]
         hz_step = real(sp[2])
         cstar_r = real(cstar)
-        klo = agi[a].lo[2]
-        khi = klo + agi[a].dim[2] - 1
-        j1 = ti.min(j0 + JB, agi[a].lo[1] + agi[a].dim[1])
+        klo = agi[a, _AGI.lo + 2]
+        khi = klo + agi[a, _AGI.dim + 2] - 1
+        j1 = ti.min(j0 + JB, agi[a, _AGI.lo + 1] + agi[a, _AGI.dim + 1])
         base = t * ti.static(self.chunk)
         cnt = 0
         e_true = ti.f64(0.0)
@@ -722,7 +735,7 @@ class CoverageField:
                 sz += ti.cast(r_gz, ti.f64) - h64[2] * f64_
                 syaw += (dx64 * yx64 + dy64 * yy64) * f64_
                 spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
-        self.chunks[t].count = cnt
+        self.chunks[t, _CH.count] = cnt
         self.partial[t, _PART.e_hat] = e_true
         self.partial[t, _PART.e_hat_aug] = e_aug
         self.partial[t, _PART.a0] = a0
@@ -737,13 +750,13 @@ class CoverageField:
     def _update_chunk(self, t):
         """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE and Δcovered into the partials."""
         cstar = ti.f64(self.c_star)
-        i = self.chunks[t].i
-        j0 = self.chunks[t].j0
-        k0 = self.agi[self.chunks[t].agent].lo[2]
+        i = self.chunks[t, _CH.i]
+        j0 = self.chunks[t, _CH.j0]
+        k0 = self.agi[self.chunks[t, _CH.agent], _AGI.lo + 2]
         base = t * ti.static(self.chunk)
         de = ti.f64(0.0)
         dcov = ti.f64(0.0)
-        for e in range(self.chunks[t].count):
+        for e in range(self.chunks[t, _CH.count]):
             code = self.cidx[base + e]
             j = j0 + (code >> 16)
             k = k0 + (code & 0xFFFF)
@@ -764,8 +777,8 @@ class CoverageField:
         CO = ti.static(self._c_out)
         for col in ti.static(range(FOOTPRINT_WORDS)):
             io[a, CO + col] = 0.0
-        for c in range(self.agi[a].n_chunks):
-            t = self.agi[a].first + c
+        for c in range(self.agi[a, _AGI.n_chunks]):
+            t = self.agi[a, _AGI.first] + c
             for col in ti.static(range(FOOTPRINT_WORDS)):
                 io[a, CO + col] += self.partial[t, col]
 
@@ -785,19 +798,19 @@ class CoverageField:
         # loop over ``n_tasks`` blocks of 512 items instead (see _chunk_of): a bijection onto the
         # chunks whatever block size Taichi picks, so results never depend on it.
         ti.loop_config(serialize=not parallel, block_dim=TASK_ITEMS)
-        for item in range(self.n_items[None]):
+        for item in range(self.counts[_CNT.items]):
             t = self._chunk_of(item)
-            if t < self.ntot[None]:
+            if t < self.counts[_CNT.chunks]:
                 self._chunk_integrals(t, dt)
         # 2. Q += S_i dt, every voxel's additions in agent order; exact ΔE and Δcovered per chunk
         if ti.static(self.update == "serial"):
             ti.loop_config(serialize=True)
-            for t in range(self.ntot[None]):  # chunks are numbered in agent order
+            for t in range(self.counts[_CNT.chunks]):  # chunks are numbered in agent order
                 self._update_chunk(t)
         else:
             for w in ti.static(range(N)):
-                for t in range(self.ntot[None]):
-                    if self.agi[self.chunks[t].agent].wave == w:
+                for t in range(self.counts[_CNT.chunks]):
+                    if self.agi[self.chunks[t, _CH.agent], _AGI.wave] == w:
                         self._update_chunk(t)
         # 3. per-agent sums in chunk order
         ti.loop_config(serialize=True)

@@ -1,7 +1,11 @@
 """The pool of coverage fields: reuse within one Taichi program, empty after a re-init, the layout guard."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
-import taichi as ti
 
 from geometry.grid import Grid
 from taichi_cov import kernels as K
@@ -57,20 +61,41 @@ def test_a_field_of_another_pool_or_a_closed_field_is_not_taken(arch):
     assert theirs.idle() == 0
 
 
+_REINIT = """
+import taichi as ti
+from taichi_cov import kernels as K
+from taichi_cov.arch import init_taichi
+import numpy as np
+from geometry.grid import Grid
+
+C_STAR = 10.0
+arch = {arch!r}
+init_taichi(arch)
+pool = K.FieldPool(max_layouts=1)
+grid = Grid(np.zeros(3), [0.5] * 3, np.ones((8, 8, 4), bool))
+old = pool.acquire(grid, C_STAR, 2, max_range=1.0)
+pool.release(old)
+K.release_field(K.acquire_field(grid, C_STAR, 2, max_range=1.0))
+assert pool.idle() == 1 and K.FIELD_POOL.idle() == 1
+ti.reset()
+assert init_taichi(arch) == arch  # a new Taichi program
+assert pool.idle() == 0 and pool.fields_made == 0 and K.FIELD_POOL.idle() == 0
+new = pool.acquire(grid, C_STAR, 2, max_range=1.0)  # the guard's count restarted too
+assert new is not old
+pool.release(old)  # a field of the finished program is never handed out again
+assert pool.idle() == 0
+pool.release(new)
+assert pool.idle() == 1
+assert not [k for k in vars(ti.lang.impl.get_runtime()) if "taichi_cov" in k]  # nothing stored on Taichi
+print("ok")
+"""
+
+
 def test_a_reinitialised_taichi_runtime_starts_with_an_empty_pool(arch):
-    pool = K.FieldPool(max_layouts=1)
-    grid = _grid()
-    old = pool.acquire(grid, C_STAR, 2, max_range=1.0)
-    pool.release(old)
-    K.release_field(K.acquire_field(grid, C_STAR, 2, max_range=1.0))
-    assert pool.idle() == 1 and K.FIELD_POOL.idle() >= 1
-    ti.reset()
-    assert init_taichi(arch) == arch  # a new Taichi program
-    assert pool.idle() == 0 and pool.fields_made == 0 and K.FIELD_POOL.idle() == 0
-    new = pool.acquire(grid, C_STAR, 2, max_range=1.0)  # the guard's count restarted too
-    assert new is not old
-    pool.release(old)  # a field of the finished program is never handed out again
-    assert pool.idle() == 0
-    pool.release(new)
-    assert pool.idle() == 1
-    assert not [k for k in vars(ti.lang.impl.get_runtime()) if "taichi_cov" in k]  # nothing stored on Taichi
+    """In a child process: re-initialising Taichi here would let this worker build more sparse fields
+    than Taichi 1.7 survives (its per-SNode tables are process-wide)."""
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    run = subprocess.run([sys.executable, "-c", _REINIT.format(arch=arch)], cwd=root, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and run.stdout.strip().endswith("ok"), run.stdout + run.stderr

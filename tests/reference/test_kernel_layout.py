@@ -72,10 +72,11 @@ def test_footprint_step_returns_a_new_record_array_per_call_and_reads_agents_by_
     assert np.array_equal(moved.view(np.float64), first[perm].view(np.float64))
     first["e_hat"] = 0.0  # the caller owns the result: the next step is unaffected
     assert np.array_equal(field.footprint_step(p, np.ones(3, bool), nb, dt=0.0)["e_hat"], again["e_hat"])
+    K.release_field(field)
 
 
 @pytest.mark.parametrize("what", ["agents_dtype", "agents_plain", "agents_shape", "active_dtype", "active_shape",
-                                  "neighbours_list", "neighbours_shape", "range"])
+                                  "neighbours_list", "neighbours_shape", "range", "dt"])
 def test_footprint_step_rejects_malformed_input_naming_it(arch, rng, what):
     grid, field, Q0, p = _setup(rng, "f32")
     args = {"agents": p, "active": np.ones(3, bool), "neighbours": np.zeros((3, 3), bool)}
@@ -94,12 +95,14 @@ def test_footprint_step_rejects_malformed_input_naming_it(arch, rng, what):
         args["neighbours"] = [np.zeros(0, np.int32)] * 3
     elif what == "neighbours_shape":
         args["neighbours"] = np.zeros((3, 2), bool)
-    else:
+    elif what == "range":
         p["sensing_range"][0] = 1.5
         name = "max_range"
-    with pytest.raises((TypeError, ValueError), match=name):
-        field.footprint_step(dt=0.1, **args)
+    args["dt"] = -0.1 if what == "dt" else 0.1
+    with pytest.raises(ValueError, match=name):
+        field.footprint_step(**args)
     assert np.array_equal(field.to_numpy(), Q0)  # refused before any work
+    K.release_field(field)  # the next case reuses it (Taichi 1.7 allows a few dozen fields per process)
 
 
 def test_storage_is_q_only_and_rejects_bad_input(arch, rng):
