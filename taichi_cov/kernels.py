@@ -86,7 +86,6 @@ FOOTPRINT_WORDS = FOOTPRINT_DTYPE.itemsize // 8
 _PART = _columns(FOOTPRINT_DTYPE)
 
 
-
 def _table(**widths: int) -> tuple:
     """Named first columns of a flat table whose rows hold these fields, of these widths, in this
     order, and the row width as ``width`` (a named tuple: a compile-time constant in a kernel)."""
@@ -97,7 +96,7 @@ def _table(**widths: int) -> tuple:
 # The kernel's own tables are flat 2-D fields with these named columns rather than Taichi struct
 # fields: every scalar member of a struct field is a place SNode of its own, and Taichi 1.7 corrupts
 # its heap after a process-wide number of SNodes (struct tables cut the fields one process could
-# build from 49 to 30, below MAX_LAYOUTS_PER_PROCESS).
+# build from 49 to 30, below MAX_LAYOUTS_PER_PROCESS; these tables allow 65: README deviation 19).
 #: per-agent constants of one step, written by the prologue (``CoverageField.ag``, float64)
 _AG = _table(x=3, hx=3, dyaw_xy=2, dpitch=3,  # position, x̂_B, ∂x̂_B/∂Ψ (its z is 0), ∂x̂_B/∂Θ
              cos_test=1, cos_test_sq=1,  # ct = cos α − COS_SLACK and ct·|ct| (the cone tests)
