@@ -80,6 +80,7 @@ def _columns(dtype: np.dtype, start: int = 0) -> tuple:
     return cols(*(start + dtype.fields[name][1] // 8 for name in dtype.names))
 
 
+_BOOL = np.dtype(bool)
 AGENT_WORDS = AGENT_DTYPE.itemsize // 8
 FOOTPRINT_WORDS = FOOTPRINT_DTYPE.itemsize // 8
 #: columns of a chunk's partial sums (``CoverageField.partial``): one FOOTPRINT_DTYPE record per chunk
@@ -125,6 +126,20 @@ PARALLEL_MIN_VOXELS = 60_000
 COS_SLACK = 1e-6
 #: sin² φ below which the angular derivatives are zero (the reference's SIN_PHI_EPS, squared)
 SIN2_EPS = 1e-18
+
+
+class _HostIO:
+    """What :meth:`CoverageField.footprint_step` reads every call, on a plain object: every attribute
+    read of a ``@ti.data_oriented`` object runs Taichi's Python ``__getattribute__`` (~0.3 µs)."""
+
+    __slots__ = ("io", "n", "c_agent", "c_active", "c_nbr", "c_out", "c_range", "c_nfoot", "max_range",
+                 "last_footprint")
+
+    def __init__(self, io: np.ndarray, n: int, c_agent: int, c_active: int, c_nbr: int, c_out: int, c_range: int,
+                 c_nfoot: int, max_range: float) -> None:
+        self.io, self.n, self.c_agent, self.c_active, self.c_nbr, self.c_out = io, n, c_agent, c_active, c_nbr, c_out
+        self.c_range, self.c_nfoot, self.max_range = c_range, c_nfoot, max_range
+        self.last_footprint = 0.0  # footprint voxels of the previous step (picks the serial or parallel loop)
 
 
 def check_index_limit(shape) -> None:
@@ -177,7 +192,6 @@ class CoverageField:
         self.parallel_min_voxels = PARALLEL_MIN_VOXELS if self.interleave else 0
         if self.interleave and self.threads == 1:
             self.parallel_min_voxels = math.inf  # one thread: the pool would only add its wake-up cost
-        self._last_footprint = 0.0
         # scratch: the bounding box of one footprint has at most per_axis voxels along each axis
         self.per_axis = [int(math.ceil(2 * self.max_range * (1 + BOX_SLACK) / h)) + 3 for h in self.spacing]
         px, py, pz = self.per_axis
@@ -222,9 +236,11 @@ class CoverageField:
         io = np.dtype([("agent", AGENT_DTYPE), ("active", _F8), ("neighbours", _F8, (n,)),
                        ("out", FOOTPRINT_DTYPE)])
         col = {name: io.fields[name][1] // 8 for name in io.names}
-        self._io = np.zeros((n, io.itemsize // 8), dtype=np.float64)
-        self._c_agent, self._c_active, self._c_nbr, self._c_out = (col[k] for k in io.names)
-        self._cin = _columns(AGENT_DTYPE, self._c_agent)  # the agent's fields, by name, in the kernel
+        self._c_active, self._c_nbr, self._c_out = col["active"], col["neighbours"], col["out"]
+        self._cin = _columns(AGENT_DTYPE, col["agent"])  # the agent's fields, by name, in the kernel
+        self._host = _HostIO(np.zeros((n, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
+                             self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
+                             self._c_out + _PART.n_footprint, self.max_range)
         self._activate(np.ascontiguousarray(grid.mask, dtype=np.uint8))
 
     def close(self) -> None:
@@ -352,34 +368,33 @@ class CoverageField:
         step) and ``neighbours`` an (N, N) bool matrix whose row i marks the agents whose avoidance balls
         augment agent i's map. The sums are unscaled (multiply by the voxel volume for integrals).
         """
-        n = self.n_agents
-        if not isinstance(agents, np.ndarray) or agents.dtype is not AGENT_DTYPE and agents.dtype != AGENT_DTYPE:
-            raise ValueError(f"agents: expected a NumPy array of AGENT_DTYPE, got "
-                            f"{getattr(agents, 'dtype', type(agents).__name__)}")
+        h = self._host
+        n = h.n
+        if not (isinstance(agents, np.ndarray) and (agents.dtype is AGENT_DTYPE or agents.dtype == AGENT_DTYPE)):
+            raise ValueError(f"agents: expected a NumPy array of AGENT_DTYPE, got {_describe(agents)}")
         if agents.shape != (n,):
             raise ValueError(f"agents of shape {agents.shape}, expected ({n},): one record per agent of this field")
-        if not isinstance(active, np.ndarray) or active.dtype != np.bool_ or active.shape != (n,):
+        if not (isinstance(active, np.ndarray) and active.dtype is _BOOL and active.shape == (n,)):
             raise ValueError(f"active: expected an ({n},) bool array, got {_describe(active)}")
-        if not isinstance(neighbours, np.ndarray) or neighbours.dtype != np.bool_ or neighbours.shape != (n, n):
+        if not (isinstance(neighbours, np.ndarray) and neighbours.dtype is _BOOL and neighbours.shape == (n, n)):
             raise ValueError(f"neighbours: expected an ({n}, {n}) bool matrix, got {_describe(neighbours)}")
         dt = float(dt)
         if not 0.0 <= dt < math.inf:
             raise ValueError(f"dt = {dt}: must be finite and >= 0")
         if n == 0:
             return np.zeros(0, dtype=FOOTPRINT_DTYPE)
-        r_max = agents["sensing_range"].max()
-        if not r_max <= self.max_range:
-            raise ValueError(f"sensing_range {r_max} exceeds the field's max_range {self.max_range}")
+        io = h.io  # scratch, rewritten every call: a refused call below leaves nothing behind
         if not agents.flags.c_contiguous:
             agents = np.ascontiguousarray(agents)
-        io = self._io
-        io[:, self._c_agent:self._c_active] = agents.view(np.float64).reshape(n, AGENT_WORDS)
-        io[:, self._c_active] = active
-        io[:, self._c_nbr:self._c_out] = neighbours
-        self._step(io, dt, self._last_footprint >= self.parallel_min_voxels)
-        out = io[:, self._c_out:].copy().view(FOOTPRINT_DTYPE).reshape(n)
-        self._last_footprint = float(out["n_footprint"].sum())
-        return out
+        io[:, h.c_agent:h.c_active] = agents.view(np.float64).reshape(n, AGENT_WORDS)
+        r_max = io[:, h.c_range].max()
+        if not r_max <= h.max_range:
+            raise ValueError(f"sensing_range {r_max} exceeds the field's max_range {h.max_range}")
+        io[:, h.c_active] = active
+        io[:, h.c_nbr:h.c_out] = neighbours
+        self._step(io, dt, h.last_footprint >= self.parallel_min_voxels)
+        h.last_footprint = float(io[:, h.c_nfoot].sum())
+        return np.ndarray((n,), FOOTPRINT_DTYPE, io[:, h.c_out:].copy())  # a new array the caller owns
 
     @ti.func
     def _cone_clip(self, t_lo, t_hi, dx, dy, h, ct):
