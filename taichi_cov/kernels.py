@@ -80,7 +80,6 @@ def _columns(dtype: np.dtype, start: int = 0) -> tuple:
     return cols(*(start + dtype.fields[name][1] // 8 for name in dtype.names))
 
 
-_BOOL = np.dtype(bool)
 AGENT_WORDS = AGENT_DTYPE.itemsize // 8
 FOOTPRINT_WORDS = FOOTPRINT_DTYPE.itemsize // 8
 #: columns of a chunk's partial sums (``CoverageField.partial``): one FOOTPRINT_DTYPE record per chunk
@@ -374,9 +373,9 @@ class CoverageField:
             raise ValueError(f"agents: expected a NumPy array of AGENT_DTYPE, got {_describe(agents)}")
         if agents.shape != (n,):
             raise ValueError(f"agents of shape {agents.shape}, expected ({n},): one record per agent of this field")
-        if not (isinstance(active, np.ndarray) and active.dtype is _BOOL and active.shape == (n,)):
+        if not (isinstance(active, np.ndarray) and active.dtype.kind == "b" and active.shape == (n,)):
             raise ValueError(f"active: expected an ({n},) bool array, got {_describe(active)}")
-        if not (isinstance(neighbours, np.ndarray) and neighbours.dtype is _BOOL and neighbours.shape == (n, n)):
+        if not (isinstance(neighbours, np.ndarray) and neighbours.dtype.kind == "b" and neighbours.shape == (n, n)):
             raise ValueError(f"neighbours: expected an ({n}, {n}) bool matrix, got {_describe(neighbours)}")
         dt = float(dt)
         if not 0.0 <= dt < math.inf:

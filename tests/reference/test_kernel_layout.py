@@ -1,4 +1,6 @@
 """The coverage field's storage, limits and determinism (the footprint kernel's bookkeeping)."""
+import pickle
+
 import numpy as np
 import pytest
 
@@ -70,6 +72,9 @@ def test_footprint_step_returns_a_new_record_array_per_call_and_reads_agents_by_
     perm = [2, 0, 1]
     moved = field.footprint_step(p[perm], np.ones(3, bool), nb[np.ix_(perm, perm)], dt=0.0)
     assert np.array_equal(moved.view(np.float64), first[perm].view(np.float64))
+    # arrays restored from a checkpoint carry equal, not identical, dtype objects
+    thawed = pickle.loads(pickle.dumps((p, np.ones(3, bool), nb)))
+    assert np.array_equal(field.footprint_step(*thawed, dt=0.0).view(np.float64), first.view(np.float64))
     first["e_hat"] = 0.0  # the caller owns the result: the next step is unaffected
     assert np.array_equal(field.footprint_step(p, np.ones(3, bool), nb, dt=0.0)["e_hat"], again["e_hat"])
     K.release_field(field)
