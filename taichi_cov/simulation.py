@@ -83,7 +83,7 @@ class Simulation:
         self.u_max = np.array([a.u_max for a in specs])
         self.yaw_rate_max = np.array([a.yaw_rate_max for a in specs])
         self._gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
-        self._kernel_in = np.zeros(n, dtype=K_AGENT_DTYPE)
+        self._kernel_in = np.zeros(n, dtype=K.AGENT_DTYPE)
         self._kernel_in["sensing_range"] = self.R
         self._kernel_in["half_angle"] = [a.half_angle for a in specs]
         self._kernel_in["mu"] = [a.mu for a in specs]
@@ -105,7 +105,7 @@ class Simulation:
         self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
         self._distances: tuple | None = None  # (positions, their pair distances)
         self._group_cache: dict[str, tuple] = {}  # role -> (plug-in ids, group per agent, group keys)
-        self.integrals = np.zeros(n, dtype=K_FOOTPRINT_DTYPE)
+        self.integrals = np.zeros(n, dtype=K.FOOTPRINT_DTYPE)
         self.min_pair_distance = math.inf
         self.collisions = 0
         self._in_collision = np.zeros((n, n), dtype=bool)  # airborne pairs i < j closer than r_i + r_j
@@ -267,7 +267,7 @@ class Simulation:
         kin["shell_inner"] = st.shell[:, 0]
         kin["shell_outer"] = st.shell[:, 1]
         t_k = _time.perf_counter()
-        out = _footprint_step(self.field, kin, st.airborne.copy(), self._neighbours(), self.dt)
+        out = self.field.footprint_step(kin, st.airborne.copy(), self._neighbours(), self.dt)
         self.kernel_seconds += _time.perf_counter() - t_k
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())
@@ -666,21 +666,3 @@ def _settings_key(plugin) -> str:
         return repr(sorted(vars(plugin).items()))
     except TypeError:  # no __dict__ (slots): one group per instance
         return str(id(plugin))
-
-
-# ----------------------------------------------------------------------------- kernel I/O (named columns)
-K_AGENT_DTYPE = getattr(K, "AGENT_DTYPE", None) or np.dtype([
-    ("position", np.float64, (3,)), ("yaw", np.float64), ("pitch", np.float64), ("sensing_range", np.float64),
-    ("half_angle", np.float64), ("mu", np.float64), ("body_radius", np.float64), ("shell_inner", np.float64),
-    ("shell_outer", np.float64)])
-K_FOOTPRINT_DTYPE = getattr(K, "FOOTPRINT_DTYPE", None) or np.dtype([
-    ("e_hat", np.float64), ("e_hat_aug", np.float64), ("a0", np.float64), ("a_position", np.float64, (3,)),
-    ("a_yaw", np.float64), ("a_pitch", np.float64), ("n_footprint", np.float64), ("delta_E", np.float64),
-    ("delta_covered", np.float64)])
-
-
-def _footprint_step(field, agents: np.ndarray, active: np.ndarray, neighbours: np.ndarray, dt: float) -> np.ndarray:
-    if hasattr(K, "AGENT_DTYPE"):
-        return field.footprint_step(agents, active, neighbours, dt)
-    out = field.footprint_step(agents.view(np.float64).reshape(len(agents), -1), active, neighbours, dt)
-    return np.ascontiguousarray(out).view(K_FOOTPRINT_DTYPE).reshape(len(agents))
