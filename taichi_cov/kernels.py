@@ -286,6 +286,7 @@ class CoverageField:
 
     @ti.kernel
     def _gather(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1)):
+        ti.loop_config(serialize=ti.static(self.interleave))  # CPU: waking the thread pool costs more than the loop
         for n in range(ijk.shape[0]):
             out[n] = -self.q[ijk[n, 0], ijk[n, 1], ijk[n, 2]]
 
