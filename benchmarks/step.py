@@ -36,7 +36,8 @@ def team_scenario(n: int):
 
 def _breakdown(sim) -> dict:
     b = sim.summary()["wall_breakdown"]
-    return {"wall": sim.wall_seconds, "kernel": b["kernel_seconds"], "plugins": b["controller_seconds"]}
+    return {"wall": sim.wall_seconds, "kernel": b["kernel_seconds"], "plugins": b["controller_seconds"],
+            "planning": b.get("planning_seconds", 0.0)}
 
 
 def time_workload(sc, steps: int, arch: str) -> dict:
@@ -57,6 +58,7 @@ def time_workload(sc, steps: int, arch: str) -> dict:
     return {"scenario": sc.name, "n_agents": n, "airborne": [airborne_before, airborne_after],
             "warm_steps": warm, "steps": steps, "t_sim": sim.time,
             "ms_step": d["wall"], "ms_kernel": d["kernel"], "ms_plugins": d["plugins"], "ms_other": other,
+            "ms_planning": d["planning"], "ms_bookkeeping": other - d["planning"],
             "other_over_kernel": other / d["kernel"] if d["kernel"] > 0 else math.nan,
             "step_over_kernel": d["wall"] / d["kernel"] if d["kernel"] > 0 else math.nan,
             "python_share": (d["wall"] - d["kernel"]) / d["wall"], "perf_counter_ms_step": elapsed / steps * 1e3}
@@ -79,13 +81,14 @@ def main(argv=None) -> int:
         r = rows[-1]
         print(f"{r['scenario']:>22}  N={r['n_agents']:<4} airborne {r['airborne'][0]:>3}->{r['airborne'][1]:<3} "
               f"step {r['ms_step']:7.3f} ms = kernel {r['ms_kernel']:6.3f} + plug-ins {r['ms_plugins']:6.3f} "
-              f"+ other {r['ms_other']:6.3f}  (other/kernel {r['other_over_kernel']:.2f}, "
+              f"+ other {r['ms_other']:6.3f} (planning {r['ms_planning']:6.3f})  (other/kernel {r['other_over_kernel']:.2f}, "
               f"step/kernel {r['step_over_kernel']:.2f}, Python {100 * r['python_share']:.0f} %)", flush=True)
     info = machine_info(args.arch)
     print(f"machine: {info}")
     by_n = {r["n_agents"]: r for r in rows if r["scenario"].startswith("hemisphere-40m")}
     if 10 in by_n and 100 in by_n:
-        print(f"other Python N=100 / N=10: {by_n[100]['ms_other'] / by_n[10]['ms_other']:.2f}x")
+        print(f"other Python N=100 / N=10: {by_n[100]['ms_other'] / by_n[10]['ms_other']:.2f}x; without waypoint "
+              f"planning: {by_n[100]['ms_bookkeeping'] / by_n[10]['ms_bookkeeping']:.2f}x")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": info, "rows": rows}, indent=2))
     return 0

@@ -18,6 +18,7 @@ controllers are called by the step loop, never from here.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -320,6 +321,13 @@ class HybridProtocol:
 
     def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False) -> None:
         """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
+        t0 = time.perf_counter()
+        try:
+            self._plan_waypoint(st, team, i, read_q, exclude_current)
+        finally:
+            team.plan_seconds += time.perf_counter() - t0
+
+    def _plan_waypoint(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool) -> None:
         sc = self.scenario
         team.plans += 1
         spec = sc.agents[i]

@@ -590,6 +590,7 @@ class Simulation:
         wall = self.wall_seconds
         rest = max(0.0, wall - self.kernel_seconds - ctl)
         return {"kernel_seconds": self.kernel_seconds, "controller_seconds": ctl, "other_seconds": rest,
+                "planning_seconds": self.team.plan_seconds,  # part of other_seconds: waypoint plans (eq. 48–51)
                 "python_share": (wall - self.kernel_seconds) / wall if wall > 0 else None,
                 "ms_per_step": 1e3 * wall / self.steps if self.steps else None}
 

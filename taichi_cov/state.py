@@ -89,6 +89,7 @@ class TeamState:
     watchdog_last_t: float = -np.inf
     watchdog_replans: int = 0
     plans: int = 0  #: waypoint plans (eq. 48–51)
+    plan_seconds: float = 0.0  #: wall time spent planning waypoints (reported, never read by the protocol)
     landings: list = field(default_factory=list)
     strandings: list = field(default_factory=list)
     deployments: list = field(default_factory=list)
