@@ -220,7 +220,10 @@ def _cmd_run(args) -> int:
 
 
 def _drive(sim, out: Path, args) -> int:
-    """Run to the scenario's t_final with checkpoints; write results (partial ones on Ctrl-C)."""
+    """Run to the scenario's t_final with checkpoints; write results (partial ones on Ctrl-C or a plug-in's
+    failure: exit 130 / 1, the last checkpoint kept)."""
+    from .errors import PluginError
+
     sc = sim.scenario
     print(f"taichi-cov: {sc.name}: {_count(sc.n_agents, 'agent')}, {sim.n_domain} domain voxels {sim.grid.shape}, "
           f"arch = {sim.arch}, t = {sim.time:g} -> {sc.t_final:g} s", file=sys.stderr)
@@ -237,19 +240,28 @@ def _drive(sim, out: Path, args) -> int:
             sps = s.steps / s.wall_seconds if s.wall_seconds > 0 else 0.0
             bar.set_postfix_str(f"covered {s.covered_fraction:.1%}, E red. {s.error_reduction:.1%}, "
                                 f"{sps:.0f} steps/s", refresh=True)
+
+    def on_interrupt() -> None:
+        print("\ntaichi-cov: stopping after this step (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
     interrupted = False
+    failure = None
     try:
         try:
             result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
-                             checkpoint_every=args.checkpoint_every)
+                             checkpoint_every=args.checkpoint_every, on_interrupt=on_interrupt)
         except KeyboardInterrupt:
             interrupted = True
             result = sim.result(complete=False)
+        except PluginError as exc:  # a plug-in raised, exited, hung past the limit or returned garbage
+            failure = exc
+            result = sim.result(complete=False)
+            result.summary["error"] = _one_line(exc)
         finally:
             if bar is not None:
                 bar.close()
         result.save(out, force=True)
-        if not args.no_plots and not interrupted:
+        if not args.no_plots and not interrupted and failure is None:
             from .export import MAT_NAME, POINTS_NAME, VOXELS_NAME, export_all
             from .plots import plot_run
             from .results import record_files
@@ -263,8 +275,15 @@ def _drive(sim, out: Path, args) -> int:
         raise TaichiCovError(f"{getattr(exc, 'filename', None) or out}: cannot write results: "
                              f"{exc.strerror or exc}; {kept}") from None
     s = result.summary
+    if failure is not None:
+        if args.debug:
+            traceback.print_exception(failure)
+        print(f"taichi-cov: error: {_one_line(failure)}\ntaichi-cov: partial results (complete: false) from the last "
+              f"consistent state, t = {sim.time:g} s, and its checkpoint are in {out}; fix the plug-in, then "
+              f"`taichi-cov resume {out}`", file=sys.stderr)
+        return 1
     if interrupted:
-        print(f"taichi-cov: interrupted at t = {sim.time:g} s; partial results (complete: false) and a checkpoint "
+        print(f"taichi-cov: interrupted; partial results (complete: false) at t = {sim.time:g} s and a checkpoint "
               f"are in {out}; continue with `taichi-cov resume {out}`", file=sys.stderr)
         return 130
     print(run_summary_text(s, out, plots=not args.no_plots))

@@ -28,3 +28,16 @@ class SettingsError(ValueError):
     The core reports it as a scenario error on ``settings.<name>``; any other exception from a
     plug-in's constructor is that plug-in's bug and is reported as a :class:`PluginError` naming it.
     """
+
+
+class PluginFailure(PluginError):
+    """A controller plug-in raised (``SystemExit`` included) while computing a command, or overran
+    ``[controllers] call_time_limit``; names the plug-in, its role and the agents, the original chained."""
+
+    def __init__(self, message: str, plugin: str, role: str, agents: tuple[int, ...]) -> None:
+        self.plugin, self.role, self.agents = plugin, role, agents
+        super().__init__(message)
+
+
+class PluginTimeout(PluginFailure):
+    """A controller plug-in call ran longer than ``[controllers] call_time_limit``."""

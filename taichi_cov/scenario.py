@@ -18,6 +18,7 @@ from .errors import ScenarioError
 
 BUILTIN_PACKAGE = "taichi_cov.scenarios"
 MAX_STEPS = 100_000_000  #: largest t_final / dt accepted (about 11 h of stepping at 0.4 ms per step)
+CALL_TIME_LIMIT_RANGE = (1e-3, 86_400.0)  #: allowed [controllers] call_time_limit [s] (setitimer's µs to a day)
 MAX_MAGNITUDE = 1e15  #: largest |value| of a scenario number: beyond it cubes of lengths or times overflow
 
 
@@ -115,6 +116,7 @@ class Scenario:
     snapshot_every: float = 60.0  #: period of the saved y = 0 cross-sections of Q [s] (0: none)
     local_controller: str = "gradient"  #: default local-coverage law (entry-point name)
     tracker: str = "lyapunov_barrier"  #: waypoint tracker for global / transfer / scan modes
+    call_time_limit: float | None = None  #: [controllers] per-call plug-in time limit [s] (main thread); None: off
     dtype: str = "f32"  #: coverage field precision, "f32" or "f64"
     battery: BatterySpec = field(default_factory=BatterySpec)
     automaton: AutomatonSpec = field(default_factory=AutomatonSpec)
@@ -180,9 +182,9 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     grid = _table(src, "grid", data.get("grid", {}), {"spacing"})
     time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every", "snapshot_every"})
     cov = _table(src, "coverage", data.get("coverage", {}), {"c_star", "c1_units"})
-    ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker"})
+    ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker", "call_time_limit"})
     for key, value in ctl.items():
-        if not isinstance(value, str):
+        if key != "call_time_limit" and not isinstance(value, str):
             raise ScenarioError(src, f"controllers.{key}", value, "must be a string naming an installed controller")
     defaults = data.get("defaults", {})
     _reject_unknown(src, "defaults.", defaults, _agent_keys())
@@ -219,6 +221,8 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         c1_units=cov.get("c1_units", "m2"),
         local_controller=str(ctl.get("local", "gradient")),
         tracker=str(ctl.get("tracker", "lyapunov_barrier")),
+        call_time_limit=(_num(src, "controllers.call_time_limit", ctl["call_time_limit"])
+                         if "call_time_limit" in ctl else None),
         battery=battery,
         automaton=automaton,
         global_mode=glob,
@@ -360,6 +364,10 @@ def validate(sc: Scenario) -> None:
     _check(sc.c1_units in ("m2", "normalised"), s, "coverage.c1_units", sc.c1_units, 'must be "m2" or "normalised"')
     for name, val in (("controllers.local", sc.local_controller), ("controllers.tracker", sc.tracker)):
         _check(bool(val), s, name, val, "must name an installed controller (see `taichi-cov controllers`)")
+    lim = sc.call_time_limit
+    lo, hi = CALL_TIME_LIMIT_RANGE
+    _check(lim is None or (isinstance(lim, (int, float)) and not isinstance(lim, bool) and lo <= lim <= hi), s, "controllers.call_time_limit", lim,
+           f"must be a number of seconds from {lo:g} to {hi:g} (leave it out for no limit)")
     h_max = max(sc.spacing)
     for k, a in enumerate(sc.agents):
         w = f"agents[{k}]"
@@ -536,6 +544,8 @@ def to_toml(sc: Scenario) -> str:
     doc["time"] = {"dt": sc.dt, "t_final": sc.t_final, "log_every": sc.log_every, "snapshot_every": sc.snapshot_every}
     doc["coverage"] = {"c_star": sc.c_star, "c1_units": sc.c1_units}
     doc["controllers"] = {"local": sc.local_controller, "tracker": sc.tracker}
+    if sc.call_time_limit is not None:
+        doc["controllers"]["call_time_limit"] = sc.call_time_limit
     if sc.plugin_settings:
         doc["settings"] = {name: dict(table) for name, table in sc.plugin_settings.items()}
     bat = {f.name: getattr(sc.battery, f.name) for f in fields(BatterySpec)}

@@ -7,13 +7,17 @@ here; :meth:`Simulation._step_once` is the whole step, one stage per line.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
+import logging
 import math
 import operator
+import signal
+import threading
 import time as _time
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -22,7 +26,7 @@ from .arch import init_taichi
 from .automaton import Mode
 from .control import LocalView, LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
-from .errors import ScenarioError, SimulationError
+from .errors import PluginFailure, PluginTimeout, ScenarioError, SimulationError
 from .kinematics import euler_rates, saturate, to_body, wrap_angle, world_velocity
 from .plugins import build as build_plugin
 from .results import RunResult, TimeSeries
@@ -48,8 +52,17 @@ class AgentView:
     airborne: bool
 
 
+class _CallTimeUp(BaseException):
+    """Raised by the SIGALRM handler inside a plug-in call that overran ``call_time_limit`` (not an
+    Exception: a plug-in's ``except Exception`` cannot swallow it); reported as a PluginTimeout."""
+
+
 class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
+
+    _alarm_on = False  # inside _call_time_limit with the SIGALRM handler installed
+    _alarm_warned = False  # the limit is off here (not the main thread) and that was logged
+    _in_call = False  # a plug-in call under the time limit is running
 
     def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
                  allow_unsafe: bool = False):
@@ -190,17 +203,26 @@ class Simulation:
     def step(self, n: int = 1) -> None:
         """Advance n time steps."""
         t0 = _time.perf_counter()
-        for _ in range(n):
-            self._step_once()
+        with self._call_time_limit():
+            for _ in range(n):
+                self._step_once()
         self.wall_seconds += _time.perf_counter() - t0
 
     def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
             progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
-            checkpoint_every: float | None = None) -> RunResult:
+            checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None) -> RunResult:
         """Step until ``t_final`` (default: the scenario's) and return the result.
 
         With ``checkpoint_path``, the state is written atomically every ``checkpoint_every``
-        simulated seconds, and once more if the run is interrupted (Ctrl-C) before re-raising.
+        simulated seconds. Ctrl-C (SIGINT, main thread only) finishes the current step, writes a
+        checkpoint and raises KeyboardInterrupt; ``on_interrupt`` is called at that first Ctrl-C. A
+        second Ctrl-C raises KeyboardInterrupt at once, wherever it lands (inside a plug-in too).
+
+        Whatever ends a step half-way (the second Ctrl-C, a :class:`~taichi_cov.errors.PluginFailure`,
+        a SimulationError, ...) leaves the simulation in its last consistent state before it
+        propagates: the state of the last checkpoint written by this call, else the state this call
+        started from (which is then written to ``checkpoint_path`` if this call wrote none), so that
+        partial results and the checkpoint on disk describe the same completed step.
         """
         t_end = self.scenario.t_final if t_final is None else float(t_final)
         n_total = int(round((t_end - self.time) / self.dt))
@@ -208,35 +230,85 @@ class Simulation:
         if checkpoint_path is not None and checkpoint_every:
             ck_steps = max(1, int(round(checkpoint_every / self.dt)))
         last = _time.perf_counter()
-        stop = {"now": False}
+        stop = {"now": False, "rollback": False}
 
-        def on_sigint(signum, frame) -> None:  # finish the current step, then stop between steps
+        def on_sigint(signum, frame) -> None:  # first: stop between steps; second: stop now
+            if stop["rollback"]:
+                return  # putting the last consistent state back: not to be torn itself
+            if stop["now"]:
+                raise KeyboardInterrupt
             stop["now"] = True
-
-        import signal
-        import threading
+            if on_interrupt is not None:
+                on_interrupt()
 
         previous = None
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGINT, on_sigint)
+        consistent, on_disk = None, False  # the last consistent state; whether checkpoint_path holds it
         try:
-            for _ in range(max(0, n_total)):
-                if stop["now"]:
-                    if checkpoint_path is not None:
-                        self.checkpoint(checkpoint_path)
-                    raise KeyboardInterrupt
-                self.step(1)
-                if ck_steps is not None and self.steps % ck_steps == 0:
-                    self.checkpoint(checkpoint_path)
-                if progress is not None and _time.perf_counter() - last >= progress_every:
-                    progress(self)
-                    last = _time.perf_counter()
+            with self._call_time_limit():
+                consistent = self.state_dict()
+                for _ in range(max(0, n_total)):
+                    if stop["now"]:
+                        if checkpoint_path is not None:
+                            self.checkpoint(checkpoint_path)
+                        raise KeyboardInterrupt
+                    try:
+                        self.step(1)
+                    except BaseException:
+                        stop["rollback"] = True
+                        self.set_state(consistent)
+                        if checkpoint_path is not None and not on_disk:
+                            self.checkpoint(checkpoint_path)
+                        raise
+                    if ck_steps is not None and self.steps % ck_steps == 0:
+                        consistent, on_disk = self._write_checkpoint(checkpoint_path), True
+                    if progress is not None and _time.perf_counter() - last >= progress_every:
+                        progress(self)
+                        last = _time.perf_counter()
         finally:
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
         if progress is not None:
             progress(self)
         return self.result()
+
+    def _write_checkpoint(self, path: str | Path) -> dict:
+        """:meth:`checkpoint`, returning the state it wrote (``run`` keeps it as its last consistent state)."""
+        from .checkpoint import scenario_digest, write_checkpoint
+
+        st = self.state_dict()
+        write_checkpoint(path, st, scenario_digest(self.scenario))
+        return st
+
+    @contextlib.contextmanager
+    def _call_time_limit(self) -> Iterator[None]:
+        """While inside: every plug-in call is limited to ``[controllers] call_time_limit`` seconds (a
+        SIGALRM timer, so only in the main thread; elsewhere the limit is off, with a warning once)."""
+        limit = self.scenario.call_time_limit
+        if limit is None or self._alarm_on:
+            yield
+            return
+        if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "setitimer"):
+            if not self._alarm_warned:
+                self._alarm_warned = True
+                logging.getLogger("taichi_cov").warning(
+                    "controllers.call_time_limit = %g s is off: it needs the main thread (SIGALRM)", limit)
+            yield
+            return
+
+        def on_alarm(signum, frame) -> None:
+            if self._in_call:
+                raise _CallTimeUp
+
+        previous = signal.signal(signal.SIGALRM, on_alarm)
+        self._alarm_on = True
+        try:
+            yield
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, previous)
+            self._alarm_on = False
 
     def _step_once(self) -> None:
         """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
@@ -369,11 +441,12 @@ class Simulation:
         g = gid[idx]
         for k in np.flatnonzero(g < 0):
             i = int(idx[k])
-            out[k] = self.call_controller(role, names[i], plugins[i], views[int(k)])
+            out[k] = self.call_controller(role, names[i], plugins[i], views[int(k)], (i,))
         for group in np.unique(g[g >= 0]):
             ks = np.flatnonzero(g == group)
             sub = views if len(ks) == len(idx) else _take(views, ks)
-            out[ks] = self.call_controller_batch(role, names[idx[ks[0]]], plugins[idx[ks[0]]], sub)
+            out[ks] = self.call_controller_batch(role, names[idx[ks[0]]], plugins[idx[ks[0]]], sub,
+                                                 tuple(int(a) for a in idx[ks]))
         return out
 
     def _batch_groups(self, role: str, names: list, plugins: list) -> "tuple[np.ndarray, list]":
@@ -390,23 +463,54 @@ class Simulation:
         self._group_cache[role] = (tuple(plugins), gid, list(keys))
         return gid, list(keys)
 
-    def call_controller(self, role: str, name: str, controller, view) -> np.ndarray:
-        """One timed, checked call of a plug-in's ``command``."""
+    def call_controller(self, role: str, name: str, controller, view, agents: tuple[int, ...] | None = None
+                        ) -> np.ndarray:
+        """One timed, checked call of a plug-in's ``command`` (``agents``: the agent it is for, for messages)."""
+        if agents is None:
+            agents = (int(getattr(view, "agent", -1)),)
         t0 = _time.perf_counter()
-        c = controller.command(view)
+        c = self._plugin_call(role, name, agents, controller.command, view)
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += 1
         return checked_command(name, c)
 
-    def call_controller_batch(self, role: str, name: str, controller, views) -> np.ndarray:
+    def call_controller_batch(self, role: str, name: str, controller, views,
+                              agents: tuple[int, ...] | None = None) -> np.ndarray:
         """One timed, checked call of a plug-in's ``command_batch`` for several agents: (M, 4)."""
+        if agents is None:
+            agents = tuple(int(a) for a in getattr(views, "agent", ()))
         t0 = _time.perf_counter()
-        c = controller.command_batch(views)
+        c = self._plugin_call(role, name, agents, controller.command_batch, views)
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += len(views)
         return checked_commands(name, c, len(views))
+
+    def _plugin_call(self, role: str, name: str, agents: tuple[int, ...], fn, arg):
+        """``fn(arg)`` under the call time limit; whatever it raises but KeyboardInterrupt (SystemExit too)
+        becomes a :class:`PluginFailure` naming the plug-in, its role and agents, the original chained."""
+        limit = self.scenario.call_time_limit if self._alarm_on else None
+        try:
+            if limit is not None:
+                self._in_call = True
+                signal.setitimer(signal.ITIMER_REAL, limit)
+            try:
+                return fn(arg)
+            finally:
+                if limit is not None:
+                    signal.setitimer(signal.ITIMER_REAL, 0)
+                    self._in_call = False
+        except KeyboardInterrupt:
+            raise
+        except _CallTimeUp:
+            raise PluginTimeout(f"controller {name!r} ({_whose(role, agents)}) did not return within "
+                                f"controllers.call_time_limit = {limit:g} s at t = {self.time:g} s (step "
+                                f"{self.steps + 1}); stopped", name, role, agents) from None
+        except BaseException as exc:  # noqa: BLE001 - the plug-in's own bug, SystemExit included: name it
+            raise PluginFailure(f"controller {name!r} ({_whose(role, agents)}) raised {type(exc).__name__}: "
+                                f"{exc} at t = {self.time:g} s (step {self.steps + 1}); --debug shows its traceback",
+                                name, role, agents) from exc
 
     # ------------------------------------------------------------------ kinematics and safety
     def _move(self, cmd: np.ndarray) -> None:
@@ -634,6 +738,15 @@ def _ro(a) -> np.ndarray:
     a = np.array(a)
     a.setflags(write=False)
     return a
+
+
+def _whose(role: str, agents: tuple[int, ...]) -> str:
+    """'local law of agent 2', 'tracker of agents 0, 3' (for messages)."""
+    what = "local law" if role == "local" else role
+    known = [a for a in agents if a >= 0]
+    if not known:
+        return what
+    return f"{what} of agent{'s' if len(known) > 1 else ''} {', '.join(map(str, known))}"
 
 
 def _take(views, ks: np.ndarray):
