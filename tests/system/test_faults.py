@@ -3,9 +3,11 @@ partial presented as complete — plus checkpoint round trips and bad scenario i
 
 What each fault does (pinned here):
 
-* a local-law / tracker plug-in that **raises**: the exception propagates unchanged out of
-  ``Simulation.step`` (same type and message; it is not wrapped), the traceback passes through
-  ``Simulation._commands``; a periodic checkpoint written before it stays loadable.
+* a local-law / tracker plug-in that **raises** (``SystemExit`` included): a :class:`PluginFailure`
+  naming the plug-in, its role and agent, the original chained (its traceback passes through
+  ``Simulation._commands`` and the plug-in's frame); ``run`` leaves the simulation at its last
+  checkpoint's state, which stays loadable. A KeyboardInterrupt from inside a plug-in is not wrapped.
+  (The CLI side — exit 1, partial results, the time limit, double Ctrl-C — is in test_plugin_faults.py.)
 * a plug-in that **returns** NaN, inf, a wrong shape or None: :class:`PluginError` naming the plug-in.
 * the MPC solver failing: the run completes, every failed solve is answered by the
   Lyapunov-barrier tracker and counted in ``summary["controllers"]["mpc_fallbacks"]``.
@@ -22,6 +24,8 @@ import gc
 import json
 import os
 import pickle
+import threading
+import time
 import tomllib
 import traceback
 from pathlib import Path
@@ -31,7 +35,7 @@ import pytest
 
 from taichi_cov import results as results_mod
 from taichi_cov.automaton import Mode
-from taichi_cov.errors import PluginError, ScenarioError, SimulationError
+from taichi_cov.errors import PluginError, PluginFailure, ScenarioError, SimulationError
 from taichi_cov.results import MANIFEST_NAME
 from taichi_cov.scenario import load_scenario, scenario_from_dict
 from taichi_cov.simulation import Simulation
@@ -126,9 +130,10 @@ def warm(_shared):
 
 # ============================================================================ plug-in faults
 @pytest.mark.parametrize("protocol", ["local", "hybrid"])
-def test_a_local_law_that_raises_propagates_unchanged(arch, protocol, tmp_path, monkeypatch):
+def test_a_local_law_that_raises_is_a_plugin_failure_and_run_keeps_the_last_checkpoint_state(arch, protocol,
+                                                                                              tmp_path, monkeypatch):
     sim = open_sim(scenario(protocol), arch=arch)
-    cls = type(sim.local_laws[0])  # patched on the class: the checkpoints pickle the law instances
+    cls = type(sim.local_laws[0])  # patched on the class: the checkpoints hold the law instances
     calls = {"n": 0}
     real = cls.command
 
@@ -141,18 +146,24 @@ def test_a_local_law_that_raises_propagates_unchanged(arch, protocol, tmp_path, 
     monkeypatch.setattr(cls, "command", exploding)
     monkeypatch.delattr(cls, "command_batch")  # one call per agent, so the 40th call is one agent's
     ck = tmp_path / "ck.npz"
-    with pytest.raises(RuntimeError, match=r"plug-in exploded \(injected\)") as err:
+    with pytest.raises(PluginFailure, match=r"controller 'gradient' \(local law of agent \d\) raised RuntimeError: "
+                                            r"plug-in exploded \(injected\) at t = [\d.]+ s \(step \d+\)") as err:
         sim.run(checkpoint_path=ck, checkpoint_every=1.0)
-    frames = [f.name for f in traceback.extract_tb(err.value.__traceback__)]
-    assert "_commands" in frames and "exploding" in frames
-    # the last periodic checkpoint is intact and describes a completed, earlier step
+    assert (err.value.plugin, err.value.role, len(err.value.agents)) == ("gradient", "local", 1)
+    cause = err.value.__cause__
+    assert isinstance(cause, RuntimeError) and str(cause) == "plug-in exploded (injected)"
+    assert "_commands" in [f.name for f in traceback.extract_tb(err.value.__traceback__)]
+    assert "exploding" in [f.name for f in traceback.extract_tb(cause.__traceback__)]
+    # the last periodic checkpoint is intact, and the simulation was put back to exactly its state
     restored = open_sim(sim.scenario, arch=arch)
     restored.restore(ck)
-    assert 0 < restored.steps <= sim.steps and np.all(np.isfinite(restored.pos))
+    assert 0 < restored.steps == sim.steps and np.all(np.isfinite(restored.pos))
+    assert np.array_equal(restored.coverage, sim.coverage) and np.array_equal(restored.pos, sim.pos)
+    assert comparable(restored.summary()) == comparable(sim.summary())
     FAULTS_INJECTED.append(f"local law raises ({protocol})")
 
 
-def test_a_tracker_that_raises_propagates_unchanged(warm):
+def test_a_tracker_that_raises_is_a_plugin_failure_naming_it(warm):
     sim = warm("hybrid")
 
     def exploding(view):
@@ -161,9 +172,90 @@ def test_a_tracker_that_raises_propagates_unchanged(warm):
     for tr in sim.trackers:  # both the one-agent and the batched entry point
         tr.command = exploding
         tr.command_batch = lambda views: exploding(views[0])
-    with pytest.raises(RuntimeError, match="tracker exploded"):
+    with pytest.raises(PluginFailure, match=r"controller 'lyapunov_barrier' \(tracker of agents? [\d, ]+\) raised "
+                                            r"RuntimeError: tracker exploded") as err:
         sim.step(int(60 / sim.dt))  # some agent leaves LOCAL mode well within a minute
+    assert err.value.role == "tracker" and isinstance(err.value.__cause__, RuntimeError)
     FAULTS_INJECTED.append("tracker raises")
+
+
+@pytest.mark.parametrize("code", [0, 3, None])
+def test_a_plugin_calling_sys_exit_is_a_plugin_failure_not_an_exit(warm, code):
+    sim = warm("local")
+    steps = sim.steps
+
+    def leaving(view):
+        raise SystemExit(code)
+
+    sim.local_laws[1].command = leaving
+    sim.local_laws[1].command_batch = lambda views: leaving(views[0])
+    with pytest.raises(PluginFailure, match=r"controller 'gradient' \(local law of agents? [\d, ]+\) raised "
+                                            r"SystemExit") as err:
+        sim.step(1)
+    assert isinstance(err.value.__cause__, SystemExit) and sim.steps == steps
+
+
+def test_a_keyboard_interrupt_inside_a_plugin_is_not_wrapped(warm):
+    sim = warm("local")
+
+    def interrupted(view):
+        raise KeyboardInterrupt
+
+    for law in sim.local_laws:
+        law.command = interrupted
+        law.command_batch = lambda views: interrupted(views[0])
+    with pytest.raises(KeyboardInterrupt):
+        sim.step(1)
+
+
+def _slow_laws(sim, seconds: float) -> None:
+    import time
+
+    def slow(view):
+        time.sleep(seconds)
+        return [0.0, 0.0, 0.0, 0.0]
+
+    for law in sim.local_laws:
+        law.command = slow
+        law.command_batch = lambda views: [slow(v) for v in views]
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="SIGALRM: main thread only")
+def test_the_call_time_limit_stops_a_slow_plugin_in_the_main_thread(arch):
+    from taichi_cov.errors import PluginTimeout
+
+    import signal
+
+    sim = open_sim(scenario("local", controllers={"call_time_limit": 0.05}), arch=arch)
+    before = signal.getsignal(signal.SIGALRM)
+    sim.step(2)  # fast plug-ins: the limit changes nothing
+    _slow_laws(sim, 5.0)
+    t0 = time.monotonic()
+    with pytest.raises(PluginTimeout, match=r"controller 'gradient' \(local law of agents? [\d, ]+\) did not "
+                                            r"return within controllers.call_time_limit = 0.05 s"):
+        sim.step(1)
+    assert time.monotonic() - t0 < 2.0
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)  # no timer left running
+    assert signal.getsignal(signal.SIGALRM) is before  # the handler put back
+
+
+def test_the_call_time_limit_is_off_outside_the_main_thread_with_a_warning(arch, caplog):
+    sim = open_sim(scenario("local", controllers={"call_time_limit": 0.01}), arch=arch)
+    _slow_laws(sim, 0.05)
+    errors = []
+
+    def body():
+        try:
+            sim.step(1)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    with caplog.at_level("WARNING", logger="taichi_cov"):
+        t = threading.Thread(target=body)
+        t.start()
+        t.join(60)
+    assert not errors and sim.steps == 1
+    assert "call_time_limit = 0.01 s is off: it needs the main thread" in caplog.text
 
 
 BAD_COMMANDS = {
@@ -606,7 +698,13 @@ def test_ctrl_c_inside_a_step_checkpoints_a_resumable_state(arch, tmp_path, monk
     with pytest.raises(KeyboardInterrupt):
         sim.run(checkpoint_path=ck, checkpoint_every=5.0)
     monkeypatch.undo()
-    assert sim.steps == 60
+    # step 61 died half-way (Q already updated): the simulation is back at the last checkpoint, step 50,
+    # exactly as a run stopped there (so the partial results are those of a completed step)
+    assert sim.steps == 50
+    at50 = open_sim(sc, arch=arch)
+    at50.step(50)
+    assert np.array_equal(at50.coverage, sim.coverage) and np.array_equal(at50.pos, sim.pos)
+    assert comparable(at50.summary()) == comparable(sim.summary())
     resumed = open_sim(sc, arch=arch)
     resumed.restore(ck)
     resumed.run()
@@ -708,6 +806,14 @@ BAD_INPUTS = [
     ("local", "defaults.speed", 1.0, "defaults.speed"),
     ("local", "controllers.local", "", "controllers.local"),
     ("local", "controllers.planner", "x", "controllers.planner"),
+    ("local", "controllers.call_time_limit", 0.0, "controllers.call_time_limit"),
+    ("local", "controllers.call_time_limit", -2.0, "controllers.call_time_limit"),
+    ("local", "controllers.call_time_limit", 1e-300, "controllers.call_time_limit"),
+    ("local", "controllers.call_time_limit", 1e6, "controllers.call_time_limit"),
+    ("local", "controllers.call_time_limit", float("nan"), "controllers.call_time_limit"),
+    ("local", "controllers.call_time_limit", float("inf"), "controllers.call_time_limit"),
+    ("local", "controllers.call_time_limit", "2", "controllers.call_time_limit"),
+    ("local", "controllers.call_time_limit", True, "controllers.call_time_limit"),
 ]
 
 

@@ -23,7 +23,7 @@ def rich() -> Scenario:
         "grid": {"spacing": [0.2, 0.25, 0.125]},
         "time": {"dt": 0.05, "t_final": 12.5, "log_every": 0.5, "snapshot_every": 0.0},
         "coverage": {"c_star": 4.5, "c1_units": "normalised"},
-        "controllers": {"local": "gradient", "tracker": "mpc"},
+        "controllers": {"local": "gradient", "tracker": "mpc", "call_time_limit": 2.5},
         "settings": {"mpc": {"horizon": 7}},
         "battery": {"t_star": 300.0, "v0": 12.0, "v_cutoff": 9.5, "lifespans": [250.0, 290.0], "schedule": "virtual"},
         "automaton": {"eps1": 3.0, "eps2": 0.25, "eps3": 0.35, "scan_yaw_rate": 0.6, "yaw_gain": 1.2,
@@ -51,7 +51,16 @@ def _same_fields(a: Scenario, b: Scenario) -> None:
 
 def test_every_field_reads_back(tmp_path):
     sc = rich()
+    assert sc.call_time_limit == 2.5
     _same_fields(sc, _reload(sc, tmp_path))
+
+
+def test_no_call_time_limit_is_written_as_none(tmp_path):
+    from dataclasses import replace
+
+    sc = replace(rich(), call_time_limit=None)
+    assert "call_time_limit" not in to_toml(sc)  # off: absent, so older scenario files hash the same
+    assert _reload(sc, tmp_path).call_time_limit is None
 
 
 @pytest.mark.parametrize("name", builtin_names())
