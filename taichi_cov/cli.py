@@ -241,8 +241,11 @@ def _drive(sim, out: Path, args) -> int:
             bar.set_postfix_str(f"covered {s.covered_fraction:.1%}, E red. {s.error_reduction:.1%}, "
                                 f"{sps:.0f} steps/s", refresh=True)
 
-    def on_interrupt() -> None:
-        print("\ntaichi-cov: stopping after this step (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+    def on_interrupt() -> None:  # in the signal handler: os.write, as print may be inside a write to stderr
+        try:
+            os.write(sys.stderr.fileno(), b"\ntaichi-cov: stopping after this step (Ctrl-C again to stop now)\n")
+        except (OSError, ValueError, AttributeError):  # no usable stderr: the message is only a courtesy
+            pass
 
     interrupted = False
     failure = None

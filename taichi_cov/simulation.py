@@ -216,7 +216,8 @@ class Simulation:
         With ``checkpoint_path``, the state is written atomically every ``checkpoint_every``
         simulated seconds. Ctrl-C (SIGINT, main thread only) finishes the current step, writes a
         checkpoint and raises KeyboardInterrupt; ``on_interrupt`` is called at that first Ctrl-C. A
-        second Ctrl-C raises KeyboardInterrupt at once, wherever it lands (inside a plug-in too).
+        second Ctrl-C raises KeyboardInterrupt at once, wherever it lands (inside a plug-in too). A
+        process that ignores SIGINT (SIG_IGN, e.g. a sweep worker) keeps ignoring it.
 
         Whatever ends a step half-way (the second Ctrl-C, a :class:`~taichi_cov.errors.PluginFailure`,
         a SimulationError, ...) leaves the simulation in its last consistent state before it
@@ -230,19 +231,20 @@ class Simulation:
         if checkpoint_path is not None and checkpoint_every:
             ck_steps = max(1, int(round(checkpoint_every / self.dt)))
         last = _time.perf_counter()
-        stop = {"now": False, "rollback": False}
+        stop = {"now": False, "defer": False}
 
         def on_sigint(signum, frame) -> None:  # first: stop between steps; second: stop now
-            if stop["rollback"]:
-                return  # putting the last consistent state back: not to be torn itself
-            if stop["now"]:
+            if stop["now"] and not stop["defer"]:
                 raise KeyboardInterrupt
+            if stop["now"]:  # writing a checkpoint or putting the last one back: not to be torn itself
+                return
             stop["now"] = True
             if on_interrupt is not None:
                 on_interrupt()
 
         previous = None
-        if threading.current_thread() is threading.main_thread():
+        main = threading.current_thread() is threading.main_thread()
+        if main and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # one ignoring it (a worker) still does
             previous = signal.signal(signal.SIGINT, on_sigint)
         consistent, on_disk = None, False  # the last consistent state; whether checkpoint_path holds it
         try:
@@ -251,18 +253,21 @@ class Simulation:
                 for _ in range(max(0, n_total)):
                     if stop["now"]:
                         if checkpoint_path is not None:
+                            stop["defer"] = True
                             self.checkpoint(checkpoint_path)
                         raise KeyboardInterrupt
                     try:
                         self.step(1)
                     except BaseException:
-                        stop["rollback"] = True
+                        stop["defer"] = True
                         self.set_state(consistent)
                         if checkpoint_path is not None and not on_disk:
                             self.checkpoint(checkpoint_path)
                         raise
                     if ck_steps is not None and self.steps % ck_steps == 0:
+                        stop["defer"] = True  # a second Ctrl-C meanwhile stops right after it
                         consistent, on_disk = self._write_checkpoint(checkpoint_path), True
+                        stop["defer"] = False
                     if progress is not None and _time.perf_counter() - last >= progress_every:
                         progress(self)
                         last = _time.perf_counter()

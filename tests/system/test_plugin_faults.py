@@ -146,12 +146,17 @@ def assert_partial_at_checkpoint(out: Path, scenario: Path, t: float) -> dict:
     return s
 
 
+def _default_sigint() -> None:
+    """In the child before exec: Ctrl-C's default disposition (a test runner's worker may ignore SIGINT)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_a_second_ctrl_c_stops_a_hung_plugin_at_once_with_partial_results(fault_env, tmp_path):
     sc, marker = write_scenario(tmp_path, "hang", after=22)  # hangs in step 23; checkpoints every 5 steps
     out = tmp_path / "out"
     proc = subprocess.Popen(cli("run", str(sc), "--out", str(out), "--no-progress", "--no-plots",
                                 "--checkpoint-every", "1"), env=fault_env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 240
         while not marker.exists():
