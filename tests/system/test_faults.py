@@ -712,6 +712,40 @@ def test_ctrl_c_inside_a_step_checkpoints_a_resumable_state(arch, tmp_path, monk
     assert comparable(ref.summary()) == comparable(resumed.summary())
 
 
+def _can_signal_self() -> bool:
+    import signal
+
+    return threading.current_thread() is threading.main_thread() and \
+        signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+
+
+@pytest.mark.skipif(not _can_signal_self(), reason="needs SIGINT handled in the main thread")
+def test_a_second_ctrl_c_during_a_checkpoint_write_waits_for_it(arch, tmp_path, monkeypatch):
+    """Both Ctrl-Cs land while a checkpoint is written: it is completed, then the run stops at the state it holds."""
+    import signal
+
+    from taichi_cov import checkpoint as checkpoint_mod
+    from taichi_cov.checkpoint import read_checkpoint, scenario_digest
+
+    sim = open_sim(scenario("local", time={"dt": 0.2, "t_final": 30.0, "log_every": 1.0}), arch=arch)
+    real = checkpoint_mod.write_checkpoint
+    writes = []
+
+    def interrupted_write(path, state, digest):
+        if not writes:
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+        writes.append(state["steps"])
+        return real(path, state, digest)
+
+    monkeypatch.setattr(checkpoint_mod, "write_checkpoint", interrupted_write)
+    ck = tmp_path / "ck.npz"
+    with pytest.raises(KeyboardInterrupt):
+        sim.run(checkpoint_path=ck, checkpoint_every=2.0)
+    assert writes == [10, 10] and sim.steps == 10  # the periodic one at step 10, then the stop's own
+    assert read_checkpoint(ck, scenario_digest(sim.scenario))["steps"] == 10
+
+
 # ============================================================================ bad inputs
 def _set(d: dict, dotted: str, value):
     keys = dotted.split(".")
