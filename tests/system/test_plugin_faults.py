@@ -220,6 +220,11 @@ def test_a_plugin_failure_before_the_first_checkpoint_keeps_the_start_as_checkpo
     r = run_cli(fault_env, "run", str(sc), "--out", str(out), "--no-progress")  # checkpoints every 60 s
     assert r.returncode == 1 and "raised RuntimeError" in r.stderr
     assert_partial_at_checkpoint(out, sc, 0.0)
+    again = run_cli(fault_env, "resume", str(out), "--no-progress")  # the plug-in is not fixed: same failure
+    assert again.returncode == 1, again.stderr
+    assert "(local law of agent 0) raised RuntimeError: fault plug-in exploded (injected) at t = 0.4 s (step 3)" \
+        in again.stderr
+    assert_partial_at_checkpoint(out, sc, 0.0)
 
 
 def test_a_sweep_with_a_hung_run_finishes_with_that_row_failed(fault_env, tmp_path):
