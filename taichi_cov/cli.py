@@ -32,14 +32,21 @@ def _positive_float(name: str):
     return conv
 
 
-def _threads(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--threads = {s!r}: must be an integer >= 1") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"--threads = {s!r}: must be an integer >= 1")
-    return v
+def _int_at_least(name: str, low: int):
+    """An argparse type: an integer >= ``low``, else a message naming the flag and the range."""
+    def conv(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            v = None
+        if v is None or v < low:
+            raise argparse.ArgumentTypeError(f"{name} = {s!r}: must be an integer >= {low}")
+        return v
+    return conv
+
+
+_threads = _int_at_least("--threads", 1)
+_seed = _int_at_least("--seed", 0)
 
 
 def _memory(s: str) -> float:
@@ -51,16 +58,6 @@ def _memory(s: str) -> float:
     if m is None or unit not in _UNITS or not float(m.group(1)) > 0:
         raise argparse.ArgumentTypeError(f"--max-memory = {s!r}: must be a size > 0 such as 2GiB, 512MB or 1.5G")
     return float(m.group(1)) * _UNITS[unit]
-
-
-def _seed(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--seed = {s!r}: must be an integer >= 0") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"--seed = {s!r}: must be an integer >= 0")
-    return v
 
 
 def _common(defaults: bool) -> argparse.ArgumentParser:

@@ -93,14 +93,14 @@ class HybridProtocol:
     # ------------------------------------------------------------------ before the kernel
     def before_kernel(self, st: AgentState, team: TeamState, t: float) -> None:
         """Landings at cutoff, take-offs from the schedule, voltages and the partition at time t."""
-        for i in np.flatnonzero(st.airborne & (t + 1e-9 >= st.t_deploy + st.lifespan)):
+        for i in (st.airborne & (t + 1e-9 >= st.t_deploy + st.lifespan)).nonzero()[0]:
             self._land(st, team, int(i), t)
         nxt = self.takeoffs[np.arange(st.n), np.minimum(st.next_sortie, self.takeoffs.shape[1] - 1)]
-        for i in np.flatnonzero(~st.airborne & ~st.stranded & (t + 1e-9 >= nxt)):
+        for i in (~st.airborne & ~st.stranded & (t + 1e-9 >= nxt)).nonzero()[0]:
             pad = self._pad(st, int(i))
             if pad is not None:
                 self._take_off(st, team, int(i), t, pad)
-        air = np.flatnonzero(st.airborne)
+        air = st.airborne.nonzero()[0]
         if len(air):  # every battery shares the curve, which is element-wise in (tau, lifespan)
             st.voltage[air] = self.curve.voltage(t - st.t_deploy[air], st.lifespan[air])
         self._partition(st, team, t)
@@ -110,7 +110,7 @@ class HybridProtocol:
 
         None when the whole column above O is occupied (the take-off then waits).
         """
-        air = np.flatnonzero(st.airborne)
+        air = st.airborne.nonzero()[0]
         r = float(self.body[i])
         z = r
         while True:
@@ -207,18 +207,18 @@ class HybridProtocol:
         ``e_hat_aug`` is ê_i on Q̂_i (eq. 12) for every agent, ``read_q(ijk)`` reads Q at voxels.
         Mode entries are applied in agent order, so a plan sees the entries of lower ids.
         """
-        air = np.flatnonzero(st.airborne)
+        air = st.airborne.nonzero()[0]
         if len(air):
             old = st.mode[air]
             new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
-            for k in np.flatnonzero(new != old):
+            for k in (new != old).nonzero()[0]:
                 self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q)
         mode = np.where(st.airborne, st.mode, int(Mode.GROUND))
-        local = np.flatnonzero(mode == int(Mode.LOCAL))
-        fixed = np.flatnonzero(mode == int(Mode.SCAN_YAW))
+        local = (mode == int(Mode.LOCAL)).nonzero()[0]
+        fixed = (mode == int(Mode.SCAN_YAW)).nonzero()[0]
         fixed_cmd = np.zeros((len(fixed), 4))
         fixed_cmd[:, 3] = self.scenario.automaton.scan_yaw_rate
-        track = np.flatnonzero(_TRACKING[mode])
+        track = _TRACKING[mode].nonzero()[0]
         target = st.target[track].copy()
         target_yaw = st.target_yaw[track].copy()
         steer = np.ones(len(track), dtype=bool)
@@ -250,7 +250,7 @@ class HybridProtocol:
     def watchdog(self, st: AgentState, team: TeamState, t: float, read_q) -> bool:
         """The deadlock watchdog (§3.2): re-plan every global-mode agent when all have halted."""
         a = self.scenario.automaton
-        glob = np.flatnonzero(st.mode == int(Mode.GLOBAL))
+        glob = (st.mode == int(Mode.GLOBAL)).nonzero()[0]
         fire, team.watchdog_since, team.watchdog_last_t = watchdog_update(
             team.watchdog_since, team.watchdog_last_t, t, st.last_speed[glob], a.watchdog_time, a.watchdog_speed)
         if fire:
@@ -298,7 +298,7 @@ class HybridProtocol:
         c_star = self.scenario.c_star
         if not np.any(q < c_star):  # the shell is covered: raising Q to C* anywhere changes nothing
             return voxels, q
-        others = np.flatnonzero(st.airborne)
+        others = st.airborne.nonzero()[0]
         others = others[others != i]
         rb = self.R[i] + self.body[i] + self.body[others]  # avoidance radii R_i + r_i + r_j (eq. 24)
         # only balls that can reach the shell matter: ρ is L-Lipschitz in the Euclidean distance

@@ -25,7 +25,7 @@ def saturate(cmd: np.ndarray, u_max: np.ndarray, yaw_rate_max: np.ndarray) -> np
 
 def level_flight(roll: np.ndarray, pitch: np.ndarray) -> bool:
     """True when every agent flies level (Φ = Θ = 0: eq. 2 with q = r = 0 keeps them so)."""
-    return not (np.any(roll) or np.any(pitch))
+    return not (roll.any() or pitch.any())
 
 
 def to_world(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:

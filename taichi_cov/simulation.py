@@ -442,17 +442,18 @@ class Simulation:
     def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
         """Commands for the agents ``idx``: one ``command_batch`` call per group of agents whose plug-ins
         are the same class with the same settings, else one ``command`` call per agent (in agent order)."""
-        out = np.zeros((len(idx), 4))
         gid, reps = self._batch_groups(role, names, plugins)
         g = gid[idx]
+        if g[0] >= 0 and (g == g[0]).all():  # the usual case: one batch for every agent
+            return self.call_controller_batch(role, names[idx[0]], plugins[idx[0]], views, idx)
+        out = np.zeros((len(idx), 4))
         for k in np.flatnonzero(g < 0):
             i = int(idx[k])
             out[k] = self.call_controller(role, names[i], plugins[i], views[int(k)], (i,))
         for group in np.unique(g[g >= 0]):
             ks = np.flatnonzero(g == group)
             sub = views if len(ks) == len(idx) else _take(views, ks)
-            out[ks] = self.call_controller_batch(role, names[idx[ks[0]]], plugins[idx[ks[0]]], sub,
-                                                 tuple(int(a) for a in idx[ks]))
+            out[ks] = self.call_controller_batch(role, names[idx[ks[0]]], plugins[idx[ks[0]]], sub, idx[ks])
         return out
 
     def _batch_groups(self, role: str, names: list, plugins: list) -> "tuple[np.ndarray, list]":
@@ -759,10 +760,10 @@ def _fresh(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _whose(role: str, agents: tuple[int, ...]) -> str:
+def _whose(role: str, agents) -> str:
     """'local law of agent 2', 'tracker of agents 0, 3' (for messages)."""
     what = "local law" if role == "local" else role
-    known = [a for a in agents if a >= 0]
+    known = [int(a) for a in agents if a >= 0]
     if not known:
         return what
     return f"{what} of agent{'s' if len(known) > 1 else ''} {', '.join(map(str, known))}"
