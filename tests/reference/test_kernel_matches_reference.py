@@ -146,10 +146,15 @@ def test_footprint_box_contains_every_sensed_voxel(rng):
 
 
 @pytest.mark.slow
-def test_many_fields_in_one_process_do_not_corrupt_memory(arch):
-    """Regression: struct-for kernels over pointer SNodes corrupted the heap after ~90 fields (Taichi 1.7)."""
+def test_as_many_fields_as_the_guard_allows_in_one_process_do_not_corrupt_memory(arch):
+    """Regression: struct-for kernels over pointer SNodes corrupted the heap after ~90 fields (Taichi 1.7).
+
+    Taichi 1.7 still crashes somewhere past ~45-100 sparse fields per process even when each is
+    closed (130 segfaulted), which is why ``acquire_field`` refuses more than
+    ``MAX_LAYOUTS_PER_PROCESS`` layouts (README deviation 19): this pins that bound, not more.
+    """
     grid = Grid(np.zeros(3), [0.5] * 3, np.ones((12, 12, 8), bool))
-    for k in range(130):
+    for k in range(K.MAX_LAYOUTS_PER_PROCESS):
         f = K.CoverageField(grid, C_STAR, 2, max_range=2.0)
         q = np.full(grid.shape, float(k % 7))
         f.load(q)
