@@ -373,7 +373,7 @@ class Simulation:
         """(N, N) distances between the agents' current positions, computed once per set of positions."""
         pos = self.state.position
         cached = self._distances
-        if cached is None or not np.array_equal(cached[0], pos):
+        if cached is None or not (cached[0] == pos).all():  # NaN never equals: recomputed, then _check_state reports it
             self._distances = cached = (pos.copy(), pair_distances(pos))
         return cached[1]
 
