@@ -31,6 +31,7 @@ from .domains import Cuboid, Domain, Hemisphere, MeshDomain, _as_points, _box_do
 
 __all__ = [
     "shell_norm",
+    "shell_scale",
     "domain_radius",
     "critical_radius",
     "shell_radii",
@@ -49,6 +50,17 @@ def shell_norm(domain: Domain, points: np.ndarray) -> np.ndarray:
         return np.maximum.reduce([np.abs(p[:, 0]) * (lz / hx), np.abs(p[:, 1]) * (lz / hy), np.abs(p[:, 2])])
     if isinstance(domain, (Hemisphere, MeshDomain)):
         return np.linalg.norm(p, axis=1)
+    raise TypeError(f"no shell norm for domain type {type(domain).__name__}")
+
+
+def shell_scale(domain: Domain) -> "np.ndarray | None":
+    """The per-axis factors s with ``shell_norm(p) = max_k |p_k| s_k`` (cuboid), or None where the shell norm
+    is Euclidean (hemisphere, mesh): the form the coverage kernel's shell masks take."""
+    if isinstance(domain, Cuboid):
+        hx, hy, lz = domain.half
+        return np.array([lz / hx, lz / hy, 1.0])
+    if isinstance(domain, (Hemisphere, MeshDomain)):
+        return None
     raise TypeError(f"no shell norm for domain type {type(domain).__name__}")
 
 

@@ -61,12 +61,13 @@ AGENT_DTYPE = np.dtype([
 ])
 #: one agent's output of the footprint step: voxel sums at Q(t) (multiply by the voxel volume for
 #: integrals), a_position/a_yaw/a_pitch in the world frame as README's deviation 2 describes, and the
-#: exact change of E (unscaled) and of the covered count that the step's Q update made
+#: exact change of E (unscaled), of the covered count (Q ≥ C*) and of the sensed count (Q > 0) that
+#: the step's Q update made
 FOOTPRINT_DTYPE = np.dtype([
     ("e_hat", _F8), ("e_hat_aug", _F8),  # ê_i (eq. 12) on Q and on the augmented map Q̂_i
     ("a0", _F8), ("a_position", _F8, (3,)), ("a_yaw", _F8), ("a_pitch", _F8),  # eq. 16–21 integrands
     ("n_footprint", _F8),  # voxels with S_i > 0
-    ("delta_E", _F8), ("delta_covered", _F8),
+    ("delta_E", _F8), ("delta_covered", _F8), ("delta_sensed", _F8),
 ])
 
 
@@ -762,7 +763,7 @@ class CoverageField:
 
     @ti.func
     def _update_chunk(self, t):
-        """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE and Δcovered into the partials."""
+        """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE, Δcovered and Δsensed into the partials."""
         cstar = ti.f64(self.c_star)
         i = self.chunks[t, _CH.i]
         j0 = self.chunks[t, _CH.j0]
@@ -770,6 +771,7 @@ class CoverageField:
         base = t * ti.static(self.chunk)
         de = ti.f64(0.0)
         dcov = ti.f64(0.0)
+        dsen = ti.f64(0.0)
         for e in range(self.chunks[t, _CH.count]):
             code = self.cidx[base + e]
             j = j0 + (code >> 16)
@@ -782,8 +784,11 @@ class CoverageField:
             de += wn * wn * wn - wo * wo * wo
             if old < cstar and new >= cstar:
                 dcov += 1.0
+            if old <= 0 and new > 0:  # first sensed (Q > 0)
+                dsen += 1.0
         self.partial[t, _PART.delta_E] = de
         self.partial[t, _PART.delta_covered] = dcov
+        self.partial[t, _PART.delta_sensed] = dsen
 
     @ti.func
     def _reduce_agent(self, io: ti.template(), a):

@@ -145,6 +145,11 @@ def coverage_error(Q: np.ndarray, mask: np.ndarray, c_star: float, voxel_volume:
     return float(h(c_star - Q[mask]).sum() * voxel_volume)
 
 
+def sensed_count(Q: np.ndarray, mask: np.ndarray) -> int:
+    """Domain voxels ever sensed, Q > 0 (the ``sensed_fraction`` numerator)."""
+    return int((Q[mask] > 0).sum())
+
+
 def shell_rho(points: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
     """Radius-like coordinate of the energy-aware partition: Euclidean, or axis-scaled ∞-norm."""
     P = np.atleast_2d(points)

@@ -7,6 +7,7 @@ Files are written with :func:`atomic_write_bytes` under one permission policy (s
 from __future__ import annotations
 
 import csv
+import math
 import json
 import os
 import re
@@ -39,8 +40,9 @@ class TimeSeries:
     yaw: list = field(default_factory=list)
     mode: list = field(default_factory=list)
     voltage: list = field(default_factory=list)
+    sensed_fraction: list = field(default_factory=list)  #: volume fraction with Q > 0
 
-    def append(self, t, E, cf, er, pos, yaw, mode, voltage) -> None:
+    def append(self, t, E, cf, er, pos, yaw, mode, voltage, sf=math.nan) -> None:
         self.t.append(float(t))
         self.E.append(float(E))
         self.covered_fraction.append(float(cf))
@@ -49,11 +51,13 @@ class TimeSeries:
         self.yaw.append(np.array(yaw, dtype=np.float64))
         self.mode.append(np.array(mode, dtype=np.int64))
         self.voltage.append(np.array(voltage, dtype=np.float64))
+        self.sensed_fraction.append(float(sf))
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"t": np.asarray(self.t), "E": np.asarray(self.E),
                 "covered_fraction": np.asarray(self.covered_fraction),
                 "error_reduction": np.asarray(self.error_reduction),
+                "sensed_fraction": np.asarray(self.sensed_fraction, dtype=np.float64),
                 "pos": np.asarray(self.pos).reshape(-1, self.n_agents, 3),
                 "yaw": np.asarray(self.yaw).reshape(-1, self.n_agents),
                 "mode": np.asarray(self.mode).reshape(-1, self.n_agents),
@@ -384,7 +388,7 @@ class RunResult:
     def _write_csv(self, path: Path) -> None:
         a = self.series.arrays()
         n = self.series.n_agents
-        header = ["t", "E", "covered_fraction", "error_reduction"]
+        header = ["t", "E", "covered_fraction", "error_reduction", "sensed_fraction"]
         for i in range(n):
             header += [f"x{i}", f"y{i}", f"z{i}", f"psi{i}", f"mode{i}", f"voltage{i}"]
         import io
@@ -394,7 +398,7 @@ class RunResult:
         w.writerow(header)
         for k in range(len(a["t"])):
             row = [f"{a['t'][k]:.6g}", f"{a['E'][k]:.9g}", f"{a['covered_fraction'][k]:.6f}",
-                   f"{a['error_reduction'][k]:.6f}"]
+                   f"{a['error_reduction'][k]:.6f}", f"{a['sensed_fraction'][k]:.6f}"]
             for i in range(n):
                 x, y, z = a["pos"][k, i]
                 v = a["voltage"][k, i]

@@ -108,6 +108,10 @@ class Scenario:
     t_final: float  #: default run length [s]
     c_star: float  #: C*, desired coverage level
     c1_units: str = "m2"  #: "m2": eq. 3a as printed (C_1 in m²); "normalised": C_1 / R_i², dimensionless like C_2
+    #: "continuous": Q̇ = Σ S_i (eq. 6); "per_iteration": Q grows by Σ S_i once per control iteration of
+    #: ``control_period`` seconds, as the paper's MATLAB loop did (README deviation-reading)
+    accumulation: str = "continuous"
+    control_period: float = 0.1  #: the control loop's period [s] for accumulation = "per_iteration"
     seed: int = 0
     description: str = ""
     protocol: str = "local"  #: "local" (eq. 26 only, all agents airborne) or "hybrid" (appendix 6.1)
@@ -179,7 +183,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
                       vectors={"size": 3, "scale": 3, "offset": 3, "station": 3})
     grid = _table(src, "grid", data.get("grid", {}), {"spacing"})
     time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every", "snapshot_every"})
-    cov = _table(src, "coverage", data.get("coverage", {}), {"c_star", "c1_units"})
+    cov = _table(src, "coverage", data.get("coverage", {}), {"c_star", "c1_units", "accumulation", "control_period"})
     ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker"})
     for key, value in ctl.items():
         if not isinstance(value, str):
@@ -217,6 +221,8 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         snapshot_every=_num(src, "time.snapshot_every", time.get("snapshot_every", 60.0)),
         c_star=_num(src, "coverage.c_star", cov.get("c_star", 10.0)),
         c1_units=cov.get("c1_units", "m2"),
+        accumulation=cov.get("accumulation", "continuous"),
+        control_period=_num(src, "coverage.control_period", cov.get("control_period", 0.1)),
         local_controller=str(ctl.get("local", "gradient")),
         tracker=str(ctl.get("tracker", "lyapunov_barrier")),
         battery=battery,
@@ -358,6 +364,10 @@ def validate(sc: Scenario) -> None:
            f"must be 0 (none) or >= time.dt = {sc.dt} s")
     _check(sc.c_star > 0, s, "coverage.c_star", sc.c_star, "must be > 0")
     _check(sc.c1_units in ("m2", "normalised"), s, "coverage.c1_units", sc.c1_units, 'must be "m2" or "normalised"')
+    _check(sc.accumulation in ("continuous", "per_iteration"), s, "coverage.accumulation", sc.accumulation,
+           'must be "continuous" or "per_iteration"')
+    _check(math.isfinite(sc.control_period) and sc.control_period > 0, s, "coverage.control_period",
+           sc.control_period, "must be finite and > 0 s")
     for name, val in (("controllers.local", sc.local_controller), ("controllers.tracker", sc.tracker)):
         _check(bool(val), s, name, val, "must name an installed controller (see `taichi-cov controllers`)")
     h_max = max(sc.spacing)
@@ -534,7 +544,8 @@ def to_toml(sc: Scenario) -> str:
                          "station": list(d.station)}
     doc["grid"] = {"spacing": list(sc.spacing)}
     doc["time"] = {"dt": sc.dt, "t_final": sc.t_final, "log_every": sc.log_every, "snapshot_every": sc.snapshot_every}
-    doc["coverage"] = {"c_star": sc.c_star, "c1_units": sc.c1_units}
+    doc["coverage"] = {"c_star": sc.c_star, "c1_units": sc.c1_units, "accumulation": sc.accumulation,
+                       "control_period": sc.control_period}
     doc["controllers"] = {"local": sc.local_controller, "tracker": sc.tracker}
     if sc.plugin_settings:
         doc["settings"] = {name: dict(table) for name, table in sc.plugin_settings.items()}

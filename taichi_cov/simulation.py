@@ -17,6 +17,8 @@ from typing import Callable
 
 import numpy as np
 
+from geometry.shells import shell_scale
+
 from . import kernels as K
 from .arch import init_taichi
 from .automaton import Mode
@@ -30,6 +32,8 @@ from .scenario import Scenario
 from .state import AgentState, TeamState
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
+#: the three coverage figures (summary.json ``time_to`` keys): Q ≥ C*, 1 − E/E(0), Q > 0
+METRICS = ("covered_fraction", "error_reduction", "sensed_fraction")
 
 
 @dataclass(frozen=True)
@@ -88,7 +92,9 @@ class Simulation:
         self._kernel_in["half_angle"] = [a.half_angle for a in specs]
         self._kernel_in["mu"] = [a.mu for a in specs]
         self._kernel_in["body_radius"] = self.body
+        # the kernel's shell masks (eq. 29, 38) use the protocol's shell norm (geometry.shells.shell_norm)
         self.field = K.acquire_field(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
+                                     shell_scale=shell_scale(self.domain),
                                      chunk=chunk or (256 if self.arch == "cpu" else 32),
                                      c1_normalised=sc.c1_units == "normalised")
         self.vol = self.grid.voxel_volume
@@ -96,6 +102,9 @@ class Simulation:
         self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0
         self.E = self.E0
         self.covered = 0
+        self.sensed = 0  # domain voxels with Q > 0
+        # Q's increment per step is S·q_dt: dt (eq. 6), or dt / control_period (S once per control iteration)
+        self.q_dt = self.dt if sc.accumulation == "continuous" else self.dt / sc.control_period
         # controller plug-ins, one instance per agent and role
         self._law_names = [a.controller or sc.local_controller for a in specs]
         self.local_laws = [build_plugin(name, "local", a, sc.plugin_settings, sc.source)
@@ -121,7 +130,7 @@ class Simulation:
                              for name, a in zip(self._tracker_names, specs)]
             self.protocol = HybridProtocol(sc, self.domain, self.grid)
             self.protocol.reset(self.state)
-        self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in ("covered_fraction", "error_reduction")}
+        self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
         self.series = TimeSeries(n)
         self.snapshots: list[tuple[float, np.ndarray]] = []  # (t, Q on the y = 0 plane)
         self._slice_j = int(np.clip(np.floor((0.0 - self.grid.origin[1]) / self.grid.spacing[1]), 0,
@@ -162,6 +171,11 @@ class Simulation:
     def covered_fraction(self) -> float:
         """Volume fraction of the domain with Q ≥ C*."""
         return self.covered / self.n_domain
+
+    @property
+    def sensed_fraction(self) -> float:
+        """Volume fraction of the domain with Q > 0 (ever sensed)."""
+        return self.sensed / self.n_domain
 
     @property
     def error_reduction(self) -> float:
@@ -247,9 +261,9 @@ class Simulation:
         out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
         cmd = self._commands(out)  # guards for the whole team, then the controllers
         old = st.position.copy()
-        self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
+        applied = self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
         if proto is not None:
-            proto.after_move(st, cmd, old, self.dt)
+            proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
         self._advance_clock()
         self._check_state()
         self._track_distances()
@@ -267,18 +281,20 @@ class Simulation:
         kin["shell_inner"] = st.shell[:, 0]
         kin["shell_outer"] = st.shell[:, 1]
         t_k = _time.perf_counter()
-        out = self.field.footprint_step(kin, st.airborne.copy(), self._neighbours(), self.dt)
+        out = self.field.footprint_step(kin, st.airborne.copy(), self._neighbours(), self.q_dt)
         self.kernel_seconds += _time.perf_counter() - t_k
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())
         self.E += float(out["delta_E"].sum()) * self.vol
         self.covered += int(round(out["delta_covered"].sum()))
+        self.sensed += int(round(out["delta_sensed"].sum()))
         return out
 
     def _advance_clock(self) -> None:
         self.time = (self.steps + 1) * self.dt
         self.steps += 1
-        for key, val in (("covered_fraction", self.covered_fraction), ("error_reduction", self.error_reduction)):
+        for key, val in (("covered_fraction", self.covered_fraction), ("error_reduction", self.error_reduction),
+                         ("sensed_fraction", self.sensed_fraction)):
             for thr, when in self._time_to[key].items():
                 if when is None and val >= float(thr):
                     self._time_to[key][thr] = self.time
@@ -410,7 +426,8 @@ class Simulation:
         return checked_commands(name, c, len(views))
 
     # ------------------------------------------------------------------ kinematics and safety
-    def _move(self, cmd: np.ndarray) -> None:
+    def _move(self, cmd: np.ndarray) -> np.ndarray:
+        """Saturate the commands, apply eq. 1–2 and the safety guard; return the applied (saturated) commands."""
         st = self.state
         cmd = saturate(cmd, self.u_max, self.yaw_rate_max)
         st.energy += np.abs(cmd) @ self._gamma * self.dt  # eq. 49 integrand
@@ -426,6 +443,7 @@ class Simulation:
             yaw_rate = rates[:, 2]
         st.yaw[:] = wrap_angle(st.yaw + np.where(st.airborne, yaw_rate, 0.0) * self.dt)
         st.position[:] = new
+        return cmd
 
     def _safe_positions(self, new: np.ndarray) -> np.ndarray:
         """Keep agents in the domain and apart: a discrete-time guard on top of the paper's laws.
@@ -505,11 +523,11 @@ class Simulation:
     def _log(self) -> None:
         st = self.state
         self.series.append(self.time, self.E, self.covered_fraction, self.error_reduction,
-                           st.position, st.yaw, st.mode, st.voltage)
+                           st.position, st.yaw, st.mode, st.voltage, self.sensed_fraction)
         self._next_log = self.time + self.scenario.log_every - 1e-9
 
     # ------------------------------------------------------------------ checkpoints
-    _STATE = ("time", "steps", "E", "covered", "min_pair_distance", "collisions", "_in_collision",
+    _STATE = ("time", "steps", "E", "covered", "sensed", "min_pair_distance", "collisions", "_in_collision",
               "safety_interventions", "footprint_voxels", "series", "_next_log", "_time_to", "wall_seconds",
               "kernel_seconds", "local_laws", "trackers", "controller_time", "snapshots", "_next_snapshot")
 
@@ -559,6 +577,7 @@ class Simulation:
             "scenario": self.scenario.name,
             "covered_fraction": self.covered_fraction,
             "error_reduction": self.error_reduction,
+            "sensed_fraction": self.sensed_fraction,
             "coverage_error": self.E,
             "coverage_error_initial": self.E0,
             "time_to": {k: dict(v) for k, v in self._time_to.items()},

@@ -52,7 +52,7 @@ def test_io_dtypes_are_named_float64_records_of_the_documented_fields():
     assert K.AGENT_DTYPE.names == ("position", "yaw", "pitch", "sensing_range", "half_angle", "mu", "body_radius",
                                    "shell_inner", "shell_outer")
     assert K.FOOTPRINT_DTYPE.names == ("e_hat", "e_hat_aug", "a0", "a_position", "a_yaw", "a_pitch", "n_footprint",
-                                       "delta_E", "delta_covered")
+                                       "delta_E", "delta_covered", "delta_sensed")
     for dt in (K.AGENT_DTYPE, K.FOOTPRINT_DTYPE):
         assert all(dt.fields[n][0].base == np.float64 for n in dt.names)
     assert K.AGENT_DTYPE["position"].shape == (3,) and K.FOOTPRINT_DTYPE["a_position"].shape == (3,)

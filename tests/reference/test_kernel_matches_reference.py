@@ -105,6 +105,28 @@ def test_coverage_update_and_incremental_error_match_reference(arch, rng, dtype,
     assert n == grid.n_domain
 
 
+@pytest.mark.parametrize("dtype", ["f64", "f32"])
+def test_sensed_count_change_matches_reference(arch, rng, dtype):
+    """Δsensed counts the domain voxels that go from Q = 0 to Q > 0, exactly, whatever the precision."""
+    grid, field, Q0, p = _setup(rng, dtype)
+    Q0 = np.where(rng.uniform(size=Q0.shape) < 0.6, 0.0, Q0)  # most voxels unsensed
+    field.load(Q0)
+    Q0 = field.to_numpy()
+    out = field.footprint_step(p, np.ones(3, bool), _no_neighbours(3), dt=0.3)
+    got = field.to_numpy()
+    poses = [_pose(p, i) for i in range(3)]
+    sensors = [_sensor(p, i) for i in range(3)]
+    Q1 = ref.coverage_update(Q0, grid.mask, grid.centres(), poses, sensors, 0.3)
+    want = ref.sensed_count(Q1, grid.mask) - ref.sensed_count(Q0, grid.mask)
+    assert want > 300
+    assert out["delta_sensed"].sum() == want == ref.sensed_count(got, grid.mask) - ref.sensed_count(Q0, grid.mask)
+    # a second step over the same voxels senses nothing new; dt = 0 changes nothing
+    again = field.footprint_step(p, np.ones(3, bool), _no_neighbours(3), dt=0.3)
+    K.release_field(field)
+    assert again["delta_sensed"].sum() == 0
+    assert np.all(again["n_footprint"] > 0)
+
+
 def test_every_domain_voxel_is_stored_and_counted(arch):
     """Regression: a struct-for over 8³ sparse leaf blocks skipped cells in Taichi 1.7 on CPU."""
     shape = (40, 40, 30)
