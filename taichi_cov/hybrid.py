@@ -247,15 +247,29 @@ class HybridProtocol:
             st.has_subwaypoints[i] = True
 
     def watchdog(self, st: AgentState, team: TeamState, t: float, read_q) -> bool:
-        """The deadlock watchdog (§3.2): re-plan every global-mode agent when all have halted."""
+        """The deadlock watchdog (§3.2): when every global-mode agent has halted, the local-mode agents
+        switch to global coverage and the global-mode team is re-planned by priority (prioritised planning,
+        Ma et al. 2016, on waypoint cubes): the lowest battery first, each agent offered only the cubes the
+        agents before it left free; an agent that was already in global mode is not sent back to its cube."""
         a = self.scenario.automaton
         glob = np.flatnonzero(st.mode == int(Mode.GLOBAL))
         fire, team.watchdog_since, team.watchdog_last_t = watchdog_update(
             team.watchdog_since, team.watchdog_last_t, t, st.last_speed[glob], a.watchdog_time, a.watchdog_speed)
         if fire:
             team.watchdog_replans += 1
-            for i in glob:
-                self._plan_global(st, team, int(i), read_q, exclude_current=True)
+            for i in np.flatnonzero(st.airborne & (st.mode == int(Mode.LOCAL))):
+                st.wp_index[i], st.yaw_swept[i] = scan_counters_after(Mode.LOCAL, Mode.GLOBAL, int(st.wp_index[i]),
+                                                                      float(st.yaw_swept[i]))
+                st.mode[i] = int(Mode.GLOBAL)
+                st.cube[i] = -1
+            team_ids = np.flatnonzero(st.airborne & (st.mode == int(Mode.GLOBAL)))
+            old = st.cube[team_ids].copy()
+            was_global = np.isin(team_ids, glob)
+            st.cube[team_ids] = -1  # every claim is re-made, in priority order
+            for k in np.lexsort((team_ids, st.voltage[team_ids])):
+                i = int(team_ids[k])
+                st.cube[i] = old[k] if was_global[k] else -1
+                self._plan_global(st, team, i, read_q, exclude_current=bool(was_global[k]))
         return fire
 
     # ------------------------------------------------------------------ global-coverage planning
