@@ -295,6 +295,8 @@ def run_summary_text(s: dict, out: Path, plots: bool = True) -> str:
         f"{when('error_reduction', '0.9')})",
         f"  covered (Q >= C*) {pct(s.get('covered_fraction'))}  ({when('covered_fraction', '0.5')}, "
         f"{when('covered_fraction', '0.9')})",
+        f"  sensed (Q > 0)    {pct(s.get('sensed_fraction'))}  ({when('sensed_fraction', '0.5')}, "
+        f"{when('sensed_fraction', '0.9')})",
         f"  safety            {_count(int(s.get('collisions', 0)), 'collision')}, "
         f"{_count(len(s.get('strandings', [])), 'stranding')}, minimum pair distance {dist}",
         f"  results in {out}/ (summary.json, timeseries.csv" + (", *.png figures" if plots else "") + "); "

@@ -142,7 +142,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
-    """E(t) and the covered fraction over time with the 50/80/90/95 % times marked (cf. Figs. 9–10, 15)."""
+    """E(t) and the three coverage figures over time with the 50/80/90/95 % times marked (cf. Figs. 9–10, 15)."""
     t = ts["t"]
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7.2), sharex=True, constrained_layout=True)
     ax1.plot(t, ts["E"], color="tab:blue", label="E(t)")
@@ -157,6 +157,9 @@ def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
     ax1.legend(loc="upper right", fontsize=8)
     ax2.plot(t, 100 * ts["covered_fraction"], color="tab:green", label="covered fraction (Q ≥ C*)")
     ax2.plot(t, 100 * ts["error_reduction"], color="tab:purple", label="error reduction 1 − E/E(0)")
+    sensed = np.asarray(ts.get("sensed_fraction", []), dtype=float)
+    if len(sensed) == len(t) and np.isfinite(sensed).any():  # runs before taichi-cov 0.3 did not log it
+        ax2.plot(t, 100 * sensed, color="tab:orange", label="sensed fraction (Q > 0)")
     time_to = summary.get("time_to", {})
     for thr, ls in ((0.5, ":"), (0.8, "--"), (0.9, "-."), (0.95, (0, (1, 3)))):
         when = time_to.get("error_reduction", {}).get(f"{thr:g}")
@@ -180,7 +183,8 @@ def plot_coverage(run_dir: Path, ts: dict, summary: dict) -> Path:
     ax2.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=8, ncol=2, frameon=False)
     fig.suptitle(f"{summary.get('scenario', '')}: coverage over time "
                  f"(final: {100 * ts['error_reduction'][-1]:.1f} % error reduction, "
-                 f"{100 * ts['covered_fraction'][-1]:.1f} % covered)")
+                 f"{100 * ts['covered_fraction'][-1]:.1f} % covered"
+                 + (f", {100 * sensed[-1]:.1f} % sensed)" if len(sensed) == len(t) and np.isfinite(sensed[-1]) else ")"))
     return _save(fig, run_dir / "coverage.png")
 
 
@@ -462,3 +466,44 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     if data.Q is not None:
         out.append(plot_cross_section(data))
     return out
+
+
+# --------------------------------------------------------------------------- the paper's Figs. 9–10, side by side
+
+#: the paper's reported coverage times [s] (§4.2, Figs. 9–10; §4.3) and final figures (t [s], %)
+PAPER_POINTS = {
+    "trial one": {"times": {0.5: 236.0, 0.8: 463.0, 0.9: 1241.0}, "final": (2350.0, 95.6)},
+    "trial two": {"times": {0.5: 211.0, 0.8: 511.0, 0.9: 856.0}, "final": (1859.0, 97.4)},
+}
+#: the three coverage figures of a run, their labels and line colours
+COVERAGE_FIGURES = (("sensed_fraction", "sensed fraction (Q > 0)", "tab:orange"),
+                    ("error_reduction", "error reduction 1 − E/E(0)", "tab:purple"),
+                    ("covered_fraction", "covered fraction (Q ≥ C*)", "tab:green"))
+
+
+def plot_paper_comparison(runs: "dict[str, str | Path]", out_path: str | Path) -> Path:
+    """Our three coverage curves for each run (label → results folder; line style per run) and the
+    paper's reported 50/80/90 % times and final coverage of both trials, on one pair of axes."""
+    styles = ("-", "--", ":", "-.")
+    fig, ax = plt.subplots(figsize=(9, 7.5), constrained_layout=True)
+    for (label, run_dir), ls in zip(runs.items(), styles):
+        data = RunData(run_dir)
+        for key, name, colour in COVERAGE_FIGURES:
+            y = np.asarray(data.ts.get(key, np.full(len(data.t), np.nan)), dtype=float)
+            ax.plot(data.t, 100 * y, color=colour, ls=ls, lw=1.6, label=f"{label}: {name}")
+    for (trial, pts), marker in zip(PAPER_POINTS.items(), ("o", "s")):
+        t = list(pts["times"].values()) + [pts["final"][0]]
+        y = [100 * k for k in pts["times"]] + [pts["final"][1]]
+        ax.plot(t, y, marker=marker, ms=8, ls="none", mfc="none", mec="black", mew=1.6,
+                label=f"paper, {trial}: 50/80/90 % at {', '.join(f'{v:.0f}' for v in pts['times'].values())} s, "
+                      f"{pts['final'][1]:g} % at {pts['final'][0]:.0f} s")
+    for thr in (50, 80, 90):
+        ax.axhline(thr, color="gray", lw=0.6, ls=":")
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("coverage [%]")
+    ax.set_ylim(0, 100)
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), fontsize=8, ncol=2, frameon=False)
+    ax.set_title("Figs. 9–10: the paper's reported coverage and our runs of `experiment`")
+    return _save(fig, Path(out_path))

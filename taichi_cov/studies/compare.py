@@ -48,7 +48,9 @@ def compare_one(scenario_path: str, name: str, t_final: float | None, out_dir: s
     return {"controller": name, "role": role,
             **{f"t_error_reduction_{k}": v for k, v in s["time_to"]["error_reduction"].items()},
             **{f"t_covered_{k}": v for k, v in s["time_to"]["covered_fraction"].items()},
+            **{f"t_sensed_{k}": v for k, v in s["time_to"]["sensed_fraction"].items()},
             "error_reduction": s["error_reduction"], "covered_fraction": s["covered_fraction"],
+            "sensed_fraction": s["sensed_fraction"],
             "min_pair_distance": s["min_pair_distance"], "collisions": s["collisions"],
             "strandings": len(s.get("strandings", [])), "energy_used": s["energy_used"],
             "mean_controller_ms": s["controllers"][f"{role}_mean_ms"],
@@ -74,6 +76,7 @@ def format_compare_table(rows: list[dict]) -> str:
              for k in (50, 80, 90, 95)]
     cols += [("final error reduction", lambda r: pct(r["error_reduction"])),
              ("covered fraction", lambda r: pct(r["covered_fraction"])),
+             ("sensed fraction", lambda r: pct(r.get("sensed_fraction"))),
              ("min pair distance [m]", lambda r: num(r["min_pair_distance"])),
              ("collisions", lambda r: str(r["collisions"])), ("strandings", lambda r: str(r["strandings"])),
              ("energy Γ", lambda r: num(r["energy_used"], "{:.2f}")),

@@ -23,8 +23,9 @@ from .tables import to_csv, to_json
 
 WALL_CLOCK_KEYS = ("wall_seconds", "real_time_factor", "wall_breakdown", "controllers")
 SWEEP_FILE, BASE_FILE = "sweep.toml", "base_scenario.toml"
-FIGURES = ("error_reduction", "covered_fraction", "collisions", "strandings", "t_error_reduction_0.5",
-           "t_error_reduction_0.9", "t_covered_0.5", "t_covered_0.9", "wall_seconds")
+FIGURES = ("error_reduction", "covered_fraction", "sensed_fraction", "collisions", "strandings",
+           "t_error_reduction_0.5", "t_error_reduction_0.9", "t_covered_0.5", "t_covered_0.9", "t_sensed_0.5",
+           "t_sensed_0.9", "wall_seconds")
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -205,11 +206,13 @@ def _figures(summary: dict | None) -> dict:
     if not summary:
         return {k: None for k in FIGURES}
     tt = summary.get("time_to", {})
-    er, cf = tt.get("error_reduction", {}), tt.get("covered_fraction", {})
+    er, cf, sf = tt.get("error_reduction", {}), tt.get("covered_fraction", {}), tt.get("sensed_fraction", {})
     return {"error_reduction": summary["error_reduction"], "covered_fraction": summary["covered_fraction"],
+            "sensed_fraction": summary.get("sensed_fraction"),
             "collisions": summary["collisions"], "strandings": len(summary.get("strandings", [])),
             "t_error_reduction_0.5": er.get("0.5"), "t_error_reduction_0.9": er.get("0.9"),
             "t_covered_0.5": cf.get("0.5"), "t_covered_0.9": cf.get("0.9"),
+            "t_sensed_0.5": sf.get("0.5"), "t_sensed_0.9": sf.get("0.9"),
             "wall_seconds": summary["wall_seconds"]}
 
 
@@ -239,10 +242,11 @@ def format_sweep_table(records: list[dict]) -> str:
     def num(v, fmt="{:.0f}"):
         return "—" if v is None else fmt.format(v)
 
-    head = ["run", "status", "E red.", "covered", "collisions", "strandings", "t50 E [s]", "t90 E [s]", "wall [s]"]
+    head = ["run", "status", "E red.", "covered", "sensed", "collisions", "strandings", "t50 E [s]", "t90 E [s]", "wall [s]"]
     body = []
     for r in sweep_rows(records):
         body.append([r["run"], r["status"], pct(r["error_reduction"]), pct(r["covered_fraction"]),
+                     pct(r["sensed_fraction"]),
                      num(r["collisions"]), num(r["strandings"]), num(r["t_error_reduction_0.5"], "{:.1f}"),
                      num(r["t_error_reduction_0.9"], "{:.1f}"), num(r["wall_seconds"], "{:.1f}")])
     widths = [max(len(row[c]) for row in [head] + body) for c in range(len(head))]

@@ -37,10 +37,10 @@ def test_the_printed_comparison_has_readable_headers_times_and_percentages():
 
     row = {"controller": "paper", "role": "tracker", "t_error_reduction_0.5": 1473.2, "t_error_reduction_0.8": None,
            "t_error_reduction_0.9": None, "t_error_reduction_0.95": None, "error_reduction": 0.589,
-           "covered_fraction": 0.181, "min_pair_distance": 0.8114, "collisions": 0, "strandings": 0,
+           "covered_fraction": 0.181, "sensed_fraction": 0.905, "min_pair_distance": 0.8114, "collisions": 0, "strandings": 0,
            "energy_used": 9.921, "mean_controller_ms": 0.0912, "mpc_fallbacks": None}
     lines = format_compare_table([row]).splitlines()
     assert lines[0] == ("| controller | 50 % error reduction | 80 % error reduction | 90 % error reduction "
-                        "| 95 % error reduction | final error reduction | covered fraction | min pair distance [m] "
+                        "| 95 % error reduction | final error reduction | covered fraction | sensed fraction | min pair distance [m] "
                         "| collisions | strandings | energy Γ | tracker ms/call | MPC fallbacks |")
-    assert lines[2] == "| paper | 1473 s | — | — | — | 58.9 % | 18.1 % | 0.811 | 0 | 0 | 9.92 | 0.09 | — |"
+    assert lines[2] == "| paper | 1473 s | — | — | — | 58.9 % | 18.1 % | 90.5 % | 0.811 | 0 | 0 | 9.92 | 0.09 | — |"

@@ -96,8 +96,9 @@ def test_the_grid_is_applied_and_a_rerun_skips_finished_runs(write_sweep, tmp_pa
     assert [(r["run"], r["agents.sensing_range"], r["seed"], r["status"]) for r in rows] == [
         (names[0], "2.0", "4", "ok"), (names[1], "2.5", "4", "ok")]
     assert rows[0]["error_reduction"] != rows[1]["error_reduction"]
-    assert {"covered_fraction", "collisions", "strandings", "t_error_reduction_0.5", "t_covered_0.9",
-            "wall_seconds"} <= set(rows[0])
+    assert {"covered_fraction", "sensed_fraction", "collisions", "strandings", "t_error_reduction_0.5", "t_covered_0.9",
+            "t_sensed_0.9", "wall_seconds"} <= set(rows[0])
+    assert 0 < float(rows[0]["covered_fraction"]) <= float(rows[0]["sensed_fraction"]) <= 1
     first = runs(out)
     mtime = (out / names[0] / "summary.json").stat().st_mtime_ns
     (out / names[1] / "summary.json").unlink()  # as if that run had been killed before it finished
