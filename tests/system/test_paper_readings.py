@@ -197,3 +197,30 @@ def test_watchdog_switches_local_agents_to_global_and_plans_by_priority(arch):
         cubes = st.cube[:3]
         assert np.all(cubes >= 0) and len(set(cubes.tolist())) == 3
         assert cubes[1] == best1 != old1  # highest priority: its own best cube, not the one it halted on
+
+
+# ------------------------------------------------------------------ item 3: the comparison figure and table
+def test_paper_comparison_draws_both_readings_and_tabulates_them_beside_the_paper(arch, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("paper_comparison",
+                                                  Path(__file__).parents[2] / "scripts" / "paper_comparison.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    runs = {}
+    for label, acc in (("stock", "continuous"), ("per-iteration", "per_iteration")):
+        with Simulation(local_box(c_star=0.3, accumulation=acc), arch=arch) as sim:
+            runs[label] = sim.run(4.0).save(tmp_path / label)
+    from taichi_cov.plots import plot_paper_comparison
+
+    fig = plot_paper_comparison(runs, tmp_path / "paper_comparison.png")
+    assert fig.stat().st_size > 10_000
+    lines = mod.table(runs).splitlines()
+    assert lines[2] == '| paper, trial one | "coverage" | 236 s | 463 s | 1241 s | 95.6 % at 2350 s |'
+    assert lines[3] == '| paper, trial two | "coverage" | 211 s | 511 s | 856 s | 97.4 % at 1859 s |'
+    assert len(lines) == 4 + 2 * 3 and lines[4].startswith("| stock | sensed (Q > 0) |")
+    # per-iteration with dt = 0.2 s = 2 control periods accumulates Q faster: it senses no less
+    import json
+    s = {k: json.loads((d / "summary.json").read_text()) for k, d in runs.items()}
+    assert s["per-iteration"]["covered_fraction"] > s["stock"]["covered_fraction"]

@@ -98,7 +98,7 @@ def test_the_grid_is_applied_and_a_rerun_skips_finished_runs(write_sweep, tmp_pa
     assert rows[0]["error_reduction"] != rows[1]["error_reduction"]
     assert {"covered_fraction", "sensed_fraction", "collisions", "strandings", "t_error_reduction_0.5", "t_covered_0.9",
             "t_sensed_0.9", "wall_seconds"} <= set(rows[0])
-    assert 0 < float(rows[0]["covered_fraction"]) <= float(rows[0]["sensed_fraction"]) <= 1
+    assert 0 <= float(rows[0]["covered_fraction"]) < float(rows[0]["sensed_fraction"]) <= 1
     first = runs(out)
     mtime = (out / names[0] / "summary.json").stat().st_mtime_ns
     (out / names[1] / "summary.json").unlink()  # as if that run had been killed before it finished
@@ -167,7 +167,7 @@ BAD = [
     ('[parameters]\n"coverage.c_star" = [3.0, -1.0]\n', r'parameters\."coverage\.c_star" = -1\.0', "must be > 0"),
     ('[parameters]\n"coverage.c_star" = [3.0, 3.0]\n', r'parameters\."coverage\.c_star"', "must not repeat"),
     ('[parameters]\n"coverage.nope" = [1]\n', r'parameters\."coverage\.nope" = 1',
-     "unknown key; allowed keys: c1_units"),
+     "unknown key; allowed keys: accumulation, c1_units"),
     ('[parameters]\n"agents.sensing_range" = {start = 2.0, stop = 2.5}\n', r'parameters\."agents\.sensing_range"',
      r"is not a range: a range is \{start, stop, num\}"),
     ('[parameters]\n"agents.sensing_range" = {start = 2.0, stop = 1.0, step = 0.5}\n',
