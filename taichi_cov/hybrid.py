@@ -384,7 +384,8 @@ class HybridProtocol:
 
     # ------------------------------------------------------------------ after the move
     def after_move(self, st: AgentState, cmd: np.ndarray, old_position: np.ndarray, dt: float) -> None:
-        """Speeds (watchdog), Γ_i (eq. 49), the swept yaw of ζ4 and the time in each mode."""
+        """Speeds (watchdog), Γ_i (eq. 49), the swept yaw of ζ4 and the time in each mode; ``cmd`` is what
+        the agents flew (the saturated commands of ``Simulation._move``), so Γ_i and the scan count those."""
         st.last_speed[:] = np.linalg.norm(st.position - old_position, axis=1) / dt
         air = st.airborne
         st.gamma_acc[air] += actuation_increments(cmd[air], self.gamma, dt)  # eq. 49
