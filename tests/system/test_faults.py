@@ -512,9 +512,10 @@ def test_a_nan_mid_run_keeps_the_last_good_checkpoint(arch, tmp_path):
     real = sim._move
 
     def poisoned(cmd):
-        real(cmd)
+        applied = real(cmd)
         if sim.steps == 57:  # inside step 58
             sim.pos[int(np.flatnonzero(sim.airborne)[0])] = np.nan
+        return applied
 
     sim._move = poisoned
     ck = tmp_path / "ck.npz"
