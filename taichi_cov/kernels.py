@@ -132,13 +132,14 @@ class _HostIO:
     read of a ``@ti.data_oriented`` object runs Taichi's Python ``__getattribute__`` (~0.3 µs)."""
 
     __slots__ = ("io", "n", "c_agent", "c_active", "c_nbr", "c_out", "c_range", "c_nfoot", "max_range",
-                 "last_footprint")
+                 "last_footprint", "now")
 
     def __init__(self, io: np.ndarray, n: int, c_agent: int, c_active: int, c_nbr: int, c_out: int, c_range: int,
                  c_nfoot: int, max_range: float) -> None:
         self.io, self.n, self.c_agent, self.c_active, self.c_nbr, self.c_out = io, n, c_agent, c_active, c_nbr, c_out
         self.c_range, self.c_nfoot, self.max_range = c_range, c_nfoot, max_range
         self.last_footprint = 0.0  # footprint voxels of the previous step (picks the serial or parallel loop)
+        self.now = 0.0  # the time Q is at: readers of a decaying field see Q decayed to it
 
 
 def check_index_limit(shape) -> None:
@@ -158,12 +159,32 @@ class CoverageField:
 
     ``chunk`` is the target number of box voxels per parallel work item (rounded to whole
     z-rows); ``update`` is ``"serial"`` or ``"waves"`` for step 2 (default: serial on the CPU).
+
+    Information decay (dQ/dt = Σ S_i − δ Q): ``decay_rate`` δ [1/s], or ``decay_map`` (a per-voxel
+    rate on the grid's shape; then ``decay_rate`` is ignored). Decay is lazy and exact for the
+    exponential: each voxel keeps its Q and the time ``tq`` it was last updated (a second field in the
+    same leaf blocks), every reader sees Q(tq)·e^{−δ (now − tq)}, and the update stage writes Q(t + dt) =
+    Q(t)·e^{−δ dt} + S dt and tq = t + dt only where agents sense, so a step costs what a step without
+    decay costs. Without decay none of this is compiled (``ti.static``): the kernel is the same code.
     """
 
     def __init__(self, grid: Grid, c_star: float, n_agents: int, max_range: float,
                  dtype: str = "f32", shell_scale: "np.ndarray | None" = None, chunk: int = 256,
-                 update: "str | None" = None, c1_normalised: bool = False) -> None:
+                 update: "str | None" = None, c1_normalised: bool = False, decay_rate: float = 0.0,
+                 decay_map: "np.ndarray | None" = None) -> None:
         check_index_limit(grid.shape)
+        self.decay_rate = float(decay_rate)
+        if not 0.0 <= self.decay_rate < math.inf:
+            raise ValueError(f"decay_rate = {decay_rate}: must be finite and >= 0 1/s")
+        if decay_map is not None:
+            decay_map = np.asarray(decay_map, dtype=np.float64)
+            if decay_map.shape != tuple(grid.shape):
+                raise ValueError(f"decay_map of shape {decay_map.shape}, expected the grid's {tuple(grid.shape)}")
+            if not np.all(np.isfinite(decay_map)) or np.any(decay_map < 0):
+                raise ValueError("decay_map: rates must be finite and >= 0 1/s")
+        self.use_rate_map = decay_map is not None
+        #: compile the lazy decay in (a static flag: without decay the kernels are the code of no decay)
+        self.decay = self.use_rate_map or self.decay_rate > 0
         self.c1_normalised = bool(c1_normalised)
         self.grid = grid
         self.c_star = float(c_star)
@@ -220,7 +241,14 @@ class CoverageField:
             return f
 
         self.q = ti.field(self.real)
-        fb.pointer(ti.ijk, nblocks).dense(ti.ijk, BLOCK).place(self.q)
+        leaves = [self.q]
+        if self.decay:  # per voxel: the time of its last update (and its own rate), in Q's leaf blocks
+            self.tq = ti.field(ti.f64)
+            leaves.append(self.tq)
+            if self.use_rate_map:
+                self.rate = ti.field(ti.f64)
+                leaves.append(self.rate)
+        fb.pointer(ti.ijk, nblocks).dense(ti.ijk, BLOCK).place(*leaves)
         self.ag = dense(ti.f64, (n, _AG.width))
         self.agi = dense(ti.i32, (n, _AGI.width))
         self.nbt = dense(ti.f64, (n, n, _NBR.width))
@@ -241,6 +269,8 @@ class CoverageField:
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
                              self._c_out + _PART.n_footprint, self.max_range)
         self._activate(np.ascontiguousarray(grid.mask, dtype=np.uint8))
+        if self.use_rate_map:
+            self._load_rates(np.ascontiguousarray(decay_map, dtype=np.float64))
 
     def close(self) -> None:
         """Free the Taichi memory of this field (it cannot be used afterwards)."""
@@ -277,34 +307,78 @@ class CoverageField:
                     if mask[i, j, k] != 0:
                         self.q[i, j, k] = -self.real(0.0)  # −0.0: inside the domain, Q = 0
 
+    @ti.func
+    def _decayed(self, qv, i, j, k, now: ti.f64):
+        """Q of voxel (i, j, k) at time ``now`` from its stored value ``qv`` (≥ 0, at its last update tq):
+        qv·e^{−δ (now − tq)}, exact for exponential decay; ``qv`` itself without decay (compiled out)."""
+        out = qv
+        if ti.static(self.decay):
+            rate = ti.f64(self.decay_rate)
+            if ti.static(self.use_rate_map):
+                rate = self.rate[i, j, k]
+            out = ti.cast(ti.cast(qv, ti.f64) * ti.exp(-rate * (now - self.tq[i, j, k])), self.real)
+        return out
+
     @ti.kernel
-    def _to_dense(self, out: ti.types.ndarray(ndim=3)):
+    def _to_dense(self, out: ti.types.ndarray(ndim=3), now: ti.f64):
+        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
+            v = self.q[i, j, k]
+            if self._inside(v):
+                out[i, j, k] = self._decayed(-v, i, j, k, now)
+
+    @ti.kernel
+    def _gather(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1), now: ti.f64):
+        ti.loop_config(serialize=ti.static(self.interleave))  # CPU: waking the thread pool costs more than the loop
+        for n in range(ijk.shape[0]):
+            i, j, k = ijk[n, 0], ijk[n, 1], ijk[n, 2]
+            out[n] = self._decayed(-self.q[i, j, k], i, j, k, now)
+
+    @ti.kernel
+    def _from_dense(self, src: ti.types.ndarray(ndim=3), now: ti.f64):
+        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
+            if self._inside(self.q[i, j, k]):
+                self.q[i, j, k] = -src[i, j, k]  # src ≥ 0 (+0.0 gives −0.0)
+                if ti.static(self.decay):
+                    self.tq[i, j, k] = now
+
+    @ti.kernel
+    def _load_rates(self, src: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
+            if ti.static(self.use_rate_map):
+                if self._inside(self.q[i, j, k]):
+                    self.rate[i, j, k] = src[i, j, k]
+
+    @ti.kernel
+    def _updated_dense(self, out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
+        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
+            if ti.static(self.decay):
+                if self._inside(self.q[i, j, k]):
+                    out[i, j, k] = self.tq[i, j, k]
+
+    @ti.kernel
+    def _raw_dense(self, out: ti.types.ndarray(ndim=3)):
         for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             v = self.q[i, j, k]
             if self._inside(v):
                 out[i, j, k] = -v
 
     @ti.kernel
-    def _gather(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1)):
-        ti.loop_config(serialize=ti.static(self.interleave))  # CPU: waking the thread pool costs more than the loop
-        for n in range(ijk.shape[0]):
-            out[n] = -self.q[ijk[n, 0], ijk[n, 1], ijk[n, 2]]
-
-    @ti.kernel
-    def _from_dense(self, src: ti.types.ndarray(ndim=3)):
+    def _load_raw(self, src: ti.types.ndarray(ndim=3), updated: ti.types.ndarray(dtype=ti.f64, ndim=3)):
         for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            if self._inside(self.q[i, j, k]):
-                self.q[i, j, k] = -src[i, j, k]  # src ≥ 0 (+0.0 gives −0.0)
+            if ti.static(self.decay):
+                if self._inside(self.q[i, j, k]):
+                    self.q[i, j, k] = -src[i, j, k]
+                    self.tq[i, j, k] = updated[i, j, k]
 
     @ti.kernel
-    def _totals(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+    def _totals(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1), now: ti.f64):
         e = ti.f64(0.0)
         cov = ti.f64(0.0)
         n = ti.f64(0.0)
         for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             v = self.q[i, j, k]
             if self._inside(v):
-                qv = -ti.cast(v, ti.f64)
+                qv = ti.cast(self._decayed(-v, i, j, k, now), ti.f64)
                 w = ti.max(0.0, ti.f64(self.c_star) - qv)
                 e += w * w * w
                 n += 1.0
@@ -314,33 +388,70 @@ class CoverageField:
         out[1] = cov
         out[2] = n
 
+    @property
+    def now(self) -> float:
+        """The time Q is at (the end of the last step, or what :meth:`load` set): a decaying field's
+        readers see Q decayed to it."""
+        return self._host.now
+
+    def _real_np(self):
+        return np.float64 if self.real == ti.f64 else np.float32
+
     def to_numpy(self) -> np.ndarray:
-        """Q as a dense float64 array on the grid's shape (0 outside the domain)."""
-        out = np.zeros(self.shape, dtype=np.float64 if self.real == ti.f64 else np.float32)
-        self._to_dense(out)
+        """Q (decayed to :attr:`now`) as a dense float64 array on the grid's shape (0 outside the domain)."""
+        out = np.zeros(self.shape, dtype=self._real_np())
+        self._to_dense(out, self._host.now)
         return out.astype(np.float64)
 
     def values_at(self, ijk: np.ndarray) -> np.ndarray:
-        """Q at the voxels ``ijk`` ((M, 3) int32 indices of domain voxels), float64."""
+        """Q (decayed to :attr:`now`) at the voxels ``ijk`` ((M, 3) int32 indices of domain voxels), float64."""
         ijk = np.ascontiguousarray(ijk, dtype=np.int32)
-        out = np.empty(len(ijk), dtype=np.float64 if self.real == ti.f64 else np.float32)
+        out = np.empty(len(ijk), dtype=self._real_np())
         if len(out):
-            self._gather(ijk, out)
+            self._gather(ijk, out, self._host.now)
         return out.astype(np.float64)
 
-    def load(self, q: np.ndarray) -> None:
-        """Set Q on the domain voxels from a dense array (checkpoints, tests); Q must be ≥ 0 there."""
-        src = np.ascontiguousarray(q, dtype=np.float64 if self.real == ti.f64 else np.float32)
+    def load(self, q: np.ndarray, now: float = 0.0) -> None:
+        """Set Q on the domain voxels from a dense array (checkpoints, tests); Q must be ≥ 0 there. The field
+        is then at time ``now``, and with decay every voxel counts as updated (sensed) at ``now``."""
+        src = np.ascontiguousarray(q, dtype=self._real_np())
         if src.shape != tuple(self.shape):
             raise ValueError(f"coverage array of shape {src.shape}, expected {tuple(self.shape)}")
         if np.any(src[self.grid.mask] < 0):
             raise ValueError("coverage levels must be >= 0 on the domain voxels")
-        self._from_dense(src + 0.0)  # + 0.0 turns −0.0 into +0.0
+        self._from_dense(src + 0.0, float(now))  # + 0.0 turns −0.0 into +0.0
+        self._host.now = float(now)
+
+    def last_updated(self) -> np.ndarray:
+        """With decay: per voxel, the time it was last sensed (or loaded), dense float64 (0 outside the domain)."""
+        if not self.decay:
+            raise ValueError("last_updated: this field has no decay (decay_rate = 0 and no decay_map)")
+        out = np.zeros(self.shape, dtype=np.float64)
+        self._updated_dense(out)
+        return out
+
+    def raw_state(self) -> dict:
+        """With decay: the stored words exactly (Q at each voxel's last update, and that time) and :attr:`now`,
+        for a bitwise checkpoint (:meth:`load_raw_state`)."""
+        q = np.zeros(self.shape, dtype=self._real_np())
+        self._raw_dense(q)
+        return {"q": q, "updated": self.last_updated(), "now": self._host.now}
+
+    def load_raw_state(self, raw: dict) -> None:
+        """Restore what :meth:`raw_state` returned (the same layout)."""
+        q = np.ascontiguousarray(raw["q"], dtype=self._real_np())
+        upd = np.ascontiguousarray(raw["updated"], dtype=np.float64)
+        if q.shape != tuple(self.shape) or upd.shape != tuple(self.shape):
+            raise ValueError(f"raw coverage state of shapes {q.shape}, {upd.shape}, expected {tuple(self.shape)}")
+        if np.any(q[self.grid.mask] < 0):
+            raise ValueError("coverage levels must be >= 0 on the domain voxels")
+        self._load_raw(q + 0.0, upd)
+        self._host.now = float(raw["now"])
 
     def totals(self) -> "tuple[float, int, int]":
-        """A full pass: (Σ h(C* − Q) over the domain voxels, covered count, domain count)."""
+        """A full pass at :attr:`now`: (Σ h(C* − Q) over the domain voxels, covered count, domain count)."""
         out = np.zeros(3, dtype=np.float64)
-        self._totals(out)
+        self._totals(out, self._host.now)
         return float(out[0]), int(out[1]), int(out[2])
 
     def memory_bytes(self) -> int:
@@ -361,12 +472,15 @@ class CoverageField:
 
     # ------------------------------------------------------------------ the footprint step
     def footprint_step(self, agents: np.ndarray, active: np.ndarray, neighbours: np.ndarray,
-                       dt: float) -> np.ndarray:
-        """Advance Q by dt and return each agent's integrals at Q(t): a new (N,) FOOTPRINT_DTYPE array.
+                       dt: float, t: "float | None" = None) -> np.ndarray:
+        """Advance Q from t (default :attr:`now`) by dt and return each agent's integrals at Q(t): a new (N,)
+        FOOTPRINT_DTYPE array; the field is then at t + dt.
 
         ``agents`` is an (N,) AGENT_DTYPE array, ``active`` an (N,) bool array (agents that sense this
         step) and ``neighbours`` an (N, N) bool matrix whose row i marks the agents whose avoidance balls
         augment agent i's map. The sums are unscaled (multiply by the voxel volume for integrals).
+        With decay, ``delta_E``/``delta_covered`` are the sensing part of the change only (decay changes Q
+        everywhere): full-domain figures come from :meth:`totals`.
         """
         h = self._host
         n = h.n
@@ -381,7 +495,11 @@ class CoverageField:
         dt = float(dt)
         if not 0.0 <= dt < math.inf:
             raise ValueError(f"dt = {dt}: must be finite and >= 0")
+        now = h.now if t is None else float(t)
+        if not abs(now) < math.inf:
+            raise ValueError(f"t = {t}: must be finite")
         if n == 0:
+            h.now = now + dt
             return np.zeros(0, dtype=FOOTPRINT_DTYPE)
         io = h.io  # scratch, rewritten every call: a refused call below leaves nothing behind
         if not agents.flags.c_contiguous:
@@ -392,7 +510,8 @@ class CoverageField:
             raise ValueError(f"sensing_range {r_max} exceeds the field's max_range {h.max_range}")
         io[:, h.c_active] = active
         io[:, h.c_nbr:h.c_out] = neighbours
-        self._step(io, dt, h.last_footprint >= self.parallel_min_voxels)
+        self._step(io, dt, now, h.last_footprint >= self.parallel_min_voxels)
+        h.now = now + dt  # the same f64 sum as the update stage's tq
         h.last_footprint = float(io[:, h.c_nfoot].sum())
         return np.ndarray((n,), FOOTPRINT_DTYPE, io[:, h.c_out:].copy())  # a new array the caller owns
 
@@ -596,7 +715,7 @@ class CoverageField:
         return weight
 
     @ti.func
-    def _chunk_integrals(self, t, dt: ti.f64):
+    def _chunk_integrals(self, t, dt: ti.f64, now: ti.f64):
         """Stage 1, chunk t: its partial sums of ê_i and the a_ik integrands at Q(t) (no atomics) and its
         footprint list (index, S_i dt). Along each z-row only the k-range inside the sensing sphere
         and cone is visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before
@@ -704,7 +823,7 @@ class CoverageField:
                         if c1 > 0 and c2 > 0:
                             v = self.q[i, j, k]
                             if self._inside(v):
-                                qv = -v
+                                qv = self._decayed(-v, i, j, k, now)  # Q(t): -v without decay
                                 itot = 1 / (c1 + c2)
                                 S = c1 * c2 * itot  # eq. 5
                                 # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
@@ -761,8 +880,10 @@ class CoverageField:
         self.partial[t, _PART.n_footprint] = ti.cast(cnt, ti.f64)
 
     @ti.func
-    def _update_chunk(self, t):
-        """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE and Δcovered into the partials."""
+    def _update_chunk(self, t, dt: ti.f64, now: ti.f64):
+        """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE and Δcovered into the partials.
+        With decay: Q(now + dt) = Q(now)·e^{−δ dt} + S dt and tq = now + dt (a voxel already updated this
+        step has tq = now + dt, so it adds S dt undecayed); ΔE and Δcovered are then sensing's part."""
         cstar = ti.f64(self.c_star)
         i = self.chunks[t, _CH.i]
         j0 = self.chunks[t, _CH.j0]
@@ -774,9 +895,11 @@ class CoverageField:
             code = self.cidx[base + e]
             j = j0 + (code >> 16)
             k = k0 + (code & 0xFFFF)
-            old = -self.q[i, j, k]
+            old = self._decayed(-self.q[i, j, k], i, j, k, now + dt)  # -q[i, j, k] without decay
             new = old + self.cs[base + e]
             self.q[i, j, k] = -new
+            if ti.static(self.decay):
+                self.tq[i, j, k] = now + dt
             wo = ti.max(0.0, cstar - ti.cast(old, ti.f64))
             wn = ti.max(0.0, cstar - ti.cast(new, ti.f64))
             de += wn * wn * wn - wo * wo * wo
@@ -797,7 +920,7 @@ class CoverageField:
                 io[a, CO + col] += self.partial[t, col]
 
     @ti.kernel
-    def _step(self, io: ti.types.ndarray(dtype=ti.f64, ndim=2), dt: ti.f64, parallel: ti.template()):
+    def _step(self, io: ti.types.ndarray(dtype=ti.f64, ndim=2), dt: ti.f64, now: ti.f64, parallel: ti.template()):
         N = ti.static(self.n_agents)
         # 0. serial prologue: per-agent constants, boxes, neighbour tables and waves; the chunk table
         ti.loop_config(serialize=True)
@@ -815,17 +938,17 @@ class CoverageField:
         for item in range(self.counts[_CNT.items]):
             t = self._chunk_of(item)
             if t < self.counts[_CNT.chunks]:
-                self._chunk_integrals(t, dt)
+                self._chunk_integrals(t, dt, now)
         # 2. Q += S_i dt, every voxel's additions in agent order; exact ΔE and Δcovered per chunk
         if ti.static(self.update == "serial"):
             ti.loop_config(serialize=True)
             for t in range(self.counts[_CNT.chunks]):  # chunks are numbered in agent order
-                self._update_chunk(t)
+                self._update_chunk(t, dt, now)
         else:
             for w in ti.static(range(N)):
                 for t in range(self.counts[_CNT.chunks]):
                     if self.agi[self.chunks[t, _CH.agent], _AGI.wave] == w:
-                        self._update_chunk(t)
+                        self._update_chunk(t, dt, now)
         # 3. per-agent sums in chunk order
         ti.loop_config(serialize=True)
         for a in range(N):
@@ -870,13 +993,18 @@ MAX_LAYOUTS_PER_PROCESS = 40  # Taichi 1.7 crashes after ~45-100 pointer-SNode f
 
 
 def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str, shell_scale, chunk: int,
-                update, c1_normalised: bool = False) -> tuple:
+                update, c1_normalised: bool = False, decay_rate: float = 0.0, decay_map=None) -> tuple:
     import hashlib
 
     digest = hashlib.sha1(np.packbits(grid.mask).tobytes()).hexdigest()
     scale = None if shell_scale is None else tuple(float(v) for v in np.asarray(shell_scale).ravel())
-    return (tuple(grid.origin.tolist()), tuple(grid.spacing.tolist()), grid.shape, digest, float(c_star),
-            int(n_agents), float(max_range), dtype, scale, int(chunk), update, bool(c1_normalised))
+    key = (tuple(grid.origin.tolist()), tuple(grid.spacing.tolist()), grid.shape, digest, float(c_star),
+           int(n_agents), float(max_range), dtype, scale, int(chunk), update, bool(c1_normalised))
+    if decay_map is not None:
+        return key + ("decay_map", hashlib.sha1(np.ascontiguousarray(decay_map, dtype=np.float64)).hexdigest())
+    if decay_rate:
+        return key + ("decay_rate", float(decay_rate))
+    return key
 
 
 class FieldPool:
@@ -919,9 +1047,11 @@ class FieldPool:
         return sum(len(v) for v in self._idle.values())
 
     def acquire(self, grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
-                shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False) -> CoverageField:
-        """A CoverageField for this layout with Q = 0: an idle one, or a new one (at most ``max_layouts``)."""
-        key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised)
+                shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False,
+                decay_rate: float = 0.0, decay_map=None) -> CoverageField:
+        """A CoverageField for this layout with Q = 0 at time 0: an idle one, or a new one (at most ``max_layouts``)."""
+        key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised,
+                          decay_rate, decay_map)
         self._sync()
         idle = self._idle.get(key)
         if idle:
@@ -935,7 +1065,7 @@ class FieldPool:
                 f"memory beyond about {MAX_LAYOUTS_PER_PROCESS + 5} sparse fields per process. Run further layouts in "
                 "a new process (taichi-cov scale and compare do); simulations of one layout reuse their field")
         field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                              update=update, c1_normalised=c1_normalised)
+                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map)
         program = self._sync()  # building the first field may have started Taichi
         self._made += 1
         field._pool_slot = (self, program, key)
@@ -963,10 +1093,11 @@ FIELD_POOL = FieldPool()
 
 
 def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
-                  shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False) -> CoverageField:
+                  shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False,
+                  decay_rate: float = 0.0, decay_map=None) -> CoverageField:
     """A CoverageField for this layout with Q = 0, from the process's pool (see :class:`FieldPool`)."""
     return FIELD_POOL.acquire(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                              update=update, c1_normalised=c1_normalised)
+                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map)
 
 
 def release_field(field: CoverageField) -> None:

@@ -211,3 +211,31 @@ def coverage_update(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, poses:
         total += sensing(pts, pose, sensor)
     out[mask] += dt * total
     return out
+
+
+def decay_factor(rate, dt: float) -> np.ndarray:
+    """e^{−δ dt}: the exact decay of dQ/dt = −δ Q over dt (δ a number or an array of per-voxel rates)."""
+    return np.exp(-np.asarray(rate, dtype=np.float64) * dt)
+
+
+def coverage_update_decay(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, poses: list[Pose],
+                          sensors: list[Sensor], dt: float, rate) -> np.ndarray:
+    """One step of dQ/dt = Σ_i S_i − δ Q (the persistent model): Q(t + dt) = Q(t) e^{−δ dt} + dt Σ_i S_i.
+
+    The decay over the step is exact and the sensing is explicit Euler at the step's poses (as eq. 6–7
+    without decay); ``rate`` is δ [1/s], a number or an array on Q's shape. δ = 0 is :func:`coverage_update`.
+    """
+    out = Q.copy()
+    f = decay_factor(rate, dt)
+    out[mask] *= f[mask] if f.ndim else f
+    pts = centres[mask]
+    total = np.zeros(len(pts))
+    for pose, sensor in zip(poses, sensors):
+        total += sensing(pts, pose, sensor)
+    out[mask] += dt * total
+    return out
+
+
+def steady_state_level(sensing_per_second: float, rate: float, volume: float) -> float:
+    """The mean level of a uniform steady state of dQ/dt = S − δ Q: ∫S dV / (δ V) (sensing replaces decay)."""
+    return float(sensing_per_second / (rate * volume))
