@@ -149,3 +149,42 @@ def kappa_limit(u_max: float, rate_at_cutoff: float) -> float:
 def kappa_is_safe(kappa: float, u_max: float, rate_at_cutoff: float) -> bool:
     """kappa < U_max / |dV/dt at cutoff| (eq. 32, strict)."""
     return 0.0 < kappa < kappa_limit(u_max, rate_at_cutoff)
+
+
+# ----------------------------------------------------------------------------- persistent coverage (issue 16)
+
+@dataclass(frozen=True)
+class PersistentBound:
+    """The steady-state sizing bound of persistent coverage with information decay.
+
+    In a steady state sensing replaces what decays: Σ_airborne ∫S_i dV ≥ δ ∫_D Q dV, so holding Q ≥ q
+    everywhere needs N_airborne ∫S dV ≥ δ q V; with agents airborne a fraction ``duty_cycle`` of the time,
+    N ≥ δ q V / (duty · ∫S dV). A necessary condition: overlap, travel and footprints cut by ∂D only raise it.
+    """
+
+    decay_rate: float  #: δ [1/s]
+    level: float  #: q, the level to hold everywhere (C* for "covered")
+    volume: float  #: V = |D| [m³]
+    sensing_integral: float  #: ∫S dV of one airborne agent [m³/s in Q's units]
+    duty_cycle: float  #: mean fraction of the time an agent is airborne (T̄_i / T* for the battery schedule)
+    n_airborne_min: float  #: δ q V / ∫S dV
+    n_min: int  #: ceil(n_airborne_min / duty_cycle)
+    message: str
+
+
+def persistent_bound(decay_rate: float, level: float, volume: float, sensing_integral: float,
+                     duty_cycle: float = 1.0) -> PersistentBound:
+    """The smallest team that can hold Q ≥ ``level`` on a domain of ``volume`` against decay ``decay_rate``."""
+    d = _positive("decay_rate", decay_rate)
+    q = _positive("level", level)
+    v = _positive("volume", volume)
+    s = _positive("sensing_integral", sensing_integral)
+    duty = _positive("duty_cycle", duty_cycle)
+    if duty > 1:
+        raise ValueError(f"duty_cycle = {duty_cycle!r} is out of range; allowed: 0 < duty_cycle <= 1")
+    n_air = d * q * v / s
+    n_min = max(1, math.ceil(n_air / duty - 1e-12))
+    msg = (f"persistent coverage: holding Q >= {q:g} on {v:.6g} m³ against δ = {d:g} 1/s needs "
+           f"N_airborne ∫S dV >= δ q V, i.e. N_airborne >= {n_air:.4g} (∫S dV = {s:.6g} per agent); with a duty "
+           f"cycle of {duty:.4g} (time airborne / T*) at least N = {n_min} agents")
+    return PersistentBound(d, q, v, s, duty, n_air, n_min, msg)

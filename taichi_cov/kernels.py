@@ -375,6 +375,7 @@ class CoverageField:
         e = ti.f64(0.0)
         cov = ti.f64(0.0)
         n = ti.f64(0.0)
+        qsum = ti.f64(0.0)
         for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             v = self.q[i, j, k]
             if self._inside(v):
@@ -384,9 +385,11 @@ class CoverageField:
                 n += 1.0
                 if qv >= ti.f64(self.c_star):
                     cov += 1.0
+                qsum += qv
         out[0] = e
         out[1] = cov
         out[2] = n
+        out[3] = qsum
 
     @property
     def now(self) -> float:
@@ -450,9 +453,13 @@ class CoverageField:
 
     def totals(self) -> "tuple[float, int, int]":
         """A full pass at :attr:`now`: (Σ h(C* − Q) over the domain voxels, covered count, domain count)."""
-        out = np.zeros(3, dtype=np.float64)
+        return self.full_pass()[:3]
+
+    def full_pass(self) -> "tuple[float, int, int, float]":
+        """One pass over the domain at :attr:`now`: :meth:`totals` and Σ Q over the domain voxels."""
+        out = np.zeros(4, dtype=np.float64)
         self._totals(out, self._host.now)
-        return float(out[0]), int(out[1]), int(out[2])
+        return float(out[0]), int(out[1]), int(out[2]), float(out[3])
 
     def memory_bytes(self) -> int:
         """Bytes held by the active leaf blocks (Q only), excluding the pointer table."""

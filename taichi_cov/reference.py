@@ -239,3 +239,18 @@ def coverage_update_decay(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, 
 def steady_state_level(sensing_per_second: float, rate: float, volume: float) -> float:
     """The mean level of a uniform steady state of dQ/dt = S − δ Q: ∫S dV / (δ V) (sensing replaces decay)."""
     return float(sensing_per_second / (rate * volume))
+
+
+def sensing_integral(sensor: Sensor, points_per_range: int = 40) -> float:
+    """∫ S_i dV over the whole footprint (eq. 5) of one agent [m³ per s of sensing, in Q's units]: a midpoint
+    sum on a cubic grid of spacing R / ``points_per_range`` around the apex (level pose; S does not
+    depend on the pose's orientation, so this is every pose's integral when the footprint fits the domain)."""
+    R = float(sensor.sensing_range)
+    h = R / int(points_per_range)
+    ax = (np.arange(-points_per_range, points_per_range) + 0.5) * h
+    total = 0.0
+    for x in ax[ax > -h]:  # the sector lies in x > 0 for α < 90°; slabs keep the memory small
+        X, Y, Z = np.meshgrid([x], ax, ax, indexing="ij")
+        pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+        total += float(sensing(pts, Pose(np.zeros(3), 0.0), sensor).sum())
+    return total * h ** 3

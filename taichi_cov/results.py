@@ -39,6 +39,9 @@ class TimeSeries:
     yaw: list = field(default_factory=list)
     mode: list = field(default_factory=list)
     voltage: list = field(default_factory=list)
+    #: further columns by name, one float per sample (a decaying run's persistent metrics), written after the
+    #: per-agent columns; empty otherwise
+    extra: dict = field(default_factory=dict)
 
     def append(self, t, E, cf, er, pos, yaw, mode, voltage) -> None:
         self.t.append(float(t))
@@ -387,6 +390,8 @@ class RunResult:
         header = ["t", "E", "covered_fraction", "error_reduction"]
         for i in range(n):
             header += [f"x{i}", f"y{i}", f"z{i}", f"psi{i}", f"mode{i}", f"voltage{i}"]
+        extra = getattr(self.series, "extra", None) or {}
+        header += list(extra)
         import io
 
         buf = io.StringIO()
@@ -400,6 +405,7 @@ class RunResult:
                 v = a["voltage"][k, i]
                 row += [f"{x:.5f}", f"{y:.5f}", f"{z:.5f}", f"{a['yaw'][k, i]:.5f}", MODE_NAMES[int(a["mode"][k, i])],
                         "" if np.isnan(v) else f"{v:.4f}"]
+            row += [f"{extra[key][k]:.9g}" for key in extra]
             w.writerow(row)
         atomic_write_bytes(path, buf.getvalue().encode())
 

@@ -97,6 +97,15 @@ class GlobalSpec:
 
 
 @dataclass(frozen=True)
+class DecayBox:
+    """An axis-aligned box of the domain with its own decay rate (``coverage.decay_map`` rows)."""
+
+    lo: tuple[float, float, float]  #: lower corner [m]
+    hi: tuple[float, float, float]  #: upper corner [m]
+    rate: float  #: δ inside [1/s]
+
+
+@dataclass(frozen=True)
 class Scenario:
     """Everything a run needs; built by :func:`load_scenario`, never mutated."""
 
@@ -116,6 +125,10 @@ class Scenario:
     local_controller: str = "gradient"  #: default local-coverage law (entry-point name)
     tracker: str = "lyapunov_barrier"  #: waypoint tracker for global / transfer / scan modes
     dtype: str = "f32"  #: coverage field precision, "f32" or "f64"
+    decay_rate: float = 0.0  #: δ [1/s] of dQ/dt = Σ S_i − δ Q (persistent coverage); 0: the paper
+    #: a spatially varying δ: "" (none), a path to an .npz holding ``rate`` on the grid, or DecayBox rows
+    decay_map: "str | tuple[DecayBox, ...]" = ""
+    window: float = 120.0  #: trailing window of the persistent metrics [s]
     battery: BatterySpec = field(default_factory=BatterySpec)
     automaton: AutomatonSpec = field(default_factory=AutomatonSpec)
     global_mode: GlobalSpec = field(default_factory=GlobalSpec)
@@ -179,7 +192,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
                       vectors={"size": 3, "scale": 3, "offset": 3, "station": 3})
     grid = _table(src, "grid", data.get("grid", {}), {"spacing"})
     time = _table(src, "time", data.get("time", {}), {"dt", "t_final", "log_every", "snapshot_every"})
-    cov = _table(src, "coverage", data.get("coverage", {}), {"c_star", "c1_units"})
+    cov = _table(src, "coverage", data.get("coverage", {}), {"c_star", "c1_units", "decay_rate", "decay_map", "window"})
     ctl = _table(src, "controllers", data.get("controllers", {}), {"local", "tracker"})
     for key, value in ctl.items():
         if not isinstance(value, str):
@@ -217,6 +230,9 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         snapshot_every=_num(src, "time.snapshot_every", time.get("snapshot_every", 60.0)),
         c_star=_num(src, "coverage.c_star", cov.get("c_star", 10.0)),
         c1_units=cov.get("c1_units", "m2"),
+        decay_rate=_num(src, "coverage.decay_rate", cov.get("decay_rate", 0.0)),
+        decay_map=_decay_map(src, cov.get("decay_map", ""), base_dir),
+        window=_num(src, "coverage.window", cov.get("window", 120.0)),
         local_controller=str(ctl.get("local", "gradient")),
         tracker=str(ctl.get("tracker", "lyapunov_barrier")),
         battery=battery,
@@ -228,6 +244,60 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     )
     validate(sc)
     return sc
+
+
+def _decay_map(src: str, value: Any, base_dir: str) -> "str | tuple[DecayBox, ...]":
+    """``coverage.decay_map``: a path (relative to the scenario's folder) or an array of {lo, hi, rate} tables."""
+    if isinstance(value, str):
+        if not value:
+            return ""
+        p = Path(value)
+        return str(p if p.is_absolute() else (Path(base_dir) / p).resolve())
+    if not isinstance(value, list) or not value:
+        raise ScenarioError(src, "coverage.decay_map", value,
+                            'must be a path to an .npz file or a non-empty array of { lo = [x, y, z], hi = [x, y, z], '
+                            "rate = δ } tables")
+    boxes = []
+    for k, row in enumerate(value):
+        where = f"coverage.decay_map[{k}]"
+        if not isinstance(row, dict):
+            raise ScenarioError(src, where, row, "must be a table { lo = [x, y, z], hi = [x, y, z], rate = δ }")
+        _reject_unknown(src, f"{where}.", row, {"lo", "hi", "rate"})
+        for key in ("lo", "hi", "rate"):
+            if key not in row:
+                raise ScenarioError(src, f"{where}.{key}", None, "is required")
+        boxes.append(DecayBox(_vector(src, f"{where}.lo", row["lo"], 3), _vector(src, f"{where}.hi", row["hi"], 3),
+                              _num(src, f"{where}.rate", row["rate"])))
+    return tuple(boxes)
+
+
+def decay_rates(sc: Scenario, grid) -> "np.ndarray | None":
+    """The per-voxel decay rate on ``grid`` (None without a ``decay_map``): the npz's ``rate`` array, or
+    ``decay_rate`` with each box's rate where a voxel centre lies in the box (later boxes win)."""
+    if not sc.decay_map:
+        return None
+    where = "coverage.decay_map"
+    if isinstance(sc.decay_map, str):
+        try:
+            with np.load(sc.decay_map, allow_pickle=False) as z:
+                if "rate" not in z.files:
+                    raise ScenarioError(sc.source, where, sc.decay_map,
+                                        f"must hold an array named 'rate' (it holds {', '.join(z.files) or 'nothing'})")
+                rate = np.asarray(z["rate"], dtype=np.float64)
+        except (OSError, ValueError) as exc:
+            raise ScenarioError(sc.source, where, sc.decay_map, f"cannot be read as an .npz file: {exc}") from None
+        if rate.shape != tuple(grid.shape):
+            raise ScenarioError(sc.source, where, sc.decay_map,
+                                f"holds 'rate' of shape {rate.shape}; the grid is {tuple(grid.shape)}")
+        if not np.all(np.isfinite(rate[grid.mask])) or np.any(rate[grid.mask] < 0):
+            raise ScenarioError(sc.source, where, sc.decay_map, "'rate' must be finite and >= 0 1/s on the domain")
+        return np.where(grid.mask, rate, 0.0)
+    rate = np.full(grid.shape, sc.decay_rate)
+    c = grid.centres()
+    for b in sc.decay_map:
+        inside = np.all((c >= np.asarray(b.lo)) & (c <= np.asarray(b.hi)), axis=-1)
+        rate[inside] = b.rate
+    return np.where(grid.mask, rate, 0.0)
 
 
 #: ``domain.units``: metres per file unit
@@ -358,6 +428,16 @@ def validate(sc: Scenario) -> None:
            f"must be 0 (none) or >= time.dt = {sc.dt} s")
     _check(sc.c_star > 0, s, "coverage.c_star", sc.c_star, "must be > 0")
     _check(sc.c1_units in ("m2", "normalised"), s, "coverage.c1_units", sc.c1_units, 'must be "m2" or "normalised"')
+    _check(sc.decay_rate >= 0, s, "coverage.decay_rate", sc.decay_rate, "must be >= 0 1/s (0: no decay, the paper)")
+    _check(sc.window > 0, s, "coverage.window", sc.window, "must be > 0 s")
+    if isinstance(sc.decay_map, str):
+        _check(not sc.decay_map or Path(sc.decay_map).is_file(), s, "coverage.decay_map", sc.decay_map,
+               "must name an existing .npz file (holding 'rate' on the grid)")
+    else:
+        for k, b in enumerate(sc.decay_map):
+            _check(b.rate >= 0, s, f"coverage.decay_map[{k}].rate", b.rate, "must be >= 0 1/s")
+            _check(all(h > l for l, h in zip(b.lo, b.hi)), s, f"coverage.decay_map[{k}].hi", list(b.hi),
+                   f"must exceed lo = {list(b.lo)} on every axis")
     for name, val in (("controllers.local", sc.local_controller), ("controllers.tracker", sc.tracker)):
         _check(bool(val), s, name, val, "must name an installed controller (see `taichi-cov controllers`)")
     h_max = max(sc.spacing)
@@ -535,6 +615,11 @@ def to_toml(sc: Scenario) -> str:
     doc["grid"] = {"spacing": list(sc.spacing)}
     doc["time"] = {"dt": sc.dt, "t_final": sc.t_final, "log_every": sc.log_every, "snapshot_every": sc.snapshot_every}
     doc["coverage"] = {"c_star": sc.c_star, "c1_units": sc.c1_units}
+    if sc.decay_rate or sc.decay_map:  # written only when used: a paper scenario's TOML is unchanged
+        doc["coverage"].update(decay_rate=sc.decay_rate, window=sc.window)
+        if sc.decay_map:
+            doc["coverage"]["decay_map"] = sc.decay_map if isinstance(sc.decay_map, str) else [
+                {"lo": list(b.lo), "hi": list(b.hi), "rate": b.rate} for b in sc.decay_map]
     doc["controllers"] = {"local": sc.local_controller, "tracker": sc.tracker}
     if sc.plugin_settings:
         doc["settings"] = {name: dict(table) for name, table in sc.plugin_settings.items()}

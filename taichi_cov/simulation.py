@@ -88,9 +88,15 @@ class Simulation:
         self._kernel_in["half_angle"] = [a.half_angle for a in specs]
         self._kernel_in["mu"] = [a.mu for a in specs]
         self._kernel_in["body_radius"] = self.body
+        from .scenario import decay_rates
+
         self.field = K.acquire_field(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
                                      chunk=chunk or (256 if self.arch == "cpu" else 32),
-                                     c1_normalised=sc.c1_units == "normalised")
+                                     c1_normalised=sc.c1_units == "normalised", decay_rate=sc.decay_rate,
+                                     decay_map=decay_rates(sc, self.grid))
+        #: information decay (issue 16): E and the covered count then come from a full pass when logged
+        self.decay = self.field.decay
+        self.persistent = {"full_passes": 0, "full_pass_seconds": 0.0, "q_mean": 0.0, "age": [0.0, 0.0, 0.0]}
         self.vol = self.grid.voxel_volume
         self.n_domain = self.grid.n_domain
         self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0
@@ -267,13 +273,30 @@ class Simulation:
         kin["shell_inner"] = st.shell[:, 0]
         kin["shell_outer"] = st.shell[:, 1]
         t_k = _time.perf_counter()
-        out = self.field.footprint_step(kin, st.airborne.copy(), self._neighbours(), self.dt)
+        out = self.field.footprint_step(kin, st.airborne.copy(), self._neighbours(), self.dt, t=self.time)
         self.kernel_seconds += _time.perf_counter() - t_k
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())
-        self.E += float(out["delta_E"].sum()) * self.vol
-        self.covered += int(round(out["delta_covered"].sum()))
+        if not self.decay:  # with decay E changes where nobody senses: _full_pass at log times instead
+            self.E += float(out["delta_E"].sum()) * self.vol
+            self.covered += int(round(out["delta_covered"].sum()))
         return out
+
+    def _full_pass(self) -> None:
+        """With decay: E, the covered count, the mean level and the age of information over the whole domain at
+        the field's time (one pass over the domain, then the ages from the per-voxel update times; timed)."""
+        from .persistent import ages
+
+        t0 = _time.perf_counter()
+        f = self.field
+        e, cov, _, qsum = f.full_pass()
+        self.E = e * self.vol
+        self.covered = cov
+        p = self.persistent
+        p["q_mean"] = qsum / self.n_domain
+        p["age"] = list(ages(f.last_updated(), self.grid.mask, f.now))
+        p["full_passes"] += 1
+        p["full_pass_seconds"] += _time.perf_counter() - t0
 
     def _advance_clock(self) -> None:
         self.time = (self.steps + 1) * self.dt
@@ -504,9 +527,54 @@ class Simulation:
 
     def _log(self) -> None:
         st = self.state
+        if self.decay:
+            self._full_pass()
         self.series.append(self.time, self.E, self.covered_fraction, self.error_reduction,
                            st.position, st.yaw, st.mode, st.voltage)
+        if self.decay:
+            self._log_persistent()
         self._next_log = self.time + self.scenario.log_every - 1e-9
+
+    def _log_persistent(self) -> None:
+        """The persistent columns of this log sample (:data:`taichi_cov.persistent.COLUMNS`)."""
+        from .persistent import trailing_mean
+
+        ser, p = self.series, self.persistent
+        ex = ser.extra
+        w = self.scenario.window
+        row = {"q_mean": p["q_mean"], "age_mean": p["age"][0], "age_p95": p["age"][1], "age_max": p["age"][2],
+               "error_reduction_avg": float(trailing_mean(ser.t, ser.error_reduction, w)[-1]),
+               "covered_fraction_avg": float(trailing_mean(ser.t, ser.covered_fraction, w)[-1])}
+        for key, val in row.items():
+            ex.setdefault(key, []).append(float(val))
+
+    def _persistent_summary(self) -> dict:
+        """summary.json's ``persistent`` block: trailing averages, ages, the steady state, the bound, the cost."""
+        if not self.decay:
+            return {}
+        from .persistent import scenario_bound, steady_state
+
+        ser, p, sc = self.series, self.persistent, self.scenario
+        ex = ser.extra
+        t = np.asarray(ser.t)
+        steady = {key: steady_state(t, np.asarray(getattr(ser, key)), sc.window)
+                  for key in ("covered_fraction", "error_reduction")}
+        try:
+            b = scenario_bound(sc)
+            bound = {"n_min": b.n_min, "n_airborne_min": b.n_airborne_min, "duty_cycle": b.duty_cycle,
+                     "sensing_integral": b.sensing_integral, "volume": b.volume, "level": b.level,
+                     "decay_rate": b.decay_rate, "n_agents": sc.n_agents, "held_possible": sc.n_agents >= b.n_min,
+                     "message": b.message}
+        except ValueError as exc:  # a decay map of zero rates only
+            bound = {"message": str(exc)}
+        n = p["full_passes"]
+        return {"persistent": {
+            "decay_rate": sc.decay_rate, "decay_map": bool(sc.decay_map), "window": sc.window,
+            "error_reduction_avg": ex["error_reduction_avg"][-1], "covered_fraction_avg": ex["covered_fraction_avg"][-1],
+            "q_mean": p["q_mean"], "age_mean": p["age"][0], "age_p95": p["age"][1], "age_max": p["age"][2],
+            "age_mean_avg": float(np.mean(ex["age_mean"][-max(1, int(sc.window / sc.log_every)):])),
+            "steady_state": steady, "bound": bound,
+            "full_passes": n, "full_pass_ms": 1e3 * p["full_pass_seconds"] / n if n else None}}
 
     # ------------------------------------------------------------------ checkpoints
     _STATE = ("time", "steps", "E", "covered", "min_pair_distance", "collisions", "_in_collision",
@@ -519,6 +587,9 @@ class Simulation:
         st["agents"] = self.state.arrays()
         st["team"] = self.team.to_dict()
         st["Q"] = self.field.to_numpy()
+        if self.decay:  # the stored words and update times, for an exact resume (Q above is decayed to now)
+            st["Q_raw"] = self.field.raw_state()
+            st["persistent"] = copy.deepcopy(self.persistent)
         st["rng"] = self.rng.bit_generator.state
         return st
 
@@ -528,7 +599,11 @@ class Simulation:
             setattr(self, name, copy.deepcopy(st[name]))
         self.state.load(st["agents"])
         self.team.load(st["team"])
-        self.field.load(st["Q"])
+        if self.decay:
+            self.field.load_raw_state(st["Q_raw"])
+            self.persistent = copy.deepcopy(st["persistent"])
+        else:
+            self.field.load(st["Q"], now=self.time)
         self.rng.bit_generator.state = st["rng"]
 
     def checkpoint(self, path: str | Path) -> Path:
@@ -582,7 +657,7 @@ class Simulation:
             "seed": self.scenario.seed,
             "protocol": self.scenario.protocol,
             "controllers": self._controller_summary(),
-        } | self._hybrid_summary()
+        } | self._hybrid_summary() | self._persistent_summary()
 
     def _wall_breakdown(self) -> dict:
         """Where the stepping time went: the footprint kernel, the plug-ins, and the rest (Python)."""
