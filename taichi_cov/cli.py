@@ -147,10 +147,18 @@ def build_parser() -> argparse.ArgumentParser:
     pn.add_argument("scenario")
     pn.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
 
-    bd = sub.add_parser("bound", help="largest team the station can serve (Theorem 4, eq. 40)")
-    bd.add_argument("--u-max", type=_positive_float("--u-max"), required=True, help="slowest agent's U_max [m/s]")
-    bd.add_argument("--t-star", type=_positive_float("--t-star"), required=True, help="T* [s]")
-    bd.add_argument("--radius", type=_positive_float("--radius"), required=True, help="domain radius R_D [m]")
+    bd = sub.add_parser("bound", help="largest team the station can serve (Theorem 4, eq. 40); with --persistent, "
+                        "the smallest team that can hold a level against information decay")
+    bd.add_argument("--u-max", type=_positive_float("--u-max"), default=None, help="slowest agent's U_max [m/s]")
+    bd.add_argument("--t-star", type=_positive_float("--t-star"), default=None, help="T* [s]")
+    bd.add_argument("--radius", type=_positive_float("--radius"), default=None, help="domain radius R_D [m]")
+    bd.add_argument("--persistent", metavar="SCENARIO", default=None,
+                    help="persistent coverage: N >= δ q V / (duty · ∫S dV) for this scenario's domain, sensors and "
+                         "battery schedule (instead of Theorem 4's three numbers)")
+    bd.add_argument("--decay-rate", type=_positive_float("--decay-rate"), default=None,
+                    help="with --persistent: δ [1/s] (default: the scenario's coverage.decay_rate)")
+    bd.add_argument("--level", type=_positive_float("--level"), default=None,
+                    help="with --persistent: the level q to hold everywhere (default: C*)")
 
     sub.add_parser("scenarios", help="list the built-in scenarios")
     sub.add_parser("controllers", help="list installed controllers (entry points)")
@@ -401,6 +409,10 @@ def _cmd_plan(args) -> int:
     print(f"{sc.name}: N = {sc.n_agents}, T* = {b.t_star:g} s, virtual deployment points every T*/N = "
           f"{b.t_star / sc.n_agents:g} s, schedule = {b.schedule}")
     print(team_size_check(sc).message)
+    if sc.decay_rate or sc.decay_map:
+        from .persistent import scenario_bound
+
+        print(scenario_bound(sc).message)
     print(f"{'agent':>5s} {'battery':>7s} {'virtual':>9s} {'T_w':>7s} {'take-off':>9s} {'T_i':>7s} {'cutoff':>9s}")
     for s in schedule_for(sc, t_end):
         print(f"{s.agent:5d} {s.battery_index:7d} {s.nominal:9.1f} {s.takeoff - s.nominal:7.1f} {s.takeoff:9.1f} "
@@ -411,10 +423,32 @@ def _cmd_plan(args) -> int:
 def _cmd_bound(args) -> int:
     from .bounds import bound_for
 
+    if args.persistent is not None:
+        return _cmd_bound_persistent(args)
+    missing = [flag for flag, v in (("--u-max", args.u_max), ("--t-star", args.t_star), ("--radius", args.radius))
+               if v is None]
+    if missing:
+        raise ValueError(f"bound: {', '.join(missing)} required (or --persistent SCENARIO)")
     r = bound_for(args.u_max, args.t_star, args.radius)
     print(f"f = U_max T*/R_D = {r.f:.6g}")
     print(r.message)
     return 0 if r.feasible else 1
+
+
+def _cmd_bound_persistent(args) -> int:
+    from .persistent import scenario_bound
+    from .scenario import load_scenario
+
+    given = [flag for flag, v in (("--u-max", args.u_max), ("--t-star", args.t_star), ("--radius", args.radius))
+             if v is not None]
+    if given:
+        raise ValueError(f"bound: {', '.join(given)} do not apply with --persistent (the scenario gives them)")
+    sc = load_scenario(args.persistent)
+    b = scenario_bound(sc, level=args.level, decay_rate=args.decay_rate)
+    print(b.message)
+    print(f"{sc.name}: N = {sc.n_agents} " + ("meets" if sc.n_agents >= b.n_min else "is below") +
+          f" the persistent bound N >= {b.n_min} (necessary, not sufficient: overlap and travel raise it)")
+    return 0 if sc.n_agents >= b.n_min else 1
 
 
 def _cmd_scenarios(args) -> int:

@@ -69,6 +69,9 @@ FIGURES = (
     ("cross_section.png", "Coverage level Q on the same plane at the end of the run, colour scale 0..C* "
                           "(cf. Fig. 20; its evolution is in slices.npz and `taichi-cov animate --cross-section`)."),
 )
+#: drawn besides FIGURES for a run with information decay (timeseries.csv has the persistent columns)
+PERSISTENT_FIGURE = ("persistent.png", "Persistent coverage: covered fraction and error reduction with their trailing "
+                     "averages and the detected steady state; the age of information (mean, 95th percentile, max).")
 
 
 def domain_outline(scenario: dict, data: RunData | None = None) -> list[np.ndarray]:
@@ -461,4 +464,38 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         out.append(plot_sensing(data))
     if data.Q is not None:
         out.append(plot_cross_section(data))
+    if "age_mean" in data.ts:
+        record_files(data.dir, [data.dir / PERSISTENT_FIGURE[0]])
+        out.append(plot_persistent(data.dir, data.ts, data.summary))
     return out
+
+
+def plot_persistent(run_dir: Path, ts: dict, summary: dict) -> Path:
+    """A decaying run: coverage with trailing averages and the steady state; the age of information."""
+    t = ts["t"]
+    p = summary.get("persistent", {})
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 7.2), sharex=True, constrained_layout=True)
+    for key, colour, label in (("covered_fraction", "tab:green", "covered fraction"),
+                               ("error_reduction", "tab:purple", "error reduction")):
+        ax1.plot(t, 100 * ts[key], color=colour, lw=0.8, alpha=0.5, label=label)
+        ax1.plot(t, 100 * ts[f"{key}_avg"], color=colour, lw=2, label=f"{label}, trailing {p.get('window', 0):g} s mean")
+        steady = (p.get("steady_state") or {}).get(key)
+        if steady:
+            ax1.axvline(steady["t"], color=colour, ls="--", lw=1)
+            ax1.axhline(100 * steady["level"], color=colour, ls=":", lw=1,
+                        label=f"{label} steady from {steady['t']:.0f} s at {100 * steady['level']:.1f} %")
+    ax1.set_ylabel("coverage [%]")
+    ax1.set_ylim(0, 100)
+    ax1.grid(alpha=0.3)
+    ax1.legend(loc="lower right", fontsize=8)
+    ax2.plot(t, ts["age_mean"], color="tab:blue", label="mean")
+    ax2.plot(t, ts["age_p95"], color="tab:orange", label="95th percentile")
+    ax2.plot(t, ts["age_max"], color="tab:red", label="max")
+    ax2.set_xlabel("time t [s]")
+    ax2.set_ylabel("age of information [s]")
+    ax2.set_xlim(t[0], t[-1])
+    ax2.grid(alpha=0.3)
+    ax2.legend(loc="upper left", fontsize=8)
+    fig.suptitle(f"{summary.get('scenario', '')}: persistent coverage, δ = {p.get('decay_rate', 0):g} 1/s"
+                 + (" (map)" if p.get("decay_map") else ""))
+    return _save(fig, run_dir / PERSISTENT_FIGURE[0])

@@ -69,7 +69,7 @@ MANIFEST_NAME = ".taichi-cov-manifest.json"  #: the files a run of ours wrote in
 KNOWN_NAMES = ("scenario.toml", "summary.json", "timeseries.csv", "coverage.npz", "slices.npz", "coverage.png",
                "distances.png", "battery_modes.png", "trajectories.png", "sensing.png", "cross_section.png",
                "trajectories.mat", "covered_points.ply", "covered_voxels.ply", "checkpoint.pkl", "checkpoint.npz",
-               "report.html", "agents.gif", "cross_section.gif")
+               "report.html", "agents.gif", "cross_section.gif", "persistent.png")
 _OURS = frozenset((LOCK_NAME, MANIFEST_NAME))
 
 
