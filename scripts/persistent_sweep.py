@@ -53,40 +53,43 @@ def run_one(sc) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
-def figure(rows: list, key: str, path: Path, xlabel: str) -> None:
+def figure(rows: list, key: str, path: Path, xlabel: str, c_star: float) -> None:
+    """Three panels against ``key``: covered fraction and error reduction; the mean level Q̄ beside its bound
+    N duty ∫S / (δ V) and C*; the age of information. Points below the sizing bound are marked red."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = sorted(rows, key=lambda r: r[key])
-    x = [r[key] for r in rows]
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 7), sharex=True, constrained_layout=True)
-    ax1.plot(x, [100 * r["covered_fraction_avg"] for r in rows], "o-", color="tab:green",
-             label="covered fraction (trailing mean at the end)")
+    x = np.array([r[key] for r in rows])
+    below = np.array([not r["held_possible"] for r in rows])
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(7, 9), sharex=True, constrained_layout=True)
+    cov = np.array([100 * r["covered_fraction_avg"] for r in rows])
+    ax1.plot(x, cov, "o-", color="tab:green", label="covered fraction (Q ≥ C*)")
     ax1.plot(x, [100 * r["error_reduction_avg"] for r in rows], "s-", color="tab:purple", label="error reduction")
-    ax1.plot(x, [100 * min(1.0, r["q_mean_avg"] / 2.0) for r in rows], "^-", color="tab:blue",
-             label="mean level Q̄ / C* (simulated)")
-    ax1.plot(x, [100 * min(1.0, r["q_mean_bound"] / 2.0) for r in rows], "^--", color="tab:blue", alpha=0.6,
-             label="bound on Q̄ / C*: N duty ∫S / (δ C* V), capped at 100 %")
-    for r in rows:
-        if not r["held_possible"]:
-            ax1.axvspan(r[key] - 1e-9, r[key] + 1e-9, color="tab:red")
-    first_ok = [r[key] for r in rows if r["held_possible"]]
-    ax1.set_title("red: below the sizing bound N ≥ δ C* V / (duty ∫S) (the level cannot be held)" if
-                  any(not r["held_possible"] for r in rows) else "every point meets the sizing bound")
-    ax1.set_ylabel("[%]")
-    ax1.set_ylim(0, 105)
+    ax1.plot(x[below], cov[below], "o", ms=11, mfc="none", mec="tab:red", mew=2,
+             label="below the sizing bound N ≥ δ C* V / (duty ∫S)")
+    ax1.set_ylabel("trailing mean at the end [%]")
+    ax1.set_ylim(0, 100)
     ax1.grid(alpha=0.3)
     ax1.legend(fontsize=8, loc="best")
-    ax2.plot(x, [r["age_mean_avg"] for r in rows], "o-", label="age of information: mean")
-    ax2.plot(x, [r["age_p95_avg"] for r in rows], "s-", label="95th percentile")
-    ax2.set_ylabel("age [s] (trailing mean)")
-    ax2.set_xlabel(xlabel)
+    ax2.plot(x, [r["q_mean_avg"] for r in rows], "o-", color="tab:blue", label="mean level Q̄ (simulated)")
+    ax2.plot(x, [r["q_mean_bound"] for r in rows], "^--", color="tab:blue", alpha=0.6,
+             label="steady-state bound N duty ∫S dV / (δ V)")
+    ax2.axhline(c_star, color="k", lw=1, ls=":", label=f"C* = {c_star:g} (the level to hold)")
+    ax2.set_ylabel("Q̄ = ∫Q dV / V")
+    ax2.set_ylim(bottom=0)
     ax2.grid(alpha=0.3)
-    ax2.legend(fontsize=8)
+    ax2.legend(fontsize=8, loc="best")
+    ax3.plot(x, [r["age_mean_avg"] for r in rows], "o-", label="age of information: mean")
+    ax3.plot(x, [r["age_p95_avg"] for r in rows], "s-", label="95th percentile")
+    ax3.set_ylabel("age [s] (trailing mean)")
+    ax3.set_xlabel(xlabel)
+    ax3.grid(alpha=0.3)
+    ax3.legend(fontsize=8)
     if key == "decay_rate":
-        ax2.set_xscale("log")
+        ax3.set_xscale("log")
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
@@ -95,6 +98,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--t-final", type=float, default=None)
+    ap.add_argument("--replot", action="store_true", help="redraw the figures from --out's persistent_sweep.json")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,18 +107,19 @@ def main(argv=None) -> int:
         base = replace(base, t_final=args.t_final)
     n0, d0 = base.n_agents, base.decay_rate
     cases = [(d, n0) for d in DELTAS] + [(d0, n) for n in TEAMS if n != n0]
-    rows = []
-    for d, n in cases:
+    rows = json.loads((out / "persistent_sweep.json").read_text())["rows"] if args.replot else []
+    for d, n in ([] if args.replot else cases):
         rows.append(run_one(variant(base, d, n)))
         r = rows[-1]
         print(f"δ = {d:<6g} N = {n:<2d} bound N >= {r['n_min']:<3d} covered {100 * r['covered_fraction_avg']:5.1f} % "
               f"E red. {100 * r['error_reduction_avg']:5.1f} %  Q̄ {r['q_mean_avg']:.3f} (bound {r['q_mean_bound']:.3f})  "
               f"age mean {r['age_mean_avg']:.0f} s p95 {r['age_p95_avg']:.0f} s  [{r['wall_s']:.0f} s]", flush=True)
-    (out / "persistent_sweep.json").write_text(json.dumps({"t_final": base.t_final, "rows": rows}, indent=1))
+    if not args.replot:
+        (out / "persistent_sweep.json").write_text(json.dumps({"t_final": base.t_final, "rows": rows}, indent=1))
     figure([r for r in rows if r["n_agents"] == n0], "decay_rate", out / "persistent_vs_decay.png",
-           f"decay rate δ [1/s] (N = {n0})")
+           f"decay rate δ [1/s] (N = {n0})", base.c_star)
     figure([r for r in rows if r["decay_rate"] == d0], "n_agents", out / "persistent_vs_team.png",
-           f"team size N (δ = {d0:g} 1/s)")
+           f"team size N (δ = {d0:g} 1/s)", base.c_star)
     return 0
 
 

@@ -125,6 +125,9 @@ PARALLEL_MIN_VOXELS = 60_000
 COS_SLACK = 1e-6
 #: sin² φ below which the angular derivatives are zero (the reference's SIN_PHI_EPS, squared)
 SIN2_EPS = 1e-18
+#: bins of the age-of-information histogram of a full pass over [0, now]: its 95th percentile is the upper
+#: edge of a bin, at most now / AGE_BINS above the exact value
+AGE_BINS = 4096
 
 
 class _HostIO:
@@ -257,6 +260,9 @@ class CoverageField:
         self.partial = dense(ti.f64, (self.max_chunks, FOOTPRINT_WORDS))  # columns _PART
         self.cidx = dense(ti.i32, self.max_chunks * self.chunk)
         self.cs = dense(self.real, self.max_chunks * self.chunk)
+        if self.decay:  # the full pass's age-of-information histogram and maximum
+            self.age_hist = dense(ti.i32, AGE_BINS)
+            self.age_max = dense(ti.f64, 1)
         self._tree = fb.finalize()
         # host-side I/O buffer, one row per agent: AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
         # passed to the kernel as one float64 array (one argument: each one costs launch time)
@@ -316,7 +322,8 @@ class CoverageField:
             rate = ti.f64(self.decay_rate)
             if ti.static(self.use_rate_map):
                 rate = self.rate[i, j, k]
-            out = ti.cast(ti.cast(qv, ti.f64) * ti.exp(-rate * (now - self.tq[i, j, k])), self.real)
+            # the elapsed time in f64 (times grow, Q's precision is relative); the exponential at Q's precision
+            out = qv * ti.exp(ti.cast(-rate * (now - self.tq[i, j, k]), self.real))
         return out
 
     @ti.kernel
@@ -372,10 +379,18 @@ class CoverageField:
 
     @ti.kernel
     def _totals(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1), now: ti.f64):
+        if ti.static(self.decay):
+            for b in range(AGE_BINS):
+                self.age_hist[b] = 0
+            self.age_max[0] = 0.0
         e = ti.f64(0.0)
         cov = ti.f64(0.0)
         n = ti.f64(0.0)
         qsum = ti.f64(0.0)
+        asum = ti.f64(0.0)
+        bin_scale = ti.f64(0.0)  # histogram bins per second of age (all ages are 0 while now = 0)
+        if now > 0:
+            bin_scale = ti.f64(float(AGE_BINS)) / now
         for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
             v = self.q[i, j, k]
             if self._inside(v):
@@ -386,10 +401,17 @@ class CoverageField:
                 if qv >= ti.f64(self.c_star):
                     cov += 1.0
                 qsum += qv
+                if ti.static(self.decay):  # age of information: time since the voxel was last sensed
+                    age = ti.max(0.0, now - self.tq[i, j, k])
+                    asum += age
+                    ti.atomic_max(self.age_max[0], age)
+                    b = ti.max(0, ti.min(AGE_BINS - 1, ti.cast(age * bin_scale, ti.i32)))
+                    ti.atomic_add(self.age_hist[b], 1)
         out[0] = e
         out[1] = cov
         out[2] = n
         out[3] = qsum
+        out[4] = asum
 
     @property
     def now(self) -> float:
@@ -453,13 +475,24 @@ class CoverageField:
 
     def totals(self) -> "tuple[float, int, int]":
         """A full pass at :attr:`now`: (Σ h(C* − Q) over the domain voxels, covered count, domain count)."""
-        return self.full_pass()[:3]
+        r = self.full_pass()
+        return r["h_sum"], r["covered"], r["n"]
 
-    def full_pass(self) -> "tuple[float, int, int, float]":
-        """One pass over the domain at :attr:`now`: :meth:`totals` and Σ Q over the domain voxels."""
-        out = np.zeros(4, dtype=np.float64)
-        self._totals(out, self._host.now)
-        return float(out[0]), int(out[1]), int(out[2]), float(out[3])
+    def full_pass(self) -> dict:
+        """One pass over the domain at :attr:`now`: Σ h(C* − Q) (``h_sum``), the ``covered`` and domain (``n``)
+        counts, Σ Q (``q_sum``); with decay also the age of information now − tq: ``age_mean``, ``age_max``
+        and ``age_p95`` (from a histogram: at most now / AGE_BINS above the exact percentile)."""
+        out = np.zeros(5, dtype=np.float64)
+        now = self._host.now
+        self._totals(out, now)
+        n = int(out[2])
+        res = {"h_sum": float(out[0]), "covered": int(out[1]), "n": n, "q_sum": float(out[3])}
+        if self.decay:
+            hist = self.age_hist.to_numpy().astype(np.int64)
+            b = int(np.searchsorted(np.cumsum(hist), 0.95 * n - 1e-9))  # the first bin reaching 95 %
+            res.update(age_mean=float(out[4]) / max(n, 1), age_max=float(self.age_max.to_numpy()[0]),
+                       age_p95=min(float(self.age_max.to_numpy()[0]), (b + 1) * now / AGE_BINS))
+        return res
 
     def memory_bytes(self) -> int:
         """Bytes held by the active leaf blocks (Q only), excluding the pointer table."""

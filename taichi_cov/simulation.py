@@ -285,16 +285,13 @@ class Simulation:
     def _full_pass(self) -> None:
         """With decay: E, the covered count, the mean level and the age of information over the whole domain at
         the field's time (one pass over the domain, then the ages from the per-voxel update times; timed)."""
-        from .persistent import ages
-
         t0 = _time.perf_counter()
-        f = self.field
-        e, cov, _, qsum = f.full_pass()
-        self.E = e * self.vol
-        self.covered = cov
+        r = self.field.full_pass()
+        self.E = r["h_sum"] * self.vol
+        self.covered = r["covered"]
         p = self.persistent
-        p["q_mean"] = qsum / self.n_domain
-        p["age"] = list(ages(f.last_updated(), self.grid.mask, f.now))
+        p["q_mean"] = r["q_sum"] / self.n_domain
+        p["age"] = [r["age_mean"], r["age_p95"], r["age_max"]]
         p["full_passes"] += 1
         p["full_pass_seconds"] += _time.perf_counter() - t0
 

@@ -134,3 +134,24 @@ def test_bad_decay_inputs_are_refused(arch):
         K.CoverageField(grid, C_STAR, 1, 1.0, decay_rate=-0.1)
     with pytest.raises(ValueError, match="decay_map of shape"):
         K.CoverageField(grid, C_STAR, 1, 1.0, decay_map=np.zeros((2, 2, 2)))
+
+
+def test_full_pass_ages_match_the_exact_figures(arch):
+    from taichi_cov.persistent import ages
+
+    rng = np.random.default_rng(11)
+    grid = _grid()
+    field = K.acquire_field(grid, C_STAR, 2, max_range=1.0, dtype="f32", chunk=64, decay_rate=0.1)
+    try:
+        t = 0.0
+        for step in range(8):
+            field.footprint_step(_agents(rng, 2), np.ones(2, bool), np.zeros((2, 2), bool), 0.5, t=t)
+            t = field.now
+        r = field.full_pass()
+        mean, p95, mx = ages(field.last_updated(), grid.mask, field.now)
+        assert r["age_mean"] == pytest.approx(mean, rel=1e-12) and r["age_max"] == mx
+        assert p95 <= r["age_p95"] <= p95 + field.now / K.AGE_BINS + 1e-12
+        q = field.to_numpy()[grid.mask]
+        assert r["q_sum"] == pytest.approx(q.sum(), rel=1e-9) and r["n"] == grid.n_domain
+    finally:
+        K.release_field(field)
