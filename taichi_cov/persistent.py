@@ -79,33 +79,40 @@ def sensing_integral(sc) -> float:
     return float(np.mean([vals[(a.sensing_range, a.half_angle, a.mu)] for a in sc.agents]))
 
 
-def domain_volume(sc) -> float:
-    """|D| [m³] as the simulation sees it: the domain voxels times the voxel volume."""
+def _grid(sc, grid):
+    if grid is not None:
+        return grid
     from .domain import build_domain, build_grid
 
-    grid = build_grid(sc, build_domain(sc))
-    return float(grid.n_domain * grid.voxel_volume)
+    return build_grid(sc, build_domain(sc))
 
 
-def mean_rate(sc) -> float:
+def domain_volume(sc, grid=None) -> float:
+    """|D| [m³] as the simulation sees it: the domain voxels times the voxel volume (``grid``: the scenario's,
+    when the caller has it)."""
+    g = _grid(sc, grid)
+    return float(g.n_domain * g.voxel_volume)
+
+
+def mean_rate(sc, grid=None) -> float:
     """δ averaged over the domain voxels (the scenario's decay_rate without a decay_map)."""
     if not sc.decay_map:
         return float(sc.decay_rate)
-    from .domain import build_domain, build_grid
     from .scenario import decay_rates
 
-    grid = build_grid(sc, build_domain(sc))
-    return float(decay_rates(sc, grid)[grid.mask].mean())
+    g = _grid(sc, grid)
+    return float(decay_rates(sc, g)[g.mask].mean())
 
 
-def scenario_bound(sc, level: "float | None" = None, decay_rate: "float | None" = None):
+def scenario_bound(sc, level: "float | None" = None, decay_rate: "float | None" = None, grid=None):
     """:func:`taichi_cov.bounds.persistent_bound` for a scenario: its mean δ (or ``decay_rate``), q = C* (or
     ``level``), its domain volume, its team's sensing integral and its battery duty cycle."""
     from .bounds import persistent_bound
 
-    rate = mean_rate(sc) if decay_rate is None else float(decay_rate)
+    g = _grid(sc, grid)
+    rate = mean_rate(sc, g) if decay_rate is None else float(decay_rate)
     if not rate > 0 or not math.isfinite(rate):
         raise ValueError(f"decay rate δ = {rate!r} is out of range; allowed: finite and > 0 1/s "
                          "(set coverage.decay_rate or pass --decay-rate)")
-    return persistent_bound(rate, sc.c_star if level is None else float(level), domain_volume(sc),
+    return persistent_bound(rate, sc.c_star if level is None else float(level), domain_volume(sc, g),
                             sensing_integral(sc), duty_cycle(sc))

@@ -97,6 +97,7 @@ class Simulation:
         #: information decay (issue 16): E and the covered count then come from a full pass when logged
         self.decay = self.field.decay
         self.persistent = {"full_passes": 0, "full_pass_seconds": 0.0, "q_mean": 0.0, "age": [0.0, 0.0, 0.0]}
+        self._persistent_bound = None  # taichi_cov.bounds.PersistentBound, computed for the first summary
         self.vol = self.grid.voxel_volume
         self.n_domain = self.grid.n_domain
         self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0
@@ -557,7 +558,9 @@ class Simulation:
         steady = {key: steady_state(t, np.asarray(getattr(ser, key)), sc.window)
                   for key in ("covered_fraction", "error_reduction")}
         try:
-            b = scenario_bound(sc)
+            if self._persistent_bound is None:  # ∫S dV costs about a second: once per simulation
+                self._persistent_bound = scenario_bound(sc, grid=self.grid)
+            b = self._persistent_bound
             bound = {"n_min": b.n_min, "n_airborne_min": b.n_airborne_min, "duty_cycle": b.duty_cycle,
                      "sensing_integral": b.sensing_integral, "volume": b.volume, "level": b.level,
                      "decay_rate": b.decay_rate, "n_agents": sc.n_agents, "held_possible": sc.n_agents >= b.n_min,

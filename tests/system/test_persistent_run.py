@@ -108,3 +108,31 @@ def test_bound_persistent_cli_exit_codes():
     assert bad.returncode == 2 and "--radius" in bad.stderr and "Traceback" not in bad.stderr
     missing = _cli("bound", "--u-max", "1")
     assert missing.returncode == 2 and "--t-star" in missing.stderr
+
+
+def test_a_decay_box_map_decays_only_inside_its_box(arch):
+    from taichi_cov.scenario import DecayBox
+
+    sc = replace(_scenario(t_final=20.0), decay_rate=0.0,
+                 decay_map=(DecayBox((0.0, -30.0, -1.0), (30.0, 30.0, 30.0), 0.05),))
+    with Simulation(sc, arch=arch) as sim:
+        assert sim.decay
+        sim.run()
+        before = sim.coverage
+        sim.field.footprint_step(sim._kernel_in, np.zeros(sc.n_agents, bool), np.zeros((6, 6), bool), 10.0)
+        after = sim.coverage
+        x = sim.grid.centres()[..., 0]
+    inside, outside = (before > 0) & (x > 0), (before > 0) & (x < 0)
+    assert inside.any() and outside.any()
+    assert np.array_equal(after[outside], before[outside])
+    assert np.allclose(after[inside], before[inside] * np.exp(-0.5), rtol=1e-5)
+
+
+def test_a_decaying_run_draws_its_persistent_figure(arch, tmp_path):
+    from taichi_cov.plots import PERSISTENT_FIGURE, plot_run
+
+    with Simulation(_scenario(t_final=10.0), arch=arch) as sim:
+        res = sim.run()
+    res.save(tmp_path / "run")
+    written = plot_run(tmp_path / "run")
+    assert tmp_path / "run" / PERSISTENT_FIGURE[0] in written and (tmp_path / "run" / PERSISTENT_FIGURE[0]).stat().st_size > 0
