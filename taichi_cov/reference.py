@@ -216,3 +216,46 @@ def coverage_update(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, poses:
         total += sensing(pts, pose, sensor)
     out[mask] += dt * total
     return out
+
+
+def decay_factor(rate, dt: float) -> np.ndarray:
+    """e^{−δ dt}: the exact decay of dQ/dt = −δ Q over dt (δ a number or an array of per-voxel rates)."""
+    return np.exp(-np.asarray(rate, dtype=np.float64) * dt)
+
+
+def coverage_update_decay(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, poses: list[Pose],
+                          sensors: list[Sensor], dt: float, rate) -> np.ndarray:
+    """One step of dQ/dt = Σ_i S_i − δ Q (the persistent model): Q(t + dt) = Q(t) e^{−δ dt} + dt Σ_i S_i.
+
+    The decay over the step is exact and the sensing is explicit Euler at the step's poses (as eq. 6–7
+    without decay); ``rate`` is δ [1/s], a number or an array on Q's shape. δ = 0 is :func:`coverage_update`.
+    """
+    out = Q.copy()
+    f = decay_factor(rate, dt)
+    out[mask] *= f[mask] if f.ndim else f
+    pts = centres[mask]
+    total = np.zeros(len(pts))
+    for pose, sensor in zip(poses, sensors):
+        total += sensing(pts, pose, sensor)
+    out[mask] += dt * total
+    return out
+
+
+def steady_state_level(sensing_per_second: float, rate: float, volume: float) -> float:
+    """The mean level of a uniform steady state of dQ/dt = S − δ Q: ∫S dV / (δ V) (sensing replaces decay)."""
+    return float(sensing_per_second / (rate * volume))
+
+
+def sensing_integral(sensor: Sensor, points_per_range: int = 40) -> float:
+    """∫ S_i dV over the whole footprint (eq. 5) of one agent [m³ per s of sensing, in Q's units]: a midpoint
+    sum on a cubic grid of spacing R / ``points_per_range`` around the apex (level pose; S does not
+    depend on the pose's orientation, so this is every pose's integral when the footprint fits the domain)."""
+    R = float(sensor.sensing_range)
+    h = R / int(points_per_range)
+    ax = (np.arange(-points_per_range, points_per_range) + 0.5) * h
+    total = 0.0
+    for x in ax[ax > -h]:  # the sector lies in x > 0 for α < 90°; slabs keep the memory small
+        X, Y, Z = np.meshgrid([x], ax, ax, indexing="ij")
+        pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+        total += float(sensing(pts, Pose(np.zeros(3), 0.0), sensor).sum())
+    return total * h ** 3

@@ -41,6 +41,9 @@ class TimeSeries:
     mode: list = field(default_factory=list)
     voltage: list = field(default_factory=list)
     sensed_fraction: list = field(default_factory=list)  #: volume fraction with Q > 0
+    #: further columns by name, one float per sample (a decaying run's persistent metrics), written after the
+    #: per-agent columns; empty otherwise
+    extra: dict = field(default_factory=dict)
 
     def append(self, t, E, cf, er, pos, yaw, mode, voltage, sf=math.nan) -> None:
         self.t.append(float(t))
@@ -70,7 +73,7 @@ MANIFEST_NAME = ".taichi-cov-manifest.json"  #: the files a run of ours wrote in
 KNOWN_NAMES = ("scenario.toml", "summary.json", "timeseries.csv", "coverage.npz", "slices.npz", "coverage.png",
                "distances.png", "battery_modes.png", "trajectories.png", "sensing.png", "cross_section.png",
                "trajectories.mat", "covered_points.ply", "covered_voxels.ply", "checkpoint.pkl", "checkpoint.npz",
-               "report.html", "agents.gif", "cross_section.gif")
+               "report.html", "agents.gif", "cross_section.gif", "persistent.png")
 _OURS = frozenset((LOCK_NAME, MANIFEST_NAME))
 
 
@@ -391,6 +394,8 @@ class RunResult:
         header = ["t", "E", "covered_fraction", "error_reduction", "sensed_fraction"]
         for i in range(n):
             header += [f"x{i}", f"y{i}", f"z{i}", f"psi{i}", f"mode{i}", f"voltage{i}"]
+        extra = getattr(self.series, "extra", None) or {}
+        header += list(extra)
         import io
 
         buf = io.StringIO()
@@ -404,6 +409,7 @@ class RunResult:
                 v = a["voltage"][k, i]
                 row += [f"{x:.5f}", f"{y:.5f}", f"{z:.5f}", f"{a['yaw'][k, i]:.5f}", MODE_NAMES[int(a["mode"][k, i])],
                         "" if np.isnan(v) else f"{v:.4f}"]
+            row += [f"{extra[key][k]:.9g}" for key in extra]
             w.writerow(row)
         atomic_write_bytes(path, buf.getvalue().encode())
 
