@@ -136,3 +136,33 @@ def schedule_for(sc, t_end: float) -> list[Sortie]:
         sorties = [replace(s, nominal=s.nominal - shift, takeoff=s.takeoff - shift, cutoff=s.cutoff - shift)
                    for s in sorties]
     return [s for s in sorties if s.takeoff < t_end]
+
+
+def retime_after_losses(nominal: np.ndarray, waiting: np.ndarray, losses: Sequence[dict], t_star: float) -> np.ndarray:
+    """Take-off times (N, S) after agent losses (issue 17): the schedule shifted to the remaining team.
+
+    ``nominal[i, k]`` is agent i's k-th virtual point (+inf: none), ``waiting`` its T^w. Each loss
+    (in order; a dict with ``agent`` and ``next_sortie``, the agents' next-sortie indices at the loss)
+    drops the lost agent's sorties from its next one on, and re-spaces every remaining not-yet-flown
+    sortie, in their order, ``T*/M`` apart for the M agents left, starting at the first of them:
+    Remark 3's spacing for the smaller team. A take-off that falls before its agent has landed waits.
+    """
+    v = np.array(nominal, dtype=np.float64)
+    alive = np.ones(len(v), dtype=bool)
+    for loss in losses:
+        i = int(loss["agent"])
+        nxt = np.asarray(loss["next_sortie"], dtype=np.int64)
+        alive[i] = False
+        v[i, :] = np.where(np.arange(v.shape[1]) >= nxt[i], np.inf, v[i, :])
+        m = int(alive.sum())
+        if m == 0:
+            continue
+        fut = [(v[j, k], j, k) for j in np.flatnonzero(alive) for k in range(int(nxt[j]), v.shape[1])
+               if np.isfinite(v[j, k])]
+        fut.sort()
+        if not fut:
+            continue
+        v0 = fut[0][0]
+        for idx, (_, j, k) in enumerate(fut):
+            v[j, k] = v0 + idx * t_star / m
+    return v + waiting

@@ -28,7 +28,8 @@ from geometry.subwaypoints import sub_waypoints
 
 from .automaton import MODE_NAMES, Guards, GuardInput, Mode, N_MODES, next_modes, scan_counters_after, watchdog_update
 from .battery import battery_curve
-from .deployment import schedule_for
+from .deployment import retime_after_losses, schedule_for
+from .disturbances import sortie_lifespan
 from .kinematics import wrap_angle
 from .partition import shell_bounds
 from .reference import Sensor
@@ -63,12 +64,21 @@ class HybridProtocol:
         self.curve = battery_curve(sc)
         self.guards = Guards(eps1=sc.automaton.eps1, eps2=sc.automaton.eps2, eps3=sc.automaton.eps3)
         self.R_D = domain_radius(domain)
-        self.sorties = [[s for s in schedule_for(sc, sc.t_final) if s.agent == i] for i in range(n)]
+        # with agent loss the schedule may be re-timed (issue 17): one T* more of sorties to draw on
+        horizon = sc.t_final + (sc.battery.t_star if sc.disturbances.loss.on else 0.0)
+        self.sorties = [[s for s in schedule_for(sc, horizon) if s.agent == i] for i in range(n)]
         most = max((len(q) for q in self.sorties), default=0)
         #: (N, sorties + 1) take-off times, +inf past an agent's last sortie
         self.takeoffs = np.full((n, most + 1), np.inf)
         for i, q in enumerate(self.sorties):
             self.takeoffs[i, :len(q)] = [s.takeoff for s in q]
+        self._nominal = np.full_like(self.takeoffs, np.inf)  # virtual points and waits, for re-timing
+        self._waiting = np.zeros_like(self.takeoffs)
+        for i, q in enumerate(self.sorties):
+            self._nominal[i, :len(q)] = [s.nominal for s in q]
+            self._waiting[i, :len(q)] = [s.takeoff - s.nominal for s in q]
+        self._base_takeoffs = self.takeoffs.copy()
+        self._schedule_key: tuple = ()  # the losses self.takeoffs was re-timed for
         specs = sc.agents
         self.body = np.array([a.body_radius for a in specs], dtype=np.float64)
         self.R = np.array([a.sensing_range for a in specs], dtype=np.float64)
@@ -90,10 +100,11 @@ class HybridProtocol:
     # ------------------------------------------------------------------ before the kernel
     def before_kernel(self, st: AgentState, team: TeamState, t: float) -> None:
         """Landings at cutoff, take-offs from the schedule, voltages and the partition at time t."""
+        self._sync_schedule(team)
         for i in np.flatnonzero(st.airborne & (t + 1e-9 >= st.t_deploy + st.lifespan)):
             self._land(st, team, int(i), t)
         nxt = self.takeoffs[np.arange(st.n), np.minimum(st.next_sortie, self.takeoffs.shape[1] - 1)]
-        for i in np.flatnonzero(~st.airborne & ~st.stranded & (t + 1e-9 >= nxt)):
+        for i in np.flatnonzero(~st.airborne & ~st.stranded & ~st.lost & (t + 1e-9 >= nxt)):
             pad = self._pad(st, int(i))
             if pad is not None:
                 self._take_off(st, team, int(i), t, pad)
@@ -121,15 +132,69 @@ class HybridProtocol:
     def _take_off(self, st: AgentState, team: TeamState, i: int, t: float, pad: np.ndarray) -> None:
         s = self.sorties[i][int(st.next_sortie[i])]
         st.next_sortie[i] += 1
-        st.t_deploy[i], st.lifespan[i] = t, s.lifespan
+        sc = self.scenario
+        spread = sc.disturbances.battery
+        life = sortie_lifespan(spread, sc.seed, i, s.sortie, s.lifespan, sc.battery.t_star) if spread.on else s.lifespan
+        st.t_deploy[i], st.lifespan[i] = t, life
         st.airborne[i] = True
         st.position[i] = pad
         st.yaw[i] = 0.0
         st.mode[i] = int(Mode.LOCAL)
         st.gamma_acc[i] = 0.0
-        team.deployments.append({"agent": i, "sortie": s.sortie, "battery": s.battery_index, "virtual": s.nominal,
-                                 "nominal_takeoff": s.takeoff, "takeoff": t, "nominal_cutoff": s.cutoff,
-                                 "lifespan": s.lifespan, "landing": None})
+        rec = {"agent": i, "sortie": s.sortie, "battery": s.battery_index, "virtual": s.nominal,
+               "nominal_takeoff": s.takeoff, "takeoff": t, "nominal_cutoff": s.cutoff,
+               "lifespan": life, "landing": None}
+        if spread.on:
+            rec["nominal_lifespan"] = s.lifespan
+        if team.losses:
+            rec["retimed_takeoff"] = float(self.takeoffs[i, int(st.next_sortie[i]) - 1])
+        team.deployments.append(rec)
+
+    # ------------------------------------------------------------------ agent loss (issue 17)
+    def lose(self, st: AgentState, team: TeamState, i: int, t: float) -> dict:
+        """Agent i is lost at time t (radio loss): out for good; the schedule is re-timed for the others.
+
+        Returns the loss record (also kept in ``team.losses``): where and in which mode it was lost,
+        and Theorem 4 (eq. 40) re-checked for the agents left.
+        """
+        from .bounds import check_team_size
+
+        was_air = bool(st.airborne[i])
+        rec = {"agent": i, "time": t, "airborne": was_air, "mode": MODE_NAMES[int(st.mode[i])].lower(),
+               "position": [float(x) for x in st.position[i]],
+               "voltage": float(st.voltage[i]) if was_air else None,
+               "next_sortie": [int(k) for k in st.next_sortie]}
+        if was_air:
+            for d in reversed(team.deployments):
+                if d["agent"] == i and d["landing"] is None:
+                    d["landing"] = t
+                    d["landed_at_O"] = False
+                    d["lost"] = True
+                    break
+        st.lost[i] = True
+        st.airborne[i] = False
+        st.mode[i] = int(Mode.GROUND)
+        st.t_deploy[i] = st.lifespan[i] = np.nan
+        left = int(np.count_nonzero(~st.lost & ~st.stranded))
+        rec["agents_left"] = left
+        if left:
+            b = check_team_size(left, float(self.u_max[~st.lost].min()), self.scenario.battery.t_star, self.R_D)
+            rec["theorem4"] = {"n": left, "n_max": b.n_max, "feasible": b.feasible}
+            rec["schedule_period"] = self.scenario.battery.t_star / int(np.count_nonzero(~st.lost))
+        team.losses.append(rec)
+        self._sync_schedule(team)
+        return rec
+
+    def _sync_schedule(self, team: TeamState) -> None:
+        """``self.takeoffs`` re-timed for ``team.losses`` (a pure function of them: checkpoints need nothing more)."""
+        key = tuple((d["agent"], d["time"]) for d in team.losses)
+        if key == self._schedule_key:
+            return
+        self._schedule_key = key
+        if not key:
+            self.takeoffs = self._base_takeoffs.copy()
+            return
+        self.takeoffs = retime_after_losses(self._nominal, self._waiting, team.losses, self.scenario.battery.t_star)
 
     def _land(self, st: AgentState, team: TeamState, i: int, t: float) -> None:
         dist = float(np.linalg.norm(st.position[i]))

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from .disturbances import SUBSECTIONS as DISTURBANCE_SECTIONS, DisturbanceSpec, validate_disturbances
 from .errors import ScenarioError
 
 BUILTIN_PACKAGE = "taichi_cov.scenarios"
@@ -120,6 +121,7 @@ class Scenario:
     automaton: AutomatonSpec = field(default_factory=AutomatonSpec)
     global_mode: GlobalSpec = field(default_factory=GlobalSpec)
     plugin_settings: dict = field(default_factory=dict)  #: [settings.<controller>] tables, handed to that plug-in
+    disturbances: DisturbanceSpec = field(default_factory=DisturbanceSpec)  #: [disturbances], all off by default
     source: str = "<memory>"  #: where it was loaded from (for messages)
     base_dir: str = "."  #: directory relative paths in the scenario resolve against
 
@@ -139,7 +141,7 @@ class Scenario:
 _TOP_KEYS = {
     "name", "description", "seed", "protocol", "dtype",
     "domain", "grid", "time", "coverage", "controllers", "defaults", "agents",
-    "battery", "automaton", "global", "settings",
+    "battery", "automaton", "global", "settings", "disturbances",
 }
 
 
@@ -196,6 +198,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     battery = _section(src, "battery", data.get("battery", {}), BatterySpec, vectors={"lifespans": None})
     automaton = _section(src, "automaton", data.get("automaton", {}), AutomatonSpec)
     glob = _section(src, "global", data.get("global", {}), GlobalSpec, vectors={"gamma": 4})
+    disturbances = _disturbances(src, data.get("disturbances", {}))
     settings = data.get("settings", {})
     if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
         raise ScenarioError(src, "settings", settings, "must hold one [settings.<controller name>] table per plug-in")
@@ -223,11 +226,23 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         automaton=automaton,
         global_mode=glob,
         plugin_settings=settings,
+        disturbances=disturbances,
         source=src,
         base_dir=base_dir,
     )
     validate(sc)
     return sc
+
+
+def _disturbances(src: str, table: Any) -> DisturbanceSpec:
+    """The ``[disturbances]`` section: one sub-table per source (battery, gust, noise, dropout, loss)."""
+    _reject_unknown(src, "disturbances.", table, set(DISTURBANCE_SECTIONS))
+    parts = {}
+    for name, cls in DISTURBANCE_SECTIONS.items():
+        if name in table:
+            parts[name] = _section(src, f"disturbances.{name}", table[name], cls,
+                                   vectors={"samples": None, "agents": None, "times": None})
+    return DisturbanceSpec(**parts)
 
 
 #: ``domain.units``: metres per file unit
@@ -410,6 +425,8 @@ def validate(sc: Scenario) -> None:
     _check(g.waypoint_cubes in ("subdomain", "domain"), s, "global.waypoint_cubes", g.waypoint_cubes,
            'must be "subdomain" or "domain"')
     _validate_placement(sc)
+    validate_disturbances(sc.disturbances, sc.n_agents, b.t_star,
+                          lambda ok, fname, value, allowed: _check(ok, s, fname, value, allowed))
     if sc.protocol == "hybrid":
         _validate_energy(sc)
 
@@ -559,6 +576,10 @@ def to_toml(sc: Scenario) -> str:
                 row[f.name] = list(v) if isinstance(v, tuple) else v
         agents.append(row)
     doc["agents"] = agents
+    if sc.disturbances != DisturbanceSpec():  # written only when set: undisturbed scenarios read as before
+        doc["disturbances"] = {name: _plain({f.name: getattr(part, f.name) for f in fields(part)})
+                               for name in DISTURBANCE_SECTIONS
+                               if (part := getattr(sc.disturbances, name)) != DISTURBANCE_SECTIONS[name]()}
     return tomli_w.dumps(doc)
 
 

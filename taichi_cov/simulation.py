@@ -20,6 +20,7 @@ import numpy as np
 from . import kernels as K
 from .arch import init_taichi
 from .automaton import Mode
+from . import disturbances as DIST
 from .control import LocalView, LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
 from .errors import ScenarioError, SimulationError
@@ -83,6 +84,10 @@ class Simulation:
         self.u_max = np.array([a.u_max for a in specs])
         self.yaw_rate_max = np.array([a.yaw_rate_max for a in specs])
         self._gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
+        # issue 17: one generator per per-step disturbance source, none when the scenario has none
+        self._dist_rng = DIST.step_generators(sc.seed) if sc.disturbances.on else {}
+        self.disturbance_log: dict = {"dropouts": [], "losses": [], "repartitions": []}
+        self._limits = np.column_stack([self.u_max, self.u_max, self.u_max, self.yaw_rate_max])
         self._kernel_in = np.zeros(n, dtype=K_AGENT_DTYPE)
         self._kernel_in["sensing_range"] = self.R
         self._kernel_in["half_angle"] = [a.half_angle for a in specs]
@@ -242,8 +247,11 @@ class Simulation:
         """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
         st, proto = self.state, self.protocol
         self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
+        lost = self._disturb() if self._dist_rng else False  # issue 17: agent losses, sensor dropouts
         if proto is not None:
             proto.before_kernel(st, self.team, self.time)  # take-offs, landings, voltages, partition
+            if lost:
+                self._note_repartition()
         out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
         cmd = self._commands(out)  # guards for the whole team, then the controllers
         old = st.position.copy()
@@ -267,7 +275,10 @@ class Simulation:
         kin["shell_inner"] = st.shell[:, 0]
         kin["shell_outer"] = st.shell[:, 1]
         t_k = _time.perf_counter()
-        out = _footprint_step(self.field, kin, st.airborne.copy(), self._neighbours(), self.dt)
+        active = st.airborne.copy()
+        if self.scenario.disturbances.dropout.on:
+            active &= ~(self.time < st.sensor_off_until)  # S_i off during a dropout
+        out = _footprint_step(self.field, kin, active, self._neighbours(), self.dt)
         self.kernel_seconds += _time.perf_counter() - t_k
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())
@@ -413,7 +424,13 @@ class Simulation:
         st = self.state
         cmd = saturate(cmd, self.u_max, self.yaw_rate_max)
         st.energy += np.abs(cmd) @ self._gamma * self.dt  # eq. 49 integrand
+        dist = self.scenario.disturbances
+        if dist.noise.on:  # issue 17: the vehicle does not follow the command exactly
+            cmd = cmd + DIST.actuation_noise(dist.noise, self._limits, self._dist_rng["noise"])
         vel = world_velocity(cmd, st.roll, st.pitch, st.yaw)
+        if dist.gust.on:
+            st.gust[:] = DIST.gust_step(dist.gust, st.gust, self.u_max, self.dt, self._dist_rng["gust"])
+            vel += st.gust
         vel[~st.airborne] = 0.0
         new = self._safe_positions(st.position + vel * self.dt)
         rates = euler_rates(cmd[:, 3], st.roll, st.pitch)
@@ -468,6 +485,47 @@ class Simulation:
             self.safety_interventions += 1
         return new
 
+    # ------------------------------------------------------------------ disturbances (issue 17)
+    def _disturb(self) -> bool:
+        """This step's agent losses and dropout onsets (before the protocol); True when an agent was lost."""
+        st, d, t, rng = self.state, self.scenario.disturbances, self.time, self._dist_rng
+        lost_any = False
+        if d.loss.on:
+            due = set(DIST.scheduled_losses(d.loss, t, self.dt))
+            due |= set(np.flatnonzero(DIST.random_losses(d.loss, st.airborne & ~st.lost, self.dt, rng["loss"])).tolist())
+            limit = d.loss_limit(st.n)
+            for i in sorted(due):
+                if st.lost[i] or len(self.team.losses) >= limit:
+                    continue
+                self._lose(int(i), t)
+                lost_any = True
+        if d.dropout.on:
+            until, start = DIST.dropout_step(d.dropout, st.sensor_off_until, st.airborne, t, self.dt, rng["dropout"])
+            st.sensor_off_until[:] = until
+            for i in np.flatnonzero(start):
+                self.disturbance_log["dropouts"].append({"agent": int(i), "start": t, "end": float(until[i])})
+        return lost_any
+
+    def _lose(self, i: int, t: float) -> None:
+        st = self.state
+        if self.protocol is not None:
+            self.protocol.lose(st, self.team, i, t)
+            return
+        self.team.losses.append({"agent": i, "time": t, "airborne": bool(st.airborne[i]), "mode": "local",
+                                 "position": [float(x) for x in st.position[i]], "voltage": None,
+                                 "agents_left": int(np.count_nonzero(~st.lost)) - 1})
+        st.lost[i] = True
+        st.airborne[i] = False
+        st.mode[i] = int(Mode.GROUND)
+
+    def _note_repartition(self) -> None:
+        """The partition of this step is the first without the agents lost now: record when, and the shells."""
+        st = self.state
+        air = np.flatnonzero(st.airborne)
+        self.disturbance_log["repartitions"].append({
+            "time": self.time, "after_loss_of": [int(d["agent"]) for d in self.team.losses if d["time"] == self.time],
+            "airborne": air.tolist(), "shells": [[float(a), float(b)] for a, b in st.shell[air]]})
+
     def _check_state(self, step: int | None = None) -> None:
         st = self.state
         for name, arr in (("position", st.position), ("yaw", st.yaw)):
@@ -504,7 +562,8 @@ class Simulation:
     # ------------------------------------------------------------------ checkpoints
     _STATE = ("time", "steps", "E", "covered", "min_pair_distance", "collisions", "_in_collision",
               "safety_interventions", "footprint_voxels", "series", "_next_log", "_time_to", "wall_seconds",
-              "kernel_seconds", "local_laws", "trackers", "controller_time", "snapshots", "_next_snapshot")
+              "kernel_seconds", "local_laws", "trackers", "controller_time", "snapshots", "_next_snapshot",
+              "disturbance_log")
 
     def state_dict(self) -> dict:
         """Everything needed to continue this run exactly: field, agents, protocol, metrics, RNG."""
@@ -513,6 +572,7 @@ class Simulation:
         st["team"] = self.team.to_dict()
         st["Q"] = self.field.to_numpy()
         st["rng"] = self.rng.bit_generator.state
+        st["disturbance_rng"] = {k: g.bit_generator.state for k, g in self._dist_rng.items()}
         return st
 
     def set_state(self, st: dict) -> None:
@@ -523,6 +583,8 @@ class Simulation:
         self.team.load(st["team"])
         self.field.load(st["Q"])
         self.rng.bit_generator.state = st["rng"]
+        for k, g in self._dist_rng.items():
+            g.bit_generator.state = st["disturbance_rng"][k]
 
     def checkpoint(self, path: str | Path) -> Path:
         """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`."""
@@ -575,7 +637,31 @@ class Simulation:
             "seed": self.scenario.seed,
             "protocol": self.scenario.protocol,
             "controllers": self._controller_summary(),
-        } | self._hybrid_summary()
+        } | self._hybrid_summary() | self._disturbance_summary()
+
+    def _disturbance_summary(self) -> dict:
+        """Issue 17: what the disturbances did (only when the scenario has any: undisturbed summaries are as before)."""
+        d = self.scenario.disturbances
+        if not d.on:
+            return {}
+        log = self.disturbance_log
+        drops = log["dropouts"]
+        deps = self.team.deployments
+        lifes = [r["lifespan"] for r in deps]
+        return {"disturbances": {
+            "sources": [name for name in DIST.SUBSECTIONS if getattr(d, name).on],
+            "losses": self.team.losses,
+            "agents_lost": len(self.team.losses),
+            "repartitions": log["repartitions"],
+            "dropout_intervals": len(drops),
+            "dropout_seconds": float(sum(min(r["end"], self.time) - r["start"] for r in drops)),
+            "dropouts": drops,
+            "lifespans": lifes,
+            "strandings": len(self.team.strandings),
+            "collisions": self.collisions,
+            "safety_interventions": self.safety_interventions,
+            "min_pair_distance": None if math.isinf(self.min_pair_distance) else self.min_pair_distance,
+        }}
 
     def _wall_breakdown(self) -> dict:
         """Where the stepping time went: the footprint kernel, the plug-ins, and the rest (Python)."""

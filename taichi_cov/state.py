@@ -44,6 +44,10 @@ class AgentState:
     t_deploy: np.ndarray  #: (N,) take-off time of the pack in flight, NaN when none
     lifespan: np.ndarray  #: (N,) T_i of the pack in flight, NaN when none
     next_sortie: np.ndarray  #: (N,) int64 index of the agent's next sortie in the schedule
+    # --- disturbances (issue 17; unused when the scenario has none)
+    lost: np.ndarray  #: (N,) bool: lost (radio loss), out for good, never airborne again
+    gust: np.ndarray  #: (N, 3) the agent's Ornstein–Uhlenbeck gust velocity [m/s], world frame
+    sensor_off_until: np.ndarray  #: (N,) S_i is off while t < this [s] (sensor dropout)
 
     @classmethod
     def initial(cls, specs) -> "AgentState":
@@ -59,7 +63,8 @@ class AgentState:
             subwaypoints=np.zeros((n, N_SUBWAYPOINTS, 3)), has_subwaypoints=np.zeros(n, dtype=bool),
             wp_index=np.ones(n, dtype=np.int64), yaw_swept=z.copy(), gamma_acc=z.copy(), last_speed=z.copy(),
             mode_time=np.zeros((n, N_MODES)), stranded=np.zeros(n, dtype=bool), t_deploy=np.full(n, np.nan),
-            lifespan=np.full(n, np.nan), next_sortie=np.zeros(n, dtype=np.int64))
+            lifespan=np.full(n, np.nan), next_sortie=np.zeros(n, dtype=np.int64), lost=np.zeros(n, dtype=bool),
+            gust=np.zeros((n, 3)), sensor_off_until=np.full(n, -np.inf))
 
     @property
     def n(self) -> int:
@@ -92,6 +97,7 @@ class TeamState:
     landings: list = field(default_factory=list)
     strandings: list = field(default_factory=list)
     deployments: list = field(default_factory=list)
+    losses: list = field(default_factory=list)  #: agent losses (issue 17), each with the state it re-timed from
 
     def to_dict(self) -> dict:
         import copy
