@@ -448,6 +448,31 @@ def plot_cross_section(data: RunData) -> Path:
 # --------------------------------------------------------------------------- entry points
 
 
+def plot_seed_band(path: Path, bands: list[dict], title: str = "") -> Path:
+    """Coverage over seeds (issue 17): per parameter point, the 5–95 % band and the median of the covered
+    fraction and of the error reduction, with every seed's curve faint beneath."""
+    fig, axes = plt.subplots(2, 1, figsize=(8, 7.2), sharex=True, constrained_layout=True)
+    colours = _agent_colours(max(len(bands), 1))
+    for ax, key, label in ((axes[0], "covered_fraction", "covered fraction (Q ≥ C*) [%]"),
+                           (axes[1], "error_reduction", "error reduction 1 − E/E(0) [%]")):
+        for b, c in zip(bands, colours):
+            t, d = b["t"], b[key]
+            name = ", ".join(f"{k} = {v}" for k, v in b["parameters"].items()) or "all runs"
+            for curve in d["curves"]:
+                ax.plot(t, 100 * curve, color=c, lw=0.5, alpha=0.25)
+            ax.fill_between(t, 100 * d["p5"], 100 * d["p95"], color=c, alpha=0.3,
+                            label=f"{name}: 5–95 % over {len(b['seeds'])} seeds")
+            ax.plot(t, 100 * d["p50"], color=c, lw=1.8, label=f"{name}: median")
+        ax.set_ylabel(label)
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=8)
+    axes[1].set_xlabel("time t [s]")
+    axes[1].set_xlim(bands[0]["t"][0], bands[0]["t"][-1])
+    fig.suptitle(title or "coverage over seeds")
+    return _save(fig, Path(path))
+
+
 def plot_run(run_dir: str | Path) -> list[Path]:
     """All figures for a results folder, listed in its manifest first; returns the paths written (see :data:`FIGURES`)."""
     from .results import record_files

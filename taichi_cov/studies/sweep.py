@@ -19,12 +19,15 @@ from ..results import atomic_write_bytes, prepare_out_dir
 from ..scenario import Scenario, load_scenario, read_toml, to_toml
 from .runner import BACKENDS, require_ray, run_tasks
 from .sweep_spec import EXECUTION_KEYS, SWEEP_KEYS, SweepRun, SweepSpec, _thaw, sweep_doc, sweep_runs, sweep_to_toml
+from .montecarlo import coverage_bands, format_statistics, seed_statistics
 from .tables import to_csv, to_json
 
 WALL_CLOCK_KEYS = ("wall_seconds", "real_time_factor", "wall_breakdown", "controllers")
 SWEEP_FILE, BASE_FILE = "sweep.toml", "base_scenario.toml"
 FIGURES = ("error_reduction", "covered_fraction", "collisions", "strandings", "t_error_reduction_0.5",
-           "t_error_reduction_0.9", "t_covered_0.5", "t_covered_0.9", "wall_seconds")
+           "t_error_reduction_0.9", "t_covered_0.5", "t_covered_0.9", "wall_seconds", "t_error_reduction_0.8",
+           "t_covered_0.8", "safety_interventions", "min_pair_distance", "agents_lost", "dropout_intervals")
+STATS_FILE, BAND_FILE = "sweep_stats.csv", "sweep_band.png"
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -210,7 +213,11 @@ def _figures(summary: dict | None) -> dict:
             "collisions": summary["collisions"], "strandings": len(summary.get("strandings", [])),
             "t_error_reduction_0.5": er.get("0.5"), "t_error_reduction_0.9": er.get("0.9"),
             "t_covered_0.5": cf.get("0.5"), "t_covered_0.9": cf.get("0.9"),
-            "wall_seconds": summary["wall_seconds"]}
+            "wall_seconds": summary["wall_seconds"], "t_error_reduction_0.8": er.get("0.8"),
+            "t_covered_0.8": cf.get("0.8"), "safety_interventions": summary.get("safety_interventions"),
+            "min_pair_distance": summary.get("min_pair_distance"),
+            "agents_lost": len(summary.get("disturbances", {}).get("losses", [])),
+            "dropout_intervals": summary.get("disturbances", {}).get("dropout_intervals", 0)}
 
 
 def sweep_rows(records: list[dict]) -> list[dict]:
@@ -224,11 +231,22 @@ def sweep_rows(records: list[dict]) -> list[dict]:
 
 
 def write_sweep_tables(out: Path, spec: SweepSpec, records: list[dict]) -> None:
-    """``sweep.csv`` (one flat row per run) and ``sweep.json`` (the resolved sweep and every record)."""
+    """``sweep.csv`` (one flat row per run), ``sweep_stats.csv`` (each figure's distribution over the seeds of
+    every parameter point), ``sweep.json`` (the resolved sweep, every record and the statistics) and, with two
+    seeds or more, ``sweep_band.png`` (the band of coverage curves over seeds)."""
     rows = sweep_rows(records)
     atomic_write_bytes(out / "sweep.csv", to_csv(rows).encode())
+    keys = [k for k, _ in spec.parameters]
+    stats = seed_statistics(rows, keys)
+    atomic_write_bytes(out / STATS_FILE, to_csv(stats).encode())
     sweep = {**asdict(spec), "parameters": {k: _thaw(v) for k, v in spec.parameters}, "seeds": list(spec.seeds)}
-    atomic_write_bytes(out / "sweep.json", to_json({"sweep": sweep, "runs": records}).encode())
+    atomic_write_bytes(out / "sweep.json", to_json({"sweep": sweep, "runs": records, "statistics": stats}).encode())
+    if len(spec.seeds) > 1:
+        bands = coverage_bands(out, records)
+        if bands:
+            from ..plots import plot_seed_band
+
+            plot_seed_band(out / BAND_FILE, bands, title=f"{Path(spec.scenario).stem}: coverage over seeds")
 
 
 def format_sweep_table(records: list[dict]) -> str:
@@ -248,7 +266,17 @@ def format_sweep_table(records: list[dict]) -> str:
     widths = [max(len(row[c]) for row in [head] + body) for c in range(len(head))]
     lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in [head] + body]
     lines += [f"failed: {r['run']}: {r['error']}" for r in records if r["status"] == "failed"]
+    keys = list(records[0]["parameters"]) if records else []
+    if len({r["seed"] for r in records}) > 1:  # a Monte Carlo sweep: each figure's distribution over seeds
+        stats = [s for s in seed_statistics(sweep_rows(records), keys) if s["figure"] in SHOWN_STATS]
+        lines += ["", "over seeds (time-to figures over the runs that reached them: n/runs):",
+                  format_statistics(stats, keys)]
     return "\n".join(lines)
+
+
+SHOWN_STATS = ("t_error_reduction_0.5", "t_error_reduction_0.8", "t_error_reduction_0.9", "t_covered_0.5",
+               "t_covered_0.8", "t_covered_0.9", "covered_fraction", "strandings", "collisions",
+               "safety_interventions", "min_pair_distance", "agents_lost")
 
 
 def comparable(summary: dict) -> dict:
