@@ -470,6 +470,21 @@ def _validate_energy(sc: Scenario) -> None:
             _check(sc.automaton.kappa < limit, sc.source, "automaton.kappa", sc.automaton.kappa,
                    f"must be < U_max/|dV/dt at cutoff| = {limit:.4g} m/V for a {life:g} s battery "
                    f"(Theorem 2, eq. 32), or the critical agent cannot keep up with its shrinking subdomain")
+    d = sc.disturbances
+    if not (d.gust.on or d.noise.on or d.battery.on):
+        return
+    # issue 17: the same condition for the slowest disturbed speed and the shortest lifespan a draw can give
+    u_eff = u_slowest * (1.0 - (d.gust.cap if d.gust.on else 0.0) - math.sqrt(3) * (d.noise.cap if d.noise.on else 0.0))
+    lifes = [x for a in sc.agents for x in (a.lifespans or sc.battery.lifespans)]
+    if d.battery.samples:
+        lifes += list(d.battery.samples)
+    elif d.battery.on:
+        lifes = [max(x - (d.battery.width or 2.0 * d.battery.spread), 1e-6) for x in lifes]
+    for life in lifes:
+        limit = kappa_limit(u_eff, curve.rate_at_cutoff(life))
+        _check(sc.automaton.kappa < limit, sc.source, "automaton.kappa", sc.automaton.kappa,
+               f"must be < U_eff/|dV/dt at cutoff| = {limit:.4g} m/V under the disturbances (U_eff = {u_eff:.4g} m/s, "
+               f"a {life:g} s battery; Theorem 2, eq. 32 with the disturbed speed)")
 
 
 def team_size_check(sc: Scenario):

@@ -183,3 +183,15 @@ def test_a_loss_re_times_the_remaining_sorties_t_star_over_m_apart():
     assert take[0, 0] == 247.0  # flown already
     v = take - waiting  # the remaining virtual points 660 (agent 2), 990 (agent 0), 1650, 1980 become 495 apart
     assert v[2, 0] == 660.0 and v[0, 1] == 660.0 + 495.0 and v[2, 1] == 660.0 + 990.0 and v[0, 2] == 660.0 + 1485.0
+
+
+def test_kappa_is_re_checked_with_the_disturbed_speed_and_the_shortest_drawn_lifespan():
+    data = scenario_data(load_scenario("experiment"))
+    data["automaton"]["kappa"] = 3.0  # below U_max/|dV/dt| for every nominal battery (>= 4.08 m/V) ...
+    scenario_from_dict(data)
+    data["disturbances"] = {"gust": {"sigma": 0.1, "cap": 0.3}}  # ... not for U_eff = 0.07 m/s
+    with pytest.raises(ScenarioError, match="automaton.kappa.*U_eff"):
+        scenario_from_dict(data)
+    data["disturbances"] = {"battery": {"spread": 100.0}}  # nor for a 363 s battery
+    with pytest.raises(ScenarioError, match="automaton.kappa.*363 s"):
+        scenario_from_dict(data)
