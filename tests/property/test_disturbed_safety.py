@@ -17,6 +17,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, note, settings
 from hypothesis import strategies as st
 
+from taichi_cov.battery import LipoCurve
+from taichi_cov.bounds import kappa_limit
 from taichi_cov.scenario import scenario_from_dict
 from taichi_cov.simulation import Simulation
 
@@ -104,16 +106,19 @@ def test_the_guard_keeps_agents_apart_even_beyond_the_bound(sim):
 @st.composite
 def disturbed_hybrid(draw):
     gust_cap = draw(st.floats(0.1, 0.5))
+    gust_cap = round(gust_cap, 4)
     noise_cap = round((1.0 - gust_cap) / math.sqrt(3) * draw(st.floats(0.2, 0.95)), 4)
+    u_eff = U_MAX * (1.0 - gust_cap - math.sqrt(3) * noise_cap)
+    kappa = 0.5 * kappa_limit(u_eff, LipoCurve(v0=12.6, v_cutoff=10.0).rate_at_cutoff(47.0))  # Theorem 2 at U_eff
     return {
         "name": "disturbed-prop", "protocol": "hybrid", "seed": draw(st.integers(0, 2 ** 16)),
         "domain": {"kind": "hemisphere", "radius": 4.0}, "grid": {"spacing": 0.5},
         "time": {"dt": DT, "t_final": 80.0}, "coverage": {"c_star": 3.0},
         "battery": {"t_star": 60.0, "lifespans": [55.0, 60.0]},
-        "automaton": {"eps1": 50.0, "eps2": 0.5, "kappa": 1.0, "scan_yaw_rate": 1.0},
+        "automaton": {"eps1": 50.0, "eps2": 0.5, "kappa": kappa, "scan_yaw_rate": 1.0},
         "defaults": {"sensing_range": 2.0, "body_radius": BODY, "mu": 20.0, "u_max": U_MAX},
         "agents": [{} for _ in range(draw(st.integers(2, 4)))],
-        "disturbances": {"gust": {"sigma": gust_cap, "tau": draw(st.floats(1.0, 10.0)), "cap": round(gust_cap, 4)},
+        "disturbances": {"gust": {"sigma": gust_cap, "tau": draw(st.floats(1.0, 10.0)), "cap": gust_cap},
                          "noise": {"sigma": noise_cap, "cap": noise_cap},
                          "battery": {"spread": 4.0}, "dropout": {"rate": 0.02}},
     }
