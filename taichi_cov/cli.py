@@ -300,6 +300,12 @@ def run_summary_text(s: dict, out: Path, plots: bool = True) -> str:
         f"  results in {out}/ (summary.json, timeseries.csv" + (", *.png figures" if plots else "") + "); "
         f"next: taichi-cov report {out}",
     ]
+    d = s.get("disturbances")
+    if d:  # issue 17: what the disturbances did, before the file line
+        lost = ", ".join(f"agent {x['agent']} at {x['time']:.0f} s" for x in d["losses"]) or "none"
+        lines.insert(-1, f"  disturbances      {', '.join(d['sources'])}: agents lost: {lost}; "
+                         f"{_count(d['dropout_intervals'], 'sensor dropout')}, "
+                         f"{_count(int(s.get('safety_interventions', 0)), 'safety intervention')}")
     return "\n".join(lines)
 
 

@@ -191,3 +191,15 @@ def test_a_sweep_over_seeds_reports_distributions_and_a_band(tmp_path, capsys):
     assert (out / "sweep_band.png").stat().st_size > 10_000
     doc = json.loads((out / "sweep.json").read_text())
     assert {r["figure"] for r in doc["statistics"]} >= {"t_error_reduction_0.5", "strandings", "min_pair_distance"}
+
+
+def test_the_run_summary_names_the_losses_and_dropouts():
+    from pathlib import Path
+
+    from taichi_cov.cli import run_summary_text
+
+    res, _ = _run(_scenario("[disturbances.loss]\nagents = [1]\ntimes = [20.0]\n[disturbances.dropout]\nrate = 0.2\n"), 40.0)
+    text = run_summary_text(res.summary, Path("/tmp/x"))
+    assert "agents lost: agent 1 at 20 s" in text
+    assert f"{res.summary['disturbances']['dropout_intervals']} sensor dropout" in text
+    assert "disturbances" not in run_summary_text(_run(_scenario(), 10.0)[0].summary, Path("/tmp/x"))
