@@ -203,3 +203,16 @@ def test_the_run_summary_names_the_losses_and_dropouts():
     assert "agents lost: agent 1 at 20 s" in text
     assert f"{res.summary['disturbances']['dropout_intervals']} sensor dropout" in text
     assert "disturbances" not in run_summary_text(_run(_scenario(), 10.0)[0].summary, Path("/tmp/x"))
+
+
+def test_adding_a_source_leaves_the_other_sources_draws_unchanged():
+    gust = "[disturbances.gust]\nsigma = 0.2\ntau = 3.0\ncap = 0.3\n[disturbances.battery]\nspread = 3.0\n"
+    more = gust + "[disturbances.noise]\nsigma = 0.05\n[disturbances.dropout]\nrate = 0.05\n"
+    with Simulation(_scenario(gust)) as a, Simulation(_scenario(more)) as b:
+        a.run(20.0)
+        b.run(20.0)
+        assert np.array_equal(a.state.gust, b.state.gust)  # the same OU paths
+        assert not np.array_equal(a.state.position, b.state.position)  # though the runs differ
+        la = [r["lifespan"] for r in a.team.deployments]
+        lb = [r["lifespan"] for r in b.team.deployments]
+        assert la and la == lb[:len(la)]
