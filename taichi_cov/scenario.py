@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from .disturbances import SUBSECTIONS as DISTURBANCE_SECTIONS, DisturbanceSpec, validate_disturbances
 from .errors import ScenarioError
 
 BUILTIN_PACKAGE = "taichi_cov.scenarios"
@@ -139,6 +140,7 @@ class Scenario:
     automaton: AutomatonSpec = field(default_factory=AutomatonSpec)
     global_mode: GlobalSpec = field(default_factory=GlobalSpec)
     plugin_settings: dict = field(default_factory=dict)  #: [settings.<controller>] tables, handed to that plug-in
+    disturbances: DisturbanceSpec = field(default_factory=DisturbanceSpec)  #: [disturbances], all off by default
     source: str = "<memory>"  #: where it was loaded from (for messages)
     base_dir: str = "."  #: directory relative paths in the scenario resolve against
 
@@ -158,7 +160,7 @@ class Scenario:
 _TOP_KEYS = {
     "name", "description", "seed", "protocol", "dtype",
     "domain", "grid", "time", "coverage", "controllers", "defaults", "agents",
-    "battery", "automaton", "global", "settings",
+    "battery", "automaton", "global", "settings", "disturbances",
 }
 
 
@@ -216,6 +218,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     battery = _section(src, "battery", data.get("battery", {}), BatterySpec, vectors={"lifespans": None})
     automaton = _section(src, "automaton", data.get("automaton", {}), AutomatonSpec)
     glob = _section(src, "global", data.get("global", {}), GlobalSpec, vectors={"gamma": 4})
+    disturbances = _disturbances(src, data.get("disturbances", {}))
     settings = data.get("settings", {})
     if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
         raise ScenarioError(src, "settings", settings, "must hold one [settings.<controller name>] table per plug-in")
@@ -250,6 +253,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         automaton=automaton,
         global_mode=glob,
         plugin_settings=settings,
+        disturbances=disturbances,
         source=src,
         base_dir=base_dir,
     )
@@ -309,6 +313,17 @@ def decay_rates(sc: Scenario, grid) -> "np.ndarray | None":
         inside = np.all((c >= np.asarray(b.lo)) & (c <= np.asarray(b.hi)), axis=-1)
         rate[inside] = b.rate
     return np.where(grid.mask, rate, 0.0)
+
+
+def _disturbances(src: str, table: Any) -> DisturbanceSpec:
+    """The ``[disturbances]`` section: one sub-table per source (battery, gust, noise, dropout, loss)."""
+    _reject_unknown(src, "disturbances.", table, set(DISTURBANCE_SECTIONS))
+    parts = {}
+    for name, cls in DISTURBANCE_SECTIONS.items():
+        if name in table:
+            parts[name] = _section(src, f"disturbances.{name}", table[name], cls,
+                                   vectors={"samples": None, "agents": None, "times": None})
+    return DisturbanceSpec(**parts)
 
 
 #: ``domain.units``: metres per file unit
@@ -512,6 +527,8 @@ def validate(sc: Scenario) -> None:
     _check(g.waypoint_cubes in ("subdomain", "domain"), s, "global.waypoint_cubes", g.waypoint_cubes,
            'must be "subdomain" or "domain"')
     _validate_placement(sc)
+    validate_disturbances(sc.disturbances, sc.n_agents, b.t_star,
+                          lambda ok, fname, value, allowed: _check(ok, s, fname, value, allowed))
     if sc.protocol == "hybrid":
         _validate_energy(sc)
 
@@ -555,6 +572,21 @@ def _validate_energy(sc: Scenario) -> None:
             _check(sc.automaton.kappa < limit, sc.source, "automaton.kappa", sc.automaton.kappa,
                    f"must be < U_max/|dV/dt at cutoff| = {limit:.4g} m/V for a {life:g} s battery "
                    f"(Theorem 2, eq. 32), or the critical agent cannot keep up with its shrinking subdomain")
+    d = sc.disturbances
+    if not (d.gust.on or d.noise.on or d.battery.on):
+        return
+    # issue 17: the same condition for the slowest disturbed speed and the shortest lifespan a draw can give
+    u_eff = u_slowest * (1.0 - (d.gust.cap if d.gust.on else 0.0) - math.sqrt(3) * (d.noise.cap if d.noise.on else 0.0))
+    lifes = [x for a in sc.agents for x in (a.lifespans or sc.battery.lifespans)]
+    if d.battery.samples:
+        lifes += list(d.battery.samples)
+    elif d.battery.on:
+        lifes = [max(x - (d.battery.width or 2.0 * d.battery.spread), 1e-6) for x in lifes]
+    for life in lifes:
+        limit = kappa_limit(u_eff, curve.rate_at_cutoff(life))
+        _check(sc.automaton.kappa < limit, sc.source, "automaton.kappa", sc.automaton.kappa,
+               f"must be < U_eff/|dV/dt at cutoff| = {limit:.4g} m/V under the disturbances (U_eff = {u_eff:.4g} m/s, "
+               f"a {life:g} s battery; Theorem 2, eq. 32 with the disturbed speed)")
 
 
 def team_size_check(sc: Scenario):
@@ -669,6 +701,10 @@ def to_toml(sc: Scenario) -> str:
                 row[f.name] = list(v) if isinstance(v, tuple) else v
         agents.append(row)
     doc["agents"] = agents
+    if sc.disturbances != DisturbanceSpec():  # written only when set: undisturbed scenarios read as before
+        doc["disturbances"] = {name: _plain({f.name: getattr(part, f.name) for f in fields(part)})
+                               for name in DISTURBANCE_SECTIONS
+                               if (part := getattr(sc.disturbances, name)) != DISTURBANCE_SECTIONS[name]()}
     return tomli_w.dumps(doc)
 
 
