@@ -571,7 +571,7 @@ class Simulation:
     def _move(self, cmd: np.ndarray) -> np.ndarray:
         """Saturate the commands, apply eq. 1–2 and the safety guard; return the applied (saturated) commands."""
         st = self.state
-        cmd = saturate(cmd, self.u_max, self.yaw_rate_max)
+        cmd = applied = saturate(cmd, self.u_max, self.yaw_rate_max)
         st.energy += np.abs(cmd) @ self._gamma * self.dt  # eq. 49 integrand
         dist = self.scenario.disturbances
         if dist.noise.on:  # issue 17: the vehicle does not follow the command exactly
@@ -591,7 +591,7 @@ class Simulation:
             yaw_rate = rates[:, 2]
         st.yaw[:] = wrap_angle(st.yaw + np.where(st.airborne, yaw_rate, 0.0) * self.dt)
         st.position[:] = new
-        return cmd
+        return applied  # Γ_i counts the saturated commands, not the actuation noise (README deviation 46)
 
     def _safe_positions(self, new: np.ndarray) -> np.ndarray:
         """Keep agents in the domain and apart: a discrete-time guard on top of the paper's laws.
