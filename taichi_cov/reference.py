@@ -230,15 +230,10 @@ def coverage_update_decay(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, 
     The decay over the step is exact and the sensing is explicit Euler at the step's poses (as eq. 6–7
     without decay); ``rate`` is δ [1/s], a number or an array on Q's shape. δ = 0 is :func:`coverage_update`.
     """
-    out = Q.copy()
     f = decay_factor(rate, dt)
-    out[mask] *= f[mask] if f.ndim else f
-    pts = centres[mask]
-    total = np.zeros(len(pts))
-    for pose, sensor in zip(poses, sensors):
-        total += sensing(pts, pose, sensor)
-    out[mask] += dt * total
-    return out
+    decayed = Q.copy()
+    decayed[mask] *= f[mask] if f.ndim else f
+    return coverage_update(decayed, mask, centres, poses, sensors, dt)
 
 
 def steady_state_level(sensing_per_second: float, rate: float, volume: float) -> float:
