@@ -76,8 +76,9 @@ def _run_both(rng, dtype, rate, rate_map, steps=6, n=3, dt=0.4):
 @pytest.mark.parametrize("dtype,tol", [("f64", 1e-11), ("f32", 2e-5)])
 def test_lazy_decay_matches_numpy_integration_on_random_cases(arch, seed, dtype, tol):
     rng = np.random.default_rng(100 + seed)
-    rate = float(rng.uniform(0.05, 0.5))
-    _, worst_q, worst_e, _ = _run_both(rng, dtype, rate, None)
+    # one δ for every seed: δ is part of the field's compiled layout, and Taichi 1.7 allows only a few
+    # dozen sparse fields per process (README deviation 19); poses, activity and Q stay random
+    _, worst_q, worst_e, _ = _run_both(rng, dtype, 0.3, None)
     assert worst_q < tol
     assert worst_e < (1e-9 if dtype == "f64" else 3e-3)
 
