@@ -481,9 +481,11 @@ def _cmd_bound_persistent(args) -> int:
 def _cmd_scenarios(args) -> int:
     from .scenario import builtin_names, load_scenario
 
+    rows = []
     for name in builtin_names():
         sc = load_scenario(name)
-        print(f"{name:16s} {_count(sc.n_agents, 'agent'):>9s}  {sc.domain.kind:10s} {sc.description}")
+        rows.append((name, _count(sc.n_agents, "agent"), sc.domain.kind, sc.description))
+    print(_aligned(("name", "team", "domain", "description"), rows))
     return 0
 
 
