@@ -6,6 +6,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from small_scenarios import small_hybrid_toml
 
 from taichi_cov.automaton import Mode
 from taichi_cov.cli import main
@@ -13,37 +14,7 @@ from taichi_cov.scenario import scenario_from_dict
 from taichi_cov.simulation import Simulation
 from taichi_cov.studies import comparable
 
-BASE = """
-name = "disturb-test"
-protocol = "hybrid"
-seed = 4
-[domain]
-kind = "hemisphere"
-radius = 6.0
-[grid]
-spacing = 0.5
-[time]
-dt = 0.2
-t_final = 90.0
-[coverage]
-c_star = 3.0
-[battery]
-t_star = 60.0
-lifespans = [55.0, 60.0]
-[automaton]
-eps1 = 50.0
-eps2 = 0.5
-kappa = 1.5
-scan_yaw_rate = 1.0
-[defaults]
-sensing_range = 2.5
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-[[agents]]
-[[agents]]
-"""
+BASE = small_hybrid_toml("disturb-test", 4, "dt = 0.2\nt_final = 90.0")
 
 ALL = """
 [disturbances.battery]

@@ -8,40 +8,9 @@ import time
 
 import numpy as np
 import pytest
+from small_scenarios import small_hybrid_toml
 
-SCENARIO = """
-name = "resume-test"
-protocol = "hybrid"
-seed = 3
-[domain]
-kind = "hemisphere"
-radius = 6.0
-[grid]
-spacing = 0.5
-[time]
-dt = 0.2
-t_final = 150.0
-log_every = 1.0
-snapshot_every = 30.0
-[coverage]
-c_star = 3.0
-[battery]
-t_star = 60.0
-lifespans = [55.0, 60.0]
-[automaton]
-eps1 = 50.0
-eps2 = 0.5
-kappa = 1.5
-scan_yaw_rate = 1.0
-[defaults]
-sensing_range = 2.5
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-[[agents]]
-[[agents]]
-"""
+SCENARIO = small_hybrid_toml("resume-test", 3, "dt = 0.2\nt_final = 150.0\nlog_every = 1.0\nsnapshot_every = 30.0")
 
 WALL = ("wall_seconds", "real_time_factor", "wall_breakdown", "controllers")
 
