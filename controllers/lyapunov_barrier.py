@@ -17,7 +17,6 @@ Deviations from the paper, each documented where it is applied:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Literal, Mapping
 
 import numpy as np

@@ -27,7 +27,7 @@ from . import kernels as K
 from .arch import init_taichi
 from .automaton import Mode
 from . import disturbances as DIST
-from .control import LocalView, LocalViews, TrackerViews, checked_command, checked_commands
+from .control import LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
 from .errors import PluginFailure, PluginTimeout, ScenarioError, SimulationError
 from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity

@@ -1,5 +1,4 @@
 """Short runs of the full hybrid protocol: schedule, partition, landing at O, no stranding."""
-import json
 from dataclasses import replace
 
 import numpy as np
@@ -8,7 +7,6 @@ import pytest
 from taichi_cov.automaton import Mode
 from taichi_cov.cli import main
 from taichi_cov.errors import ScenarioError
-from taichi_cov.scenario import scenario_from_dict
 from taichi_cov.simulation import Simulation
 from small_scenarios import small_hybrid
 

@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 from geometry.shells import shell_norm, shell_scale
-from taichi_cov import kernels as K
 from taichi_cov import reference as ref
 from taichi_cov.automaton import Mode
 from taichi_cov.errors import ScenarioError
