@@ -62,6 +62,7 @@ from taichi_cov.control import SettingsError, TrackerView
 from taichi_cov.reference import rotation
 
 from .lyapunov_barrier import LyapunovBarrierTracker, wrap_angle
+from .solver_options import check_solver_options
 
 SOLVERS = ("osqp", "ipopt")
 
@@ -138,6 +139,7 @@ class MPCSettings:
             raise SettingsError(f"mpc.max_neighbours = {self.max_neighbours!r}: must be an integer >= 0")
         if self.solver not in SOLVERS:
             raise SettingsError(f"mpc.solver = {self.solver!r}: must be one of {', '.join(SOLVERS)}")
+        check_solver_options(self.solver, self.options())  # an allow-list: no jit, compiler, files, libraries
         for name in ("dt", "call_dt", "neighbour_speed_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -266,7 +268,12 @@ class MPCTracker:
         return state
 
     def __setstate__(self, state: dict) -> None:
+        settings = state.get("settings")  # from a pickle or a checkpoint: validated like a scenario's table
+        if not isinstance(settings, MPCSettings):
+            raise SettingsError(f"mpc: the tracker's settings are a {type(settings).__name__}, not MPCSettings")
+        MPCSettings(**{f.name: getattr(settings, f.name) for f in fields(MPCSettings)})
         self.__dict__.update(state)
+        self._solver = None  # never a solver object from outside: rebuilt from the checked settings
 
     def _reset_memory(self) -> None:
         N = self.settings.horizon
@@ -316,7 +323,7 @@ class MPCTracker:
             g_sep = ca.vertcat(*[ca.dot(nrm[:, j * N + k], P[:, k]) for j in range(M) for k in range(N)])
             p = ca.vertcat(target, yaw_t, yaw_on, ca.vec(Rb), ca.vec(nrm))
             g = ca.vertcat(g_dyn, g_box, g_sep) if M else ca.vertcat(g_dyn, g_box)
-            opts = _merge(_DEFAULT_OPTIONS["osqp"], st.options())
+            opts = _merge(_DEFAULT_OPTIONS["osqp"], check_solver_options("osqp", st.options()))
             solver = ca.qpsol("mpc_qp", "osqp", {"x": x, "p": p, "f": f, "g": g}, opts)
         else:
             pj = ca.SX.sym("pj", 3, M)
@@ -329,7 +336,7 @@ class MPCTracker:
                     sep.append(ca.dot(d, d))
             p = ca.vertcat(target, yaw_t, yaw_on, ca.vec(pj), ca.vec(vj))
             g = ca.vertcat(g_dyn, g_speed, *sep)
-            opts = _merge(_DEFAULT_OPTIONS["ipopt"], st.options())
+            opts = _merge(_DEFAULT_OPTIONS["ipopt"], check_solver_options("ipopt", st.options()))
             solver = ca.nlpsol("mpc_nlp", "ipopt", {"x": x, "p": p, "f": f, "g": g}, opts)
         self._solver = solver
         self._nx = int(x.numel())
