@@ -4,7 +4,7 @@ A checkpoint holds a *state tree*: dicts, lists and tuples whose leaves are NumP
 or bool, any shape), NumPy scalars, Python ints / floats / bools / str and None. The file is an
 uncompressed ``.npz`` archive (read with ``allow_pickle=False``) with
 
-* one member per array (``a0.npy``, ``a1.npy``, ...),
+* one member per array (``a0.npy``, ``a1.npy``, ...; real numbers or bool, stored uncompressed),
 * ``meta.npy``: a uint8 array holding a UTF-8 JSON document: ``format``, ``version``, the
   ``scenario_digest`` it belongs to, the ``tree`` (arrays referenced by name, floats as their
   IEEE-754 bits so inf, nan and -0.0 come back bitwise) and ``content_sha256``, the SHA-256 over
@@ -36,7 +36,7 @@ from .errors import TaichiCovError
 FORMAT = "taichi-cov-checkpoint"
 VERSION = 2  #: 1 was the pickle format of taichi-cov <= 0.1 (refused: it can run code)
 _HASH_LEN = 64  # hex characters of a SHA-256
-_ARRAY_KINDS = "biufc"  # bool, signed, unsigned, float, complex
+_ARRAY_KINDS = "biuf"  # bool, signed, unsigned, float (no complex: issue 24, a decoded value is real)
 #: project classes whose instances may appear in a state (until the structure-of-arrays state lands)
 PROJECT_TYPES = (
     "taichi_cov.results:TimeSeries",
@@ -57,15 +57,59 @@ class CheckpointError(TaichiCovError):
 
 # ----------------------------------------------------------------------------- scenario digest
 
-def scenario_digest(scenario) -> str:
-    """SHA-256 (hex) of the resolved scenario's canonical TOML, ``t_final`` excepted.
+class ScenarioDigest(str):
+    """The hex digest (a str, compared as one) with ``files``: {field: {"path", "sha256"}} of the named files."""
+
+    files: dict
+
+    def __new__(cls, digest: str, files: dict) -> "ScenarioDigest":
+        obj = super().__new__(cls, digest)
+        obj.files = files
+        return obj
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes, read in 1 MiB blocks; "missing" when it cannot be read."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return "missing"
+    return h.hexdigest()
+
+
+def scenario_digest(scenario) -> ScenarioDigest:
+    """SHA-256 (hex) of the resolved scenario's canonical TOML, ``t_final`` excepted, and of the content of
+    every file it names (:func:`taichi_cov.scenario.named_files`: mesh, decay map, battery trace).
 
     ``t_final`` is left out because ``resume --t-final`` may extend a run; every other field
-    (grid, domain, agents, seed, settings, ...) must match for a checkpoint to be restored.
+    (grid, domain, agents, seed, settings, ...) and every named file's bytes must match for a
+    checkpoint to be restored (a mesh or trace replaced between run and resume is refused, named).
     """
-    from .scenario import to_toml
+    from .scenario import named_files, to_toml
 
-    return hashlib.sha256(to_toml(dataclasses.replace(scenario, t_final=1.0)).encode("utf-8")).hexdigest()
+    h = hashlib.sha256(to_toml(dataclasses.replace(scenario, t_final=1.0)).encode("utf-8"))
+    files = {}
+    for field, path in named_files(scenario):
+        sha = file_sha256(path)
+        files[field] = {"path": str(path), "sha256": sha}
+        h.update(f"\0{field}\0{sha}".encode("utf-8"))
+    return ScenarioDigest(h.hexdigest(), files)
+
+
+def _changed_file(recorded: Any, digest: str) -> str | None:
+    """Which named file differs between a checkpoint's record and ``digest`` (None: not a file)."""
+    now = getattr(digest, "files", None)
+    if not isinstance(recorded, dict) or not isinstance(now, dict):
+        return None
+    for field, cur in now.items():
+        old = recorded.get(field)
+        if isinstance(old, dict) and old.get("sha256") != cur["sha256"]:
+            return (f"the file {cur['path']} ({field}) changed since the checkpoint was written "
+                    f"(SHA-256 {str(old.get('sha256'))[:12]}... then, {cur['sha256'][:12]}... now)")
+    return None
 
 
 # ----------------------------------------------------------------------------- type allow-list
@@ -123,7 +167,7 @@ class _Encoder:
     def array(self, a: np.ndarray, where: str) -> str:
         if a.dtype.kind not in _ARRAY_KINDS or a.dtype.fields is not None:
             raise CheckpointError(f"{where}: array of dtype {a.dtype} cannot be checkpointed "
-                                  "(numeric or bool arrays only)")
+                                  "(real-number or bool arrays only)")
         key = f"a{len(self.arrays)}"
         self.arrays[key] = a if a.flags.c_contiguous else a.copy(order="C")  # keeps 0-d arrays 0-d
         return key
@@ -178,7 +222,8 @@ def encode_checkpoint(state: Any, scenario_digest: str) -> bytes:
     """The bytes of a checkpoint of ``state`` (see the module docstring)."""
     enc = _Encoder()
     tree = enc.node(state, "state")
-    meta = {"format": FORMAT, "version": VERSION, "scenario_digest": scenario_digest, "tree": tree,
+    meta = {"format": FORMAT, "version": VERSION, "scenario_digest": str(scenario_digest), "tree": tree,
+            "files": getattr(scenario_digest, "files", {}),
             "arrays": sorted(enc.arrays, key=lambda k: int(k[1:])),
             "content_sha256": _content_hash(tree, enc.arrays)}
     meta_bytes = np.frombuffer(json.dumps(meta, allow_nan=False).encode("utf-8"), dtype=np.uint8)
@@ -268,14 +313,32 @@ class _Decoder:
             state = self.node(v.get("state"))
             if not isinstance(state, dict):
                 raise self.bad(f"state of a {v['__object__']} is not a dict")
-            obj = cls.__new__(cls)
+            return self.rebuild(cls, v["__object__"], state)
+        raise self.bad(f"unknown node {str(v)[:60]!r}")
+
+    def rebuild(self, cls: type, name: str, state: dict) -> Any:
+        """An allowed object from its attributes, validated as its constructor would (issue 24).
+
+        A dataclass must carry exactly its fields, and its ``__post_init__`` (where it defines one: the
+        checks a scenario's values pass) runs on the rebuilt object; a class with ``__setstate__`` checks
+        its state there (MPCTracker re-validates its settings, solver options included)."""
+        obj = cls.__new__(cls)
+        try:
             if hasattr(cls, "__setstate__") and getattr(cls, "__setstate__") is not getattr(object, "__setstate__", None):
                 obj.__setstate__(state)
-            else:
-                for k, x in state.items():
-                    object.__setattr__(obj, k, x)
-            return obj
-        raise self.bad(f"unknown node {str(v)[:60]!r}")
+                return obj
+            if dataclasses.is_dataclass(cls):
+                names = {f.name for f in dataclasses.fields(cls)}
+                if set(state) != names:
+                    raise ValueError(f"attributes {sorted(map(str, set(state) ^ names))} do not match its fields")
+            for k, x in state.items():
+                object.__setattr__(obj, k, x)
+            post = getattr(cls, "__post_init__", None)
+            if dataclasses.is_dataclass(cls) and post is not None:
+                post(obj)
+        except (ValueError, TypeError, AttributeError, KeyError) as exc:  # SettingsError is a ValueError
+            raise CheckpointError(f"{self.src}: refused: its {name} fails validation: {exc}") from None
+        return obj
 
     def _list(self, v: Any) -> list:
         if not isinstance(v, list):
@@ -304,6 +367,7 @@ def decode_checkpoint(data: bytes, scenario_digest: str | None, source: str = "<
         raise CheckpointError(f"{src}: damaged checkpoint: the SHA-256 over its bytes does not match "
                               "(truncated, or altered after it was written)")
     try:
+        _check_members(data, src)  # from the zip directory and the .npy headers, before any array is read
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             members = {name: npz[name] for name in npz.files}
         meta_arr = members.pop("meta")
@@ -320,6 +384,9 @@ def decode_checkpoint(data: bytes, scenario_digest: str | None, source: str = "<
         raise CheckpointError(f"{src}: checkpoint format version {meta.get('version')!r}; this taichi-cov reads "
                               f"version {VERSION} only (written by another taichi-cov version)")
     if scenario_digest is not None and meta.get("scenario_digest") != scenario_digest:
+        changed = _changed_file(meta.get("files"), scenario_digest)
+        if changed:
+            raise CheckpointError(f"{src}: {changed}; refused (restart the run, or put the original file back)")
         raise CheckpointError(f"{src}: belongs to another scenario or grid (scenario digest "
                               f"{str(meta.get('scenario_digest'))[:12]}... is not {scenario_digest[:12]}...); refused")
     try:  # from here on only a crafted file (the whole-file hash matched) can be wrong: one error for anything
@@ -329,11 +396,61 @@ def decode_checkpoint(data: bytes, scenario_digest: str | None, source: str = "<
             raise CheckpointError(f"{src}: damaged checkpoint: its array list does not match the archive")
         if meta.get("content_sha256") != _content_hash(meta.get("tree"), members):
             raise CheckpointError(f"{src}: damaged checkpoint: the content SHA-256 does not match")
-        return _Decoder(src, members).node(meta.get("tree"))
+        state = _Decoder(src, members).node(meta.get("tree"))
+        _check_values(state, src)
+        return state
     except CheckpointError:
         raise
     except Exception as exc:  # noqa: BLE001 - whatever a crafted tree makes the decoder raise
         raise CheckpointError(f"{src}: damaged checkpoint: {type(exc).__name__}: {exc}") from None
+
+
+def _check_members(data: bytes, src: str) -> None:
+    """Every member stored uncompressed (as written) and a real-number array by its header (issue 24): a
+    crafted member cannot inflate, and no complex, structured or object array is ever read."""
+    from .npz_headers import NpzHeaderError, _header, check_real
+
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise CheckpointError(f"{src}: refused: member {info.filename!r} is compressed (checkpoints are "
+                                      "written uncompressed; a compressed member could inflate without bound)")
+            if not info.filename.endswith(".npy"):
+                raise CheckpointError(f"{src}: damaged checkpoint: member {info.filename!r} is not an array")
+            with zf.open(info) as fh:
+                try:
+                    check_real(_header(fh, info.filename[:-4]), info.filename[:-4])
+                except NpzHeaderError as exc:
+                    raise CheckpointError(f"{src}: refused: {exc}") from None
+
+
+#: state keys whose arrays (at any depth) are coverage levels or times: finite and >= 0 (eq. 6: Q >= 0)
+NONNEGATIVE_STATE = ("Q", "Q_raw", "time")
+
+
+def _check_values(state: Any, src: str) -> None:
+    """The decoded values the model constrains: real, finite, >= 0 (naming the file and the entry)."""
+    if not isinstance(state, dict):
+        return
+
+    def walk(v: Any, where: str) -> None:
+        if isinstance(v, dict):
+            for k, x in v.items():
+                walk(x, f"{where}[{k!r}]")
+        elif isinstance(v, (list, tuple)):
+            for k, x in enumerate(v):
+                walk(x, f"{where}[{k}]")
+        elif isinstance(v, (np.ndarray, np.generic, float, int)) and not isinstance(v, bool):
+            a = np.asarray(v)
+            if a.dtype.kind not in "iuf":
+                raise CheckpointError(f"{src}: refused: {where} has dtype {a.dtype} (must be real numbers)")
+            if a.size and not (np.all(np.isfinite(a)) and np.all(a >= 0)):
+                bad = "NaN" if np.isnan(a).any() else ("inf" if np.isinf(a).any() else "negative values")
+                raise CheckpointError(f"{src}: refused: {where} holds {bad} (must be finite and >= 0)")
+
+    for key in NONNEGATIVE_STATE:
+        if key in state:
+            walk(state[key], f"state[{key!r}]")
 
 
 def read_checkpoint(path: str | Path, scenario_digest: str | None) -> Any:

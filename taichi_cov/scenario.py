@@ -286,6 +286,25 @@ def _decay_map(src: str, value: Any, base_dir: str) -> "str | tuple[DecayBox, ..
     return tuple(boxes)
 
 
+def named_files(sc: Scenario) -> list[tuple[str, Path]]:
+    """Every file the scenario names, as (field, absolute path): the one list the scenario digest (and so
+    ``resume``) covers by content. A new file-valued field (e.g. policy weights) is added here."""
+    base = Path(sc.base_dir)
+
+    def absolute(value: str) -> Path:
+        p = Path(value)
+        return p if p.is_absolute() else (base / p).resolve()
+
+    out = []
+    if sc.domain.kind == "mesh" and sc.domain.path:
+        out.append(("domain.path", absolute(sc.domain.path)))
+    if isinstance(sc.decay_map, str) and sc.decay_map:
+        out.append(("coverage.decay_map", absolute(sc.decay_map)))
+    if sc.battery.curve != "lipo":
+        out.append(("battery.curve", absolute(sc.battery.curve)))
+    return out
+
+
 def decay_rates(sc: Scenario, grid) -> "np.ndarray | None":
     """The per-voxel decay rate on ``grid`` (None without a ``decay_map``): the npz's ``rate`` array, or
     ``decay_rate`` with each box's rate where a voxel centre lies in the box (later boxes win)."""
@@ -293,17 +312,14 @@ def decay_rates(sc: Scenario, grid) -> "np.ndarray | None":
         return None
     where = "coverage.decay_map"
     if isinstance(sc.decay_map, str):
-        try:
-            with np.load(sc.decay_map, allow_pickle=False) as z:
-                if "rate" not in z.files:
-                    raise ScenarioError(sc.source, where, sc.decay_map,
-                                        f"must hold an array named 'rate' (it holds {', '.join(z.files) or 'nothing'})")
-                rate = np.asarray(z["rate"], dtype=np.float64)
+        from .npz_headers import NpzHeaderError, load_checked_member
+
+        try:  # dtype and shape from the member's header before its data is inflated (issue 24)
+            rate = np.asarray(load_checked_member(sc.decay_map, "rate", shape=tuple(grid.shape)), dtype=np.float64)
+        except NpzHeaderError as exc:
+            raise ScenarioError(sc.source, where, sc.decay_map, f"{exc} (the grid is {tuple(grid.shape)})") from None
         except (OSError, ValueError) as exc:
             raise ScenarioError(sc.source, where, sc.decay_map, f"cannot be read as an .npz file: {exc}") from None
-        if rate.shape != tuple(grid.shape):
-            raise ScenarioError(sc.source, where, sc.decay_map,
-                                f"holds 'rate' of shape {rate.shape}; the grid is {tuple(grid.shape)}")
         if not np.all(np.isfinite(rate[grid.mask])) or np.any(rate[grid.mask] < 0):
             raise ScenarioError(sc.source, where, sc.decay_map, "'rate' must be finite and >= 0 1/s on the domain")
         return np.where(grid.mask, rate, 0.0)

@@ -82,6 +82,10 @@ class Simulation:
                 raise ScenarioError(sc.source, "agents", f"{sc.n_agents} agents",
                                     f"exceed Theorem 4's bound (eq. 40): {self.bound.message}; "
                                     "pass --allow-unsafe (allow_unsafe=True) to run anyway")
+        from .checkpoint import scenario_digest
+
+        #: the scenario and the named files' content (mesh, decay map, trace) as read now, for checkpoints
+        self.scenario_digest = scenario_digest(sc)
         self.arch = init_taichi(arch, threads)
         self.domain = build_domain(sc)
         self.grid = build_grid(sc, self.domain)
@@ -306,10 +310,10 @@ class Simulation:
 
     def _write_checkpoint(self, path: str | Path) -> dict:
         """:meth:`checkpoint`, returning the state it wrote (``run`` keeps it as its last consistent state)."""
-        from .checkpoint import scenario_digest, write_checkpoint
+        from .checkpoint import write_checkpoint
 
         st = self.state_dict()
-        write_checkpoint(path, st, scenario_digest(self.scenario))
+        write_checkpoint(path, st, self.scenario_digest)
         return st
 
     @contextlib.contextmanager
@@ -798,15 +802,15 @@ class Simulation:
 
     def checkpoint(self, path: str | Path) -> Path:
         """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`."""
-        from .checkpoint import scenario_digest, write_checkpoint
+        from .checkpoint import write_checkpoint
 
-        return write_checkpoint(path, self.state_dict(), scenario_digest(self.scenario))
+        return write_checkpoint(path, self.state_dict(), self.scenario_digest)
 
     def restore(self, path: str | Path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint` for this scenario (else CheckpointError)."""
-        from .checkpoint import CheckpointError, read_checkpoint, scenario_digest
+        from .checkpoint import CheckpointError, read_checkpoint
 
-        st = read_checkpoint(path, scenario_digest(self.scenario))
+        st = read_checkpoint(path, self.scenario_digest)
         try:
             self.set_state(st)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:

@@ -53,7 +53,6 @@ def sample_state() -> dict:
         "Q": np.arange(24, dtype=np.float32).reshape(2, 3, 4),
         "mask": np.array([[True, False]]),
         "empty": np.zeros((0, 5), dtype=np.int16),
-        "c": np.array([1 + 2j]),
         "u8": np.array([255], dtype=np.uint8),
         "floats": [math.inf, -math.inf, math.nan, -0.0, 0.0, 5e-324, 1.7976931348623157e308],
         "ints": (0, -1, 2 ** 127 + 3, -(2 ** 70)),

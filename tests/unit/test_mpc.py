@@ -143,7 +143,7 @@ def test_a_tracker_that_cannot_be_built_is_refused_before_the_run():
     from taichi_cov import plugins
     from taichi_cov.errors import ScenarioError, SettingsError
 
-    with pytest.raises(SettingsError, match="cannot be built.*no_such_option"):
+    with pytest.raises(SettingsError, match="solver_options.no_such_option: not an allowed osqp option"):
         MPCTracker(mpc=settings("osqp", solver_options={"no_such_option": 1}))
     with pytest.raises(ScenarioError, match=r"settings\.mpc .*rejected by plug-in 'mpc'.*no_such_option"):
         plugins.build("mpc", "tracker", None, {"mpc": {"solver_options": {"no_such_option": 1}}}, "s.toml")
