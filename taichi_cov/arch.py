@@ -54,6 +54,21 @@ def _try(name: str, **kw) -> bool:
     return current_arch() == name
 
 
+#: at most this many CPU threads per core (os.cpu_count()) may be asked for: more only thrash (README)
+THREADS_PER_CPU = 4
+
+
+def check_threads(threads: int | None, flag: str = "--threads") -> None:
+    """Refuse a thread count outside [1, THREADS_PER_CPU x os.cpu_count()] before any thread starts."""
+    if threads is None:
+        return
+    cpus = os.cpu_count() or 1
+    cap = THREADS_PER_CPU * cpus
+    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= cap:
+        raise ValueError(f"{flag} = {threads!r}: must be an integer in [1, {cap}] ({THREADS_PER_CPU} x the "
+                         f"{cpus} CPUs of this machine)")
+
+
 def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
     """Start Taichi on ``arch`` (cpu, cuda, vulkan, auto) and return the arch actually used.
 
@@ -65,6 +80,7 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
     """
     if arch not in ARCHS:
         raise ValueError(f"--arch = {arch!r}: must be one of {', '.join(ARCHS)}")
+    check_threads(threads)
     running = current_arch()
     if running is not None and (arch == running or arch == "auto"):
         return running

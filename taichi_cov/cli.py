@@ -46,6 +46,15 @@ def _int_at_least(name: str, low: int):
 
 
 _threads = _int_at_least("--threads", 1)
+
+
+def _check_threads(threads: int | None) -> None:
+    """``--threads`` at most a small multiple of the CPU count (taichi_cov.arch.check_threads), before any work."""
+    from .arch import check_threads
+
+    check_threads(threads)
+
+
 _seed = _int_at_least("--seed", 0)
 
 
@@ -193,11 +202,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_run(args) -> int:
-    from .domain import check_memory
+    from .domain import check_memory, check_scenario_mesh
     from .results import FolderLock, check_out_dir, default_out_dir, prepare_out_dir, record_files, \
         remove_previous_run
     from .scenario import load_scenario
 
+    _check_threads(args.threads)
+    check_scenario_mesh(args.scenario, args.max_memory)  # the mesh's size from its header, before it is parsed
     sc = load_scenario(args.scenario)
     changes = {}
     if args.t_final is not None:
@@ -339,7 +350,7 @@ def run_summary_text(s: dict, out: Path, plots: bool = True) -> str:
 
 
 def _cmd_resume(args) -> int:
-    from .domain import check_memory
+    from .domain import check_memory, check_scenario_mesh
     from .results import FolderLock
     from .scenario import load_scenario
 
@@ -350,7 +361,9 @@ def _cmd_resume(args) -> int:
                              "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
     if not (d / "scenario.toml").is_file() or not ck.is_file():
         raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
+    _check_threads(args.threads)
     with FolderLock(d):
+        check_scenario_mesh(d / "scenario.toml", args.max_memory)
         sc = load_scenario(d / "scenario.toml")
         if args.t_final is not None:
             sc = sc.with_overrides(t_final=args.t_final)

@@ -29,6 +29,7 @@ def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
     path = Path(d.path)
     if not path.is_absolute():
         path = Path(sc.base_dir) / path
+    check_mesh_file(path, None, sc.source, d.path)  # its size from the file's header, before trimesh parses it
     try:  # the station goes to the origin O: the hybrid protocol's frame (README deviation 29)
         return MeshDomain.from_file(path, scale=d.scale, offset=np.subtract(d.offset, d.station))
     except (ValueError, OSError) as exc:
@@ -114,3 +115,90 @@ def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEsti
         raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}, above "
                                f"{why}: use a coarser grid.spacing or a smaller domain")
     return est
+
+
+# ----------------------------------------------------------------------------- mesh size before parsing
+
+#: fewest bytes an ASCII STL facet takes ("facet normal 0 0 0 outer loop vertex 0 0 0 x3 endloop endfacet")
+ASCII_STL_FACET_BYTES = 80
+#: fewest bytes per triangle of a format whose header states no count (three 4-byte indices)
+MIN_FACE_BYTES = 12
+
+
+def mesh_face_count(path: str | Path) -> tuple[int, str]:
+    """Faces of the mesh file at ``path`` without parsing it, and how they were found.
+
+    Binary STL: the uint32 after the 80-byte header (checked against the file size); PLY: its
+    ``element face N`` header line; OFF: the counts line; OBJ: the ``f`` lines (a byte scan);
+    ASCII STL and other formats: an upper bound from the file size.
+    """
+    import struct
+
+    p = Path(path)
+    size = p.stat().st_size
+    suffix = p.suffix.lower()
+    with open(p, "rb") as fh:
+        head = fh.read(4096)
+    if suffix == ".stl":
+        if size >= 84:
+            n = struct.unpack("<I", head[80:84])[0]
+            if 84 + 50 * n == size:
+                return n, "binary STL header"
+        return size // ASCII_STL_FACET_BYTES, "ASCII STL size bound"
+    if suffix == ".ply":
+        text = head.split(b"end_header", 1)[0].decode("latin-1")
+        for line in text.splitlines():
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == "element" and parts[1] == "face" and parts[2].isdigit():
+                return int(parts[2]), "PLY header"
+        return size // MIN_FACE_BYTES, "size bound"
+    if suffix == ".off":
+        lines = [ln.split(b"#", 1)[0].strip() for ln in head.splitlines()]
+        lines = [ln for ln in lines if ln]
+        if lines and lines[0].upper().endswith(b"OFF"):
+            counts = (lines[0][3:].split() or (lines[1].split() if len(lines) > 1 else []))
+            if len(counts) >= 2 and counts[1].isdigit():
+                return int(counts[1]), "OFF header"
+        return size // MIN_FACE_BYTES, "size bound"
+    if suffix == ".obj":
+        n, tail = 0, b"\n"
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 22), b""):
+                n += (tail + block).count(b"\nf ")
+                tail = block[-2:]
+        return n, "OBJ face lines"
+    return size // MIN_FACE_BYTES, "size bound"
+
+
+def check_mesh_file(path: str | Path, max_memory: float | None, source: str, value: str) -> None:
+    """Refuse a mesh whose faces alone (from its header: :func:`mesh_face_count`) would exceed the memory
+    limit, before trimesh parses it (a 1.3 M-face mesh takes ~1.2 GiB and seconds to parse)."""
+    try:
+        faces, how = mesh_face_count(path)
+    except OSError:
+        return  # unreadable: build_domain's reader names the problem
+    need = BASE_BYTES + BYTES_PER_MESH_FACE * faces
+    avail = available_memory()
+    limit = avail if max_memory is None else min(float(max_memory), avail)
+    if need > limit:
+        why = (f"the --max-memory limit {format_bytes(limit)}" if max_memory is not None and limit < avail
+               else f"the available memory {format_bytes(limit)}")
+        raise MemoryLimitError(f"{source}: domain.path = {value!r}: the mesh has {faces} faces ({how}, not parsed), "
+                               f"needing ~{format_bytes(need)}, above {why}: simplify the mesh")
+
+
+def check_scenario_mesh(scenario: str | Path, max_memory: float | None) -> None:
+    """Before ``load_scenario`` (which parses a mesh to check the station): a scenario file whose mesh,
+    by its header, exceeds ``max_memory`` is refused. Anything else is left to ``load_scenario``."""
+    import tomllib
+
+    p = Path(scenario)
+    if p.suffix != ".toml" or not p.is_file():
+        return
+    try:
+        dom = tomllib.loads(p.read_text(encoding="utf-8")).get("domain", {})
+    except (OSError, ValueError):
+        return
+    if isinstance(dom, dict) and dom.get("kind") == "mesh" and isinstance(dom.get("path"), str) and dom["path"]:
+        mesh = Path(dom["path"])
+        check_mesh_file(mesh if mesh.is_absolute() else p.parent / mesh, max_memory, str(p), dom["path"])

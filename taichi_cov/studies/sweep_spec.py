@@ -113,7 +113,15 @@ def _seeds(src: str, value: Any) -> tuple[int, ...]:
         step = value.get("step", 1)
         if isinstance(step, bool) or not isinstance(step, int) or step == 0:
             raise ScenarioError(src, "seeds.step", step, "must be a non-zero integer")
-        seeds = list(range(start, stop, step))
+        span = range(start, stop, step)  # counted before it is expanded (issue 24: a billion seeds)
+        try:
+            count = len(span)
+        except OverflowError:  # more than sys.maxsize
+            count = MAX_RUNS + 1
+        if not 1 <= count <= MAX_RUNS:
+            raise ScenarioError(src, "seeds", value, f"must give between 1 and {MAX_RUNS} seeds (gives "
+                                f"{count if count <= MAX_RUNS else 'more'})")
+        seeds = list(span)
     elif isinstance(value, list):
         seeds = [_int_in(src, f"seeds[{k}]", s, 0) for k, s in enumerate(value)]
     else:
@@ -185,7 +193,8 @@ def _value_range(src: str, field: str, spec: dict) -> tuple:
         step = spec["step"]
         if number(src, f"{field}.step", step) == 0:
             raise ScenarioError(src, f"{field}.step", step, "must not be 0")
-        n = math.ceil((stop - start) / step - 1e-9)
+        ratio = (stop - start) / step
+        n = math.ceil(ratio - 1e-9) if math.isfinite(ratio) else MAX_RUNS + 1  # counted before it is expanded
         if not 1 <= n <= MAX_RUNS:
             raise ScenarioError(src, field, spec, f"gives {max(n, 0)} values; it must give between 1 and {MAX_RUNS} "
                                 "(stop must lie beyond start in the direction of step)")
