@@ -123,9 +123,11 @@ def _process_start(pid: int) -> float | None:
     """When process ``pid`` started (seconds since the epoch), or None if it does not run."""
     import psutil
 
+    if not isinstance(pid, int) or pid <= 0:
+        return None  # an impossible pid (issue 24: a lock holding pid -1 made a folder unclaimable)
     try:
         return psutil.Process(pid).create_time()
-    except (psutil.NoSuchProcess, psutil.ZombieProcess):
+    except (psutil.NoSuchProcess, psutil.ZombieProcess, ValueError, OverflowError):
         return None
     except psutil.Error:
         return -1.0  # exists but unreadable: treat as alive
@@ -197,10 +199,15 @@ class FolderLock:
             age = time.time() - self.path.stat().st_mtime
         except FileNotFoundError:
             return  # released meanwhile: try again
+        except (OSError, UnicodeDecodeError):  # unreadable (permissions, binary): no owner can be shown, stale
+            text, age = "", math.inf
         try:
             rec = json.loads(text)
             pid, host, started = int(rec["pid"]), str(rec["host"]), rec.get("started")
-        except (ValueError, KeyError, TypeError):
+            if pid <= 0:
+                age = math.inf  # never a live process: stale at once, like an unreadable lock
+                raise ValueError("impossible pid")
+        except (ValueError, KeyError, TypeError, AttributeError):
             if age < 10.0:  # another process is between creating and filling it
                 time.sleep(0.2)
                 raise ResultsFolderError(f"{self.folder}: is being claimed by another taichi-cov command "
@@ -279,9 +286,25 @@ def _plain_name(name: str) -> bool:
     return bool(name) and name not in (".", "..") and not any(c in name for c in "/\\\0")
 
 
+#: atomic_write_bytes's temp files: ``.<name>.<mkstemp characters>.tmp``; stale lock renames: ``<lock>.stale-<pid>``
+_TMP_NAME = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]+\.tmp$")
+_STALE_NAME = re.compile(r"^" + re.escape(LOCK_NAME) + r"\.stale-[0-9]+$")
+
+
+def written_by_us(name: str) -> bool:
+    """Whether ``name`` is one taichi-cov writes into a results folder (so a manifest entry may be deleted):
+    the known result files and GIFs (``animate --out``); never the lock or the manifest (issue 24)."""
+    if not _plain_name(name) or name in _OURS or name.startswith(LOCK_NAME):
+        return False
+    return name in KNOWN_NAMES or (name.endswith(".gif") and not name.startswith("."))
+
+
 def _ours_by_pattern(name: str) -> bool:
-    """Leftovers of our own writers: atomic-write temp files and stale lock renames."""
-    return (name.startswith(".") and name.endswith(".tmp")) or name.startswith(f"{LOCK_NAME}.stale-")
+    """Leftovers of our own writers: temp files of the names we write, and stale lock renames."""
+    m = _TMP_NAME.match(name)
+    if m:
+        return written_by_us(m.group("name")) or m.group("name") == MANIFEST_NAME
+    return bool(_STALE_NAME.match(name))
 
 
 def remove_previous_run(folder: str | Path, flag: str = "--force") -> list[Path]:
@@ -293,16 +316,14 @@ def remove_previous_run(folder: str | Path, flag: str = "--force") -> list[Path]
     folder = Path(folder)
     listed = read_manifest(folder)
     entries = [e for e in folder.iterdir() if e.name not in _OURS]
-    ours = set(KNOWN_NAMES) | set(listed or [])
+    ours = {n for n in set(KNOWN_NAMES) | set(listed or []) if written_by_us(n)}  # a manifest names only ours
     foreign = [e.name for e in entries if e.name not in ours and not _ours_by_pattern(e.name)]
     if listed is None and foreign:
         shown = ", ".join(sorted(foreign)[:5]) + (", ..." if len(foreign) > 5 else "")
         raise ResultsFolderError(f"{flag}: {folder} holds files taichi-cov did not write ({shown}) and no "
                                  f"{MANIFEST_NAME}; refusing to delete anything there: choose another --out")
     removed = []
-    for name in sorted(ours):
-        if not _plain_name(name):
-            continue  # a manifest never sends us outside the folder
+    for name in sorted(ours):  # written_by_us: plain names only, so a manifest never sends us outside the folder
         p = folder / name
         if p.is_symlink() or p.is_file():
             p.unlink()
