@@ -6,8 +6,10 @@ random but valid views of its role (:class:`~taichi_cov.control.LocalView` or
 :class:`~taichi_cov.control.TrackerView`: random poses, neighbours, targets), singly and through
 ``command_batch`` when it has one, and raises one :class:`PluginCheckError` listing every problem:
 a missing or wrong ``role``, a constructor that cannot be called as the contract says, settings it
-rejects, a command that raises, is not 4 finite numbers, mutates its view, or a ``command_batch``
-that disagrees with ``command`` (by more than 1e-9 relative to the row's largest entry).
+rejects, a command that raises (``SystemExit`` and any BaseException included), overruns the call
+time limit (each call runs in a daemon thread, joined with ``call_time_limit``), is not 4 finite
+numbers, mutates its view, or a ``command_batch`` that disagrees with ``command`` (by more than 1e-9
+relative to the row's largest entry).
 ``taichi-cov check-controller NAME`` runs the same from the command line.
 """
 from __future__ import annotations
@@ -26,13 +28,15 @@ from .scenario import AgentSpec
 
 BATCH_RTOL = 1e-9  #: command_batch must match command to this, relative to the row's largest |entry|
 N_VIEWS = 8
+CALL_TIME_LIMIT = 10.0  #: seconds each constructor / command / command_batch call may take (``--call-time-limit``)
 
 
 class PluginCheckError(PluginError):
-    """Every problem :func:`check_controller` found in one plug-in; ``problems`` lists them."""
+    """Every problem :func:`check_controller` found in one plug-in; ``problems`` lists them. ``hung``: a call
+    overran the time limit and still runs in a daemon thread (the CLI then ends with ``os._exit``)."""
 
-    def __init__(self, name: str, problems: list[str]) -> None:
-        self.name, self.problems = name, list(problems)
+    def __init__(self, name: str, problems: list[str], hung: bool = False) -> None:
+        self.name, self.problems, self.hung = name, list(problems), hung
         lines = "\n".join(f"  - {p}" for p in self.problems)
         super().__init__(f"controller {name!r} failed {len(self.problems)} check(s):\n{lines}")
 
@@ -136,6 +140,46 @@ class _Problems:
         return out
 
 
+class _CallFailed(Exception):
+    """A guarded plug-in call raised (anything, SystemExit included) or overran the time limit."""
+
+
+class _Caller:
+    """Plug-in calls in a daemon thread, joined with a time limit (issue 24): whatever the call raises,
+    BaseException included, comes back as :class:`_CallFailed`; a call that overruns is left running
+    (``hung``) and reported, and no further call is made."""
+
+    def __init__(self, limit: float | None) -> None:
+        self.limit, self.hung = limit, False
+
+    def __call__(self, fn, *args):
+        import threading
+
+        if self.hung:
+            raise _CallFailed("not called: an earlier call is still running")
+        box: dict[str, Any] = {}
+
+        def target() -> None:
+            try:
+                box["value"] = fn(*args)
+            except BaseException as exc:  # noqa: BLE001 - SystemExit, KeyboardInterrupt, custom BaseExceptions
+                box["error"] = exc
+
+        t = threading.Thread(target=target, name="taichi-cov-check-call", daemon=True)
+        t.start()
+        t.join(self.limit)
+        if t.is_alive():
+            self.hung = True
+            raise _CallFailed(f"did not return within the call time limit of {self.limit:g} s (still running; "
+                              "--call-time-limit sets the limit)")
+        if "error" in box:
+            exc = box["error"]
+            if isinstance(exc, PluginError):
+                raise _CallFailed(str(exc)) from exc
+            raise _CallFailed(f"raised {type(exc).__name__}: {exc}") from exc
+        return box.get("value")
+
+
 def _resolve(name_or_class) -> tuple[str, Any]:
     if isinstance(name_or_class, str):
         return name_or_class, load(name_or_class)
@@ -143,13 +187,19 @@ def _resolve(name_or_class) -> tuple[str, Any]:
 
 
 def check_controller(name_or_class, settings: Mapping[str, Any] | None = None, role: str | None = None,
-                     n_views: int = N_VIEWS, seed: int = 0) -> None:
+                     n_views: int = N_VIEWS, seed: int = 0, call_time_limit: float | None = CALL_TIME_LIMIT) -> None:
     """Check a controller plug-in; raise :class:`PluginCheckError` listing every problem, else return None.
 
     ``name_or_class``: an installed entry-point name or the class itself. ``settings``: the table a
     scenario's ``[settings.<name>]`` would hand it (None: none). ``role``: the role it must fill
-    (default: the one it declares).
+    (default: the one it declares). ``call_time_limit``: seconds each call of the plug-in (constructor,
+    ``command``, ``command_batch``, each in a daemon thread) may take; None: no limit. Whatever a call raises,
+    ``SystemExit`` and other BaseExceptions included, is a problem listed like any other.
     """
+    if call_time_limit is not None and not (isinstance(call_time_limit, (int, float)) and
+                                            math.isfinite(call_time_limit) and call_time_limit > 0):
+        raise ValueError(f"call_time_limit = {call_time_limit!r}: must be a finite number > 0 s (or None)")
+    call = _Caller(call_time_limit)
     if role is not None and role not in ROLES:
         raise ValueError(f"role = {role!r}: must be one of {', '.join(ROLES)}")
     if not (isinstance(n_views, int) and n_views >= 1):
@@ -173,52 +223,64 @@ def check_controller(name_or_class, settings: Mapping[str, Any] | None = None, r
 
     def build(spec):
         try:
-            return construct(cls, name, spec, table, source="<check_controller>")
-        except ScenarioError as exc:
-            problems.add("settings rejected", exc.allowed)
-        except PluginError as exc:
-            cause = exc.__cause__
-            problems.add("constructor", str(exc) if cause is None else f"raised {type(cause).__name__}: {cause}")
+            return call(construct, cls, name, spec, table, "<check_controller>")
+        except _CallFailed as failed:
+            exc = failed.__cause__
+            if isinstance(exc, ScenarioError):
+                problems.add("settings rejected", exc.allowed)
+            elif isinstance(exc, PluginError):
+                cause = exc.__cause__
+                problems.add("constructor", str(exc) if cause is None else f"raised {type(cause).__name__}: {cause}")
+            else:
+                problems.add("constructor", str(failed))
         return None
 
-    single, batched = build(specs[0]), build(specs[0])
+    single = build(specs[0])
+    batched = build(specs[0]) if single is not None else None
     if single is None or batched is None:
-        raise PluginCheckError(name, problems.lines())
+        raise PluginCheckError(name, problems.lines(), hung=call.hung)
     make = local_views if use == "local" else tracker_views
     views = make(specs[0], n_views, seed) + make(specs[1], max(1, n_views // 2), seed + 1)
     commands: list[np.ndarray | None] = []
     for k, view in enumerate(views):
         before = _arrays(view)
         try:
-            commands.append(checked_command(name, single.command(view)))
+            commands.append(checked_command(name, call(single.command, view)))
         except PluginError as exc:
             problems.add("command", str(exc), k)
             commands.append(None)
-        except Exception as exc:  # noqa: BLE001 - the plug-in's bug: report it with the others
-            problems.add("command", f"raised {type(exc).__name__}: {exc}", k)
+        except _CallFailed as exc:  # raised anything (BaseException too) or overran the time limit
+            problems.add("command", str(exc), k)
             commands.append(None)
+        if call.hung:
+            raise PluginCheckError(name, problems.lines(), hung=True)
         changed = _mutated(view, before)
         if changed:
             problems.add("command", f"changed its view ({', '.join(changed)}); views are read-only", k)
     if callable(getattr(batched, "command_batch", None)):
-        _check_batch(name, batched, views, commands, problems)
+        _check_batch(name, batched, views, commands, problems, call)
+        if call.hung:
+            raise PluginCheckError(name, problems.lines(), hung=True)
     elif hasattr(batched, "command_batch"):
         problems.add("command_batch", "the attribute exists but is not callable")
     if problems:
         raise PluginCheckError(name, problems.lines())
 
 
-def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problems) -> None:
+def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problems, call=None) -> None:
+    call = call or _Caller(CALL_TIME_LIMIT)
     for group in (views[:1], views):  # one agent, then all of them at once
         where = f"command_batch of {len(group)}"
         before = [_arrays(v) for v in group]
         try:
-            out = checked_commands(name, ctl.command_batch(list(group)), len(group))
+            out = checked_commands(name, call(ctl.command_batch, list(group)), len(group))
         except PluginError as exc:
             problems.add(where, str(exc))
             continue
-        except Exception as exc:  # noqa: BLE001
-            problems.add(where, f"raised {type(exc).__name__}: {exc}")
+        except _CallFailed as exc:  # raised anything (BaseException too) or overran the time limit
+            problems.add(where, str(exc))
+            if call.hung:
+                return
             continue
         for k, (v, b) in enumerate(zip(group, before)):
             changed = _mutated(v, b)

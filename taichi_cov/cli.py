@@ -10,7 +10,7 @@ import warnings
 from pathlib import Path
 
 from .arch import ARCHS
-from .errors import TaichiCovError
+from .errors import PluginBuildError, PluginFailure, TaichiCovError
 
 CHECKPOINT = "checkpoint.npz"
 OLD_CHECKPOINT = "checkpoint.pkl"  #: the pickle format of taichi-cov 0.1, refused (it can run code)
@@ -176,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: the one it declares)")
     ck.add_argument("--scenario", default=None,
                     help="take the plug-in's settings from this scenario's [settings.NAME] table")
+    ck.add_argument("--call-time-limit", type=_positive_float("--call-time-limit"), default=None, metavar="SECONDS",
+                    help="seconds each call of the plug-in may take (default 10; a call past it is a problem)")
 
     pl = sub.add_parser("plot", help="(re)draw the figures of a results folder")
     pl.add_argument("run_dir")
@@ -263,12 +265,19 @@ def _drive(sim, out: Path, args) -> int:
         except (OSError, ValueError, AttributeError):  # no usable stderr: the message is only a courtesy
             pass
 
+    def on_abandon(result, message: str) -> None:  # the watchdog thread, before it ends the process (exit 1)
+        result.save(out, force=True)
+        print(f"\ntaichi-cov: error: {message}\ntaichi-cov: partial results (complete: false) from the last "
+              f"consistent state, t = {result.summary.get('sim_seconds', 0):g} s, and its checkpoint are in {out}",
+              file=sys.stderr, flush=True)
+
     interrupted = False
     failure = None
     try:
         try:
             result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
-                             checkpoint_every=args.checkpoint_every, on_interrupt=on_interrupt)
+                             checkpoint_every=args.checkpoint_every, on_interrupt=on_interrupt,
+                             on_abandon=on_abandon)
         except KeyboardInterrupt:
             interrupted = True
             result = sim.result(complete=False)
@@ -521,10 +530,16 @@ def _cmd_check_controller(args) -> int:
         from .scenario import load_scenario
 
         settings = load_scenario(args.scenario).plugin_settings.get(args.name)
+    from .checker import CALL_TIME_LIMIT
+
+    limit = CALL_TIME_LIMIT if args.call_time_limit is None else args.call_time_limit
     try:
-        check_controller(args.name, settings=settings, role=args.role)
+        check_controller(args.name, settings=settings, role=args.role, call_time_limit=limit)
     except PluginCheckError as exc:
-        print(f"taichi-cov: {exc}", file=sys.stderr)
+        print(f"taichi-cov: {exc}", file=sys.stderr, flush=True)
+        if exc.hung:  # a plug-in call still runs in a daemon thread: end without waiting for it
+            sys.stdout.flush()
+            os._exit(1)
         return 1
     print(f"controller {args.name!r}: every check passed (construction, settings, command"
           f"{', command_batch' if _has_batch(args.name) else ''} on generated views)")
@@ -652,6 +667,11 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print("taichi-cov: interrupted", file=sys.stderr)
             return 130
+        except (PluginBuildError, PluginFailure) as exc:  # a plug-in's own failure, not the user's input: exit 1
+            if args.debug:
+                traceback.print_exc()
+            print(f"taichi-cov: error: {_one_line(exc)}", file=sys.stderr)
+            return 1
         except (TaichiCovError, OSError, ValueError) as exc:
             if args.debug:
                 traceback.print_exc()

@@ -30,6 +30,11 @@ class SettingsError(ValueError):
     """
 
 
+class PluginBuildError(PluginError):
+    """A controller plug-in's constructor raised (anything: ``SystemExit`` and other BaseExceptions too, but
+    Ctrl-C); a plug-in failure (the CLI's exit 1), not a user's input error."""
+
+
 class PluginFailure(PluginError):
     """A controller plug-in raised (``SystemExit`` included) while computing a command, or overran
     ``[controllers] call_time_limit``; names the plug-in, its role and the agents, the original chained."""

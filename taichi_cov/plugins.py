@@ -13,8 +13,9 @@ Construction (the contract the Protocols in :mod:`taichi_cov.control` state): on
 agent, ``cls(spec)`` when the scenario has no ``[settings.<name>]`` table and ``cls(spec, settings)``
 (the table as a dict) when it has one. A plug-in rejects its settings by raising
 :class:`~taichi_cov.errors.SettingsError` (reported as a scenario error on ``settings.<name>``);
-anything else its constructor raises is reported as that plug-in's error (a :class:`PluginError`
-naming it, the original exception chained: ``--debug`` shows its traceback).
+anything else its constructor raises, ``SystemExit`` and other BaseExceptions included (Ctrl-C
+excepted), is reported as that plug-in's failure (a :class:`~taichi_cov.errors.PluginBuildError`
+naming it, the original exception chained: ``--debug`` shows its traceback; the CLI exits 1).
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Mapping
 
-from .errors import PluginError, ScenarioError, SettingsError
+from .errors import PluginBuildError, PluginError, ScenarioError, SettingsError
 
 GROUP = "taichi_cov.controllers"
 ROLES = ("local", "tracker")
@@ -99,9 +100,11 @@ def construct(cls, name: str, spec, table: Mapping[str, Any] | None = None, sour
         return cls(*args)
     except SettingsError as exc:
         raise ScenarioError(source, f"settings.{name}", table, f"rejected by plug-in {name!r}: {exc}") from None
-    except Exception as exc:  # noqa: BLE001 - the plug-in's own bug: name it, keep its traceback chained
-        raise PluginError(f"controller {name!r} failed to build: {type(exc).__name__}: {exc} "
-                          "(an error in the plug-in's constructor; --debug shows its traceback)") from exc
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - the plug-in's own bug, SystemExit too: name it, chain it
+        raise PluginBuildError(f"controller {name!r} failed to build: {type(exc).__name__}: {exc} "
+                               "(an error in the plug-in's constructor; --debug shows its traceback)") from exc
 
 
 def build(name: str, role: str, spec, settings: dict | None = None, source: str = "<scenario>"):

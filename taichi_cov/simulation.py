@@ -62,9 +62,82 @@ class _CallTimeUp(BaseException):
     Exception: a plug-in's ``except Exception`` cannot swallow it); reported as a PluginTimeout."""
 
 
+#: seconds a plug-in call may run past ``call_time_limit``, or go on after a second Ctrl-C, before the
+#: watchdog ends the process (exit 1, partial results of the last checkpoint): issue 24
+WATCHDOG_GRACE = 2.0
+
+
+class _Watchdog:
+    """A daemon thread that stops a plug-in from outside its reach (issue 24).
+
+    SIGALRM (``call_time_limit``) and the second Ctrl-C raise inside the plug-in, which can catch
+    BaseException or cancel the timer. The watchdog reads only the wall clock: when one plug-in call
+    has run WATCHDOG_GRACE seconds past ``call_time_limit``, or is still running WATCHDOG_GRACE
+    seconds after a second Ctrl-C, it calls ``fire(message)`` (which writes the partial results of
+    the last consistent state) and ends the process with ``os._exit(1)``.
+    """
+
+    def __init__(self, sim: "Simulation", fire: Callable[[str], None]) -> None:
+        self.sim, self.fire = sim, fire
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="taichi-cov-watchdog", daemon=True)
+
+    def __enter__(self) -> "_Watchdog":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+
+    def _watch(self) -> None:
+        sim = self.sim
+        limit = sim.scenario.call_time_limit
+        while not self._done.wait(0.05):
+            started, forced, now = sim._call_started, sim._forced_at, _time.monotonic()
+            if started is None or self._done.is_set():
+                continue
+            what = sim._call_what or "a controller plug-in"
+            if limit is not None and now - started > limit + WATCHDOG_GRACE:
+                msg = (f"{what} did not return within controllers.call_time_limit = {limit:g} s (and "
+                       f"{WATCHDOG_GRACE:g} s more) at t = {sim.time:g} s: it ignores the time limit; stopped")
+            elif forced is not None and now - max(forced, started) > WATCHDOG_GRACE:
+                msg = f"{what} did not stop within {WATCHDOG_GRACE:g} s of the second Ctrl-C; stopped"
+            else:
+                continue
+            sim._abandoned = True
+            try:
+                self.fire(msg)
+            except BaseException as exc:  # noqa: BLE001 - the process ends either way; say what went wrong
+                _stderr(f"taichi-cov: error: {msg}; writing partial results failed: {type(exc).__name__}: {exc}")
+            finally:
+                import os
+                import sys
+
+                for stream in (sys.stdout, sys.stderr):
+                    try:
+                        stream.flush()
+                    except Exception:  # noqa: BLE001
+                        pass
+                os._exit(1)
+
+
+def _stderr(text: str) -> None:
+    import os
+    import sys
+
+    try:
+        os.write(sys.stderr.fileno(), (text + "\n").encode("utf-8", "replace"))
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
 
+    _call_started: float | None = None  # time.monotonic() when the running plug-in call began (watchdog)
+    _call_what: str | None = None  # "controller 'x' (local law of agent 2)": the running call, for messages
+    _forced_at: float | None = None  # time.monotonic() of the second Ctrl-C in run()
+    _abandoned = False  # the watchdog is writing the partial results: the main thread must not go on
     _alarm_on = False  # inside _call_time_limit with the SIGALRM handler installed
     _alarm_warned = False  # the limit is off here (not the main thread) and that was logged
     _in_call = False  # a plug-in call under the time limit is running
@@ -240,7 +313,8 @@ class Simulation:
 
     def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
             progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
-            checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None) -> RunResult:
+            checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None,
+            on_abandon: Callable[[RunResult, str], None] | None = None) -> RunResult:
         """Step until ``t_final`` (default: the scenario's) and return the result.
 
         With ``checkpoint_path``, the state is written atomically every ``checkpoint_every``
@@ -254,6 +328,11 @@ class Simulation:
         propagates: the state of the last checkpoint written by this call, else the state this call
         started from (which is then written to ``checkpoint_path`` if this call wrote none), so that
         partial results and the checkpoint on disk describe the same completed step.
+
+        A plug-in that escapes both (catches BaseException, cancels SIGALRM) is stopped by a watchdog
+        thread (:class:`_Watchdog`): it writes that last consistent state to ``checkpoint_path``, hands
+        ``on_abandon(partial result, message)`` the partial result (default: the message on stderr) and
+        ends the process with exit status 1 (``os._exit``: the plug-in keeps the main thread).
         """
         t_end = self.scenario.t_final if t_final is None else float(t_final)
         n_total = int(round((t_end - self.time) / self.dt))
@@ -265,6 +344,7 @@ class Simulation:
 
         def on_sigint(signum, frame) -> None:  # first: stop between steps; second: stop now
             if stop["now"] and not stop["defer"]:
+                self._forced_at = _time.monotonic()  # the watchdog ends a plug-in that swallows this
                 raise KeyboardInterrupt
             if stop["now"]:  # writing a checkpoint or putting the last one back: not to be torn itself
                 return
@@ -277,9 +357,29 @@ class Simulation:
         if main and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # one ignoring it (a worker) still does
             previous = signal.signal(signal.SIGINT, on_sigint)
         consistent, on_disk = None, False  # the last consistent state; whether checkpoint_path holds it
+        last = {"state": None, "on_disk": False}  # the same, for the watchdog thread
+
+        def abandon(message: str) -> None:  # in the watchdog thread; the main thread is inside a plug-in
+            st = last["state"]
+            if st is None:
+                _stderr(f"taichi-cov: error: {message}")
+                return
+            if checkpoint_path is not None and not last["on_disk"]:
+                from .checkpoint import write_checkpoint
+
+                write_checkpoint(checkpoint_path, st, self.scenario_digest)
+            result = self._result_from_state(st, message)
+            if on_abandon is not None:
+                on_abandon(result, message)
+            else:
+                _stderr(f"taichi-cov: error: {message}")
+
+        self._forced_at = None
+        watchdog = _Watchdog(self, abandon)
         try:
-            with self._call_time_limit():
+            with self._call_time_limit(), watchdog:
                 consistent = self.state_dict()
+                last["state"] = consistent
                 for _ in range(max(0, n_total)):
                     if stop["now"]:
                         if checkpoint_path is not None:
@@ -297,6 +397,7 @@ class Simulation:
                     if ck_steps is not None and self.steps % ck_steps == 0:
                         stop["defer"] = True  # a second Ctrl-C meanwhile stops right after it
                         consistent, on_disk = self._write_checkpoint(checkpoint_path), True
+                        last.update(state=consistent, on_disk=True)
                         stop["defer"] = False
                     if progress is not None and _time.perf_counter() - last >= progress_every:
                         progress(self)
@@ -554,9 +655,14 @@ class Simulation:
             if limit is not None:
                 self._in_call = True
                 signal.setitimer(signal.ITIMER_REAL, limit)
+            self._call_what = f"controller {name!r} ({_whose(role, agents)})"
+            self._call_started = _time.monotonic()  # the watchdog's clock (any thread, SIGALRM or not)
             try:
                 return fn(arg)
             finally:
+                self._call_started = None
+                while self._abandoned:  # the watchdog is writing the partial results and ends the process
+                    _time.sleep(1.0)
                 if limit is not None:
                     signal.setitimer(signal.ITIMER_REAL, 0)
                     self._in_call = False
@@ -896,7 +1002,7 @@ class Simulation:
             out[f"{role}_calls"] = calls
         if self.protocol is not None:
             out["tracker"] = sorted(set(self._tracker_names))
-        for plug in (*self.local_laws, *self.trackers):
+        for plug in () if self._abandoned else (*self.local_laws, *self.trackers):  # no call into a hung plug-in
             counters = getattr(plug, "counters", None)
             for key, val in (counters() if callable(counters) else {}).items():
                 out[key] = out.get(key, 0) + val
@@ -912,6 +1018,22 @@ class Simulation:
         if not b.feasible:
             out["unsafe"] = f"run with --allow-unsafe: {b.message}"
         return out
+
+    def _result_from_state(self, st: dict, error: str) -> RunResult:
+        """The partial result of state ``st`` (from :meth:`state_dict`) without touching the Taichi field: for
+        the watchdog thread while the main thread is stuck in a plug-in."""
+        for name in self._STATE:
+            setattr(self, name, st[name])
+        self.state.load(st["agents"])
+        self.team.load(st["team"])
+        if self.decay:
+            self.persistent = st["persistent"]
+        summary = self.summary()
+        summary["complete"] = False
+        summary["error"] = error
+        q = st.get("Q")
+        coverage = q if isinstance(q, np.ndarray) else self.coverage
+        return RunResult(self.scenario, summary, self.series, coverage, self.grid, self.snapshots, self._slice_j)
 
     def result(self, complete: bool = True) -> RunResult:
         if self.series.t[-1] < self.time - 1e-9:

@@ -68,9 +68,9 @@ def test_the_cli_names_the_plug_in_and_shows_its_traceback_under_debug(monkeypat
     sc.write_text('name = "buggy"\nprotocol = "local"\n[domain]\nkind = "cuboid"\nsize = [2.0, 2.0, 2.0]\n'
                   '[grid]\nspacing = 0.1\n[time]\nt_final = 1.0\n[controllers]\nlocal = "buggy"\n'
                   '[defaults]\nsensing_range = 0.6\nbody_radius = 0.2\n[[agents]]\nposition = [0.0, 0.0, 1.0]\n')
-    assert main(["run", str(sc), "--out", str(tmp_path / "a"), "--no-progress"]) == 2
+    assert main(["run", str(sc), "--out", str(tmp_path / "a"), "--no-progress"]) == 1  # a plug-in failure
     err = capsys.readouterr().err
     assert "controller 'buggy' failed to build: KeyError" in err and "Traceback" not in err
-    assert main(["--debug", "run", str(sc), "--out", str(tmp_path / "b"), "--no-progress"]) == 2
+    assert main(["--debug", "run", str(sc), "--out", str(tmp_path / "b"), "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" in err and "self.gains = (settings or {})[\"gain\"]" in err
