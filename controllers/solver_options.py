@@ -126,9 +126,11 @@ def _check_table(table: Mapping[str, Any], options: Any, where: str, solver: str
     if not isinstance(options, Mapping):
         raise SettingsError(f"{where} = {options!r}: must be a table of solver options")
     out = {}
-    for key in options:  # dangerous keys first, wherever they are
+    for key in options:
         if not isinstance(key, str):
             raise SettingsError(f"{where}: option name {key!r} is not a string")
+    first = [k for k in REFUSED if k in options]  # dangerous keys first, in REFUSED's order (jit before compiler)
+    for key in first + [k for k in options if k not in REFUSED]:
         bad = REFUSED.get(key) or _risky(key)
         if bad:
             raise SettingsError(f"{where}.{key}: refused ({bad}); solver options are data, never code, files "

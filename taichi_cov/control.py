@@ -221,12 +221,21 @@ class Tracker(Protocol):
     def command(self, view: TrackerView) -> np.ndarray: ...
 
 
+def _real(c):
+    """``c`` as a float64 array, or None when it is not real numbers (complex, structured, strings: never
+    silently cast, e.g. a complex command's imaginary part dropped; issue 24)."""
+    try:
+        raw = np.asarray(c)
+        if raw.dtype.kind not in "biufO" or raw.dtype.fields is not None:
+            return None
+        return np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
 def checked_command(name: str, c) -> np.ndarray:
     """A plug-in's ``command`` result as 4 finite float64 numbers, or a PluginError naming the plug-in."""
-    try:
-        arr = np.asarray(c, dtype=np.float64) if c is not None else None
-    except (TypeError, ValueError):
-        arr = None
+    arr = _real(c) if c is not None else None
     if arr is None or arr.shape != (4,) or not np.all(np.isfinite(arr)):
         raise PluginError(f"controller {name!r} returned {c!r}: expected 4 finite numbers (u, v, w, s)")
     return arr
@@ -234,10 +243,7 @@ def checked_command(name: str, c) -> np.ndarray:
 
 def checked_commands(name: str, c, m: int) -> np.ndarray:
     """A plug-in's ``command_batch`` result as an (m, 4) finite float64 array, or a PluginError."""
-    try:
-        arr = np.asarray(c, dtype=np.float64)
-    except (TypeError, ValueError):
-        arr = None
+    arr = _real(c)
     if arr is None or arr.shape != (m, 4):
         raise PluginError(f"controller {name!r} returned {c!r} from command_batch: expected a "
                           f"({m}, 4) array of (u, v, w, s)")
