@@ -363,6 +363,7 @@ def _cmd_resume(args) -> int:
     from .results import FolderLock
     from .scenario import load_scenario
 
+    _check_threads(args.threads)
     d = Path(args.run_dir)
     ck = d / CHECKPOINT
     if not ck.is_file() and (d / OLD_CHECKPOINT).is_file():
@@ -370,7 +371,6 @@ def _cmd_resume(args) -> int:
                              "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
     if not (d / "scenario.toml").is_file() or not ck.is_file():
         raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
-    _check_threads(args.threads)
     with FolderLock(d):
         check_scenario_mesh(d / "scenario.toml", args.max_memory)
         sc = load_scenario(d / "scenario.toml")
