@@ -7,6 +7,14 @@ Taichi 1.7 allows only a few dozen per process), through a short ``taichi-cov ru
 Checkpoint mutations (bit flips, truncation, inserted or overwritten bytes) go through
 ``taichi-cov resume``. The default suite runs a bounded sample; ``-m slow`` runs more than 1000
 cases of each and prints the counts.
+
+Issue 24 adds two: ``[settings.*]`` tables (plug-in settings, the MPC's CasADi ``solver_options`` drawn
+from the allow-list, the refused keys and the command payload) through ``plan``, and checkpoints
+crafted with the project's own encoder (a leaf of the decoded state replaced: non-finite, negative,
+of another type or shape, an allow-listed object smuggling the payload; the file's hashes are then
+valid) through ``resume``. Neither may run the payload's command (its marker file never appears);
+``plan`` gives 0 or 2, a crafted ``resume`` 0, 1 (a plug-in failed on the crafted state, partial
+results) or 2, always with a one-line message and never a traceback.
 """
 from __future__ import annotations
 
@@ -284,3 +292,182 @@ def test_many_damaged_checkpoints_are_refused_with_a_message(work, finished, dat
 def teardown_module(module) -> None:
     if COUNTS:
         print("\nfuzz outcomes: " + ", ".join(f"{k} = {v}" for k, v in sorted(COUNTS.items())))
+
+
+# ----------------------------------------------------------------------------- issue 24: settings and crafted checkpoints
+
+def _settings_keys() -> list[str]:
+    from controllers.solver_options import ALLOWED, REFUSED
+
+    keys = set(REFUSED)
+    for table in ALLOWED.values():
+        for k, v in table.items():
+            keys.add(k)
+            if isinstance(v, dict):
+                keys.update(v)
+    return sorted(keys) + ["expand", "x", "max_iter"]
+
+
+def _payload(root: Path) -> dict:
+    return {"jit": True, "compiler": "shell", "jit_options": {"compiler": f"touch {root / 'payload-ran'};"}}
+
+
+@st.composite
+def settings_tables(draw, root: Path) -> dict:
+    """A ``[settings]`` table: random plug-in settings, for the MPC random CasADi options (payload included)."""
+    keys = _settings_keys()
+    out = {}
+    for name in draw(st.lists(st.sampled_from(["mpc", "lyapunov_barrier", "paper", "gradient"]), min_size=1,
+                              max_size=2, unique=True)):
+        table = {}
+        if name == "mpc":
+            table["solver"] = draw(st.sampled_from(["osqp", "ipopt", "osqp", "qpoases", 3]))
+            opts: dict = {}
+            for _ in range(draw(st.integers(0, 4))):
+                key = draw(st.sampled_from(keys))
+                where = opts if draw(st.booleans()) else opts.setdefault(draw(st.sampled_from(["osqp", "ipopt"])), {})
+                if not isinstance(where, dict):
+                    continue
+                where[key] = draw(st.one_of(values, st.sampled_from(["yes", "no", "mumps", "ma27", "/tmp/x"])))
+            if draw(st.integers(0, 2)) == 0:
+                part = dict(list(_payload(root).items())[:draw(st.integers(1, 3))])
+                if draw(st.booleans()):
+                    opts.update(part)
+                else:
+                    opts.setdefault("ipopt" if table["solver"] == "ipopt" else "osqp", {})
+                    if isinstance(opts[list(opts)[-1]], dict):
+                        opts[list(opts)[-1]].update(part)
+            table["solver_options"] = opts
+            if draw(st.booleans()):
+                table["horizon"] = draw(st.sampled_from([1, 3, 0, -1, 2.5, "5"]))
+        for _ in range(draw(st.integers(0, 2))):
+            table[draw(st.sampled_from(["gain", "k", "horizon", "margin", "x"]))] = draw(values)
+        out[name] = table
+    return out
+
+
+def fuzz_settings(work, base_name: str, table: dict) -> None:
+    root, _ = work
+    d = Path(tempfile.mkdtemp(dir=root))
+    try:
+        data = tomllib.loads(tomli_w.dumps(BASES[base_name]))
+        data["settings"] = table
+        p = d / "scenario.toml"
+        try:
+            p.write_text(tomli_w.dumps(data))
+        except (TypeError, ValueError):
+            return
+        code, err = _call(["plan", str(p), "--t-final", "30"])
+        _check(code, err, "settings plan")
+        if code == 2:
+            assert len(err.strip().splitlines()) == 1, err
+        assert not (root / "payload-ran").exists(), table
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _leaves(tree, prefix=()):
+    out = [prefix] if prefix else []
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            out += _leaves(v, prefix + (k,))
+    elif isinstance(tree, (list, tuple)):
+        for k, v in enumerate(tree):
+            out += _leaves(v, prefix + (k,))
+    return out
+
+
+def _replaced(tree, path, value):
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if isinstance(tree, dict):
+        return {**tree, head: _replaced(tree[head], rest, value)}
+    items = list(tree)
+    items[head] = _replaced(items[head], rest, value)
+    return type(tree)(items) if isinstance(tree, tuple) else items
+
+
+def _smuggled(root: Path):
+    import dataclasses
+
+    from controllers.mpc import MPCSettings, _freeze
+
+    evil = object.__new__(MPCSettings)
+    for f in dataclasses.fields(MPCSettings):
+        object.__setattr__(evil, f.name, getattr(MPCSettings(), f.name))
+    object.__setattr__(evil, "solver_options", _freeze(_payload(root)))
+    return evil
+
+
+@st.composite
+def crafted_leaves(draw, root: Path):
+    import numpy as np
+
+    return draw(st.one_of(
+        values,
+        st.sampled_from([math.inf, -math.inf, math.nan, -1.0, -1e300, 1e300, 0, None, "", "x", True]),
+        st.sampled_from([np.array([math.inf]), np.full((2, 2), math.nan), -np.ones(3), np.zeros((0,)),
+                         np.zeros((3, 3, 3), dtype=np.float32), np.array([1, 2], dtype=np.uint8), np.array(True),
+                         np.float64(math.inf), np.int64(-5)]),
+        st.just(_smuggled(root)),
+        st.lists(st.floats(allow_nan=True), max_size=3),
+        st.dictionaries(st.sampled_from(["a", "q", "now", "settings"]), st.floats(), max_size=2),
+    ))
+
+
+def fuzz_crafted_checkpoint(work, finished, choose) -> None:
+    from taichi_cov.checkpoint import encode_checkpoint, read_checkpoint, scenario_digest
+    from taichi_cov.scenario import load_scenario
+
+    root, _ = work
+    d = Path(tempfile.mkdtemp(dir=root))
+    try:
+        run = d / "run"
+        shutil.copytree(finished, run)
+        digest = scenario_digest(load_scenario(run / "scenario.toml"))
+        state = read_checkpoint(run / CHECKPOINT, digest)
+        for _ in range(choose(st.integers(1, 2))):
+            path = choose(st.sampled_from(_leaves(state)))
+            state = _replaced(state, path, choose(crafted_leaves(root)))
+        try:
+            data = encode_checkpoint(state, digest)
+        except Exception:  # noqa: BLE001 - a value the encoder itself refuses: nothing to craft
+            COUNTS["crafted checkpoint: not encodable"] += 1
+            return
+        (run / CHECKPOINT).write_bytes(data)
+        code, err = _call(["resume", str(run), "--no-progress", "--no-plots"])
+        COUNTS[f"crafted checkpoint resume: exit {code}"] += 1
+        assert code in (0, 1, 2), (code, err)
+        assert "Traceback" not in err, err
+        if code:
+            assert "error:" in err, err
+        assert not (root / "payload-ran").exists()
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+@settings(_FAST, max_examples=60)
+@given(data=st.data())
+def test_mutated_settings_tables_exit_0_or_2_and_never_run_a_command(work, data):
+    fuzz_settings(work, data.draw(st.sampled_from(sorted(BASES))), data.draw(settings_tables(work[0])))
+
+
+@settings(_FAST, max_examples=40)
+@given(data=st.data())
+def test_checkpoints_crafted_with_our_encoder_are_refused_or_run_never_running_a_command(work, finished, data):
+    fuzz_crafted_checkpoint(work, finished, data.draw)
+
+
+@pytest.mark.slow
+@_SLOW
+@given(data=st.data())
+def test_many_mutated_settings_tables_never_run_a_command(work, data):
+    fuzz_settings(work, data.draw(st.sampled_from(sorted(BASES))), data.draw(settings_tables(work[0])))
+
+
+@pytest.mark.slow
+@_SLOW
+@given(data=st.data())
+def test_many_crafted_checkpoints_never_run_a_command(work, finished, data):
+    fuzz_crafted_checkpoint(work, finished, data.draw)
