@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .npz_headers import check_archive
 from .plots import _agent_colours, _agent_label, _domain_box, _fmt_m, outline_2d, plt
 from .results import RunData, atomic_write_bytes
 
@@ -117,6 +118,7 @@ def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, ma
     src = data.dir / "slices.npz"
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
+    check_archive(src)  # members real and of a size memory holds, from their headers
     with np.load(src, allow_pickle=False) as z:
         t, Q, mask = np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool)
         origin, spacing, y0 = np.asarray(z["origin"], float), np.asarray(z["spacing"], float), float(z["y"])

@@ -87,3 +87,24 @@ def load_checked_member(path: str | Path, name: str, shape: tuple[int, ...] | No
                              f"at most {max_bytes} allowed")
     with np.load(path, allow_pickle=False) as z:
         return z[name]
+
+
+def check_archive(path: str | Path, max_bytes: float | None = None) -> dict[str, MemberHeader]:
+    """Every member of the ``.npz`` at ``path`` real (no complex, structured, string or object arrays) and
+    all of them together at most ``max_bytes`` of data (default: half the available memory), from their
+    headers alone; raises :class:`NpzHeaderError` naming the file and the member (issue 24)."""
+    try:
+        headers = member_headers(path)
+        for name, h in headers.items():
+            check_real(h, name)
+    except NpzHeaderError as exc:
+        raise NpzHeaderError(f"{path}: {exc}") from None
+    if max_bytes is None:
+        import psutil
+
+        max_bytes = psutil.virtual_memory().available / 2
+    total = sum(h.nbytes for h in headers.values())
+    if total > max_bytes:
+        raise NpzHeaderError(f"{path}: its arrays would take {total} bytes (from their headers; not read), "
+                             f"above {int(max_bytes)} (half the available memory)")
+    return headers

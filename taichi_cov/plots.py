@@ -29,6 +29,7 @@ import numpy as np
 from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.patches import Patch
 
+from .npz_headers import check_archive
 from .automaton import MODE_NAMES
 from .results import RunData  # the one reader of a results folder
 
@@ -362,6 +363,7 @@ def cross_section_index(data: RunData) -> int:
     GIF show the same plane, named by its voxel centres' true y = origin + (j + 0.5) h."""
     src = data.dir / "slices.npz"
     if src.is_file():
+        check_archive(src)  # members real and of a size memory holds, from their headers
         with np.load(src, allow_pickle=False) as z:
             return int(z["j"])
     j = np.floor((0.0 - data.origin[1]) / data.spacing[1])

@@ -23,6 +23,7 @@ import numpy as np
 
 from geometry.grid import Grid
 
+from .npz_headers import check_archive
 from .automaton import MODE_NAMES
 from .errors import TaichiCovError
 
@@ -506,6 +507,7 @@ class RunData:
         self.name = self.summary.get("scenario", self.scenario.get("name", d.name))
         npz = d / "coverage.npz"
         if npz.is_file():
+            check_archive(npz)  # members real and of a size memory holds, from their headers
             with np.load(npz, allow_pickle=False) as z:
                 self.Q = np.asarray(z["Q"], dtype=float)
                 self.origin = np.asarray(z["origin"], dtype=float)
@@ -519,6 +521,7 @@ class RunData:
         src = self.dir / "slices.npz"
         if not src.is_file():
             raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
+        check_archive(src)  # members real and of a size memory holds, from their headers
         with np.load(src, allow_pickle=False) as z:
             return {"t": np.asarray(z["t"], float), "Q": np.asarray(z["Q"], float),
                     "mask": np.asarray(z["mask"], bool), "origin": np.asarray(z["origin"], float),

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .npz_headers import check_archive
 from .plots import MODE_COLOURS, MODE_LABELS, MODE_NAMES, RunData, cross_section_index, domain_outline
 
 MAX_VOXELS = 20_000  #: voxel markers per layer (evenly strided beyond that)
@@ -100,6 +101,7 @@ def view_figure(run_dir: str | Path):
     slices = None
     src = data.dir / "slices.npz"
     if src.is_file():
+        check_archive(src)  # members real and of a size memory holds, from their headers
         with np.load(src, allow_pickle=False) as z:
             slices = (np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool), float(z["y"]))
     times = slices[0] if slices is not None else data.t

@@ -130,3 +130,15 @@ def test_complex_or_structured_plug_in_commands_are_refused(bad):
         checked_command("law", bad)
     with pytest.raises(PluginError):
         checked_commands("law", [bad], 1)
+
+
+def test_a_results_folders_npz_is_checked_from_its_headers_before_figures_read_it(tmp_path, monkeypatch):
+    """``coverage.npz`` / ``slices.npz`` of a shared results folder: real members of a size memory holds."""
+    from taichi_cov.npz_headers import check_archive
+
+    _bomb(tmp_path / "slices.npz", (1024, 1024, 256))
+    with pytest.raises(NpzHeaderError, match=r"slices\.npz: its arrays would take 2147483648 bytes .*not read"):
+        check_archive(tmp_path / "slices.npz", max_bytes=2 ** 30)
+    np.savez(tmp_path / "coverage.npz", Q=np.zeros(3, dtype=complex), mask=np.ones(3, bool))
+    with pytest.raises(NpzHeaderError, match=r"coverage\.npz: member 'Q' has dtype complex128"):
+        check_archive(tmp_path / "coverage.npz")
