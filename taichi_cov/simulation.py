@@ -96,7 +96,8 @@ class _Watchdog:
             started, forced, now = sim._call_started, sim._forced_at, _time.monotonic()
             if started is None or self._done.is_set():
                 continue
-            what = sim._call_what or "a controller plug-in"
+            call = sim._call_what
+            what = f"controller {call[0]!r} ({_whose(call[1], call[2])})" if call else "a controller plug-in"
             if limit is not None and now - started > limit + WATCHDOG_GRACE:
                 msg = (f"{what} did not return within controllers.call_time_limit = {limit:g} s (and "
                        f"{WATCHDOG_GRACE:g} s more) at t = {sim.time:g} s: it ignores the time limit; stopped")
@@ -135,7 +136,7 @@ class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
 
     _call_started: float | None = None  # time.monotonic() when the running plug-in call began (watchdog)
-    _call_what: str | None = None  # "controller 'x' (local law of agent 2)": the running call, for messages
+    _call_what: tuple | None = None  # (name, role, agents) of the running call, for the watchdog's message
     _forced_at: float | None = None  # time.monotonic() of the second Ctrl-C in run()
     _abandoned = False  # the watchdog is writing the partial results: the main thread must not go on
     _alarm_on = False  # inside _call_time_limit with the SIGALRM handler installed
@@ -655,7 +656,7 @@ class Simulation:
             if limit is not None:
                 self._in_call = True
                 signal.setitimer(signal.ITIMER_REAL, limit)
-            self._call_what = f"controller {name!r} ({_whose(role, agents)})"
+            self._call_what = (name, role, agents)  # formatted only if the watchdog needs it
             self._call_started = _time.monotonic()  # the watchdog's clock (any thread, SIGALRM or not)
             try:
                 return fn(arg)
