@@ -225,10 +225,10 @@ def _real(c):
     """``c`` as a float64 array, or None when it is not real numbers (complex, structured, strings: never
     silently cast, e.g. a complex command's imaginary part dropped; issue 24)."""
     try:
-        raw = np.asarray(c)
+        raw = c if isinstance(c, np.ndarray) else np.asarray(c)
         if raw.dtype.kind not in "biufO" or raw.dtype.fields is not None:
             return None
-        return np.asarray(raw, dtype=np.float64)
+        return raw.astype(np.float64, copy=False)
     except (TypeError, ValueError, OverflowError):
         return None
 
