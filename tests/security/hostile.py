@@ -1,8 +1,8 @@
 """Shared pieces of the security tests (issue 24): a hostile plug-in, the CasADi command payload, small scenarios.
 
-``hostile_env``: an environment for ``taichi-cov`` subprocesses that sees this worktree and the plug-in
-``test_hostile`` (a ``*.dist-info`` with an entry point on PYTHONPATH; this test process sees it too).
-Its ``[settings.test_hostile]`` say what it does after ``after`` calls: ``swallow`` (sleeps in a loop
+``hostile_env`` (conftest.py): an environment for ``taichi-cov`` subprocesses that sees this worktree and
+the plug-in ``test_hostile`` (a ``*.dist-info`` with an entry point on PYTHONPATH; this test process sees it
+too). Its ``[settings.test_hostile]`` say what it does after ``after`` calls: ``swallow`` (sleeps in a loop
 that catches every BaseException: the time limit's SIGALRM and Ctrl-C's KeyboardInterrupt too),
 ``cancel_alarm`` (switches the SIGALRM timer off, then sleeps), ``exit`` (``sys.exit(0)``), ``exit_msg``
 (``SystemExit("bye")``), ``custom`` (a custom BaseException), ``ctor_exit`` (``sys.exit(3)`` in the
@@ -10,12 +10,8 @@ constructor); first it writes ``marker``.
 """
 from __future__ import annotations
 
-import os
 import sys
-import textwrap
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
