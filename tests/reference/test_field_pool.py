@@ -1,16 +1,14 @@
-"""The pool of coverage fields: reuse within one Taichi program, empty after a re-init, the layout guard."""
+"""The pool of coverage fields: reuse within one Taichi program, empty after a re-init, bounded idle memory."""
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from geometry.grid import Grid
 from taichi_cov import kernels as K
 from taichi_cov.arch import init_taichi
-from taichi_cov.errors import SimulationError
 
 C_STAR = 10.0
 
@@ -43,12 +41,15 @@ def test_the_pool_keeps_at_most_per_layout_idle_fields_and_frees_the_rest(arch):
     assert pool.idle() == 1 and not a.closed and b.closed
 
 
-def test_more_layouts_than_the_guard_allows_is_a_clear_error_before_building(arch):
-    pool = K.FieldPool(max_layouts=1)
-    pool.acquire(_grid(8), C_STAR, 2, max_range=1.0)
-    with pytest.raises(SimulationError, match="1 coverage fields of distinct layouts.*new process"):
-        pool.acquire(_grid(12), C_STAR, 2, max_range=1.0)
-    assert pool.fields_made == 1
+def test_the_pool_frees_the_longest_idle_fields_past_max_idle_and_never_refuses_a_layout(arch):
+    pool = K.FieldPool(max_idle=2)
+    fields = [pool.acquire(_grid(n), C_STAR, 2, max_range=1.0) for n in (8, 9, 10)]  # three layouts
+    assert pool.fields_made == 3
+    for f in fields:
+        pool.release(f)
+    assert pool.idle() == 2 and fields[0].closed and not fields[1].closed and not fields[2].closed
+    assert pool.acquire(_grid(9), C_STAR, 2, max_range=1.0) is fields[1]  # still cached: no new compile
+    assert pool.acquire(_grid(8), C_STAR, 2, max_range=1.0) is not fields[0] and pool.fields_made == 4
 
 
 def test_a_field_of_another_pool_or_a_closed_field_is_not_taken(arch):
@@ -71,7 +72,7 @@ from geometry.grid import Grid
 C_STAR = 10.0
 arch = {arch!r}
 init_taichi(arch)
-pool = K.FieldPool(max_layouts=1)
+pool = K.FieldPool()
 grid = Grid(np.zeros(3), [0.5] * 3, np.ones((8, 8, 4), bool))
 old = pool.acquire(grid, C_STAR, 2, max_range=1.0)
 pool.release(old)
@@ -80,7 +81,7 @@ assert pool.idle() == 1 and K.FIELD_POOL.idle() == 1
 ti.reset()
 assert init_taichi(arch) == arch  # a new Taichi program
 assert pool.idle() == 0 and pool.fields_made == 0 and K.FIELD_POOL.idle() == 0
-new = pool.acquire(grid, C_STAR, 2, max_range=1.0)  # the guard's count restarted too
+new = pool.acquire(grid, C_STAR, 2, max_range=1.0)  # its count restarted too
 assert new is not old
 pool.release(old)  # a field of the finished program is never handed out again
 assert pool.idle() == 0
@@ -92,8 +93,8 @@ print("ok")
 
 
 def test_a_reinitialised_taichi_runtime_starts_with_an_empty_pool(arch):
-    """In a child process: re-initialising Taichi here would let this worker build more sparse fields
-    than Taichi 1.7 survives (its per-SNode tables are process-wide)."""
+    """In a child process: re-initialising Taichi here would free every field the other tests of this
+    worker hold."""
     root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
     run = subprocess.run([sys.executable, "-c", _REINIT.format(arch=arch)], cwd=root, env=env,

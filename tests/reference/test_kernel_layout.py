@@ -10,17 +10,24 @@ from taichi_cov import kernels as K
 from test_kernel_matches_reference import C_STAR, _setup
 
 
-def _fake_grid(shape):
+def _fake_grid(shape, inside=False):
     # a zero-stride mask: a grid of any shape without allocating it
-    return Grid(np.zeros(3), [1.0] * 3, np.broadcast_to(np.zeros(1, bool), shape))
+    return Grid(np.zeros(3), [1.0] * 3, np.broadcast_to(np.full(1, inside), shape))
 
 
-def test_grid_past_taichis_32_bit_index_limit_is_refused_with_the_limit_named():
-    with pytest.raises(ValueError, match=r"2\^31"):
-        K.CoverageField(_fake_grid((1300, 1300, 1300)), C_STAR, 1, max_range=1.0)
-    with pytest.raises(ValueError, match="32-bit"):
-        K.check_index_limit((4, 4, 2 ** 31))
-    K.check_index_limit((1024, 1024, 2044))  # 2.14e9 cells: just under the limit, accepted
+def test_a_box_or_domain_past_taichis_32_bit_index_range_is_refused_with_the_limit_named(monkeypatch):
+    # the block table (one entry per 4³ box block) past 2^31 entries: refused before anything is allocated
+    with pytest.raises(ValueError, match=r"2\^31.*block table.*coarser grid.spacing"):
+        K.check_index_limit((5200, 5200, 5200))
+    K.check_index_limit((5160, 5160, 5160))  # 2.15e9 box voxels in 2.147e9 / 64 blocks: accepted now
+    # a domain whose payload (its blocks' voxels) passes the limit: refused before any Taichi field exists
+    # (the limit lowered to 2^12 entries here: a real case needs a 2.2e9-voxel mask)
+    from taichi_cov.kernels import layout
+
+    monkeypatch.setattr(layout, "INDEX_LIMIT", 2 ** 12)
+    with pytest.raises(ValueError, match=r"64 blocks.*4.1e\+03 stored voxels.*entries per field.*coarser grid.spacing"):
+        K.CoverageField(_fake_grid((16, 16, 16), inside=True), C_STAR, 1, max_range=1.0)
+    assert K.BlockLayout(np.ones((16, 16, 12), bool)).payload_size == 3072  # 48 blocks: under the limit
 
 
 def test_waves_update_gives_bitwise_the_serial_result(arch, rng):
@@ -110,18 +117,47 @@ def test_footprint_step_rejects_malformed_input_naming_it(arch, rng, what):
     K.release_field(field)  # the next case reuses it (Taichi 1.7 allows a few dozen fields per process)
 
 
-def test_storage_is_q_only_and_rejects_bad_input(arch, rng):
+def test_storage_is_the_domain_blocks_payload_and_rejects_bad_input(arch, rng):
     grid, field, Q0, p = _setup(rng, "f32")
-    assert field.memory_bytes() == np.count_nonzero(field._active_blocks()) * K.BLOCK ** 3 * 4
+    lay = K.BlockLayout(grid.mask)
+    # every block holding a domain voxel, and no other, is stored: 4 B per stored voxel at f32
+    B = K.BLOCK
+    want = {tuple(ijk // B) for ijk in np.argwhere(grid.mask)}
+    assert {tuple(c) for c in lay.coords} == want and lay.n_blocks == len(want)
+    assert np.array_equal(lay.table[tuple(lay.coords.T)], np.arange(lay.n_blocks))
+    assert np.count_nonzero(lay.table >= 0) == lay.n_blocks and lay.n_domain == grid.n_domain
+    assert field.memory_bytes() == lay.n_blocks * B ** 3 * 4 + 4 * lay.table.size + 12 * lay.n_blocks
+    assert field.memory_bytes() < 8 * grid.n_domain < 4 * grid.mask.size  # follows the domain, not the box
     fresh = K.CoverageField(grid, C_STAR, 3, max_range=1.0)
     q = fresh.to_numpy()
     assert np.all(q == 0) and not np.any(np.signbit(q))
     assert fresh.totals()[2] == grid.n_domain
+    fresh.close()
     with pytest.raises(ValueError, match=">= 0"):
         field.load(-Q0 - 1.0)
     p["sensing_range"][0] = 1.5
     with pytest.raises(ValueError, match="max_range"):
         field.footprint_step(p, np.ones(3, bool), np.zeros((3, 3), bool), 0.1)
+    K.release_field(field)
+
+
+def test_block_form_dense_form_and_planes_agree(arch, rng):
+    grid, field, Q0, p = _setup(rng, "f64")
+    field.footprint_step(p, np.ones(3, bool), ~np.eye(3, dtype=bool), dt=0.5)
+    dense = field.to_numpy()
+    coords, blocks = field.blocks()
+    lay = field.layout
+    assert np.array_equal(coords, lay.coords) and blocks.shape == (lay.n_blocks, K.BLOCK ** 3)
+    assert np.array_equal(lay.to_dense(blocks), dense) and np.array_equal(lay.to_blocks(dense), blocks)
+    for j in (0, grid.shape[1] // 2, grid.shape[1] - 1):
+        assert np.array_equal(field.plane(j), dense[:, j, :])
+    with pytest.raises(ValueError, match="plane j"):
+        field.plane(grid.shape[1])
+    other = K.acquire_field(grid, C_STAR, 3, max_range=1.0, dtype="f64", chunk=64)
+    other.load_blocks(blocks, now=field.now)
+    assert np.array_equal(other.to_numpy(), dense)
+    for f in (field, other):
+        K.release_field(f)
 
 
 def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arch):

@@ -167,19 +167,33 @@ def test_footprint_box_contains_every_sensed_voxel(rng):
         assert dims[0].prod() < full  # tighter than the sphere's cube
 
 
-@pytest.mark.slow
-def test_as_many_fields_as_the_guard_allows_in_one_process_do_not_corrupt_memory(arch):
-    """Regression: struct-for kernels over pointer SNodes corrupted the heap after ~90 fields (Taichi 1.7).
-
-    Taichi 1.7 still crashes somewhere past ~45-100 sparse fields per process even when each is
-    closed (130 segfaulted), which is why ``acquire_field`` refuses more than
-    ``MAX_LAYOUTS_PER_PROCESS`` layouts (README deviation 19): this pins that bound, not more.
-    """
-    grid = Grid(np.zeros(3), [0.5] * 3, np.ones((12, 12, 8), bool))
-    for k in range(K.MAX_LAYOUTS_PER_PROCESS):
-        f = K.CoverageField(grid, C_STAR, 2, max_range=2.0)
-        q = np.full(grid.shape, float(k % 7))
-        f.load(q)
-        assert np.array_equal(f.to_numpy(), q)
-        assert f.totals()[2] == grid.n_domain
+def _many_layouts(count: int) -> None:
+    """Build, step, check and free ``count`` fields of distinct layouts (grid shape and mask) in this process."""
+    p = np.zeros(1, dtype=K.AGENT_DTYPE)
+    p["position"], p["yaw"], p["pitch"] = [0.0, 0.0, 1.0], 0.3, 0.2
+    p["sensing_range"], p["half_angle"], p["mu"], p["shell_inner"], p["shell_outer"] = 1.5, 1.0, 50.0, -1.0, 10.0
+    for k in range(count):
+        shape = (8 + k % 7, 8 + (k // 7) % 6, 6 + (k // 42) % 5)
+        mask = np.ones(shape, bool)
+        mask[: 1 + k % 3, : 1 + k % 2, :] = False
+        grid = Grid(np.array([-2.0, -2.0, 0.0]), [0.5] * 3, mask)
+        f = K.CoverageField(grid, C_STAR, 1, max_range=1.5)
+        out = f.footprint_step(p, np.ones(1, bool), np.zeros((1, 1), bool), dt=0.5)
+        assert out["n_footprint"][0] == out["delta_sensed"][0] > 0  # every footprint voxel read and written once
+        if k % 8 == 0:  # (reading Q back compiles two more kernels per layout)
+            q = f.to_numpy()
+            assert np.count_nonzero(q) == out["n_footprint"][0] and np.all(q[~mask] == 0)
+            assert f.totals()[2] == grid.n_domain
         f.close()
+
+
+def test_more_layouts_than_pointer_fields_survived_build_step_and_free_in_one_process(arch):
+    """48 layouts, ~1300 SNodes: past the 40 layouts pointer-SNode fields were allowed (Taichi 1.7 corrupted
+    its heap at ~50: README deviation 19). About 1 s per layout, most of it compiling the step kernel."""
+    _many_layouts(48)
+
+
+@pytest.mark.slow
+def test_two_hundred_layouts_in_one_process_build_step_and_free(arch):
+    """200 layouts: 3-10 minutes on a 2-core machine (each layout compiles its own step kernel)."""
+    _many_layouts(200)

@@ -1,10 +1,9 @@
-"""All Taichi code: the sparse coverage field Q and the one-launch-per-step footprint kernel.
+"""The coverage field Q and its one-launch-per-step footprint kernel.
 
-Layout: a pointer SNode over dense 4³ leaf blocks holding Q; only blocks that touch the domain
-are activated, so memory follows the domain's volume (4 B per stored voxel at f32, plus the
-pointer table). There is no separate domain mask: a domain voxel stores −Q with the sign bit
-set (Q ≥ 0, so Q = 0 is stored as −0.0), while voxels outside the domain, in active or inactive
-blocks, read as +0.0. "Inside the domain" is the sign bit of the stored word.
+:class:`CoverageField` stores Q in the static block layout of :mod:`.block_field` (block table,
+dense per-block payload; "inside the domain" is the sign bit of the stored word), reads and
+writes it through :mod:`.host_io` and sums over it in :mod:`.full_pass`; this module holds the
+footprint kernel's stages.
 
 Each step is one kernel launch for all agents, with a single parallel loop (on this CPU every
 parallel loop costs tens of µs of thread-pool wake-up, more than the work of a small one):
@@ -17,7 +16,7 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
    derivatives and the augmented weight are evaluated, and Q is read only where S_i > 0.
    Each chunk reduces ê_i and the a_ik integrands into its own partial sums (no atomics, so the
    result does not depend on thread scheduling) and keeps a compact list of its footprint voxels
-   (index, S_i dt);
+   (payload index, S_i dt);
 2. Q += S_i dt over those lists, chunk by chunk in agent order (serial on the CPU; on a GPU in
    "waves" of agents whose boxes are pairwise disjoint, an agent always in a later wave than
    every lower-numbered agent whose box overlaps its own, so every voxel sees its additions in
@@ -40,79 +39,19 @@ bitwise reproducible for the same inputs and the same ``rows_per_chunk``.
 
 
 import math
-import weakref
-from collections import namedtuple
 
 import numpy as np
 import taichi as ti
 
 from geometry.grid import Grid
 
-from .errors import SimulationError
+from .block_field import BlockStorage
+from .full_pass import FullPass
+from .host_io import HostIO
+from .layout import INDEX_LIMIT, BlockLayout
+from .records import (_AG, _AGI, _CH, _CNT, _NBR, _PART, AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS,
+                      _F8, _columns)
 
-_F8 = np.float64
-#: one agent's input to the footprint step (all float64; angles in rad, lengths in m)
-AGENT_DTYPE = np.dtype([
-    ("position", _F8, (3,)),  # x, y, z
-    ("yaw", _F8), ("pitch", _F8),  # Ψ, Θ
-    ("sensing_range", _F8), ("half_angle", _F8), ("mu", _F8),  # R, α, μ (eq. 3)
-    ("body_radius", _F8),  # r_i (eq. 24)
-    ("shell_inner", _F8), ("shell_outer", _F8),  # the shell ρ ∈ (inner, outer] the augmented map keeps
-])
-#: one agent's output of the footprint step: voxel sums at Q(t) (multiply by the voxel volume for
-#: integrals), a_position/a_yaw/a_pitch in the world frame as README's deviation 2 describes, and the
-#: exact change of E (unscaled), of the covered count (Q ≥ C*) and of the sensed count (Q > 0) that
-#: the step's Q update made
-FOOTPRINT_DTYPE = np.dtype([
-    ("e_hat", _F8), ("e_hat_aug", _F8),  # ê_i (eq. 12) on Q and on the augmented map Q̂_i
-    ("a0", _F8), ("a_position", _F8, (3,)), ("a_yaw", _F8), ("a_pitch", _F8),  # eq. 16–21 integrands
-    ("n_footprint", _F8),  # voxels with S_i > 0
-    ("delta_E", _F8), ("delta_covered", _F8), ("delta_sensed", _F8),
-])
-
-
-def _columns(dtype: np.dtype, start: int = 0) -> tuple:
-    """The first float64 column of each field of ``dtype`` in a row of float64 words from ``start``
-    (a named tuple: a compile-time constant inside a kernel)."""
-    for name in dtype.names:
-        if dtype.fields[name][0].base != np.float64:
-            raise TypeError(f"{name} is not float64")
-    cols = namedtuple("Columns", dtype.names)
-    return cols(*(start + dtype.fields[name][1] // 8 for name in dtype.names))
-
-
-AGENT_WORDS = AGENT_DTYPE.itemsize // 8
-FOOTPRINT_WORDS = FOOTPRINT_DTYPE.itemsize // 8
-#: columns of a chunk's partial sums (``CoverageField.partial``): one FOOTPRINT_DTYPE record per chunk
-_PART = _columns(FOOTPRINT_DTYPE)
-
-
-def _table(**widths: int) -> tuple:
-    """Named first columns of a flat table whose rows hold these fields, of these widths, in this
-    order, and the row width as ``width`` (a named tuple: a compile-time constant in a kernel)."""
-    starts = np.cumsum([0, *widths.values()]).tolist()
-    return namedtuple("Table", (*widths, "width"))(*starts)
-
-
-# The kernel's own tables are flat 2-D fields with these named columns rather than Taichi struct
-# fields: every scalar member of a struct field is a place SNode of its own, and Taichi 1.7 corrupts
-# its heap after a process-wide number of SNodes (struct tables cut the fields one process could
-# build from 49 to 30, below MAX_LAYOUTS_PER_PROCESS; these tables allow 65: README deviation 19).
-#: per-agent constants of one step, written by the prologue (``CoverageField.ag``, float64)
-_AG = _table(x=3, hx=3, dyaw_xy=2, dpitch=3,  # position, x̂_B, ∂x̂_B/∂Ψ (its z is 0), ∂x̂_B/∂Θ
-             cos_test=1, cos_test_sq=1,  # ct = cos α − COS_SLACK and ct·|ct| (the cone tests)
-             alpha=1, mu=1, R=1, inner=1, outer=1)
-#: per-agent integers of one step (``CoverageField.agi``): footprint box, its chunks, neighbours, wave
-_AGI = _table(lo=3, dim=3, first=1, n_chunks=1, n_neighbours=1, wave=1)
-#: one entry of an agent's neighbour table (``CoverageField.nbt``): a ball its augmented map excludes
-_NBR = _table(centre=3, radius=1)  # radius R_a + r_a + r_b (eq. 24)
-#: one chunk (``CoverageField.chunks``): ``rows_per_chunk`` z-rows of plane i of one agent's box
-_CH = _table(agent=1, i=1, j0=1, count=1)  # count: its footprint voxels
-#: the step's counters (``CoverageField.counts``): chunks, CPU tasks and work items of the chunk loop
-_CNT = _table(chunks=1, tasks=1, items=1)
-
-BLOCK = 4  # 8³ leaf blocks trip a Taichi 1.7 CPU struct-for bug (2 cells per block skipped)
-INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
 #: footprint boxes are widened by this fraction of R so rounding never drops a voxel with S > 0
 BOX_SLACK = 1e-9
 #: iterations per task of a Taichi 1.7 CPU range-for (its adaptive block size is never below 512)
@@ -126,12 +65,9 @@ PARALLEL_MIN_VOXELS = 60_000
 COS_SLACK = 1e-6
 #: sin² φ below which the angular derivatives are zero (the reference's SIN_PHI_EPS, squared)
 SIN2_EPS = 1e-18
-#: bins of the age-of-information histogram of a full pass over [0, now]: its 95th percentile is the upper
-#: edge of a bin, at most now / AGE_BINS above the exact value
-AGE_BINS = 4096
 
 
-class _HostIO:
+class _StepIO:
     """What :meth:`CoverageField.footprint_step` reads every call, on a plain object: every attribute
     read of a ``@ti.data_oriented`` object runs Taichi's Python ``__getattribute__`` (~0.3 µs)."""
 
@@ -146,28 +82,17 @@ class _HostIO:
         self.now = 0.0  # the time Q is at: readers of a decaying field see Q decayed to it
 
 
-def check_index_limit(shape) -> None:
-    """Refuse a grid whose padded field would exceed Taichi's 32-bit index limit (2^31 cells)."""
-    nblocks = tuple(-(-int(n) // BLOCK) for n in shape)
-    cells = math.prod(n * BLOCK for n in nblocks)
-    if cells >= INDEX_LIMIT:
-        raise ValueError(
-            f"grid of {tuple(int(n) for n in shape)} voxels ({cells:.3g} cells padded to {BLOCK}³ blocks) exceeds "
-            f"Taichi's 32-bit field index limit of 2^31 = {INDEX_LIMIT:.3g} cells per field; "
-            "use a coarser grid.spacing or a smaller domain")
-
-
 @ti.data_oriented
-class CoverageField:
-    """Q(t, p̃) (eq. 6–7) on a sparse Taichi field, with the footprint kernel for ``n_agents``.
+class CoverageField(BlockStorage, HostIO, FullPass):
+    """Q(t, p̃) (eq. 6–7) on a block-sparse Taichi field, with the footprint kernel for ``n_agents``.
 
     ``chunk`` is the target number of box voxels per parallel work item (rounded to whole
     z-rows); ``update`` is ``"serial"`` or ``"waves"`` for step 2 (default: serial on the CPU).
 
     Information decay (dQ/dt = Σ S_i − δ Q): ``decay_rate`` δ [1/s], or ``decay_map`` (a per-voxel
     rate on the grid's shape; then ``decay_rate`` is ignored). Decay is lazy and exact for the
-    exponential: each voxel keeps its Q and the time ``tq`` it was last updated (a second field in the
-    same leaf blocks), every reader sees Q(tq)·e^{−δ (now − tq)}, and the update stage writes Q(t + dt) =
+    exponential: each voxel keeps its Q and the time ``tq`` it was last updated (a second payload in the
+    same order), every reader sees Q(tq)·e^{−δ (now − tq)}, and the update stage writes Q(t + dt) =
     Q(t)·e^{−δ dt} + S dt and tq = t + dt only where agents sense, so a step costs what a step without
     decay costs. Without decay none of this is compiled (``ti.static``): the kernel is the same code.
     """
@@ -176,7 +101,7 @@ class CoverageField:
                  dtype: str = "f32", shell_scale: "np.ndarray | None" = None, chunk: int = 256,
                  update: "str | None" = None, c1_normalised: bool = False, decay_rate: float = 0.0,
                  decay_map: "np.ndarray | None" = None) -> None:
-        check_index_limit(grid.shape)
+        layout = BlockLayout(grid.mask)  # refuses a box or a domain past the 32-bit index range
         self.decay_rate = float(decay_rate)
         if not 0.0 <= self.decay_rate < math.inf:
             raise ValueError(f"decay_rate = {decay_rate}: must be finite and >= 0 1/s")
@@ -227,8 +152,6 @@ class CoverageField:
         if self.max_chunks * self.chunk >= INDEX_LIMIT:
             raise ValueError(f"footprint scratch of {self.max_chunks * self.chunk:.3g} voxels exceeds Taichi's 2^31 "
                              "index limit: fewer agents, a shorter sensing range or a coarser grid")
-        nblocks = tuple(-(-n // BLOCK) for n in self.shape)
-        self.nblocks = nblocks
         n = max(self.n_agents, 1)
         # every field of this object lives in one SNode tree that close() frees: Taichi 1.7 allows
         # a few hundred trees per process, and a test session builds many simulations
@@ -244,15 +167,7 @@ class CoverageField:
                 fb.place(f)
             return f
 
-        self.q = ti.field(self.real)
-        leaves = [self.q]
-        if self.decay:  # per voxel: the time of its last update (and its own rate), in Q's leaf blocks
-            self.tq = ti.field(ti.f64)
-            leaves.append(self.tq)
-            if self.use_rate_map:
-                self.rate = ti.field(ti.f64)
-                leaves.append(self.rate)
-        fb.pointer(ti.ijk, nblocks).dense(ti.ijk, BLOCK).place(*leaves)
+        self._place_storage(fb, layout)
         self.ag = dense(ti.f64, (n, _AG.width))
         self.agi = dense(ti.i32, (n, _AGI.width))
         self.nbt = dense(ti.f64, (n, n, _NBR.width))
@@ -261,9 +176,7 @@ class CoverageField:
         self.partial = dense(ti.f64, (self.max_chunks, FOOTPRINT_WORDS))  # columns _PART
         self.cidx = dense(ti.i32, self.max_chunks * self.chunk)
         self.cs = dense(self.real, self.max_chunks * self.chunk)
-        if self.decay:  # the full pass's age-of-information histogram and maximum
-            self.age_hist = dense(ti.i32, AGE_BINS)
-            self.age_max = dense(ti.f64, 1)
+        self._place_full_pass(dense)
         self._tree = fb.finalize()
         # host-side I/O buffer, one row per agent: AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
         # passed to the kernel as one float64 array (one argument: each one costs launch time)
@@ -272,12 +185,10 @@ class CoverageField:
         col = {name: io.fields[name][1] // 8 for name in io.names}
         self._c_active, self._c_nbr, self._c_out = col["active"], col["neighbours"], col["out"]
         self._cin = _columns(AGENT_DTYPE, col["agent"])  # the agent's fields, by name, in the kernel
-        self._host = _HostIO(np.zeros((n, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
+        self._host = _StepIO(np.zeros((n, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
                              self._c_out + _PART.n_footprint, self.max_range)
-        self._activate(np.ascontiguousarray(grid.mask, dtype=np.uint8))
-        if self.use_rate_map:
-            self._load_rates(np.ascontiguousarray(decay_map, dtype=np.float64))
+        self._fill_storage(decay_map)
 
     def close(self) -> None:
         """Free the Taichi memory of this field (it cannot be used afterwards)."""
@@ -295,221 +206,6 @@ class CoverageField:
 
     def __del__(self) -> None:
         self.close()
-
-    # ------------------------------------------------------------------ set-up and I/O
-    @ti.func
-    def _inside(self, v):
-        return ti.bit_cast(v, self.itype) < 0
-
-    @ti.kernel
-    def _activate(self, mask: ti.types.ndarray(dtype=ti.u8, ndim=3)):
-        # one thread per leaf block: parallel writes into one not-yet-active pointer block lose data
-        nb = ti.static(self.nblocks)
-        for bi, bj, bk in ti.ndrange(nb[0], nb[1], nb[2]):
-            for di, dj, dk in ti.ndrange(BLOCK, BLOCK, BLOCK):
-                i = bi * BLOCK + di
-                j = bj * BLOCK + dj
-                k = bk * BLOCK + dk
-                if i < self.shape[0] and j < self.shape[1] and k < self.shape[2]:
-                    if mask[i, j, k] != 0:
-                        self.q[i, j, k] = -self.real(0.0)  # −0.0: inside the domain, Q = 0
-
-    @ti.func
-    def _decayed(self, qv, i, j, k, now: ti.f64):
-        """Q of voxel (i, j, k) at time ``now`` from its stored value ``qv`` (≥ 0, at its last update tq):
-        qv·e^{−δ (now − tq)}, exact for exponential decay; ``qv`` itself without decay (compiled out)."""
-        out = qv
-        if ti.static(self.decay):
-            rate = ti.f64(self.decay_rate)
-            if ti.static(self.use_rate_map):
-                rate = self.rate[i, j, k]
-            # the elapsed time in f64 (times grow, Q's precision is relative); the exponential at Q's precision
-            out = qv * ti.exp(ti.cast(-rate * (now - self.tq[i, j, k]), self.real))
-        return out
-
-    @ti.kernel
-    def _to_dense(self, out: ti.types.ndarray(ndim=3), now: ti.f64):
-        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            v = self.q[i, j, k]
-            if self._inside(v):
-                out[i, j, k] = self._decayed(-v, i, j, k, now)
-
-    @ti.kernel
-    def _gather(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1), now: ti.f64):
-        ti.loop_config(serialize=ti.static(self.interleave))  # CPU: waking the thread pool costs more than the loop
-        for n in range(ijk.shape[0]):
-            i, j, k = ijk[n, 0], ijk[n, 1], ijk[n, 2]
-            out[n] = self._decayed(-self.q[i, j, k], i, j, k, now)
-
-    @ti.kernel
-    def _from_dense(self, src: ti.types.ndarray(ndim=3), now: ti.f64):
-        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            if self._inside(self.q[i, j, k]):
-                self.q[i, j, k] = -src[i, j, k]  # src ≥ 0 (+0.0 gives −0.0)
-                if ti.static(self.decay):
-                    self.tq[i, j, k] = now
-
-    @ti.kernel
-    def _load_rates(self, src: ti.types.ndarray(dtype=ti.f64, ndim=3)):
-        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            if ti.static(self.use_rate_map):
-                if self._inside(self.q[i, j, k]):
-                    self.rate[i, j, k] = src[i, j, k]
-
-    @ti.kernel
-    def _updated_dense(self, out: ti.types.ndarray(dtype=ti.f64, ndim=3)):
-        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            if ti.static(self.decay):
-                if self._inside(self.q[i, j, k]):
-                    out[i, j, k] = self.tq[i, j, k]
-
-    @ti.kernel
-    def _raw_dense(self, out: ti.types.ndarray(ndim=3)):
-        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            v = self.q[i, j, k]
-            if self._inside(v):
-                out[i, j, k] = -v
-
-    @ti.kernel
-    def _load_raw(self, src: ti.types.ndarray(ndim=3), updated: ti.types.ndarray(dtype=ti.f64, ndim=3)):
-        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            if ti.static(self.decay):
-                if self._inside(self.q[i, j, k]):
-                    self.q[i, j, k] = -src[i, j, k]
-                    self.tq[i, j, k] = updated[i, j, k]
-
-    @ti.kernel
-    def _totals(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1), now: ti.f64):
-        if ti.static(self.decay):
-            for b in range(AGE_BINS):
-                self.age_hist[b] = 0
-            self.age_max[0] = 0.0
-        e = ti.f64(0.0)
-        cov = ti.f64(0.0)
-        n = ti.f64(0.0)
-        qsum = ti.f64(0.0)
-        asum = ti.f64(0.0)
-        bin_scale = ti.f64(0.0)  # histogram bins per second of age (all ages are 0 while now = 0)
-        if now > 0:
-            bin_scale = ti.f64(float(AGE_BINS)) / now
-        for i, j, k in ti.ndrange(self.shape[0], self.shape[1], self.shape[2]):  # not a struct-for (see README)
-            v = self.q[i, j, k]
-            if self._inside(v):
-                qv = ti.cast(self._decayed(-v, i, j, k, now), ti.f64)
-                w = ti.max(0.0, ti.f64(self.c_star) - qv)
-                e += w * w * w
-                n += 1.0
-                if qv >= ti.f64(self.c_star):
-                    cov += 1.0
-                qsum += qv
-                if ti.static(self.decay):  # age of information: time since the voxel was last sensed
-                    age = ti.max(0.0, now - self.tq[i, j, k])
-                    asum += age
-                    ti.atomic_max(self.age_max[0], age)
-                    b = ti.max(0, ti.min(AGE_BINS - 1, ti.cast(age * bin_scale, ti.i32)))
-                    ti.atomic_add(self.age_hist[b], 1)
-        out[0] = e
-        out[1] = cov
-        out[2] = n
-        out[3] = qsum
-        out[4] = asum
-
-    @property
-    def now(self) -> float:
-        """The time Q is at (the end of the last step, or what :meth:`load` set): a decaying field's
-        readers see Q decayed to it."""
-        return self._host.now
-
-    def _real_np(self):
-        return np.float64 if self.real == ti.f64 else np.float32
-
-    def to_numpy(self) -> np.ndarray:
-        """Q (decayed to :attr:`now`) as a dense float64 array on the grid's shape (0 outside the domain)."""
-        out = np.zeros(self.shape, dtype=self._real_np())
-        self._to_dense(out, self._host.now)
-        return out.astype(np.float64)
-
-    def values_at(self, ijk: np.ndarray) -> np.ndarray:
-        """Q (decayed to :attr:`now`) at the voxels ``ijk`` ((M, 3) int32 indices of domain voxels), float64."""
-        ijk = np.ascontiguousarray(ijk, dtype=np.int32)
-        out = np.empty(len(ijk), dtype=self._real_np())
-        if len(out):
-            self._gather(ijk, out, self._host.now)
-        return out.astype(np.float64)
-
-    def load(self, q: np.ndarray, now: float = 0.0) -> None:
-        """Set Q on the domain voxels from a dense array (checkpoints, tests); Q must be ≥ 0 there. The field
-        is then at time ``now``, and with decay every voxel counts as updated (sensed) at ``now``."""
-        src = np.ascontiguousarray(q, dtype=self._real_np())
-        if src.shape != tuple(self.shape):
-            raise ValueError(f"coverage array of shape {src.shape}, expected {tuple(self.shape)}")
-        if np.any(src[self.grid.mask] < 0):
-            raise ValueError("coverage levels must be >= 0 on the domain voxels")
-        self._from_dense(src + 0.0, float(now))  # + 0.0 turns −0.0 into +0.0
-        self._host.now = float(now)
-
-    def last_updated(self) -> np.ndarray:
-        """With decay: per voxel, the time it was last sensed (or loaded), dense float64 (0 outside the domain)."""
-        if not self.decay:
-            raise ValueError("last_updated: this field has no decay (decay_rate = 0 and no decay_map)")
-        out = np.zeros(self.shape, dtype=np.float64)
-        self._updated_dense(out)
-        return out
-
-    def raw_state(self) -> dict:
-        """With decay: the stored words exactly (Q at each voxel's last update, and that time) and :attr:`now`,
-        for a bitwise checkpoint (:meth:`load_raw_state`)."""
-        q = np.zeros(self.shape, dtype=self._real_np())
-        self._raw_dense(q)
-        return {"q": q, "updated": self.last_updated(), "now": self._host.now}
-
-    def load_raw_state(self, raw: dict) -> None:
-        """Restore what :meth:`raw_state` returned (the same layout)."""
-        q = np.ascontiguousarray(raw["q"], dtype=self._real_np())
-        upd = np.ascontiguousarray(raw["updated"], dtype=np.float64)
-        if q.shape != tuple(self.shape) or upd.shape != tuple(self.shape):
-            raise ValueError(f"raw coverage state of shapes {q.shape}, {upd.shape}, expected {tuple(self.shape)}")
-        if np.any(q[self.grid.mask] < 0):
-            raise ValueError("coverage levels must be >= 0 on the domain voxels")
-        self._load_raw(q + 0.0, upd)
-        self._host.now = float(raw["now"])
-
-    def totals(self) -> "tuple[float, int, int]":
-        """A full pass at :attr:`now`: (Σ h(C* − Q) over the domain voxels, covered count, domain count)."""
-        r = self.full_pass()
-        return r["h_sum"], r["covered"], r["n"]
-
-    def full_pass(self) -> dict:
-        """One pass over the domain at :attr:`now`: Σ h(C* − Q) (``h_sum``), the ``covered`` and domain (``n``)
-        counts, Σ Q (``q_sum``); with decay also the age of information now − tq: ``age_mean``, ``age_max``
-        and ``age_p95`` (from a histogram: at most now / AGE_BINS above the exact percentile)."""
-        out = np.zeros(5, dtype=np.float64)
-        now = self._host.now
-        self._totals(out, now)
-        n = int(out[2])
-        res = {"h_sum": float(out[0]), "covered": int(out[1]), "n": n, "q_sum": float(out[3])}
-        if self.decay:
-            hist = self.age_hist.to_numpy().astype(np.int64)
-            b = int(np.searchsorted(np.cumsum(hist), 0.95 * n - 1e-9))  # the first bin reaching 95 %
-            res.update(age_mean=float(out[4]) / max(n, 1), age_max=float(self.age_max.to_numpy()[0]),
-                       age_p95=min(float(self.age_max.to_numpy()[0]), (b + 1) * now / AGE_BINS))
-        return res
-
-    def memory_bytes(self) -> int:
-        """Bytes held by the active leaf blocks (Q only), excluding the pointer table."""
-        itemsize = 4 if self.real == ti.f32 else 8
-        return int(np.count_nonzero(self._active_blocks())) * BLOCK ** 3 * itemsize
-
-    def pointer_table_bytes(self) -> int:
-        """Estimate of Taichi's pointer level: a lock and a pointer (8 B each) per block of the bounding box."""
-        return 16 * math.prod(self.nblocks)
-
-    def _active_blocks(self) -> np.ndarray:
-        m = self.grid.mask
-        nb = self.nblocks
-        pad = np.zeros([n * BLOCK for n in nb], dtype=bool)
-        pad[: m.shape[0], : m.shape[1], : m.shape[2]] = m
-        return pad.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).any(axis=(1, 3, 5))
 
     # ------------------------------------------------------------------ the footprint step
     def footprint_step(self, agents: np.ndarray, active: np.ndarray, neighbours: np.ndarray,
@@ -862,9 +558,12 @@ class CoverageField:
                             c1 /= R2
                             k1c /= R2
                         if c1 > 0 and c2 > 0:
-                            v = self.q[i, j, k]
-                            if self._inside(v):
-                                qv = self._decayed(-v, i, j, k, now)  # Q(t): -v without decay
+                            e = self.payload_index(i, j, k)
+                            v = self.real(0.0)  # +0.0: outside the domain
+                            if e >= 0:
+                                v = self.q[e]
+                            if self.is_inside(v):
+                                qv = self.decayed(-v, e, now)  # Q(t): -v without decay
                                 itot = 1 / (c1 + c2)
                                 S = c1 * c2 * itot  # eq. 5
                                 # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
@@ -895,7 +594,7 @@ class CoverageField:
                                     r_gz += gw * dz
                                     r_f += fw
                                     r_fz += fw * dz
-                                self.cidx[base + cnt] = ((j - j0) << 16) | (k - klo)
+                                self.cidx[base + cnt] = e
                                 self.cs[base + cnt] = real(ti.cast(S, ti.f64) * dt)
                                 cnt += 1
                 # the row's sums into the chunk's (f64): eq. 16–21 integrands, see above
@@ -926,22 +625,17 @@ class CoverageField:
         partials. With decay: Q(now + dt) = Q(now)·e^{−δ dt} + S dt and tq = now + dt (a voxel already updated
         this step has tq = now + dt, so it adds S dt undecayed); ΔE, Δcovered and Δsensed are then sensing's part."""
         cstar = ti.f64(self.c_star)
-        i = self.chunks[t, _CH.i]
-        j0 = self.chunks[t, _CH.j0]
-        k0 = self.agi[self.chunks[t, _CH.agent], _AGI.lo + 2]
         base = t * ti.static(self.chunk)
         de = ti.f64(0.0)
         dcov = ti.f64(0.0)
         dsen = ti.f64(0.0)
         for e in range(self.chunks[t, _CH.count]):
-            code = self.cidx[base + e]
-            j = j0 + (code >> 16)
-            k = k0 + (code & 0xFFFF)
-            old = self._decayed(-self.q[i, j, k], i, j, k, now + dt)  # -q[i, j, k] without decay
+            p = self.cidx[base + e]  # the voxel's payload index
+            old = self.decayed(-self.q[p], p, now + dt)  # -q[p] without decay
             new = old + self.cs[base + e]
-            self.q[i, j, k] = -new
+            self.q[p] = -new
             if ti.static(self.decay):
-                self.tq[i, j, k] = now + dt
+                self.tq[p] = now + dt
             wo = ti.max(0.0, cstar - ti.cast(old, ti.f64))
             wn = ti.max(0.0, cstar - ti.cast(new, ti.f64))
             de += wn * wn * wn - wo * wo * wo
@@ -1029,122 +723,3 @@ def footprint_boxes(grid: Grid, agents: np.ndarray, active: np.ndarray) -> "tupl
     dims = np.maximum(0, hi - lo + 1)
     dims[~active] = 0
     return lo.astype(np.int32), dims.astype(np.int32)
-
-
-# ----------------------------------------------------------------------------- reuse across simulations
-
-POOL_PER_LAYOUT = 2  # idle fields kept per layout
-MAX_LAYOUTS_PER_PROCESS = 40  # Taichi 1.7 crashes after ~45-100 pointer-SNode fields in one process
-
-
-def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str, shell_scale, chunk: int,
-                update, c1_normalised: bool = False, decay_rate: float = 0.0, decay_map=None) -> tuple:
-    import hashlib
-
-    digest = hashlib.sha1(np.packbits(grid.mask).tobytes()).hexdigest()
-    scale = None if shell_scale is None else tuple(float(v) for v in np.asarray(shell_scale).ravel())
-    key = (tuple(grid.origin.tolist()), tuple(grid.spacing.tolist()), grid.shape, digest, float(c_star),
-           int(n_agents), float(max_range), dtype, scale, int(chunk), update, bool(c1_normalised))
-    if decay_map is not None:
-        return key + ("decay_map", hashlib.sha1(np.ascontiguousarray(decay_map, dtype=np.float64)).hexdigest())
-    if decay_rate:
-        return key + ("decay_rate", float(decay_rate))
-    return key
-
-
-class FieldPool:
-    """Idle CoverageFields by layout, for the Taichi program that is running now.
-
-    Each CoverageField compiles its own kernels, and Taichi 1.7 corrupts its heap after a few
-    dozen sparse fields (and a few hundred compiled field kernels) in one process; reusing an idle
-    field of the same layout avoids that and the compile, and ``max_layouts`` turns the crash
-    into a clear error. The fields belong to one Taichi program: every call compares the running
-    program with the one this pool's fields were made in (by identity, through a weak reference:
-    never an address that a new program could reuse) and forgets all of them when it has changed,
-    so a re-initialised runtime starts empty. Nothing is stored on Taichi's objects.
-    """
-
-    def __init__(self, per_layout: int = POOL_PER_LAYOUT, max_layouts: int = MAX_LAYOUTS_PER_PROCESS) -> None:
-        self.per_layout = int(per_layout)
-        self.max_layouts = int(max_layouts)
-        self._program: "weakref.ref | None" = None
-        self._idle: "dict[tuple, list[CoverageField]]" = {}
-        self._made = 0
-
-    def _sync(self) -> "weakref.ref | None":
-        """The running program (a weak reference); forget every field when it is not the pool's."""
-        prog = ti.lang.impl.get_runtime().prog
-        if prog is None or self._program is None or self._program() is not prog:
-            self._program = None if prog is None else weakref.ref(prog)
-            self._idle = {}
-            self._made = 0
-        return self._program
-
-    @property
-    def fields_made(self) -> int:
-        """Fields this pool has built in the running Taichi program."""
-        self._sync()
-        return self._made
-
-    def idle(self) -> int:
-        """Idle fields held for the running Taichi program."""
-        self._sync()
-        return sum(len(v) for v in self._idle.values())
-
-    def acquire(self, grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
-                shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False,
-                decay_rate: float = 0.0, decay_map=None) -> CoverageField:
-        """A CoverageField for this layout with Q = 0 at time 0: an idle one, or a new one (at most ``max_layouts``)."""
-        key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised,
-                          decay_rate, decay_map)
-        self._sync()
-        idle = self._idle.get(key)
-        if idle:
-            field = idle.pop()
-            field.load(np.zeros(grid.shape))
-            field.grid = grid
-            return field
-        if self._made >= self.max_layouts:
-            raise SimulationError(
-                f"this process has built {self._made} coverage fields of distinct layouts; Taichi 1.7 corrupts its "
-                f"memory beyond about {MAX_LAYOUTS_PER_PROCESS + 5} sparse fields per process. Run further layouts in "
-                "a new process (taichi-cov scale and compare do); simulations of one layout reuse their field")
-        field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map)
-        program = self._sync()  # building the first field may have started Taichi
-        self._made += 1
-        field._pool_slot = (self, program, key)
-        return field
-
-    def release(self, field: CoverageField) -> None:
-        """Give a field back for reuse (or free it when its layout has ``per_layout`` idle fields already).
-        A field of an earlier Taichi program, or of another pool, is left alone."""
-        pool, program, key = getattr(field, "_pool_slot", (None, None, None))
-        if pool is not self or field.closed or self._sync() is not program:
-            return
-        idle = self._idle.setdefault(key, [])
-        if field not in idle:
-            if len(idle) < self.per_layout:
-                idle.append(field)
-            else:
-                field.close()
-
-
-#: the process's pool. Module-level on purpose, and the only such state: the limits it guards are
-#: those of Taichi's runtime, which is itself one per process, so simulations made independently
-#: (tests, studies, the CLI) must share it; it holds nothing beyond the running Taichi program's
-#: fields and empties itself when that program is replaced (README deviation 19).
-FIELD_POOL = FieldPool()
-
-
-def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
-                  shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False,
-                  decay_rate: float = 0.0, decay_map=None) -> CoverageField:
-    """A CoverageField for this layout with Q = 0, from the process's pool (see :class:`FieldPool`)."""
-    return FIELD_POOL.acquire(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map)
-
-
-def release_field(field: CoverageField) -> None:
-    """Give a field back to the process's pool for reuse."""
-    FIELD_POOL.release(field)

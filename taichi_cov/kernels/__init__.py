@@ -1,0 +1,21 @@
+"""All Taichi code: the block-sparse coverage field Q and the one-launch-per-step footprint kernel.
+
+* :mod:`.layout` — the static block layout, built on the host from the domain mask (NumPy);
+* :mod:`.block_field` — its Taichi fields (block table, dense per-block payload) and the
+  ``@ti.func`` accessors every kernel on them uses;
+* :mod:`.records` — the footprint step's named I/O records and the kernel's table columns;
+* :mod:`.footprint` — :class:`CoverageField` and the footprint kernel's stages;
+* :mod:`.host_io` — Q between the payload and the host: by block, dense, planes, points;
+* :mod:`.full_pass` — the sums over every domain voxel (E, counts, ages);
+* :mod:`.pool` — idle fields reused across simulations of one layout (a compile cache).
+"""
+from .full_pass import AGE_BINS
+from .footprint import (BOX_SLACK, COS_SLACK, PARALLEL_MIN_VOXELS, CoverageField, footprint_boxes)
+from .layout import BLOCK, BLOCK_VOXELS, INDEX_LIMIT, BlockLayout, check_index_limit
+from .pool import FIELD_POOL, POOL_MAX_IDLE, POOL_PER_LAYOUT, FieldPool, acquire_field, release_field
+from .records import AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS
+
+__all__ = ["AGE_BINS", "AGENT_DTYPE", "AGENT_WORDS", "BLOCK", "BLOCK_VOXELS", "BOX_SLACK", "BlockLayout", "COS_SLACK",
+           "CoverageField", "FIELD_POOL", "FOOTPRINT_DTYPE", "FOOTPRINT_WORDS", "FieldPool", "INDEX_LIMIT",
+           "PARALLEL_MIN_VOXELS", "POOL_MAX_IDLE", "POOL_PER_LAYOUT", "acquire_field", "check_index_limit",
+           "footprint_boxes", "release_field"]

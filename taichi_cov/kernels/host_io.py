@@ -1,0 +1,163 @@
+"""Moving Q between the field's block payload and the host: by block, dense where it fits, planes, points.
+
+Mixin of :class:`~.footprint.CoverageField` (the kernels are the field's, compiled per layout).
+The block form is what files hold: ``coords`` (n, 3) int32 block coordinates and the payload
+(n, BLOCK³) in :mod:`.layout`'s order. Readers see Q decayed to :attr:`now`; the raw state (the
+stored words and update times) is what a bitwise checkpoint needs.
+"""
+
+import numpy as np
+import taichi as ti
+
+
+class HostIO:
+    """Host reads and writes of a :class:`~.footprint.CoverageField`."""
+
+    # ------------------------------------------------------------------ kernels
+    @ti.kernel
+    def _payload_values(self, out: ti.types.ndarray(ndim=1), now: ti.f64):
+        for e in range(self.payload_size):
+            out[e] = self.coverage_at(e, now)
+
+    @ti.kernel
+    def _plane(self, out: ti.types.ndarray(ndim=2), j: ti.i32, now: ti.f64):
+        for i, k in ti.ndrange(self.shape[0], self.shape[2]):
+            e = self.payload_index(i, j, k)
+            if e >= 0:
+                out[i, k] = self.coverage_at(e, now)
+
+    @ti.kernel
+    def _gather(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1), now: ti.f64):
+        ti.loop_config(serialize=ti.static(self.interleave))  # CPU: waking the thread pool costs more than the loop
+        for n in range(ijk.shape[0]):
+            e = self.payload_index(ijk[n, 0], ijk[n, 1], ijk[n, 2])
+            v = self.real(0.0)
+            if e >= 0:
+                v = self.coverage_at(e, now)
+            out[n] = v
+
+    @ti.kernel
+    def _load_payload(self, src: ti.types.ndarray(ndim=1), now: ti.f64):
+        for e in range(self.payload_size):
+            if self.is_inside(self.q[e]):
+                self.q[e] = -src[e]  # src ≥ 0 (+0.0 gives −0.0)
+                if ti.static(self.decay):
+                    self.tq[e] = now
+
+    @ti.kernel
+    def _load_raw(self, src: ti.types.ndarray(ndim=1), updated: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+        for e in range(self.payload_size):
+            if self.is_inside(self.q[e]):
+                self.q[e] = -src[e]
+                if ti.static(self.decay):
+                    self.tq[e] = updated[e]
+
+    # ------------------------------------------------------------------ host side
+    @property
+    def now(self) -> float:
+        """The time Q is at (the end of the last step, or what :meth:`load` set): a decaying field's
+        readers see Q decayed to it."""
+        return self._host.now
+
+    def _values(self) -> np.ndarray:
+        """Q(now) over the payload, (layout.n_blocks, BLOCK³) at the field's precision (0 outside the domain)."""
+        out = np.empty(self.payload_size, dtype=self._real_np())
+        self._payload_values(out, self._host.now)
+        return out[: self.layout.payload_size].reshape(self.layout.n_blocks, -1)
+
+    def blocks(self) -> "tuple[np.ndarray, np.ndarray]":
+        """Q (decayed to :attr:`now`) by block: the block coordinates (n, 3) int32 and Q (n, BLOCK³) float64."""
+        return self.layout.coords.copy(), self._values().astype(np.float64)
+
+    def to_numpy(self) -> np.ndarray:
+        """Q (decayed to :attr:`now`) as a dense float64 array on the grid's shape (0 outside the domain)."""
+        return self.layout.to_dense(self._values()).astype(np.float64)
+
+    def plane(self, j: int) -> np.ndarray:
+        """Q (decayed to :attr:`now`) on the plane of y index ``j``, (nx, nz) float64, gathered by a kernel."""
+        if not 0 <= int(j) < self.shape[1]:
+            raise ValueError(f"plane j = {j}: must be in [0, {self.shape[1] - 1}]")
+        out = np.zeros((self.shape[0], self.shape[2]), dtype=self._real_np())
+        self._plane(out, int(j), self._host.now)
+        return out.astype(np.float64)
+
+    def values_at(self, ijk: np.ndarray) -> np.ndarray:
+        """Q (decayed to :attr:`now`) at the voxels ``ijk`` ((M, 3) int32 indices of domain voxels), float64."""
+        ijk = np.ascontiguousarray(ijk, dtype=np.int32)
+        out = np.empty(len(ijk), dtype=self._real_np())
+        if len(out):
+            self._gather(ijk, out, self._host.now)
+        return out.astype(np.float64)
+
+    def load(self, q: np.ndarray, now: float = 0.0) -> None:
+        """Set Q on the domain voxels from a dense array (tests, benchmarks); Q must be ≥ 0 there. The field is
+        then at time ``now``, and with decay every voxel counts as updated (sensed) at ``now``."""
+        src = np.asarray(q)
+        if src.shape != tuple(self.shape):
+            raise ValueError(f"coverage array of shape {src.shape}, expected {tuple(self.shape)}")
+        self.load_blocks(self.layout.to_blocks(src.astype(self._real_np(), copy=False)), now=now)
+
+    def load_blocks(self, q: np.ndarray, now: float = 0.0) -> None:
+        """Set Q from its block form ((n_blocks, BLOCK³), the layout's order); Q must be ≥ 0 on the domain voxels."""
+        src = np.ascontiguousarray(q, dtype=self._real_np())
+        if src.shape != self.layout.cells.shape:
+            raise ValueError(f"coverage blocks of shape {src.shape}, expected {self.layout.cells.shape}")
+        if np.any(src[self.layout.cells] < 0):
+            raise ValueError("coverage levels must be >= 0 on the domain voxels")
+        self._load_payload(self._payload(src + 0.0, self._real_np()), float(now))  # + 0.0 turns −0.0 into +0.0
+        self._host.now = float(now)
+
+    def last_updated(self) -> np.ndarray:
+        """With decay: per voxel, the time it was last sensed (or loaded), dense float64 (0 outside the domain)."""
+        if not self.decay:
+            raise ValueError("last_updated: this field has no decay (decay_rate = 0 and no decay_map)")
+        return self.layout.to_dense(np.where(self.layout.cells, self._raw_blocks()[1], 0.0))
+
+    def _raw_blocks(self) -> "tuple[np.ndarray, np.ndarray | None]":
+        """The stored Q words as Q ≥ 0 (bitwise: |−Q| = Q) and, with decay, tq; both (n_blocks, BLOCK³)."""
+        n = self.layout.payload_size
+        q = np.abs(self.q.to_numpy()[:n]).reshape(self.layout.n_blocks, -1)
+        tq = self.tq.to_numpy()[:n].reshape(q.shape) if self.decay else None
+        return q, tq
+
+    def raw_state(self) -> dict:
+        """The state a bitwise resume needs, by block: ``coords``, ``q`` (the stored Q, at each voxel's last
+        update), with decay ``updated`` (that time), and ``now``."""
+        q, tq = self._raw_blocks()
+        out = {"coords": self.layout.coords.copy(), "q": q, "now": self._host.now}
+        if self.decay:
+            out["updated"] = tq
+        return out
+
+    def load_raw_state(self, raw: dict) -> None:
+        """Restore what :meth:`raw_state` returned (on the same layout)."""
+        coords = np.asarray(raw["coords"])
+        if coords.shape != self.layout.coords.shape or not np.array_equal(coords, self.layout.coords):
+            raise ValueError(f"coverage state of {len(coords)} blocks does not match this field's layout of "
+                             f"{self.layout.n_blocks} blocks")
+        q = np.ascontiguousarray(raw["q"], dtype=self._real_np())
+        if q.shape != self.layout.cells.shape:
+            raise ValueError(f"coverage blocks of shape {q.shape}, expected {self.layout.cells.shape}")
+        if np.any(q[self.layout.cells] < 0):
+            raise ValueError("coverage levels must be >= 0 on the domain voxels")
+        if self.decay:
+            upd = np.ascontiguousarray(raw["updated"], dtype=np.float64)
+            if upd.shape != q.shape:
+                raise ValueError(f"update times of shape {upd.shape}, expected {q.shape}")
+            self._load_raw(self._payload(q + 0.0, self._real_np()), self._payload(upd, np.float64))
+        else:
+            self._load_payload(self._payload(q + 0.0, self._real_np()), float(raw["now"]))
+        self._host.now = float(raw["now"])
+
+    @ti.kernel
+    def _clear(self):
+        for e in range(self.payload_size):
+            if self.is_inside(self.q[e]):
+                self.q[e] = -self.real(0.0)
+                if ti.static(self.decay):
+                    self.tq[e] = 0.0
+
+    def reset(self) -> None:
+        """Q = 0 on every domain voxel, at time 0 (a field handed out again by the pool)."""
+        self._clear()
+        self._host.now = 0.0

@@ -1,0 +1,129 @@
+"""The static block layout of a coverage field, built on the host from the domain mask (NumPy only).
+
+The grid's bounding box is cut into ``BLOCK``³ blocks. A block that holds at least one domain
+voxel is a *domain block*; domain blocks are numbered 0, 1, ... in C order of their block
+coordinates (bi, bj, bk). The layout is
+
+* ``table``: int32 over the box at block resolution, ``table[bi, bj, bk]`` = the domain-block number
+  of that block, −1 for a block without a domain voxel;
+* ``coords``: (n_blocks, 3) int32, the block coordinates of each domain block;
+* the payload of a field on this layout: ``n_blocks · BLOCK³`` values, block after block; voxel
+  (i, j, k) of domain block b sits at ``b · BLOCK³ + (i % B) · B² + (j % B) · B + k % B`` (B = BLOCK),
+  the order of a dense B³ array (z fastest).
+
+Everything is computed one slab of BLOCK x-planes at a time, so no box-sized temporary beyond the
+mask itself is made. :func:`check_index_limit` refuses a box whose block table, and
+:class:`BlockLayout` a domain whose payload, would pass Taichi's 32-bit index range.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: edge of a block in voxels (a power of two: the kernels locate a voxel with shifts and masks)
+BLOCK = 4
+BLOCK_SHIFT = 2  # log2(BLOCK)
+BLOCK_VOXELS = BLOCK ** 3
+INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
+
+
+def block_counts(shape) -> tuple:
+    """Blocks along x, y, z of a box of ``shape`` voxels."""
+    return tuple(-(-int(n) // BLOCK) for n in shape)
+
+
+def check_index_limit(shape) -> None:
+    """Refuse a box whose block table would pass Taichi's 32-bit index range (2^31 entries), or
+    whose voxel indices would (2^31 per axis), before anything box-sized is allocated."""
+    shape = tuple(int(n) for n in shape)
+    cells = math.prod(block_counts(shape))
+    if cells >= INDEX_LIMIT or max(shape, default=0) >= INDEX_LIMIT:
+        raise ValueError(
+            f"grid of {shape} voxels ({cells:.3g} blocks of {BLOCK}³ in its bounding box) exceeds Taichi's 32-bit "
+            f"field index limit of 2^31 = {INDEX_LIMIT:.3g} entries in the block table; "
+            "use a coarser grid.spacing or a smaller domain")
+
+
+def _slab(a: np.ndarray, bi: int, nb: tuple, fill=0) -> np.ndarray:
+    """Block slab ``bi`` of the box-sized array ``a``, padded to whole blocks, as (nb_y, nb_z, B, B, B)."""
+    B = BLOCK
+    part = a[bi * B:(bi + 1) * B]
+    pad = np.full((B, nb[1] * B, nb[2] * B), fill, dtype=a.dtype)
+    pad[: part.shape[0], : part.shape[1], : part.shape[2]] = part
+    return pad.reshape(B, nb[1], B, nb[2], B).transpose(1, 3, 0, 2, 4)
+
+
+class BlockLayout:
+    """The block table and the domain blocks of a mask (see the module docstring)."""
+
+    def __init__(self, mask: np.ndarray) -> None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.ndim != 3:
+            raise ValueError(f"mask must be 3-D, got shape {mask.shape}")
+        self.shape = tuple(int(n) for n in mask.shape)
+        check_index_limit(self.shape)
+        nb = block_counts(self.shape)
+        self.nblocks = nb
+        occupied = np.zeros(nb, dtype=bool)
+        B = BLOCK
+        plane = np.zeros((nb[1] * B, nb[2] * B), dtype=bool)
+        for bi in range(nb[0]):
+            plane[: self.shape[1], : self.shape[2]] = mask[bi * B:(bi + 1) * B].max(axis=0)
+            occupied[bi] = plane.reshape(nb[1], B, nb[2], B).any(axis=(1, 3))
+        self.n_blocks = int(np.count_nonzero(occupied))
+        if self.n_blocks * BLOCK_VOXELS >= INDEX_LIMIT:
+            raise ValueError(
+                f"domain of {self.n_blocks} blocks of {BLOCK}³ ({self.n_blocks * BLOCK_VOXELS:.3g} stored voxels) exceeds "
+                f"Taichi's 32-bit field index limit of 2^31 = {INDEX_LIMIT:.3g} entries per field; "
+                "use a coarser grid.spacing or a smaller domain")
+        self.coords = np.stack(np.nonzero(occupied), axis=1).astype(np.int32)  # C order of (bi, bj, bk)
+        self.table = np.full(nb, -1, dtype=np.int32)
+        self.table[tuple(self.coords.T)] = np.arange(self.n_blocks, dtype=np.int32)
+        #: (n_blocks, BLOCK³) bool: which payload voxels are domain voxels
+        self.cells = self.to_blocks(mask)
+        self.n_domain = int(np.count_nonzero(self.cells))
+
+    @property
+    def payload_size(self) -> int:
+        """Voxels stored: BLOCK³ per domain block."""
+        return self.n_blocks * BLOCK_VOXELS
+
+    def to_blocks(self, dense: np.ndarray, fill=0) -> np.ndarray:
+        """A box-sized array as the payload: (n_blocks, BLOCK³), its dtype, ``fill`` where a block leaves the box."""
+        dense = np.asarray(dense)
+        if dense.shape != self.shape:
+            raise ValueError(f"array of shape {dense.shape}, expected the grid's {self.shape}")
+        out = np.empty((self.n_blocks, BLOCK_VOXELS), dtype=dense.dtype)
+        for bi in self._slabs():
+            sel = self.table[bi] >= 0
+            out[self.table[bi][sel]] = _slab(dense, bi, self.nblocks, fill)[sel].reshape(-1, BLOCK_VOXELS)
+        return out
+
+    def to_dense(self, payload: np.ndarray, fill=0) -> np.ndarray:
+        """A payload ((n_blocks, BLOCK³) or flat) as a box-sized array, ``fill`` outside the domain blocks."""
+        payload = np.asarray(payload).reshape(self.n_blocks, BLOCK_VOXELS)
+        B, nb = BLOCK, self.nblocks
+        out = np.full(self.shape, fill, dtype=payload.dtype)
+        for bi in self._slabs():
+            sel = self.table[bi] >= 0
+            slab = np.full((nb[1], nb[2], B, B, B), fill, dtype=payload.dtype)
+            slab[sel] = payload[self.table[bi][sel]].reshape(-1, B, B, B)
+            part = out[bi * B:(bi + 1) * B]
+            part[...] = slab.transpose(2, 0, 3, 1, 4).reshape(B, nb[1] * B, nb[2] * B)[
+                : part.shape[0], : part.shape[1], : part.shape[2]]
+        return out
+
+    def voxels(self) -> np.ndarray:
+        """(payload_size, 3) int32: the voxel index (i, j, k) of every payload entry (may lie past the box)."""
+        B = BLOCK
+        local = np.stack(np.meshgrid(np.arange(B), np.arange(B), np.arange(B), indexing="ij"), -1).reshape(-1, 3)
+        return (self.coords[:, None, :] * B + local[None]).reshape(-1, 3).astype(np.int32)
+
+    def _slabs(self):
+        """The block slabs (x block indices) that hold a domain block."""
+        return np.flatnonzero(self.table.reshape(self.nblocks[0], -1).max(axis=1) >= 0) if self.n_blocks else []
+
+    def table_bytes(self) -> int:
+        """Bytes of the block table (int32 per box block) and of the block coordinates (3 int32 per domain block)."""
+        return 4 * self.table.size + 12 * self.n_blocks
