@@ -346,6 +346,17 @@ def read_checkpoint(path: str | Path, scenario_digest: str | None) -> Any:
     return decode_checkpoint(data, scenario_digest, str(path))
 
 
+# ----------------------------------------------------------------------------- the coverage field's storage
+
+def check_field_format(state: Any, source: str | Path) -> None:
+    """Refuse a state whose coverage field is not stored by block (``state["field"]``: block coordinates and
+    payload): a checkpoint of the previous format held Q dense over the grid's bounding box."""
+    if isinstance(state, dict) and "field" not in state and ("Q" in state or "Q_raw" in state):
+        raise CheckpointError(f"{source}: a checkpoint of the previous format (Q dense over the bounding box, "
+                              "taichi-cov before block fields); refused. Resume it with the taichi-cov version that "
+                              "wrote it, or start the run again")
+
+
 def leaves_not_encodable(state: Any) -> list[str]:
     """Paths of the leaves of ``state`` that :func:`write_checkpoint` would refuse (a diagnostic)."""
     out: list[str] = []

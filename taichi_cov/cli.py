@@ -355,9 +355,10 @@ def _cmd_resume(args) -> int:
         if args.t_final is not None:
             sc = sc.with_overrides(t_final=args.t_final)
         check_memory(sc, args.max_memory)
-        from .checkpoint import read_checkpoint, scenario_digest
+        from .checkpoint import check_field_format, read_checkpoint, scenario_digest
 
-        read_checkpoint(ck, scenario_digest(sc))  # damaged or foreign: refused before Taichi starts
+        # damaged, foreign or of the previous (dense) format: refused before Taichi starts
+        check_field_format(read_checkpoint(ck, scenario_digest(sc)), ck)
         from .simulation import Simulation
 
         sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)

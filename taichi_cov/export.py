@@ -69,9 +69,10 @@ def export_mat(run_dir: str | Path) -> Path:
 def covered_voxels(run_dir: str | Path) -> tuple[np.ndarray, np.ndarray, float]:
     """Centres (M×3, metres) of the domain voxels with Q ≥ C*, the voxel spacing, and C*."""
     data = RunData(run_dir)
-    if data.Q is None:
+    b = data.blocks
+    if b is None:
         raise FileNotFoundError(f"{data.dir / 'coverage.npz'}: no final field in this results folder")
-    idx = np.argwhere(data.mask & (data.Q >= data.c_star))
+    idx, _ = b.voxels(b.mask & (b.q >= data.c_star))  # by block: never the dense box
     centres = data.origin + (idx + 0.5) * data.spacing
     return centres, data.spacing, data.c_star
 

@@ -90,8 +90,8 @@ def domain_outline(scenario: dict, data: RunData | None = None) -> list[np.ndarr
     if kind == "cuboid":
         lx, ly, lz = (float(v) for v in dom.get("size", (2.55, 2.55, 2.3)))
         lo, hi = np.array([-lx / 2, -ly / 2, 0.0]), np.array([lx / 2, ly / 2, lz])
-    elif data is not None and data.Q is not None:  # mesh domain: the grid's bounding box
-        lo, hi = data.origin, data.origin + np.asarray(data.Q.shape) * data.spacing
+    elif data is not None and data.blocks is not None:  # mesh domain: the grid's bounding box
+        lo, hi = data.origin, data.origin + np.asarray(data.shape) * data.spacing
     else:
         return lines
     c = [np.array([hi[0] if b & 1 else lo[0], hi[1] if b & 2 else lo[1], hi[2] if b & 4 else lo[2]]) for b in range(8)]
@@ -365,7 +365,7 @@ def cross_section_index(data: RunData) -> int:
         with np.load(src, allow_pickle=False) as z:
             return int(z["j"])
     j = np.floor((0.0 - data.origin[1]) / data.spacing[1])
-    return int(np.clip(j, 0, data.Q.shape[1] - 1))
+    return int(np.clip(j, 0, data.shape[1] - 1))
 
 
 def sensing_slice(data: RunData, k_time: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -387,7 +387,7 @@ def sensing_slice(data: RunData, k_time: int) -> tuple[np.ndarray, np.ndarray, n
             continue
         S += sensing(pts, Pose(data.pos[k_time, i], float(data.yaw[k_time, i])), sensor)
     S = S.reshape(X.shape)
-    return x, z, np.ma.masked_where(~data.mask[:, j, :], S)
+    return x, z, np.ma.masked_where(~data.blocks.plane(j, data.blocks.mask), S)
 
 
 def plot_sensing(data: RunData, times: np.ndarray | None = None) -> Path:
@@ -434,7 +434,8 @@ def plot_cross_section(data: RunData) -> Path:
     """The final Q on the plane y = 0, colour scale 0..C* (cf. Fig. 20)."""
     x, y, z = data.axes()
     j = cross_section_index(data)
-    Qs = np.ma.masked_where(~data.mask[:, j, :], data.Q[:, j, :])
+    b = data.blocks  # the plane from the blocks that cross it: never the dense box
+    Qs = np.ma.masked_where(~b.plane(j, b.mask), b.plane(j))
     aspect_h = (z[-1] - z[0]) / max(x[-1] - x[0], 1e-9)
     fig, ax = plt.subplots(figsize=(7.5, 7.5 * aspect_h * 0.85 + 1.2), constrained_layout=True)
     ext = (x[0] - data.spacing[0] / 2, x[-1] + data.spacing[0] / 2, z[0] - data.spacing[2] / 2,
@@ -489,9 +490,9 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     out = [plot_coverage(data.dir, data.ts, data.summary)]
     if data.n:
         out += [plot_distances(data), plot_battery_modes(data), plot_trajectories(data)]
-    if data.Q is not None and data.n:
+    if data.blocks is not None and data.n:
         out.append(plot_sensing(data))
-    if data.Q is not None:
+    if data.blocks is not None:
         out.append(plot_cross_section(data))
     if "age_mean" in data.ts:
         record_files(data.dir, [data.dir / PERSISTENT_FIGURE[0]])

@@ -67,6 +67,66 @@ class TimeSeries:
                 "voltage": np.asarray(self.voltage).reshape(-1, self.n_agents)}
 
 
+@dataclass(frozen=True)
+class CoverageBlocks:
+    """Q by block, as ``coverage.npz`` holds it: the domain's ``block``³ blocks of the grid's box.
+
+    Block n has block coordinates ``coords[n]`` (its voxels start at ``coords[n] * block``); ``q[n]`` and
+    ``mask[n]`` are its Q and its domain voxels as dense ``block``³ arrays (z fastest). Voxels of a block
+    past the box's edge are outside the domain.
+    """
+
+    coords: np.ndarray  #: (n, 3) int32 block coordinates
+    q: np.ndarray  #: (n, block, block, block) Q, 0 outside the domain
+    mask: np.ndarray  #: (n, block, block, block) bool: which voxels are domain voxels
+    shape: tuple  #: voxels of the grid's box along x, y, z
+    block: int
+
+    def dense(self, values: "np.ndarray | None" = None, fill=0) -> np.ndarray:
+        """``values`` (default ``q``; any (n, block, block, block) array) as a dense array over the box."""
+        v = self.q if values is None else np.asarray(values)
+        B = self.block
+        nb = [-(-n // B) for n in self.shape]
+        out = np.full([n * B for n in nb], fill, dtype=v.dtype)
+        out.reshape(nb[0], B, nb[1], B, nb[2], B).transpose(0, 2, 4, 1, 3, 5)[tuple(self.coords.T)] = v
+        return out[: self.shape[0], : self.shape[1], : self.shape[2]]
+
+    def plane(self, j: int, values: "np.ndarray | None" = None, fill=0) -> np.ndarray:
+        """``values`` (default ``q``) on the plane of y index ``j``: (nx, nz), from the blocks that cross it."""
+        v = self.q if values is None else np.asarray(values)
+        B = self.block
+        nb = [-(-n // B) for n in self.shape]
+        out = np.full((nb[0] * B, nb[2] * B), fill, dtype=v.dtype)
+        sel = self.coords[:, 1] == j // B
+        c = self.coords[sel]
+        out.reshape(nb[0], B, nb[2], B).transpose(0, 2, 1, 3)[c[:, 0], c[:, 2]] = v[sel][:, :, j % B, :]
+        return out[: self.shape[0], : self.shape[2]]
+
+    def voxels(self, where: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+        """The voxels where the (n, block, block, block) bool ``where`` holds, in C order of the box (as
+        ``np.argwhere`` on the dense form): their (M, 3) int64 indices and their Q (M,)."""
+        n, di, dj, dk = np.nonzero(where)
+        idx = self.coords[n].astype(np.int64) * self.block + np.stack([di, dj, dk], axis=1)
+        order = np.lexsort((idx[:, 2], idx[:, 1], idx[:, 0]))
+        return idx[order], self.q[n, di, dj, dk][order]
+
+    def save_arrays(self) -> dict:
+        """The arrays ``coverage.npz`` holds (Q as float32, the mask bit-packed)."""
+        return {"block_coords": self.coords.astype(np.int32), "block_Q": self.q.astype(np.float32),
+                "block_mask": np.packbits(self.mask.ravel()), "shape": np.asarray(self.shape, dtype=np.int64),
+                "block": np.int64(self.block)}
+
+    @classmethod
+    def from_npz(cls, z) -> "CoverageBlocks":
+        """The blocks of an open ``coverage.npz`` of the block format."""
+        coords = np.asarray(z["block_coords"], dtype=np.int32).reshape(-1, 3)
+        B = int(z["block"])
+        n = len(coords)
+        q = np.asarray(z["block_Q"], dtype=np.float64).reshape(n, B, B, B)
+        mask = np.unpackbits(np.asarray(z["block_mask"], dtype=np.uint8), count=n * B ** 3).astype(bool)
+        return cls(coords, q, mask.reshape(n, B, B, B), tuple(int(v) for v in z["shape"]), B)
+
+
 LOCK_NAME = ".taichi-cov.lock"  #: the exclusive claim on a results folder while a command writes to it
 MANIFEST_NAME = ".taichi-cov-manifest.json"  #: the files a run of ours wrote into its folder
 #: what taichi-cov wrote into a results folder before manifests existed (``--force`` may remove these)
@@ -352,15 +412,20 @@ def _umask() -> int:
 
 @dataclass
 class RunResult:
-    """What ``Simulation.run`` returns: summary, series, final field and grid."""
+    """What ``Simulation.run`` returns: summary, series, final field (by block) and grid."""
 
     scenario: object
     summary: dict
     series: TimeSeries
-    coverage: np.ndarray
+    blocks: CoverageBlocks
     grid: Grid
     snapshots: list = field(default_factory=list)  #: (t, Q on the plane y index ``slice_index``)
     slice_index: int = 0
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """The final Q as a dense array over the grid's box (0 outside the domain)."""
+        return self.blocks.dense()
 
     def save(self, out_dir: str | Path, force: bool = False) -> Path:
         """Write scenario.toml, summary.json, timeseries.csv, coverage.npz (and slices.npz); figures: ``plot_run``."""
@@ -375,8 +440,7 @@ class RunResult:
         import io
 
         buf = io.BytesIO()
-        np.savez_compressed(buf, Q=self.coverage.astype(np.float32), origin=self.grid.origin,
-                            spacing=self.grid.spacing, mask=self.grid.mask)
+        np.savez_compressed(buf, **self.blocks.save_arrays(), origin=self.grid.origin, spacing=self.grid.spacing)
         atomic_write_bytes(out / "coverage.npz", buf.getvalue())
         if self.snapshots:
             buf = io.BytesIO()
@@ -484,14 +548,37 @@ class RunData:
         self.c_star = float(self.scenario.get("coverage", {}).get("c_star", 10.0))
         self.name = self.summary.get("scenario", self.scenario.get("name", d.name))
         npz = d / "coverage.npz"
+        #: the final Q by block (None without coverage.npz); :attr:`Q` and :attr:`mask` are its dense form
+        self.blocks: CoverageBlocks | None = None
+        self._dense: dict = {}
         if npz.is_file():
             with np.load(npz, allow_pickle=False) as z:
-                self.Q = np.asarray(z["Q"], dtype=float)
                 self.origin = np.asarray(z["origin"], dtype=float)
                 self.spacing = np.asarray(z["spacing"], dtype=float)
-                self.mask = np.asarray(z["mask"], dtype=bool)
-        else:
-            self.Q = None
+                if "block_coords" in z.files:
+                    self.blocks = CoverageBlocks.from_npz(z)
+                else:  # a dense coverage.npz of taichi-cov before block fields
+                    self._dense = {"Q": np.asarray(z["Q"], dtype=float), "mask": np.asarray(z["mask"], dtype=bool)}
+                    self.blocks = _blocks_of_dense(self._dense["Q"], self._dense["mask"])
+        self.shape = None if self.blocks is None else self.blocks.shape
+
+    @property
+    def Q(self) -> "np.ndarray | None":
+        """The final Q, dense over the grid's box (built once on first use; None without coverage.npz)."""
+        if self.blocks is None:
+            return None
+        if "Q" not in self._dense:
+            self._dense["Q"] = self.blocks.dense()
+        return self._dense["Q"]
+
+    @property
+    def mask(self) -> "np.ndarray | None":
+        """The domain mask, dense over the grid's box (None without coverage.npz)."""
+        if self.blocks is None:
+            return None
+        if "mask" not in self._dense:
+            self._dense["mask"] = self.blocks.dense(self.blocks.mask)
+        return self._dense["mask"]
 
     def slices(self) -> dict[str, np.ndarray | float]:
         """``slices.npz``: ``t`` (T,), ``Q`` (T, nx, nz) on the plane y = ``y``, ``mask``, ``origin``, ``spacing``."""
@@ -510,8 +597,22 @@ class RunData:
 
     def axes(self):
         """Voxel-centre coordinates along x, y, z."""
-        return tuple(self.origin[k] + (np.arange(self.Q.shape[k]) + 0.5) * self.spacing[k] for k in range(3))
+        return tuple(self.origin[k] + (np.arange(self.shape[k]) + 0.5) * self.spacing[k] for k in range(3))
 
     def y0_index(self) -> int:
         """Index of the voxel layer whose centres lie closest to the plane y = 0."""
         return int(np.argmin(np.abs(self.axes()[1])))
+
+
+def _blocks_of_dense(Q: np.ndarray, mask: np.ndarray, block: int = 4) -> CoverageBlocks:
+    """The block form of a dense Q and mask (coverage.npz files written before block fields)."""
+    B = block
+    nb = [-(-n // B) for n in Q.shape]
+    pad = [(0, n * B - m) for n, m in zip(nb, Q.shape)]
+    def tiles(a):
+        return np.pad(a, pad).reshape(nb[0], B, nb[1], B, nb[2], B).transpose(0, 2, 4, 1, 3, 5)
+
+    q, m = tiles(Q), tiles(mask)
+    coords = np.argwhere(m.any(axis=(3, 4, 5))).astype(np.int32)
+    sel = tuple(coords.T)
+    return CoverageBlocks(coords, q[sel], m[sel], tuple(int(n) for n in Q.shape), B)

@@ -32,7 +32,7 @@ from .domain import build_domain, build_grid
 from .errors import PluginFailure, PluginTimeout, ScenarioError, SimulationError
 from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity
 from .plugins import build as build_plugin
-from .results import RunResult, TimeSeries
+from .results import CoverageBlocks, RunResult, TimeSeries
 from .scenario import Scenario
 from .state import AgentState, TeamState
 
@@ -705,8 +705,8 @@ class Simulation:
         self._in_collision = now
 
     def _snapshot(self) -> None:
-        """Keep the y = 0 cross-section of Q (for Fig. 20 and the animation)."""
-        self.snapshots.append((self.time, self.field.to_numpy()[:, self._slice_j, :].astype(np.float32)))
+        """Keep the y = 0 cross-section of Q (for Fig. 20 and the animation), gathered by a kernel."""
+        self.snapshots.append((self.time, self.field.plane(self._slice_j).astype(np.float32)))
         self._next_snapshot = self.time + self.scenario.snapshot_every - 1e-9
 
     def _log(self) -> None:
@@ -773,9 +773,8 @@ class Simulation:
         st = {name: copy.deepcopy(getattr(self, name)) for name in self._STATE}
         st["agents"] = self.state.arrays()
         st["team"] = self.team.to_dict()
-        st["Q"] = self.field.to_numpy()
-        if self.decay:  # the stored words and update times, for an exact resume (Q above is decayed to now)
-            st["Q_raw"] = self.field.raw_state()
+        st["field"] = self.field.raw_state()  # by block: the stored words (and update times), for an exact resume
+        if self.decay:
             st["persistent"] = copy.deepcopy(self.persistent)
         st["rng"] = self.rng.bit_generator.state
         st["disturbance_rng"] = {k: g.bit_generator.state for k, g in self._dist_rng.items()}
@@ -787,11 +786,9 @@ class Simulation:
             setattr(self, name, copy.deepcopy(st[name]))
         self.state.load(st["agents"])
         self.team.load(st["team"])
+        self.field.load_raw_state(st["field"])
         if self.decay:
-            self.field.load_raw_state(st["Q_raw"])
             self.persistent = copy.deepcopy(st["persistent"])
-        else:
-            self.field.load(st["Q"], now=self.time)
         self.rng.bit_generator.state = st["rng"]
         for k, g in self._dist_rng.items():
             g.bit_generator.state = st["disturbance_rng"][k]
@@ -804,9 +801,10 @@ class Simulation:
 
     def restore(self, path: str | Path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint` for this scenario (else CheckpointError)."""
-        from .checkpoint import CheckpointError, read_checkpoint, scenario_digest
+        from .checkpoint import CheckpointError, check_field_format, read_checkpoint, scenario_digest
 
         st = read_checkpoint(path, scenario_digest(self.scenario))
+        check_field_format(st, path)
         try:
             self.set_state(st)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
@@ -914,8 +912,15 @@ class Simulation:
             self._log()
         summary = self.summary()
         summary["complete"] = complete
-        return RunResult(self.scenario, summary, self.series, self.coverage, self.grid, self.snapshots,
+        return RunResult(self.scenario, summary, self.series, self.coverage_blocks(), self.grid, self.snapshots,
                          self._slice_j)
+
+    def coverage_blocks(self) -> CoverageBlocks:
+        """Q (at the field's time) by block: what coverage.npz holds."""
+        coords, q = self.field.blocks()
+        B = K.BLOCK
+        lay = self.field.layout
+        return CoverageBlocks(coords, q.reshape(-1, B, B, B), lay.cells.reshape(-1, B, B, B), lay.shape, B)
 
 
 def pair_distances(p: np.ndarray) -> np.ndarray:

@@ -50,16 +50,16 @@ def _mode_colourscale() -> list:
 def covered_voxels(data: RunData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Centres and Q of the domain voxels with Q ≥ C* and with 0 < Q < C*: (p_full, q_full, p_part, q_part)."""
     x, y, z = data.axes()
-    inside = data.mask
-    full = inside & (data.Q >= data.c_star)
-    part = inside & (data.Q > 0) & (data.Q < data.c_star)
+    b = data.blocks  # read by block: never the dense box
+    full = b.mask & (b.q >= data.c_star)
+    part = b.mask & (b.q > 0) & (b.q < data.c_star)
     out = []
     for sel in (full, part):
-        idx = np.argwhere(sel)
+        idx, q = b.voxels(sel)
         keep = _stride(len(idx), MAX_VOXELS)
-        idx = idx[keep]
+        idx, q = idx[keep], q[keep]
         p = np.stack([x[idx[:, 0]], y[idx[:, 1]], z[idx[:, 2]]], axis=1) if len(idx) else np.zeros((0, 3))
-        out += [p, data.Q[tuple(idx.T)] if len(idx) else np.zeros(0)]
+        out += [p, q if len(idx) else np.zeros(0)]
     return tuple(out)  # type: ignore[return-value]
 
 
@@ -68,12 +68,13 @@ def view_figure(run_dir: str | Path):
     import plotly.graph_objects as go
 
     data = RunData(run_dir)
-    if data.Q is None:
+    b = data.blocks
+    if b is None:
         raise FileNotFoundError(f"{data.dir / 'coverage.npz'}: no coverage field to show")
     traces = []
     p_full, q_full, p_part, q_part = covered_voxels(data)
-    n_full = int((data.mask & (data.Q >= data.c_star)).sum())
-    n_part = int((data.mask & (data.Q > 0) & (data.Q < data.c_star)).sum())
+    n_full = int((b.mask & (b.q >= data.c_star)).sum())
+    n_part = int((b.mask & (b.q > 0) & (b.q < data.c_star)).sum())
     shown = lambda n, p: "" if len(p) == n else f", {len(p)} of {n} shown"  # noqa: E731
     traces.append(go.Scatter3d(
         x=_r(p_full[:, 0]), y=_r(p_full[:, 1]), z=_r(p_full[:, 2]), mode="markers", name=f"Q ≥ C* ({n_full} voxels{shown(n_full, p_full)})",
@@ -145,7 +146,7 @@ def view_figure(run_dir: str | Path):
     steps = [dict(method="animate", label=f"{times[k]:.0f}",
                   args=[[f"{times[k]:.0f}"], dict(mode="immediate", frame=dict(duration=0, redraw=True),
                                                   transition=dict(duration=0))]) for k in frames_k]
-    lo, hi = data.origin, data.origin + np.asarray(data.Q.shape) * data.spacing
+    lo, hi = data.origin, data.origin + np.asarray(data.shape) * data.spacing
     ext = np.maximum(hi - lo, 1e-9)
     fig.update_layout(
         title=f"{data.name}: covered volume at t = {data.t[-1]:.0f} s, agents and Q on the plane "

@@ -49,7 +49,7 @@ from .block_field import BlockStorage
 from .full_pass import FullPass
 from .host_io import HostIO
 from .layout import INDEX_LIMIT, BlockLayout
-from .records import (_AG, _AGI, _CH, _CNT, _NBR, _PART, AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS,
+from .records import (_AG, _AGI, _CH, _CNT, _NBR, _PART, _TRIG, AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS,
                       _F8, _columns)
 
 #: footprint boxes are widened by this fraction of R so rounding never drops a voxel with S > 0
@@ -72,10 +72,11 @@ class _StepIO:
     read of a ``@ti.data_oriented`` object runs Taichi's Python ``__getattribute__`` (~0.3 µs)."""
 
     __slots__ = ("io", "n", "c_agent", "c_active", "c_nbr", "c_out", "c_range", "c_nfoot", "max_range",
-                 "last_footprint", "now")
+                 "c_trig", "last_footprint", "now")
 
     def __init__(self, io: np.ndarray, n: int, c_agent: int, c_active: int, c_nbr: int, c_out: int, c_range: int,
-                 c_nfoot: int, max_range: float) -> None:
+                 c_nfoot: int, max_range: float, c_trig: int) -> None:
+        self.c_trig = c_trig  # first column of the host's trigonometry (_TRIG), −1 where the kernel computes it
         self.io, self.n, self.c_agent, self.c_active, self.c_nbr, self.c_out = io, n, c_agent, c_active, c_nbr, c_out
         self.c_range, self.c_nfoot, self.max_range = c_range, c_nfoot, max_range
         self.last_footprint = 0.0  # footprint voxels of the previous step (picks the serial or parallel loop)
@@ -135,6 +136,12 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         cfg = ti.lang.impl.current_cfg()
         #: on the CPU, spread the chunks over several 512-item tasks (see _step); on a GPU one item per chunk
         self.interleave = cfg.arch in (ti.x64, ti.arm64)
+        #: SPIR-V backends (Vulkan, Metal, OpenGL) have no 64-bit cos, sin, acos or exp: the host computes
+        #: the per-agent trigonometry (the CPU and CUDA keep it in the kernel), and Q must be f32
+        self.host_trig = cfg.arch not in (ti.x64, ti.arm64, ti.cuda)
+        if self.host_trig and dtype != "f32":
+            raise ValueError(f"dtype = {dtype!r}: the {cfg.arch.name} backend has no 64-bit cos, acos or exp; "
+                             "use dtype = 'f32' there, or arch cpu or cuda for 'f64'")
         self.threads = int(cfg.cpu_max_num_threads) if self.interleave else 1
         #: footprint voxels (of the previous step) from which the CPU loop goes parallel (GPUs: always).
         #: Serial and parallel steps give bitwise the same results (each chunk sums on its own).
@@ -181,13 +188,15 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         # host-side I/O buffer, one row per agent: AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
         # passed to the kernel as one float64 array (one argument: each one costs launch time)
         io = np.dtype([("agent", AGENT_DTYPE), ("active", _F8), ("neighbours", _F8, (n,)),
-                       ("out", FOOTPRINT_DTYPE)])
+                       ("out", FOOTPRINT_DTYPE)] + ([("trig", _F8, (_TRIG.width,))] if self.host_trig else []))
         col = {name: io.fields[name][1] // 8 for name in io.names}
+        self._trig = type(_TRIG)(*(col["trig"] + v for v in _TRIG)) if self.host_trig else None
         self._c_active, self._c_nbr, self._c_out = col["active"], col["neighbours"], col["out"]
         self._cin = _columns(AGENT_DTYPE, col["agent"])  # the agent's fields, by name, in the kernel
         self._host = _StepIO(np.zeros((n, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
-                             self._c_out + _PART.n_footprint, self.max_range)
+                             self._c_out + _PART.n_footprint, self.max_range,
+                             col["trig"] if self.host_trig else -1)
         self._fill_storage(decay_map)
 
     def close(self) -> None:
@@ -247,10 +256,12 @@ class CoverageField(BlockStorage, HostIO, FullPass):
             raise ValueError(f"sensing_range {r_max} exceeds the field's max_range {h.max_range}")
         io[:, h.c_active] = active
         io[:, h.c_nbr:h.c_out] = neighbours
+        if h.c_trig >= 0:
+            io[:, h.c_trig:h.c_trig + _TRIG.width] = _agent_trig(agents)
         self._step(io, dt, now, h.last_footprint >= self.parallel_min_voxels)
         h.now = now + dt  # the same f64 sum as the update stage's tq
         h.last_footprint = float(io[:, h.c_nfoot].sum())
-        return np.ndarray((n,), FOOTPRINT_DTYPE, io[:, h.c_out:].copy())  # a new array the caller owns
+        return np.ndarray((n,), FOOTPRINT_DTYPE, io[:, h.c_out:h.c_out + FOOTPRINT_WORDS].copy())  # the caller's
 
     @ti.func
     def _cone_clip(self, t_lo, t_hi, dx, dy, h, ct):
@@ -316,7 +327,13 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         pitch = io[a, P.pitch]
         alpha = io[a, P.half_angle]
         R = io[a, P.sensing_range]
-        cy, sy, cp, spi = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch)
+        cy, sy, cp, spi, ca = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
+        if ti.static(self.host_trig):  # SPIR-V has no 64-bit cos, sin, acos: the host computed them
+            T = ti.static(self._trig)
+            cy, sy, cp, spi, ca = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch], \
+                io[a, T.cos_alpha]
+        else:
+            cy, sy, cp, spi, ca = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch), ti.cos(alpha)
         h = ti.Vector([cy * cp, sy * cp, -spi])
         ag = ti.static(self.ag)
         for d in ti.static(range(3)):
@@ -327,7 +344,7 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         ag[a, _AG.dpitch] = -cy * spi
         ag[a, _AG.dpitch + 1] = -sy * spi
         ag[a, _AG.dpitch + 2] = -cp
-        ct = ti.cos(alpha) - ti.f64(COS_SLACK)
+        ct = ca - ti.f64(COS_SLACK)
         ag[a, _AG.cos_test_sq] = ct * ti.abs(ct)
         ag[a, _AG.cos_test] = ct
         ag[a, _AG.alpha] = alpha
@@ -341,9 +358,15 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         if io[a, self._c_active] == 0:
             empty = 1
         for d in ti.static(range(3)):
-            ang = ti.acos(ti.min(1.0, ti.max(-1.0, h[d])))
-            hi_ext = R * ti.cos(ti.min(ti.max(0.0, ang - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
-            lo_ext = R * ti.cos(ti.min(ti.max(0.0, (ti.f64(math.pi) - ang) - alpha), ti.f64(math.pi / 2))) + BOX_SLACK * R
+            c_hi, c_lo = ti.f64(0.0), ti.f64(0.0)  # the sector's reach along ±e_d, in units of R
+            if ti.static(self.host_trig):
+                c_hi, c_lo = io[a, self._trig.box_hi + d], io[a, self._trig.box_lo + d]
+            else:
+                ang = ti.acos(ti.min(1.0, ti.max(-1.0, h[d])))
+                c_hi = ti.cos(ti.min(ti.max(0.0, ang - alpha), ti.f64(math.pi / 2)))
+                c_lo = ti.cos(ti.min(ti.max(0.0, (ti.f64(math.pi) - ang) - alpha), ti.f64(math.pi / 2)))
+            hi_ext = R * c_hi + BOX_SLACK * R
+            lo_ext = R * c_lo + BOX_SLACK * R
             flo = ti.ceil((io[a, P.position + d] - lo_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
             fhi = ti.floor((io[a, P.position + d] + hi_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
             lo = ti.cast(ti.min(ti.max(flo, 0.0), ti.f64(shape[d] - 1.0)), ti.i32)
@@ -701,6 +724,23 @@ def _describe(x) -> str:
     return type(x).__name__
 
 
+def _sector_reach(xb: np.ndarray, alpha: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+    """The spherical sector's reach along +e_d and −e_d in units of R, (N, 3) each: cos(max(0, ∠(±e_d, x̂_B) − α))."""
+    ang = np.arccos(np.clip(xb, -1.0, 1.0))  # angle to +e for each axis
+    alpha = alpha[:, None]
+    return (np.cos(np.minimum(np.maximum(0.0, ang - alpha), np.pi / 2)),
+            np.cos(np.minimum(np.maximum(0.0, (np.pi - ang) - alpha), np.pi / 2)))
+
+
+def _agent_trig(agents: np.ndarray) -> np.ndarray:
+    """The :data:`~.records._TRIG` columns of each agent, (N, width) float64 (backends without 64-bit trigonometry)."""
+    yaw, pitch = agents["yaw"], agents["pitch"]
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    xb = np.stack([cy * cp, sy * cp, -sp], axis=1)
+    hi, lo = _sector_reach(xb, agents["half_angle"])
+    return np.column_stack([cy, sy, cp, sp, np.cos(agents["half_angle"]), hi, lo])
+
+
 def footprint_boxes(grid: Grid, agents: np.ndarray, active: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
     """Tight voxel-index bounding box (lo (N,3), dims (N,3)) of each agent's spherical sector.
 
@@ -710,11 +750,10 @@ def footprint_boxes(grid: Grid, agents: np.ndarray, active: np.ndarray) -> "tupl
     """
     yaw, pitch = agents["yaw"], agents["pitch"]
     xb = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)], axis=1)
-    ang = np.arccos(np.clip(xb, -1.0, 1.0))  # angle to +e for each axis
-    alpha = agents["half_angle"][:, None]
+    hi, lo = _sector_reach(xb, agents["half_angle"])
     R = agents["sensing_range"][:, None]
-    hi_ext = R * np.cos(np.minimum(np.maximum(0.0, ang - alpha), np.pi / 2)) + BOX_SLACK * R
-    lo_ext = R * np.cos(np.minimum(np.maximum(0.0, (np.pi - ang) - alpha), np.pi / 2)) + BOX_SLACK * R
+    hi_ext = R * hi + BOX_SLACK * R
+    lo_ext = R * lo + BOX_SLACK * R
     pos = agents["position"]
     lo = np.ceil((pos - lo_ext - grid.origin) / grid.spacing - 0.5).astype(np.int64)
     hi = np.floor((pos + hi_ext - grid.origin) / grid.spacing - 0.5).astype(np.int64)

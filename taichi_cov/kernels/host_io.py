@@ -20,11 +20,13 @@ class HostIO:
             out[e] = self.coverage_at(e, now)
 
     @ti.kernel
-    def _plane(self, out: ti.types.ndarray(ndim=2), j: ti.i32, now: ti.f64):
+    def _plane(self, out: ti.types.ndarray(ndim=2), now: ti.f64, j: ti.i32):
         for i, k in ti.ndrange(self.shape[0], self.shape[2]):
             e = self.payload_index(i, j, k)
+            v = self.real(0.0)
             if e >= 0:
-                out[i, k] = self.coverage_at(e, now)
+                v = self.coverage_at(e, now)
+            out[i, k] = v  # every entry: on Vulkan an argument's unwritten entries come back undefined
 
     @ti.kernel
     def _gather(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1), now: ti.f64):
@@ -78,7 +80,7 @@ class HostIO:
         if not 0 <= int(j) < self.shape[1]:
             raise ValueError(f"plane j = {j}: must be in [0, {self.shape[1] - 1}]")
         out = np.zeros((self.shape[0], self.shape[2]), dtype=self._real_np())
-        self._plane(out, int(j), self._host.now)
+        self._plane(out, self._host.now, int(j))
         return out.astype(np.float64)
 
     def values_at(self, ijk: np.ndarray) -> np.ndarray:

@@ -69,3 +69,7 @@ _NBR = _table(centre=3, radius=1)  # radius R_a + r_a + r_b (eq. 24)
 _CH = _table(agent=1, i=1, j0=1, count=1)  # count: its footprint voxels
 #: the step's counters (``CoverageField.counts``): chunks, CPU tasks and work items of the chunk loop
 _CNT = _table(chunks=1, tasks=1, items=1)
+#: per-agent trigonometry the host computes on backends without 64-bit cos, sin and acos (SPIR-V: Vulkan,
+#: Metal, OpenGL), after the FOOTPRINT_DTYPE columns of the I/O row: cos/sin of Ψ and Θ, cos α, and the
+#: sector's reach along +e_d and −e_d in units of R (as :func:`~.footprint.footprint_boxes`)
+_TRIG = _table(cos_yaw=1, sin_yaw=1, cos_pitch=1, sin_pitch=1, cos_alpha=1, box_hi=3, box_lo=3)

@@ -84,18 +84,18 @@ def test_lazy_decay_matches_numpy_integration_on_random_cases(arch, seed, dtype,
 
 
 @pytest.mark.parametrize("seed", range(2))
-def test_lazy_decay_with_a_per_voxel_rate_map_matches_numpy(arch, seed):
+def test_lazy_decay_with_a_per_voxel_rate_map_matches_numpy(arch, seed, f64):
     rng = np.random.default_rng(200 + seed)
     grid = _grid()
     rate_map = np.where(grid.centres()[..., 0] > 0, 0.4, 0.05) * grid.mask
-    _, worst_q, worst_e, _ = _run_both(rng, "f64", 0.0, rate_map)
+    _, worst_q, worst_e, _ = _run_both(rng, f64, 0.0, rate_map)
     assert worst_q < 1e-11
     assert worst_e < 1e-9
 
 
-def test_without_decay_the_field_has_no_update_times(arch):
+def test_without_decay_the_field_has_no_update_times(arch, f64):
     grid = _grid()
-    field = K.acquire_field(grid, C_STAR, 2, max_range=1.0, dtype="f64", chunk=64)
+    field = K.acquire_field(grid, C_STAR, 2, max_range=1.0, dtype=f64, chunk=64)
     try:
         assert not field.decay and not hasattr(field, "tq")  # compiled out: the kernel of no decay
         with pytest.raises(ValueError, match="no decay"):

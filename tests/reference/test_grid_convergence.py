@@ -27,7 +27,7 @@ def _integrals(h: float, pose_xyz, yaw) -> np.ndarray:
 
 
 @pytest.mark.parametrize("pose,yaw", [((0.1, -0.2, 1.0), 0.4), ((-0.5, 0.3, 0.9), 2.5)])
-def test_halving_the_grid_spacing_changes_the_integrals_by_a_few_percent(arch, pose, yaw):
+def test_halving_the_grid_spacing_changes_the_integrals_by_a_few_percent(arch, pose, yaw, f64):
     """R/h = 24 → 48. ê_i and a_i0 converge fast; the gradient integrals carry the jump of ∇S at the
     sector's rim, so they converge to first order (README: keep R/h ≳ 20 for percent accuracy)."""
     coarse = _integrals(0.05, pose, yaw)

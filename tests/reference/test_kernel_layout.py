@@ -30,8 +30,8 @@ def test_a_box_or_domain_past_taichis_32_bit_index_range_is_refused_with_the_lim
     assert K.BlockLayout(np.ones((16, 16, 12), bool)).payload_size == 3072  # 48 blocks: under the limit
 
 
-def test_waves_update_gives_bitwise_the_serial_result(arch, rng):
-    for dtype in ("f32", "f64"):
+def test_waves_update_gives_bitwise_the_serial_result(arch, rng, dtypes):
+    for dtype in dtypes:
         grid, _, Q0, p = _setup(np.random.default_rng(3), dtype, n_agents=4)
         p["position"] = [[0.0, 0.0, 0.6], [0.2, 0.1, 0.7], [0.1, -0.2, 0.5], [-0.8, -0.8, 1.2]]  # overlapping boxes
         nb = ~np.eye(4, dtype=bool)
@@ -65,8 +65,8 @@ def test_io_dtypes_are_named_float64_records_of_the_documented_fields():
     assert K.AGENT_DTYPE["position"].shape == (3,) and K.FOOTPRINT_DTYPE["a_position"].shape == (3,)
 
 
-def test_footprint_step_returns_a_new_record_array_per_call_and_reads_agents_by_name(arch, rng):
-    grid, field, Q0, p = _setup(rng, "f64")
+def test_footprint_step_returns_a_new_record_array_per_call_and_reads_agents_by_name(arch, rng, f64):
+    grid, field, Q0, p = _setup(rng, f64)
     nb = ~np.eye(3, dtype=bool)
     first = field.footprint_step(p, np.ones(3, bool), nb, dt=0.0)
     assert first.dtype == K.FOOTPRINT_DTYPE and first.shape == (3,)
@@ -141,8 +141,8 @@ def test_storage_is_the_domain_blocks_payload_and_rejects_bad_input(arch, rng):
     K.release_field(field)
 
 
-def test_block_form_dense_form_and_planes_agree(arch, rng):
-    grid, field, Q0, p = _setup(rng, "f64")
+def test_block_form_dense_form_and_planes_agree(arch, rng, dtypes):
+    grid, field, Q0, p = _setup(rng, dtypes[-1])
     field.footprint_step(p, np.ones(3, bool), ~np.eye(3, dtype=bool), dt=0.5)
     dense = field.to_numpy()
     coords, blocks = field.blocks()
@@ -153,17 +153,17 @@ def test_block_form_dense_form_and_planes_agree(arch, rng):
         assert np.array_equal(field.plane(j), dense[:, j, :])
     with pytest.raises(ValueError, match="plane j"):
         field.plane(grid.shape[1])
-    other = K.acquire_field(grid, C_STAR, 3, max_range=1.0, dtype="f64", chunk=64)
+    other = K.acquire_field(grid, C_STAR, 3, max_range=1.0, dtype=dtypes[-1], chunk=64)
     other.load_blocks(blocks, now=field.now)
     assert np.array_equal(other.to_numpy(), dense)
     for f in (field, other):
         K.release_field(f)
 
 
-def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arch):
+def test_thread_pool_and_serial_footprint_loops_give_bitwise_the_same_result(arch, dtypes):
     """The CPU loop runs serially below ``parallel_min_voxels`` and on the thread pool above it; each
     chunk sums on its own, so the choice never changes a bit of the result."""
-    for dtype in ("f32", "f64"):
+    for dtype in dtypes:
         grid, _, Q0, p = _setup(np.random.default_rng(11), dtype, n_agents=4)
         p["position"] = [[0.0, 0.0, 0.6], [0.2, 0.1, 0.7], [0.1, -0.2, 0.5], [-0.8, -0.8, 1.2]]
         nb = ~np.eye(4, dtype=bool)

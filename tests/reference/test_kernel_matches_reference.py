@@ -137,8 +137,8 @@ def test_every_domain_voxel_is_stored_and_counted(arch):
     assert e == pytest.approx(48000 * C_STAR ** 3)
 
 
-def test_inactive_agents_and_voxels_outside_the_domain_are_untouched(arch, rng):
-    grid, field, Q0, p = _setup(rng, "f64")
+def test_inactive_agents_and_voxels_outside_the_domain_are_untouched(arch, rng, f64):
+    grid, field, Q0, p = _setup(rng, f64)
     active = np.array([True, False, True])
     field.footprint_step(p, active, _no_neighbours(3), dt=1.0)
     Q1 = field.to_numpy()

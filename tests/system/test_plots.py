@@ -8,7 +8,7 @@ import scipy.io
 
 from taichi_cov.cli import main
 from taichi_cov.plots import FIGURES
-from taichi_cov.results import load_timeseries
+from taichi_cov.results import RunData, load_timeseries
 
 
 @pytest.fixture(scope="module")
@@ -124,8 +124,8 @@ def test_point_cloud_has_as_many_points_as_covered_voxels(run_dir):
 
     import trimesh
 
-    with np.load(run_dir / "coverage.npz") as z:
-        Q, mask = z["Q"], z["mask"]
+    data = RunData(run_dir)
+    Q, mask = data.Q, data.mask
     with open(run_dir / "scenario.toml", "rb") as fh:
         c_star = tomllib.load(fh)["coverage"]["c_star"]
     n_covered = int((mask & (Q >= c_star)).sum())

@@ -51,8 +51,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     b = json.loads((kill_dir / "summary.json").read_text())
     assert a["complete"] and b["complete"]
     _same_summary(a, b)
-    qa, qb = np.load(ref_dir / "coverage.npz")["Q"], np.load(kill_dir / "coverage.npz")["Q"]
-    assert np.array_equal(qa, qb)
+    with np.load(ref_dir / "coverage.npz") as za, np.load(kill_dir / "coverage.npz") as zb:
+        assert za.files == zb.files and all(np.array_equal(za[k], zb[k]) for k in za.files)  # Q by block, bitwise
     assert (ref_dir / "timeseries.csv").read_text() == (kill_dir / "timeseries.csv").read_text()
 
 
@@ -81,3 +81,31 @@ def test_ctrl_c_writes_partial_results_and_a_checkpoint(tmp_path):
     r = _cli("resume", str(out), "--no-progress", "--no-plots")
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "summary.json").read_text())["complete"] is True
+
+
+def test_a_checkpoint_of_the_previous_dense_format_is_refused_in_one_line(tmp_path):
+    from taichi_cov.checkpoint import read_checkpoint, write_checkpoint
+    from taichi_cov.results import RunData
+
+    sc = tmp_path / "s.toml"
+    sc.write_text(SCENARIO)
+    out = tmp_path / "run"
+    r = _cli("run", str(sc), "--out", str(out), "--t-final", "10", "--no-progress", "--no-plots",
+             "--checkpoint-every", "5")
+    assert r.returncode == 0, r.stderr
+    ck = out / "checkpoint.npz"
+    st = read_checkpoint(ck, None)
+    field = st["field"]  # the domain's blocks: coordinates and the stored Q
+    n = len(field["coords"])
+    assert field["coords"].shape == (n, 3) and field["q"].shape == (n, 64)
+    data = RunData(out)
+    assert ck.stat().st_size < 4 * n * 64 + 200_000  # the payload, not the box
+    digest = json.loads(np.load(ck)["meta"].tobytes())["scenario_digest"]
+    del st["field"]
+    st["Q"] = data.Q  # what taichi-cov wrote before block fields: Q dense over the bounding box
+    write_checkpoint(ck, st, digest)
+    before = ck.read_bytes()
+    r = _cli("resume", str(out), "--t-final", "20", "--no-progress", "--no-plots")
+    assert r.returncode == 2 and "previous format" in r.stderr and "dense" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert ck.read_bytes() == before  # nothing the user has is touched

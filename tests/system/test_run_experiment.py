@@ -6,6 +6,7 @@ import pytest
 
 from taichi_cov import load_scenario
 from taichi_cov.cli import main
+from taichi_cov.results import RunData
 from taichi_cov.simulation import Simulation
 
 
@@ -70,8 +71,11 @@ def test_cli_run_writes_the_results_folder(arch, tmp_path):
                 "collisions", "steps", "sim_seconds", "wall_seconds", "arch"):
         assert key in s
     assert s["steps"] == 200 and s["collisions"] == 0 and s["error_reduction"] > 0
-    z = np.load(out / "coverage.npz")
-    assert z["Q"].shape == tuple(z["mask"].shape) and z["spacing"].shape == (3,)
+    z = np.load(out / "coverage.npz")  # the domain's blocks: coordinates, Q, the packed mask
+    n, B = len(z["block_coords"]), int(z["block"])
+    assert z["block_Q"].shape == (n, B, B, B) and z["block_mask"].size == n * B ** 3 // 8 and z["spacing"].shape == (3,)
+    data = RunData(out)
+    assert data.Q.shape == data.mask.shape == tuple(z["shape"]) and data.mask.sum() == np.unpackbits(z["block_mask"]).sum()
     # the resolved scenario loads back to the same values
     again = load_scenario(out / "scenario.toml")
     assert again.agents == load_scenario("experiment").agents and again.t_final == 20.0
