@@ -104,7 +104,8 @@ def available_memory() -> int:
 
 
 def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEstimate:
-    """Refuse (:class:`MemoryLimitError`) a run whose estimate exceeds ``max_memory`` or the available memory."""
+    """Refuse (:class:`MemoryLimitError`) a run whose grid passes the field's 32-bit index range, or whose
+    estimate exceeds ``max_memory`` or the available memory: before anything grid-sized is allocated."""
     est = estimate_memory(sc, domain)
     avail = available_memory()
     limit = avail if max_memory is None else min(float(max_memory), avail)
@@ -113,4 +114,10 @@ def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEsti
                else f"the available memory {format_bytes(limit)}")
         raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}, above "
                                f"{why}: use a coarser grid.spacing or a smaller domain")
+    from .kernels.layout import check_index_limit
+
+    try:  # the field's block table over the box, in Taichi's 32-bit index range
+        check_index_limit(est.shape)
+    except ValueError as exc:
+        raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}: {exc}") from None
     return est

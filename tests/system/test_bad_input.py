@@ -241,3 +241,16 @@ def test_the_estimate_counts_mesh_faces(tmp_path):
     est = estimate_memory(load_scenario(p))
     assert est.faces == 1280
     assert est.bytes == BASE_BYTES + BYTES_PER_BOX_VOXEL * est.voxels + BYTES_PER_MESH_FACE * 1280
+
+
+def test_a_box_past_the_fields_index_range_is_refused_before_the_grid_exists(tmp_path, capsys, monkeypatch):
+    """Its block table (one int32 per 4³ box block) would pass 2^31 entries: refused with the estimate, the limit
+    and what to change, even where the memory would allow it (here: a machine with 1 EiB available)."""
+    from taichi_cov import domain
+
+    monkeypatch.setattr(domain, "available_memory", lambda: 2 ** 60)
+    p = write(tmp_path, spacing="0.0005", sensing="2.0")  # 16000 x 16000 x 8000 voxels: 3.2e10 blocks
+    code, err = run_cli(capsys, "run", str(p), "--out", str(tmp_path / "o"), "--no-progress")
+    assert code == 2 and "grid.spacing = [0.0005" in err and "needs ~" in err, err
+    assert "2^31" in err and "block table" in err and "coarser grid.spacing" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
