@@ -6,9 +6,9 @@
   same 10 agents (same footprints) in each; the step must not grow with the domain (< 10 % per
   doubling), since E(t) is kept incrementally and no per-step pass touches the whole field;
 * step time vs N: 1, 3, 10, 30 agents on rings in a 40 m hemisphere;
-* memory: bytes of the active 4³ leaf blocks per domain voxel, plus an estimate of Taichi's
-  pointer table (a lock and a pointer, 8 B each, per block of the bounding box), and the largest
-  domain that fits 16 GiB, next to the 2^31-cell limit of one Taichi field.
+* memory: bytes of the domain blocks' payload per domain voxel, plus the block table (an int32 per
+  4³ block of the bounding box) and block coordinates, and the largest domain that fits 16 GiB, next
+  to the 2^31-entry limit of one Taichi field (the payload).
 """
 from __future__ import annotations
 
@@ -90,10 +90,11 @@ def main() -> None:
 
     # --- memory per domain voxel
     print("\nmemory (Q only, no mask: the sign bit marks domain voxels)")
-    print(f"{'radius m':>9s} {'domain vox':>11s} {'leaf B/vox':>10s} {'+ptr B/vox':>10s} {'total B/vox':>11s}")
+    print(f"{'radius m':>9s} {'domain vox':>11s} {'leaf B/vox':>10s} {'+tbl B/vox':>10s} {'total B/vox':>11s}")
     for rad, field in fields.items():
         nd = field.grid.n_domain
-        leaf, ptr = field.memory_bytes(), field.pointer_table_bytes()
+        ptr = field.layout.table_bytes()  # the block table and coordinates ("pointer_table" in the JSON, as before)
+        leaf = field.memory_bytes() - ptr
         print(f"{rad:9.1f} {nd:11d} {leaf / nd:10.3f} {ptr / nd:10.3f} {(leaf + ptr) / nd:11.3f}")
         res["memory"].append({"radius_m": rad, "domain_voxels": nd, "leaf_bytes": leaf, "pointer_table_bytes": ptr,
                               "leaf_bytes_per_domain_voxel": leaf / nd,
@@ -101,12 +102,12 @@ def main() -> None:
     last = res["memory"][-1]
     per = last["total_bytes_per_domain_voxel"]
     fit = GIB16 / per
-    # a hemisphere of radius r voxels has (2/3)π r³ domain voxels in a (2r)²·r box: the box must stay < 2^31 cells
-    r_lim = (K.INDEX_LIMIT / 4) ** (1 / 3)
+    # a hemisphere of radius r voxels has (2/3)π r³ domain voxels: its payload (~ the domain) must stay < 2^31
+    r_lim = (K.INDEX_LIMIT / (2 / 3 * math.pi)) ** (1 / 3)
     hemi_lim = 2 / 3 * math.pi * r_lim ** 3
     r_fit = (fit / (2 / 3 * math.pi)) ** (1 / 3)
     print(f"16 GiB holds {fit:.3g} domain voxels at {per:.2f} B/voxel (a hemisphere of radius {r_fit:.0f} voxels);")
-    print(f"one Taichi field is limited to 2^31 cells: a hemisphere up to radius {r_lim:.0f} voxels "
+    print(f"one Taichi field is limited to 2^31 entries: a hemisphere up to radius {r_lim:.0f} voxels "
           f"({hemi_lim:.3g} domain voxels, {hemi_lim * per / 2 ** 30:.1f} GiB); larger grids are refused")
     res["largest_domain_16GiB_voxels"] = fit
     res["largest_hemisphere_16GiB_radius_voxels"] = r_fit

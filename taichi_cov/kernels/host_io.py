@@ -123,12 +123,14 @@ class HostIO:
         return q, tq
 
     def raw_state(self) -> dict:
-        """The state a bitwise resume needs, by block: ``coords``, ``q`` (the stored Q, at each voxel's last
-        update), with decay ``updated`` (that time), and ``now``."""
+        """The state a bitwise resume needs, by block: the block ``coords`` and, for the domain voxels in the
+        payload's order (block by block), ``q`` (the stored Q, at each voxel's last update) and with decay
+        ``updated`` (that time); and ``now``."""
         q, tq = self._raw_blocks()
-        out = {"coords": self.layout.coords.copy(), "q": q, "now": self._host.now}
+        cells = self.layout.cells
+        out = {"coords": self.layout.coords.copy(), "q": q[cells], "now": self._host.now}
         if self.decay:
-            out["updated"] = tq
+            out["updated"] = tq[cells]
         return out
 
     def load_raw_state(self, raw: dict) -> None:
@@ -137,18 +139,23 @@ class HostIO:
         if coords.shape != self.layout.coords.shape or not np.array_equal(coords, self.layout.coords):
             raise ValueError(f"coverage state of {len(coords)} blocks does not match this field's layout of "
                              f"{self.layout.n_blocks} blocks")
-        q = np.ascontiguousarray(raw["q"], dtype=self._real_np())
-        if q.shape != self.layout.cells.shape:
-            raise ValueError(f"coverage blocks of shape {q.shape}, expected {self.layout.cells.shape}")
-        if np.any(q[self.layout.cells] < 0):
+        cells = self.layout.cells
+        q = np.asarray(raw["q"])
+        if q.shape != (self.layout.n_domain,):
+            raise ValueError(f"coverage state of shape {q.shape}, expected ({self.layout.n_domain},): the domain voxels")
+        if np.any(q < 0):
             raise ValueError("coverage levels must be >= 0 on the domain voxels")
+        blocks = np.zeros(cells.shape, dtype=self._real_np())
+        blocks[cells] = q
         if self.decay:
-            upd = np.ascontiguousarray(raw["updated"], dtype=np.float64)
+            upd = np.asarray(raw["updated"], dtype=np.float64)
             if upd.shape != q.shape:
                 raise ValueError(f"update times of shape {upd.shape}, expected {q.shape}")
-            self._load_raw(self._payload(q + 0.0, self._real_np()), self._payload(upd, np.float64))
+            times = np.zeros(cells.shape)
+            times[cells] = upd
+            self._load_raw(self._payload(blocks + 0.0, self._real_np()), self._payload(times, np.float64))
         else:
-            self._load_payload(self._payload(q + 0.0, self._real_np()), float(raw["now"]))
+            self._load_payload(self._payload(blocks + 0.0, self._real_np()), float(raw["now"]))
         self._host.now = float(raw["now"])
 
     @ti.kernel

@@ -97,9 +97,9 @@ def test_a_checkpoint_of_the_previous_dense_format_is_refused_in_one_line(tmp_pa
     st = read_checkpoint(ck, None)
     field = st["field"]  # the domain's blocks: coordinates and the stored Q
     n = len(field["coords"])
-    assert field["coords"].shape == (n, 3) and field["q"].shape == (n, 64)
+    assert field["coords"].shape == (n, 3) and 0 < len(field["q"]) <= 64 * n  # Q of the domain voxels, by block
     data = RunData(out)
-    assert ck.stat().st_size < 4 * n * 64 + 200_000  # the payload, not the box
+    assert ck.stat().st_size < 4 * len(field["q"]) + 12 * n + 200_000  # the domain, not the box
     digest = json.loads(np.load(ck)["meta"].tobytes())["scenario_digest"]
     del st["field"]
     st["Q"] = data.Q  # what taichi-cov wrote before block fields: Q dense over the bounding box
