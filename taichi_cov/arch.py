@@ -42,6 +42,50 @@ def current_arch() -> str | None:
     return "cpu" if arch in (ti.x64, ti.arm64) else str(arch)
 
 
+#: VkPhysicalDeviceType of a device that runs on the CPU (Mesa's lavapipe, SwiftShader)
+_VK_DEVICE_TYPE_CPU = 4
+
+
+def vulkan_devices() -> "list[tuple[str, bool]]":
+    """The Vulkan devices here, as (name, is_software), asked of the Vulkan loader directly (no Taichi);
+    empty where there is no loader or no device. A software device runs on the CPU, far slower than
+    Taichi's CPU backend, so ``--arch auto`` skips it."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        vk = ctypes.CDLL(ctypes.util.find_library("vulkan") or "libvulkan.so.1")
+    except OSError:
+        return []
+
+    class InstanceInfo(ctypes.Structure):  # VkInstanceCreateInfo
+        _fields_ = [("sType", ctypes.c_int32), ("pNext", ctypes.c_void_p), ("flags", ctypes.c_uint32),
+                    ("pApplicationInfo", ctypes.c_void_p), ("enabledLayerCount", ctypes.c_uint32),
+                    ("ppEnabledLayerNames", ctypes.c_void_p), ("enabledExtensionCount", ctypes.c_uint32),
+                    ("ppEnabledExtensionNames", ctypes.c_void_p)]
+
+    info = InstanceInfo(sType=1)  # VK_STRUCTURE_TYPE_INSTANCE_CREATE_INFO
+    inst = ctypes.c_void_p()
+    if vk.vkCreateInstance(ctypes.byref(info), None, ctypes.byref(inst)) != 0:
+        return []
+    try:
+        count = ctypes.c_uint32(0)
+        vk.vkEnumeratePhysicalDevices(inst, ctypes.byref(count), None)
+        handles = (ctypes.c_void_p * count.value)()
+        if count.value == 0 or vk.vkEnumeratePhysicalDevices(inst, ctypes.byref(count), handles) not in (0, 5):
+            return []
+        out = []
+        for h in handles[: count.value]:
+            props = ctypes.create_string_buffer(4096)  # VkPhysicalDeviceProperties (< 1 KiB)
+            vk.vkGetPhysicalDeviceProperties(ctypes.c_void_p(h), props)
+            kind = int.from_bytes(props.raw[16:20], "little")  # deviceType, after four uint32
+            name = props.raw[20:276].split(b"\0", 1)[0].decode("utf-8", "replace")  # deviceName[256]
+            out.append((name, kind == _VK_DEVICE_TYPE_CPU))
+        return out
+    finally:
+        vk.vkDestroyInstance(inst, None)
+
+
 def _try(name: str, **kw) -> bool:
     import taichi as ti
 
@@ -57,8 +101,9 @@ def _try(name: str, **kw) -> bool:
 def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
     """Start Taichi on ``arch`` (cpu, cuda, vulkan, auto) and return the arch actually used.
 
-    ``auto`` tries CUDA, then Vulkan, explicitly, and falls back to the CPU: Taichi 1.7's generic
-    ``ti.gpu`` probes OpenGL and can crash a headless machine. An already running runtime on the
+    ``auto`` tries CUDA, then Vulkan (only where a hardware Vulkan device exists: a software one such as
+    Mesa's lavapipe is ~45× slower than the CPU backend), and falls back to the CPU: Taichi 1.7's
+    generic ``ti.gpu`` probes OpenGL and can crash a headless machine. An already running runtime on the
     requested arch is reused (re-initialising would free every existing field). ``TI_ARCH`` in the
     environment overrides the argument inside Taichi; the returned name says what really runs.
     A GPU arch that is not available here runs on the CPU, with one notice (logger ``taichi_cov``).
@@ -71,6 +116,8 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
     kw = {"cpu_max_num_threads": threads} if threads else {}
     if arch == "auto":
         for name in GPU_ARCHS:
+            if name == "vulkan" and not any(not soft for _, soft in vulkan_devices()):
+                continue  # no Vulkan device, or only a software one (slower than the CPU backend)
             try:
                 if _try(name):
                     return name
@@ -79,6 +126,9 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> str:
         _try("cpu", **kw)
         log.info("--arch auto: no CUDA or Vulkan device here; running on the CPU")
         return "cpu"
+    if arch == "vulkan" and vulkan_devices() and all(soft for _, soft in vulkan_devices()):
+        log.info("taichi-cov: --arch vulkan runs on a software Vulkan device (%s), slower than --arch cpu",
+                 vulkan_devices()[0][0])
     _try(arch, **kw)
     got = current_arch() or "cpu"
     if got != arch:
