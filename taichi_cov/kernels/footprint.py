@@ -8,7 +8,8 @@ footprint kernel's stages.
 Each step is one kernel launch for all agents, with a single parallel loop (on this CPU every
 parallel loop costs tens of µs of thread-pool wake-up, more than the work of a small one):
 
-0. a serial prologue: per-agent trigonometry, the tight footprint bounding box (as
+0. a serial prologue: per-agent trigonometry (on SPIR-V backends, which have no 64-bit cos, sin
+   and acos, the host computes it: README deviation 57), the tight footprint bounding box (as
    :func:`footprint_boxes`), each agent's neighbour table and the chunk table. A chunk is
    ``rows_per_chunk`` z-rows of one x-plane of one agent's box;
 1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere is

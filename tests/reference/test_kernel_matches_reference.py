@@ -195,5 +195,5 @@ def test_more_layouts_than_pointer_fields_survived_build_step_and_free_in_one_pr
 
 @pytest.mark.slow
 def test_two_hundred_layouts_in_one_process_build_step_and_free(arch):
-    """200 layouts: 3-10 minutes on a 2-core machine (each layout compiles its own step kernel)."""
+    """200 layouts: about 3 minutes on the 2-core VM (each layout compiles its own step kernel)."""
     _many_layouts(200)
