@@ -20,52 +20,91 @@ __all__ = ["CubeGrid"]
 
 @dataclass(frozen=True, eq=False)
 class CubeGrid:
-    """Cubes D^1 .. D^Nc over a voxel grid. Build with ``CubeGrid.build(grid, side)``."""
+    """Cubes D^1 .. D^Nc over a voxel grid. Build with ``CubeGrid.build(grid, side)``.
 
-    labels: np.ndarray  # int32, grid.shape: cube index of each voxel, -1 outside the domain
+    A voxel's cube is arithmetic: ``axis_cubes[d][index_d]`` = floor((centre_d − origin_d) / side) on
+    each axis, and ``lattice`` maps those lattice coordinates to the cube index (−1 for a lattice cell
+    with no domain voxel), so nothing per voxel is stored (:attr:`labels` builds the box-sized map on
+    demand, for tests and small grids).
+    """
+
+    axis_cubes: tuple  # three int32 arrays (nx,), (ny,), (nz,): lattice coordinate of each voxel index
+    lattice: np.ndarray  # int32 (lx, ly, lz): cube index of each lattice cell, -1 where no domain voxel
     centroids: np.ndarray  # (Nc, 3) W^j: centroid of each cube's domain voxels
     volumes: np.ndarray  # (Nc,) V_{D^j} = n_voxels * voxel_volume
     n_voxels: np.ndarray  # (Nc,) domain voxels per cube
     cube_centres: np.ndarray  # (Nc, 3) centre of each full, untruncated cube
     side: float  # cube edge length, metres
     voxel_volume: float  # cubic metres
+    grid: Grid  # the voxel grid the cubes tile
 
     def __post_init__(self) -> None:
-        for a in (self.labels, self.centroids, self.volumes, self.n_voxels, self.cube_centres):
+        for a in (*self.axis_cubes, self.lattice, self.centroids, self.volumes, self.n_voxels, self.cube_centres):
             a.flags.writeable = False
 
     @classmethod
     def build(cls, grid: Grid, side: float) -> "CubeGrid":
-        """Tile ``grid``'s box with cubes of edge ``side`` starting at ``grid.origin``; keep non-empty cubes."""
+        """Tile ``grid``'s box with cubes of edge ``side`` starting at ``grid.origin``; keep non-empty cubes.
+
+        One x plane of the grid at a time: no box-sized array is made. The centroid sums run over the
+        domain voxels in C order, as one pass over the whole grid would.
+        """
         side = float(side)
         if not math.isfinite(side) or side <= 0:
             raise ValueError(f"side must be a finite number > 0 (sqrt(2) * sensing range), got {side!r}")
-        centres = grid.centres()
-        cube_ijk = np.floor((centres - grid.origin) / side).astype(np.int64)  # (*shape, 3)
-        n_cubes = cube_ijk.reshape(-1, 3).max(axis=0) + 1
-        flat = np.ravel_multi_index(tuple(np.moveaxis(cube_ijk, -1, 0)), tuple(n_cubes))
-        inside = grid.mask
-        used, compact = np.unique(flat[inside], return_inverse=True)  # cubes in x-major order
-        labels = np.full(grid.shape, -1, dtype=np.int32)
-        labels[inside] = compact.astype(np.int32)
-        counts = np.bincount(compact, minlength=len(used))
-        pts = centres[inside]
-        sums = np.stack([np.bincount(compact, weights=pts[:, d], minlength=len(used)) for d in range(3)], axis=1)
-        centroids = sums / counts[:, None]  # shifted centroid of the truncated cube
-        ijk = np.stack(np.unravel_index(used, tuple(n_cubes)), axis=1)
-        cube_centres = grid.origin + (ijk + 0.5) * side
-        cubes = cls(
-            labels=labels,
+        axes = grid.axes()
+        axis_cubes = tuple(np.floor((axes[d] - grid.origin[d]) / side).astype(np.int64) for d in range(3))
+        n_lat = tuple(int(a.max()) + 1 for a in axis_cubes)
+        n_cells = math.prod(n_lat)
+        counts = np.zeros(n_cells, dtype=np.int64)
+        sums = np.zeros((3, n_cells))
+        every = np.arange(n_cells)
+        yz_cell = (axis_cubes[1][:, None] * n_lat[2] + axis_cubes[2][None, :])  # (ny, nz)
+        for i in range(grid.shape[0]):
+            inside = grid.mask[i]
+            if not inside.any():
+                continue
+            jj, kk = np.nonzero(inside)
+            cell = axis_cubes[0][i] * (n_lat[1] * n_lat[2]) + yz_cell[jj, kk]
+            counts += np.bincount(cell, minlength=n_cells)
+            lab = np.concatenate([every, cell])  # the running sums first: they continue in C order
+            for d, coord in enumerate((np.full(len(jj), axes[0][i]), axes[1][jj], axes[2][kk])):
+                sums[d] = np.bincount(lab, weights=np.concatenate([sums[d], coord]), minlength=n_cells)
+        used = np.flatnonzero(counts)  # cubes in x-major order
+        lattice = np.full(n_cells, -1, dtype=np.int32)
+        lattice[used] = np.arange(len(used), dtype=np.int32)
+        n = counts[used]
+        centroids = sums[:, used].T / n[:, None]  # shifted centroid of the truncated cube
+        ijk = np.stack(np.unravel_index(used, n_lat), axis=1)
+        return cls(
+            axis_cubes=tuple(a.astype(np.int32) for a in axis_cubes),
+            lattice=lattice.reshape(n_lat),
             centroids=centroids,
-            volumes=counts * grid.voxel_volume,
-            n_voxels=counts.astype(np.int64),
-            cube_centres=cube_centres,
+            volumes=n * grid.voxel_volume,
+            n_voxels=n.astype(np.int64),
+            cube_centres=grid.origin + (ijk + 0.5) * side,
             side=side,
             voxel_volume=grid.voxel_volume,
+            grid=grid,
         )
-        pts.flags.writeable = False
-        object.__setattr__(cubes, "_centres", pts)  # domain voxel centres, for truncated_centroids
-        return cubes
+
+    def cube_of(self, ijk: np.ndarray) -> np.ndarray:
+        """Cube index of each voxel (M, 3) by arithmetic; −1 for a voxel in no cube (meaningful for domain voxels)."""
+        v = np.asarray(ijk, dtype=np.int64).reshape(-1, 3)
+        a = self.axis_cubes
+        return self.lattice[a[0][v[:, 0]], a[1][v[:, 1]], a[2][v[:, 2]]]
+
+    @property
+    def labels(self) -> np.ndarray:
+        """int32, the grid's shape: cube index of each voxel, −1 outside the domain (box-sized, built on first use)."""
+        lab = self.__dict__.get("_labels")
+        if lab is None:
+            a = self.axis_cubes
+            lab = self.lattice[a[0][:, None, None], a[1][None, :, None], a[2][None, None, :]]
+            lab = np.where(self.grid.mask, lab, -1).astype(np.int32)
+            lab.flags.writeable = False
+            object.__setattr__(self, "_labels", lab)
+        return lab
 
     @property
     def n_cubes(self) -> int:
@@ -74,8 +113,8 @@ class CubeGrid:
 
     def _check(self, values: np.ndarray, name: str) -> np.ndarray:
         v = np.asarray(values, dtype=np.float64)
-        if v.shape != self.labels.shape:
-            raise ValueError(f"{name} must have the grid's shape {self.labels.shape}, got {v.shape}")
+        if v.shape != self.grid.shape:
+            raise ValueError(f"{name} must have the grid's shape {self.grid.shape}, got {v.shape}")
         return v
 
     def cube_sums(self, values: np.ndarray) -> np.ndarray:
@@ -115,10 +154,18 @@ class CubeGrid:
         if q.shape != lab.shape:
             raise ValueError(f"{lab.size} voxels but {q.size} coverage values")
         listed = np.bincount(lab, minlength=self.n_cubes)
-        capped = (np.bincount(lab, weights=np.minimum(c_star, q), minlength=self.n_cubes)
-                  + c_star * (self.n_voxels - listed)) * self.voxel_volume  # eq. 48, first term
+        capped = np.bincount(lab, weights=np.minimum(c_star, q), minlength=self.n_cubes)
         short = np.bincount(lab, weights=(q < c_star).astype(np.float64), minlength=self.n_cubes)
-        return np.where(short == 0, np.inf, capped)  # eq. 48, delta term
+        return self.weights_from_sums(capped, listed, short, c_star)
+
+    def weights_from_sums(self, capped: np.ndarray, listed: np.ndarray, short: np.ndarray, c_star: float) -> np.ndarray:
+        """Eq. 48 from per-cube sums over the voxels where Q̂ may be below C*: Σ min(C*, Q̂) (``capped``),
+        how many voxels that sum saw (``listed``) and how many of them have Q̂ < C* (``short``); every
+        other domain voxel of the cube counts C*."""
+        c_star = float(c_star)
+        capped = (np.asarray(capped, dtype=np.float64)
+                  + c_star * (self.n_voxels - np.asarray(listed))) * self.voxel_volume  # eq. 48, first term
+        return np.where(np.asarray(short) == 0, np.inf, capped)  # eq. 48, delta term
 
     def truncated_centroids(self, voxels: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
         """Cubes truncated further to the given domain voxels (``grid.mask`` indices, or one bool per
@@ -135,18 +182,24 @@ class CubeGrid:
         v = v.astype(np.int64).reshape(-1)
         lab = self.domain_labels[v]
         counts = np.bincount(lab, minlength=self.n_cubes)
-        pts = self._domain_centres()[v]
+        pts = self._domain_centres(v)
         sums = np.stack([np.bincount(lab, weights=pts[:, d], minlength=self.n_cubes) for d in range(3)], axis=1)
         nonempty = counts > 0
         out = self.centroids.copy()
         out[nonempty] = sums[nonempty] / counts[nonempty, None]
         return out, nonempty
 
-    def _domain_centres(self) -> np.ndarray:
-        pts = self.__dict__.get("_centres")
-        if pts is None:
-            raise ValueError("this CubeGrid was not built from a grid (no voxel centres)")
-        return pts
+    def _domain_centres(self, positions: np.ndarray) -> np.ndarray:
+        """Centres of the domain voxels at the given ``grid.mask`` positions."""
+        ijk = np.argwhere(self.grid.mask)[positions]
+        return self.grid.origin + (ijk + 0.5) * self.grid.spacing
+
+    def sums_to_centroids(self, coord_sums: np.ndarray, counts: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+        """:meth:`truncated_centroids` from per-cube sums of the kept voxels' centres (N_c, 3) and their counts (N_c,)."""
+        nonempty = np.asarray(counts) > 0
+        out = self.centroids.copy()
+        out[nonempty] = coord_sums[nonempty] / np.asarray(counts)[nonempty, None]
+        return out, nonempty
 
     @property
     def domain_labels(self) -> np.ndarray:

@@ -179,10 +179,20 @@ class Domain(ABC):
         h = _as_spacing(spacing)
         lo, hi = self.bounds
         shape = tuple(int(n) for n in np.maximum(1, np.ceil((hi - lo) / h - 1e-9)))
-        empty = Grid(lo, h, np.zeros(shape, dtype=bool))
-        centres = empty.centres().reshape(-1, 3)
-        mask = np.concatenate([self.contains(centres[i : i + _CHUNK]) for i in range(0, len(centres), _CHUNK)])
-        return Grid(lo, h, mask.reshape(shape))
+        # a few x planes at a time (about _CHUNK points): the only box-sized array is the mask (1 B per voxel)
+        mask = np.empty(shape, dtype=bool)
+        x, y, z = (lo[d] + (np.arange(shape[d]) + 0.5) * h[d] for d in range(3))
+        yz = np.stack(np.meshgrid(y, z, indexing="ij"), axis=-1).reshape(-1, 2)
+        per = max(1, _CHUNK // len(yz))
+        for i in range(0, shape[0], per):
+            xs = x[i : i + per]
+            pts = np.empty((len(xs), len(yz), 3))
+            pts[:, :, 0] = xs[:, None]
+            pts[:, :, 1:] = yz[None]
+            pts = pts.reshape(-1, 3)
+            mask[i : i + per] = np.concatenate([self.contains(pts[a : a + _CHUNK]) for a in range(0, len(pts), _CHUNK)]
+                                               ).reshape(len(xs), shape[1], shape[2])
+        return Grid(lo, h, mask)
 
     def export(self, path: str | os.PathLike, overwrite: bool = False) -> Path:
         """Write ``to_trimesh()`` to ``path`` in the format its extension names (.stl, .obj, .ply, ...).

@@ -68,29 +68,60 @@ class Grid:
         return out
 
     def domain_order(self) -> np.ndarray:
-        """int64 array of the grid's shape: each domain voxel's position in ``mask`` order (C order), −1 outside."""
-        order = self.__dict__.get("_domain_order")
-        if order is None:
-            order = np.full(self.shape, -1, dtype=np.int64)
-            order[self.mask] = np.arange(int(self.mask.sum()))
-            order.flags.writeable = False
-            object.__setattr__(self, "_domain_order", order)
+        """int64 array of the grid's shape: each domain voxel's position in ``mask`` order (C order), −1 outside.
+
+        Box-sized (8 B per box voxel): for tests and small grids only; the run never builds it
+        (:meth:`domain_voxels_in_ball` counts positions from :meth:`column_starts`).
+        """
+        order = np.full(self.shape, -1, dtype=np.int64)
+        order[self.mask] = np.arange(int(self.mask.sum()))
         return order
 
-    def domain_voxels_in_ball(self, centre, radius: float) -> np.ndarray:
-        """Ascending positions (in ``mask`` order) of the domain voxels whose centre is within ``radius`` of ``centre``.
+    def column_starts(self) -> np.ndarray:
+        """int64 (nx, ny): the ``mask``-order position of the first domain voxel of each z column (8 B per column)."""
+        starts = self.__dict__.get("_column_starts")
+        if starts is None:
+            per = np.empty(self.shape[:2], dtype=np.int64)
+            for i in range(self.shape[0]):  # one x plane at a time: no box-sized temporary
+                per[i] = np.count_nonzero(self.mask[i], axis=1)
+            flat = per.reshape(-1)
+            starts = np.concatenate([[0], np.cumsum(flat)[:-1]]).reshape(self.shape[:2])
+            starts.flags.writeable = False
+            object.__setattr__(self, "_column_starts", starts)
+        return starts
+
+    def _ball_box(self, c: np.ndarray, r: float):
+        lo = np.maximum(np.floor((c - r - self.origin) / self.spacing).astype(np.int64), 0)
+        hi = np.minimum(np.ceil((c + r - self.origin) / self.spacing).astype(np.int64) + 1, self.shape)
+        return lo, hi
+
+    def domain_ijk_in_ball(self, centre, radius: float) -> np.ndarray:
+        """(M, 3) int32 indices, in C order, of the domain voxels whose centre is within ``radius`` of ``centre``.
 
         Visits only the ball's bounding box of voxels, so the cost follows the ball, not the grid.
         """
         c = np.asarray(centre, dtype=np.float64).reshape(3)
         r = float(radius)
         if not r >= 0:
-            return np.zeros(0, dtype=np.int64)
-        lo = np.maximum(np.floor((c - r - self.origin) / self.spacing).astype(np.int64), 0)
-        hi = np.minimum(np.ceil((c + r - self.origin) / self.spacing).astype(np.int64) + 1, self.shape)
+            return np.zeros((0, 3), dtype=np.int32)
+        lo, hi = self._ball_box(c, r)
         if np.any(hi <= lo):
-            return np.zeros(0, dtype=np.int64)
+            return np.zeros((0, 3), dtype=np.int32)
         ax = [self.origin[d] + (np.arange(lo[d], hi[d]) + 0.5) * self.spacing[d] - c[d] for d in range(3)]
         d2 = ax[0][:, None, None] ** 2 + ax[1][None, :, None] ** 2 + ax[2][None, None, :] ** 2
-        sub = self.domain_order()[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        return sub[(d2 <= r * r) & (sub >= 0)]
+        sel = (d2 <= r * r) & self.mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        return (np.argwhere(sel) + lo).astype(np.int32)
+
+    def domain_voxels_in_ball(self, centre, radius: float) -> np.ndarray:
+        """Ascending positions (in ``mask`` order) of the domain voxels whose centre is within ``radius`` of ``centre``.
+
+        Visits only the ball's bounding box of voxels (and the z columns below it), so the cost follows the ball.
+        """
+        ijk = self.domain_ijk_in_ball(centre, radius).astype(np.int64)
+        if len(ijk) == 0:
+            return np.zeros(0, dtype=np.int64)
+        lo, hi = ijk.min(axis=0), ijk.max(axis=0) + 1
+        # position = the column's first position + the domain voxels below it in its column
+        below = np.cumsum(self.mask[lo[0]:hi[0], lo[1]:hi[1], :hi[2]], axis=2, dtype=np.int64)
+        i, j, k = ijk.T
+        return self.column_starts()[i, j] + below[i - lo[0], j - lo[1], k] - 1

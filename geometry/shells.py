@@ -32,6 +32,7 @@ from .domains import Cuboid, Domain, Hemisphere, MeshDomain, _as_points, _box_do
 __all__ = [
     "shell_norm",
     "shell_scale",
+    "shell_norm_bounds",
     "domain_radius",
     "critical_radius",
     "shell_radii",
@@ -62,6 +63,20 @@ def shell_scale(domain: Domain) -> "np.ndarray | None":
     if isinstance(domain, (Hemisphere, MeshDomain)):
         return None
     raise TypeError(f"no shell norm for domain type {type(domain).__name__}")
+
+
+def shell_norm_bounds(domain: Domain, lo: np.ndarray, hi: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+    """Bounds on rho over axis-aligned boxes [lo, hi] ((n, 3) each): (min, max), each ``(n,)``.
+
+    Exact up to rounding: widen by a few ulps before testing a shell against them.
+    """
+    lo, hi = _as_points(lo), _as_points(hi)
+    near = np.where(lo > 0, lo, np.where(hi < 0, -hi, 0.0))  # the box point closest to each coordinate plane
+    far = np.maximum(np.abs(lo), np.abs(hi))
+    s = shell_scale(domain)
+    if s is None:  # Euclidean
+        return np.linalg.norm(near, axis=1), np.linalg.norm(far, axis=1)
+    return (near * s).max(axis=1), (far * s).max(axis=1)  # max_k |p_k| s_k: each axis on its own
 
 
 def domain_radius(domain: Domain) -> float:

@@ -33,6 +33,8 @@ from .deployment import retime_after_losses, schedule_for
 from .disturbances import sortie_lifespan
 from .kinematics import wrap_angle
 from .partition import shell_bounds
+from .planning import CubeSums, ShellBlocks, arrival_points, in_balls
+from .planning import cube_sums as planning_sums
 from .reference import Sensor
 from .state import AgentState, TeamState
 from .waypoints import actuation_increments, arrival_yaw, choose_waypoint, transfer_yaws
@@ -90,8 +92,9 @@ class HybridProtocol:
         self._cubes: dict[float, CubeGrid] = {}
         #: |ρ(p) − ρ(q)| <= L |p − q| for the shell norm (1 for Euclidean; the largest axis scale for the ∞-norm)
         self._rho_lipschitz = float(max(1.0, *(shell_norm(domain, np.eye(3)))))
-        self._centres = None
-        self._by_rho = None
+        self._blocks = None  # planning.ShellBlocks, built at the first plan
+        #: the per-cube sums of a shell (eq. 48): planning.cube_sums (NumPy) unless a kernel is attached
+        self.shell_sums = None
 
     def reset(self, st: AgentState) -> None:
         """The protocol's initial state: every agent on the pad at O with a fresh pack."""
@@ -344,59 +347,44 @@ class HybridProtocol:
             self._cubes[side] = CubeGrid.build(self.grid, side)
         return self._cubes[side]
 
-    def _domain_index(self) -> np.ndarray:
-        """Domain voxel centres (grid.mask order); builds once the voxels sorted by their shell norm ρ
-        (``order``, with ``rank`` its inverse): a shell inner < ρ ≤ outer is one slice of ``order``."""
-        if self._centres is None:
-            self._centres = self.grid.centres()[self.grid.mask]
-            rho = shell_norm(self.domain, self._centres)
-            order = np.argsort(rho, kind="stable")
-            rank = np.empty_like(order)
-            rank[order] = np.arange(len(order))
-            ijk = np.ascontiguousarray(np.argwhere(self.grid.mask)[order], dtype=np.int32)
-            self._by_rho = (order, rank, rho[order], ijk)
-        return self._centres
+    def _shell_blocks(self) -> ShellBlocks:
+        if self._blocks is None:
+            self._blocks = ShellBlocks(self.grid, self.domain)
+        return self._blocks
 
-    def _shell_voxels(self, shell: np.ndarray) -> "tuple[int, int]":
-        """The shell (inner, outer] as the slice [lo, hi) of the ρ-sorted domain voxels."""
-        self._domain_index()
-        rho_sorted = self._by_rho[2]
-        inner, outer = shell
-        return (int(np.searchsorted(rho_sorted, inner, side="right")),
-                int(np.searchsorted(rho_sorted, outer, side="right")))
-
-    def augmented_map(self, st: AgentState, i: int, read_q) -> "tuple[np.ndarray, np.ndarray]":
-        """Q̂_i on agent i's shell: the shell's domain voxels (grid.mask indices, by ρ) and Q there,
-        raised to C* in the avoidance balls of the other airborne agents (eq. 24, radius
-        R_i + r_i + r_j). Everywhere else Q̂_i ≥ C* (eq. 29, 38), so nothing else is needed."""
-        self._domain_index()
-        order, rank, _, ijk = self._by_rho
-        lo, hi = self._shell_voxels(st.shell[i])
-        voxels = order[lo:hi]
-        q = read_q(ijk[lo:hi])
-        c_star = self.scenario.c_star
-        if not np.any(q < c_star):  # the shell is covered: raising Q to C* anywhere changes nothing
-            return voxels, q
+    def avoidance_balls(self, st: AgentState, i: int) -> "tuple[np.ndarray, np.ndarray]":
+        """Centres (K, 3) and radii (K,) of the other airborne agents' avoidance balls (eq. 24, radius
+        R_i + r_i + r_j) that can reach agent i's shell: ρ is L-Lipschitz in the Euclidean distance."""
         others = st.airborne.nonzero()[0]
         others = others[others != i]
-        rb = self.R[i] + self.body[i] + self.body[others]  # avoidance radii R_i + r_i + r_j (eq. 24)
-        # only balls that can reach the shell matter: ρ is L-Lipschitz in the Euclidean distance
+        rb = self.R[i] + self.body[i] + self.body[others]
         rho_j = shell_norm(self.domain, st.position[others])
         slack = self._rho_lipschitz * rb * (1 + 1e-9) + 1e-9
         inner, outer = st.shell[i]
         reach = (rho_j - slack <= outer) & (rho_j + slack > inner)
-        others, rb = others[reach], rb[reach]
-        keep = np.ones(hi - lo, dtype=bool)
-        if len(others):
-            g = self.grid
-            cen = [g.origin[d] + (ijk[lo:hi, d] + 0.5) * g.spacing[d] for d in range(3)]  # as domain_voxels_in_ball
-            for a in range(0, len(others), 64):  # (voxels x 64 agents) at a time
-                c = st.position[others[a:a + 64]]
-                d2 = ((cen[0][:, None] - c[None, :, 0]) ** 2 + (cen[1][:, None] - c[None, :, 1]) ** 2
-                      + (cen[2][:, None] - c[None, :, 2]) ** 2)
-                r = rb[a:a + 64]
-                keep &= ~np.any(d2 <= (r * r)[None, :], axis=1)
-        return voxels, np.where(keep, q, np.maximum(q, c_star))
+        return st.position[others[reach]].copy(), rb[reach]
+
+    def augmented_map(self, st: AgentState, i: int, read_q) -> "tuple[np.ndarray, np.ndarray]":
+        """Q̂_i on agent i's shell: the shell's domain voxels ((M, 3) int32 indices, block after block)
+        and Q there, raised to C* in the avoidance balls of the other airborne agents (eq. 24, radius
+        R_i + r_i + r_j). Everywhere else Q̂_i ≥ C* (eq. 29, 38). O(shell voxels): planning itself
+        reads per-cube sums (:meth:`cube_sums`), this is the map they sum, for tests and plots."""
+        inner, outer = st.shell[i]
+        ijk, cen = self._shell_blocks().shell_voxels(inner, outer)
+        q = read_q(ijk)
+        c, r = self.avoidance_balls(st, i)
+        if len(r):
+            q = np.where(in_balls(cen, c, r), np.maximum(q, self.scenario.c_star), q)
+        return ijk, q
+
+    def cube_sums(self, st: AgentState, i: int, read_q) -> CubeSums:
+        """Per-cube sums of eq. 48 and of the truncated waypoints over agent i's shell (see :mod:`.planning`)."""
+        inner, outer = (float(v) for v in st.shell[i])
+        c, r = self.avoidance_balls(st, i)
+        cubes = self._cube_grid(math.sqrt(2.0) * self.scenario.agents[i].sensing_range)
+        if self.shell_sums is not None:
+            return self.shell_sums(cubes, inner, outer, c, r)
+        return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
 
     def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False) -> None:
         """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
@@ -411,16 +399,15 @@ class HybridProtocol:
         team.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
-        centres = self._domain_index()
-        voxels, qhat = self.augmented_map(st, i, read_q)
-        w = cubes.weights_on_voxels(voxels, qhat, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
+        sums = self.cube_sums(st, i, read_q)
+        w = sums.weights(cubes, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
         inner, outer = st.shell[i]
         g = sc.global_mode
         if not np.isfinite(w).any():  # nothing left to cover in this subdomain: hold position
             self._hold(st, i)
             return
         if g.waypoint_cubes == "subdomain":  # W^j: centroid of D^j ∩ D_i (README deviation 16)
-            W, allowed = cubes.truncated_centroids(voxels)
+            W, allowed = cubes.sums_to_centroids(sums.coord_sums, sums.counts)
         else:  # W^j: centroid of D^j ∩ D, a candidate when it lies in D_i
             W = cubes.centroids
             rho_c = shell_norm(self.domain, W)
@@ -442,12 +429,11 @@ class HybridProtocol:
         st.cube[i] = j
         st.target[i] = self.domain.clamp(W[j][None, :], float(self.body[i]))[0]
         # eq. 51 weighs h'(C* − Q̂_i), zero outside the shell: the shell's voxels within R_i of p_*
-        lo, hi = self._shell_voxels(st.shell[i])
-        r = self._by_rho[1][self.grid.domain_voxels_in_ball(st.target[i], spec.sensing_range)]
-        r = np.sort(r[(r >= lo) & (r < hi)]) - lo
+        c, r = self.avoidance_balls(st, i)
+        pts, qhat = arrival_points(self.grid, self.domain, st.target[i], spec.sensing_range, float(inner),
+                                   float(outer), c, r, sc.c_star, read_q)
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
-        st.target_yaw[i] = arrival_yaw(centres[voxels[r]], qhat[r], sc.c_star, st.target[i], sensor,
-                                       default=float(st.yaw[i]))
+        st.target_yaw[i] = arrival_yaw(pts, qhat, sc.c_star, st.target[i], sensor, default=float(st.yaw[i]))
 
     def _hold(self, st: AgentState, i: int) -> None:
         """No waypoint for agent i: its target is where it is, facing as it does."""

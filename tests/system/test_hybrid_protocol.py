@@ -136,27 +136,60 @@ def test_a_waypoint_cube_another_agent_flies_to_is_not_offered_again(arch):
 
 
 def test_the_augmented_map_raises_q_in_exactly_the_avoidance_balls_of_the_other_agents(arch):
-    """eq. 24 on the shell: one vectorised pass over the shell's voxels marks the same voxels as a ball
-    query (Grid.domain_voxels_in_ball) around every other airborne agent."""
+    """eq. 24 on the shell: the shell's blocks give exactly the shell's domain voxels, and Q̂ is raised in
+    the same voxels as a ball query (Grid.domain_voxels_in_ball) around every other airborne agent."""
     sim = Simulation(small_hybrid(), arch=arch)
     rng = np.random.default_rng(5)
     sim.step(200)  # every agent has flown; Q is partly covered
     st, proto = sim.state, sim.protocol
+    order = sim.grid.domain_order()
+    rho = np.linalg.norm(sim.grid.centres()[sim.grid.mask], axis=1)
     for case in range(20):
         st.airborne[:] = rng.random(st.n) < 0.8
         st.position[:] = proto.domain.clamp(rng.uniform(-6, 6, (st.n, 3)) * [1, 1, 0.5] + [0, 0, 3], 0.3)
         i = int(rng.integers(st.n))
         inner = float(rng.uniform(-1, 4))
         st.shell[i] = [inner, inner + float(rng.uniform(0.5, 4))]
-        voxels, qhat = proto.augmented_map(st, i, sim.field.values_at)
-        q = sim.field.values_at(np.argwhere(sim.grid.mask)[voxels].astype(np.int32))
+        ijk, qhat = proto.augmented_map(st, i, sim.field.values_at)
+        voxels = order[tuple(ijk.T)]
+        np.testing.assert_array_equal(np.sort(voxels), np.flatnonzero((rho > st.shell[i, 0]) & (rho <= st.shell[i, 1])))
+        q = sim.field.values_at(ijk)
         raised = np.zeros(sim.grid.n_domain, dtype=bool)
         for j in np.flatnonzero(st.airborne):
             if j != i:
                 raised[sim.grid.domain_voxels_in_ball(st.position[j], proto.R[i] + proto.body[i] + proto.body[j])] = True
-        expect = np.where(raised[voxels], np.maximum(q, sim.scenario.c_star), q)
-        if np.any(q < sim.scenario.c_star):
-            np.testing.assert_array_equal(qhat, expect)
+        np.testing.assert_array_equal(qhat, np.where(raised[voxels], np.maximum(q, sim.scenario.c_star), q))
+
+
+def test_per_cube_shell_sums_give_the_reference_eq_48_weights_and_truncated_centroids(arch):
+    """Planning's per-cube sums (by block, avoidance balls skipped) against the NumPy reference of eq. 48
+    (CubeGrid.weights_on_voxels on the augmented map) and of the subdomain-truncated waypoints."""
+    sim = Simulation(small_hybrid(), arch=arch)
+    rng = np.random.default_rng(11)
+    sim.step(200)
+    st, proto, c_star = sim.state, sim.protocol, sim.scenario.c_star
+    order = sim.grid.domain_order()
+    n_finite = 0
+    for case in range(20):
+        st.airborne[:] = rng.random(st.n) < 0.8
+        st.position[:] = proto.domain.clamp(rng.uniform(-6, 6, (st.n, 3)) * [1, 1, 0.5] + [0, 0, 3], 0.3)
+        i = int(rng.integers(st.n))
+        inner = float(rng.uniform(-1, 4))
+        st.shell[i] = [inner, inner + float(rng.uniform(0.5, 4))] if case % 5 else [-1.0, 1e30]
+        cubes = proto._cube_grid(np.sqrt(2.0) * proto.R[i])
+        ijk, qhat = proto.augmented_map(st, i, sim.field.values_at)
+        voxels = order[tuple(ijk.T)]
+        want = cubes.weights_on_voxels(voxels, qhat, c_star)
+        sums = proto.cube_sums(st, i, sim.field.values_at)
+        got = sums.weights(cubes, c_star)
+        np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+        np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=1e-12)
+        n_finite += int(np.isfinite(got).sum())
+        W_want, ne_want = cubes.truncated_centroids(voxels)
+        W_got, ne_got = cubes.sums_to_centroids(sums.coord_sums, sums.counts)
+        np.testing.assert_array_equal(ne_got, ne_want)
+        np.testing.assert_allclose(W_got, W_want, rtol=0, atol=1e-12)
+    assert n_finite > 20
 
 
 def test_the_protocol_holds_no_reference_to_the_simulation(arch):

@@ -1,0 +1,40 @@
+"""Record every waypoint plan of a run: (agent, time, cube, target, target_yaw), for the recorded-plans test.
+
+usage: python benchmarks/record_plans.py SCENARIO T_FINAL OUT.npz
+Works on any version of the code (it wraps HybridProtocol._plan_global), so plans of today's main
+and of a branch can be compared: ``cd /tmp && PYTHONPATH=/work/main python .../record_plans.py ...``.
+"""
+import sys
+
+import numpy as np
+
+
+def record(name: str, t_final: float) -> dict:
+    from taichi_cov.hybrid import HybridProtocol
+    from taichi_cov.scenario import load_scenario
+    from taichi_cov.simulation import Simulation
+
+    rows = []
+    inner = HybridProtocol._plan_global
+
+    def wrapped(self, st, team, i, read_q, exclude_current=False):
+        inner(self, st, team, i, read_q, exclude_current)
+        rows.append((i, sim.time, int(st.cube[i]), *map(float, st.target[i]), float(st.target_yaw[i])))
+
+    HybridProtocol._plan_global = wrapped
+    sim = Simulation(load_scenario(name))
+    try:
+        sim.run(t_final)
+    finally:
+        HybridProtocol._plan_global = inner
+        sim.close()
+    a = np.array(rows, dtype=np.float64).reshape(-1, 7)
+    return {"agent": a[:, 0].astype(np.int32), "time": a[:, 1], "cube": a[:, 2].astype(np.int32),
+            "target": a[:, 3:6], "target_yaw": a[:, 6]}
+
+
+if __name__ == "__main__":
+    name, t_final, out = sys.argv[1], float(sys.argv[2]), sys.argv[3]
+    rec = record(name, t_final)
+    np.savez_compressed(out, **rec)
+    print(f"{name}: {len(rec['agent'])} plans to t = {t_final:g} s -> {out}")

@@ -1,0 +1,138 @@
+"""Waypoint planning's reads of the coverage field, by block and by cube (eq. 24, 48, 51).
+
+An agent entering global coverage needs, per cube D^j of the cube grid, sums over the domain
+voxels of its shell inner < ρ ≤ outer: Σ min(C*, Q̂_i), how many voxels that sum saw, how many of
+them have Q̂_i < C* (eq. 48), and the sum and count of the voxel centres (the subdomain-truncated
+waypoints, README deviation 16). Q̂_i is Q raised to C* in the avoidance balls of the other agents
+(eq. 24); those voxels count as Q̂_i ≥ C*, like every voxel outside the shell (eq. 29, 38), so the
+sums skip them. :func:`cube_sums` computes them from the shell's blocks only — blocks whose ρ range
+meets the shell — with Q read through ``read_q(ijk)``; the Taichi kernel in
+:mod:`taichi_cov.kernels.planning` computes the same on the field's own blocks. Eq. 51's arrival yaw
+reads only the shell voxels within R_i of p_* (:func:`arrival_points`).
+
+Nothing here is kept per domain voxel: a :class:`ShellBlocks` holds three numbers per block.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geometry.cubes import CubeGrid
+from geometry.grid import Grid
+from geometry.shells import shell_norm, shell_norm_bounds
+
+#: edge of a planning block in voxels (NumPy path)
+PLAN_BLOCK = 8
+#: relative and absolute widening of a block's ρ range (its bounds are computed, not exact)
+_RHO_SLACK = 1e-9
+
+
+@dataclass(frozen=True)
+class CubeSums:
+    """Per-cube sums over a shell's domain voxels (each array has one entry per cube)."""
+
+    capped: np.ndarray  #: Σ min(C*, Q) over the shell voxels outside every avoidance ball
+    listed: np.ndarray  #: how many voxels ``capped`` summed
+    short: np.ndarray  #: how many of them have Q < C*
+    coord_sums: np.ndarray  #: (N_c, 3) Σ of the centres of all the cube's shell voxels
+    counts: np.ndarray  #: how many shell voxels the cube holds
+
+    def weights(self, cubes: CubeGrid, c_star: float) -> np.ndarray:
+        """Eq. 48 on Q̂_i (see :meth:`CubeGrid.weights_from_sums`)."""
+        return cubes.weights_from_sums(self.capped, self.listed, self.short, c_star)
+
+
+class ShellBlocks:
+    """The grid's blocks of ``PLAN_BLOCK``³ voxels that hold a domain voxel, with the ρ range of their
+    voxel centres: a shell's voxels lie in the blocks whose range meets it. Built one slab at a time."""
+
+    def __init__(self, grid: Grid, domain, block: int = PLAN_BLOCK) -> None:
+        self.grid, self.domain, self.block = grid, domain, int(block)
+        B = self.block
+        nb = tuple(-(-n // B) for n in grid.shape)
+        coords = []
+        for bi in range(nb[0]):
+            slab = grid.mask[bi * B:(bi + 1) * B]
+            pad = np.zeros((B, nb[1] * B, nb[2] * B), dtype=bool)
+            pad[: slab.shape[0], : slab.shape[1], : slab.shape[2]] = slab
+            occ = pad.reshape(B, nb[1], B, nb[2], B).any(axis=(0, 2, 4))
+            jk = np.argwhere(occ)
+            coords.append(np.column_stack([np.full(len(jk), bi), jk]))
+        self.coords = np.concatenate(coords).astype(np.int64) if coords else np.zeros((0, 3), np.int64)
+        first = self.coords * B
+        last = np.minimum(first + B, grid.shape) - 1
+        lo = grid.origin + (first + 0.5) * grid.spacing
+        hi = grid.origin + (last + 0.5) * grid.spacing
+        rmin, rmax = shell_norm_bounds(domain, lo, hi)
+        self.rho_min = rmin * (1 - _RHO_SLACK) - _RHO_SLACK
+        self.rho_max = rmax * (1 + _RHO_SLACK) + _RHO_SLACK
+
+    def select(self, inner: float, outer: float) -> np.ndarray:
+        """Indices (into :attr:`coords`) of the blocks that may hold a voxel with inner < ρ ≤ outer."""
+        return np.flatnonzero((self.rho_max > inner) & (self.rho_min <= outer))
+
+    def shell_voxels(self, inner: float, outer: float) -> "tuple[np.ndarray, np.ndarray]":
+        """The shell's domain voxels: (M, 3) int32 indices, block after block, and their centres (M, 3)."""
+        g, B = self.grid, self.block
+        sel = self.coords[self.select(inner, outer)]
+        local = np.stack(np.meshgrid(*(np.arange(B),) * 3, indexing="ij"), -1).reshape(-1, 3)
+        out_ijk, out_c = [], []
+        for a in range(0, len(sel), 256):  # 256 blocks (128 Ki voxels) at a time
+            ijk = (sel[a:a + 256, None, :] * B + local[None]).reshape(-1, 3)
+            ijk = ijk[np.all(ijk < g.shape, axis=1)]
+            ijk = ijk[g.mask[ijk[:, 0], ijk[:, 1], ijk[:, 2]]]
+            c = g.origin + (ijk + 0.5) * g.spacing
+            rho = shell_norm(self.domain, c)
+            s = (rho > inner) & (rho <= outer)
+            out_ijk.append(ijk[s].astype(np.int32))
+            out_c.append(c[s])
+        if not out_ijk:
+            return np.zeros((0, 3), np.int32), np.zeros((0, 3))
+        return np.concatenate(out_ijk), np.concatenate(out_c)
+
+
+def in_balls(points: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Which points (M, 3) lie in at least one closed ball (centres (K, 3), radii (K,)); K at a time ≤ 64."""
+    hit = np.zeros(len(points), dtype=bool)
+    for a in range(0, len(centres), 64):
+        c = centres[a:a + 64]
+        d2 = ((points[:, 0, None] - c[None, :, 0]) ** 2 + (points[:, 1, None] - c[None, :, 1]) ** 2
+              + (points[:, 2, None] - c[None, :, 2]) ** 2)
+        r = radii[a:a + 64]
+        hit |= np.any(d2 <= (r * r)[None, :], axis=1)
+    return hit
+
+
+def cube_sums(blocks: ShellBlocks, cubes: CubeGrid, inner: float, outer: float, ball_centres: np.ndarray,
+              ball_radii: np.ndarray, c_star: float, read_q) -> CubeSums:
+    """:class:`CubeSums` of the shell inner < ρ ≤ outer from its blocks, Q read with ``read_q(ijk)`` (NumPy)."""
+    ijk, cen = blocks.shell_voxels(inner, outer)
+    lab = cubes.cube_of(ijk)
+    n = cubes.n_cubes
+    counts = np.bincount(lab, minlength=n)
+    coord_sums = np.stack([np.bincount(lab, weights=cen[:, d], minlength=n) for d in range(3)], axis=1)
+    keep = ~in_balls(cen, ball_centres, ball_radii) if len(ball_radii) else np.ones(len(ijk), dtype=bool)
+    q = read_q(ijk[keep])
+    lk = lab[keep]
+    return CubeSums(capped=np.bincount(lk, weights=np.minimum(c_star, q), minlength=n),
+                    listed=np.bincount(lk, minlength=n),
+                    short=np.bincount(lk, weights=(q < c_star).astype(np.float64), minlength=n),
+                    coord_sums=coord_sums, counts=counts)
+
+
+def arrival_points(grid: Grid, domain, p_star, radius: float, inner: float, outer: float,
+                   ball_centres: np.ndarray, ball_radii: np.ndarray, c_star: float, read_q
+                   ) -> "tuple[np.ndarray, np.ndarray]":
+    """What eq. 51 reads: the shell's domain voxels within ``radius`` of ``p_star`` — their centres (M, 3)
+    and Q̂_i there (Q raised to C* in the avoidance balls) — ordered by ρ, ties in C order."""
+    ijk = grid.domain_ijk_in_ball(p_star, radius)
+    cen = grid.origin + (ijk + 0.5) * grid.spacing
+    rho = shell_norm(domain, cen)
+    s = (rho > inner) & (rho <= outer)
+    order = np.flatnonzero(s)[np.argsort(rho[s], kind="stable")]
+    ijk, cen = ijk[order], cen[order]
+    q = read_q(ijk)
+    if len(ball_radii):
+        q = np.where(in_balls(cen, ball_centres, ball_radii), np.maximum(q, c_star), q)
+    return cen, q

@@ -1,0 +1,39 @@
+"""The waypoint plans (agent, time, cube, target, arrival yaw) of experiment and hemisphere-10 are the
+ones recorded on the code before planning read per-cube sums by block (tests/data/plans-*.npz, made
+with benchmarks/record_plans.py on main at 43b3f80): same cubes, bitwise the same targets and yaws."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _record():
+    spec = importlib.util.spec_from_file_location("record_plans", ROOT / "benchmarks" / "record_plans.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.record
+
+
+def _check(name: str, data: str, t_final: float) -> None:
+    want = np.load(ROOT / "tests" / "data" / data)
+    got = _record()(name, t_final)
+    n = int(np.count_nonzero(want["time"] <= t_final + 1e-9))
+    assert n > 20 and len(got["agent"]) == n
+    for key in ("agent", "time", "cube", "target", "target_yaw"):
+        np.testing.assert_array_equal(got[key], want[key][:n], err_msg=key)
+
+
+def test_hemisphere_10_plans_of_the_first_200_s_are_the_recorded_ones():
+    _check("hemisphere-10", "plans-hemisphere-10-1200s.npz", 200.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,data,t_final", [("experiment", "plans-experiment-600s.npz", 600.0),
+                                               ("hemisphere-10", "plans-hemisphere-10-1200s.npz", 1200.0)])
+def test_whole_run_plans_are_the_recorded_ones(name, data, t_final):
+    _check(name, data, t_final)
