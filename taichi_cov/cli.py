@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--force", action="store_true", help="start over: run every point again, overwrite the tables")
 
     sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
-    sc_.add_argument("study", help="study TOML (base, steps, radius, spacing, agents, arch, executor)")
+    sc_.add_argument("study", help="study TOML (base, t_final, radius, spacing, agents, arch, allow_unsafe, executor)")
     sc_.add_argument("--out", required=True)
     sc_.add_argument("--force", action="store_true")
 
@@ -418,8 +418,10 @@ def _cmd_scale(args) -> int:
         res = run_study(study, args.out, force=args.force)
     for r in res["points"]:
         print(f"R = {r['radius']:g} m, h = {r['spacing']:g} m, N = {r['agents']}, {r['arch_used']}: "
-              f"{r['domain_voxels']} voxels, {r['step_ms']:.3f} ms/step, {r['bytes_per_voxel']:.2f} B/voxel, "
-              f"real-time x{r['real_time_factor']:.0f}")
+              f"{r['domain_voxels']} voxels, {r['step_ms']:.3f} ms/step (kernel {r['kernel_ms']:.3f}, planning "
+              f"{r['planning_ms']:.3f}, other {r['other_ms']:.3f}), peak RSS {r['peak_rss'] / 2 ** 20:.0f} MiB, "
+              f"start-up {r['startup_s']:.1f} s, checkpoint {r['checkpoint_bytes'] / 1e6:.2f} MB in "
+              f"{r['checkpoint_s']:.2f} s")
     for axis, sl in res["slopes"].items():
         print(f"log-log slope along {axis}: " + ", ".join(f"{k} {v:.2f}" for k, v in sl.items()))
     print(f"wrote {args.out}")

@@ -16,7 +16,9 @@ from .errors import ScenarioError, TaichiCovError
 #: the mask, dense copies of Q for results and checkpoints (measured: 53 B over the start-up RSS)
 BYTES_PER_BOX_VOXEL = 64
 BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh face (rough)
-BASE_BYTES = 256 * 2 ** 20  #: the Taichi runtime, its kernels and the Python modules
+BASE_BYTES = 256 * 2 ** 20  #: the Python modules and the Taichi runtime, before any grid exists
+BYTES_PER_DOMAIN_VOXEL = 0.0
+RUN_BYTES = 0.0
 
 
 def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
@@ -59,20 +61,27 @@ class MemoryLimitError(TaichiCovError):
 
 @dataclass(frozen=True)
 class MemoryEstimate:
-    """Estimated peak bytes of a run, from the grid's bounding box and the mesh's face count."""
+    """Estimated peak bytes of a run, from the grid's bounding box, the domain's volume and the mesh's face count."""
 
     bytes: float
     shape: tuple[float, float, float]  #: voxels along x, y, z of the bounding box (may be huge)
     faces: int = 0
+    domain_voxels: float = 0.0  #: the domain's volume in voxels (what the field stores)
 
     @property
     def voxels(self) -> float:
         return math.prod(self.shape)
 
+    @property
+    def grid_bytes(self) -> float:
+        """The part above :data:`BASE_BYTES`: what the run adds to a process that has imported it and started Taichi."""
+        return self.bytes - BASE_BYTES
+
     def describe(self) -> str:
         dims = " x ".join(f"{n:.4g}" for n in self.shape)
         mesh = f" and {self.faces} mesh faces" if self.faces else ""
-        return f"~{format_bytes(self.bytes)} for a {dims} voxel grid ({self.voxels:.4g} voxels){mesh}"
+        return (f"~{format_bytes(self.bytes)} for a {dims} voxel grid ({self.voxels:.4g} voxels, "
+                f"~{self.domain_voxels:.3g} in the domain){mesh}")
 
 
 def format_bytes(n: float) -> str:
@@ -92,8 +101,11 @@ def estimate_memory(sc, domain=None) -> MemoryEstimate:
                   if math.isfinite((float(hi[d]) - float(lo[d])) / float(sc.spacing[d])) else math.inf
                   for d in range(3))
     faces = int(len(domain.mesh.faces)) if isinstance(domain, MeshDomain) else 0
-    total = BASE_BYTES + BYTES_PER_BOX_VOXEL * math.prod(shape) + BYTES_PER_MESH_FACE * faces
-    return MemoryEstimate(total, shape, faces)  # type: ignore[arg-type]
+    box = math.prod(shape)
+    inside = min(box, float(domain.volume) / math.prod(float(h) for h in sc.spacing)) if math.isfinite(box) else box
+    total = (BASE_BYTES + BYTES_PER_BOX_VOXEL * box + BYTES_PER_DOMAIN_VOXEL * inside + BYTES_PER_MESH_FACE * faces
+             + RUN_BYTES)
+    return MemoryEstimate(total, shape, faces, inside)  # type: ignore[arg-type]
 
 
 def available_memory() -> int:

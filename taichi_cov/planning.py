@@ -136,3 +136,38 @@ def arrival_points(grid: Grid, domain, p_star, radius: float, inner: float, oute
     if len(ball_radii):
         q = np.where(in_balls(cen, ball_centres, ball_radii), np.maximum(q, c_star), q)
     return cen, q
+
+
+@dataclass(frozen=True)
+class CubeBoxes:
+    """Each cube's voxel index range and the ρ range of its voxel centres: the kernel's candidates."""
+
+    ranges: np.ndarray  #: (N_c, 6) int32: i0, i1, j0, j1, k0, k1 (half-open) of each cube's voxels
+    rho_min: np.ndarray  #: (N_c,) widened lower bound of ρ over the cube's voxel centres
+    rho_max: np.ndarray  #: (N_c,) widened upper bound
+
+    @classmethod
+    def of(cls, cubes: CubeGrid, domain) -> "CubeBoxes":
+        g = cubes.grid
+        lat = np.argwhere(cubes.lattice >= 0)  # C order = cube index order
+        lo = np.stack([np.searchsorted(cubes.axis_cubes[d], lat[:, d], side="left") for d in range(3)], axis=1)
+        hi = np.stack([np.searchsorted(cubes.axis_cubes[d], lat[:, d], side="right") for d in range(3)], axis=1)
+        rmin, rmax = shell_norm_bounds(domain, g.origin + (lo + 0.5) * g.spacing, g.origin + (hi - 0.5) * g.spacing)
+        ranges = np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1], lo[:, 2], hi[:, 2]], axis=1).astype(np.int32)
+        return cls(ranges, rmin * (1 - _RHO_SLACK) - _RHO_SLACK, rmax * (1 + _RHO_SLACK) + _RHO_SLACK)
+
+    def select(self, inner: float, outer: float) -> np.ndarray:
+        """The cubes that may hold a voxel of the shell inner < ρ ≤ outer."""
+        return np.flatnonzero((self.rho_max > inner) & (self.rho_min <= outer))
+
+
+def sums_from_kernel(cubes: CubeGrid, which: np.ndarray, out: np.ndarray) -> CubeSums:
+    """:class:`CubeSums` from the kernel's (M, 7) rows for the cubes ``which`` (capped, listed, short, Σi, Σj, Σk,
+    count; see :mod:`taichi_cov.kernels.planning`); every other cube has no shell voxel."""
+    n, g = cubes.n_cubes, cubes.grid
+    full = np.zeros((n, out.shape[1]))
+    full[which] = out
+    count = full[:, 6]
+    coord_sums = count[:, None] * g.origin + g.spacing * (full[:, 3:6] + 0.5 * count[:, None])
+    return CubeSums(capped=full[:, 0], listed=full[:, 1].astype(np.int64), short=full[:, 2],
+                    coord_sums=coord_sums, counts=count.astype(np.int64))

@@ -1,7 +1,13 @@
-"""Scaling studies: step time, memory and real-time factor over a grid of radius, spacing, team size, arch.
+"""Scaling studies of whole runs: step time (kernel / planning / other), peak memory, start-up and
+checkpoint cost over a grid of radius, spacing, team size and arch.
 
-Every point runs in a fresh process of its own (:mod:`.runner`), serially by default so timings
-do not disturb each other, or as Ray tasks (``executor = "ray"``).
+A point is the base scenario with the protocol it names (hemisphere-10: the hybrid protocol, its
+schedule, agents taking off from O) on a hemisphere of the point's radius and spacing, run from
+t = 0 for ``t_final`` simulated seconds (:func:`.wholerun.measure_run`). A point with a team size
+replaces the team by that many copies of the first agent on rings, all airborne, under the local
+law (the protocol's schedule is the base scenario's). Every point runs in a fresh process of its
+own (:mod:`.runner`), serially by default so timings and peak RSS do not disturb each other, or as
+Ray tasks (``executor = "ray"``).
 """
 from __future__ import annotations
 
@@ -27,11 +33,12 @@ class ScaleStudy:
     """A grid of (domain radius, grid spacing, number of agents, arch) values to time."""
 
     base: str = "hemisphere-10"  #: built-in scenario name or path the points start from
-    steps: int = 50  #: timed steps per point (after one untimed warm-up step that compiles)
+    t_final: float = 120.0  #: simulated seconds per point (the first step, which compiles, is not timed)
     radius: tuple[float, ...] = ()  #: hemisphere radii R_D [m]; empty: the base scenario's
     spacing: tuple[float, ...] = ()  #: grid spacings [m]; empty: the base scenario's
     agents: tuple[int, ...] = ()  #: team sizes; empty: the base scenario's
     arch: tuple[str, ...] = ("cpu",)  #: Taichi backends
+    allow_unsafe: bool = False  #: run points whose team exceeds Theorem 4's bound (eq. 40) for their radius
     executor: str = "process"  #: "process" (one fresh process per point, serial) or "ray"
     source: str = "<memory>"
 
@@ -65,8 +72,10 @@ def load_study(path: str | Path) -> ScaleStudy:
 
 def _check_study(st: ScaleStudy) -> None:
     s = st.source
-    if not isinstance(st.steps, int) or st.steps < 1:
-        raise ScenarioError(s, "steps", st.steps, "must be an integer >= 1")
+    if isinstance(st.t_final, bool) or not isinstance(st.t_final, (int, float)) or not 0 < st.t_final < 1e7:
+        raise ScenarioError(s, "t_final", st.t_final, "must be a number of simulated seconds in (0, 1e7)")
+    if not isinstance(st.allow_unsafe, bool):
+        raise ScenarioError(s, "allow_unsafe", st.allow_unsafe, "must be true or false")
     for r in st.radius:
         if not (isinstance(r, (int, float)) and r > 0):
             raise ScenarioError(s, "radius", r, "every radius must be > 0 m")
@@ -98,41 +107,37 @@ def _ring_positions(n: int, R_D: float, z: float) -> list[tuple[float, float, fl
 
 
 def scenario_variant(base: Scenario, radius: float | None, spacing: float | None, agents: int | None) -> Scenario:
-    """The base scenario with a new hemisphere radius, spacing and team size, all agents airborne (local)."""
+    """The base scenario on a hemisphere of ``radius`` with grid ``spacing``; with ``agents``, that many copies
+    of its first agent on rings, all airborne under the local law."""
     dom = base.domain if radius is None else DomainSpec(kind="hemisphere", radius=float(radius))
     R_D = dom.radius if dom.kind == "hemisphere" else max(dom.size)
-    n = base.n_agents if agents is None else int(agents)
-    template: AgentSpec = base.agents[0]
-    z = min(0.25 * R_D, template.sensing_range)
-    agents_t = tuple(replace(template, position=p, yaw=math.atan2(p[1], p[0])) for p in _ring_positions(n, R_D, z))
     sp = base.spacing if spacing is None else (float(spacing),) * 3
-    sc = replace(base, domain=dom, agents=agents_t, spacing=sp, protocol="local",
-                 name=f"{base.name}-R{R_D:g}-h{sp[0]:g}-N{n}")
+    changes = {"domain": dom, "spacing": sp}
+    if agents is not None:
+        n = int(agents)
+        template: AgentSpec = base.agents[0]
+        z = min(0.25 * R_D, template.sensing_range)
+        changes["agents"] = tuple(replace(template, position=p, yaw=math.atan2(p[1], p[0]))
+                                  for p in _ring_positions(n, R_D, z))
+        changes["protocol"] = "local"
+    n = len(changes.get("agents", base.agents))
+    sc = replace(base, **changes, name=f"{base.name}-R{R_D:g}-h{sp[0]:g}-N{n}")
     validate(sc)
     return sc
 
 
-def measure_point(base: str, point: dict, steps: int) -> dict:
-    """Time one point in this process: per-step wall time, memory, real-time factor."""
-    import time
-
-    from ..simulation import Simulation
+def measure_point(base: str, point: dict, t_final: float, allow_unsafe: bool = False) -> dict:
+    """One whole run of the point in this process (see :func:`.wholerun.measure_run`)."""
+    from .wholerun import measure_run
 
     sc = scenario_variant(load_scenario(base), point["radius"], point["spacing"], point["agents"])
-    sim = Simulation(sc, arch=point["arch"])
-    sim.step(1)  # compile
-    t0 = time.perf_counter()
-    sim.step(steps)
-    wall = (time.perf_counter() - t0) / steps
-    return {**point, "radius": sc.domain.radius, "spacing": sc.spacing[0], "agents": sc.n_agents,
-            "arch_used": sim.arch, "domain_voxels": sim.n_domain, "step_ms": 1e3 * wall,
-            "memory_bytes": sim.field.memory_bytes(), "bytes_per_voxel": sim.field.memory_bytes() / sim.n_domain,
-            "real_time_factor": sc.dt / wall, "footprint_voxels_per_step": sim.footprint_voxels / (steps + 1)}
-
+    row = measure_run(sc, None, None, t_final, arch=point["arch"], allow_unsafe=allow_unsafe)
+    return {**point, **row, "arch_used": row.get("arch", point["arch"]),
+            "real_time_factor": sc.dt / (1e-3 * row["step_ms"])}
 
 
 def _run_points(st: ScaleStudy) -> list[dict]:
-    tasks = [(st.base, p, st.steps) for p in st.points]
+    tasks = [(st.base, p, st.t_final, st.allow_unsafe) for p in st.points]
     if st.executor == "ray":
         try:
             require_ray()
@@ -167,11 +172,14 @@ def run_study(st: ScaleStudy, out_dir: str | Path, force: bool = False) -> dict:
             continue
         sel = _along(rows, st, axis)
         x = [r[xkey] for r in sel]
-        slopes[axis] = {y: fit_slope(x, [r[y] for r in sel]) for y in ("step_ms", "memory_bytes", "real_time_factor")}
+        slopes[axis] = {y: fit_slope(x, [r[y] for r in sel]) for y in _SLOPED}
     summary = {"study": asdict(st), "points": rows, "slopes": slopes}
     write_table(out / "scale.json", rows, doc=summary)
     _plot(rows, slopes, axis_x, st, out)
     return summary
+
+
+_SLOPED = ("step_ms", "planning_ms", "memory_bytes", "peak_rss", "startup_s")
 
 
 def _along(rows: list[dict], st: ScaleStudy, axis: str) -> list[dict]:
@@ -191,8 +199,8 @@ def _plot(rows, slopes, axis_x, st, out: Path) -> None:
         if axis not in slopes:
             continue
         fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
-        for ax, (ykey, label) in zip(axes, (("step_ms", "step time [ms]"), ("memory_bytes", "field memory [B]"),
-                                            ("real_time_factor", "real-time factor [sim s / wall s]"))):
+        for ax, (ykey, label) in zip(axes, (("step_ms", "whole step [ms]"), ("peak_rss", "peak RSS [B]"),
+                                            ("startup_s", "start-up [s]"))):
             sel = _along(rows, st, axis)
             ax.loglog([r[xkey] for r in sel], [r[ykey] for r in sel], "o-")
             ax.set_xlabel("domain voxels" if xkey == "domain_voxels" else "agents")

@@ -23,11 +23,11 @@ def peak_rss() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def variant(base: str, radius: float | None = None, spacing: float | None = None):
-    """The base scenario (a built-in name or a path) with a new hemisphere radius and grid spacing."""
+def variant(base, radius: float | None = None, spacing: float | None = None):
+    """The base scenario (a built-in name, a path or a Scenario) with a new hemisphere radius and grid spacing."""
     from taichi_cov.scenario import DomainSpec, load_scenario
 
-    sc = load_scenario(base)
+    sc = load_scenario(base) if isinstance(base, (str, os.PathLike)) else base
     changes = {}
     if radius is not None:
         changes["domain"] = DomainSpec(kind="hemisphere", radius=float(radius))
@@ -83,6 +83,8 @@ def measure_run(base: str, radius: float | None, spacing: float | None, t_final:
             path = sim.checkpoint(os.path.join(d, "checkpoint.npz"))
             row["checkpoint_s"] = time.perf_counter() - t2
             row["checkpoint_bytes"] = os.path.getsize(path)
+    row["memory_bytes"] = int(sim.field.memory_bytes())
+    row["arch"] = sim.arch
     row["peak_rss"] = peak_rss()
     sim.close()
     return row
