@@ -33,7 +33,7 @@ from .deployment import retime_after_losses, schedule_for
 from .disturbances import sortie_lifespan
 from .kinematics import wrap_angle
 from .partition import shell_bounds
-from .planning import CubeSums, ShellBlocks, arrival_points, in_balls
+from .planning import CubeBoxes, CubeSums, ShellBlocks, arrival_points, in_balls, sums_from_kernel
 from .planning import cube_sums as planning_sums
 from .reference import Sensor
 from .state import AgentState, TeamState
@@ -92,9 +92,10 @@ class HybridProtocol:
         self._cubes: dict[float, CubeGrid] = {}
         #: |ρ(p) − ρ(q)| <= L |p − q| for the shell norm (1 for Euclidean; the largest axis scale for the ∞-norm)
         self._rho_lipschitz = float(max(1.0, *(shell_norm(domain, np.eye(3)))))
-        self._blocks = None  # planning.ShellBlocks, built at the first plan
-        #: the per-cube sums of a shell (eq. 48): planning.cube_sums (NumPy) unless a kernel is attached
-        self.shell_sums = None
+        self._blocks = None  # planning.ShellBlocks, built at the first NumPy plan
+        self._boxes: dict[float, CubeBoxes] = {}
+        #: the per-cube sums kernel on the coverage field (:meth:`use_field`); None: NumPy by block
+        self._kernel = None
 
     def reset(self, st: AgentState) -> None:
         """The protocol's initial state: every agent on the pad at O with a fresh pack."""
@@ -377,13 +378,30 @@ class HybridProtocol:
             q = np.where(in_balls(cen, c, r), np.maximum(q, self.scenario.c_star), q)
         return ijk, q
 
-    def cube_sums(self, st: AgentState, i: int, read_q) -> CubeSums:
-        """Per-cube sums of eq. 48 and of the truncated waypoints over agent i's shell (see :mod:`.planning`)."""
+    def use_field(self, field) -> None:
+        """Compute the per-cube sums with a kernel on ``field``'s blocks (:mod:`taichi_cov.kernels.planning`)
+        instead of NumPy; ``read_q`` must then read that field."""
+        from .kernels.planning import ShellCubeSums
+
+        self._kernel = ShellCubeSums(field)
+        for side in sorted({math.sqrt(2.0) * float(r) for r in self.R}):  # start-up, not the first plans:
+            cubes = self._cube_grid(side)  # the cube grids, their boxes and the kernel's compilation
+            self._boxes[side] = CubeBoxes.of(cubes, self.domain)
+            self._kernel(self._boxes[side].ranges[:1], 0.0, 0.0, np.zeros((0, 3)), np.zeros(0), self.scenario.c_star)
+
+    def cube_sums(self, st: AgentState, i: int, read_q, kernel: bool = True) -> CubeSums:
+        """Per-cube sums of eq. 48 and of the truncated waypoints over agent i's shell (see :mod:`.planning`):
+        by the kernel when one is attached (and ``kernel``), else in NumPy over the shell's blocks."""
         inner, outer = (float(v) for v in st.shell[i])
         c, r = self.avoidance_balls(st, i)
-        cubes = self._cube_grid(math.sqrt(2.0) * self.scenario.agents[i].sensing_range)
-        if self.shell_sums is not None:
-            return self.shell_sums(cubes, inner, outer, c, r)
+        side = math.sqrt(2.0) * self.scenario.agents[i].sensing_range
+        cubes = self._cube_grid(side)
+        if self._kernel is not None and kernel:
+            if side not in self._boxes:
+                self._boxes[side] = CubeBoxes.of(cubes, self.domain)
+            which = self._boxes[side].select(inner, outer)
+            out = self._kernel(self._boxes[side].ranges[which], inner, outer, c, r, self.scenario.c_star)
+            return sums_from_kernel(cubes, which, out)
         return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
 
     def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False) -> None:

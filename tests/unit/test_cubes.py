@@ -176,3 +176,36 @@ def test_weights_on_listed_voxels_equal_eq_48_with_c_star_elsewhere():
     np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=1e-12)
     with pytest.raises(ValueError, match="coverage values"):
         cubes.weights_on_voxels(voxels, q[:3], c_star)
+
+
+def test_the_cube_of_a_voxel_is_arithmetic_and_matches_the_labels(setup):
+    """CubeGrid keeps no per-voxel labels: cube_of((i, j, k)) is floor((centre − origin) / side) through
+    the lattice lookup, the same as the box-sized ``labels`` map (built only on demand)."""
+    _, grid, cubes = setup
+    ijk = np.argwhere(grid.mask)
+    np.testing.assert_array_equal(cubes.cube_of(ijk), cubes.labels[grid.mask])
+    lat = np.floor((grid.centres()[grid.mask] - grid.origin) / SIDE).astype(np.int64)
+    np.testing.assert_array_equal(cubes.lattice[tuple(lat.T)], cubes.cube_of(ijk))
+    assert cubes.lattice.size < grid.mask.size / 100  # the lookup is over the cube grid, not the voxels
+
+
+def test_cube_centroids_built_plane_by_plane_equal_one_pass_in_c_order(setup):
+    """The centroid sums continue from plane to plane in C order: bitwise a single bincount over the domain."""
+    _, grid, cubes = setup
+    pts = grid.centres()[grid.mask]
+    lab = cubes.labels[grid.mask]
+    sums = np.stack([np.bincount(lab, weights=pts[:, d], minlength=cubes.n_cubes) for d in range(3)], axis=1)
+    np.testing.assert_array_equal(cubes.centroids, sums / cubes.n_voxels[:, None])
+
+
+def test_weights_from_sums_are_eq_48(setup):
+    _, grid, cubes = setup
+    rng = np.random.default_rng(9)
+    q = rng.uniform(0, 3, grid.n_domain)
+    c_star = 2.0
+    lab = cubes.domain_labels
+    capped = np.bincount(lab, weights=np.minimum(c_star, q), minlength=cubes.n_cubes)
+    listed = np.bincount(lab, minlength=cubes.n_cubes)
+    short = np.bincount(lab, weights=(q < c_star).astype(float), minlength=cubes.n_cubes)
+    np.testing.assert_array_equal(cubes.weights_from_sums(capped, listed, short, c_star),
+                                  cubes.weights_on_domain(q, c_star))

@@ -233,3 +233,18 @@ def test_domain_voxels_in_ball_match_a_full_scan():
         got = grid.domain_voxels_in_ball(centre, radius)
         assert np.array_equal(got, want)
     assert grid.domain_voxels_in_ball((0, 0, 1), 20.0).size == grid.n_domain
+
+
+def test_domain_ijk_in_ball_are_the_ball_query_in_c_order():
+    grid = Hemisphere(radius=6.0).make_grid(0.5)
+    ijk_all = np.argwhere(grid.mask)
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        c, r = rng.uniform(-7, 7, 3), rng.uniform(0.3, 4.0)
+        np.testing.assert_array_equal(grid.domain_ijk_in_ball(c, r), ijk_all[grid.domain_voxels_in_ball(c, r)])
+
+
+def test_the_mask_is_built_plane_by_plane_as_contains_of_every_centre():
+    for dom in (Hemisphere(3.0), Cuboid((2.0, 1.0, 1.5))):
+        g = dom.make_grid(0.1)
+        np.testing.assert_array_equal(g.mask.ravel(), dom.contains(g.centres().reshape(-1, 3)))

@@ -145,3 +145,20 @@ def test_mesh_domain_shell_mesh_is_a_closed_euclidean_shell(tmp_path):
     mesh = shell_mesh(dom, 1.0, 2.0)
     assert mesh.is_watertight
     assert mesh.volume == pytest.approx(_hemi_volume(2.0, 1.0), rel=1e-2)
+
+
+@pytest.mark.parametrize("dom", [Hemisphere(10.0), Cuboid((4.0, 6.0, 3.0))])
+def test_shell_norm_bounds_contain_rho_of_every_point_of_a_box(dom):
+    """The ρ range of a box, from its nearest and farthest points per axis, holds every point's ρ and is tight."""
+    from geometry.shells import shell_norm_bounds
+
+    rng = np.random.default_rng(2)
+    lo = rng.uniform(-8, 8, (200, 3))
+    hi = lo + rng.uniform(0, 4, (200, 3))
+    rmin, rmax = shell_norm_bounds(dom, lo, hi)
+    for b in range(200):
+        pts = rng.uniform(lo[b], hi[b], (300, 3))
+        corners = np.array(np.meshgrid(*zip(lo[b], hi[b]), indexing="ij")).reshape(3, -1).T
+        rho = shell_norm(dom, np.vstack([pts, corners]))
+        assert rho.min() >= rmin[b] - 1e-12 and rho.max() <= rmax[b] + 1e-12
+        assert rho.max() == pytest.approx(rmax[b], rel=1e-12)  # a corner is the farthest point
