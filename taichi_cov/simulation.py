@@ -154,6 +154,7 @@ class Simulation:
             self.trackers = [build_plugin(name, "tracker", a, sc.plugin_settings, sc.source)
                              for name, a in zip(self._tracker_names, specs)]
             self.protocol = HybridProtocol(sc, self.domain, self.grid)
+            self.protocol.use_field(self.field)  # waypoint planning sums Q by cube on the field's blocks
             self.protocol.reset(self.state)
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
         self.series = TimeSeries(n)

@@ -7,6 +7,7 @@
 * :mod:`.footprint` — :class:`CoverageField` and the footprint kernel's stages;
 * :mod:`.host_io` — Q between the payload and the host: by block, dense, planes, points;
 * :mod:`.full_pass` — the sums over every domain voxel (E, counts, ages);
+* :mod:`.planning` — waypoint planning's per-cube sums over a shell (eq. 48), on the field's blocks;
 * :mod:`.pool` — idle fields reused across simulations of one layout (a compile cache).
 """
 from .full_pass import AGE_BINS
