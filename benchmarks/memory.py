@@ -38,24 +38,27 @@ print("ROW " + json.dumps({"rc": rc, "base": base, "peak": peak}))
 """
 
 
-def scenario_text(radius: float, spacing: float, base: str = "hemisphere-10") -> str:
-    """hemisphere-10's scenario file with another radius and spacing."""
+def scenario_text(radius: float, spacing: float, base: str = "hemisphere-10", cuboid: bool = False) -> str:
+    """hemisphere-10's scenario file with another radius and spacing (``cuboid``: a 2R x 2R x R box instead)."""
     from taichi_cov.scenario import builtin_path
 
     text = builtin_path(base).read_text()
-    text = re.sub(r"(?m)^radius = .*$", f"radius = {float(radius)!r}", text, count=1)
+    dom = (f'kind = "cuboid"\nsize = [{2 * radius!r}, {2 * radius!r}, {float(radius)!r}]' if cuboid
+           else f"kind = \"hemisphere\"\nradius = {float(radius)!r}")
+    text = re.sub(r'(?m)^kind = "hemisphere"\nradius = .*$', dom, text, count=1)
     text = re.sub(r"(?m)^spacing = .*$", f"spacing = {float(spacing)!r}", text, count=1)
     return text
 
 
-def measure(radius: float, spacing: float, t_final: float = 2.0, extra=(), timeout: float = 1200.0) -> dict:
+def measure(radius: float, spacing: float, t_final: float = 2.0, extra=(), timeout: float = 1200.0,
+            cuboid: bool = False) -> dict:
     """One CLI run in a fresh process: its base RSS, peak RSS and increase, with the estimate's parts."""
     from taichi_cov.domain import estimate_memory
     from taichi_cov.scenario import load_scenario
 
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "scale.toml"
-        path.write_text(scenario_text(radius, spacing))
+        path.write_text(scenario_text(radius, spacing, cuboid=cuboid))
         sc = load_scenario(path)
         est = estimate_memory(sc)
         cmd = [sys.executable, "-c", _CHILD, "run", str(path), "--t-final", f"{t_final:g}", "--out",
@@ -66,7 +69,7 @@ def measure(radius: float, spacing: float, t_final: float = 2.0, extra=(), timeo
     if not rows:
         raise RuntimeError(f"run failed (exit {p.returncode}): {p.stderr.strip()[-400:]}")
     row = json.loads(rows[-1])
-    row.update(radius=radius, spacing=spacing, box_voxels=est.voxels, domain_voxels=est.domain_voxels,
+    row.update(radius=radius, spacing=spacing, kind="cuboid" if cuboid else "hemisphere", box_voxels=est.voxels, domain_voxels=est.domain_voxels,
                estimate=est.bytes, estimate_grid=est.grid_bytes, increase=row["peak"] - row["base"])
     row["ratio"] = row["estimate_grid"] / row["increase"]
     return row
@@ -77,6 +80,7 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=40.0)
     ap.add_argument("--spacings", type=float, nargs="+", default=[1.0, 0.5, 0.33])
     ap.add_argument("--t-final", type=float, default=2.0)
+    ap.add_argument("--cuboid", action="store_true", help="a 2R x 2R x R box instead of the hemisphere")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     out = []
@@ -84,7 +88,7 @@ def main() -> None:
     print(f"{'h':>6} {'box vox':>10} {'domain vox':>10} {'base':>7} {'peak':>7} {'increase':>8} {'estimate':>8} "
           f"{'ratio':>6}  (MiB)")
     for h in args.spacings:
-        r = measure(args.radius, h, args.t_final)
+        r = measure(args.radius, h, args.t_final, cuboid=args.cuboid)
         out.append(r)
         print(f"{h:>6g} {r['box_voxels']:>10.4g} {r['domain_voxels']:>10.4g} {r['base'] / mib:>7.0f} "
               f"{r['peak'] / mib:>7.0f} {r['increase'] / mib:>8.0f} {r['estimate_grid'] / mib:>8.0f} "

@@ -12,13 +12,17 @@ from geometry.grid import Grid
 
 from .errors import ScenarioError, TaichiCovError
 
-#: peak bytes per voxel of the grid's bounding box: voxel centres while the mask is built (48 B),
-#: the mask, dense copies of Q for results and checkpoints (measured: 53 B over the start-up RSS)
-BYTES_PER_BOX_VOXEL = 64
+#: The peak-memory model of a run (`estimate_memory`), fitted on measured whole `taichi-cov run`s
+#: (`benchmarks/memory.py`: hemispheres and boxes of 2e5..3.2e7 box voxels, peak RSS in a fresh
+#: process per size; README deviation 65): BASE_BYTES for the modules and the Taichi runtime, then
+#: what a run adds — RUN_BYTES whatever the grid (kernel compilation, plotting), BYTES_PER_BOX_VOXEL
+#: per voxel of the bounding box (the mask, dense copies for the cross-section and the results) and
+#: BYTES_PER_DOMAIN_VOXEL per voxel of the domain (the field's blocks and what is built from them).
+BASE_BYTES = 128 * 2 ** 20
+RUN_BYTES = 142 * 2 ** 20
+BYTES_PER_BOX_VOXEL = 22.9
+BYTES_PER_DOMAIN_VOXEL = 10.3
 BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh face (rough)
-BASE_BYTES = 256 * 2 ** 20  #: the Python modules and the Taichi runtime, before any grid exists
-BYTES_PER_DOMAIN_VOXEL = 0.0
-RUN_BYTES = 0.0
 
 
 def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
