@@ -383,7 +383,7 @@ class HybridProtocol:
         instead of NumPy; ``read_q`` must then read that field."""
         from .kernels.planning import ShellCubeSums
 
-        self._kernel = ShellCubeSums(field)
+        self._kernel = ShellCubeSums.of(field)
         for side in sorted({math.sqrt(2.0) * float(r) for r in self.R}):  # start-up, not the first plans:
             cubes = self._cube_grid(side)  # the cube grids, their boxes and the kernel's compilation
             self._boxes[side] = CubeBoxes.of(cubes, self.domain)

@@ -26,7 +26,17 @@ _OUT = ("capped", "listed", "short", "si", "sj", "sk", "count")
 
 @ti.data_oriented
 class ShellCubeSums:
-    """The per-cube sums kernel of one coverage field (compiled on first use, for its layout)."""
+    """The per-cube sums kernel of one coverage field (compiled on first use, for its layout).
+    Get it with :meth:`of`, which keeps one with the field: pooled fields serve many simulations,
+    and each kernel object compiles once."""
+
+    @classmethod
+    def of(cls, field) -> "ShellCubeSums":
+        k = getattr(field, "_planning_sums", None)
+        if k is None:
+            k = cls(field)
+            field._planning_sums = k
+        return k
 
     def __init__(self, field) -> None:
         self.field = field
