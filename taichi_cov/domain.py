@@ -13,15 +13,15 @@ from geometry.grid import Grid
 from .errors import ScenarioError, TaichiCovError
 
 #: The peak-memory model of a run (`estimate_memory`), fitted on measured whole `taichi-cov run`s
-#: (`benchmarks/memory.py`: hemispheres and boxes of 2e5..3.2e7 box voxels, peak RSS in a fresh
+#: (`benchmarks/memory.py [--cuboid]`: hemispheres and boxes of 2e5..3.2e7 box voxels, peak RSS in a fresh
 #: process per size; README deviation 65): BASE_BYTES for the modules and the Taichi runtime, then
 #: what a run adds — RUN_BYTES whatever the grid (kernel compilation, plotting), BYTES_PER_BOX_VOXEL
 #: per voxel of the bounding box (the mask, dense copies for the cross-section and the results) and
 #: BYTES_PER_DOMAIN_VOXEL per voxel of the domain (the field's blocks and what is built from them).
 BASE_BYTES = 128 * 2 ** 20
-RUN_BYTES = 142 * 2 ** 20
-BYTES_PER_BOX_VOXEL = 22.9
-BYTES_PER_DOMAIN_VOXEL = 10.3
+RUN_BYTES = 154 * 2 ** 20
+BYTES_PER_BOX_VOXEL = 5.4
+BYTES_PER_DOMAIN_VOXEL = 26.7
 BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh face (rough)
 
 
