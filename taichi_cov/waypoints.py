@@ -77,6 +77,19 @@ def arrival_objective(psi: float, points: np.ndarray, weight: np.ndarray, p_star
     return float(weight @ sensing(points, Pose(np.asarray(p_star, dtype=np.float64), float(psi)), sensor))
 
 
+#: points per block of eq. 51's sums: the (headings x points) arrays stay ~40 MB (72 headings, f64)
+ARRIVAL_CHUNK = 1 << 16
+
+
+def _heading_scores(P: np.ndarray, w: np.ndarray, p_star: np.ndarray, yaws, sensor: Sensor) -> np.ndarray:
+    """Σ_p w(p) S_i at each heading, ``ARRIVAL_CHUNK`` points at a time (one block, hence one dot product,
+    up to that many points: the sum is then the same as over all points at once)."""
+    out = sensing_over_headings(P[:ARRIVAL_CHUNK], p_star, yaws, sensor) @ w[:ARRIVAL_CHUNK]
+    for a in range(ARRIVAL_CHUNK, len(P), ARRIVAL_CHUNK):
+        out = out + sensing_over_headings(P[a:a + ARRIVAL_CHUNK], p_star, yaws, sensor) @ w[a:a + ARRIVAL_CHUNK]
+    return out
+
+
 def arrival_yaw(points, Qhat_at_points, c_star: float, p_star, sensor: Sensor, n_yaw: int = 72,
                 default: float = 0.0, volumes=None) -> float:
     """Ψ_* of eq. 51: the heading at p_* whose footprint sees the largest h'(C* − Q̂_i) mass.
@@ -101,13 +114,13 @@ def arrival_yaw(points, Qhat_at_points, c_star: float, p_star, sensor: Sensor, n
     if len(P) == 0:
         return float(default)
     grid = -np.pi + 2.0 * np.pi * np.arange(n_yaw) / n_yaw
-    vals = sensing_over_headings(P, ps, grid, sensor) @ w  # eq. 51 on the grid, all headings at once
+    vals = _heading_scores(P, w, ps, grid, sensor)  # eq. 51 on the grid, all headings at once
     k = int(np.argmax(vals))
     best, best_val = float(grid[k]), float(vals[k])
     if not best_val > 0.0:
         return float(default)
     step = 2.0 * np.pi / n_yaw
-    res = minimize_scalar(lambda a: -float(sensing_over_headings(P, ps, a, sensor)[0] @ w),
+    res = minimize_scalar(lambda a: -float(_heading_scores(P, w, ps, a, sensor)[0]),
                           bounds=(best - step, best + step), method="bounded", options={"xatol": 1e-4})
     if res.success and -res.fun > best_val:
         best = float(res.x)

@@ -128,3 +128,18 @@ def test_actuation_increments_are_the_per_agent_increments():
     np.testing.assert_allclose(actuation_increments(cmd, gamma, 0.2), want, rtol=1e-15)
     with pytest.raises(ValueError, match="≥ 0"):
         actuation_increments(cmd, (-1, 0, 0, 0), 0.2)
+
+
+def test_the_arrival_yaw_sums_in_blocks_of_points_with_the_same_result(monkeypatch):
+    """Eq. 51's sums run ARRIVAL_CHUNK points at a time (bounded memory on fine grids); the heading they pick
+    is the one of a single sum over all points."""
+    import taichi_cov.waypoints as W
+    from taichi_cov.reference import Sensor
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-3, 3, (5000, 3)) + [0, 0, 3]
+    q = rng.uniform(0, 2, 5000)
+    sensor = Sensor(3.0, 0.6, 1.0, False)
+    whole = W.arrival_yaw(pts, q, 1.0, [0.3, -0.2, 3.1], sensor)
+    monkeypatch.setattr(W, "ARRIVAL_CHUNK", 777)
+    assert W.arrival_yaw(pts, q, 1.0, [0.3, -0.2, 3.1], sensor) == pytest.approx(whole, abs=1e-6)
