@@ -147,6 +147,7 @@ class Simulation:
         self._safe_pair = self.body[:, None] + self.body[None, :]
         self.safety_interventions = 0
         self.footprint_voxels = 0
+        self.acting = np.zeros(n, dtype=bool)  #: agents in local coverage on the last step (their law's command used)
         self.protocol = None
         if sc.protocol == "hybrid":
             from .hybrid import HybridProtocol
@@ -226,12 +227,22 @@ class Simulation:
     energy = property(lambda self: self.state.energy)
 
     # ------------------------------------------------------------------ stepping
-    def step(self, n: int = 1) -> None:
-        """Advance n time steps."""
+    def step(self, n: int = 1, local_commands: np.ndarray | None = None) -> None:
+        """Advance n time steps.
+
+        ``local_commands`` ((N, 4) body-frame commands, e.g. a learned policy's actions from
+        :mod:`taichi_cov.rl`) replaces the local law's commands of the agents the protocol puts in local
+        coverage on these steps; every other mode, the saturation and the safety guard are unchanged.
+        :attr:`acting` marks the agents whose row was used on the last step.
+        """
+        if local_commands is not None:
+            local_commands = np.asarray(local_commands, dtype=np.float64)
+            if local_commands.shape != (self.state.n, 4):
+                raise ValueError(f"local_commands: shape {local_commands.shape}, expected ({self.state.n}, 4)")
         t0 = _time.perf_counter()
         with self._call_time_limit():
             for _ in range(n):
-                self._step_once()
+                self._step_once(local_commands)
         self.wall_seconds += _time.perf_counter() - t0
 
     def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
@@ -341,7 +352,7 @@ class Simulation:
             signal.signal(signal.SIGALRM, previous)
             self._alarm_on = False
 
-    def _step_once(self) -> None:
+    def _step_once(self, local_commands: np.ndarray | None = None) -> None:
         """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
         st, proto = self.state, self.protocol
         self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
@@ -351,7 +362,7 @@ class Simulation:
             if lost:
                 self._note_repartition()
         out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
-        cmd = self._commands(out)  # guards for the whole team, then the controllers
+        cmd = self._commands(out, local_commands)  # guards for the whole team, then the controllers
         old = st.position.copy()
         applied = self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
         if proto is not None:
@@ -438,8 +449,9 @@ class Simulation:
         return a * self.vol
 
     # ------------------------------------------------------------------ controllers
-    def _commands(self, out: np.ndarray) -> np.ndarray:
-        """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins compute them."""
+    def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None) -> np.ndarray:
+        """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins (or, for the agents in
+        local coverage, ``local_commands``) compute them."""
         st, proto = self.state, self.protocol
         cmd = np.zeros((st.n, 4))
         e_aug = out["e_hat_aug"] * self.vol
@@ -448,7 +460,11 @@ class Simulation:
         else:
             plan = proto.plan_commands(st, self.team, e_aug, self.field.values_at)
             local = plan.local
-        if len(local):
+        self.acting = np.zeros(st.n, dtype=bool)
+        self.acting[local] = True
+        if len(local) and local_commands is not None:
+            cmd[local] = local_commands[local]
+        elif len(local):
             cmd[local] = self._local_commands(local, out, e_aug)
         if proto is not None:
             cmd[plan.fixed] = plan.fixed_command

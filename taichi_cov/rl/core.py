@@ -1,0 +1,269 @@
+"""One learning environment as arrays: a :class:`~taichi_cov.simulation.Simulation` stepped with actions.
+
+No Gymnasium or PettingZoo here (they wrap this in :mod:`.parallel`, :mod:`.vector`, :mod:`.team`): the
+observation of the whole team is a dict of (N, …) arrays, the step takes (N, 4) actions. The hybrid
+protocol stays on as a shield: the actions are the commands of the agents it puts in local coverage
+(``Simulation.step(local_commands=…)``); every other mode flies the protocol's command, and the
+saturation and the safety guard always apply.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..automaton import Mode
+from ..learned import N_FEATURES, integral_features
+from ..scenario import Scenario, load_scenario
+
+#: the upper bound of the log features of the ``integrals`` observation (they are clipped to it)
+LOG_FEATURE_MAX = 30.0
+OWN = ("x", "y", "z", "yaw", "voltage", "time_to_cutoff") + tuple(f"mode_{m.name.lower()}" for m in Mode)
+
+
+@dataclass(frozen=True)
+class EnvOptions:
+    """The options of every environment (``parallel_env(scenario, seed, **options)``), validated once."""
+
+    crop: int = 7  #: K: the egocentric deficit crop has K voxels a side (odd)
+    neighbours: int = 4  #: the K nearest other agents observed
+    team_reward: bool = False  #: every agent gets the team's −ΔE instead of its own share
+    reward_scale: float = 100.0  #: reward = scale · (−ΔE) / E(0): percentage points of error reduction
+    t_final: float | None = None  #: episode length [s] (default: the scenario's t_final)
+    max_cycles: int | None = None  #: truncate after this many steps as well (PettingZoo's convention)
+
+    def __post_init__(self) -> None:
+        def bad(name: str, allowed: str) -> ValueError:
+            return ValueError(f"option {name} = {getattr(self, name)!r}: expected {allowed}")
+
+        if not (isinstance(self.crop, int) and 1 <= self.crop <= 31 and self.crop % 2 == 1):
+            raise bad("crop", "an odd integer in [1, 31]")
+        if not (isinstance(self.neighbours, int) and 0 <= self.neighbours <= 64):
+            raise bad("neighbours", "an integer in [0, 64]")
+        if not isinstance(self.team_reward, bool):
+            raise bad("team_reward", "true or false")
+        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
+                and self.reward_scale > 0):
+            raise bad("reward_scale", "a finite number > 0")
+        if self.t_final is not None and not (isinstance(self.t_final, (int, float)) and 0 < self.t_final < math.inf):
+            raise bad("t_final", "a finite number > 0 (seconds)")
+        if self.max_cycles is not None and not (isinstance(self.max_cycles, int) and self.max_cycles >= 1):
+            raise bad("max_cycles", "an integer >= 1")
+
+    @classmethod
+    def of(cls, options: dict[str, Any]) -> "EnvOptions":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown option(s) {', '.join(unknown)} (allowed: {', '.join(sorted(known))})")
+        return cls(**options)
+
+
+def resolve_scenario(scenario: "str | Path | Scenario") -> Scenario:
+    """A Scenario from a built-in name, a path or a Scenario; snapshots off (an environment keeps none)."""
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    return sc.with_overrides(snapshot_every=0.0)
+
+
+class ActionError(ValueError):
+    """Actions of the wrong shape, or NaN (naming the agent)."""
+
+
+def check_actions(actions, n: int, names=None) -> tuple[np.ndarray, int]:
+    """(N, 4) actions as float64, clipped to [−1, 1], and how many agents' actions were clipped.
+
+    Wrong shape: ActionError with the shape; NaN: ActionError naming the first agent with one.
+    """
+    a = np.asarray(actions, dtype=np.float64)
+    if a.shape != (n, 4):
+        raise ActionError(f"actions: shape {a.shape}, expected ({n}, 4) (u, v, w, s in [-1, 1] per agent)")
+    nan = np.isnan(a).any(axis=1)
+    if nan.any():
+        i = int(np.flatnonzero(nan)[0])
+        who = names[i] if names is not None else f"agent {i}"
+        raise ActionError(f"actions: NaN in the action of {who}: {a[i].tolist()}")
+    out = np.clip(a, -1.0, 1.0)
+    clipped = int(np.count_nonzero((out != a).any(axis=1)))
+    return out, clipped
+
+
+class EnvCore:
+    """A Simulation, its observation arrays and its reward: what every environment API wraps."""
+
+    def __init__(self, scenario: "str | Path | Scenario", seed: int | None = None, options: EnvOptions | None = None,
+                 shared_field=None):
+        self.base = resolve_scenario(scenario)
+        self.options = options or EnvOptions()
+        self.n = self.base.n_agents
+        self.seed = self.base.seed if seed is None else int(seed)
+        self._seeder = np.random.default_rng(self.seed)
+        self._shared = shared_field  # a vector env's field that several environments take turns on
+        self._q = None  # this environment's Q when the field is shared
+        self.sim = None
+        self.clipped_actions = 0  #: agents' actions clipped to [-1, 1] since the last reset
+        self.cycles = 0
+        sc = self.base
+        self.limits = np.array([[a.u_max, a.u_max, a.u_max, a.yaw_rate_max] for a in sc.agents])
+        self.sensor = tuple(np.array([getattr(a, k) for a in sc.agents]) for k in ("sensing_range", "half_angle", "mu"))
+        k = self.options.crop
+        c = (np.arange(k) - (k - 1) / 2.0)
+        self._offsets = np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1).reshape(-1, 3)  # in voxels
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
+        """A fresh episode: the scenario with seed ``seed`` (default: the next seed of this environment's
+        sequence, the constructor's on the first reset). Exactly reproducible given the seed."""
+        if seed is not None:
+            self.seed = int(seed)
+            self._seeder = np.random.default_rng(self.seed)
+        elif self.sim is not None:
+            self.seed = int(self._seeder.integers(0, 2 ** 31 - 1))
+        self.close()
+        from ..simulation import Simulation  # Taichi starts here, not at import
+
+        over = {"seed": self.seed}
+        if self.options.t_final is not None:
+            over["t_final"] = float(self.options.t_final)
+        sc = self.base.with_overrides(**over)
+        self.sim = sim = Simulation(sc)
+        self.t_final = sc.t_final
+        grid = sim.grid
+        self._lo = grid.origin
+        self._centre = grid.origin + 0.5 * (grid.upper - grid.origin)
+        self._half = 0.5 * (grid.upper - grid.origin)
+        if self._shared is not None:
+            self._q = sim.field.to_numpy()
+            sim.close()
+            sim.field = self._shared
+        self.clipped_actions = 0
+        self.cycles = 0
+        return self.observe()
+
+    def close(self) -> None:
+        if self.sim is not None:
+            if self._shared is not None:
+                self.sim.field = None  # the vector env owns the shared field
+            self.sim.close()
+            self.sim = None
+
+    def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, bool, bool]:
+        """Apply (N, 4) actions already checked by :func:`check_actions`: (obs, rewards, terminated, truncated)."""
+        sim = self.sim
+        if self._shared is not None:
+            sim.field.load(self._q, now=sim.time)
+        E_before = sim.E
+        sim.step(1, local_commands=actions * self.limits)
+        if self._shared is not None:
+            self._q = sim.field.to_numpy()
+        self.cycles += 1
+        dE = sim.integrals["delta_E"] * sim.vol  # per agent; Σ = E(t+dt) − E(t) without decay
+        opt = self.options
+        if opt.team_reward:
+            dE = np.full(self.n, sim.E - E_before if not sim.decay else float(dE.sum()))
+        rewards = -dE / sim.E0 * opt.reward_scale
+        terminated = sim.covered >= sim.n_domain
+        truncated = (sim.time + 1e-9 >= self.t_final
+                     or (opt.max_cycles is not None and self.cycles >= opt.max_cycles)) and not terminated
+        return self.observe(), rewards, bool(terminated), bool(truncated)
+
+    # ------------------------------------------------------------------ observation
+    def observe(self) -> dict[str, np.ndarray]:
+        """The team's observation: own (N, 12), deficit (N, K, K, K), neighbours (N, Kn, 3),
+        neighbour_mask (N, Kn), integrals (N, 8); float32."""
+        sim, st, sc = self.sim, self.sim.state, self.sim.scenario
+        n = self.n
+        own = np.zeros((n, len(OWN)))
+        own[:, 0:3] = np.clip((st.position - self._centre) / self._half, -1.5, 1.5)
+        own[:, 3] = st.yaw / math.pi
+        b = sc.battery
+        if sc.protocol == "hybrid":
+            own[:, 4] = np.clip((st.voltage - b.v_cutoff) / (b.v0 - b.v_cutoff), 0.0, 1.0)
+            ttc = np.where(np.isfinite(st.t_deploy), st.t_deploy + st.lifespan - sim.time, 0.0)
+            own[:, 5] = np.clip(ttc / b.t_star, 0.0, 1.0)
+        else:  # no batteries: always full
+            own[:, 4:6] = 1.0
+        own[np.arange(n), 6 + st.mode] = 1.0
+        return {"own": own.astype(np.float32), "deficit": self._deficit(), **self._neighbours(),
+                "integrals": self._integrals()}
+
+    def _deficit(self) -> np.ndarray:
+        """clip((C* − Q)/C*, 0, 1) on a K³ crop around each agent, axes along its body x, y, z (rotated with
+        its yaw), at the grid's spacing; nearest voxel centre; 0 outside the domain."""
+        sim, st = self.sim, self.sim.state
+        grid, k = sim.grid, self.options.crop
+        cy, sy = np.cos(st.yaw), np.sin(st.yaw)
+        off = self._offsets * grid.spacing  # (K³, 3) body frame [m]
+        wx = cy[:, None] * off[None, :, 0] - sy[:, None] * off[None, :, 1]
+        wy = sy[:, None] * off[None, :, 0] + cy[:, None] * off[None, :, 1]
+        pts = st.position[:, None, :] + np.stack([wx, wy, np.broadcast_to(off[:, 2], wx.shape)], axis=-1)
+        ijk = np.floor((pts - grid.origin) / grid.spacing).astype(np.int64).reshape(-1, 3)
+        shape = np.asarray(grid.shape)
+        inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
+        inside[inside] = grid.mask[tuple(ijk[inside].T)]
+        q = np.full(len(ijk), np.nan)
+        if self._q is not None:
+            q[inside] = self._q[tuple(ijk[inside].T)]
+        elif inside.any():
+            q[inside] = sim.field.values_at(ijk[inside])
+        c = sim.scenario.c_star
+        d = np.where(inside, np.clip((c - q) / c, 0.0, 1.0), 0.0)
+        return d.reshape(self.n, k, k, k).astype(np.float32)
+
+    def _neighbours(self) -> dict[str, np.ndarray]:
+        """The K nearest other airborne agents: positions relative to the agent in its yaw frame, in units of
+        2 R_i (clipped to ±5), nearest first, and a mask (1: a neighbour, 0: padding)."""
+        from ..simulation import pair_distances
+
+        sim, st = self.sim, self.sim.state
+        kn, n = self.options.neighbours, self.n
+        rel = np.zeros((n, kn, 3))
+        mask = np.zeros((n, kn))
+        if kn and n > 1:
+            d = pair_distances(st.position)
+            d[:, ~st.airborne] = np.inf
+            np.fill_diagonal(d, np.inf)
+            order = np.argsort(d, axis=1, kind="stable")[:, :kn]
+            m = min(kn, n - 1)
+            for slot in range(m):
+                j = order[:, slot]
+                ok = np.isfinite(d[np.arange(n), j])
+                delta = st.position[j] - st.position
+                cy, sy = np.cos(st.yaw), np.sin(st.yaw)
+                body = np.stack([cy * delta[:, 0] + sy * delta[:, 1], -sy * delta[:, 0] + cy * delta[:, 1],
+                                 delta[:, 2]], axis=1)
+                rel[:, slot] = np.where(ok[:, None], np.clip(body / (2 * self.sensor[0][:, None]), -5, 5), 0.0)
+                mask[:, slot] = ok
+        return {"neighbours": rel.astype(np.float32), "neighbour_mask": mask.astype(np.float32)}
+
+    def _integrals(self) -> np.ndarray:
+        """:func:`taichi_cov.learned.integral_features` of the last kernel pass (zeros before the first step)."""
+        sim = self.sim
+        out = sim.integrals
+        f = integral_features(sim.local_integrals(out), out["e_hat"] * sim.vol, out["e_hat_aug"] * sim.vol,
+                              *self.sensor)
+        f[:, :3] = np.minimum(f[:, :3], LOG_FEATURE_MAX)
+        return f.astype(np.float32)
+
+    def spaces_shapes(self) -> dict[str, tuple]:
+        k, kn = self.options.crop, self.options.neighbours
+        return {"own": (len(OWN),), "deficit": (k, k, k), "neighbours": (kn, 3), "neighbour_mask": (kn,),
+                "integrals": (N_FEATURES,)}
+
+    def infos(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per agent: acting (its action was used on the last step) and the mode (a Mode)."""
+        return self.sim.acting.copy(), self.sim.state.mode.copy()
+
+
+#: the bounds of each observation key (low, high)
+BOUNDS = {"own": (-1.5, 1.5), "deficit": (0.0, 1.0), "neighbours": (-5.0, 5.0), "neighbour_mask": (0.0, 1.0),
+          "integrals": None}
+
+
+def integral_bounds() -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array([0, 0, 0, -10, -10, -10, -10, -10], dtype=np.float32)
+    hi = np.array([LOG_FEATURE_MAX] * 3 + [10] * 5, dtype=np.float32)
+    return lo, hi
+

@@ -1,0 +1,132 @@
+"""B environments stepped together (a Gymnasium 1.x ``VectorEnv``): arrays with leading axes (B, N, …).
+
+Today each environment is its own :class:`~taichi_cov.simulation.Simulation`, stepped in turn; the
+actions are checked and scaled, and the rewards, flags and observations gathered, for all B at once.
+Taichi 1.7 allows a few dozen sparse fields per process (README deviation 19), so beyond
+``max_fields`` environments they take turns on one coverage field (each keeps its Q as an array,
+loaded before and read back after its step: exact, and slower). One footprint-kernel launch for all B
+needs a field with a leading environment axis (README deviation 73).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from ..scenario import Scenario
+from .core import EnvCore, EnvOptions, check_actions
+from .parallel import observation_space
+
+#: environments beyond this many share one coverage field
+MAX_FIELDS = 16
+
+
+def team_observation_space(core: EnvCore) -> spaces.Dict:
+    """One environment's observation: every key of the agent's Dict with a leading agent axis (N, …)."""
+    one = observation_space(core)
+    return spaces.Dict({k: spaces.Box(np.repeat(b.low[None], core.n, 0), np.repeat(b.high[None], core.n, 0),
+                                      dtype=np.float32) for k, b in one.spaces.items()})
+
+
+class CoverageVectorEnv(VectorEnv):
+    """``num_envs`` copies of a scenario; env i is seeded ``seed + i``; autoreset on the next step."""
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, scenario: "str | Path | Scenario", num_envs: int, seed: int | None = None,
+                 max_fields: int = MAX_FIELDS, **options) -> None:
+        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+            raise ValueError(f"num_envs = {num_envs!r}: expected an integer >= 1")
+        if not (isinstance(max_fields, int) and max_fields >= 1):
+            raise ValueError(f"max_fields = {max_fields!r}: expected an integer >= 1")
+        opts = EnvOptions.of(options)
+        self.num_envs = int(num_envs)
+        first = EnvCore(scenario, seed, opts)
+        base = first.base
+        seed0 = base.seed if seed is None else int(seed)
+        self.shared_field = None
+        if self.num_envs > max_fields:
+            if base.decay_rate or base.decay_map:
+                raise ValueError(f"num_envs = {num_envs} > max_fields = {max_fields} needs one shared coverage "
+                                 "field, which a scenario with information decay cannot use: lower num_envs")
+            from ..simulation import Simulation
+
+            with Simulation(base) as sim:  # a field of this layout, owned by this vector env
+                self.shared_field, sim.field = sim.field, None
+        self.envs = [EnvCore(base, seed0 + i, opts, shared_field=self.shared_field) for i in range(self.num_envs)]
+        self.n = first.n
+        self.single_observation_space = team_observation_space(first)
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(self.n, 4), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._limits = np.stack([e.limits for e in self.envs])
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+        self.seed0 = seed0
+        self.clipped_actions = np.zeros(self.num_envs, dtype=np.int64)  #: per env, since its last reset
+
+    def reset(self, *, seed: "int | list[int] | None" = None, options: dict | None = None):
+        """Every environment anew: env i with ``seed + i`` (a list: one seed each), else its next seed."""
+        if seed is None:
+            seeds = [None] * self.num_envs
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+            self.action_space.seed(int(seed))
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed: {len(seeds)} seeds for {self.num_envs} environments")
+        obs = [e.reset(s) for e, s in zip(self.envs, seeds)]
+        self._needs_reset[:] = False
+        self.clipped_actions[:] = 0
+        return self._stack(obs), self._infos(np.zeros(self.num_envs, dtype=np.int64))
+
+    def step(self, actions):
+        """(B, N, 4) actions in [−1, 1]: wrong shape or NaN raise (naming env and agent), out of range is
+        clipped and counted (``infos["clipped_actions"]``, :attr:`clipped_actions`)."""
+        b, n = self.num_envs, self.n
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (b, n, 4):
+            raise ValueError(f"actions: shape {a.shape}, expected ({b}, {n}, 4)")
+        nan = np.isnan(a).any(axis=2)
+        if nan.any():
+            i, j = (int(x) for x in np.argwhere(nan)[0])
+            raise ValueError(f"actions: NaN in the action of agent {j} of environment {i}: {a[i, j].tolist()}")
+        a, _ = check_actions(a.reshape(b * n, 4), b * n)
+        a = a.reshape(b, n, 4)
+        clipped = np.count_nonzero((a != np.asarray(actions, dtype=np.float64)).any(axis=2), axis=1)
+        rewards = np.zeros((b, n))
+        term = np.zeros(b, dtype=bool)
+        trunc = np.zeros(b, dtype=bool)
+        obs = []
+        for i, env in enumerate(self.envs):
+            if self._needs_reset[i]:  # NEXT_STEP autoreset: this step resets env i, its action is ignored
+                obs.append(env.reset())
+                self.clipped_actions[i] = 0
+                clipped[i] = 0
+                continue
+            o, rewards[i], term[i], trunc[i] = env.step(a[i])
+            obs.append(o)
+        self.clipped_actions += clipped
+        self._needs_reset = term | trunc
+        return self._stack(obs), rewards, term, trunc, self._infos(clipped)
+
+    def _stack(self, obs: list[dict]) -> dict:
+        return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+
+    def _infos(self, clipped: np.ndarray) -> dict:
+        acting = np.stack([e.sim.acting for e in self.envs])
+        mode = np.stack([e.sim.state.mode for e in self.envs])
+        return {"acting": acting, "mode": mode, "clipped_actions": np.asarray(clipped, dtype=np.int64)}
+
+    def close_extras(self, **kwargs) -> None:
+        for e in self.envs:
+            e.close()
+        if self.shared_field is not None:
+            from ..kernels import release_field
+
+            release_field(self.shared_field)
+            self.shared_field = None
