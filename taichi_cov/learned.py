@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,6 +111,8 @@ def load_policy(path: str | Path) -> MLPPolicy:
     if not path.is_file():
         raise PolicyFileError(f"{path}: policy file not found")
     raw = path.read_bytes()
+    if not raw.startswith(b"PK"):  # np.load would read anything else as a .npy or a pickle
+        raise PolicyFileError(f"{path}: not a readable .npz (not a zip archive of .npy arrays)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -117,9 +120,8 @@ def load_policy(path: str | Path) -> MLPPolicy:
         raise PolicyFileError(f"{path}: not a plain-array .npz ({exc}); policy files are never unpickled") from None
     except Exception as exc:  # noqa: BLE001 - not a zip / npz at all
         raise PolicyFileError(f"{path}: not a readable .npz: {type(exc).__name__}: {exc}") from None
-    n_layers = 0
-    while f"w{n_layers}" in data:
-        n_layers += 1
+    layer_keys = [k for k in data if re.fullmatch(r"[wb]\d+", k)]
+    n_layers = 1 + max((int(k[1:]) for k in layer_keys), default=-1)
     if n_layers == 0:
         raise PolicyFileError(f"{path}: field 'w0' missing (an MLP needs w0, b0, …, w{{L-1}}, b{{L-1}})")
     weights, biases = [], []
@@ -145,8 +147,7 @@ def load_policy(path: str | Path) -> MLPPolicy:
     if width != N_ACTIONS:
         raise PolicyFileError(f"{path}: field 'w{n_layers - 1}' has {width} columns, expected {N_ACTIONS} "
                               "(u, v, w, s)")
-    extra = sorted(set(data) - {f"{p}{k}" for k in range(n_layers) for p in "wb"} - {k for k in data
-                                                                                    if k.startswith("meta_")})
+    extra = sorted(k for k in set(data) - set(layer_keys) if not k.startswith("meta_"))
     if extra:
         raise PolicyFileError(f"{path}: unknown field(s) {', '.join(map(repr, extra))} (allowed: w0, b0, …, meta_*)")
     return MLPPolicy(tuple(weights), tuple(biases), str(path), hashlib.sha256(raw).hexdigest())

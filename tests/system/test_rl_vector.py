@@ -1,0 +1,101 @@
+"""The batched environments (rl.vector_env) and the single-agent team environment (rl.team_env)."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gymnasium", reason="taichi_cov.rl needs the [rl] extra (gymnasium)")
+pytest.importorskip("pettingzoo", reason="taichi_cov.rl needs the [rl] extra (pettingzoo)")
+
+from small_scenarios import small_hybrid  # noqa: E402
+
+from taichi_cov import rl  # noqa: E402
+
+NOISY = {"noise": {"sigma": 0.05, "cap": 0.2}}  # the seed changes the run
+
+
+def _alone(sc, seed, actions):
+    env = rl.parallel_env(sc, seed=seed)
+    obs, _ = env.reset(seed=seed)
+    frames = [obs]
+    for act in actions:
+        obs, *_ = env.step({a: act[i] for i, a in enumerate(env.possible_agents)})
+        frames.append(obs)
+    env.close()
+    return frames
+
+
+@pytest.mark.parametrize("num_envs, max_fields", [(1, 16), (3, 16), (8, 16), (3, 1)])
+def test_env_i_of_a_batch_observes_bitwise_what_it_observes_alone_with_seed_plus_i(num_envs, max_fields):
+    sc = small_hybrid(disturbances=NOISY)
+    steps = 12
+    rng = np.random.default_rng(3)
+    actions = rng.uniform(-1.1, 1.1, (steps, num_envs, sc.n_agents, 4))
+    venv = rl.vector_env(sc, num_envs, seed=10, max_fields=max_fields)
+    obs, _ = venv.reset(seed=10)
+    batch = [obs]
+    for t in range(steps):
+        obs, *_ = venv.step(actions[t])
+        batch.append(obs)
+    venv.close()
+    for i in sorted({0, num_envs - 1, num_envs // 2}):
+        alone = _alone(sc, 10 + i, actions[:, i])
+        for t in range(steps + 1):
+            for k, v in batch[t].items():
+                want = np.stack([alone[t][a][k] for a in sorted(alone[t], key=lambda s: int(s.split("_")[1]))])
+                assert np.array_equal(v[i], want), (i, t, k)
+    if num_envs > 1:  # the seeds differ: so do the environments
+        assert not np.array_equal(batch[-1]["own"][0], batch[-1]["own"][-1])
+
+
+def test_the_batch_declares_next_step_autoreset_and_resets_an_ended_env_on_the_next_step():
+    from gymnasium.vector import AutoresetMode
+
+    venv = rl.vector_env(small_hybrid(), 2, seed=0, t_final=1.0)  # 5 steps per episode
+    assert venv.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    obs0, _ = venv.reset(seed=0)
+    assert obs0["deficit"].shape[:2] == (2, 3) and venv.observation_space.contains(obs0)
+    zero = np.zeros((2, 3, 4))
+    for _ in range(4):
+        _, _, term, trunc, _ = venv.step(zero)
+        assert not (term | trunc).any()
+    _, _, term, trunc, _ = venv.step(zero)
+    assert trunc.all() and not term.any()
+    obs, rew, term, trunc, infos = venv.step(zero)  # the reset step
+    assert (rew == 0).all() and not (term | trunc).any()
+    assert [e.sim.steps for e in venv.envs] == [0, 0]
+    assert infos["acting"].shape == (2, 3) and infos["mode"].shape == (2, 3)
+
+
+def test_batched_bad_actions_name_the_environment_and_agent_and_clipping_is_counted():
+    venv = rl.vector_env(small_hybrid(), 2, seed=0)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(2, 3\), expected \(2, 3, 4\)"):
+        venv.step(np.zeros((2, 3)))
+    bad = np.zeros((2, 3, 4))
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN in the action of agent 2 of environment 1"):
+        venv.step(bad)
+    assert all(e.sim.steps == 0 for e in venv.envs)
+    big = np.zeros((2, 3, 4))
+    big[0, 1] = 2.0
+    big[1, 0, 3] = -1.5
+    *_, infos = venv.step(big)
+    assert infos["clipped_actions"].tolist() == [1, 1] and venv.clipped_actions.tolist() == [1, 1]
+    with pytest.raises(ValueError, match="num_envs = 0"):
+        rl.vector_env(small_hybrid(), 0)
+
+
+def test_team_env_passes_gymnasiums_check_env_with_warnings_as_errors():
+    from gymnasium.utils.env_checker import check_env
+
+    env = rl.team_env(small_hybrid(disturbances=NOISY), seed=0, t_final=10.0)
+    env.reset(seed=0)  # Taichi starts here (its own deprecation warnings are not the checker's)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=1)
+    obs, r, term, trunc, info = env.step(np.full((3, 4), 0.5, dtype=np.float32))
+    assert isinstance(r, float) and set(info) >= {"acting", "mode", "clipped_actions"}
