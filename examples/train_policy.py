@@ -112,18 +112,20 @@ def _plain(infos: dict) -> dict:
 
 
 def ppo_finetune(bc_net, scenario: str, steps: int, seed: int, t_final: float):
-    """SB3 PPO from the cloned actor; returns (actor layers as numpy, curve: [(timesteps, mean reward per step)])."""
+    """SB3 PPO from the cloned actor; returns (actor layers as numpy, curve: [(agent-steps, team episode return)])."""
     import supersuit as ss
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecMonitor
 
     from taichi_cov import rl
 
     env = IntegralsOnly(rl.parallel_env(scenario, seed=seed, t_final=t_final))
     venv = ss.pettingzoo_env_to_vec_env_v1(env)
-    venv = ss.concat_vec_envs_v1(venv, 1, num_cpus=0, base_class="stable_baselines3")
+    venv = VecMonitor(ss.concat_vec_envs_v1(venv, 1, num_cpus=0, base_class="stable_baselines3"))
+    n_agents = len(env.possible_agents)
     set_random_seed(seed)  # SuperSuit's ConcatVecEnv has no seed(): the env is seeded by its constructor
     model = PPO("MlpPolicy", venv, learning_rate=1e-4, n_steps=512, batch_size=512, n_epochs=5, gamma=0.99,
                 gae_lambda=0.95, clip_range=0.1, ent_coef=0.0, verbose=0, device="cpu",
@@ -137,11 +139,13 @@ def ppo_finetune(bc_net, scenario: str, steps: int, seed: int, t_final: float):
     curve = []
 
     class Curve(BaseCallback):
-        def _on_rollout_end(self) -> None:
-            r = np.asarray(self.model.rollout_buffer.rewards)
-            curve.append((int(self.num_timesteps), float(r.mean())))
+        """The team's return of each finished episode (the sum of its agents' returns = the error reduction
+        reached in the episode, percentage points), at the agent-steps done when it ended."""
 
         def _on_step(self) -> bool:
+            ended = [info["episode"]["r"] for info in self.locals["infos"] if "episode" in info]
+            if ended:
+                curve.append((int(self.num_timesteps), float(np.sum(ended)) * n_agents / len(ended)))
             return True
 
     model.learn(total_timesteps=steps, callback=Curve())
@@ -156,26 +160,26 @@ def torch_layers(net) -> list:
             for k in (0, 2, 4)]
 
 
-def evaluate(path: Path, scenario: str, t_final: float) -> dict:
-    """Error reduction of ``local = "gradient"`` and ``local = "policy"`` (this file) on ``scenario``."""
+def evaluate(policies: dict, scenario: str, t_final: float) -> dict:
+    """Error reduction etc. of ``local = "gradient"`` and of ``local = "policy"`` with each file of ``policies``."""
     from taichi_cov import load_scenario
     from taichi_cov.simulation import Simulation
 
     base = load_scenario(scenario).with_overrides(t_final=t_final, snapshot_every=0.0)
     out = {}
-    for name in ("gradient", "policy"):
+    for label, path in {"gradient": None, **policies}.items():
         settings = dict(base.plugin_settings)
-        if name == "policy":
+        if path is not None:
             settings["policy"] = {"path": str(path)}
-        sc = base.with_overrides(local_controller=name, plugin_settings=settings)
+        sc = base.with_overrides(local_controller="gradient" if path is None else "policy", plugin_settings=settings)
         with Simulation(sc) as sim:
             sim.step(int(round(t_final / sc.dt)))
-            out[name] = {"error_reduction": sim.error_reduction, "covered_fraction": sim.covered_fraction,
-                         "collisions": sim.collisions}
+            out[label] = {"error_reduction": sim.error_reduction, "covered_fraction": sim.covered_fraction,
+                          "collisions": sim.collisions, "safety_interventions": sim.safety_interventions}
     return out
 
 
-def figure(bc_losses: list, curve: list, path: Path) -> None:
+def figure(bc_losses: list, curve: list, levels: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -189,9 +193,12 @@ def figure(bc_losses: list, curve: list, path: Path) -> None:
     a0.grid(alpha=0.3)
     if curve:
         t, r = np.array(curve).T
-        a1.plot(t, r, marker="o")
+        a1.plot(t, r, marker="o", label="PPO episodes (stochastic actor)")
+    for (label, val), style in zip(levels.items(), ("--", ":")):
+        a1.axhline(val, ls=style, color="k" if style == "--" else "C1", label=label)
+    a1.legend(fontsize=8)
     a1.set_xlabel("PPO agent-steps")
-    a1.set_ylabel("mean reward per agent-step [pp of E(0)]")
+    a1.set_ylabel("team return = error reduction in the episode [pp]")
     a1.set_title("2. PPO fine-tuning")
     a1.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
@@ -208,9 +215,9 @@ def main(argv=None) -> int:
     p.add_argument("--bc-t-final", type=float, default=1200.0)
     p.add_argument("--bc-noise", type=float, default=0.3)
     p.add_argument("--bc-epochs", type=int, default=60)
-    p.add_argument("--ppo-steps", type=int, default=30000, help="PPO agent-steps (0: behaviour cloning only)")
-    p.add_argument("--ppo-t-final", type=float, default=400.0)
-    p.add_argument("--eval", default="demo:1200,experiment:600",
+    p.add_argument("--ppo-steps", type=int, default=120000, help="PPO agent-steps (0: behaviour cloning only)")
+    p.add_argument("--ppo-t-final", type=float, default=200.0, help="PPO episode length [s]")
+    p.add_argument("--eval", default="demo:1200,experiment:600,hemisphere-10:1200",
                    help="scenario:seconds pairs to compare gradient and the result on")
     args = p.parse_args(argv)
     import torch
@@ -227,6 +234,13 @@ def main(argv=None) -> int:
     net, losses = behaviour_clone(x, y, args.bc_epochs, args.seed)
     t_bc = time.perf_counter() - t0
     print(f"behaviour cloning: {len(x)} samples in {t_collect:.0f} s, final MSE {losses[-1]:.4g} ({t_bc:.0f} s)")
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="train_policy_"))
+    bc_path = save_policy(tmp / "bc.npz", [w for w, _ in torch_layers(net)], [b for _, b in torch_layers(net)])
+    ref = evaluate({"bc": bc_path}, args.scenario, args.ppo_t_final)
+    levels = {f"gradient law ({args.ppo_t_final:g} s, deterministic)": 100 * ref["gradient"]["error_reduction"],
+              "behaviour cloning alone (deterministic)": 100 * ref["bc"]["error_reduction"]}
     layers, curve = torch_layers(net), []
     if args.ppo_steps:
         layers, curve = ppo_finetune(net, args.scenario, args.ppo_steps, args.seed, args.ppo_t_final)
@@ -235,14 +249,15 @@ def main(argv=None) -> int:
             "ppo_curve": np.asarray(curve, dtype=np.float64).reshape(-1, 2), "seed": np.array(args.seed)}
     save_policy(out, [w for w, _ in layers], [b for _, b in layers], **meta)
     if args.figure:
-        figure(losses, curve, Path(args.figure))
+        figure(losses, curve, levels, Path(args.figure))
     results = {}
     for item in filter(None, args.eval.split(",")):
         name, secs = item.split(":")
-        results[name] = evaluate(out, name, float(secs))
-        g, q = results[name]["gradient"]["error_reduction"], results[name]["policy"]["error_reduction"]
-        print(f"{name} ({secs} s): error reduction gradient {100 * g:.1f} %, policy {100 * q:.1f} %")
-    summary = {"samples": len(x), "bc_final_mse": losses[-1], "ppo_steps": args.ppo_steps,
+        results[name] = r = evaluate({"bc": bc_path, "policy": out}, name, float(secs))
+        print(f"{name} ({secs} s): error reduction " + ", ".join(f"{k} {100 * v['error_reduction']:.1f} %"
+                                                                  for k, v in r.items()))
+    summary = {"samples": len(x), "bc_final_mse": losses[-1], "ppo_steps": args.ppo_steps, "ppo_curve": curve,
+               "ppo_reference": ref, "args": vars(args),
                "train_seconds": time.perf_counter() - t0, "eval": results}
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1) + "\n")
     return 0

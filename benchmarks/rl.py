@@ -1,0 +1,92 @@
+"""Agent-steps per second of the learning environments: ``rl.vector_env(demo, B)`` for B = 1, 8, 64.
+
+Warm (after a reset and ``--warm`` steps, kernels compiled), shield on (the hybrid protocol flies
+every agent outside local coverage), random actions in [−1, 1]. For reference, in the same run, the
+bare ``Simulation.step`` of the demo with its gradient law (no observation, no actions). Today the
+B environments are stepped one after another (beyond ``max_fields`` = 16 they take turns on one
+coverage field: README deviation 73). Plain script::
+
+    python benchmarks/rl.py [--num-envs 1,8,64] [--agent-steps 20000] [--json FILE]
+
+JSON: ``{"results": [{"num_envs": B, "agents": N, "agent_steps_per_s": x, ...}, ...], ...}``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _workload import machine_info  # noqa: E402
+
+
+def bare_rate(scenario: str, warm: int, steps: int) -> float:
+    from taichi_cov import load_scenario
+    from taichi_cov.simulation import Simulation
+
+    sc = load_scenario(scenario).with_overrides(snapshot_every=0.0)
+    with Simulation(sc) as sim:
+        sim.step(warm)
+        t0 = time.perf_counter()
+        sim.step(steps)
+        return sc.n_agents * steps / (time.perf_counter() - t0)
+
+
+def vector_rate(scenario: str, num_envs: int, warm: int, agent_steps: int, seed: int = 0) -> dict:
+    from taichi_cov import rl
+
+    venv = rl.vector_env(scenario, num_envs, seed=seed)
+    try:
+        venv.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        shape = venv.action_space.shape
+        for _ in range(warm):
+            venv.step(rng.uniform(-1, 1, shape))
+        n = venv.n
+        steps = max(3, int(round(agent_steps / (num_envs * n))))
+        actions = rng.uniform(-1, 1, (steps, *shape))
+        t0 = time.perf_counter()
+        for k in range(steps):
+            venv.step(actions[k])
+        dt = time.perf_counter() - t0
+        acting = float(np.mean(np.stack([e.sim.acting for e in venv.envs])))
+        return {"num_envs": num_envs, "agents": n, "agent_steps_per_s": num_envs * n * steps / dt,
+                "steps": steps, "seconds": dt, "shared_field": venv.shared_field is not None,
+                "acting_fraction_last_step": acting}
+    finally:
+        venv.close()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="demo")
+    ap.add_argument("--num-envs", default="1,8,64")
+    ap.add_argument("--agent-steps", type=int, default=12000, help="timed agent-steps per batch size")
+    ap.add_argument("--warm", type=int, default=20, help="untimed steps after the reset")
+    ap.add_argument("--json", help="also write the figures to this file")
+    args = ap.parse_args(argv)
+    bare = bare_rate(args.scenario, 50, max(50, args.agent_steps // 6))
+    rows = [vector_rate(args.scenario, int(b), args.warm, args.agent_steps) for b in args.num_envs.split(",") if b]
+    one = next((r["agent_steps_per_s"] for r in rows if r["num_envs"] == 1), None)
+    print(f"{args.scenario}: bare Simulation.step (gradient law, no observations): {bare:9.0f} agent-steps/s")
+    print(f"{'B':>5} {'N':>3} {'agent-steps/s':>14} {'x B=1':>7} {'x bare':>7}  field")
+    for r in rows:
+        r["over_b1"] = r["agent_steps_per_s"] / one if one else None
+        r["over_bare"] = r["agent_steps_per_s"] / bare
+        print(f"{r['num_envs']:>5} {r['agents']:>3} {r['agent_steps_per_s']:>14.0f} "
+              f"{r['over_b1'] if r['over_b1'] else float('nan'):>7.2f} {r['over_bare']:>7.2f}  "
+              f"{'shared' if r['shared_field'] else 'one per env'}")
+    out = {"scenario": args.scenario, "bare_simulation_agent_steps_per_s": bare, "results": rows,
+           "machine": machine_info("cpu")}
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
