@@ -112,3 +112,17 @@ def test_the_policy_law_flies_in_a_simulation_and_its_batch_equals_its_single_ca
         batch = law.command_batch(views)
         np.testing.assert_allclose(batch, np.stack([law.command(v) for v in views]), rtol=1e-12)
         assert np.all(np.abs(batch[:, :3]) <= sc.agents[0].u_max)
+
+
+def test_flying_the_policy_law_imports_neither_torch_nor_the_learning_libraries():
+    import subprocess
+
+    code = ("import sys; sys.path.insert(0, 'tests/system'); from small_scenarios import small_hybrid\n"
+            "from taichi_cov.simulation import Simulation\n"
+            "sc = small_hybrid(controllers={'local': 'policy', 'tracker': 'lyapunov_barrier'})\n"
+            "sim = Simulation(sc); sim.step(5)\n"
+            "bad = [m for m in ('torch', 'gymnasium', 'pettingzoo', 'stable_baselines3', 'supersuit') if m in sys.modules]\n"
+            "print(bad); sys.exit(1 if bad else 0)\n")
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
