@@ -111,7 +111,7 @@ def _plain(infos: dict) -> dict:
     return {a: {"acting": float(i["acting"])} for a, i in infos.items()}
 
 
-def ppo_finetune(bc_net, scenario: str, steps: int, seed: int, t_final: float):
+def ppo_finetune(bc_net, scenario: str, steps: int, seed: int, t_final: float, lr: float):
     """SB3 PPO from the cloned actor; returns (actor layers as numpy, curve: [(agent-steps, team episode return)])."""
     import supersuit as ss
     import torch
@@ -127,7 +127,7 @@ def ppo_finetune(bc_net, scenario: str, steps: int, seed: int, t_final: float):
     venv = VecMonitor(ss.concat_vec_envs_v1(venv, 1, num_cpus=0, base_class="stable_baselines3"))
     n_agents = len(env.possible_agents)
     set_random_seed(seed)  # SuperSuit's ConcatVecEnv has no seed(): the env is seeded by its constructor
-    model = PPO("MlpPolicy", venv, learning_rate=1e-4, n_steps=512, batch_size=512, n_epochs=5, gamma=0.99,
+    model = PPO("MlpPolicy", venv, learning_rate=lr, n_steps=512, batch_size=512, n_epochs=5, gamma=0.99,
                 gae_lambda=0.95, clip_range=0.1, ent_coef=0.0, verbose=0, device="cpu",
                 policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh,
                                    log_std_init=-2.0))
@@ -216,7 +216,8 @@ def main(argv=None) -> int:
     p.add_argument("--bc-noise", type=float, default=0.3)
     p.add_argument("--bc-epochs", type=int, default=60)
     p.add_argument("--ppo-steps", type=int, default=120000, help="PPO agent-steps (0: behaviour cloning only)")
-    p.add_argument("--ppo-t-final", type=float, default=200.0, help="PPO episode length [s]")
+    p.add_argument("--ppo-t-final", type=float, default=1200.0, help="PPO episode length [s]")
+    p.add_argument("--ppo-lr", type=float, default=3e-5, help="PPO learning rate (Adam)")
     p.add_argument("--eval", default="demo:1200,experiment:600,hemisphere-10:1200",
                    help="scenario:seconds pairs to compare gradient and the result on")
     args = p.parse_args(argv)
@@ -243,7 +244,8 @@ def main(argv=None) -> int:
               "behaviour cloning alone (deterministic)": 100 * ref["bc"]["error_reduction"]}
     layers, curve = torch_layers(net), []
     if args.ppo_steps:
-        layers, curve = ppo_finetune(net, args.scenario, args.ppo_steps, args.seed, args.ppo_t_final)
+        layers, curve = ppo_finetune(net, args.scenario, args.ppo_steps, args.seed, args.ppo_t_final,
+                                     args.ppo_lr)
         print(f"PPO: {args.ppo_steps} agent-steps ({time.perf_counter() - t0:.0f} s so far)")
     meta = {"trainer": np.array("bc+ppo" if args.ppo_steps else "bc"), "bc_loss": np.asarray(losses),
             "ppo_curve": np.asarray(curve, dtype=np.float64).reshape(-1, 2), "seed": np.array(args.seed)}
