@@ -1,12 +1,13 @@
 """Agent-steps per second of the learning environments: ``rl.vector_env(demo, B)`` for B = 1, 8, 64.
 
-Warm (after a reset and ``--warm`` steps, kernels compiled), shield on (the hybrid protocol flies
+Warm (after a reset and ``--warm`` steps, kernels compiled; the same window of steps for every B),
+shield on (the hybrid protocol flies
 every agent outside local coverage), random actions in [−1, 1]. For reference, in the same run, the
 bare ``Simulation.step`` of the demo with its gradient law (no observation, no actions). Today the
 B environments are stepped one after another (beyond ``max_fields`` = 16 they take turns on one
 coverage field: README deviation 73). Plain script::
 
-    python benchmarks/rl.py [--num-envs 1,8,64] [--agent-steps 20000] [--json FILE]
+    python benchmarks/rl.py [--num-envs 1,8,64] [--steps 40] [--warm 100] [--json FILE]
 
 JSON: ``{"results": [{"num_envs": B, "agents": N, "agent_steps_per_s": x, ...}, ...], ...}``.
 """
@@ -37,7 +38,7 @@ def bare_rate(scenario: str, warm: int, steps: int) -> float:
         return sc.n_agents * steps / (time.perf_counter() - t0)
 
 
-def vector_rate(scenario: str, num_envs: int, warm: int, agent_steps: int, seed: int = 0) -> dict:
+def vector_rate(scenario: str, num_envs: int, warm: int, steps: int, seed: int = 0) -> dict:
     from taichi_cov import rl
 
     venv = rl.vector_env(scenario, num_envs, seed=seed)
@@ -48,7 +49,6 @@ def vector_rate(scenario: str, num_envs: int, warm: int, agent_steps: int, seed:
         for _ in range(warm):
             venv.step(rng.uniform(-1, 1, shape))
         n = venv.n
-        steps = max(3, int(round(agent_steps / (num_envs * n))))
         actions = rng.uniform(-1, 1, (steps, *shape))
         t0 = time.perf_counter()
         for k in range(steps):
@@ -66,12 +66,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="demo")
     ap.add_argument("--num-envs", default="1,8,64")
-    ap.add_argument("--agent-steps", type=int, default=12000, help="timed agent-steps per batch size")
-    ap.add_argument("--warm", type=int, default=20, help="untimed steps after the reset")
+    ap.add_argument("--steps", type=int, default=40, help="timed steps per batch size (the same window of "
+                    "simulated time for every B: the team's workload changes along an episode)")
+    ap.add_argument("--warm", type=int, default=100, help="untimed steps after the reset")
     ap.add_argument("--json", help="also write the figures to this file")
     args = ap.parse_args(argv)
-    bare = bare_rate(args.scenario, 50, max(50, args.agent_steps // 6))
-    rows = [vector_rate(args.scenario, int(b), args.warm, args.agent_steps) for b in args.num_envs.split(",") if b]
+    bare = bare_rate(args.scenario, args.warm, args.steps)
+    rows = [vector_rate(args.scenario, int(b), args.warm, args.steps) for b in args.num_envs.split(",") if b]
     one = next((r["agent_steps_per_s"] for r in rows if r["num_envs"] == 1), None)
     print(f"{args.scenario}: bare Simulation.step (gradient law, no observations): {bare:9.0f} agent-steps/s")
     print(f"{'B':>5} {'N':>3} {'agent-steps/s':>14} {'x B=1':>7} {'x bare':>7}  field")
