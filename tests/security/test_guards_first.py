@@ -102,7 +102,7 @@ def test_a_parameter_grid_is_counted_before_it_is_expanded(tmp_path):
     sw = tmp_path / "sweep.toml"
     sw.write_text('scenario = "s.toml"\nseeds = {start = 0, stop = 100}\n[parameters]\n'
                   '"coverage.c_star" = {start = 1.0, stop = 5.0, num = 1000}\n'
-                  '"time.dt" = {start = 0.1, stop = 1e300, step = 1e-300}\n')  # 1e600 values: inf
+                  '"time.dt" = {start = 0.1, stop = 1e15, step = 1e-300}\n')  # 1e315 values: inf
     with pytest.raises(ScenarioError, match="must give between 1 and"):
         load_sweep(sw)
     sw.write_text('scenario = "s.toml"\nseeds = {start = 0, stop = 100}\n[parameters]\n'
