@@ -1047,9 +1047,24 @@ class Simulation:
         summary = self.summary()
         summary["complete"] = False
         summary["error"] = error
-        q = st.get("Q")
-        coverage = q if isinstance(q, np.ndarray) else self.coverage
-        return RunResult(self.scenario, summary, self.series, coverage, self.grid, self.snapshots, self._slice_j)
+        return RunResult(self.scenario, summary, self.series, self._blocks_of_state(st["field"]), self.grid,
+                         self.snapshots, self._slice_j)
+
+    def _blocks_of_state(self, raw: dict) -> CoverageBlocks:
+        """Q by block from a state's field part (:meth:`CoverageField.raw_state`), decayed to its time, on the host:
+        the watchdog thread must not wait for Taichi. A per-voxel decay map is read from the field."""
+        f = self.field
+        if f.decay and f.use_rate_map:
+            return self.coverage_blocks()
+        lay = f.layout
+        q = np.asarray(raw["q"], dtype=np.float64)
+        if f.decay:  # eq. of the lazy decay: Q(now) = Q(t_q) e^{-δ (now - t_q)}
+            q = q * np.exp(-f.decay_rate * (float(raw["now"]) - np.asarray(raw["updated"], dtype=np.float64)))
+        values = np.zeros(lay.cells.shape, dtype=np.float64)
+        values[lay.cells] = q
+        B = K.BLOCK
+        return CoverageBlocks(np.asarray(raw["coords"]).copy(), values.reshape(-1, B, B, B),
+                              lay.cells.reshape(-1, B, B, B), lay.shape, B)
 
     def result(self, complete: bool = True) -> RunResult:
         if self.series.t[-1] < self.time - 1e-9:
