@@ -4,7 +4,7 @@
 
 Each size is hemisphere-10 with the given radius and spacing, run by the CLI (results written) for
 ``--t-final`` simulated seconds in a process of its own. The process reads its RSS after importing
-the CLI and starting Taichi (the "base"), then runs; its peak RSS (``ru_maxrss``) minus the base is
+the CLI and starting Taichi (the "base"), then runs; its peak RSS (``VmHWM``) minus the base is
 the *increase* that :func:`taichi_cov.domain.estimate_memory`'s grid part must predict. Printed per
 size: box and domain voxels, base, peak, increase, the estimate's grid part, and their ratio.
 The same measurement backs tests/system/test_memory_estimate.py.
@@ -23,7 +23,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
-import json, os, resource, sys
+import json, os, sys
 def rss():
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
@@ -33,7 +33,8 @@ from taichi_cov.arch import init_taichi
 init_taichi("cpu", None)
 base = rss()
 rc = cli.main(sys.argv[1:])
-peak = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+# VmHWM, this address space's peak: ru_maxrss would also count the parent's RSS when it was vforked
+peak = next(int(ln.split()[1]) * 1024 for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
 print("ROW " + json.dumps({"rc": rc, "base": base, "peak": peak}))
 """
 

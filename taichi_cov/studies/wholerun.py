@@ -19,8 +19,13 @@ def _rss() -> int:
 
 
 def peak_rss() -> int:
-    """Peak resident set size of this process so far, bytes (Linux: ru_maxrss is in KiB)."""
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    """Peak resident set size of this process so far, bytes: VmHWM of its address space (ru_maxrss, where
+    there is no /proc, also counts the parent's RSS when the process was vforked from it)."""
+    try:
+        with open("/proc/self/status") as fh:
+            return next(int(ln.split()[1]) * 1024 for ln in fh if ln.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
 def variant(base, radius: float | None = None, spacing: float | None = None):
