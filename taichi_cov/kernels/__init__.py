@@ -12,7 +12,7 @@
 """
 from .full_pass import AGE_BINS
 from .footprint import (BOX_SLACK, COS_SLACK, PARALLEL_MIN_VOXELS, CoverageField, footprint_boxes)
-from .layout import BLOCK, BLOCK_VOXELS, INDEX_LIMIT, BlockLayout, check_index_limit
+from geometry.blocks import BLOCK, BLOCK_VOXELS, INDEX_LIMIT, BlockLayout, check_index_limit
 from .pool import FIELD_POOL, POOL_MAX_IDLE, POOL_PER_LAYOUT, FieldPool, acquire_field, release_field
 from .records import AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS
 

@@ -28,7 +28,7 @@ Accessors for other kernels (``@ti.func``, stable names): :meth:`payload_index` 
 import numpy as np
 import taichi as ti
 
-from .layout import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS, BlockLayout
+from geometry.blocks import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS, BlockLayout
 
 _M = BLOCK - 1  # a voxel's offset in its block: index & _M
 

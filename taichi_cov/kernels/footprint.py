@@ -49,7 +49,7 @@ from geometry.grid import Grid
 from .block_field import BlockStorage
 from .full_pass import FullPass
 from .host_io import HostIO
-from .layout import INDEX_LIMIT, BlockLayout
+from geometry.blocks import INDEX_LIMIT, BlockLayout
 from .records import (_AG, _AGI, _CH, _CNT, _NBR, _PART, _TRIG, AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS,
                       _F8, _columns)
 

@@ -16,7 +16,7 @@ The same sums in NumPy: :func:`taichi_cov.planning.cube_sums` (tests compare the
 import numpy as np
 import taichi as ti
 
-from .layout import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS
+from geometry.blocks import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS
 
 _M = BLOCK - 1  # a voxel's offset in its block: index & _M
 

@@ -22,7 +22,7 @@ def test_a_box_or_domain_past_taichis_32_bit_index_range_is_refused_with_the_lim
     K.check_index_limit((5160, 5160, 5160))  # 2.15e9 box voxels in 2.147e9 / 64 blocks: accepted now
     # a domain whose payload (its blocks' voxels) passes the limit: refused before any Taichi field exists
     # (the limit lowered to 2^12 entries here: a real case needs a 2.2e9-voxel mask)
-    from taichi_cov.kernels import layout
+    from geometry import blocks as layout
 
     monkeypatch.setattr(layout, "INDEX_LIMIT", 2 ** 12)
     with pytest.raises(ValueError, match=r"64 blocks.*4.1e\+03 stored voxels.*entries per field.*coarser grid.spacing"):

@@ -1,4 +1,4 @@
-"""The static block layout of a coverage field, built on the host from the domain mask (NumPy only).
+"""The static block layout of a coverage field, built on the host from the domain mask (pure NumPy, below the kernels).
 
 The grid's bounding box is cut into ``BLOCK``³ blocks. A block that holds at least one domain
 voxel is a *domain block*; domain blocks are numbered 0, 1, ... in C order of their block
