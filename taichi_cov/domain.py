@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 
-from geometry.blocks import check_index_limit
 from geometry.domains import Cuboid, Hemisphere, MeshDomain
 from geometry.grid import Grid
 
@@ -115,6 +114,8 @@ def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEsti
                else f"the available memory {format_bytes(limit)}")
         raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}, above "
                                f"{why}: use a coarser grid.spacing or a smaller domain")
+    from .kernels.layout import check_index_limit
+
     try:  # the field's block table over the box, in Taichi's 32-bit index range
         check_index_limit(est.shape)
     except ValueError as exc:
