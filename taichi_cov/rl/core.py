@@ -138,6 +138,8 @@ class EnvCore:
             self._q = sim.field.to_numpy()
             sim.close()
             sim.field = self._shared
+            if sim.protocol is not None:  # the planning kernel reads the field the environment steps on
+                sim.protocol.use_field(self._shared)
         self.clipped_actions = 0
         self.cycles = 0
         return self.observe()
