@@ -11,7 +11,7 @@ with the most charge.
   boxes similar to the domain standing on the floor (the infinity-norm shells of the paper's
   experiment, §4.1), R_D = lz, and the sub-box {rho <= r} has volume lx ly lz (r / lz)^3 --
   proportional to r^3 exactly as for a hemisphere, so eq. 33-36 apply unchanged;
-* mesh: the Euclidean norm with R_D the largest vertex distance from O. Eq. 35-36 then give
+* mesh and box union (``geometry.boxes``): the Euclidean norm with R_D the largest vertex distance from O. Eq. 35-36 then give
   equal-volume *hemispherical* shells, which are equal-volume pieces of the mesh only where the
   mesh looks like a hemisphere about O (a documented approximation).
 
@@ -27,6 +27,7 @@ import math
 import numpy as np
 import trimesh
 
+from .boxes import BoxUnion
 from .domains import Cuboid, Domain, Hemisphere, MeshDomain, _as_points, _box_dome, _close_shell, _close_solid, _hemisphere_dome
 
 __all__ = [
@@ -48,7 +49,7 @@ def shell_norm(domain: Domain, points: np.ndarray) -> np.ndarray:
         hx, hy, lz = domain.half
         # Axis-scaled infinity norm: boxes similar to the domain (paper §4.1).
         return np.maximum.reduce([np.abs(p[:, 0]) * (lz / hx), np.abs(p[:, 1]) * (lz / hy), np.abs(p[:, 2])])
-    if isinstance(domain, (Hemisphere, MeshDomain)):
+    if isinstance(domain, (Hemisphere, MeshDomain, BoxUnion)):
         return np.linalg.norm(p, axis=1)
     raise TypeError(f"no shell norm for domain type {type(domain).__name__}")
 
@@ -59,7 +60,7 @@ def shell_scale(domain: Domain) -> "np.ndarray | None":
     if isinstance(domain, Cuboid):
         hx, hy, lz = domain.half
         return np.array([lz / hx, lz / hy, 1.0])
-    if isinstance(domain, (Hemisphere, MeshDomain)):
+    if isinstance(domain, (Hemisphere, MeshDomain, BoxUnion)):
         return None
     raise TypeError(f"no shell norm for domain type {type(domain).__name__}")
 
@@ -72,6 +73,10 @@ def domain_radius(domain: Domain) -> float:
         return float(domain.size[2])
     if isinstance(domain, MeshDomain):
         return float(np.linalg.norm(domain.mesh.vertices, axis=1).max())
+    if isinstance(domain, BoxUnion):
+        corners = np.stack([np.where(np.array([(k >> d) & 1 for d in range(3)], bool), domain.hi, domain.lo)
+                            for k in range(8)])
+        return float(np.linalg.norm(corners, axis=-1).max())
     raise TypeError(f"no domain radius for domain type {type(domain).__name__}")
 
 
@@ -155,12 +160,13 @@ def shell_mesh(domain: Domain, inner: float, outer: float, resolution: int = 96)
         def dome(r: float):
             return _box_dome(r * hx / lz, r * hy / lz, r)
 
-    elif isinstance(domain, Hemisphere) or (isinstance(domain, MeshDomain) and domain.bounds[0][2] >= -1e-9 * outer):
+    elif isinstance(domain, Hemisphere) or (isinstance(domain, (MeshDomain, BoxUnion))
+                                            and domain.bounds[0][2] >= -1e-9 * outer):
 
         def dome(r: float):
             return _hemisphere_dome(r, resolution)
 
-    elif isinstance(domain, MeshDomain):
+    elif isinstance(domain, (MeshDomain, BoxUnion)):
         sub = max(2, int(round(math.log(max(resolution, 8) / 8.0, 2))) + 1)
         out = trimesh.creation.icosphere(subdivisions=sub, radius=outer)
         if inner == 0:

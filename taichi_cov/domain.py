@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geometry.boxes import BoxUnion
 from geometry.domains import Cuboid, Hemisphere, MeshDomain
 from geometry.grid import Grid
 
@@ -19,13 +20,18 @@ BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh
 BASE_BYTES = 256 * 2 ** 20  #: the Taichi runtime, its kernels and the Python modules
 
 
-def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
+def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain | BoxUnion:
     """The scenario's domain as a geometry object."""
     d = sc.domain
     if d.kind == "hemisphere":
         return Hemisphere(radius=d.radius)
     if d.kind == "cuboid":
         return Cuboid(size=tuple(d.size))
+    if d.kind == "boxes":  # the station goes to the origin O, as for a mesh
+        try:
+            return BoxUnion.from_rows(d.boxes, offset=np.negative(d.station), name=sc.name)
+        except ValueError as exc:
+            raise ScenarioError(sc.source, "domain.boxes", [list(r) for r in d.boxes], str(exc)) from None
     path = Path(d.path)
     if not path.is_absolute():
         path = Path(sc.base_dir) / path
@@ -114,3 +120,30 @@ def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEsti
         raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}, above "
                                f"{why}: use a coarser grid.spacing or a smaller domain")
     return est
+
+
+#: the largest fraction of the domain's voxels the station may fail to reach under ``distance = "geodesic"``
+#: (README deviation 79): beyond it the station is enclosed or the domain falls apart, and the run is refused
+MAX_UNREACHABLE_FRACTION = 0.2
+
+
+def geodesic_for(sc, domain=None, grid=None):
+    """The scenario's :class:`geometry.geodesic.GeodesicField` (g from O through the domain's voxels),
+    or a :class:`ScenarioError` on ``domain.station`` naming the numbers when O reaches nothing or too little."""
+    from geometry.geodesic import GeodesicInputError, geodesic_field
+
+    domain = domain or build_domain(sc)
+    grid = grid if grid is not None else build_grid(sc, domain)
+    st = list(sc.domain.station)
+    try:
+        field = geodesic_field(grid)
+    except GeodesicInputError as exc:
+        raise ScenarioError(sc.source, "domain.station", st, f"reaches nothing: {exc}") from None
+    frac = field.unreachable / max(field.n_domain, 1)
+    if frac > MAX_UNREACHABLE_FRACTION:
+        raise ScenarioError(
+            sc.source, "domain.station", st,
+            f"reaches only {field.n_domain - field.unreachable} of {field.n_domain} domain voxels: "
+            f"{100 * frac:.3g} % are unreachable from O, above the allowed {100 * MAX_UNREACHABLE_FRACTION:g} % "
+            "(an enclosed station or a domain in pieces: move the station or join the parts)")
+    return field

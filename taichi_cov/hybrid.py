@@ -17,6 +17,7 @@ controllers are called by the step loop, never from here.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -59,14 +60,18 @@ class CommandPlan:
 class HybridProtocol:
     """Batteries, schedule, partition and the automaton of a team (the fixed part; see the module doc)."""
 
-    def __init__(self, scenario, domain, grid) -> None:
+    def __init__(self, scenario, domain, grid, geodesic=None) -> None:
         sc = self.scenario = scenario
         self.domain = domain
         self.grid = grid
+        #: the domain's distance rho(p) (issue 23): the shell norm, or g of a geometry.geodesic.GeodesicField
+        self.geodesic = geodesic
+        self._rho = functools.partial(shell_norm, domain) if geodesic is None else geodesic
         n = sc.n_agents
         self.curve = battery_curve(sc)
         self.guards = Guards(eps1=sc.automaton.eps1, eps2=sc.automaton.eps2, eps3=sc.automaton.eps3)
-        self.R_D = domain_radius(domain)
+        self.R_D = domain_radius(domain) if geodesic is None else geodesic.R_D
+        self._volume = None if geodesic is None else geodesic.volume_map()  # equal-volume shells of g
         # with agent loss the schedule may be re-timed (issue 17): one T* more of sorties to draw on
         horizon = sc.t_final + (sc.battery.t_star if sc.disturbances.loss.on else 0.0)
         self.sorties = [[s for s in schedule_for(sc, horizon) if s.agent == i] for i in range(n)]
@@ -89,7 +94,8 @@ class HybridProtocol:
         self.gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
         self._cubes: dict[float, CubeGrid] = {}
         #: |ρ(p) − ρ(q)| <= L |p − q| for the shell norm (1 for Euclidean; the largest axis scale for the ∞-norm)
-        self._rho_lipschitz = float(max(1.0, *(shell_norm(domain, np.eye(3)))))
+        # (g is not Lipschitz in the straight distance across a wall: no ball is pruned)
+        self._rho_lipschitz = float(max(1.0, *(shell_norm(domain, np.eye(3))))) if geodesic is None else math.inf
         self._centres = None
         self._by_rho = None
 
@@ -225,7 +231,7 @@ class HybridProtocol:
         st.shell[:] = 0.0  # grounded: no subdomain
         team.outer_agent = -1
         b = shell_bounds(st.voltage, st.airborne, sc.battery.v_cutoff, sc.automaton.kappa, self.R_D,
-                         grounded="release")
+                         grounded="release", volume=self._volume)
         if b.i_cr is None:
             return
         air = st.airborne
@@ -252,7 +258,7 @@ class HybridProtocol:
         p = st.position[agents]
         mode = st.mode[agents]
         is_outer = agents == team.outer_agent
-        in_sub = is_outer | (shell_norm(self.domain, p) <= st.shell[agents, 1])  # the one-sided domain condition
+        in_sub = is_outer | (self._rho(p) <= st.shell[agents, 1])  # the one-sided domain condition
         dist = np.full(len(agents), np.inf)
         g = mode == int(Mode.GLOBAL)
         if g.any():
@@ -299,6 +305,8 @@ class HybridProtocol:
             target[sm] = st.subwaypoints[j, k]
             target_yaw[sm] = 0.0
             steer[sm] = False
+        if self.geodesic is not None and len(track):  # issue 23: along the shortest path, the route smoothed
+            target = self.geodesic.next_points(st.position[track], target, 0.0)
         return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
 
     def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q) -> None:
@@ -349,7 +357,7 @@ class HybridProtocol:
         (``order``, with ``rank`` its inverse): a shell inner < ρ ≤ outer is one slice of ``order``."""
         if self._centres is None:
             self._centres = self.grid.centres()[self.grid.mask]
-            rho = shell_norm(self.domain, self._centres)
+            rho = self._rho(self._centres)
             order = np.argsort(rho, kind="stable")
             rank = np.empty_like(order)
             rank[order] = np.arange(len(order))
@@ -381,7 +389,7 @@ class HybridProtocol:
         others = others[others != i]
         rb = self.R[i] + self.body[i] + self.body[others]  # avoidance radii R_i + r_i + r_j (eq. 24)
         # only balls that can reach the shell matter: ρ is L-Lipschitz in the Euclidean distance
-        rho_j = shell_norm(self.domain, st.position[others])
+        rho_j = self._rho(st.position[others])
         slack = self._rho_lipschitz * rb * (1 + 1e-9) + 1e-9
         inner, outer = st.shell[i]
         reach = (rho_j - slack <= outer) & (rho_j + slack > inner)
@@ -423,7 +431,7 @@ class HybridProtocol:
             W, allowed = cubes.truncated_centroids(voxels)
         else:  # W^j: centroid of D^j ∩ D, a candidate when it lies in D_i
             W = cubes.centroids
-            rho_c = shell_norm(self.domain, W)
+            rho_c = self._rho(W)
             allowed = (rho_c > inner) & (rho_c <= outer)
         if exclude_current and st.cube[i] >= 0:
             allowed[st.cube[i]] = False

@@ -209,8 +209,13 @@ def _boundaries(R_D: float, r_cr: float, n: int) -> np.ndarray:
 
 
 def shell_bounds(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, kappa: float, R_D: float, *,
-                 grounded: Literal["hold", "release"] = "hold") -> ShellBounds:
-    """The same subdomains as :func:`partition` (bitwise), for inputs it has already validated."""
+                 grounded: Literal["hold", "release"] = "hold", volume=None) -> ShellBounds:
+    """The same subdomains as :func:`partition` (bitwise), for inputs it has already validated.
+
+    ``volume`` (issue 23, a :class:`geometry.geodesic.VolumeMap`): radii in a distance whose balls do not
+    grow as r^3 (geodesic g). Eq. 30's cap and eq. 34's equal volumes are then solved in the volume radius
+    u(r) = R_D (V(r) / V_D)^(1/3), where they read as printed, and mapped back to r; R_cr stays
+    kappa (V - V^co) in r, so Theorem 2's retreat speed is unchanged."""
     v = np.asarray(voltages, dtype=np.float64)
     air = np.asarray(airborne, dtype=bool)
     n_agents = v.size
@@ -222,13 +227,15 @@ def shell_bounds(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, ka
     i_cr = int(np.argmin(np.where(air, v - v_cutoff, np.inf)))  # eq. 27
     n = n_agents if grounded == "hold" else n_air
     cap = float(np.cbrt(R_D**3 / n))
+    if volume is not None:
+        cap = volume.to_r(cap)  # the ball holding 1/n of the volume
     r_cr = max(0.0, min(cap, float(kappa * (v[i_cr] - v_cutoff))))  # eq. 30, clipped at 0
     ids = np.arange(n_agents)
     fliers = ids[air & (ids != i_cr)]
     fliers = fliers[np.lexsort((fliers, -v[fliers]))]  # V_i1 > V_i2 > ..., ties by id
     order = np.concatenate([ids[~air], fliers]) if grounded == "hold" else fliers
     if n >= 2:
-        b = _boundaries(float(R_D), r_cr, n)
+        b = _boundaries(float(R_D), r_cr, n) if volume is None else volume.boundaries(float(R_D), r_cr, n)
         outer[order] = b[:len(order)]
         inner[order] = b[1:len(order) + 1]
     outer[i_cr] = r_cr

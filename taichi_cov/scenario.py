@@ -27,7 +27,7 @@ MAX_MAGNITUDE = 1e15  #: largest |value| of a scenario number: beyond it cubes o
 class DomainSpec:
     """The volume to cover; the charging station O is the origin, the floor is z = 0."""
 
-    kind: str = "hemisphere"  #: "hemisphere", "cuboid" or "mesh"
+    kind: str = "hemisphere"  #: "hemisphere", "cuboid", "mesh" or "boxes" (a union of axis-aligned boxes)
     radius: float = 40.0  #: hemisphere radius R_D [m]
     size: tuple[float, float, float] = (2.55, 2.55, 2.3)  #: cuboid extents lx, ly, lz [m]
     path: str = ""  #: mesh file (STL/OBJ/PLY, watertight), relative to the scenario file
@@ -36,6 +36,12 @@ class DomainSpec:
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: mesh only: added after scaling [m]
     #: mesh only: the charging station in the scaled, offset mesh frame [m]; the mesh is translated so it is O
     station: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: boxes only: rows [x0, y0, z0, x1, y1, z1] [m] in the frame of ``station`` (rooms, doors, stairwells)
+    boxes: tuple[tuple[float, ...], ...] = ()
+    #: the shell norm rho and the flights home: "norm" (straight lines; the domain must be star-shaped from O)
+    #: or "geodesic" (shortest paths inside the domain, issue 23); default "norm" for the hemisphere and the
+    #: cuboid, "geodesic" for meshes and boxes
+    distance: str = "norm"
 
 
 @dataclass(frozen=True)
@@ -344,6 +350,13 @@ def _domain_table(src: str, table: Any) -> Any:
         t["scale"] = [UNITS[units]] * 3
     if "scale" in t and not isinstance(t["scale"], list):
         t["scale"] = [t["scale"]] * 3  # one number: the same factor on every axis
+    if "boxes" in t:
+        rows = t["boxes"]
+        if not isinstance(rows, list) or not rows:
+            raise ScenarioError(src, "domain.boxes", rows, "must be a non-empty array of [x0, y0, z0, x1, y1, z1] rows")
+        t["boxes"] = tuple(_vector(src, f"domain.boxes[{k}]", r, 6) for k, r in enumerate(rows))
+    if "distance" not in t:  # the default follows the kind (issue 23)
+        t["distance"] = "geodesic" if t.get("kind") in ("mesh", "boxes") else "norm"
     return t
 
 
@@ -430,13 +443,21 @@ def validate(sc: Scenario) -> None:
     _check(sc.protocol in ("local", "hybrid"), s, "protocol", sc.protocol, 'must be "local" or "hybrid"')
     _check(sc.dtype in ("f32", "f64"), s, "dtype", sc.dtype, 'must be "f32" or "f64"')
     d = sc.domain
-    _check(d.kind in ("hemisphere", "cuboid", "mesh"), s, "domain.kind", d.kind,
-           'must be "hemisphere", "cuboid" or "mesh"')
+    _check(d.kind in ("hemisphere", "cuboid", "mesh", "boxes"), s, "domain.kind", d.kind,
+           'must be "hemisphere", "cuboid", "mesh" or "boxes"')
+    _check(d.distance in ("norm", "geodesic"), s, "domain.distance", d.distance,
+           'must be "norm" (straight flights, a star-shaped domain) or "geodesic" (shortest paths inside the domain)')
     if d.kind == "hemisphere":
         _check(d.radius > 0, s, "domain.radius", d.radius, "must be > 0 m")
     elif d.kind == "cuboid":
         for k, v in enumerate(d.size):
             _check(v > 0, s, f"domain.size[{k}]", v, "must be > 0 m")
+    elif d.kind == "boxes":
+        _check(len(d.boxes) > 0, s, "domain.boxes", list(d.boxes),
+               'must list at least one box [x0, y0, z0, x1, y1, z1] for kind = "boxes"')
+        for k, row in enumerate(d.boxes):
+            _check(len(row) == 6 and all(row[a + 3] > row[a] for a in range(3)), s, f"domain.boxes[{k}]", list(row),
+                   "must be [x0, y0, z0, x1, y1, z1] with x1 > x0, y1 > y0, z1 > z0 [m]")
     else:  # only the mesh's own fields are checked: radius and size do not apply to it
         _check(bool(d.path), s, "domain.path", d.path, "must name a mesh file for kind = \"mesh\"")
         for k, v in enumerate(d.scale):
@@ -589,14 +610,18 @@ def _validate_energy(sc: Scenario) -> None:
                f"a {life:g} s battery; Theorem 2, eq. 32 with the disturbed speed)")
 
 
-def team_size_check(sc: Scenario):
-    """Theorem 4 (eq. 40) for the scenario's domain, T* and slowest agent."""
+def team_size_check(sc: Scenario, R_D: float | None = None):
+    """Theorem 4 (eq. 40) for the scenario's domain, T* and slowest agent; R_D in the domain's distance
+    (``domain.distance = "geodesic"``: the largest geodesic distance, computed here unless given)."""
     from .bounds import check_team_size
-    from .domain import build_domain
+    from .domain import build_domain, geodesic_for
     from geometry.shells import domain_radius
 
     u_slowest = min(a.u_max for a in sc.agents)
-    return check_team_size(sc.n_agents, u_slowest, sc.battery.t_star, domain_radius(build_domain(sc)))
+    if R_D is None:
+        dom = build_domain(sc)
+        R_D = geodesic_for(sc, dom).R_D if sc.domain.distance == "geodesic" else domain_radius(dom)
+    return check_team_size(sc.n_agents, u_slowest, sc.battery.t_star, R_D)
 
 
 def _validate_placement(sc: Scenario) -> None:
@@ -606,12 +631,15 @@ def _validate_placement(sc: Scenario) -> None:
     from .domain import STATION_TOLERANCE, build_domain, station_ok  # local import: geometry loads trimesh
 
     dom = build_domain(sc)
-    if sc.domain.kind == "mesh":
+    if sc.domain.kind in ("mesh", "boxes"):
         lo, hi = dom.bounds
         st = np.asarray(sc.domain.station)
         _check(station_ok(dom), sc.source, "domain.station", list(sc.domain.station),
-               f"must lie inside the mesh or on its floor (within {STATION_TOLERANCE:g} m); after scale and offset "
-               f"the mesh spans {np.round(lo + st, 4).tolist()} .. {np.round(hi + st, 4).tolist()} m")
+               f"must lie inside the {'mesh' if sc.domain.kind == 'mesh' else 'boxes'} or on its floor (within "
+               f"{STATION_TOLERANCE:g} m); after scale and offset the domain spans "
+               f"{np.round(lo + st, 4).tolist()} .. {np.round(hi + st, 4).tolist()} m")
+        if sc.domain.distance == "norm":
+            _check_star_shaped(sc, dom)
     if sc.protocol == "hybrid":
         return
     pos = np.array([a.position for a in sc.agents], dtype=np.float64)
@@ -626,6 +654,18 @@ def _validate_placement(sc: Scenario) -> None:
             if sc.protocol == "local":
                 _check(dist > dmin, sc.source, f"agents[{j}].position", list(sc.agents[j].position),
                        f"overlaps agents[{i}]: distance {dist:.3g} m must exceed r_i + r_j = {dmin:.3g} m")
+
+
+def _check_star_shaped(sc: Scenario, dom) -> None:
+    """``domain.distance = "norm"`` flies straight home: every domain voxel must see O inside the domain."""
+    from geometry.geodesic import hidden_voxels
+
+    grid = dom.make_grid(sc.spacing)
+    hidden = hidden_voxels(dom, grid)
+    _check(hidden == 0, sc.source, "domain.distance", sc.domain.distance,
+           f"needs a domain star-shaped from the station O, but {hidden} of {grid.n_domain} domain voxels "
+           f"({100.0 * hidden / max(grid.n_domain, 1):.3g} %) do not see O along a segment inside the domain: "
+           f'use domain.distance = "geodesic" (shortest paths inside the domain)')
 
 
 def _degrees(rad: float) -> float:
@@ -662,10 +702,14 @@ def to_toml(sc: Scenario) -> str:
         doc["domain"] = {"kind": d.kind, "radius": d.radius}
     elif d.kind == "cuboid":
         doc["domain"] = {"kind": d.kind, "size": list(d.size)}
+    elif d.kind == "boxes":
+        doc["domain"] = {"kind": d.kind, "boxes": [list(r) for r in d.boxes], "station": list(d.station)}
     else:
         path = d.path if Path(d.path).is_absolute() else str((Path(sc.base_dir) / d.path).resolve())
         doc["domain"] = {"kind": d.kind, "path": path, "scale": list(d.scale), "offset": list(d.offset),
                          "station": list(d.station)}
+    if d.distance != ("geodesic" if d.kind in ("mesh", "boxes") else "norm"):  # written only when not the default
+        doc["domain"]["distance"] = d.distance
     doc["grid"] = {"spacing": list(sc.spacing)}
     doc["time"] = {"dt": sc.dt, "t_final": sc.t_final, "log_every": sc.log_every, "snapshot_every": sc.snapshot_every}
     doc["coverage"] = {"c_star": sc.c_star, "c1_units": sc.c1_units, "accumulation": sc.accumulation,

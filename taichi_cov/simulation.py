@@ -74,17 +74,28 @@ class Simulation:
         self.scenario = sc = scenario
         self.allow_unsafe = allow_unsafe
         self.bound = None
+        #: issue 23: g from O through the domain (domain.distance = "geodesic"), before anything else, so a
+        #: station that reaches too little is refused first; its grid holds only the voxels O reaches
+        self.geodesic = None
+        if sc.domain.distance == "geodesic":
+            from .domain import geodesic_for
+
+            dom = build_domain(sc)
+            self.geodesic = geodesic_for(sc, dom, build_grid(sc, dom))
         if sc.protocol == "hybrid":
             from .scenario import team_size_check
 
-            self.bound = team_size_check(sc)
+            self.bound = team_size_check(sc, None if self.geodesic is None else self.geodesic.R_D)
             if not self.bound.feasible and not allow_unsafe:
                 raise ScenarioError(sc.source, "agents", f"{sc.n_agents} agents",
                                     f"exceed Theorem 4's bound (eq. 40): {self.bound.message}; "
                                     "pass --allow-unsafe (allow_unsafe=True) to run anyway")
         self.arch = init_taichi(arch, threads)
-        self.domain = build_domain(sc)
-        self.grid = build_grid(sc, self.domain)
+        if self.geodesic is None:
+            self.domain = build_domain(sc)
+            self.grid = build_grid(sc, self.domain)
+        else:
+            self.domain, self.grid = dom, self.geodesic.grid
         if self.grid.n_domain == 0:
             raise SimulationError("the domain contains no voxel centre: use a finer grid.spacing")
         n = sc.n_agents
@@ -153,7 +164,7 @@ class Simulation:
 
             self.trackers = [build_plugin(name, "tracker", a, sc.plugin_settings, sc.source)
                              for name, a in zip(self._tracker_names, specs)]
-            self.protocol = HybridProtocol(sc, self.domain, self.grid)
+            self.protocol = HybridProtocol(sc, self.domain, self.grid, geodesic=self.geodesic)
             self.protocol.reset(self.state)
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
         self.series = TimeSeries(n)
@@ -370,8 +381,12 @@ class Simulation:
         kin["position"] = st.position
         kin["yaw"] = st.yaw
         kin["pitch"] = st.pitch
-        kin["shell_inner"] = st.shell[:, 0]
-        kin["shell_outer"] = st.shell[:, 1]
+        if self.geodesic is None:
+            kin["shell_inner"] = st.shell[:, 0]
+            kin["shell_outer"] = st.shell[:, 1]
+        else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
+            kin["shell_inner"] = -1.0
+            kin["shell_outer"] = st.shell[:, 1]
         t_k = _time.perf_counter()
         active = st.airborne.copy()
         if self.scenario.disturbances.dropout.on:
@@ -902,6 +917,11 @@ class Simulation:
         if self.protocol is None:
             return {}
         out = self.protocol.summary(self.state, self.team)
+        if self.geodesic is not None:  # issue 23: what E and the fractions leave out, and R_D in g
+            gf = self.geodesic
+            out["geodesic"] = {"R_D": gf.R_D, "domain_voxels": gf.n_domain, "unreachable_voxels": gf.unreachable,
+                               "reachable_fraction": 1.0 - gf.unreachable / max(gf.n_domain, 1),
+                               "seconds": gf.seconds}
         b = self.bound
         out["team_size_bound"] = {"n_max": b.n_max, "f": b.f, "feasible": b.feasible, "message": b.message}
         out["allow_unsafe"] = self.allow_unsafe
