@@ -31,6 +31,8 @@ __all__ = ["GeodesicField", "VolumeMap", "geodesic_field", "hidden_voxels", "Geo
 
 #: a smoothed route is at most this factor times g (pinned by the property test; README deviation 78)
 ROUTE_FACTOR = 1.05
+#: the six partial steps of a diagonal voxel step (axes kept), for the no-corner-cutting tests
+_PARTIAL = [np.array(m) for m in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1))]
 _OFFSETS = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)])
 
 
@@ -115,8 +117,11 @@ class GeodesicField:
         return arg, best
 
     def _start(self, p: np.ndarray) -> int:
-        """The voxel a route from p starts at: the best adjacent one (a ring of 1 cannot cross a wall
-        of one voxel), else the best within two."""
+        """The voxel a route from p starts at: its own when reachable, else the best adjacent one (a ring
+        of 1 cannot cross a wall of one voxel), else the best within two."""
+        ijk = self.grid.index_of(p)
+        if np.all((ijk >= 0) & (ijk < np.asarray(self.grid.shape))) and self.grid.mask[tuple(ijk)]:
+            return int(np.ravel_multi_index(tuple(ijk), self.grid.shape))  # its own voxel: no corner cut
         a = int(self._near(p[None, :], 1)[0][0])
         return a if a >= 0 else int(self._near(p[None, :], 2)[0][0])
 
@@ -167,7 +172,7 @@ class GeodesicField:
     # ------------------------------------------------------------------ visibility
     def visible(self, a: np.ndarray, b: np.ndarray, clearance: float = 0.0) -> np.ndarray:
         """For segment pairs a[k] -> b[k]: whether every sample (step h_min / 2) lies in a reachable voxel
-        with at least ``clearance`` to the walls (within one voxel of O, any reachable voxel counts)."""
+        with at least ``clearance`` to the walls (within half a voxel diagonal of O, O's own corner, any point counts)."""
         a = np.atleast_2d(np.asarray(a, dtype=np.float64))
         b = np.atleast_2d(np.asarray(b, dtype=np.float64))
         a, b = np.broadcast_arrays(a, b)
@@ -175,10 +180,7 @@ class GeodesicField:
         step = 0.5 * float(gr.spacing.min())
         n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(np.int64))
         out = np.ones(len(a), dtype=bool)
-        shape = np.asarray(gr.shape)
-        mask = gr.mask.ravel()
-        clear = self.clearance.ravel()
-        near_o = float(np.linalg.norm(gr.spacing))
+        near_o = 0.5 * float(np.linalg.norm(gr.spacing))
         for s in range(0, len(a), 256):
             sl = slice(s, s + 256)
             kmax = int(n[sl].max())
@@ -187,14 +189,28 @@ class GeodesicField:
             t = np.minimum(t, 1.0)
             pts = a[sl][:, None, :] + t[..., None] * (b[sl] - a[sl])[:, None, :]
             ijk = np.floor((pts - gr.origin) / gr.spacing).astype(np.int64)
-            inb = np.all((ijk >= 0) & (ijk < shape), axis=-1)
-            flat = np.ravel_multi_index(tuple(np.moveaxis(np.clip(ijk, 0, shape - 1), -1, 0)), gr.shape)
-            ok = inb & mask[flat]
-            if clearance > 0:
-                ok &= clear[flat] >= clearance
-            ok |= np.linalg.norm(pts, axis=-1) <= near_o
-            out[sl] = np.all(ok | ~valid, axis=1)
+            near = np.linalg.norm(pts, axis=-1) <= near_o
+            ok = self._free(ijk, clearance) | near | ~valid
+            # between two samples the segment may change voxel on several axes: the voxels it can brush on
+            # the way (each partial step) must be free too, so no corner is cut (conservative)
+            dv = ijk[:, 1:] - ijk[:, :-1]
+            pair_ok = ~(valid[:, 1:] & ~near[:, 1:] & ~near[:, :-1])
+            for sel in _PARTIAL:
+                pair_ok_s = self._free(ijk[:, :-1] + dv * sel, clearance)
+                ok[:, 1:] &= pair_ok | pair_ok_s
+            out[sl] = np.all(ok, axis=1)
         return out
+
+    def _free(self, ijk: np.ndarray, clearance: float) -> np.ndarray:
+        """Whether voxel indices (..., 3) are reachable voxels (with ``clearance``, if > 0)."""
+        gr = self.grid
+        shape = np.asarray(gr.shape)
+        inb = np.all((ijk >= 0) & (ijk < shape), axis=-1)
+        flat = np.ravel_multi_index(tuple(np.moveaxis(np.clip(ijk, 0, shape - 1), -1, 0)), gr.shape)
+        ok = inb & gr.mask.ravel()[flat]
+        if clearance > 0:
+            ok &= self.clearance.ravel()[flat] >= clearance
+        return ok
 
     def next_points(self, positions: np.ndarray, goals: np.ndarray, clearance: np.ndarray,
                     horizon: float = math.inf) -> np.ndarray:
@@ -225,25 +241,47 @@ class GeodesicField:
         if clearance > 0:
             vis = np.flatnonzero(self.visible(np.broadcast_to(p, cand.shape), cand, clearance))
             if len(vis):
-                return cand[int(vis[-1])].copy()
+                return self._slide(p, cand, int(vis[-1]), clearance, goal_pt)
         if self.visible(p, goal_pt, 0.0)[0]:
             return goal_pt.copy()
         vis = np.flatnonzero(self.visible(np.broadcast_to(p, cand.shape), cand, 0.0))
-        return cand[int(vis[-1]) if len(vis) else 0].copy()
+        if not len(vis):
+            return cand[0].copy()
+        return self._slide(p, cand, int(vis[-1]), 0.0, goal_pt)
+
+    def _slide(self, p: np.ndarray, cand: np.ndarray, k: int, clearance: float, goal: np.ndarray) -> np.ndarray:
+        """From the farthest route point in sight, slide on along the route's next leg (towards the next
+        point, or the goal) as far as p still sees (bisection): the carrot cuts the voxel centres' corners."""
+        a = cand[k]
+        b = cand[k + 1] if k + 1 < len(cand) else goal
+        lo, hi = 0.0, 1.0
+        if self.visible(p, b, clearance)[0]:
+            return b.copy()
+        for _ in range(6):
+            mid = 0.5 * (lo + hi)
+            if self.visible(p, a + mid * (b - a), clearance)[0]:
+                lo = mid
+            else:
+                hi = mid
+        return a + lo * (b - a)
 
     def flight(self, p: np.ndarray, goal: np.ndarray | None = None, clearance: float = 0.0,
-               max_legs: int = 10_000) -> np.ndarray:
-        """The polyline an agent flies from p when it always heads for :meth:`next_point` and reaches it:
-        the smoothed route, for tests and figures."""
+               step: float | None = None, max_steps: int = 100_000) -> np.ndarray:
+        """The polyline an agent flies from p by pure pursuit: steps of ``step`` (default half the smallest
+        voxel edge) towards :meth:`next_point`, recomputed after every step, as the protocol does every
+        time step; the last leg ends on the goal. For tests and figures."""
+        h = 0.5 * float(self.grid.spacing.min()) if step is None else float(step)
         pts = [np.asarray(p, dtype=np.float64).reshape(3)]
-        goal_pt = np.zeros(3) if goal is None else np.asarray(goal, dtype=np.float64)
-        for _ in range(max_legs):
-            if np.allclose(pts[-1], goal_pt):
+        goal_pt = np.zeros(3) if goal is None else np.asarray(goal, dtype=np.float64).reshape(3)
+        for _ in range(max_steps):
+            cur = pts[-1]
+            if np.allclose(cur, goal_pt):
                 break
-            nxt = self.next_point(pts[-1], goal, clearance)
-            if np.allclose(nxt, pts[-1]):
+            nxt = self.next_point(cur, goal, clearance)
+            d = float(np.linalg.norm(nxt - cur))
+            if d <= 1e-12:
                 break
-            pts.append(nxt)
+            pts.append(nxt.copy() if d <= h else cur + (h / d) * (nxt - cur))
         return np.asarray(pts)
 
 
@@ -333,9 +371,22 @@ def _parents(g: np.ndarray, roots: np.ndarray, h: np.ndarray) -> np.ndarray:
     flat = np.arange(g.size, dtype=np.int64).reshape(shape)
     gp = np.pad(g, 1, constant_values=np.inf)
     fp = np.pad(flat, 1, constant_values=-1)
+    fin = np.pad(np.isfinite(g), 1)
     for o in _OFFSETS:
         sl = tuple(slice(1 + o[d], 1 + o[d] + shape[d]) for d in range(3))
         gn = gp[sl]
+        # no corner cutting: a diagonal step needs every voxel it brushes (each partial offset) reachable
+        side = np.ones(shape, dtype=bool)
+        nz = np.flatnonzero(o)
+        for k in range(1, 1 << len(nz)):
+            s = np.zeros(3, dtype=np.int64)
+            for j, ax in enumerate(nz):
+                if (k >> j) & 1:
+                    s[ax] = o[ax]
+            if np.array_equal(s, o):
+                continue
+            side &= fin[tuple(slice(1 + s[d], 1 + s[d] + shape[d]) for d in range(3))]
+        gn = np.where(side, gn, np.inf)
         with np.errstate(invalid="ignore"):
             slope = (g - gn) / float(np.linalg.norm(o * h))
         better = np.isfinite(gn) & np.isfinite(g) & (slope > best)
@@ -348,11 +399,11 @@ def _parents(g: np.ndarray, roots: np.ndarray, h: np.ndarray) -> np.ndarray:
 def hidden_voxels(domain, grid: Grid) -> int:
     """How many domain voxels do not see O along a segment inside the domain (0: star-shaped from O,
     the condition of ``domain.distance = "norm"``). Samples every h_min / 2 in the grid's mask; the
-    last voxel diagonal before O always counts as inside (O sits on the floor)."""
+    last half voxel diagonal before O always counts as inside (O sits on the floor, often on a voxel corner)."""
     idx = np.flatnonzero(grid.mask.ravel())
     centres = grid.centres().reshape(-1, 3)[idx]
     step = 0.5 * float(grid.spacing.min())
-    near_o = float(np.linalg.norm(grid.spacing))
+    near_o = 0.5 * float(np.linalg.norm(grid.spacing))
     shape = np.asarray(grid.shape)
     mask = grid.mask.ravel()
     hidden = 0

@@ -587,6 +587,10 @@ def _validate_energy(sc: Scenario) -> None:
 
     curve = battery_curve(sc)
     u_slowest = min(a.u_max for a in sc.agents)
+    if sc.domain.distance == "geodesic":  # issue 23: a route home is up to ROUTE_FACTOR times g
+        from geometry.geodesic import ROUTE_FACTOR
+
+        u_slowest /= ROUTE_FACTOR
     for k, a in enumerate(sc.agents):
         for life in a.lifespans or sc.battery.lifespans:
             limit = kappa_limit(u_slowest, curve.rate_at_cutoff(life))
