@@ -341,7 +341,8 @@ def geodesic_field(grid: Grid, order: int = 2) -> GeodesicField:
     unreachable = n_domain - int(reach.sum())
     x, y, z = grid.axes()
     h = grid.spacing
-    r0 = float(np.linalg.norm(grid.centres().reshape(-1, 3)[seeds], axis=1).max()) + 0.25 * float(h.min())
+    seed_ijk = np.stack(np.unravel_index(seeds, grid.shape), -1)
+    r0 = float(np.linalg.norm(grid.origin + (seed_ijk + 0.5) * h, axis=1).max()) + 0.25 * float(h.min())
     dist_o = np.sqrt(x[:, None, None] ** 2 + y[None, :, None] ** 2 + z[None, None, :] ** 2)
     phi = np.ma.MaskedArray(dist_o - r0, ~reach)
     if not np.any(phi.filled(1.0) < 0):
