@@ -87,6 +87,14 @@ def domain_outline(scenario: dict, data: RunData | None = None) -> list[np.ndarr
         for phi in (0.0, np.pi / 2):
             lines.append(np.stack([R * np.cos(e) * np.cos(phi), R * np.cos(e) * np.sin(phi), R * np.sin(e)], axis=1))
         return lines
+    if kind == "boxes":  # every box's edges, in the station's frame (issue 23)
+        st = np.asarray(dom.get("station", (0.0, 0.0, 0.0)), dtype=float)
+        for row in dom.get("boxes", []):
+            lo, hi = np.asarray(row[:3], dtype=float) - st, np.asarray(row[3:], dtype=float) - st
+            c = [np.array([hi[0] if b & 1 else lo[0], hi[1] if b & 2 else lo[1], hi[2] if b & 4 else lo[2]])
+                 for b in range(8)]
+            lines += [np.stack([c[a], c[a | bit]]) for a in range(8) for bit in (1, 2, 4) if not a & bit]
+        return lines
     if kind == "cuboid":
         lx, ly, lz = (float(v) for v in dom.get("size", (2.55, 2.55, 2.3)))
         lo, hi = np.array([-lx / 2, -ly / 2, 0.0]), np.array([lx / 2, ly / 2, lz])
