@@ -18,6 +18,9 @@ from .errors import ScenarioError, TaichiCovError
 BYTES_PER_BOX_VOXEL = 64
 BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh face (rough)
 BASE_BYTES = 256 * 2 ** 20  #: the Taichi runtime, its kernels and the Python modules
+#: domain.distance = "geodesic": g, the parent tree, the clearance and the marching's work arrays per box voxel
+#: (measured 42-63 B by benchmarks/geodesic.py, README "Performance")
+GEODESIC_BYTES_PER_BOX_VOXEL = 64
 
 
 def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain | BoxUnion:
@@ -98,7 +101,8 @@ def estimate_memory(sc, domain=None) -> MemoryEstimate:
                   if math.isfinite((float(hi[d]) - float(lo[d])) / float(sc.spacing[d])) else math.inf
                   for d in range(3))
     faces = int(len(domain.mesh.faces)) if isinstance(domain, MeshDomain) else 0
-    total = BASE_BYTES + BYTES_PER_BOX_VOXEL * math.prod(shape) + BYTES_PER_MESH_FACE * faces
+    per_voxel = BYTES_PER_BOX_VOXEL + (GEODESIC_BYTES_PER_BOX_VOXEL if sc.domain.distance == "geodesic" else 0)
+    total = BASE_BYTES + per_voxel * math.prod(shape) + BYTES_PER_MESH_FACE * faces
     return MemoryEstimate(total, shape, faces)  # type: ignore[arg-type]
 
 
