@@ -231,7 +231,8 @@ def test_an_old_pickle_checkpoint_folder_is_refused(finished_run, capsys):
 def test_the_estimate_counts_mesh_faces(tmp_path):
     import trimesh
 
-    from taichi_cov.domain import BASE_BYTES, BYTES_PER_BOX_VOXEL, BYTES_PER_MESH_FACE, estimate_memory
+    from taichi_cov.domain import (BASE_BYTES, BYTES_PER_BOX_VOXEL, BYTES_PER_MESH_FACE, GEODESIC_BYTES_PER_BOX_VOXEL,
+                                   estimate_memory)
 
     mesh = tmp_path / "ball.stl"
     trimesh.creation.icosphere(subdivisions=3, radius=3.0).apply_translation([0, 0, 3.0]).export(mesh)
@@ -240,4 +241,5 @@ def test_the_estimate_counts_mesh_faces(tmp_path):
                  .replace("[1.0, 0.0, 1.0]", "[1.0, 0.0, 3.0]").replace("[-1.0, 0.0, 1.0]", "[-1.0, 0.0, 3.0]"))
     est = estimate_memory(load_scenario(p))
     assert est.faces == 1280
-    assert est.bytes == BASE_BYTES + BYTES_PER_BOX_VOXEL * est.voxels + BYTES_PER_MESH_FACE * 1280
+    per_voxel = BYTES_PER_BOX_VOXEL + GEODESIC_BYTES_PER_BOX_VOXEL  # a mesh's distance is geodesic by default
+    assert est.bytes == BASE_BYTES + per_voxel * est.voxels + BYTES_PER_MESH_FACE * 1280
