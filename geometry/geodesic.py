@@ -82,6 +82,24 @@ class GeodesicField:
         s = np.sort(self.voxel_g)
         return np.searchsorted(s, np.asarray(r, dtype=np.float64), side="right") * self.grid.voxel_volume
 
+    def box_ranges(self, lo: np.ndarray, hi: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+        """(min g, max g) over the reachable voxels of each index box [lo, hi) (rows of (K, 3) ints):
+        the geodesic counterpart of ``shells.shell_norm_bounds`` for block and cube selection;
+        (+inf, -inf) for a box without a reachable voxel."""
+        lo = np.atleast_2d(np.asarray(lo, dtype=np.int64))
+        hi = np.atleast_2d(np.asarray(hi, dtype=np.int64))
+        g = self.g
+        ok = np.isfinite(g)
+        gmin = np.where(ok, g, np.inf)
+        gmax = np.where(ok, g, -np.inf)
+        rmin = np.full(len(lo), np.inf)
+        rmax = np.full(len(lo), -np.inf)
+        for k, (a, b) in enumerate(zip(np.maximum(lo, 0), np.minimum(hi, g.shape))):
+            if np.all(b > a):
+                sl = tuple(slice(int(a[d]), int(b[d])) for d in range(3))
+                rmin[k], rmax[k] = gmin[sl].min(), gmax[sl].max()
+        return rmin, rmax
+
     def volume_map(self) -> "VolumeMap":
         """The map between g and the volume radius, for equal-volume shells of g."""
         return VolumeMap(np.sort(self.voxel_g))

@@ -144,3 +144,15 @@ def test_every_return_flight_stays_inside_and_is_nearly_shortest(rows):
         assert abs(L - d) <= (0.05 * d if d >= 6 * H else 0.3 * H), (c, L, d)
         g = float(f.g.ravel()[v])
         assert L <= ROUTE_FACTOR * g + 1e-9, (c, L, g)
+
+
+def test_box_ranges_bound_g_over_each_box():
+    f = geodesic_field(BoxUnion.from_rows(TARDIS).make_grid(0.5))
+    lo = np.array([[0, 0, 0], [16, 0, 0], [14, 0, 0]])
+    hi = np.array([[4, 4, 4], [24, 16, 8], [15, 11, 8]])  # the last box lies in the wall: no reachable voxel
+    rmin, rmax = f.box_ranges(lo, hi)
+    for k in range(2):
+        sub = f.g[lo[k, 0]:hi[k, 0], lo[k, 1]:hi[k, 1], lo[k, 2]:hi[k, 2]]
+        sub = sub[np.isfinite(sub)]
+        assert (rmin[k], rmax[k]) == (sub.min(), sub.max())
+    assert rmin[2] == np.inf and rmax[2] == -np.inf
