@@ -23,6 +23,7 @@ import numpy as np
 
 from geometry.grid import Grid
 
+from .npz_headers import check_archive
 from .automaton import MODE_NAMES
 from .errors import TaichiCovError
 
@@ -65,6 +66,66 @@ class TimeSeries:
                 "yaw": np.asarray(self.yaw).reshape(-1, self.n_agents),
                 "mode": np.asarray(self.mode).reshape(-1, self.n_agents),
                 "voltage": np.asarray(self.voltage).reshape(-1, self.n_agents)}
+
+
+@dataclass(frozen=True)
+class CoverageBlocks:
+    """Q by block, as ``coverage.npz`` holds it: the domain's ``block``³ blocks of the grid's box.
+
+    Block n has block coordinates ``coords[n]`` (its voxels start at ``coords[n] * block``); ``q[n]`` and
+    ``mask[n]`` are its Q and its domain voxels as dense ``block``³ arrays (z fastest). Voxels of a block
+    past the box's edge are outside the domain.
+    """
+
+    coords: np.ndarray  #: (n, 3) int32 block coordinates
+    q: np.ndarray  #: (n, block, block, block) Q, 0 outside the domain
+    mask: np.ndarray  #: (n, block, block, block) bool: which voxels are domain voxels
+    shape: tuple  #: voxels of the grid's box along x, y, z
+    block: int
+
+    def dense(self, values: "np.ndarray | None" = None, fill=0) -> np.ndarray:
+        """``values`` (default ``q``; any (n, block, block, block) array) as a dense array over the box."""
+        v = self.q if values is None else np.asarray(values)
+        B = self.block
+        nb = [-(-n // B) for n in self.shape]
+        out = np.full([n * B for n in nb], fill, dtype=v.dtype)
+        out.reshape(nb[0], B, nb[1], B, nb[2], B).transpose(0, 2, 4, 1, 3, 5)[tuple(self.coords.T)] = v
+        return out[: self.shape[0], : self.shape[1], : self.shape[2]]
+
+    def plane(self, j: int, values: "np.ndarray | None" = None, fill=0) -> np.ndarray:
+        """``values`` (default ``q``) on the plane of y index ``j``: (nx, nz), from the blocks that cross it."""
+        v = self.q if values is None else np.asarray(values)
+        B = self.block
+        nb = [-(-n // B) for n in self.shape]
+        out = np.full((nb[0] * B, nb[2] * B), fill, dtype=v.dtype)
+        sel = self.coords[:, 1] == j // B
+        c = self.coords[sel]
+        out.reshape(nb[0], B, nb[2], B).transpose(0, 2, 1, 3)[c[:, 0], c[:, 2]] = v[sel][:, :, j % B, :]
+        return out[: self.shape[0], : self.shape[2]]
+
+    def voxels(self, where: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
+        """The voxels where the (n, block, block, block) bool ``where`` holds, in C order of the box (as
+        ``np.argwhere`` on the dense form): their (M, 3) int64 indices and their Q (M,)."""
+        n, di, dj, dk = np.nonzero(where)
+        idx = self.coords[n].astype(np.int64) * self.block + np.stack([di, dj, dk], axis=1)
+        order = np.lexsort((idx[:, 2], idx[:, 1], idx[:, 0]))
+        return idx[order], self.q[n, di, dj, dk][order]
+
+    def save_arrays(self) -> dict:
+        """The arrays ``coverage.npz`` holds (Q as float32, the mask bit-packed)."""
+        return {"block_coords": self.coords.astype(np.int32), "block_Q": self.q.astype(np.float32),
+                "block_mask": np.packbits(self.mask.ravel()), "shape": np.asarray(self.shape, dtype=np.int64),
+                "block": np.int64(self.block)}
+
+    @classmethod
+    def from_npz(cls, z) -> "CoverageBlocks":
+        """The blocks of an open ``coverage.npz`` of the block format."""
+        coords = np.asarray(z["block_coords"], dtype=np.int32).reshape(-1, 3)
+        B = int(z["block"])
+        n = len(coords)
+        q = np.asarray(z["block_Q"], dtype=np.float64).reshape(n, B, B, B)
+        mask = np.unpackbits(np.asarray(z["block_mask"], dtype=np.uint8), count=n * B ** 3).astype(bool)
+        return cls(coords, q, mask.reshape(n, B, B, B), tuple(int(v) for v in z["shape"]), B)
 
 
 LOCK_NAME = ".taichi-cov.lock"  #: the exclusive claim on a results folder while a command writes to it
@@ -123,9 +184,11 @@ def _process_start(pid: int) -> float | None:
     """When process ``pid`` started (seconds since the epoch), or None if it does not run."""
     import psutil
 
+    if not isinstance(pid, int) or pid <= 0:
+        return None  # an impossible pid (issue 24: a lock holding pid -1 made a folder unclaimable)
     try:
         return psutil.Process(pid).create_time()
-    except (psutil.NoSuchProcess, psutil.ZombieProcess):
+    except (psutil.NoSuchProcess, psutil.ZombieProcess, ValueError, OverflowError):
         return None
     except psutil.Error:
         return -1.0  # exists but unreadable: treat as alive
@@ -197,10 +260,15 @@ class FolderLock:
             age = time.time() - self.path.stat().st_mtime
         except FileNotFoundError:
             return  # released meanwhile: try again
+        except (OSError, UnicodeDecodeError):  # unreadable (permissions, binary): no owner can be shown, stale
+            text, age = "", math.inf
         try:
             rec = json.loads(text)
             pid, host, started = int(rec["pid"]), str(rec["host"]), rec.get("started")
-        except (ValueError, KeyError, TypeError):
+            if pid <= 0:
+                age = math.inf  # never a live process: stale at once, like an unreadable lock
+                raise ValueError("impossible pid")
+        except (ValueError, KeyError, TypeError, AttributeError):
             if age < 10.0:  # another process is between creating and filling it
                 time.sleep(0.2)
                 raise ResultsFolderError(f"{self.folder}: is being claimed by another taichi-cov command "
@@ -279,9 +347,25 @@ def _plain_name(name: str) -> bool:
     return bool(name) and name not in (".", "..") and not any(c in name for c in "/\\\0")
 
 
+#: atomic_write_bytes's temp files: ``.<name>.<mkstemp characters>.tmp``; stale lock renames: ``<lock>.stale-<pid>``
+_TMP_NAME = re.compile(r"^\.(?P<name>.+)\.[A-Za-z0-9_]+\.tmp$")
+_STALE_NAME = re.compile(r"^" + re.escape(LOCK_NAME) + r"\.stale-[0-9]+$")
+
+
+def written_by_us(name: str) -> bool:
+    """Whether ``name`` is one taichi-cov writes into a results folder (so a manifest entry may be deleted):
+    the known result files and GIFs (``animate --out``); never the lock or the manifest (issue 24)."""
+    if not _plain_name(name) or name in _OURS or name.startswith(LOCK_NAME):
+        return False
+    return name in KNOWN_NAMES or (name.endswith(".gif") and not name.startswith("."))
+
+
 def _ours_by_pattern(name: str) -> bool:
-    """Leftovers of our own writers: atomic-write temp files and stale lock renames."""
-    return (name.startswith(".") and name.endswith(".tmp")) or name.startswith(f"{LOCK_NAME}.stale-")
+    """Leftovers of our own writers: temp files of the names we write, and stale lock renames."""
+    m = _TMP_NAME.match(name)
+    if m:
+        return written_by_us(m.group("name")) or m.group("name") == MANIFEST_NAME
+    return bool(_STALE_NAME.match(name))
 
 
 def remove_previous_run(folder: str | Path, flag: str = "--force") -> list[Path]:
@@ -293,16 +377,14 @@ def remove_previous_run(folder: str | Path, flag: str = "--force") -> list[Path]
     folder = Path(folder)
     listed = read_manifest(folder)
     entries = [e for e in folder.iterdir() if e.name not in _OURS]
-    ours = set(KNOWN_NAMES) | set(listed or [])
+    ours = {n for n in set(KNOWN_NAMES) | set(listed or []) if written_by_us(n)}  # a manifest names only ours
     foreign = [e.name for e in entries if e.name not in ours and not _ours_by_pattern(e.name)]
     if listed is None and foreign:
         shown = ", ".join(sorted(foreign)[:5]) + (", ..." if len(foreign) > 5 else "")
         raise ResultsFolderError(f"{flag}: {folder} holds files taichi-cov did not write ({shown}) and no "
                                  f"{MANIFEST_NAME}; refusing to delete anything there: choose another --out")
     removed = []
-    for name in sorted(ours):
-        if not _plain_name(name):
-            continue  # a manifest never sends us outside the folder
+    for name in sorted(ours):  # written_by_us: plain names only, so a manifest never sends us outside the folder
         p = folder / name
         if p.is_symlink() or p.is_file():
             p.unlink()
@@ -352,15 +434,20 @@ def _umask() -> int:
 
 @dataclass
 class RunResult:
-    """What ``Simulation.run`` returns: summary, series, final field and grid."""
+    """What ``Simulation.run`` returns: summary, series, final field (by block) and grid."""
 
     scenario: object
     summary: dict
     series: TimeSeries
-    coverage: np.ndarray
+    blocks: CoverageBlocks
     grid: Grid
     snapshots: list = field(default_factory=list)  #: (t, Q on the plane y index ``slice_index``)
     slice_index: int = 0
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """The final Q as a dense array over the grid's box (0 outside the domain)."""
+        return self.blocks.dense()
 
     def save(self, out_dir: str | Path, force: bool = False) -> Path:
         """Write scenario.toml, summary.json, timeseries.csv, coverage.npz (and slices.npz); figures: ``plot_run``."""
@@ -375,8 +462,7 @@ class RunResult:
         import io
 
         buf = io.BytesIO()
-        np.savez_compressed(buf, Q=self.coverage.astype(np.float32), origin=self.grid.origin,
-                            spacing=self.grid.spacing, mask=self.grid.mask)
+        np.savez_compressed(buf, **self.blocks.save_arrays(), origin=self.grid.origin, spacing=self.grid.spacing)
         atomic_write_bytes(out / "coverage.npz", buf.getvalue())
         if self.snapshots:
             buf = io.BytesIO()
@@ -484,20 +570,45 @@ class RunData:
         self.c_star = float(self.scenario.get("coverage", {}).get("c_star", 10.0))
         self.name = self.summary.get("scenario", self.scenario.get("name", d.name))
         npz = d / "coverage.npz"
+        #: the final Q by block (None without coverage.npz); :attr:`Q` and :attr:`mask` are its dense form
+        self.blocks: CoverageBlocks | None = None
+        self._dense: dict = {}
         if npz.is_file():
+            check_archive(npz)  # members real and of a size memory holds, from their headers
             with np.load(npz, allow_pickle=False) as z:
-                self.Q = np.asarray(z["Q"], dtype=float)
                 self.origin = np.asarray(z["origin"], dtype=float)
                 self.spacing = np.asarray(z["spacing"], dtype=float)
-                self.mask = np.asarray(z["mask"], dtype=bool)
-        else:
-            self.Q = None
+                if "block_coords" in z.files:
+                    self.blocks = CoverageBlocks.from_npz(z)
+                else:  # a dense coverage.npz of taichi-cov before block fields
+                    self._dense = {"Q": np.asarray(z["Q"], dtype=float), "mask": np.asarray(z["mask"], dtype=bool)}
+                    self.blocks = _blocks_of_dense(self._dense["Q"], self._dense["mask"])
+        self.shape = None if self.blocks is None else self.blocks.shape
+
+    @property
+    def Q(self) -> "np.ndarray | None":
+        """The final Q, dense over the grid's box (built once on first use; None without coverage.npz)."""
+        if self.blocks is None:
+            return None
+        if "Q" not in self._dense:
+            self._dense["Q"] = self.blocks.dense()
+        return self._dense["Q"]
+
+    @property
+    def mask(self) -> "np.ndarray | None":
+        """The domain mask, dense over the grid's box (None without coverage.npz)."""
+        if self.blocks is None:
+            return None
+        if "mask" not in self._dense:
+            self._dense["mask"] = self.blocks.dense(self.blocks.mask)
+        return self._dense["mask"]
 
     def slices(self) -> dict[str, np.ndarray | float]:
         """``slices.npz``: ``t`` (T,), ``Q`` (T, nx, nz) on the plane y = ``y``, ``mask``, ``origin``, ``spacing``."""
         src = self.dir / "slices.npz"
         if not src.is_file():
             raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
+        check_archive(src)  # members real and of a size memory holds, from their headers
         with np.load(src, allow_pickle=False) as z:
             return {"t": np.asarray(z["t"], float), "Q": np.asarray(z["Q"], float),
                     "mask": np.asarray(z["mask"], bool), "origin": np.asarray(z["origin"], float),
@@ -510,8 +621,22 @@ class RunData:
 
     def axes(self):
         """Voxel-centre coordinates along x, y, z."""
-        return tuple(self.origin[k] + (np.arange(self.Q.shape[k]) + 0.5) * self.spacing[k] for k in range(3))
+        return tuple(self.origin[k] + (np.arange(self.shape[k]) + 0.5) * self.spacing[k] for k in range(3))
 
     def y0_index(self) -> int:
         """Index of the voxel layer whose centres lie closest to the plane y = 0."""
         return int(np.argmin(np.abs(self.axes()[1])))
+
+
+def _blocks_of_dense(Q: np.ndarray, mask: np.ndarray, block: int = 4) -> CoverageBlocks:
+    """The block form of a dense Q and mask (coverage.npz files written before block fields)."""
+    B = block
+    nb = [-(-n // B) for n in Q.shape]
+    pad = [(0, n * B - m) for n, m in zip(nb, Q.shape)]
+    def tiles(a):
+        return np.pad(a, pad).reshape(nb[0], B, nb[1], B, nb[2], B).transpose(0, 2, 4, 1, 3, 5)
+
+    q, m = tiles(Q), tiles(mask)
+    coords = np.argwhere(m.any(axis=(3, 4, 5))).astype(np.int32)
+    sel = tuple(coords.T)
+    return CoverageBlocks(coords, q[sel], m[sel], tuple(int(n) for n in Q.shape), B)

@@ -32,7 +32,7 @@ from .domain import build_domain, build_grid
 from .errors import PluginFailure, PluginTimeout, ScenarioError, SimulationError
 from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity
 from .plugins import build as build_plugin
-from .results import RunResult, TimeSeries
+from .results import CoverageBlocks, RunResult, TimeSeries
 from .scenario import Scenario
 from .state import AgentState, TeamState
 
@@ -62,9 +62,83 @@ class _CallTimeUp(BaseException):
     Exception: a plug-in's ``except Exception`` cannot swallow it); reported as a PluginTimeout."""
 
 
+#: seconds a plug-in call may run past ``call_time_limit``, or go on after a second Ctrl-C, before the
+#: watchdog ends the process (exit 1, partial results of the last checkpoint): issue 24
+WATCHDOG_GRACE = 2.0
+
+
+class _Watchdog:
+    """A daemon thread that stops a plug-in from outside its reach (issue 24).
+
+    SIGALRM (``call_time_limit``) and the second Ctrl-C raise inside the plug-in, which can catch
+    BaseException or cancel the timer. The watchdog reads only the wall clock: when one plug-in call
+    has run WATCHDOG_GRACE seconds past ``call_time_limit``, or is still running WATCHDOG_GRACE
+    seconds after a second Ctrl-C, it calls ``fire(message)`` (which writes the partial results of
+    the last consistent state) and ends the process with ``os._exit(1)``.
+    """
+
+    def __init__(self, sim: "Simulation", fire: Callable[[str], None]) -> None:
+        self.sim, self.fire = sim, fire
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="taichi-cov-watchdog", daemon=True)
+
+    def __enter__(self) -> "_Watchdog":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+
+    def _watch(self) -> None:
+        sim = self.sim
+        limit = sim.scenario.call_time_limit
+        while not self._done.wait(0.05):
+            started, forced, now = sim._call_started, sim._forced_at, _time.monotonic()
+            if started is None or self._done.is_set():
+                continue
+            call = sim._call_what
+            what = f"controller {call[0]!r} ({_whose(call[1], call[2])})" if call else "a controller plug-in"
+            if limit is not None and now - started > limit + WATCHDOG_GRACE:
+                msg = (f"{what} did not return within controllers.call_time_limit = {limit:g} s (and "
+                       f"{WATCHDOG_GRACE:g} s more) at t = {sim.time:g} s: it ignores the time limit; stopped")
+            elif forced is not None and now - max(forced, started) > WATCHDOG_GRACE:
+                msg = f"{what} did not stop within {WATCHDOG_GRACE:g} s of the second Ctrl-C; stopped"
+            else:
+                continue
+            sim._abandoned = True
+            try:
+                self.fire(msg)
+            except BaseException as exc:  # noqa: BLE001 - the process ends either way; say what went wrong
+                _stderr(f"taichi-cov: error: {msg}; writing partial results failed: {type(exc).__name__}: {exc}")
+            finally:
+                import os
+                import sys
+
+                for stream in (sys.stdout, sys.stderr):
+                    try:
+                        stream.flush()
+                    except Exception:  # noqa: BLE001
+                        pass
+                os._exit(1)
+
+
+def _stderr(text: str) -> None:
+    import os
+    import sys
+
+    try:
+        os.write(sys.stderr.fileno(), (text + "\n").encode("utf-8", "replace"))
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
 
+    _call_started: float | None = None  # time.monotonic() when the running plug-in call began (watchdog)
+    _call_what: tuple | None = None  # (name, role, agents) of the running call, for the watchdog's message
+    _forced_at: float | None = None  # time.monotonic() of the second Ctrl-C in run()
+    _abandoned = False  # the watchdog is writing the partial results: the main thread must not go on
     _alarm_on = False  # inside _call_time_limit with the SIGALRM handler installed
     _alarm_warned = False  # the limit is off here (not the main thread) and that was logged
     _in_call = False  # a plug-in call under the time limit is running
@@ -90,6 +164,10 @@ class Simulation:
                 raise ScenarioError(sc.source, "agents", f"{sc.n_agents} agents",
                                     f"exceed Theorem 4's bound (eq. 40): {self.bound.message}; "
                                     "pass --allow-unsafe (allow_unsafe=True) to run anyway")
+        from .checkpoint import scenario_digest
+
+        #: the scenario and the named files' content (mesh, decay map, trace) as read now, for checkpoints
+        self.scenario_digest = scenario_digest(sc)
         self.arch = init_taichi(arch, threads)
         if self.geodesic is None:
             self.domain = build_domain(sc)
@@ -158,6 +236,7 @@ class Simulation:
         self._safe_pair = self.body[:, None] + self.body[None, :]
         self.safety_interventions = 0
         self.footprint_voxels = 0
+        self.acting = np.zeros(n, dtype=bool)  #: agents in local coverage on the last step (their law's command used)
         self.protocol = None
         if sc.protocol == "hybrid":
             from .hybrid import HybridProtocol
@@ -165,6 +244,8 @@ class Simulation:
             self.trackers = [build_plugin(name, "tracker", a, sc.plugin_settings, sc.source)
                              for name, a in zip(self._tracker_names, specs)]
             self.protocol = HybridProtocol(sc, self.domain, self.grid, geodesic=self.geodesic)
+            # waypoint planning sums Q by cube on the field's blocks (NumPy by block for a geodesic ρ)
+            self.protocol.use_field(self.field)
             self.protocol.reset(self.state)
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
         self.series = TimeSeries(n)
@@ -237,17 +318,28 @@ class Simulation:
     energy = property(lambda self: self.state.energy)
 
     # ------------------------------------------------------------------ stepping
-    def step(self, n: int = 1) -> None:
-        """Advance n time steps."""
+    def step(self, n: int = 1, local_commands: np.ndarray | None = None) -> None:
+        """Advance n time steps.
+
+        ``local_commands`` ((N, 4) body-frame commands, e.g. a learned policy's actions from
+        :mod:`taichi_cov.rl`) replaces the local law's commands of the agents the protocol puts in local
+        coverage on these steps; every other mode, the saturation and the safety guard are unchanged.
+        :attr:`acting` marks the agents whose row was used on the last step.
+        """
+        if local_commands is not None:
+            local_commands = np.asarray(local_commands, dtype=np.float64)
+            if local_commands.shape != (self.state.n, 4):
+                raise ValueError(f"local_commands: shape {local_commands.shape}, expected ({self.state.n}, 4)")
         t0 = _time.perf_counter()
         with self._call_time_limit():
             for _ in range(n):
-                self._step_once()
+                self._step_once(local_commands)
         self.wall_seconds += _time.perf_counter() - t0
 
     def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
             progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
-            checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None) -> RunResult:
+            checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None,
+            on_abandon: Callable[[RunResult, str], None] | None = None) -> RunResult:
         """Step until ``t_final`` (default: the scenario's) and return the result.
 
         With ``checkpoint_path``, the state is written atomically every ``checkpoint_every``
@@ -261,6 +353,11 @@ class Simulation:
         propagates: the state of the last checkpoint written by this call, else the state this call
         started from (which is then written to ``checkpoint_path`` if this call wrote none), so that
         partial results and the checkpoint on disk describe the same completed step.
+
+        A plug-in that escapes both (catches BaseException, cancels SIGALRM) is stopped by a watchdog
+        thread (:class:`_Watchdog`): it writes that last consistent state to ``checkpoint_path``, hands
+        ``on_abandon(partial result, message)`` the partial result (default: the message on stderr) and
+        ends the process with exit status 1 (``os._exit``: the plug-in keeps the main thread).
         """
         t_end = self.scenario.t_final if t_final is None else float(t_final)
         n_total = int(round((t_end - self.time) / self.dt))
@@ -272,6 +369,7 @@ class Simulation:
 
         def on_sigint(signum, frame) -> None:  # first: stop between steps; second: stop now
             if stop["now"] and not stop["defer"]:
+                self._forced_at = _time.monotonic()  # the watchdog ends a plug-in that swallows this
                 raise KeyboardInterrupt
             if stop["now"]:  # writing a checkpoint or putting the last one back: not to be torn itself
                 return
@@ -284,9 +382,29 @@ class Simulation:
         if main and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # one ignoring it (a worker) still does
             previous = signal.signal(signal.SIGINT, on_sigint)
         consistent, on_disk = None, False  # the last consistent state; whether checkpoint_path holds it
+        last = {"state": None, "on_disk": False}  # the same, for the watchdog thread
+
+        def abandon(message: str) -> None:  # in the watchdog thread; the main thread is inside a plug-in
+            st = last["state"]
+            if st is None:
+                _stderr(f"taichi-cov: error: {message}")
+                return
+            if checkpoint_path is not None and not last["on_disk"]:
+                from .checkpoint import write_checkpoint
+
+                write_checkpoint(checkpoint_path, st, self.scenario_digest)
+            result = self._result_from_state(st, message)
+            if on_abandon is not None:
+                on_abandon(result, message)
+            else:
+                _stderr(f"taichi-cov: error: {message}")
+
+        self._forced_at = None
+        watchdog = _Watchdog(self, abandon)
         try:
-            with self._call_time_limit():
+            with self._call_time_limit(), watchdog:
                 consistent = self.state_dict()
+                last["state"] = consistent
                 for _ in range(max(0, n_total)):
                     if stop["now"]:
                         if checkpoint_path is not None:
@@ -304,6 +422,7 @@ class Simulation:
                     if ck_steps is not None and self.steps % ck_steps == 0:
                         stop["defer"] = True  # a second Ctrl-C meanwhile stops right after it
                         consistent, on_disk = self._write_checkpoint(checkpoint_path), True
+                        last.update(state=consistent, on_disk=True)
                         stop["defer"] = False
                     if progress is not None and _time.perf_counter() - last >= progress_every:
                         progress(self)
@@ -317,10 +436,10 @@ class Simulation:
 
     def _write_checkpoint(self, path: str | Path) -> dict:
         """:meth:`checkpoint`, returning the state it wrote (``run`` keeps it as its last consistent state)."""
-        from .checkpoint import scenario_digest, write_checkpoint
+        from .checkpoint import write_checkpoint
 
         st = self.state_dict()
-        write_checkpoint(path, st, scenario_digest(self.scenario))
+        write_checkpoint(path, st, self.scenario_digest)
         return st
 
     @contextlib.contextmanager
@@ -352,7 +471,7 @@ class Simulation:
             signal.signal(signal.SIGALRM, previous)
             self._alarm_on = False
 
-    def _step_once(self) -> None:
+    def _step_once(self, local_commands: np.ndarray | None = None) -> None:
         """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
         st, proto = self.state, self.protocol
         self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
@@ -362,7 +481,7 @@ class Simulation:
             if lost:
                 self._note_repartition()
         out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
-        cmd = self._commands(out)  # guards for the whole team, then the controllers
+        cmd = self._commands(out, local_commands)  # guards for the whole team, then the controllers
         old = st.position.copy()
         applied = self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
         if proto is not None:
@@ -453,8 +572,9 @@ class Simulation:
         return a * self.vol
 
     # ------------------------------------------------------------------ controllers
-    def _commands(self, out: np.ndarray) -> np.ndarray:
-        """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins compute them."""
+    def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None) -> np.ndarray:
+        """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins (or, for the agents in
+        local coverage, ``local_commands``) compute them."""
         st, proto = self.state, self.protocol
         cmd = np.zeros((st.n, 4))
         e_aug = out["e_hat_aug"] * self.vol
@@ -463,7 +583,11 @@ class Simulation:
         else:
             plan = proto.plan_commands(st, self.team, e_aug, self.field.values_at)
             local = plan.local
-        if len(local):
+        self.acting = np.zeros(st.n, dtype=bool)
+        self.acting[local] = True
+        if len(local) and local_commands is not None:
+            cmd[local] = local_commands[local]
+        elif len(local):
             cmd[local] = self._local_commands(local, out, e_aug)
         if proto is not None:
             cmd[plan.fixed] = plan.fixed_command
@@ -565,9 +689,14 @@ class Simulation:
             if limit is not None:
                 self._in_call = True
                 signal.setitimer(signal.ITIMER_REAL, limit)
+            self._call_what = (name, role, agents)  # formatted only if the watchdog needs it
+            self._call_started = _time.monotonic()  # the watchdog's clock (any thread, SIGALRM or not)
             try:
                 return fn(arg)
             finally:
+                self._call_started = None
+                while self._abandoned:  # the watchdog is writing the partial results and ends the process
+                    _time.sleep(1.0)
                 if limit is not None:
                     signal.setitimer(signal.ITIMER_REAL, 0)
                     self._in_call = False
@@ -720,8 +849,8 @@ class Simulation:
         self._in_collision = now
 
     def _snapshot(self) -> None:
-        """Keep the y = 0 cross-section of Q (for Fig. 20 and the animation)."""
-        self.snapshots.append((self.time, self.field.to_numpy()[:, self._slice_j, :].astype(np.float32)))
+        """Keep the y = 0 cross-section of Q (for Fig. 20 and the animation), gathered by a kernel."""
+        self.snapshots.append((self.time, self.field.plane(self._slice_j).astype(np.float32)))
         self._next_snapshot = self.time + self.scenario.snapshot_every - 1e-9
 
     def _log(self) -> None:
@@ -788,9 +917,8 @@ class Simulation:
         st = {name: copy.deepcopy(getattr(self, name)) for name in self._STATE}
         st["agents"] = self.state.arrays()
         st["team"] = self.team.to_dict()
-        st["Q"] = self.field.to_numpy()
-        if self.decay:  # the stored words and update times, for an exact resume (Q above is decayed to now)
-            st["Q_raw"] = self.field.raw_state()
+        st["field"] = self.field.raw_state()  # by block: the stored words (and update times), for an exact resume
+        if self.decay:
             st["persistent"] = copy.deepcopy(self.persistent)
         st["rng"] = self.rng.bit_generator.state
         st["disturbance_rng"] = {k: g.bit_generator.state for k, g in self._dist_rng.items()}
@@ -802,26 +930,25 @@ class Simulation:
             setattr(self, name, copy.deepcopy(st[name]))
         self.state.load(st["agents"])
         self.team.load(st["team"])
+        self.field.load_raw_state(st["field"])
         if self.decay:
-            self.field.load_raw_state(st["Q_raw"])
             self.persistent = copy.deepcopy(st["persistent"])
-        else:
-            self.field.load(st["Q"], now=self.time)
         self.rng.bit_generator.state = st["rng"]
         for k, g in self._dist_rng.items():
             g.bit_generator.state = st["disturbance_rng"][k]
 
     def checkpoint(self, path: str | Path) -> Path:
         """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`."""
-        from .checkpoint import scenario_digest, write_checkpoint
+        from .checkpoint import write_checkpoint
 
-        return write_checkpoint(path, self.state_dict(), scenario_digest(self.scenario))
+        return write_checkpoint(path, self.state_dict(), self.scenario_digest)
 
     def restore(self, path: str | Path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint` for this scenario (else CheckpointError)."""
-        from .checkpoint import CheckpointError, read_checkpoint, scenario_digest
+        from .checkpoint import CheckpointError, check_field_format, read_checkpoint
 
-        st = read_checkpoint(path, scenario_digest(self.scenario))
+        st = read_checkpoint(path, self.scenario_digest)
+        check_field_format(st, path)
         try:
             self.set_state(st)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
@@ -907,7 +1034,7 @@ class Simulation:
             out[f"{role}_calls"] = calls
         if self.protocol is not None:
             out["tracker"] = sorted(set(self._tracker_names))
-        for plug in (*self.local_laws, *self.trackers):
+        for plug in () if self._abandoned else (*self.local_laws, *self.trackers):  # no call into a hung plug-in
             counters = getattr(plug, "counters", None)
             for key, val in (counters() if callable(counters) else {}).items():
                 out[key] = out.get(key, 0) + val
@@ -929,13 +1056,36 @@ class Simulation:
             out["unsafe"] = f"run with --allow-unsafe: {b.message}"
         return out
 
+    def _result_from_state(self, st: dict, error: str) -> RunResult:
+        """The partial result of state ``st`` (from :meth:`state_dict`) without touching the Taichi field: for
+        the watchdog thread while the main thread is stuck in a plug-in."""
+        for name in self._STATE:
+            setattr(self, name, st[name])
+        self.state.load(st["agents"])
+        self.team.load(st["team"])
+        if self.decay:
+            self.persistent = st["persistent"]
+        summary = self.summary()
+        summary["complete"] = False
+        summary["error"] = error
+        q = st.get("Q")
+        coverage = q if isinstance(q, np.ndarray) else self.coverage
+        return RunResult(self.scenario, summary, self.series, coverage, self.grid, self.snapshots, self._slice_j)
+
     def result(self, complete: bool = True) -> RunResult:
         if self.series.t[-1] < self.time - 1e-9:
             self._log()
         summary = self.summary()
         summary["complete"] = complete
-        return RunResult(self.scenario, summary, self.series, self.coverage, self.grid, self.snapshots,
+        return RunResult(self.scenario, summary, self.series, self.coverage_blocks(), self.grid, self.snapshots,
                          self._slice_j)
+
+    def coverage_blocks(self) -> CoverageBlocks:
+        """Q (at the field's time) by block: what coverage.npz holds."""
+        coords, q = self.field.blocks()
+        B = K.BLOCK
+        lay = self.field.layout
+        return CoverageBlocks(coords, q.reshape(-1, B, B, B), lay.cells.reshape(-1, B, B, B), lay.shape, B)
 
 
 def pair_distances(p: np.ndarray) -> np.ndarray:

@@ -231,8 +231,8 @@ def test_an_old_pickle_checkpoint_folder_is_refused(finished_run, capsys):
 def test_the_estimate_counts_mesh_faces(tmp_path):
     import trimesh
 
-    from taichi_cov.domain import (BASE_BYTES, BYTES_PER_BOX_VOXEL, BYTES_PER_MESH_FACE, GEODESIC_BYTES_PER_BOX_VOXEL,
-                                   estimate_memory)
+    from taichi_cov.domain import (BASE_BYTES, BYTES_PER_BOX_VOXEL, BYTES_PER_DOMAIN_VOXEL, BYTES_PER_MESH_FACE,
+                                   GEODESIC_BYTES_PER_BOX_VOXEL, RUN_BYTES, estimate_memory)
 
     mesh = tmp_path / "ball.stl"
     trimesh.creation.icosphere(subdivisions=3, radius=3.0).apply_translation([0, 0, 3.0]).export(mesh)
@@ -241,5 +241,21 @@ def test_the_estimate_counts_mesh_faces(tmp_path):
                  .replace("[1.0, 0.0, 1.0]", "[1.0, 0.0, 3.0]").replace("[-1.0, 0.0, 1.0]", "[-1.0, 0.0, 3.0]"))
     est = estimate_memory(load_scenario(p))
     assert est.faces == 1280
-    per_voxel = BYTES_PER_BOX_VOXEL + GEODESIC_BYTES_PER_BOX_VOXEL  # a mesh's distance is geodesic by default
-    assert est.bytes == BASE_BYTES + per_voxel * est.voxels + BYTES_PER_MESH_FACE * 1280
+    inside = est.domain_voxels
+    assert 0 < inside < est.voxels
+    per_box = BYTES_PER_BOX_VOXEL + GEODESIC_BYTES_PER_BOX_VOXEL  # a mesh's distance is geodesic by default
+    assert est.bytes == pytest.approx(BASE_BYTES + RUN_BYTES + per_box * est.voxels
+                                      + BYTES_PER_DOMAIN_VOXEL * inside + BYTES_PER_MESH_FACE * 1280)
+
+
+def test_a_box_past_the_fields_index_range_is_refused_before_the_grid_exists(tmp_path, capsys, monkeypatch):
+    """Its block table (one int32 per 4³ box block) would pass 2^31 entries: refused with the estimate, the limit
+    and what to change, even where the memory would allow it (here: a machine with 1 EiB available)."""
+    from taichi_cov import domain
+
+    monkeypatch.setattr(domain, "available_memory", lambda: 2 ** 60)
+    p = write(tmp_path, spacing="0.0005", sensing="2.0")  # 16000 x 16000 x 8000 voxels: 3.2e10 blocks
+    code, err = run_cli(capsys, "run", str(p), "--out", str(tmp_path / "o"), "--no-progress")
+    assert code == 2 and "grid.spacing = [0.0005" in err and "needs ~" in err, err
+    assert "2^31" in err and "block table" in err and "coarser grid.spacing" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
