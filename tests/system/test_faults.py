@@ -934,3 +934,11 @@ def test_settings_for_an_uninstalled_controller_are_refused(arch):
 def test_bad_input_count():
     """Keeps the number of bad inputs tried visible (reported in the closing note)."""
     assert len(BAD_INPUTS) >= 70 and len(CORRUPT_TOML) == 5 and len(BAD_TRACES) == 9
+
+
+def test_run_calls_the_progress_callback_between_steps(arch):
+    """A progress callback is called during ``run`` (progress_every = 0: after every step) and once at the end."""
+    calls = []
+    sim = open_sim(scenario("local", time={"dt": 0.1, "t_final": 0.5, "log_every": 0.1}), arch=arch)
+    sim.run(0.5, progress=lambda s: calls.append(s.time), progress_every=0.0)
+    assert len(calls) == sim.steps + 1 and calls[-1] == pytest.approx(0.5)
