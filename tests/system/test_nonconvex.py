@@ -141,3 +141,44 @@ def test_the_building_is_within_the_bound_and_reaches_everything():
     from geometry.shells import domain_radius
 
     assert f.R_D > 1.3 * domain_radius(build_domain(sc))  # the way up the stairwell is far longer than |p|
+
+
+def test_planning_by_block_reads_the_geodesic_shells():
+    """Under ``geodesic`` the planner's shell voxels (NumPy by block, blocks chosen by g's range over them) are
+    exactly the reachable voxels with inner < g <= outer, eq. 51's arrival voxels come in g order, and the
+    planning kernel (ρ from the position) is not attached."""
+    import numpy as np
+
+    from geometry.cubes import CubeGrid
+    from geometry.shells import shell_norm
+    from taichi_cov.planning import ShellBlocks, arrival_points, cube_sums
+
+    sim = Simulation(scenario_from_dict(tardis(), source="tardis"))
+    try:
+        f, grid, dom = sim.geodesic, sim.grid, sim.domain
+        assert sim.protocol._kernel is None
+        blocks = ShellBlocks(grid, dom, block=4, geodesic=f)
+        cubes = CubeGrid.build(grid, 2.0)
+        rng = np.random.default_rng(5)
+        q = rng.uniform(0.0, 6.0, grid.shape)
+        read_q = lambda ijk: q[ijk[:, 0], ijk[:, 1], ijk[:, 2]]  # noqa: E731
+        differs = False
+        for inner, outer in [(0.0, 3.0), (3.0, 7.5), (7.5, 11.0), (9.0, f.R_D)]:
+            ijk, cen = blocks.shell_voxels(inner, outer)
+            want = np.argwhere(grid.mask & (f.g > inner) & (f.g <= outer))
+            assert sorted(map(tuple, ijk.tolist())) == sorted(map(tuple, want.tolist())), (inner, outer)
+            rho = shell_norm(dom, grid.origin + (want + 0.5) * grid.spacing)
+            differs |= not np.all((rho > inner) & (rho <= outer))  # a Euclidean shell would be another set
+            s = cube_sums(blocks, cubes, inner, outer, np.zeros((0, 3)), np.zeros(0), 3.0, read_q)
+            lab = cubes.cube_of(want)
+            assert np.array_equal(s.counts, np.bincount(lab, minlength=cubes.n_cubes))
+            np.testing.assert_allclose(s.capped, np.bincount(lab, weights=np.minimum(3.0, read_q(want)),
+                                                             minlength=cubes.n_cubes), rtol=1e-12)
+        assert differs
+        p = np.array([6.0, 0.0, 1.5])  # behind the wall: g ~ 8.7 m, |p| ~ 6.2 m
+        pts, _ = arrival_points(grid, dom, p, 2.5, 7.5, 11.0, np.zeros((0, 3)), np.zeros(0), 3.0, read_q, geodesic=f)
+        ijk = grid.index_of(pts)
+        g = f.g[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        assert len(g) > 0 and np.all((g > 7.5) & (g <= 11.0)) and np.all(np.diff(g) >= 0)
+    finally:
+        sim.close()
