@@ -17,6 +17,7 @@ controllers are called by the step loop, never from here.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -61,14 +62,18 @@ class CommandPlan:
 class HybridProtocol:
     """Batteries, schedule, partition and the automaton of a team (the fixed part; see the module doc)."""
 
-    def __init__(self, scenario, domain, grid) -> None:
+    def __init__(self, scenario, domain, grid, geodesic=None) -> None:
         sc = self.scenario = scenario
         self.domain = domain
         self.grid = grid
+        #: the domain's distance rho(p) (issue 23): the shell norm, or g of a geometry.geodesic.GeodesicField
+        self.geodesic = geodesic
+        self._rho = functools.partial(shell_norm, domain) if geodesic is None else geodesic
         n = sc.n_agents
         self.curve = battery_curve(sc)
         self.guards = Guards(eps1=sc.automaton.eps1, eps2=sc.automaton.eps2, eps3=sc.automaton.eps3)
-        self.R_D = domain_radius(domain)
+        self.R_D = domain_radius(domain) if geodesic is None else geodesic.R_D
+        self._volume = None if geodesic is None else geodesic.volume_map()  # equal-volume shells of g
         # with agent loss the schedule may be re-timed (issue 17): one T* more of sorties to draw on
         horizon = sc.t_final + (sc.battery.t_star if sc.disturbances.loss.on else 0.0)
         self.sorties = [[s for s in schedule_for(sc, horizon) if s.agent == i] for i in range(n)]
@@ -91,7 +96,8 @@ class HybridProtocol:
         self.gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
         self._cubes: dict[float, CubeGrid] = {}
         #: |ρ(p) − ρ(q)| <= L |p − q| for the shell norm (1 for Euclidean; the largest axis scale for the ∞-norm)
-        self._rho_lipschitz = float(max(1.0, *(shell_norm(domain, np.eye(3)))))
+        # (g is not Lipschitz in the straight distance across a wall: no ball is pruned)
+        self._rho_lipschitz = float(max(1.0, *(shell_norm(domain, np.eye(3))))) if geodesic is None else math.inf
         self._blocks = None  # planning.ShellBlocks, built at the first NumPy plan
         self._boxes: dict[float, CubeBoxes] = {}
         #: the per-cube sums kernel on the coverage field (:meth:`use_field`); None: NumPy by block
@@ -229,7 +235,7 @@ class HybridProtocol:
         st.shell[:] = 0.0  # grounded: no subdomain
         team.outer_agent = -1
         b = shell_bounds(st.voltage, st.airborne, sc.battery.v_cutoff, sc.automaton.kappa, self.R_D,
-                         grounded="release")
+                         grounded="release", volume=self._volume)
         if b.i_cr is None:
             return
         air = st.airborne
@@ -256,7 +262,7 @@ class HybridProtocol:
         p = st.position[agents]
         mode = st.mode[agents]
         is_outer = agents == team.outer_agent
-        in_sub = is_outer | (shell_norm(self.domain, p) <= st.shell[agents, 1])  # the one-sided domain condition
+        in_sub = is_outer | (self._rho(p) <= st.shell[agents, 1])  # the one-sided domain condition
         dist = np.full(len(agents), np.inf)
         g = mode == int(Mode.GLOBAL)
         if g.any():
@@ -303,6 +309,8 @@ class HybridProtocol:
             target[sm] = st.subwaypoints[j, k]
             target_yaw[sm] = 0.0
             steer[sm] = False
+        if self.geodesic is not None and len(track):  # issue 23: along the shortest path, the route smoothed
+            target = self.geodesic.next_points(st.position[track], target, 0.0)
         return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
 
     def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q) -> None:
@@ -350,7 +358,7 @@ class HybridProtocol:
 
     def _shell_blocks(self) -> ShellBlocks:
         if self._blocks is None:
-            self._blocks = ShellBlocks(self.grid, self.domain)
+            self._blocks = ShellBlocks(self.grid, self.domain, geodesic=self.geodesic)
         return self._blocks
 
     def avoidance_balls(self, st: AgentState, i: int) -> "tuple[np.ndarray, np.ndarray]":
@@ -359,7 +367,7 @@ class HybridProtocol:
         others = st.airborne.nonzero()[0]
         others = others[others != i]
         rb = self.R[i] + self.body[i] + self.body[others]
-        rho_j = shell_norm(self.domain, st.position[others])
+        rho_j = self._rho(st.position[others])  # (geodesic: L = inf, every ball is kept)
         slack = self._rho_lipschitz * rb * (1 + 1e-9) + 1e-9
         inner, outer = st.shell[i]
         reach = (rho_j - slack <= outer) & (rho_j + slack > inner)
@@ -380,7 +388,10 @@ class HybridProtocol:
 
     def use_field(self, field) -> None:
         """Compute the per-cube sums with a kernel on ``field``'s blocks (:mod:`taichi_cov.kernels.planning`)
-        instead of NumPy; ``read_q`` must then read that field."""
+        instead of NumPy; ``read_q`` must then read that field. Not with a geodesic ρ (issue 23): the kernel
+        computes ρ from the position, so planning stays in NumPy by block on g's table."""
+        if self.geodesic is not None:
+            return
         from .kernels.planning import ShellCubeSums
 
         self._kernel = ShellCubeSums.of(field)
@@ -428,7 +439,7 @@ class HybridProtocol:
             W, allowed = cubes.sums_to_centroids(sums.coord_sums, sums.counts)
         else:  # W^j: centroid of D^j ∩ D, a candidate when it lies in D_i
             W = cubes.centroids
-            rho_c = shell_norm(self.domain, W)
+            rho_c = self._rho(W)
             allowed = (rho_c > inner) & (rho_c <= outer)
         if exclude_current and st.cube[i] >= 0:
             allowed[st.cube[i]] = False
@@ -449,7 +460,7 @@ class HybridProtocol:
         # eq. 51 weighs h'(C* − Q̂_i), zero outside the shell: the shell's voxels within R_i of p_*
         c, r = self.avoidance_balls(st, i)
         pts, qhat = arrival_points(self.grid, self.domain, st.target[i], spec.sensing_range, float(inner),
-                                   float(outer), c, r, sc.c_star, read_q)
+                                   float(outer), c, r, sc.c_star, read_q, geodesic=self.geodesic)
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
         st.target_yaw[i] = arrival_yaw(pts, qhat, sc.c_star, st.target[i], sensor, default=float(st.yaw[i]))
 

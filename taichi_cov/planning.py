@@ -11,6 +11,9 @@ meets the shell — with Q read through ``read_q(ijk)``; the Taichi kernel in
 reads only the shell voxels within R_i of p_* (:func:`arrival_points`).
 
 Nothing here is kept per domain voxel: a :class:`ShellBlocks` holds three numbers per block.
+With ``domain.distance = "geodesic"`` (issue 23) ρ is g of a :class:`geometry.geodesic.GeodesicField`
+(``geodesic``): block ranges from :meth:`~geometry.geodesic.GeodesicField.box_ranges`, a voxel's ρ read
+from its table of g; the Taichi kernel computes ρ from the position, so it is not used then.
 """
 from __future__ import annotations
 
@@ -45,10 +48,11 @@ class CubeSums:
 
 class ShellBlocks:
     """The grid's blocks of ``PLAN_BLOCK``³ voxels that hold a domain voxel, with the ρ range of their
-    voxel centres: a shell's voxels lie in the blocks whose range meets it. Built one slab at a time."""
+    voxel centres: a shell's voxels lie in the blocks whose range meets it. Built one slab at a time.
+    ``geodesic`` (issue 23): ρ is that field's g per voxel, not the shell norm."""
 
-    def __init__(self, grid: Grid, domain, block: int = PLAN_BLOCK) -> None:
-        self.grid, self.domain, self.block = grid, domain, int(block)
+    def __init__(self, grid: Grid, domain, block: int = PLAN_BLOCK, geodesic=None) -> None:
+        self.grid, self.domain, self.block, self.geodesic = grid, domain, int(block), geodesic
         B = self.block
         nb = tuple(-(-n // B) for n in grid.shape)
         coords = []
@@ -62,9 +66,12 @@ class ShellBlocks:
         self.coords = np.concatenate(coords).astype(np.int64) if coords else np.zeros((0, 3), np.int64)
         first = self.coords * B
         last = np.minimum(first + B, grid.shape) - 1
-        lo = grid.origin + (first + 0.5) * grid.spacing
-        hi = grid.origin + (last + 0.5) * grid.spacing
-        rmin, rmax = shell_norm_bounds(domain, lo, hi)
+        if geodesic is None:
+            lo = grid.origin + (first + 0.5) * grid.spacing
+            hi = grid.origin + (last + 0.5) * grid.spacing
+            rmin, rmax = shell_norm_bounds(domain, lo, hi)
+        else:
+            rmin, rmax = geodesic.box_ranges(first, last + 1)
         self.rho_min = rmin * (1 - _RHO_SLACK) - _RHO_SLACK
         self.rho_max = rmax * (1 + _RHO_SLACK) + _RHO_SLACK
 
@@ -83,13 +90,20 @@ class ShellBlocks:
             ijk = ijk[np.all(ijk < g.shape, axis=1)]
             ijk = ijk[g.mask[ijk[:, 0], ijk[:, 1], ijk[:, 2]]]
             c = g.origin + (ijk + 0.5) * g.spacing
-            rho = shell_norm(self.domain, c)
+            rho = voxel_rho(self.domain, self.geodesic, ijk, c)
             s = (rho > inner) & (rho <= outer)
             out_ijk.append(ijk[s].astype(np.int32))
             out_c.append(c[s])
         if not out_ijk:
             return np.zeros((0, 3), np.int32), np.zeros((0, 3))
         return np.concatenate(out_ijk), np.concatenate(out_c)
+
+
+def voxel_rho(domain, geodesic, ijk: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """ρ of domain voxels (indices (M, 3), centres (M, 3)): the shell norm of the centres, or the voxels' g."""
+    if geodesic is None:
+        return shell_norm(domain, centres)
+    return geodesic.g[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
 
 
 def in_balls(points: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -122,13 +136,13 @@ def cube_sums(blocks: ShellBlocks, cubes: CubeGrid, inner: float, outer: float, 
 
 
 def arrival_points(grid: Grid, domain, p_star, radius: float, inner: float, outer: float,
-                   ball_centres: np.ndarray, ball_radii: np.ndarray, c_star: float, read_q
+                   ball_centres: np.ndarray, ball_radii: np.ndarray, c_star: float, read_q, geodesic=None
                    ) -> "tuple[np.ndarray, np.ndarray]":
     """What eq. 51 reads: the shell's domain voxels within ``radius`` of ``p_star`` — their centres (M, 3)
     and Q̂_i there (Q raised to C* in the avoidance balls) — ordered by ρ, ties in C order."""
     ijk = grid.domain_ijk_in_ball(p_star, radius)
     cen = grid.origin + (ijk + 0.5) * grid.spacing
-    rho = shell_norm(domain, cen)
+    rho = voxel_rho(domain, geodesic, ijk, cen)
     s = (rho > inner) & (rho <= outer)
     order = np.flatnonzero(s)[np.argsort(rho[s], kind="stable")]
     ijk, cen = ijk[order], cen[order]
@@ -147,12 +161,15 @@ class CubeBoxes:
     rho_max: np.ndarray  #: (N_c,) widened upper bound
 
     @classmethod
-    def of(cls, cubes: CubeGrid, domain) -> "CubeBoxes":
+    def of(cls, cubes: CubeGrid, domain, geodesic=None) -> "CubeBoxes":
         g = cubes.grid
         lat = np.argwhere(cubes.lattice >= 0)  # C order = cube index order
         lo = np.stack([np.searchsorted(cubes.axis_cubes[d], lat[:, d], side="left") for d in range(3)], axis=1)
         hi = np.stack([np.searchsorted(cubes.axis_cubes[d], lat[:, d], side="right") for d in range(3)], axis=1)
-        rmin, rmax = shell_norm_bounds(domain, g.origin + (lo + 0.5) * g.spacing, g.origin + (hi - 0.5) * g.spacing)
+        if geodesic is None:
+            rmin, rmax = shell_norm_bounds(domain, g.origin + (lo + 0.5) * g.spacing, g.origin + (hi - 0.5) * g.spacing)
+        else:  # issue 23: the range of g over the cube's voxels
+            rmin, rmax = geodesic.box_ranges(lo, hi)
         ranges = np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1], lo[:, 2], hi[:, 2]], axis=1).astype(np.int32)
         return cls(ranges, rmin * (1 - _RHO_SLACK) - _RHO_SLACK, rmax * (1 + _RHO_SLACK) + _RHO_SLACK)
 

@@ -232,7 +232,7 @@ def test_the_estimate_counts_mesh_faces(tmp_path):
     import trimesh
 
     from taichi_cov.domain import (BASE_BYTES, BYTES_PER_BOX_VOXEL, BYTES_PER_DOMAIN_VOXEL, BYTES_PER_MESH_FACE,
-                                   RUN_BYTES, estimate_memory)
+                                   GEODESIC_BYTES_PER_BOX_VOXEL, RUN_BYTES, estimate_memory)
 
     mesh = tmp_path / "ball.stl"
     trimesh.creation.icosphere(subdivisions=3, radius=3.0).apply_translation([0, 0, 3.0]).export(mesh)
@@ -243,7 +243,8 @@ def test_the_estimate_counts_mesh_faces(tmp_path):
     assert est.faces == 1280
     inside = est.domain_voxels
     assert 0 < inside < est.voxels
-    assert est.bytes == pytest.approx(BASE_BYTES + RUN_BYTES + BYTES_PER_BOX_VOXEL * est.voxels
+    per_box = BYTES_PER_BOX_VOXEL + GEODESIC_BYTES_PER_BOX_VOXEL  # a mesh's distance is geodesic by default
+    assert est.bytes == pytest.approx(BASE_BYTES + RUN_BYTES + per_box * est.voxels
                                       + BYTES_PER_DOMAIN_VOXEL * inside + BYTES_PER_MESH_FACE * 1280)
 
 
