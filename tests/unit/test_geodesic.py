@@ -123,7 +123,7 @@ def box_unions(draw):
     return rows
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(box_unions())
 def test_every_return_flight_stays_inside_and_is_nearly_shortest(rows):
     """Every voxel's flight home stays in the domain, is within 5 % of the geodesic distance (a 4x finer
