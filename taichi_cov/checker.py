@@ -58,20 +58,37 @@ def _separated(rng: np.random.Generator, centre: np.ndarray, m: int, clearance: 
 
 
 def local_views(spec: AgentSpec, n: int = N_VIEWS, seed: int = 0) -> list[LocalView]:
-    """``n`` random valid local-law views of agent ``spec`` (1 to 5 agents, random integrals and voltages)."""
+    """``n`` random valid local-law views of agent ``spec``: random teams of 1 to 5 agents (random integrals
+    and voltages), several agents' views of each team, as one real step gives them (same ``time``,
+    ``positions`` and ``voltages`` objects); :func:`teams` groups them back."""
     rng = np.random.default_rng(seed)
-    out = []
-    for k in range(n):
+    out: list[LocalView] = []
+    k = 0
+    while len(out) < n:
         team = int(rng.integers(1, 6))
-        me = int(rng.integers(team))
-        pos = np.asarray(spec.position, float) + rng.uniform(-1, 1, 3)
-        others = _separated(rng, pos, team - 1, 2.2 * spec.body_radius, spec.sensing_range)
-        positions = np.insert(others, me, pos, axis=0)
-        out.append(LocalView(agent=me, time=float(k * rng.uniform(0.05, 5.0)), position=pos,
-                             yaw=float(rng.uniform(-math.pi, math.pi)), a=rng.normal(0, 2.0, 6),
-                             e_hat=float(-abs(rng.normal(0, 5))), e_hat_aug=float(-abs(rng.normal(0, 5))),
-                             positions=positions, voltages=rng.uniform(10.0, 12.6, team), spec=spec))
+        centre = np.asarray(spec.position, float) + rng.uniform(-1, 1, 3)
+        others = _separated(rng, centre, team - 1, 2.2 * spec.body_radius, spec.sensing_range)
+        positions = np.asarray(np.insert(others, int(rng.integers(team)), centre, axis=0))
+        voltages = rng.uniform(10.0, 12.6, team)
+        time = float(k * rng.uniform(0.05, 5.0))
+        k += 1
+        for me in rng.permutation(team)[:min(team, n - len(out))]:
+            out.append(LocalView(agent=int(me), time=time, position=positions[int(me)],
+                                 yaw=float(rng.uniform(-math.pi, math.pi)), a=rng.normal(0, 2.0, 6),
+                                 e_hat=float(-abs(rng.normal(0, 5))), e_hat_aug=float(-abs(rng.normal(0, 5))),
+                                 positions=positions, voltages=voltages, spec=spec))
     return out
+
+
+def teams(views: list) -> list[list[int]]:
+    """Indices of the views that one step could batch together: local views of one team at one time
+    (``LocalViews`` keeps one ``positions``/``voltages``/``time`` for the whole batch); tracker views all."""
+    if not views or not isinstance(views[0], LocalView):
+        return [list(range(len(views)))]
+    groups: dict[tuple, list[int]] = {}
+    for k, v in enumerate(views):
+        groups.setdefault((id(v.positions), id(v.voltages), v.time), []).append(k)
+    return list(groups.values())
 
 
 def tracker_views(spec: AgentSpec, n: int = N_VIEWS, seed: int = 0) -> list[TrackerView]:
@@ -209,7 +226,9 @@ def check_controller(name_or_class, settings: Mapping[str, Any] | None = None, r
 
 
 def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problems) -> None:
-    for group in (views[:1], views):  # one agent, then all of them at once
+    # one agent, then every batch a step could build (a team's agents at one time; for trackers, all views)
+    for index in [[0], *(g for g in teams(views) if len(g) > 1 or len(views) == 1)]:
+        group = [views[k] for k in index]
         where = f"command_batch of {len(group)}"
         before = [_arrays(v) for v in group]
         try:
@@ -220,12 +239,12 @@ def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problem
         except Exception as exc:  # noqa: BLE001
             problems.add(where, f"raised {type(exc).__name__}: {exc}")
             continue
-        for k, (v, b) in enumerate(zip(group, before)):
+        for k, v, b in zip(index, group, before):
             changed = _mutated(v, b)
             if changed:
                 problems.add(where, f"changed its views ({', '.join(changed)}); views are read-only", k)
         bad = []
-        for k, row in enumerate(out):
+        for k, row in zip(index, out):
             ref = commands[k]
             if ref is None:
                 continue
@@ -235,5 +254,6 @@ def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problem
                 if len(bad) == 1:
                     first = (row.tolist(), ref.tolist())
         if bad:
-            problems.add(where, f"disagrees with command beyond {BATCH_RTOL:g} relative on rows "
-                         f"{', '.join(map(str, bad))} (row {bad[0]}: {first[0]}, command: {first[1]})")
+            problems.add(where, f"disagrees with command beyond {BATCH_RTOL:g} relative on view"
+                         f"{'s' if len(bad) > 1 else ''} {', '.join(map(str, bad))} (view {bad[0]}: {first[0]}, "
+                         f"command: {first[1]})")

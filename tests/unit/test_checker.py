@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import taichi_cov
+from taichi_cov.control import LocalViews
 from taichi_cov.checker import PluginCheckError, check_controller, local_views, tracker_views
 from taichi_cov.cli import main
 from taichi_cov.errors import PluginError, SettingsError
@@ -98,6 +99,34 @@ class SeveralFaults(Good):
         raise RuntimeError("not written yet")
 
 
+class TeamArrays(Good):
+    """A correct batched law that reads the batch's team arrays, as a real step gives them."""
+
+    def command(self, view):
+        centroid = view.positions.mean(axis=0)
+        return np.r_[0.01 * (centroid - view.position) * view.voltages[view.agent] + 1e-3 * view.time, 0.0]
+
+    def command_batch(self, views):
+        b = LocalViews.of(views)
+        d = b.positions.mean(axis=0) - b.positions[b.agent]
+        return np.c_[0.01 * d * b.voltages[b.agent][:, None] + 1e-3 * b.time, np.zeros(len(b))]
+
+
+def test_a_batched_law_reading_the_team_arrays_passes():
+    check_controller(TeamArrays)  # a batch mixing random teams made this fail (rows 1-11 disagreed)
+
+
+def test_local_batches_hold_one_team_at_one_time():
+    from taichi_cov.checker import teams
+
+    views = local_views(AgentSpec(body_radius=0.3, sensing_range=2.0), 12, seed=1)
+    groups = teams(views)
+    assert sum(map(len, groups)) == 12 and any(len(g) > 1 for g in groups)
+    for g in groups:
+        assert len({views[k].agent for k in g}) == len(g)
+        assert all(views[k].positions is views[g[0]].positions and views[k].time == views[g[0]].time for k in g)
+
+
 def test_a_good_plug_in_passes_with_and_without_settings():
     assert check_controller(Good) is None
     assert check_controller(Good, settings={"gain": 0.5}) is None
@@ -117,7 +146,7 @@ def test_a_good_plug_in_passes_with_and_without_settings():
     (Raises, None, None, "command (views 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11): raised ZeroDivisionError: oops"),
     (Mutates, None, None, "command (views 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11): changed its view (a); views are "
                           "read-only"),
-    (BatchDisagrees, None, None, "command_batch of 1: disagrees with command beyond 1e-09 relative on rows 0 "),
+    (BatchDisagrees, None, None, "command_batch of 1: disagrees with command beyond 1e-09 relative on view 0 "),
     (BatchShape, None, None, "command_batch of 1: controller 'BatchShape' returned"),
 ])
 def test_each_fault_is_named(cls, settings, role, fault):
@@ -132,7 +161,8 @@ def test_every_problem_is_listed_in_one_message():
     msg = str(info.value)
     assert "returned [1.0, 2.0]" in msg and "returned [inf, 0, 0, 0]" in msg
     assert "command_batch of 1: raised RuntimeError: not written yet" in msg
-    assert "command_batch of 12: raised RuntimeError: not written yet" in msg
+    assert any(p.startswith("command_batch of ") and not p.startswith("command_batch of 1:")
+               and p.endswith("raised RuntimeError: not written yet") for p in info.value.problems), msg
     assert msg.startswith(f"controller 'SeveralFaults' failed {len(info.value.problems)} check(s):")
     assert len(info.value.problems) >= 3 and len(set(info.value.problems)) == len(info.value.problems)
 
