@@ -345,12 +345,21 @@ def _cmd_resume(args) -> int:
 
     d = Path(args.run_dir)
     ck = d / CHECKPOINT
-    if not ck.is_file() and (d / OLD_CHECKPOINT).is_file():
-        raise TaichiCovError(f"{d / OLD_CHECKPOINT}: a checkpoint in the old pickle format, which can run code "
-                             "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
-    if not (d / "scenario.toml").is_file() or not ck.is_file():
-        raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
-    with FolderLock(d):
+    if not d.is_dir():
+        raise TaichiCovError(f"{d}: no such results folder to resume")
+    with FolderLock(d):  # first: a folder a run is still starting in is "in use", not "empty"
+        done = _finished_summary(d) if (d / "scenario.toml").is_file() else None
+        if done is not None:
+            t_end = args.t_final if args.t_final is not None else load_scenario(d / "scenario.toml").t_final
+            if t_end <= float(done.get("sim_seconds", -1.0)) + 1e-9:
+                print(f"taichi-cov: {d}: the run is already finished at t = {done['sim_seconds']:g} s; nothing to "
+                      f"resume (give --t-final above {done['sim_seconds']:g} to continue it)", file=sys.stderr)
+                return 0
+        if not ck.is_file() and (d / OLD_CHECKPOINT).is_file():
+            raise TaichiCovError(f"{d / OLD_CHECKPOINT}: a checkpoint in the old pickle format, which can run code "
+                                 "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
+        if not (d / "scenario.toml").is_file() or not ck.is_file():
+            raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
         sc = load_scenario(d / "scenario.toml")
         if args.t_final is not None:
             sc = sc.with_overrides(t_final=args.t_final)
@@ -366,6 +375,17 @@ def _cmd_resume(args) -> int:
             raise TaichiCovError(f"--t-final = {sc.t_final:g}: must be >= the checkpoint's time t = {sim.time:g} s "
                                  f"({ck})")
         return _drive(sim, d, args)
+
+
+def _finished_summary(d: Path) -> dict | None:
+    """``summary.json`` of a complete run in ``d`` (not partial, no error), else None."""
+    import json
+
+    try:
+        s = json.loads((d / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return s if isinstance(s, dict) and s.get("complete") is True and "error" not in s else None
 
 
 def _cmd_compare(args) -> int:

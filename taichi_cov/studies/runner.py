@@ -29,6 +29,16 @@ BACKENDS = ("local", "ray")
 _SPAWN = multiprocessing.get_context("spawn")
 _PR_SET_PDEATHSIG = 1
 _KILL_GRACE_S = 1.0  #: after SIGTERM, seconds before a child that is still alive gets SIGKILL
+RETRIES = 2  #: a task whose process could not start a thread (a loaded machine) is run again this often
+_RETRY_WAIT_S = 1.0
+
+
+def out_of_resources(exc: BaseException | None) -> bool:
+    """Whether a task failed only because its process could not get a thread or memory (``can't start new
+    thread``, EAGAIN): the machine was loaded, not the task wrong, so it is worth running again."""
+    if isinstance(exc, (MemoryError, BlockingIOError)):
+        return True
+    return isinstance(exc, RuntimeError) and "can't start new thread" in str(exc)
 
 
 @dataclass(frozen=True)
@@ -93,15 +103,18 @@ def _stop(procs) -> None:
             p.join()
 
 
-def run_local(fn: Callable, tasks: Sequence[tuple], workers: int = 1) -> Iterator[Finished]:
+def run_local(fn: Callable, tasks: Sequence[tuple], workers: int = 1, retries: int = RETRIES) -> Iterator[Finished]:
     """``fn(*task)`` for every task, ``workers`` fresh spawned processes at a time, yielded as they finish.
 
-    Stopping the iteration early (an exception in the caller, Ctrl-C, ``close()``) kills the
-    running children before it returns.
+    A task that fails because its process ran out of threads or memory (:func:`out_of_resources`) is
+    run again, at most ``retries`` times, after a short wait. Stopping the iteration early (an exception
+    in the caller, Ctrl-C, ``close()``) kills the running children before it returns.
     """
     if workers < 1:
         raise ValueError(f"workers = {workers}: must be >= 1")
     queue = list(enumerate(tasks))[::-1]
+    args_of = dict(queue)
+    tries = {k: 0 for k in args_of}
     running: dict = {}  # recv connection -> (index, process)
     try:
         while queue or running:
@@ -125,6 +138,11 @@ def run_local(fn: Callable, tasks: Sequence[tuple], workers: int = 1) -> Iterato
                 finally:
                     conn.close()
                 p.join()
+                if status != "ok" and out_of_resources(value) and tries[k] < retries:
+                    tries[k] += 1
+                    time.sleep(_RETRY_WAIT_S)
+                    queue.append((k, args_of[k]))
+                    continue
                 yield Finished(k, value=value) if status == "ok" else Finished(k, error=value, traceback=tb)
     finally:
         _stop([p for _, p in running.values()])

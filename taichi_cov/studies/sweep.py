@@ -17,7 +17,7 @@ from ..arch import GPU_ARCHS
 from ..errors import ScenarioError, TaichiCovError
 from ..results import atomic_write_bytes, prepare_out_dir
 from ..scenario import Scenario, load_scenario, read_toml, to_toml
-from .runner import BACKENDS, require_ray, run_tasks
+from .runner import BACKENDS, out_of_resources, require_ray, run_tasks
 from .sweep_spec import EXECUTION_KEYS, SWEEP_KEYS, SweepRun, SweepSpec, _thaw, sweep_doc, sweep_runs, sweep_to_toml
 from .montecarlo import coverage_bands, format_statistics, seed_statistics
 from .tables import to_csv, to_json
@@ -98,6 +98,8 @@ def sweep_one(sc: Scenario, arch: str, threads: int | None) -> dict:
         return {"status": "ok", "result": res, "threads": threads, "pid": os.getpid(),
                 "taichi_threads": ti.lang.impl.current_cfg().cpu_max_num_threads}
     except Exception as exc:  # noqa: BLE001 - one failed run is a row of the table, not the end of the sweep
+        if out_of_resources(exc):  # a loaded machine, not a bad run: the runner runs it again
+            raise
         return _failure(exc, traceback.format_exc())
 
 

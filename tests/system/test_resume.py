@@ -81,3 +81,29 @@ def test_ctrl_c_writes_partial_results_and_a_checkpoint(tmp_path):
     r = _cli("resume", str(out), "--no-progress", "--no-plots")
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "summary.json").read_text())["complete"] is True
+
+
+def test_resume_into_a_folder_a_run_is_starting_in_says_it_is_in_use(tmp_path):
+    # the run holds the lock before it writes scenario.toml: resume must report the lock, not missing files
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from taichi_cov.results import FolderLock; "
+                               "FolderLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(60)",
+                               str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        r = _cli("resume", str(tmp_path), "--no-progress")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert r.returncode == 2 and "in use" in r.stderr and "no scenario.toml" not in r.stderr, r.stderr
+
+
+def test_resume_of_a_finished_run_does_nothing(tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text(SCENARIO.replace("t_final = 150.0", "t_final = 10.0"))
+    out = tmp_path / "run"
+    assert _cli("run", str(sc), "--out", str(out), "--no-progress", "--no-plots").returncode == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    r = _cli("resume", str(out), "--no-progress")
+    assert r.returncode == 0 and "already finished at t = 10 s" in r.stderr, r.stderr
+    assert "->" not in r.stderr  # no start line: nothing was run again
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before

@@ -41,6 +41,26 @@ def test_a_worker_that_dies_is_reported_with_its_exit_code():
     assert fin.index == 0 and "died (exit code 7)" in str(fin.error)
 
 
+def _no_thread_the_first_time(marker: str) -> str:
+    from pathlib import Path
+
+    if not Path(marker).exists():
+        Path(marker).write_text("tried")
+        raise RuntimeError("can't start new thread")  # what a sweep worker died of on a loaded machine
+    return "ran"
+
+
+def test_a_task_that_could_not_start_a_thread_is_run_again(tmp_path):
+    assert run_all(_no_thread_the_first_time, [(str(tmp_path / "m"),)], "local") == ["ran"]
+
+
+def test_a_task_s_own_runtime_error_is_not_retried(tmp_path):
+    with pytest.raises(KeyError):
+        run_all(_fail, [(1,)], "local")
+    (fin,) = list(run_local(_no_thread_the_first_time, [(str(tmp_path / "m"),)], retries=0))
+    assert "can't start new thread" in str(fin.error)
+
+
 def test_without_ray_the_ray_backend_says_how_to_install_it():
     from taichi_cov.errors import TaichiCovError
 
