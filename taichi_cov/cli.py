@@ -72,6 +72,13 @@ def _common(defaults: bool) -> argparse.ArgumentParser:
     return c
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``taichi-cov run: error: ... (taichi-cov run --help)``, exit 2."""
+
+    def error(self, message: str):  # noqa: ANN201 - argparse's signature
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see: {self.prog} --help)\n")
+
+
 class _SubParsers(argparse._SubParsersAction):
     """Every subcommand parser gets the common flags."""
 
@@ -81,48 +88,35 @@ class _SubParsers(argparse._SubParsersAction):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="taichi-cov", description=DESCRIPTION, parents=[_common(defaults=True)])
+    from . import __version__
+
+    p = _Parser(prog="taichi-cov", description=DESCRIPTION, parents=[_common(defaults=True)])
+    p.add_argument("--version", action="version", version=f"taichi-cov {__version__}")
     p.register("action", "parsers", _SubParsers)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="run a scenario and write a results folder")
     r.add_argument("scenario", help="built-in scenario name or path to a .toml file")
     r.add_argument("--out", default=None, help="results folder (default: runs/<scenario>)")
-    r.add_argument("--arch", default="cpu", choices=ARCHS)
-    r.add_argument("--t-final", type=_positive_float("--t-final"), default=None, help="simulated seconds")
-    r.add_argument("--seed", type=_seed, default=None)
-    r.add_argument("--threads", type=_threads, default=None, help="CPU threads for Taichi")
-    r.add_argument("--force", action="store_true",
-                   help="reuse a results folder: delete the files an earlier run wrote there (its manifest), "
-                        "never other files")
-    r.add_argument("--max-memory", type=_memory, default=None,
-                   help="refuse a run whose estimated peak memory exceeds this (e.g. 2GiB; default and upper "
-                        "bound: the machine's available memory)")
-    r.add_argument("--no-plots", action="store_true",
-                   help="skip the figures and the exports (trajectories.mat, covered_*.ply)")
-    r.add_argument("--no-progress", action="store_true")
-    r.add_argument("--allow-unsafe", action="store_true",
-                   help="run even if the team exceeds Theorem 4's bound (the summary says so)")
-    r.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"), default=60.0,
-                   help="simulated seconds between checkpoints (default 60)")
+    _run_options(r, resume=False)
 
     rs = sub.add_parser("resume", help="continue a run from its last checkpoint")
-    rs.add_argument("run_dir")
-    rs.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
-    rs.add_argument("--arch", default="cpu", choices=ARCHS)
-    rs.add_argument("--threads", type=_threads, default=None)
-    rs.add_argument("--max-memory", type=_memory, default=None)
-    rs.add_argument("--no-plots", action="store_true")
-    rs.add_argument("--no-progress", action="store_true")
-    rs.add_argument("--allow-unsafe", action="store_true")
-    rs.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"), default=60.0)
+    rs.add_argument("run_dir", help="the results folder of the run (holds scenario.toml and checkpoint.npz)")
+    _run_options(rs, resume=True)
 
     cp = sub.add_parser("compare", help="run one scenario with each controller and tabulate the results")
-    cp.add_argument("scenario")
-    cp.add_argument("--controllers", required=True, help="comma-separated controller names, e.g. lyapunov_barrier,mpc")
-    cp.add_argument("--out", required=True)
-    cp.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
-    cp.add_argument("--force", action="store_true")
+    cp.add_argument("scenario", help="built-in scenario name or path to a .toml file")
+    cp.add_argument("--controllers", required=True,
+                    help="comma-separated controller names, each replacing the scenario's law of its role, "
+                         "e.g. lyapunov_barrier,mpc (see: taichi-cov controllers)")
+    cp.add_argument("--out", required=True, help="folder for compare.csv, compare.md, compare.png and one "
+                    "results folder per controller")
+    cp.add_argument("--t-final", type=_positive_float("--t-final"), default=None,
+                    help="simulated seconds of every run (default: the scenario's t_final)")
+    cp.add_argument("--seed", type=_seed, default=None, help="seed of every run (default: the scenario's)")
+    cp.add_argument("--arch", default="cpu", choices=ARCHS, help="Taichi backend of every run (default cpu)")
+    cp.add_argument("--no-progress", action="store_true", help="no progress bars")
+    cp.add_argument("--force", action="store_true", help="reuse a non-empty --out folder")
 
     sw = sub.add_parser("sweep", help="parameter sweep: every combination of a sweep file's parameter values "
                         "times its seeds, in local processes or as Ray tasks, gathered into one table")
@@ -133,16 +127,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Ray cluster address for ray.init(address=...); default: start a local Ray")
     sw.add_argument("--out", default=None, help="sweep folder (default runs/<sweep file name>); "
                     "re-running into it skips the runs already done")
+    sw.add_argument("--seed", type=_seed, default=None, help="run this one seed instead of the file's seeds")
+    sw.add_argument("--arch", default=None, choices=ARCHS, help="Taichi backend instead of the file's arch")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     sw.add_argument("--force", action="store_true", help="start over: run every point again, overwrite the tables")
 
     sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
     sc_.add_argument("study", help="study TOML (base, steps, radius, spacing, agents, arch, executor)")
-    sc_.add_argument("--out", required=True)
-    sc_.add_argument("--force", action="store_true")
+    sc_.add_argument("--out", required=True, help="folder for scale.csv, scale.json and scale_<axis>.png")
+    sc_.add_argument("--seed", type=_seed, default=None, help="seed of every point (default: the base scenario's)")
+    sc_.add_argument("--arch", default=None, choices=ARCHS, help="time only this backend instead of the study's arch list")
+    sc_.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sc_.add_argument("--force", action="store_true", help="reuse a non-empty --out folder")
 
     pn = sub.add_parser("plan", help="print a scenario's deployment schedule (Remark 3, Theorem 3)")
-    pn.add_argument("scenario")
-    pn.add_argument("--t-final", type=_positive_float("--t-final"), default=None)
+    pn.add_argument("scenario", help="built-in scenario name or path to a .toml file")
+    pn.add_argument("--t-final", type=_positive_float("--t-final"), default=None,
+                    help="list the sorties up to this time [s] (default: the scenario's t_final)")
 
     bd = sub.add_parser("bound", help="largest team the station can serve (Theorem 4, eq. 40); with --persistent, "
                         "the smallest team that can hold a level against information decay")
@@ -169,27 +170,58 @@ def build_parser() -> argparse.ArgumentParser:
                     help="take the plug-in's settings from this scenario's [settings.NAME] table")
 
     pl = sub.add_parser("plot", help="(re)draw the figures of a results folder")
-    pl.add_argument("run_dir")
+    pl.add_argument("run_dir", help="a results folder (holds summary.json)")
     pl.add_argument("--export", action="store_true",
                     help="also (re)write trajectories.mat, covered_points.ply and covered_voxels.ply")
 
     rp = sub.add_parser("report", help="write RUN_DIR/report.html: scenario, summary, deployments, figures")
-    rp.add_argument("run_dir")
+    rp.add_argument("run_dir", help="a results folder (holds summary.json and timeseries.csv)")
     rp.add_argument("--force", action="store_true", help="overwrite an existing report.html")
 
-    an = sub.add_parser("animate", help="GIF of the agents over time (top and side view), or of Q on y = 0")
-    an.add_argument("run_dir")
+    an = sub.add_parser("animate", help="GIF of the agents over time (top and side view), or of Q on the "
+                        "cross-section plane (the voxel layer containing y = 0, e.g. y = 0.5 m on a 1 m grid)")
+    an.add_argument("run_dir", help="a results folder (holds summary.json and timeseries.csv)")
     an.add_argument("--cross-section", action="store_true",
-                    help="animate Q on the plane y = 0 from slices.npz instead (default out: cross_section.gif)")
+                    help="animate Q on the cross-section plane from slices.npz instead (its voxel centres' y, as "
+                         "in cross_section.png; default out: cross_section.gif)")
     an.add_argument("--out", default=None, help="GIF file (default: RUN_DIR/agents.gif)")
     an.add_argument("--frames", type=int, default=150, help="at most this many frames (default 150)")
     an.add_argument("--force", action="store_true", help="overwrite an existing GIF")
 
-    ex = sub.add_parser("export-domain", help="write a scenario's domain as a mesh file (STL/OBJ/PLY)")
-    ex.add_argument("scenario")
-    ex.add_argument("path")
-    ex.add_argument("--force", action="store_true")
+    ex = sub.add_parser("export-domain", help="write a scenario's domain as a mesh file ("
+                        + "/".join(f[1:].upper() for f in MESH_FORMATS) + ")")
+    ex.add_argument("scenario", help="built-in scenario name or path to a .toml file")
+    ex.add_argument("path", help="the mesh file; its suffix picks the format: " + ", ".join(MESH_FORMATS))
+    ex.add_argument("--force", action="store_true", help="overwrite an existing file")
     return p
+
+
+def _run_options(r: argparse.ArgumentParser, resume: bool) -> None:
+    """The options ``run`` and ``resume`` share (``resume`` takes the seed from the run's scenario.toml)."""
+    r.add_argument("--arch", default="cpu", choices=ARCHS,
+                   help="Taichi backend (default cpu; cuda/vulkan fall back to the CPU with a notice; auto: the "
+                        "first available of cuda, vulkan, cpu)")
+    r.add_argument("--t-final", type=_positive_float("--t-final"), default=None,
+                   help="simulated seconds to run to" + (" (default and lower bound: the checkpoint's scenario "
+                                                         "t_final / time)" if resume else " (default: the scenario's)"))
+    if not resume:
+        r.add_argument("--seed", type=_seed, default=None,
+                       help="the scenario's seed (feeds the disturbance models; default: the scenario's)")
+    r.add_argument("--threads", type=_threads, default=None, help="CPU threads for Taichi (default: all cores)")
+    if not resume:
+        r.add_argument("--force", action="store_true",
+                       help="reuse a results folder: delete the files an earlier run wrote there (its manifest), "
+                            "never other files")
+    r.add_argument("--max-memory", type=_memory, default=None,
+                   help="refuse a run whose estimated peak memory exceeds this (e.g. 2GiB; default and upper "
+                        "bound: the machine's available memory)")
+    r.add_argument("--no-plots", action="store_true",
+                   help="skip the figures and the exports (trajectories.mat, covered_*.ply)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--allow-unsafe", action="store_true",
+                   help="run even if the team exceeds Theorem 4's bound (the summary says so)")
+    r.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"), default=60.0,
+                   help="simulated seconds between checkpoints (default 60)")
 
 
 def _cmd_run(args) -> int:
@@ -235,16 +267,9 @@ def _drive(sim, out: Path, args) -> int:
     progress = None
     bar = None
     if not args.no_progress:
-        from tqdm import tqdm
+        from .progress import sim_bar
 
-        bar = tqdm(total=round(sc.t_final, 3), initial=round(sim.time, 3), unit="sim s", file=sys.stderr,
-                   dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]")
-
-        def progress(s) -> None:
-            bar.n = round(s.time, 3)
-            sps = s.steps / s.wall_seconds if s.wall_seconds > 0 else 0.0
-            bar.set_postfix_str(f"covered {s.covered_fraction:.1%}, E red. {s.error_reduction:.1%}, "
-                                f"{sps:.0f} steps/s", refresh=True)
+        bar, progress = sim_bar(sc.t_final, sim.time)
 
     def on_interrupt() -> None:  # in the signal handler: os.write, as print may be inside a write to stderr
         try:
@@ -254,6 +279,10 @@ def _drive(sim, out: Path, args) -> int:
 
     interrupted = False
     failure = None
+    import time as _time
+
+    parts = {"stepping_seconds": -sim.wall_seconds, "checkpoint_seconds": -sim.checkpoint_seconds,
+             "results_seconds": 0.0, "figures_seconds": 0.0, "exports_seconds": 0.0}
     try:
         try:
             result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
@@ -268,15 +297,24 @@ def _drive(sim, out: Path, args) -> int:
         finally:
             if bar is not None:
                 bar.close()
+        parts["stepping_seconds"] += sim.wall_seconds
+        parts["checkpoint_seconds"] += sim.checkpoint_seconds
+        t0 = _time.perf_counter()
         result.save(out, force=True)
+        parts["results_seconds"] = _time.perf_counter() - t0
         if not args.no_plots and not interrupted and failure is None:
             from .export import MAT_NAME, POINTS_NAME, VOXELS_NAME, export_all
             from .plots import plot_run
             from .results import record_files
 
+            t0 = _time.perf_counter()
             plot_run(out)
+            parts["figures_seconds"] = _time.perf_counter() - t0
+            t0 = _time.perf_counter()
             record_files(out, [out / MAT_NAME, out / POINTS_NAME, out / VOXELS_NAME])
             export_all(out)
+            parts["exports_seconds"] = _time.perf_counter() - t0
+        _record_command_wall(result.summary, parts, getattr(args, "started", None), out)
     except OSError as exc:
         kept = (f"the last checkpoint {out / CHECKPOINT} is kept; free space or fix the folder, then "
                 f"`taichi-cov resume {out}`") if (out / CHECKPOINT).is_file() else "no checkpoint was written yet"
@@ -298,6 +336,25 @@ def _drive(sim, out: Path, args) -> int:
     return 0
 
 
+def _record_command_wall(s: dict, parts: dict, started: float | None, out: Path) -> None:
+    """Add this command's wall time and its parts to ``summary["wall_breakdown"]`` and rewrite summary.json.
+
+    ``command_seconds`` runs from the command's start (imports, Taichi's start-up and compilation are
+    ``setup_seconds``, the rest); stepping, checkpoints, results files, figures and exports are timed apart.
+    """
+    import json
+    import time as _time
+
+    from .results import atomic_write_bytes
+
+    total = _time.perf_counter() - started if started is not None else sum(parts.values())
+    wb = s.setdefault("wall_breakdown", {})
+    wb.update({k: float(v) for k, v in parts.items()})
+    wb["command_seconds"] = float(total)
+    wb["setup_seconds"] = float(max(0.0, total - sum(parts.values())))
+    atomic_write_bytes(out / "summary.json", (json.dumps(s, indent=2) + "\n").encode())
+
+
 def _count(n: int, noun: str) -> str:
     """'1 agent', '3 agents'."""
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
@@ -315,9 +372,18 @@ def run_summary_text(s: dict, out: Path, plots: bool = True) -> str:
     mpd = s.get("min_pair_distance")
     dist = ("never two agents airborne at once" if mpd is None
             else f"{mpd:.3f} m (safe distance {s['safe_distance']:g} m)")
+    wb = s.get("wall_breakdown") or {}
+    if "command_seconds" in wb:
+        names = (("stepping", "stepping_seconds"), ("checkpoints", "checkpoint_seconds"),
+                 ("results", "results_seconds"), ("figures", "figures_seconds"), ("exports", "exports_seconds"),
+                 ("set-up", "setup_seconds"))
+        wall = (f"{wb['command_seconds']:.1f} s of wall time (" +
+                ", ".join(f"{label} {wb[k]:.1f} s" for label, k in names if k in wb) + ")")
+    else:
+        wall = f"{s.get('wall_seconds', 0):.1f} s of wall time"
     lines = [
-        f"{s.get('scenario', '')}: {s.get('sim_seconds', 0):.0f} s simulated in {s.get('wall_seconds', 0):.1f} s "
-        f"of wall time, {_count(int(s.get('n_agents', 0)), 'agent')}",
+        f"{s.get('scenario', '')}: {s.get('sim_seconds', 0):.0f} s simulated in {wall}, "
+        f"{_count(int(s.get('n_agents', 0)), 'agent')}",
         f"  error reduction   {pct(s.get('error_reduction'))}  ({when('error_reduction', '0.5')}, "
         f"{when('error_reduction', '0.9')})",
         f"  covered (Q >= C*) {pct(s.get('covered_fraction'))}  ({when('covered_fraction', '0.5')}, "
@@ -397,8 +463,11 @@ def _cmd_compare(args) -> int:
     from .results import FolderLock, check_out_dir
 
     check_out_dir(args.out)
+    from .progress import say
+
     with FolderLock(args.out):
-        compare_controllers(args.scenario, names, args.out, t_final=args.t_final, force=args.force)
+        compare_controllers(args.scenario, names, args.out, t_final=args.t_final, force=args.force, seed=args.seed,
+                            arch=args.arch, progress=not args.no_progress, log=say)
     print(Path(args.out, "compare.md").read_text(), end="")
     return 0
 
@@ -407,19 +476,47 @@ def _cmd_sweep(args) -> int:
     from .results import FolderLock, check_out_dir, default_out_dir
     from .studies import SweepInterrupted, format_sweep_table, load_sweep, run_sweep
 
+    from dataclasses import replace
+
+    from .progress import say, task_bar
+
     spec = load_sweep(args.sweep)
+    if args.seed is not None or args.arch is not None:
+        spec = replace(spec, seeds=spec.seeds if args.seed is None else (args.seed,),
+                       arch=spec.arch if args.arch is None else args.arch)
     out = Path(args.out) if args.out else default_out_dir(Path(args.sweep).stem)
     check_out_dir(out)
+    bar = {"bar": None, "done": None}
+
+    def log(msg: str) -> None:
+        if bar["bar"] is not None and hasattr(bar["bar"], "write"):
+            bar["bar"].write(f"taichi-cov: {msg}", file=sys.stderr)
+        else:
+            say(msg)
+
+    def on_start(n_todo: int, n_runs: int) -> None:
+        seeds = ", ".join(map(str, spec.seeds))
+        say(f"sweep {Path(args.sweep).name}: {n_runs} runs ({n_runs // max(1, len(spec.seeds))} parameter points x "
+            f"seeds {seeds}) of {spec.scenario}, arch = {spec.arch}, "
+            + (f"{spec.workers} at a time" if args.backend == "local" else "as Ray tasks")
+            + f"; {n_todo} to run, into {out}")
+        bar["bar"], bar["done"] = task_bar(n_todo, "run", enabled=not args.no_progress and n_todo > 0)
+
     with FolderLock(out):
         try:
             rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
-                             log=lambda msg: print(f"taichi-cov: {msg}", file=sys.stderr))
+                             log=log, on_start=on_start, on_done=lambda line: bar["done"](line))
         except SweepInterrupted as stop:
+            if bar["bar"] is not None:
+                bar["bar"].close()
             print(format_sweep_table(stop.rows), flush=True)
             done = sum(r["status"] in ("ok", "skipped", "failed") for r in stop.rows)
             print(f"taichi-cov: interrupted: {done} of {len(stop.rows)} runs finished, the rest not run; table in "
                   f"{out / 'sweep.csv'}; run the same command again to do the rest", file=sys.stderr)
             return 130
+        finally:
+            if bar["bar"] is not None:
+                bar["bar"].close()
     print(format_sweep_table(rows))
     count = {s: sum(r["status"] == s for r in rows) for s in ("ok", "skipped", "failed")}
     print(f"{len(rows)} runs: {count['ok']} ok, {count['skipped']} skipped (results already in {out}), "
@@ -432,10 +529,26 @@ def _cmd_scale(args) -> int:
 
     from .results import FolderLock, check_out_dir
 
+    from dataclasses import replace
+
+    from .progress import say, task_bar
+
     study = load_study(args.study)
+    if args.arch is not None:
+        study = replace(study, arch=(args.arch,))
     check_out_dir(args.out)
     with FolderLock(args.out):
-        res = run_study(study, args.out, force=args.force)
+        n = len(study.points)
+        say(f"scale {Path(args.study).name}: {n} points of {study.base} ({study.steps} timed steps each, "
+            + ("serially, one fresh process each" if study.executor == "process" else "as Ray tasks")
+            + f"), arch {', '.join(study.arch)}" + (f", seed {args.seed}" if args.seed is not None else "")
+            + f", into {args.out}")
+        bar, done = task_bar(n, "point", enabled=not args.no_progress)
+        try:
+            res = run_study(study, args.out, force=args.force, seed=args.seed,
+                            on_done=lambda k, r: done(f"N = {r['agents']}, {r['step_ms']:.2f} ms/step"))
+        finally:
+            bar.close()
     for r in res["points"]:
         print(f"R = {r['radius']:g} m, h = {r['spacing']:g} m, N = {r['agents']}, {r['arch_used']}: "
               f"{r['domain_voxels']} voxels, {r['step_ms']:.3f} ms/step, {r['bytes_per_voxel']:.2f} B/voxel, "
@@ -641,7 +754,11 @@ COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compar
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command; errors are one line on stderr and exit status 2 (``--debug``: with a traceback)."""
+    import time as _time
+
+    started = _time.perf_counter()
     args = build_parser().parse_args(argv)
+    args.started = started
     verbose = args.verbose or args.debug
     log = logging.getLogger("taichi_cov")
     if verbose:
@@ -655,10 +772,15 @@ def main(argv: list[str] | None = None) -> int:
         if not verbose:
             warnings.simplefilter("ignore")
         try:
-            return COMMANDS[args.command](args)
+            rc = COMMANDS[args.command](args)
+            sys.stdout.flush()  # here, so that a closed pipe is the BrokenPipeError below, not a message at exit
+            return rc
         except KeyboardInterrupt:
             print("taichi-cov: interrupted", file=sys.stderr)
             return 130
+        except BrokenPipeError:  # `taichi-cov plan | head`: the reader left; no message, no traceback at exit
+            _quiet_stdout()
+            return 141
         except (TaichiCovError, OSError, ValueError) as exc:
             if args.debug:
                 traceback.print_exc()
@@ -670,6 +792,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"taichi-cov: internal error: {type(exc).__name__}: {_one_line(exc)} "
                   "(run with --debug for the traceback)", file=sys.stderr)
             return 2
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null so that Python's flush at exit does not fail on the closed pipe again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # no real stdout (captured): nothing to quiet
+        pass
 
 
 def _one_line(exc: BaseException) -> str:

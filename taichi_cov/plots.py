@@ -127,7 +127,7 @@ def _fmt_m(v: float) -> str:
 
 
 def _agent_label(i: int) -> str:
-    return f"agent {i + 1}"
+    return f"agent {i}"  # agents count from 0 everywhere (summary.json, plan, timeseries.csv)
 
 
 def _agent_colours(n: int):
@@ -234,7 +234,7 @@ def plot_distances(data: RunData) -> Path:
         if many:
             ax.plot(data.t, d[:, k], lw=0.6, alpha=0.5, color=cmap(k / max(1, len(pairs) - 1)))
         elif not np.all(np.isnan(d[:, k])):  # a pair never airborne together has no line and no legend entry
-            ax.plot(data.t, d[:, k], lw=1.1, label=f"d_{i + 1}{j + 1} (agents {i + 1}–{j + 1})")
+            ax.plot(data.t, d[:, k], lw=1.1, label=f"d_{i},{j} (agents {i}–{j})")
     with np.errstate(all="ignore"):
         dmin = np.where(np.all(np.isnan(d), axis=1), np.nan, np.nanmin(np.where(np.isnan(d), np.inf, d), axis=1))
     if many:
@@ -247,7 +247,7 @@ def plot_distances(data: RunData) -> Path:
     true_min = data.summary.get("min_pair_distance")
     head = (f"minimum {true_min:.3f} m over every step (summary.json); " if true_min is not None else "")
     ax.set_title(f"{data.name}: pairwise distances of airborne agents, sampled every {dt_log:g} s\n{head}"
-                 f"sampled minimum {np.nanmin(d):.3f} m (agents {pairs[k_min][0] + 1}–{pairs[k_min][1] + 1} "
+                 f"sampled minimum {np.nanmin(d):.3f} m (agents {pairs[k_min][0]}–{pairs[k_min][1]} "
                  f"at {t_min:.0f} s)", fontsize=10)
     ax.set_ylim(bottom=0)
     ax.legend(loc="upper right", fontsize=8, ncol=2 if len(pairs) > 4 else 1, framealpha=0.85)
@@ -413,7 +413,7 @@ def plot_sensing(data: RunData, times: np.ndarray | None = None) -> Path:
                 and abs(data.pos[k, i, 1] - yj) <= float(data.agents[i]["sensing_range"])]
         for i in near:
             ax.plot(data.pos[k, i, 0], data.pos[k, i, 2], "o", ms=3, color="cyan")
-            ax.annotate(str(i + 1), (data.pos[k, i, 0], data.pos[k, i, 2]), color="cyan", fontsize=7,
+            ax.annotate(str(i), (data.pos[k, i, 0], data.pos[k, i, 2]), color="cyan", fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
         n_air = int(data.airborne[k].sum())
         ax.set_title(f"t = {data.t[k]:.0f} s: {n_air} airborne, {len(near)} within R_i of the plane", fontsize=9)

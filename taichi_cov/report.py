@@ -110,7 +110,7 @@ def deployment_rows(s: dict) -> list[list[str]]:
             where = ""
         else:
             where = "at O" if landed else '<span class="bad">stranded</span>'
-        rows.append([str(d["agent"] + 1), _num(d.get("sortie", 0) + 1, "{:d}"), _num(d.get("battery", 0) + 1, "{:d}"),
+        rows.append([str(d["agent"]), _num(d.get("sortie", 0) + 1, "{:d}"), _num(d.get("battery", 0), "{:d}"),
                      _num(d.get("nominal_takeoff"), "{:.0f}"), _num(d.get("takeoff"), "{:.1f}"),
                      _num(d.get("landing"), "{:.1f}"), where, _num(d.get("lifespan"), "{:.0f}"),
                      _num(d.get("nominal_cutoff"), "{:.0f}")])
@@ -152,7 +152,7 @@ def build_report(run_dir: str | Path) -> str:
         events.sort(key=lambda ev: ev[0].get("time", 0.0))
         parts += ["<h2>Landings and strandings</h2>",
                   _table(["time [s]", "agent", "event", "distance from O [m]", "voltage [V]"],
-                         [[_num(e.get("time"), "{:.1f}"), str(e.get("agent", 0) + 1),
+                         [[_num(e.get("time"), "{:.1f}"), str(e.get("agent", 0)),
                            kind if kind == "landing" else f'<span class="bad">{kind}</span>',
                            _num(e.get("distance_from_O"), "{:.3f}"), _num(e.get("voltage"), "{:.2f}")]
                           for e, kind in events])]
@@ -160,7 +160,7 @@ def build_report(run_dir: str | Path) -> str:
     if mt:
         modes = list(mt[0].keys())
         parts += ["<h2>Time per automaton mode [s]</h2>",
-                  _table(["agent"] + modes, [[str(i + 1)] + [_num(m.get(k), "{:.0f}") for k in modes]
+                  _table(["agent"] + modes, [[str(i)] + [_num(m.get(k), "{:.0f}") for k in modes]
                                              for i, m in enumerate(mt)])]
     parts.append("<h2>Figures</h2>")
     for name, caption in FIGURES:

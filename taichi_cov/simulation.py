@@ -164,6 +164,7 @@ class Simulation:
         self._next_log = 0.0
         self.wall_seconds = 0.0
         self.kernel_seconds = 0.0  # wall time inside footprint_step (the Taichi launch and its I/O)
+        self.checkpoint_seconds = 0.0  # wall time writing checkpoints in this process (not in the state)
         self._log()
         if sc.snapshot_every:
             self._snapshot()
@@ -308,8 +309,10 @@ class Simulation:
         """:meth:`checkpoint`, returning the state it wrote (``run`` keeps it as its last consistent state)."""
         from .checkpoint import scenario_digest, write_checkpoint
 
+        t0 = _time.perf_counter()
         st = self.state_dict()
         write_checkpoint(path, st, scenario_digest(self.scenario))
+        self.checkpoint_seconds += _time.perf_counter() - t0
         return st
 
     @contextlib.contextmanager

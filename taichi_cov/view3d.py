@@ -116,15 +116,15 @@ def view_figure(run_dir: str | Path):
         row = max(0, int(np.searchsorted(data.t, t_now + 1e-9, side="right")) - 1)
         for i in range(data.n):
             p = pos[upto, i]
-            out.append(go.Scatter3d(x=_r(p[:, 0]), y=_r(p[:, 1]), z=_r(p[:, 2]), mode="lines", name=f"agent {i + 1}",
+            out.append(go.Scatter3d(x=_r(p[:, 0]), y=_r(p[:, 1]), z=_r(p[:, 2]), mode="lines", name=f"agent {i}",
                                     legendgroup=f"agent{i}", showlegend=False,
                                     line=dict(color=np.clip(data.mode[upto, i], 0, 5).tolist(), colorscale=_mode_colourscale(),
                                               cmin=-0.5, cmax=len(MODE_NAMES) - 0.5, width=4),
-                                    hovertemplate=f"agent {i + 1}<extra></extra>"))
+                                    hovertemplate=f"agent {i}<extra></extra>"))
         cur = data.pos[row]
         air = data.airborne[row]
         out.append(go.Scatter3d(x=_r(cur[air, 0]), y=_r(cur[air, 1]), z=_r(cur[air, 2]), mode="markers+text", name="agents (airborne)",
-                                text=[str(i + 1) for i in np.flatnonzero(air)], textposition="top center",
+                                text=[str(i) for i in np.flatnonzero(air)], textposition="top center",
                                 marker=dict(size=5, color="black"), hovertemplate="agent %{text}<extra></extra>"))
         if slices is not None and k_slice is not None:
             _, Qs, smask, y0 = slices

@@ -32,15 +32,40 @@ def controller_variant(base: Scenario, name: str) -> Scenario:
     raise AssertionError("unreachable")
 
 
-def compare_one(scenario_path: str, name: str, t_final: float | None, out_dir: str) -> dict:
-    """Run ``scenario_path`` with controller ``name`` in this process, save it to ``out_dir/name``; its table row."""
+def _variant(base: Scenario, name: str, t_final: float | None, seed: int | None) -> Scenario:
+    sc = controller_variant(base, name)
+    changes = {k: v for k, v in (("t_final", t_final), ("seed", seed)) if v is not None}
+    return sc.with_overrides(**changes) if changes else sc
+
+
+def same_setups(base: Scenario, names: list[str]) -> list[tuple[str, str]]:
+    """Pairs of ``names`` whose runs would be the same set-up (e.g. the scenario's own local law and its own
+    tracker: each replaces its role's law by the one already there)."""
+    from ..scenario import to_toml
+
+    key = {n: to_toml(replace(controller_variant(base, n), name=base.name)) for n in names}
+    return [(a, b) for k, a in enumerate(names) for b in names[k + 1:] if key[a] == key[b]]
+
+
+def compare_one(scenario_path: str, name: str, t_final: float | None, out_dir: str, seed: int | None = None,
+                arch: str = "cpu", progress: bool = False) -> dict:
+    """Run ``scenario_path`` with controller ``name`` in this process, save it to ``out_dir/name``; its table row.
+
+    ``progress``: a bar of this run's simulated time on stderr (the command's runs come one at a time)."""
     from ..simulation import Simulation
 
-    sc = controller_variant(load_scenario(scenario_path), name)
-    if t_final is not None:
-        sc = sc.with_overrides(t_final=t_final)
-    sim = Simulation(sc)
-    res = sim.run(sc.t_final)
+    sc = _variant(load_scenario(scenario_path), name, t_final, seed)
+    sim = Simulation(sc, arch=arch)
+    bar, callback = (None, None)
+    if progress:
+        from ..progress import sim_bar
+
+        bar, callback = sim_bar(sc.t_final, sim.time, desc=name)
+    try:
+        res = sim.run(sc.t_final, progress=callback)
+    finally:
+        if bar is not None:
+            bar.close()
     res.save(Path(out_dir) / name, force=True)
     s = res.summary
     role = "local" if sc.local_controller == name else "tracker"
@@ -88,22 +113,50 @@ def format_compare_table(rows: list[dict]) -> str:
 
 
 def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_final: float | None = None,
-                        force: bool = False) -> list[dict]:
-    """Run the same scenario (same seed) once per controller; write compare.csv, compare.md, compare.png."""
+                        force: bool = False, seed: int | None = None, arch: str = "cpu", progress: bool = False,
+                        log=None) -> list[dict]:
+    """Run the same scenario (same seed) once per controller; write compare.csv, compare.md, compare.png.
+
+    Refused before any work: an unknown name, a name given twice, and two names that give the same set-up
+    (``same_setups``: a comparison of a run with itself)."""
+    from ..errors import TaichiCovError
     from ..results import prepare_out_dir
 
     base = load_scenario(scenario)
     for name in names:  # fail before any work on an unknown name
         controller_variant(base, name)
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise TaichiCovError(f"--controllers: {', '.join(twice)} given twice")
+    same = same_setups(base, names)
+    if same:
+        a, b = same[0]
+        raise TaichiCovError(f"--controllers: {a!r} and {b!r} give the same set-up on {base.name} (each is already "
+                             f"the scenario's law of its role), so the comparison would run it twice; compare laws "
+                             f"of one role, e.g. --controllers {_role_peers(base, a, b)}")
     out = prepare_out_dir(out_dir, force)
-    rows = run_all(compare_one, [(str(scenario), name, t_final, str(out)) for name in names], "local", workers=1)
+    first = _variant(base, names[0], t_final, seed)
+    if log is not None:
+        log(f"compare {base.name}: {len(names)} controllers ({', '.join(names)}), seed {first.seed}, arch = {arch}, "
+            f"t = 0 -> {first.t_final:g} s each, one fresh process after another")
+    rows = run_all(compare_one, [(str(scenario), name, t_final, str(out), seed, arch, progress) for name in names],
+                   "local", workers=1)
     cols = columns(rows)  # the "_t", "_er" series are for the plot only
     write_table(out / "compare.csv", rows, cols=cols)
     from ..results import atomic_write_bytes
 
     atomic_write_bytes(out / "compare.md", (format_compare_table(rows) + "\n").encode())
-    _plot(rows, base, out / "compare.png")
+    _plot(rows, base if seed is None else base.with_overrides(seed=seed), out / "compare.png")
     return rows
+
+
+def _role_peers(base: Scenario, a: str, b: str) -> str:
+    """An example: ``a`` against another installed law of its role."""
+    from ..plugins import available
+
+    role = "local" if base.local_controller == a else "tracker"
+    others = [i.name for i in available() if str(i.role) == role and i.name not in (a, b)]
+    return f"{a},{others[0]}" if others else a
 
 
 def _plot(rows: list[dict], base: Scenario, path: Path) -> None:

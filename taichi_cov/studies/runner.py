@@ -204,8 +204,11 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], backend: str = "local", work
     return run_local(fn, tasks, workers)
 
 
-def run_all(fn: Callable, tasks: Sequence[tuple], backend: str = "local", **options) -> list:
-    """Every task's value in task order; the first failure is raised as it was raised in its process."""
+def run_all(fn: Callable, tasks: Sequence[tuple], backend: str = "local", on_done: Callable | None = None,
+            **options) -> list:
+    """Every task's value in task order; the first failure is raised as it was raised in its process.
+
+    ``on_done(index, value)`` is called as each task finishes (progress)."""
     out: list = [None] * len(tasks)
     it = run_tasks(fn, tasks, backend, **options)
     try:
@@ -213,6 +216,8 @@ def run_all(fn: Callable, tasks: Sequence[tuple], backend: str = "local", **opti
             if fin.error is not None:
                 raise fin.error
             out[fin.index] = fin.value
+            if on_done is not None:
+                on_done(fin.index, fin.value)
     finally:
         close = getattr(it, "close", None)
         if close is not None:

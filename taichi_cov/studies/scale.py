@@ -112,13 +112,15 @@ def scenario_variant(base: Scenario, radius: float | None, spacing: float | None
     return sc
 
 
-def measure_point(base: str, point: dict, steps: int) -> dict:
-    """Time one point in this process: per-step wall time, memory, real-time factor."""
+def measure_point(base: str, point: dict, steps: int, seed: int | None = None) -> dict:
+    """Time one point in this process: per-step wall time, memory, real-time factor (``seed``: the base's if None)."""
     import time
 
     from ..simulation import Simulation
 
     sc = scenario_variant(load_scenario(base), point["radius"], point["spacing"], point["agents"])
+    if seed is not None:
+        sc = sc.with_overrides(seed=seed)
     sim = Simulation(sc, arch=point["arch"])
     sim.step(1)  # compile
     t0 = time.perf_counter()
@@ -131,16 +133,16 @@ def measure_point(base: str, point: dict, steps: int) -> dict:
 
 
 
-def _run_points(st: ScaleStudy) -> list[dict]:
-    tasks = [(st.base, p, st.steps) for p in st.points]
+def _run_points(st: ScaleStudy, seed: int | None = None, on_done=None) -> list[dict]:
+    tasks = [(st.base, p, st.steps, seed) for p in st.points]
     if st.executor == "ray":
         try:
             require_ray()
         except Exception:  # noqa: BLE001 - restated for the study file's field
             raise ScenarioError(st.source, "executor", "ray",
                                 "needs Ray installed (pip install -e '.[distributed]')") from None
-        return run_all(measure_point, tasks, "ray")
-    return run_all(measure_point, tasks, "local", workers=1)  # serial: timings must not disturb each other
+        return run_all(measure_point, tasks, "ray", on_done=on_done)
+    return run_all(measure_point, tasks, "local", workers=1, on_done=on_done)  # serial: timings must not disturb each other
 
 
 def fit_slope(x, y) -> float:
@@ -153,12 +155,15 @@ def fit_slope(x, y) -> float:
 
 
 
-def run_study(st: ScaleStudy, out_dir: str | Path, force: bool = False) -> dict:
-    """Run every point and write ``scale.csv``, ``scale.json`` and log-log plots into ``out_dir``."""
+def run_study(st: ScaleStudy, out_dir: str | Path, force: bool = False, seed: int | None = None,
+              on_done=None) -> dict:
+    """Run every point and write ``scale.csv``, ``scale.json`` and log-log plots into ``out_dir``.
+
+    ``seed``: every point's (default the base scenario's); ``on_done(index, row)`` as each point finishes."""
     from ..results import prepare_out_dir
 
     out = prepare_out_dir(out_dir, force)
-    rows = _run_points(st)
+    rows = _run_points(st, seed, on_done)
     write_table(out / "scale.csv", rows)
     slopes = {}
     axis_x = {"radius": "domain_voxels", "spacing": "domain_voxels", "agents": "agents"}
@@ -182,24 +187,59 @@ def _along(rows: list[dict], st: ScaleStudy, axis: str) -> list[dict]:
 
 
 def _plot(rows, slopes, axis_x, st, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     for axis, xkey in axis_x.items():
         if axis not in slopes:
             continue
-        fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
-        for ax, (ykey, label) in zip(axes, (("step_ms", "step time [ms]"), ("memory_bytes", "field memory [B]"),
-                                            ("real_time_factor", "real-time factor [sim s / wall s]"))):
-            sel = _along(rows, st, axis)
-            ax.loglog([r[xkey] for r in sel], [r[ykey] for r in sel], "o-")
-            ax.set_xlabel("domain voxels" if xkey == "domain_voxels" else "agents")
-            ax.set_ylabel(label)
-            ax.set_title(f"slope {slopes[axis][ykey]:.2f}")
-            ax.grid(alpha=0.3, which="both")
-        fig.suptitle(f"scaling with {axis} (base {st.base})")
+        fig = scale_figure(rows, slopes, axis, xkey, st)
         fig.savefig(out / f"scale_{axis}.png", dpi=100)
         plt.close(fig)
 
+
+def _short(x: float) -> str:
+    """3 significant digits, short exponents: 0.125, 350, 1.68e4."""
+    if x == 0 or 1e-2 <= abs(x) < 1e4:
+        return f"{x:.3g}"
+    e = int(math.floor(math.log10(abs(x))))
+    return f"{x / 10 ** e:.3g}e{e}"
+
+
+def _log_ticks(ax_axis, values) -> None:
+    """Ticks at measured values at least a quarter of the axis's decades apart, no minor labels: no overlap."""
+    from matplotlib.ticker import FixedLocator, NullFormatter, NullLocator
+
+    v = np.unique(np.asarray([x for x in values if x > 0], float))
+    keep: list[float] = []
+    if len(v):
+        gap = max(np.log10(v[-1] / v[0]), 0.3) / 4
+        for x in v:
+            if not keep or np.log10(x / keep[-1]) >= gap:
+                keep.append(float(x))
+    ax_axis.set_major_locator(FixedLocator(keep))
+    ax_axis.set_major_formatter(lambda x, pos: _short(x))
+    ax_axis.set_minor_locator(NullLocator())
+    ax_axis.set_minor_formatter(NullFormatter())
+
+
+def scale_figure(rows, slopes, axis: str, xkey: str, st):
+    """One axis's figure: step time, memory and real-time factor against the axis, log-log, with the slopes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
+    for ax, (ykey, label) in zip(axes, (("step_ms", "step time [ms]"), ("memory_bytes", "field memory [B]"),
+                                        ("real_time_factor", "real-time factor [sim s / wall s]"))):
+        sel = _along(rows, st, axis)
+        xs, ys = [r[xkey] for r in sel], [r[ykey] for r in sel]
+        ax.loglog(xs, ys, "o-")
+        _log_ticks(ax.xaxis, xs)
+        _log_ticks(ax.yaxis, ys)
+        ax.set_xlabel("domain voxels" if xkey == "domain_voxels" else "agents")
+        ax.set_ylabel(label)
+        ax.set_title(f"slope {slopes[axis][ykey]:.2f}")
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle(f"scaling with {axis} (base {st.base})")
+    return fig

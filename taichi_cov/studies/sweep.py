@@ -158,13 +158,14 @@ def _store(out: Path, run: SweepRun, outcome: dict) -> dict:
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, backend: str = "local", address: str | None = None,
-              force: bool = False, log=None) -> list[dict]:
+              force: bool = False, log=None, on_start=None, on_done=None) -> list[dict]:
     """Run every point of ``spec``; write each run's folder, ``sweep.csv`` and ``sweep.json`` into ``out_dir``.
 
     Every combination is validated before any work starts. A run that fails is recorded with status
     "failed" and its error and does not stop the others. A run whose results already exist (same
     scenario) is read back with status "skipped" unless ``force``. Returns one record per run, in grid
-    order: ``run``, ``parameters``, ``seed``, ``status``, ``error``, ``summary``.
+    order: ``run``, ``parameters``, ``seed``, ``status``, ``error``, ``summary``. ``on_start(n_todo, n_runs)``
+    is called once the runs to do are known, ``on_done(line)`` after each one finishes (progress bars).
     """
     if backend not in BACKENDS:
         raise TaichiCovError(f"--backend = {backend!r}: must be one of {', '.join(BACKENDS)}")
@@ -185,6 +186,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, backend: str = "local", addr
             records[r.name] = _record(r, "skipped", summary)
     if records:
         log(f"{len(records)} of {len(runs)} runs already done in {out}: skipped")
+    if on_start is not None:
+        on_start(len(todo), len(runs))
     execute = _execute(todo, spec, backend, address)
     interrupted = False
     try:
@@ -194,6 +197,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, backend: str = "local", addr
             rec = records[run.name] = _store(out, run, outcome)
             how = rec["error"] if rec["status"] == "failed" else f"{rec['summary']['wall_seconds']:.1f} s wall"
             log(f"[{k}/{len(todo)}] {run.name}: {rec['status']} ({how})")
+            if on_done is not None:
+                on_done(f"{run.name}: {rec['status']}")
     except KeyboardInterrupt:
         interrupted = True
     finally:  # stop the workers now; then the table, even when interrupted: runs not reached are "not run"

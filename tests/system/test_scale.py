@@ -43,3 +43,24 @@ def test_scale_runs_on_ray_when_installed(tmp_path):
     out = tmp_path / "ray"
     assert main(["scale", str(_study(tmp_path, 'executor = "ray"\n')), "--out", str(out)]) == 0
     assert len(json.loads((out / "scale.json").read_text())["points"]) == 2
+
+
+def _overlaps(labels) -> bool:
+    boxes = [t.get_window_extent() for t in labels if t.get_text() and t.get_visible()]
+    return any(a.overlaps(b) for k, a in enumerate(boxes) for b in boxes[k + 1:])
+
+
+def test_scaling_figure_tick_labels_do_not_overlap():
+    # close radii give a hemisphere's voxel counts within one decade: log axes' minor labels used to collide
+    from taichi_cov.studies.scale import ScaleStudy, scale_figure
+
+    st = ScaleStudy(radius=(20.0, 25.0, 30.0, 35.0, 40.0), agents=(1, 3))
+    rows = [{"radius": p["radius"], "agents": p["agents"], "domain_voxels": int(2.1 * p["radius"] ** 3),
+             "step_ms": 0.1 * p["agents"] * (1 + p["radius"] / 1000), "memory_bytes": 4.5 * 2.1 * p["radius"] ** 3,
+             "real_time_factor": 2000 / p["agents"]} for p in st.points]
+    for axis, xkey in (("radius", "domain_voxels"), ("agents", "agents")):
+        fig = scale_figure(rows, {axis: {"step_ms": 0.0, "memory_bytes": 1.0, "real_time_factor": 0.0}}, axis, xkey, st)
+        fig.canvas.draw()
+        for ax in fig.axes:
+            assert ax.get_xticklabels() and not _overlaps(ax.get_xticklabels()), axis
+            assert ax.get_yticklabels() and not _overlaps(ax.get_yticklabels()), axis
