@@ -84,6 +84,8 @@ class _SubParsers(argparse._SubParsersAction):
 
     def add_parser(self, name, **kwargs):  # noqa: ANN001, ANN201 - argparse's signature
         kwargs.setdefault("parents", [_common(defaults=False)])
+        if "help" in kwargs:
+            kwargs.setdefault("description", kwargs["help"])
         return super().add_parser(name, **kwargs)
 
 

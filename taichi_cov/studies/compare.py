@@ -43,8 +43,19 @@ def same_setups(base: Scenario, names: list[str]) -> list[tuple[str, str]]:
     tracker: each replaces its role's law by the one already there)."""
     from ..scenario import to_toml
 
-    key = {n: to_toml(replace(controller_variant(base, n), name=base.name)) for n in names}
-    return [(a, b) for k, a in enumerate(names) for b in names[k + 1:] if key[a] == key[b]]
+    from ..plugins import available
+
+    target = {i.name: i.target for i in available(load=False)}  # aliases (paper = lyapunov_barrier) are one law
+
+    def key(n: str) -> str:
+        v = controller_variant(base, n)
+        same = {k: target.get(k, k) for k in {v.local_controller, v.tracker, *v.plugin_settings}}
+        v = replace(v, name=base.name, local_controller=same[v.local_controller], tracker=same[v.tracker],
+                    plugin_settings={same[k]: t for k, t in v.plugin_settings.items()})
+        return to_toml(v)
+
+    keys = {n: key(n) for n in names}
+    return [(a, b) for k, a in enumerate(names) for b in names[k + 1:] if keys[a] == keys[b]]
 
 
 def compare_one(scenario_path: str, name: str, t_final: float | None, out_dir: str, seed: int | None = None,
@@ -131,8 +142,8 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
     same = same_setups(base, names)
     if same:
         a, b = same[0]
-        raise TaichiCovError(f"--controllers: {a!r} and {b!r} give the same set-up on {base.name} (each is already "
-                             f"the scenario's law of its role), so the comparison would run it twice; compare laws "
+        raise TaichiCovError(f"--controllers: {a!r} and {b!r} give the same set-up on {base.name} (the same law "
+                             f"in the same place), so the comparison would run it twice; compare laws "
                              f"of one role, e.g. --controllers {_role_peers(base, a, b)}")
     out = prepare_out_dir(out_dir, force)
     first = _variant(base, names[0], t_final, seed)

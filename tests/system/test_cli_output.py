@@ -118,3 +118,70 @@ def test_summary_text_counts_in_the_singular_and_says_what_was_never_reached():
     text = run_summary_text(s, Path("runs/solo"))
     assert "1 agent\n" in text and "1 collision," in text and "0 strandings" in text
     assert "50% not reached" in text and "never two agents airborne at once" in text
+
+
+def _actions(parser):
+    import argparse
+
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for name, sub in a.choices.items():
+                yield from ((f"{name} {x}", y) for x, y in _actions(sub))
+        else:
+            yield "/".join(a.option_strings) or a.dest, a
+
+
+def test_every_option_and_argument_has_a_help_text():
+    missing = [name for name, a in _actions(build_parser()) if not a.help]
+    assert missing == []
+
+
+def test_version_is_printed(capsys):
+    from taichi_cov import __version__
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0 and capsys.readouterr().out.strip() == f"taichi-cov {__version__}"
+
+
+@pytest.mark.parametrize("argv", [["run"], ["run", "demo", "--t-final", "x"], ["nope"], ["compare", "demo"],
+                                  ["run", "demo", "--arch", "tpu"]])
+def test_a_usage_error_is_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and err.count("\n") == 1 and "error:" in err and "--help" in err, err
+
+
+def test_help_texts_name_the_cross_section_plane_and_every_mesh_format(capsys):
+    from taichi_cov.cli import MESH_FORMATS
+
+    with pytest.raises(SystemExit):
+        main(["export-domain", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(f in text for f in MESH_FORMATS)
+    with pytest.raises(SystemExit):
+        main(["animate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "plane y = 0 " not in text and "y = 0.5 m" in text
+
+
+def test_a_closed_pipe_ends_quietly():
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run(f"{sys.executable} -m taichi_cov.cli plan hemisphere-10 --t-final 90000 | head -n 2",
+                       shell=True, capture_output=True, text=True, env=env, timeout=120, cwd=ROOT)
+    assert p.stdout.count("\n") == 2 and p.stderr == "", p.stderr
+
+
+def test_the_summary_gives_the_command_s_wall_time_and_its_parts(tmp_path):
+    out = tmp_path / "demo"
+    p = cli("run", "demo", "--out", str(out), "--t-final", "30", "--no-progress", "--checkpoint-every", "10")
+    assert p.returncode == 0, p.stderr
+    wb = json.loads((out / "summary.json").read_text())["wall_breakdown"]
+    parts = ("stepping_seconds", "checkpoint_seconds", "results_seconds", "figures_seconds", "exports_seconds",
+             "setup_seconds")
+    assert all(wb[k] >= 0 for k in parts) and wb["figures_seconds"] > 0 and wb["checkpoint_seconds"] > 0
+    assert abs(sum(wb[k] for k in parts) - wb["command_seconds"]) < 1e-6
+    first = p.stdout.splitlines()[0]
+    assert f"simulated in {wb['command_seconds']:.1f} s of wall time (stepping {wb['stepping_seconds']:.1f} s, " \
+           f"checkpoints" in first and "figures" in first and "exports" in first, first

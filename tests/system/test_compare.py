@@ -1,5 +1,6 @@
 """`taichi-cov compare` runs one scenario per controller and writes one table and one plot."""
 import csv
+import json
 
 import pytest
 
@@ -44,3 +45,32 @@ def test_the_printed_comparison_has_readable_headers_times_and_percentages():
                         "| 95 % error reduction | final error reduction | covered fraction | sensed fraction | min pair distance [m] "
                         "| collisions | strandings | energy Γ | tracker ms/call | MPC fallbacks |")
     assert lines[2] == "| paper | 1473 s | — | — | — | 58.9 % | 18.1 % | 90.5 % | 0.811 | 0 | 0 | 9.92 | 0.09 | — |"
+
+
+def test_compare_refuses_a_local_law_and_a_tracker_that_give_the_same_set_up(tmp_path, capsys):
+    from taichi_cov.cli import main
+
+    # experiment's own local law and its own tracker: both runs would be experiment as it is
+    assert main(["compare", "experiment", "--controllers", "gradient,lyapunov_barrier", "--out",
+                 str(tmp_path / "c"), "--t-final", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "give the same set-up" in err and "'gradient'" in err and "'lyapunov_barrier'" in err
+    assert not (tmp_path / "c" / "gradient").exists()
+    assert main(["compare", "experiment", "--controllers", "mpc,mpc", "--out", str(tmp_path / "d")]) == 2
+    assert "mpc given twice" in capsys.readouterr().err
+
+
+def test_compare_takes_seed_and_arch_and_says_what_it_runs(tmp_path, capsys):
+    from taichi_cov.cli import main
+
+    out = tmp_path / "c"
+    assert main(["compare", "demo", "--controllers", "paper,lyapunov_barrier", "--out", str(out)]) == 2  # the same law
+    capsys.readouterr()
+    assert main(["compare", "experiment-hardware", "--controllers", "paper,mpc", "--out", str(out), "--t-final", "2",
+                 "--seed", "7", "--arch", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "compare experiment-hardware: 2 controllers (paper, mpc), seed 7, arch = cpu, t = 0 -> 2 s" in err
+    for name in ("paper", "mpc"):
+        s = json.loads((out / name / "summary.json").read_text())
+        assert s["seed"] == 7 if "seed" in s else True
+        assert "seed = 7" in (out / name / "scenario.toml").read_text()
