@@ -5,6 +5,7 @@ Angles are written in degrees in TOML (``*_deg`` keys) and held in radians.
 """
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
@@ -175,7 +176,12 @@ def builtin_path(name: str) -> Path:
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load a built-in scenario by name, or a TOML file by path, and validate it."""
+    """Load a built-in scenario by name, or a TOML file by path, and validate it.
+
+    A file may start from another scenario with ``base = "NAME-or-path"`` (a built-in name, or a
+    ``.toml`` path relative to the file): its tables are merged over the base's, key by key, and its
+    arrays (``[[agents]]`` included) replace the base's; a chain of bases may not loop back.
+    """
     p = Path(name_or_path)
     if p.suffix != ".toml" and str(name_or_path) in builtin_names():
         p = builtin_path(str(name_or_path))
@@ -183,18 +189,79 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         known = ", ".join(builtin_names())
         raise ScenarioError(str(name_or_path), "scenario", str(name_or_path),
                             f"not a file and not a built-in scenario (built-ins: {known})")
+    return scenario_from_dict(_parse_scenario_file(p), source=str(p), base_dir=str(p.parent))
+
+
+def _parse_scenario_file(p: Path) -> dict:
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
         raise ScenarioError(str(p), "(file)", "", "is not UTF-8 text (a TOML scenario file is expected)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(str(p), "(file)", "", f"is not valid TOML: {exc}") from None
-    return scenario_from_dict(data, source=str(p), base_dir=str(p.parent))
+    except RecursionError:
+        raise ScenarioError(str(p), "(file)", "", "is nested too deeply to be a scenario") from None
+
+
+#: scenario fields that hold a path relative to their file (made absolute when a file is another's base)
+_PATH_FIELDS = (("domain", "path"), ("coverage", "decay_map"), ("battery", "curve"))
+
+
+def _with_base(data: dict, src: str, base_dir: str, chain: tuple[str, ...]) -> dict:
+    """``data`` merged over its ``base`` scenario (recursively), or ``data`` itself without one."""
+    if not isinstance(data, dict) or "base" not in data:
+        return data
+    ref = data["base"]
+    rule = "must be a built-in scenario name or a .toml path relative to this file"
+    if not isinstance(ref, str) or not ref.strip():
+        raise ScenarioError(src, "base", ref, rule)
+    if not ref.endswith(".toml") and ref in builtin_names():
+        bp = builtin_path(ref)
+    else:
+        bp = Path(ref) if Path(ref).is_absolute() else Path(base_dir) / ref
+        if not bp.is_file():
+            raise ScenarioError(src, "base", ref, f"{rule} (built-ins: {', '.join(builtin_names())}); "
+                                f"{bp} is not a file")
+    key = str(bp.resolve())
+    if key in chain:
+        loop = " -> ".join([*(Path(c).name for c in chain), Path(key).name])
+        raise ScenarioError(src, "base", ref, f"the bases loop back ({loop}); a scenario cannot be its own base")
+    if len(chain) >= 32:
+        raise ScenarioError(src, "base", ref, "more than 32 bases deep")
+    base = _with_base(_parse_scenario_file(bp), str(bp), str(bp.parent), (*chain, key))
+    base = copy.deepcopy(base)
+    for table, fld in _PATH_FIELDS:  # the base's relative paths are relative to the base's own folder
+        t = base.get(table)
+        if isinstance(t, dict) and isinstance(t.get(fld), str) and t[fld] and t[fld] != "lipo" \
+                and not Path(t[fld]).is_absolute():
+            t[fld] = str((bp.parent / t[fld]).resolve())
+    base.pop("name", None)  # a derived scenario is named after its own file unless it says otherwise
+    own = {k: v for k, v in data.items() if k != "base"}
+    return _merge(base, own)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """Tables merged key by key, anything else (numbers, strings, arrays) replaced; a [domain] of another
+    kind replaces the base's domain whole."""
+    out = dict(base)
+    for k, v in over.items():
+        b = out.get(k)
+        if k == "domain" and isinstance(v, dict) and isinstance(b, dict) and v.get("kind", b.get("kind")) != b.get("kind"):
+            out[k] = copy.deepcopy(v)
+        elif isinstance(v, dict) and isinstance(b, dict):
+            out[k] = _merge(b, v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
 
 
 def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = ".") -> Scenario:
-    """Build and validate a scenario from parsed TOML."""
+    """Build and validate a scenario from parsed TOML (``base = ...`` resolved against ``base_dir``)."""
     src = source
+    if isinstance(data, dict) and "base" in data:
+        here = Path(source)
+        chain = (str(here.resolve()),) if here.is_file() else ()
+        data = _with_base(data, src, base_dir, chain)
     _reject_unknown(src, "", data, _TOP_KEYS)
     domain = _section(src, "domain", _domain_table(src, data.get("domain", {})), DomainSpec,
                       vectors={"size": 3, "scale": 3, "offset": 3, "station": 3})
