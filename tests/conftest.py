@@ -1,11 +1,47 @@
 """Shared fixtures: Taichi is started once per test process on the arch under test.
 
 Set ``TAICHI_COV_TEST_ARCH`` (cpu, cuda, vulkan) to run the kernel tests on another backend.
+
+The test-only plug-ins of ``tests/plugin_pkg`` are found without installing them: at start-up this
+file puts the package on ``sys.path`` and, in a temporary folder also on ``sys.path``, a generated
+``.dist-info`` holding its entry points (read from its ``pyproject.toml``), so
+``importlib.metadata`` sees them as installed; ``PYTHONPATH`` carries both to subprocesses. Users'
+installs (README's first command) never see them.
 """
+import atexit
 import os
+import shutil
+import sys
+import tempfile
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
+
+PLUGIN_PKG = Path(__file__).resolve().parent / "plugin_pkg"
+
+
+def _register_test_plugins() -> Path:
+    """A dist-info for ``tests/plugin_pkg`` in a fresh temporary folder; both put on sys.path and PYTHONPATH."""
+    meta = tomllib.loads((PLUGIN_PKG / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    site = Path(tempfile.mkdtemp(prefix="taichi-cov-test-plugins-"))
+    atexit.register(shutil.rmtree, site, True)
+    info = site / f"{meta['name'].replace('-', '_')}-{meta['version']}.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {meta['name']}\nVersion: {meta['version']}\n")
+    groups = meta.get("entry-points", {})
+    (info / "entry_points.txt").write_text("".join(
+        f"[{group}]\n" + "".join(f"{k} = {v}\n" for k, v in eps.items()) + "\n" for group, eps in groups.items()))
+    for path in (str(PLUGIN_PKG), str(site)):
+        if path not in sys.path:
+            sys.path.insert(0, path)
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_PKG), str(site)] +
+                                               [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return site
+
+
+TEST_PLUGIN_SITE = _register_test_plugins()
 
 
 @pytest.fixture(scope="session")

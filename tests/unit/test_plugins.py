@@ -1,19 +1,31 @@
 """Controller plug-ins through entry points, proven with the out-of-tree package tests/plugin_pkg.
 
-Install it first (CI does): ``pip install -e tests/plugin_pkg``. Without it these tests are skipped.
+Not installed: ``tests/conftest.py`` registers it for the suite (and its subprocesses) by itself.
 """
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-pytest.importorskip("taichi_cov_testplugin")
 
 from taichi_cov import plugins  # noqa: E402
 from taichi_cov.errors import PluginError  # noqa: E402
 from taichi_cov.scenario import AgentSpec, scenario_from_dict  # noqa: E402
 
 PKG = "taichi-cov-testplugin"
+
+
+def test_the_suite_registers_the_test_plug_ins_itself():
+    import subprocess
+    import sys
+    from importlib.metadata import entry_points
+
+    names = {ep.name for ep in entry_points(group=plugins.GROUP)}
+    assert {"test_spin", "test_broken", "test_badshape"} <= names
+    code = ("from importlib.metadata import entry_points; "
+            "print(sorted(e.name for e in entry_points(group='taichi_cov.controllers')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60).stdout
+    assert "test_spin" in out  # subprocesses see them through PYTHONPATH
 
 
 def test_find_returns_the_external_class():
