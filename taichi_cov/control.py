@@ -221,29 +221,58 @@ class Tracker(Protocol):
     def command(self, view: TrackerView) -> np.ndarray: ...
 
 
-def checked_command(name: str, c) -> np.ndarray:
-    """A plug-in's ``command`` result as 4 finite float64 numbers, or a PluginError naming the plug-in."""
+def _short(c, limit: int = 120) -> str:
+    """A plug-in's return value for a message: its repr, cut to ``limit`` characters (huge arrays, generators)."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxstring, r.maxother, r.maxlist, r.maxtuple = limit, limit, 6, 6
+    big = isinstance(c, np.ndarray) and c.size > 8
     try:
-        arr = np.asarray(c, dtype=np.float64) if c is not None else None
-    except (TypeError, ValueError):
-        arr = None
+        text = np.array2string(c, threshold=8, edgeitems=2) if big else r.repr(c) if not isinstance(
+            c, np.ndarray) else repr(c)
+    except Exception:  # noqa: BLE001 - a value whose repr fails is still named by its type
+        text = f"<{type(c).__name__}>"
+    text = " ".join(text.split())
+    if big:
+        text = f"an array of shape {c.shape} and dtype {c.dtype}: {text}"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _as_floats(c) -> np.ndarray | None:
+    if c is None or isinstance(c, (str, bytes)) or not hasattr(c, "__len__") and not isinstance(c, np.ndarray):
+        return None  # strings, generators, iterators, scalars: not 4 numbers
+    try:
+        return np.asarray(c, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError, RecursionError):
+        return None
+
+
+def checked_command(name: str, c, whose: str = "", when: str = "") -> np.ndarray:
+    """A plug-in's ``command`` result as 4 finite float64 numbers, or a PluginError naming the plug-in (and,
+    from a run, ``whose``: its role and agent, ``when``: the time and step)."""
+    arr = _as_floats(c)
     if arr is None or arr.shape != (4,) or not np.all(np.isfinite(arr)):
-        raise PluginError(f"controller {name!r} returned {c!r}: expected 4 finite numbers (u, v, w, s)")
+        who = f" ({whose})" if whose else ""
+        raise PluginError(f"controller {name!r}{who} returned {_short(c)}: expected 4 finite numbers (u, v, w, s)"
+                          + (f" {when}" if when else ""))
     return arr
 
 
-def checked_commands(name: str, c, m: int) -> np.ndarray:
-    """A plug-in's ``command_batch`` result as an (m, 4) finite float64 array, or a PluginError."""
-    try:
-        arr = np.asarray(c, dtype=np.float64)
-    except (TypeError, ValueError):
-        arr = None
+def checked_commands(name: str, c, m: int, whose: str = "", when: str = "", agents=None) -> np.ndarray:
+    """A plug-in's ``command_batch`` result as an (m, 4) finite float64 array, or a PluginError (``agents``:
+    the agent of each row, to name the one with a bad row)."""
+    who = f" ({whose})" if whose else ""
+    at = f" {when}" if when else ""
+    arr = _as_floats(c)
     if arr is None or arr.shape != (m, 4):
-        raise PluginError(f"controller {name!r} returned {c!r} from command_batch: expected a "
-                          f"({m}, 4) array of (u, v, w, s)")
+        got = "" if arr is None else f" (shape {arr.shape})"
+        raise PluginError(f"controller {name!r}{who} returned {_short(c)}{got} from command_batch: expected a "
+                          f"({m}, 4) array of (u, v, w, s){at}")
     bad = ~np.all(np.isfinite(arr), axis=1)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise PluginError(f"controller {name!r} returned {arr[k]!r} from command_batch (row {k}): expected 4 "
-                          "finite numbers (u, v, w, s)")
+        row = f"row {k}" if agents is None else f"row {k}, agent {int(agents[k])}"
+        raise PluginError(f"controller {name!r}{who} returned {arr[k]!r} from command_batch ({row}): expected 4 "
+                          f"finite numbers (u, v, w, s){at}")
     return arr

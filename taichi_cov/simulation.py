@@ -531,7 +531,7 @@ class Simulation:
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += 1
-        return checked_command(name, c)
+        return checked_command(name, c, _whose(role, agents), self._when())
 
     def call_controller_batch(self, role: str, name: str, controller, views,
                               agents: tuple[int, ...] | None = None) -> np.ndarray:
@@ -543,7 +543,11 @@ class Simulation:
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += len(views)
-        return checked_commands(name, c, len(views))
+        return checked_commands(name, c, len(views), _whose(role, agents), self._when(), agents)
+
+    def _when(self) -> str:
+        """'at t = 3.2 s (step 17)': the step being computed, for messages."""
+        return f"at t = {self.time:g} s (step {self.steps + 1})"
 
     def _plugin_call(self, role: str, name: str, agents: tuple[int, ...], fn, arg):
         """``fn(arg)`` under the call time limit; whatever it raises but KeyboardInterrupt (SystemExit too)

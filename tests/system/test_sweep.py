@@ -135,7 +135,7 @@ def test_a_failed_run_is_reported_and_does_not_stop_the_others(write_sweep, tmp_
     assert main(["sweep", str(sweep), "--out", str(out)]) == 1
     text = capsys.readouterr().out
     assert "2 runs: 1 ok, 0 skipped" in text and "1 failed" in text
-    assert "failed: local=test_badshape,seed=0: PluginError: controller 'test_badshape' returned" in text
+    assert "failed: local=test_badshape,seed=0: PluginError: controller 'test_badshape' (local law of agent 0) returned" in text
     bad, good = read_csv(out / "sweep.csv")
     assert (bad["status"], good["status"]) == ("failed", "ok")
     assert "expected 4 finite numbers" in bad["error"] and bad["error_reduction"] == "" and good["error"] == ""
