@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .plots import _agent_colours, _agent_label, _domain_box, _fmt_m, outline_2d, plt
-from .results import RunData, atomic_write_bytes
+from .results import RunData, atomic_write_bytes, read_slices
 
 
 def _frame_indices(n: int, max_frames: int) -> np.ndarray:
@@ -117,9 +117,9 @@ def animate_cross_section(run_dir: str | Path, out: str | Path | None = None, ma
     src = data.dir / "slices.npz"
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
-    with np.load(src, allow_pickle=False) as z:
-        t, Q, mask = np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool)
-        origin, spacing, y0 = np.asarray(z["origin"], float), np.asarray(z["spacing"], float), float(z["y"])
+    z = read_slices(src)
+    t, Q, mask = z["t"], z["Q"], z["mask"]
+    origin, spacing, y0 = z["origin"], z["spacing"], z["y"]
     path = Path(out) if out is not None else data.dir / "cross_section.gif"
     frames = _frame_indices(len(t), max_frames)
     nx, nz = Q.shape[1], Q.shape[2]

@@ -183,6 +183,9 @@ def persistent_bound(decay_rate: float, level: float, volume: float, sensing_int
     if duty > 1:
         raise ValueError(f"duty_cycle = {duty_cycle!r} is out of range; allowed: 0 < duty_cycle <= 1")
     n_air = d * q * v / s
+    if not math.isfinite(n_air / duty) or n_air / duty > 1e15:
+        raise ValueError(f"level = {level!r}, decay_rate = {decay_rate!r}: δ q V / ∫S dV = {n_air / duty:.4g} agents; "
+                         "the product of the level and the decay rate is out of range (the team would exceed 1e15)")
     n_min = max(1, math.ceil(n_air / duty - 1e-12))
     msg = (f"persistent coverage: holding Q >= {q:g} on {v:.6g} m³ against δ = {d:g} 1/s needs "
            f"N_airborne ∫S dV >= δ q V, i.e. N_airborne >= {n_air:.4g} (∫S dV = {s:.6g} per agent); with a duty "

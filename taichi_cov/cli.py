@@ -587,6 +587,10 @@ def _cmd_bound(args) -> int:
 
     if args.persistent is not None:
         return _cmd_bound_persistent(args)
+    only = [flag for flag, v in (("--decay-rate", args.decay_rate), ("--level", args.level)) if v is not None]
+    if only:
+        raise ValueError(f"bound: {' and '.join(only)} appl{'y' if len(only) > 1 else 'ies'} only with "
+                         "--persistent SCENARIO")
     missing = [flag for flag, v in (("--u-max", args.u_max), ("--t-star", args.t_star), ("--radius", args.radius))
                if v is None]
     if missing:

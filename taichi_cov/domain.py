@@ -72,11 +72,15 @@ class MemoryEstimate:
     def describe(self) -> str:
         dims = " x ".join(f"{n:.4g}" for n in self.shape)
         mesh = f" and {self.faces} mesh faces" if self.faces else ""
-        return f"~{format_bytes(self.bytes)} for a {dims} voxel grid ({self.voxels:.4g} voxels){mesh}"
+        size = f"~{format_bytes(self.bytes)}" if math.isfinite(self.bytes) else "more memory than any machine has"
+        return f"{size} for a {dims} voxel grid ({self.voxels:.4g} voxels){mesh}"
 
 
 def format_bytes(n: float) -> str:
     """``n`` bytes in binary units (``1.5 GiB``)."""
+    n = float(n) if abs(n) < 1e300 else math.inf
+    if not math.isfinite(n):
+        return "more bytes than a float holds"
     for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
         if abs(n) < 1024 or unit == "PiB":
             return f"{n:.3g} {unit}" if unit != "B" else f"{n:.0f} B"
@@ -88,11 +92,11 @@ def estimate_memory(sc, domain=None) -> MemoryEstimate:
     """Peak bytes of a run of ``sc``, computed before anything grid-sized is allocated."""
     domain = domain or build_domain(sc)
     lo, hi = domain.bounds
-    shape = tuple(max(1.0, math.ceil((float(hi[d]) - float(lo[d])) / float(sc.spacing[d]) - 1e-9))
+    shape = tuple(max(1.0, float(math.ceil((float(hi[d]) - float(lo[d])) / float(sc.spacing[d]) - 1e-9)))
                   if math.isfinite((float(hi[d]) - float(lo[d])) / float(sc.spacing[d])) else math.inf
                   for d in range(3))
     faces = int(len(domain.mesh.faces)) if isinstance(domain, MeshDomain) else 0
-    total = BASE_BYTES + BYTES_PER_BOX_VOXEL * math.prod(shape) + BYTES_PER_MESH_FACE * faces
+    total = BASE_BYTES + BYTES_PER_BOX_VOXEL * math.prod(shape) + BYTES_PER_MESH_FACE * faces  # floats: inf if huge
     return MemoryEstimate(total, shape, faces)  # type: ignore[arg-type]
 
 

@@ -362,8 +362,14 @@ def cross_section_index(data: RunData) -> int:
     GIF show the same plane, named by its voxel centres' true y = origin + (j + 0.5) h."""
     src = data.dir / "slices.npz"
     if src.is_file():
-        with np.load(src, allow_pickle=False) as z:
-            return int(z["j"])
+        from .results import read_slices
+
+        j = int(read_slices(src)["j"])
+        if data.Q is not None and j >= data.Q.shape[1]:
+            from .results import ResultsFolderError
+
+            raise ResultsFolderError(f"{src}: j = {j} is outside coverage.npz's grid (ny = {data.Q.shape[1]})")
+        return j
     j = np.floor((0.0 - data.origin[1]) / data.spacing[1])
     return int(np.clip(j, 0, data.Q.shape[1] - 1))
 

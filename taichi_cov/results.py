@@ -498,10 +498,7 @@ class RunData:
         src = self.dir / "slices.npz"
         if not src.is_file():
             raise FileNotFoundError(f"{src}: no cross-section snapshots (run with time.snapshot_every > 0)")
-        with np.load(src, allow_pickle=False) as z:
-            return {"t": np.asarray(z["t"], float), "Q": np.asarray(z["Q"], float),
-                    "mask": np.asarray(z["mask"], bool), "origin": np.asarray(z["origin"], float),
-                    "spacing": np.asarray(z["spacing"], float), "y": float(z["y"])}
+        return read_slices(src)
 
     def scenario_text(self) -> str:
         """The saved ``scenario.toml`` as written, or a note that the folder has none."""
@@ -515,3 +512,42 @@ class RunData:
     def y0_index(self) -> int:
         """Index of the voxel layer whose centres lie closest to the plane y = 0."""
         return int(np.argmin(np.abs(self.axes()[1])))
+
+
+def read_slices(path: str | Path) -> dict[str, np.ndarray | float | int]:
+    """``slices.npz`` checked: ``t`` (T,), ``Q`` (T, nx, nz), ``j``, ``y``, ``mask`` (nx, nz), ``origin`` and
+    ``spacing`` (3,); a damaged or malformed file is a ResultsFolderError naming the file and the array."""
+    src = Path(path)
+
+    def bad(what: str) -> ResultsFolderError:
+        return ResultsFolderError(f"{src}: {what}; not a slices.npz taichi-cov wrote (run the scenario again to "
+                                  "rewrite it)")
+
+    try:
+        with np.load(src, allow_pickle=False) as z:
+            missing = [k for k in ("t", "Q", "j", "y", "mask", "origin", "spacing") if k not in z.files]
+            if missing:
+                raise bad(f"no {', '.join(missing)} array")
+            raw = {k: z[k] for k in ("t", "Q", "j", "y", "mask", "origin", "spacing")}
+    except ResultsFolderError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError) as exc:  # not a zip, pickled data, truncated, ...
+        raise bad(f"cannot be read ({' '.join(str(exc).split())[:120]})") from None
+    try:
+        out = {"t": np.asarray(raw["t"], float), "Q": np.asarray(raw["Q"], float), "mask": np.asarray(raw["mask"], bool),
+               "origin": np.asarray(raw["origin"], float), "spacing": np.asarray(raw["spacing"], float),
+               "y": float(raw["y"]), "j": int(raw["j"])}
+    except (TypeError, ValueError) as exc:
+        raise bad(f"an array of the wrong type ({exc})") from None
+    T = out["t"].shape[0] if out["t"].ndim == 1 else -1
+    if out["t"].ndim != 1 or out["Q"].ndim != 3 or out["Q"].shape[0] != T:
+        raise bad(f"Q has shape {out['Q'].shape} for t of shape {out['t'].shape}; expected (T, nx, nz) and (T,)")
+    if out["mask"].shape != out["Q"].shape[1:]:
+        raise bad(f"mask has shape {out['mask'].shape}; expected {out['Q'].shape[1:]} like Q's planes")
+    if out["origin"].shape != (3,) or out["spacing"].shape != (3,) or not np.all(out["spacing"] > 0):
+        raise bad("origin and spacing must be 3 numbers each, spacing > 0")
+    if not (np.all(np.isfinite(out["t"])) and np.all(np.isfinite(out["Q"])) and math.isfinite(out["y"])):
+        raise bad("t, Q and y must be finite")
+    if out["j"] < 0:
+        raise bad(f"j = {out['j']}: must be >= 0")
+    return out

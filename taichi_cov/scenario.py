@@ -207,6 +207,12 @@ def _parse_scenario_file(p: Path) -> dict:
 _PATH_FIELDS = (("domain", "path"), ("coverage", "decay_map"), ("battery", "curve"))
 
 
+def _string(src: str, key: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise ScenarioError(src, key, value, "must be a string")
+    return value
+
+
 def _with_base(data: dict, src: str, base_dir: str, chain: tuple[str, ...]) -> dict:
     """``data`` merged over its ``base`` scenario (recursively), or ``data`` itself without one."""
     if not isinstance(data, dict) or "base" not in data:
@@ -293,8 +299,8 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
     spacing = grid.get("spacing", 1.0)
     spacing_t = _vector(src, "grid.spacing", spacing, 3) if isinstance(spacing, list) else (spacing,) * 3
     sc = Scenario(
-        name=str(data.get("name", Path(source).stem)),
-        description=str(data.get("description", "")),
+        name=_string(src, "name", data.get("name", Path(source).stem)),
+        description=_string(src, "description", data.get("description", "")),
         seed=data.get("seed", 0),
         protocol=data.get("protocol", "local"),
         dtype=data.get("dtype", "f32"),
@@ -492,8 +498,10 @@ def _check(ok: bool, src: str, fname: str, value: Any, allowed: str) -> None:
 def validate(sc: Scenario) -> None:
     """Check every value against its allowed range; raise :class:`ScenarioError` on the first bad one."""
     s = sc.source
-    _check(isinstance(sc.seed, int) and not isinstance(sc.seed, bool) and sc.seed >= 0, s, "seed", sc.seed,
-           "must be an integer >= 0")
+    _check(isinstance(sc.seed, int) and not isinstance(sc.seed, bool) and 0 <= sc.seed <= MAX_MAGNITUDE, s, "seed",
+           sc.seed, f"must be an integer from 0 to {MAX_MAGNITUDE:.0e}")
+    _check(isinstance(sc.name, str), s, "name", sc.name, "must be a string")
+    _check(isinstance(sc.description, str), s, "description", sc.description, "must be a string")
     _check(sc.protocol in ("local", "hybrid"), s, "protocol", sc.protocol, 'must be "local" or "hybrid"')
     _check(sc.dtype in ("f32", "f64"), s, "dtype", sc.dtype, 'must be "f32" or "f64"')
     d = sc.domain
@@ -808,6 +816,8 @@ def read_toml(path: str | Path) -> dict:
         raise ScenarioError(src, "(file)", "", "is not UTF-8 text (a TOML file is expected)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(src, "(file)", "", f"is not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(src, "(file)", "", "is nested too deeply to be read") from None
 
 
 def number(source: str, field_name: str, value: Any) -> float:

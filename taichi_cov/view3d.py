@@ -100,8 +100,10 @@ def view_figure(run_dir: str | Path):
     slices = None
     src = data.dir / "slices.npz"
     if src.is_file():
-        with np.load(src, allow_pickle=False) as z:
-            slices = (np.asarray(z["t"], float), np.asarray(z["Q"], float), np.asarray(z["mask"], bool), float(z["y"]))
+        from .results import read_slices
+
+        z = read_slices(src)
+        slices = (z["t"], z["Q"], z["mask"], z["y"])
     times = slices[0] if slices is not None else data.t
     frames_k = _stride(len(times), MAX_FRAMES)
     track = _stride(len(data.t), MAX_TRACK)
