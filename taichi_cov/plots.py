@@ -479,9 +479,12 @@ def plot_seed_band(path: Path, bands: list[dict], title: str = "") -> Path:
         ax.set_ylabel(label)
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
     axes[1].set_xlabel("time t [s]")
     axes[1].set_xlim(bands[0]["t"][0], bands[0]["t"][-1])
+    # one legend for both panels, below them: inside an axes it covered the curves wherever they ran
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=2 if len(bands) > 1 else 1, fontsize=8,
+               frameon=False)
     fig.suptitle(title or "coverage over seeds")
     return _save(fig, Path(path))
 

@@ -204,3 +204,30 @@ def test_one_cross_section_plane_named_by_its_true_y_everywhere(demo_dir, monkey
         assert cross_section_index(RunData(demo_dir)) == j
     finally:
         (demo_dir / "slices.bak").rename(demo_dir / "slices.npz")
+
+
+def test_the_seed_band_legend_covers_no_curve(tmp_path, monkeypatch):
+    # curves that fill every corner of both panels (up to 100 % early): no place inside an axes is free
+    import numpy as np
+
+    from taichi_cov import plots
+
+    t = np.linspace(0, 300, 301)
+    rise = np.clip(t / 60, 0, 1)
+    bands = []
+    for k in range(3):
+        d = {"curves": np.array([rise, rise * 0.9]), "p5": rise * 0.9, "p50": rise * 0.95, "p95": rise}
+        bands.append({"parameters": {"agents.sensing_range": 4.0 + k}, "seeds": [0, 1], "t": t,
+                      "covered_fraction": d, "error_reduction": d})
+    figs = []
+    real_save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path: (figs.append(fig), fig.canvas.draw(),
+                                                           real_save(fig, path))[-1])
+    plots.plot_seed_band(tmp_path / "band.png", bands, "band")
+    (fig,) = figs
+    legends = fig.legends + [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+    assert len(legends) == 1 and len(legends[0].get_texts()) == 6
+    box = legends[0].get_window_extent()
+    for ax in fig.axes:
+        assert not box.overlaps(ax.get_window_extent()), "the legend lies on a panel"
+    assert (tmp_path / "band.png").is_file()
