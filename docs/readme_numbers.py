@@ -1,0 +1,158 @@
+"""Regenerate the numbers README.md prints, record them in docs/readme_numbers/, and compare.
+
+    python docs/readme_numbers.py                      # every section: demo, compare, sweep (about 5 min)
+    python docs/readme_numbers.py demo sweep --out DIR # some sections, runs kept in DIR
+    python docs/readme_numbers.py --check              # run them and compare with the recorded files
+
+Each section runs the README's command (``taichi-cov run demo``; ``taichi-cov compare experiment
+--controllers paper,mpc``; ``taichi-cov sweep docs/sweeps/readme-example.toml``) and writes what
+README shows to ``docs/readme_numbers/<section>.txt``; README.md holds each between
+``<!-- numbers: <section> -->`` and ``<!-- /numbers -->``. ``tests/system/test_readme_numbers.py``
+checks that README's blocks are the recorded files (fast) and, marked slow, that a fresh run gives
+them again: every figure equal, except wall times, which may differ by a factor of ``WALL_FACTOR``.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RECORDED = HERE / "readme_numbers"
+SECTIONS = ("demo", "compare", "sweep")
+WALL_FACTOR = 4.0  #: a wall time may be this many times larger or smaller (a shared, loaded 2-core VM)
+_NUMBER = re.compile(r"\d+(?:\.\d+)?")
+#: README's compare table: compare.md without these columns
+COMPARE_DROPPED = ("80 % error reduction", "90 % error reduction", "95 % error reduction", "sensed fraction")
+#: table columns that are wall-clock times
+WALL_COLUMNS = ("tracker ms/call", "local ms/call", "controller ms/call", "wall [s]")
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    p = subprocess.run([sys.executable, "-m", "taichi_cov.cli", *args], capture_output=True, text=True, cwd=ROOT)
+    if p.returncode != 0:
+        raise SystemExit(f"taichi-cov {' '.join(args)} failed ({p.returncode}): {p.stderr.strip()[-2000:]}")
+    return p
+
+
+def run_demo(out: Path, record: bool = False) -> str:
+    """README's first command: the summary ``taichi-cov run demo`` prints, as for ``runs/demo``."""
+    d = out / "demo"
+    text = _cli("run", "demo", "--out", str(d), "--no-progress").stdout
+    return text.replace(str(d), "runs/demo").rstrip("\n") + "\n"
+
+
+def run_compare(out: Path, record: bool = False) -> str:
+    """``taichi-cov compare experiment --controllers paper,mpc``: its table without the 80/90/95 % columns."""
+    d = out / "compare"
+    _cli("compare", "experiment", "--controllers", "paper,mpc", "--out", str(d), "--no-progress")
+    return drop_columns((d / "compare.md").read_text(encoding="utf-8"), COMPARE_DROPPED)
+
+
+def run_sweep(out: Path, record: bool = False) -> str:
+    """The example sweep: its table of runs (the statistics over seeds are left out); ``record``: its band
+    figure copied to docs/figures/readme-sweep-band.png."""
+    d = out / "sweep"
+    text = _cli("sweep", str(HERE / "sweeps" / "readme-example.toml"), "--out", str(d), "--no-progress").stdout
+    if record:
+        shutil.copyfile(d / "sweep_band.png", HERE / "figures" / "readme-sweep-band.png")
+    return text.split("\n\n")[0].rstrip("\n") + "\n"
+
+
+RUNS = {"demo": run_demo, "compare": run_compare, "sweep": run_sweep}
+
+
+def drop_columns(table: str, names) -> str:
+    """A Markdown table without the named columns."""
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table.strip().splitlines()]
+    keep = [k for k, h in enumerate(rows[0]) if h not in names]
+    return "".join("| " + " | ".join(r[k] for k in keep) + " |\n" for r in rows)
+
+
+def readme_block(readme: str, section: str) -> str:
+    """README's block for ``section``: the text between its markers, code fences removed."""
+    m = re.search(rf"<!-- numbers: {section} [^>]*-->\n(.*?)<!-- /numbers -->", readme, re.S)
+    if m is None:
+        raise KeyError(f"README.md has no <!-- numbers: {section} --> block")
+    body = m.group(1)
+    body = re.sub(r"^```\w*\n", "", body)
+    body = re.sub(r"```\n?$", "", body.rstrip("\n") + "\n")
+    return body.rstrip("\n") + "\n"
+
+
+def _wall_cells(lines: list[str], section: str) -> set[tuple[int, int]]:
+    """(line, number index) of the wall-clock figures in a section's text."""
+    cells: set[tuple[int, int]] = set()
+    if section == "demo" and lines:  # "... simulated in W s of wall time (stepping W s, ...), N agents"
+        n = len(_NUMBER.findall(lines[0]))
+        cells |= {(0, k) for k in range(1, n - 1)}
+        return cells
+    sep = "|" if lines and lines[0].startswith("|") else None
+    header = [c.strip() for c in lines[0].strip("|").split(sep)] if sep else re.split(r"\s{2,}", lines[0].strip())
+    cols = [k for k, h in enumerate(header) if h in WALL_COLUMNS]
+    for i, line in enumerate(lines[1:], 1):
+        cells_text = [c.strip() for c in line.strip().strip("|").split(sep)] if sep else re.split(r"\s{2,}", line.strip())
+        before = 0
+        for k, cell in enumerate(cells_text):
+            found = len(_NUMBER.findall(cell))
+            if k in cols:
+                cells |= {(i, before + j) for j in range(found)}
+            before += found
+    return cells
+
+
+def differences(expected: str, got: str, section: str, factor: float = WALL_FACTOR) -> list[str]:
+    """Where ``got`` differs from ``expected``: text and figures exactly, wall times within ``factor``."""
+    a, b = expected.rstrip("\n").splitlines(), got.rstrip("\n").splitlines()
+    if len(a) != len(b):
+        return [f"{section}: {len(b)} lines, expected {len(a)}"]
+    wall = _wall_cells(a, section)
+    out = []
+    for i, (x, y) in enumerate(zip(a, b)):
+        if _NUMBER.sub("#", x) != _NUMBER.sub("#", y):
+            out.append(f"{section} line {i + 1}: {y!r}, expected {x!r}")
+            continue
+        for k, (u, v) in enumerate(zip(_NUMBER.findall(x), _NUMBER.findall(y))):
+            if (i, k) in wall:
+                fu, fv = float(u), float(v)
+                if not (fu == fv or (fu > 0 and fv > 0 and max(fu / fv, fv / fu) <= factor)):
+                    out.append(f"{section} line {i + 1}: wall time {v}, expected {u} within x{factor:g}")
+            elif u != v:
+                out.append(f"{section} line {i + 1}: {v}, expected {u} ({y.strip()!r})")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("sections", nargs="*", metavar="SECTION", default=list(SECTIONS),
+                   help="what to regenerate (default: all)")
+    p.add_argument("--out", default=None, help="keep the runs in this folder (default: a temporary one)")
+    p.add_argument("--check", action="store_true",
+                   help="compare with docs/readme_numbers/ instead of rewriting it; exit 1 on a difference")
+    args = p.parse_args(argv)
+    unknown = [s for s in args.sections if s not in SECTIONS]
+    if unknown:
+        p.error(f"unknown section(s) {', '.join(unknown)}; known: {', '.join(SECTIONS)}")
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="readme-numbers-"))
+    bad = []
+    for section in args.sections or SECTIONS:
+        text = RUNS[section](out, record=not args.check)
+        rec = RECORDED / f"{section}.txt"
+        if args.check:
+            bad += differences(rec.read_text(encoding="utf-8"), text, section)
+        else:
+            RECORDED.mkdir(exist_ok=True)
+            rec.write_text(text, encoding="utf-8")
+            print(f"wrote {rec.relative_to(ROOT)}: paste it into README.md's <!-- numbers: {section} --> block")
+    for line in bad:
+        print(line)
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
