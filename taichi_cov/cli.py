@@ -416,25 +416,28 @@ def _cmd_resume(args) -> int:
     if not d.is_dir():
         raise TaichiCovError(f"{d}: no such results folder to resume")
     with FolderLock(d):  # first: a folder a run is still starting in is "in use", not "empty"
-        done = _finished_summary(d) if (d / "scenario.toml").is_file() else None
-        if done is not None:
-            t_end = args.t_final if args.t_final is not None else load_scenario(d / "scenario.toml").t_final
-            if t_end <= float(done.get("sim_seconds", -1.0)) + 1e-9:
-                print(f"taichi-cov: {d}: the run is already finished at t = {done['sim_seconds']:g} s; nothing to "
-                      f"resume (give --t-final above {done['sim_seconds']:g} to continue it)", file=sys.stderr)
-                return 0
         if not ck.is_file() and (d / OLD_CHECKPOINT).is_file():
             raise TaichiCovError(f"{d / OLD_CHECKPOINT}: a checkpoint in the old pickle format, which can run code "
                                  "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
-        if not (d / "scenario.toml").is_file() or not ck.is_file():
+        if not (d / "scenario.toml").is_file():
             raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
         sc = load_scenario(d / "scenario.toml")
         if args.t_final is not None:
             sc = sc.with_overrides(t_final=args.t_final)
-        check_memory(sc, args.max_memory)
         from .checkpoint import read_checkpoint, scenario_digest
 
-        read_checkpoint(ck, scenario_digest(sc))  # damaged or foreign: refused before Taichi starts
+        state = read_checkpoint(ck, scenario_digest(sc)) if ck.is_file() else None  # damaged, foreign: refused
+        t_ck = float(state["time"]) if isinstance(state, dict) and "time" in state else None
+        if args.t_final is not None and t_ck is not None and args.t_final < t_ck - 1e-9:
+            raise TaichiCovError(f"--t-final = {args.t_final:g}: must be >= the checkpoint's time t = {t_ck:g} s ({ck})")
+        done = _finished_summary(d)
+        if done is not None and abs(sc.t_final - float(done.get("sim_seconds", -1.0))) <= 1e-9:
+            print(f"taichi-cov: {d}: the run is already finished at t = {done['sim_seconds']:g} s; nothing to "
+                  f"resume (give --t-final above {done['sim_seconds']:g} to continue it)", file=sys.stderr)
+            return 0
+        if not ck.is_file():
+            raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
+        check_memory(sc, args.max_memory)
         from .simulation import Simulation
 
         sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
