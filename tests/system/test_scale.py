@@ -24,7 +24,18 @@ def test_scale_writes_csv_json_and_plots(tmp_path, capsys):
     assert large["memory_bytes"] > 2 * small["memory_bytes"]
     assert 0.8 < res["slopes"]["radius"]["memory_bytes"] < 1.2  # memory follows the domain volume
     assert (out / "scale.csv").is_file() and (out / "scale_radius.png").stat().st_size > 0
-    assert "slope" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "slope" in cap.out
+    assert "taichi-cov: scale " in cap.err and "2 points of" in cap.err and "2/2" in cap.err  # start line, bar
+
+
+def test_scale_takes_seed_and_arch(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["scale", str(_study(tmp_path)), "--out", str(out), "--seed", "5", "--arch", "cpu",
+                 "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "arch cpu, seed 5" in err and "2/2" not in err
+    assert {r["arch"] for r in json.loads((out / "scale.json").read_text())["points"]} == {"cpu"}
 
 
 def test_fit_slope_recovers_a_power_law():

@@ -213,3 +213,13 @@ def test_the_cli_refuses_a_bad_sweep_before_any_work(write_sweep, tmp_path, caps
     good = write_sweep("seeds = [0]\n", name="good.toml")
     assert main(["sweep", str(good), "--address", "ray://x:10001", "--out", str(out)]) == 2
     assert "--address = 'ray://x:10001': only with --backend ray" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_sweep_says_what_it_runs_shows_progress_and_takes_seed_and_arch(write_sweep, tmp_path, capsys):
+    sweep = write_sweep('seeds = [0, 1]\n[parameters]\n"coverage.c_star" = [5.0, 10.0]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out), "--seed", "3", "--arch", "cpu"]) == 0
+    cap = capsys.readouterr()
+    assert "taichi-cov: sweep sweep.toml: 2 runs (2 parameter points x seeds 3)" in cap.err
+    assert "arch = cpu" in cap.err and "2/2" in cap.err  # the start line and the bar over the runs
+    assert sorted(r["seed"] for r in read_csv(out / "sweep.csv")) == ["3", "3"]
