@@ -99,7 +99,8 @@ def summary_rows(s: dict) -> list[list[str]]:
 
 
 def deployment_rows(s: dict) -> list[list[str]]:
-    """Tables 2–3 of the paper: one row per sortie, agents numbered from 1, in take-off order."""
+    """Tables 2–3 of the paper: one row per sortie, in take-off order; agents (and batteries) count from 0 as
+    everywhere else, sorties from 1."""
     deps = sorted(s.get("deployments", []), key=lambda d: (d.get("nominal_takeoff") or 0.0, d.get("agent", 0)))
     rows = []
     for d in deps:

@@ -231,3 +231,13 @@ def test_the_seed_band_legend_covers_no_curve(tmp_path, monkeypatch):
     for ax in fig.axes:
         assert not box.overlaps(ax.get_window_extent()), "the legend lies on a panel"
     assert (tmp_path / "band.png").is_file()
+
+
+def test_agents_count_from_0_in_figures_and_the_report_as_in_plan_and_summary():
+    from taichi_cov.plots import _agent_label
+    from taichi_cov.report import deployment_rows
+
+    assert _agent_label(0) == "agent 0"
+    rows = deployment_rows({"deployments": [{"agent": 0, "sortie": 0, "battery": 0, "nominal_takeoff": 0.0},
+                                            {"agent": 2, "sortie": 1, "battery": 3, "nominal_takeoff": 5.0}]})
+    assert [r[:3] for r in rows] == [["0", "1", "0"], ["2", "2", "3"]]
