@@ -279,8 +279,8 @@ def test_a_local_law_returning_a_bad_command_raises_plugin_error_naming_it(warm,
     for law in sim.local_laws:  # both the one-agent and the batched entry point
         law.command = lambda view, bad=bad: bad
         law.command_batch = lambda views, bad=bad: [bad] * len(views)
-    with pytest.raises(PluginError, match=r"controller 'gradient' returned .*expected (4 finite numbers|a \(\d+, 4\) "
-                                          r"array)"):
+    with pytest.raises(PluginError, match=r"controller 'gradient' \(local law of agents? [\d, ]+\) returned .*expected "
+                                          r"(4 finite numbers|a \(\d+, 4\) array).* at t = [\d.]+ s \(step \d+\)$"):
         sim.step(5)
     FAULTS_INJECTED.append(f"local law returns {kind} ({protocol})")
 
@@ -292,7 +292,8 @@ def test_a_tracker_returning_a_bad_command_raises_plugin_error_naming_it(warm, k
     for tr in sim.trackers:  # both the one-agent and the batched entry point
         tr.command = lambda view, bad=bad: bad
         tr.command_batch = lambda views, bad=bad: [bad] * len(views)
-    with pytest.raises(PluginError, match=r"controller 'lyapunov_barrier' returned"):
+    with pytest.raises(PluginError, match=r"controller 'lyapunov_barrier' \(tracker of agents? [\d, ]+\) returned .*"
+                                          r"at t = [\d.]+ s \(step \d+\)$"):
         sim.step(int(60 / sim.dt))
     FAULTS_INJECTED.append(f"tracker returns {kind}")
 
@@ -321,7 +322,8 @@ def test_a_local_law_returning_non_numbers_raises_plugin_error_naming_it(warm, b
     sim = warm("local")
     sim.local_laws[0].command = lambda view: bad
     sim.local_laws[0].command_batch = lambda views: [bad] * len(views)
-    with pytest.raises(PluginError, match="controller 'gradient' returned"):
+    with pytest.raises(PluginError, match=r"controller 'gradient' \(local law of agents? [\d, ]+\) returned .* "
+                                          r"\(step \d+\)$"):
         sim.step(1)
 
 
