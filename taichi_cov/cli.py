@@ -10,7 +10,7 @@ import warnings
 from pathlib import Path
 
 from .arch import ARCHS
-from .errors import TaichiCovError
+from .errors import PluginBuildError, PluginFailure, TaichiCovError
 
 CHECKPOINT = "checkpoint.npz"
 OLD_CHECKPOINT = "checkpoint.pkl"  #: the pickle format of taichi-cov 0.1, refused (it can run code)
@@ -46,6 +46,15 @@ def _int_at_least(name: str, low: int):
 
 
 _threads = _int_at_least("--threads", 1)
+
+
+def _check_threads(threads: int | None) -> None:
+    """``--threads`` at most a small multiple of the CPU count (taichi_cov.arch.check_threads), before any work."""
+    from .arch import check_threads
+
+    check_threads(threads)
+
+
 _seed = _int_at_least("--seed", 0)
 
 
@@ -135,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--force", action="store_true", help="start over: run every point again, overwrite the tables")
 
     sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
-    sc_.add_argument("study", help="study TOML (base, steps, radius, spacing, agents, arch, executor)")
+    sc_.add_argument("study", help="study TOML (base, t_final, radius, spacing, agents, arch, allow_unsafe, executor)")
     sc_.add_argument("--out", required=True, help="folder for scale.csv, scale.json and scale_<axis>.png")
     sc_.add_argument("--seed", type=_seed, default=None, help="seed of every point (default: the base scenario's)")
     sc_.add_argument("--arch", default=None, choices=ARCHS, help="time only this backend instead of the study's arch list")
@@ -170,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: the one it declares)")
     ck.add_argument("--scenario", default=None,
                     help="take the plug-in's settings from this scenario's [settings.NAME] table")
+    ck.add_argument("--call-time-limit", type=_positive_float("--call-time-limit"), default=None, metavar="SECONDS",
+                    help="seconds each call of the plug-in may take (default 10; a call past it is a problem)")
 
     pl = sub.add_parser("plot", help="(re)draw the figures of a results folder")
     pl.add_argument("run_dir", help="a results folder (holds summary.json)")
@@ -227,11 +238,13 @@ def _run_options(r: argparse.ArgumentParser, resume: bool) -> None:
 
 
 def _cmd_run(args) -> int:
-    from .domain import check_memory
+    from .domain import check_memory, check_scenario_mesh
     from .results import FolderLock, check_out_dir, default_out_dir, prepare_out_dir, record_files, \
         remove_previous_run
     from .scenario import load_scenario
 
+    _check_threads(args.threads)
+    check_scenario_mesh(args.scenario, args.max_memory)  # the mesh's size from its header, before it is parsed
     sc = load_scenario(args.scenario)
     changes = {}
     if args.t_final is not None:
@@ -279,6 +292,12 @@ def _drive(sim, out: Path, args) -> int:
         except (OSError, ValueError, AttributeError):  # no usable stderr: the message is only a courtesy
             pass
 
+    def on_abandon(result, message: str) -> None:  # the watchdog thread, before it ends the process (exit 1)
+        result.save(out, force=True)
+        print(f"\ntaichi-cov: error: {message}\ntaichi-cov: partial results (complete: false) from the last "
+              f"consistent state, t = {result.summary.get('sim_seconds', 0):g} s, and its checkpoint are in {out}",
+              file=sys.stderr, flush=True)
+
     interrupted = False
     failure = None
     import time as _time
@@ -288,7 +307,8 @@ def _drive(sim, out: Path, args) -> int:
     try:
         try:
             result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
-                             checkpoint_every=args.checkpoint_every, on_interrupt=on_interrupt)
+                             checkpoint_every=args.checkpoint_every, on_interrupt=on_interrupt,
+                             on_abandon=on_abandon)
         except KeyboardInterrupt:
             interrupted = True
             result = sim.result(complete=False)
@@ -407,10 +427,11 @@ def run_summary_text(s: dict, out: Path, plots: bool = True) -> str:
 
 
 def _cmd_resume(args) -> int:
-    from .domain import check_memory
+    from .domain import check_memory, check_scenario_mesh
     from .results import FolderLock
     from .scenario import load_scenario
 
+    _check_threads(args.threads)
     d = Path(args.run_dir)
     ck = d / CHECKPOINT
     if not d.is_dir():
@@ -421,12 +442,15 @@ def _cmd_resume(args) -> int:
                                  "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
         if not (d / "scenario.toml").is_file():
             raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
+        check_scenario_mesh(d / "scenario.toml", args.max_memory)
         sc = load_scenario(d / "scenario.toml")
         if args.t_final is not None:
             sc = sc.with_overrides(t_final=args.t_final)
-        from .checkpoint import read_checkpoint, scenario_digest
+        from .checkpoint import check_field_format, read_checkpoint, scenario_digest
 
         state = read_checkpoint(ck, scenario_digest(sc)) if ck.is_file() else None  # damaged, foreign: refused
+        if state is not None:  # of the previous (dense) format: refused before Taichi starts
+            check_field_format(state, ck)
         t_ck = float(state["time"]) if isinstance(state, dict) and "time" in state else None
         if args.t_final is not None and t_ck is not None and args.t_final < t_ck - 1e-9:
             raise TaichiCovError(f"--t-final = {args.t_final:g}: must be >= the checkpoint's time t = {t_ck:g} s ({ck})")
@@ -530,13 +554,11 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_scale(args) -> int:
-    from .studies import load_study, run_study
-
-    from .results import FolderLock, check_out_dir
-
     from dataclasses import replace
 
     from .progress import say, task_bar
+    from .results import FolderLock, check_out_dir
+    from .studies import load_study, run_study
 
     study = load_study(args.study)
     if args.arch is not None:
@@ -544,7 +566,7 @@ def _cmd_scale(args) -> int:
     check_out_dir(args.out)
     with FolderLock(args.out):
         n = len(study.points)
-        say(f"scale {Path(args.study).name}: {n} points of {study.base} ({study.steps} timed steps each, "
+        say(f"scale {Path(args.study).name}: {n} points of {study.base} ({study.t_final:g} simulated s each, "
             + ("serially, one fresh process each" if study.executor == "process" else "as Ray tasks")
             + f"), arch {', '.join(study.arch)}" + (f", seed {args.seed}" if args.seed is not None else "")
             + f", into {args.out}")
@@ -556,8 +578,10 @@ def _cmd_scale(args) -> int:
             bar.close()
     for r in res["points"]:
         print(f"R = {r['radius']:g} m, h = {r['spacing']:g} m, N = {r['agents']}, {r['arch_used']}: "
-              f"{r['domain_voxels']} voxels, {r['step_ms']:.3f} ms/step, {r['bytes_per_voxel']:.2f} B/voxel, "
-              f"real-time x{r['real_time_factor']:.0f}")
+              f"{r['domain_voxels']} voxels, {r['step_ms']:.3f} ms/step (kernel {r['kernel_ms']:.3f}, planning "
+              f"{r['planning_ms']:.3f}, other {r['other_ms']:.3f}), peak RSS {r['peak_rss'] / 2 ** 20:.0f} MiB, "
+              f"start-up {r['startup_s']:.1f} s, checkpoint {r['checkpoint_bytes'] / 1e6:.2f} MB in "
+              f"{r['checkpoint_s']:.2f} s")
     for axis, sl in res["slopes"].items():
         print(f"log-log slope along {axis}: " + ", ".join(f"{k} {v:.2f}" for k, v in sl.items()))
     print(f"wrote {args.out}")
@@ -650,10 +674,16 @@ def _cmd_check_controller(args) -> int:
         from .scenario import load_scenario
 
         settings = load_scenario(args.scenario).plugin_settings.get(args.name)
+    from .checker import CALL_TIME_LIMIT
+
+    limit = CALL_TIME_LIMIT if args.call_time_limit is None else args.call_time_limit
     try:
-        check_controller(args.name, settings=settings, role=args.role)
+        check_controller(args.name, settings=settings, role=args.role, call_time_limit=limit)
     except PluginCheckError as exc:
-        print(f"taichi-cov: {exc}", file=sys.stderr)
+        print(f"taichi-cov: {exc}", file=sys.stderr, flush=True)
+        if exc.hung:  # a plug-in call still runs in a daemon thread: end without waiting for it
+            sys.stdout.flush()
+            os._exit(1)
         return 1
     print(f"controller {args.name!r}: every check passed (construction, settings, command"
           f"{', command_batch' if _has_batch(args.name) else ''} on generated views)")
@@ -790,6 +820,11 @@ def main(argv: list[str] | None = None) -> int:
         except BrokenPipeError:  # `taichi-cov plan | head`: the reader left; no message, no traceback at exit
             _quiet_stdout()
             return 141
+        except (PluginBuildError, PluginFailure) as exc:  # a plug-in's own failure, not the user's input: exit 1
+            if args.debug:
+                traceback.print_exc()
+            print(f"taichi-cov: error: {_one_line(exc)}", file=sys.stderr)
+            return 1
         except (TaichiCovError, OSError, ValueError) as exc:
             if args.debug:
                 traceback.print_exc()

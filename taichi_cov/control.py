@@ -240,10 +240,14 @@ def _short(c, limit: int = 120) -> str:
 
 
 def _as_floats(c) -> np.ndarray | None:
+    """``c`` as a float64 array (no copy of a float64 ndarray), or None when it is not real numbers."""
     if c is None or isinstance(c, (str, bytes)) or not hasattr(c, "__len__") and not isinstance(c, np.ndarray):
         return None  # strings, generators, iterators, scalars: not 4 numbers
     try:
-        return np.asarray(c, dtype=np.float64)
+        raw = c if isinstance(c, np.ndarray) else np.asarray(c)
+        if raw.dtype.kind not in "biufO" or raw.dtype.fields is not None:
+            return None  # complex, structured, strings: never silently cast (an imaginary part dropped; issue 24)
+        return raw.astype(np.float64, copy=False)
     except (TypeError, ValueError, OverflowError, RecursionError):
         return None
 

@@ -12,11 +12,17 @@ from geometry.grid import Grid
 
 from .errors import ScenarioError, TaichiCovError
 
-#: peak bytes per voxel of the grid's bounding box: voxel centres while the mask is built (48 B),
-#: the mask, dense copies of Q for results and checkpoints (measured: 53 B over the start-up RSS)
-BYTES_PER_BOX_VOXEL = 64
+#: The peak-memory model of a run (`estimate_memory`), fitted on measured whole `taichi-cov run`s
+#: (`benchmarks/memory.py [--cuboid]`: hemispheres and boxes of 2e5..3.2e7 box voxels, peak RSS in a fresh
+#: process per size; README deviation 65): BASE_BYTES for the modules and the Taichi runtime, then
+#: what a run adds — RUN_BYTES whatever the grid (kernel compilation, plotting), BYTES_PER_BOX_VOXEL
+#: per voxel of the bounding box (the mask, dense copies for the cross-section and the results) and
+#: BYTES_PER_DOMAIN_VOXEL per voxel of the domain (the field's blocks and what is built from them).
+BASE_BYTES = 128 * 2 ** 20
+RUN_BYTES = 154 * 2 ** 20
+BYTES_PER_BOX_VOXEL = 5.4
+BYTES_PER_DOMAIN_VOXEL = 26.7
 BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh face (rough)
-BASE_BYTES = 256 * 2 ** 20  #: the Taichi runtime, its kernels and the Python modules
 
 
 def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
@@ -29,6 +35,7 @@ def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain:
     path = Path(d.path)
     if not path.is_absolute():
         path = Path(sc.base_dir) / path
+    check_mesh_file(path, None, sc.source, d.path)  # its size from the file's header, before trimesh parses it
     try:  # the station goes to the origin O: the hybrid protocol's frame (README deviation 29)
         return MeshDomain.from_file(path, scale=d.scale, offset=np.subtract(d.offset, d.station))
     except (ValueError, OSError) as exc:
@@ -59,21 +66,28 @@ class MemoryLimitError(TaichiCovError):
 
 @dataclass(frozen=True)
 class MemoryEstimate:
-    """Estimated peak bytes of a run, from the grid's bounding box and the mesh's face count."""
+    """Estimated peak bytes of a run, from the grid's bounding box, the domain's volume and the mesh's face count."""
 
     bytes: float
     shape: tuple[float, float, float]  #: voxels along x, y, z of the bounding box (may be huge)
     faces: int = 0
+    domain_voxels: float = 0.0  #: the domain's volume in voxels (what the field stores)
 
     @property
     def voxels(self) -> float:
         return math.prod(self.shape)
 
+    @property
+    def grid_bytes(self) -> float:
+        """The part above :data:`BASE_BYTES`: what the run adds to a process that has imported it and started Taichi."""
+        return self.bytes - BASE_BYTES
+
     def describe(self) -> str:
         dims = " x ".join(f"{n:.4g}" for n in self.shape)
         mesh = f" and {self.faces} mesh faces" if self.faces else ""
         size = f"~{format_bytes(self.bytes)}" if math.isfinite(self.bytes) else "more memory than any machine has"
-        return f"{size} for a {dims} voxel grid ({self.voxels:.4g} voxels){mesh}"
+        return (f"{size} for a {dims} voxel grid ({self.voxels:.4g} voxels, "
+                f"~{self.domain_voxels:.3g} in the domain){mesh}")
 
 
 def format_bytes(n: float) -> str:
@@ -96,8 +110,11 @@ def estimate_memory(sc, domain=None) -> MemoryEstimate:
                   if math.isfinite((float(hi[d]) - float(lo[d])) / float(sc.spacing[d])) else math.inf
                   for d in range(3))
     faces = int(len(domain.mesh.faces)) if isinstance(domain, MeshDomain) else 0
-    total = BASE_BYTES + BYTES_PER_BOX_VOXEL * math.prod(shape) + BYTES_PER_MESH_FACE * faces  # floats: inf if huge
-    return MemoryEstimate(total, shape, faces)  # type: ignore[arg-type]
+    box = math.prod(shape)
+    inside = min(box, float(domain.volume) / math.prod(float(h) for h in sc.spacing)) if math.isfinite(box) else box
+    total = (BASE_BYTES + BYTES_PER_BOX_VOXEL * box + BYTES_PER_DOMAIN_VOXEL * inside + BYTES_PER_MESH_FACE * faces
+             + RUN_BYTES)  # floats: inf if huge
+    return MemoryEstimate(total, shape, faces, inside)  # type: ignore[arg-type]
 
 
 def available_memory() -> int:
@@ -108,7 +125,8 @@ def available_memory() -> int:
 
 
 def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEstimate:
-    """Refuse (:class:`MemoryLimitError`) a run whose estimate exceeds ``max_memory`` or the available memory."""
+    """Refuse (:class:`MemoryLimitError`) a run whose grid passes the field's 32-bit index range, or whose
+    estimate exceeds ``max_memory`` or the available memory: before anything grid-sized is allocated."""
     est = estimate_memory(sc, domain)
     avail = available_memory()
     limit = avail if max_memory is None else min(float(max_memory), avail)
@@ -117,4 +135,97 @@ def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEsti
                else f"the available memory {format_bytes(limit)}")
         raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}, above "
                                f"{why}: use a coarser grid.spacing or a smaller domain")
+    from geometry.blocks import check_index_limit
+
+    try:  # the field's block table over the box, in Taichi's 32-bit index range
+        check_index_limit(est.shape)
+    except ValueError as exc:
+        raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}: {exc}") from None
     return est
+
+
+# ----------------------------------------------------------------------------- mesh size before parsing
+
+#: fewest bytes an ASCII STL facet takes ("facet normal 0 0 0 outer loop vertex 0 0 0 x3 endloop endfacet")
+ASCII_STL_FACET_BYTES = 80
+#: fewest bytes per triangle of a format whose header states no count (three 4-byte indices)
+MIN_FACE_BYTES = 12
+
+
+def mesh_face_count(path: str | Path) -> tuple[int, str]:
+    """Faces of the mesh file at ``path`` without parsing it, and how they were found.
+
+    Binary STL: the uint32 after the 80-byte header (checked against the file size); PLY: its
+    ``element face N`` header line; OFF: the counts line; OBJ: the ``f`` lines (a byte scan);
+    ASCII STL and other formats: an upper bound from the file size.
+    """
+    import struct
+
+    p = Path(path)
+    size = p.stat().st_size
+    suffix = p.suffix.lower()
+    with open(p, "rb") as fh:
+        head = fh.read(4096)
+    if suffix == ".stl":
+        if size >= 84:
+            n = struct.unpack("<I", head[80:84])[0]
+            if 84 + 50 * n == size:
+                return n, "binary STL header"
+        return size // ASCII_STL_FACET_BYTES, "ASCII STL size bound"
+    if suffix == ".ply":
+        text = head.split(b"end_header", 1)[0].decode("latin-1")
+        for line in text.splitlines():
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == "element" and parts[1] == "face" and parts[2].isdigit():
+                return int(parts[2]), "PLY header"
+        return size // MIN_FACE_BYTES, "size bound"
+    if suffix == ".off":
+        lines = [ln.split(b"#", 1)[0].strip() for ln in head.splitlines()]
+        lines = [ln for ln in lines if ln]
+        if lines and lines[0].upper().endswith(b"OFF"):
+            counts = (lines[0][3:].split() or (lines[1].split() if len(lines) > 1 else []))
+            if len(counts) >= 2 and counts[1].isdigit():
+                return int(counts[1]), "OFF header"
+        return size // MIN_FACE_BYTES, "size bound"
+    if suffix == ".obj":
+        n, tail = 0, b"\n"
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 22), b""):
+                n += (tail + block).count(b"\nf ")
+                tail = block[-2:]
+        return n, "OBJ face lines"
+    return size // MIN_FACE_BYTES, "size bound"
+
+
+def check_mesh_file(path: str | Path, max_memory: float | None, source: str, value: str) -> None:
+    """Refuse a mesh whose faces alone (from its header: :func:`mesh_face_count`) would exceed the memory
+    limit, before trimesh parses it (a 1.3 M-face mesh takes ~1.2 GiB and seconds to parse)."""
+    try:
+        faces, how = mesh_face_count(path)
+    except OSError:
+        return  # unreadable: build_domain's reader names the problem
+    need = BASE_BYTES + BYTES_PER_MESH_FACE * faces
+    avail = available_memory()
+    limit = avail if max_memory is None else min(float(max_memory), avail)
+    if need > limit:
+        why = (f"the --max-memory limit {format_bytes(limit)}" if max_memory is not None and limit < avail
+               else f"the available memory {format_bytes(limit)}")
+        raise MemoryLimitError(f"{source}: domain.path = {value!r}: the mesh has {faces} faces ({how}, not parsed), "
+                               f"needing ~{format_bytes(need)}, above {why}: simplify the mesh")
+
+
+def check_scenario_mesh(scenario: str | Path, max_memory: float | None) -> None:
+    """Before ``load_scenario`` (which parses a mesh to check the station): a scenario file whose mesh,
+    by its header, exceeds ``max_memory`` is refused. Anything else is left to ``load_scenario``."""
+    import tomllib
+
+    p = Path(scenario)
+    if p.suffix != ".toml" or not p.is_file():
+        return
+    try:
+        dom = tomllib.loads(p.read_text(encoding="utf-8")).get("domain", {})
+    except (OSError, ValueError):
+        return
+    if isinstance(dom, dict) and dom.get("kind") == "mesh" and isinstance(dom.get("path"), str) and dom["path"]:
+        mesh = Path(dom["path"])
+        check_mesh_file(mesh if mesh.is_absolute() else p.parent / mesh, max_memory, str(p), dom["path"])
