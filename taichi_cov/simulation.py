@@ -353,7 +353,7 @@ class Simulation:
         ck_steps = None
         if checkpoint_path is not None and checkpoint_every:
             ck_steps = max(1, int(round(checkpoint_every / self.dt)))
-        last = _time.perf_counter()
+        last_progress = _time.perf_counter()
         stop = {"now": False, "defer": False}
 
         def on_sigint(signum, frame) -> None:  # first: stop between steps; second: stop now
@@ -413,9 +413,9 @@ class Simulation:
                         consistent, on_disk = self._write_checkpoint(checkpoint_path), True
                         last.update(state=consistent, on_disk=True)
                         stop["defer"] = False
-                    if progress is not None and _time.perf_counter() - last >= progress_every:
+                    if progress is not None and _time.perf_counter() - last_progress >= progress_every:
                         progress(self)
-                        last = _time.perf_counter()
+                        last_progress = _time.perf_counter()
         finally:
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
