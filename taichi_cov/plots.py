@@ -29,7 +29,6 @@ import numpy as np
 from matplotlib.colors import BoundaryNorm, ListedColormap
 from matplotlib.patches import Patch
 
-from .npz_headers import check_archive
 from .automaton import MODE_NAMES
 from .results import RunData  # the one reader of a results folder
 
@@ -136,7 +135,7 @@ def _fmt_m(v: float) -> str:
 
 
 def _agent_label(i: int) -> str:
-    return f"agent {i + 1}"
+    return f"agent {i}"  # agents count from 0 everywhere (summary.json, plan, timeseries.csv)
 
 
 def _agent_colours(n: int):
@@ -243,7 +242,7 @@ def plot_distances(data: RunData) -> Path:
         if many:
             ax.plot(data.t, d[:, k], lw=0.6, alpha=0.5, color=cmap(k / max(1, len(pairs) - 1)))
         elif not np.all(np.isnan(d[:, k])):  # a pair never airborne together has no line and no legend entry
-            ax.plot(data.t, d[:, k], lw=1.1, label=f"d_{i + 1}{j + 1} (agents {i + 1}–{j + 1})")
+            ax.plot(data.t, d[:, k], lw=1.1, label=f"d_{i},{j} (agents {i}–{j})")
     with np.errstate(all="ignore"):
         dmin = np.where(np.all(np.isnan(d), axis=1), np.nan, np.nanmin(np.where(np.isnan(d), np.inf, d), axis=1))
     if many:
@@ -256,7 +255,7 @@ def plot_distances(data: RunData) -> Path:
     true_min = data.summary.get("min_pair_distance")
     head = (f"minimum {true_min:.3f} m over every step (summary.json); " if true_min is not None else "")
     ax.set_title(f"{data.name}: pairwise distances of airborne agents, sampled every {dt_log:g} s\n{head}"
-                 f"sampled minimum {np.nanmin(d):.3f} m (agents {pairs[k_min][0] + 1}–{pairs[k_min][1] + 1} "
+                 f"sampled minimum {np.nanmin(d):.3f} m (agents {pairs[k_min][0]}–{pairs[k_min][1]} "
                  f"at {t_min:.0f} s)", fontsize=10)
     ax.set_ylim(bottom=0)
     ax.legend(loc="upper right", fontsize=8, ncol=2 if len(pairs) > 4 else 1, framealpha=0.85)
@@ -371,9 +370,14 @@ def cross_section_index(data: RunData) -> int:
     GIF show the same plane, named by its voxel centres' true y = origin + (j + 0.5) h."""
     src = data.dir / "slices.npz"
     if src.is_file():
-        check_archive(src)  # members real and of a size memory holds, from their headers
-        with np.load(src, allow_pickle=False) as z:
-            return int(z["j"])
+        from .results import read_slices
+
+        j = int(read_slices(src)["j"])
+        if data.Q is not None and j >= data.Q.shape[1]:
+            from .results import ResultsFolderError
+
+            raise ResultsFolderError(f"{src}: j = {j} is outside coverage.npz's grid (ny = {data.Q.shape[1]})")
+        return j
     j = np.floor((0.0 - data.origin[1]) / data.spacing[1])
     return int(np.clip(j, 0, data.shape[1] - 1))
 
@@ -423,7 +427,7 @@ def plot_sensing(data: RunData, times: np.ndarray | None = None) -> Path:
                 and abs(data.pos[k, i, 1] - yj) <= float(data.agents[i]["sensing_range"])]
         for i in near:
             ax.plot(data.pos[k, i, 0], data.pos[k, i, 2], "o", ms=3, color="cyan")
-            ax.annotate(str(i + 1), (data.pos[k, i, 0], data.pos[k, i, 2]), color="cyan", fontsize=7,
+            ax.annotate(str(i), (data.pos[k, i, 0], data.pos[k, i, 2]), color="cyan", fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
         n_air = int(data.airborne[k].sum())
         ax.set_title(f"t = {data.t[k]:.0f} s: {n_air} airborne, {len(near)} within R_i of the plane", fontsize=9)
@@ -484,9 +488,12 @@ def plot_seed_band(path: Path, bands: list[dict], title: str = "") -> Path:
         ax.set_ylabel(label)
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
     axes[1].set_xlabel("time t [s]")
     axes[1].set_xlim(bands[0]["t"][0], bands[0]["t"][-1])
+    # one legend for both panels, below them: inside an axes it covered the curves wherever they ran
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=2 if len(bands) > 1 else 1, fontsize=8,
+               frameon=False)
     fig.suptitle(title or "coverage over seeds")
     return _save(fig, Path(path))
 

@@ -256,6 +256,7 @@ class Simulation:
         self._next_log = 0.0
         self.wall_seconds = 0.0
         self.kernel_seconds = 0.0  # wall time inside footprint_step (the Taichi launch and its I/O)
+        self.checkpoint_seconds = 0.0  # wall time writing checkpoints in this process (not in the state)
         self._log()
         if sc.snapshot_every:
             self._snapshot()
@@ -438,8 +439,10 @@ class Simulation:
         """:meth:`checkpoint`, returning the state it wrote (``run`` keeps it as its last consistent state)."""
         from .checkpoint import write_checkpoint
 
+        t0 = _time.perf_counter()
         st = self.state_dict()
         write_checkpoint(path, st, self.scenario_digest)
+        self.checkpoint_seconds += _time.perf_counter() - t0
         return st
 
     @contextlib.contextmanager
@@ -667,7 +670,7 @@ class Simulation:
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += 1
-        return checked_command(name, c)
+        return checked_command(name, c, _whose(role, agents), self._when())
 
     def call_controller_batch(self, role: str, name: str, controller, views,
                               agents: tuple[int, ...] | None = None) -> np.ndarray:
@@ -679,7 +682,11 @@ class Simulation:
         acc = self.controller_time[role]
         acc[0] += _time.perf_counter() - t0
         acc[1] += len(views)
-        return checked_commands(name, c, len(views))
+        return checked_commands(name, c, len(views), _whose(role, agents), self._when(), agents)
+
+    def _when(self) -> str:
+        """'at t = 3.2 s (step 17)': the step being computed, for messages."""
+        return f"at t = {self.time:g} s (step {self.steps + 1})"
 
     def _plugin_call(self, role: str, name: str, agents: tuple[int, ...], fn, arg):
         """``fn(arg)`` under the call time limit; whatever it raises but KeyboardInterrupt (SystemExit too)
