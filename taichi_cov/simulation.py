@@ -1090,9 +1090,7 @@ class Simulation:
             q = q * np.exp(-f.decay_rate * (float(raw["now"]) - np.asarray(raw["updated"], dtype=np.float64)))
         values = np.zeros(lay.cells.shape, dtype=np.float64)
         values[lay.cells] = q
-        B = K.BLOCK
-        return CoverageBlocks(np.asarray(raw["coords"]).copy(), values.reshape(-1, B, B, B),
-                              lay.cells.reshape(-1, B, B, B), lay.shape, B)
+        return self._coverage_blocks(np.asarray(raw["coords"]).copy(), values)
 
     def result(self, complete: bool = True) -> RunResult:
         if self.series.t[-1] < self.time - 1e-9:
@@ -1104,10 +1102,13 @@ class Simulation:
 
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
-        coords, q = self.field.blocks()
+        return self._coverage_blocks(*self.field.blocks())
+
+    def _coverage_blocks(self, coords: np.ndarray, values: np.ndarray) -> CoverageBlocks:
+        """Block coordinates and the payload's values (block after block) as :class:`CoverageBlocks`."""
         B = K.BLOCK
         lay = self.field.layout
-        return CoverageBlocks(coords, q.reshape(-1, B, B, B), lay.cells.reshape(-1, B, B, B), lay.shape, B)
+        return CoverageBlocks(coords, values.reshape(-1, B, B, B), lay.cells.reshape(-1, B, B, B), lay.shape, B)
 
 
 def pair_distances(p: np.ndarray) -> np.ndarray:
