@@ -96,6 +96,26 @@ class LocalViews(Sequence[LocalView]):
                    tuple(specs))
 
 
+@dataclass(frozen=True)
+class LinearLocalLaw:
+    """A local law linear in the integrals, command = gains ⊙ a[a_columns] (eq. 39a–d for the gradient law):
+    what a local-law plug-in's optional ``compiled_form()`` returns so the footprint kernel computes the command
+    itself (``None``: call the plug-in). a_columns index a_i0..a_i5; the command is (u, v, w, s)."""
+
+    gains: tuple  #: (k_u, k_v, k_w, k_s)
+    a_columns: tuple = (1, 2, 3, 5)  #: which a_ik each command component multiplies
+
+    def __post_init__(self) -> None:
+        g = tuple(float(v) for v in self.gains)
+        if len(g) != 4 or not all(np.isfinite(g)):
+            raise ValueError(f"LinearLocalLaw.gains = {self.gains!r}: expected 4 finite numbers")
+        cols = tuple(self.a_columns)
+        if len(cols) != 4 or not all(isinstance(c, (int, np.integer)) and 0 <= c <= 5 for c in cols):
+            raise ValueError(f"LinearLocalLaw.a_columns = {self.a_columns!r}: expected 4 indices in 0..5")
+        object.__setattr__(self, "gains", g)
+        object.__setattr__(self, "a_columns", tuple(int(c) for c in cols))
+
+
 @runtime_checkable
 class LocalLaw(Protocol):
     """Role ``"local"``: the local-coverage law (eq. 23 / 26 / 39).
@@ -103,7 +123,9 @@ class LocalLaw(Protocol):
     Constructed as ``cls(spec)`` or ``cls(spec, settings)`` (see the module docstring). Optionally
     ``command_batch(views: LocalViews) -> (M, 4)``, the same as ``command`` for M agents at once (to
     1e-9 relative): the step uses it for all local-mode agents whose law is this plug-in with the same
-    settings. ``LocalViews`` behaves as a list of views and also holds them as arrays.
+    settings. ``LocalViews`` behaves as a list of views and also holds them as arrays. Optionally
+    ``compiled_form() -> LinearLocalLaw | None``: when every agent's law offers one, the footprint kernel
+    computes the commands and the plug-ins are not called.
     """
 
     role: str  #: "local"

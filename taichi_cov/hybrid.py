@@ -28,7 +28,8 @@ from geometry.cubes import CubeGrid
 from geometry.shells import domain_radius, shell_norm
 from geometry.subwaypoints import sub_waypoints
 
-from .automaton import MODE_NAMES, Guards, GuardInput, Mode, N_MODES, next_modes, scan_counters_after, watchdog_update
+from .automaton import (MODE_NAMES, TWO_PI, Guards, GuardInput, Mode, N_MODES, next_modes, scan_counters_after,
+                        watchdog_update)
 from .battery import battery_curve
 from .deployment import retime_after_losses, schedule_for
 from .disturbances import sortie_lifespan
@@ -102,6 +103,7 @@ class HybridProtocol:
         self._boxes: dict[float, CubeBoxes] = {}
         #: the per-cube sums kernel on the coverage field (:meth:`use_field`); None: NumPy by block
         self._kernel = None
+        self._ids = np.arange(n)  # agent ids (stage_guard_inputs)
 
     def reset(self, st: AgentState) -> None:
         """The protocol's initial state: every agent on the pad at O with a fresh pack."""
@@ -276,16 +278,42 @@ class HybridProtocol:
                           yaw_error=wrap_angle(st.yaw[agents] - st.target_yaw[agents]), wp_index=st.wp_index[agents],
                           yaw_swept=st.yaw_swept[agents], is_outer_agent=is_outer)
 
-    def plan_commands(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray, read_q) -> CommandPlan:
+    def stage_guard_inputs(self, st: AgentState, team: TeamState, stage: np.ndarray) -> bool:
+        """Write what :meth:`guard_input` reads into the footprint kernel's epilogue inputs (``stage``, an (N,)
+        STAGE_IN_DTYPE view: :attr:`CoverageField.stage_inputs`), whose guards then propose every agent's next
+        mode. False (nothing written) with a geodesic ρ: the kernel's ρ is the shell norm, so the guards stay here."""
+        if self.geodesic is not None:
+            return False
+        ids = self._ids
+        stage["airborne"] = st.airborne
+        stage["mode"] = st.mode
+        stage["outer_agent"] = ids == team.outer_agent
+        stage["target"] = st.target
+        stage["subwaypoint"] = st.subwaypoints[ids, np.minimum(st.wp_index, st.subwaypoints.shape[1]) - 1]
+        stage["has_subwaypoints"] = st.has_subwaypoints
+        stage["target_yaw"] = st.target_yaw
+        stage["wp_index"] = st.wp_index
+        stage["yaw_swept"] = st.yaw_swept
+        g = self.guards
+        stage["thresholds"] = (g.eps1, g.eps2, g.eps3, TWO_PI - g.dpsi)
+        return True
+
+    def plan_commands(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray, read_q,
+                      proposed: "np.ndarray | None" = None) -> CommandPlan:
         """Take the guards' edges for every airborne agent, then say which command each needs.
 
-        ``e_hat_aug`` is ê_i on Q̂_i (eq. 12) for every agent, ``read_q(ijk)`` reads Q at voxels.
-        Mode entries are applied in agent order, so a plan sees the entries of lower ids.
+        ``e_hat_aug`` is ê_i on Q̂_i (eq. 12) for every agent, ``read_q(ijk)`` reads Q at voxels. ``proposed``
+        (N,): the mode the footprint kernel's guards gave each agent from the inputs :meth:`stage_guard_inputs`
+        wrote (the same as :func:`next_modes` on :meth:`guard_input`; −1 where it refused them); None: the guards
+        run here. Every guard reads the state before any entry; the entries are then applied in agent order,
+        so a plan sees the entries of lower ids.
         """
         air = st.airborne.nonzero()[0]
         if len(air):
             old = st.mode[air]
-            new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
+            new = None if proposed is None else proposed[air]
+            if new is None or new.min() < 0:
+                new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
             for k in (new != old).nonzero()[0]:
                 self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q)
         mode = np.where(st.airborne, st.mode, int(Mode.GROUND))

@@ -209,6 +209,11 @@ class Simulation:
                                      decay_map=decay_rates(sc, self.grid))
         #: information decay (issue 16): E and the covered count then come from a full pass when logged
         self.decay = self.field.decay
+        #: the footprint kernel's epilogue inputs (issue 22), None where it has none (SPIR-V: the NumPy references)
+        self._stage = self.field.stage_inputs if self.field.epilogue else None
+        self._stage_out = None  # this step's epilogue outputs (STAGE_OUT_DTYPE), when the kernel computed them
+        self._proposed = None  # this step's modes proposed by the kernel's guards, when it evaluated them
+        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) of their compiled forms or None)
         self.persistent = {"full_passes": 0, "full_pass_seconds": 0.0, "q_mean": 0.0, "age": [0.0, 0.0, 0.0]}
         self._persistent_bound = None  # taichi_cov.bounds.PersistentBound, computed for the first summary
         self.vol = self.grid.voxel_volume
@@ -509,12 +514,24 @@ class Simulation:
         else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
             kin["shell_inner"] = -1.0
             kin["shell_outer"] = st.shell[:, 1]
+        stage = self._stage
+        guards = False
+        if stage is not None:  # the epilogue's inputs: attitude, the guards' (hybrid), the linear local law
+            stage["roll"] = st.roll
+            if self.protocol is not None:
+                guards = self.protocol.stage_guard_inputs(st, self.team, stage)
+            law = self._compiled_laws()
+            if law is not None:
+                stage["gains"] = law[0]
+                stage["a_columns"] = law[1]
         t_k = _time.perf_counter()
         active = st.airborne.copy()
         if self.scenario.disturbances.dropout.on:
             active &= ~(self.time < st.sensor_off_until)  # S_i off during a dropout
         out = self.field.footprint_step(kin, active, self._neighbours(), self.q_dt, t=self.time)
         self.kernel_seconds += _time.perf_counter() - t_k
+        self._stage_out = so = self.field.stage_outputs() if stage is not None else None
+        self._proposed = so["next_mode"] if guards else None
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())
         if not self.decay:  # with decay E changes where nobody senses: _full_pass at log times instead
@@ -563,7 +580,8 @@ class Simulation:
         return cached[1]
 
     def local_integrals(self, out: np.ndarray) -> np.ndarray:
-        """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6)."""
+        """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6). The reference
+        of the footprint kernel's epilogue, which computes the same in the launch (``_stage_out["a"]``)."""
         st = self.state
         cp = np.cos(st.pitch)
         cf, sf = np.cos(st.roll), np.sin(st.roll)
@@ -584,7 +602,7 @@ class Simulation:
         if proto is None:
             local = np.flatnonzero(st.airborne)
         else:
-            plan = proto.plan_commands(st, self.team, e_aug, self.field.values_at)
+            plan = proto.plan_commands(st, self.team, e_aug, self.field.values_at, proposed=self._proposed)
             local = plan.local
         self.acting = np.zeros(st.n, dtype=bool)
         self.acting[local] = True
@@ -600,12 +618,42 @@ class Simulation:
         return cmd
 
     def _local_commands(self, idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray) -> np.ndarray:
+        """The local laws' commands for the agents ``idx``: the kernel's (issue 22) when every law offers a
+        compiled form (:class:`~taichi_cov.control.LinearLocalLaw`), else the plug-ins' on the kernel's a_ik
+        (or, without an epilogue, on :meth:`local_integrals`)."""
         st = self.state
-        a = self.local_integrals(out)
+        so = self._stage_out
+        if so is not None and self._compiled is not None and self._compiled[1] is not None:
+            t0 = _time.perf_counter()
+            cmd = so["command"][idx]
+            if np.isfinite(cmd).all():  # else the plug-ins are called: their checked commands name the bad row
+                acc = self.controller_time["local"]  # no plug-in call: ~0 s, counted as batch rows are
+                acc[0] += _time.perf_counter() - t0
+                acc[1] += len(idx)
+                return cmd
+        a = self.local_integrals(out) if so is None else so["a"]
         views = LocalViews(agent=idx, time=self.time, position=_fresh(st.position[idx]), yaw=_fresh(st.yaw[idx]),
                            a=_fresh(a[idx]), e_hat=_fresh(out["e_hat"][idx] * self.vol), e_hat_aug=_fresh(e_aug[idx]),
                            positions=_ro(st.position), voltages=_ro(st.voltage), specs=self.scenario.agents)
         return self._call_grouped("local", idx, views, self._law_names, self.local_laws)
+
+    def _compiled_laws(self) -> "tuple[np.ndarray, np.ndarray] | None":
+        """Per agent, the gains and a columns of its local law's compiled form, (N, 4) each; None when some
+        plug-in offers none (``compiled_form()`` missing or None). Asked again only when the instances change."""
+        from .control import LinearLocalLaw
+
+        laws = self.local_laws
+        cached = self._compiled
+        if cached is not None and len(cached[0]) == len(laws) and all(map(operator.is_, cached[0], laws)):
+            return cached[1]
+        forms = [getattr(law, "compiled_form", None) for law in laws]
+        forms = [f() if callable(f) else None for f in forms]
+        out = None
+        if forms and all(isinstance(f, LinearLocalLaw) for f in forms):
+            out = (np.array([f.gains for f in forms], dtype=np.float64),
+                   np.array([f.a_columns for f in forms], dtype=np.float64))
+        self._compiled = (tuple(laws), out)
+        return out
 
     def _tracker_commands(self, plan) -> np.ndarray:
         st, sc = self.state, self.scenario

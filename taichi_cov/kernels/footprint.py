@@ -22,14 +22,18 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
    "waves" of agents whose boxes are pairwise disjoint, an agent always in a later wave than
    every lower-numbered agent whose box overlaps its own, so every voxel sees its additions in
    agent order either way), with the exact change of E and of the covered count per chunk;
-3. a serial pass summing the partials of each agent in chunk order.
+3. a serial pass summing the partials of each agent in chunk order;
+4. the epilogue (:mod:`.epilogue`, serial): per agent a_i0..a_i5 in the body frame (eq. 16–21), the linear
+   local law's command and the twelve guards of appendix 6.1 with the mode they propose (not on SPIR-V
+   backends: :attr:`CoverageField.epilogue`).
 
 Each stage is an inlined ``@ti.func`` (``_agent_prologue``, ``_chunk_table``, ``_chunk_integrals``,
-``_update_chunk``, ``_reduce_agent``), so a step is still one launch.
+``_update_chunk``, ``_reduce_agent``, ``_epilogue``), so a step is still one launch.
 
 I/O is by name: :meth:`CoverageField.footprint_step` takes an (N,) array of :data:`AGENT_DTYPE`
 records, an (N,) bool ``active`` and an (N, N) bool neighbour matrix, and returns a new (N,) array
-of :data:`FOOTPRINT_DTYPE` records. Inside, the per-agent and per-chunk tables have named columns (``_AG``,
+of :data:`FOOTPRINT_DTYPE` records; the epilogue's inputs are written into :attr:`CoverageField.stage_inputs`
+before the call and its outputs read with :meth:`CoverageField.stage_outputs` after. Inside, the per-agent and per-chunk tables have named columns (``_AG``,
 ``_AGI``, ``_NBR``, ``_CH``); the host packs the inputs into one float64 buffer (a kernel argument
 costs launch time) whose columns, like those of the per-chunk partial sums, are the dtypes' field
 offsets.
@@ -47,11 +51,12 @@ import taichi as ti
 from geometry.grid import Grid
 
 from .block_field import BlockStorage
+from .epilogue import StepEpilogue
 from .full_pass import FullPass
 from .host_io import HostIO
 from geometry.blocks import INDEX_LIMIT, BlockLayout
 from .records import (_AG, _AGI, _CH, _CNT, _NBR, _PART, _TRIG, AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS,
-                      _F8, _columns)
+                      STAGE_IN_DTYPE, STAGE_OUT_DTYPE, _F8, _columns)
 
 #: footprint boxes are widened by this fraction of R so rounding never drops a voxel with S > 0
 BOX_SLACK = 1e-9
@@ -85,7 +90,7 @@ class _StepIO:
 
 
 @ti.data_oriented
-class CoverageField(BlockStorage, HostIO, FullPass):
+class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
     """Q(t, p̃) (eq. 6–7) on a block-sparse Taichi field, with the footprint kernel for ``n_agents``.
 
     ``chunk`` is the target number of box voxels per parallel work item (rounded to whole
@@ -140,6 +145,10 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         #: SPIR-V backends (Vulkan, Metal, OpenGL) have no 64-bit cos, sin, acos or exp: the host computes
         #: the per-agent trigonometry (the CPU and CUDA keep it in the kernel), and Q must be f32
         self.host_trig = cfg.arch not in (ti.x64, ti.arm64, ti.cuda)
+        #: the kernel computes the step's epilogue (:mod:`.epilogue`): not where the host computes the trigonometry
+        #: (there the caller keeps the NumPy references; :meth:`stage_outputs` then proposes no mode)
+        self.epilogue = not self.host_trig
+        self.voxel_volume = float(grid.voxel_volume)
         if self.host_trig and dtype != "f32":
             raise ValueError(f"dtype = {dtype!r}: the {cfg.arch.name} backend has no 64-bit cos, acos or exp; "
                              "use dtype = 'f32' there, or arch cpu or cuda for 'f64'")
@@ -189,8 +198,11 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         # host-side I/O buffer, one row per agent: AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
         # passed to the kernel as one float64 array (one argument: each one costs launch time)
         io = np.dtype([("agent", AGENT_DTYPE), ("active", _F8), ("neighbours", _F8, (n,)),
-                       ("out", FOOTPRINT_DTYPE)] + ([("trig", _F8, (_TRIG.width,))] if self.host_trig else []))
+                       ("out", FOOTPRINT_DTYPE), ("stage_in", STAGE_IN_DTYPE), ("stage_out", STAGE_OUT_DTYPE)]
+                      + ([("trig", _F8, (_TRIG.width,))] if self.host_trig else []))
         col = {name: io.fields[name][1] // 8 for name in io.names}
+        self._sin = _columns(STAGE_IN_DTYPE, col["stage_in"])  # the epilogue's columns, by name, in the kernel
+        self._sout = _columns(STAGE_OUT_DTYPE, col["stage_out"])
         self._trig = type(_TRIG)(*(col["trig"] + v for v in _TRIG)) if self.host_trig else None
         self._c_active, self._c_nbr, self._c_out = col["active"], col["neighbours"], col["out"]
         self._cin = _columns(AGENT_DTYPE, col["agent"])  # the agent's fields, by name, in the kernel
@@ -198,6 +210,11 @@ class CoverageField(BlockStorage, HostIO, FullPass):
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
                              self._c_out + _PART.n_footprint, self.max_range,
                              col["trig"] if self.host_trig else -1)
+        rows = self._host.io.view(io)[:, 0]
+        #: (N,) STAGE_IN_DTYPE view onto the kernel's I/O rows: what the epilogue reads (the caller writes it)
+        self.stage_inputs = rows["stage_in"]
+        self._stage_out = rows["stage_out"]
+        self._stage_out["next_mode"] = -1.0  # no mode proposed until an epilogue has run
         self._fill_storage(decay_map)
 
     def close(self) -> None:
@@ -263,6 +280,12 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         h.now = now + dt  # the same f64 sum as the update stage's tq
         h.last_footprint = float(io[:, h.c_nfoot].sum())
         return np.ndarray((n,), FOOTPRINT_DTYPE, io[:, h.c_out:h.c_out + FOOTPRINT_WORDS].copy())  # the caller's
+
+    def stage_outputs(self) -> np.ndarray:
+        """The last step's epilogue (:mod:`.epilogue`) as a new (N,) STAGE_OUT_DTYPE array: a_i0..a_i5 in the body
+        frame, the linear law's command, the proposed mode and the guards. It reads :attr:`stage_inputs` as they
+        were at that step; without an epilogue (:attr:`epilogue` False) ``next_mode`` is −1."""
+        return self._stage_out[: self.n_agents].copy()
 
     @ti.func
     def _cone_clip(self, t_lo, t_hi, dx, dy, h, ct):
@@ -460,11 +483,10 @@ class CoverageField(BlockStorage, HostIO, FullPass):
         real = self.real
         rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
         if ti.static(self.use_scale):
-            ss = ti.static(self.shell_scale)
-            rho = ti.max(ti.abs(px) * real(ss[0]), ti.abs(py) * real(ss[1]), ti.abs(pz) * real(ss[2]))
+            rho = self._shell_norm(px, py, pz, real)
             rho2 = rho * rho
         else:
-            rho2 = pxy2 + pz * pz
+            rho2 = pxy2 + pz * pz  # the Euclidean ρ², from the row's pxy2 (no sqrt per voxel)
         weight = real(1.0)
         if rho2 <= inner2 or rho2 > outer2:
             weight = real(0.0)
@@ -712,10 +734,13 @@ class CoverageField(BlockStorage, HostIO, FullPass):
                 for t in range(self.counts[_CNT.chunks]):
                     if self.agi[self.chunks[t, _CH.agent], _AGI.wave] == w:
                         self._update_chunk(t, dt, now)
-        # 3. per-agent sums in chunk order
+        # 3. per-agent sums in chunk order; 4. the epilogue: body-frame integrals, linear law, guards
         ti.loop_config(serialize=True)
-        for a in range(N):
-            self._reduce_agent(io, a)
+        for _ in range(1):
+            for a in range(N):
+                self._reduce_agent(io, a)
+            if ti.static(self.epilogue):
+                self._epilogue(io)
 
 
 def _describe(x) -> str:

@@ -28,6 +28,24 @@ FOOTPRINT_DTYPE = np.dtype([
     ("n_footprint", _F8),  # voxels with S_i > 0
     ("delta_E", _F8), ("delta_covered", _F8), ("delta_sensed", _F8),
 ])
+#: what the step's epilogue reads besides the agent record (:attr:`CoverageField.stage_inputs`; all float64,
+#: flags 0/1, modes and counters as whole numbers): the guards' inputs of appendix 6.1 and the linear local law
+STAGE_IN_DTYPE = np.dtype([
+    ("airborne", _F8), ("mode", _F8),  # the guards run for airborne agents; their mode (automaton.Mode)
+    ("outer_agent", _F8), ("roll", _F8),  # the paper's i = 1 (in its subdomain everywhere); Φ (eq. 1)
+    ("target", _F8, (3,)), ("subwaypoint", _F8, (3,)),  # p_* of ζ1; the current sub-waypoint of ζ3/ζ4
+    ("has_subwaypoints", _F8), ("target_yaw", _F8), ("wp_index", _F8), ("yaw_swept", _F8),
+    ("thresholds", _F8, (4,)),  # ε1, ε2, ε3 and the sweep's end 2π − dΨ (automaton.Guards)
+    ("gains", _F8, (4,)), ("a_columns", _F8, (4,)),  # control.LinearLocalLaw: command = gains ⊙ a[a_columns]
+])
+#: what the epilogue writes (:meth:`CoverageField.stage_outputs`): a_i0..a_i5 as volume integrals in the body
+#: frame (eq. 16–21), the linear law's command, the mode the guards propose (−1: not computed) with the
+#: twelve guards' values as bits (bit k: the k-th edge of automaton.EDGES in order) and the guards' inputs
+#: (dist_to_target −1 where the guards' is +inf: no target)
+STAGE_OUT_DTYPE = np.dtype([
+    ("a", _F8, (6,)), ("command", _F8, (4,)), ("next_mode", _F8), ("guards", _F8),
+    ("in_subdomain", _F8), ("dist_to_target", _F8), ("yaw_error", _F8),
+])
 
 
 def _columns(dtype: np.dtype, start: int = 0) -> tuple:
