@@ -103,10 +103,10 @@ def _guard_reference(st, team, guards, domain, out, vol):
 
 @pytest.mark.parametrize("seed", range(8))
 @pytest.mark.parametrize("where", sorted(DOMAINS))
-def test_the_kernels_guards_are_the_automatons_on_random_teams(arch, seed, where):
+def test_the_kernels_guards_are_the_automatons_on_random_teams(arch, dtypes, seed, where):
     rng = np.random.default_rng(seed)
     domain = DOMAINS[where]
-    grid, field = _field(rng, domain, "f32" if seed % 2 else "f64")
+    grid, field = _field(rng, domain, dtypes[seed % len(dtypes)])
     try:
         if not field.epilogue:
             pytest.skip(f"arch {arch}: no epilogue (the host computes the trigonometry; the NumPy guards run)")
@@ -152,10 +152,10 @@ def test_the_kernel_refuses_guard_inputs_guard_input_refuses(arch):
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_the_kernels_body_integrals_and_linear_law_are_the_references(arch, seed):
+def test_the_kernels_body_integrals_and_linear_law_are_the_references(arch, dtypes, seed):
     rng = np.random.default_rng(100 + seed)
     domain = DOMAINS["hemisphere"]
-    grid, field = _field(rng, domain, "f64" if seed % 2 else "f32")
+    grid, field = _field(rng, domain, dtypes[seed % len(dtypes)])
     level = seed < 2
     law = LinearLocalLaw(tuple(rng.uniform(-2, 2, 4)), (1, 2, 3, 5))
     try:
@@ -215,6 +215,8 @@ def _compiled(self):
 def test_a_run_with_the_kernels_guards_and_compiled_law_is_bitwise_the_numpy_run(arch, monkeypatch, name):
     """The same run three ways: NumPy guards and plug-in calls, the kernel's guards and plug-in calls on the
     kernel's a_ik, the kernel's guards and the compiled gradient law. Every state array bitwise equal."""
+    if arch not in ("cpu", "cuda"):
+        pytest.skip(f"arch {arch}: no epilogue (the host computes the trigonometry): the NumPy path runs")
     sc = load_scenario(name).with_overrides(t_final=60.0, snapshot_every=0.0)
     steps = int(round(60.0 / sc.dt))
     runs = []
