@@ -209,8 +209,9 @@ class Simulation:
                                      decay_map=decay_rates(sc, self.grid))
         #: information decay (issue 16): E and the covered count then come from a full pass when logged
         self.decay = self.field.decay
-        #: the footprint kernel's epilogue inputs (issue 22), None where it has none (SPIR-V: the NumPy references)
-        self._stage = self.field.stage_inputs if self.field.epilogue else None
+        #: take the guards, a_ik and compiled local commands from the footprint kernel's epilogue (issue 22) where
+        #: the field has one (not on SPIR-V); False: the NumPy references (tests)
+        self._use_epilogue = True
         self._stage_out = None  # this step's epilogue outputs (STAGE_OUT_DTYPE), when the kernel computed them
         self._proposed = None  # this step's modes proposed by the kernel's guards, when it evaluated them
         self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) of their compiled forms or None)
@@ -514,7 +515,8 @@ class Simulation:
         else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
             kin["shell_inner"] = -1.0
             kin["shell_outer"] = st.shell[:, 1]
-        stage = self._stage
+        field = self.field  # read each step: an RL vector env swaps in a shared field after construction
+        stage = field.stage_inputs if self._use_epilogue and field.epilogue else None
         guards = False
         if stage is not None:  # the epilogue's inputs: attitude, the guards' (hybrid), the linear local law
             stage["roll"] = st.roll
@@ -528,9 +530,9 @@ class Simulation:
         active = st.airborne.copy()
         if self.scenario.disturbances.dropout.on:
             active &= ~(self.time < st.sensor_off_until)  # S_i off during a dropout
-        out = self.field.footprint_step(kin, active, self._neighbours(), self.q_dt, t=self.time)
+        out = field.footprint_step(kin, active, self._neighbours(), self.q_dt, t=self.time)
         self.kernel_seconds += _time.perf_counter() - t_k
-        self._stage_out = so = self.field.stage_outputs() if stage is not None else None
+        self._stage_out = so = field.stage_outputs() if stage is not None else None
         self._proposed = so["next_mode"] if guards else None
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())

@@ -226,9 +226,10 @@ def test_a_run_with_the_kernels_guards_and_compiled_law_is_bitwise_the_numpy_run
         else:
             monkeypatch.setattr(GradientLaw, "compiled_form", lambda self: None, raising=False)
         with Simulation(sc, arch=arch) as sim:
-            if how == "numpy" or not sim.field.epilogue:
-                sim._stage = None
+            sim._use_epilogue = how != "numpy"
             sim.step(steps)
+            assert (sim._proposed is not None) == (how != "numpy")  # the path under test ran
+            assert (sim._compiled is not None and sim._compiled[1] is not None) == (how == "compiled")
             runs.append((sim.state.arrays(), sim.field.to_numpy(), sim.controller_time["local"][1],
                          sim.team.plans, sim.summary()["controllers"]["local_calls"]))
     (a0, q0, c0, p0, l0) = runs[0]
