@@ -27,7 +27,7 @@ from . import kernels as K
 from .arch import init_taichi
 from .automaton import Mode
 from . import disturbances as DIST
-from .control import LocalViews, TrackerViews, checked_command, checked_commands
+from .control import LinearLocalLaw, LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
 from .errors import PluginFailure, PluginTimeout, ScenarioError, SimulationError
 from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity
@@ -212,9 +212,10 @@ class Simulation:
         #: take the guards, a_ik and compiled local commands from the footprint kernel's epilogue (issue 22) where
         #: the field has one (not on SPIR-V); False: the NumPy references (tests)
         self._use_epilogue = True
+        self._epilogue_of: tuple = (None, None)  # (field, its (stage_inputs, stage_outputs) or None): see _sense
         self._stage_out = None  # this step's epilogue outputs (STAGE_OUT_DTYPE), when the kernel computed them
         self._proposed = None  # this step's modes proposed by the kernel's guards, when it evaluated them
-        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) of their compiled forms or None)
+        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) of their compiled forms or None, ids)
         self.persistent = {"full_passes": 0, "full_pass_seconds": 0.0, "q_mean": 0.0, "age": [0.0, 0.0, 0.0]}
         self._persistent_bound = None  # taichi_cov.bounds.PersistentBound, computed for the first summary
         self.vol = self.grid.voxel_volume
@@ -515,8 +516,11 @@ class Simulation:
         else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
             kin["shell_inner"] = -1.0
             kin["shell_outer"] = st.shell[:, 1]
-        field = self.field  # read each step: an RL vector env swaps in a shared field after construction
-        stage = field.stage_inputs if self._use_epilogue and field.epilogue else None
+        field = self.field  # an RL vector env swaps in a shared field after construction
+        if field is not self._epilogue_of[0]:  # (attribute reads of a Taichi data-oriented object cost ~1 µs)
+            self._epilogue_of = (field, (field.stage_inputs, field.stage_outputs) if field.epilogue else None)
+        epi = self._epilogue_of[1] if self._use_epilogue else None
+        stage = None if epi is None else epi[0]
         guards = False
         if stage is not None:  # the epilogue's inputs: attitude, the guards' (hybrid), the linear local law
             stage["roll"] = st.roll
@@ -532,7 +536,7 @@ class Simulation:
             active &= ~(self.time < st.sensor_off_until)  # S_i off during a dropout
         out = field.footprint_step(kin, active, self._neighbours(), self.q_dt, t=self.time)
         self.kernel_seconds += _time.perf_counter() - t_k
-        self._stage_out = so = field.stage_outputs() if stage is not None else None
+        self._stage_out = so = None if epi is None else epi[1]()
         self._proposed = so["next_mode"] if guards else None
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())
@@ -642,11 +646,9 @@ class Simulation:
     def _compiled_laws(self) -> "tuple[np.ndarray, np.ndarray] | None":
         """Per agent, the gains and a columns of its local law's compiled form, (N, 4) each; None when some
         plug-in offers none (``compiled_form()`` missing or None). Asked again only when the instances change."""
-        from .control import LinearLocalLaw
-
         laws = self.local_laws
-        cached = self._compiled
-        if cached is not None and len(cached[0]) == len(laws) and all(map(operator.is_, cached[0], laws)):
+        cached = self._compiled  # holds the instances: their ids cannot be reused meanwhile
+        if cached is not None and tuple(map(id, laws)) == cached[2]:
             return cached[1]
         forms = [getattr(law, "compiled_form", None) for law in laws]
         forms = [f() if callable(f) else None for f in forms]
@@ -654,7 +656,7 @@ class Simulation:
         if forms and all(isinstance(f, LinearLocalLaw) for f in forms):
             out = (np.array([f.gains for f in forms], dtype=np.float64),
                    np.array([f.a_columns for f in forms], dtype=np.float64))
-        self._compiled = (tuple(laws), out)
+        self._compiled = (tuple(laws), out, tuple(map(id, laws)))
         return out
 
     def _tracker_commands(self, plan) -> np.ndarray:

@@ -285,7 +285,9 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         """The last step's epilogue (:mod:`.epilogue`) as a new (N,) STAGE_OUT_DTYPE array: a_i0..a_i5 in the body
         frame, the linear law's command, the proposed mode and the guards. It reads :attr:`stage_inputs` as they
         were at that step; without an epilogue (:attr:`epilogue` False) ``next_mode`` is −1."""
-        return self._stage_out[: self.n_agents].copy()
+        h = self._host
+        c = self._sout.a  # the first column of the contiguous STAGE_OUT_DTYPE block
+        return np.ndarray((h.n,), STAGE_OUT_DTYPE, h.io[:h.n, c:c + STAGE_OUT_DTYPE.itemsize // 8].copy())
 
     @ti.func
     def _cone_clip(self, t_lo, t_hi, dx, dy, h, ct):
