@@ -14,6 +14,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests" / "system"))
+
+from small_scenarios import LOCAL_PAIR, small_toml  # noqa: E402
 
 HOSTILE_PLUGIN = '''
 """test_hostile: hovers and turns, then misbehaves after `after` calls."""
@@ -65,40 +68,10 @@ class HostileLaw:
         return np.array([0.0, 0.0, 0.0, 0.2])
 '''
 
-LOCAL_SCENARIO = """
-name = "hostile"
-protocol = "local"
-seed = 1
-[domain]
-kind = "hemisphere"
-radius = 6.0
-[grid]
-spacing = 0.5
-[time]
-dt = 0.2
-t_final = 30.0
-[coverage]
-c_star = 3.0
-[controllers]
-local = "{local}"
-{limit}
-{settings}
-[defaults]
-sensing_range = 2.5
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-position = [1.5, 0.0, 1.0]
-[[agents]]
-position = [-1.5, 0.0, 1.0]
-"""
-
-
 def local_scenario(local: str = "gradient", limit: float | None = None, settings: str = "") -> str:
     """A small local-protocol scenario text (2 agents, 6 m hemisphere, 0.5 m voxels)."""
-    return LOCAL_SCENARIO.format(local=local, limit="" if limit is None else f"call_time_limit = {limit}",
-                                 settings=settings)
+    controllers = f'[controllers]\nlocal = "{local}"\n' + ("" if limit is None else f"call_time_limit = {limit}\n")
+    return small_toml("hostile", "local", agents=LOCAL_PAIR, extra=controllers + settings)
 
 
 def jit_payload(marker: Path) -> dict:

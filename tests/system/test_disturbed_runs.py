@@ -14,7 +14,7 @@ from taichi_cov.scenario import scenario_from_dict
 from taichi_cov.simulation import Simulation
 from taichi_cov.studies import comparable
 
-BASE = small_hybrid_toml("disturb-test", 4, "dt = 0.2\nt_final = 90.0")
+BASE = small_hybrid_toml("disturb-test", 4, {"dt": 0.2, "t_final": 90.0})
 
 ALL = """
 [disturbances.battery]

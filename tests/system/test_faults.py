@@ -40,6 +40,8 @@ from taichi_cov.results import MANIFEST_NAME
 from taichi_cov.scenario import load_scenario, scenario_from_dict
 from taichi_cov.simulation import Simulation
 
+from small_scenarios import LOCAL_PAIR, small_dict
+
 FAULTS_INJECTED: list[str] = []  # documentation aid: one entry per fault test (see the report)
 
 
@@ -64,23 +66,13 @@ def _close_simulations():
 
 
 def base(protocol: str = "hybrid", **over) -> dict:
-    d = {
-        "name": f"faults-{protocol}", "protocol": protocol, "seed": 3,
-        "domain": {"kind": "hemisphere", "radius": 6.0},
-        "grid": {"spacing": 0.5},
-        "time": {"dt": 0.2, "t_final": 80.0, "log_every": 1.0},
-        "coverage": {"c_star": 3.0},
-        "battery": {"t_star": 60.0, "lifespans": [55.0, 60.0], "schedule": "theorem3"},
-        "automaton": {"eps1": 50.0, "eps2": 0.5, "eps3": 0.3, "kappa": 1.5, "scan_yaw_rate": 1.0},
-        "defaults": {"sensing_range": 2.5, "body_radius": 0.3, "mu": 20.0, "u_max": 1.0, "yaw_rate_max": 1.0,
-                     "k_u": 0.05, "k_v": 0.05, "k_w": 0.05, "k_s": 0.05},
-        "agents": [{}, {}, {}],
-    }
+    """The small scenario of the system tests (``small_scenarios.small_dict``), 80 s, seed 3."""
+    agents = None
     if protocol == "local":
-        d["agents"] = [{"position": [1.5, 0.0, 1.0]}, {"position": [-1.5, 0.0, 1.0], "yaw_deg": 90.0},
-                       {"position": [0.0, 2.0, 2.0]}]
-    d.update(over)
-    return d
+        agents = [LOCAL_PAIR[0], {**LOCAL_PAIR[1], "yaw_deg": 90.0}, {"position": [0.0, 2.0, 2.0]}]
+    kw = {"name": f"faults-{protocol}", "seed": 3, "agents": agents,
+          "time": {"dt": 0.2, "t_final": 80.0, "log_every": 1.0}, **over}
+    return small_dict(protocol, **kw)
 
 
 def scenario(protocol: str = "hybrid", **over):

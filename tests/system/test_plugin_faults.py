@@ -26,6 +26,8 @@ import pytest
 from taichi_cov.checkpoint import read_checkpoint, scenario_digest
 from taichi_cov.scenario import load_scenario
 
+from small_scenarios import LOCAL_PAIR, small_toml
+
 ROOT = Path(__file__).resolve().parents[2]
 
 FAULT_PLUGIN = '''
@@ -67,41 +69,6 @@ class FaultLaw:
         return np.array([0.0, 0.0, 0.0, 0.2])
 '''
 
-SCENARIO = """
-name = "plugin-faults"
-protocol = "local"
-seed = 1
-[domain]
-kind = "hemisphere"
-radius = 6.0
-[grid]
-spacing = 0.5
-[time]
-dt = 0.2
-t_final = 30.0
-[coverage]
-c_star = 3.0
-[controllers]
-local = "test_fault"
-{limit}
-[settings.test_fault]
-action = "{action}"
-after = {after}
-marker = "{marker}"
-[defaults]
-sensing_range = 2.5
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-position = [1.5, 0.0, 1.0]
-[[agents]]
-position = [-1.5, 0.0, 1.0]
-[[agents]]
-position = [0.0, 2.0, 2.0]
-"""
-
-
 @pytest.fixture
 def fault_env(tmp_path, monkeypatch):
     """Environment for a subprocess that sees this worktree's taichi_cov and the ``test_fault`` plug-in (which
@@ -122,8 +89,10 @@ def fault_env(tmp_path, monkeypatch):
 def write_scenario(tmp_path: Path, action: str, after: int = 20, limit: float | None = None) -> tuple[Path, Path]:
     marker = tmp_path / "hung"
     p = tmp_path / "faults.toml"
-    p.write_text(SCENARIO.format(action=action, after=after, marker=marker,
-                                 limit="" if limit is None else f"call_time_limit = {limit}"))
+    limit_line = "" if limit is None else f"call_time_limit = {limit}\n"
+    p.write_text(small_toml("plugin-faults", "local", agents=[*LOCAL_PAIR, {"position": [0.0, 2.0, 2.0]}],
+                            extra=f'[controllers]\nlocal = "test_fault"\n{limit_line}[settings.test_fault]\n'
+                                  f'action = "{action}"\nafter = {after}\nmarker = "{marker}"\n'))
     return p, marker
 
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from small_scenarios import small_hybrid_toml
 
-SCENARIO = small_hybrid_toml("resume-test", 3, "dt = 0.2\nt_final = 150.0\nlog_every = 1.0\nsnapshot_every = 30.0")
+SCENARIO = small_hybrid_toml("resume-test", 3, {"dt": 0.2, "t_final": 150.0, "log_every": 1.0,
+                                                 "snapshot_every": 30.0})
 
 WALL = ("wall_seconds", "real_time_factor", "wall_breakdown", "controllers")
 

@@ -10,34 +10,9 @@ from taichi_cov.errors import ScenarioError
 from taichi_cov.scenario import load_scenario
 from taichi_cov.studies import comparable, load_sweep
 
-SCENARIO = """
-name = "sweep-test"
-protocol = "hybrid"
-[domain]
-kind = "hemisphere"
-radius = 6.0
-[grid]
-spacing = 0.5
-[time]
-dt = 0.2
-t_final = 20.0
-[coverage]
-c_star = 3.0
-[battery]
-t_star = 60.0
-lifespans = [55.0, 60.0]
-[automaton]
-eps1 = 50.0
-eps2 = 0.5
-kappa = 1.5
-[defaults]
-sensing_range = 2.5
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-[[agents]]
-"""
+from small_scenarios import small_toml
+
+SCENARIO = small_toml("sweep-test", "hybrid", seed=None, time={"dt": 0.2, "t_final": 20.0}, agents=[{}, {}])
 
 
 @pytest.fixture

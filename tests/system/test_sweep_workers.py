@@ -14,30 +14,12 @@ from pathlib import Path
 
 import pytest
 
+from small_scenarios import small_toml
+
 psutil = pytest.importorskip("psutil")
 
 ROOT = Path(__file__).resolve().parents[2]
-SCENARIO = """
-name = "sweep-workers"
-protocol = "local"
-[domain]
-kind = "hemisphere"
-radius = 6.0
-[grid]
-spacing = 0.5
-[time]
-dt = 0.2
-t_final = 20.0
-[coverage]
-c_star = 3.0
-[defaults]
-sensing_range = 2.5
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-position = [1.0, 0.0, 1.5]
-"""
+SCENARIO = small_toml("sweep-workers", "local", seed=None, time={"dt": 0.2, "t_final": 20.0}, agents=[{"position": [1.0, 0.0, 1.5]}])
 
 
 def _start(tmp_path: Path, body: str) -> tuple[subprocess.Popen, Path]:
