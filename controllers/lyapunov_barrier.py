@@ -17,6 +17,7 @@ Deviations from the paper, each documented where it is applied:
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any, Literal, Mapping
 
 import numpy as np
@@ -179,7 +180,8 @@ TrackerInput = TrackerView  # the tracker role's view, defined in the core
 class LyapunovBarrierTracker:
     """Body-frame (u, v, w, s) from eq. 55–56 (ζ1 global coverage, ζ2 transfer, ζ3 waypoint scan).
 
-    For ζ3 the caller zeroes s; for ζ4 the caller issues its own constant s.
+    For ζ3 the caller zeroes s; for ζ4 the caller issues its own constant s. ``compiled`` (keyword only,
+    not a settings key) picks the batch's implementation: see :meth:`command_batch`.
     """
 
     role = "tracker"
@@ -188,7 +190,8 @@ class LyapunovBarrierTracker:
     SETTINGS = ("kind", "c4_floor")
 
     def __init__(self, spec: object = None, settings: Mapping[str, Any] | None = None, *,
-                 kind: SigmaKind | None = None, c4_floor: float | None = None) -> None:
+                 kind: SigmaKind | None = None, c4_floor: float | None = None,
+                 compiled: bool | None = None) -> None:
         table = dict(settings or {})
         unknown = sorted(set(table) - set(self.SETTINGS))
         if unknown:
@@ -200,8 +203,12 @@ class LyapunovBarrierTracker:
         if isinstance(c4_floor, bool) or not isinstance(c4_floor, (int, float)) or not (
                 math.isfinite(c4_floor) and c4_floor > 0):
             raise SettingsError(f"c4_floor = {c4_floor!r}: must be a finite number > 0 [m²]")
+        if not (compiled is None or isinstance(compiled, bool)):
+            raise ValueError(f"compiled = {compiled!r}: must be None (where Taichi runs on the CPU or CUDA), True or False")
         self.kind = kind
         self.c4_floor = float(c4_floor)
+        #: None: the compiled batch where available; False: always NumPy; True: compiled, or a RuntimeError
+        self.compiled = compiled
 
     def command(self, state: TrackerInput) -> np.ndarray:
         """(u, v, w, s): world velocity of eq. 55 rotated by R_1^T, s from eq. 56 (a batch of one)."""
@@ -209,52 +216,80 @@ class LyapunovBarrierTracker:
 
     def command_batch(self, states: "TrackerViews | list[TrackerInput]") -> np.ndarray:
         """(M, 4): eq. 55–56 for M agents at once, every neighbour pair in one array (sums per agent
-        in pair order)."""
+        in pair order). Compiled (one Taichi launch, the same numbers) where Taichi runs on the CPU or
+        CUDA and ``compiled`` allows it, else :func:`commands_numpy`."""
         vs = TrackerViews.of(states)
-        m = len(vs)
-        if m == 0:
+        if len(vs) == 0:
             return np.zeros((0, 4))
         frac = vs.r_z_fraction
         if np.any(~((frac > 0.0) & (frac < 1.0))):
             raise ValueError(f"r_z_fraction must lie in (0, 1), got {frac[~((frac > 0.0) & (frac < 1.0))][0]}")
-        P, T, own = vs.position, vs.target, vs.owner
-        r_self, R_i = vs.r_self, vs.sensing_range
-        e = P - T
-        nu = np.einsum("ij,ij->i", e, e)  # V_i0 (eq. 52)
-        grad = 2.0 * e
-        if len(own):
-            O = vs.others
-            r_sum = r_self[own] + vs.r_others
-            R_z = r_sum + frac[own] * (R_i[own] - r_sum)
-            diff = P[own] - O
-            d2 = np.einsum("ij,ij->i", diff, diff)
-            d = np.sqrt(d2)
-            dt = T[own] - O
-            c4 = np.maximum(d2 - r_sum ** 2, self.c4_floor)  # c_4ij, floored
-            c4_star = np.maximum(np.einsum("ij,ij->i", dt, dt) - r_sum ** 2, self.c4_floor)
-            q = -np.log(c4) + np.log(c4_star)  # eq. 53
-            sg = np.asarray(sigma(d, r_sum, R_z, R_i[own], self.kind), dtype=np.float64)
-            dsg = np.asarray(sigma_derivative(d, r_sum, R_z, R_i[own], self.kind), dtype=np.float64)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                unit = np.where(d[:, None] > 0, diff / np.where(d > 0, d, 1.0)[:, None], 0.0)
-            pair = (dsg * q * q)[:, None] * unit + (sg * 2.0 * q)[:, None] * (-2.0 * diff / c4[:, None])
-            nu = nu + np.bincount(own, weights=sg * q * q, minlength=m)  # + Σ_j σ_ij q_ij²
-            grad = grad + np.stack([np.bincount(own, weights=pair[:, k], minlength=m) for k in range(3)], axis=1)
-        n = np.sqrt(np.einsum("ij,ij->i", grad, grad))
-        dist = np.sqrt(np.einsum("ij,ij->i", e, e))
-        slow, u_max = vs.slow_radius, vs.u_max
+        if self.compiled is not False and _compiled_available(self.compiled):
+            from . import _barrier_kernel
+
+            out = _barrier_kernel.tracker_commands(vs, self.kind, self.c4_floor)
+            if out is not None:  # None: a non-finite number or bad radii; the reference decides (and raises)
+                return out
+        return commands_numpy(vs, self.kind, self.c4_floor)
+
+
+def _compiled_available(required: bool | None) -> bool:
+    """True when Taichi is initialised on a backend with 64-bit log, cos and sin (CPU, CUDA); with
+    ``required`` a RuntimeError says why it is not."""
+    ti = sys.modules.get("taichi")  # never imported here: a process without Taichi has no runtime
+    why = None
+    if ti is None or ti.lang.impl.get_runtime().prog is None:
+        why = "Taichi is not initialised"
+    elif ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64, ti.cuda):
+        why = f"the {ti.lang.impl.current_cfg().arch.name} backend has no 64-bit log, cos or sin"
+    if why is not None and required:
+        raise RuntimeError(f"compiled = True: {why}; run Taichi on the CPU or CUDA, or leave compiled unset")
+    return why is None
+
+
+def commands_numpy(vs: TrackerViews, kind: SigmaKind, c4_floor: float) -> np.ndarray:
+    """(M, 4) tracker commands of eq. 55–56 in NumPy (``r_z_fraction`` checked by the caller): the
+    reference of the compiled batch (``_barrier_kernel``) and the path without Taichi."""
+    m = len(vs)
+    frac = vs.r_z_fraction
+    P, T, own = vs.position, vs.target, vs.owner
+    r_self, R_i = vs.r_self, vs.sensing_range
+    e = P - T
+    nu = np.einsum("ij,ij->i", e, e)  # V_i0 (eq. 52)
+    grad = 2.0 * e
+    if len(own):
+        O = vs.others
+        r_sum = r_self[own] + vs.r_others
+        R_z = r_sum + frac[own] * (R_i[own] - r_sum)
+        diff = P[own] - O
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        d = np.sqrt(d2)
+        dt = T[own] - O
+        c4 = np.maximum(d2 - r_sum ** 2, c4_floor)  # c_4ij, floored
+        c4_star = np.maximum(np.einsum("ij,ij->i", dt, dt) - r_sum ** 2, c4_floor)
+        q = -np.log(c4) + np.log(c4_star)  # eq. 53
+        sg = np.asarray(sigma(d, r_sum, R_z, R_i[own], kind), dtype=np.float64)
+        dsg = np.asarray(sigma_derivative(d, r_sum, R_z, R_i[own], kind), dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
-            scale = np.where(slow <= 0.0, 1.0, np.minimum(1.0, dist / np.where(slow > 0.0, slow, 1.0)))
-            ok = np.isfinite(n) & (n >= GRAD_EPS)
-            vel = np.where(ok[:, None], -grad * (u_max * scale / np.where(ok, n, 1.0))[:, None], 0.0)  # eq. 55
-        roll, pitch, yaw = vs.roll, vs.pitch, vs.yaw
-        body = to_body(vel, roll, pitch, yaw)  # R_1^T v
-        out = np.zeros((m, 4))
-        out[:, :3] = body
-        steer = vs.steer
-        if steer.any():
-            rate = vs.yaw_rate_max
-            psi_dot = np.clip(vs.yaw_gain * wrap_angle(vs.target_yaw - yaw), -rate, rate)  # eq. 56
-            s_cmd = np.clip(psi_dot * np.cos(pitch) / np.cos(roll), -rate, rate)
-            out[:, 3] = np.where(steer, s_cmd, 0.0)
-        return out
+            unit = np.where(d[:, None] > 0, diff / np.where(d > 0, d, 1.0)[:, None], 0.0)
+        pair = (dsg * q * q)[:, None] * unit + (sg * 2.0 * q)[:, None] * (-2.0 * diff / c4[:, None])
+        nu = nu + np.bincount(own, weights=sg * q * q, minlength=m)  # + Σ_j σ_ij q_ij²
+        grad = grad + np.stack([np.bincount(own, weights=pair[:, k], minlength=m) for k in range(3)], axis=1)
+    n = np.sqrt(np.einsum("ij,ij->i", grad, grad))
+    dist = np.sqrt(np.einsum("ij,ij->i", e, e))
+    slow, u_max = vs.slow_radius, vs.u_max
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(slow <= 0.0, 1.0, np.minimum(1.0, dist / np.where(slow > 0.0, slow, 1.0)))
+        ok = np.isfinite(n) & (n >= GRAD_EPS)
+        vel = np.where(ok[:, None], -grad * (u_max * scale / np.where(ok, n, 1.0))[:, None], 0.0)  # eq. 55
+    roll, pitch, yaw = vs.roll, vs.pitch, vs.yaw
+    body = to_body(vel, roll, pitch, yaw)  # R_1^T v
+    out = np.zeros((m, 4))
+    out[:, :3] = body
+    steer = vs.steer
+    if steer.any():
+        rate = vs.yaw_rate_max
+        psi_dot = np.clip(vs.yaw_gain * wrap_angle(vs.target_yaw - yaw), -rate, rate)  # eq. 56
+        s_cmd = np.clip(psi_dot * np.cos(pitch) / np.cos(roll), -rate, rate)
+        out[:, 3] = np.where(steer, s_cmd, 0.0)
+    return out
