@@ -229,7 +229,8 @@ def tracker_commands(vs, kind: str, c4_floor: float) -> Optional[np.ndarray]:
     for name in ("r_self", "sensing_range", "u_max", "yaw_rate_max", "yaw_gain", "r_z_fraction", "slow_radius",
                  "roll", "pitch", "yaw", "steer"):
         ag[:, getattr(A, name)] = getattr(vs, name)
-    ag[:, A.yaw_error] = wrap_angle(vs.target_yaw - vs.yaw)  # eq. 56's Ψ_* − Ψ, wrapped (np.mod: host)
+    with np.errstate(invalid="ignore"):  # inf: flagged by the kernel; the reference then warns as it does
+        ag[:, A.yaw_error] = wrap_angle(vs.target_yaw - vs.yaw)  # eq. 56's Ψ_* − Ψ, wrapped (np.mod: host)
     if p:
         pr = buf[1 + m:]
         pr[:, PR.others:PR.others + 3] = vs.others
