@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from taichi_cov.control import LocalView, LocalViews
+from taichi_cov.control import GRADIENT_COLUMNS, LinearLocalLaw, LocalView, LocalViews
 from taichi_cov.scenario import AgentSpec
 
 
@@ -21,3 +21,7 @@ class GradientLaw:
     def command_batch(self, views: LocalViews) -> np.ndarray:
         """(M, 4): :meth:`command` for M agents with these gains at once."""
         return self.gains * LocalViews.of(views).a[:, [1, 2, 3, 5]]
+
+    def compiled_form(self) -> LinearLocalLaw:
+        """This law as a fixed linear map of the a_i (eq. 39a–d), for the core to evaluate in its kernel."""
+        return LinearLocalLaw(gains=tuple(self.gains.tolist()), a_columns=GRADIENT_COLUMNS)

@@ -96,6 +96,42 @@ class LocalViews(Sequence[LocalView]):
                    tuple(specs))
 
 
+#: the integrals a_i1, a_i2, a_i3, a_i5 that the paper's law (eq. 39a–d) maps to u, v, w, s
+GRADIENT_COLUMNS = (1, 2, 3, 5)
+
+
+@dataclass(frozen=True)
+class LinearLocalLaw:
+    """A local law that is a fixed linear map of the integrals a_i: command c is
+    ``gains[c] * a[a_columns[c]]`` for (u, v, w, s) (eq. 39a–d is gains (k_u, k_v, k_w, k_s) on a_i1, a_i2,
+    a_i3, a_i5).
+
+    What a local law's optional ``compiled_form()`` returns: a declaration the core can evaluate inside
+    the footprint kernel, where the a_i are summed, without a host round trip. :func:`linear_local_commands`
+    is its NumPy reference, and must equal the law's ``command_batch``.
+    """
+
+    gains: tuple  # (4,) floats: the factor of each command
+    a_columns: tuple = GRADIENT_COLUMNS  # (4,) ints in 0..5: the a_i column each command reads
+
+    def __post_init__(self) -> None:
+        gains = tuple(float(g) for g in self.gains)
+        cols = tuple(self.a_columns)
+        if len(gains) != 4 or not all(np.isfinite(gains)):
+            raise ValueError(f"gains = {self.gains!r}: must be 4 finite numbers (u, v, w, s)")
+        if len(cols) != 4 or not all(isinstance(c, (int, np.integer)) and not isinstance(c, bool) and 0 <= c <= 5
+                                     for c in cols):
+            raise ValueError(f"a_columns = {self.a_columns!r}: must be 4 integers in 0..5 (a_i0 .. a_i5)")
+        object.__setattr__(self, "gains", gains)
+        object.__setattr__(self, "a_columns", tuple(int(c) for c in cols))
+
+
+def linear_local_commands(a: np.ndarray, gains, a_columns=GRADIENT_COLUMNS) -> np.ndarray:
+    """(M, 4) commands ``gains * a[:, a_columns]`` of a :class:`LinearLocalLaw` for M agents' integrals
+    ``a`` (M, 6); ``gains`` (4,) for all or (M, 4) per agent (eq. 39a–d for the paper's law)."""
+    return np.asarray(gains, dtype=np.float64) * np.asarray(a, dtype=np.float64)[:, list(a_columns)]
+
+
 @runtime_checkable
 class LocalLaw(Protocol):
     """Role ``"local"``: the local-coverage law (eq. 23 / 26 / 39).
@@ -104,6 +140,8 @@ class LocalLaw(Protocol):
     ``command_batch(views: LocalViews) -> (M, 4)``, the same as ``command`` for M agents at once (to
     1e-9 relative): the step uses it for all local-mode agents whose law is this plug-in with the same
     settings. ``LocalViews`` behaves as a list of views and also holds them as arrays.
+    Optionally ``compiled_form() -> LinearLocalLaw``, where the law is a fixed linear map of the a_i
+    (the same numbers as ``command_batch``): the core may then evaluate it without calling the plug-in.
     """
 
     role: str  #: "local"

@@ -121,3 +121,41 @@ def test_the_batched_local_law_gives_each_agent_its_own_command_bitwise():
     for k, v in enumerate(views):
         assert np.array_equal(batch[k], law.command(v))
         assert LocalViews.of(views)[k].spec is v.spec and np.array_equal(LocalViews.of(views)[k].a, v.a)
+
+
+def test_the_gradient_laws_compiled_form_is_its_command_batch_bitwise():
+    """GradientLaw.compiled_form() declares eq. 39a–d as a LinearLocalLaw; its NumPy map is the law's batch,
+    with one set of gains (a batch group) and with each agent's own gains (as a fused kernel sees them)."""
+    from dataclasses import replace
+
+    from taichi_cov.control import LinearLocalLaw, LocalView, LocalViews, linear_local_commands
+    from taichi_cov.scenario import load_scenario
+
+    rng = np.random.default_rng(12)
+    base = load_scenario("experiment").agents[0]
+    specs = [replace(base, k_u=float(rng.uniform(0.1, 5)), k_v=float(rng.uniform(0.1, 5)),
+                     k_w=float(rng.uniform(0.1, 5)), k_s=float(rng.uniform(0.01, 2))) for _ in range(7)]
+    views = LocalViews.of([LocalView(i, 2.0, rng.normal(size=3), float(rng.normal()), rng.normal(size=6) * 10.0 ** i,
+                                     -1.0, -2.0, rng.normal(size=(7, 3)), np.full(7, 12.0), specs[i])
+                           for i in range(7)])
+    laws = [GradientLaw(s) for s in specs]
+    forms = [law.compiled_form() for law in laws]
+    assert all(isinstance(f, LinearLocalLaw) and f.a_columns == (1, 2, 3, 5) for f in forms)
+    assert forms[0].gains == (specs[0].k_u, specs[0].k_v, specs[0].k_w, specs[0].k_s)
+    for law, form in zip(laws, forms):
+        assert np.array_equal(linear_local_commands(views.a, form.gains, form.a_columns), law.command_batch(views))
+    per_agent = linear_local_commands(views.a, np.array([f.gains for f in forms]), forms[0].a_columns)
+    assert np.array_equal(per_agent, np.array([law.command(v) for law, v in zip(laws, views)]))
+    assert np.array_equal(linear_local_commands(views.a, forms[0].gains, (0, 4, 4, 1)),
+                          np.array(forms[0].gains) * views.a[:, [0, 4, 4, 1]])
+
+
+@pytest.mark.parametrize("kw, message", [({"gains": (1.0, 2.0, 3.0)}, "gains"),
+                                         ({"gains": (1.0, 2.0, np.nan, 1.0)}, "gains"),
+                                         ({"gains": (1.0,) * 4, "a_columns": (1, 2, 3, 6)}, "a_columns"),
+                                         ({"gains": (1.0,) * 4, "a_columns": (1, 2, 3, 2.0)}, "a_columns")])
+def test_a_linear_local_law_refuses_what_no_kernel_can_evaluate(kw, message):
+    from taichi_cov.control import LinearLocalLaw
+
+    with pytest.raises(ValueError, match=message):
+        LinearLocalLaw(**kw)
