@@ -18,8 +18,9 @@ Bitwise the same numbers as the NumPy reference, on purpose:
   ``(x₀² + x₂²) + x₁²`` (its SIMD pairing), :func:`_dot3` does the same;
 * ``x ** 3`` in NumPy is libm's ``pow``; Taichi expands ``pow(x, 3.0)`` into products unless the
   exponent is fenced;
-* log, sqrt, cos, sin are glibc's on the CPU backend, as NumPy's on x86-64 without AVX-512 (tests
-  check; on other machines and on CUDA the difference is bounded instead, README deviation 82);
+* log, sqrt, cos, sin are glibc's on the CPU backend, as NumPy's on x86-64 without AVX-512 (the tests
+  check it; where they differ, on CUDA's libdevice or NumPy's AVX-512 code, the tests bound the
+  difference at 1e-12 of each row's largest command instead);
 * the yaw error's wrap to (−π, π] (``np.mod``) is computed on the host (Taichi has no exact fmod).
 
 Non-finite inputs or results (NaN, inf: the fast-math kernel gives no guarantees there) and radii
@@ -33,6 +34,7 @@ from typing import Optional
 import numpy as np
 import taichi as ti
 
+from taichi_cov.control import TrackerViews
 from taichi_cov.kinematics import level_flight, wrap_angle
 
 #: the header row's columns: agents, pairs, c4 floor, σ kind (0 cubic, 1 quintic), all level (1/0),
@@ -203,6 +205,7 @@ def _agent(buf: ti.template(), a, pairs, level, z):
 
 @ti.kernel
 def _tracker_kernel(buf: ti.types.ndarray(dtype=ti.f64, ndim=2)):
+    """The batch in place on ``buf`` (layout: module docstring): pair terms, then each agent's command."""
     ti.loop_config(serialize=True)
     for _ in range(1):  # one serial task: pairs in order, then agents
         m = ti.cast(buf[0, H.m], ti.i32)
@@ -217,7 +220,7 @@ def _tracker_kernel(buf: ti.types.ndarray(dtype=ti.f64, ndim=2)):
             _agent(buf, a, p > 0, level, z)
 
 
-def tracker_commands(vs, kind: str, c4_floor: float) -> Optional[np.ndarray]:
+def tracker_commands(vs: TrackerViews, kind: str, c4_floor: float) -> Optional[np.ndarray]:
     """(M, 4) commands of :func:`controllers.lyapunov_barrier.commands_numpy` for the views ``vs``
     (a TrackerViews, r_z_fraction already checked), or None where a row's flag asks for the reference."""
     m, p = len(vs), len(vs.owner)
