@@ -105,7 +105,7 @@ def _sigma_quintic(d, R_z, R_i, z):
 def _pair(buf: ti.template(), r, m, floor, quintic, z):
     """Neighbour pair r's terms of ∇ν_i (eq. 52–53), added to its owner's sums in pair order."""
     owner = buf[r, PR.owner]
-    if not (_finite(owner) and owner >= 0.0 and owner < m):  # never from TrackerViews; refused rather than written out of range
+    if not (_finite(owner) and owner >= 0.0 and owner < m):  # never from TrackerViews; no write out of range
         owner = 0.0
         buf[1, A.flag] = 1.0
     a = 1 + ti.cast(owner, ti.i32)

@@ -204,7 +204,8 @@ class LyapunovBarrierTracker:
                 math.isfinite(c4_floor) and c4_floor > 0):
             raise SettingsError(f"c4_floor = {c4_floor!r}: must be a finite number > 0 [m²]")
         if not (compiled is None or isinstance(compiled, bool)):
-            raise ValueError(f"compiled = {compiled!r}: must be None (where Taichi runs on the CPU or CUDA), True or False")
+            raise ValueError(f"compiled = {compiled!r}: must be None (compiled where Taichi runs on the CPU or CUDA), "
+                             "True or False")
         self.kind = kind
         self.c4_floor = float(c4_floor)
         #: None: the compiled batch where available; False: always NumPy; True: compiled, or a RuntimeError

@@ -67,7 +67,8 @@ def _team(rng, m, max_nbrs, level):
             sensing_range=float(rng.uniform(1.5, 3.5)), u_max=float(rng.uniform(0.5, 2.0)),
             yaw_rate_max=float(rng.uniform(0.3, 1.5)), yaw_gain=float(rng.uniform(0.5, 3.0)),
             r_z_fraction=float(rng.uniform(0.05, 0.95)), slow_radius=float(rng.choice([0.0, 0.1, 0.5, 50.0])),
-            roll=0.0 if level else float(rng.uniform(-0.3, 0.3)), pitch=0.0 if level else float(rng.uniform(-0.3, 0.3))))
+            roll=0.0 if level else float(rng.uniform(-0.3, 0.3)),
+            pitch=0.0 if level else float(rng.uniform(-0.3, 0.3))))
     return out
 
 
