@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 from typing import Any, Literal, Mapping
 
 import numpy as np
@@ -235,12 +236,15 @@ class LyapunovBarrierTracker:
 
 
 def _compiled_available(required: bool | None) -> bool:
-    """True when Taichi is initialised on a backend with 64-bit log, cos and sin (CPU, CUDA); with
-    ``required`` a RuntimeError says why it is not."""
+    """True when Taichi is initialised on a backend with 64-bit log, cos and sin (CPU, CUDA) and this is the
+    main thread (Taichi 1.7 compiles there only; the plug-in checker calls from threads); with ``required``
+    a RuntimeError says why it is not."""
     ti = sys.modules.get("taichi")  # never imported here: a process without Taichi has no runtime
     why = None
     if ti is None or ti.lang.impl.get_runtime().prog is None:
         why = "Taichi is not initialised"
+    elif threading.current_thread() is not threading.main_thread():
+        why = "Taichi kernels run on the main thread only"
     elif ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64, ti.cuda):
         why = f"the {ti.lang.impl.current_cfg().arch.name} backend has no 64-bit log, cos or sin"
     if why is not None and required:

@@ -166,6 +166,27 @@ def test_compiled_needs_a_running_cpu_or_cuda_backend(monkeypatch):
         LyapunovBarrierTracker(compiled=1)
 
 
+def test_off_the_main_thread_the_batch_is_numpy(kernel):
+    """Taichi 1.7 compiles on the main thread only; the plug-in checker calls command_batch from threads."""
+    import threading
+
+    views = _team(np.random.default_rng(9), 4, 2, False)
+    got = {}
+
+    def call():
+        got["auto"] = LyapunovBarrierTracker().command_batch(views)
+        try:
+            LyapunovBarrierTracker(compiled=True).command_batch(views)
+        except RuntimeError as exc:
+            got["required"] = str(exc)
+
+    worker = threading.Thread(target=call)
+    worker.start()
+    worker.join()
+    assert np.array_equal(got["auto"], commands_numpy(TrackerViews.of(views), "cubic", C4))
+    assert "main thread only" in got["required"]
+
+
 def test_spirv_backends_keep_the_numpy_batch(arch):
     if arch in ("cpu", "cuda"):
         pytest.skip("a backend without 64-bit log, cos and sin (TAICHI_COV_TEST_ARCH=vulkan)")
