@@ -7,17 +7,11 @@ here; :meth:`Simulation._step_once` is the whole step, one stage per line.
 """
 from __future__ import annotations
 
-import contextlib
-import copy
-import logging
 import math
-import operator
-import signal
-import threading
 import time as _time
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Callable, Iterator
+from typing import Callable
 
 import numpy as np
 
@@ -26,11 +20,13 @@ from geometry.shells import shell_scale
 from . import kernels as K
 from .arch import init_taichi
 from .automaton import Mode
+from . import disturbance_step, run_loop, run_state, run_summary
 from . import disturbances as DIST
-from .control import LocalViews, TrackerViews, checked_command, checked_commands
+from .control import LocalViews, TrackerViews
 from .domain import build_domain, build_grid
-from .errors import PluginFailure, PluginTimeout, ScenarioError, SimulationError
+from .errors import ScenarioError, SimulationError
 from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity
+from .plugin_calls import PluginCaller, read_only as _ro
 from .plugins import build as build_plugin
 from .results import CoverageBlocks, RunResult, TimeSeries
 from .scenario import Scenario
@@ -57,91 +53,8 @@ class AgentView:
     airborne: bool
 
 
-class _CallTimeUp(BaseException):
-    """Raised by the SIGALRM handler inside a plug-in call that overran ``call_time_limit`` (not an
-    Exception: a plug-in's ``except Exception`` cannot swallow it); reported as a PluginTimeout."""
-
-
-#: seconds a plug-in call may run past ``call_time_limit``, or go on after a second Ctrl-C, before the
-#: watchdog ends the process (exit 1, partial results of the last checkpoint): issue 24
-WATCHDOG_GRACE = 2.0
-
-
-class _Watchdog:
-    """A daemon thread that stops a plug-in from outside its reach (issue 24).
-
-    SIGALRM (``call_time_limit``) and the second Ctrl-C raise inside the plug-in, which can catch
-    BaseException or cancel the timer. The watchdog reads only the wall clock: when one plug-in call
-    has run WATCHDOG_GRACE seconds past ``call_time_limit``, or is still running WATCHDOG_GRACE
-    seconds after a second Ctrl-C, it calls ``fire(message)`` (which writes the partial results of
-    the last consistent state) and ends the process with ``os._exit(1)``.
-    """
-
-    def __init__(self, sim: "Simulation", fire: Callable[[str], None]) -> None:
-        self.sim, self.fire = sim, fire
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._watch, name="taichi-cov-watchdog", daemon=True)
-
-    def __enter__(self) -> "_Watchdog":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._done.set()
-
-    def _watch(self) -> None:
-        sim = self.sim
-        limit = sim.scenario.call_time_limit
-        while not self._done.wait(0.05):
-            started, forced, now = sim._call_started, sim._forced_at, _time.monotonic()
-            if started is None or self._done.is_set():
-                continue
-            call = sim._call_what
-            what = f"controller {call[0]!r} ({_whose(call[1], call[2])})" if call else "a controller plug-in"
-            if limit is not None and now - started > limit + WATCHDOG_GRACE:
-                msg = (f"{what} did not return within controllers.call_time_limit = {limit:g} s (and "
-                       f"{WATCHDOG_GRACE:g} s more) at t = {sim.time:g} s: it ignores the time limit; stopped")
-            elif forced is not None and now - max(forced, started) > WATCHDOG_GRACE:
-                msg = f"{what} did not stop within {WATCHDOG_GRACE:g} s of the second Ctrl-C; stopped"
-            else:
-                continue
-            sim._abandoned = True
-            try:
-                self.fire(msg)
-            except BaseException as exc:  # noqa: BLE001 - the process ends either way; say what went wrong
-                _stderr(f"taichi-cov: error: {msg}; writing partial results failed: {type(exc).__name__}: {exc}")
-            finally:
-                import os
-                import sys
-
-                for stream in (sys.stdout, sys.stderr):
-                    try:
-                        stream.flush()
-                    except Exception:  # noqa: BLE001
-                        pass
-                os._exit(1)
-
-
-def _stderr(text: str) -> None:
-    import os
-    import sys
-
-    try:
-        os.write(sys.stderr.fileno(), (text + "\n").encode("utf-8", "replace"))
-    except (OSError, ValueError, AttributeError):
-        pass
-
-
 class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
-
-    _call_started: float | None = None  # time.monotonic() when the running plug-in call began (watchdog)
-    _call_what: tuple | None = None  # (name, role, agents) of the running call, for the watchdog's message
-    _forced_at: float | None = None  # time.monotonic() of the second Ctrl-C in run()
-    _abandoned = False  # the watchdog is writing the partial results: the main thread must not go on
-    _alarm_on = False  # inside _call_time_limit with the SIGALRM handler installed
-    _alarm_warned = False  # the limit is off here (not the main thread) and that was logged
-    _in_call = False  # a plug-in call under the time limit is running
 
     def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
                  allow_unsafe: bool = False):
@@ -225,9 +138,8 @@ class Simulation:
                            for name, a in zip(self._law_names, specs)]
         self._tracker_names = [a.tracker or sc.tracker for a in specs]
         self.trackers = []
-        self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
+        self.plugins = PluginCaller(sc.call_time_limit)  # plug-in calls: timing, time limit, batch groups
         self._distances: tuple | None = None  # (positions, their pair distances)
-        self._group_cache: dict[str, tuple] = {}  # role -> (plug-in ids, group per agent, group keys)
         self.integrals = np.zeros(n, dtype=K.FOOTPRINT_DTYPE)
         self.min_pair_distance = math.inf
         self.collisions = 0
@@ -332,7 +244,7 @@ class Simulation:
             if local_commands.shape != (self.state.n, 4):
                 raise ValueError(f"local_commands: shape {local_commands.shape}, expected ({self.state.n}, 4)")
         t0 = _time.perf_counter()
-        with self._call_time_limit():
+        with self.plugins.time_limit():
             for _ in range(n):
                 self._step_once(local_commands)
         self.wall_seconds += _time.perf_counter() - t0
@@ -356,123 +268,12 @@ class Simulation:
         partial results and the checkpoint on disk describe the same completed step.
 
         A plug-in that escapes both (catches BaseException, cancels SIGALRM) is stopped by a watchdog
-        thread (:class:`_Watchdog`): it writes that last consistent state to ``checkpoint_path``, hands
+        thread (:class:`taichi_cov.run_loop.Watchdog`): it writes that last consistent state to ``checkpoint_path``, hands
         ``on_abandon(partial result, message)`` the partial result (default: the message on stderr) and
         ends the process with exit status 1 (``os._exit``: the plug-in keeps the main thread).
         """
-        t_end = self.scenario.t_final if t_final is None else float(t_final)
-        n_total = int(round((t_end - self.time) / self.dt))
-        ck_steps = None
-        if checkpoint_path is not None and checkpoint_every:
-            ck_steps = max(1, int(round(checkpoint_every / self.dt)))
-        last_progress = _time.perf_counter()
-        stop = {"now": False, "defer": False}
-
-        def on_sigint(signum, frame) -> None:  # first: stop between steps; second: stop now
-            if stop["now"] and not stop["defer"]:
-                self._forced_at = _time.monotonic()  # the watchdog ends a plug-in that swallows this
-                raise KeyboardInterrupt
-            if stop["now"]:  # writing a checkpoint or putting the last one back: not to be torn itself
-                return
-            stop["now"] = True
-            if on_interrupt is not None:
-                on_interrupt()
-
-        previous = None
-        main = threading.current_thread() is threading.main_thread()
-        if main and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # one ignoring it (a worker) still does
-            previous = signal.signal(signal.SIGINT, on_sigint)
-        consistent, on_disk = None, False  # the last consistent state; whether checkpoint_path holds it
-        last = {"state": None, "on_disk": False}  # the same, for the watchdog thread
-
-        def abandon(message: str) -> None:  # in the watchdog thread; the main thread is inside a plug-in
-            st = last["state"]
-            if st is None:
-                _stderr(f"taichi-cov: error: {message}")
-                return
-            if checkpoint_path is not None and not last["on_disk"]:
-                from .checkpoint import write_checkpoint
-
-                write_checkpoint(checkpoint_path, st, self.scenario_digest)
-            result = self._result_from_state(st, message)
-            if on_abandon is not None:
-                on_abandon(result, message)
-            else:
-                _stderr(f"taichi-cov: error: {message}")
-
-        self._forced_at = None
-        watchdog = _Watchdog(self, abandon)
-        try:
-            with self._call_time_limit(), watchdog:
-                consistent = self.state_dict()
-                last["state"] = consistent
-                for _ in range(max(0, n_total)):
-                    if stop["now"]:
-                        if checkpoint_path is not None:
-                            stop["defer"] = True
-                            self.checkpoint(checkpoint_path)
-                        raise KeyboardInterrupt
-                    try:
-                        self.step(1)
-                    except BaseException:
-                        stop["defer"] = True
-                        self.set_state(consistent)
-                        if checkpoint_path is not None and not on_disk:
-                            self.checkpoint(checkpoint_path)
-                        raise
-                    if ck_steps is not None and self.steps % ck_steps == 0:
-                        stop["defer"] = True  # a second Ctrl-C meanwhile stops right after it
-                        consistent, on_disk = self._write_checkpoint(checkpoint_path), True
-                        last.update(state=consistent, on_disk=True)
-                        stop["defer"] = False
-                    if progress is not None and _time.perf_counter() - last_progress >= progress_every:
-                        progress(self)
-                        last_progress = _time.perf_counter()
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
-        if progress is not None:
-            progress(self)
-        return self.result()
-
-    def _write_checkpoint(self, path: str | Path) -> dict:
-        """:meth:`checkpoint`, returning the state it wrote (``run`` keeps it as its last consistent state)."""
-        from .checkpoint import write_checkpoint
-
-        t0 = _time.perf_counter()
-        st = self.state_dict()
-        write_checkpoint(path, st, self.scenario_digest)
-        self.checkpoint_seconds += _time.perf_counter() - t0
-        return st
-
-    @contextlib.contextmanager
-    def _call_time_limit(self) -> Iterator[None]:
-        """While inside: every plug-in call is limited to ``[controllers] call_time_limit`` seconds (a
-        SIGALRM timer, so only in the main thread; elsewhere the limit is off, with a warning once)."""
-        limit = self.scenario.call_time_limit
-        if limit is None or self._alarm_on:
-            yield
-            return
-        if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "setitimer"):
-            if not self._alarm_warned:
-                self._alarm_warned = True
-                logging.getLogger("taichi_cov").warning(
-                    "controllers.call_time_limit = %g s is off: it needs the main thread (SIGALRM)", limit)
-            yield
-            return
-
-        def on_alarm(signum, frame) -> None:
-            if self._in_call:
-                raise _CallTimeUp
-
-        previous = signal.signal(signal.SIGALRM, on_alarm)
-        self._alarm_on = True
-        try:
-            yield
-        finally:
-            signal.setitimer(signal.ITIMER_REAL, 0)
-            signal.signal(signal.SIGALRM, previous)
-            self._alarm_on = False
+        return run_loop.run(self, t_final, progress, progress_every, checkpoint_path, checkpoint_every,
+                            on_interrupt, on_abandon)
 
     def _step_once(self, local_commands: np.ndarray | None = None) -> None:
         """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
@@ -630,93 +431,27 @@ class Simulation:
         return self._call_grouped("tracker", idx, views, self._tracker_names, self.trackers)
 
     def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
-        """Commands for the agents ``idx``: one ``command_batch`` call per group of agents whose plug-ins
-        are the same class with the same settings, else one ``command`` call per agent (in agent order)."""
-        gid, reps = self._batch_groups(role, names, plugins)
-        g = gid[idx]
-        if g[0] >= 0 and (g == g[0]).all():  # the usual case: one batch for every agent
-            return self.call_controller_batch(role, names[idx[0]], plugins[idx[0]], views, idx)
-        out = np.zeros((len(idx), 4))
-        for k in np.flatnonzero(g < 0):
-            i = int(idx[k])
-            out[k] = self.call_controller(role, names[i], plugins[i], views[int(k)], (i,))
-        for group in np.unique(g[g >= 0]):
-            ks = np.flatnonzero(g == group)
-            sub = views if len(ks) == len(idx) else _take(views, ks)
-            out[ks] = self.call_controller_batch(role, names[idx[ks[0]]], plugins[idx[ks[0]]], sub, idx[ks])
-        return out
-
-    def _batch_groups(self, role: str, names: list, plugins: list) -> "tuple[np.ndarray, list]":
-        """Per agent, the index of its ``command_batch`` group (−1: no batch entry point); recomputed only
-        when the plug-in instances change (their settings are compared by repr, which is slow)."""
-        cached = self._group_cache.get(role)  # holds the instances: their ids cannot be reused meanwhile
-        if cached is not None and len(cached[0]) == len(plugins) and all(map(operator.is_, cached[0], plugins)):
-            return cached[1], cached[2]
-        keys: dict[tuple, int] = {}
-        gid = np.full(len(plugins), -1, dtype=np.int64)
-        for i, plug in enumerate(plugins):
-            if hasattr(plug, "command_batch"):
-                gid[i] = keys.setdefault((names[i], type(plug), _settings_key(plug)), len(keys))
-        self._group_cache[role] = (tuple(plugins), gid, list(keys))
-        return gid, list(keys)
+        """Commands for the agents ``idx`` from their plug-ins, batched by class and settings (:class:`PluginCaller`)."""
+        return self.plugins.grouped(role, idx, views, names, plugins, self.time, self.steps + 1)
 
     def call_controller(self, role: str, name: str, controller, view, agents: tuple[int, ...] | None = None
                         ) -> np.ndarray:
         """One timed, checked call of a plug-in's ``command`` (``agents``: the agent it is for, for messages)."""
-        if agents is None:
-            agents = (int(getattr(view, "agent", -1)),)
-        t0 = _time.perf_counter()
-        c = self._plugin_call(role, name, agents, controller.command, view)
-        acc = self.controller_time[role]
-        acc[0] += _time.perf_counter() - t0
-        acc[1] += 1
-        return checked_command(name, c, _whose(role, agents), self._when())
+        return self.plugins.call(role, name, controller, view, agents, self.time, self.steps + 1)
 
     def call_controller_batch(self, role: str, name: str, controller, views,
                               agents: tuple[int, ...] | None = None) -> np.ndarray:
         """One timed, checked call of a plug-in's ``command_batch`` for several agents: (M, 4)."""
-        if agents is None:
-            agents = tuple(int(a) for a in getattr(views, "agent", ()))
-        t0 = _time.perf_counter()
-        c = self._plugin_call(role, name, agents, controller.command_batch, views)
-        acc = self.controller_time[role]
-        acc[0] += _time.perf_counter() - t0
-        acc[1] += len(views)
-        return checked_commands(name, c, len(views), _whose(role, agents), self._when(), agents)
+        return self.plugins.call_batch(role, name, controller, views, agents, self.time, self.steps + 1)
 
-    def _when(self) -> str:
-        """'at t = 3.2 s (step 17)': the step being computed, for messages."""
-        return f"at t = {self.time:g} s (step {self.steps + 1})"
+    @property
+    def controller_time(self) -> dict:
+        """Seconds and calls per role spent in the plug-ins (checkpointed)."""
+        return self.plugins.controller_time
 
-    def _plugin_call(self, role: str, name: str, agents: tuple[int, ...], fn, arg):
-        """``fn(arg)`` under the call time limit; whatever it raises but KeyboardInterrupt (SystemExit too)
-        becomes a :class:`PluginFailure` naming the plug-in, its role and agents, the original chained."""
-        limit = self.scenario.call_time_limit if self._alarm_on else None
-        try:
-            if limit is not None:
-                self._in_call = True
-                signal.setitimer(signal.ITIMER_REAL, limit)
-            self._call_what = (name, role, agents)  # formatted only if the watchdog needs it
-            self._call_started = _time.monotonic()  # the watchdog's clock (any thread, SIGALRM or not)
-            try:
-                return fn(arg)
-            finally:
-                self._call_started = None
-                while self._abandoned:  # the watchdog is writing the partial results and ends the process
-                    _time.sleep(1.0)
-                if limit is not None:
-                    signal.setitimer(signal.ITIMER_REAL, 0)
-                    self._in_call = False
-        except KeyboardInterrupt:
-            raise
-        except _CallTimeUp:
-            raise PluginTimeout(f"controller {name!r} ({_whose(role, agents)}) did not return within "
-                                f"controllers.call_time_limit = {limit:g} s at t = {self.time:g} s (step "
-                                f"{self.steps + 1}); stopped", name, role, agents) from None
-        except BaseException as exc:  # noqa: BLE001 - the plug-in's own bug, SystemExit included: name it
-            raise PluginFailure(f"controller {name!r} ({_whose(role, agents)}) raised {type(exc).__name__}: "
-                                f"{exc} at t = {self.time:g} s (step {self.steps + 1}); --debug shows its traceback",
-                                name, role, agents) from exc
+    @controller_time.setter
+    def controller_time(self, value: dict) -> None:
+        self.plugins.controller_time = value
 
     # ------------------------------------------------------------------ kinematics and safety
     def _move(self, cmd: np.ndarray) -> np.ndarray:
@@ -792,44 +527,11 @@ class Simulation:
 
     # ------------------------------------------------------------------ disturbances (issue 17)
     def _disturb(self) -> bool:
-        """This step's agent losses and dropout onsets (before the protocol); True when an agent was lost."""
-        st, d, t, rng = self.state, self.scenario.disturbances, self.time, self._dist_rng
-        lost_any = False
-        if d.loss.on:
-            due = set(DIST.scheduled_losses(d.loss, t, self.dt))
-            due |= set(np.flatnonzero(DIST.random_losses(d.loss, st.airborne & ~st.lost, self.dt, rng["loss"])).tolist())
-            limit = d.loss_limit(st.n)
-            for i in sorted(due):
-                if st.lost[i] or len(self.team.losses) >= limit:
-                    continue
-                self._lose(int(i), t)
-                lost_any = True
-        if d.dropout.on:
-            until, start = DIST.dropout_step(d.dropout, st.sensor_off_until, st.airborne, t, self.dt, rng["dropout"])
-            st.sensor_off_until[:] = until
-            for i in np.flatnonzero(start):
-                self.disturbance_log["dropouts"].append({"agent": int(i), "start": t, "end": float(until[i])})
-        return lost_any
-
-    def _lose(self, i: int, t: float) -> None:
-        st = self.state
-        if self.protocol is not None:
-            self.protocol.lose(st, self.team, i, t)
-            return
-        self.team.losses.append({"agent": i, "time": t, "airborne": bool(st.airborne[i]), "mode": "local",
-                                 "position": [float(x) for x in st.position[i]], "voltage": None,
-                                 "agents_left": int(np.count_nonzero(~st.lost)) - 1})
-        st.lost[i] = True
-        st.airborne[i] = False
-        st.mode[i] = int(Mode.GROUND)
+        """This step's agent losses and dropout onsets (:func:`taichi_cov.disturbance_step.disturb`)."""
+        return disturbance_step.disturb(self)
 
     def _note_repartition(self) -> None:
-        """The partition of this step is the first without the agents lost now: record when, and the shells."""
-        st = self.state
-        air = np.flatnonzero(st.airborne)
-        self.disturbance_log["repartitions"].append({
-            "time": self.time, "after_loss_of": [int(d["agent"]) for d in self.team.losses if d["time"] == self.time],
-            "airborne": air.tolist(), "shells": [[float(a), float(b)] for a, b in st.shell[air]]})
+        disturbance_step.note_repartition(self)
 
     def _check_state(self, step: int | None = None) -> None:
         st = self.state
@@ -856,93 +558,19 @@ class Simulation:
         self._in_collision = now
 
     def _snapshot(self) -> None:
-        """Keep the y = 0 cross-section of Q (for Fig. 20 and the animation), gathered by a kernel."""
-        self.snapshots.append((self.time, self.field.plane(self._slice_j).astype(np.float32)))
-        self._next_snapshot = self.time + self.scenario.snapshot_every - 1e-9
+        run_summary.snapshot(self)
 
     def _log(self) -> None:
-        st = self.state
-        if self.decay:
-            self._full_pass()
-        self.series.append(self.time, self.E, self.covered_fraction, self.error_reduction,
-                           st.position, st.yaw, st.mode, st.voltage, self.sensed_fraction)
-        if self.decay:
-            self._log_persistent()
-        self._next_log = self.time + self.scenario.log_every - 1e-9
-
-    def _log_persistent(self) -> None:
-        """The persistent columns of this log sample (:data:`taichi_cov.persistent.COLUMNS`)."""
-        from .persistent import trailing_mean
-
-        ser, p = self.series, self.persistent
-        ex = ser.extra
-        w = self.scenario.window
-        row = {"q_mean": p["q_mean"], "age_mean": p["age"][0], "age_p95": p["age"][1], "age_max": p["age"][2],
-               "error_reduction_avg": float(trailing_mean(ser.t, ser.error_reduction, w)[-1]),
-               "covered_fraction_avg": float(trailing_mean(ser.t, ser.covered_fraction, w)[-1])}
-        for key, val in row.items():
-            ex.setdefault(key, []).append(float(val))
-
-    def _persistent_summary(self) -> dict:
-        """summary.json's ``persistent`` block: trailing averages, ages, the steady state, the bound, the cost."""
-        if not self.decay:
-            return {}
-        from .persistent import scenario_bound, steady_state
-
-        ser, p, sc = self.series, self.persistent, self.scenario
-        ex = ser.extra
-        t = np.asarray(ser.t)
-        steady = {key: steady_state(t, np.asarray(getattr(ser, key)), sc.window)
-                  for key in ("covered_fraction", "error_reduction")}
-        try:
-            if self._persistent_bound is None:  # ∫S dV costs about a second: once per simulation
-                self._persistent_bound = scenario_bound(sc, grid=self.grid)
-            b = self._persistent_bound
-            bound = {"n_min": b.n_min, "n_airborne_min": b.n_airborne_min, "duty_cycle": b.duty_cycle,
-                     "sensing_integral": b.sensing_integral, "volume": b.volume, "level": b.level,
-                     "decay_rate": b.decay_rate, "n_agents": sc.n_agents, "held_possible": sc.n_agents >= b.n_min,
-                     "message": b.message}
-        except ValueError as exc:  # a decay map of zero rates only
-            bound = {"message": str(exc)}
-        n = p["full_passes"]
-        return {"persistent": {
-            "decay_rate": sc.decay_rate, "decay_map": bool(sc.decay_map), "window": sc.window,
-            "error_reduction_avg": ex["error_reduction_avg"][-1], "covered_fraction_avg": ex["covered_fraction_avg"][-1],
-            "q_mean": p["q_mean"], "age_mean": p["age"][0], "age_p95": p["age"][1], "age_max": p["age"][2],
-            "age_mean_avg": float(np.mean(ex["age_mean"][-max(1, int(sc.window / sc.log_every)):])),
-            "steady_state": steady, "bound": bound,
-            "full_passes": n, "full_pass_ms": 1e3 * p["full_pass_seconds"] / n if n else None}}
+        run_summary.log(self)
 
     # ------------------------------------------------------------------ checkpoints
-    _STATE = ("time", "steps", "E", "covered", "sensed", "min_pair_distance", "collisions", "_in_collision",
-              "safety_interventions", "footprint_voxels", "series", "_next_log", "_time_to", "wall_seconds",
-              "kernel_seconds", "local_laws", "trackers", "controller_time", "snapshots", "_next_snapshot",
-              "disturbance_log")
-
     def state_dict(self) -> dict:
         """Everything needed to continue this run exactly: field, agents, protocol, metrics, RNG."""
-        st = {name: copy.deepcopy(getattr(self, name)) for name in self._STATE}
-        st["agents"] = self.state.arrays()
-        st["team"] = self.team.to_dict()
-        st["field"] = self.field.raw_state()  # by block: the stored words (and update times), for an exact resume
-        if self.decay:
-            st["persistent"] = copy.deepcopy(self.persistent)
-        st["rng"] = self.rng.bit_generator.state
-        st["disturbance_rng"] = {k: g.bit_generator.state for k, g in self._dist_rng.items()}
-        return st
+        return run_state.state_dict(self)
 
     def set_state(self, st: dict) -> None:
         """Restore a state produced by :meth:`state_dict` on a simulation of the same scenario."""
-        for name in self._STATE:
-            setattr(self, name, copy.deepcopy(st[name]))
-        self.state.load(st["agents"])
-        self.team.load(st["team"])
-        self.field.load_raw_state(st["field"])
-        if self.decay:
-            self.persistent = copy.deepcopy(st["persistent"])
-        self.rng.bit_generator.state = st["rng"]
-        for k, g in self._dist_rng.items():
-            g.bit_generator.state = st["disturbance_rng"][k]
+        run_state.set_state(self, st)
 
     def checkpoint(self, path: str | Path) -> Path:
         """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`."""
@@ -969,146 +597,16 @@ class Simulation:
         return float(b[0] + b[1]) if len(b) > 1 else float("nan")
 
     def summary(self) -> dict:
-        return {
-            "scenario": self.scenario.name,
-            "covered_fraction": self.covered_fraction,
-            "error_reduction": self.error_reduction,
-            "sensed_fraction": self.sensed_fraction,
-            "coverage_error": self.E,
-            "coverage_error_initial": self.E0,
-            "time_to": {k: dict(v) for k, v in self._time_to.items()},
-            "min_pair_distance": None if math.isinf(self.min_pair_distance) else self.min_pair_distance,
-            "safe_distance": self.safe_distance,
-            "collisions": self.collisions,
-            "safety_interventions": self.safety_interventions,
-            "energy_used": float(self.energy.sum()),
-            "energy_used_per_agent": [float(e) for e in self.energy],
-            "steps": self.steps,
-            "dt": self.dt,
-            "sim_seconds": self.time,
-            "wall_seconds": self.wall_seconds,
-            "real_time_factor": self.time / self.wall_seconds if self.wall_seconds > 0 else None,
-            "wall_breakdown": self._wall_breakdown(),
-            "footprint_voxels": self.footprint_voxels,
-            "arch": self.arch,
-            "n_agents": self.scenario.n_agents,
-            "domain_voxels": self.n_domain,
-            "grid_shape": list(self.grid.shape),
-            "seed": self.scenario.seed,
-            "protocol": self.scenario.protocol,
-            "controllers": self._controller_summary(),
-        } | self._hybrid_summary() | self._persistent_summary() | self._disturbance_summary()
-
-    def _disturbance_summary(self) -> dict:
-        """Issue 17: what the disturbances did (only when the scenario has any: undisturbed summaries are as before)."""
-        d = self.scenario.disturbances
-        if not d.on:
-            return {}
-        log = self.disturbance_log
-        drops = log["dropouts"]
-        deps = self.team.deployments
-        lifes = [r["lifespan"] for r in deps]
-        return {"disturbances": {
-            "sources": [name for name in DIST.SUBSECTIONS if getattr(d, name).on],
-            "losses": self.team.losses,
-            "agents_lost": len(self.team.losses),
-            "repartitions": log["repartitions"],
-            "dropout_intervals": len(drops),
-            "dropout_seconds": float(sum(min(r["end"], self.time) - r["start"] for r in drops)),
-            "dropouts": drops,
-            "lifespans": lifes,
-            "strandings": len(self.team.strandings),
-            "collisions": self.collisions,
-            "safety_interventions": self.safety_interventions,
-            "min_pair_distance": None if math.isinf(self.min_pair_distance) else self.min_pair_distance,
-        }}
-
-    def _wall_breakdown(self) -> dict:
-        """Where the stepping time went: the footprint kernel, the plug-ins, and the rest (Python)."""
-        ctl = sum(total for total, _ in self.controller_time.values())
-        wall = self.wall_seconds
-        rest = max(0.0, wall - self.kernel_seconds - ctl)
-        return {"kernel_seconds": self.kernel_seconds, "controller_seconds": ctl, "other_seconds": rest,
-                "planning_seconds": self.team.plan_seconds,  # part of other_seconds: waypoint plans (eq. 48–51)
-                "python_share": (wall - self.kernel_seconds) / wall if wall > 0 else None,
-                "ms_per_step": 1e3 * wall / self.steps if self.steps else None}
-
-    def _controller_summary(self) -> dict:
-        """Names, call counts and mean times per role, plus the counters plug-ins report (``counters()``)."""
-        out = {"local": sorted(set(self._law_names))}
-        for role, (total, calls) in self.controller_time.items():
-            out[f"{role}_mean_ms"] = 1e3 * total / calls if calls else None
-            out[f"{role}_calls"] = calls
-        if self.protocol is not None:
-            out["tracker"] = sorted(set(self._tracker_names))
-        for plug in () if self._abandoned else (*self.local_laws, *self.trackers):  # no call into a hung plug-in
-            counters = getattr(plug, "counters", None)
-            for key, val in (counters() if callable(counters) else {}).items():
-                out[key] = out.get(key, 0) + val
-        return out
-
-    def _hybrid_summary(self) -> dict:
-        if self.protocol is None:
-            return {}
-        out = self.protocol.summary(self.state, self.team)
-        if self.geodesic is not None:  # issue 23: what E and the fractions leave out, and R_D in g
-            gf = self.geodesic
-            out["geodesic"] = {"R_D": gf.R_D, "domain_voxels": gf.n_domain, "unreachable_voxels": gf.unreachable,
-                               "reachable_fraction": 1.0 - gf.unreachable / max(gf.n_domain, 1),
-                               "seconds": gf.seconds}
-        b = self.bound
-        out["team_size_bound"] = {"n_max": b.n_max, "f": b.f, "feasible": b.feasible, "message": b.message}
-        out["allow_unsafe"] = self.allow_unsafe
-        if not b.feasible:
-            out["unsafe"] = f"run with --allow-unsafe: {b.message}"
-        return out
-
-    def _result_from_state(self, st: dict, error: str) -> RunResult:
-        """The partial result of state ``st`` (from :meth:`state_dict`) without touching the Taichi field: for
-        the watchdog thread while the main thread is stuck in a plug-in."""
-        for name in self._STATE:
-            setattr(self, name, st[name])
-        self.state.load(st["agents"])
-        self.team.load(st["team"])
-        if self.decay:
-            self.persistent = st["persistent"]
-        summary = self.summary()
-        summary["complete"] = False
-        summary["error"] = error
-        return RunResult(self.scenario, summary, self.series, self._blocks_of_state(st["field"]), self.grid,
-                         self.snapshots, self._slice_j)
-
-    def _blocks_of_state(self, raw: dict) -> CoverageBlocks:
-        """Q by block from a state's field part (:meth:`CoverageField.raw_state`), decayed to its time, on the host:
-        the watchdog thread must not wait for Taichi. A per-voxel decay map is read from the field."""
-        f = self.field
-        if f.decay and f.use_rate_map:
-            return self.coverage_blocks()
-        lay = f.layout
-        q = np.asarray(raw["q"], dtype=np.float64)
-        if f.decay:  # eq. of the lazy decay: Q(now) = Q(t_q) e^{-δ (now - t_q)}
-            q = q * np.exp(-f.decay_rate * (float(raw["now"]) - np.asarray(raw["updated"], dtype=np.float64)))
-        values = np.zeros(lay.cells.shape, dtype=np.float64)
-        values[lay.cells] = q
-        return self._coverage_blocks(np.asarray(raw["coords"]).copy(), values)
+        """What summary.json holds for the current state (:func:`taichi_cov.run_summary.summary`)."""
+        return run_summary.summary(self)
 
     def result(self, complete: bool = True) -> RunResult:
-        if self.series.t[-1] < self.time - 1e-9:
-            self._log()
-        summary = self.summary()
-        summary["complete"] = complete
-        return RunResult(self.scenario, summary, self.series, self.coverage_blocks(), self.grid, self.snapshots,
-                         self._slice_j)
+        """The run's result now: summary, time series, Q by block, snapshots."""
+        return run_summary.result(self, complete)
 
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
-        return self._coverage_blocks(*self.field.blocks())
-
-    def _coverage_blocks(self, coords: np.ndarray, values: np.ndarray) -> CoverageBlocks:
-        """Block coordinates and the payload's values (block after block) as :class:`CoverageBlocks`."""
-        B = K.BLOCK
-        lay = self.field.layout
-        return CoverageBlocks(coords, values.reshape(-1, B, B, B), lay.cells.reshape(-1, B, B, B), lay.shape, B)
+        return run_summary.coverage_blocks(self.field)
 
 
 def pair_distances(p: np.ndarray) -> np.ndarray:
@@ -1120,42 +618,7 @@ def pair_distances(p: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-def _ro(a) -> np.ndarray:
-    """A read-only copy for a plug-in's view."""
-    a = np.array(a)
-    a.setflags(write=False)
-    return a
-
-
 def _fresh(a: np.ndarray) -> np.ndarray:
     """Mark an array nobody else holds (a fancy-indexing or arithmetic result) read-only, without a copy."""
     a.setflags(write=False)
     return a
-
-
-def _whose(role: str, agents) -> str:
-    """'local law of agent 2', 'tracker of agents 0, 3' (for messages)."""
-    what = "local law" if role == "local" else role
-    known = [int(a) for a in agents if a >= 0]
-    if not known:
-        return what
-    return f"{what} of agent{'s' if len(known) > 1 else ''} {', '.join(map(str, known))}"
-
-
-def _take(views, ks: np.ndarray):
-    """The sub-batch of ``views`` (LocalViews or TrackerViews) for the rows ``ks``."""
-    if isinstance(views, TrackerViews):
-        sub = [views[int(k)] for k in ks]
-        return TrackerViews.of(sub)
-    return LocalViews(agent=views.agent[ks], time=views.time, position=_ro(views.position[ks]),
-                      yaw=_ro(views.yaw[ks]), a=_ro(views.a[ks]), e_hat=_ro(views.e_hat[ks]),
-                      e_hat_aug=_ro(views.e_hat_aug[ks]), positions=views.positions, voltages=views.voltages,
-                      specs=views.specs)
-
-
-def _settings_key(plugin) -> str:
-    """Plug-ins of one class whose attributes print the same are one batch group."""
-    try:
-        return repr(sorted(vars(plugin).items()))
-    except TypeError:  # no __dict__ (slots): one group per instance
-        return str(id(plugin))

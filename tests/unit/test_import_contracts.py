@@ -12,8 +12,10 @@ import pytest
 grimp = pytest.importorskip("grimp")
 
 PACKAGES = ("taichi_cov", "controllers", "geometry")
-ORCHESTRATION = ("taichi_cov.simulation", "taichi_cov.hybrid", "taichi_cov.cli", "taichi_cov.studies",
-                 "taichi_cov.plots")
+#: the simulation and the modules it delegates to (issue 22): nothing below them reaches them
+SIMULATION = ("taichi_cov.simulation", "taichi_cov.run_loop", "taichi_cov.run_summary", "taichi_cov.run_state",
+              "taichi_cov.plugin_calls", "taichi_cov.disturbance_step")
+ORCHESTRATION = (*SIMULATION, "taichi_cov.hybrid", "taichi_cov.cli", "taichi_cov.studies", "taichi_cov.plots")
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +100,7 @@ def test_scenario_imports_no_orchestration(graph, target):
 @pytest.mark.parametrize("reader", ["taichi_cov.results", "taichi_cov.plots", "taichi_cov.export",
                                     "taichi_cov.report"])
 def test_results_readers_import_no_simulation(graph, reader):
-    for target in ("taichi_cov.simulation", "taichi_cov.hybrid", "taichi_cov.kernels", "taichi_cov.studies",
+    for target in (*SIMULATION, "taichi_cov.hybrid", "taichi_cov.kernels", "taichi_cov.studies",
                    "taichi_cov.cli"):
         for m in sorted(_modules(graph, target)):
             assert graph.find_shortest_chain(importer=reader, imported=m) is None, (reader, m)
@@ -118,6 +120,6 @@ def test_the_edges_issue_11_removed_stay_gone(graph, edge):
 @pytest.mark.parametrize("lower", ["taichi_cov.hybrid", "taichi_cov.state", "taichi_cov.automaton",
                                    "taichi_cov.kernels", "taichi_cov.control"])
 def test_the_protocol_state_and_kernels_never_reach_the_orchestration(graph, lower):
-    for top in ("taichi_cov.simulation", "taichi_cov.cli", "taichi_cov.studies", "taichi_cov.plots"):
+    for top in (*SIMULATION, "taichi_cov.cli", "taichi_cov.studies", "taichi_cov.plots"):
         if top in graph.modules or any(m.startswith(top + ".") for m in graph.modules):
             assert graph.find_shortest_chain(importer=lower, imported=top) is None, (lower, top)
