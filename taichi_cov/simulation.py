@@ -3,7 +3,11 @@
 No physics lives here: sensing and coverage are in :mod:`taichi_cov.kernels`, the control laws
 in ``controllers/``, the equations of motion in :mod:`taichi_cov.kinematics`, the hybrid protocol
 in :mod:`taichi_cov.hybrid`. The team's state is one :class:`~taichi_cov.state.AgentState` owned
-here; :meth:`Simulation._step_once` is the whole step, one stage per line.
+here; :meth:`Simulation._step_once` is the whole step, one stage per line. Around the step, in modules
+of their own that take the simulation: the run loop (checkpoints, Ctrl-C, the watchdog) in
+:mod:`taichi_cov.run_loop`, the plug-in calls (batches, timing, the time limit) in
+:mod:`taichi_cov.plugin_calls`, logging, summary and result in :mod:`taichi_cov.run_summary`, the state
+as a dict in :mod:`taichi_cov.run_state`, the disturbances' step in :mod:`taichi_cov.disturbance_step`.
 """
 from __future__ import annotations
 
@@ -268,9 +272,10 @@ class Simulation:
         partial results and the checkpoint on disk describe the same completed step.
 
         A plug-in that escapes both (catches BaseException, cancels SIGALRM) is stopped by a watchdog
-        thread (:class:`taichi_cov.run_loop.Watchdog`): it writes that last consistent state to ``checkpoint_path``, hands
-        ``on_abandon(partial result, message)`` the partial result (default: the message on stderr) and
-        ends the process with exit status 1 (``os._exit``: the plug-in keeps the main thread).
+        thread (:class:`~taichi_cov.run_loop.Watchdog`): it writes that last consistent state to
+        ``checkpoint_path``, hands ``on_abandon(partial result, message)`` the partial result (default: the
+        message on stderr) and ends the process with exit status 1 (``os._exit``: the plug-in keeps the
+        main thread).
         """
         return run_loop.run(self, t_final, progress, progress_every, checkpoint_path, checkpoint_every,
                             on_interrupt, on_abandon)
@@ -431,7 +436,7 @@ class Simulation:
         return self._call_grouped("tracker", idx, views, self._tracker_names, self.trackers)
 
     def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
-        """Commands for the agents ``idx`` from their plug-ins, batched by class and settings (:class:`PluginCaller`)."""
+        """Commands for the agents ``idx``, batched by plug-in class and settings (:meth:`PluginCaller.grouped`)."""
         return self.plugins.grouped(role, idx, views, names, plugins, self.time, self.steps + 1)
 
     def call_controller(self, role: str, name: str, controller, view, agents: tuple[int, ...] | None = None
