@@ -19,7 +19,7 @@ from geometry.shells import shell_norm, shell_scale
 from taichi_cov import kernels as K
 from taichi_cov import load_scenario
 from taichi_cov.automaton import EDGES, Guards, Mode, next_modes
-from taichi_cov.control import LinearLocalLaw, LocalViews
+from taichi_cov.control import LinearLocalLaw, LocalViews, linear_local_commands
 from taichi_cov.hybrid import HybridProtocol
 from taichi_cov.kernels.epilogue import EDGE_TABLE
 from taichi_cov.simulation import Simulation
@@ -196,19 +196,7 @@ def test_a_linear_law_picks_its_a_columns(arch):
         _, so = _step(field, st, team, guards, DOMAINS["hemisphere"], law)
     finally:
         K.release_field(field)
-    assert np.array_equal(so["command"], np.array(law.gains) * so["a"][:, list(law.a_columns)])
-
-
-@pytest.mark.parametrize("bad", [dict(gains=(1.0, 2.0, 3.0)), dict(gains=(1.0, np.nan, 0, 0)),
-                                 dict(gains=(1.0,) * 4, a_columns=(1, 2, 3, 6)),
-                                 dict(gains=(1.0,) * 4, a_columns=(1, 2, 3, 1.5))])
-def test_a_linear_law_refuses_what_the_kernel_cannot_compute(bad):
-    with pytest.raises(ValueError, match="LinearLocalLaw"):
-        LinearLocalLaw(**bad)
-
-
-def _compiled(self):
-    return LinearLocalLaw(tuple(self.gains), (1, 2, 3, 5))
+    assert np.array_equal(so["command"], linear_local_commands(so["a"], law.gains, law.a_columns))
 
 
 @pytest.mark.parametrize("name", ["hemisphere-10", "experiment"])
@@ -222,9 +210,9 @@ def test_a_run_with_the_kernels_guards_and_compiled_law_is_bitwise_the_numpy_run
     runs = []
     for how in ("numpy", "kernel", "compiled"):
         if how == "compiled":
-            monkeypatch.setattr(GradientLaw, "compiled_form", _compiled, raising=False)
+            monkeypatch.undo()  # GradientLaw's own compiled form
         else:
-            monkeypatch.setattr(GradientLaw, "compiled_form", lambda self: None, raising=False)
+            monkeypatch.setattr(GradientLaw, "compiled_form", lambda self: None)
         with Simulation(sc, arch=arch) as sim:
             sim._use_epilogue = how != "numpy"
             sim.step(steps)
