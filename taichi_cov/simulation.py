@@ -25,16 +25,18 @@ from geometry.shells import shell_scale
 
 from . import kernels as K
 from .arch import init_taichi
-from .automaton import Mode
+from .automaton import N_MODES, Mode
 from . import disturbances as DIST
 from .control import LocalViews, TrackerViews, checked_command, checked_commands
 from .domain import build_domain, build_grid
 from .errors import PluginFailure, PluginTimeout, ScenarioError, SimulationError
 from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity
+from .kernels.motion import NEEDS_CLAMP, TOO_CLOSE, MotionStage
 from .plugins import build as build_plugin
 from .results import CoverageBlocks, RunResult, TimeSeries
 from .scenario import Scenario
 from .state import AgentState, TeamState
+from .waypoints import actuation_increments
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 #: the three coverage figures (summary.json ``time_to`` keys): Q ≥ C*, 1 − E/E(0), Q > 0
@@ -144,7 +146,10 @@ class Simulation:
     _in_call = False  # a plug-in call under the time limit is running
 
     def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
-                 allow_unsafe: bool = False):
+                 allow_unsafe: bool = False, compiled_stages: bool | None = None):
+        """``compiled_stages``: run the step's compiled stages (:mod:`taichi_cov.kernels.motion`) instead of their
+        NumPy references; None (default): on the CPU only, where Taichi's 64-bit cos and sin are libm's (README
+        deviation 82); True on a backend without 64-bit trigonometry (Vulkan) is refused."""
         self.scenario = sc = scenario
         self.allow_unsafe = allow_unsafe
         self.bound = None
@@ -247,6 +252,13 @@ class Simulation:
             # waypoint planning sums Q by cube on the field's blocks (NumPy by block for a geodesic ρ)
             self.protocol.use_field(self.field)
             self.protocol.reset(self.state)
+        #: the motion stage (saturation, eq. 1–2, the guards' fast paths, after_move, distances) in one launch;
+        #: None: the NumPy reference (``_move`` and friends)
+        self.motion = None
+        if _compiled(compiled_stages, self.arch):
+            self.motion = MotionStage(n, self.dt, self.u_max, self.yaw_rate_max, self.body, self.R, self._gamma,
+                                      self.domain, noise=sc.disturbances.noise.on, gust=sc.disturbances.gust.on,
+                                      hybrid=self.protocol is not None, n_modes=N_MODES, scan_mode=int(Mode.SCAN_YAW))
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
         self.series = TimeSeries(n)
         self.snapshots: list[tuple[float, np.ndarray]] = []  # (t, Q on the y = 0 plane)
@@ -485,9 +497,9 @@ class Simulation:
                 self._note_repartition()
         out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
         cmd = self._commands(out, local_commands)  # guards for the whole team, then the controllers
-        old = st.position.copy()
+        old = st.position.copy() if self.motion is None else None
         applied = self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
-        if proto is not None:
+        if proto is not None and self.motion is None:  # (the motion stage does after_move itself)
             proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
         self._advance_clock()
         self._check_state()
@@ -549,6 +561,8 @@ class Simulation:
         """(N, N) bool: row i marks the airborne agents j ≠ i whose avoidance ball (radius R_i + r_i + r_j,
         eq. 24) can reach i's footprint."""
         d = self._pair_distances()
+        if self.motion is not None and d is self.motion.distances:  # the motion stage's, for these positions
+            return self.motion.neighbours(self.state.airborne)
         reach = 2 * self.R[:, None] + self.body[:, None] + self.body[None, :]
         adj = (d <= reach) & self.state.airborne[None, :]
         np.fill_diagonal(adj, False)
@@ -721,9 +735,11 @@ class Simulation:
     # ------------------------------------------------------------------ kinematics and safety
     def _move(self, cmd: np.ndarray) -> np.ndarray:
         """Saturate the commands, apply eq. 1–2 and the safety guard; return the applied (saturated) commands."""
+        if self.motion is not None:
+            return self._move_compiled(cmd)
         st = self.state
         cmd = applied = saturate(cmd, self.u_max, self.yaw_rate_max)
-        st.energy += np.abs(cmd) @ self._gamma * self.dt  # eq. 49 integrand
+        st.energy += actuation_increments(cmd, self._gamma, self.dt)  # eq. 49 integrand
         dist = self.scenario.disturbances
         if dist.noise.on:  # issue 17: the vehicle does not follow the command exactly
             cmd = cmd + DIST.actuation_noise(dist.noise, self._limits, self._dist_rng["noise"])
@@ -744,6 +760,22 @@ class Simulation:
         st.position[:] = new
         return applied  # Γ_i counts the saturated commands, not the actuation noise (README deviation 46)
 
+    def _move_compiled(self, cmd: np.ndarray) -> np.ndarray:
+        """:meth:`_move` and ``HybridProtocol.after_move`` as one launch of the motion stage; the host finishes
+        the rare steps its fast paths refuse (a point to clamp into the domain, a pair too close) in NumPy."""
+        st, m, dist = self.state, self.motion, self.scenario.disturbances
+        noise = DIST.actuation_noise(dist.noise, self._limits, self._dist_rng["noise"]) if dist.noise.on else None
+        if dist.gust.on:
+            st.gust[:] = DIST.gust_step(dist.gust, st.gust, self.u_max, self.dt, self._dist_rng["gust"])
+        status = m.launch(st, cmd, noise, st.gust if dist.gust.on else None, self._in_collision)
+        if status == NEEDS_CLAMP:
+            status = m.resume(1, np.where(st.airborne[:, None], self.domain.clamp(m.candidates, 0.0), st.position))
+        if status == TOO_CLOSE:
+            m.resume(2, self._separate(m.candidates.copy(), np.flatnonzero(st.airborne)))
+        applied = m.commit(st)
+        self._distances = (st.position.copy(), m.distances)
+        return applied
+
     def _safe_positions(self, new: np.ndarray) -> np.ndarray:
         """Keep agents in the domain and apart: a discrete-time guard on top of the paper's laws.
 
@@ -762,6 +794,12 @@ class Simulation:
         if np.all(d > body[air, None] + body[None, air]):
             self._distances = (new, d_new)  # the positions of the next step, unless a protocol event moves one
             return new  # the usual case: nobody too close
+        return self._separate(new, air)
+
+    def _separate(self, new: np.ndarray, air: np.ndarray) -> np.ndarray:
+        """The guard's slow path for the clamped positions ``new`` (changed in place and returned) of which an
+        airborne pair (``air``: the airborne agents) is too close."""
+        pos, body = self.state.position, self.body
         # Only pairs that can come closer than r_i + r_j while each agent stays within its step of its
         # old position can ever fail the test below; the others are skipped, with the same result.
         reach = np.linalg.norm(new - pos, axis=1)
@@ -844,7 +882,13 @@ class Simulation:
 
     def _track_distances(self) -> None:
         """Minimum pair distance and collision onsets (pairs newly closer than r_i + r_j), airborne pairs only."""
-        st = self.state
+        st, m = self.state, self.motion
+        if m is not None and m.tracking and self._pair_distances() is m.distances:  # the motion stage's tracking
+            pairs, min_d, onsets, self._in_collision = m.track()
+            if pairs:
+                self.min_pair_distance = min(self.min_pair_distance, min_d)
+                self.collisions += onsets
+            return
         pairs = self._upper & st.airborne[:, None] & st.airborne[None, :]
         if not pairs.any():
             self._in_collision[:] = False
@@ -1118,6 +1162,15 @@ def pair_distances(p: np.ndarray) -> np.ndarray:
     dy = p[:, None, 1] - p[None, :, 1]
     dz = p[:, None, 2] - p[None, :, 2]
     return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def _compiled(choice: bool | None, arch: str) -> bool:
+    """Whether a simulation on ``arch`` runs the compiled stages (``Simulation``'s ``compiled_stages``)."""
+    if choice is None:
+        return arch == "cpu"
+    if choice and arch == "vulkan":
+        raise ValueError("compiled_stages=True: the Vulkan backend has no 64-bit cos and sin; use arch cpu")
+    return bool(choice)
 
 
 def _ro(a) -> np.ndarray:

@@ -33,11 +33,13 @@ def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float
 
 
 def actuation_increments(cmd: np.ndarray, gamma, dt: float) -> np.ndarray:
-    """:func:`actuation_increment` for (M, 4) commands at once: (M,)."""
+    """:func:`actuation_increment` for (M, 4) commands at once: (M,). The four terms are summed as
+    (u + w) + (v + s), whatever the BLAS (README deviation 82): the motion kernel sums in that order."""
     g = np.asarray(gamma, dtype=np.float64).reshape(4)
     if np.any(g < 0):
         raise ValueError(f"actuation cost weights γ must be ≥ 0, got {g}")
-    return dt * (np.abs(np.asarray(cmd, dtype=np.float64).reshape(-1, 4)) @ g)  # eq. 49 integrand × dt
+    a = np.abs(np.asarray(cmd, dtype=np.float64).reshape(-1, 4))
+    return dt * ((a[:, 0] * g[0] + a[:, 2] * g[2]) + (a[:, 1] * g[1] + a[:, 3] * g[3]))  # eq. 49 integrand × dt
 
 
 def waypoint_costs(p_i, centroids, cube_weights, gamma_acc: float, lambda0: float, lambda1: float,
