@@ -234,12 +234,13 @@ def _act(io: ti.template(), n, dt, zb):
 
 @ti.func
 def _clip(x, lo, hi):
-    """np.clip(x, lo, hi) for lo <= hi: NaN and the points inside (−0.0 too) unchanged."""
+    """np.clip(x, lo, hi) with array bounds (lo <= hi): min(max(x, lo), hi) where max(x, lo) is x only if
+    x > lo (so −0.0 at lo = 0.0 becomes +0.0), min(x, hi) x only if x < hi; NaN stays."""
     r = x
     if not _is_nan(x):
-        if x < lo:
+        if not x > lo:
             r = lo
-        elif x > hi:
+        if not r < hi:
             r = hi
     return r
 
