@@ -105,29 +105,28 @@ def test_shell_scale_gives_the_shell_norm_in_the_kernels_form():
 
 
 # ------------------------------------------------------------------ fix B: applied inputs
-def test_gamma_and_the_scan_integrate_the_saturated_inputs(arch):
+@pytest.mark.parametrize("compiled", [None, False], ids=["default", "numpy"])
+def test_gamma_and_the_scan_integrate_the_saturated_inputs(arch, compiled):
     """Γ_i (eq. 49) and the scan's swept yaw count what the agent did, not what was asked: a scan at
-    2 rad/s on a 0.5 rad/s airframe sweeps 0.5 rad/s, so it lasts 4x longer, not 1x."""
+    2 rad/s on a 0.5 rad/s airframe sweeps 0.5 rad/s, so it lasts 4x longer, not 1x (the motion stage
+    and the NumPy path both)."""
     sc = small_hybrid(automaton={"eps1": 50.0, "eps2": 0.5, "eps3": 0.3, "kappa": 1.5, "scan_yaw_rate": 2.0},
                       defaults={"sensing_range": 2.5, "body_radius": 0.3, "mu": 20.0, "u_max": 1.0,
                                 "yaw_rate_max": 0.5, "k_u": 50.0, "k_v": 50.0, "k_w": 50.0, "k_s": 50.0})
-    with Simulation(sc, arch=arch) as sim:
+    with Simulation(sc, arch=arch, compiled_stages=compiled) as sim:
         st = sim.state
         while not st.airborne.any():
             sim.step(1)
         seen = {}
-        orig_move, orig_after = sim._move, sim.protocol.after_move
+        orig_move = sim._move
 
-        def move(cmd):
+        def move(cmd):  # (the motion stage does after_move inside _move; the NumPy path right after it)
             seen["asked"] = cmd.copy()
-            return orig_move(cmd)
+            seen["gamma0"] = st.gamma_acc.copy()
+            seen["applied"] = orig_move(cmd)
+            return seen["applied"]
 
-        def after(st_, cmd, old, dt):
-            seen["applied"] = cmd.copy()
-            seen["gamma0"] = st_.gamma_acc.copy()
-            orig_after(st_, cmd, old, dt)
-
-        sim._move, sim.protocol.after_move = move, after
+        sim._move = move
         for _ in range(40):
             sim.step(1)
             air = st.airborne
