@@ -49,7 +49,7 @@ _C = _table(cmd=4, noise=4, gust=3, pos=3, roll=1, pitch=1, yaw=1, air=1, mode=1
             applied=4, new=3, roll_new=1, pitch_new=1, yaw_new=1, speed=1)
 #: parameters, in row 0 after the per-agent columns
 _P = _table(phase=1, dt=1, nan=1, zero=1, kind=1, lo=3, hi=3, radius=1, hybrid=1, noise=1, gust=1, scan_mode=1, gamma=4,
-            n_modes=1, c_mode_time=1, c_dist=1, c_reach=1, c_coll=1)
+            c_mode_time=1, c_dist=1, c_reach=1, c_coll=1)
 #: results, in row 0 after the parameters: status, level flight, airborne pairs, their least distance, onsets
 _O = _table(status=1, level=1, pairs=1, min_d=1, onsets=1)
 P0 = _C.width
@@ -377,7 +377,7 @@ class MotionStage:
         par[_P.hybrid], par[_P.noise], par[_P.gust] = float(hybrid), float(noise), float(gust)
         par[_P.scan_mode] = scan_mode
         par[_P.gamma:_P.gamma + 4] = np.asarray(gamma, dtype=np.float64).reshape(4)
-        par[_P.n_modes], par[_P.c_mode_time], par[_P.c_dist] = n_modes, self.c_time, self.c_dist
+        par[_P.c_mode_time], par[_P.c_dist] = self.c_time, self.c_dist
         par[_P.c_reach], par[_P.c_coll] = self.c_reach, self.c_coll
         self._out = io[0, O0:FIXED]  # a view: the results of the last launch
         #: the (N, N) distances of the last committed positions (a copy: the simulation's distance cache)
