@@ -137,7 +137,7 @@ class Simulation:
         self._epilogue_of: tuple = (None, None)  # (field, its (stage_inputs, stage_outputs) or None): see _sense
         self._stage_out = None  # this step's epilogue outputs (STAGE_OUT_DTYPE), when the kernel computed them
         self._proposed = None  # this step's modes proposed by the kernel's guards, when it evaluated them
-        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) of their compiled forms or None, ids)
+        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) or None, their ids)
         self.persistent = {"full_passes": 0, "full_pass_seconds": 0.0, "q_mean": 0.0, "age": [0.0, 0.0, 0.0]}
         self._persistent_bound = None  # taichi_cov.bounds.PersistentBound, computed for the first summary
         self.vol = self.grid.voxel_volume

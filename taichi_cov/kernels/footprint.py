@@ -32,9 +32,10 @@ Each stage is an inlined ``@ti.func`` (``_agent_prologue``, ``_chunk_table``, ``
 
 I/O is by name: :meth:`CoverageField.footprint_step` takes an (N,) array of :data:`AGENT_DTYPE`
 records, an (N,) bool ``active`` and an (N, N) bool neighbour matrix, and returns a new (N,) array
-of :data:`FOOTPRINT_DTYPE` records; the epilogue's inputs are written into :attr:`CoverageField.stage_inputs`
-before the call and its outputs read with :meth:`CoverageField.stage_outputs` after. Inside, the per-agent and per-chunk tables have named columns (``_AG``,
-``_AGI``, ``_NBR``, ``_CH``); the host packs the inputs into one float64 buffer (a kernel argument
+of :data:`FOOTPRINT_DTYPE` records; the epilogue's inputs are written into
+:attr:`CoverageField.stage_inputs` before the call and its outputs read with
+:meth:`CoverageField.stage_outputs` after. Inside, the per-agent and per-chunk tables have named
+columns (``_AG``, ``_AGI``, ``_NBR``, ``_CH``); the host packs the inputs into one float64 buffer (a kernel argument
 costs launch time) whose columns, like those of the per-chunk partial sums, are the dtypes' field
 offsets.
 
