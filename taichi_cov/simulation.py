@@ -7,7 +7,8 @@ here; :meth:`Simulation._step_once` is the whole step, one stage per line. Aroun
 of their own that take the simulation: the run loop (checkpoints, Ctrl-C, the watchdog) in
 :mod:`taichi_cov.run_loop`, the plug-in calls (batches, timing, the time limit) in
 :mod:`taichi_cov.plugin_calls`, logging, summary and result in :mod:`taichi_cov.run_summary`, the state
-as a dict in :mod:`taichi_cov.run_state`, the disturbances' step in :mod:`taichi_cov.disturbance_step`.
+as a dict in :mod:`taichi_cov.run_state`, the disturbances' step in :mod:`taichi_cov.disturbance_step`, the
+act half of the step (motion stage or its NumPy reference, safety guard, collisions) in :mod:`taichi_cov.act_step`.
 """
 from __future__ import annotations
 
@@ -24,19 +25,19 @@ from geometry.shells import shell_scale
 from . import kernels as K
 from .arch import init_taichi
 from .automaton import N_MODES, Mode
-from . import disturbance_step, run_loop, run_state, run_summary
+from . import act_step, disturbance_step, run_loop, run_state, run_summary
+from .act_step import pair_distances
 from . import disturbances as DIST
 from .control import LinearLocalLaw, LocalViews, TrackerViews
 from .domain import build_domain, build_grid
 from .errors import ScenarioError, SimulationError
-from .kinematics import euler_rates, level_flight, saturate, to_body, wrap_angle, world_velocity
-from .kernels.motion import NEEDS_CLAMP, TOO_CLOSE, MotionStage
+from .kinematics import to_body
+from .kernels.motion import MotionStage
 from .plugin_calls import PluginCaller, read_only as _ro
 from .plugins import build as build_plugin
 from .results import CoverageBlocks, RunResult, TimeSeries
 from .scenario import Scenario
 from .state import AgentState, TeamState
-from .waypoints import actuation_increments
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 #: the three coverage figures (summary.json ``time_to`` keys): Q ≥ C*, 1 − E/E(0), Q > 0
@@ -526,99 +527,12 @@ class Simulation:
 
     # ------------------------------------------------------------------ kinematics and safety
     def _move(self, cmd: np.ndarray) -> np.ndarray:
-        """Saturate the commands, apply eq. 1–2 and the safety guard; return the applied (saturated) commands."""
-        if self.motion is not None:
-            return self._move_compiled(cmd)
-        st = self.state
-        cmd = applied = saturate(cmd, self.u_max, self.yaw_rate_max)
-        st.energy += actuation_increments(cmd, self._gamma, self.dt)  # eq. 49 integrand
-        dist = self.scenario.disturbances
-        if dist.noise.on:  # issue 17: the vehicle does not follow the command exactly
-            cmd = cmd + DIST.actuation_noise(dist.noise, self._limits, self._dist_rng["noise"])
-        vel = world_velocity(cmd, st.roll, st.pitch, st.yaw)
-        if dist.gust.on:
-            st.gust[:] = DIST.gust_step(dist.gust, st.gust, self.u_max, self.dt, self._dist_rng["gust"])
-            vel += st.gust
-        vel[~st.airborne] = 0.0
-        new = self._safe_positions(st.position + vel * self.dt)
-        if level_flight(st.roll, st.pitch):  # eq. 2 with Φ = Θ = 0: Φ̇ = Θ̇ = 0, Ψ̇ = s (the same numbers)
-            yaw_rate = cmd[:, 3]
-        else:
-            rates = euler_rates(cmd[:, 3], st.roll, st.pitch)
-            st.roll[:] = st.roll + rates[:, 0] * self.dt
-            st.pitch[:] = st.pitch + rates[:, 1] * self.dt
-            yaw_rate = rates[:, 2]
-        st.yaw[:] = wrap_angle(st.yaw + np.where(st.airborne, yaw_rate, 0.0) * self.dt)
-        st.position[:] = new
-        return applied  # Γ_i counts the saturated commands, not the actuation noise (README deviation 46)
-
-    def _move_compiled(self, cmd: np.ndarray) -> np.ndarray:
-        """:meth:`_move` and ``HybridProtocol.after_move`` as one launch of the motion stage; the host finishes
-        the rare steps its fast paths refuse (a point to clamp into the domain, a pair too close) in NumPy."""
-        st, m, dist = self.state, self.motion, self.scenario.disturbances
-        noise = DIST.actuation_noise(dist.noise, self._limits, self._dist_rng["noise"]) if dist.noise.on else None
-        if dist.gust.on:
-            st.gust[:] = DIST.gust_step(dist.gust, st.gust, self.u_max, self.dt, self._dist_rng["gust"])
-        status = m.launch(st, cmd, noise, st.gust if dist.gust.on else None, self._in_collision)
-        if status == NEEDS_CLAMP:
-            status = m.resume(1, np.where(st.airborne[:, None], self.domain.clamp(m.candidates, 0.0), st.position))
-        if status == TOO_CLOSE:
-            m.resume(2, self._separate(m.candidates.copy(), np.flatnonzero(st.airborne)))
-        applied = m.commit(st)
-        self._distances = (st.position.copy(), m.distances)
-        return applied
+        """Saturate the commands, apply eq. 1–2 and the safety guard (:func:`taichi_cov.act_step.move`)."""
+        return act_step.move(self, cmd)
 
     def _safe_positions(self, new: np.ndarray) -> np.ndarray:
-        """Keep agents in the domain and apart: a discrete-time guard on top of the paper's laws.
-
-        Positions are projected into the domain; a pair that would end closer than r_i + r_j
-        keeps its previous (safe) positions for this step. Counted as safety interventions.
-        """
-        st = self.state
-        pos, body = st.position, self.body
-        new = np.where(st.airborne[:, None], self.domain.clamp(new, 0.0), pos)
-        air = np.flatnonzero(st.airborne)
-        if len(air) < 2:
-            return new
-        d_new = pair_distances(new)
-        d = d_new[np.ix_(air, air)]
-        np.fill_diagonal(d, np.inf)
-        if np.all(d > body[air, None] + body[None, air]):
-            self._distances = (new, d_new)  # the positions of the next step, unless a protocol event moves one
-            return new  # the usual case: nobody too close
-        return self._separate(new, air)
-
-    def _separate(self, new: np.ndarray, air: np.ndarray) -> np.ndarray:
-        """The guard's slow path for the clamped positions ``new`` (changed in place and returned) of which an
-        airborne pair (``air``: the airborne agents) is too close."""
-        pos, body = self.state.position, self.body
-        # Only pairs that can come closer than r_i + r_j while each agent stays within its step of its
-        # old position can ever fail the test below; the others are skipped, with the same result.
-        reach = np.linalg.norm(new - pos, axis=1)
-        d0 = self._pair_distances()[np.ix_(air, air)]
-        cand = np.triu(d0 - reach[air, None] - reach[None, air] <= body[air, None] + body[None, air], 1)
-        pairs = [(int(air[a]), int(air[b])) for a, b in zip(*np.nonzero(cand))]
-        for attempt in range(len(air) + 2):
-            bad = False
-            for i, j in pairs:
-                if np.linalg.norm(new[i] - new[j]) > body[i] + body[j]:
-                    continue
-                bad = True
-                if attempt == 0:
-                    # remove each agent's approach component toward the other; sliding past is allowed
-                    n = pos[i] - pos[j]
-                    n /= max(np.linalg.norm(n), 1e-12)
-                    for k, sgn in ((i, -1.0), (j, 1.0)):
-                        step = new[k] - pos[k]
-                        approach = float(step @ (sgn * n))
-                        if approach > 0:
-                            new[k] = pos[k] + step - approach * sgn * n
-                else:
-                    new[i], new[j] = pos[i], pos[j]
-            if not bad:
-                break
-            self.safety_interventions += 1
-        return new
+        """The domain clamp and the discrete safety guard (:func:`taichi_cov.act_step.safe_positions`)."""
+        return act_step.safe_positions(self, new)
 
     # ------------------------------------------------------------------ disturbances (issue 17)
     def _disturb(self) -> bool:
@@ -640,23 +554,8 @@ class Simulation:
                                       f"at step {self.steps if step is None else step} (t = {self.time:.3f} s)")
 
     def _track_distances(self) -> None:
-        """Minimum pair distance and collision onsets (pairs newly closer than r_i + r_j), airborne pairs only."""
-        st, m = self.state, self.motion
-        if m is not None and m.tracking and self._pair_distances() is m.distances:  # the motion stage's tracking
-            pairs, min_d, onsets, self._in_collision = m.track()
-            if pairs:
-                self.min_pair_distance = min(self.min_pair_distance, min_d)
-                self.collisions += onsets
-            return
-        pairs = self._upper & st.airborne[:, None] & st.airborne[None, :]
-        if not pairs.any():
-            self._in_collision[:] = False
-            return
-        d = self._pair_distances()
-        self.min_pair_distance = min(self.min_pair_distance, float(d[pairs].min()))
-        now = pairs & (d < self._safe_pair)
-        self.collisions += int(np.count_nonzero(now & ~self._in_collision))
-        self._in_collision = now
+        """Minimum pair distance and collision onsets (:func:`taichi_cov.act_step.track_distances`)."""
+        act_step.track_distances(self)
 
     def _snapshot(self) -> None:
         run_summary.snapshot(self)
@@ -708,15 +607,6 @@ class Simulation:
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
         return run_summary.coverage_blocks(self.field)
-
-
-def pair_distances(p: np.ndarray) -> np.ndarray:
-    """(N, N) Euclidean distances, bitwise as ``np.linalg.norm(p[:, None] - p[None], axis=-1)``, without the
-    (N, N, 3) temporary."""
-    dx = p[:, None, 0] - p[None, :, 0]
-    dy = p[:, None, 1] - p[None, :, 1]
-    dz = p[:, None, 2] - p[None, :, 2]
-    return np.sqrt(dx * dx + dy * dy + dz * dz)
 
 
 def _compiled(choice: bool | None, arch: str) -> bool:

@@ -14,7 +14,7 @@ grimp = pytest.importorskip("grimp")
 PACKAGES = ("taichi_cov", "controllers", "geometry")
 #: the simulation and the modules it delegates to (issue 22): nothing below them reaches them
 SIMULATION = ("taichi_cov.simulation", "taichi_cov.run_loop", "taichi_cov.run_summary", "taichi_cov.run_state",
-              "taichi_cov.plugin_calls", "taichi_cov.disturbance_step")
+              "taichi_cov.plugin_calls", "taichi_cov.disturbance_step", "taichi_cov.act_step")
 ORCHESTRATION = (*SIMULATION, "taichi_cov.hybrid", "taichi_cov.cli", "taichi_cov.studies", "taichi_cov.plots")
 
 
