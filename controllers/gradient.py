@@ -22,6 +22,16 @@ class GradientLaw:
         """(M, 4): :meth:`command` for M agents with these gains at once."""
         return self.gains * LocalViews.of(views).a[:, [1, 2, 3, 5]]
 
-    def compiled_form(self) -> LinearLocalLaw:
-        """This law as a fixed linear map of the a_i (eq. 39a–d), for the core to evaluate in its kernel."""
+    def compiled_form(self) -> LinearLocalLaw | None:
+        """This law as a fixed linear map of the a_i (eq. 39a–d), for the core to evaluate in its kernel; None
+        once ``command`` or ``command_batch`` is not this class's own (replaced on the class or the instance:
+        a subclass, a test's injected fault), whose calls the form must then not stand in for."""
+        cls = type(self)
+        own = (getattr(cls, "command", None), getattr(cls, "command_batch", None)) == _OWN
+        if not own or {"command", "command_batch"} & vars(self).keys():
+            return None
         return LinearLocalLaw(gains=tuple(self.gains.tolist()), a_columns=GRADIENT_COLUMNS)
+
+
+#: the entry points the compiled form stands in for, as defined here
+_OWN = (GradientLaw.command, GradientLaw.command_batch)

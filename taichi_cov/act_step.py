@@ -6,17 +6,12 @@ the NumPy code here, which stays the stage's reference (tests/reference/test_mot
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from . import disturbances as DIST
 from .kernels.motion import NEEDS_CLAMP, TOO_CLOSE
 from .kinematics import euler_rates, level_flight, saturate, world_velocity, wrap_angle
 from .waypoints import actuation_increments
-
-if TYPE_CHECKING:
-    from .simulation import Simulation
 
 
 def move(sim: "Simulation", cmd: np.ndarray) -> np.ndarray:

@@ -138,7 +138,7 @@ class Simulation:
         self._epilogue_of: tuple = (None, None)  # (field, its (stage_inputs, stage_outputs) or None): see _sense
         self._stage_out = None  # this step's epilogue outputs (STAGE_OUT_DTYPE), when the kernel computed them
         self._proposed = None  # this step's modes proposed by the kernel's guards, when it evaluated them
-        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) or None, their ids)
+        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) or None, (their ids, their entry points))
         self.persistent = {"full_passes": 0, "full_pass_seconds": 0.0, "q_mean": 0.0, "age": [0.0, 0.0, 0.0]}
         self._persistent_bound = None  # taichi_cov.bounds.PersistentBound, computed for the first summary
         self.vol = self.grid.voxel_volume
@@ -469,7 +469,8 @@ class Simulation:
         plug-in offers none (``compiled_form()`` missing or None). Asked again only when the instances change."""
         laws = self.local_laws
         cached = self._compiled  # holds the instances: their ids cannot be reused meanwhile
-        if cached is not None and tuple(map(id, laws)) == cached[2]:
+        key = (tuple(map(id, laws)), _entry_points(laws))
+        if cached is not None and key == cached[2]:
             return cached[1]
         forms = [getattr(law, "compiled_form", None) for law in laws]
         forms = [f() if callable(f) else None for f in forms]
@@ -477,7 +478,7 @@ class Simulation:
         if forms and all(isinstance(f, LinearLocalLaw) for f in forms):
             out = (np.array([f.gains for f in forms], dtype=np.float64),
                    np.array([f.a_columns for f in forms], dtype=np.float64))
-        self._compiled = (tuple(laws), out, tuple(map(id, laws)))
+        self._compiled = (tuple(laws), out, key)
         return out
 
     def _tracker_commands(self, plan) -> np.ndarray:
@@ -607,6 +608,13 @@ class Simulation:
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
         return run_summary.coverage_blocks(self.field)
+
+
+def _entry_points(laws: list) -> tuple:
+    """The local laws' command entry points (class attributes, instance overrides): when one changes, their
+    compiled forms are asked again (a form stands in for these calls only while they are the law's own)."""
+    return tuple((getattr(type(law), "command", None), getattr(type(law), "command_batch", None), getattr(law, "__dict__", {}).get("command"),
+                  getattr(law, "__dict__", {}).get("command_batch")) for law in laws)
 
 
 def _compiled(choice: bool | None, arch: str) -> bool:

@@ -109,6 +109,20 @@ class HostIO:
         self._load_payload(self._payload(src + 0.0, self._real_np()), float(now))  # + 0.0 turns −0.0 into +0.0
         self._host.now = float(now)
 
+    def words(self) -> np.ndarray:
+        """The stored payload words, Q with the domain sign bit (no decay): what :meth:`load_words` restores
+        bitwise, with no dense array and no checks. For environments that take turns on one field."""
+        if self.decay:
+            raise ValueError("words: a field with decay keeps per-voxel update times too; use raw_state")
+        return self.q.to_numpy()
+
+    def load_words(self, words: np.ndarray, now: float) -> None:
+        """Put back what :meth:`words` returned (of a field of this layout), the field then at time ``now``."""
+        if words.shape != (self.payload_size,):
+            raise ValueError(f"payload words of shape {words.shape}, expected ({self.payload_size},)")
+        self.q.from_numpy(words)
+        self._host.now = float(now)
+
     def last_updated(self) -> np.ndarray:
         """With decay: per voxel, the time it was last sensed (or loaded), dense float64 (0 outside the domain)."""
         if not self.decay:

@@ -101,7 +101,7 @@ class EnvCore:
         self.seed = self.base.seed if seed is None else int(seed)
         self._seeder = np.random.default_rng(self.seed)
         self._shared = shared_field  # a vector env's field that several environments take turns on
-        self._q = None  # this environment's Q when the field is shared
+        self._q = None  # this environment's payload words (CoverageField.words) when the field is shared
         self.sim = None
         self.clipped_actions = 0  #: agents' actions clipped to [-1, 1] since the last reset
         self.cycles = 0
@@ -135,7 +135,9 @@ class EnvCore:
         self._centre = grid.origin + 0.5 * (grid.upper - grid.origin)
         self._half = 0.5 * (grid.upper - grid.origin)
         if self._shared is not None:
-            self._q = sim.field.to_numpy()
+            self._q = sim.field.words()
+            if getattr(self._shared, "rl_holder", None) is self:  # it holds the last episode's Q
+                self._shared.rl_holder = None
             sim.close()
             sim.field = self._shared
             if sim.protocol is not None:  # the planning kernel reads the field the environment steps on
@@ -155,11 +157,11 @@ class EnvCore:
         """Apply (N, 4) actions already checked by :func:`check_actions`: (obs, rewards, terminated, truncated)."""
         sim = self.sim
         if self._shared is not None:
-            sim.field.load(self._q, now=sim.time)
+            self._hold_shared()
         E_before = sim.E
         sim.step(1, local_commands=actions * self.limits)
         if self._shared is not None:
-            self._q = sim.field.to_numpy()
+            self._q = sim.field.words()
         self.cycles += 1
         dE = sim.integrals["delta_E"] * sim.vol  # per agent; Σ = E(t+dt) − E(t) without decay
         opt = self.options
@@ -170,6 +172,14 @@ class EnvCore:
         truncated = (sim.time + 1e-9 >= self.t_final
                      or (opt.max_cycles is not None and self.cycles >= opt.max_cycles)) and not terminated
         return self.observe(), rewards, bool(terminated), bool(truncated)
+
+    def _hold_shared(self) -> None:
+        """Put this environment's Q on the shared field unless it holds it already (the field remembers the
+        last environment that loaded it; one that steps on it leaves its own Q there)."""
+        f = self._shared
+        if getattr(f, "rl_holder", None) is not self:
+            f.load_words(self._q, now=self.sim.time)
+            f.rl_holder = self
 
     # ------------------------------------------------------------------ observation
     def observe(self) -> dict[str, np.ndarray]:
@@ -206,9 +216,9 @@ class EnvCore:
         inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
         inside[inside] = grid.mask[tuple(ijk[inside].T)]
         q = np.full(len(ijk), np.nan)
-        if self._q is not None:
-            q[inside] = self._q[tuple(ijk[inside].T)]
-        elif inside.any():
+        if inside.any():
+            if self._shared is not None:
+                self._hold_shared()
             q[inside] = sim.field.values_at(ijk[inside])
         c = sim.scenario.c_star
         d = np.where(inside, np.clip((c - q) / c, 0.0, 1.0), 0.0)

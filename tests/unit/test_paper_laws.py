@@ -159,3 +159,26 @@ def test_a_linear_local_law_refuses_what_no_kernel_can_evaluate(kw, message):
 
     with pytest.raises(ValueError, match=message):
         LinearLocalLaw(**kw)
+
+
+def test_the_compiled_form_stands_in_only_for_the_laws_own_entry_points(monkeypatch):
+    """A replaced ``command``/``command_batch`` (on the instance or the class: a subclass, an injected fault)
+    must be called, so the law then offers no compiled form; a subclass that keeps them keeps the form."""
+    spec = load_scenario("demo").agents[0]
+    law = GradientLaw(spec)
+    assert law.compiled_form() is not None
+    law.command_batch = lambda views: np.zeros((len(views), 4))
+    assert law.compiled_form() is None
+    del law.command_batch
+    assert law.compiled_form() is not None
+
+    class Keeps(GradientLaw):
+        pass
+
+    class Replaces(GradientLaw):
+        def command(self, view):
+            return np.zeros(4)
+
+    assert Keeps(spec).compiled_form() is not None and Replaces(spec).compiled_form() is None
+    monkeypatch.delattr(GradientLaw, "command_batch")
+    assert law.compiled_form() is None
