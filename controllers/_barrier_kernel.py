@@ -13,8 +13,8 @@ Bitwise the same numbers as the NumPy reference, on purpose:
 
 * Taichi compiles with fast math on (``ti.init``'s default, which the Simulation keeps): LLVM may
   reassociate ``(a·b)·c`` or turn ``(a/b)·c`` into ``(a·c)/b``. Every intermediate passes through
-  :func:`_fence` (an XOR of its bits with a zero LLVM cannot see), so each operation is the
-  reference's, in the reference's order — NumPy's ``einsum("ij,ij->i")`` over 3 columns sums
+  :func:`_fence` (``taichi_cov.kernels.exact.opaque``: an OR of its bits with a zero LLVM cannot see),
+  so each operation is the reference's, in the reference's order — NumPy's ``einsum("ij,ij->i")`` over 3 columns sums
   ``(x₀² + x₂²) + x₁²`` (its SIMD pairing), :func:`_dot3` does the same;
 * ``x ** 3`` in NumPy is libm's ``pow``; Taichi expands ``pow(x, 3.0)`` into products unless the
   exponent is fenced;
@@ -35,10 +35,11 @@ import numpy as np
 import taichi as ti
 
 from taichi_cov.control import TrackerViews
+from taichi_cov.kernels.exact import finite as _finite, opaque as _fence
 from taichi_cov.kinematics import level_flight, wrap_angle
 
 #: the header row's columns: agents, pairs, c4 floor, σ kind (0 cubic, 1 quintic), all level (1/0),
-#: a zero whose bits the kernel XORs into every intermediate (see _fence)
+#: a zero whose bits the kernel ORs into every intermediate (see _fence)
 H = namedtuple("Header", "m p c4_floor kind level zero")(*range(6))
 #: an agent row's columns (inputs, then outputs)
 A = namedtuple("Agent", "position target r_self sensing_range u_max yaw_rate_max yaw_gain r_z_fraction "
@@ -47,20 +48,6 @@ A = namedtuple("Agent", "position target r_self sensing_range u_max yaw_rate_max
 #: a pair row's columns: p_j, r_j, the owner (row k of the agents)
 PR = namedtuple("Pair", "others r_others owner")(0, 3, 4)
 KINDS = {"cubic": 0, "quintic": 1}
-#: mask of a float64's exponent bits: all set means inf or NaN
-_EXP = 0x7FF0000000000000
-
-
-@ti.func
-def _fence(x, z):
-    """x, hidden from the optimiser: its bits XOR z (a run-time zero), so fast math cannot reorder around it."""
-    return ti.bit_cast(ti.bit_cast(x, ti.i64) ^ z, ti.f64)
-
-
-@ti.func
-def _finite(x):
-    """1 where x is neither inf nor NaN, read from its bits (fast math folds float tests of NaN away)."""
-    return ti.i32((ti.bit_cast(x, ti.i64) & ti.i64(_EXP)) != ti.i64(_EXP))
 
 
 @ti.func
@@ -213,7 +200,7 @@ def _tracker_kernel(buf: ti.types.ndarray(dtype=ti.f64, ndim=2)):
         floor = buf[0, H.c4_floor]
         quintic = buf[0, H.kind] != 0.0
         level = buf[0, H.level] != 0.0
-        z = ti.bit_cast(buf[0, H.zero], ti.i64)
+        z = ti.bit_cast(buf[0, H.zero], ti.u64)
         for r in range(1 + m, 1 + m + p):
             _pair(buf, r, m, floor, quintic, z)
         for a in range(1, 1 + m):

@@ -611,10 +611,12 @@ class Simulation:
 
 
 def _entry_points(laws: list) -> tuple:
-    """The local laws' command entry points (class attributes, instance overrides): when one changes, their
-    compiled forms are asked again (a form stands in for these calls only while they are the law's own)."""
-    return tuple((getattr(type(law), "command", None), getattr(type(law), "command_batch", None), getattr(law, "__dict__", {}).get("command"),
-                  getattr(law, "__dict__", {}).get("command_batch")) for law in laws)
+    """The local laws' command entry points — each class's ``command``/``command_batch`` and whether any
+    instance replaced one: when this changes, their compiled forms are asked again (a form stands in for
+    these calls only while they are the law's own; a law with a replaced one offers none)."""
+    classes = dict.fromkeys(map(type, laws))
+    replaced = any("command" in d or "command_batch" in d for d in (getattr(law, "__dict__", {}) for law in laws))
+    return tuple((c, getattr(c, "command", None), getattr(c, "command_batch", None)) for c in classes), replaced
 
 
 def _compiled(choice: bool | None, arch: str) -> bool:

@@ -20,12 +20,12 @@ Taichi's fast math reassociates R_1ᵀ's sums of products (a_i1..a_i3 to ~1 ulp 
 |a_ik|). ``tests/reference/test_step_epilogue.py`` pins both.
 """
 
-import math
 
 import taichi as ti
 
 from ..automaton import EDGES, Mode
 from ..state import N_SUBWAYPOINTS
+from .exact import wrap_angle
 from .records import _PART
 
 #: the automaton's guards (automaton.g_*) in the order :meth:`StepEpilogue._guards` computes them
@@ -36,9 +36,6 @@ GUARD_NAMES = ("g_local_to_global", "g_global_to_local", "g_global_to_transfer",
 #: of the epilogue's ``guards`` output is the guard of edge k (a guard not in GUARD_NAMES fails here, at import)
 EDGE_TABLE = tuple((int(src), int(dst), GUARD_NAMES.index(guard.__name__))
                    for src, edges in EDGES.items() for dst, guard in edges)
-TWO_PI = 2.0 * math.pi
-#: iterations that bound the exact remainder's loops (a float64's exponent range is 2098 binades)
-_MOD_STEPS = 2100
 
 
 class StepEpilogue:
@@ -58,31 +55,9 @@ class StepEpilogue:
 
     @ti.func
     def _wrap_angle(self, d):
-        """kinematics.wrap_angle: π − np.mod(π − d, 2π), with the exact remainder of fmod (binary long
-        division: every subtraction is exact by Sterbenz's lemma) and NumPy's sign rule."""
-        y = ti.f64(TWO_PI)
-        x = ti.f64(math.pi) - d
-        r = ti.abs(x)
-        if r >= y:
-            m = y
-            k = 0
-            while k < _MOD_STEPS:  # m = 2π·2^k, the largest not above r
-                if m * 2 > r:
-                    break
-                m *= 2
-                k += 1
-            while m >= y:  # invariant m ≤ r < 2m before each subtraction
-                if r >= m:
-                    r -= m
-                m *= 0.5
-        if x < 0:
-            r = -r
-        if r != 0:
-            if r < 0:  # np.mod: the sign of the divisor
-                r += y
-        else:
-            r = ti.f64(0.0)
-        return ti.f64(math.pi) - r
+        """kinematics.wrap_angle, bitwise (:func:`.exact.wrap_angle`); a non-finite d stays as it is (the
+        guards' |error| < ε3 then fails, as for NumPy's NaN)."""
+        return wrap_angle(d, d)
 
     @ti.func
     def _team_level(self, io: ti.template()):

@@ -35,6 +35,8 @@ import math
 import numpy as np
 import taichi as ti
 
+from .exact import finite as _finite, is_nan as _is_nan, is_zero as _is_zero, opaque as _k
+from .exact import wrap_angle as _wrap
 from .records import _table
 
 #: launch results (row 0, column ``_O.status``)
@@ -56,35 +58,6 @@ P0 = _C.width
 O0 = P0 + _P.width
 FIXED = O0 + _O.width
 
-_EXP = 0x7FF0000000000000
-_ABS = 0x7FFFFFFFFFFFFFFF
-PI = math.pi
-TWO_PI = 2.0 * math.pi
-
-
-@ti.func
-def _finite(x):
-    """x is neither inf nor NaN (on the bits: fast math may fold x != x)."""
-    return (ti.bit_cast(x, ti.u64) & ti.u64(_EXP)) != ti.u64(_EXP)
-
-
-@ti.func
-def _is_nan(x):
-    b = ti.bit_cast(x, ti.u64)
-    return (b & ti.u64(_ABS)) > ti.u64(_EXP)
-
-
-@ti.func
-def _is_zero(x):
-    """x == ±0 (NaN is not)."""
-    return (ti.bit_cast(x, ti.u64) & ti.u64(_ABS)) == ti.u64(0)
-
-
-@ti.func
-def _k(x, zb):
-    """x, opaque to the optimiser (``zb``: a zero read at run time): fast math may not fuse a product into an
-    FMA or reorder a sum across it, so each operation rounds as NumPy's does."""
-    return ti.bit_cast(ti.bit_cast(x, ti.u64) | zb, ti.f64)
 
 
 @ti.func
@@ -112,35 +85,6 @@ def _plus_zero(x):
     if _is_zero(x):
         r = ti.bit_cast(ti.u64(0), ti.f64)
     return r
-
-
-@ti.func
-def _wrap(a, nan):
-    """``kinematics.wrap_angle``: π − np.mod(π − a, 2π), np.mod from an exact fmod (binary long division:
-    each subtraction of 2π·2^k from r in [2π·2^k, 2π·2^(k+1)) is exact by Sterbenz's lemma). ``nan``: a NaN
-    read at run time (fast math may take a NaN constant for poison), the result for a non-finite angle."""
-    x = ti.f64(PI) - a
-    two_pi = ti.f64(TWO_PI)
-    out = nan
-    if _finite(x):
-        r = ti.abs(x)
-        if r >= two_pi:
-            t = two_pi
-            while t <= r * 0.5:
-                t *= 2.0
-            while t >= two_pi:
-                if r >= t:
-                    r -= t
-                t *= 0.5
-        m = r
-        if x < 0.0:
-            m = -r
-        if _is_zero(m):
-            m = ti.bit_cast(ti.u64(0), ti.f64)  # np.mod: copysign(0, 2π)
-        elif m < 0.0:
-            m = m + two_pi
-        out = ti.f64(PI) - m
-    return out
 
 
 @ti.func
