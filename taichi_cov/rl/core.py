@@ -227,7 +227,7 @@ class EnvCore:
     def _neighbours(self) -> dict[str, np.ndarray]:
         """The K nearest other airborne agents: positions relative to the agent in its yaw frame, in units of
         2 R_i (clipped to ±5), nearest first, and a mask (1: a neighbour, 0: padding)."""
-        from ..simulation import pair_distances
+        from ..act_step import pair_distances
 
         sim, st = self.sim, self.sim.state
         kn, n = self.options.neighbours, self.n
