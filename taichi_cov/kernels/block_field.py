@@ -7,7 +7,8 @@ heap after a few dozen pointer trees per process). For a :class:`~.layout.BlockL
 * ``block_table`` — i32, dense over the box at block resolution ``nblocks``: each block's
   domain-block number b, −1 for a block without a domain voxel (4 B per BLOCK³ box voxels);
 * ``block_coords`` — i32 (n_blocks, 3): the block coordinates of domain block b;
-* ``q`` — the payload, f32 or f64, flat ``n_blocks · BLOCK³``: voxel (i, j, k) of block b at
+* ``q`` — the payload, f32 or f64, flat ``n_blocks · BLOCK³`` (times ``n_envs``: one slab per environment
+  stepped together, env e's at offset ``e · payload_size``; the accessors below address env 0's): voxel (i, j, k) of block b at
   ``b · BLOCK³ + ((i % B) · B + j % B) · B + k % B`` (:meth:`payload_index`). A domain voxel stores
   −Q with the sign bit set (Q ≥ 0, so Q = 0 is −0.0); the other voxels of a domain block store
   +0.0: "inside the domain" is the sign bit of the stored word (:meth:`is_inside`);
@@ -47,8 +48,8 @@ class BlockStorage:
         fb.dense(ti.ijk, layout.nblocks).place(self.block_table)
         self.block_coords = ti.field(ti.i32)
         fb.dense(ti.ij, (self.n_blocks, 3)).place(self.block_coords)
-        self.q = ti.field(self.real)
-        fb.dense(ti.i, self.payload_size).place(self.q)
+        self.q = ti.field(self.real)  # n_envs slabs of payload_size words (issue 21), one without environments
+        fb.dense(ti.i, self.n_envs * self.payload_size).place(self.q)
         if self.decay:  # per voxel: the time of its last update (and its own rate)
             self.tq = ti.field(ti.f64)
             fb.dense(ti.i, self.payload_size).place(self.tq)
@@ -69,7 +70,7 @@ class BlockStorage:
         coords = np.zeros((self.n_blocks, 3), dtype=np.int32)
         coords[: lay.n_blocks] = lay.coords
         self.block_coords.from_numpy(coords)
-        self.q.from_numpy(self._payload(np.where(lay.cells, -0.0, 0.0), self._real_np()))
+        self.q.from_numpy(np.tile(self._payload(np.where(lay.cells, -0.0, 0.0), self._real_np()), self.n_envs))
         if self.use_rate_map:
             self.rate.from_numpy(self._payload(lay.to_blocks(np.asarray(decay_map, dtype=np.float64)), np.float64))
 
@@ -126,4 +127,4 @@ class BlockStorage:
     def memory_bytes(self) -> int:
         """Bytes of the field's storage: the payload (Q, with decay tq and the rates), the block table and coordinates."""
         per_voxel = (4 if self.real == ti.f32 else 8) + (8 if self.decay else 0) + (8 if self.use_rate_map else 0)
-        return self.payload_size * per_voxel + 4 * int(np.prod(self.nblocks)) + 12 * self.n_blocks
+        return self.n_envs * self.payload_size * per_voxel + 4 * int(np.prod(self.nblocks)) + 12 * self.n_blocks

@@ -60,12 +60,12 @@ class StepEpilogue:
         return wrap_angle(d, d)
 
     @ti.func
-    def _team_level(self, io: ti.template()):
-        """1 when every agent has Φ = Θ = 0 (kinematics.level_flight), else 0."""
+    def _team_level(self, io: ti.template(), first):
+        """1 when every agent of the team whose rows start at ``first`` has Φ = Θ = 0 (kinematics.level_flight), else 0."""
         P = ti.static(self._cin)
         S = ti.static(self._sin)
         level = 1
-        for b in range(ti.static(self.n_agents)):
+        for b in range(first, first + ti.static(self.n_agents)):
             if io[b, S.roll] != 0:
                 level = 0
             if io[b, P.pitch] != 0:
@@ -186,8 +186,12 @@ class StepEpilogue:
 
     @ti.func
     def _epilogue(self, io: ti.template()):
-        """Stage 4, all agents (serial): the body-frame integrals, the linear law and the guards."""
-        level = self._team_level(io)
-        for a in range(ti.static(self.n_agents)):
+        """Stage 4, all agents (serial): the body-frame integrals, the linear law and the guards (level flight
+        is a team's: each environment's own)."""
+        level = self._team_level(io, 0)
+        for a in range(ti.static(self.n_rows)):
+            if ti.static(self.n_envs > 1):
+                if a % ti.static(self.n_agents) == 0:
+                    level = self._team_level(io, a)
             self._body_integrals(io, a, level)
             self._guards(io, a)

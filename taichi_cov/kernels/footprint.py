@@ -52,10 +52,11 @@ import taichi as ti
 from geometry.grid import Grid
 
 from .block_field import BlockStorage
+from .env_slabs import EnvKernels
 from .epilogue import StepEpilogue
 from .full_pass import FullPass
 from .host_io import HostIO
-from geometry.blocks import INDEX_LIMIT, BlockLayout
+from geometry.blocks import BLOCK_VOXELS, INDEX_LIMIT, BlockLayout
 from .records import (_AG, _AGI, _CH, _CNT, _NBR, _PART, _TRIG, AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS,
                       STAGE_IN_DTYPE, STAGE_OUT_DTYPE, _F8, _columns)
 
@@ -91,7 +92,7 @@ class _StepIO:
 
 
 @ti.data_oriented
-class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
+class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
     """Q(t, p̃) (eq. 6–7) on a block-sparse Taichi field, with the footprint kernel for ``n_agents``.
 
     ``chunk`` is the target number of box voxels per parallel work item (rounded to whole
@@ -108,7 +109,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
     def __init__(self, grid: Grid, c_star: float, n_agents: int, max_range: float,
                  dtype: str = "f32", shell_scale: "np.ndarray | None" = None, chunk: int = 256,
                  update: "str | None" = None, c1_normalised: bool = False, decay_rate: float = 0.0,
-                 decay_map: "np.ndarray | None" = None) -> None:
+                 decay_map: "np.ndarray | None" = None, n_envs: int = 1) -> None:
         layout = BlockLayout(grid.mask)  # refuses a box or a domain past the 32-bit index range
         self.decay_rate = float(decay_rate)
         if not 0.0 <= self.decay_rate < math.inf:
@@ -126,6 +127,18 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         self.grid = grid
         self.c_star = float(c_star)
         self.n_agents = int(n_agents)
+        #: environments stepped together (issue 21): ``n_envs`` teams of ``n_agents``, each on its own slab of
+        #: the payload (env e's voxel at ``e · payload_size + payload_index``), in one launch (:mod:`.env_slabs`)
+        self.n_envs = int(n_envs)
+        if self.n_envs < 1 or (self.n_envs > 1 and self.n_agents < 1):
+            raise ValueError(f"n_envs = {n_envs}: must be >= 1 (and > 1 only with agents)")
+        if self.n_envs > 1 and self.decay:
+            raise ValueError("n_envs > 1: a field with information decay keeps one clock; use one field per environment")
+        self.n_rows = self.n_envs * self.n_agents  #: agent rows of a step: every environment's team
+        slab = max(layout.n_blocks, 1) * BLOCK_VOXELS
+        if self.n_envs * slab >= INDEX_LIMIT:
+            raise ValueError(f"{self.n_envs} environments of {slab} stored voxels exceed Taichi's 2^31 index limit: "
+                             "fewer environments or a coarser grid")
         self.max_range = float(max_range)
         self.real = ti.f32 if dtype == "f32" else ti.f64
         self.itype = ti.i32 if dtype == "f32" else ti.i64
@@ -166,11 +179,12 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
             raise ValueError(f"sensing range {max_range} spans {max(py, pz)} voxels: at most 32767 per axis")
         self.rows_per_chunk = max(1, min(py, int(chunk) // pz))
         self.chunk = self.rows_per_chunk * pz  # most voxels one chunk visits
-        self.max_chunks = self.n_agents * px * (-(-py // self.rows_per_chunk))
+        self.max_chunks = self.n_rows * px * (-(-py // self.rows_per_chunk))
         if self.max_chunks * self.chunk >= INDEX_LIMIT:
             raise ValueError(f"footprint scratch of {self.max_chunks * self.chunk:.3g} voxels exceeds Taichi's 2^31 "
                              "index limit: fewer agents, a shorter sensing range or a coarser grid")
         n = max(self.n_agents, 1)
+        rows = max(self.n_rows, 1)
         # every field of this object lives in one SNode tree that close() frees: Taichi 1.7 allows
         # a few hundred trees per process, and a test session builds many simulations
         fb = ti.FieldsBuilder()
@@ -186,9 +200,9 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
             return f
 
         self._place_storage(fb, layout)
-        self.ag = dense(ti.f64, (n, _AG.width))
-        self.agi = dense(ti.i32, (n, _AGI.width))
-        self.nbt = dense(ti.f64, (n, n, _NBR.width))
+        self.ag = dense(ti.f64, (rows, _AG.width))
+        self.agi = dense(ti.i32, (rows, _AGI.width))
+        self.nbt = dense(ti.f64, (rows, n, _NBR.width))
         self.chunks = dense(ti.i32, (self.max_chunks, _CH.width))
         self.counts = dense(ti.i32, _CNT.width)
         self.partial = dense(ti.f64, (self.max_chunks, FOOTPRINT_WORDS))  # columns _PART
@@ -196,7 +210,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         self.cs = dense(self.real, self.max_chunks * self.chunk)
         self._place_full_pass(dense)
         self._tree = fb.finalize()
-        # host-side I/O buffer, one row per agent: AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
+        # host-side I/O buffer, one row per agent (of every environment): AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
         # passed to the kernel as one float64 array (one argument: each one costs launch time)
         io = np.dtype([("agent", AGENT_DTYPE), ("active", _F8), ("neighbours", _F8, (n,)),
                        ("out", FOOTPRINT_DTYPE), ("stage_in", STAGE_IN_DTYPE), ("stage_out", STAGE_OUT_DTYPE)]
@@ -207,14 +221,16 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         self._trig = type(_TRIG)(*(col["trig"] + v for v in _TRIG)) if self.host_trig else None
         self._c_active, self._c_nbr, self._c_out = col["active"], col["neighbours"], col["out"]
         self._cin = _columns(AGENT_DTYPE, col["agent"])  # the agent's fields, by name, in the kernel
-        self._host = _StepIO(np.zeros((n, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
+        self._host = _StepIO(np.zeros((rows, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
                              self._c_out + _PART.n_footprint, self.max_range,
                              col["trig"] if self.host_trig else -1)
-        rows = self._host.io.view(io)[:, 0]
-        #: (N,) STAGE_IN_DTYPE view onto the kernel's I/O rows: what the epilogue reads (the caller writes it)
-        self.stage_inputs = rows["stage_in"]
-        self._stage_out = rows["stage_out"]
+        recs = self._host.io.view(io)[:, 0]
+        #: (N,) STAGE_IN_DTYPE view onto the kernel's I/O rows: what the epilogue reads (the caller writes it);
+        #: with several environments, env 0's rows (:attr:`stage_rows` has them all)
+        self.stage_rows = recs["stage_in"]
+        self.stage_inputs = self.stage_rows[: self.n_agents]
+        self._stage_out = recs["stage_out"]
         self._stage_out["next_mode"] = -1.0  # no mode proposed until an epilogue has run
         self._fill_storage(decay_map)
 
@@ -247,16 +263,31 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         With decay, ``delta_E``/``delta_covered`` are the sensing part of the change only (decay changes Q
         everywhere): full-domain figures come from :meth:`totals`.
         """
+        if self.n_envs != 1:
+            raise ValueError(f"footprint_step: this field steps {self.n_envs} environments; use footprint_batch")
+        return self._footprint(agents, active, neighbours, (self._host.n, self._host.n), dt, t)
+
+    def footprint_batch(self, agents: np.ndarray, active: np.ndarray, neighbours: np.ndarray,
+                        dt: float) -> np.ndarray:
+        """:meth:`footprint_step` for every environment of the field in one launch (issue 21): ``agents`` and
+        ``active`` have n_envs · N rows, env e's team in rows e·N … e·N + N − 1, ``neighbours`` is
+        (n_envs · N, N) (row i: the agents of i's team that augment its map). Each environment's Q is on its own
+        slab and its agents' sums, updates and epilogue are those of :meth:`footprint_step` on a field of one
+        environment, bitwise (no decay: no clock). Returns the (n_envs · N,) records."""
+        rows = self.n_rows
+        return self._footprint(agents, active, neighbours, (rows, self._host.n), dt, None, rows)
+
+    def _footprint(self, agents, active, neighbours, nbr_shape, dt, t, rows=None) -> np.ndarray:
         h = self._host
-        n = h.n
+        n = h.n if rows is None else rows
         if not (isinstance(agents, np.ndarray) and (agents.dtype is AGENT_DTYPE or agents.dtype == AGENT_DTYPE)):
             raise ValueError(f"agents: expected a NumPy array of AGENT_DTYPE, got {_describe(agents)}")
         if agents.shape != (n,):
             raise ValueError(f"agents of shape {agents.shape}, expected ({n},): one record per agent of this field")
         if not (isinstance(active, np.ndarray) and active.dtype.kind == "b" and active.shape == (n,)):
             raise ValueError(f"active: expected an ({n},) bool array, got {_describe(active)}")
-        if not (isinstance(neighbours, np.ndarray) and neighbours.dtype.kind == "b" and neighbours.shape == (n, n)):
-            raise ValueError(f"neighbours: expected an ({n}, {n}) bool matrix, got {_describe(neighbours)}")
+        if not (isinstance(neighbours, np.ndarray) and neighbours.dtype.kind == "b" and neighbours.shape == nbr_shape):
+            raise ValueError(f"neighbours: expected an {nbr_shape} bool matrix, got {_describe(neighbours)}")
         dt = float(dt)
         if not 0.0 <= dt < math.inf:
             raise ValueError(f"dt = {dt}: must be finite and >= 0")
@@ -266,7 +297,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         if n == 0:
             h.now = now + dt
             return np.zeros(0, dtype=FOOTPRINT_DTYPE)
-        io = h.io  # scratch, rewritten every call: a refused call below leaves nothing behind
+        io = h.io[:n]  # scratch, rewritten every call: a refused call below leaves nothing behind
         if not agents.flags.c_contiguous:
             agents = np.ascontiguousarray(agents)
         io[:, h.c_agent:h.c_active] = agents.view(np.float64).reshape(n, AGENT_WORDS)
@@ -277,7 +308,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         io[:, h.c_nbr:h.c_out] = neighbours
         if h.c_trig >= 0:
             io[:, h.c_trig:h.c_trig + _TRIG.width] = _agent_trig(agents)
-        self._step(io, dt, now, h.last_footprint >= self.parallel_min_voxels)
+        self._step(h.io, dt, now, h.last_footprint >= self.parallel_min_voxels)
         h.now = now + dt  # the same f64 sum as the update stage's tq
         h.last_footprint = float(io[:, h.c_nfoot].sum())
         return np.ndarray((n,), FOOTPRINT_DTYPE, io[:, h.c_out:h.c_out + FOOTPRINT_WORDS].copy())  # the caller's
@@ -406,19 +437,20 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         if empty == 1:
             for d in ti.static(range(3)):
                 agi[a, _AGI.dim + d] = 0
-        # neighbour table: position and avoidance radius R_a + r_a + r_b (eq. 24)
+        # neighbour table: position and avoidance radius R_a + r_a + r_b (eq. 24); b counts in a's team
+        first = self._team_first(a)
         m = 0
         for b in range(ti.static(self.n_agents)):
             if io[a, self._c_nbr + b] != 0:
                 for d in ti.static(range(3)):
-                    self.nbt[a, m, _NBR.centre + d] = io[b, P.position + d]
-                self.nbt[a, m, _NBR.radius] = R + io[a, P.body_radius] + io[b, P.body_radius]
+                    self.nbt[a, m, _NBR.centre + d] = io[first + b, P.position + d]
+                self.nbt[a, m, _NBR.radius] = R + io[a, P.body_radius] + io[first + b, P.body_radius]
                 m += 1
         agi[a, _AGI.n_neighbours] = m
-        # wave: after every lower-numbered agent whose box overlaps this one
+        # wave: after every lower-numbered agent of its team whose box overlaps this one
         w = 0
         if empty == 0:
-            for b in range(a):
+            for b in range(first, a):
                 if agi[b, _AGI.dim] > 0:
                     ov = 1
                     for d in ti.static(range(3)):
@@ -430,12 +462,28 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         agi[a, _AGI.wave] = w
 
     @ti.func
+    def _team_first(self, a):
+        """The row of the first agent of agent row a's team (0 with one environment)."""
+        first = 0
+        if ti.static(self.n_envs > 1):
+            first = (a // ti.static(self.n_agents)) * ti.static(self.n_agents)
+        return first
+
+    @ti.func
+    def _slab_base(self, a):
+        """The payload offset of agent row a's environment (0 with one environment)."""
+        base = 0
+        if ti.static(self.n_envs > 1):
+            base = (a // ti.static(self.n_agents)) * ti.static(self.payload_size)
+        return base
+
+    @ti.func
     def _chunk_table(self):
         """Stage 0, all agents: number the chunks in agent order; the work items of the chunk loop."""
         JB = ti.static(self.rows_per_chunk)
         agi = ti.static(self.agi)
         total = 0
-        for a in range(ti.static(self.n_agents)):
+        for a in range(ti.static(self.n_rows)):
             nrb = (agi[a, _AGI.dim + 1] + JB - 1) // JB
             nch = agi[a, _AGI.dim] * nrb
             agi[a, _AGI.first] = total
@@ -548,6 +596,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
         khi = klo + agi[a, _AGI.dim + 2] - 1
         j1 = ti.min(j0 + JB, agi[a, _AGI.lo + 1] + agi[a, _AGI.dim + 1])
         base = t * ti.static(self.chunk)
+        slab = self._slab_base(a)
         cnt = 0
         e_true = ti.f64(0.0)
         e_aug = ti.f64(0.0)
@@ -610,6 +659,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
                             e = self.payload_index(i, j, k)
                             v = self.real(0.0)  # +0.0: outside the domain
                             if e >= 0:
+                                e += slab
                                 v = self.q[e]
                             if self.is_inside(v):
                                 qv = self.decayed(-v, e, now)  # Q(t): -v without decay
@@ -709,7 +759,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
 
     @ti.kernel
     def _step(self, io: ti.types.ndarray(dtype=ti.f64, ndim=2), dt: ti.f64, now: ti.f64, parallel: ti.template()):
-        N = ti.static(self.n_agents)
+        N = ti.static(self.n_rows)
         # 0. serial prologue: per-agent constants, boxes, neighbour tables and waves; the chunk table
         ti.loop_config(serialize=True)
         for a in range(N):
@@ -733,7 +783,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue):
             for t in range(self.counts[_CNT.chunks]):  # chunks are numbered in agent order
                 self._update_chunk(t, dt, now)
         else:
-            for w in ti.static(range(N)):
+            for w in ti.static(range(self.n_agents)):  # waves are within a team: at most its size
                 for t in range(self.counts[_CNT.chunks]):
                     if self.agi[self.chunks[t, _CH.agent], _AGI.wave] == w:
                         self._update_chunk(t, dt, now)

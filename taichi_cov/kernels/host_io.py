@@ -174,13 +174,13 @@ class HostIO:
 
     @ti.kernel
     def _clear(self):
-        for e in range(self.payload_size):
+        for e in range(self.n_envs * self.payload_size):  # every environment's slab
             if self.is_inside(self.q[e]):
                 self.q[e] = -self.real(0.0)
                 if ti.static(self.decay):
                     self.tq[e] = 0.0
 
     def reset(self) -> None:
-        """Q = 0 on every domain voxel, at time 0 (a field handed out again by the pool)."""
+        """Q = 0 on every domain voxel (of every environment), at time 0 (a field handed out again by the pool)."""
         self._clear()
         self._host.now = 0.0

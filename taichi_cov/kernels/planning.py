@@ -77,7 +77,7 @@ class ShellCubeSums:
 
     @ti.kernel
     def _sums(self, ranges: ti.types.ndarray(dtype=ti.i32, ndim=2), balls: ti.types.ndarray(dtype=ti.f64, ndim=2),
-              n_balls: ti.i32, inner: ti.f64, outer: ti.f64, c_star: ti.f64, now: ti.f64,
+              n_balls: ti.i32, inner: ti.f64, outer: ti.f64, c_star: ti.f64, now: ti.f64, slab: ti.i32,
               out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
 
         o = ti.static(self.origin)
@@ -119,7 +119,7 @@ class ShellCubeSums:
                         y = o[1] + (ti.f64(j) + 0.5) * h[1]
                         for k in range(ti.max(k0, bk * BLOCK), ti.min(k1, bk * BLOCK + BLOCK)):
                             e = b * BLOCK_VOXELS + (((i & _M) * BLOCK + (j & _M)) * BLOCK + (k & _M))
-                            v = self.field.q[e]
+                            v = self.field.q[slab + e]  # slab: the environment's payload offset (issue 21)
                             if not self.field.is_inside(v):
                                 continue
                             z = o[2] + (ti.f64(k) + 0.5) * h[2]
@@ -154,9 +154,10 @@ class ShellCubeSums:
             out[m, 6] = count
 
     def __call__(self, ranges: np.ndarray, inner: float, outer: float, ball_centres: np.ndarray,
-                 ball_radii: np.ndarray, c_star: float) -> np.ndarray:
+                 ball_radii: np.ndarray, c_star: float, env: int = 0) -> np.ndarray:
         """(M, 7) float64 per listed cube (voxel ranges (M, 6): i0, i1, j0, j1, k0, k1): capped, listed,
-        short, Σi, Σj, Σk, count over its voxels of the shell inner < ρ ≤ outer (see the module doc)."""
+        short, Σi, Σj, Σk, count over its voxels of the shell inner < ρ ≤ outer (see the module doc), on
+        environment ``env``'s Q (a field of several: :mod:`.env_slabs`)."""
         ranges = np.ascontiguousarray(ranges, dtype=np.int32).reshape(-1, 6)
         out = np.zeros((len(ranges), len(_OUT)), dtype=np.float64)
         if len(ranges) == 0:
@@ -166,5 +167,6 @@ class ShellCubeSums:
         if k:
             balls[:k, :3] = ball_centres
             balls[:k, 3] = ball_radii
-        self._sums(ranges, balls, k, float(inner), float(outer), float(c_star), float(self.field.now), out)
+        self._sums(ranges, balls, k, float(inner), float(outer), float(c_star), float(self.field.now),
+                   int(env) * self.field.payload_size, out)
         return out
