@@ -3,9 +3,9 @@
 Warm (after a reset and ``--warm`` steps, kernels compiled; the same window of steps for every B),
 shield on (the hybrid protocol flies
 every agent outside local coverage), random actions in [−1, 1]. For reference, in the same run, the
-bare ``Simulation.step`` of the demo with its gradient law (no observation, no actions). Today the
-B environments are stepped one after another (beyond ``max_fields`` = 16 they take turns on one
-coverage field: README deviation 73). Plain script::
+bare ``Simulation.step`` of the demo with its gradient law (no observation, no actions). The B
+environments are on one field with an environment axis, one footprint launch a step for all of them
+(README deviation 73). Plain script::
 
     python benchmarks/rl.py [--num-envs 1,8,64] [--steps 40] [--warm 100] [--json FILE]
 
@@ -56,7 +56,7 @@ def vector_rate(scenario: str, num_envs: int, warm: int, steps: int, seed: int =
         dt = time.perf_counter() - t0
         acting = float(np.mean(np.stack([e.sim.acting for e in venv.envs])))
         return {"num_envs": num_envs, "agents": n, "agent_steps_per_s": num_envs * n * steps / dt,
-                "steps": steps, "seconds": dt, "shared_field": venv.shared_field is not None,
+                "steps": steps, "seconds": dt, "one_field": venv.slabs is not None,
                 "acting_fraction_last_step": acting}
     finally:
         venv.close()
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
         r["over_bare"] = r["agent_steps_per_s"] / bare
         print(f"{r['num_envs']:>5} {r['agents']:>3} {r['agent_steps_per_s']:>14.0f} "
               f"{r['over_b1'] if r['over_b1'] else float('nan'):>7.2f} {r['over_bare']:>7.2f}  "
-              f"{'shared' if r['shared_field'] else 'one per env'}")
+              f"{'one, B slabs' if r['one_field'] else 'one per env'}")
     out = {"scenario": args.scenario, "bare_simulation_agent_steps_per_s": bare, "results": rows,
            "machine": machine_info("cpu")}
     if args.json:

@@ -64,10 +64,14 @@ class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
 
     def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
-                 allow_unsafe: bool = False, compiled_stages: bool | None = None):
+                 allow_unsafe: bool = False, compiled_stages: bool | None = None, field=None):
         """``compiled_stages``: run the step's compiled stages (:mod:`taichi_cov.kernels.motion`) instead of their
         NumPy references; None (default): on the CPU only, where Taichi's 64-bit cos and sin are libm's (README
-        deviation 82); True on a backend without 64-bit trigonometry (Vulkan) is refused."""
+        deviation 82); True on a backend without 64-bit trigonometry (Vulkan) is refused.
+
+        ``field``: an environment's slab of a field of several (:class:`~taichi_cov.kernels.env_slabs.EnvSlab`,
+        made for this scenario's layout by :func:`taichi_cov.batch_step.batch_field`) to sense on instead of a
+        field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.batch_step.step_together`)."""
         self.scenario = sc = scenario
         self.allow_unsafe = allow_unsafe
         self.bound = None
@@ -123,13 +127,13 @@ class Simulation:
         self._kernel_in["mu"] = [a.mu for a in specs]
         self._kernel_in["body_radius"] = self.body
         # the kernel's shell masks (eq. 29, 38) use the protocol's shell norm (geometry.shells.shell_norm)
-        from .scenario import decay_rates
-
-        self.field = K.acquire_field(self.grid, sc.c_star, n, max_range=float(self.R.max()), dtype=sc.dtype,
-                                     shell_scale=shell_scale(self.domain),
-                                     chunk=chunk or (256 if self.arch == "cpu" else 32),
-                                     c1_normalised=sc.c1_units == "normalised", decay_rate=sc.decay_rate,
-                                     decay_map=decay_rates(sc, self.grid))
+        args = field_arguments(sc, self.grid, self.domain, self.arch, chunk)
+        if field is None:
+            self.field = K.acquire_field(self.grid, **args)
+        else:
+            field.check_layout(self.grid, args)  # the slab's field was made for this scenario's layout
+            field.reset()
+            self.field = field
         #: information decay (issue 16): E and the covered count then come from a full pass when logged
         self.decay = self.field.decay
         #: take the guards, a_ik and compiled local commands from the footprint kernel's epilogue (issue 22) where
@@ -302,6 +306,12 @@ class Simulation:
 
     def _step_once(self, local_commands: np.ndarray | None = None) -> None:
         """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
+        self._step_begin()
+        out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
+        self._step_end(out, local_commands)
+
+    def _step_begin(self) -> None:
+        """The step up to the kernel: state checks, disturbances, the protocol's events."""
         st, proto = self.state, self.protocol
         self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
         lost = self._disturb() if self._dist_rng else False  # issue 17: agent losses, sensor dropouts
@@ -309,7 +319,10 @@ class Simulation:
             proto.before_kernel(st, self.team, self.time)  # take-offs, landings, voltages, partition
             if lost:
                 self._note_repartition()
-        out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
+
+    def _step_end(self, out: np.ndarray, local_commands: np.ndarray | None) -> None:
+        """The step after the kernel: guards and controllers, the move, the clock, the log."""
+        st, proto = self.state, self.protocol
         cmd = self._commands(out, local_commands)  # guards for the whole team, then the controllers
         old = st.position.copy() if self.motion is None else None
         applied = self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
@@ -325,6 +338,14 @@ class Simulation:
 
     def _sense(self) -> np.ndarray:
         """Run the footprint kernel for the current poses and shells; accumulate E and the covered count."""
+        kin, active, neighbours, epi, guards = self._sense_inputs()
+        t_k = _time.perf_counter()
+        out = self.field.footprint_step(kin, active, neighbours, self.q_dt, t=self.time)
+        self.kernel_seconds += _time.perf_counter() - t_k
+        return self._sense_outputs(out, None if epi is None else epi[1](), guards)
+
+    def _sense_inputs(self) -> tuple:
+        """The kernel's inputs of this step: (agent records, active, neighbours, epilogue I/O or None, guards)."""
         st, kin = self.state, self._kernel_in
         kin["position"] = st.position
         kin["yaw"] = st.yaw
@@ -349,13 +370,14 @@ class Simulation:
             if law is not None:
                 stage["gains"] = law[0]
                 stage["a_columns"] = law[1]
-        t_k = _time.perf_counter()
         active = st.airborne.copy()
         if self.scenario.disturbances.dropout.on:
             active &= ~(self.time < st.sensor_off_until)  # S_i off during a dropout
-        out = field.footprint_step(kin, active, self._neighbours(), self.q_dt, t=self.time)
-        self.kernel_seconds += _time.perf_counter() - t_k
-        self._stage_out = so = None if epi is None else epi[1]()
+        return kin, active, self._neighbours(), epi, guards
+
+    def _sense_outputs(self, out: np.ndarray, stage_out: "np.ndarray | None", guards: bool) -> np.ndarray:
+        """Take the kernel's records (and epilogue outputs) of this step: integrals, E, the covered count."""
+        self._stage_out = so = stage_out
         self._proposed = so["next_mode"] if guards else None
         self.integrals = out
         self.footprint_voxels += int(out["n_footprint"].sum())
@@ -608,6 +630,16 @@ class Simulation:
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
         return run_summary.coverage_blocks(self.field)
+
+
+def field_arguments(sc: Scenario, grid, domain, arch: str, chunk: int | None = None) -> dict:
+    """What the coverage field of a scenario's simulation is made with (besides its grid): the pool's layout key."""
+    from .scenario import decay_rates
+
+    R = np.array([a.sensing_range for a in sc.agents])
+    return dict(c_star=sc.c_star, n_agents=sc.n_agents, max_range=float(R.max()), dtype=sc.dtype,
+                shell_scale=shell_scale(domain), chunk=chunk or (256 if arch == "cpu" else 32),
+                c1_normalised=sc.c1_units == "normalised", decay_rate=sc.decay_rate, decay_map=decay_rates(sc, grid))
 
 
 def _entry_points(laws: list) -> tuple:

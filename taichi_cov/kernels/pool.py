@@ -128,6 +128,14 @@ def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dt
                               update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map)
 
 
+def layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32", shell_scale=None,
+               chunk: int = 256, update=None, c1_normalised: bool = False, decay_rate: float = 0.0,
+               decay_map=None) -> tuple:
+    """What makes two fields interchangeable (:func:`acquire_field`'s arguments): the pool's key."""
+    return _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised,
+                       decay_rate, decay_map)
+
+
 def release_field(field: CoverageField) -> None:
     """Give a field back to the process's pool for reuse."""
     FIELD_POOL.release(field)

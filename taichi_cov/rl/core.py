@@ -94,14 +94,13 @@ class EnvCore:
     """A Simulation, its observation arrays and its reward: what every environment API wraps."""
 
     def __init__(self, scenario: "str | Path | Scenario", seed: int | None = None, options: EnvOptions | None = None,
-                 shared_field=None):
+                 slab=None):
         self.base = resolve_scenario(scenario)
         self.options = options or EnvOptions()
         self.n = self.base.n_agents
         self.seed = self.base.seed if seed is None else int(seed)
         self._seeder = np.random.default_rng(self.seed)
-        self._shared = shared_field  # a vector env's field that several environments take turns on
-        self._q = None  # this environment's payload words (CoverageField.words) when the field is shared
+        self.slab = slab  # this environment's slab of a vector env's field (kernels.env_slabs), or None: a field of its own
         self.sim = None
         self.clipped_actions = 0  #: agents' actions clipped to [-1, 1] since the last reset
         self.cycles = 0
@@ -128,40 +127,34 @@ class EnvCore:
         if self.options.t_final is not None:
             over["t_final"] = float(self.options.t_final)
         sc = self.base.with_overrides(**over)
-        self.sim = sim = Simulation(sc)
+        self.sim = sim = Simulation(sc, field=self.slab)
         self.t_final = sc.t_final
         grid = sim.grid
         self._lo = grid.origin
         self._centre = grid.origin + 0.5 * (grid.upper - grid.origin)
         self._half = 0.5 * (grid.upper - grid.origin)
-        if self._shared is not None:
-            self._q = sim.field.words()
-            if getattr(self._shared, "rl_holder", None) is self:  # it holds the last episode's Q
-                self._shared.rl_holder = None
-            sim.close()
-            sim.field = self._shared
-            if sim.protocol is not None:  # the planning kernel reads the field the environment steps on
-                sim.protocol.use_field(self._shared)
         self.clipped_actions = 0
         self.cycles = 0
         return self.observe()
 
     def close(self) -> None:
         if self.sim is not None:
-            if self._shared is not None:
-                self.sim.field = None  # the vector env owns the shared field
             self.sim.close()
             self.sim = None
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, bool, bool]:
         """Apply (N, 4) actions already checked by :func:`check_actions`: (obs, rewards, terminated, truncated)."""
+        E_before = self.sim.E
+        self.sim.step(1, local_commands=self.commands(actions))
+        return self.finish_step(E_before)
+
+    def commands(self, actions: np.ndarray) -> np.ndarray:
+        """The body-frame commands of (N, 4) checked actions in [−1, 1]."""
+        return actions * self.limits
+
+    def finish_step(self, E_before: float) -> tuple[dict, np.ndarray, bool, bool]:
+        """After the simulation's step (alone or with its batch): (obs, rewards, terminated, truncated)."""
         sim = self.sim
-        if self._shared is not None:
-            self._hold_shared()
-        E_before = sim.E
-        sim.step(1, local_commands=actions * self.limits)
-        if self._shared is not None:
-            self._q = sim.field.words()
         self.cycles += 1
         dE = sim.integrals["delta_E"] * sim.vol  # per agent; Σ = E(t+dt) − E(t) without decay
         opt = self.options
@@ -172,14 +165,6 @@ class EnvCore:
         truncated = (sim.time + 1e-9 >= self.t_final
                      or (opt.max_cycles is not None and self.cycles >= opt.max_cycles)) and not terminated
         return self.observe(), rewards, bool(terminated), bool(truncated)
-
-    def _hold_shared(self) -> None:
-        """Put this environment's Q on the shared field unless it holds it already (the field remembers the
-        last environment that loaded it; one that steps on it leaves its own Q there)."""
-        f = self._shared
-        if getattr(f, "rl_holder", None) is not self:
-            f.load_words(self._q, now=self.sim.time)
-            f.rl_holder = self
 
     # ------------------------------------------------------------------ observation
     def observe(self) -> dict[str, np.ndarray]:
@@ -217,8 +202,6 @@ class EnvCore:
         inside[inside] = grid.mask[tuple(ijk[inside].T)]
         q = np.full(len(ijk), np.nan)
         if inside.any():
-            if self._shared is not None:
-                self._hold_shared()
             q[inside] = sim.field.values_at(ijk[inside])
         c = sim.scenario.c_star
         d = np.where(inside, np.clip((c - q) / c, 0.0, 1.0), 0.0)

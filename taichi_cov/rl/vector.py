@@ -1,11 +1,11 @@
 """B environments stepped together (a Gymnasium 1.x ``VectorEnv``): arrays with leading axes (B, N, …).
 
-Today each environment is its own :class:`~taichi_cov.simulation.Simulation`, stepped in turn; the
-actions are checked and scaled, and the rewards, flags and observations gathered, for all B at once.
-Taichi 1.7 allows a few dozen sparse fields per process (README deviation 19), so beyond
-``max_fields`` environments they take turns on one coverage field (each keeps its Q as an array,
-loaded before and read back after its step: exact, and slower). One footprint-kernel launch for all B
-needs a field with a leading environment axis (README deviation 73).
+Each environment is its own :class:`~taichi_cov.simulation.Simulation`, on its slab of one coverage
+field with an environment axis (:mod:`taichi_cov.kernels.env_slabs`): a step is every simulation's
+Python up to the kernel, one footprint launch for all B, then every simulation's Python after it
+(:func:`taichi_cov.batch_step.step_together`); the actions are checked and scaled, and the rewards,
+flags and observations gathered, for all B at once. A scenario with information decay keeps one
+field per environment (its field has one clock), at most ``max_fields`` of them (README deviation 73).
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from ..scenario import Scenario
 from .core import EnvCore, EnvOptions, check_actions
 from .parallel import observation_space
 
-#: environments beyond this many share one coverage field
+#: with information decay, one field per environment: at most this many (each field compiles its own kernels)
 MAX_FIELDS = 16
 
 
@@ -47,16 +47,18 @@ class CoverageVectorEnv(VectorEnv):
         first = EnvCore(scenario, seed, opts)
         base = first.base
         seed0 = base.seed if seed is None else int(seed)
-        self.shared_field = None
-        if self.num_envs > max_fields:
-            if base.decay_rate or base.decay_map:
-                raise ValueError(f"num_envs = {num_envs} > max_fields = {max_fields} needs one shared coverage "
-                                 "field, which a scenario with information decay cannot use: lower num_envs")
-            from ..simulation import Simulation
+        #: the environments' slabs of one field (None: a field each, for a scenario with information decay)
+        self.slabs = None
+        if base.decay_rate or base.decay_map or base.domain.distance == "geodesic":
+            if self.num_envs > max_fields:
+                raise ValueError(f"num_envs = {num_envs} > max_fields = {max_fields}: a scenario with information "
+                                 "decay or a geodesic distance keeps one coverage field per environment; lower num_envs")
+        else:
+            from ..batch_step import batch_field
 
-            with Simulation(base) as sim:  # a field of this layout, owned by this vector env
-                self.shared_field, sim.field = sim.field, None
-        self.envs = [EnvCore(base, seed0 + i, opts, shared_field=self.shared_field) for i in range(self.num_envs)]
+            self.slabs = batch_field(base, self.num_envs)
+        self.envs = [EnvCore(base, seed0 + i, opts, slab=None if self.slabs is None else self.slabs[i])
+                     for i in range(self.num_envs)]
         self.n = first.n
         self.single_observation_space = team_observation_space(first)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(self.n, 4), dtype=np.float32)
@@ -101,15 +103,23 @@ class CoverageVectorEnv(VectorEnv):
         rewards = np.zeros((b, n))
         term = np.zeros(b, dtype=bool)
         trunc = np.zeros(b, dtype=bool)
-        obs = []
-        for i, env in enumerate(self.envs):
-            if self._needs_reset[i]:  # NEXT_STEP autoreset: this step resets env i, its action is ignored
-                obs.append(env.reset())
-                self.clipped_actions[i] = 0
-                clipped[i] = 0
-                continue
-            o, rewards[i], term[i], trunc[i] = env.step(a[i])
-            obs.append(o)
+        obs = [None] * b
+        for i in np.flatnonzero(self._needs_reset):  # NEXT_STEP autoreset: this step resets env i, its action is ignored
+            obs[i] = self.envs[i].reset()
+            self.clipped_actions[i] = 0
+            clipped[i] = 0
+        stepping = [i for i in range(b) if not self._needs_reset[i]]
+        if self.slabs is None:
+            for i in stepping:
+                obs[i], rewards[i], term[i], trunc[i] = self.envs[i].step(a[i])
+        else:
+            from ..batch_step import step_together
+
+            envs = [self.envs[i] for i in stepping]
+            E_before = [e.sim.E for e in envs]
+            step_together([e.sim for e in envs], [e.commands(a[i]) for e, i in zip(envs, stepping)])
+            for e, i, E in zip(envs, stepping, E_before):
+                obs[i], rewards[i], term[i], trunc[i] = e.finish_step(E)
         self.clipped_actions += clipped
         self._needs_reset = term | trunc
         return self._stack(obs), rewards, term, trunc, self._infos(clipped)
@@ -125,8 +135,6 @@ class CoverageVectorEnv(VectorEnv):
     def close_extras(self, **kwargs) -> None:
         for e in self.envs:
             e.close()
-        if self.shared_field is not None:
-            from ..kernels import release_field
-
-            release_field(self.shared_field)
-            self.shared_field = None
+        if self.slabs is not None:
+            self.slabs[0].field.close()
+            self.slabs = None

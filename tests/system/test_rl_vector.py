@@ -27,15 +27,15 @@ def _alone(sc, seed, actions):
     return frames
 
 
-# B = 8 on one shared field (max_fields 4 < 8): few Taichi fields per test process (README deviation 19)
-@pytest.mark.parametrize("num_envs, max_fields", [(1, 16), (3, 16), (8, 4)])
-def test_env_i_of_a_batch_observes_bitwise_what_it_observes_alone_with_seed_plus_i(num_envs, max_fields):
+# the B environments on one field with an environment axis, one footprint launch a step (README deviation 73)
+@pytest.mark.parametrize("num_envs", [1, 3, 8])
+def test_env_i_of_a_batch_observes_bitwise_what_it_observes_alone_with_seed_plus_i(num_envs):
     sc = small_hybrid(disturbances=NOISY)
     steps = 12
     rng = np.random.default_rng(3)
     actions = rng.uniform(-1.1, 1.1, (steps, num_envs, sc.n_agents, 4))
-    venv = rl.vector_env(sc, num_envs, seed=10, max_fields=max_fields)
-    assert (venv.shared_field is not None) == (num_envs > max_fields)
+    venv = rl.vector_env(sc, num_envs, seed=10)
+    assert venv.slabs is not None and venv.slabs[0].field.n_envs == num_envs
     obs, _ = venv.reset(seed=10)
     batch = [obs]
     for t in range(steps):

@@ -1,0 +1,80 @@
+"""Simulations of one scenario layout stepped together: one footprint launch for all of them (issue 21).
+
+B simulations, each on its environment's slab of one field (:mod:`taichi_cov.kernels.env_slabs`), step
+in lockstep: every simulation's step up to the kernel, one launch for the B teams, then every
+simulation's step after it. Each simulation's step is the one it takes alone, in the same order, on the
+same numbers, so each run is bitwise its run alone (``tests/system/test_rl_vector.py``). The learning
+environments (:mod:`taichi_cov.rl.vector`) use it; so can any study that runs many short runs of one layout.
+"""
+from __future__ import annotations
+
+import time as _time
+from typing import Sequence
+
+import numpy as np
+
+from . import kernels as K
+from .arch import init_taichi
+from .domain import build_domain, build_grid
+from .kernels.env_slabs import EnvSlab
+from .kernels.pool import layout_key
+from .scenario import Scenario
+from .simulation import Simulation, field_arguments
+
+
+def batch_field(scenario: Scenario, n_envs: int, arch: str = "cpu") -> "list[EnvSlab]":
+    """A field of ``n_envs`` environments for ``scenario``'s layout, as its slabs (one per environment). Refused
+    for a scenario with information decay or a geodesic ρ (one clock per field; a grid of its own per run)."""
+    if scenario.decay_rate or scenario.decay_map:
+        raise ValueError("num_envs: one field for several environments needs a scenario without information decay")
+    if scenario.domain.distance == "geodesic":
+        raise ValueError("num_envs: one field for several environments needs a Euclidean domain.distance")
+    arch = init_taichi(arch)
+    domain = build_domain(scenario)
+    grid = build_grid(scenario, domain)
+    args = field_arguments(scenario, grid, domain, arch)
+    field = K.CoverageField(grid, n_envs=int(n_envs), **args)
+    field.layout_key = layout_key(grid, **args)
+    return [EnvSlab(field, e) for e in range(int(n_envs))]
+
+
+def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarray | None"]) -> None:
+    """One step of each simulation in ``sims`` (all on slabs of one field, any subset of its environments), with
+    ``local_commands[i]`` as :meth:`Simulation.step`'s ``local_commands`` of simulation i."""
+    if not sims:
+        return
+    field = sims[0].field.field
+    n = field.n_agents
+    if len({sim.q_dt for sim in sims}) != 1:
+        raise ValueError("step_together: the simulations must have one time step (q_dt)")
+    rows = np.zeros(field.n_rows, dtype=K.AGENT_DTYPE)
+    active = np.zeros(field.n_rows, dtype=bool)
+    nbrs = np.zeros((field.n_rows, n), dtype=bool)
+    pending = []
+    t0 = _time.perf_counter()
+    for sim in sims:
+        slab = sim.field
+        if slab.field is not field:
+            raise ValueError("step_together: the simulations must sense on slabs of one field")
+        with sim.plugins.time_limit():
+            sim._step_begin()
+            kin, act, nb, epi, guards = sim._sense_inputs()
+        rows[slab.rows] = kin
+        active[slab.rows] = act
+        nbrs[slab.rows] = nb
+        pending.append((epi, guards))
+    t_k = _time.perf_counter()
+    out = field.footprint_batch(rows, active, nbrs, sims[0].q_dt)
+    stage = field.stage_outputs_all() if any(epi is not None for epi, _ in pending) else None
+    share = (_time.perf_counter() - t_k) / len(sims)
+    for sim, cmd, (epi, guards) in zip(sims, local_commands, pending):
+        slab = sim.field
+        sim.kernel_seconds += share
+        so = None if epi is None else stage[slab.rows]
+        with sim.plugins.time_limit():
+            res = sim._sense_outputs(out[slab.rows], so, guards)
+            sim._step_end(res, cmd)
+        slab.now = sim.time
+    wall = (_time.perf_counter() - t0) / len(sims)
+    for sim in sims:
+        sim.wall_seconds += wall
