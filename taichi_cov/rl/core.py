@@ -153,7 +153,11 @@ class EnvCore:
         return actions * self.limits
 
     def finish_step(self, E_before: float) -> tuple[dict, np.ndarray, bool, bool]:
-        """After the simulation's step (alone or with its batch): (obs, rewards, terminated, truncated)."""
+        """After the simulation's step: (obs, rewards, terminated, truncated)."""
+        return (self.observe(), *self.outcome(E_before))
+
+    def outcome(self, E_before: float) -> tuple[np.ndarray, bool, bool]:
+        """After the simulation's step (alone or with its batch): (rewards, terminated, truncated)."""
         sim = self.sim
         self.cycles += 1
         dE = sim.integrals["delta_E"] * sim.vol  # per agent; Σ = E(t+dt) − E(t) without decay
@@ -164,83 +168,13 @@ class EnvCore:
         terminated = sim.covered >= sim.n_domain
         truncated = (sim.time + 1e-9 >= self.t_final
                      or (opt.max_cycles is not None and self.cycles >= opt.max_cycles)) and not terminated
-        return self.observe(), rewards, bool(terminated), bool(truncated)
+        return rewards, bool(terminated), bool(truncated)
 
     # ------------------------------------------------------------------ observation
     def observe(self) -> dict[str, np.ndarray]:
         """The team's observation: own (N, 12), deficit (N, K, K, K), neighbours (N, Kn, 3),
         neighbour_mask (N, Kn), integrals (N, 8); float32."""
-        sim, st, sc = self.sim, self.sim.state, self.sim.scenario
-        n = self.n
-        own = np.zeros((n, len(OWN)))
-        own[:, 0:3] = np.clip((st.position - self._centre) / self._half, -1.5, 1.5)
-        own[:, 3] = st.yaw / math.pi
-        b = sc.battery
-        if sc.protocol == "hybrid":
-            own[:, 4] = np.clip((st.voltage - b.v_cutoff) / (b.v0 - b.v_cutoff), 0.0, 1.0)
-            ttc = np.where(np.isfinite(st.t_deploy), st.t_deploy + st.lifespan - sim.time, 0.0)
-            own[:, 5] = np.clip(ttc / b.t_star, 0.0, 1.0)
-        else:  # no batteries: always full
-            own[:, 4:6] = 1.0
-        own[np.arange(n), 6 + st.mode] = 1.0
-        return {"own": own.astype(np.float32), "deficit": self._deficit(), **self._neighbours(),
-                "integrals": self._integrals()}
-
-    def _deficit(self) -> np.ndarray:
-        """clip((C* − Q)/C*, 0, 1) on a K³ crop around each agent, axes along its body x, y, z (rotated with
-        its yaw), at the grid's spacing; nearest voxel centre; 0 outside the domain."""
-        sim, st = self.sim, self.sim.state
-        grid, k = sim.grid, self.options.crop
-        cy, sy = np.cos(st.yaw), np.sin(st.yaw)
-        off = self._offsets * grid.spacing  # (K³, 3) body frame [m]
-        wx = cy[:, None] * off[None, :, 0] - sy[:, None] * off[None, :, 1]
-        wy = sy[:, None] * off[None, :, 0] + cy[:, None] * off[None, :, 1]
-        pts = st.position[:, None, :] + np.stack([wx, wy, np.broadcast_to(off[:, 2], wx.shape)], axis=-1)
-        ijk = np.floor((pts - grid.origin) / grid.spacing).astype(np.int64).reshape(-1, 3)
-        shape = np.asarray(grid.shape)
-        inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
-        inside[inside] = grid.mask[tuple(ijk[inside].T)]
-        q = np.full(len(ijk), np.nan)
-        if inside.any():
-            q[inside] = sim.field.values_at(ijk[inside])
-        c = sim.scenario.c_star
-        d = np.where(inside, np.clip((c - q) / c, 0.0, 1.0), 0.0)
-        return d.reshape(self.n, k, k, k).astype(np.float32)
-
-    def _neighbours(self) -> dict[str, np.ndarray]:
-        """The K nearest other airborne agents: positions relative to the agent in its yaw frame, in units of
-        2 R_i (clipped to ±5), nearest first, and a mask (1: a neighbour, 0: padding)."""
-        from ..act_step import pair_distances
-
-        sim, st = self.sim, self.sim.state
-        kn, n = self.options.neighbours, self.n
-        rel = np.zeros((n, kn, 3))
-        mask = np.zeros((n, kn))
-        if kn and n > 1:
-            d = pair_distances(st.position)
-            d[:, ~st.airborne] = np.inf
-            np.fill_diagonal(d, np.inf)
-            order = np.argsort(d, axis=1, kind="stable")[:, :kn]
-            m = min(kn, n - 1)
-            for slot in range(m):
-                j = order[:, slot]
-                ok = np.isfinite(d[np.arange(n), j])
-                delta = st.position[j] - st.position
-                cy, sy = np.cos(st.yaw), np.sin(st.yaw)
-                body = np.stack([cy * delta[:, 0] + sy * delta[:, 1], -sy * delta[:, 0] + cy * delta[:, 1],
-                                 delta[:, 2]], axis=1)
-                rel[:, slot] = np.where(ok[:, None], np.clip(body / (2 * self.sensor[0][:, None]), -5, 5), 0.0)
-                mask[:, slot] = ok
-        return {"neighbours": rel.astype(np.float32), "neighbour_mask": mask.astype(np.float32)}
-
-    def _integrals(self) -> np.ndarray:
-        """:func:`taichi_cov.learned.integral_features` of the last kernel pass (zeros before the first step)."""
-        sim = self.sim
-        out = sim.integrals
-        f = integral_features(sim.local_integrals(out), out["e_hat"] * sim.vol, out["e_hat_aug"] * sim.vol,
-                              *self.sensor)
-        f[:, :3] = np.minimum(f[:, :3], LOG_FEATURE_MAX)
-        return f.astype(np.float32)
+        return {k: v[0] for k, v in observe_batch([self]).items()}
 
     def spaces_shapes(self) -> dict[str, tuple]:
         k, kn = self.options.crop, self.options.neighbours
@@ -250,6 +184,110 @@ class EnvCore:
     def infos(self) -> tuple[np.ndarray, np.ndarray]:
         """Per agent: acting (its action was used on the last step) and the mode (a Mode)."""
         return self.sim.acting.copy(), self.sim.state.mode.copy()
+
+
+def observe_batch(envs: "list[EnvCore]") -> dict[str, np.ndarray]:
+    """The observations of B environments of one scenario (and options) at once: each key (B, N, …), float32.
+
+    Every operation is per agent (elementwise, or along one agent's own row), so env i's entries are
+    bitwise what it observes alone; the crops of environments on slabs of one field are read in one launch."""
+    e0 = envs[0]
+    b, n, opt = len(envs), e0.n, e0.options
+    sims = [e.sim for e in envs]
+    st = _Stacked([s.state for s in sims])
+    sc = sims[0].scenario
+    own = np.zeros((b, n, len(OWN)))
+    own[..., 0:3] = np.clip((st.position - e0._centre) / e0._half, -1.5, 1.5)
+    own[..., 3] = st.yaw / math.pi
+    bat = sc.battery
+    if sc.protocol == "hybrid":
+        now = np.array([s.time for s in sims])[:, None]
+        own[..., 4] = np.clip((st.voltage - bat.v_cutoff) / (bat.v0 - bat.v_cutoff), 0.0, 1.0)
+        ttc = np.where(np.isfinite(st.t_deploy), st.t_deploy + st.lifespan - now, 0.0)
+        own[..., 5] = np.clip(ttc / bat.t_star, 0.0, 1.0)
+    else:  # no batteries: always full
+        own[..., 4:6] = 1.0
+    own.reshape(b * n, -1)[np.arange(b * n), 6 + st.mode.ravel()] = 1.0
+    return {"own": own.astype(np.float32), "deficit": _deficit(envs, st), **_neighbours(e0, st),
+            "integrals": _integrals(envs)}
+
+
+class _Stacked:
+    """The agents' state arrays of B environments stacked: (B, N, …) each, read once."""
+
+    def __init__(self, states) -> None:
+        for name in ("position", "yaw", "voltage", "t_deploy", "lifespan", "mode", "airborne"):
+            setattr(self, name, np.stack([getattr(s, name) for s in states]))
+
+
+def _deficit(envs: "list[EnvCore]", st: _Stacked) -> np.ndarray:
+    """clip((C* − Q)/C*, 0, 1) on a K³ crop around each agent, axes along its body x, y, z (rotated with
+    its yaw), at the grid's spacing; nearest voxel centre; 0 outside the domain. (B, N, K, K, K)."""
+    e0 = envs[0]
+    grid, k = e0.sim.grid, e0.options.crop
+    b, n = st.yaw.shape
+    cy, sy = np.cos(st.yaw), np.sin(st.yaw)
+    off = e0._offsets * grid.spacing  # (K³, 3) body frame [m]
+    wx = cy[..., None] * off[:, 0] - sy[..., None] * off[:, 1]
+    wy = sy[..., None] * off[:, 0] + cy[..., None] * off[:, 1]
+    pts = st.position[:, :, None, :] + np.stack([wx, wy, np.broadcast_to(off[:, 2], wx.shape)], axis=-1)
+    ijk = np.floor((pts - grid.origin) / grid.spacing).astype(np.int64).reshape(b, -1, 3)
+    shape = np.asarray(grid.shape)
+    inside = np.all((ijk >= 0) & (ijk < shape), axis=2)
+    inside[inside] = grid.mask[tuple(ijk[inside].T)]
+    q = np.full(inside.shape, np.nan)
+    slabs = [getattr(e.sim.field, "env", None) for e in envs]
+    if None not in slabs and len({id(e.sim.field.field) for e in envs}) == 1:  # one field: one launch
+        env = np.broadcast_to(np.asarray(slabs, dtype=np.int32)[:, None], inside.shape)
+        q[inside] = envs[0].sim.field.field.values_at_envs(ijk[inside], env[inside])
+    else:
+        for i, e in enumerate(envs):
+            if inside[i].any():
+                q[i, inside[i]] = e.sim.field.values_at(ijk[i, inside[i]])
+    c = e0.sim.scenario.c_star
+    d = np.where(inside, np.clip((c - q) / c, 0.0, 1.0), 0.0)
+    return d.reshape(b, n, k, k, k).astype(np.float32)
+
+
+def _neighbours(e0: EnvCore, st: _Stacked) -> dict[str, np.ndarray]:
+    """The K nearest other airborne agents: positions relative to the agent in its yaw frame, in units of
+    2 R_i (clipped to ±5), nearest first, and a mask (1: a neighbour, 0: padding). (B, N, Kn, 3), (B, N, Kn)."""
+    kn = e0.options.neighbours
+    b, n = st.yaw.shape
+    rel = np.zeros((b, n, kn, 3))
+    mask = np.zeros((b, n, kn))
+    if kn and n > 1:
+        p = st.position
+        dx = p[:, :, None, 0] - p[:, None, :, 0]  # act_step.pair_distances per environment
+        dy = p[:, :, None, 1] - p[:, None, :, 1]
+        dz = p[:, :, None, 2] - p[:, None, :, 2]
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        d[~np.broadcast_to(st.airborne[:, None, :], d.shape)] = np.inf
+        d[:, np.arange(n), np.arange(n)] = np.inf
+        order = np.argsort(d, axis=2, kind="stable")[..., :kn]
+        m = min(kn, n - 1)
+        cy, sy = np.cos(st.yaw), np.sin(st.yaw)
+        R2 = 2 * e0.sensor[0]
+        for slot in range(m):
+            j = order[..., slot]
+            ok = np.isfinite(np.take_along_axis(d, j[..., None], axis=2)[..., 0])
+            delta = np.take_along_axis(p, j[..., None], axis=1) - p
+            body = np.stack([cy * delta[..., 0] + sy * delta[..., 1], -sy * delta[..., 0] + cy * delta[..., 1],
+                             delta[..., 2]], axis=-1)
+            rel[:, :, slot] = np.where(ok[..., None], np.clip(body / R2[:, None], -5, 5), 0.0)
+            mask[:, :, slot] = ok
+    return {"neighbours": rel.astype(np.float32), "neighbour_mask": mask.astype(np.float32)}
+
+
+def _integrals(envs: "list[EnvCore]") -> np.ndarray:
+    """:func:`taichi_cov.learned.integral_features` of the last kernel pass (zeros before the first step)."""
+    b, n = len(envs), envs[0].n
+    a = np.concatenate([e.sim.local_integrals(e.sim.integrals) for e in envs])  # a team's frame: per environment
+    e_hat = np.concatenate([e.sim.integrals["e_hat"] * e.sim.vol for e in envs])
+    e_aug = np.concatenate([e.sim.integrals["e_hat_aug"] * e.sim.vol for e in envs])
+    f = integral_features(a, e_hat, e_aug, *(np.tile(x, b) for x in envs[0].sensor))
+    f[:, :3] = np.minimum(f[:, :3], LOG_FEATURE_MAX)
+    return f.astype(np.float32).reshape(b, n, -1)
 
 
 #: the bounds of each observation key (low, high)

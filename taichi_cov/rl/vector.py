@@ -17,7 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..scenario import Scenario
-from .core import EnvCore, EnvOptions, check_actions
+from .core import EnvCore, EnvOptions, check_actions, observe_batch
 from .parallel import observation_space
 
 #: with information decay, one field per environment: at most this many (each field compiles its own kernels)
@@ -81,10 +81,11 @@ class CoverageVectorEnv(VectorEnv):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed: {len(seeds)} seeds for {self.num_envs} environments")
-        obs = [e.reset(s) for e, s in zip(self.envs, seeds)]
+        for e, s in zip(self.envs, seeds):
+            e.reset(s)
         self._needs_reset[:] = False
         self.clipped_actions[:] = 0
-        return self._stack(obs), self._infos(np.zeros(self.num_envs, dtype=np.int64))
+        return observe_batch(self.envs), self._infos(np.zeros(self.num_envs, dtype=np.int64))
 
     def step(self, actions):
         """(B, N, 4) actions in [−1, 1]: wrong shape or NaN raise (naming env and agent), out of range is
@@ -103,29 +104,25 @@ class CoverageVectorEnv(VectorEnv):
         rewards = np.zeros((b, n))
         term = np.zeros(b, dtype=bool)
         trunc = np.zeros(b, dtype=bool)
-        obs = [None] * b
         for i in np.flatnonzero(self._needs_reset):  # NEXT_STEP autoreset: this step resets env i, its action is ignored
-            obs[i] = self.envs[i].reset()
+            self.envs[i].reset()
             self.clipped_actions[i] = 0
             clipped[i] = 0
         stepping = [i for i in range(b) if not self._needs_reset[i]]
+        envs = [self.envs[i] for i in stepping]
+        E_before = [e.sim.E for e in envs]
         if self.slabs is None:
-            for i in stepping:
-                obs[i], rewards[i], term[i], trunc[i] = self.envs[i].step(a[i])
+            for e, i in zip(envs, stepping):
+                e.sim.step(1, local_commands=e.commands(a[i]))
         else:
             from ..batch_step import step_together
 
-            envs = [self.envs[i] for i in stepping]
-            E_before = [e.sim.E for e in envs]
             step_together([e.sim for e in envs], [e.commands(a[i]) for e, i in zip(envs, stepping)])
-            for e, i, E in zip(envs, stepping, E_before):
-                obs[i], rewards[i], term[i], trunc[i] = e.finish_step(E)
+        for e, i, E in zip(envs, stepping, E_before):
+            rewards[i], term[i], trunc[i] = e.outcome(E)
         self.clipped_actions += clipped
         self._needs_reset = term | trunc
-        return self._stack(obs), rewards, term, trunc, self._infos(clipped)
-
-    def _stack(self, obs: list[dict]) -> dict:
-        return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+        return observe_batch(self.envs), rewards, term, trunc, self._infos(clipped)
 
     def _infos(self, clipped: np.ndarray) -> dict:
         acting = np.stack([e.sim.acting for e in self.envs])
