@@ -22,16 +22,21 @@ class EnvKernels:
     """Mixin of :class:`~.footprint.CoverageField`: reads and writes of one environment's slab."""
 
     @ti.kernel
-    def _gather_envs(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1)):
-        """out[n] = Q of env ijk[n, 3] at voxel ijk[n, :3] (0 outside the domain); no decay."""
+    def _gather_envs(self, ijk: ti.types.ndarray(dtype=ti.i32, ndim=2), out: ti.types.ndarray(ndim=1),
+                     outside: ti.f64):
+        """out[n] = Q of env ijk[n, 3] at voxel ijk[n, :3], ``outside`` where that is no domain voxel (or off the
+        box); no decay."""
         ti.loop_config(serialize=ti.static(self.interleave))
+        shape = ti.static(self.shape)
         for n in range(ijk.shape[0]):
-            e = self.payload_index(ijk[n, 0], ijk[n, 1], ijk[n, 2])
-            v = self.real(0.0)
-            if e >= 0:
-                w = self.q[ijk[n, 3] * ti.static(self.payload_size) + e]
-                if self.is_inside(w):
-                    v = -w
+            v = self.real(outside)
+            i, j, k = ijk[n, 0], ijk[n, 1], ijk[n, 2]
+            if 0 <= i < shape[0] and 0 <= j < shape[1] and 0 <= k < shape[2]:
+                e = self.payload_index(i, j, k)
+                if e >= 0:
+                    w = self.q[ijk[n, 3] * ti.static(self.payload_size) + e]
+                    if self.is_inside(w):
+                        v = -w
             out[n] = v
 
     @ti.kernel
@@ -49,14 +54,19 @@ class EnvKernels:
                 w = -v
             out[e] = w
 
-    def values_at_envs(self, ijk: np.ndarray, env: np.ndarray) -> np.ndarray:
-        """Q at voxels ``ijk`` ((M, 3) box indices) of environments ``env`` ((M,)), float64, in one launch."""
+    def values_at_envs(self, ijk: np.ndarray, env: np.ndarray, outside: float = 0.0) -> np.ndarray:
+        """Q at voxels ``ijk`` ((M, 3) indices, any integers) of environments ``env`` ((M,)), float64, in one launch;
+        ``outside`` where a point is no domain voxel."""
         pts = np.empty((len(ijk), 4), dtype=np.int32)
         pts[:, :3] = ijk
         pts[:, 3] = env
+        return self.values_at_points(pts, outside)
+
+    def values_at_points(self, pts: np.ndarray, outside: float = 0.0) -> np.ndarray:
+        """:meth:`values_at_envs` of (M, 4) int32 rows (i, j, k, env)."""
         out = np.empty(len(pts), dtype=self._real_np())
         if len(out):
-            self._gather_envs(pts, out)
+            self._gather_envs(pts, out, float(outside))
         return out.astype(np.float64)
 
     def stage_outputs_all(self) -> np.ndarray:

@@ -226,26 +226,27 @@ def _deficit(envs: "list[EnvCore]", st: _Stacked) -> np.ndarray:
     e0 = envs[0]
     grid, k = e0.sim.grid, e0.options.crop
     b, n = st.yaw.shape
-    cy, sy = np.cos(st.yaw), np.sin(st.yaw)
+    cy, sy = np.cos(st.yaw)[..., None], np.sin(st.yaw)[..., None]
     off = e0._offsets * grid.spacing  # (K³, 3) body frame [m]
-    wx = cy[..., None] * off[:, 0] - sy[..., None] * off[:, 1]
-    wy = sy[..., None] * off[:, 0] + cy[..., None] * off[:, 1]
-    pts = st.position[:, :, None, :] + np.stack([wx, wy, np.broadcast_to(off[:, 2], wx.shape)], axis=-1)
-    ijk = np.floor((pts - grid.origin) / grid.spacing).astype(np.int64).reshape(b, -1, 3)
-    shape = np.asarray(grid.shape)
-    inside = np.all((ijk >= 0) & (ijk < shape), axis=2)
-    inside[inside] = grid.mask[tuple(ijk[inside].T)]
-    q = np.full(inside.shape, np.nan)
+    world = (cy * off[:, 0] - sy * off[:, 1], sy * off[:, 0] + cy * off[:, 1], off[:, 2])  # R_z(Ψ) off
+    pts = np.empty((b, n, len(off), 4), dtype=np.int32)  # (i, j, k, env) of each crop voxel
+    for d in range(3):  # the nearest voxel centre, clipped to one voxel past the box (the gather says "outside")
+        f = np.floor((st.position[:, :, d, None] + world[d] - grid.origin[d]) / grid.spacing[d])
+        pts[..., d] = np.clip(f, -1, grid.shape[d])
     slabs = [getattr(e.sim.field, "env", None) for e in envs]
     if None not in slabs and len({id(e.sim.field.field) for e in envs}) == 1:  # one field: one launch
-        env = np.broadcast_to(np.asarray(slabs, dtype=np.int32)[:, None], inside.shape)
-        q[inside] = envs[0].sim.field.field.values_at_envs(ijk[inside], env[inside])
+        pts[..., 3] = np.asarray(slabs, dtype=np.int32)[:, None, None]
+        q = envs[0].sim.field.field.values_at_points(pts.reshape(-1, 4), outside=-1.0).reshape(b, -1)
     else:
+        ijk = pts[..., :3].reshape(b, -1, 3)
+        inside = np.all((ijk >= 0) & (ijk < np.asarray(grid.shape)), axis=2)
+        inside[inside] = grid.mask[tuple(ijk[inside].T)]
+        q = np.full(inside.shape, -1.0)
         for i, e in enumerate(envs):
             if inside[i].any():
                 q[i, inside[i]] = e.sim.field.values_at(ijk[i, inside[i]])
     c = e0.sim.scenario.c_star
-    d = np.where(inside, np.clip((c - q) / c, 0.0, 1.0), 0.0)
+    d = np.where(q >= 0, np.clip((c - q) / c, 0.0, 1.0), 0.0)  # Q ≥ 0 in the domain; −1 outside it
     return d.reshape(b, n, k, k, k).astype(np.float32)
 
 
