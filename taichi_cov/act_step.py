@@ -45,11 +45,22 @@ def move(sim: "Simulation", cmd: np.ndarray) -> np.ndarray:
 def move_compiled(sim: "Simulation", cmd: np.ndarray) -> np.ndarray:
     """:meth:`_move` and ``HybridProtocol.after_move`` as one launch of the motion stage; the host finishes
     the rare steps its fast paths refuse (a point to clamp into the domain, a pair too close) in NumPy."""
+    begin_move(sim, cmd)
+    return end_move(sim, sim.motion.resume(0))
+
+
+def begin_move(sim: "Simulation", cmd: np.ndarray) -> None:
+    """The motion stage's inputs (the disturbances' draws included), for a launch from phase 0."""
     st, m, dist = sim.state, sim.motion, sim.scenario.disturbances
     noise = DIST.actuation_noise(dist.noise, sim._limits, sim._dist_rng["noise"]) if dist.noise.on else None
     if dist.gust.on:
         st.gust[:] = DIST.gust_step(dist.gust, st.gust, sim.u_max, sim.dt, sim._dist_rng["gust"])
-    status = m.launch(st, cmd, noise, st.gust if dist.gust.on else None, sim._in_collision)
+    m.fill(st, cmd, noise, st.gust if dist.gust.on else None, sim._in_collision)
+
+
+def end_move(sim: "Simulation", status: int) -> np.ndarray:
+    """After the phase-0 launch with ``status``: the host's fallbacks, then the state; the applied commands."""
+    st, m = sim.state, sim.motion
     if status == NEEDS_CLAMP:
         status = m.resume(1, np.where(st.airborne[:, None], sim.domain.clamp(m.candidates, 0.0), st.position))
     if status == TOO_CLOSE:

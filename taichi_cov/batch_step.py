@@ -17,6 +17,7 @@ from . import kernels as K
 from .arch import init_taichi
 from .domain import build_domain, build_grid
 from .kernels.env_slabs import EnvSlab
+from .kernels.motion import MotionBatch
 from .kernels.pool import layout_key
 from .scenario import Scenario
 from .simulation import Simulation, field_arguments
@@ -67,14 +68,25 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
     out = field.footprint_batch(rows, active, nbrs, sims[0].q_dt)
     stage = field.stage_outputs_all() if any(epi is not None for epi, _ in pending) else None
     share = (_time.perf_counter() - t_k) / len(sims)
+    motion = getattr(field, "motion_batch", None)
+    if motion is None:
+        motion = field.motion_batch = MotionBatch(field.n_envs)
+    launch = []
     for sim, cmd, (epi, guards) in zip(sims, local_commands, pending):
         slab = sim.field
         sim.kernel_seconds += share
         so = None if epi is None else stage[slab.rows]
         with sim.plugins.time_limit():
             res = sim._sense_outputs(out[slab.rows], so, guards)
-            sim._step_end(res, cmd)
-        slab.now = sim.time
+            if sim._act_begin(res, cmd):
+                motion.attach(sim.motion, slab.env)
+                launch.append(slab.env)
+    if launch:  # the motion stages of every team that has one: one launch
+        motion.launch(launch)
+    for sim in sims:
+        with sim.plugins.time_limit():
+            sim._act_end(sim.motion.status() if sim.motion is not None else None)
+        sim.field.now = sim.time
     wall = (_time.perf_counter() - t0) / len(sims)
     for sim in sims:
         sim.wall_seconds += wall

@@ -322,12 +322,29 @@ class Simulation:
 
     def _step_end(self, out: np.ndarray, local_commands: np.ndarray | None) -> None:
         """The step after the kernel: guards and controllers, the move, the clock, the log."""
+        if self._act_begin(out, local_commands):
+            self._act_end(self.motion.resume(0))
+        else:
+            self._act_end(None)
+
+    def _act_begin(self, out: np.ndarray, local_commands: np.ndarray | None) -> bool:
+        """Guards and controllers, then the move: in NumPy (False), or the motion stage filled for its launch
+        from phase 0 (True: :meth:`_act_end` takes that launch's status)."""
         st, proto = self.state, self.protocol
         cmd = self._commands(out, local_commands)  # guards for the whole team, then the controllers
-        old = st.position.copy() if self.motion is None else None
+        if self.motion is not None:
+            act_step.begin_move(self, cmd)  # (the motion stage does after_move itself)
+            return True
+        old = st.position.copy()
         applied = self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
-        if proto is not None and self.motion is None:  # (the motion stage does after_move itself)
+        if proto is not None:
             proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
+        return False
+
+    def _act_end(self, motion_status: int | None) -> None:
+        """The motion stage's end (with its phase-0 status), the clock, the checks, the log."""
+        if motion_status is not None:
+            act_step.end_move(self, motion_status)
         self._advance_clock()
         self._check_state()
         self._track_distances()

@@ -88,46 +88,46 @@ def _plus_zero(x):
 
 
 @ti.func
-def _act(io: ti.template(), n, dt, zb):
+def _act(io: ti.template(), r0, n, dt, zb):
     """Saturation, energy, eq. 1 velocity and the candidate positions, eq. 2 and the wrap; the domain."""
     level = 1
     for i in range(n):
-        if not (_is_zero(io[i, _C.roll]) and _is_zero(io[i, _C.pitch])):
+        if not (_is_zero(io[r0 + i, _C.roll]) and _is_zero(io[r0 + i, _C.pitch])):
             level = 0
-    io[0, O0 + _O.level] = level
-    noise = io[0, P0 + _P.noise] != 0.0
-    gust = io[0, P0 + _P.gust] != 0.0
-    kind = ti.cast(io[0, P0 + _P.kind], ti.i32)
-    g0, g1, g2, g3 = io[0, P0 + _P.gamma], io[0, P0 + _P.gamma + 1], io[0, P0 + _P.gamma + 2], io[0, P0 + _P.gamma + 3]
-    r_dom = io[0, P0 + _P.radius]
+    io[r0, O0 + _O.level] = level
+    noise = io[r0, P0 + _P.noise] != 0.0
+    gust = io[r0, P0 + _P.gust] != 0.0
+    kind = ti.cast(io[r0, P0 + _P.kind], ti.i32)
+    g0, g1, g2, g3 = io[r0, P0 + _P.gamma], io[r0, P0 + _P.gamma + 1], io[r0, P0 + _P.gamma + 2], io[r0, P0 + _P.gamma + 3]
+    r_dom = io[r0, P0 + _P.radius]
     status = DONE
     for i in range(n):
         # kinematics.saturate
         u, v, w, s = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
-        if _finite(io[i, _C.cmd]):
-            u = io[i, _C.cmd]
-        if _finite(io[i, _C.cmd + 1]):
-            v = io[i, _C.cmd + 1]
-        if _finite(io[i, _C.cmd + 2]):
-            w = io[i, _C.cmd + 2]
-        if _finite(io[i, _C.cmd + 3]):
-            s = io[i, _C.cmd + 3]
+        if _finite(io[r0 + i, _C.cmd]):
+            u = io[r0 + i, _C.cmd]
+        if _finite(io[r0 + i, _C.cmd + 1]):
+            v = io[r0 + i, _C.cmd + 1]
+        if _finite(io[r0 + i, _C.cmd + 2]):
+            w = io[r0 + i, _C.cmd + 2]
+        if _finite(io[r0 + i, _C.cmd + 3]):
+            s = io[r0 + i, _C.cmd + 3]
         speed = _norm(u, v, w, zb)
-        u_max = io[i, _C.u_max]
+        u_max = io[r0 + i, _C.u_max]
         if speed > u_max:
             scale = u_max / ti.max(speed, ti.f64(1e-300))
             u, v, w = _mul(u, scale, zb), _mul(v, scale, zb), _mul(w, scale, zb)
-        s_max = io[i, _C.s_max]
+        s_max = io[r0 + i, _C.s_max]
         if s < -s_max:
             s = -s_max
         elif s > s_max:
             s = s_max
-        io[i, _C.applied], io[i, _C.applied + 1], io[i, _C.applied + 2], io[i, _C.applied + 3] = u, v, w, s
-        io[i, _C.energy] += _mul(_gamma_sum(u, v, w, s, g0, g1, g2, g3, zb), dt, zb)  # eq. 49
+        io[r0 + i, _C.applied], io[r0 + i, _C.applied + 1], io[r0 + i, _C.applied + 2], io[r0 + i, _C.applied + 3] = u, v, w, s
+        io[r0 + i, _C.energy] += _mul(_gamma_sum(u, v, w, s, g0, g1, g2, g3, zb), dt, zb)  # eq. 49
         if noise:  # issue 17: the vehicle flies the command plus the host's noise
-            u, v, w, s = (u + io[i, _C.noise], v + io[i, _C.noise + 1], w + io[i, _C.noise + 2],
-                          s + io[i, _C.noise + 3])
-        roll, pitch, yaw = io[i, _C.roll], io[i, _C.pitch], io[i, _C.yaw]
+            u, v, w, s = (u + io[r0 + i, _C.noise], v + io[r0 + i, _C.noise + 1], w + io[r0 + i, _C.noise + 2],
+                          s + io[r0 + i, _C.noise + 3])
+        roll, pitch, yaw = io[r0 + i, _C.roll], io[r0 + i, _C.pitch], io[r0 + i, _C.yaw]
         cp, sp = ti.cos(yaw), ti.sin(yaw)
         vx, vy, vz = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
         roll_new, pitch_new, yaw_rate = roll, pitch, s
@@ -148,31 +148,31 @@ def _act(io: ti.template(), n, dt, zb):
             roll_new = roll + _mul(_mul(_mul(cf, ti.tan(pitch), zb), s, zb), dt, zb)
             pitch_new = pitch + _mul(_mul(-sf, s, zb), dt, zb)
             yaw_rate = _mul(_k(cf / ct, zb), s, zb)
-        air = io[i, _C.air] != 0.0
+        air = io[r0 + i, _C.air] != 0.0
         if gust:
-            vx, vy, vz = _k(vx, zb) + io[i, _C.gust], _k(vy, zb) + io[i, _C.gust + 1], _k(vz, zb) + io[i, _C.gust + 2]
+            vx, vy, vz = _k(vx, zb) + io[r0 + i, _C.gust], _k(vy, zb) + io[r0 + i, _C.gust + 1], _k(vz, zb) + io[r0 + i, _C.gust + 2]
         if not air:
             vx, vy, vz = 0.0, 0.0, 0.0
             yaw_rate = 0.0
-        io[i, _C.roll_new], io[i, _C.pitch_new] = roll_new, pitch_new
-        io[i, _C.yaw_new] = _wrap(yaw + _mul(yaw_rate, dt, zb), io[0, P0 + _P.nan])
-        x = io[i, _C.pos] + _mul(_k(vx, zb), dt, zb)
-        y = io[i, _C.pos + 1] + _mul(_k(vy, zb), dt, zb)
-        z = io[i, _C.pos + 2] + _mul(_k(vz, zb), dt, zb)
+        io[r0 + i, _C.roll_new], io[r0 + i, _C.pitch_new] = roll_new, pitch_new
+        io[r0 + i, _C.yaw_new] = _wrap(yaw + _mul(yaw_rate, dt, zb), io[r0, P0 + _P.nan])
+        x = io[r0 + i, _C.pos] + _mul(_k(vx, zb), dt, zb)
+        y = io[r0 + i, _C.pos + 1] + _mul(_k(vy, zb), dt, zb)
+        z = io[r0 + i, _C.pos + 2] + _mul(_k(vz, zb), dt, zb)
         if air:
             if kind == HEMISPHERE:  # Hemisphere.clamp moves nothing unless a point is outside
                 norm = _norm(x, y, z, zb)
                 if (norm > r_dom and not _is_nan(norm)) or (z < 0.0 and not _is_nan(z)):
                     status = NEEDS_CLAMP
             elif kind == CUBOID:  # Cuboid.clamp: np.clip(p, lo, hi)
-                x = _clip(x, io[0, P0 + _P.lo], io[0, P0 + _P.hi])
-                y = _clip(y, io[0, P0 + _P.lo + 1], io[0, P0 + _P.hi + 1])
-                z = _clip(z, io[0, P0 + _P.lo + 2], io[0, P0 + _P.hi + 2])
+                x = _clip(x, io[r0, P0 + _P.lo], io[r0, P0 + _P.hi])
+                y = _clip(y, io[r0, P0 + _P.lo + 1], io[r0, P0 + _P.hi + 1])
+                z = _clip(z, io[r0, P0 + _P.lo + 2], io[r0, P0 + _P.hi + 2])
             else:
                 status = NEEDS_CLAMP
         else:
-            x, y, z = io[i, _C.pos], io[i, _C.pos + 1], io[i, _C.pos + 2]
-        io[i, _C.new], io[i, _C.new + 1], io[i, _C.new + 2] = x, y, z
+            x, y, z = io[r0 + i, _C.pos], io[r0 + i, _C.pos + 1], io[r0 + i, _C.pos + 2]
+        io[r0 + i, _C.new], io[r0 + i, _C.new + 1], io[r0 + i, _C.new + 2] = x, y, z
     return status
 
 
@@ -190,100 +190,115 @@ def _clip(x, lo, hi):
 
 
 @ti.func
-def _distance(io: ti.template(), i, j, zb):
+def _distance(io: ti.template(), r0, i, j, zb):
     """simulation.pair_distances: sqrt((dx² + dy²) + dz²) of the new positions, dx = x_i − x_j."""
-    return _norm(io[i, _C.new] - io[j, _C.new], io[i, _C.new + 1] - io[j, _C.new + 1],
-                 io[i, _C.new + 2] - io[j, _C.new + 2], zb)
+    return _norm(io[r0 + i, _C.new] - io[r0 + j, _C.new], io[r0 + i, _C.new + 1] - io[r0 + j, _C.new + 1],
+                 io[r0 + i, _C.new + 2] - io[r0 + j, _C.new + 2], zb)
 
 
 @ti.func
-def _guard(io: ti.template(), n, zb):
+def _guard(io: ti.template(), r0, n, zb):
     """The safety guard's test: TOO_CLOSE when an airborne pair is not farther apart than r_i + r_j."""
     status = DONE
     for i in range(n):
-        if io[i, _C.air] != 0.0:
+        if io[r0 + i, _C.air] != 0.0:
             for j in range(i + 1, n):
-                if io[j, _C.air] != 0.0:
-                    d = _distance(io, i, j, zb)
-                    if _is_nan(d) or d <= io[i, _C.body] + io[j, _C.body]:
+                if io[r0 + j, _C.air] != 0.0:
+                    d = _distance(io, r0, i, j, zb)
+                    if _is_nan(d) or d <= io[r0 + i, _C.body] + io[r0 + j, _C.body]:
                         status = TOO_CLOSE
     return status
 
 
 @ti.func
-def _finish(io: ti.template(), n, dt, zb):
+def _finish(io: ti.template(), r0, n, dt, zb):
     """With the final positions: after_move, pair distances, neighbour reach, collision tracking."""
-    c_dist = ti.cast(io[0, P0 + _P.c_dist], ti.i32)
-    c_reach = ti.cast(io[0, P0 + _P.c_reach], ti.i32)
-    c_coll = ti.cast(io[0, P0 + _P.c_coll], ti.i32)
+    c_dist = ti.cast(io[r0, P0 + _P.c_dist], ti.i32)
+    c_reach = ti.cast(io[r0, P0 + _P.c_reach], ti.i32)
+    c_coll = ti.cast(io[r0, P0 + _P.c_coll], ti.i32)
     n_air = 0
     for i in range(n):
-        if io[i, _C.air] != 0.0:
+        if io[r0 + i, _C.air] != 0.0:
             n_air += 1
     pairs = n_air >= 2
     min_d = ti.f64(0.0)  # no inf literal: fast math assumes no infinities
     have = 0
     onsets = 0
     for i in range(n):
-        io[i, c_dist + i] = 0.0
-        io[i, c_reach + i] = 0.0
-        io[i, c_coll + i] = 0.0
-        air_i = io[i, _C.air] != 0.0
-        r_i = io[i, _C.body]
-        reach_i = _k(_mul(2.0, io[i, _C.R], zb) + r_i, zb)
+        io[r0 + i, c_dist + i] = 0.0
+        io[r0 + i, c_reach + i] = 0.0
+        io[r0 + i, c_coll + i] = 0.0
+        air_i = io[r0 + i, _C.air] != 0.0
+        r_i = io[r0 + i, _C.body]
+        reach_i = _k(_mul(2.0, io[r0 + i, _C.R], zb) + r_i, zb)
         for j in range(i + 1, n):
-            d = _distance(io, i, j, zb)
-            io[i, c_dist + j] = d
-            io[j, c_dist + i] = d
-            r_j = io[j, _C.body]
-            io[i, c_reach + j] = 1.0 if d <= reach_i + r_j else 0.0  # _neighbours, before "j airborne"
-            io[j, c_reach + i] = 1.0 if d <= _k(_mul(2.0, io[j, _C.R], zb) + r_j, zb) + r_i else 0.0
+            d = _distance(io, r0, i, j, zb)
+            io[r0 + i, c_dist + j] = d
+            io[r0 + j, c_dist + i] = d
+            r_j = io[r0 + j, _C.body]
+            io[r0 + i, c_reach + j] = 1.0 if d <= reach_i + r_j else 0.0  # _neighbours, before "j airborne"
+            io[r0 + j, c_reach + i] = 1.0 if d <= _k(_mul(2.0, io[r0 + j, _C.R], zb) + r_j, zb) + r_i else 0.0
             now = ti.f64(0.0)
-            if pairs and air_i and io[j, _C.air] != 0.0:
+            if pairs and air_i and io[r0 + j, _C.air] != 0.0:
                 if have == 0 or d < min_d:
                     min_d, have = d, 1
                 if d < r_i + r_j:
                     now = 1.0
-                    if io[i, c_coll + j] == 0.0:
+                    if io[r0 + i, c_coll + j] == 0.0:
                         onsets += 1
-            io[i, c_coll + j] = now
-            io[j, c_coll + i] = 0.0
-    io[0, O0 + _O.pairs] = 1.0 if pairs else 0.0
-    io[0, O0 + _O.min_d] = min_d
-    io[0, O0 + _O.onsets] = onsets
-    if io[0, P0 + _P.hybrid] != 0.0:  # HybridProtocol.after_move
-        g0, g1, g2, g3 = io[0, P0 + _P.gamma], io[0, P0 + _P.gamma + 1], io[0, P0 + _P.gamma + 2], \
-            io[0, P0 + _P.gamma + 3]
-        c_time = ti.cast(io[0, P0 + _P.c_mode_time], ti.i32)
-        scan = io[0, P0 + _P.scan_mode]
+            io[r0 + i, c_coll + j] = now
+            io[r0 + j, c_coll + i] = 0.0
+    io[r0, O0 + _O.pairs] = 1.0 if pairs else 0.0
+    io[r0, O0 + _O.min_d] = min_d
+    io[r0, O0 + _O.onsets] = onsets
+    if io[r0, P0 + _P.hybrid] != 0.0:  # HybridProtocol.after_move
+        g0, g1, g2, g3 = io[r0, P0 + _P.gamma], io[r0, P0 + _P.gamma + 1], io[r0, P0 + _P.gamma + 2], \
+            io[r0, P0 + _P.gamma + 3]
+        c_time = ti.cast(io[r0, P0 + _P.c_mode_time], ti.i32)
+        scan = io[r0, P0 + _P.scan_mode]
         for i in range(n):
-            io[i, _C.speed] = _norm(io[i, _C.new] - io[i, _C.pos], io[i, _C.new + 1] - io[i, _C.pos + 1],
-                                    io[i, _C.new + 2] - io[i, _C.pos + 2], zb) / dt
-            if io[i, _C.air] != 0.0:
-                u, v, w, s = io[i, _C.applied], io[i, _C.applied + 1], io[i, _C.applied + 2], io[i, _C.applied + 3]
-                io[i, _C.gamma] += _mul(dt, _gamma_sum(u, v, w, s, g0, g1, g2, g3, zb), zb)
-                if io[i, _C.mode] == scan:
-                    io[i, _C.swept] += _mul(ti.abs(s), dt, zb)
-            m = ti.cast(io[i, _C.mode], ti.i32)
-            io[i, c_time + m] += dt
+            io[r0 + i, _C.speed] = _norm(io[r0 + i, _C.new] - io[r0 + i, _C.pos], io[r0 + i, _C.new + 1] - io[r0 + i, _C.pos + 1],
+                                    io[r0 + i, _C.new + 2] - io[r0 + i, _C.pos + 2], zb) / dt
+            if io[r0 + i, _C.air] != 0.0:
+                u, v, w, s = io[r0 + i, _C.applied], io[r0 + i, _C.applied + 1], io[r0 + i, _C.applied + 2], io[r0 + i, _C.applied + 3]
+                io[r0 + i, _C.gamma] += _mul(dt, _gamma_sum(u, v, w, s, g0, g1, g2, g3, zb), zb)
+                if io[r0 + i, _C.mode] == scan:
+                    io[r0 + i, _C.swept] += _mul(ti.abs(s), dt, zb)
+            m = ti.cast(io[r0 + i, _C.mode], ti.i32)
+            io[r0 + i, c_time + m] += dt
+
+
+@ti.func
+def _team(io: ti.template(), r0, n):
+    """The motion stage of the team in rows r0 … r0 + n − 1 (its parameters and results in row r0)."""
+    dt = io[r0, P0 + _P.dt]
+    phase = ti.cast(io[r0, P0 + _P.phase], ti.i32)
+    zb = ti.bit_cast(io[r0, P0 + _P.zero], ti.u64)
+    status = DONE
+    if phase == 0:
+        status = _act(io, r0, n, dt, zb)
+    if status == DONE and phase <= 1:
+        status = _guard(io, r0, n, zb)
+    if status == DONE:
+        _finish(io, r0, n, dt, zb)
+    io[r0, O0 + _O.status] = status
 
 
 @ti.kernel
 def _motion(io: ti.types.ndarray(dtype=ti.f64, ndim=2)):
     ti.loop_config(serialize=True)  # one serial task: a few hundred operations per agent
     for _ in range(1):
-        n = io.shape[0]
-        dt = io[0, P0 + _P.dt]
-        phase = ti.cast(io[0, P0 + _P.phase], ti.i32)
-        zb = ti.bit_cast(io[0, P0 + _P.zero], ti.u64)
-        status = DONE
-        if phase == 0:
-            status = _act(io, n, dt, zb)
-        if status == DONE and phase <= 1:
-            status = _guard(io, n, zb)
-        if status == DONE:
-            _finish(io, n, dt, zb)
-        io[0, O0 + _O.status] = status
+        _team(io, 0, io.shape[0])
+
+
+@ti.kernel
+def _motion_teams(io: ti.types.ndarray(dtype=ti.f64, ndim=2), n: ti.i32, run: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """:func:`_motion` of every team b with run[b] ≠ 0, team b in rows b·n … b·n + n − 1 (issue 21)."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        for b in range(run.shape[0]):
+            if run[b] != 0:
+                _team(io, b * n, n)
 
 
 class MotionStage:
@@ -333,6 +348,12 @@ class MotionStage:
     def launch(self, st, cmd: np.ndarray, noise: "np.ndarray | None", gust: "np.ndarray | None",
                in_collision: np.ndarray) -> int:
         """Fill the matrix from the state ``st`` (an AgentState) and the (N, 4) commands; run from phase 0."""
+        self.fill(st, cmd, noise, gust, in_collision)
+        return self.resume(0)
+
+    def fill(self, st, cmd: np.ndarray, noise: "np.ndarray | None", gust: "np.ndarray | None",
+             in_collision: np.ndarray) -> None:
+        """Fill the matrix for a launch from phase 0 (:meth:`resume`, or the batch's :meth:`MotionBatch.launch`)."""
         io = self.io
         io[:, _C.cmd:_C.cmd + 4] = cmd
         io[:, _C.pos:_C.pos + 3] = st.position
@@ -351,7 +372,7 @@ class MotionStage:
             io[:, _C.swept] = st.yaw_swept
             io[:, self.c_time:self.c_dist] = st.mode_time
         io[:, self.c_coll:] = in_collision
-        return self.resume(0)
+        io[0, P0 + _P.phase] = 0
 
     def resume(self, phase: int, new: "np.ndarray | None" = None) -> int:
         """Run from ``phase`` (1: the guard's test on ``new``; 2: the final positions ``new``); the status."""
@@ -360,6 +381,10 @@ class MotionStage:
             io[:, _C.new:_C.new + 3] = new
         io[0, P0 + _P.phase] = phase
         _motion(io)
+        return self.status()
+
+    def status(self) -> int:
+        """The last launch's status (and the host fallbacks it asks for, counted)."""
         status = int(self._out[_O.status])
         if status == NEEDS_CLAMP:
             self.fallbacks["clamp"] += 1
@@ -401,3 +426,36 @@ class MotionStage:
     def neighbours(self, airborne: np.ndarray) -> np.ndarray:
         """(N, N) bool of ``Simulation._neighbours`` for the committed positions and ``airborne`` now."""
         return (self.io[:, self.c_reach:self.c_coll] != 0.0) & airborne[None, :]
+
+
+class MotionBatch:
+    """The motion stages of B teams of one scenario in one matrix: one launch for all of them (issue 21).
+
+    Each team's :class:`MotionStage` keeps working on its rows (a view, :meth:`attach`), so filling, the
+    host's fallbacks (a single-team :meth:`MotionStage.resume`) and committing are unchanged; the batch only
+    runs phase 0 of the teams that asked for it in one launch."""
+
+    def __init__(self, n_envs: int) -> None:
+        self.n_envs = int(n_envs)
+        self.io: "np.ndarray | None" = None  # (n_envs · n, width), made for the first team attached
+        self.n = 0
+
+    def attach(self, stage: MotionStage, env: int) -> None:
+        """Move ``stage``'s matrix into rows env·n … env·n + n − 1 (once per stage)."""
+        if self.io is None:
+            self.n = stage.n
+            self.io = np.zeros((self.n_envs * stage.n, stage.io.shape[1]), dtype=np.float64)
+        rows = self.io[env * self.n:(env + 1) * self.n]
+        if stage.io.base is self.io and stage.io.ctypes.data == rows.ctypes.data:
+            return
+        if stage.io.shape != rows.shape:
+            raise ValueError(f"motion stage of shape {stage.io.shape}: the batch's teams are {rows.shape}")
+        rows[:] = stage.io
+        stage.io = rows
+        stage._out = rows[0, O0:FIXED]
+
+    def launch(self, envs: "list[int]") -> None:
+        """Phase 0 of the (filled) teams ``envs``, in one launch; each reads its status with :meth:`MotionStage.status`."""
+        run = np.zeros(self.n_envs, dtype=np.int32)
+        run[envs] = 1
+        _motion_teams(self.io, self.n, run)
