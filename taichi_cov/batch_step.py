@@ -53,12 +53,17 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
     nbrs = np.zeros((field.n_rows, n), dtype=bool)
     pending = []
     t0 = _time.perf_counter()
+    lost = []
     for sim in sims:
-        slab = sim.field
-        if slab.field is not field:
+        if sim.field.field is not field:
             raise ValueError("step_together: the simulations must sense on slabs of one field")
         with sim.plugins.time_limit():
-            sim._step_begin()
+            lost.append(sim._step_events())
+    _voltages(sims)
+    for sim, was_lost in zip(sims, lost):
+        slab = sim.field
+        with sim.plugins.time_limit():
+            sim._step_partition(was_lost)
             kin, act, nb, epi, guards = sim._sense_inputs()
         rows[slab.rows] = kin
         active[slab.rows] = act
@@ -90,3 +95,27 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
     wall = (_time.perf_counter() - t0) / len(sims)
     for sim in sims:
         sim.wall_seconds += wall
+
+
+def _voltages(sims: Sequence[Simulation]) -> None:
+    """Every airborne battery's voltage at its simulation's time, as ``HybridProtocol.before_kernel`` sets it: one
+    evaluation of the (element-wise) discharge curve for all simulations that share it."""
+    hybrid = [s for s in sims if s.protocol is not None]
+    if not hybrid:
+        return
+    curve = hybrid[0].protocol.curve
+    if not all(s.protocol.curve == curve for s in hybrid):  # a curve of its own: each evaluates its own
+        groups = [[s] for s in hybrid]
+    else:
+        groups = [hybrid]
+    for group in groups:
+        air = [s.state.airborne.nonzero()[0] for s in group]
+        tau = np.concatenate([s.time - s.state.t_deploy[a] for s, a in zip(group, air)])
+        if not len(tau):
+            continue
+        life = np.concatenate([s.state.lifespan[a] for s, a in zip(group, air)])
+        v = group[0].protocol.curve.voltage(tau, life)
+        k = 0
+        for s, a in zip(group, air):
+            s.state.voltage[a] = v[k:k + len(a)]
+            k += len(a)

@@ -115,6 +115,20 @@ class HybridProtocol:
     # ------------------------------------------------------------------ before the kernel
     def before_kernel(self, st: AgentState, team: TeamState, t: float) -> None:
         """Landings at cutoff, take-offs from the schedule, voltages and the partition at time t."""
+        self.flight_events(st, team, t)
+        self.voltages(st, t)
+        self.partition(st, team, t)
+
+    def voltages(self, st: AgentState, t: float) -> None:
+        """The airborne batteries' voltages at time t (the curve is element-wise in (tau, lifespan): a batch of
+        simulations may evaluate theirs at once, :func:`taichi_cov.batch_step.step_together`)."""
+        air = st.airborne.nonzero()[0]
+        if len(air):
+            st.voltage[air] = self.curve.voltage(t - st.t_deploy[air], st.lifespan[air])
+
+    def flight_events(self, st: AgentState, team: TeamState, t: float) -> None:
+        """Landings at cutoff and take-offs from the schedule at time t (the first part of :meth:`before_kernel`;
+        a batch of simulations evaluates the voltages of all of them at once, then partitions each)."""
         self._sync_schedule(team)
         for i in (st.airborne & (t + 1e-9 >= st.t_deploy + st.lifespan)).nonzero()[0]:
             self._land(st, team, int(i), t)
@@ -123,10 +137,6 @@ class HybridProtocol:
             pad = self._pad(st, int(i))
             if pad is not None:
                 self._take_off(st, team, int(i), t, pad)
-        air = st.airborne.nonzero()[0]
-        if len(air):  # every battery shares the curve, which is element-wise in (tau, lifespan)
-            st.voltage[air] = self.curve.voltage(t - st.t_deploy[air], st.lifespan[air])
-        self._partition(st, team, t)
 
     def _pad(self, st: AgentState, i: int) -> np.ndarray | None:
         """Where agent i hovers after take-off: the lowest point above O clear of every airborne agent.
@@ -232,7 +242,8 @@ class HybridProtocol:
         st.mode[i] = int(Mode.GROUND)
         st.voltage[i] = self.scenario.battery.v0  # Assumption 2: swapped while waiting
 
-    def _partition(self, st: AgentState, team: TeamState, t: float) -> None:
+    def partition(self, st: AgentState, team: TeamState, t: float) -> None:
+        """The subdomains from the voltages at time t (the last part of :meth:`before_kernel`)."""
         sc = self.scenario
         st.shell[:] = 0.0  # grounded: no subdomain
         team.outer_agent = -1

@@ -312,11 +312,24 @@ class Simulation:
 
     def _step_begin(self) -> None:
         """The step up to the kernel: state checks, disturbances, the protocol's events."""
-        st, proto = self.state, self.protocol
+        lost = self._step_events()
+        if self.protocol is not None:
+            self.protocol.voltages(self.state, self.time)
+        self._step_partition(lost)
+
+    def _step_events(self) -> bool:
+        """:meth:`_step_begin` up to the voltages (a batch evaluates those for all its simulations, then calls
+        :meth:`_step_partition`); whether an agent was lost."""
         self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
         lost = self._disturb() if self._dist_rng else False  # issue 17: agent losses, sensor dropouts
-        if proto is not None:
-            proto.before_kernel(st, self.team, self.time)  # take-offs, landings, voltages, partition
+        if self.protocol is not None:
+            self.protocol.flight_events(self.state, self.team, self.time)  # landings at cutoff, take-offs
+        return lost
+
+    def _step_partition(self, lost: bool) -> None:
+        """:meth:`_step_begin` after the voltages: the partition."""
+        if self.protocol is not None:
+            self.protocol.partition(self.state, self.team, self.time)
             if lost:
                 self._note_repartition()
 
