@@ -66,3 +66,16 @@ def euler_rates(s: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> np.ndarra
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Wrap to (−π, π]."""
     return np.pi - np.mod(np.pi - np.asarray(a), 2 * np.pi)
+
+
+def body_integrals(out: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray, vol: float) -> np.ndarray:
+    """a_i0..a_i5 (eq. 16–21) as volume integrals from the kernel's raw sums (FOOTPRINT_DTYPE records) of agents
+    whose attitudes are given; R_1ᵀ in its level-flight form when all of them fly level. Shape (N, 6)."""
+    cp = np.cos(pitch)
+    cf, sf = np.cos(roll), np.sin(roll)
+    a = np.zeros((len(out), 6))
+    a[:, 0] = out["a0"]
+    a[:, 1:4] = to_body(out["a_position"], roll, pitch, yaw)  # R_1ᵀ A
+    a[:, 4] = out["a_yaw"] * sf / cp + out["a_pitch"] * cf  # eq. 20
+    a[:, 5] = out["a_yaw"] * cf / cp - out["a_pitch"] * sf  # eq. 21
+    return a * vol

@@ -31,7 +31,7 @@ from . import disturbances as DIST
 from .control import LinearLocalLaw, LocalViews, TrackerViews
 from .domain import build_domain, build_grid
 from .errors import ScenarioError, SimulationError
-from .kinematics import to_body
+from .kinematics import body_integrals
 from .kernels.motion import MotionStage
 from .plugin_calls import PluginCaller, read_only as _ro
 from .plugins import build as build_plugin
@@ -462,14 +462,7 @@ class Simulation:
         """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6). The reference
         of the footprint kernel's epilogue, which computes the same in the launch (``_stage_out["a"]``)."""
         st = self.state
-        cp = np.cos(st.pitch)
-        cf, sf = np.cos(st.roll), np.sin(st.roll)
-        a = np.zeros((len(out), 6))
-        a[:, 0] = out["a0"]
-        a[:, 1:4] = to_body(out["a_position"], st.roll, st.pitch, st.yaw)  # R_1ᵀ A
-        a[:, 4] = out["a_yaw"] * sf / cp + out["a_pitch"] * cf  # eq. 20
-        a[:, 5] = out["a_yaw"] * cf / cp - out["a_pitch"] * sf  # eq. 21
-        return a * self.vol
+        return body_integrals(out, st.roll, st.pitch, st.yaw, self.vol)
 
     # ------------------------------------------------------------------ controllers
     def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None) -> np.ndarray:

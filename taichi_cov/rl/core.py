@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..automaton import Mode
+from ..kinematics import body_integrals, level_flight
 from ..learned import N_FEATURES, integral_features
 from ..scenario import Scenario, load_scenario
 
@@ -283,9 +284,16 @@ def _neighbours(e0: EnvCore, st: _Stacked) -> dict[str, np.ndarray]:
 def _integrals(envs: "list[EnvCore]") -> np.ndarray:
     """:func:`taichi_cov.learned.integral_features` of the last kernel pass (zeros before the first step)."""
     b, n = len(envs), envs[0].n
-    a = np.concatenate([e.sim.local_integrals(e.sim.integrals) for e in envs])  # a team's frame: per environment
-    e_hat = np.concatenate([e.sim.integrals["e_hat"] * e.sim.vol for e in envs])
-    e_aug = np.concatenate([e.sim.integrals["e_hat_aug"] * e.sim.vol for e in envs])
+    out = np.concatenate([e.sim.integrals for e in envs])
+    level = [level_flight(e.sim.state.roll, e.sim.state.pitch) for e in envs]
+    if all(level):  # Simulation.local_integrals of each, at once (its level-flight form is per agent)
+        a = body_integrals(out, *(np.concatenate([getattr(e.sim.state, k) for e in envs])
+                                  for k in ("roll", "pitch", "yaw")), envs[0].sim.vol)
+    else:  # a team's frame: per environment
+        a = np.concatenate([e.sim.local_integrals(e.sim.integrals) for e in envs])
+    vol = envs[0].sim.vol
+    e_hat = out["e_hat"] * vol
+    e_aug = out["e_hat_aug"] * vol
     f = integral_features(a, e_hat, e_aug, *(np.tile(x, b) for x in envs[0].sensor))
     f[:, :3] = np.minimum(f[:, :3], LOG_FEATURE_MAX)
     return f.astype(np.float32).reshape(b, n, -1)
