@@ -439,20 +439,22 @@ class MotionBatch:
         self.n_envs = int(n_envs)
         self.io: "np.ndarray | None" = None  # (n_envs · n, width), made for the first team attached
         self.n = 0
+        self._attached: list = [None] * self.n_envs  # the stage on each team's rows
 
     def attach(self, stage: MotionStage, env: int) -> None:
         """Move ``stage``'s matrix into rows env·n … env·n + n − 1 (once per stage)."""
+        if self._attached[env] is stage:
+            return
         if self.io is None:
             self.n = stage.n
             self.io = np.zeros((self.n_envs * stage.n, stage.io.shape[1]), dtype=np.float64)
         rows = self.io[env * self.n:(env + 1) * self.n]
-        if stage.io.base is self.io and stage.io.ctypes.data == rows.ctypes.data:
-            return
         if stage.io.shape != rows.shape:
             raise ValueError(f"motion stage of shape {stage.io.shape}: the batch's teams are {rows.shape}")
         rows[:] = stage.io
         stage.io = rows
         stage._out = rows[0, O0:FIXED]
+        self._attached[env] = stage
 
     def launch(self, envs: "list[int]") -> None:
         """Phase 0 of the (filled) teams ``envs``, in one launch; each reads its status with :meth:`MotionStage.status`."""

@@ -108,9 +108,6 @@ class EnvCore:
         sc = self.base
         self.limits = np.array([[a.u_max, a.u_max, a.u_max, a.yaw_rate_max] for a in sc.agents])
         self.sensor = tuple(np.array([getattr(a, k) for a in sc.agents]) for k in ("sensing_range", "half_angle", "mu"))
-        k = self.options.crop
-        c = (np.arange(k) - (k - 1) / 2.0)
-        self._offsets = np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1).reshape(-1, 3)  # in voxels
 
     # ------------------------------------------------------------------ episode
     def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
@@ -227,16 +224,19 @@ def _deficit(envs: "list[EnvCore]", st: _Stacked) -> np.ndarray:
     e0 = envs[0]
     grid, k = e0.sim.grid, e0.options.crop
     b, n = st.yaw.shape
-    cy, sy = np.cos(st.yaw)[..., None], np.sin(st.yaw)[..., None]
-    off = e0._offsets * grid.spacing  # (K³, 3) body frame [m]
-    world = (cy * off[:, 0] - sy * off[:, 1], sy * off[:, 0] + cy * off[:, 1], off[:, 2])  # R_z(Ψ) off
-    pts = np.empty((b, n, len(off), 4), dtype=np.int32)  # (i, j, k, env) of each crop voxel
+    cy, sy = np.cos(st.yaw)[..., None, None], np.sin(st.yaw)[..., None, None]
+    c = np.arange(k) - (k - 1) / 2.0  # the crop's offsets along each body axis, in voxels
+    ox, oy, oz = c[:, None] * grid.spacing[0], c[None, :] * grid.spacing[1], c * grid.spacing[2]
+    # R_z(Ψ) of the body-frame offset (ox_a, oy_b, oz_c): x and y depend on (a, b), z on c only
+    world = (cy * ox - sy * oy, sy * ox + cy * oy, oz)
+    pts = np.empty((b, n, k, k, k, 4), dtype=np.int32)  # (i, j, k, env) of each crop voxel
     for d in range(3):  # the nearest voxel centre, clipped to one voxel past the box (the gather says "outside")
-        f = np.floor((st.position[:, :, d, None] + world[d] - grid.origin[d]) / grid.spacing[d])
-        pts[..., d] = np.clip(f, -1, grid.shape[d])
+        p = st.position[:, :, d, None, None] if d < 2 else st.position[:, :, d, None]
+        f = np.clip(np.floor((p + world[d] - grid.origin[d]) / grid.spacing[d]), -1, grid.shape[d])
+        pts[..., d] = f[..., None] if d < 2 else f[:, :, None, None, :]
     slabs = [getattr(e.sim.field, "env", None) for e in envs]
     if None not in slabs and len({id(e.sim.field.field) for e in envs}) == 1:  # one field: one launch
-        pts[..., 3] = np.asarray(slabs, dtype=np.int32)[:, None, None]
+        pts[..., 3] = np.asarray(slabs, dtype=np.int32).reshape(b, 1, 1, 1, 1)
         q = envs[0].sim.field.field.values_at_points(pts.reshape(-1, 4), outside=-1.0).reshape(b, -1)
     else:
         ijk = pts[..., :3].reshape(b, -1, 3)
@@ -246,8 +246,8 @@ def _deficit(envs: "list[EnvCore]", st: _Stacked) -> np.ndarray:
         for i, e in enumerate(envs):
             if inside[i].any():
                 q[i, inside[i]] = e.sim.field.values_at(ijk[i, inside[i]])
-    c = e0.sim.scenario.c_star
-    d = np.where(q >= 0, np.clip((c - q) / c, 0.0, 1.0), 0.0)  # Q ≥ 0 in the domain; −1 outside it
+    cs = e0.sim.scenario.c_star
+    d = np.where(q >= 0, np.clip((cs - q) / cs, 0.0, 1.0), 0.0)  # Q ≥ 0 in the domain; −1 outside it
     return d.reshape(b, n, k, k, k).astype(np.float32)
 
 
