@@ -8,6 +8,7 @@ environments (:mod:`taichi_cov.rl.vector`) use it; so can any study that runs ma
 """
 from __future__ import annotations
 
+import contextlib
 import time as _time
 from typing import Sequence
 
@@ -57,12 +58,12 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
     for sim in sims:
         if sim.field.field is not field:
             raise ValueError("step_together: the simulations must sense on slabs of one field")
-        with sim.plugins.time_limit():
+        with _limited(sim):
             lost.append(sim._step_events())
     _voltages(sims)
     for sim, was_lost in zip(sims, lost):
         slab = sim.field
-        with sim.plugins.time_limit():
+        with _limited(sim):
             sim._step_partition(was_lost)
             kin, act, nb, epi, guards = sim._sense_inputs()
         rows[slab.rows] = kin
@@ -81,7 +82,7 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
         slab = sim.field
         sim.kernel_seconds += share
         so = None if epi is None else stage[slab.rows]
-        with sim.plugins.time_limit():
+        with _limited(sim):
             res = sim._sense_outputs(out[slab.rows], so, guards)
             if sim._act_begin(res, cmd):
                 motion.attach(sim.motion, slab.env)
@@ -89,12 +90,20 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
     if launch:  # the motion stages of every team that has one: one launch
         motion.launch(launch)
     for sim in sims:
-        with sim.plugins.time_limit():
+        with _limited(sim):
             sim._act_end(sim.motion.status() if sim.motion is not None else None)
         sim.field.now = sim.time
     wall = (_time.perf_counter() - t0) / len(sims)
     for sim in sims:
         sim.wall_seconds += wall
+
+
+_UNLIMITED = contextlib.nullcontext()
+
+
+def _limited(sim: Simulation):
+    """``sim.plugins.time_limit()``, or a no-op context where the scenario sets no call time limit."""
+    return _UNLIMITED if sim.plugins.call_time_limit is None else sim.plugins.time_limit()
 
 
 def _voltages(sims: Sequence[Simulation]) -> None:

@@ -60,6 +60,14 @@ class CommandPlan:
     fixed_command: np.ndarray  #: (K, 4)
 
 
+#: CommandPlan's fields after ``local`` when no agent tracks a target or sweeps (read-only empty arrays)
+_NO_TRACK = tuple(np.zeros(shape, dtype=dt) for shape, dt in
+                  (((0,), np.int64), ((0, 3), np.float64), ((0,), np.float64), ((0,), bool), ((0,), np.int64),
+                   ((0, 4), np.float64)))
+for _a in _NO_TRACK:
+    _a.setflags(write=False)
+
+
 class HybridProtocol:
     """Batteries, schedule, partition and the automaton of a team (the fixed part; see the module doc)."""
 
@@ -329,6 +337,8 @@ class HybridProtocol:
                 self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q)
         mode = np.where(st.airborne, st.mode, int(Mode.GROUND))
         local = (mode == int(Mode.LOCAL)).nonzero()[0]
+        if len(local) + np.count_nonzero(mode == int(Mode.GROUND)) == st.n:  # nobody tracks or sweeps (common)
+            return CommandPlan(local, *_NO_TRACK)
         fixed = (mode == int(Mode.SCAN_YAW)).nonzero()[0]
         fixed_cmd = np.zeros((len(fixed), 4))
         fixed_cmd[:, 3] = self.scenario.automaton.scan_yaw_rate
