@@ -101,3 +101,47 @@ def test_team_env_passes_gymnasiums_check_env_with_warnings_as_errors():
     obs, info = env.reset(seed=1)
     obs, r, term, trunc, info = env.step(np.full((3, 4), 0.5, dtype=np.float32))
     assert isinstance(r, float) and set(info) >= {"acting", "mode", "clipped_actions"}
+
+
+def _digest(*arrays) -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_a_batch_flies_whole_episodes_with_landings_and_autoreset_bitwise_as_each_environment_alone():
+    # one footprint launch, one motion launch and one battery-curve evaluation a step for the three teams:
+    # landings, take-offs, the disturbances' draws and the next episode stay each environment's own
+    sc = small_hybrid(disturbances=NOISY)
+    venv = rl.vector_env(sc, 3, seed=4)
+    steps = int(round(sc.t_final / sc.dt)) + 4  # past the end: the autoreset step and three more
+    rng = np.random.default_rng(8)
+    actions = rng.uniform(-1.05, 1.05, (steps, 3, sc.n_agents, 4))
+    obs, _ = venv.reset(seed=4)
+    batch, grounded = [[_digest(*(obs[k][i] for k in sorted(obs)))] for i in range(3)], 0
+    for t in range(steps):
+        obs, rew, term, trunc, infos = venv.step(actions[t])
+        grounded += int((infos["mode"] == 5).sum())  # Mode.GROUND
+        for i in range(3):
+            batch[i].append(_digest(*(obs[k][i] for k in sorted(obs)), rew[i], term[i], trunc[i], infos["mode"][i]))
+    venv.close()
+    assert grounded > 0  # agents landed on the way
+    from taichi_cov.rl.core import EnvCore, check_actions
+
+    for i in (0, 2):  # alone: one Simulation stepped by itself (Simulation.step), seeded seed + i
+        core = EnvCore(sc, 4 + i)
+        obs = core.reset(4 + i)
+        alone, ended = [_digest(*(obs[k] for k in sorted(obs)))], False
+        for t in range(steps):
+            if ended:  # the vector env's NEXT_STEP autoreset: the next seed of env i's own sequence
+                obs, rew, term, trunc = core.reset(), np.zeros(sc.n_agents), False, False
+            else:
+                obs, rew, term, trunc = core.step(check_actions(actions[t, i], sc.n_agents)[0])
+            ended = term or trunc
+            alone.append(_digest(*(obs[k] for k in sorted(obs)), rew, np.bool_(term), np.bool_(trunc),
+                                 core.sim.state.mode))
+        core.close()
+        assert alone == batch[i], (i, next(t for t, (a, b) in enumerate(zip(alone, batch[i])) if a != b))
