@@ -335,23 +335,26 @@ class Simulation:
 
     def _step_end(self, out: np.ndarray, local_commands: np.ndarray | None) -> None:
         """The step after the kernel: guards and controllers, the move, the clock, the log."""
-        if self._act_begin(out, local_commands):
-            self._act_end(self.motion.resume(0))
-        else:
-            self._act_end(None)
+        self._move_team(self._commands(out, local_commands))  # guards for the whole team, then the controllers
+        self._act_end(None)
+
+    def _move_team(self, cmd: np.ndarray) -> None:
+        """The move (:meth:`_move`: saturation, eq. 1–2, the discrete safety guard) and the protocol's after_move."""
+        st, proto = self.state, self.protocol
+        old = st.position.copy() if self.motion is None else None
+        applied = self._move(cmd)
+        if proto is not None and self.motion is None:  # (the motion stage does after_move itself)
+            proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
 
     def _act_begin(self, out: np.ndarray, local_commands: np.ndarray | None) -> bool:
-        """Guards and controllers, then the move: in NumPy (False), or the motion stage filled for its launch
-        from phase 0 (True: :meth:`_act_end` takes that launch's status)."""
-        st, proto = self.state, self.protocol
-        cmd = self._commands(out, local_commands)  # guards for the whole team, then the controllers
+        """:meth:`_step_end` up to the move, for a batch (:func:`taichi_cov.batch_step.step_together`): with a motion
+        stage, its inputs for a launch from phase 0 (True: :meth:`_act_end` takes that launch's status), else the
+        move in NumPy (False)."""
+        cmd = self._commands(out, local_commands)
         if self.motion is not None:
-            act_step.begin_move(self, cmd)  # (the motion stage does after_move itself)
+            act_step.begin_move(self, cmd)
             return True
-        old = st.position.copy()
-        applied = self._move(cmd)  # saturation, eq. 1–2, the discrete safety guard
-        if proto is not None:
-            proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
+        self._move_team(cmd)
         return False
 
     def _act_end(self, motion_status: int | None) -> None:

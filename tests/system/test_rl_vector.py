@@ -145,3 +145,26 @@ def test_a_batch_flies_whole_episodes_with_landings_and_autoreset_bitwise_as_eac
                                  core.sim.state.mode))
         core.close()
         assert alone == batch[i], (i, next(t for t, (a, b) in enumerate(zip(alone, batch[i])) if a != b))
+
+
+def test_with_information_decay_each_environment_keeps_a_field_of_its_own_and_observes_as_alone():
+    from dataclasses import replace
+
+    sc = replace(small_hybrid(disturbances=NOISY), decay_rate=0.01)  # one clock per field: no slabs
+    with pytest.raises(ValueError, match="num_envs = 5 > max_fields = 4: a scenario with information decay"):
+        rl.vector_env(sc, 5, max_fields=4)
+    venv = rl.vector_env(sc, 2, seed=6)
+    assert venv.slabs is None
+    rng = np.random.default_rng(2)
+    actions = rng.uniform(-1, 1, (8, 2, sc.n_agents, 4))
+    obs, _ = venv.reset(seed=6)
+    batch = [obs]
+    for t in range(8):
+        obs, *_ = venv.step(actions[t])
+        batch.append(obs)
+    venv.close()
+    alone = _alone(sc, 7, actions[:, 1])
+    for t in range(9):
+        for k, v in batch[t].items():
+            want = np.stack([alone[t][a][k] for a in sorted(alone[t], key=lambda s: int(s.split("_")[1]))])
+            assert np.array_equal(v[1], want), (t, k)
