@@ -131,7 +131,9 @@ class Simulation:
         if field is None:
             self.field = K.acquire_field(self.grid, **args)
         else:
-            field.check_layout(self.grid, args)  # the slab's field was made for this scenario's layout
+            if field.layout_key is None or field.layout_key != K.layout_key(self.grid, **args):
+                raise ValueError("field: this environment slab's field was made for another layout (grid, team size, "
+                                 "sensing range, dtype or chunk): make it with batch_step.batch_field")
             field.reset()
             self.field = field
         #: information decay (issue 16): E and the covered count then come from a full pass when logged

@@ -14,10 +14,10 @@
 from .full_pass import AGE_BINS
 from .footprint import (BOX_SLACK, COS_SLACK, PARALLEL_MIN_VOXELS, CoverageField, footprint_boxes)
 from geometry.blocks import BLOCK, BLOCK_VOXELS, INDEX_LIMIT, BlockLayout, check_index_limit
-from .pool import FIELD_POOL, POOL_MAX_IDLE, POOL_PER_LAYOUT, FieldPool, acquire_field, release_field
+from .pool import FIELD_POOL, POOL_MAX_IDLE, POOL_PER_LAYOUT, FieldPool, acquire_field, layout_key, release_field
 from .records import AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS
 
 __all__ = ["AGE_BINS", "AGENT_DTYPE", "AGENT_WORDS", "BLOCK", "BLOCK_VOXELS", "BOX_SLACK", "BlockLayout", "COS_SLACK",
            "CoverageField", "FIELD_POOL", "FOOTPRINT_DTYPE", "FOOTPRINT_WORDS", "FieldPool", "INDEX_LIMIT",
            "PARALLEL_MIN_VOXELS", "POOL_MAX_IDLE", "POOL_PER_LAYOUT", "acquire_field", "check_index_limit",
-           "footprint_boxes", "release_field"]
+           "footprint_boxes", "layout_key", "release_field"]

@@ -98,15 +98,8 @@ class EnvSlab:
         self._planning_sums = _SlabSums(ShellCubeSums.of(field), self.env)  # what ShellCubeSums.of(slab) returns
         self.now = 0.0
         self.closed = False
-
-    def check_layout(self, grid, args: dict) -> None:
-        """Refuse a simulation whose field would be of another layout than the one this slab's field was made for."""
-        from .pool import layout_key
-
-        made = getattr(self.field, "layout_key", None)
-        if made is None or layout_key(grid, **args) != made:
-            raise ValueError("field: this environment slab's field was made for another scenario layout (grid, "
-                             "team size, sensing range, dtype or chunk): make it with batch_step.batch_field")
+        #: what the field was made for (``kernels.pool.layout_key``; set by its maker), checked by a simulation on it
+        self.layout_key = getattr(field, "layout_key", None)
 
     def values_at(self, ijk: np.ndarray) -> np.ndarray:
         """Q at the voxels ``ijk`` ((M, 3) indices) of this environment, float64."""

@@ -13,6 +13,8 @@ from taichi_cov.kernels.env_slabs import EnvSlab
 from taichi_cov.kernels.planning import ShellCubeSums
 from taichi_cov.kernels.records import STAGE_IN_DTYPE
 
+from test_kernel_matches_reference import random_agents
+
 C_STAR = 10.0
 N = 4
 
@@ -26,16 +28,7 @@ def _grid():
 
 
 def _team(rng, level):
-    p = np.zeros(N, dtype=K.AGENT_DTYPE)
-    p["position"] = rng.uniform([-0.9, -0.9, 0.2], [0.9, 0.9, 1.4], (N, 3))
-    p["yaw"] = rng.uniform(-np.pi, np.pi, N)
-    p["pitch"] = 0.0 if level else rng.uniform(-0.3, 0.3, N)
-    p["sensing_range"] = rng.uniform(0.6, 1.0, N)
-    p["half_angle"] = rng.uniform(np.pi / 4, 0.49 * np.pi, N)
-    p["mu"] = rng.uniform(20, 200, N)
-    p["body_radius"] = rng.uniform(0.05, 0.15, N)
-    p["shell_inner"] = rng.uniform(-1, 0.4, N)
-    p["shell_outer"] = rng.uniform(0.9, 2.0, N)
+    p = random_agents(rng, N, level)
     stage = np.zeros(N, dtype=STAGE_IN_DTYPE)
     for name in STAGE_IN_DTYPE.names:
         stage[name] = rng.integers(0, 6, stage[name].shape)

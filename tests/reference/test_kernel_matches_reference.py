@@ -21,17 +21,22 @@ def _setup(rng, dtype, n_agents=3, h=0.1, scale=None, normalised=False):
     Q0 = np.where(mask, rng.uniform(0, 1.2 * C_STAR, shape), 0.0)
     field.load(Q0)
     Q0 = field.to_numpy()  # as stored (rounded to f32 where applicable)
+    return grid, field, Q0, random_agents(rng, n_agents)
+
+
+def random_agents(rng, n_agents, level=False):
+    """Random AGENT_DTYPE records of agents inside the test hemisphere (pitch 0 with ``level``)."""
     p = np.zeros(n_agents, dtype=K.AGENT_DTYPE)
     p["position"] = rng.uniform([-0.9, -0.9, 0.2], [0.9, 0.9, 1.4], (n_agents, 3))
     p["yaw"] = rng.uniform(-np.pi, np.pi, n_agents)
-    p["pitch"] = rng.uniform(-0.3, 0.3, n_agents)
+    p["pitch"] = 0.0 if level else rng.uniform(-0.3, 0.3, n_agents)
     p["sensing_range"] = rng.uniform(0.6, 1.0, n_agents)
     p["half_angle"] = rng.uniform(np.pi / 4, 0.49 * np.pi, n_agents)
     p["mu"] = rng.uniform(20, 200, n_agents)
     p["body_radius"] = rng.uniform(0.05, 0.15, n_agents)
     p["shell_inner"] = rng.uniform(-1, 0.4, n_agents)
     p["shell_outer"] = rng.uniform(0.9, 2.0, n_agents)
-    return grid, field, Q0, p
+    return p
 
 
 def _pose(p, i):

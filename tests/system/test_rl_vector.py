@@ -168,3 +168,17 @@ def test_with_information_decay_each_environment_keeps_a_field_of_its_own_and_ob
         for k, v in batch[t].items():
             want = np.stack([alone[t][a][k] for a in sorted(alone[t], key=lambda s: int(s.split("_")[1]))])
             assert np.array_equal(v[1], want), (t, k)
+
+
+def test_a_simulation_refuses_an_environment_slab_made_for_another_layout():
+    from taichi_cov.batch_step import batch_field
+    from taichi_cov.simulation import Simulation
+
+    slabs = batch_field(small_hybrid(), 2)
+    try:
+        with pytest.raises(ValueError, match="slab's field was made for another layout"):
+            Simulation(small_hybrid(grid={"spacing": 0.4}), field=slabs[1])
+        with Simulation(small_hybrid(), field=slabs[1]) as sim:  # the layout it was made for
+            assert sim.field is slabs[1]
+    finally:
+        slabs[0].field.close()
