@@ -62,12 +62,19 @@ def end_move(sim: "Simulation", status: int) -> np.ndarray:
     """After the phase-0 launch with ``status``: the host's fallbacks, then the state; the applied commands."""
     st, m = sim.state, sim.motion
     if status == NEEDS_CLAMP:
-        status = m.resume(1, np.where(st.airborne[:, None], sim.domain.clamp(m.candidates, 0.0), st.position))
+        status = m.resume(1, clamped_candidates(sim, sim.domain.clamp(m.candidates, 0.0)))
     if status == TOO_CLOSE:
         m.resume(2, separate(sim, m.candidates.copy(), np.flatnonzero(st.airborne)))
     applied = m.commit(st)
     sim._distances = (st.position.copy(), m.distances)
     return applied
+
+
+def clamped_candidates(sim: "Simulation", clamped: np.ndarray) -> np.ndarray:
+    """The motion stage's positions to resume at phase 1 from its candidates clamped into the domain: the clamped
+    ones for airborne agents, the current ones else (the first step of :func:`safe_positions`)."""
+    st = sim.state
+    return np.where(st.airborne[:, None], clamped, st.position)
 
 
 def safe_positions(sim: "Simulation", new: np.ndarray) -> np.ndarray:

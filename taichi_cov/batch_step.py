@@ -18,7 +18,8 @@ from . import kernels as K
 from .arch import init_taichi
 from .domain import build_domain, build_grid
 from .kernels.env_slabs import EnvSlab
-from .kernels.motion import MotionBatch
+from .act_step import clamped_candidates
+from .kernels.motion import NEEDS_CLAMP, MotionBatch
 from .kernels.pool import layout_key
 from .scenario import Scenario
 from .simulation import Simulation, field_arguments
@@ -87,11 +88,18 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
             if sim._act_begin(res, cmd):
                 motion.attach(sim.motion, slab.env)
                 launch.append(slab.env)
+    status = {}
     if launch:  # the motion stages of every team that has one: one launch
         motion.launch(launch)
+        status = {sim.field.env: sim.motion.status() for sim in sims if sim.motion is not None}
+        clamp = [sim for sim in sims if status.get(sim.field.env) == NEEDS_CLAMP]
+        if clamp:  # points outside the domain: clamped on the host together (clamp is per point), resumed together
+            _clamp_together(clamp)
+            motion.launch([sim.field.env for sim in clamp])
+            status.update({sim.field.env: sim.motion.status() for sim in clamp})
     for sim in sims:
         with _limited(sim):
-            sim._act_end(sim.motion.status() if sim.motion is not None else None)
+            sim._act_end(status.get(sim.field.env))
         sim.field.now = sim.time
     wall = (_time.perf_counter() - t0) / len(sims)
     for sim in sims:
@@ -104,6 +112,24 @@ _UNLIMITED = contextlib.nullcontext()
 def _limited(sim: Simulation):
     """``sim.plugins.time_limit()``, or a no-op context where the scenario sets no call time limit."""
     return _UNLIMITED if sim.plugins.call_time_limit is None else sim.plugins.time_limit()
+
+
+def _clamp_together(sims: Sequence[Simulation]) -> None:
+    """Each simulation's motion candidates clamped into its domain (``domain.clamp`` is per point: one call for the
+    simulations whose domains are equal), prepared for a launch from phase 1."""
+    groups: list = []
+    for sim in sims:
+        for g in groups:
+            if g[0].domain == sim.domain:
+                g.append(sim)
+                break
+        else:
+            groups.append([sim])
+    for g in groups:
+        clamped = g[0].domain.clamp(np.concatenate([s.motion.candidates for s in g]), 0.0)
+        for k, sim in enumerate(g):
+            n = sim.state.n
+            sim.motion.prepare(1, clamped_candidates(sim, clamped[k * n:(k + 1) * n]))
 
 
 def _voltages(sims: Sequence[Simulation]) -> None:

@@ -376,12 +376,15 @@ class MotionStage:
 
     def resume(self, phase: int, new: "np.ndarray | None" = None) -> int:
         """Run from ``phase`` (1: the guard's test on ``new``; 2: the final positions ``new``); the status."""
-        io = self.io
-        if new is not None:
-            io[:, _C.new:_C.new + 3] = new
-        io[0, P0 + _P.phase] = phase
-        _motion(io)
+        self.prepare(phase, new)
+        _motion(self.io)
         return self.status()
+
+    def prepare(self, phase: int, new: "np.ndarray | None" = None) -> None:
+        """Set up a launch from ``phase`` with the positions ``new`` (:meth:`resume`, or a batch's launch)."""
+        if new is not None:
+            self.io[:, _C.new:_C.new + 3] = new
+        self.io[0, P0 + _P.phase] = phase
 
     def status(self) -> int:
         """The last launch's status (and the host fallbacks it asks for, counted)."""
@@ -457,7 +460,8 @@ class MotionBatch:
         self._attached[env] = stage
 
     def launch(self, envs: "list[int]") -> None:
-        """Phase 0 of the (filled) teams ``envs``, in one launch; each reads its status with :meth:`MotionStage.status`."""
+        """The (filled or prepared) teams ``envs`` from their phases, in one launch; each reads its status with
+        :meth:`MotionStage.status`."""
         run = np.zeros(self.n_envs, dtype=np.int32)
         run[envs] = 1
         _motion_teams(self.io, self.n, run)

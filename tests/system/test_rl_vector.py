@@ -121,14 +121,15 @@ def test_a_batch_flies_whole_episodes_with_landings_and_autoreset_bitwise_as_eac
     rng = np.random.default_rng(8)
     actions = rng.uniform(-1.05, 1.05, (steps, 3, sc.n_agents, 4))
     obs, _ = venv.reset(seed=4)
-    batch, grounded = [[_digest(*(obs[k][i] for k in sorted(obs)))] for i in range(3)], 0
+    batch, grounded, clamps = [[_digest(*(obs[k][i] for k in sorted(obs)))] for i in range(3)], 0, 0
     for t in range(steps):
         obs, rew, term, trunc, infos = venv.step(actions[t])
         grounded += int((infos["mode"] == 5).sum())  # Mode.GROUND
+        clamps = max(clamps, sum(e.sim.motion.fallbacks["clamp"] for e in venv.envs))
         for i in range(3):
             batch[i].append(_digest(*(obs[k][i] for k in sorted(obs)), rew[i], term[i], trunc[i], infos["mode"][i]))
     venv.close()
-    assert grounded > 0  # agents landed on the way
+    assert grounded > 0 and clamps > 0  # agents landed on the way, and hit the boundary (clamped together)
     from taichi_cov.rl.core import EnvCore, check_actions
 
     for i in (0, 2):  # alone: one Simulation stepped by itself (Simulation.step), seeded seed + i
