@@ -14,6 +14,7 @@ JSON: ``{"results": [{"num_envs": B, "agents": N, "agent_steps_per_s": x, ...}, 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import time
@@ -33,6 +34,7 @@ def bare_rate(scenario: str, warm: int, steps: int) -> float:
     sc = load_scenario(scenario).with_overrides(snapshot_every=0.0)
     with Simulation(sc) as sim:
         sim.step(warm)
+        gc.collect()  # no garbage pending when the window starts: one full collection costs ~50 ms here
         t0 = time.perf_counter()
         sim.step(steps)
         return sc.n_agents * steps / (time.perf_counter() - t0)
@@ -50,13 +52,14 @@ def vector_rate(scenario: str, num_envs: int, warm: int, steps: int, seed: int =
             venv.step(rng.uniform(-1, 1, shape))
         n = venv.n
         actions = rng.uniform(-1, 1, (steps, *shape))
+        gc.collect()
         t0 = time.perf_counter()
         for k in range(steps):
             venv.step(actions[k])
         dt = time.perf_counter() - t0
         acting = float(np.mean(np.stack([e.sim.acting for e in venv.envs])))
         return {"num_envs": num_envs, "agents": n, "agent_steps_per_s": num_envs * n * steps / dt,
-                "steps": steps, "seconds": dt, "one_field": venv.slabs is not None,
+                "steps": steps, "seconds": dt, "one_field": getattr(venv, "slabs", None) is not None,
                 "acting_fraction_last_step": acting}
     finally:
         venv.close()
