@@ -8,7 +8,9 @@
 * :mod:`.host_io` — Q between the payload and the host: by block, dense, planes, points;
 * :mod:`.full_pass` — the sums over every domain voxel (E, counts, ages);
 * :mod:`.planning` — waypoint planning's per-cube sums over a shell (eq. 48), on the field's blocks;
-* :mod:`.motion` — the step's motion stage (saturation, eq. 1–2, the guards' fast paths, Γ_i, distances);
+* :mod:`.motion` — the step's motion stage (saturation, eq. 1–2, the guards' fast paths, Γ_i, distances), and
+  :class:`~.motion.MotionBatch`: the stages of B teams in one launch;
+* :mod:`.env_slabs` — several environments on one field (one payload slab each, one footprint launch for all);
 * :mod:`.pool` — idle fields reused across simulations of one layout (a compile cache).
 """
 from .full_pass import AGE_BINS

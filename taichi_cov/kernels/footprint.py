@@ -30,6 +30,10 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
 Each stage is an inlined ``@ti.func`` (``_agent_prologue``, ``_chunk_table``, ``_chunk_integrals``,
 ``_update_chunk``, ``_reduce_agent``, ``_epilogue``), so a step is still one launch.
 
+A field made with ``n_envs = B`` (:mod:`.env_slabs`) runs the same stages for B teams in one launch
+(:meth:`CoverageField.footprint_batch`): agent row r is agent r % N of env r // N, on env r // N's slab
+of the payload, with its own team's neighbours, waves and level-flight test.
+
 I/O is by name: :meth:`CoverageField.footprint_step` takes an (N,) array of :data:`AGENT_DTYPE`
 records, an (N,) bool ``active`` and an (N, N) bool neighbour matrix, and returns a new (N,) array
 of :data:`FOOTPRINT_DTYPE` records; the epilogue's inputs are written into
