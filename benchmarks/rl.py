@@ -1,6 +1,7 @@
 """Agent-steps per second of the learning environments: ``rl.vector_env(demo, B)`` for B = 1, 8, 64.
 
-Warm (after a reset and ``--warm`` steps, kernels compiled; the same window of steps for every B),
+Warm (after a reset and ``--warm`` steps, every kernel variant the window needs compiled by an untimed
+first pass over the same window: the runs are deterministic; the same window of steps for every B),
 shield on (the hybrid protocol flies
 every agent outside local coverage), random actions in [−1, 1]. For reference, in the same run, the
 bare ``Simulation.step`` of the demo with its gradient law (no observation, no actions). The B
@@ -32,15 +33,23 @@ def bare_rate(scenario: str, warm: int, steps: int) -> float:
     from taichi_cov.simulation import Simulation
 
     sc = load_scenario(scenario).with_overrides(snapshot_every=0.0)
-    with Simulation(sc) as sim:
-        sim.step(warm)
-        gc.collect()  # no garbage pending when the window starts: one full collection costs ~50 ms here
-        t0 = time.perf_counter()
-        sim.step(steps)
-        return sc.n_agents * steps / (time.perf_counter() - t0)
+    for timed in (False, True):  # the first pass compiles every kernel variant the window needs (runs are exact)
+        with Simulation(sc) as sim:
+            sim.step(warm)
+            gc.collect()  # no garbage pending when the window starts: one full collection costs ~50 ms here
+            t0 = time.perf_counter()
+            sim.step(steps)
+            dt = time.perf_counter() - t0
+    return sc.n_agents * steps / dt
 
 
 def vector_rate(scenario: str, num_envs: int, warm: int, steps: int, seed: int = 0) -> dict:
+    for timed in (False, True):  # as bare_rate: an untimed pass first, the same window
+        row = _vector_window(scenario, num_envs, warm, steps, seed)
+    return row
+
+
+def _vector_window(scenario: str, num_envs: int, warm: int, steps: int, seed: int) -> dict:
     from taichi_cov import rl
 
     venv = rl.vector_env(scenario, num_envs, seed=seed)

@@ -36,9 +36,17 @@ def batch_field(scenario: Scenario, n_envs: int, arch: str = "cpu") -> "list[Env
     domain = build_domain(scenario)
     grid = build_grid(scenario, domain)
     args = field_arguments(scenario, grid, domain, arch)
-    field = K.CoverageField(grid, n_envs=int(n_envs), **args)
+    # from the pool, and back to it (release_batch): destroying a Taichi field tree makes Taichi 1.7 recompile
+    # every kernel of the process (0.5–1 s each for the large ones) on its next use
+    field = K.acquire_field(grid, n_envs=int(n_envs), **args)
     field.layout_key = layout_key(grid, **args)
     return [EnvSlab(field, e) for e in range(int(n_envs))]
+
+
+def release_batch(slabs: "list[EnvSlab]") -> None:
+    """Give the field of :func:`batch_field`'s slabs back to the process's pool (its simulations closed first)."""
+    if slabs:
+        K.release_field(slabs[0].field)
 
 
 def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarray | None"]) -> None:

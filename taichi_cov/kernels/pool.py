@@ -23,11 +23,13 @@ POOL_MAX_IDLE = 16  #: idle fields kept in all (their memory is the domain's: a 
 
 
 def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str, shell_scale, chunk: int,
-                update, c1_normalised: bool = False, decay_rate: float = 0.0, decay_map=None) -> tuple:
+                update, c1_normalised: bool = False, decay_rate: float = 0.0, decay_map=None, n_envs: int = 1) -> tuple:
     digest = hashlib.sha1(np.packbits(grid.mask).tobytes()).hexdigest()
     scale = None if shell_scale is None else tuple(float(v) for v in np.asarray(shell_scale).ravel())
     key = (tuple(grid.origin.tolist()), tuple(grid.spacing.tolist()), grid.shape, digest, float(c_star),
            int(n_agents), float(max_range), dtype, scale, int(chunk), update, bool(c1_normalised))
+    if n_envs != 1:  # a field of several environments (env_slabs)
+        key += ("n_envs", int(n_envs))
     if decay_map is not None:
         return key + ("decay_map", hashlib.sha1(np.ascontiguousarray(decay_map, dtype=np.float64)).hexdigest())
     if decay_rate:
@@ -73,10 +75,10 @@ class FieldPool:
 
     def acquire(self, grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
                 shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False,
-                decay_rate: float = 0.0, decay_map=None) -> CoverageField:
+                decay_rate: float = 0.0, decay_map=None, n_envs: int = 1) -> CoverageField:
         """A CoverageField for this layout with Q = 0 at time 0: an idle one, or a new one."""
         key = _layout_key(grid, c_star, n_agents, max_range, dtype, shell_scale, chunk, update, c1_normalised,
-                          decay_rate, decay_map)
+                          decay_rate, decay_map, n_envs)
         self._sync()
         idle = self._idle.get(key)
         if idle:
@@ -87,7 +89,8 @@ class FieldPool:
             field.grid = grid
             return field
         field = CoverageField(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map)
+                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map,
+                              n_envs=n_envs)
         program = self._sync()  # building the first field may have started Taichi
         self._made += 1
         field._pool_slot = (self, program, key)
@@ -122,10 +125,12 @@ FIELD_POOL = FieldPool()
 
 def acquire_field(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32",
                   shell_scale=None, chunk: int = 256, update=None, c1_normalised: bool = False,
-                  decay_rate: float = 0.0, decay_map=None) -> CoverageField:
-    """A CoverageField for this layout with Q = 0, from the process's pool (see :class:`FieldPool`)."""
+                  decay_rate: float = 0.0, decay_map=None, n_envs: int = 1) -> CoverageField:
+    """A CoverageField for this layout with Q = 0, from the process's pool (see :class:`FieldPool`); ``n_envs``:
+    a field of several environments (:mod:`.env_slabs`)."""
     return FIELD_POOL.acquire(grid, c_star, n_agents, max_range, dtype=dtype, shell_scale=shell_scale, chunk=chunk,
-                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map)
+                              update=update, c1_normalised=c1_normalised, decay_rate=decay_rate, decay_map=decay_map,
+                              n_envs=n_envs)
 
 
 def layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str = "f32", shell_scale=None,

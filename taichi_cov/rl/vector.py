@@ -133,5 +133,7 @@ class CoverageVectorEnv(VectorEnv):
         for e in self.envs:
             e.close()
         if self.slabs is not None:
-            self.slabs[0].field.close()
+            from ..batch_step import release_batch
+
+            release_batch(self.slabs)
             self.slabs = None

@@ -172,7 +172,7 @@ def test_with_information_decay_each_environment_keeps_a_field_of_its_own_and_ob
 
 
 def test_a_simulation_refuses_an_environment_slab_made_for_another_layout():
-    from taichi_cov.batch_step import batch_field
+    from taichi_cov.batch_step import batch_field, release_batch
     from taichi_cov.simulation import Simulation
 
     slabs = batch_field(small_hybrid(), 2)
@@ -182,4 +182,25 @@ def test_a_simulation_refuses_an_environment_slab_made_for_another_layout():
         with Simulation(small_hybrid(), field=slabs[1]) as sim:  # the layout it was made for
             assert sim.field is slabs[1]
     finally:
-        slabs[0].field.close()
+        release_batch(slabs)
+
+
+def test_a_closed_batch_hands_its_field_back_to_the_pool_for_the_next_one():
+    # destroying a Taichi field tree makes Taichi 1.7 recompile every kernel of the process: the batch's field is
+    # reused instead, with Q back at 0
+    from taichi_cov import kernels as K
+
+    venv = rl.vector_env(small_hybrid(), 3, seed=0)
+    venv.reset(seed=0)
+    for _ in range(5):
+        venv.step(np.zeros((3, 3, 4)))
+    field = venv.slabs[0].field
+    made = K.FIELD_POOL.fields_made
+    venv.close()
+    again = rl.vector_env(small_hybrid(), 3, seed=0)
+    obs, _ = again.reset(seed=0)
+    try:
+        assert again.slabs[0].field is field and K.FIELD_POOL.fields_made == made
+        assert all(s.to_numpy().max() == 0 for s in again.slabs) and obs["deficit"].max() == 1.0
+    finally:
+        again.close()
