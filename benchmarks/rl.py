@@ -33,7 +33,7 @@ def bare_rate(scenario: str, warm: int, steps: int) -> float:
     from taichi_cov.simulation import Simulation
 
     sc = load_scenario(scenario).with_overrides(snapshot_every=0.0)
-    for timed in (False, True):  # the first pass compiles every kernel variant the window needs (runs are exact)
+    for _ in range(2):  # the first (untimed) pass compiles every kernel variant the window needs (runs are exact)
         with Simulation(sc) as sim:
             sim.step(warm)
             gc.collect()  # no garbage pending when the window starts: one full collection costs ~50 ms here
@@ -44,7 +44,7 @@ def bare_rate(scenario: str, warm: int, steps: int) -> float:
 
 
 def vector_rate(scenario: str, num_envs: int, warm: int, steps: int, seed: int = 0) -> dict:
-    for timed in (False, True):  # as bare_rate: an untimed pass first, the same window
+    for _ in range(2):  # as bare_rate: an untimed pass first, the same window
         row = _vector_window(scenario, num_envs, warm, steps, seed)
     return row
 

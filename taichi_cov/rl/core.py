@@ -190,7 +190,7 @@ def observe_batch(envs: "list[EnvCore]") -> dict[str, np.ndarray]:
     Every operation is per agent (elementwise, or along one agent's own row), so env i's entries are
     bitwise what it observes alone; the crops of environments on slabs of one field are read in one launch."""
     e0 = envs[0]
-    b, n, opt = len(envs), e0.n, e0.options
+    b, n = len(envs), e0.n
     sims = [e.sim for e in envs]
     st = _Stacked([s.state for s in sims])
     sc = sims[0].scenario
