@@ -186,6 +186,9 @@ class LyapunovBarrierTracker:
     """
 
     role = "tracker"
+    #: ``command_batch`` is a function of the views alone, row by row (given the batch's level-flight flag): a
+    #: batch of simulations may call it once for all of their tracking agents (``taichi_cov.batch_step``)
+    pure_batch = True
 
     #: the keys a ``[settings.lyapunov_barrier]`` table may hold
     SETTINGS = ("kind", "c4_floor")

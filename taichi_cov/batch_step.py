@@ -86,16 +86,21 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
     motion = getattr(field, "motion_batch", None)
     if motion is None:
         motion = field.motion_batch = MotionBatch(field.n_envs)
-    launch = []
+    commands = []
     for sim, cmd, (epi, guards) in zip(sims, local_commands, pending):
         slab = sim.field
         sim.kernel_seconds += share
         so = None if epi is None else stage[slab.rows]
         with _limited(sim):
             res = sim._sense_outputs(out[slab.rows], so, guards)
-            if sim._act_begin(res, cmd):
-                motion.attach(sim.motion, slab.env)
-                launch.append(slab.env)
+            commands.append(sim._commands(res, cmd, defer_trackers=True))
+    _trackers_together(sims, commands)
+    launch = []
+    for sim, cmd in zip(sims, commands):
+        with _limited(sim):
+            if sim._move_begin(cmd):
+                motion.attach(sim.motion, sim.field.env)
+                launch.append(sim.field.env)
     status = {}
     if launch:  # the motion stages of every team that has one: one launch
         motion.launch(launch)
@@ -120,6 +125,67 @@ _UNLIMITED = contextlib.nullcontext()
 def _limited(sim: Simulation):
     """``sim.plugins.time_limit()``, or a no-op context where the scenario sets no call time limit."""
     return _UNLIMITED if sim.plugins.call_time_limit is None else sim.plugins.time_limit()
+
+
+def _trackers_together(sims: Sequence[Simulation], commands: "list[np.ndarray]") -> None:
+    """The tracking agents' rows of each simulation's commands (``Simulation.deferred_trackers``): one
+    ``command_batch`` call for the simulations whose tracking agents all use one plug-in group that declares
+    ``pure_batch`` (its batch a function of the views alone, row by row), of one class, name and settings, with
+    the same level-flight flag; each simulation's own call otherwise, or when the joint call fails (its own
+    call then reports the failure, naming its agents)."""
+    groups: dict = {}
+    for sim, cmd in zip(sims, commands):
+        deferred = sim.deferred_trackers
+        if deferred is None:
+            continue
+        idx, views = deferred
+        key = _joint_key(sim, idx, views)
+        groups.setdefault(key, []).append((sim, cmd, idx, views))
+    for key, members in groups.items():
+        if key is None or len(members) == 1 or not _joint_call(members):
+            for sim, cmd, idx, views in members:
+                with _limited(sim):
+                    cmd[idx] = sim._call_grouped("tracker", idx, views, sim._tracker_names, sim.trackers)
+
+
+def _joint_key(sim: Simulation, idx: np.ndarray, views) -> "tuple | None":
+    """What simulations must share to have their trackers called together (None: this one calls its own)."""
+    from .kinematics import level_flight
+    from .plugin_calls import settings_key
+
+    gid, _ = sim.plugins.batch_groups("tracker", sim._tracker_names, sim.trackers)
+    g = gid[idx]
+    plug = sim.trackers[int(idx[0])]
+    if g[0] < 0 or not (g == g[0]).all() or not getattr(type(plug), "pure_batch", False):
+        return None
+    return (sim._tracker_names[int(idx[0])], type(plug), settings_key(plug), level_flight(views.roll, views.pitch),
+            sim.plugins.call_time_limit)
+
+
+def _joint_call(members: list) -> bool:
+    """One checked call for every member's tracking agents; False (nothing written) if it fails."""
+    from .control import concatenate_tracker_views
+    from .plugin_calls import checked_commands, when, whose
+
+    sim0, _, idx0, _ = members[0]
+    views = concatenate_tracker_views([m[3] for m in members])
+    name, plug = sim0._tracker_names[int(idx0[0])], sim0.trackers[int(idx0[0])]
+    t0 = _time.perf_counter()
+    try:
+        with _limited(sim0):
+            c = sim0.plugins._guarded("tracker", name, (), plug.command_batch, views, sim0.time, sim0.steps + 1)
+        c = checked_commands(name, c, len(views), whose("tracker", ()), when(sim0.time, sim0.steps + 1), ())
+    except Exception:  # noqa: BLE001 - each simulation's own call reports it, naming its agents
+        return False
+    dt = (_time.perf_counter() - t0) / len(views)
+    k = 0
+    for sim, cmd, idx, _ in members:
+        cmd[idx] = c[k:k + len(idx)]
+        k += len(idx)
+        acc = sim.plugins.controller_time["tracker"]
+        acc[0] += dt * len(idx)
+        acc[1] += len(idx)
+    return True
 
 
 def _clamp_together(sims: Sequence[Simulation]) -> None:

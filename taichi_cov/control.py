@@ -241,6 +241,19 @@ class TrackerViews(Sequence[TrackerView]):
                    slow_radius=col("slow_radius"), roll=col("roll"), pitch=col("pitch"))
 
 
+def concatenate_tracker_views(parts: "Sequence[TrackerViews]") -> TrackerViews:
+    """One batch of several batches' agents, in order (each agent's neighbours stay its own, in their order)."""
+    m = np.cumsum([0] + [len(v) for v in parts])
+    p = np.cumsum([0] + [len(v.owner) for v in parts])
+    cat = lambda name: _frozen(np.concatenate([getattr(v, name) for v in parts]))  # noqa: E731
+    fields = {name: cat(name) for name in ("position", "yaw", "target", "target_yaw", "steer", "others", "r_others",
+                                            "r_self", "sensing_range", "u_max", "yaw_rate_max", "yaw_gain",
+                                            "r_z_fraction", "slow_radius", "roll", "pitch")}
+    owner = np.concatenate([v.owner + m[k] for k, v in enumerate(parts)])
+    offsets = np.concatenate([[0]] + [v.offsets[1:] + p[k] for k, v in enumerate(parts)]).astype(np.int64)
+    return TrackerViews(owner=owner, offsets=offsets, **fields)
+
+
 @runtime_checkable
 class Tracker(Protocol):
     """Role ``"tracker"``: drives the agent to a waypoint while avoiding the others (eq. 52–56).

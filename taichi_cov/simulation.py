@@ -172,6 +172,7 @@ class Simulation:
         self.safety_interventions = 0
         self.footprint_voxels = 0
         self.acting = np.zeros(n, dtype=bool)  #: agents in local coverage on the last step (their law's command used)
+        self.deferred_trackers = None  # (agents, views) whose tracker call a batch makes (_commands' defer_trackers)
         self.protocol = None
         if sc.protocol == "hybrid":
             from .hybrid import HybridProtocol
@@ -348,11 +349,10 @@ class Simulation:
         if proto is not None and self.motion is None:  # (the motion stage does after_move itself)
             proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
 
-    def _act_begin(self, out: np.ndarray, local_commands: np.ndarray | None) -> bool:
-        """:meth:`_step_end` up to the move, for a batch (:func:`taichi_cov.batch_step.step_together`): with a motion
-        stage, its inputs for a launch from phase 0 (True: :meth:`_act_end` takes that launch's status), else the
-        move in NumPy (False)."""
-        cmd = self._commands(out, local_commands)
+    def _move_begin(self, cmd: np.ndarray) -> bool:
+        """:meth:`_step_end`'s move, for a batch (:func:`taichi_cov.batch_step.step_together`, after :meth:`_commands`):
+        with a motion stage, its inputs for a launch from phase 0 (True: :meth:`_act_end` takes that launch's
+        status), else the move in NumPy (False)."""
         if self.motion is not None:
             act_step.begin_move(self, cmd)
             return True
@@ -470,9 +470,12 @@ class Simulation:
         return body_integrals(out, st.roll, st.pitch, st.yaw, self.vol)
 
     # ------------------------------------------------------------------ controllers
-    def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None) -> np.ndarray:
+    def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None,
+                  defer_trackers: bool = False) -> np.ndarray:
         """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins (or, for the agents in
-        local coverage, ``local_commands``) compute them."""
+        local coverage, ``local_commands``) compute them. ``defer_trackers``: leave the tracking agents' rows to
+        the caller, their views in :attr:`deferred_trackers` ((agents, views), built before the watchdog as
+        the call would be; a batch of simulations calls the tracker once for all of them)."""
         st, proto = self.state, self.protocol
         cmd = np.zeros((st.n, 4))
         e_aug = out["e_hat_aug"] * self.vol
@@ -487,10 +490,16 @@ class Simulation:
             cmd[local] = local_commands[local]
         elif len(local):
             cmd[local] = self._local_commands(local, out, e_aug)
+        self.deferred_trackers = None
         if proto is not None:
             cmd[plan.fixed] = plan.fixed_command
             if len(plan.track):
-                cmd[plan.track] = self._tracker_commands(plan)
+                views = self._tracker_views(plan)
+                if defer_trackers:
+                    self.deferred_trackers = (plan.track, views)
+                else:
+                    cmd[plan.track] = self._call_grouped("tracker", plan.track, views, self._tracker_names,
+                                                         self.trackers)
             proto.watchdog(st, self.team, self.time, self.field.values_at)
         return cmd
 
@@ -531,7 +540,8 @@ class Simulation:
         self._compiled = (tuple(laws), out, key)
         return out
 
-    def _tracker_commands(self, plan) -> np.ndarray:
+    def _tracker_views(self, plan) -> "TrackerViews":
+        """The views of the plan's tracking agents (``plan.track``) for the tracker plug-ins."""
         st, sc = self.state, self.scenario
         idx = plan.track
         pos = st.position
@@ -551,7 +561,7 @@ class Simulation:
                              r_z_fraction=_fresh(np.full(m, sc.global_mode.r_z_fraction)),
                              slow_radius=_fresh(2.0 * self.u_max[idx] * sc.dt), roll=_fresh(st.roll[idx]),
                              pitch=_fresh(st.pitch[idx]))
-        return self._call_grouped("tracker", idx, views, self._tracker_names, self.trackers)
+        return views
 
     def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
         """Commands for the agents ``idx``, batched by plug-in class and settings (:meth:`PluginCaller.grouped`)."""

@@ -204,3 +204,35 @@ def test_a_closed_batch_hands_its_field_back_to_the_pool_for_the_next_one():
         assert all(s.to_numpy().max() == 0 for s in again.slabs) and obs["deficit"].max() == 1.0
     finally:
         again.close()
+
+
+def test_when_the_joint_tracker_call_fails_each_environment_calls_its_own(monkeypatch):
+    # the trackers of all environments are called once together (pure_batch); a failing joint call is made
+    # again per environment, which gives the same commands (and would name its own agents if it failed too)
+    from controllers.lyapunov_barrier import LyapunovBarrierTracker
+
+    sc = small_hybrid()
+
+    def run(steps=400):
+        venv = rl.vector_env(sc, 3, seed=1)
+        obs, _ = venv.reset(seed=1)
+        rng = np.random.default_rng(5)
+        out = []
+        for _ in range(steps):
+            obs, rew, *_ = venv.step(rng.uniform(-1.05, 1.05, (3, sc.n_agents, 4)))
+            out.append(_digest(*(obs[k] for k in sorted(obs)), rew))
+        venv.close()
+        return out
+
+    joint = run()
+    real = LyapunovBarrierTracker.command_batch
+    calls = {"joint": 0}
+
+    def no_joint(self, views):
+        if len(views) > sc.n_agents:  # more rows than one team has: a joint call
+            calls["joint"] += 1
+            raise RuntimeError("no joint calls")
+        return real(self, views)
+
+    monkeypatch.setattr(LyapunovBarrierTracker, "command_batch", no_joint)
+    assert run() == joint and calls["joint"] > 0
