@@ -6,7 +6,9 @@ curve, the schedule, caches derived from the grid); the state lives in an
 owns and passes in. Each stage updates those arrays and returns what the step loop needs:
 
 * :meth:`before_kernel` — landings at cutoff, take-offs from the schedule (Remark 3 / Theorem 3),
-  battery voltages (§2.2) and the energy-aware partition (eq. 27–38) that sets every shell;
+  battery voltages (§2.2) and the energy-aware partition (eq. 27–38) that sets every shell; its three
+  parts :meth:`flight_events`, :meth:`voltages` and :meth:`partition` are what the simulation calls (a
+  batch of simulations evaluates every battery's voltage at once between them);
 * :meth:`plan_commands` — the twelve guards for the whole team in one pass, mode entries
   (waypoint planning, eq. 48–51, Fig. 6) and which agent needs which controller with which target;
 * :meth:`watchdog` — the deadlock re-plan (§3.2), after the commands;
