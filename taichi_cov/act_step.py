@@ -153,9 +153,9 @@ def track_distances(sim: "Simulation") -> None:
 
 
 def pair_distances(p: np.ndarray) -> np.ndarray:
-    """(N, N) Euclidean distances, bitwise as ``np.linalg.norm(p[:, None] - p[None], axis=-1)``, without the
-    (N, N, 3) temporary."""
-    dx = p[:, None, 0] - p[None, :, 0]
-    dy = p[:, None, 1] - p[None, :, 1]
-    dz = p[:, None, 2] - p[None, :, 2]
+    """(…, N, N) Euclidean distances of (…, N, 3) points (each leading index its own team), bitwise as
+    ``np.linalg.norm(p[..., :, None, :] - p[..., None, :, :], axis=-1)``, without the (…, N, N, 3) temporary."""
+    dx = p[..., :, None, 0] - p[..., None, :, 0]
+    dy = p[..., :, None, 1] - p[..., None, :, 1]
+    dz = p[..., :, None, 2] - p[..., None, :, 2]
     return np.sqrt(dx * dx + dy * dy + dz * dz)

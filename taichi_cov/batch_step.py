@@ -15,12 +15,15 @@ from typing import Sequence
 import numpy as np
 
 from . import kernels as K
+from .act_step import clamped_candidates
 from .arch import init_taichi
+from .control import checked_commands, concatenate_tracker_views
 from .domain import build_domain, build_grid
 from .kernels.env_slabs import EnvSlab
-from .act_step import clamped_candidates
 from .kernels.motion import NEEDS_CLAMP, MotionBatch
 from .kernels.pool import layout_key
+from .kinematics import level_flight
+from .plugin_calls import when, whose
 from .scenario import Scenario
 from .simulation import Simulation, field_arguments
 
@@ -149,24 +152,18 @@ def _trackers_together(sims: Sequence[Simulation], commands: "list[np.ndarray]")
 
 
 def _joint_key(sim: Simulation, idx: np.ndarray, views) -> "tuple | None":
-    """What simulations must share to have their trackers called together (None: this one calls its own)."""
-    from .kinematics import level_flight
-    from .plugin_calls import settings_key
-
-    gid, _ = sim.plugins.batch_groups("tracker", sim._tracker_names, sim.trackers)
+    """What simulations must share to have their trackers called together (None: this one calls its own): the
+    batch group's (name, class, settings) as ``PluginCaller.batch_groups`` caches it, the level-flight flag and
+    the call time limit."""
+    gid, keys = sim.plugins.batch_groups("tracker", sim._tracker_names, sim.trackers)
     g = gid[idx]
-    plug = sim.trackers[int(idx[0])]
-    if g[0] < 0 or not (g == g[0]).all() or not getattr(type(plug), "pure_batch", False):
+    if g[0] < 0 or not (g == g[0]).all() or not getattr(keys[g[0]][1], "pure_batch", False):
         return None
-    return (sim._tracker_names[int(idx[0])], type(plug), settings_key(plug), level_flight(views.roll, views.pitch),
-            sim.plugins.call_time_limit)
+    return keys[g[0]], level_flight(views.roll, views.pitch), sim.plugins.call_time_limit
 
 
 def _joint_call(members: list) -> bool:
     """One checked call for every member's tracking agents; False (nothing written) if it fails."""
-    from .control import concatenate_tracker_views
-    from .plugin_calls import checked_commands, when, whose
-
     sim0, _, idx0, _ = members[0]
     views = concatenate_tracker_views([m[3] for m in members])
     name, plug = sim0._tracker_names[int(idx0[0])], sim0.trackers[int(idx0[0])]

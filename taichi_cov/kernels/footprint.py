@@ -442,7 +442,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
             for d in ti.static(range(3)):
                 agi[a, _AGI.dim + d] = 0
         # neighbour table: position and avoidance radius R_a + r_a + r_b (eq. 24); b counts in a's team
-        first = self._team_first(a)
+        first = self._env_of(a) * ti.static(self.n_agents)
         m = 0
         for b in range(ti.static(self.n_agents)):
             if io[a, self._c_nbr + b] != 0:
@@ -466,20 +466,13 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         agi[a, _AGI.wave] = w
 
     @ti.func
-    def _team_first(self, a):
-        """The row of the first agent of agent row a's team (0 with one environment)."""
-        first = 0
+    def _env_of(self, a):
+        """The environment of agent row a (0 with one environment): its team's first row is env · n_agents, its
+        payload slab starts at env · payload_size."""
+        env = 0
         if ti.static(self.n_envs > 1):
-            first = (a // ti.static(self.n_agents)) * ti.static(self.n_agents)
-        return first
-
-    @ti.func
-    def _slab_base(self, a):
-        """The payload offset of agent row a's environment (0 with one environment)."""
-        base = 0
-        if ti.static(self.n_envs > 1):
-            base = (a // ti.static(self.n_agents)) * ti.static(self.payload_size)
-        return base
+            env = a // ti.static(self.n_agents)
+        return env
 
     @ti.func
     def _chunk_table(self):
@@ -600,7 +593,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         khi = klo + agi[a, _AGI.dim + 2] - 1
         j1 = ti.min(j0 + JB, agi[a, _AGI.lo + 1] + agi[a, _AGI.dim + 1])
         base = t * ti.static(self.chunk)
-        slab = self._slab_base(a)
+        slab = self._env_of(a) * ti.static(self.payload_size)
         cnt = 0
         e_true = ti.f64(0.0)
         e_aug = ti.f64(0.0)

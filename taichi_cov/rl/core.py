@@ -112,7 +112,13 @@ class EnvCore:
     # ------------------------------------------------------------------ episode
     def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
         """A fresh episode: the scenario with seed ``seed`` (default: the next seed of this environment's
-        sequence, the constructor's on the first reset). Exactly reproducible given the seed."""
+        sequence, the constructor's on the first reset), and its first observation. Exactly reproducible given
+        the seed."""
+        self.start(seed)
+        return self.observe()
+
+    def start(self, seed: int | None = None) -> None:
+        """:meth:`reset` without the observation (a vector env observes all its environments at once)."""
         if seed is not None:
             self.seed = int(seed)
             self._seeder = np.random.default_rng(self.seed)
@@ -133,7 +139,6 @@ class EnvCore:
         self._half = 0.5 * (grid.upper - grid.origin)
         self.clipped_actions = 0
         self.cycles = 0
-        return self.observe()
 
     def close(self) -> None:
         if self.sim is not None:
@@ -259,11 +264,10 @@ def _neighbours(e0: EnvCore, st: _Stacked) -> dict[str, np.ndarray]:
     rel = np.zeros((b, n, kn, 3))
     mask = np.zeros((b, n, kn))
     if kn and n > 1:
+        from ..act_step import pair_distances
+
         p = st.position
-        dx = p[:, :, None, 0] - p[:, None, :, 0]  # act_step.pair_distances per environment
-        dy = p[:, :, None, 1] - p[:, None, :, 1]
-        dz = p[:, :, None, 2] - p[:, None, :, 2]
-        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        d = pair_distances(p)  # per environment
         d[~np.broadcast_to(st.airborne[:, None, :], d.shape)] = np.inf
         d[:, np.arange(n), np.arange(n)] = np.inf
         order = np.argsort(d, axis=2, kind="stable")[..., :kn]

@@ -82,7 +82,7 @@ class CoverageVectorEnv(VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed: {len(seeds)} seeds for {self.num_envs} environments")
         for e, s in zip(self.envs, seeds):
-            e.reset(s)
+            e.start(s)
         self._needs_reset[:] = False
         self.clipped_actions[:] = 0
         return observe_batch(self.envs), self._infos(np.zeros(self.num_envs, dtype=np.int64))
@@ -105,7 +105,7 @@ class CoverageVectorEnv(VectorEnv):
         term = np.zeros(b, dtype=bool)
         trunc = np.zeros(b, dtype=bool)
         for i in np.flatnonzero(self._needs_reset):  # NEXT_STEP autoreset: this step resets env i, its action is ignored
-            self.envs[i].reset()
+            self.envs[i].start()
             self.clipped_actions[i] = 0
             clipped[i] = 0
         stepping = [i for i in range(b) if not self._needs_reset[i]]
