@@ -1,6 +1,6 @@
 """Shared set-up for the footprint benchmarks: grids, agents' params and neighbour lists built directly.
 
-The work does not go through :class:`taichi_cov.simulation.Simulation`: positions and headings
+The work does not go through :class:`taichi_cov.step.simulation.Simulation`: positions and headings
 come from the scenario file (or a ring layout), so the measured workload stays fixed.
 """
 from __future__ import annotations
@@ -112,7 +112,7 @@ def time_many(cases, steps: int, rounds: int = 7, dt: float = 1e-6):
 
 def time_numpy(grid, Q, params, active, c_star: float, steps: int, dt: float = 1e-6):
     """The NumPy reference on the same boxes: mean step time [s] and footprint voxels per step."""
-    from taichi_cov import reference as ref
+    from taichi_cov.model import reference as ref
 
     n = len(params)
     lo, dims = K.footprint_boxes(grid, params, active)

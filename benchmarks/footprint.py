@@ -32,7 +32,7 @@ def main() -> None:
 
     from taichi_cov import kernels as K
     from taichi_cov import load_scenario
-    from taichi_cov.arch import init_taichi
+    from taichi_cov.step.arch import init_taichi
     from taichi_cov.domain import build_grid
 
     import _workload as W

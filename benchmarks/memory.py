@@ -29,7 +29,7 @@ def rss():
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 import taichi as ti
 from taichi_cov import cli
-from taichi_cov.arch import init_taichi
+from taichi_cov.step.arch import init_taichi
 init_taichi("cpu", None)
 base = rss()
 rc = cli.main(sys.argv[1:])

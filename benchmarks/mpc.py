@@ -15,7 +15,7 @@ import numpy as np
 from controllers.lyapunov_barrier import LyapunovBarrierTracker
 from controllers.mpc import MPCTracker
 from taichi_cov.control import TrackerView
-from taichi_cov.reference import rotation
+from taichi_cov.model.reference import rotation
 
 
 def neighbours(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

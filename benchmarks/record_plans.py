@@ -10,9 +10,9 @@ import numpy as np
 
 
 def record(name: str, t_final: float) -> dict:
-    from taichi_cov.hybrid import HybridProtocol
+    from taichi_cov.protocol.hybrid import HybridProtocol
     from taichi_cov.scenario import load_scenario
-    from taichi_cov.simulation import Simulation
+    from taichi_cov.step.simulation import Simulation
 
     rows = []
     inner = HybridProtocol._plan_global

@@ -30,7 +30,7 @@ from _workload import machine_info  # noqa: E402
 
 def bare_rate(scenario: str, warm: int, steps: int) -> float:
     from taichi_cov import load_scenario
-    from taichi_cov.simulation import Simulation
+    from taichi_cov.step.simulation import Simulation
 
     sc = load_scenario(scenario).with_overrides(snapshot_every=0.0)
     for _ in range(2):  # the first (untimed) pass compiles every kernel variant the window needs (runs are exact)

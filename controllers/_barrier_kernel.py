@@ -36,7 +36,7 @@ import taichi as ti
 
 from taichi_cov.control import TrackerViews
 from taichi_cov.kernels.exact import finite as _finite, opaque as _fence
-from taichi_cov.kinematics import level_flight, wrap_angle
+from taichi_cov.model.kinematics import level_flight, wrap_angle
 
 #: the header row's columns: agents, pairs, c4 floor, σ kind (0 cubic, 1 quintic), all level (1/0),
 #: a zero whose bits the kernel ORs into every intermediate (see _fence)

@@ -24,8 +24,8 @@ from typing import Any, Literal, Mapping
 import numpy as np
 
 from taichi_cov.control import SettingsError, TrackerView, TrackerViews
-from taichi_cov.kinematics import to_body, wrap_angle  # wrap_angle re-exported for plug-in authors
-from taichi_cov.waypoints import transfer_yaw  # noqa: F401 - eq. 57 lives in the core; re-exported
+from taichi_cov.model.kinematics import to_body, wrap_angle  # wrap_angle re-exported for plug-in authors
+from taichi_cov.model.waypoints import transfer_yaw  # noqa: F401 - eq. 57 lives in the core; re-exported
 
 #: default floor on c_4ij = ‖p_i − p_j‖² − (r_i + r_j)² [m²]
 C4_FLOOR = 1e-12
@@ -187,7 +187,7 @@ class LyapunovBarrierTracker:
 
     role = "tracker"
     #: ``command_batch`` is a function of the views alone, row by row (given the batch's level-flight flag): a
-    #: batch of simulations may call it once for all of their tracking agents (``taichi_cov.batch_step``)
+    #: batch of simulations may call it once for all of their tracking agents (``taichi_cov.step.batch_step``)
     pure_batch = True
 
     #: the keys a ``[settings.lyapunov_barrier]`` table may hold

@@ -48,6 +48,9 @@ clipped to ±yaw_rate_max, so the command never exceeds either bound.
 
 The command is the first control of the plan: ``(u, v, w) = R_1(Φ, Θ, Ψ)^T v_0`` and ``s = s_0`` (the
 model's Ψ̇ = s, i.e. level flight, as in the kinematics above).
+
+One module (over 500 lines) because it is one plug-in: its settings' validation, the CasADi problem it
+builds from them and the solver's fallback are read together by whoever changes any of them.
 """
 from __future__ import annotations
 
@@ -59,7 +62,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from taichi_cov.control import SettingsError, TrackerView
-from taichi_cov.reference import rotation
+from taichi_cov.model.reference import rotation
 
 from .lyapunov_barrier import LyapunovBarrierTracker, wrap_angle
 from .solver_options import check_solver_options

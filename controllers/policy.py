@@ -3,7 +3,7 @@
 ``local = "policy"`` flies the trained default shipped with the package (examples/train_policy.py made
 it; docs/learned.md shows how it compares with the gradient law); ``[settings.policy] path = "my.npz"``
 (absolute, or relative to the working directory) flies another one. The file is validated at load
-(:func:`taichi_cov.learned.load_policy`): a bad one is refused naming the file and the field.
+(:func:`taichi_cov.model.learned.load_policy`): a bad one is refused naming the file and the field.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from taichi_cov.control import LocalView, LocalViews, SettingsError
-from taichi_cov.learned import PolicyFileError, integral_features, load_policy
+from taichi_cov.model.learned import PolicyFileError, integral_features, load_policy
 from taichi_cov.scenario import AgentSpec
 
 #: the trained default (package data)

@@ -1,15 +1,18 @@
-"""Regenerate the numbers README.md prints, record them in docs/readme_numbers/, and compare.
+"""Regenerate the numbers README.md and docs/*.md print, record them in docs/readme_numbers/, and compare.
 
     python docs/readme_numbers.py                      # every section: demo, compare, sweep (about 5 min)
     python docs/readme_numbers.py demo sweep --out DIR # some sections, runs kept in DIR
     python docs/readme_numbers.py --check              # run them and compare with the recorded files
 
-Each section runs the README's command (``taichi-cov run demo``; ``taichi-cov compare experiment
---controllers paper,mpc``; ``taichi-cov sweep docs/sweeps/readme-example.toml``) and writes what
-README shows to ``docs/readme_numbers/<section>.txt``; README.md holds each between
-``<!-- numbers: <section> -->`` and ``<!-- /numbers -->``. ``tests/system/test_readme_numbers.py``
-checks that README's blocks are the recorded files (fast) and, marked slow, that a fresh run gives
-them again: every figure equal, except wall times, which may differ by a factor of ``WALL_FACTOR``.
+Each section runs the documented command (``taichi-cov run demo``; ``taichi-cov compare experiment
+--controllers paper,mpc``; ``taichi-cov sweep docs/sweeps/readme-example.toml``), writes what the
+documents show to ``docs/readme_numbers/<section>.txt`` and rewrites the section's block in the
+document that holds it. A block lies between ``<!-- numbers: <section> (...) -->`` and
+``<!-- /numbers -->`` in one of ``documents()`` (README.md and docs/*.md; each block in exactly one
+of them: README.md holds ``demo``, docs/controllers.md ``compare``, docs/scenarios.md ``sweep`` and
+``sweep-file``, the example sweep file as it is). ``tests/system/test_readme_numbers.py`` checks
+that the blocks are the recorded files (fast) and, marked slow, that a fresh run gives them again:
+every figure equal, except wall times, which may differ by a factor of ``WALL_FACTOR``.
 """
 from __future__ import annotations
 
@@ -27,7 +30,7 @@ RECORDED = HERE / "readme_numbers"
 SECTIONS = ("demo", "compare", "sweep")
 WALL_FACTOR = 4.0  #: a wall time may be this many times larger or smaller (a shared, loaded 2-core VM)
 _NUMBER = re.compile(r"\d+(?:\.\d+)?")
-#: README's compare table: compare.md without these columns
+#: the compare table (docs/controllers.md): compare.md without these columns
 COMPARE_DROPPED = ("80 % error reduction", "90 % error reduction", "95 % error reduction", "sensed fraction")
 #: table columns that are wall-clock times
 WALL_COLUMNS = ("tracker ms/call", "local ms/call", "controller ms/call", "wall [s]")
@@ -74,15 +77,55 @@ def drop_columns(table: str, names) -> str:
     return "".join("| " + " | ".join(r[k] for k in keep) + " |\n" for r in rows)
 
 
-def readme_block(readme: str, section: str) -> str:
-    """README's block for ``section``: the text between its markers, code fences removed."""
-    m = re.search(rf"<!-- numbers: {section} [^>]*-->\n(.*?)<!-- /numbers -->", readme, re.S)
+def documents() -> list[Path]:
+    """The files that may hold numbers blocks: README.md, then docs/*.md in name order."""
+    return [ROOT / "README.md", *sorted(HERE.glob("*.md"))]
+
+
+def _block_pattern(section: str) -> re.Pattern:
+    return re.compile(rf"(<!-- numbers: {re.escape(section)} [^>]*-->\n)(.*?)(<!-- /numbers -->)", re.S)
+
+
+#: every block's opening marker, for its section name
+MARKER = re.compile(r"<!-- numbers: (\S+) [^>]*-->")
+
+
+def find_block(section: str) -> Path:
+    """The one document (README.md or docs/*.md) that holds ``section``'s block."""
+    found = [doc for doc in documents() if _block_pattern(section).search(doc.read_text(encoding="utf-8"))]
+    if len(found) != 1:
+        where = ", ".join(str(d.relative_to(ROOT)) for d in found) or "none of README.md, docs/*.md"
+        raise KeyError(f"<!-- numbers: {section} --> must be in exactly one document; found in {where}")
+    return found[0]
+
+
+def readme_block(text: str, section: str) -> str:
+    """The block for ``section`` in the document ``text``: the text between its markers, code fences removed."""
+    m = _block_pattern(section).search(text)
     if m is None:
-        raise KeyError(f"README.md has no <!-- numbers: {section} --> block")
-    body = m.group(1)
+        raise KeyError(f"no <!-- numbers: {section} --> block")
+    body = m.group(2)
     body = re.sub(r"^```\w*\n", "", body)
     body = re.sub(r"```\n?$", "", body.rstrip("\n") + "\n")
     return body.rstrip("\n") + "\n"
+
+
+def block(section: str) -> str:
+    """``section``'s block, from whichever document holds it, code fences removed."""
+    return readme_block(find_block(section).read_text(encoding="utf-8"), section)
+
+
+def write_block(section: str, text: str) -> Path:
+    """Put ``text`` into ``section``'s block in the document that holds it, keeping the block's code fence."""
+    doc = find_block(section)
+    old = doc.read_text(encoding="utf-8")
+    m = _block_pattern(section).search(old)
+    fence = re.match(r"```\w*\n", m.group(2))
+    body = text.rstrip("\n") + "\n"
+    if fence:
+        body = fence.group(0) + body + "```\n"
+    doc.write_text(old[: m.start(2)] + body + old[m.end(2):], encoding="utf-8")
+    return doc
 
 
 def _wall_cells(lines: list[str], section: str) -> set[tuple[int, int]]:
@@ -133,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="what to regenerate (default: all)")
     p.add_argument("--out", default=None, help="keep the runs in this folder (default: a temporary one)")
     p.add_argument("--check", action="store_true",
-                   help="compare with docs/readme_numbers/ instead of rewriting it; exit 1 on a difference")
+                   help="compare with docs/readme_numbers/ instead of rewriting it and the blocks; exit 1 on a difference")
     args = p.parse_args(argv)
     unknown = [s for s in args.sections if s not in SECTIONS]
     if unknown:
@@ -148,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             RECORDED.mkdir(exist_ok=True)
             rec.write_text(text, encoding="utf-8")
-            print(f"wrote {rec.relative_to(ROOT)}: paste it into README.md's <!-- numbers: {section} --> block")
+            doc = write_block(section, text)
+            print(f"wrote {rec.relative_to(ROOT)} and its <!-- numbers: {section} --> block in {doc.relative_to(ROOT)}")
     for line in bad:
         print(line)
     return 1 if bad else 0

@@ -10,7 +10,7 @@
    (linear output, clipped to [−1, 1]) is fitted by mean-squared error with Adam.
 2. **PPO fine-tuning** (Stable-Baselines3 over SuperSuit's parameter-sharing vector wrapper): the
    actor starts from the cloned weights (log σ = −2), the critic from scratch; reward −ΔE per agent.
-3. The actor's deterministic mean is exported with :func:`taichi_cov.learned.save_policy` (plain arrays,
+3. The actor's deterministic mean is exported with :func:`taichi_cov.model.learned.save_policy` (plain arrays,
    no pickle) and a learning-curve figure is written.
 
 The budget is set by ``--bc-episodes``, ``--bc-epochs`` and ``--ppo-steps`` (defaults: about 10 min on
@@ -163,7 +163,7 @@ def torch_layers(net) -> list:
 def evaluate(policies: dict, scenario: str, t_final: float) -> dict:
     """Error reduction etc. of ``local = "gradient"`` and of ``local = "policy"`` with each file of ``policies``."""
     from taichi_cov import load_scenario
-    from taichi_cov.simulation import Simulation
+    from taichi_cov.step.simulation import Simulation
 
     base = load_scenario(scenario).with_overrides(t_final=t_final, snapshot_every=0.0)
     out = {}
@@ -224,7 +224,7 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from taichi_cov.learned import save_policy
+    from taichi_cov.model.learned import save_policy
 
     out = Path(args.out)
     if out.exists() and out.resolve() != Path("controllers/policy_default.npz").resolve():

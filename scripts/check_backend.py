@@ -1,7 +1,7 @@
 """One step of the demo on a backend against the NumPy reference: ``python scripts/check_backend.py ARCH``.
 
 Runs the demo scenario on ARCH (cpu, cuda, vulkan) until its agents sense, takes the first step in
-which they do, and compares the field's Q after it with :func:`taichi_cov.reference.coverage_update`
+which they do, and compares the field's Q after it with :func:`taichi_cov.model.reference.coverage_update`
 from the Q before it at the poses that step used (f32: relative error <= 1e-5, as the reference
 tests). Prints one line; exit 1 on a mismatch or when ARCH is not the backend that ran.
 """
@@ -10,8 +10,8 @@ import sys
 import numpy as np
 
 from taichi_cov import load_scenario
-from taichi_cov import reference as ref
-from taichi_cov.simulation import Simulation
+from taichi_cov.model import reference as ref
+from taichi_cov.step.simulation import Simulation
 
 TOL = 1e-5  # relative, f32 (tests/reference/test_kernel_matches_reference.py)
 MAX_STEPS = 2000

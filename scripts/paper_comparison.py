@@ -14,8 +14,8 @@ import json
 from pathlib import Path
 
 from taichi_cov import load_scenario
-from taichi_cov.plots import PAPER_POINTS, plot_paper_comparison
-from taichi_cov.simulation import Simulation
+from taichi_cov.pictures.plots import PAPER_POINTS, plot_paper_comparison
+from taichi_cov.step.simulation import Simulation
 
 THRESHOLDS = ("0.5", "0.8", "0.9")
 METRICS = (("sensed_fraction", "sensed (Q > 0)"), ("error_reduction", "1 − E/E0"), ("covered_fraction", "Q ≥ C*"))

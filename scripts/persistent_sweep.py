@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_cov.persistent import scenario_bound
+from taichi_cov.scenario.sizing import scenario_bound
 from taichi_cov.scenario import load_scenario
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 DELTAS = (0.005, 0.01, 0.02, 0.04)
 TEAMS = (2, 3, 4, 6, 8)

@@ -14,11 +14,11 @@ __all__ = ["Scenario", "Simulation", "check_controller", "load_scenario", "__ver
 def __getattr__(name: str):
     # Simulation pulls in Taichi; import it (and the plug-in checker) lazily so `import taichi_cov` stays light.
     if name == "Simulation":
-        from .simulation import Simulation
+        from .step.simulation import Simulation
 
         return Simulation
     if name == "check_controller":
-        from .checker import check_controller
+        from .control.checker import check_controller
 
         return check_controller
     raise AttributeError(name)

@@ -48,7 +48,7 @@ TEST_PLUGIN_SITE = _register_test_plugins()
 
 @pytest.fixture(scope="session")
 def arch() -> str:
-    from taichi_cov.arch import init_taichi
+    from taichi_cov.step.arch import init_taichi
 
     want = os.environ.get("TAICHI_COV_TEST_ARCH", "cpu")
     got = init_taichi(want)

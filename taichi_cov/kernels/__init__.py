@@ -12,6 +12,9 @@
   :class:`~.motion.MotionBatch`: the stages of B teams in one launch;
 * :mod:`.env_slabs` — several environments on one field (one payload slab each, one footprint launch for all);
 * :mod:`.pool` — idle fields reused across simulations of one layout (a compile cache).
+
+May import: ``geometry``, :mod:`taichi_cov.model` (the modes' names, the reference's constants) and errors;
+never the protocol or anything above it.
 """
 from .full_pass import AGE_BINS
 from .footprint import (BOX_SLACK, COS_SLACK, PARALLEL_MIN_VOXELS, CoverageField, footprint_boxes)

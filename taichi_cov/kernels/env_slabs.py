@@ -6,7 +6,7 @@ A :class:`~.footprint.CoverageField` made with ``n_envs = B`` stores B copies of
 writes its env's slab, sees neighbours of its own team only, and its sums, updates and epilogue are those
 of a field of one environment, bitwise. One field tree for all B: one compile, no per-process field limit.
 
-:class:`EnvSlab` is env e's view of such a field: what a :class:`~taichi_cov.simulation.Simulation` and its
+:class:`EnvSlab` is env e's view of such a field: what a :class:`~taichi_cov.step.simulation.Simulation` and its
 protocol use of a field (Q at voxels, the epilogue's rows, the planning sums, reset, Q as an array), so an
 environment's simulation runs on its slab unchanged. Not with information decay (the field keeps one clock).
 """

@@ -5,14 +5,14 @@ after the per-agent sums (stage 3), so a step is still one launch. Per agent it 
 
 * a_i0..a_i5 as volume integrals in the body frame (eq. 16–21), exactly as
   ``Simulation.local_integrals`` computes them from the raw sums: R_1ᵀ of the world-frame position
-  sum (the level-flight form when every agent flies level, as :func:`taichi_cov.kinematics.to_body`),
+  sum (the level-flight form when every agent flies level, as :func:`taichi_cov.model.kinematics.to_body`),
   the yaw/pitch combinations of eq. 20–21, times the voxel volume;
 * the linear local law's command (:class:`taichi_cov.control.LinearLocalLaw`, eq. 39a–d), from per-agent
   gain and a-column inputs;
 * the guards' inputs of appendix 6.1 (as ``HybridProtocol.guard_input``: ρ(p) ≤ outer shell radius or the
   outer agent, the distance to the waypoint of ζ1 or the current sub-waypoint of ζ3/ζ4, the wrapped yaw
-  error), the twelve guards of :data:`taichi_cov.automaton.EDGES` and the mode they propose, in EDGES'
-  priority order (as :func:`taichi_cov.automaton.next_modes`).
+  error), the twelve guards of :data:`taichi_cov.model.modes.EDGE_NAMES` and the mode they propose, in EDGES'
+  priority order (as :func:`taichi_cov.protocol.automaton.next_modes`).
 
 The NumPy functions named above are the references; the operations are theirs in their order, so on the
 CPU the guards, their inputs and the level-flight integrals are bitwise theirs; under a general attitude
@@ -23,8 +23,7 @@ Taichi's fast math reassociates R_1ᵀ's sums of products (a_i1..a_i3 to ~1 ulp 
 
 import taichi as ti
 
-from ..automaton import EDGES, Mode
-from ..state import N_SUBWAYPOINTS
+from ..model.modes import EDGE_NAMES, N_SUBWAYPOINTS, Mode
 from .exact import wrap_angle
 from .records import _PART
 
@@ -34,8 +33,8 @@ GUARD_NAMES = ("g_local_to_global", "g_global_to_local", "g_global_to_transfer",
                "g_scan_move_to_local", "g_scan_move_to_scan_yaw", "g_scan_yaw_to_scan_move", "g_scan_yaw_to_transfer")
 #: the automaton's edges in priority order, flattened: (source mode, target mode, index in GUARD_NAMES); bit k
 #: of the epilogue's ``guards`` output is the guard of edge k (a guard not in GUARD_NAMES fails here, at import)
-EDGE_TABLE = tuple((int(src), int(dst), GUARD_NAMES.index(guard.__name__))
-                   for src, edges in EDGES.items() for dst, guard in edges)
+EDGE_TABLE = tuple((int(src), int(dst), GUARD_NAMES.index(guard))
+                   for src, edges in EDGE_NAMES.items() for dst, guard in edges)
 
 
 class StepEpilogue:

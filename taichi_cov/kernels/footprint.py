@@ -43,7 +43,7 @@ columns (``_AG``, ``_AGI``, ``_NBR``, ``_CH``); the host packs the inputs into o
 costs launch time) whose columns, like those of the per-chunk partial sums, are the dtypes' field
 offsets.
 
-The math is the same as :mod:`taichi_cov.reference`; tests compare the two. Results are
+The math is the same as :mod:`taichi_cov.model.reference`; tests compare the two. Results are
 bitwise reproducible for the same inputs and the same ``rows_per_chunk``.
 """
 

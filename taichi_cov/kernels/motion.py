@@ -25,7 +25,7 @@ kernel for every team size and domain, one ndarray argument per launch.
 Arithmetic follows the NumPy reference operation by operation, so on the CPU the results are
 bitwise the same (Taichi's f64 cos, sin and tan are libm's): ``np.linalg.norm`` of rows sums
 (x² + y²) + z²; the general R_1 v is ``einsum``'s ((0 + R_0 v_0) + R_2 v_2) + R_1 v_1; the eq. 49
-sum is :func:`~taichi_cov.waypoints.actuation_increments`'s (u + w) + (v + s) order. Taichi compiles with
+sum is :func:`~taichi_cov.model.waypoints.actuation_increments`'s (u + w) + (v + s) order. Taichi compiles with
 fast math (no NaNs assumed), so NaN, inf and the sign of zero are tested on the bits; and a Python float
 in a kernel is an f32 constant (default_fp), so every inexact constant and float variable is ``ti.f64``.
 """

@@ -10,7 +10,7 @@ inner < ρ ≤ outer). A thread visits the field's domain blocks that overlap it
   ``short`` where Q < C* (eq. 48).
 
 Each cube is summed by one thread in a fixed order, so the result does not depend on scheduling.
-The same sums in NumPy: :func:`taichi_cov.planning.cube_sums` (tests compare the two).
+The same sums in NumPy: :func:`taichi_cov.protocol.planning.cube_sums` (tests compare the two).
 """
 
 import numpy as np

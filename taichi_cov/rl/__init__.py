@@ -6,6 +6,8 @@ ImportError that says so. ``taichi_cov`` itself never imports it.
 * :func:`parallel_env` — the team as a PettingZoo ``ParallelEnv`` (one agent per quadrotor).
 * :func:`vector_env` — B environments stepped together, arrays with leading axes (B, N, …).
 * :func:`team_env` — the whole team as one ``gymnasium.Env`` (centralised boxes).
+
+May import every room of the core below it (the step, the scenario, the model); nothing imports it.
 """
 from __future__ import annotations
 

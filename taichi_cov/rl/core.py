@@ -1,4 +1,4 @@
-"""One learning environment as arrays: a :class:`~taichi_cov.simulation.Simulation` stepped with actions.
+"""One learning environment as arrays: a :class:`~taichi_cov.step.simulation.Simulation` stepped with actions.
 
 No Gymnasium or PettingZoo here (they wrap this in :mod:`.parallel`, :mod:`.vector`, :mod:`.team`): the
 observation of the whole team is a dict of (N, …) arrays, the step takes (N, 4) actions. The hybrid
@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from ..automaton import Mode
-from ..kinematics import body_integrals, level_flight
-from ..learned import N_FEATURES, integral_features
+from ..protocol.automaton import Mode
+from ..model.kinematics import body_integrals, level_flight
+from ..model.learned import N_FEATURES, integral_features
 from ..scenario import Scenario, load_scenario
 
 #: the upper bound of the log features of the ``integrals`` observation (they are clipped to it)
@@ -125,7 +125,7 @@ class EnvCore:
         elif self.sim is not None:
             self.seed = int(self._seeder.integers(0, 2 ** 31 - 1))
         self.close()
-        from ..simulation import Simulation  # Taichi starts here, not at import
+        from ..step.simulation import Simulation  # Taichi starts here, not at import
 
         over = {"seed": self.seed}
         if self.options.t_final is not None:
@@ -264,7 +264,7 @@ def _neighbours(e0: EnvCore, st: _Stacked) -> dict[str, np.ndarray]:
     rel = np.zeros((b, n, kn, 3))
     mask = np.zeros((b, n, kn))
     if kn and n > 1:
-        from ..act_step import pair_distances
+        from ..step.act_step import pair_distances
 
         p = st.position
         d = pair_distances(p)  # per environment
@@ -286,7 +286,7 @@ def _neighbours(e0: EnvCore, st: _Stacked) -> dict[str, np.ndarray]:
 
 
 def _integrals(envs: "list[EnvCore]") -> np.ndarray:
-    """:func:`taichi_cov.learned.integral_features` of the last kernel pass (zeros before the first step)."""
+    """:func:`taichi_cov.model.learned.integral_features` of the last kernel pass (zeros before the first step)."""
     b, n = len(envs), envs[0].n
     out = np.concatenate([e.sim.integrals for e in envs])
     level = [level_flight(e.sim.state.roll, e.sim.state.pitch) for e in envs]

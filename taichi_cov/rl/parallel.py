@@ -7,7 +7,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from ..automaton import Mode
+from ..protocol.automaton import Mode
 from ..scenario import Scenario
 from .core import BOUNDS, EnvCore, EnvOptions, check_actions, integral_bounds
 
@@ -55,7 +55,7 @@ class CoverageParallelEnv(ParallelEnv):
 
     @property
     def simulation(self):
-        """The running :class:`~taichi_cov.simulation.Simulation` (read it, do not step it)."""
+        """The running :class:`~taichi_cov.step.simulation.Simulation` (read it, do not step it)."""
         return self.core.sim
 
     def reset(self, seed: int | None = None, options: dict | None = None):

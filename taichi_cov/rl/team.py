@@ -7,7 +7,7 @@ import numpy as np
 import gymnasium as gym
 from gymnasium import spaces
 
-from ..automaton import Mode
+from ..protocol.automaton import Mode
 from ..scenario import Scenario
 from .core import EnvCore, EnvOptions, check_actions
 from .vector import team_observation_space

@@ -1,9 +1,9 @@
 """B environments stepped together (a Gymnasium 1.x ``VectorEnv``): arrays with leading axes (B, N, …).
 
-Each environment is its own :class:`~taichi_cov.simulation.Simulation`, on its slab of one coverage
+Each environment is its own :class:`~taichi_cov.step.simulation.Simulation`, on its slab of one coverage
 field with an environment axis (:mod:`taichi_cov.kernels.env_slabs`): a step is every simulation's
 Python up to the kernel, one footprint launch for all B, then every simulation's Python after it
-(:func:`taichi_cov.batch_step.step_together`); the actions are checked and scaled, and the rewards,
+(:func:`taichi_cov.step.batch_step.step_together`); the actions are checked and scaled, and the rewards,
 flags and observations gathered, for all B at once. A scenario with information decay keeps one
 field per environment (its field has one clock), at most ``max_fields`` of them (README deviation 73).
 """
@@ -54,7 +54,7 @@ class CoverageVectorEnv(VectorEnv):
                 raise ValueError(f"num_envs = {num_envs} > max_fields = {max_fields}: a scenario with information "
                                  "decay or a geodesic distance keeps one coverage field per environment; lower num_envs")
         else:
-            from ..batch_step import batch_field
+            from ..step.batch_step import batch_field
 
             self.slabs = batch_field(base, self.num_envs)
         self.envs = [EnvCore(base, seed0 + i, opts, slab=None if self.slabs is None else self.slabs[i])
@@ -115,7 +115,7 @@ class CoverageVectorEnv(VectorEnv):
             for e, i in zip(envs, stepping):
                 e.sim.step(1, local_commands=e.commands(a[i]))
         else:
-            from ..batch_step import step_together
+            from ..step.batch_step import step_together
 
             step_together([e.sim for e in envs], [e.commands(a[i]) for e, i in zip(envs, stepping)])
         for e, i, E in zip(envs, stepping, E_before):
@@ -133,7 +133,7 @@ class CoverageVectorEnv(VectorEnv):
         for e in self.envs:
             e.close()
         if self.slabs is not None:
-            from ..batch_step import release_batch
+            from ..step.batch_step import release_batch
 
             release_batch(self.slabs)
             self.slabs = None

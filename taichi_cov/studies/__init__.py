@@ -4,6 +4,9 @@ One runner (:mod:`.runner`: a fresh spawned process per run, locally or as Ray t
 writer (:mod:`.tables`: CSV / Markdown / JSON), one module per study kind (:mod:`.scale`,
 :mod:`.compare`, :mod:`.sweep_spec` and :mod:`.sweep`). Study and sweep files are read through
 :mod:`taichi_cov.scenario`.
+
+May import every room of the core below it (the step, files, pictures, the scenario); only the CLI
+imports it.
 """
 from .compare import compare_controllers, compare_one, controller_variant, format_compare_table
 from .runner import Finished, run_all, run_local, run_ray, run_tasks

@@ -16,7 +16,7 @@ from .tables import columns, write_table
 
 def controller_variant(base: Scenario, name: str) -> Scenario:
     """The scenario with every agent's controller of ``name``'s role replaced by ``name``."""
-    from ..plugins import find
+    from ..control.registry import find
 
     for role in ("local", "tracker"):
         try:
@@ -43,7 +43,7 @@ def same_setups(base: Scenario, names: list[str]) -> list[tuple[str, str]]:
     tracker: each replaces its role's law by the one already there)."""
     from ..scenario import to_toml
 
-    from ..plugins import available
+    from ..control.registry import available
 
     target = {i.name: i.target for i in available(load=False)}  # aliases (paper = lyapunov_barrier) are one law
 
@@ -63,13 +63,13 @@ def compare_one(scenario_path: str, name: str, t_final: float | None, out_dir: s
     """Run ``scenario_path`` with controller ``name`` in this process, save it to ``out_dir/name``; its table row.
 
     ``progress``: a bar of this run's simulated time on stderr (the command's runs come one at a time)."""
-    from ..simulation import Simulation
+    from ..step.simulation import Simulation
 
     sc = _variant(load_scenario(scenario_path), name, t_final, seed)
     sim = Simulation(sc, arch=arch)
     bar, callback = (None, None)
     if progress:
-        from ..progress import sim_bar
+        from ..step.progress import sim_bar
 
         bar, callback = sim_bar(sc.t_final, sim.time, desc=name)
     try:
@@ -131,7 +131,7 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
     Refused before any work: an unknown name, a name given twice, and two names that give the same set-up
     (``same_setups``: a comparison of a run with itself)."""
     from ..errors import TaichiCovError
-    from ..results import prepare_out_dir
+    from ..files.results import prepare_out_dir
 
     base = load_scenario(scenario)
     for name in names:  # fail before any work on an unknown name
@@ -154,7 +154,7 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
                    "local", workers=1)
     cols = columns(rows)  # the "_t", "_er" series are for the plot only
     write_table(out / "compare.csv", rows, cols=cols)
-    from ..results import atomic_write_bytes
+    from ..files.results import atomic_write_bytes
 
     atomic_write_bytes(out / "compare.md", (format_compare_table(rows) + "\n").encode())
     _plot(rows, base if seed is None else base.with_overrides(seed=seed), out / "compare.png")
@@ -163,7 +163,7 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
 
 def _role_peers(base: Scenario, a: str, b: str) -> str:
     """An example: ``a`` against another installed law of its role."""
-    from ..plugins import available
+    from ..control.registry import available
 
     role = "local" if base.local_controller == a else "tracker"
     others = [i.name for i in available() if str(i.role) == role and i.name not in (a, b)]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..results import load_timeseries
+from ..files.results import load_timeseries
 
 #: the figures whose distribution over seeds a sweep reports (columns of ``sweep.csv``)
 STAT_FIGURES = ("t_error_reduction_0.5", "t_error_reduction_0.8", "t_error_reduction_0.9", "t_covered_0.5",

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..arch import ARCHS
+from ..step.arch import ARCHS
 from ..errors import ScenarioError
 from ..scenario import AgentSpec, DomainSpec, Scenario, load_scenario, read_toml, validate
 from .runner import require_ray, run_all
@@ -166,7 +166,7 @@ def run_study(st: ScaleStudy, out_dir: str | Path, force: bool = False, seed: in
     """Run every point and write ``scale.csv``, ``scale.json`` and log-log plots into ``out_dir``.
 
     ``seed``: every point's (default the base scenario's); ``on_done(index, row)`` as each point finishes."""
-    from ..results import prepare_out_dir
+    from ..files.results import prepare_out_dir
 
     out = prepare_out_dir(out_dir, force)
     rows = _run_points(st, seed, on_done)

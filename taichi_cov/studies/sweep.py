@@ -13,9 +13,9 @@ import traceback
 from dataclasses import asdict
 from pathlib import Path
 
-from ..arch import GPU_ARCHS
+from ..step.arch import GPU_ARCHS
 from ..errors import ScenarioError, TaichiCovError
-from ..results import atomic_write_bytes, prepare_out_dir
+from ..files.results import atomic_write_bytes, prepare_out_dir
 from ..scenario import Scenario, load_scenario, read_toml, to_toml
 from .runner import BACKENDS, out_of_resources, require_ray, run_tasks
 from .sweep_spec import EXECUTION_KEYS, SWEEP_KEYS, SweepRun, SweepSpec, _thaw, sweep_doc, sweep_runs, sweep_to_toml
@@ -41,7 +41,7 @@ class SweepInterrupted(KeyboardInterrupt):
 
 def prepare_sweep_dir(path: str | Path, spec: SweepSpec, force: bool = False) -> Path:
     """Create or reuse the sweep's folder: a non-empty one must hold this same sweep, unless ``force``."""
-    from ..results import LOCK_NAME
+    from ..files.results import LOCK_NAME
 
     p = Path(path)
     base_toml = to_toml(load_scenario(spec.scenario))
@@ -87,7 +87,7 @@ def sweep_one(sc: Scenario, arch: str, threads: int | None) -> dict:
     try:
         import taichi as ti
 
-        from ..simulation import Simulation
+        from ..step.simulation import Simulation
 
         if threads is None:
             import ray
@@ -254,7 +254,7 @@ def write_sweep_tables(out: Path, spec: SweepSpec, records: list[dict]) -> None:
     if len(spec.seeds) > 1:
         bands = coverage_bands(out, records)
         if bands:
-            from ..plots import plot_seed_band
+            from ..pictures.plots import plot_seed_band
 
             plot_seed_band(out / BAND_FILE, bands, title=f"{Path(spec.scenario).stem}: coverage over seeds")
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..arch import ARCHS
+from ..step.arch import ARCHS
 from ..errors import ScenarioError
 from ..scenario import (Scenario, builtin_names, load_scenario, number, read_toml, scenario_data,
                         scenario_from_dict, toml_dumps)
@@ -272,7 +272,7 @@ def _put(src: str, key: str, node: dict, parts: list, value: Any) -> None:
 def _check_controllers(sc: Scenario, found: dict) -> None:
     """Every controller a run would build is installed and fills its role (the plug-in's settings are its own)."""
     from ..errors import PluginError
-    from ..plugins import find
+    from ..control.registry import find
 
     for k, a in enumerate(sc.agents):
         wanted = [("local", a.controller or sc.local_controller, f"agents[{k}].controller" if a.controller

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..results import atomic_write_bytes
+from ..files.results import atomic_write_bytes
 
 FORMATS = ("csv", "md", "json")
 

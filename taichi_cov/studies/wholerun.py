@@ -58,7 +58,7 @@ def measure_run(base: str, radius: float | None, spacing: float | None, t_final:
     import taichi as ti  # noqa: F401 - imported before the baseline RSS is read
 
     from taichi_cov.domain import check_memory
-    from taichi_cov.simulation import Simulation
+    from taichi_cov.step.simulation import Simulation
 
     sc = variant(base, radius, spacing)
     if max_memory is not None:

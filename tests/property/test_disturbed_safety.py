@@ -17,10 +17,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, note, settings
 from hypothesis import strategies as st
 
-from taichi_cov.battery import LipoCurve
-from taichi_cov.bounds import kappa_limit
+from taichi_cov.protocol.battery import LipoCurve
+from taichi_cov.model.bounds import kappa_limit
 from taichi_cov.scenario import scenario_from_dict
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 N, BODY, U_MAX, DT = 5, 0.3, 1.0, 0.2
 SIZE = (4.0, 4.0, 3.0)

@@ -28,10 +28,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, note, settings
 from hypothesis import strategies as st
 
-from taichi_cov.battery import LipoCurve
-from taichi_cov.bounds import kappa_limit, max_agents
+from taichi_cov.protocol.battery import LipoCurve
+from taichi_cov.model.bounds import kappa_limit, max_agents
 from taichi_cov.scenario import scenario_from_dict
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 FAST_PER_CASE = int(os.environ.get("TAICHI_COV_PROPERTY_FAST", "3"))
 SLOW_PER_CASE = int(os.environ.get("TAICHI_COV_PROPERTY_SLOW", "15"))
@@ -207,7 +207,7 @@ def test_safety_properties_hold_on_random_scenarios(arch, protocol, kind):
 
 
 def _check_in_worker(data: dict) -> dict:
-    from taichi_cov.arch import init_taichi
+    from taichi_cov.step.arch import init_taichi
 
     init_taichi("cpu")
     return check_safety(data, notes=False)

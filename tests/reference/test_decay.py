@@ -8,7 +8,7 @@ import pytest
 
 from geometry.grid import Grid
 from taichi_cov import kernels as K
-from taichi_cov import reference as ref
+from taichi_cov.model import reference as ref
 
 C_STAR = 10.0
 
@@ -138,7 +138,7 @@ def test_bad_decay_inputs_are_refused(arch):
 
 
 def test_full_pass_ages_match_the_exact_figures(arch):
-    from taichi_cov.persistent import ages
+    from taichi_cov.protocol.persistent import ages
 
     rng = np.random.default_rng(11)
     grid = _grid()

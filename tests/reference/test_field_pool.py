@@ -8,7 +8,7 @@ import numpy as np
 
 from geometry.grid import Grid
 from taichi_cov import kernels as K
-from taichi_cov.arch import init_taichi
+from taichi_cov.step.arch import init_taichi
 
 C_STAR = 10.0
 
@@ -65,7 +65,7 @@ def test_a_field_of_another_pool_or_a_closed_field_is_not_taken(arch):
 _REINIT = """
 import taichi as ti
 from taichi_cov import kernels as K
-from taichi_cov.arch import init_taichi
+from taichi_cov.step.arch import init_taichi
 import numpy as np
 from geometry.grid import Grid
 

@@ -4,7 +4,7 @@ import pytest
 
 from geometry.grid import Grid
 from taichi_cov import kernels as K
-from taichi_cov import reference as ref
+from taichi_cov.model import reference as ref
 
 C_STAR = 10.0
 

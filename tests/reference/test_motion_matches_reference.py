@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from taichi_cov.automaton import N_MODES
+from taichi_cov.protocol.automaton import N_MODES
 from taichi_cov.kernels import motion as M
 from taichi_cov.scenario import scenario_from_dict
-from taichi_cov.simulation import Simulation, _compiled
+from taichi_cov.step.simulation import Simulation, _compiled
 
 BASE = {
     "seed": 3, "grid": {"spacing": 0.5}, "time": {"dt": 0.2, "t_final": 240.0, "log_every": 1.0},

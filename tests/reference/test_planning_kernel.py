@@ -1,5 +1,5 @@
 """The planning kernel's per-cube shell sums (taichi_cov/kernels/planning.py) against the NumPy ones
-(taichi_cov/planning.py, by block) and against the NumPy reference of eq. 48 (CubeGrid.weights_on_voxels)."""
+(taichi_cov/protocol/planning.py, by block) and against the NumPy reference of eq. 48 (CubeGrid.weights_on_voxels)."""
 from __future__ import annotations
 
 import math
@@ -12,7 +12,7 @@ from geometry.domains import Cuboid, Hemisphere
 from geometry.shells import shell_norm, shell_scale
 from taichi_cov.kernels import CoverageField
 from taichi_cov.kernels.planning import ShellCubeSums
-from taichi_cov.planning import CubeBoxes, ShellBlocks, cube_sums, in_balls, sums_from_kernel
+from taichi_cov.protocol.planning import CubeBoxes, ShellBlocks, cube_sums, in_balls, sums_from_kernel
 
 
 @pytest.mark.parametrize("kind,decay", [("hemisphere", 0.0), ("cuboid", 0.0), ("hemisphere", 0.05)])

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from taichi_cov import reference as ref
+from taichi_cov.model import reference as ref
 
 
 @pytest.mark.parametrize("normalised", [False, True])

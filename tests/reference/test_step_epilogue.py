@@ -18,12 +18,12 @@ from geometry.grid import Grid
 from geometry.shells import shell_norm, shell_scale
 from taichi_cov import kernels as K
 from taichi_cov import load_scenario
-from taichi_cov.automaton import EDGES, Guards, Mode, next_modes
+from taichi_cov.protocol.automaton import EDGES, Guards, Mode, next_modes
 from taichi_cov.control import LinearLocalLaw, LocalViews, linear_local_commands
-from taichi_cov.hybrid import HybridProtocol
+from taichi_cov.protocol.hybrid import HybridProtocol
 from taichi_cov.kernels.epilogue import EDGE_TABLE
-from taichi_cov.simulation import Simulation
-from taichi_cov.state import AgentState, TeamState
+from taichi_cov.step.simulation import Simulation
+from taichi_cov.protocol.state import AgentState, TeamState
 
 C_STAR = 10.0
 N = 24

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from hostile import local_scenario
-from taichi_cov.checkpoint import _HASH_LEN, CheckpointError, decode_checkpoint, encode_checkpoint
+from taichi_cov.files.checkpoint import _HASH_LEN, CheckpointError, decode_checkpoint, encode_checkpoint
 from taichi_cov.control import checked_command, checked_commands
 from taichi_cov.errors import PluginError, ScenarioError
-from taichi_cov.npz_headers import NpzHeaderError, load_checked_member, member_headers
+from taichi_cov.files.npz_headers import NpzHeaderError, load_checked_member, member_headers
 
 
 def _q(value) -> np.ndarray:
@@ -134,7 +134,7 @@ def test_complex_or_structured_plug_in_commands_are_refused(bad):
 
 def test_a_results_folders_npz_is_checked_from_its_headers_before_figures_read_it(tmp_path, monkeypatch):
     """``coverage.npz`` / ``slices.npz`` of a shared results folder: real members of a size memory holds."""
-    from taichi_cov.npz_headers import check_archive
+    from taichi_cov.files.npz_headers import check_archive
 
     _bomb(tmp_path / "slices.npz", (1024, 1024, 256))
     with pytest.raises(NpzHeaderError, match=r"slices\.npz: its arrays would take 2147483648 bytes .*not read"):

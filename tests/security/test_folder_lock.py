@@ -11,7 +11,7 @@ import os
 
 import pytest
 
-from taichi_cov.results import LOCK_NAME, MANIFEST_NAME, FolderLock, ResultsFolderError, remove_previous_run, \
+from taichi_cov.files.results import LOCK_NAME, MANIFEST_NAME, FolderLock, ResultsFolderError, remove_previous_run, \
     written_by_us
 
 

@@ -14,7 +14,7 @@ import struct
 import pytest
 
 from hostile import local_scenario
-from taichi_cov.arch import THREADS_PER_CPU, check_threads
+from taichi_cov.step.arch import THREADS_PER_CPU, check_threads
 from taichi_cov.cli import main
 from taichi_cov.domain import mesh_face_count
 

@@ -19,7 +19,7 @@ import pytest
 from controllers.mpc import MPCSettings, MPCTracker, _freeze
 from controllers.solver_options import ALLOWED, REFUSED, _risky, check_solver_options
 from hostile import jit_payload, local_scenario, toml_table
-from taichi_cov.checkpoint import CheckpointError, decode_checkpoint, encode_checkpoint, scenario_digest
+from taichi_cov.files.checkpoint import CheckpointError, decode_checkpoint, encode_checkpoint, scenario_digest
 from taichi_cov.cli import CHECKPOINT, main
 from taichi_cov.errors import SettingsError
 from taichi_cov.scenario import load_scenario, to_toml

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from hostile import cli, local_scenario, toml_table
-from taichi_cov.checkpoint import read_checkpoint, scenario_digest
+from taichi_cov.files.checkpoint import read_checkpoint, scenario_digest
 from taichi_cov.scenario import load_scenario
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from hostile import local_scenario
-from taichi_cov.checkpoint import CheckpointError, decode_checkpoint, encode_checkpoint, scenario_digest
+from taichi_cov.files.checkpoint import CheckpointError, decode_checkpoint, encode_checkpoint, scenario_digest
 from taichi_cov.cli import main
 from taichi_cov.scenario import load_scenario, named_files
 

@@ -6,7 +6,7 @@ import pytest
 from small_scenarios import small_hybrid
 
 from taichi_cov.errors import PluginError
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 BAD = {"nan": [np.nan, 0, 0, 0], "inf": [np.inf, 0, 0, 0], "none": None, "string": "fast", "five": [0, 0, 0, 0, 0],
        "object": [object(), 0, 0, 0], "huge": np.zeros(10 ** 6), "generator": (x for x in range(4)),

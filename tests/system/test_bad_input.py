@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from taichi_cov import results as results_mod
+from taichi_cov.files import results as results_mod
 from taichi_cov.cli import CHECKPOINT, main
 from taichi_cov.errors import ScenarioError
-from taichi_cov.results import LOCK_NAME
+from taichi_cov.files.results import LOCK_NAME
 from taichi_cov.scenario import MAX_STEPS, load_scenario
 
 BASE = """
@@ -113,7 +113,7 @@ def test_a_three_column_battery_csv_row_is_refused(tmp_path):
 
 
 def test_a_trailing_comma_in_a_battery_csv_is_fine(tmp_path):
-    from taichi_cov.battery import TraceCurve
+    from taichi_cov.protocol.battery import TraceCurve
 
     csv = tmp_path / "trace.csv"
     csv.write_text("0,12.6,\n100,11.0,\n200,10.0,\n")

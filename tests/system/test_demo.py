@@ -4,7 +4,7 @@ import json
 import numpy as np
 
 from taichi_cov.cli import main
-from taichi_cov.plots import FIGURES, RunData
+from taichi_cov.pictures.plots import FIGURES, RunData
 from taichi_cov.scenario import builtin_names, load_scenario
 
 

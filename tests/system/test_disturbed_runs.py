@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from small_scenarios import small_hybrid_toml
 
-from taichi_cov.automaton import Mode
+from taichi_cov.protocol.automaton import Mode
 from taichi_cov.cli import main
 from taichi_cov.scenario import scenario_from_dict
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 from taichi_cov.studies import comparable
 
 BASE = small_hybrid_toml("disturb-test", 4, {"dt": 0.2, "t_final": 90.0})

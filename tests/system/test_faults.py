@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_cov import results as results_mod
-from taichi_cov.automaton import Mode
+from taichi_cov.files import results as results_mod
+from taichi_cov.protocol.automaton import Mode
 from taichi_cov.errors import PluginError, PluginFailure, ScenarioError, SimulationError
-from taichi_cov.results import MANIFEST_NAME
+from taichi_cov.files.results import MANIFEST_NAME
 from taichi_cov.scenario import load_scenario, scenario_from_dict
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 from small_scenarios import LOCAL_PAIR, small_dict
 
@@ -652,7 +652,7 @@ def test_checkpoint_round_trip_with_the_mpc_tracker(arch, tmp_path):
 
 
 def test_a_checkpoint_of_another_scenario_is_refused(warm, tmp_path):
-    from taichi_cov.checkpoint import CheckpointError
+    from taichi_cov.files.checkpoint import CheckpointError
 
     sim = warm("local")
     other = Simulation(scenario("local", seed=sim.scenario.seed + 1))
@@ -664,7 +664,7 @@ def test_a_checkpoint_of_another_scenario_is_refused(warm, tmp_path):
 
 
 def test_an_old_pickle_checkpoint_is_refused_unread(warm, tmp_path):
-    from taichi_cov.checkpoint import CheckpointError
+    from taichi_cov.files.checkpoint import CheckpointError
 
     sim = warm("local")
     p = tmp_path / "old.pkl"
@@ -719,8 +719,8 @@ def test_a_second_ctrl_c_during_a_checkpoint_write_waits_for_it(arch, tmp_path, 
     """Both Ctrl-Cs land while a checkpoint is written: it is completed, then the run stops at the state it holds."""
     import signal
 
-    from taichi_cov import checkpoint as checkpoint_mod
-    from taichi_cov.checkpoint import read_checkpoint, scenario_digest
+    from taichi_cov.files import checkpoint as checkpoint_mod
+    from taichi_cov.files.checkpoint import read_checkpoint, scenario_digest
 
     sim = open_sim(scenario("local", time={"dt": 0.2, "t_final": 30.0, "log_every": 1.0}), arch=arch)
     real = checkpoint_mod.write_checkpoint

@@ -417,7 +417,7 @@ def crafted_leaves(draw, root: Path):
 
 
 def fuzz_crafted_checkpoint(work, finished, choose) -> None:
-    from taichi_cov.checkpoint import encode_checkpoint, read_checkpoint, scenario_digest
+    from taichi_cov.files.checkpoint import encode_checkpoint, read_checkpoint, scenario_digest
     from taichi_cov.scenario import load_scenario
 
     root, _ = work

@@ -4,10 +4,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from taichi_cov.automaton import Mode
+from taichi_cov.protocol.automaton import Mode
 from taichi_cov.cli import main
 from taichi_cov.errors import ScenarioError
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 from small_scenarios import small_hybrid
 
 

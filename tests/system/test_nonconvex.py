@@ -11,7 +11,7 @@ from taichi_cov.cli import main
 from taichi_cov.domain import build_domain
 from taichi_cov.errors import ScenarioError
 from taichi_cov.scenario import load_scenario, scenario_from_dict, to_toml
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 TARDIS = [[-3, -3, 0, 4, 4, 3], [4, 2.5, 0, 4.5, 4, 3], [4.5, -3, 0, 9, 4, 3]]
 
@@ -151,7 +151,7 @@ def test_planning_by_block_reads_the_geodesic_shells():
 
     from geometry.cubes import CubeGrid
     from geometry.shells import shell_norm
-    from taichi_cov.planning import ShellBlocks, arrival_points, cube_sums
+    from taichi_cov.protocol.planning import ShellBlocks, arrival_points, cube_sums
 
     sim = Simulation(scenario_from_dict(tardis(), source="tardis"))
     try:

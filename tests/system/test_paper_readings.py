@@ -3,14 +3,14 @@ import numpy as np
 import pytest
 
 from geometry.shells import shell_norm, shell_scale
-from taichi_cov import reference as ref
-from taichi_cov.automaton import Mode
+from taichi_cov.model import reference as ref
+from taichi_cov.protocol.automaton import Mode
 from taichi_cov.errors import ScenarioError
-from taichi_cov.kinematics import saturate
+from taichi_cov.model.kinematics import saturate
 from taichi_cov.scenario import scenario_from_dict
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 from small_scenarios import small_hybrid
-from taichi_cov.waypoints import actuation_increments
+from taichi_cov.model.waypoints import actuation_increments
 
 
 def local_box(**coverage):
@@ -194,7 +194,7 @@ def test_paper_comparison_draws_both_readings_and_tabulates_them_beside_the_pape
     for label, acc in (("stock", "continuous"), ("per-iteration", "per_iteration")):
         with Simulation(local_box(c_star=0.3, accumulation=acc), arch=arch) as sim:
             runs[label] = sim.run(4.0).save(tmp_path / label)
-    from taichi_cov.plots import plot_paper_comparison
+    from taichi_cov.pictures.plots import plot_paper_comparison
 
     fig = plot_paper_comparison(runs, tmp_path / "paper_comparison.png")
     assert fig.stat().st_size > 10_000

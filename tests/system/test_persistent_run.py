@@ -8,11 +8,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from taichi_cov import reference as ref
-from taichi_cov.persistent import COLUMNS, scenario_bound
-from taichi_cov.results import load_timeseries
+from taichi_cov.model import reference as ref
+from taichi_cov.protocol.persistent import COLUMNS
+from taichi_cov.scenario.sizing import scenario_bound
+from taichi_cov.files.results import load_timeseries
 from taichi_cov.scenario import load_scenario
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 
 def _scenario(n=6, rate=0.01, t_final=60.0):
@@ -129,7 +130,7 @@ def test_a_decay_box_map_decays_only_inside_its_box(arch):
 
 
 def test_a_decaying_run_draws_its_persistent_figure(arch, tmp_path):
-    from taichi_cov.plots import PERSISTENT_FIGURE, plot_run
+    from taichi_cov.pictures.plots import PERSISTENT_FIGURE, plot_run
 
     with Simulation(_scenario(t_final=10.0), arch=arch) as sim:
         res = sim.run()

@@ -7,8 +7,8 @@ import pytest
 import scipy.io
 
 from taichi_cov.cli import main
-from taichi_cov.plots import FIGURES
-from taichi_cov.results import RunData, load_timeseries
+from taichi_cov.pictures.plots import FIGURES
+from taichi_cov.files.results import RunData, load_timeseries
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +145,7 @@ def demo_dir(tmp_path_factory, arch):
 
 def _figures_drawn(monkeypatch):
     """Record every figure plots.py saves (its axes stay readable after the file is written)."""
-    import taichi_cov.plots as P
+    import taichi_cov.pictures.plots as P
 
     drawn = {}
 
@@ -160,7 +160,7 @@ def _figures_drawn(monkeypatch):
 
 
 def test_distances_without_two_agents_airborne_says_so_and_has_no_pair_legend(run_dir, monkeypatch):
-    from taichi_cov.plots import RunData, plot_distances
+    from taichi_cov.pictures.plots import RunData, plot_distances
 
     data = RunData(run_dir)
     assert data.airborne.sum(axis=1).max() < 2  # experiment, 60 s: only the first agent has taken off
@@ -174,7 +174,7 @@ def test_distances_without_two_agents_airborne_says_so_and_has_no_pair_legend(ru
 def test_distances_title_gives_the_every_step_minimum_and_says_the_lines_are_sampled(demo_dir, monkeypatch):
     import json
 
-    from taichi_cov.plots import RunData, plot_distances
+    from taichi_cov.pictures.plots import RunData, plot_distances
 
     s = json.loads((demo_dir / "summary.json").read_text())
     drawn = _figures_drawn(monkeypatch)
@@ -185,7 +185,7 @@ def test_distances_title_gives_the_every_step_minimum_and_says_the_lines_are_sam
 
 
 def test_one_cross_section_plane_named_by_its_true_y_everywhere(demo_dir, monkeypatch):
-    from taichi_cov.plots import RunData, cross_section_index, plot_cross_section, plot_sensing
+    from taichi_cov.pictures.plots import RunData, cross_section_index, plot_cross_section, plot_sensing
 
     z = np.load(demo_dir / "slices.npz")
     data = RunData(demo_dir)
@@ -210,7 +210,7 @@ def test_the_seed_band_legend_covers_no_curve(tmp_path, monkeypatch):
     # curves that fill every corner of both panels (up to 100 % early): no place inside an axes is free
     import numpy as np
 
-    from taichi_cov import plots
+    from taichi_cov.pictures import plots
 
     t = np.linspace(0, 300, 301)
     rise = np.clip(t / 60, 0, 1)
@@ -234,8 +234,8 @@ def test_the_seed_band_legend_covers_no_curve(tmp_path, monkeypatch):
 
 
 def test_agents_count_from_0_in_figures_and_the_report_as_in_plan_and_summary():
-    from taichi_cov.plots import _agent_label
-    from taichi_cov.report import deployment_rows
+    from taichi_cov.pictures.plots import _agent_label
+    from taichi_cov.pictures.report import deployment_rows
 
     assert _agent_label(0) == "agent 0"
     rows = deployment_rows({"deployments": [{"agent": 0, "sortie": 0, "battery": 0, "nominal_takeoff": 0.0},

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from taichi_cov.checkpoint import read_checkpoint, scenario_digest
+from taichi_cov.files.checkpoint import read_checkpoint, scenario_digest
 from taichi_cov.scenario import load_scenario
 
 from small_scenarios import LOCAL_PAIR, small_toml

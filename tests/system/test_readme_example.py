@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from taichi_cov import plugins
+from taichi_cov.control import registry
 from taichi_cov.errors import ScenarioError
 from taichi_cov.scenario import scenario_from_dict
 
@@ -18,7 +18,7 @@ README = Path(__file__).resolve().parents[2] / "README.md"
 
 def _example() -> str:
     text = README.read_text(encoding="utf-8")
-    section = text.split("### Writing a controller", 1)[1].split("\n## ", 1)[0]
+    section = re.split(r"^## Writing a controller\n", text, maxsplit=1, flags=re.M)[1].split("\n## ", 1)[0]
     blocks = re.findall(r"```python\n(.*?)```", section, re.S)
     assert len(blocks) == 1, "the section holds one complete Python example"
     return blocks[0]
@@ -30,9 +30,9 @@ def climb_law(monkeypatch):
     module = types.ModuleType("readme_example")
     exec(compile(_example(), str(README), "exec"), module.__dict__)  # runs check_controller twice: raises on a problem
     monkeypatch.setitem(sys.modules, "readme_example", module)
-    real = plugins._eps
-    ep = EntryPoint(name="climb", value="readme_example:ClimbLaw", group=plugins.GROUP)
-    monkeypatch.setattr(plugins, "_eps", lambda: {**real(), "climb": ep})
+    real = registry._eps
+    ep = EntryPoint(name="climb", value="readme_example:ClimbLaw", group=registry.GROUP)
+    monkeypatch.setattr(registry, "_eps", lambda: {**real(), "climb": ep})
     return module.ClimbLaw
 
 
@@ -47,9 +47,9 @@ def _scenario(settings: dict | None) -> dict:
 
 
 def test_the_readme_law_flies_as_a_registered_plug_in(climb_law):
-    from taichi_cov.simulation import Simulation
+    from taichi_cov.step.simulation import Simulation
 
-    assert plugins.find("climb", "local") is climb_law
+    assert registry.find("climb", "local") is climb_law
     z = {}
     for climb in (0.0, 0.05):
         sc = scenario_from_dict(_scenario({"climb": climb}), source="readme.toml")

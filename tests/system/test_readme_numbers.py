@@ -1,4 +1,5 @@
-"""README's numbers are what docs/readme_numbers.py gives: its recorded outputs (fast), a fresh run (slow)."""
+"""The numbers README.md and docs/*.md print are what docs/readme_numbers.py gives: its recorded outputs
+(fast), a fresh run (slow). Each block is found in whichever document holds it."""
 from __future__ import annotations
 
 import importlib.util
@@ -7,7 +8,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-README = (ROOT / "README.md").read_text(encoding="utf-8")
 
 
 def _script():
@@ -20,15 +20,46 @@ def _script():
 numbers = _script()
 
 
+BLOCKS = (*numbers.SECTIONS, "sweep-file")
+
+
 @pytest.mark.parametrize("section", numbers.SECTIONS)
-def test_readme_shows_the_recorded_output_of_its_script(section):
+def test_the_documents_show_the_recorded_output_of_the_script(section):
     recorded = (numbers.RECORDED / f"{section}.txt").read_text(encoding="utf-8")
-    assert numbers.readme_block(README, section) == recorded
+    assert numbers.block(section) == recorded
 
 
-def test_readme_shows_the_example_sweep_file_as_it_is():
-    assert numbers.readme_block(README, "sweep-file") == \
+def test_the_documents_show_the_example_sweep_file_as_it_is():
+    assert numbers.block("sweep-file") == \
         (ROOT / "docs" / "sweeps" / "readme-example.toml").read_text(encoding="utf-8")
+
+
+def test_every_block_is_in_exactly_one_document_and_every_marker_is_known():
+    assert (ROOT / "README.md") in numbers.documents()
+    assert numbers.find_block("demo") == ROOT / "README.md"  # README's first command
+    seen = []
+    for doc in numbers.documents():
+        text = doc.read_text(encoding="utf-8")
+        seen += numbers.MARKER.findall(text)
+        assert text.count("<!-- numbers: ") == text.count("<!-- /numbers -->"), doc
+    assert sorted(seen) == sorted(BLOCKS)
+    for section in BLOCKS:
+        numbers.find_block(section)  # raises unless in exactly one
+
+
+def test_write_block_replaces_only_the_body_and_keeps_the_fence(tmp_path, monkeypatch):
+    doc = tmp_path / "README.md"
+    doc.write_text("a\n<!-- numbers: demo (x) -->\n```text\nold\n```\n<!-- /numbers -->\nb\n"
+                   "<!-- numbers: compare (x) -->\n| old |\n<!-- /numbers -->\n", encoding="utf-8")
+    monkeypatch.setattr(numbers, "documents", lambda: [doc])
+    assert numbers.write_block("demo", "new 1\nnew 2\n") == doc
+    assert numbers.write_block("compare", "| new |\n") == doc
+    assert doc.read_text(encoding="utf-8") == ("a\n<!-- numbers: demo (x) -->\n```text\nnew 1\nnew 2\n```\n"
+                                              "<!-- /numbers -->\nb\n<!-- numbers: compare (x) -->\n| new |\n"
+                                              "<!-- /numbers -->\n")
+    assert numbers.block("demo") == "new 1\nnew 2\n"
+    with pytest.raises(KeyError, match="exactly one"):
+        numbers.find_block("sweep")
 
 
 def test_the_comparison_allows_wall_times_within_the_factor_and_nothing_else():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from taichi_cov.cli import main
-from taichi_cov.view3d import DIV_ID, MAX_VOXELS
+from taichi_cov.pictures.view3d import DIV_ID, MAX_VOXELS
 
 CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
 needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH: run scripts/install-chromium.sh")
@@ -45,7 +45,7 @@ def test_the_report_holds_plotly_inline_with_a_slider_step_per_snapshot(report):
 def test_the_covered_volume_is_subsampled_to_a_sane_size():
     import numpy as np_
 
-    from taichi_cov.view3d import _stride
+    from taichi_cov.pictures.view3d import _stride
 
     idx = _stride(10 * MAX_VOXELS + 7, MAX_VOXELS)
     assert len(idx) == MAX_VOXELS and idx[0] == 0 and idx[-1] == 10 * MAX_VOXELS + 6

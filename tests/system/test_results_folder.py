@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from taichi_cov.cli import CHECKPOINT, main
-from taichi_cov.results import (LOCK_NAME, MANIFEST_NAME, FolderLock, ResultsFolderError, default_out_dir,
+from taichi_cov.files.results import (LOCK_NAME, MANIFEST_NAME, FolderLock, ResultsFolderError, default_out_dir,
                                 read_manifest, remove_previous_run, safe_name)
 
 SCENARIO = """

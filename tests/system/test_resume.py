@@ -86,7 +86,7 @@ def test_ctrl_c_writes_partial_results_and_a_checkpoint(tmp_path):
 
 def test_resume_into_a_folder_a_run_is_starting_in_says_it_is_in_use(tmp_path):
     # the run holds the lock before it writes scenario.toml: resume must report the lock, not missing files
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from taichi_cov.results import FolderLock; "
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from taichi_cov.files.results import FolderLock; "
                                "FolderLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(60)",
                                str(tmp_path)], stdout=subprocess.PIPE, text=True)
     try:
@@ -111,8 +111,8 @@ def test_resume_of_a_finished_run_does_nothing(tmp_path):
 
 
 def test_a_checkpoint_of_the_previous_dense_format_is_refused_in_one_line(tmp_path):
-    from taichi_cov.checkpoint import read_checkpoint, write_checkpoint
-    from taichi_cov.results import RunData
+    from taichi_cov.files.checkpoint import read_checkpoint, write_checkpoint
+    from taichi_cov.files.results import RunData
 
     sc = tmp_path / "s.toml"
     sc.write_text(SCENARIO)

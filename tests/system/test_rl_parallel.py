@@ -12,7 +12,7 @@ pytest.importorskip("pettingzoo", reason="taichi_cov.rl needs the [rl] extra (pe
 from small_scenarios import small_hybrid  # noqa: E402
 
 from taichi_cov import rl  # noqa: E402
-from taichi_cov.automaton import Mode  # noqa: E402
+from taichi_cov.protocol.automaton import Mode  # noqa: E402
 
 NOISY = {"noise": {"sigma": 0.05, "cap": 0.2}}  # a per-step disturbance source: the seed changes the run
 

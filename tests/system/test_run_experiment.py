@@ -6,8 +6,8 @@ import pytest
 
 from taichi_cov import load_scenario
 from taichi_cov.cli import main
-from taichi_cov.results import RunData
-from taichi_cov.simulation import Simulation
+from taichi_cov.files.results import RunData
+from taichi_cov.step.simulation import Simulation
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 import pytest
 
 from taichi_cov import load_scenario
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 pytestmark = pytest.mark.slow
 

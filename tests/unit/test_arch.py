@@ -4,10 +4,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from taichi_cov.arch import vulkan_devices
+from taichi_cov.step.arch import vulkan_devices
 
 _AUTO = """
-from taichi_cov import arch
+from taichi_cov.step import arch
 arch.vulkan_devices = lambda: {devices!r}
 tried = []
 real_try = arch._try

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_cov.battery import (
+from taichi_cov.protocol.battery import (
     PAPER_LIFESPANS, PAPER_T_STAR, Battery, BatteryPack, DischargeCurve, LipoCurve, TraceCurve, TraceFileError,
     waiting_period,
 )

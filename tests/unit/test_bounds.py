@@ -8,8 +8,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from taichi_cov.battery import LipoCurve
-from taichi_cov.bounds import (
+from taichi_cov.protocol.battery import LipoCurve
+from taichi_cov.model.bounds import (
     bound_eq40, bound_for, check_team_size, f_parameter, kappa_is_safe, kappa_limit, max_agents, satisfies_eq45,
 )
 

@@ -8,10 +8,10 @@ import pytest
 
 import taichi_cov
 from taichi_cov.control import LocalViews
-from taichi_cov.checker import PluginCheckError, check_controller, local_views, tracker_views
+from taichi_cov.control.checker import PluginCheckError, check_controller, local_views, tracker_views
 from taichi_cov.cli import main
 from taichi_cov.errors import PluginError, SettingsError
-from taichi_cov.plugins import GROUP
+from taichi_cov.control.registry import GROUP
 from taichi_cov.scenario import AgentSpec
 
 
@@ -117,7 +117,7 @@ def test_a_batched_law_reading_the_team_arrays_passes():
 
 
 def test_local_batches_hold_one_team_at_one_time():
-    from taichi_cov.checker import teams
+    from taichi_cov.control.checker import teams
 
     views = local_views(AgentSpec(body_radius=0.3, sensing_range=2.0), 12, seed=1)
     groups = teams(views)

@@ -13,11 +13,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from taichi_cov import checkpoint as C
-from taichi_cov.automaton import Mode, Watchdog
-from taichi_cov.checkpoint import CheckpointError, read_checkpoint, scenario_digest, write_checkpoint
+from taichi_cov.files import checkpoint as C
+from taichi_cov.protocol.automaton import Mode, Watchdog
+from taichi_cov.files.checkpoint import CheckpointError, read_checkpoint, scenario_digest, write_checkpoint
 from taichi_cov.errors import TaichiCovError
-from taichi_cov.results import TimeSeries
+from taichi_cov.files.results import TimeSeries
 from taichi_cov.scenario import load_scenario
 
 DIGEST = "d" * 64
@@ -234,10 +234,10 @@ def test_digest_ignores_t_final_and_nothing_else():
 
 
 @pytest.mark.parametrize("tree", [
-    {"__int__": "taichi_cov.automaton:Watchdog", "value": 5},  # an allowed class, but not an integer type
+    {"__int__": "taichi_cov.protocol.automaton:Watchdog", "value": 5},  # an allowed class, but not an integer type
     {"__float__": "zz"}, {"__array__": "a9"}, {"__dict__": [[[1], 2]]}, {"__object__": 5, "state": {}},
     {"__tuple__": 3}, {"a": 1, "b": 2, "c": 3}, float("nan"),
-    {"__object__": "taichi_cov.automaton:Watchdog", "state": {"__dict__": [[{"__float__": "00"}, 1]]}},
+    {"__object__": "taichi_cov.protocol.automaton:Watchdog", "state": {"__dict__": [[{"__float__": "00"}, 1]]}},
 ])
 def test_a_crafted_tree_is_one_checkpoint_error(tmp_path, tree):
     def craft(m):

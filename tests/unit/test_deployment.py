@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from taichi_cov.battery import PAPER_LIFESPANS, PAPER_T_STAR
-from taichi_cov.deployment import Sortie, active_sortie, airborne_mask, deployment_schedule
+from taichi_cov.protocol.battery import PAPER_LIFESPANS, PAPER_T_STAR
+from taichi_cov.protocol.deployment import Sortie, active_sortie, airborne_mask, deployment_schedule
 
 # The paper's trial: batteries 1..6 used in order by agents 1, 2, 3, 1, 2, 3 (our ids 0, 1, 2).
 PAPER_BY_AGENT = [[PAPER_LIFESPANS[0], PAPER_LIFESPANS[3]],

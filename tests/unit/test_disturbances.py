@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from taichi_cov import disturbances as D
-from taichi_cov.deployment import retime_after_losses
+from taichi_cov.protocol import disturbances as D
+from taichi_cov.protocol.deployment import retime_after_losses
 from taichi_cov.errors import ScenarioError
 from taichi_cov.scenario import load_scenario, scenario_data, scenario_from_dict, to_toml
 

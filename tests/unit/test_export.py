@@ -6,9 +6,9 @@ import pytest
 import scipy.io
 import trimesh
 
-from taichi_cov.export import covered_voxels, export_field_mesh, export_mat
-from taichi_cov.automaton import MODE_NAMES
-from taichi_cov.results import load_timeseries
+from taichi_cov.files.export import covered_voxels, export_field_mesh, export_mat
+from taichi_cov.protocol.automaton import MODE_NAMES
+from taichi_cov.files.results import load_timeseries
 
 C_STAR = 10.0
 
@@ -105,7 +105,7 @@ def test_every_file_follows_one_permission_policy(run_dir):
     import os
     import stat
 
-    from taichi_cov.results import atomic_write_bytes
+    from taichi_cov.files.results import atomic_write_bytes
 
     old = os.umask(0o027)
     try:

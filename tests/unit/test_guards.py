@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import pytest
 
-from taichi_cov.automaton import (
+from taichi_cov.protocol.automaton import (
     EDGES, GuardInput, Guards, Mode, Watchdog, next_mode, scan_counters_after, wrap_angle,
     g_global_to_local, g_global_to_scan_move, g_global_to_transfer, g_local_to_global, g_local_to_transfer,
     g_scan_move_to_global, g_scan_move_to_local, g_scan_move_to_scan_yaw, g_scan_move_to_transfer,
@@ -176,7 +176,7 @@ def test_guards_on_team_arrays_take_the_same_edges_as_agent_by_agent():
     next_mode on that agent's scalars, for random teams in every mode."""
     import numpy as np
 
-    from taichi_cov.automaton import next_modes
+    from taichi_cov.protocol.automaton import next_modes
 
     rng = np.random.default_rng(3)
     for case in range(50):

@@ -20,7 +20,7 @@ from controllers.lyapunov_barrier import (
     wrap_angle,
     yaw_command,
 )
-from taichi_cov.reference import rotation
+from taichi_cov.model.reference import rotation
 
 R_SUM, R_Z, R_I = 0.5, 1.2, 2.0
 

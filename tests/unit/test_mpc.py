@@ -12,7 +12,7 @@ pytest.importorskip("casadi")
 from controllers.lyapunov_barrier import LyapunovBarrierTracker, wrap_angle  # noqa: E402
 from controllers.mpc import MPCSettings, MPCTracker, _diagonal_frame  # noqa: E402
 from taichi_cov.control import TrackerView  # noqa: E402
-from taichi_cov.reference import rotation  # noqa: E402
+from taichi_cov.model.reference import rotation  # noqa: E402
 
 SOLVERS = ("osqp", "ipopt")
 DT = 0.1  # closed-loop Euler step [s]
@@ -140,7 +140,7 @@ def test_failing_solves_fall_back():
 
 
 def test_a_tracker_that_cannot_be_built_is_refused_before_the_run():
-    from taichi_cov import plugins
+    from taichi_cov.control import registry as plugins
     from taichi_cov.errors import ScenarioError, SettingsError
 
     with pytest.raises(SettingsError, match="solver_options.no_such_option: not an allowed osqp option"):

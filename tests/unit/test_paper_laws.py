@@ -5,9 +5,9 @@ import pytest
 from controllers.gradient import GradientLaw
 from controllers.lyapunov_barrier import LyapunovBarrierTracker, lyapunov, tracker_velocity
 from taichi_cov import load_scenario
-from taichi_cov import reference as ref
+from taichi_cov.model import reference as ref
 from taichi_cov.control import LocalView
-from taichi_cov.simulation import Simulation
+from taichi_cov.step.simulation import Simulation
 
 
 def test_gradient_law_command_is_gain_times_reference_integrals(arch):

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from taichi_cov.partition import CRITICAL, GROUNDED, _shell_radii, partition, power_critical
+from taichi_cov.protocol.partition import CRITICAL, GROUNDED, _shell_radii, partition, power_critical
 
 V_CO = 10.0
 
@@ -181,7 +181,7 @@ def test_partition_validates_inputs():
 
 @pytest.mark.parametrize("grounded", ["hold", "release"])
 def test_shell_bounds_equal_the_partition_bitwise_on_random_teams(grounded):
-    from taichi_cov.partition import shell_bounds
+    from taichi_cov.protocol.partition import shell_bounds
 
     rng = np.random.default_rng(7)
     for case in range(300):

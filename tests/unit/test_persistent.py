@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from taichi_cov import reference as ref
-from taichi_cov.bounds import persistent_bound
+from taichi_cov.model import reference as ref
+from taichi_cov.model.bounds import persistent_bound
 from taichi_cov.errors import ScenarioError
-from taichi_cov.persistent import ages, steady_state, trailing_mean
+from taichi_cov.protocol.persistent import ages, steady_state, trailing_mean
 from taichi_cov.scenario import DecayBox, decay_rates, load_scenario, scenario_data, scenario_from_dict
 
 

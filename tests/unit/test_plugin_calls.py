@@ -7,7 +7,7 @@ import pytest
 
 from taichi_cov.control import LocalViews
 from taichi_cov.errors import PluginFailure
-from taichi_cov.plugin_calls import PluginCaller
+from taichi_cov.step.plugin_calls import PluginCaller
 
 
 class _Batched:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from taichi_cov import plugins
+from taichi_cov.control import registry as plugins
 from taichi_cov.cli import main
 from taichi_cov.errors import PluginError, ScenarioError, SettingsError
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 
-from taichi_cov import plugins  # noqa: E402
+from taichi_cov.control import registry as plugins  # noqa: E402
 from taichi_cov.errors import PluginError  # noqa: E402
 from taichi_cov.scenario import AgentSpec, scenario_from_dict  # noqa: E402
 
@@ -91,7 +91,7 @@ def _scenario(local: str) -> dict:
 
 @pytest.fixture
 def simulation(arch):
-    from taichi_cov.simulation import Simulation
+    from taichi_cov.step.simulation import Simulation
 
     return lambda local: Simulation(scenario_from_dict(_scenario(local)), arch=arch)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from taichi_cov.errors import ScenarioError
-from taichi_cov.learned import (FEATURES, N_FEATURES, MLPPolicy, PolicyFileError, integral_features, load_policy,
+from taichi_cov.model.learned import (FEATURES, N_FEATURES, MLPPolicy, PolicyFileError, integral_features, load_policy,
                                 save_policy)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "system"))
@@ -94,7 +94,7 @@ def test_the_features_do_not_depend_on_the_deficits_scale_but_through_its_magnit
 
 def test_the_policy_law_flies_in_a_simulation_and_its_batch_equals_its_single_calls():
     from controllers.policy import PolicyLaw
-    from taichi_cov.simulation import Simulation
+    from taichi_cov.step.simulation import Simulation
 
     sc = small_hybrid(controllers={"local": "policy", "tracker": "lyapunov_barrier"})
     with Simulation(sc) as sim:
@@ -118,7 +118,7 @@ def test_flying_the_policy_law_imports_neither_torch_nor_the_learning_libraries(
     import subprocess
 
     code = ("import sys; sys.path.insert(0, 'tests/system'); from small_scenarios import small_hybrid\n"
-            "from taichi_cov.simulation import Simulation\n"
+            "from taichi_cov.step.simulation import Simulation\n"
             "sc = small_hybrid(controllers={'local': 'policy', 'tracker': 'lyapunov_barrier'})\n"
             "sim = Simulation(sc); sim.step(5)\n"
             "bad = [m for m in ('torch', 'gymnasium', 'pettingzoo', 'stable_baselines3', 'supersuit') if m in sys.modules]\n"

@@ -4,8 +4,10 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from taichi_cov import animate, export, plots, report, results
-from taichi_cov.automaton import MODE_NAMES, Mode
+from taichi_cov.pictures import animate, plots, report
+
+from taichi_cov.files import export, results
+from taichi_cov.protocol.automaton import MODE_NAMES, Mode
 
 
 def test_plots_exports_reports_and_animations_read_through_results_rundata():
@@ -17,11 +19,11 @@ def test_mode_names_are_the_automaton_s():
 
 
 def test_importing_the_figure_modules_chooses_no_matplotlib_backend():
-    code = ("import sys, taichi_cov.plots, taichi_cov.export, taichi_cov.report, taichi_cov.animate, "
-            "taichi_cov.results, taichi_cov.studies, taichi_cov.cli\n"
+    code = ("import sys, taichi_cov.pictures.plots, taichi_cov.files.export, taichi_cov.pictures.report, taichi_cov.pictures.animate, "
+            "taichi_cov.files.results, taichi_cov.studies, taichi_cov.cli\n"
             "assert 'matplotlib.pyplot' not in sys.modules, 'pyplot imported'\n"
             "assert 'taichi' not in sys.modules, 'taichi imported'\n"
-            "import taichi_cov.plots as p\n"
+            "import taichi_cov.pictures.plots as p\n"
             "p.plt.figure()\n"
             "import matplotlib\n"
             "print(matplotlib.get_backend().lower())\n")

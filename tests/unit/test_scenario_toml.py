@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from taichi_cov.scenario import (AgentSpec, Scenario, _degrees, builtin_names, load_scenario, scenario_from_dict,
+from taichi_cov.scenario.loading import _degrees
+from taichi_cov.scenario import (AgentSpec, Scenario, builtin_names, load_scenario, scenario_from_dict,
                                  to_toml)
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from taichi_cov.reference import Sensor
-from taichi_cov.waypoints import actuation_increment, actuation_increments, arrival_yaw, choose_waypoint, waypoint_costs
+from taichi_cov.model.reference import Sensor
+from taichi_cov.model.waypoints import actuation_increment, actuation_increments, arrival_yaw, choose_waypoint, waypoint_costs
 
 CENTROIDS = np.array([[1.0, 0, 0], [4.0, 0, 0], [0, -4.0, 0]])
 
@@ -133,8 +133,8 @@ def test_actuation_increments_are_the_per_agent_increments():
 def test_the_arrival_yaw_sums_in_blocks_of_points_with_the_same_result(monkeypatch):
     """Eq. 51's sums run ARRIVAL_CHUNK points at a time (bounded memory on fine grids); the heading they pick
     is the one of a single sum over all points."""
-    import taichi_cov.waypoints as W
-    from taichi_cov.reference import Sensor
+    import taichi_cov.model.waypoints as W
+    from taichi_cov.model.reference import Sensor
 
     rng = np.random.default_rng(3)
     pts = rng.uniform(-3, 3, (5000, 3)) + [0, 0, 3]

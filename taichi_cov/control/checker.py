@@ -1,0 +1,321 @@
+"""A checker for controller plug-ins, in the spirit of Gymnasium's ``check_env``.
+
+``check_controller("my_law")`` (an installed entry-point name) or ``check_controller(MyLaw)`` builds
+the plug-in exactly as a simulation does (:func:`taichi_cov.control.registry.construct`), calls it on several
+random but valid views of its role (:class:`~taichi_cov.control.LocalView` or
+:class:`~taichi_cov.control.TrackerView`: random poses, neighbours, targets), singly and through
+``command_batch`` when it has one, and raises one :class:`PluginCheckError` listing every problem:
+a missing or wrong ``role``, a constructor that cannot be called as the contract says, settings it
+rejects, a command that raises (``SystemExit`` and any BaseException included), overruns the call
+time limit (each call runs in a daemon thread, joined with ``call_time_limit``), is not 4 finite
+numbers, mutates its view, or a ``command_batch`` that disagrees with ``command`` (by more than 1e-9
+relative to the row's largest entry).
+``taichi-cov check-controller NAME`` runs the same from the command line.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import fields
+from typing import Any, Mapping
+
+import numpy as np
+
+from . import LocalView, TrackerView, checked_command, checked_commands
+from ..errors import PluginError, ScenarioError
+from .registry import ROLES, construct, load
+from ..scenario import AgentSpec
+
+BATCH_RTOL = 1e-9  #: command_batch must match command to this, relative to the row's largest |entry|
+N_VIEWS = 8
+CALL_TIME_LIMIT = 10.0  #: seconds each constructor / command / command_batch call may take (``--call-time-limit``)
+
+
+class PluginCheckError(PluginError):
+    """Every problem :func:`check_controller` found in one plug-in; ``problems`` lists them. ``hung``: a call
+    overran the time limit and still runs in a daemon thread (the CLI then ends with ``os._exit``)."""
+
+    def __init__(self, name: str, problems: list[str], hung: bool = False) -> None:
+        self.name, self.problems, self.hung = name, list(problems), hung
+        lines = "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(f"controller {name!r} failed {len(self.problems)} check(s):\n{lines}")
+
+
+def _spec(rng: np.random.Generator) -> AgentSpec:
+    """A valid agent: r < R, μR² > 1, α in [π/4, π/2)."""
+    r = float(rng.uniform(0.1, 0.5))
+    R = float(rng.uniform(4 * r, 10 * r))
+    return AgentSpec(position=tuple(rng.uniform(-3, 3, 3)), yaw=float(rng.uniform(-math.pi, math.pi)),
+                     body_radius=r, sensing_range=R, half_angle=float(rng.uniform(math.pi / 4, 0.45 * math.pi)),
+                     mu=float(2.0 / R ** 2 + rng.uniform(0, 100)), u_max=float(rng.uniform(0.1, 2.0)),
+                     yaw_rate_max=float(rng.uniform(0.2, 2.0)))
+
+
+def _separated(rng: np.random.Generator, centre: np.ndarray, m: int, clearance: float, spread: float) -> np.ndarray:
+    """``m`` points within ``spread`` of ``centre``, each more than ``clearance`` from it and from one another."""
+    pts: list[np.ndarray] = []
+    while len(pts) < m:
+        p = centre + rng.uniform(-spread, spread, 3)
+        if all(np.linalg.norm(p - q) > clearance for q in [centre, *pts]):
+            pts.append(p)
+    return np.array(pts, dtype=np.float64).reshape(-1, 3)
+
+
+def local_views(spec: AgentSpec, n: int = N_VIEWS, seed: int = 0) -> list[LocalView]:
+    """``n`` random valid local-law views of agent ``spec``: random teams of 1 to 5 agents (random integrals
+    and voltages), several agents' views of each team, as one real step gives them (same ``time``,
+    ``positions`` and ``voltages`` objects); :func:`teams` groups them back."""
+    rng = np.random.default_rng(seed)
+    out: list[LocalView] = []
+    k = 0
+    while len(out) < n:
+        team = int(rng.integers(1, 6))
+        centre = np.asarray(spec.position, float) + rng.uniform(-1, 1, 3)
+        others = _separated(rng, centre, team - 1, 2.2 * spec.body_radius, spec.sensing_range)
+        positions = np.asarray(np.insert(others, int(rng.integers(team)), centre, axis=0))
+        voltages = rng.uniform(10.0, 12.6, team)
+        time = float(k * rng.uniform(0.05, 5.0))
+        k += 1
+        for me in rng.permutation(team)[:min(team, n - len(out))]:
+            out.append(LocalView(agent=int(me), time=time, position=positions[int(me)],
+                                 yaw=float(rng.uniform(-math.pi, math.pi)), a=rng.normal(0, 2.0, 6),
+                                 e_hat=float(-abs(rng.normal(0, 5))), e_hat_aug=float(-abs(rng.normal(0, 5))),
+                                 positions=positions, voltages=voltages, spec=spec))
+    return out
+
+
+def teams(views: list) -> list[list[int]]:
+    """Indices of the views that one step could batch together: local views of one team at one time
+    (``LocalViews`` keeps one ``positions``/``voltages``/``time`` for the whole batch); tracker views all."""
+    if not views or not isinstance(views[0], LocalView):
+        return [list(range(len(views)))]
+    groups: dict[tuple, list[int]] = {}
+    for k, v in enumerate(views):
+        groups.setdefault((id(v.positions), id(v.voltages), v.time), []).append(k)
+    return list(groups.values())
+
+
+def tracker_views(spec: AgentSpec, n: int = N_VIEWS, seed: int = 0) -> list[TrackerView]:
+    """``n`` random valid tracker views: a target, 0 to 4 neighbours clear of the agent, level or tilted."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        pos = np.asarray(spec.position, float) + rng.uniform(-1, 1, 3)
+        m = k % 5
+        r_others = rng.uniform(0.1, 0.5, m)
+        others = _separated(rng, pos, m, spec.body_radius + 0.5 + 0.1, 0.9 * spec.sensing_range)
+        tilt = k % 3 == 2
+        out.append(TrackerView(position=pos, yaw=float(rng.uniform(-math.pi, math.pi)),
+                               target=pos + rng.uniform(-3 * spec.sensing_range, 3 * spec.sensing_range, 3),
+                               target_yaw=None if k % 4 == 1 else float(rng.uniform(-math.pi, math.pi)),
+                               others=others, r_self=spec.body_radius, r_others=r_others,
+                               sensing_range=spec.sensing_range, u_max=spec.u_max, yaw_rate_max=spec.yaw_rate_max,
+                               yaw_gain=float(rng.uniform(0.5, 2.0)), r_z_fraction=float(rng.uniform(0.1, 0.9)),
+                               slow_radius=float(rng.uniform(0.0, 0.5)),
+                               roll=float(rng.uniform(-0.2, 0.2)) if tilt else 0.0,
+                               pitch=float(rng.uniform(-0.2, 0.2)) if tilt else 0.0))
+    return out
+
+
+def _arrays(view) -> dict[str, Any]:
+    return {f.name: copy.deepcopy(getattr(view, f.name)) for f in fields(view)}
+
+
+def _mutated(view, before: dict[str, Any]) -> list[str]:
+    bad = []
+    for key, old in before.items():
+        new = getattr(view, key)
+        if isinstance(old, np.ndarray):
+            same = isinstance(new, np.ndarray) and old.shape == new.shape and np.array_equal(old, new, equal_nan=True)
+        else:
+            same = new is old or new == old
+        if not same:
+            bad.append(key)
+    return bad
+
+
+class _Problems:
+    """Problems in the order found; one that recurs on several views is listed once, with those views."""
+
+    def __init__(self) -> None:
+        self._seen: dict[tuple[str, str], list[int]] = {}
+
+    def add(self, where: str, text: str, view: int | None = None) -> None:
+        views = self._seen.setdefault((where, text), [])
+        if view is not None:
+            views.append(view)
+
+    def __bool__(self) -> bool:
+        return bool(self._seen)
+
+    def lines(self) -> list[str]:
+        out = []
+        for (where, text), views in self._seen.items():
+            if views:
+                where += f" (view{'s' if len(views) > 1 else ''} {', '.join(map(str, views))})"
+            out.append(f"{where}: {text}")
+        return out
+
+
+class _CallFailed(Exception):
+    """A guarded plug-in call raised (anything, SystemExit included) or overran the time limit."""
+
+
+class _Caller:
+    """Plug-in calls in a daemon thread, joined with a time limit (issue 24): whatever the call raises,
+    BaseException included, comes back as :class:`_CallFailed`; a call that overruns is left running
+    (``hung``) and reported, and no further call is made."""
+
+    def __init__(self, limit: float | None) -> None:
+        self.limit, self.hung = limit, False
+
+    def __call__(self, fn, *args):
+        import threading
+
+        if self.hung:
+            raise _CallFailed("not called: an earlier call is still running")
+        box: dict[str, Any] = {}
+
+        def target() -> None:
+            try:
+                box["value"] = fn(*args)
+            except BaseException as exc:  # noqa: BLE001 - SystemExit, KeyboardInterrupt, custom BaseExceptions
+                box["error"] = exc
+
+        t = threading.Thread(target=target, name="taichi-cov-check-call", daemon=True)
+        t.start()
+        t.join(self.limit)
+        if t.is_alive():
+            self.hung = True
+            raise _CallFailed(f"did not return within the call time limit of {self.limit:g} s (still running; "
+                              "--call-time-limit sets the limit)")
+        if "error" in box:
+            exc = box["error"]
+            if isinstance(exc, PluginError):
+                raise _CallFailed(str(exc)) from exc
+            raise _CallFailed(f"raised {type(exc).__name__}: {exc}") from exc
+        return box.get("value")
+
+
+def _resolve(name_or_class) -> tuple[str, Any]:
+    if isinstance(name_or_class, str):
+        return name_or_class, load(name_or_class)
+    return getattr(name_or_class, "__name__", repr(name_or_class)), name_or_class
+
+
+def check_controller(name_or_class, settings: Mapping[str, Any] | None = None, role: str | None = None,
+                     n_views: int = N_VIEWS, seed: int = 0, call_time_limit: float | None = CALL_TIME_LIMIT) -> None:
+    """Check a controller plug-in; raise :class:`PluginCheckError` listing every problem, else return None.
+
+    ``name_or_class``: an installed entry-point name or the class itself. ``settings``: the table a
+    scenario's ``[settings.<name>]`` would hand it (None: none). ``role``: the role it must fill
+    (default: the one it declares). ``call_time_limit``: seconds each call of the plug-in (constructor,
+    ``command``, ``command_batch``, each in a daemon thread) may take; None: no limit. Whatever a call raises,
+    ``SystemExit`` and other BaseExceptions included, is a problem listed like any other.
+    """
+    if call_time_limit is not None and not (isinstance(call_time_limit, (int, float)) and
+                                            math.isfinite(call_time_limit) and call_time_limit > 0):
+        raise ValueError(f"call_time_limit = {call_time_limit!r}: must be a finite number > 0 s (or None)")
+    call = _Caller(call_time_limit)
+    if role is not None and role not in ROLES:
+        raise ValueError(f"role = {role!r}: must be one of {', '.join(ROLES)}")
+    if not (isinstance(n_views, int) and n_views >= 1):
+        raise ValueError(f"n_views = {n_views!r}: must be an integer >= 1")
+    name, cls = _resolve(name_or_class)  # a plug-in that is not installed or does not import: PluginError
+    problems = _Problems()
+    declared = getattr(cls, "role", None)
+    if declared not in ROLES:
+        problems.add("role", f"the class attribute `role` is {declared!r}; it must be one of {', '.join(ROLES)}")
+    elif role is not None and declared != role:
+        problems.add("role", f"declares role {declared!r}, but must fill role {role!r}")
+    use = role or (declared if declared in ROLES else None)
+    if not callable(getattr(cls, "command", None)):
+        problems.add("command", "the class has no command(view) method")
+        use = None
+    if use is None:
+        raise PluginCheckError(name, problems.lines())
+    rng = np.random.default_rng(seed)
+    specs = [_spec(rng) for _ in range(2)]
+    table = None if settings is None else dict(settings)
+
+    def build(spec):
+        try:
+            return call(construct, cls, name, spec, table, "<check_controller>")
+        except _CallFailed as failed:
+            exc = failed.__cause__
+            if isinstance(exc, ScenarioError):
+                problems.add("settings rejected", exc.allowed)
+            elif isinstance(exc, PluginError):
+                cause = exc.__cause__
+                problems.add("constructor", str(exc) if cause is None else f"raised {type(cause).__name__}: {cause}")
+            else:
+                problems.add("constructor", str(failed))
+        return None
+
+    single = build(specs[0])
+    batched = build(specs[0]) if single is not None else None
+    if single is None or batched is None:
+        raise PluginCheckError(name, problems.lines(), hung=call.hung)
+    make = local_views if use == "local" else tracker_views
+    views = make(specs[0], n_views, seed) + make(specs[1], max(1, n_views // 2), seed + 1)
+    commands: list[np.ndarray | None] = []
+    for k, view in enumerate(views):
+        before = _arrays(view)
+        try:
+            commands.append(checked_command(name, call(single.command, view)))
+        except PluginError as exc:
+            problems.add("command", str(exc), k)
+            commands.append(None)
+        except _CallFailed as exc:  # raised anything (BaseException too) or overran the time limit
+            problems.add("command", str(exc), k)
+            commands.append(None)
+        if call.hung:
+            raise PluginCheckError(name, problems.lines(), hung=True)
+        changed = _mutated(view, before)
+        if changed:
+            problems.add("command", f"changed its view ({', '.join(changed)}); views are read-only", k)
+    if callable(getattr(batched, "command_batch", None)):
+        _check_batch(name, batched, views, commands, problems, call)
+        if call.hung:
+            raise PluginCheckError(name, problems.lines(), hung=True)
+    elif hasattr(batched, "command_batch"):
+        problems.add("command_batch", "the attribute exists but is not callable")
+    if problems:
+        raise PluginCheckError(name, problems.lines())
+
+
+def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problems, call=None) -> None:
+    call = call or _Caller(CALL_TIME_LIMIT)
+    # one agent, then every batch a step could build (a team's agents at one time; for trackers, all views)
+    for index in [[0], *(g for g in teams(views) if len(g) > 1 or len(views) == 1)]:
+        group = [views[k] for k in index]
+        where = f"command_batch of {len(group)}"
+        before = [_arrays(v) for v in group]
+        try:
+            out = checked_commands(name, call(ctl.command_batch, list(group)), len(group))
+        except PluginError as exc:
+            problems.add(where, str(exc))
+            continue
+        except _CallFailed as exc:  # raised anything (BaseException too) or overran the time limit
+            problems.add(where, str(exc))
+            if call.hung:
+                return
+            continue
+        for k, v, b in zip(index, group, before):
+            changed = _mutated(v, b)
+            if changed:
+                problems.add(where, f"changed its views ({', '.join(changed)}); views are read-only", k)
+        bad = []
+        for k, row in zip(index, out):
+            ref = commands[k]
+            if ref is None:
+                continue
+            scale = max(float(np.max(np.abs(ref))), float(np.max(np.abs(row))), 1e-300)
+            if np.max(np.abs(row - ref)) > BATCH_RTOL * scale:
+                bad.append(k)
+                if len(bad) == 1:
+                    first = (row.tolist(), ref.tolist())
+        if bad:
+            problems.add(where, f"disagrees with command beyond {BATCH_RTOL:g} relative on view"
+                         f"{'s' if len(bad) > 1 else ''} {', '.join(map(str, bad))} (view {bad[0]}: {first[0]}, "
+                         f"command: {first[1]})")

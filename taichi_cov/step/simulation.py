@@ -1,0 +1,707 @@
+"""Orchestration: the step loop that sequences protocol, footprint kernel, controllers and kinematics.
+
+No physics lives here: sensing and coverage are in :mod:`taichi_cov.kernels`, the control laws
+in ``controllers/``, the equations of motion in :mod:`taichi_cov.model.kinematics`, the hybrid protocol
+in :mod:`taichi_cov.protocol.hybrid`. The team's state is one :class:`~taichi_cov.protocol.state.AgentState` owned
+here; :meth:`Simulation._step_once` is the whole step, one stage per line. Around the step, in modules
+of their own that take the simulation: the run loop (checkpoints, Ctrl-C, the watchdog) in
+:mod:`taichi_cov.step.run_loop`, the plug-in calls (batches, timing, the time limit) in
+:mod:`taichi_cov.step.plugin_calls`, logging, summary and result in :mod:`taichi_cov.step.run_summary`, the state
+as a dict in :mod:`taichi_cov.step.run_state`, the disturbances' step in :mod:`taichi_cov.step.disturbance_step`, the
+act half of the step (motion stage or its NumPy reference, safety guard, collisions) in :mod:`taichi_cov.step.act_step`.
+
+Over 500 lines because it is the one owner of the state and of the step's order of stages; what could
+leave has left for the modules above.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from pathlib import Path
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from geometry.shells import shell_scale
+
+from .. import kernels as K
+from .arch import init_taichi
+from ..protocol.automaton import N_MODES, Mode
+from . import act_step, disturbance_step, run_loop, run_state, run_summary
+from .act_step import pair_distances
+from ..protocol import disturbances as DIST
+from ..control import LinearLocalLaw, LocalViews, TrackerViews
+from ..domain import build_domain, build_grid
+from ..errors import ScenarioError, SimulationError
+from ..model.kinematics import body_integrals
+from ..kernels.motion import MotionStage
+from .plugin_calls import PluginCaller, read_only as _ro
+from ..control.registry import build as build_plugin
+from ..files.results import CoverageBlocks, RunResult, TimeSeries
+from ..scenario import Scenario
+from ..protocol.state import AgentState, TeamState
+
+THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
+#: the three coverage figures (summary.json ``time_to`` keys): Q ≥ C*, 1 − E/E(0), Q > 0
+METRICS = ("covered_fraction", "error_reduction", "sensed_fraction")
+
+
+@dataclass(frozen=True)
+class AgentView:
+    """Read-only snapshot of one agent."""
+
+    index: int
+    position: np.ndarray
+    yaw: float
+    sensing_range: float
+    half_angle: float
+    mu: float
+    body_radius: float
+    mode: Mode
+    voltage: float
+    airborne: bool
+
+
+class Simulation:
+    """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
+
+    def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
+                 allow_unsafe: bool = False, compiled_stages: bool | None = None, field=None):
+        """``compiled_stages``: run the step's compiled stages (:mod:`taichi_cov.kernels.motion`) instead of their
+        NumPy references; None (default): on the CPU only, where Taichi's 64-bit cos and sin are libm's (README
+        deviation 82); True on a backend without 64-bit trigonometry (Vulkan) is refused.
+
+        ``field``: an environment's slab of a field of several (:class:`~taichi_cov.kernels.env_slabs.EnvSlab`,
+        made for this scenario's layout by :func:`taichi_cov.step.batch_step.batch_field`) to sense on instead of a
+        field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.step.batch_step.step_together`)."""
+        self.scenario = sc = scenario
+        self.allow_unsafe = allow_unsafe
+        self.bound = None
+        #: issue 23: g from O through the domain (domain.distance = "geodesic"), before anything else, so a
+        #: station that reaches too little is refused first; its grid holds only the voxels O reaches
+        self.geodesic = None
+        if sc.domain.distance == "geodesic":
+            from ..domain import geodesic_for
+
+            dom = build_domain(sc)
+            self.geodesic = geodesic_for(sc, dom, build_grid(sc, dom))
+        if sc.protocol == "hybrid":
+            from ..scenario import team_size_check
+
+            self.bound = team_size_check(sc, None if self.geodesic is None else self.geodesic.R_D)
+            if not self.bound.feasible and not allow_unsafe:
+                raise ScenarioError(sc.source, "agents", f"{sc.n_agents} agents",
+                                    f"exceed Theorem 4's bound (eq. 40): {self.bound.message}; "
+                                    "pass --allow-unsafe (allow_unsafe=True) to run anyway")
+        from ..files.checkpoint import scenario_digest
+
+        #: the scenario and the named files' content (mesh, decay map, trace) as read now, for checkpoints
+        self.scenario_digest = scenario_digest(sc)
+        self.arch = init_taichi(arch, threads)
+        if self.geodesic is None:
+            self.domain = build_domain(sc)
+            self.grid = build_grid(sc, self.domain)
+        else:
+            self.domain, self.grid = dom, self.geodesic.grid
+        if self.grid.n_domain == 0:
+            raise SimulationError("the domain contains no voxel centre: use a finer grid.spacing")
+        n = sc.n_agents
+        specs = sc.agents
+        self.rng = np.random.default_rng(sc.seed)
+        self.dt = sc.dt
+        self.time = 0.0
+        self.steps = 0
+        self.state = AgentState.initial(specs)
+        self.team = TeamState()
+        # fixed per-agent parameters
+        self.body = np.array([a.body_radius for a in specs])
+        self.R = np.array([a.sensing_range for a in specs])
+        self.u_max = np.array([a.u_max for a in specs])
+        self.yaw_rate_max = np.array([a.yaw_rate_max for a in specs])
+        self._gamma = np.asarray(sc.global_mode.gamma, dtype=np.float64)
+        # issue 17: one generator per per-step disturbance source, none when the scenario has none
+        self._dist_rng = DIST.step_generators(sc.seed) if sc.disturbances.on else {}
+        self.disturbance_log: dict = {"dropouts": [], "losses": [], "repartitions": []}
+        self._limits = np.column_stack([self.u_max, self.u_max, self.u_max, self.yaw_rate_max])
+        self._kernel_in = np.zeros(n, dtype=K.AGENT_DTYPE)
+        self._kernel_in["sensing_range"] = self.R
+        self._kernel_in["half_angle"] = [a.half_angle for a in specs]
+        self._kernel_in["mu"] = [a.mu for a in specs]
+        self._kernel_in["body_radius"] = self.body
+        # the kernel's shell masks (eq. 29, 38) use the protocol's shell norm (geometry.shells.shell_norm)
+        args = field_arguments(sc, self.grid, self.domain, self.arch, chunk)
+        if field is None:
+            self.field = K.acquire_field(self.grid, **args)
+        else:
+            if field.layout_key is None or field.layout_key != K.layout_key(self.grid, **args):
+                raise ValueError("field: this environment slab's field was made for another layout (grid, team size, "
+                                 "sensing range, dtype or chunk): make it with batch_step.batch_field")
+            field.reset()
+            self.field = field
+        #: information decay (issue 16): E and the covered count then come from a full pass when logged
+        self.decay = self.field.decay
+        #: take the guards, a_ik and compiled local commands from the footprint kernel's epilogue (issue 22) where
+        #: the field has one (not on SPIR-V); False: the NumPy references (tests)
+        self._use_epilogue = True
+        self._epilogue_of: tuple = (None, None)  # (field, its (stage_inputs, stage_outputs) or None): see _sense
+        self._stage_out = None  # this step's epilogue outputs (STAGE_OUT_DTYPE), when the kernel computed them
+        self._proposed = None  # this step's modes proposed by the kernel's guards, when it evaluated them
+        self._compiled: tuple | None = None  # (local-law instances, (gains, a columns) or None, (their ids, their entry points))
+        self.persistent = {"full_passes": 0, "full_pass_seconds": 0.0, "q_mean": 0.0, "age": [0.0, 0.0, 0.0]}
+        self._persistent_bound = None  # taichi_cov.model.bounds.PersistentBound, computed for the first summary
+        self.vol = self.grid.voxel_volume
+        self.n_domain = self.grid.n_domain
+        self.E0 = self.n_domain * sc.c_star ** 3 * self.vol  # eq. 8 at Q = 0
+        self.E = self.E0
+        self.covered = 0
+        self.sensed = 0  # domain voxels with Q > 0
+        # Q's increment per step is S·q_dt: dt (eq. 6), or dt / control_period (S once per control iteration)
+        self.q_dt = self.dt if sc.accumulation == "continuous" else self.dt / sc.control_period
+        # controller plug-ins, one instance per agent and role
+        self._law_names = [a.controller or sc.local_controller for a in specs]
+        self.local_laws = [build_plugin(name, "local", a, sc.plugin_settings, sc.source)
+                           for name, a in zip(self._law_names, specs)]
+        self._tracker_names = [a.tracker or sc.tracker for a in specs]
+        self.trackers = []
+        self.plugins = PluginCaller(sc.call_time_limit)  # plug-in calls: timing, time limit, batch groups
+        self._distances: tuple | None = None  # (positions, their pair distances)
+        self.integrals = np.zeros(n, dtype=K.FOOTPRINT_DTYPE)
+        self.min_pair_distance = math.inf
+        self.collisions = 0
+        self._in_collision = np.zeros((n, n), dtype=bool)  # airborne pairs i < j closer than r_i + r_j
+        self._upper = np.triu(np.ones((n, n), dtype=bool), 1)
+        self._safe_pair = self.body[:, None] + self.body[None, :]
+        self.safety_interventions = 0
+        self.footprint_voxels = 0
+        self.acting = np.zeros(n, dtype=bool)  #: agents in local coverage on the last step (their law's command used)
+        self.deferred_trackers = None  # (agents, views) whose tracker call a batch makes (_commands' defer_trackers)
+        self.protocol = None
+        if sc.protocol == "hybrid":
+            from ..protocol.hybrid import HybridProtocol
+
+            self.trackers = [build_plugin(name, "tracker", a, sc.plugin_settings, sc.source)
+                             for name, a in zip(self._tracker_names, specs)]
+            self.protocol = HybridProtocol(sc, self.domain, self.grid, geodesic=self.geodesic)
+            # waypoint planning sums Q by cube on the field's blocks (NumPy by block for a geodesic ρ)
+            self.protocol.use_field(self.field)
+            self.protocol.reset(self.state)
+        #: the motion stage (saturation, eq. 1–2, the guards' fast paths, after_move, distances) in one launch;
+        #: None: the NumPy reference (``_move`` and friends)
+        self.motion = None
+        if _compiled(compiled_stages, self.arch):
+            self.motion = MotionStage(n, self.dt, self.u_max, self.yaw_rate_max, self.body, self.R, self._gamma,
+                                      self.domain, noise=sc.disturbances.noise.on, gust=sc.disturbances.gust.on,
+                                      hybrid=self.protocol is not None, n_modes=N_MODES, scan_mode=int(Mode.SCAN_YAW))
+        self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
+        self.series = TimeSeries(n)
+        self.snapshots: list[tuple[float, np.ndarray]] = []  # (t, Q on the y = 0 plane)
+        self._slice_j = int(np.clip(np.floor((0.0 - self.grid.origin[1]) / self.grid.spacing[1]), 0,
+                                    self.grid.shape[1] - 1))
+        self._next_snapshot = 0.0
+        self._next_log = 0.0
+        self.wall_seconds = 0.0
+        self.kernel_seconds = 0.0  # wall time inside footprint_step (the Taichi launch and its I/O)
+        self.checkpoint_seconds = 0.0  # wall time writing checkpoints in this process (not in the state)
+        self._log()
+        if sc.snapshot_every:
+            self._snapshot()
+
+    def close(self) -> None:
+        """Hand the coverage field back for reuse by a later simulation of the same layout."""
+        field, self.field = getattr(self, "field", None), None
+        if field is not None:
+            K.release_field(field)
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - never raise from a finaliser (e.g. at interpreter exit)
+            pass
+
+    def __enter__(self) -> "Simulation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ read-only views
+    @property
+    def coverage(self) -> np.ndarray:
+        """Q as a dense array on the grid (0 outside the domain)."""
+        return self.field.to_numpy()
+
+    @property
+    def covered_fraction(self) -> float:
+        """Volume fraction of the domain with Q ≥ C*."""
+        return self.covered / self.n_domain
+
+    @property
+    def sensed_fraction(self) -> float:
+        """Volume fraction of the domain with Q > 0 (ever sensed)."""
+        return self.sensed / self.n_domain
+
+    @property
+    def error_reduction(self) -> float:
+        """1 − E(t)/E(0)."""
+        return 1.0 - self.E / self.E0
+
+    @property
+    def agents(self) -> tuple[AgentView, ...]:
+        sc, st = self.scenario, self.state
+        return tuple(AgentView(i, st.position[i].copy(), float(st.yaw[i]), float(self.R[i]), sc.agents[i].half_angle,
+                               sc.agents[i].mu, float(self.body[i]), Mode(int(st.mode[i])), float(st.voltage[i]),
+                               bool(st.airborne[i])) for i in range(sc.n_agents))
+
+    # the state's arrays under their short names (live: writing into them changes the state)
+    pos = property(lambda self: self.state.position, lambda self, v: self.state.position.__setitem__(..., v))
+    yaw = property(lambda self: self.state.yaw, lambda self, v: self.state.yaw.__setitem__(..., v))
+    pitch = property(lambda self: self.state.pitch)
+    roll = property(lambda self: self.state.roll)
+    mode = property(lambda self: self.state.mode)
+    airborne = property(lambda self: self.state.airborne)
+    voltage = property(lambda self: self.state.voltage)
+    shell = property(lambda self: self.state.shell)
+    energy = property(lambda self: self.state.energy)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, n: int = 1, local_commands: np.ndarray | None = None) -> None:
+        """Advance n time steps.
+
+        ``local_commands`` ((N, 4) body-frame commands, e.g. a learned policy's actions from
+        :mod:`taichi_cov.rl`) replaces the local law's commands of the agents the protocol puts in local
+        coverage on these steps; every other mode, the saturation and the safety guard are unchanged.
+        :attr:`acting` marks the agents whose row was used on the last step.
+        """
+        if local_commands is not None:
+            local_commands = np.asarray(local_commands, dtype=np.float64)
+            if local_commands.shape != (self.state.n, 4):
+                raise ValueError(f"local_commands: shape {local_commands.shape}, expected ({self.state.n}, 4)")
+        t0 = _time.perf_counter()
+        with self.plugins.time_limit():
+            for _ in range(n):
+                self._step_once(local_commands)
+        self.wall_seconds += _time.perf_counter() - t0
+
+    def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
+            progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
+            checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None,
+            on_abandon: Callable[[RunResult, str], None] | None = None) -> RunResult:
+        """Step until ``t_final`` (default: the scenario's) and return the result.
+
+        With ``checkpoint_path``, the state is written atomically every ``checkpoint_every``
+        simulated seconds. Ctrl-C (SIGINT, main thread only) finishes the current step, writes a
+        checkpoint and raises KeyboardInterrupt; ``on_interrupt`` is called at that first Ctrl-C. A
+        second Ctrl-C raises KeyboardInterrupt at once, wherever it lands (inside a plug-in too). A
+        process that ignores SIGINT (SIG_IGN, e.g. a sweep worker) keeps ignoring it.
+
+        Whatever ends a step half-way (the second Ctrl-C, a :class:`~taichi_cov.errors.PluginFailure`,
+        a SimulationError, ...) leaves the simulation in its last consistent state before it
+        propagates: the state of the last checkpoint written by this call, else the state this call
+        started from (which is then written to ``checkpoint_path`` if this call wrote none), so that
+        partial results and the checkpoint on disk describe the same completed step.
+
+        A plug-in that escapes both (catches BaseException, cancels SIGALRM) is stopped by a watchdog
+        thread (:class:`~taichi_cov.step.run_loop.Watchdog`): it writes that last consistent state to
+        ``checkpoint_path``, hands ``on_abandon(partial result, message)`` the partial result (default: the
+        message on stderr) and ends the process with exit status 1 (``os._exit``: the plug-in keeps the
+        main thread).
+        """
+        return run_loop.run(self, t_final, progress, progress_every, checkpoint_path, checkpoint_every,
+                            on_interrupt, on_abandon)
+
+    def _step_once(self, local_commands: np.ndarray | None = None) -> None:
+        """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
+        self._step_begin()
+        out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
+        self._step_end(out, local_commands)
+
+    def _step_begin(self) -> None:
+        """The step up to the kernel: state checks, disturbances, the protocol's events."""
+        lost = self._step_events()
+        if self.protocol is not None:
+            self.protocol.voltages(self.state, self.time)
+        self._step_partition(lost)
+
+    def _step_events(self) -> bool:
+        """:meth:`_step_begin` up to the voltages (a batch evaluates those for all its simulations, then calls
+        :meth:`_step_partition`); whether an agent was lost."""
+        self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
+        lost = self._disturb() if self._dist_rng else False  # issue 17: agent losses, sensor dropouts
+        if self.protocol is not None:
+            self.protocol.flight_events(self.state, self.team, self.time)  # landings at cutoff, take-offs
+        return lost
+
+    def _step_partition(self, lost: bool) -> None:
+        """:meth:`_step_begin` after the voltages: the partition."""
+        if self.protocol is not None:
+            self.protocol.partition(self.state, self.team, self.time)
+            if lost:
+                self._note_repartition()
+
+    def _step_end(self, out: np.ndarray, local_commands: np.ndarray | None) -> None:
+        """The step after the kernel: guards and controllers, the move, the clock, the log."""
+        self._move_team(self._commands(out, local_commands))  # guards for the whole team, then the controllers
+        self._act_end(None)
+
+    def _move_team(self, cmd: np.ndarray) -> None:
+        """The move (:meth:`_move`: saturation, eq. 1–2, the discrete safety guard) and the protocol's after_move."""
+        st, proto = self.state, self.protocol
+        old = st.position.copy() if self.motion is None else None
+        applied = self._move(cmd)
+        if proto is not None and self.motion is None:  # (the motion stage does after_move itself)
+            proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
+
+    def _move_begin(self, cmd: np.ndarray) -> bool:
+        """:meth:`_step_end`'s move, for a batch (:func:`taichi_cov.step.batch_step.step_together`, after :meth:`_commands`):
+        with a motion stage, its inputs for a launch from phase 0 (True: :meth:`_act_end` takes that launch's
+        status), else the move in NumPy (False)."""
+        if self.motion is not None:
+            act_step.begin_move(self, cmd)
+            return True
+        self._move_team(cmd)
+        return False
+
+    def _act_end(self, motion_status: int | None) -> None:
+        """The motion stage's end (with its phase-0 status), the clock, the checks, the log."""
+        if motion_status is not None:
+            act_step.end_move(self, motion_status)
+        self._advance_clock()
+        self._check_state()
+        self._track_distances()
+        if self.time + 1e-9 >= self._next_log:
+            self._log()
+        if self.scenario.snapshot_every and self.time + 1e-9 >= self._next_snapshot:
+            self._snapshot()
+
+    def _sense(self) -> np.ndarray:
+        """Run the footprint kernel for the current poses and shells; accumulate E and the covered count."""
+        kin, active, neighbours, epi, guards = self._sense_inputs()
+        t_k = _time.perf_counter()
+        out = self.field.footprint_step(kin, active, neighbours, self.q_dt, t=self.time)
+        self.kernel_seconds += _time.perf_counter() - t_k
+        return self._sense_outputs(out, None if epi is None else epi[1](), guards)
+
+    def _sense_inputs(self) -> tuple:
+        """The kernel's inputs of this step: (agent records, active, neighbours, epilogue I/O or None, guards)."""
+        st, kin = self.state, self._kernel_in
+        kin["position"] = st.position
+        kin["yaw"] = st.yaw
+        kin["pitch"] = st.pitch
+        if self.geodesic is None:
+            kin["shell_inner"] = st.shell[:, 0]
+            kin["shell_outer"] = st.shell[:, 1]
+        else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
+            kin["shell_inner"] = -1.0
+            kin["shell_outer"] = st.shell[:, 1]
+        field = self.field  # an RL vector env swaps in a shared field after construction
+        if field is not self._epilogue_of[0]:  # (attribute reads of a Taichi data-oriented object cost ~1 µs)
+            self._epilogue_of = (field, (field.stage_inputs, field.stage_outputs) if field.epilogue else None)
+        epi = self._epilogue_of[1] if self._use_epilogue else None
+        stage = None if epi is None else epi[0]
+        guards = False
+        if stage is not None:  # the epilogue's inputs: attitude, the guards' (hybrid), the linear local law
+            stage["roll"] = st.roll
+            if self.protocol is not None:
+                guards = self.protocol.stage_guard_inputs(st, self.team, stage)
+            law = self._compiled_laws()
+            if law is not None:
+                stage["gains"] = law[0]
+                stage["a_columns"] = law[1]
+        active = st.airborne.copy()
+        if self.scenario.disturbances.dropout.on:
+            active &= ~(self.time < st.sensor_off_until)  # S_i off during a dropout
+        return kin, active, self._neighbours(), epi, guards
+
+    def _sense_outputs(self, out: np.ndarray, stage_out: "np.ndarray | None", guards: bool) -> np.ndarray:
+        """Take the kernel's records (and epilogue outputs) of this step: integrals, E, the covered count."""
+        self._stage_out = so = stage_out
+        self._proposed = so["next_mode"] if guards else None
+        self.integrals = out
+        self.footprint_voxels += int(out["n_footprint"].sum())
+        if not self.decay:  # with decay E changes where nobody senses: _full_pass at log times instead
+            self.E += float(out["delta_E"].sum()) * self.vol
+            self.covered += int(round(out["delta_covered"].sum()))
+        self.sensed += int(round(out["delta_sensed"].sum()))  # ever sensed: decay never brings Q back to 0
+        return out
+
+    def _full_pass(self) -> None:
+        """With decay: E, the covered count, the mean level and the age of information over the whole domain at
+        the field's time (one pass over the domain, then the ages from the per-voxel update times; timed)."""
+        t0 = _time.perf_counter()
+        r = self.field.full_pass()
+        self.E = r["h_sum"] * self.vol
+        self.covered = r["covered"]
+        p = self.persistent
+        p["q_mean"] = r["q_sum"] / self.n_domain
+        p["age"] = [r["age_mean"], r["age_p95"], r["age_max"]]
+        p["full_passes"] += 1
+        p["full_pass_seconds"] += _time.perf_counter() - t0
+
+    def _advance_clock(self) -> None:
+        self.time = (self.steps + 1) * self.dt
+        self.steps += 1
+        for key, val in (("covered_fraction", self.covered_fraction), ("error_reduction", self.error_reduction),
+                         ("sensed_fraction", self.sensed_fraction)):
+            for thr, when in self._time_to[key].items():
+                if when is None and val >= float(thr):
+                    self._time_to[key][thr] = self.time
+
+    def _neighbours(self) -> np.ndarray:
+        """(N, N) bool: row i marks the airborne agents j ≠ i whose avoidance ball (radius R_i + r_i + r_j,
+        eq. 24) can reach i's footprint."""
+        d = self._pair_distances()
+        if self.motion is not None and d is self.motion.distances:  # the motion stage's, for these positions
+            return self.motion.neighbours(self.state.airborne)
+        reach = 2 * self.R[:, None] + self.body[:, None] + self.body[None, :]
+        adj = (d <= reach) & self.state.airborne[None, :]
+        np.fill_diagonal(adj, False)
+        return adj
+
+    def _pair_distances(self) -> np.ndarray:
+        """(N, N) distances between the agents' current positions, computed once per set of positions."""
+        pos = self.state.position
+        cached = self._distances
+        if cached is None or not (cached[0] == pos).all():  # NaN never equals: recomputed, then _check_state reports it
+            self._distances = cached = (pos.copy(), pair_distances(pos))
+        return cached[1]
+
+    def local_integrals(self, out: np.ndarray) -> np.ndarray:
+        """a_i0..a_i5 (eq. 16–21) as volume integrals, from the kernel's raw sums; shape (N, 6). The reference
+        of the footprint kernel's epilogue, which computes the same in the launch (``_stage_out["a"]``)."""
+        st = self.state
+        return body_integrals(out, st.roll, st.pitch, st.yaw, self.vol)
+
+    # ------------------------------------------------------------------ controllers
+    def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None,
+                  defer_trackers: bool = False) -> np.ndarray:
+        """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins (or, for the agents in
+        local coverage, ``local_commands``) compute them. ``defer_trackers``: leave the tracking agents' rows to
+        the caller, their views in :attr:`deferred_trackers` ((agents, views), built before the watchdog as
+        the call would be; a batch of simulations calls the tracker once for all of them)."""
+        st, proto = self.state, self.protocol
+        cmd = np.zeros((st.n, 4))
+        e_aug = out["e_hat_aug"] * self.vol
+        if proto is None:
+            local = np.flatnonzero(st.airborne)
+        else:
+            plan = proto.plan_commands(st, self.team, e_aug, self.field.values_at, proposed=self._proposed)
+            local = plan.local
+        self.acting = np.zeros(st.n, dtype=bool)
+        self.acting[local] = True
+        if len(local) and local_commands is not None:
+            cmd[local] = local_commands[local]
+        elif len(local):
+            cmd[local] = self._local_commands(local, out, e_aug)
+        self.deferred_trackers = None
+        if proto is not None:
+            cmd[plan.fixed] = plan.fixed_command
+            if len(plan.track):
+                views = self._tracker_views(plan)
+                if defer_trackers:
+                    self.deferred_trackers = (plan.track, views)
+                else:
+                    cmd[plan.track] = self._call_grouped("tracker", plan.track, views, self._tracker_names,
+                                                         self.trackers)
+            proto.watchdog(st, self.team, self.time, self.field.values_at)
+        return cmd
+
+    def _local_commands(self, idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray) -> np.ndarray:
+        """The local laws' commands for the agents ``idx``: the kernel's (issue 22) when every law offers a
+        compiled form (:class:`~taichi_cov.control.LinearLocalLaw`), else the plug-ins' on the kernel's a_ik
+        (or, without an epilogue, on :meth:`local_integrals`)."""
+        st = self.state
+        so = self._stage_out
+        if so is not None and self._compiled is not None and self._compiled[1] is not None:
+            t0 = _time.perf_counter()
+            cmd = so["command"][idx]
+            if np.isfinite(cmd).all():  # else the plug-ins are called: their checked commands name the bad row
+                acc = self.controller_time["local"]  # no plug-in call: ~0 s, counted as batch rows are
+                acc[0] += _time.perf_counter() - t0
+                acc[1] += len(idx)
+                return cmd
+        a = self.local_integrals(out) if so is None else so["a"]
+        views = LocalViews(agent=idx, time=self.time, position=_fresh(st.position[idx]), yaw=_fresh(st.yaw[idx]),
+                           a=_fresh(a[idx]), e_hat=_fresh(out["e_hat"][idx] * self.vol), e_hat_aug=_fresh(e_aug[idx]),
+                           positions=_ro(st.position), voltages=_ro(st.voltage), specs=self.scenario.agents)
+        return self._call_grouped("local", idx, views, self._law_names, self.local_laws)
+
+    def _compiled_laws(self) -> "tuple[np.ndarray, np.ndarray] | None":
+        """Per agent, the gains and a columns of its local law's compiled form, (N, 4) each; None when some
+        plug-in offers none (``compiled_form()`` missing or None). Asked again only when the instances change."""
+        laws = self.local_laws
+        cached = self._compiled  # holds the instances: their ids cannot be reused meanwhile
+        key = (tuple(map(id, laws)), _entry_points(laws))
+        if cached is not None and key == cached[2]:
+            return cached[1]
+        forms = [getattr(law, "compiled_form", None) for law in laws]
+        forms = [f() if callable(f) else None for f in forms]
+        out = None
+        if forms and all(isinstance(f, LinearLocalLaw) for f in forms):
+            out = (np.array([f.gains for f in forms], dtype=np.float64),
+                   np.array([f.a_columns for f in forms], dtype=np.float64))
+        self._compiled = (tuple(laws), out, key)
+        return out
+
+    def _tracker_views(self, plan) -> "TrackerViews":
+        """The views of the plan's tracking agents (``plan.track``) for the tracker plug-ins."""
+        st, sc = self.state, self.scenario
+        idx = plan.track
+        pos = st.position
+        d = self._pair_distances()[idx]
+        near = st.airborne[None, :] & (d < self.R[idx, None])  # σ_ij vanishes beyond R_i
+        near[np.arange(len(idx)), idx] = False
+        owner, j = np.nonzero(near)
+        counts = np.bincount(owner, minlength=len(idx))
+        m = len(idx)
+        views = TrackerViews(position=_fresh(pos[idx]), yaw=_fresh(st.yaw[idx]), target=_fresh(plan.target),
+                             target_yaw=_fresh(plan.target_yaw), steer=_fresh(plan.steer), others=_fresh(pos[j]),
+                             r_others=_fresh(self.body[j]), owner=_fresh(owner),
+                             offsets=_fresh(np.concatenate([[0], np.cumsum(counts)])), r_self=_fresh(self.body[idx]),
+                             sensing_range=_fresh(self.R[idx]), u_max=_fresh(self.u_max[idx]),
+                             yaw_rate_max=_fresh(self.yaw_rate_max[idx]),
+                             yaw_gain=_fresh(np.full(m, sc.automaton.yaw_gain)),
+                             r_z_fraction=_fresh(np.full(m, sc.global_mode.r_z_fraction)),
+                             slow_radius=_fresh(2.0 * self.u_max[idx] * sc.dt), roll=_fresh(st.roll[idx]),
+                             pitch=_fresh(st.pitch[idx]))
+        return views
+
+    def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
+        """Commands for the agents ``idx``, batched by plug-in class and settings (:meth:`PluginCaller.grouped`)."""
+        return self.plugins.grouped(role, idx, views, names, plugins, self.time, self.steps + 1)
+
+    def call_controller(self, role: str, name: str, controller, view, agents: tuple[int, ...] | None = None
+                        ) -> np.ndarray:
+        """One timed, checked call of a plug-in's ``command`` (``agents``: the agent it is for, for messages)."""
+        return self.plugins.call(role, name, controller, view, agents, self.time, self.steps + 1)
+
+    def call_controller_batch(self, role: str, name: str, controller, views,
+                              agents: tuple[int, ...] | None = None) -> np.ndarray:
+        """One timed, checked call of a plug-in's ``command_batch`` for several agents: (M, 4)."""
+        return self.plugins.call_batch(role, name, controller, views, agents, self.time, self.steps + 1)
+
+    @property
+    def controller_time(self) -> dict:
+        """Seconds and calls per role spent in the plug-ins (checkpointed)."""
+        return self.plugins.controller_time
+
+    @controller_time.setter
+    def controller_time(self, value: dict) -> None:
+        self.plugins.controller_time = value
+
+    # ------------------------------------------------------------------ kinematics and safety
+    def _move(self, cmd: np.ndarray) -> np.ndarray:
+        """Saturate the commands, apply eq. 1–2 and the safety guard (:func:`taichi_cov.step.act_step.move`)."""
+        return act_step.move(self, cmd)
+
+    def _safe_positions(self, new: np.ndarray) -> np.ndarray:
+        """The domain clamp and the discrete safety guard (:func:`taichi_cov.step.act_step.safe_positions`)."""
+        return act_step.safe_positions(self, new)
+
+    # ------------------------------------------------------------------ disturbances (issue 17)
+    def _disturb(self) -> bool:
+        """This step's agent losses and dropout onsets (:func:`taichi_cov.step.disturbance_step.disturb`)."""
+        return disturbance_step.disturb(self)
+
+    def _note_repartition(self) -> None:
+        disturbance_step.note_repartition(self)
+
+    def _check_state(self, step: int | None = None) -> None:
+        st = self.state
+        if np.isfinite(st.position).all() and np.isfinite(st.yaw).all():
+            return
+        for name, arr in (("position", st.position), ("yaw", st.yaw)):
+            bad = ~np.all(np.isfinite(arr.reshape(st.n, -1)), axis=1)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise SimulationError(f"non-finite {name} for agent {i} in mode {Mode(int(st.mode[i])).name} "
+                                      f"at step {self.steps if step is None else step} (t = {self.time:.3f} s)")
+
+    def _track_distances(self) -> None:
+        """Minimum pair distance and collision onsets (:func:`taichi_cov.step.act_step.track_distances`)."""
+        act_step.track_distances(self)
+
+    def _snapshot(self) -> None:
+        run_summary.snapshot(self)
+
+    def _log(self) -> None:
+        run_summary.log(self)
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """Everything needed to continue this run exactly: field, agents, protocol, metrics, RNG."""
+        return run_state.state_dict(self)
+
+    def set_state(self, st: dict) -> None:
+        """Restore a state produced by :meth:`state_dict` on a simulation of the same scenario."""
+        run_state.set_state(self, st)
+
+    def checkpoint(self, path: str | Path) -> Path:
+        """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`."""
+        from ..files.checkpoint import write_checkpoint
+
+        return write_checkpoint(path, self.state_dict(), self.scenario_digest)
+
+    def restore(self, path: str | Path) -> None:
+        """Continue from a checkpoint written by :meth:`checkpoint` for this scenario (else CheckpointError)."""
+        from ..files.checkpoint import CheckpointError, check_field_format, read_checkpoint
+
+        st = read_checkpoint(path, self.scenario_digest)
+        check_field_format(st, path)
+        try:
+            self.set_state(st)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            raise CheckpointError(f"{path}: the state does not fit this simulation: {type(exc).__name__}: {exc}") from None
+
+    # ------------------------------------------------------------------ results
+    @property
+    def safe_distance(self) -> float:
+        """Smallest r_i + r_j over agent pairs."""
+        b = np.sort(self.body)
+        return float(b[0] + b[1]) if len(b) > 1 else float("nan")
+
+    def summary(self) -> dict:
+        """What summary.json holds for the current state (:func:`taichi_cov.step.run_summary.summary`)."""
+        return run_summary.summary(self)
+
+    def result(self, complete: bool = True) -> RunResult:
+        """The run's result now: summary, time series, Q by block, snapshots."""
+        return run_summary.result(self, complete)
+
+    def coverage_blocks(self) -> CoverageBlocks:
+        """Q (at the field's time) by block: what coverage.npz holds."""
+        return run_summary.coverage_blocks(self.field)
+
+
+def field_arguments(sc: Scenario, grid, domain, arch: str, chunk: int | None = None) -> dict:
+    """What the coverage field of a scenario's simulation is made with (besides its grid): the pool's layout key."""
+    from ..scenario import decay_rates
+
+    R = np.array([a.sensing_range for a in sc.agents])
+    return dict(c_star=sc.c_star, n_agents=sc.n_agents, max_range=float(R.max()), dtype=sc.dtype,
+                shell_scale=shell_scale(domain), chunk=chunk or (256 if arch == "cpu" else 32),
+                c1_normalised=sc.c1_units == "normalised", decay_rate=sc.decay_rate, decay_map=decay_rates(sc, grid))
+
+
+def _entry_points(laws: list) -> tuple:
+    """The local laws' command entry points — each class's ``command``/``command_batch`` and whether any
+    instance replaced one: when this changes, their compiled forms are asked again (a form stands in for
+    these calls only while they are the law's own; a law with a replaced one offers none)."""
+    classes = dict.fromkeys(map(type, laws))
+    replaced = any("command" in d or "command_batch" in d for d in (getattr(law, "__dict__", {}) for law in laws))
+    return tuple((c, getattr(c, "command", None), getattr(c, "command_batch", None)) for c in classes), replaced
+
+
+def _compiled(choice: bool | None, arch: str) -> bool:
+    """Whether a simulation on ``arch`` runs the compiled stages (``Simulation``'s ``compiled_stages``)."""
+    if choice is None:
+        return arch == "cpu"
+    if choice and arch == "vulkan":
+        raise ValueError("compiled_stages=True: the Vulkan backend has no 64-bit cos and sin; use arch cpu")
+    return bool(choice)
+
+
+def _fresh(a: np.ndarray) -> np.ndarray:
+    """Mark an array nobody else holds (a fancy-indexing or arithmetic result) read-only, without a copy."""
+    a.setflags(write=False)
+    return a
