@@ -120,34 +120,44 @@ def load_policy(path: str | Path) -> MLPPolicy:
         raise PolicyFileError(f"{path}: not a plain-array .npz ({exc}); policy files are never unpickled") from None
     except Exception as exc:  # noqa: BLE001 - not a zip / npz at all
         raise PolicyFileError(f"{path}: not a readable .npz: {type(exc).__name__}: {exc}") from None
+    return policy_from_arrays(data, str(path), hashlib.sha256(raw).hexdigest())
+
+
+def policy_from_arrays(data: dict, source: str, digest: str = "") -> MLPPolicy:
+    """The MLP of the arrays ``data`` (w0, b0, …; ``meta_*`` ignored), validated as :func:`load_policy` validates
+    a file: what a checkpointed ``policy`` law is rebuilt from (docs/deviations.md, 86). ``source`` names it in
+    an error."""
+    if not isinstance(data, dict) or not all(isinstance(k, str) for k in data):
+        raise PolicyFileError(f"{source}: the policy's arrays are not a table of named arrays")
+    data = {k: np.asarray(v) for k, v in data.items()}
     layer_keys = [k for k in data if re.fullmatch(r"[wb]\d+", k)]
     n_layers = 1 + max((int(k[1:]) for k in layer_keys), default=-1)
     if n_layers == 0:
-        raise PolicyFileError(f"{path}: field 'w0' missing (an MLP needs w0, b0, …, w{{L-1}}, b{{L-1}})")
+        raise PolicyFileError(f"{source}: field 'w0' missing (an MLP needs w0, b0, …, w{{L-1}}, b{{L-1}})")
     weights, biases = [], []
     width = N_FEATURES
     for k in range(n_layers):
         for name in (f"w{k}", f"b{k}"):
             if name not in data:
-                raise PolicyFileError(f"{path}: field {name!r} missing")
+                raise PolicyFileError(f"{source}: field {name!r} missing")
             arr = data[name]
             if arr.dtype.kind != "f":
-                raise PolicyFileError(f"{path}: field {name!r} has dtype {arr.dtype}, expected a float array")
+                raise PolicyFileError(f"{source}: field {name!r} has dtype {arr.dtype}, expected a float array")
             if not np.isfinite(arr).all():
-                raise PolicyFileError(f"{path}: field {name!r} holds non-finite values (NaN or inf)")
+                raise PolicyFileError(f"{source}: field {name!r} holds non-finite values (NaN or inf)")
         w, b = data[f"w{k}"], data[f"b{k}"]
         if w.ndim != 2 or w.shape[0] != width:
-            raise PolicyFileError(f"{path}: field 'w{k}' has shape {w.shape}, expected ({width}, n)"
+            raise PolicyFileError(f"{source}: field 'w{k}' has shape {w.shape}, expected ({width}, n)"
                                   + (f" ({N_FEATURES} inputs: {', '.join(FEATURES)})" if k == 0 else ""))
         if b.shape != (w.shape[1],):
-            raise PolicyFileError(f"{path}: field 'b{k}' has shape {b.shape}, expected ({w.shape[1]},)")
+            raise PolicyFileError(f"{source}: field 'b{k}' has shape {b.shape}, expected ({w.shape[1]},)")
         width = w.shape[1]
         weights.append(w.astype(np.float64))
         biases.append(b.astype(np.float64))
     if width != N_ACTIONS:
-        raise PolicyFileError(f"{path}: field 'w{n_layers - 1}' has {width} columns, expected {N_ACTIONS} "
+        raise PolicyFileError(f"{source}: field 'w{n_layers - 1}' has {width} columns, expected {N_ACTIONS} "
                               "(u, v, w, s)")
     extra = sorted(k for k in set(data) - set(layer_keys) if not k.startswith("meta_"))
     if extra:
-        raise PolicyFileError(f"{path}: unknown field(s) {', '.join(map(repr, extra))} (allowed: w0, b0, …, meta_*)")
-    return MLPPolicy(tuple(weights), tuple(biases), str(path), hashlib.sha256(raw).hexdigest())
+        raise PolicyFileError(f"{source}: unknown field(s) {', '.join(map(repr, extra))} (allowed: w0, b0, …, meta_*)")
+    return MLPPolicy(tuple(weights), tuple(biases), source, digest)

@@ -190,7 +190,7 @@ def scenario_from_dict(data: dict, source: str = "<memory>", base_dir: str = "."
         battery=battery,
         automaton=automaton,
         global_mode=glob,
-        plugin_settings=settings,
+        plugin_settings=_plugin_settings(settings, base_dir),
         disturbances=disturbances,
         source=src,
         base_dir=base_dir,
@@ -240,6 +240,58 @@ def named_files(sc: Scenario) -> list[tuple[str, Path]]:
         out.append(("coverage.decay_map", absolute(sc.decay_map)))
     if sc.battery.curve != "lipo":
         out.append(("battery.curve", absolute(sc.battery.curve)))
+    out.extend((f"settings.{name}.{key}", absolute(str(path))) for name, key, path in plugin_files(sc))
+    return out
+
+
+def _used_plugins(sc: Scenario) -> list[tuple[str, str]]:
+    """(name, role) of every controller plug-in the scenario flies, in a fixed order (each once)."""
+    used = [(a.controller or sc.local_controller, "local") for a in sc.agents]
+    if sc.protocol == "hybrid":
+        used += [(a.tracker or sc.tracker, "tracker") for a in sc.agents]
+    return list(dict.fromkeys(used))
+
+
+def plugin_files(sc: Scenario) -> list[tuple[str, str, Path]]:
+    """(plug-in name, settings key, path) of the files the flown plug-ins read (deviation 86): a plug-in class
+    with a ``files(settings)`` static method (``policy``: its weights, the shipped default included) names them,
+    so they are named files of the scenario like a mesh (digest, resume)."""
+    from ..control.registry import find
+    from ..errors import PluginError
+
+    out = []
+    for name, role in _used_plugins(sc):
+        try:
+            cls = find(name, role)
+        except PluginError:  # refused where the plug-in is built, with its own message
+            continue
+        files = getattr(cls, "files", None)
+        if callable(files):
+            for key, path in dict(files(sc.plugin_settings.get(name))).items():
+                out.append((name, str(key), Path(path)))
+    return out
+
+
+def _plugin_settings(settings: dict, base_dir: str) -> dict:
+    """``[settings.*]`` with the relative file paths a plug-in names (its ``files(settings)`` keys: ``[settings.policy]
+    path``) resolved against the scenario file's folder, like a mesh's path (deviation 86), not the working directory."""
+    from ..control.registry import load
+    from ..errors import PluginError
+
+    out = dict(settings)
+    for name, table in settings.items():
+        try:
+            files = getattr(load(name), "files", None)
+        except PluginError:  # refused by validate, naming it
+            continue
+        if not callable(files):
+            continue
+        table = dict(table)
+        for key in files(table):
+            value = table.get(key)
+            if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+                table[key] = str((Path(base_dir) / value).resolve())
+        out[name] = table
     return out
 
 
