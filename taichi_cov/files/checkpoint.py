@@ -46,8 +46,8 @@ PROJECT_TYPES = (
     "taichi_cov.protocol.battery:TraceCurve",
     "taichi_cov.protocol.automaton:Guards",
     "taichi_cov.protocol.automaton:Watchdog",
-    "taichi_cov.protocol.automaton:Mode",
-    "taichi_cov.scenario:AgentSpec",
+    "taichi_cov.model.modes:Mode",
+    "taichi_cov.scenario.schema:AgentSpec",
 )
 
 
