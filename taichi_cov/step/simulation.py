@@ -646,8 +646,11 @@ class Simulation:
         """Continue from a checkpoint written by :meth:`checkpoint` for this scenario (else CheckpointError)."""
         from ..files.checkpoint import CheckpointError, check_field_format, read_checkpoint
 
+        from ..files.state_schema import check_state, layout_of
+
         st = read_checkpoint(path, self.scenario_digest)
         check_field_format(st, path)
+        check_state(st, str(path), layout_of(self))  # every leaf by value, plug-in classes (deviations 87, 88)
         try:
             self.set_state(st)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
