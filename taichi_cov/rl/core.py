@@ -18,7 +18,7 @@ import numpy as np
 from ..protocol.automaton import Mode
 from ..model.kinematics import body_integrals, level_flight
 from ..model.learned import N_FEATURES, integral_features
-from ..scenario import Scenario, load_scenario
+from ..scenario import MAX_MAGNITUDE, Scenario, load_scenario
 
 #: the upper bound of the log features of the ``integrals`` observation (they are clipped to it)
 LOG_FEATURE_MAX = 30.0
@@ -40,19 +40,23 @@ class EnvOptions:
         def bad(name: str, allowed: str) -> ValueError:
             return ValueError(f"option {name} = {getattr(self, name)!r}: expected {allowed}")
 
-        if not (isinstance(self.crop, int) and 1 <= self.crop <= 31 and self.crop % 2 == 1):
+        # a bool is no integer or number here (README deviation 90): crop=True is refused, not K = 1
+        if not (is_integer(self.crop) and 1 <= self.crop <= 31 and self.crop % 2 == 1):
             raise bad("crop", "an odd integer in [1, 31]")
-        if not (isinstance(self.neighbours, int) and 0 <= self.neighbours <= 64):
+        if not (is_integer(self.neighbours) and 0 <= self.neighbours <= 64):
             raise bad("neighbours", "an integer in [0, 64]")
-        if not isinstance(self.team_reward, bool):
+        if not isinstance(self.team_reward, (bool, np.bool_)):
             raise bad("team_reward", "true or false")
-        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
-                and self.reward_scale > 0):
+        if not (is_real(self.reward_scale) and math.isfinite(self.reward_scale) and self.reward_scale > 0):
             raise bad("reward_scale", "a finite number > 0")
-        if self.t_final is not None and not (isinstance(self.t_final, (int, float)) and 0 < self.t_final < math.inf):
+        if self.t_final is not None and not (is_real(self.t_final) and 0 < self.t_final < math.inf):
             raise bad("t_final", "a finite number > 0 (seconds)")
-        if self.max_cycles is not None and not (isinstance(self.max_cycles, int) and self.max_cycles >= 1):
+        if self.max_cycles is not None and not (is_integer(self.max_cycles) and self.max_cycles >= 1):
             raise bad("max_cycles", "an integer >= 1")
+        for name, kind in (("crop", int), ("neighbours", int), ("team_reward", bool), ("reward_scale", float),
+                           ("t_final", float), ("max_cycles", int)):  # NumPy scalars as Python's
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, kind(getattr(self, name)))
 
     @classmethod
     def of(cls, options: dict[str, Any]) -> "EnvOptions":
@@ -69,16 +73,55 @@ def resolve_scenario(scenario: "str | Path | Scenario") -> Scenario:
     return sc.with_overrides(snapshot_every=0.0)
 
 
+def is_integer(x) -> bool:
+    """An int or NumPy integer, not a bool (README deviation 90)."""
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def is_real(x) -> bool:
+    """An int or float (Python's or NumPy's), not a bool nor a complex (README deviation 90)."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def check_seed(seed, what: str = "seed", offset: int = 0) -> int | None:
+    """``seed`` as an int (None stays None): an integer from 0 to the scenario's bound, ``seed + offset`` too (a
+    vector env seeds env i with ``seed + i``); a bool, a float such as 1.5, a string such as "7" or a negative
+    seed is refused naming ``what``, before anything is built (README deviation 90)."""
+    if seed is None:
+        return None
+    if not (is_integer(seed) and 0 <= seed and seed + offset <= MAX_MAGNITUDE):
+        top = f"{MAX_MAGNITUDE:.0e}" + (f" - {offset}" if offset else "")
+        raise ValueError(f"{what} = {seed!r}: expected an integer from 0 to {top}")
+    return int(seed)
+
+
 class ActionError(ValueError):
-    """Actions of the wrong shape, or NaN (naming the agent)."""
+    """Actions that are no real numbers, of the wrong shape, or NaN (naming the agent)."""
+
+
+def action_values(actions, what: str = "actions") -> np.ndarray:
+    """``actions`` as a float64 array, refused (ActionError naming ``what``) unless it holds real numbers: None,
+    strings (even "0.5"), bools, complex numbers and ragged or mixed lists are no actions (README deviation 90)."""
+    if actions is None or isinstance(actions, (str, bytes)):
+        raise ActionError(f"{what}: {actions!r}, expected real numbers in [-1, 1] (u, v, w, s per agent)")
+    try:
+        a = np.asarray(actions)
+    except (TypeError, ValueError) as exc:  # ragged nesting
+        raise ActionError(f"{what}: not an array of numbers ({exc})") from None
+    if a.dtype.kind not in "fiu":
+        kind = {"b": "bools", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "Python objects"}.get(
+            a.dtype.kind, f"{a.dtype} values")
+        raise ActionError(f"{what}: {kind}, expected real numbers in [-1, 1] (u, v, w, s per agent)")
+    return a.astype(np.float64, copy=False)
 
 
 def check_actions(actions, n: int, names=None) -> tuple[np.ndarray, int]:
     """(N, 4) actions as float64, clipped to [−1, 1], and how many agents' actions were clipped.
 
-    Wrong shape: ActionError with the shape; NaN: ActionError naming the first agent with one.
+    No real numbers (:func:`action_values`) or a wrong shape: ActionError with the shape; NaN: ActionError naming
+    the first agent with one.
     """
-    a = np.asarray(actions, dtype=np.float64)
+    a = action_values(actions)
     if a.shape != (n, 4):
         raise ActionError(f"actions: shape {a.shape}, expected ({n}, 4) (u, v, w, s in [-1, 1] per agent)")
     nan = np.isnan(a).any(axis=1)
@@ -99,10 +142,12 @@ class EnvCore:
         self.base = resolve_scenario(scenario)
         self.options = options or EnvOptions()
         self.n = self.base.n_agents
-        self.seed = self.base.seed if seed is None else int(seed)
+        seed = check_seed(seed)
+        self.seed = self.base.seed if seed is None else seed
         self._seeder = np.random.default_rng(self.seed)
         self.slab = slab  # this environment's slab of a vector env's field (kernels.env_slabs), or None: a field of its own
         self.sim = None
+        self.closed = False  #: after close(): reset and step refuse (README deviation 89)
         self.clipped_actions = 0  #: agents' actions clipped to [-1, 1] since the last reset
         self.cycles = 0
         sc = self.base
@@ -119,12 +164,15 @@ class EnvCore:
 
     def start(self, seed: int | None = None) -> None:
         """:meth:`reset` without the observation (a vector env observes all its environments at once)."""
+        if self.closed:
+            raise closed_error("reset")
+        seed = check_seed(seed)
         if seed is not None:
-            self.seed = int(seed)
+            self.seed = seed
             self._seeder = np.random.default_rng(self.seed)
         elif self.sim is not None:
             self.seed = int(self._seeder.integers(0, 2 ** 31 - 1))
-        self.close()
+        self._end_episode()
         from ..step.simulation import Simulation  # Taichi starts here, not at import
 
         over = {"seed": self.seed}
@@ -140,13 +188,27 @@ class EnvCore:
         self.clipped_actions = 0
         self.cycles = 0
 
-    def close(self) -> None:
+    def _end_episode(self) -> None:
         if self.sim is not None:
             self.sim.close()
             self.sim = None
 
+    def close(self) -> None:
+        """The simulation's resources back (its field to the pool); later resets and steps refuse (deviation 89).
+        Closing twice is allowed (Gymnasium's checker asks for it)."""
+        self._end_episode()
+        self.closed = True
+
+    def require_episode(self, what: str = "step") -> None:
+        """RuntimeError unless an episode runs: ``what``() after close() or before the first reset()."""
+        if self.closed:
+            raise closed_error(what)
+        if self.sim is None:
+            raise RuntimeError(f"{what}() before reset(): call reset() first")
+
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, bool, bool]:
         """Apply (N, 4) actions already checked by :func:`check_actions`: (obs, rewards, terminated, truncated)."""
+        self.require_episode()
         E_before = self.sim.E
         self.sim.step(1, local_commands=self.commands(actions))
         return self.finish_step(E_before)
@@ -177,6 +239,7 @@ class EnvCore:
     def observe(self) -> dict[str, np.ndarray]:
         """The team's observation: own (N, 12), deficit (N, K, K, K), neighbours (N, Kn, 3),
         neighbour_mask (N, Kn), integrals (N, 8); float32."""
+        self.require_episode("observe")
         return {k: v[0] for k, v in observe_batch([self]).items()}
 
     def spaces_shapes(self) -> dict[str, tuple]:
@@ -187,6 +250,12 @@ class EnvCore:
     def infos(self) -> tuple[np.ndarray, np.ndarray]:
         """Per agent: acting (its action was used on the last step) and the mode (a Mode)."""
         return self.sim.acting.copy(), self.sim.state.mode.copy()
+
+
+def closed_error(what: str) -> RuntimeError:
+    """What reset/step/observe of a closed environment raise (README deviation 89)."""
+    return RuntimeError(f"{what}() after close(): a closed environment has given its coverage field back (the next "
+                        "environment may sense on it); make a new environment")
 
 
 def observe_batch(envs: "list[EnvCore]") -> dict[str, np.ndarray]:

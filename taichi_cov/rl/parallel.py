@@ -9,7 +9,9 @@ from pettingzoo import ParallelEnv
 
 from ..protocol.automaton import Mode
 from ..scenario import Scenario
-from .core import BOUNDS, EnvCore, EnvOptions, check_actions, integral_bounds
+from collections.abc import Mapping
+
+from .core import BOUNDS, ActionError, EnvCore, EnvOptions, action_values, check_actions, check_seed, integral_bounds
 
 
 def observation_space(core: EnvCore) -> spaces.Dict:
@@ -59,6 +61,9 @@ class CoverageParallelEnv(ParallelEnv):
         return self.core.sim
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        seed = check_seed(seed)  # before anything changes (README deviation 90)
+        if self.core.closed:
+            self.core.require_episode("reset")
         if self.max_cycles != self.core.options.max_cycles:  # set as an attribute (PettingZoo's API test does)
             from dataclasses import replace
 
@@ -71,18 +76,22 @@ class CoverageParallelEnv(ParallelEnv):
         return self._per_agent(obs), self._infos(0)
 
     def step(self, actions: dict):
+        self.core.require_episode()  # after close() or before reset() (README deviation 89)
         if not self.agents:
             raise RuntimeError("step() after the episode ended: call reset()")
-        unknown = sorted(set(actions) - set(self.possible_agents))
+        if not isinstance(actions, Mapping):
+            raise ActionError(f"actions: a {type(actions).__name__}, expected a dict {{agent: action}} "
+                              f"(agents: {', '.join(self.possible_agents)})")
+        unknown = sorted(set(actions) - set(self.possible_agents), key=repr)
         if unknown:
-            raise ValueError(f"actions for unknown agent(s) {', '.join(map(str, unknown))} "
-                             f"(agents: {', '.join(self.possible_agents)})")
+            raise ActionError(f"actions for unknown agent(s) {', '.join(map(repr, unknown))} "
+                              f"(agents: {', '.join(self.possible_agents)})")
         arr = np.zeros((self.core.n, 4))
         for i, a in enumerate(self.possible_agents):
             if a in actions:
-                v = np.asarray(actions[a], dtype=np.float64)
+                v = action_values(actions[a], f"action of {a}")
                 if v.shape != (4,):
-                    raise ValueError(f"action of {a}: shape {v.shape}, expected (4,) (u, v, w, s in [-1, 1])")
+                    raise ActionError(f"action of {a}: shape {v.shape}, expected (4,) (u, v, w, s in [-1, 1])")
                 arr[i] = v
         arr, clipped = check_actions(arr, self.core.n, self.possible_agents)
         self.core.clipped_actions += clipped
@@ -106,6 +115,7 @@ class CoverageParallelEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """The team's observations concatenated (a centralised critic's input)."""
+        self.core.require_episode("state")
         obs = self.core.observe()
         return np.concatenate([v.reshape(self.core.n, -1) for v in obs.values()], axis=1).ravel()
 

@@ -9,7 +9,7 @@ from gymnasium import spaces
 
 from ..protocol.automaton import Mode
 from ..scenario import Scenario
-from .core import EnvCore, EnvOptions, check_actions
+from .core import EnvCore, EnvOptions, check_actions, check_seed
 from .vector import team_observation_space
 
 
@@ -26,6 +26,9 @@ class TeamEnv(gym.Env):
         self.render_mode = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        seed = check_seed(seed)  # ours, before Gymnasium's seeding (README deviation 90)
+        if self.core.closed:
+            self.core.require_episode("reset")
         super().reset(seed=seed)
         if seed is not None:
             self.action_space.seed(int(seed))
@@ -33,8 +36,7 @@ class TeamEnv(gym.Env):
         return obs, self._info(0)
 
     def step(self, action):
-        if self.core.sim is None:
-            raise RuntimeError("step() before reset()")
+        self.core.require_episode()  # after close() or before reset() (README deviation 89)
         a, clipped = check_actions(action, self.core.n)
         self.core.clipped_actions += clipped
         obs, rew, term, trunc = self.core.step(a)

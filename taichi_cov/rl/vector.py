@@ -16,12 +16,49 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from ..domain import BASE_BYTES, RUN_BYTES, available_memory, estimate_memory, format_bytes
 from ..scenario import Scenario
-from .core import EnvCore, EnvOptions, check_actions, observe_batch
+from .core import (ActionError, EnvCore, EnvOptions, action_values, check_actions, check_seed, closed_error,
+                   is_integer, is_real, observe_batch)
 from .parallel import observation_space
 
 #: with information decay, one field per environment: at most this many (each field compiles its own kernels)
 MAX_FIELDS = 16
+
+#: what each environment of a batch adds (README deviation 89): a Simulation's Python objects and arrays,
+#: PER_ENV_BYTES whatever the grid, and PER_ENV_BYTES_PER_DOMAIN_VOXEL per domain voxel (its slab of the field's
+#: payload, its own domain and grid). Fitted to psutil's RSS after a reset and three steps of B = 10 and B = 90
+#: environments (separate processes, Linux x86-64, Taichi 1.7 CPU): demo (16 755 domain voxels) 0.41 MiB an
+#: environment, hemisphere-10 (134 041) 2.48 MiB, small-hybrid of the tests (3 619) 0.19 MiB (B = 90 and 300);
+#: the fit gives 120 KiB + 18.5 B a voxel, rounded up here
+PER_ENV_BYTES = 128 * 2 ** 10
+PER_ENV_BYTES_PER_DOMAIN_VOXEL = 19.0
+
+
+def estimate_batch_memory(base: Scenario, num_envs: int, shared: bool = True) -> tuple[float, float]:
+    """(total, per environment): the estimated peak bytes of ``num_envs`` environments of ``base``, before
+    anything is allocated. One run's estimate (:func:`taichi_cov.domain.estimate_memory`: the process, the kernels,
+    one grid) and ``num_envs`` times an environment's share; with information decay (``shared`` False) each
+    environment also has a field and a grid of its own, a run's grid part."""
+    one = estimate_memory(base)
+    per_env = PER_ENV_BYTES + PER_ENV_BYTES_PER_DOMAIN_VOXEL * one.domain_voxels
+    if not shared:
+        per_env += one.bytes - BASE_BYTES - RUN_BYTES
+    return one.bytes + num_envs * per_env, per_env
+
+
+def check_batch_memory(base: Scenario, num_envs: int, max_memory: float | None, shared: bool = True) -> float:
+    """Refuse (ValueError naming num_envs, the estimate and the limit) a batch whose estimate exceeds ``max_memory``
+    or the available memory, before its field or any simulation exists (README deviation 89)."""
+    total, per_env = estimate_batch_memory(base, num_envs, shared)
+    avail = available_memory()
+    limit = avail if max_memory is None else min(float(max_memory), avail)
+    if not total <= limit:
+        why = (f"the max_memory limit {format_bytes(limit)}" if max_memory is not None and limit < avail
+               else f"the available memory {format_bytes(limit)}")
+        raise ValueError(f"num_envs = {num_envs}: {num_envs} environments of {base.source} need an estimated "
+                         f"~{format_bytes(total)} (~{format_bytes(per_env)} each), above {why}: lower num_envs")
+    return total
 
 
 def team_observation_space(core: EnvCore) -> spaces.Dict:
@@ -37,23 +74,29 @@ class CoverageVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, scenario: "str | Path | Scenario", num_envs: int, seed: int | None = None,
-                 max_fields: int = MAX_FIELDS, **options) -> None:
-        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+                 max_fields: int = MAX_FIELDS, max_memory: float | None = None, **options) -> None:
+        if not (is_integer(num_envs) and num_envs >= 1):
             raise ValueError(f"num_envs = {num_envs!r}: expected an integer >= 1")
-        if not (isinstance(max_fields, int) and max_fields >= 1):
+        if not (is_integer(max_fields) and max_fields >= 1):
             raise ValueError(f"max_fields = {max_fields!r}: expected an integer >= 1")
+        if max_memory is not None and not (is_real(max_memory) and 0 < max_memory < float("inf")):
+            raise ValueError(f"max_memory = {max_memory!r}: expected a number of bytes > 0 (as run --max-memory)")
+        check_seed(seed, "seed", offset=int(num_envs) - 1)
         opts = EnvOptions.of(options)
         self.num_envs = int(num_envs)
+        #: set before anything can fail, so that a refused batch is closed without error (gymnasium's __del__)
+        self.envs, self.slabs, self._started = [], None, False
         first = EnvCore(scenario, seed, opts)
         base = first.base
         seed0 = base.seed if seed is None else int(seed)
         #: the environments' slabs of one field (None: a field each, for a scenario with information decay)
         self.slabs = None
-        if base.decay_rate or base.decay_map or base.domain.distance == "geodesic":
-            if self.num_envs > max_fields:
-                raise ValueError(f"num_envs = {num_envs} > max_fields = {max_fields}: a scenario with information "
-                                 "decay or a geodesic distance keeps one coverage field per environment; lower num_envs")
-        else:
+        shared = not (base.decay_rate or base.decay_map or base.domain.distance == "geodesic")
+        if not shared and self.num_envs > max_fields:
+            raise ValueError(f"num_envs = {num_envs} > max_fields = {max_fields}: a scenario with information "
+                             "decay or a geodesic distance keeps one coverage field per environment; lower num_envs")
+        check_batch_memory(base, self.num_envs, max_memory, shared)
+        if shared:
             from ..step.batch_step import batch_field
 
             self.slabs = batch_field(base, self.num_envs)
@@ -72,35 +115,43 @@ class CoverageVectorEnv(VectorEnv):
 
     def reset(self, *, seed: "int | list[int] | None" = None, options: dict | None = None):
         """Every environment anew: env i with ``seed + i`` (a list: one seed each), else its next seed."""
+        if self.closed:
+            raise closed_error("reset")
         if seed is None:
             seeds = [None] * self.num_envs
-        elif isinstance(seed, (int, np.integer)):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
-            self.action_space.seed(int(seed))
-        else:
-            seeds = list(seed)
+        elif isinstance(seed, (list, tuple, np.ndarray)):
+            seeds = [check_seed(s, f"seed[{i}]") for i, s in enumerate(seed)]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed: {len(seeds)} seeds for {self.num_envs} environments")
+        else:
+            seed = check_seed(seed, "seed", offset=self.num_envs - 1)
+            seeds = [seed + i for i in range(self.num_envs)]
+            self.action_space.seed(seed)
         for e, s in zip(self.envs, seeds):
             e.start(s)
         self._needs_reset[:] = False
+        self._started = True
         self.clipped_actions[:] = 0
         return observe_batch(self.envs), self._infos(np.zeros(self.num_envs, dtype=np.int64))
 
     def step(self, actions):
         """(B, N, 4) actions in [−1, 1]: wrong shape or NaN raise (naming env and agent), out of range is
         clipped and counted (``infos["clipped_actions"]``, :attr:`clipped_actions`)."""
+        if self.closed:
+            raise closed_error("step")
+        if not self._started:
+            raise RuntimeError("step() before reset(): call reset() first")
         b, n = self.num_envs, self.n
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (b, n, 4):
-            raise ValueError(f"actions: shape {a.shape}, expected ({b}, {n}, 4)")
-        nan = np.isnan(a).any(axis=2)
+        given = action_values(actions)
+        if given.shape != (b, n, 4):
+            raise ActionError(f"actions: shape {given.shape}, expected ({b}, {n}, 4)")
+        nan = np.isnan(given).any(axis=2)
         if nan.any():
             i, j = (int(x) for x in np.argwhere(nan)[0])
-            raise ValueError(f"actions: NaN in the action of agent {j} of environment {i}: {a[i, j].tolist()}")
-        a, _ = check_actions(a.reshape(b * n, 4), b * n)
+            raise ActionError(f"actions: NaN in the action of agent {j} of environment {i}: {given[i, j].tolist()}")
+        a, _ = check_actions(given.reshape(b * n, 4), b * n)
         a = a.reshape(b, n, 4)
-        clipped = np.count_nonzero((a != np.asarray(actions, dtype=np.float64)).any(axis=2), axis=1)
+        clipped = np.count_nonzero((a != given).any(axis=2), axis=1)
         rewards = np.zeros((b, n))
         term = np.zeros(b, dtype=bool)
         trunc = np.zeros(b, dtype=bool)
