@@ -26,13 +26,15 @@ from .parallel import observation_space
 MAX_FIELDS = 16
 
 #: what each environment of a batch adds (README deviation 89): a Simulation's Python objects and arrays,
-#: PER_ENV_BYTES whatever the grid, and PER_ENV_BYTES_PER_DOMAIN_VOXEL per domain voxel (its slab of the field's
-#: payload, its own domain and grid). Fitted to psutil's RSS after a reset and three steps of B = 10 and B = 90
-#: environments (separate processes, Linux x86-64, Taichi 1.7 CPU): demo (16 755 domain voxels) 0.41 MiB an
-#: environment, hemisphere-10 (134 041) 2.48 MiB, small-hybrid of the tests (3 619) 0.19 MiB (B = 90 and 300);
-#: the fit gives 120 KiB + 18.5 B a voxel, rounded up here
+#: PER_ENV_BYTES whatever the grid, PER_ENV_BYTES_PER_BOX_VOXEL per voxel of the grid's bounding box (its own
+#: grid's arrays) and PER_ENV_BYTES_PER_DOMAIN_VOXEL per domain voxel (its slab of the field's payload). Fitted
+#: to psutil's RSS after a reset and three steps of B = 10 and B = 90 environments (separate processes, Linux
+#: x86-64, Taichi 1.7 CPU), per environment: demo 0.41 MiB, hemisphere-10 2.48 MiB, experiment 1.38 MiB, the
+#: tests' small hemisphere 0.19 MiB (B = 90 and 300); the fit, 120 KiB + 8.2 B a box voxel + 2.8 B a domain
+#: voxel, rounded up here (the estimate is 4-5 % above each measurement)
 PER_ENV_BYTES = 128 * 2 ** 10
-PER_ENV_BYTES_PER_DOMAIN_VOXEL = 19.0
+PER_ENV_BYTES_PER_BOX_VOXEL = 8.5
+PER_ENV_BYTES_PER_DOMAIN_VOXEL = 3.0
 
 
 def estimate_batch_memory(base: Scenario, num_envs: int, shared: bool = True) -> tuple[float, float]:
@@ -41,7 +43,8 @@ def estimate_batch_memory(base: Scenario, num_envs: int, shared: bool = True) ->
     one grid) and ``num_envs`` times an environment's share; with information decay (``shared`` False) each
     environment also has a field and a grid of its own, a run's grid part."""
     one = estimate_memory(base)
-    per_env = PER_ENV_BYTES + PER_ENV_BYTES_PER_DOMAIN_VOXEL * one.domain_voxels
+    per_env = (PER_ENV_BYTES + PER_ENV_BYTES_PER_BOX_VOXEL * one.voxels
+               + PER_ENV_BYTES_PER_DOMAIN_VOXEL * one.domain_voxels)
     if not shared:
         per_env += one.bytes - BASE_BYTES - RUN_BYTES
     return one.bytes + num_envs * per_env, per_env
