@@ -13,7 +13,13 @@ import trimesh
 
 from .domains import Domain, _as_points, _check_margin
 
-__all__ = ["BoxUnion"]
+__all__ = ["BoxUnion", "MAX_BOXES", "MAX_CELL_TESTS"]
+
+#: most boxes a union may have (docs/deviations.md 92): a building is tens of boxes; counted before any work
+MAX_BOXES = 10_000
+#: most (cell, box) membership tests the union's cell arrangement may take (volume, boundary): the cells
+#: the box faces cut space into, up to (2n - 1)^3 of them, each tested against every box (deviation 92)
+MAX_CELL_TESTS = 200_000_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,6 +41,15 @@ class BoxUnion(Domain):
         if len(bad):
             k = int(bad[0])
             raise ValueError(f"{self.name}: box {k} has hi {hi[k].tolist()} not above lo {lo[k].tolist()} on every axis")
+        if len(lo) > MAX_BOXES:
+            raise ValueError(f"{self.name}: {len(lo)} boxes; at most {MAX_BOXES} allowed")
+        cells = 1
+        for d in range(3):  # the arrangement's size from the distinct face planes, before it is built
+            cells *= max(1, len(np.unique(np.concatenate([lo[:, d], hi[:, d]]))) - 1)
+        if cells * len(lo) > MAX_CELL_TESTS:
+            raise ValueError(f"{self.name}: {len(lo)} boxes cut space into {cells} cells, {cells * len(lo):.3g} "
+                             f"cell-box tests; at most {MAX_CELL_TESTS:.0e} allowed: use fewer boxes, or boxes "
+                             "that share their faces' planes")
         for a in (lo, hi):
             a.flags.writeable = False
         object.__setattr__(self, "lo", lo)

@@ -40,11 +40,14 @@ def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain | BoxUnion:
         try:
             return BoxUnion.from_rows(d.boxes, offset=np.negative(d.station), name=sc.name)
         except ValueError as exc:
-            raise ScenarioError(sc.source, "domain.boxes", [list(r) for r in d.boxes], str(exc)) from None
+            shown = [list(r) for r in d.boxes] if len(d.boxes) <= 4 else f"<{len(d.boxes)} rows>"  # one readable line
+            raise ScenarioError(sc.source, "domain.boxes", shown, str(exc)) from None
     path = Path(d.path)
     if not path.is_absolute():
         path = Path(sc.base_dir) / path
-    check_mesh_file(path, None, sc.source, d.path)  # its size from the file's header, before trimesh parses it
+    # a regular file whose size (from its header) fits the process's memory limit, before trimesh parses it:
+    # here, after `base =` resolution, so a mesh named by any base passes the same guard (issue 31)
+    check_mesh_file(path, None, sc.source, d.path)
     try:  # the station goes to the origin O: the hybrid protocol's frame (README deviation 29)
         return MeshDomain.from_file(path, scale=d.scale, offset=np.subtract(d.offset, d.station))
     except (ValueError, OSError) as exc:
@@ -129,9 +132,9 @@ def estimate_memory(sc, domain=None) -> MemoryEstimate:
 
 def available_memory() -> int:
     """Bytes this machine can give a new allocation without swapping (psutil's ``available``)."""
-    import psutil
+    from .files.guards import available_memory as avail
 
-    return int(psutil.virtual_memory().available)
+    return avail()
 
 
 def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEstimate:
@@ -235,34 +238,35 @@ def mesh_face_count(path: str | Path) -> tuple[int, str]:
 
 
 def check_mesh_file(path: str | Path, max_memory: float | None, source: str, value: str) -> None:
-    """Refuse a mesh whose faces alone (from its header: :func:`mesh_face_count`) would exceed the memory
-    limit, before trimesh parses it (a 1.3 M-face mesh takes ~1.2 GiB and seconds to parse)."""
+    """Refuse a mesh path that is no regular file (a FIFO, a device, a folder: before anything opens it),
+    or whose faces alone (from its header: :func:`mesh_face_count`) would exceed the memory limit
+    (``max_memory``, else the process's limit: ``--max-memory`` or the available memory), before trimesh
+    parses it (a 1.3 M-face mesh takes ~1.2 GiB and seconds to parse)."""
+    from .files.guards import FileGuardError, memory_limit, regular_file
+
+    try:
+        regular_file(path, "mesh file")
+    except FileGuardError as exc:
+        raise ScenarioError(source, "domain.path", value, str(exc)) from None
     try:
         faces, how = mesh_face_count(path)
-    except OSError:
-        return  # unreadable: build_domain's reader names the problem
+    except OSError as exc:
+        raise ScenarioError(source, "domain.path", value, f"cannot be read ({exc.strerror or exc})") from None
     need = BASE_BYTES + BYTES_PER_MESH_FACE * faces
     avail = available_memory()
-    limit = avail if max_memory is None else min(float(max_memory), avail)
+    limit = memory_limit() if max_memory is None else min(float(max_memory), avail)
     if need > limit:
-        why = (f"the --max-memory limit {format_bytes(limit)}" if max_memory is not None and limit < avail
+        why = (f"the --max-memory limit {format_bytes(limit)}" if limit < avail
                else f"the available memory {format_bytes(limit)}")
         raise MemoryLimitError(f"{source}: domain.path = {value!r}: the mesh has {faces} faces ({how}, not parsed), "
                                f"needing ~{format_bytes(need)}, above {why}: simplify the mesh")
 
 
 def check_scenario_mesh(scenario: str | Path, max_memory: float | None) -> None:
-    """Before ``load_scenario`` (which parses a mesh to check the station): a scenario file whose mesh,
-    by its header, exceeds ``max_memory`` is refused. Anything else is left to ``load_scenario``."""
-    import tomllib
+    """Before ``load_scenario`` (which parses a mesh to check the station): the process's memory limit is
+    ``max_memory``, so that the mesh of the scenario — named by the file or by any of its bases — is held
+    to it by :func:`build_domain`, from its header, once ``base =`` is resolved (issue 31)."""
+    from .files.guards import set_memory_limit
 
-    p = Path(scenario)
-    if p.suffix != ".toml" or not p.is_file():
-        return
-    try:
-        dom = tomllib.loads(p.read_text(encoding="utf-8")).get("domain", {})
-    except (OSError, ValueError):
-        return
-    if isinstance(dom, dict) and dom.get("kind") == "mesh" and isinstance(dom.get("path"), str) and dom["path"]:
-        mesh = Path(dom["path"])
-        check_mesh_file(mesh if mesh.is_absolute() else p.parent / mesh, max_memory, str(p), dom["path"])
+    if max_memory is not None:
+        set_memory_limit(max_memory)

@@ -31,11 +31,51 @@ COMMANDS = {"run": _cmd_run, "resume": _cmd_resume, "scale": _cmd_scale, "compar
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command; errors are one line on stderr and exit status 2 (``--debug``: with a traceback)."""
+    """Run one command; errors are one line on stderr and exit status 2 (``--debug``: with a traceback).
+
+    As the ``taichi-cov`` command (``argv`` None: the console script, ``python -m taichi_cov.cli``) the
+    process ends after its results even where a plug-in left threads running (:func:`_end_despite_threads`)."""
+    from ..files.guards import set_memory_limit
+
+    args_given = argv is not None
+    try:
+        rc = _main(argv)
+    finally:
+        set_memory_limit(None)  # the process's read limit is one command's (in-process callers run many)
+    if not args_given:
+        _end_despite_threads(rc)
+    return rc
+
+
+def _end_despite_threads(rc: int) -> None:
+    """Exit now, after flushing, when threads other than the main one that are not daemons are still
+    alive (a plug-in's constructor may start one: the interpreter would wait for it forever after the
+    results are written); one line on stderr names them (issue 31, docs/deviations.md 93)."""
+    import threading
+
+    left = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    if not left:
+        return
+    names = ", ".join(sorted(t.name for t in left))
+    print(f"taichi-cov: note: ending the process after its results; a plug-in left {len(left)} non-daemon "
+          f"thread(s) running: {names}", file=sys.stderr)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    logging.shutdown()
+    os._exit(rc)
+
+
+def _main(argv: list[str] | None) -> int:
     import time as _time
+
+    from ..files.guards import set_memory_limit
 
     started = _time.perf_counter()
     args = build_parser().parse_args(argv)
+    set_memory_limit(getattr(args, "max_memory", None))  # every file this command reads is held to it
     args.started = started
     verbose = args.verbose or args.debug
     log = logging.getLogger("taichi_cov")

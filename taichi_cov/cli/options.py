@@ -57,9 +57,13 @@ def _memory(s: str) -> float:
 
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([A-Za-z]*)\s*", s)
     unit = m.group(2).lower() if m else None
-    if m is None or unit not in _UNITS or not float(m.group(1)) > 0:
-        raise argparse.ArgumentTypeError(f"--max-memory = {s!r}: must be a size > 0 such as 2GiB, 512MB or 1.5G")
-    return float(m.group(1)) * _UNITS[unit]
+    import math
+
+    v = float(m.group(1)) * _UNITS[unit] if m is not None and unit in _UNITS else math.nan
+    if not (v > 0 and math.isfinite(v)):  # 1e400GiB is inf, refused like inf
+        raise argparse.ArgumentTypeError(f"--max-memory = {s!r}: must be a finite size > 0 such as 2GiB, 512MB "
+                                         "or 1.5G")
+    return v
 
 
 def _common(defaults: bool) -> argparse.ArgumentParser:

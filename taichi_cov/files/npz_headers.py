@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .guards import FileGuardError, limit_words, memory_limit, regular_file
+
 REAL_KINDS = "biuf"  #: bool, signed, unsigned, float: no complex, structured, string or object arrays
 
 
@@ -35,6 +37,10 @@ class NpzHeaderError(ValueError):
 def member_headers(path: str | Path) -> dict[str, MemberHeader]:
     """The header of every ``.npy`` member of the archive at ``path``, by array name (no data read)."""
     out: dict[str, MemberHeader] = {}
+    try:
+        regular_file(path, ".npz file")  # a FIFO, a device or a folder is refused before anything opens it
+    except FileGuardError as exc:
+        raise NpzHeaderError(str(exc).removeprefix(f"{path}: ")) from None
     try:
         with zipfile.ZipFile(path) as zf:
             for info in zf.infolist():
@@ -85,26 +91,30 @@ def load_checked_member(path: str | Path, name: str, shape: tuple[int, ...] | No
     if max_bytes is not None and h.nbytes > max_bytes:
         raise NpzHeaderError(f"member {name!r} would take {h.nbytes} bytes (from its header; not read); "
                              f"at most {max_bytes} allowed")
+    if not h.nbytes <= memory_limit():
+        raise NpzHeaderError(f"member {name!r} would take {h.nbytes} bytes (from its header; not read), above "
+                             f"{limit_words()}")
     with np.load(path, allow_pickle=False) as z:
         return z[name]
 
 
 def check_archive(path: str | Path, max_bytes: float | None = None) -> dict[str, MemberHeader]:
     """Every member of the ``.npz`` at ``path`` real (no complex, structured, string or object arrays) and
-    all of them together at most ``max_bytes`` of data (default: half the available memory), from their
-    headers alone; raises :class:`NpzHeaderError` naming the file and the member (issue 24)."""
+    all of them together at most ``max_bytes`` of data (default: the process's memory limit,
+    :func:`taichi_cov.files.guards.memory_limit`: ``--max-memory`` or the available memory, halved), from
+    their headers alone; raises :class:`NpzHeaderError` naming the file and the member (issues 24, 31)."""
     try:
         headers = member_headers(path)
         for name, h in headers.items():
             check_real(h, name)
     except NpzHeaderError as exc:
         raise NpzHeaderError(f"{path}: {exc}") from None
+    what = f"{int(max_bytes)} bytes"
     if max_bytes is None:
-        import psutil
-
-        max_bytes = psutil.virtual_memory().available / 2
+        max_bytes = memory_limit() / 2
+        what = f"half of {limit_words()}"
     total = sum(h.nbytes for h in headers.values())
-    if total > max_bytes:
+    if not total <= max_bytes:
         raise NpzHeaderError(f"{path}: its arrays would take {total} bytes (from their headers; not read), "
-                             f"above {int(max_bytes)} (half the available memory)")
+                             f"above {what}")
     return headers

@@ -104,15 +104,36 @@ def save_policy(path: str | Path, weights, biases, **meta: np.ndarray) -> Path:
     return path
 
 
+#: most bytes of arrays a policy file may hold, from its members' headers before any is inflated
+#: (docs/deviations.md 92): the shipped MLP takes a few kB; a million-weight one 8 MB
+MAX_POLICY_BYTES = 64 * 2 ** 20
+
+
 def load_policy(path: str | Path) -> MLPPolicy:
     """The MLP in ``path``, validated: layers w0/b0 … w{L-1}/b{L-1}, w0 with 8 rows (:data:`FEATURES`), the
     last layer with 4 columns, consecutive shapes, finite floats; object arrays are refused (no unpickling)."""
+    from ..files.guards import FileGuardError, read_bytes, regular_file
+    from ..files.npz_headers import NpzHeaderError, member_headers
+
     path = Path(path)
-    if not path.is_file():
-        raise PolicyFileError(f"{path}: policy file not found")
-    raw = path.read_bytes()
-    if not raw.startswith(b"PK"):  # np.load would read anything else as a .npy or a pickle
-        raise PolicyFileError(f"{path}: not a readable .npz (not a zip archive of .npy arrays)")
+    try:  # a regular file (no FIFO, device or folder), then its members' sizes from their headers (issue 31)
+        regular_file(path, "policy file")
+        with open(path, "rb") as fh:
+            magic = fh.read(2)
+        if magic != b"PK":  # np.load would read anything else as a .npy or a pickle
+            raise PolicyFileError(f"{path}: not a readable .npz (not a zip archive of .npy arrays)")
+        headers = member_headers(path)
+        if any(h.dtype.hasobject for h in headers.values()):
+            raise PolicyFileError(f"{path}: holds object arrays, which need pickle; policy files are never unpickled")
+        total = sum(h.nbytes for h in headers.values())
+        if total > MAX_POLICY_BYTES:
+            raise PolicyFileError(f"{path}: its arrays would take {total} bytes (from their headers; not read); a "
+                                  f"policy file holds at most {MAX_POLICY_BYTES} bytes of arrays")
+        raw = read_bytes(path, "policy file")  # its size on disk within the memory limit
+    except FileGuardError as exc:
+        raise PolicyFileError(str(exc)) from None
+    except NpzHeaderError as exc:
+        raise PolicyFileError(f"{path}: not a readable .npz ({str(exc).removeprefix(f'{path}: ')})") from None
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}

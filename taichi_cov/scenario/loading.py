@@ -19,6 +19,7 @@ import numpy as np
 
 from ..protocol.disturbances import SUBSECTIONS as DISTURBANCE_SECTIONS, DisturbanceSpec
 from ..errors import ScenarioError
+from ..files.guards import FileGuardError, read_text, regular_file  # regular file, size within the memory limit (issue 31)
 from .schema import (BUILTIN_PACKAGE, MAX_MAGNITUDE, AgentSpec, AutomatonSpec, BatterySpec, DecayBox, DomainSpec,
                      GlobalSpec, Scenario, validate)
 # ----------------------------------------------------------------------------- loading
@@ -50,6 +51,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     p = Path(name_or_path)
     if p.suffix != ".toml" and str(name_or_path) in builtin_names():
         p = builtin_path(str(name_or_path))
+    if p.exists() and not p.is_file():  # a FIFO, a device or a folder: said so, and never opened
+        regular_file(p, "scenario file")
     if not p.is_file():
         known = ", ".join(builtin_names())
         raise ScenarioError(str(name_or_path), "scenario", str(name_or_path),
@@ -59,7 +62,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
 def _parse_scenario_file(p: Path) -> dict:
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(read_text(p, "scenario file"))
     except UnicodeDecodeError:
         raise ScenarioError(str(p), "(file)", "", "is not UTF-8 text (a TOML scenario file is expected)") from None
     except tomllib.TOMLDecodeError as exc:
@@ -67,6 +70,9 @@ def _parse_scenario_file(p: Path) -> dict:
     except RecursionError:
         raise ScenarioError(str(p), "(file)", "", "is nested too deeply to be a scenario") from None
 
+
+#: most ``base =`` links from a scenario file to its last base (32 accepted, a 33rd refused)
+MAX_BASES = 32
 
 #: scenario fields that hold a path relative to their file (made absolute when a file is another's base)
 _PATH_FIELDS = (("domain", "path"), ("coverage", "decay_map"), ("battery", "curve"))
@@ -97,8 +103,8 @@ def _with_base(data: dict, src: str, base_dir: str, chain: tuple[str, ...]) -> d
     if key in chain:
         loop = " -> ".join([*(Path(c).name for c in chain), Path(key).name])
         raise ScenarioError(src, "base", ref, f"the bases loop back ({loop}); a scenario cannot be its own base")
-    if len(chain) >= 32:
-        raise ScenarioError(src, "base", ref, "more than 32 bases deep")
+    if len(chain) > MAX_BASES:  # chain: the file itself, then its bases so far
+        raise ScenarioError(src, "base", ref, f"more than {MAX_BASES} bases deep")
     base = _with_base(_parse_scenario_file(bp), str(bp), str(bp.parent), (*chain, key))
     base = copy.deepcopy(base)
     for table, fld in _PATH_FIELDS:  # the base's relative paths are relative to the base's own folder
@@ -210,6 +216,10 @@ def _decay_map(src: str, value: Any, base_dir: str) -> "str | tuple[DecayBox, ..
         raise ScenarioError(src, "coverage.decay_map", value,
                             'must be a path to an .npz file or a non-empty array of { lo = [x, y, z], hi = [x, y, z], '
                             "rate = δ } tables")
+    from geometry.boxes import MAX_BOXES
+
+    if len(value) > MAX_BOXES:  # counted before a row is read (docs/deviations.md 92)
+        raise ScenarioError(src, "coverage.decay_map", f"<{len(value)} tables>", f"at most {MAX_BOXES} boxes allowed")
     boxes = []
     for k, row in enumerate(value):
         where = f"coverage.decay_map[{k}]"
@@ -302,6 +312,10 @@ def _domain_table(src: str, table: Any) -> Any:
         rows = t["boxes"]
         if not isinstance(rows, list) or not rows:
             raise ScenarioError(src, "domain.boxes", rows, "must be a non-empty array of [x0, y0, z0, x1, y1, z1] rows")
+        from geometry.boxes import MAX_BOXES
+
+        if len(rows) > MAX_BOXES:  # counted before a row is read (docs/deviations.md 92)
+            raise ScenarioError(src, "domain.boxes", f"<{len(rows)} rows>", f"at most {MAX_BOXES} boxes allowed")
         t["boxes"] = tuple(_vector(src, f"domain.boxes[{k}]", r, 6) for k, r in enumerate(rows))
     if "distance" not in t:  # the default follows the kind (issue 23)
         t["distance"] = "geodesic" if t.get("kind") in ("mesh", "boxes") else "norm"
@@ -486,7 +500,9 @@ def read_toml(path: str | Path) -> dict:
     p = Path(path)
     src = str(p)
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(read_text(p, "TOML file"))
+    except FileGuardError as exc:  # no regular file (a FIFO, a folder, missing) or too large to parse
+        raise ScenarioError(src, "(file)", src, str(exc).removeprefix(f"{src}: ")) from None
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
         raise ScenarioError(src, "(file)", src, "does not exist") from None
     except UnicodeDecodeError:

@@ -188,6 +188,10 @@ def validate(sc: Scenario) -> None:
     elif d.kind == "boxes":
         _check(len(d.boxes) > 0, s, "domain.boxes", list(d.boxes),
                'must list at least one box [x0, y0, z0, x1, y1, z1] for kind = "boxes"')
+        from geometry.boxes import MAX_BOXES
+
+        _check(len(d.boxes) <= MAX_BOXES, s, "domain.boxes", f"<{len(d.boxes)} rows>",
+               f"at most {MAX_BOXES} boxes allowed (docs/deviations.md 92)")
         for k, row in enumerate(d.boxes):
             _check(len(row) == 6 and all(row[a + 3] > row[a] for a in range(3)), s, f"domain.boxes[{k}]", list(row),
                    "must be [x0, y0, z0, x1, y1, z1] with x1 > x0, y1 > y0, z1 > z0 [m]")

@@ -3,8 +3,9 @@
 The rooms, from the bottom (each may import its own room and the rooms below it, never one above):
 
 1. ``geometry`` (meshes, shells, waypoint grids: NumPy, SciPy, trimesh);
-2. ``taichi_cov.errors``, ``taichi_cov.model`` (the paper's plain math) and ``taichi_cov.files.npz_headers``
-   (the archive guard: every file we read is checked through it first, the scenario's own files too);
+2. ``taichi_cov.errors``, ``taichi_cov.model`` (the paper's plain math), ``taichi_cov.files.npz_headers``
+   (the archive guard) and ``taichi_cov.files.guards`` (the file guard: every file we read is checked
+   through them first, the scenario's own files too: regular files, sizes within ``--max-memory``);
 3. ``taichi_cov.kernels`` (Taichi);
 4. ``taichi_cov.protocol`` (the hybrid automaton, batteries, schedule, partition, planning);
 5. ``taichi_cov.scenario``, ``taichi_cov.domain``, ``taichi_cov.control`` (what a run is given: the scenario,
@@ -28,7 +29,7 @@ grimp = pytest.importorskip("grimp")
 PACKAGES = ("taichi_cov", "controllers", "geometry")
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("geometry",),
-    ("taichi_cov.errors", "taichi_cov.model", "taichi_cov.files.npz_headers"),
+    ("taichi_cov.errors", "taichi_cov.model", "taichi_cov.files.npz_headers", "taichi_cov.files.guards"),
     ("taichi_cov.kernels",),
     ("taichi_cov.protocol",),
     ("taichi_cov.scenario", "taichi_cov.domain", "taichi_cov.control"),
