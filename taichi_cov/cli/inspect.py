@@ -10,8 +10,13 @@ def _cmd_plan(args) -> int:
     from ..protocol.deployment import schedule_for
     from ..scenario import load_scenario, team_size_check
 
+    from ..scenario import MAX_STEPS
+
     sc = load_scenario(args.scenario)
     t_end = args.t_final or sc.t_final
+    if t_end / sc.dt > MAX_STEPS:  # the run's own cap, before the schedule is listed (issue 31)
+        raise ValueError(f"--t-final = {t_end:g}: at most {MAX_STEPS:.0e} steps of time.dt = {sc.dt:g} s "
+                         f"({MAX_STEPS * sc.dt:g} s), as for a run")
     b = sc.battery
     print(f"{sc.name}: N = {sc.n_agents}, T* = {b.t_star:g} s, virtual deployment points every T*/N = "
           f"{b.t_star / sc.n_agents:g} s, schedule = {b.schedule}")

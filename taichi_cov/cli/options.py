@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..scenario.schema import CALL_TIME_LIMIT_RANGE
 from ..step.arch import ARCHS
 
 
@@ -13,7 +14,8 @@ DESCRIPTION = ("Simulate battery-limited quadrotor teams covering a 3-D volume (
                "Start with: taichi-cov run demo")
 
 
-def _positive_float(name: str):
+def _positive_float(name: str, most: float | None = None, low: float = 0.0):
+    """An argparse type: a finite number > ``low`` (>= it when ``low`` > 0) and, with ``most``, at most it."""
     def conv(s: str) -> float:
         try:
             v = float(s)
@@ -21,8 +23,14 @@ def _positive_float(name: str):
             raise argparse.ArgumentTypeError(f"{name} = {s!r}: must be a number > 0") from None
         if not v > 0 or v != v or v == float("inf"):
             raise argparse.ArgumentTypeError(f"{name} = {s!r}: must be a finite number > 0")
+        if most is not None and not low <= v <= most:
+            raise argparse.ArgumentTypeError(f"{name} = {s!r}: must be in [{low:g}, {most:g}]")
         return v
     return conv
+
+
+#: largest --checkpoint-every [s] (docs/deviations.md 92): a century of simulated time, past any run's t_final
+MAX_CHECKPOINT_EVERY = 3.2e9
 
 
 def _int_at_least(name: str, low: int):
@@ -176,17 +184,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: the one it declares)")
     ck.add_argument("--scenario", default=None,
                     help="take the plug-in's settings from this scenario's [settings.NAME] table")
-    ck.add_argument("--call-time-limit", type=_positive_float("--call-time-limit"), default=None, metavar="SECONDS",
+    ck.add_argument("--call-time-limit", type=_positive_float("--call-time-limit", CALL_TIME_LIMIT_RANGE[1],
+                                                              CALL_TIME_LIMIT_RANGE[0]), default=None, metavar="SECONDS",
                     help="seconds each call of the plug-in may take (default 10; a call past it is a problem)")
 
     pl = sub.add_parser("plot", help="(re)draw the figures of a results folder")
     pl.add_argument("run_dir", help="a results folder (holds summary.json)")
+    _reader_memory(pl)
     pl.add_argument("--export", action="store_true",
                     help="also (re)write trajectories.mat, covered_points.ply and covered_voxels.ply")
 
     rp = sub.add_parser("report", help="write RUN_DIR/report.html: scenario, summary, deployments, figures")
     rp.add_argument("run_dir", help="a results folder (holds summary.json and timeseries.csv)")
     rp.add_argument("--force", action="store_true", help="overwrite an existing report.html")
+    _reader_memory(rp)
 
     an = sub.add_parser("animate", help="GIF of the agents over time (top and side view), or of Q on the "
                         "cross-section plane (the voxel layer containing y = 0, e.g. y = 0.5 m on a 1 m grid)")
@@ -197,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--out", default=None, help="GIF file (default: RUN_DIR/agents.gif)")
     an.add_argument("--frames", type=int, default=150, help="at most this many frames (default 150)")
     an.add_argument("--force", action="store_true", help="overwrite an existing GIF")
+    _reader_memory(an)
 
     ex = sub.add_parser("export-domain", help="write a scenario's domain as a mesh file ("
                         + "/".join(f[1:].upper() for f in MESH_FORMATS) + ")")
@@ -204,6 +216,13 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("path", help="the mesh file; its suffix picks the format: " + ", ".join(MESH_FORMATS))
     ex.add_argument("--force", action="store_true", help="overwrite an existing file")
     return p
+
+
+def _reader_memory(p: argparse.ArgumentParser) -> None:
+    """``--max-memory`` of a command that reads a results folder: what its files may take once read."""
+    p.add_argument("--max-memory", type=_memory, default=None,
+                   help="refuse files that would take more than this once read (from their headers; e.g. 2GiB; "
+                        "default and upper bound: the machine's available memory)")
 
 
 def _run_options(r: argparse.ArgumentParser, resume: bool) -> None:
@@ -230,7 +249,8 @@ def _run_options(r: argparse.ArgumentParser, resume: bool) -> None:
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--allow-unsafe", action="store_true",
                    help="run even if the team exceeds Theorem 4's bound (the summary says so)")
-    r.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every"), default=60.0,
+    r.add_argument("--checkpoint-every", type=_positive_float("--checkpoint-every", MAX_CHECKPOINT_EVERY),
+                   default=60.0,
                    help="simulated seconds between checkpoints (default 60)")
 
 MESH_FORMATS = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf", ".dae")

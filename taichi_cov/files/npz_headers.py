@@ -109,10 +109,11 @@ def check_archive(path: str | Path, max_bytes: float | None = None) -> dict[str,
             check_real(h, name)
     except NpzHeaderError as exc:
         raise NpzHeaderError(f"{path}: {exc}") from None
-    what = f"{int(max_bytes)} bytes"
     if max_bytes is None:
         max_bytes = memory_limit() / 2
         what = f"half of {limit_words()}"
+    else:
+        what = f"{int(max_bytes)} bytes"
     total = sum(h.nbytes for h in headers.values())
     if not total <= max_bytes:
         raise NpzHeaderError(f"{path}: its arrays would take {total} bytes (from their headers; not read), "

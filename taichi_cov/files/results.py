@@ -10,6 +10,7 @@ a file's layout is made, and tested, in both at once.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import json
 import os
@@ -504,18 +505,48 @@ class RunResult:
 
 
 def load_timeseries(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a timeseries.csv back into arrays (modes as names)."""
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+    """Read a timeseries.csv back into arrays (modes as names); a file that is not one taichi-cov wrote is a
+    ResultsFolderError naming the file, the row and the column (issue 31)."""
+    from .guards import read_text
+
+    src = Path(path)
+
+    def bad(what: str) -> ResultsFolderError:
+        return ResultsFolderError(f"{src}: {what}; not a timeseries.csv taichi-cov wrote (run the scenario again "
+                                  "to rewrite it)")
+
+    try:
+        rows = list(csv.reader(io.StringIO(read_text(src, "timeseries.csv"), newline="")))
+    except UnicodeDecodeError:
+        raise bad("is not UTF-8 text") from None
+    except csv.Error as exc:
+        raise bad(f"is not CSV ({exc})") from None
+    if not rows or not rows[0] or rows[0][0] != "t":
+        raise bad("no header row starting with the column t")
     header, body = rows[0], rows[1:]
+    for k, r in enumerate(body):
+        if len(r) != len(header):
+            raise bad(f"row {k + 2} has {len(r)} fields for {len(header)} columns")
     cols = {h: [r[k] for r in body] for k, h in enumerate(header)}
     out: dict[str, np.ndarray] = {}
     for h, vals in cols.items():
         if h.startswith("mode"):
             out[h] = np.asarray(vals)
         else:
-            out[h] = np.asarray([float(v) if v else np.nan for v in vals])
+            try:
+                out[h] = np.asarray([float(v) if v else np.nan for v in vals])
+            except ValueError:
+                k = next(i for i, v in enumerate(vals) if v and not _is_float(v))
+                raise bad(f"column {h!r}, row {k + 2}: {vals[k][:40]!r} is not a number") from None
     return out
+
+
+def _is_float(v: str) -> bool:
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
 
 
 def read_scenario_toml(path: str | Path) -> dict:
@@ -553,7 +584,7 @@ class RunData:
     def __init__(self, run_dir: str | Path) -> None:
         d = Path(run_dir)
         self.dir = d
-        self.summary = json.loads((d / "summary.json").read_text())
+        self.summary = read_summary(d / "summary.json")
         self.ts = load_timeseries(d / "timeseries.csv")
         self.scenario = read_scenario_toml(d / "scenario.toml") if (d / "scenario.toml").is_file() else {}
         self.t = np.asarray(self.ts["t"], dtype=float)
@@ -576,16 +607,8 @@ class RunData:
         #: the final Q by block (None without coverage.npz); :attr:`Q` and :attr:`mask` are its dense form
         self.blocks: CoverageBlocks | None = None
         self._dense: dict = {}
-        if npz.is_file():
-            check_archive(npz)  # members real and of a size memory holds, from their headers
-            with np.load(npz, allow_pickle=False) as z:
-                self.origin = np.asarray(z["origin"], dtype=float)
-                self.spacing = np.asarray(z["spacing"], dtype=float)
-                if "block_coords" in z.files:
-                    self.blocks = CoverageBlocks.from_npz(z)
-                else:  # a dense coverage.npz of taichi-cov before block fields
-                    self._dense = {"Q": np.asarray(z["Q"], dtype=float), "mask": np.asarray(z["mask"], dtype=bool)}
-                    self.blocks = _blocks_of_dense(self._dense["Q"], self._dense["mask"])
+        if npz.exists():
+            self.origin, self.spacing, self.blocks, self._dense = read_coverage(npz)
         self.shape = None if self.blocks is None else self.blocks.shape
 
     @property
@@ -625,6 +648,96 @@ class RunData:
     def y0_index(self) -> int:
         """Index of the voxel layer whose centres lie closest to the plane y = 0."""
         return int(np.argmin(np.abs(self.axes()[1])))
+
+
+def read_summary(path: str | Path) -> dict:
+    """``summary.json`` as a table; a file that is not a JSON object is a ResultsFolderError naming it."""
+    from .guards import read_text
+
+    src = Path(path)
+    try:
+        doc = json.loads(read_text(src, "summary.json"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ResultsFolderError(f"{src}: not JSON ({' '.join(str(exc).split())[:120]}); not a summary.json "
+                                 "taichi-cov wrote (run the scenario again to rewrite it)") from None
+    if not isinstance(doc, dict):
+        raise ResultsFolderError(f"{src}: holds a JSON {type(doc).__name__}, not an object; not a summary.json "
+                                 "taichi-cov wrote")
+    return doc
+
+
+#: largest voxel block edge a coverage.npz may state (the field's blocks are 4 or 8 voxels on a side)
+MAX_COVERAGE_BLOCK = 64
+
+
+def read_coverage(path: str | Path):
+    """``coverage.npz`` checked from its headers before a member is inflated, then its values: ``shape`` three
+    voxel counts >= 1 whose dense box fits the memory limit, ``block`` in [1, MAX_COVERAGE_BLOCK],
+    ``block_coords`` (n, 3) inside the box's blocks, ``block_Q`` (n, block, block, block) and the bit-packed
+    ``block_mask`` of n block³ bits; anything else a ResultsFolderError naming the file and the member.
+    Returns (origin, spacing, blocks, dense)."""
+    from .guards import limit_words, memory_limit
+
+    src = Path(path)
+
+    def bad(what: str) -> ResultsFolderError:
+        return ResultsFolderError(f"{src}: {what}; not a coverage.npz taichi-cov wrote (run the scenario again to "
+                                  "rewrite it)")
+
+    try:
+        h = check_archive(src)  # members real and of a size memory holds, from their headers
+        need = ("origin", "spacing") + (("block_coords", "block_Q", "block_mask", "shape", "block")
+                                        if "block_coords" in h else ("Q", "mask"))
+        missing = [k for k in need if k not in h]
+        if missing:
+            raise bad(f"no {', '.join(missing)} array")
+        small = {k: h[k] for k in ("origin", "spacing", "shape", "block") if k in h}
+        for k, hk in small.items():
+            if hk.nbytes > 64:
+                raise bad(f"{k} has shape {hk.shape} (from its header; not read); expected {'()' if k == 'block' else '(3,)'}")
+        with np.load(src, allow_pickle=False) as z:
+            origin = np.asarray(z["origin"], dtype=float).reshape(-1)
+            spacing = np.asarray(z["spacing"], dtype=float).reshape(-1)
+            if origin.shape != (3,) or spacing.shape != (3,) or not (np.all(np.isfinite(origin))
+                                                                     and np.all(spacing > 0) and np.all(np.isfinite(spacing))):
+                raise bad("origin and spacing must be 3 finite numbers each, spacing > 0")
+            if "block_coords" not in h:  # a dense coverage.npz of taichi-cov before block fields
+                if len(h["Q"].shape) != 3 or h["mask"].shape != h["Q"].shape:
+                    raise bad(f"Q has shape {h['Q'].shape} and mask {h['mask'].shape}; expected one 3-D shape")
+                dense = {"Q": np.asarray(z["Q"], dtype=float), "mask": np.asarray(z["mask"], dtype=bool)}
+                return origin, spacing, _blocks_of_dense(dense["Q"], dense["mask"]), dense
+            shape, B = np.asarray(z["shape"]).reshape(-1), np.asarray(z["block"]).reshape(-1)
+            if shape.shape != (3,) or shape.dtype.kind not in "iu" or not np.all(shape >= 1):
+                raise bad(f"shape = {shape.tolist()}: must be three voxel counts >= 1")
+            if B.shape != (1,) or B.dtype.kind not in "iu" or not 1 <= int(B[0]) <= MAX_COVERAGE_BLOCK:
+                raise bad(f"block = {B.tolist()}: must be one integer in [1, {MAX_COVERAGE_BLOCK}]")
+            B = int(B[0])
+            nb = [-(-int(n) // B) for n in shape]
+            dense_bytes = 8 * math.prod(nb) * B ** 3
+            if not dense_bytes <= memory_limit():
+                raise bad(f"shape = {shape.tolist()}: its dense Q would take {dense_bytes} bytes, above {limit_words()}")
+            n = h["block_coords"].shape[0] if len(h["block_coords"].shape) == 2 else -1
+            if h["block_coords"].shape != (n, 3) or not 0 <= n <= math.prod(nb):
+                raise bad(f"block_coords has shape {h['block_coords'].shape} (from its header); expected (n, 3) with "
+                          f"n <= {math.prod(nb)} blocks of the box")
+            if h["block_Q"].shape != (n, B, B, B):
+                raise bad(f"block_Q has shape {h['block_Q'].shape} (from its header; not read); expected {(n, B, B, B)}")
+            if h["block_mask"].shape != (-(-n * B ** 3 // 8),):
+                raise bad(f"block_mask has shape {h['block_mask'].shape} (from its header; not read); expected "
+                          f"({-(-n * B ** 3 // 8)},)")
+            coords = np.asarray(z["block_coords"])
+            if coords.dtype.kind not in "iu" or (n and (coords.min() < 0 or np.any(coords.max(axis=0) >= nb))):
+                raise bad(f"block_coords must be integers in [0, {nb}) (the box's blocks)")
+            blocks = CoverageBlocks.from_npz(z)
+            if not np.all(np.isfinite(blocks.q)):
+                raise bad("block_Q must be finite")
+            return origin, spacing, blocks, {}
+    except ResultsFolderError:
+        raise
+    except NpzHeaderError as exc:
+        raise bad(f"cannot be read ({str(exc).removeprefix(f'{src}: ')})") from None
+    except (OSError, ValueError, EOFError, KeyError, TypeError) as exc:
+        raise bad(f"cannot be read ({' '.join(str(exc).split())[:120]})") from None
 
 
 def read_slices(path: str | Path) -> dict[str, np.ndarray | float | int]:

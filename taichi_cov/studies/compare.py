@@ -123,6 +123,10 @@ def format_compare_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+#: most controllers one comparison runs (docs/deviations.md 92): each is a whole run in a process of its own
+MAX_CONTROLLERS = 64
+
+
 def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_final: float | None = None,
                         force: bool = False, seed: int | None = None, arch: str = "cpu", progress: bool = False,
                         log=None) -> list[dict]:
@@ -133,10 +137,15 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
     from ..errors import TaichiCovError
     from ..files.results import prepare_out_dir
 
+    from collections import Counter
+
+    if len(names) > MAX_CONTROLLERS:  # counted before any name is looked up (docs/deviations.md 92)
+        raise TaichiCovError(f"--controllers: {len(names)} names; at most {MAX_CONTROLLERS} controllers are compared "
+                             "at once")
     base = load_scenario(scenario)
     for name in names:  # fail before any work on an unknown name
         controller_variant(base, name)
-    twice = sorted({n for n in names if names.count(n) > 1})
+    twice = sorted(n for n, c in Counter(names).items() if c > 1)
     if twice:
         raise TaichiCovError(f"--controllers: {', '.join(twice)} given twice")
     same = same_setups(base, names)

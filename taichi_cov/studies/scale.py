@@ -22,6 +22,7 @@ from ..step.arch import ARCHS
 from ..errors import ScenarioError
 from ..scenario import AgentSpec, DomainSpec, Scenario, load_scenario, read_toml, validate
 from .runner import require_ray, run_all
+from .sweep_spec import MAX_RUNS
 from .tables import write_table
 
 AXES = ("radius", "spacing", "agents", "arch")
@@ -64,7 +65,12 @@ def load_study(path: str | Path) -> ScaleStudy:
             v = kw[key]
             if not isinstance(v, list) or not v:
                 raise ScenarioError(src, key, v, "must be a non-empty list")
+            if len(v) > MAX_RUNS:  # counted before a value is read (docs/deviations.md 92)
+                raise ScenarioError(src, key, f"<{len(v)} values>", f"at most {MAX_RUNS} values (a sweep's run cap)")
             kw[key] = tuple(v)
+    points = math.prod(len(kw.get(k) or (None,)) for k in ("radius", "spacing", "agents")) * len(kw.get("arch", ("cpu",)))
+    if points > MAX_RUNS:  # the grid's points counted before any is built
+        raise ScenarioError(src, "(points)", points, f"the study's lists give {points} points; at most {MAX_RUNS}")
     st = ScaleStudy(**kw, source=src)
     _check_study(st)
     return st
@@ -90,8 +96,9 @@ def _check_study(st: ScaleStudy) -> None:
             raise ScenarioError(s, "arch", a, f"must be one of {', '.join(ARCHS)}")
     if st.executor not in EXECUTORS:
         raise ScenarioError(s, "executor", st.executor, 'must be "process" or "ray"')
+    base = load_scenario(st.base)
     for pt in st.points:  # every point must be a valid scenario before any work starts
-        scenario_variant(load_scenario(st.base), pt["radius"], pt["spacing"], pt["agents"])
+        scenario_variant(base, pt["radius"], pt["spacing"], pt["agents"])
 
 
 def _ring_positions(n: int, R_D: float, z: float) -> list[tuple[float, float, float]]:
