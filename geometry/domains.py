@@ -361,10 +361,11 @@ class MeshDomain(Domain):
             raise ValueError(f"cannot read mesh file {name!r}: no such file")
         try:
             mesh = trimesh.load(name, force="mesh")
-        except Exception as exc:
-            raise ValueError(f"cannot read mesh file {name!r}: {exc}") from exc
+        except Exception as exc:  # noqa: BLE001 - random bytes make trimesh guess a format (and want its module)
+            raise ValueError(f"{name!r} is not a mesh: trimesh found no {Path(name).suffix or 'mesh'} data in it "
+                             f"({type(exc).__name__})") from exc
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise ValueError(f"mesh file {name!r} contains no triangles")
+            raise ValueError(f"{name!r} is not a mesh: no triangles read from it")
         if np.any(sc != 1.0) or np.any(off != 0.0):
             mesh = trimesh.Trimesh(np.asarray(mesh.vertices) * sc + off, mesh.faces, process=False)
         return cls(mesh, name=name)

@@ -365,7 +365,12 @@ def geodesic_field(grid: Grid, order: int = 2) -> GeodesicField:
     phi = np.ma.MaskedArray(dist_o - r0, ~reach)
     if not np.any(phi.filled(1.0) < 0):
         raise GeodesicInputError("nothing_reachable", "the station O has no reachable voxel to start from")
-    d = skfmm.distance(phi, dx=[float(v) for v in h], order=order)
+    try:
+        d = skfmm.distance(phi, dx=[float(v) for v in h], order=order)
+    except ValueError as exc:  # "no zero contour": what O reaches lies wholly inside its source ball (issue 31)
+        raise GeodesicInputError("nothing_reachable", f"the domain voxels the station O reaches all lie within "
+                                 f"{r0:.3g} m of it: the station is cut off from the rest of the domain "
+                                 f"(scikit-fmm: {' '.join(str(exc).split())})") from None
     g = np.where(reach, np.ma.filled(d, np.inf) + r0, np.inf)
     inner = reach & (dist_o - r0 < 0)
     g[inner] = dist_o[inner]  # inside the source ball: the straight distance to O

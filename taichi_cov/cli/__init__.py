@@ -107,7 +107,11 @@ def _main(argv: list[str] | None) -> int:
         except (TaichiCovError, OSError, ValueError) as exc:
             if args.debug:
                 traceback.print_exc()
-            print(f"taichi-cov: error: {_one_line(exc)}", file=sys.stderr)
+            where = ""
+            if isinstance(exc, OSError) and not exc.filename:  # e.g. [Errno 28] from a write: say which folder
+                folder = getattr(args, "out", None) or getattr(args, "run_dir", None)
+                where = f" (writing into {folder})" if folder else ""
+            print(f"taichi-cov: error: {_one_line(exc)}{where}", file=sys.stderr)
             return 2
         except Exception as exc:  # noqa: BLE001 - a bug: still one line, the traceback with --debug
             if args.debug:

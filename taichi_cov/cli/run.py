@@ -216,7 +216,9 @@ def _cmd_resume(args) -> int:
             raise TaichiCovError(f"{d / OLD_CHECKPOINT}: a checkpoint in the old pickle format, which can run code "
                                  "when loaded; refused. Start the run again (`taichi-cov run ... --force`)")
         if not (d / "scenario.toml").is_file():
-            raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
+            raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from"
+                                 + (f" ({CHECKPOINT} is missing: the run stopped before its first checkpoint; start it "
+                                    "again with `taichi-cov run ... --force`)" if not ck.exists() else ""))
         check_scenario_mesh(d / "scenario.toml", args.max_memory)
         sc = load_scenario(d / "scenario.toml")
         if args.t_final is not None:
@@ -234,8 +236,10 @@ def _cmd_resume(args) -> int:
             print(f"taichi-cov: {d}: the run is already finished at t = {done['sim_seconds']:g} s; nothing to "
                   f"resume (give --t-final above {done['sim_seconds']:g} to continue it)", file=sys.stderr)
             return 0
-        if not ck.is_file():
-            raise TaichiCovError(f"{d}: no scenario.toml and {CHECKPOINT} to resume from")
+        if not ck.is_file():  # killed before its first checkpoint (issue 31): say which file is missing
+            raise TaichiCovError(f"{ck}: checkpoint missing: the run stopped before its first checkpoint (written "
+                                 "every --checkpoint-every simulated seconds); nothing to resume, start it again with "
+                                 "`taichi-cov run ... --force`")
         check_memory(sc, args.max_memory)
         from ..step.simulation import Simulation
 

@@ -6,7 +6,7 @@ too). Its ``[settings.test_hostile]`` say what it does after ``after`` calls: ``
 that catches every BaseException: the time limit's SIGALRM and Ctrl-C's KeyboardInterrupt too),
 ``cancel_alarm`` (switches the SIGALRM timer off, then sleeps), ``exit`` (``sys.exit(0)``), ``exit_msg``
 (``SystemExit("bye")``), ``custom`` (a custom BaseException), ``ctor_exit`` (``sys.exit(3)`` in the
-constructor); first it writes ``marker``.
+constructor), ``ctor_thread`` (a non-daemon thread started in the constructor); first it writes ``marker``.
 """
 from __future__ import annotations
 
@@ -43,6 +43,10 @@ class HostileLaw:
         self.calls = 0
         if self.action == "ctor_exit":
             sys.exit(3)
+        if self.action == "ctor_thread":  # a non-daemon thread that outlives the run
+            import threading
+
+            threading.Thread(target=time.sleep, args=(3600,), name="hostile-sleeper").start()
 
     def command(self, view):
         self.calls += 1
