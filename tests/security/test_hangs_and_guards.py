@@ -197,6 +197,9 @@ def _damaged(run_dir, tmp_path, member=None, value=None, file=None, text=None):
     shutil.copytree(run_dir, d)
     if member is not None:
         z = dict(np.load(d / "coverage.npz"))
+        if isinstance(value, str):  # one block's coordinate of 1e9
+            value = z[member].copy()
+            value[0, 0] = 10 ** 9
         z[member] = value
         np.savez_compressed(d / "coverage.npz", **z)
     if file is not None:
@@ -207,7 +210,7 @@ def _damaged(run_dir, tmp_path, member=None, value=None, file=None, text=None):
 @pytest.mark.parametrize("member,value,part", [
     ("shape", np.array([2 ** 40, 2 ** 40, 2 ** 3], dtype=np.int64), "shape ="),
     ("block", np.int64(0), "block = [0]"),
-    ("block_coords", np.array([[10 ** 9, 0, 0]], dtype=np.int32), "block_coords")])
+    ("block_coords", "far", "block_coords must be integers in")])
 def test_plot_refuses_a_coverage_file_whose_fields_do_not_fit_naming_it(run_dir, tmp_path, member, value, part):
     d = _damaged(run_dir, tmp_path, member, value)
     _refused(*_call(["plot", str(d)]), "coverage.npz", part)
@@ -235,7 +238,7 @@ def test_readers_refuse_a_garbage_results_file_naming_it(run_dir, tmp_path, file
 def test_a_box_domain_whose_station_is_cut_off_is_a_station_error(tmp_path):
     sc = tmp_path / "cut.toml"  # O's room is a 1 m cube, the rest of the domain far from it
     sc.write_text(local_scenario().replace(HEMI, 'kind = "boxes"\nboxes = [[-0.5, -0.5, 0, 0.5, 0.5, 1], '
-                                                 '[3, 3, 0, 9, 9, 6]]'))
+                                                 '[1, -3, 0, 6, 3, 3], [-6, -3, 0, -1, 3, 3]]'))
     code, err = _call(["plan", str(sc)])
     _refused(code, err, "domain.station")
 
