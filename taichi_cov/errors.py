@@ -1,6 +1,8 @@
 """User-facing errors: one clear message naming where, what and the allowed range."""
 from __future__ import annotations
 
+import signal
+
 
 class TaichiCovError(Exception):
     """Base class of errors caused by user input; the CLI prints them without a traceback."""
@@ -12,6 +14,9 @@ class ScenarioError(TaichiCovError, ValueError):
     def __init__(self, source: str, field: str, value: object, allowed: str) -> None:
         self.source, self.field, self.value, self.allowed = source, field, value, allowed
         super().__init__(f"{source}: {field} = {value!r}: {allowed}")
+
+    def __reduce__(self):  # deviation 94: crosses a process boundary (a study's worker) intact
+        return type(self), (self.source, self.field, self.value, self.allowed), self.__dict__
 
 
 class PluginError(TaichiCovError):
@@ -43,6 +48,44 @@ class PluginFailure(PluginError):
         self.plugin, self.role, self.agents = plugin, role, agents
         super().__init__(message)
 
+    def __reduce__(self):  # deviation 94: crosses a process boundary (a study's worker) intact
+        return type(self), (self.args[0], self.plugin, self.role, self.agents), self.__dict__
+
 
 class PluginTimeout(PluginFailure):
     """A controller plug-in call ran longer than ``[controllers] call_time_limit``."""
+
+
+# deviation 95: the user's Ctrl-C or a KeyboardInterrupt some code raised? Every SIGINT handler taichi-cov
+# installs counts the signals it receives, so a KeyboardInterrupt caught around a plug-in's call with no
+# SIGINT counted since the call began was raised by the plug-in itself: its failure, not the user's.
+_sigint = {"count": 0}
+_COUNTING: set = set()
+
+
+def counts_sigint(handler):
+    """``handler`` (a SIGINT handler) that first counts the signal, for :func:`interrupt_is_users`."""
+    def counting(signum, frame):
+        _sigint["count"] += 1
+        return handler(signum, frame)
+
+    _COUNTING.add(counting)
+    return counting
+
+
+def sigints() -> int:
+    """How many SIGINTs the counting handlers have received in this process."""
+    return _sigint["count"]
+
+
+def interrupt_is_users(since: int) -> bool:
+    """Whether a KeyboardInterrupt caught now may be the user's Ctrl-C: a SIGINT was counted since ``since``
+    (:func:`sigints` when the call began), or SIGINT's handler is not a counting one (then no one can tell,
+    and it is taken for the user's). Under ``SIG_IGN`` (a study's worker) no Ctrl-C raises anything."""
+    if _sigint["count"] > since:
+        return True
+    try:
+        handler = signal.getsignal(signal.SIGINT)
+    except (ValueError, AttributeError):  # pragma: no cover - no signals here
+        return True
+    return not (handler is signal.SIG_IGN or handler in _COUNTING)

@@ -96,7 +96,7 @@ def _cmd_scale(args) -> int:
             + f", into {args.out}")
         bar, done = task_bar(n, "point", enabled=not args.no_progress)
         try:
-            res = run_study(study, args.out, force=args.force, seed=args.seed,
+            res = run_study(study, args.out, force=args.force, seed=args.seed, log=say,
                             on_done=lambda k, r: done(f"N = {r['agents']}, {r['step_ms']:.2f} ms/step"))
         finally:
             bar.close()

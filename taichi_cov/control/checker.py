@@ -40,6 +40,9 @@ class PluginCheckError(PluginError):
         lines = "\n".join(f"  - {p}" for p in self.problems)
         super().__init__(f"controller {name!r} failed {len(self.problems)} check(s):\n{lines}")
 
+    def __reduce__(self):  # deviation 94: crosses a process boundary intact
+        return type(self), (self.name, self.problems, self.hung), self.__dict__
+
 
 def _spec(rng: np.random.Generator) -> AgentSpec:
     """A valid agent: r < R, μR² > 1, α in [π/4, π/2)."""

@@ -12,9 +12,10 @@ above the guard, pictures, studies or the CLI. Every later module trusts a loade
 from .loading import (builtin_names, builtin_path, decay_rates, load_scenario, named_files, number, read_toml,
                       scenario_data, scenario_from_dict, to_toml, toml_dumps)
 from .schema import (CALL_TIME_LIMIT_RANGE, MAX_MAGNITUDE, MAX_STEPS, AgentSpec, AutomatonSpec, BatterySpec,
-                     DecayBox, DomainSpec, GlobalSpec, Scenario, team_size_check, validate)
+                     DecayBox, DomainSpec, GlobalSpec, Scenario, check_team_bound, team_size_check,
+                     validate)
 
 __all__ = ["AgentSpec", "AutomatonSpec", "BatterySpec", "CALL_TIME_LIMIT_RANGE", "DecayBox", "DomainSpec",
            "GlobalSpec", "MAX_MAGNITUDE", "MAX_STEPS", "Scenario", "builtin_names", "builtin_path", "decay_rates",
            "load_scenario", "named_files", "number", "read_toml", "scenario_data", "scenario_from_dict",
-           "team_size_check", "to_toml", "toml_dumps", "validate"]
+           "check_team_bound", "team_size_check", "to_toml", "toml_dumps", "validate"]

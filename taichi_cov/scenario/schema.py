@@ -351,14 +351,35 @@ def team_size_check(sc: Scenario, R_D: float | None = None):
     """Theorem 4 (eq. 40) for the scenario's domain, T* and slowest agent; R_D in the domain's distance
     (``domain.distance = "geodesic"``: the largest geodesic distance, computed here unless given)."""
     from ..model.bounds import check_team_size
-    from ..domain import build_domain, geodesic_for
-    from geometry.shells import domain_radius
 
     u_slowest = min(a.u_max for a in sc.agents)
     if R_D is None:
-        dom = build_domain(sc)
-        R_D = geodesic_for(sc, dom).R_D if sc.domain.distance == "geodesic" else domain_radius(dom)
+        R_D = domain_reach(sc)
     return check_team_size(sc.n_agents, u_slowest, sc.battery.t_star, R_D)
+
+
+def domain_reach(sc: Scenario) -> float:
+    """R_D of Theorem 4: the domain's radius from O in its distance (geodesic: the largest geodesic distance)."""
+    from ..domain import build_domain, geodesic_for
+    from geometry.shells import domain_radius
+
+    dom = build_domain(sc)
+    return geodesic_for(sc, dom).R_D if sc.domain.distance == "geodesic" else domain_radius(dom)
+
+
+def check_team_bound(sc: Scenario, allow_unsafe: bool = False, R_D: float | None = None,
+                     how: str = "pass --allow-unsafe (allow_unsafe=True) to run anyway"):
+    """:func:`team_size_check` for a hybrid scenario (None for another protocol), refused unless
+    ``allow_unsafe`` when the team exceeds the bound (``how``: what to do to run it anyway). The one check
+    a :class:`~taichi_cov.step.simulation.Simulation` makes on building and a study makes on every point
+    before the first runs (deviation 94)."""
+    if sc.protocol != "hybrid":
+        return None
+    bound = team_size_check(sc, R_D)
+    if not bound.feasible and not allow_unsafe:
+        raise ScenarioError(sc.source, "agents", f"{sc.n_agents} agents",
+                            f"exceed Theorem 4's bound (eq. 40): {bound.message}; {how}")
+    return bound
 
 
 def _validate_placement(sc: Scenario) -> None:

@@ -33,7 +33,7 @@ from .act_step import pair_distances
 from ..protocol import disturbances as DIST
 from ..control import LinearLocalLaw, LocalViews, TrackerViews
 from ..domain import build_domain, build_grid
-from ..errors import ScenarioError, SimulationError
+from ..errors import SimulationError
 from ..model.kinematics import body_integrals
 from ..kernels.motion import MotionStage
 from .plugin_calls import PluginCaller, read_only as _ro
@@ -87,13 +87,9 @@ class Simulation:
             dom = build_domain(sc)
             self.geodesic = geodesic_for(sc, dom, build_grid(sc, dom))
         if sc.protocol == "hybrid":
-            from ..scenario import team_size_check
+            from ..scenario import check_team_bound
 
-            self.bound = team_size_check(sc, None if self.geodesic is None else self.geodesic.R_D)
-            if not self.bound.feasible and not allow_unsafe:
-                raise ScenarioError(sc.source, "agents", f"{sc.n_agents} agents",
-                                    f"exceed Theorem 4's bound (eq. 40): {self.bound.message}; "
-                                    "pass --allow-unsafe (allow_unsafe=True) to run anyway")
+            self.bound = check_team_bound(sc, allow_unsafe, None if self.geodesic is None else self.geodesic.R_D)
         from ..files.checkpoint import scenario_digest
 
         #: the scenario and the named files' content (mesh, decay map, trace) as read now, for checkpoints

@@ -131,7 +131,7 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
     Refused before any work: an unknown name, a name given twice, and two names that give the same set-up
     (``same_setups``: a comparison of a run with itself)."""
     from ..errors import TaichiCovError
-    from ..files.results import prepare_out_dir
+    from ..files.results import atomic_write_bytes, prepare_out_dir
 
     base = load_scenario(scenario)
     for name in names:  # fail before any work on an unknown name
@@ -145,17 +145,32 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
         raise TaichiCovError(f"--controllers: {a!r} and {b!r} give the same set-up on {base.name} (the same law "
                              f"in the same place), so the comparison would run it twice; compare laws "
                              f"of one role, e.g. --controllers {_role_peers(base, a, b)}")
+    variants = [_variant(base, name, t_final, seed) for name in names]  # each run's scenario, validated
+    first = variants[0]
+    from ..domain import check_memory
+    from ..scenario import check_team_bound
+
+    check_team_bound(first, how="compare has no --allow-unsafe; use `taichi-cov run --allow-unsafe` per controller")
+    check_memory(first)  # the controllers change neither the team nor the grid: one check for every run
     out = prepare_out_dir(out_dir, force)
-    first = _variant(base, names[0], t_final, seed)
     if log is not None:
         log(f"compare {base.name}: {len(names)} controllers ({', '.join(names)}), seed {first.seed}, arch = {arch}, "
             f"t = 0 -> {first.t_final:g} s each, one fresh process after another")
+    done: dict[int, dict] = {}
+
+    def lost(k: int, exc: BaseException) -> None:  # deviation 94: keep the controllers that finished
+        rows = [done[i] for i in sorted(done)]
+        if rows:
+            write_table(out / "compare.csv", rows, cols=columns(rows))
+            atomic_write_bytes(out / "compare.md", (format_compare_table(rows) + "\n").encode())
+        if log is not None:
+            log(f"controller {names[k]!r} ({k + 1} of {len(names)}) failed; "
+                + (f"the {len(rows)} finished run(s) are in {out / 'compare.csv'}" if rows else "none had finished"))
+
     rows = run_all(compare_one, [(str(scenario), name, t_final, str(out), seed, arch, progress) for name in names],
-                   "local", workers=1)
+                   "local", workers=1, on_done=done.__setitem__, on_fail=lost)
     cols = columns(rows)  # the "_t", "_er" series are for the plot only
     write_table(out / "compare.csv", rows, cols=cols)
-    from ..files.results import atomic_write_bytes
-
     atomic_write_bytes(out / "compare.md", (format_compare_table(rows) + "\n").encode())
     _plot(rows, base if seed is None else base.with_overrides(seed=seed), out / "compare.png")
     return rows

@@ -14,6 +14,7 @@ from __future__ import annotations
 import ctypes
 import multiprocessing
 import os
+import pickle
 import signal
 import sys
 import threading
@@ -81,13 +82,25 @@ def _child(parent_pid: int, conn, fn: Callable, args: tuple) -> None:
     try:
         msg = ("ok", fn(*args), "")
     except BaseException as exc:  # noqa: BLE001 - the command decides what a failure means
-        msg = ("error", exc, traceback.format_exc())
+        msg = ("error", portable(exc), traceback.format_exc())
     try:
         conn.send(msg)
     except Exception as exc:  # noqa: BLE001 - e.g. an exception or value that does not pickle
         conn.send(("error", RuntimeError(f"{type(exc).__name__}: {exc} (sending the result of "
                                          f"{getattr(fn, '__name__', fn)})"), msg[2]))
     conn.close()
+
+
+def portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives a pickle round trip (what the parent will do with it), else an exception of the
+    nearest class that does (a TaichiCovError stays one: the CLI's exit 2), with its type and message
+    (deviation 94: a worker's failure reaches the command with its real message)."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # noqa: BLE001 - any class whose __init__ does not take its args back
+        kind = TaichiCovError if isinstance(exc, TaichiCovError) else RuntimeError
+        return kind(f"{type(exc).__name__}: {exc}")
 
 
 def _stop(procs) -> None:
@@ -134,6 +147,11 @@ def run_local(fn: Callable, tasks: Sequence[tuple], workers: int = 1, retries: i
                     p.join()
                     err = RuntimeError(f"worker process {p.pid} died (exit code {p.exitcode})")
                     yield Finished(k, error=err)
+                    continue
+                except Exception as exc:  # noqa: BLE001 - what it sent does not unpickle here
+                    p.join()
+                    yield Finished(k, error=RuntimeError(f"the result of worker process {p.pid} could not be "
+                                                         f"read: {type(exc).__name__}: {exc}"))
                     continue
                 finally:
                     conn.close()
@@ -205,15 +223,18 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], backend: str = "local", work
 
 
 def run_all(fn: Callable, tasks: Sequence[tuple], backend: str = "local", on_done: Callable | None = None,
-            **options) -> list:
+            on_fail: Callable | None = None, **options) -> list:
     """Every task's value in task order; the first failure is raised as it was raised in its process.
 
-    ``on_done(index, value)`` is called as each task finishes (progress)."""
+    ``on_done(index, value)`` is called as each task finishes (progress, keeping what finished);
+    ``on_fail(index, error)`` once, for the failure about to be raised."""
     out: list = [None] * len(tasks)
     it = run_tasks(fn, tasks, backend, **options)
     try:
         for fin in it:
             if fin.error is not None:
+                if on_fail is not None:
+                    on_fail(fin.index, fin.error)
                 raise fin.error
             out[fin.index] = fin.value
             if on_done is not None:

@@ -20,7 +20,8 @@ import numpy as np
 
 from ..step.arch import ARCHS
 from ..errors import ScenarioError
-from ..scenario import AgentSpec, DomainSpec, Scenario, load_scenario, read_toml, validate
+from ..domain import MemoryLimitError, check_memory
+from ..scenario import AgentSpec, DomainSpec, Scenario, check_team_bound, load_scenario, read_toml, validate
 from .runner import require_ray, run_all
 from .tables import write_table
 
@@ -90,8 +91,20 @@ def _check_study(st: ScaleStudy) -> None:
             raise ScenarioError(s, "arch", a, f"must be one of {', '.join(ARCHS)}")
     if st.executor not in EXECUTORS:
         raise ScenarioError(s, "executor", st.executor, 'must be "process" or "ray"')
-    for pt in st.points:  # every point must be a valid scenario before any work starts
-        scenario_variant(load_scenario(st.base), pt["radius"], pt["spacing"], pt["agents"])
+    base = load_scenario(st.base)
+    for k, pt in enumerate(st.points, 1):  # every point must be runnable before any work starts (deviation 94)
+        try:
+            sc = scenario_variant(base, pt["radius"], pt["spacing"], pt["agents"])
+            check_team_bound(sc, st.allow_unsafe, how="set allow_unsafe = true in the study to run it anyway")
+            check_memory(sc)
+        except (ScenarioError, MemoryLimitError) as exc:
+            raise ScenarioError(s, "points", point_label(pt), f"point {k} of {len(st.points)} gives a scenario "
+                                f"that cannot run: {exc}") from None
+
+
+def point_label(pt: dict) -> dict:
+    """A point's set values (its axes given in the study), for messages."""
+    return {a: v for a, v in pt.items() if v is not None}
 
 
 def _ring_positions(n: int, R_D: float, z: float) -> list[tuple[float, float, float]]:
@@ -139,7 +152,7 @@ def measure_point(base: str, point: dict, t_final: float, allow_unsafe: bool = F
             "real_time_factor": sc.dt / (1e-3 * row["step_ms"])}
 
 
-def _run_points(st: ScaleStudy, seed: int | None = None, on_done=None) -> list[dict]:
+def _run_points(st: ScaleStudy, seed: int | None = None, on_done=None, on_fail=None) -> list[dict]:
     tasks = [(st.base, p, st.t_final, st.allow_unsafe, seed) for p in st.points]
     if st.executor == "ray":
         try:
@@ -147,8 +160,8 @@ def _run_points(st: ScaleStudy, seed: int | None = None, on_done=None) -> list[d
         except Exception:  # noqa: BLE001 - restated for the study file's field
             raise ScenarioError(st.source, "executor", "ray",
                                 "needs Ray installed (pip install -e '.[distributed]')") from None
-        return run_all(measure_point, tasks, "ray", on_done=on_done)
-    return run_all(measure_point, tasks, "local", workers=1, on_done=on_done)  # serial: timings must not disturb each other
+        return run_all(measure_point, tasks, "ray", on_done=on_done, on_fail=on_fail)
+    return run_all(measure_point, tasks, "local", workers=1, on_done=on_done, on_fail=on_fail)  # serial: timings must not disturb each other
 
 
 def fit_slope(x, y) -> float:
@@ -162,14 +175,38 @@ def fit_slope(x, y) -> float:
 
 
 def run_study(st: ScaleStudy, out_dir: str | Path, force: bool = False, seed: int | None = None,
-              on_done=None) -> dict:
+              on_done=None, log=None) -> dict:
     """Run every point and write ``scale.csv``, ``scale.json`` and log-log plots into ``out_dir``.
 
-    ``seed``: every point's (default the base scenario's); ``on_done(index, row)`` as each point finishes."""
+    ``seed``: every point's (default the base scenario's); ``on_done(index, row)`` as each point finishes.
+    A point that fails ends the study with its error; the points finished before it are written first
+    (``scale.csv``, and ``scale.json`` with ``"complete": false`` and the failed point), and ``log(line)``
+    says so (deviation 94)."""
     from ..files.results import prepare_out_dir
 
     out = prepare_out_dir(out_dir, force)
-    rows = _run_points(st, seed, on_done)
+    done: dict[int, dict] = {}
+
+    def keep(k: int, row: dict) -> None:
+        done[k] = row
+        if on_done is not None:
+            on_done(k, row)
+
+    def lost(k: int, exc: BaseException) -> None:
+        pts = st.points
+        first = (str(exc).strip().splitlines() or [""])[0]
+        failed = {"index": k, "point": point_label(pts[k]), "error": f"{type(exc).__name__}: {first}"}
+        rows = [done[i] for i in sorted(done)]
+        if rows:
+            write_table(out / "scale.csv", rows)
+            write_table(out / "scale.json", rows, doc={"study": asdict(st), "points": rows, "complete": False,
+                                                      "failed": failed})
+        if log is not None:
+            log(f"point {k + 1} of {len(pts)} ({point_label(pts[k])}) failed; "
+                + (f"the {len(rows)} finished point(s) are in {out / 'scale.csv'}" if rows
+                   else "no point had finished"))
+
+    rows = _run_points(st, seed, keep, lost)
     write_table(out / "scale.csv", rows)
     slopes = {}
     axis_x = {"radius": "domain_voxels", "spacing": "domain_voxels", "agents": "agents"}

@@ -214,6 +214,7 @@ def sweep_runs(spec: SweepSpec) -> list[SweepRun]:
     base = load_scenario(spec.scenario)
     base_data = scenario_data(base)
     found: dict = {}
+    reach: dict = {}  # (domain, spacing) -> R_D: each grid checked once
     runs = []
     for (point, seed), name in zip(spec.points, _run_names(spec)):
         data = copy.deepcopy(base_data)
@@ -225,10 +226,29 @@ def sweep_runs(spec: SweepSpec) -> list[SweepRun]:
         try:
             sc = scenario_from_dict(data, source=base.source, base_dir=base.base_dir)
             _check_controllers(sc, found)
+            _check_runnable(sc, reach)
         except ScenarioError as exc:
             raise _point_error(spec, point, exc) from None
         runs.append(SweepRun(name, point, seed, sc))
     return runs
+
+
+def _check_runnable(sc: Scenario, reach: dict) -> None:
+    """What a run checks on starting, checked for every run before the first starts (deviation 94): its
+    grid fits in memory and a hybrid team is within Theorem 4's bound (a sweep has no allow_unsafe)."""
+    from ..domain import MemoryLimitError, check_memory
+    from ..scenario import check_team_bound
+    from ..scenario.schema import domain_reach
+
+    key = (repr(sc.domain), sc.spacing)
+    if key not in reach:
+        try:
+            check_memory(sc)
+        except MemoryLimitError as exc:
+            why = str(exc).removeprefix(f"{sc.source}: grid.spacing = {list(sc.spacing)} ")
+            raise ScenarioError(sc.source, "grid.spacing", list(sc.spacing), why) from None
+        reach[key] = domain_reach(sc) if sc.protocol == "hybrid" else None
+    check_team_bound(sc, R_D=reach[key], how="a sweep runs no team beyond it (a smaller team, a smaller domain)")
 
 
 def _check_sweep(st: SweepSpec) -> None:
