@@ -36,12 +36,12 @@ class SettingsError(ValueError):
 
 
 class PluginBuildError(PluginError):
-    """A controller plug-in's constructor raised (anything: ``SystemExit`` and other BaseExceptions too, but
-    Ctrl-C); a plug-in failure (the CLI's exit 1), not a user's input error."""
+    """A controller plug-in's constructor raised (anything: ``SystemExit``, ``KeyboardInterrupt`` and other
+    BaseExceptions too, but the user's Ctrl-C); a plug-in failure (the CLI's exit 1), not a user's input error."""
 
 
 class PluginFailure(PluginError):
-    """A controller plug-in raised (``SystemExit`` included) while computing a command, or overran
+    """A controller plug-in raised (``SystemExit`` and its own ``KeyboardInterrupt`` included) while computing a command, or overran
     ``[controllers] call_time_limit``; names the plug-in, its role and the agents, the original chained."""
 
     def __init__(self, message: str, plugin: str, role: str, agents: tuple[int, ...]) -> None:
@@ -60,7 +60,6 @@ class PluginTimeout(PluginFailure):
 # installs counts the signals it receives, so a KeyboardInterrupt caught around a plug-in's call with no
 # SIGINT counted since the call began was raised by the plug-in itself: its failure, not the user's.
 _sigint = {"count": 0}
-_COUNTING: set = set()
 
 
 def counts_sigint(handler):
@@ -69,7 +68,7 @@ def counts_sigint(handler):
         _sigint["count"] += 1
         return handler(signum, frame)
 
-    _COUNTING.add(counting)
+    counting.counts_sigint = True
     return counting
 
 
@@ -88,4 +87,4 @@ def interrupt_is_users(since: int) -> bool:
         handler = signal.getsignal(signal.SIGINT)
     except (ValueError, AttributeError):  # pragma: no cover - no signals here
         return True
-    return not (handler is signal.SIG_IGN or handler in _COUNTING)
+    return not (handler is signal.SIG_IGN or getattr(handler, "counts_sigint", False))

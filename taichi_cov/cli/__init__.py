@@ -6,13 +6,16 @@ everything, and nothing imports it.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import signal
 import sys
+import threading
 import traceback
 import warnings
 
-from ..errors import PluginBuildError, PluginFailure, TaichiCovError
+from ..errors import PluginBuildError, PluginFailure, TaichiCovError, counts_sigint
 from .figures import _cmd_animate, _cmd_export, _cmd_plot, _cmd_report
 from .inspect import _cmd_bound, _cmd_check_controller, _cmd_controllers, _cmd_plan, _cmd_scenarios
 from .options import _one_line, build_parser
@@ -46,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
             h.setFormatter(logging.Formatter("%(message)s"))
             log.addHandler(h)
         log.setLevel(logging.DEBUG if args.debug else logging.INFO)
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _counted_ctrl_c():
         if not verbose:
             warnings.simplefilter("ignore")
         try:
@@ -75,6 +78,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"taichi-cov: internal error: {type(exc).__name__}: {_one_line(exc)} "
                   "(run with --debug for the traceback)", file=sys.stderr)
             return 2
+
+
+@contextlib.contextmanager
+def _counted_ctrl_c():
+    """While inside: Ctrl-C's default handler, counting (deviation 95), so that a KeyboardInterrupt a plug-in
+    raises itself is told from the user's Ctrl-C; left alone where SIGINT has another handler or is ignored."""
+    previous = None
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        previous = signal.signal(signal.SIGINT, counts_sigint(signal.default_int_handler))
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _quiet_stdout() -> None:

@@ -13,8 +13,8 @@ Construction (the contract the Protocols in :mod:`taichi_cov.control` state): on
 agent, ``cls(spec)`` when the scenario has no ``[settings.<name>]`` table and ``cls(spec, settings)``
 (the table as a dict) when it has one. A plug-in rejects its settings by raising
 :class:`~taichi_cov.errors.SettingsError` (reported as a scenario error on ``settings.<name>``);
-anything else its constructor raises, ``SystemExit`` and other BaseExceptions included (Ctrl-C
-excepted), is reported as that plug-in's failure (a :class:`~taichi_cov.errors.PluginBuildError`
+anything else its constructor raises, ``SystemExit``, ``KeyboardInterrupt`` and other BaseExceptions
+included (the user's Ctrl-C excepted: deviation 95), is reported as that plug-in's failure (a :class:`~taichi_cov.errors.PluginBuildError`
 naming it, the original exception chained: ``--debug`` shows its traceback; the CLI exits 1).
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Mapping
 
-from ..errors import PluginBuildError, PluginError, ScenarioError, SettingsError
+from ..errors import PluginBuildError, PluginError, ScenarioError, SettingsError, interrupt_is_users, sigints
 
 GROUP = "taichi_cov.controllers"
 ROLES = ("local", "tracker")
@@ -96,12 +96,16 @@ def construct(cls, name: str, spec, table: Mapping[str, Any] | None = None, sour
                                     f"{getattr(cls, '__name__', cls)}{sig})") from None
             raise PluginError(f"controller {name!r}: its constructor {getattr(cls, '__name__', cls)}{sig} cannot "
                               f"be called as (spec): {exc}") from None
+    since = sigints()
     try:
         return cls(*args)
     except SettingsError as exc:
         raise ScenarioError(source, f"settings.{name}", table, f"rejected by plug-in {name!r}: {exc}") from None
-    except KeyboardInterrupt:
-        raise
+    except KeyboardInterrupt as exc:
+        if interrupt_is_users(since):  # the user's Ctrl-C; one the plug-in raised is its failure (deviation 95)
+            raise
+        raise PluginBuildError(f"controller {name!r} failed to build: {type(exc).__name__}: {exc} "
+                               "(an error in the plug-in's constructor; --debug shows its traceback)") from exc
     except BaseException as exc:  # noqa: BLE001 - the plug-in's own bug, SystemExit too: name it, chain it
         raise PluginBuildError(f"controller {name!r} failed to build: {type(exc).__name__}: {exc} "
                                "(an error in the plug-in's constructor; --debug shows its traceback)") from exc

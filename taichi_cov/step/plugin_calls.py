@@ -18,7 +18,7 @@ from typing import Iterator
 import numpy as np
 
 from ..control import LocalViews, TrackerViews, checked_command, checked_commands
-from ..errors import PluginFailure, PluginTimeout
+from ..errors import PluginFailure, PluginTimeout, interrupt_is_users, sigints
 
 
 class CallTimeUp(BaseException):
@@ -34,7 +34,7 @@ class PluginCaller:
         self.controller_time = {"local": [0.0, 0], "tracker": [0.0, 0]}  # seconds, calls
         self._group_cache: dict[str, tuple] = {}  # role -> (plug-in ids, group per agent, group keys)
         self.call_started: float | None = None  # time.monotonic() when the running plug-in call began (watchdog)
-        self.call_what: tuple | None = None  # (name, role, agents) of the running call, for the watchdog's message
+        self.call_what: tuple | None = None  # (name, role, agents, t, step) of the running call, for the watchdog's message
         self.abandoned = False  # the watchdog is writing the partial results: the main thread must not go on
         self._alarm_on = False  # inside time_limit() with the SIGALRM handler installed
         self._alarm_warned = False  # the limit is off here (not the main thread) and that was logged
@@ -127,14 +127,15 @@ class PluginCaller:
         return checked_commands(name, c, len(views), whose(role, agents), when(t, step), agents)
 
     def _guarded(self, role: str, name: str, agents: tuple[int, ...], fn, arg, t: float, step: int):
-        """``fn(arg)`` under the call time limit; whatever it raises but KeyboardInterrupt (SystemExit too)
-        becomes a :class:`PluginFailure` naming the plug-in, its role and agents, the original chained."""
+        """``fn(arg)`` under the call time limit; whatever it raises but the user's Ctrl-C (SystemExit and a
+        KeyboardInterrupt of its own too: deviation 95) becomes a :class:`PluginFailure` naming the plug-in, its role and agents, the original chained."""
         limit = self.call_time_limit if self._alarm_on else None
+        since = sigints()
         try:
             if limit is not None:
                 self._in_call = True
                 signal.setitimer(signal.ITIMER_REAL, limit)
-            self.call_what = (name, role, agents)  # formatted only if the watchdog needs it
+            self.call_what = (name, role, agents, t, step)  # formatted only if the watchdog needs it
             self.call_started = _time.monotonic()  # the watchdog's clock (any thread, SIGALRM or not)
             try:
                 return fn(arg)
@@ -145,8 +146,11 @@ class PluginCaller:
                 if limit is not None:
                     signal.setitimer(signal.ITIMER_REAL, 0)
                     self._in_call = False
-        except KeyboardInterrupt:
-            raise
+        except KeyboardInterrupt as exc:
+            if interrupt_is_users(since):  # the user's Ctrl-C; one the plug-in raised is its failure (deviation 95)
+                raise
+            raise PluginFailure(f"controller {name!r} ({whose(role, agents)}) raised {type(exc).__name__}: "
+                                f"{exc} {when(t, step)}; --debug shows its traceback", name, role, agents) from exc
         except CallTimeUp:
             raise PluginTimeout(f"controller {name!r} ({whose(role, agents)}) did not return within "
                                 f"controllers.call_time_limit = {limit:g} s at t = {t:g} s (step "

@@ -12,7 +12,8 @@ import time as _time
 from pathlib import Path
 from typing import Callable
 
-from .plugin_calls import PluginCaller, whose
+from .plugin_calls import PluginCaller, when, whose
+from ..errors import counts_sigint
 from ..files.results import RunResult
 from .run_summary import result_from_state
 
@@ -54,11 +55,12 @@ class Watchdog:
                 continue
             call = caller.call_what
             what = f"controller {call[0]!r} ({whose(call[1], call[2])})" if call else "a controller plug-in"
+            at = when(call[3], call[4]) if call else f"at t = {self.sim_time():g} s"  # as the time-out's message
             if limit is not None and now - started > limit + WATCHDOG_GRACE:
                 msg = (f"{what} did not return within controllers.call_time_limit = {limit:g} s (and "
-                       f"{WATCHDOG_GRACE:g} s more) at t = {self.sim_time():g} s: it ignores the time limit; stopped")
+                       f"{WATCHDOG_GRACE:g} s more) {at}: it ignores the time limit; stopped")
             elif forced is not None and now - max(forced, started) > WATCHDOG_GRACE:
-                msg = f"{what} did not stop within {WATCHDOG_GRACE:g} s of the second Ctrl-C; stopped"
+                msg = f"{what} did not stop within {WATCHDOG_GRACE:g} s of the second Ctrl-C {at}; stopped"
             else:
                 continue
             caller.abandoned = True
@@ -146,7 +148,7 @@ def run(sim: "Simulation", t_final: float | None = None,
     previous = None
     main = threading.current_thread() is threading.main_thread()
     if main and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # one ignoring it (a worker) still does
-        previous = signal.signal(signal.SIGINT, on_sigint)
+        previous = signal.signal(signal.SIGINT, counts_sigint(on_sigint))  # deviation 95: a counted Ctrl-C
     consistent, on_disk = None, False  # the last consistent state; whether checkpoint_path holds it
     try:
         with sim.plugins.time_limit(), watchdog:

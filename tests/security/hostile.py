@@ -5,8 +5,9 @@ the plug-in ``test_hostile`` (a ``*.dist-info`` with an entry point on PYTHONPAT
 too). Its ``[settings.test_hostile]`` say what it does after ``after`` calls: ``swallow`` (sleeps in a loop
 that catches every BaseException: the time limit's SIGALRM and Ctrl-C's KeyboardInterrupt too),
 ``cancel_alarm`` (switches the SIGALRM timer off, then sleeps), ``exit`` (``sys.exit(0)``), ``exit_msg``
-(``SystemExit("bye")``), ``custom`` (a custom BaseException), ``ctor_exit`` (``sys.exit(3)`` in the
-constructor); first it writes ``marker``.
+(``SystemExit("bye")``), ``custom`` (a custom BaseException), ``interrupt`` (its own KeyboardInterrupt),
+``ctor_exit`` (``sys.exit(3)`` in the constructor), ``ctor_interrupt`` (KeyboardInterrupt in the constructor),
+``ctor_sleep`` (writes ``marker`` and sleeps 120 s in the constructor); first it writes ``marker``.
 """
 from __future__ import annotations
 
@@ -43,6 +44,12 @@ class HostileLaw:
         self.calls = 0
         if self.action == "ctor_exit":
             sys.exit(3)
+        if self.action == "ctor_interrupt":
+            raise KeyboardInterrupt("the plug-in's own")
+        if self.action == "ctor_sleep":
+            if self.marker:
+                Path(self.marker).write_text("constructing")
+            time.sleep(120)
 
     def command(self, view):
         self.calls += 1
@@ -65,6 +72,8 @@ class HostileLaw:
                 raise SystemExit("bye")
             if self.action == "custom":
                 raise Custom("custom base exception")
+            if self.action == "interrupt":
+                raise KeyboardInterrupt("the plug-in's own")
         return np.array([0.0, 0.0, 0.0, 0.2])
 '''
 

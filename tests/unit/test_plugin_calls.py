@@ -88,4 +88,4 @@ def test_a_failing_plugin_is_named_with_the_time_and_step_given_and_nothing_is_l
         caller.call("tracker", "bad", _Raises(), None, (4,), 3.5, 8)
     msg = str(info.value)
     assert msg.startswith("controller 'bad' (tracker of agent 4) raised RuntimeError: boom at t = 3.5 s (step 8)")
-    assert info.value.agents == (4,) and caller.call_started is None and caller.call_what == ("bad", "tracker", (4,))
+    assert info.value.agents == (4,) and caller.call_started is None and caller.call_what[:3] == ("bad", "tracker", (4,))
