@@ -89,3 +89,50 @@ def test_a_failing_plugin_is_named_with_the_time_and_step_given_and_nothing_is_l
     msg = str(info.value)
     assert msg.startswith("controller 'bad' (tracker of agent 4) raised RuntimeError: boom at t = 3.5 s (step 8)")
     assert info.value.agents == (4,) and caller.call_started is None and caller.call_what[:3] == ("bad", "tracker", (4,))
+
+
+class _OwnInterrupt:
+    def command(self, view):
+        raise KeyboardInterrupt("mine")
+
+
+class _SignalsItself:
+    def command(self, view):  # a real SIGINT arriving during the call: the user's Ctrl-C
+        import os
+        import signal
+
+        os.kill(os.getpid(), signal.SIGINT)
+        raise AssertionError("the SIGINT handler raises before this")
+
+
+def _counting_handler():
+    import signal
+
+    from taichi_cov.errors import counts_sigint
+
+    return signal.signal(signal.SIGINT, counts_sigint(signal.default_int_handler))
+
+
+def test_a_keyboard_interrupt_the_plugin_raises_itself_is_its_failure_named():
+    import signal
+
+    previous = _counting_handler()
+    try:
+        with pytest.raises(PluginFailure) as info:
+            PluginCaller(None).call("local", "own", _OwnInterrupt(), None, (1,), 0.4, 3)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert str(info.value).startswith("controller 'own' (local law of agent 1) raised KeyboardInterrupt: mine "
+                                      "at t = 0.4 s (step 3)")
+
+
+def test_a_real_sigint_during_a_plugin_call_stays_the_user_s_ctrl_c():
+    import signal
+
+    previous = _counting_handler()
+    try:
+        with pytest.raises(KeyboardInterrupt) as info:
+            PluginCaller(None).call("local", "sig", _SignalsItself(), None, (0,), 0.0, 1)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert not isinstance(info.value, PluginFailure) and info.value.__context__ is None
