@@ -1,4 +1,6 @@
-"""User-facing errors: one clear message naming where, what and the allowed range."""
+"""User-facing errors: one clear message naming where, what and the allowed range; each survives a pickle round
+trip (a study's worker sends it to the command: deviation 94). And how a KeyboardInterrupt is told from the
+user's Ctrl-C (counted SIGINTs: deviation 95)."""
 from __future__ import annotations
 
 import signal
