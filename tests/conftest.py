@@ -90,26 +90,23 @@ def rng() -> np.random.Generator:
 
 
 #: ``python -m pytest -m smoke``: a few minutes' check of every wing (issue 34 item 3). A test id without
-#: parameters marks every parametrisation of it. Kept here, in one place; a listed id that names no test
+#: parameters marks every parametrisation of it. Timed on a 2-core VM with load ~10 (issue 34 item 3). Kept here, in one place; a listed id that names no test
 #: fails the collection (a rename cannot silently shrink the smoke set).
 SMOKE = (
     # kernels against the NumPy reference
-    "tests/reference/test_kernel_matches_reference.py::test_coverage_update_and_incremental_error_match_reference",
-    "tests/reference/test_kernel_matches_reference.py::test_sensed_count_change_matches_reference",
+    "tests/reference/test_kernel_matches_reference.py::test_coverage_update_and_incremental_error_match_reference[f64-1e-12]",
+    "tests/reference/test_kernel_matches_reference.py::test_sensed_count_change_matches_reference[f32]",
     "tests/reference/test_motion_matches_reference.py::test_the_motion_stage_gives_bitwise_the_numpy_reference_on_random_teams",
-    "tests/reference/test_step_epilogue.py::test_the_kernel_refuses_guard_inputs_guard_input_refuses",
     # model and protocol
     "tests/unit/test_bounds.py::test_the_papers_example_gives_31_agents",
     "tests/unit/test_guards.py::test_the_edge_table_is_exactly_the_papers_twelve_edges",
-    "tests/system/test_hybrid_protocol.py::test_team_above_the_bound_is_refused_unless_allowed",
+    "tests/unit/test_plugin_contract.py::test_a_table_for_a_plug_in_without_settings_is_refused",
     # a run and its resume; files
-    "tests/system/test_resume.py::test_killed_run_resumes_to_the_same_result",
     "tests/system/test_resume.py::test_resume_of_a_finished_run_does_nothing",
-    "tests/unit/test_checkpoint.py::test_round_trip_is_bitwise_for_every_leaf_kind",
+    "tests/unit/test_checkpoint.py::test_the_file_is_a_plain_npz_readable_without_pickle",
     "tests/unit/test_checkpoint.py::test_an_empty_file_is_refused",
     # plug-ins
     "tests/unit/test_plugins.py::test_find_returns_the_external_class",
-    "tests/unit/test_plugins.py::test_scenario_selects_the_external_plugin_by_name",
     "tests/unit/test_plugins.py::test_scenario_with_broken_or_malformed_plugin_fails_naming_it",
     "tests/unit/test_plugin_contract.py::test_a_settings_error_is_a_scenario_error_on_the_settings_table",
     "tests/unit/test_plugin_calls.py::test_a_keyboard_interrupt_the_plugin_raises_itself_is_its_failure_named",
@@ -118,7 +115,6 @@ SMOKE = (
     "tests/system/test_rl_vector.py::test_a_simulation_refuses_an_environment_slab_made_for_another_layout",
     # figures
     "tests/system/test_plots.py::test_run_writes_every_figure_and_the_exports",
-    "tests/system/test_plots.py::test_plot_command_redraws_the_figures",
     # the scenario loader
     "tests/unit/test_scenario_toml.py::test_every_field_reads_back",
     "tests/unit/test_scenario_base.py::test_a_scenario_overrides_two_values_of_a_builtin",
@@ -132,7 +128,7 @@ SMOKE = (
     "tests/system/test_cli_output.py::test_without_debug_an_error_is_one_line",
     "tests/system/test_cli_output.py::test_a_usage_error_is_one_line",
     # studies, and the house's layering
-    "tests/unit/test_study_runner.py::test_every_task_runs_in_a_fresh_process_and_results_come_back_in_task_order",
+    "tests/unit/test_study_runner.py::test_a_task_s_exception_is_raised_as_it_was_raised",
     "tests/system/test_studies_keep_and_check.py::test_a_scale_point_beyond_theorem_4_is_refused_before_the_first_point_runs",
     "tests/unit/test_errors_cross_processes.py::test_every_taichi_cov_error_survives_a_pickle_round_trip",
     "tests/unit/test_import_contracts.py::test_no_room_imports_a_room_above_it",
