@@ -103,7 +103,6 @@ SMOKE = (
     "tests/unit/test_plugin_contract.py::test_a_table_for_a_plug_in_without_settings_is_refused",
     # a run and its resume; files
     "tests/system/test_resume.py::test_resume_of_a_finished_run_does_nothing",
-    "tests/unit/test_checkpoint.py::test_the_file_is_a_plain_npz_readable_without_pickle",
     "tests/unit/test_checkpoint.py::test_an_empty_file_is_refused",
     # plug-ins
     "tests/unit/test_plugins.py::test_find_returns_the_external_class",
