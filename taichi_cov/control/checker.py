@@ -8,8 +8,9 @@ random but valid views of its role (:class:`~taichi_cov.control.LocalView` or
 a missing or wrong ``role``, a constructor that cannot be called as the contract says, settings it
 rejects, a command that raises (``SystemExit`` and any BaseException included), overruns the call
 time limit (each call runs in a daemon thread, joined with ``call_time_limit``), is not 4 finite
-numbers, mutates its view, or a ``command_batch`` that disagrees with ``command`` (by more than 1e-9
-relative to the row's largest entry).
+numbers, mutates its view, a ``command_batch`` that disagrees with ``command`` (by more than 1e-9
+relative to the row's largest entry) or whose rows change when the same views are batched in another
+order or grouping (deviation 96).
 ``taichi-cov check-controller NAME`` runs the same from the command line.
 """
 from __future__ import annotations
@@ -284,12 +285,36 @@ def check_controller(name_or_class, settings: Mapping[str, Any] | None = None, r
         raise PluginCheckError(name, problems.lines())
 
 
+def _differs(row: np.ndarray, ref: np.ndarray) -> bool:
+    """Beyond BATCH_RTOL relative to the larger row's largest |entry|."""
+    scale = max(float(np.max(np.abs(ref))), float(np.max(np.abs(row))), 1e-300)
+    return bool(np.max(np.abs(row - ref)) > BATCH_RTOL * scale)
+
+
+def regroupings(views: list) -> list[list[int]]:
+    """Other batches of the same views a step could build (deviation 96): each team's views in reverse
+    order, and split in two, after a trailing half first. A run calls ``command_batch`` on one instance for
+    whichever agents share its group at that step, in agent order, so a row must not depend on its
+    neighbours in the batch, its place in it, or what the instance remembers from earlier batches."""
+    out = []
+    for g in teams(views):
+        if len(g) > 1:
+            h = len(g) // 2
+            out += [g[::-1], g[h:], g[:h]]
+    return out
+
+
 def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problems, call=None) -> None:
     call = call or _Caller(CALL_TIME_LIMIT)
-    # one agent, then every batch a step could build (a team's agents at one time; for trackers, all views)
-    for index in [[0], *(g for g in teams(views) if len(g) > 1 or len(views) == 1)]:
+    seen: dict[int, np.ndarray] = {}  # each view's row in the first batch that held it
+    moved: dict[int, tuple] = {}  # views whose row changed when regrouped: (row, the batch)
+    # one agent, then every batch a step could build (a team's agents at one time; for trackers, all views),
+    # then the same views batched otherwise: reversed, split (deviation 96)
+    canonical = [[0], *(g for g in teams(views) if len(g) > 1 or len(views) == 1)]
+    for n_batch, index in enumerate([*canonical, *regroupings(views)]):
+        regrouped = n_batch >= len(canonical)
         group = [views[k] for k in index]
-        where = f"command_batch of {len(group)}"
+        where = f"command_batch of {len(group)}" + (" (regrouped)" if regrouped else "")
         before = [_arrays(v) for v in group]
         try:
             out = checked_commands(name, call(ctl.command_batch, list(group)), len(group))
@@ -305,13 +330,19 @@ def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problem
             changed = _mutated(v, b)
             if changed:
                 problems.add(where, f"changed its views ({', '.join(changed)}); views are read-only", k)
+        if regrouped:
+            for k, row in zip(index, out):
+                if k in seen and _differs(row, seen[k]):
+                    moved.setdefault(k, (row.tolist(), index))
+            continue
+        for k, row in zip(index, out):
+            seen.setdefault(k, row)
         bad = []
         for k, row in zip(index, out):
             ref = commands[k]
             if ref is None:
                 continue
-            scale = max(float(np.max(np.abs(ref))), float(np.max(np.abs(row))), 1e-300)
-            if np.max(np.abs(row - ref)) > BATCH_RTOL * scale:
+            if _differs(row, ref):
                 bad.append(k)
                 if len(bad) == 1:
                     first = (row.tolist(), ref.tolist())
@@ -319,3 +350,10 @@ def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problem
             problems.add(where, f"disagrees with command beyond {BATCH_RTOL:g} relative on view"
                          f"{'s' if len(bad) > 1 else ''} {', '.join(map(str, bad))} (view {bad[0]}: {first[0]}, "
                          f"command: {first[1]})")
+    if moved:
+        k = min(moved)
+        row, index = moved[k]
+        problems.add("command_batch", f"a row depends on how the views are batched: view {k} gave {row} in a "
+                     f"batch of views {index}, {seen[k].tolist()} before (views {', '.join(map(str, sorted(moved)))}"
+                     "); a step batches whichever agents share the plug-in, in agent order, on one instance: "
+                     "keep no state between rows or calls")

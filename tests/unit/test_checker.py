@@ -1,6 +1,7 @@
 """taichi_cov.check_controller: names every fault of a broken plug-in; every installed plug-in passes."""
 from __future__ import annotations
 
+import re
 from importlib.metadata import entry_points
 
 import numpy as np
@@ -209,3 +210,36 @@ def test_cli_check_controller(capsys):
     assert "declares role 'local', but must fill role 'tracker'" in capsys.readouterr().err
     assert main(["check-controller", "no_such_law"]) == 2
     assert "not installed" in capsys.readouterr().err
+
+
+class RowCache(Good):
+    """A stateful law: caches each step's rows by their place in the batch (instead of by agent), so a
+    batch of the same views in another order or grouping, on the same instance, gets stale rows."""
+
+    def __init__(self, spec, settings=None):
+        super().__init__(spec, settings)
+        self._time, self._rows = None, {}
+
+    def command_batch(self, views):
+        views = LocalViews.of(views)
+        if views.time != self._time:
+            self._time, self._rows = views.time, {}
+        return np.array([self._rows.setdefault(k, self.command(v)) for k, v in enumerate(views)])
+
+
+def test_a_law_whose_batched_rows_depend_on_the_grouping_fails():
+    # its batches agree with command as a step first builds them: only the regrouped batches expose it
+    with pytest.raises(PluginCheckError) as caught:
+        check_controller(RowCache, n_views=12)
+    assert len(caught.value.problems) == 1, caught.value.problems
+    assert re.match(r"command_batch: a row depends on how the views are batched: view \d+ gave \[.*\] in a batch "
+                    r"of views \[[\d, ]+\], \[.*\] before \(views [\d, ]+\); .* keep no state between rows or calls$",
+                    caught.value.problems[0])
+
+
+def test_a_stateless_batched_law_passes_every_regrouping():
+    from taichi_cov.control.checker import regroupings, teams
+
+    views = local_views(AgentSpec(position=(0.0, 0.0, 1.0)), 12)
+    assert any(len(g) > 2 for g in teams(views)) and regroupings(views)
+    check_controller(Good, n_views=12)
