@@ -22,6 +22,9 @@ def _cmd_compare(args) -> int:
         compare_controllers(args.scenario, names, args.out, t_final=args.t_final, force=args.force, seed=args.seed,
                             arch=args.arch, progress=not args.no_progress, log=say)
     print(Path(args.out, "compare.md").read_text(), end="")
+    first = Path(args.out, names[0])
+    print(f"each run's results are in {Path(args.out)}/<controller>/ (no figures); draw them with "
+          f"`taichi-cov plot {first}` or `taichi-cov report {first}`")
     return 0
 
 

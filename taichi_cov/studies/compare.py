@@ -14,8 +14,8 @@ from .runner import run_all
 from .tables import columns, write_table
 
 
-def controller_variant(base: Scenario, name: str) -> Scenario:
-    """The scenario with every agent's controller of ``name``'s role replaced by ``name``."""
+def controller_role(name: str) -> str:
+    """``"local"`` or ``"tracker"``: the role of the installed controller ``name`` (PluginError if none)."""
     from ..control.registry import find
 
     for role in ("local", "tracker"):
@@ -23,12 +23,19 @@ def controller_variant(base: Scenario, name: str) -> Scenario:
             find(name, role)
         except Exception:  # noqa: BLE001 - try the other role; report below
             continue
+        return role
+    find(name, "local")  # raises the informative PluginError
+    raise AssertionError("unreachable")
+
+
+def controller_variant(base: Scenario, name: str) -> Scenario:
+    """The scenario with every agent's controller of ``name``'s role replaced by ``name``."""
+    for role in (controller_role(name),):
         if role == "local":
             agents = tuple(replace(a, controller="") for a in base.agents)
             return replace(base, local_controller=name, agents=agents, name=f"{base.name}-{name}")
         agents = tuple(replace(a, tracker="") for a in base.agents)
         return replace(base, tracker=name, agents=agents, name=f"{base.name}-{name}")
-    find(name, "local")  # raises the informative PluginError
     raise AssertionError("unreachable")
 
 
@@ -91,7 +98,7 @@ def compare_one(scenario_path: str, name: str, t_final: float | None, out_dir: s
             "strandings": len(s.get("strandings", [])), "energy_used": s["energy_used"],
             "mean_controller_ms": s["controllers"][f"{role}_mean_ms"],
             "mpc_fallbacks": s["controllers"].get("mpc_fallbacks"),
-            "_t": ts["t"].tolist(), "_er": ts["error_reduction"].tolist()}
+            "_t": ts["t"].tolist(), "_er": ts["error_reduction"].tolist(), "_cf": ts["covered_fraction"].tolist()}
 
 
 def format_compare_table(rows: list[dict]) -> str:
@@ -145,6 +152,14 @@ def compare_controllers(scenario: str, names: list[str], out_dir: str | Path, t_
         raise TaichiCovError(f"--controllers: {a!r} and {b!r} give the same set-up on {base.name} (the same law "
                              f"in the same place), so the comparison would run it twice; compare laws "
                              f"of one role, e.g. --controllers {_role_peers(base, a, b)}")
+    roles = {n: controller_role(n) for n in names}
+    if len(set(roles.values())) > 1:  # deviation 97: each run swaps its own role's law, so mixed roles compare nothing
+        local = [n for n in names if roles[n] == "local"]
+        tracker = [n for n in names if roles[n] == "tracker"]
+        raise TaichiCovError(f"--controllers: {', '.join(map(repr, tracker))} {'is a tracker' if len(tracker) == 1 else 'are trackers'} "
+                             f"and {', '.join(map(repr, local))} {'a local law' if len(local) == 1 else 'local laws'}: "
+                             "compare laws of one role (the paper's local law is 'gradient', its tracker 'paper'; "
+                             "`taichi-cov controllers` lists each law's role)")
     out = prepare_out_dir(out_dir, force)
     first = _variant(base, names[0], t_final, seed)
     if log is not None:
@@ -176,13 +191,16 @@ def _plot(rows: list[dict], base: Scenario, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+    fig, (ax, cov) = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
     for r in rows:
         ax.plot(r["_t"], 100 * np.asarray(r["_er"]), label=f"{r['controller']} ({r['role']})")
-    ax.set_xlabel("time [s]")
+        cov.plot(r["_t"], 100 * np.asarray(r["_cf"]), label=f"{r['controller']} ({r['role']})")
     ax.set_ylabel("error reduction 1 − E/E(0) [%]")
-    ax.set_title(f"{base.name}: controllers compared (seed {base.seed})")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    cov.set_ylabel("covered fraction (Q ≥ C*) [%]")
+    for a in (ax, cov):
+        a.set_xlabel("time [s]")
+        a.grid(alpha=0.3)
+        a.legend()
+    fig.suptitle(f"{base.name}: controllers compared (seed {base.seed})")
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -74,3 +74,28 @@ def test_compare_takes_seed_and_arch_and_says_what_it_runs(tmp_path, capsys):
         s = json.loads((out / name / "summary.json").read_text())
         assert s["seed"] == 7 if "seed" in s else True
         assert "seed = 7" in (out / name / "scenario.toml").read_text()
+
+
+def test_compare_refuses_laws_of_two_roles_naming_each_role(tmp_path, capsys):
+    # 'paper' is the paper's tracker, not its local law: flown against a local law it would compare nothing
+    assert main(["compare", "demo", "--controllers", "policy,paper", "--out", str(tmp_path / "c"), "--t-final", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith(
+        "--controllers: 'paper' is a tracker and 'policy' a local law: compare laws of one role (the paper's local law "
+        "is 'gradient', its tracker 'paper'; `taichi-cov controllers` lists each law's role)")
+    assert not (tmp_path / "c").exists()
+
+
+def test_compare_plots_the_covered_fraction_and_says_how_to_draw_each_run(tmp_path, capsys, monkeypatch):
+    from taichi_cov.studies import compare as cmp
+
+    drawn = {}
+    real = cmp._plot
+    monkeypatch.setattr(cmp, "_plot", lambda rows, base, path: (drawn.update(rows=rows), real(rows, base, path)))
+    out = tmp_path / "c"
+    assert main(["compare", "demo", "--controllers", "paper,mpc", "--out", str(out), "--t-final", "2",
+                 "--no-progress"]) == 0
+    assert all(len(r["_cf"]) == len(r["_t"]) > 1 for r in drawn["rows"]) and (out / "compare.png").stat().st_size > 0
+    printed = capsys.readouterr().out
+    assert f"draw them with `taichi-cov plot {out / 'paper'}` or `taichi-cov report {out / 'paper'}`" in printed
+    assert main(["plot", str(out / "paper")]) == 0  # the line's command works
