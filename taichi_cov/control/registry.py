@@ -19,6 +19,7 @@ naming it, the original exception chained: ``--debug`` shows its traceback; the 
 """
 from __future__ import annotations
 
+import difflib
 import inspect
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -62,7 +63,9 @@ def load(name: str):
     eps = _eps()
     if name not in eps:
         known = ", ".join(sorted(eps)) or "none installed"
-        raise PluginError(f"controller {name!r} is not installed (entry-point group {GROUP}; known: {known})")
+        near = difflib.get_close_matches(str(name), sorted(eps), n=1)
+        hint = f"did you mean {near[0]!r}? " if near else ""
+        raise PluginError(f"controller {name!r} is not installed ({hint}entry-point group {GROUP}; known: {known})")
     try:
         return eps[name].load()
     except Exception as exc:  # noqa: BLE001
@@ -77,6 +80,22 @@ def find(name: str, role: str):
     if got != role:
         raise PluginError(f"controller {name!r} has role {got!r}, but it was selected for role {role!r}")
     return obj
+
+
+def require(name: str, role: str, source: str, field: str) -> None:
+    """A scenario's controller ``name`` at ``field`` (``controllers.local``, ``agents[3].tracker``) is installed
+    and fills ``role``, else a ScenarioError naming the file and the field; one that is installed but does
+    not import stays the plug-in's PluginError."""
+    eps = _eps()
+    if name not in eps:
+        try:
+            load(name)
+        except PluginError as exc:
+            raise ScenarioError(source, field, name, str(exc)) from None
+    got = getattr(load(name), "role", None)
+    if got != role:
+        raise ScenarioError(source, field, name, f"controller {name!r} has role {got!r}; {field} takes a {role} "
+                            "law (`taichi-cov controllers` lists each law's role)")
 
 
 def construct(cls, name: str, spec, table: Mapping[str, Any] | None = None, source: str = "<scenario>"):

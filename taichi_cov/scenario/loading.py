@@ -7,6 +7,7 @@ builds, :func:`to_toml` writes back, and a test loads what it writes.
 """
 from __future__ import annotations
 
+import difflib
 import copy
 import math
 import tomllib
@@ -327,8 +328,14 @@ def _reject_unknown(src: str, prefix: str, table: Any, allowed: set[str]) -> Non
         raise ScenarioError(src, prefix.rstrip(".") or "(top level)", table, "must be a table")
     for key in table:
         if key not in allowed:
-            raise ScenarioError(src, f"{prefix}{key}", table[key],
-                                f"unknown key; allowed keys: {', '.join(sorted(allowed))}")
+            raise ScenarioError(src, f"{prefix}{key}", table[key], unknown_key(key, sorted(allowed)))
+
+
+def unknown_key(key: str, allowed) -> str:
+    """What an unknown ``key`` is told: the nearest allowed key, if one is close (difflib), and all of them."""
+    near = difflib.get_close_matches(str(key), list(allowed), n=1)
+    hint = f"did you mean {near[0]!r}? " if near else ""
+    return f"unknown key; {hint}allowed keys: {', '.join(allowed)}"
 
 
 def _table(src: str, name: str, table: Any, allowed: set[str]) -> dict:

@@ -38,6 +38,7 @@ from ..model.kinematics import body_integrals
 from ..kernels.motion import MotionStage
 from .plugin_calls import PluginCaller, read_only as _ro
 from ..control.registry import build as build_plugin
+from ..control.registry import require as require_plugin
 from ..files.results import CoverageBlocks, RunResult, TimeSeries
 from ..scenario import Scenario
 from ..protocol.state import AgentState, TeamState
@@ -160,6 +161,13 @@ class Simulation:
         self.q_dt = self.dt if sc.accumulation == "continuous" else self.dt / sc.control_period
         # controller plug-ins, one instance per agent and role
         self._law_names = [a.controller or sc.local_controller for a in specs]
+        for role, attr, default in (("local", "controller", "local"), ("tracker", "tracker", "tracker")):
+            if role == "tracker" and sc.protocol != "hybrid":
+                continue
+            for k, a in enumerate(specs):  # an unknown name: the file and the field, before any work
+                own = getattr(a, attr)
+                require_plugin(own or (sc.local_controller if role == "local" else sc.tracker), role, sc.source,
+                               f"agents[{k}].{attr}" if own else f"controllers.{default}")
         self.local_laws = [build_plugin(name, "local", a, sc.plugin_settings, sc.source)
                            for name, a in zip(self._law_names, specs)]
         self._tracker_names = [a.tracker or sc.tracker for a in specs]

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..scenario.loading import unknown_key
 from ..step.arch import ARCHS
 from ..errors import ScenarioError
 from ..scenario import AgentSpec, DomainSpec, Scenario, load_scenario, read_toml, validate
@@ -57,7 +58,7 @@ def load_study(path: str | Path) -> ScaleStudy:
     allowed = {f.name for f in fields(ScaleStudy)} - {"source"}
     for key in data:
         if key not in allowed:
-            raise ScenarioError(src, key, data[key], f"unknown key; allowed keys: {', '.join(sorted(allowed))}")
+            raise ScenarioError(src, key, data[key], unknown_key(key, sorted(allowed)))
     kw = dict(data)
     for key in ("radius", "spacing", "agents", "arch"):
         if key in kw:

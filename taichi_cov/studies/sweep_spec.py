@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..scenario.loading import unknown_key
 from ..step.arch import ARCHS
 from ..errors import ScenarioError
 from ..scenario import (Scenario, builtin_names, load_scenario, number, read_toml, scenario_data,
@@ -67,7 +68,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
     data = read_toml(p)
     for key in data:
         if key not in SWEEP_KEYS:
-            raise ScenarioError(src, key, data[key], f"unknown key; allowed keys: {', '.join(SWEEP_KEYS)}")
+            raise ScenarioError(src, key, data[key], unknown_key(key, SWEEP_KEYS))
     ref = data.get("scenario")
     if not isinstance(ref, str) or not ref:
         raise ScenarioError(src, "scenario", ref, "is required: a built-in scenario name "

@@ -259,3 +259,28 @@ def test_a_box_past_the_fields_index_range_is_refused_before_the_grid_exists(tmp
     assert code == 2 and "grid.spacing = [0.0005" in err and "needs ~" in err, err
     assert "2^31" in err and "block table" in err and "coarser grid.spacing" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_an_unknown_controller_names_the_file_the_field_and_the_nearest_name(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(BASE.format(spacing=0.25, dt=0.1, t_final=1.0, sensing=1.0,
+                                extra='[controllers]\nlocal = "gradiant"\n'))
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-plots", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{path}: controllers.local = 'gradiant': controller 'gradiant' is not installed " \
+                              "(did you mean 'gradient'? entry-point group taichi_cov.controllers" in err[0]
+    assert not (tmp_path / "o").exists()
+    path.write_text(BASE.format(spacing=0.25, dt=0.1, t_final=1.0, sensing=1.0, extra="[controllers]\nlocal = \"paper\"\n"))
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-plots", "--no-progress"]) == 2
+    assert f"{path}: controllers.local = 'paper': controller 'paper' has role 'tracker'; controllers.local takes " \
+           "a local law" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("table, key, near", [("[time]\nt_finall = 3", "time.t_finall", "t_final"),
+                                              ("[defaults]\nsensing_rang = 1.0", "defaults.sensing_rang", "sensing_range"),
+                                              ("seeed = 3", "seeed", "seed")])
+def test_a_mistyped_key_suggests_the_nearest_allowed_one(tmp_path, table, key, near):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'base = "demo"\n{table}\n')
+    with pytest.raises(ScenarioError, match=rf"{key} = .*: unknown key; did you mean '{near}'\? allowed keys: "):
+        load_scenario(str(path))
