@@ -17,7 +17,7 @@ same in ``slices.npz`` (Q on it every ``time.snapshot_every``) and :func:`animat
 figures name it by its voxel centres' true y. :func:`animate_run` writes a GIF of the agents'
 positions (top and side view).
 
-Agents are numbered from 1 in figures, as in the paper (``summary.json`` counts from 0).
+Agents count from 0 in figures, as in ``summary.json``, ``plan`` and the report (deviation 69).
 
 One module (over 500 lines) for one look: the figures share their colours, mode legend, axes and the
 one :class:`~taichi_cov.files.results.RunData` they read; each figure is one function.

@@ -129,8 +129,8 @@ def build_report(run_dir: str | Path) -> str:
     parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>taichi-cov report: "
              f"{_e(s.get('scenario', d.name))}</title><style>{_CSS}</style></head><body>",
              f"<h1>taichi-cov report: {_e(s.get('scenario', d.name))}</h1>",
-             f'<p class="note">Results folder <code>{_e(d.resolve())}</code>. Agents are numbered from 1 as in the '
-             "paper (summary.json counts from 0).</p>",
+             f'<p class="note">Results folder <code>{_e(d.resolve())}</code>. Agents (and batteries) count from 0, '
+             "as in summary.json, plan and timeseries.csv (deviation 69); sorties count from 1.</p>",
              "<h2>Summary</h2>", _table(["quantity", "value"], summary_rows(s), left=2)]
     if (d / "coverage.npz").is_file():
         from .view3d import view_html

@@ -1,5 +1,6 @@
 """Figures, report, animation and exports from one short `taichi-cov run experiment`."""
 import base64
+import json
 import re
 
 import numpy as np
@@ -241,3 +242,13 @@ def test_agents_count_from_0_in_figures_and_the_report_as_in_plan_and_summary():
     rows = deployment_rows({"deployments": [{"agent": 0, "sortie": 0, "battery": 0, "nominal_takeoff": 0.0},
                                             {"agent": 2, "sortie": 1, "battery": 3, "nominal_takeoff": 5.0}]})
     assert [r[:3] for r in rows] == [["0", "1", "0"], ["2", "2", "3"]]
+
+
+def test_the_report_says_agents_count_from_0_as_its_tables_and_legends_number_them(run_dir):
+    from taichi_cov.pictures.report import build_report
+
+    html = build_report(run_dir)
+    assert "Agents (and batteries) count from 0" in html and "numbered from 1" not in html
+    n = json.loads((run_dir / "summary.json").read_text())["n_agents"]
+    mode_rows = re.findall(r"<tr><td[^>]*>(\d+)</td>", html.split("Time per automaton mode", 1)[1].split("</table>")[0])
+    assert mode_rows == [str(i) for i in range(n)]  # the mode table: agent 0 .. N-1, as summary.json
