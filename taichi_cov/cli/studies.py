@@ -86,6 +86,7 @@ def _cmd_scale(args) -> int:
     from ..step.progress import say, task_bar
     from ..files.results import FolderLock, check_out_dir
     from ..studies import load_study, run_study
+    from ..studies.scale import slope_against
 
     study = load_study(args.study)
     if args.arch is not None:
@@ -110,6 +111,7 @@ def _cmd_scale(args) -> int:
               f"start-up {r['startup_s']:.1f} s, checkpoint {r['checkpoint_bytes'] / 1e6:.2f} MB in "
               f"{r['checkpoint_s']:.2f} s")
     for axis, sl in res["slopes"].items():
-        print(f"log-log slope along {axis}: " + ", ".join(f"{k} {v:.2f}" for k, v in sl.items()))
+        print(f"log-log slope against {slope_against(axis)} (varying {axis}): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in sl.items()))
     print(f"wrote {args.out}")
     return 0

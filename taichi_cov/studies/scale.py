@@ -186,6 +186,12 @@ def run_study(st: ScaleStudy, out_dir: str | Path, force: bool = False, seed: in
     return summary
 
 
+def slope_against(axis: str) -> str:
+    """What ``axis``'s slopes are fitted against: the domain voxels for radius and spacing (the work a step
+    does grows with them, not with R_D or h themselves), the team size for agents."""
+    return "domain voxels" if axis in ("radius", "spacing") else "agents"
+
+
 _SLOPED = ("step_ms", "planning_ms", "memory_bytes", "peak_rss", "startup_s")
 
 
@@ -240,16 +246,17 @@ def scale_figure(rows, slopes, axis: str, xkey: str, st):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
-    for ax, (ykey, label) in zip(axes, (("step_ms", "whole step [ms]"), ("peak_rss", "peak RSS [B]"),
-                                        ("startup_s", "start-up [s]"))):
+    for ax, (ykey, label, unit) in zip(axes, (("step_ms", "whole step [ms]", 1.0),
+                                              ("peak_rss", "peak RSS [MiB]", 2.0 ** -20),
+                                              ("startup_s", "start-up [s]", 1.0))):
         sel = _along(rows, st, axis)
-        xs, ys = [r[xkey] for r in sel], [r[ykey] for r in sel]
+        xs, ys = [r[xkey] for r in sel], [r[ykey] * unit for r in sel]
         ax.loglog(xs, ys, "o-")
         _log_ticks(ax.xaxis, xs)
         _log_ticks(ax.yaxis, ys)
-        ax.set_xlabel("domain voxels" if xkey == "domain_voxels" else "agents")
+        ax.set_xlabel(f"{slope_against(axis)} (varying {axis})" if xkey == "domain_voxels" else "agents")
         ax.set_ylabel(label)
-        ax.set_title(f"slope {slopes[axis][ykey]:.2f}")
+        ax.set_title(f"log-log slope against {slope_against(axis)}: {slopes[axis][ykey]:.2f}")
         ax.grid(alpha=0.3, which="both")
     fig.suptitle(f"scaling with {axis} (base {st.base})")
     return fig

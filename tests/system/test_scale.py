@@ -29,7 +29,7 @@ def test_scale_writes_csv_json_and_plots(tmp_path, capsys):
     assert 0.8 < res["slopes"]["radius"]["memory_bytes"] < 1.2  # memory follows the domain volume
     assert (out / "scale.csv").is_file() and (out / "scale_radius.png").stat().st_size > 0
     cap = capsys.readouterr()
-    assert "slope" in cap.out
+    assert "log-log slope against domain voxels (varying radius): step_ms " in cap.out  # as the figure says
     assert "taichi-cov: scale " in cap.err and "2 points of" in cap.err and "2/2" in cap.err  # start line, bar
 
 
@@ -89,3 +89,18 @@ def test_scaling_figure_tick_labels_do_not_overlap():
         for ax in fig.axes:
             assert ax.get_xticklabels() and not _overlaps(ax.get_xticklabels()), axis
             assert ax.get_yticklabels() and not _overlaps(ax.get_yticklabels()), axis
+
+
+def test_the_scale_figure_and_console_name_what_the_slope_is_against_and_memory_is_in_mib():
+    from taichi_cov.studies.scale import ScaleStudy, scale_figure, slope_against
+
+    st = ScaleStudy(radius=(20.0, 30.0), agents=(2,))
+    rows = [{"radius": p["radius"], "agents": 2, "domain_voxels": int(2.1 * p["radius"] ** 3), "step_ms": 1.0,
+             "peak_rss": 300 * 2 ** 20 * p["radius"] / 20, "startup_s": 3.0} for p in st.points]
+    fig = scale_figure(rows, {"radius": {"step_ms": 0.0, "peak_rss": 1.0, "startup_s": 0.0}}, "radius",
+                       "domain_voxels", st)
+    step, rss, _ = fig.axes
+    assert rss.get_ylabel() == "peak RSS [MiB]" and list(rss.lines[0].get_ydata()) == [300.0, 450.0]
+    assert step.get_xlabel() == "domain voxels (varying radius)"
+    assert rss.get_title() == "log-log slope against domain voxels: 1.00"
+    assert slope_against("spacing") == "domain voxels" and slope_against("agents") == "agents"
