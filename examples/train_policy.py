@@ -1,6 +1,6 @@
 """Train the shipped ``policy`` local law: behaviour cloning of the gradient law, then PPO fine-tuning.
 
-    pip install 'taichi-cov[rl]'
+    pip install -e '.[rl]'     # from the checkout's root; CPU-only: torch's CPU build first (docs/learned.md)
     python examples/train_policy.py --out controllers/policy_default.npz --figure docs/figures/learned_curve.png
 
 1. **Behaviour cloning** (torch): the gradient law (eq. 39a–d) is the teacher. Rollouts of

@@ -15,7 +15,8 @@ try:
     import gymnasium  # noqa: F401
     import pettingzoo  # noqa: F401
 except ImportError as exc:  # pragma: no cover - exercised where the extra is missing
-    raise ImportError(f"taichi_cov.rl needs the [rl] extra: pip install 'taichi-cov[rl]' ({exc})") from None
+    raise ImportError(f"taichi_cov.rl needs the [rl] extra: pip install -e '.[rl]' in the checkout (CPU-only: "
+                      f"torch's CPU build first, docs/learned.md) ({exc})") from None
 
 from .core import OWN, ActionError, EnvOptions  # noqa: E402
 from .parallel import CoverageParallelEnv  # noqa: E402
