@@ -164,10 +164,14 @@ class Simulation:
         for role, attr, default in (("local", "controller", "local"), ("tracker", "tracker", "tracker")):
             if role == "tracker" and sc.protocol != "hybrid":
                 continue
+            asked = set()
             for k, a in enumerate(specs):  # an unknown name: the file and the field, before any work
                 own = getattr(a, attr)
-                require_plugin(own or (sc.local_controller if role == "local" else sc.tracker), role, sc.source,
-                               f"agents[{k}].{attr}" if own else f"controllers.{default}")
+                name = own or (sc.local_controller if role == "local" else sc.tracker)
+                field = f"agents[{k}].{attr}" if own else f"controllers.{default}"
+                if (name, own) not in asked:
+                    asked.add((name, own))
+                    require_plugin(name, role, sc.source, field)
         self.local_laws = [build_plugin(name, "local", a, sc.plugin_settings, sc.source)
                            for name, a in zip(self._law_names, specs)]
         self._tracker_names = [a.tracker or sc.tracker for a in specs]
