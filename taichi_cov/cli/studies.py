@@ -22,6 +22,9 @@ def _cmd_compare(args) -> int:
         compare_controllers(args.scenario, names, args.out, t_final=args.t_final, force=args.force, seed=args.seed,
                             arch=args.arch, progress=not args.no_progress, log=say)
     print(Path(args.out, "compare.md").read_text(), end="")
+    first = Path(args.out, names[0])
+    print(f"each run's results are in {Path(args.out)}/<controller>/ (no figures); draw them with "
+          f"`taichi-cov plot {first}` or `taichi-cov report {first}`")
     return 0
 
 
@@ -83,6 +86,7 @@ def _cmd_scale(args) -> int:
     from ..step.progress import say, task_bar
     from ..files.results import FolderLock, check_out_dir
     from ..studies import load_study, run_study
+    from ..studies.scale import slope_against
 
     study = load_study(args.study)
     if args.arch is not None:
@@ -107,6 +111,7 @@ def _cmd_scale(args) -> int:
               f"start-up {r['startup_s']:.1f} s, checkpoint {r['checkpoint_bytes'] / 1e6:.2f} MB in "
               f"{r['checkpoint_s']:.2f} s")
     for axis, sl in res["slopes"].items():
-        print(f"log-log slope along {axis}: " + ", ".join(f"{k} {v:.2f}" for k, v in sl.items()))
+        print(f"log-log slope against {slope_against(axis)} (varying {axis}): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in sl.items()))
     print(f"wrote {args.out}")
     return 0
