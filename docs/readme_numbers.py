@@ -17,6 +17,7 @@ every figure equal, except wall times, which may differ by a factor of ``WALL_FA
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import shutil
 import subprocess
@@ -27,7 +28,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RECORDED = HERE / "readme_numbers"
-SECTIONS = ("demo", "compare", "sweep")
+SECTIONS = ("demo", "compare", "sweep", "bands")
 WALL_FACTOR = 4.0  #: a wall time may be this many times larger or smaller (a shared, loaded 2-core VM)
 _NUMBER = re.compile(r"\d+(?:\.\d+)?")
 #: the compare table (docs/controllers.md): compare.md without these columns
@@ -67,7 +68,63 @@ def run_sweep(out: Path, record: bool = False) -> str:
     return text.split("\n\n")[0].rstrip("\n") + "\n"
 
 
-RUNS = {"demo": run_demo, "compare": run_compare, "sweep": run_sweep}
+#: the experiment as a distribution (issue 34): its scenario file, its seeds, and the paper's trial-one times to
+#: 50 / 80 / 90 % "coverage" (Fig. 10), the reading that is our sensed fraction (docs/reproduction.md)
+BANDS_SCENARIO = HERE / "sweeps" / "experiment-bands.toml"
+BANDS_SEEDS = tuple(range(8))
+TRIAL_ONE = {"0.5": 236.0, "0.8": 463.0, "0.9": 1241.0}
+
+
+def _band_runs(out: Path) -> list[dict]:
+    """Each seed's summary.json, two runs at a time (one per core of the smallest machine we record on)."""
+    d = out / "bands"
+    done = []
+    for pair in (BANDS_SEEDS[k:k + 2] for k in range(0, len(BANDS_SEEDS), 2)):
+        procs = [subprocess.Popen([sys.executable, "-m", "taichi_cov.cli", "run", str(BANDS_SCENARIO), "--seed",
+                                   str(seed), "--out", str(d / f"seed-{seed}"), "--no-progress", "--no-plots", "--force"],
+                                  cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for seed in pair]
+        for seed, p in zip(pair, procs):
+            _, err = p.communicate()
+            if p.returncode != 0:
+                raise SystemExit(f"bands: seed {seed} failed ({p.returncode}): {err.strip()[-2000:]}")
+            done.append(json.loads((d / f"seed-{seed}" / "summary.json").read_text(encoding="utf-8")))
+    return done
+
+
+def bands_table(summaries: list[dict]) -> str:
+    """min / median / max over the seeds of the times to 50 / 80 / 90 % (sensed, error reduction) and of the
+    final values, beside the paper's trial one; a time never reached counts as later than every reached one."""
+    def cell(values, fmt):
+        reached = sorted(v for v in values if v is not None)
+        n = len(values)
+        if not reached:
+            return "—", "—", "—", f"0 of {n}"
+        ordered = reached + [None] * (n - len(reached))  # never reached: after every reached time
+        med = ordered[(n - 1) // 2] if n % 2 else (ordered[n // 2 - 1], ordered[n // 2])
+        if isinstance(med, tuple):
+            med = None if None in med else (med[0] + med[1]) / 2
+        show = lambda v: "not reached" if v is None else fmt(v)  # noqa: E731
+        return show(reached[0]), show(med), show(ordered[-1]), f"{len(reached)} of {n}"
+
+    rows = ["| figure | paper, trial one | min | median | max | seeds reaching |", "| --- | --- | --- | --- | --- | --- |"]
+    for metric, label in (("sensed_fraction", "sensed (Q > 0)"), ("error_reduction", "error reduction")):
+        for th in ("0.5", "0.8", "0.9"):
+            vals = [s["time_to"][metric][th] for s in summaries]
+            paper = f"{TRIAL_ONE[th]:.0f} s" if metric == "sensed_fraction" else "—"
+            rows.append(f"| time to {round(float(th) * 100)} % {label} | {paper} | " + " | ".join(cell(vals, lambda v: f"{v:.1f} s")) + " |")
+        finals = [s[metric] for s in summaries]
+        paper = "95.6 %" if metric == "sensed_fraction" else "—"
+        lo, mid, hi = min(finals), sorted(finals)[(len(finals) - 1) // 2], max(finals)
+        rows.append(f"| final {label} | {paper} | {lo * 100:.1f} % | {mid * 100:.1f} % | {hi * 100:.1f} % | {len(finals)} seeds |")
+    return "\n".join(rows) + "\n"
+
+
+def run_bands(out: Path, record: bool = False) -> str:
+    """The experiment over 8 seeds with the batteries' 1 s spread: its bands beside the paper's trial one."""
+    return bands_table(_band_runs(out))
+
+
+RUNS = {"demo": run_demo, "compare": run_compare, "sweep": run_sweep, "bands": run_bands}
 
 
 def drop_columns(table: str, names) -> str:
