@@ -16,11 +16,9 @@ Bitwise the same numbers as the NumPy reference, on purpose:
   :func:`_fence` (``taichi_cov.kernels.exact.opaque``: an OR of its bits with a zero LLVM cannot see),
   so each operation is the reference's, in the reference's order — NumPy's ``einsum("ij,ij->i")`` over 3 columns sums
   ``(x₀² + x₂²) + x₁²`` (its SIMD pairing), :func:`_dot3` does the same;
-* ``x ** 3`` in NumPy is libm's ``pow``; Taichi expands ``pow(x, 3.0)`` into products unless the
-  exponent is fenced;
-* log, sqrt, cos, sin are glibc's on the CPU backend, as NumPy's on x86-64 without AVX-512 (the tests
-  check it; where they differ, on CUDA's libdevice or NumPy's AVX-512 code, the tests bound the
-  difference at 1e-12 of each row's largest command instead);
+* ``x ** 3`` is ``portable.cube``, (x·x)·x, in both; log, cos and sin are :mod:`taichi_cov.portable`'s in the
+  reference and :mod:`taichi_cov.kernels.portable_ti`'s here, the same operations behind fences: the
+  same bits on every machine (issue 34), no libm, no libdevice;
 * the yaw error's wrap to (−π, π] (``np.mod``) is computed on the host (Taichi has no exact fmod).
 
 Non-finite inputs or results (NaN, inf: the fast-math kernel gives no guarantees there) and radii
@@ -35,6 +33,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_cov.control import TrackerViews
+from taichi_cov.kernels import portable_ti as _pt
 from taichi_cov.kernels.exact import finite as _finite, opaque as _fence
 from taichi_cov.kinematics import level_flight, wrap_angle
 
@@ -58,8 +57,8 @@ def _dot3(x0, x1, x2, z):
 
 @ti.func
 def _cube(x, z):
-    """x ** 3 as libm's pow (NumPy's power), not as products."""
-    return ti.pow(x, _fence(ti.f64(3.0), z))
+    """portable.cube: (x·x)·x, as the reference (issue 34: no pow)."""
+    return _pt.cube(x, z)
 
 
 @ti.func
@@ -112,7 +111,7 @@ def _pair(buf: ti.template(), r, m, floor, quintic, z):
     rs2 = _fence(r_sum * r_sum, z)
     c4 = ti.max(_fence(d2 - rs2, z), floor)  # c_4ij, floored
     c4_star = ti.max(_fence(_dot3(dt[0], dt[1], dt[2], z) - rs2, z), floor)  # c_4ij at p_*
-    q = _fence(_fence(-ti.log(c4), z) + ti.log(c4_star), z)  # eq. 53: q_ij = b_ij(p_i) − b_ij(p_*)
+    q = _fence(_fence(-_pt.log(c4, z), z) + _pt.log(c4_star, z), z)  # eq. 53: q_ij = b_ij(p_i) − b_ij(p_*)
     mid = ti.f64(0.0)
     dmid = ti.f64(0.0)
     if quintic:
@@ -158,14 +157,15 @@ def _agent(buf: ti.template(), a, pairs, level, z):
         for c in ti.static(range(3)):
             vel[c] = _fence(-g[c] * factor, z)  # eq. 55 (world frame)
     roll, pitch, yaw = buf[a, A.roll], buf[a, A.pitch], buf[a, A.yaw]
-    cp, sp = ti.cos(yaw), ti.sin(yaw)
+    sp, cp = _pt.sincos(yaw, z)
     body = ti.Vector([0.0, 0.0, 0.0], dt=ti.f64)
     if level:  # R_1ᵀ v of kinematics.to_body, level flight
         body[0] = _fence(_fence(cp * vel[0], z) + _fence(sp * vel[1], z), z)
         body[1] = _fence(_fence(cp * vel[1], z) - _fence(sp * vel[0], z), z)
         body[2] = vel[2]
     else:  # R_1ᵀ v with R_1 of reference.rotation, summed as einsum("nji,nj->ni")
-        cf, sf, ct, st = ti.cos(roll), ti.sin(roll), ti.cos(pitch), ti.sin(pitch)
+        sf, cf = _pt.sincos(roll, z)
+        st, ct = _pt.sincos(pitch, z)
         sfst, cfst = _fence(sf * st, z), _fence(cf * st, z)
         R = ti.Matrix([
             [_fence(ct * cp, z), _fence(_fence(sfst * cp, z) - _fence(cf * sp, z), z),
@@ -180,7 +180,7 @@ def _agent(buf: ti.template(), a, pairs, level, z):
     if buf[a, A.steer] != 0.0:
         rate = buf[a, A.yaw_rate_max]
         psi_dot = ti.min(ti.max(_fence(buf[a, A.yaw_gain] * buf[a, A.yaw_error], z), -rate), rate)  # eq. 56
-        s_cmd = ti.min(ti.max(_fence(_fence(psi_dot * ti.cos(pitch), z) / ti.cos(roll), z), -rate), rate)
+        s_cmd = ti.min(ti.max(_fence(_fence(psi_dot * _pt.cos(pitch, z), z) / _pt.cos(roll, z), z), -rate), rate)
     for c in ti.static(range(3)):
         buf[a, A.out + c] = body[c]
         ok &= _finite(body[c])

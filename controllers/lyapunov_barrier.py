@@ -23,6 +23,7 @@ from typing import Any, Literal, Mapping
 
 import numpy as np
 
+from taichi_cov import portable as pm
 from taichi_cov.control import SettingsError, TrackerView, TrackerViews
 from taichi_cov.kinematics import to_body, wrap_angle  # wrap_angle re-exported for plug-in authors
 from taichi_cov.waypoints import transfer_yaw  # noqa: F401 - eq. 57 lives in the core; re-exported
@@ -42,9 +43,14 @@ def _check_bump(r_sum, R_z, R_i) -> None:
         raise ValueError(f"bump needs r_i + r_j < R_z < R_i, got r_sum={r_sum}, R_z={R_z}, R_i={R_i}")
 
 
+def _dot(a, b):
+    """a · b of 3-vectors summed (a0 b0 + a1 b1) + a2 b2, not by the BLAS (whose order depends on the CPU)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def _cubic_coefficients(R_z, R_i):
     """A, B, C, D of the σ_ij cubic (§3.2, below eq. 53)."""
-    k = (R_z - R_i) ** 3
+    k = pm.cube(R_z - R_i)
     A = -2.0 / k  # §3.2 bump coefficient A
     B = 3.0 * (R_z + R_i) / k  # §3.2 bump coefficient B
     C = -6.0 * R_z * R_i / k  # §3.2 bump coefficient C
@@ -65,10 +71,10 @@ def sigma(d, r_sum, R_z, R_i, kind: SigmaKind = "cubic") -> np.ndarray | float:
     R_i = np.asarray(R_i, dtype=np.float64)
     if kind == "cubic":
         A, B, C, D = _cubic_coefficients(R_z, R_i)
-        mid = A * d ** 3 + B * d ** 2 + C * d + D  # §3.2 σ_ij, R_z < d < R_i
+        mid = A * pm.cube(d) + B * d ** 2 + C * d + D  # §3.2 σ_ij, R_z < d < R_i
     elif kind == "quintic":
         t = (d - R_z) / (R_i - R_z)
-        mid = 1.0 - t ** 3 * (10.0 - 15.0 * t + 6.0 * t * t)  # C² replacement of the §3.2 cubic
+        mid = 1.0 - pm.cube(t) * (10.0 - 15.0 * t + 6.0 * t * t)  # C² replacement of the §3.2 cubic
     else:
         raise ValueError(f"sigma kind must be 'cubic' or 'quintic', got {kind!r}")
     out = np.where(d <= R_z, 1.0, np.where(d >= R_i, 0.0, mid))
@@ -107,7 +113,7 @@ def _pair_terms(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind):
     dt = p_t[None, :] - P
     c4 = np.maximum(d2 - r_sum ** 2, c4_floor)  # c_4ij, floored
     c4_star = np.maximum(np.einsum("ij,ij->i", dt, dt) - r_sum ** 2, c4_floor)  # c_4ij at p_*
-    q = -np.log(c4) + np.log(c4_star)  # eq. 53: q_ij = b_ij(p_i) − b_ij(p_*), b = −ln c_4ij
+    q = -pm.log(c4) + pm.log(c4_star)  # eq. 53: q_ij = b_ij(p_i) − b_ij(p_*), b = −ln c_4ij
     if len(P):
         s = np.asarray(sigma(d, r_sum, R_z, R_i, kind), dtype=np.float64)
         ds = np.asarray(sigma_derivative(d, r_sum, R_z, R_i, kind), dtype=np.float64)
@@ -120,10 +126,10 @@ def _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, k
     """ν_i and ∂ν_i/∂p_i."""
     if len(others) == 0:  # no neighbour: ν_i = V_i0 (eq. 52), the same numbers as the general path
         e = np.asarray(p_i, dtype=np.float64).reshape(3) - np.asarray(p_target, dtype=np.float64).reshape(3)
-        return float(e @ e), 2.0 * e
+        return float(_dot(e, e)), 2.0 * e
     p_i, p_t, diff, d, c4, q, s, ds = _pair_terms(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
     e = p_i - p_t
-    nu = float(e @ e + np.sum(s * q * q))  # ν_i = V_i0 (eq. 52) + Σ_j σ_ij q_ij²
+    nu = float(_dot(e, e) + np.sum(s * q * q))  # ν_i = V_i0 (eq. 52) + Σ_j σ_ij q_ij²
     with np.errstate(divide="ignore", invalid="ignore"):
         unit = np.where(d[:, None] > 0, diff / np.where(d > 0, d, 1.0)[:, None], 0.0)
     # ∂q/∂p_i = −2 (p_i − p_j) / c_4ij ; ∂σ/∂p_i = σ' (p_i − p_j)/d
@@ -159,11 +165,11 @@ def tracker_velocity(p_i, p_target, others, r_i: float, r_others, R_i: float, R_
     The direction is taken from ∇ν_i, parallel to ∇V_i (dV/dν > 0) but free of underflow.
     """
     nu, g = _nu_and_gradient(p_i, p_target, others, r_i, r_others, R_i, R_z, c4_floor, kind)
-    n = math.sqrt(float(g @ g))
+    n = math.sqrt(float(_dot(g, g)))
     if not math.isfinite(n) or n < GRAD_EPS:
         return np.zeros(3)
     e = np.asarray(p_i, float).reshape(3) - np.asarray(p_target, float).reshape(3)
-    dist = math.sqrt(float(e @ e))
+    dist = math.sqrt(float(_dot(e, e)))
     scale = 1.0 if slow_radius <= 0.0 else min(1.0, dist / slow_radius)
     return -g * (float(u_max) * scale / n)  # eq. 55 (world frame, before R_1^{-1})
 
@@ -275,7 +281,7 @@ def commands_numpy(vs: TrackerViews, kind: SigmaKind, c4_floor: float) -> np.nda
         dt = T[own] - O
         c4 = np.maximum(d2 - r_sum ** 2, c4_floor)  # c_4ij, floored
         c4_star = np.maximum(np.einsum("ij,ij->i", dt, dt) - r_sum ** 2, c4_floor)
-        q = -np.log(c4) + np.log(c4_star)  # eq. 53
+        q = -pm.log(c4) + pm.log(c4_star)  # eq. 53
         sg = np.asarray(sigma(d, r_sum, R_z, R_i[own], kind), dtype=np.float64)
         dsg = np.asarray(sigma_derivative(d, r_sum, R_z, R_i[own], kind), dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -298,6 +304,6 @@ def commands_numpy(vs: TrackerViews, kind: SigmaKind, c4_floor: float) -> np.nda
     if steer.any():
         rate = vs.yaw_rate_max
         psi_dot = np.clip(vs.yaw_gain * wrap_angle(vs.target_yaw - yaw), -rate, rate)  # eq. 56
-        s_cmd = np.clip(psi_dot * np.cos(pitch) / np.cos(roll), -rate, rate)
+        s_cmd = np.clip(psi_dot * pm.cos(pitch) / pm.cos(roll), -rate, rate)
         out[:, 3] = np.where(steer, s_cmd, 0.0)
     return out

@@ -27,6 +27,8 @@ import math
 import numpy as np
 import trimesh
 
+from taichi_cov import portable as pm
+
 from .boxes import BoxUnion
 from .domains import Cuboid, Domain, Hemisphere, MeshDomain, _as_points, _box_dome, _close_shell, _close_solid, _hemisphere_dome
 
@@ -113,7 +115,7 @@ def critical_radius(R_D: float, N: int, kappa: float, V: float, V_co: float) -> 
     if not (math.isfinite(kappa) and kappa > 0):
         raise ValueError(f"kappa must be a finite number > 0, got {kappa!r}")
     # eq. 30: R_cr = min((R_D^3 / N)^(1/3), kappa (V - V_co)), clipped at 0 below cutoff.
-    return float(max(0.0, min((R_D**3 / N) ** (1.0 / 3.0), kappa * (V - V_co))))
+    return float(max(0.0, min(float(pm.cbrt(R_D * R_D * R_D / N)), kappa * (V - V_co))))
 
 
 def shell_radii(R_D: float, R_cr: float, N: int) -> np.ndarray:
@@ -122,10 +124,10 @@ def shell_radii(R_D: float, R_cr: float, N: int) -> np.ndarray:
     Strictly decreasing from below R_D to above R_cr; empty for N = 2 (one shell, R_cr..R_D).
     """
     R_D, R_cr, N = _check_radii(R_D, R_cr, N)
-    step = (R_D**3 - R_cr**3) / (N - 1)  # eq. 33-34: each shell holds V_rem / (N - 1)
+    step = (R_D * R_D * R_D - R_cr * R_cr * R_cr) / (N - 1)  # eq. 33-34: each shell holds V_rem / (N - 1)
     rho = np.arange(1, N - 1, dtype=np.float64)
     # eq. 35 (rho = 1) and eq. 36 read as eq. 34 requires: R_rho^3 = R_D^3 - rho * step.
-    return np.cbrt(R_D**3 - rho * step)
+    return pm.cbrt(R_D * R_D * R_D - rho * step)
 
 
 def subdomain_bounds(R_D: float, R_cr: float, N: int) -> list[tuple[float, float]]:

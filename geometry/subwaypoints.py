@@ -60,6 +60,8 @@ import math
 
 import numpy as np
 
+from taichi_cov import portable as pm
+
 __all__ = ["sub_waypoints", "swept_by_scan", "cube_half_side", "N_SUB_WAYPOINTS"]
 
 N_SUB_WAYPOINTS = 13
@@ -125,10 +127,14 @@ def swept_by_scan(points: np.ndarray, subwaypoints: np.ndarray, R: float, alpha:
     if not (0.0 < alpha <= math.pi / 2):
         raise ValueError(f"alpha must be in (0, pi/2], got {alpha!r}")
     out = np.zeros(len(p), dtype=bool)
+    sa, ca = (float(v) for v in pm.sincos(alpha))
+    s2, c2 = sa * sa, ca * ca
     for sk in s:  # 13 passes over the points: no (n, 13, 3) temporary
         d = p - sk
-        horiz = np.hypot(d[:, 0], d[:, 1])
-        dist2 = horiz**2 + d[:, 2] ** 2
-        elev = np.arctan2(np.abs(d[:, 2]), horiz)  # in [0, pi/2]; pi/2 straight above/below
-        out |= (dist2 > 0) & (dist2 < R * R) & (elev < alpha)
+        horiz2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+        dz2 = d[:, 2] * d[:, 2]
+        dist2 = horiz2 + dz2
+        # |elevation| < alpha, with elevation = atan2(|dz|, horiz) in [0, pi/2], as squares: no angle, no
+        # transcendental per point (issue 34): dz² cos²α < horiz² sin²α
+        out |= (dist2 > 0) & (dist2 < R * R) & (dz2 * c2 < horiz2 * s2)
     return out

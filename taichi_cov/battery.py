@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from taichi_cov.errors import ScenarioError, TaichiCovError
+from taichi_cov import portable as pm
 
 #: The six battery lifespans of the paper's experiment (§4.1, Fig. 8) [s].
 PAPER_LIFESPANS: tuple[float, ...] = (743.0, 758.0, 759.0, 755.0, 786.0, 563.0)
@@ -122,8 +123,8 @@ class LipoCurve:
 
     def _weights(self) -> tuple[float, float, float, float, float]:
         wd, wp, wk = self.drop, self.plateau, self.knee
-        cd = -math.expm1(-1.0 / self.drop_width)  # 1 - e^{-1/a}
-        ck = -math.expm1(-1.0 / self.knee_width)  # 1 - e^{-1/b}
+        cd = -float(pm.expm1(-1.0 / self.drop_width))  # 1 - e^{-1/a}
+        ck = -float(pm.expm1(-1.0 / self.knee_width))  # 1 - e^{-1/b}
         return wd, wp, wk, cd, ck
 
     def voltage(self, tau: ArrayLike, lifespan: float) -> np.ndarray:
@@ -133,9 +134,9 @@ class LipoCurve:
         s = np.clip(t / T, 0.0, 1.0)
         wd, wp, wk, cd, ck = self._weights()
         a, b = self.drop_width, self.knee_width
-        h = (wd * (np.exp(-s / a) - math.exp(-1.0 / a)) / cd
+        h = (wd * (pm.exp(-s / a) - float(pm.exp(-1.0 / a))) / cd
              + wp * (1.0 - s)
-             - wk * np.expm1((s - 1.0) / b) / ck) / (wd + wp + wk)
+             - wk * pm.expm1((s - 1.0) / b) / ck) / (wd + wp + wk)
         v = self.v_cutoff + (self.v0 - self.v_cutoff) * h
         v = np.where(s <= 0.0, self.v0, v)  # V_i(t_i^d) = V_0 (§2.2)
         v = np.where(s >= 1.0, self.v_cutoff, v)  # V_i(t_i^co) = V^co, T_i = t_i^co - t_i^d (§2.2)
@@ -148,7 +149,7 @@ class LipoCurve:
         s = np.clip(t / T, 0.0, 1.0)
         wd, wp, wk, cd, ck = self._weights()
         a, b = self.drop_width, self.knee_width
-        dh = -(wd * np.exp(-s / a) / (a * cd) + wp + wk * np.exp((s - 1.0) / b) / (b * ck)) / (wd + wp + wk)
+        dh = -(wd * pm.exp(-s / a) / (a * cd) + wp + wk * pm.exp((s - 1.0) / b) / (b * ck)) / (wd + wp + wk)
         r = (self.v0 - self.v_cutoff) * dh / T
         return np.where(t < 0.0, 0.0, r)
 
@@ -157,7 +158,7 @@ class LipoCurve:
         T = _positive_lifespan(type(self).__name__, lifespan)
         wd, wp, wk, cd, ck = self._weights()
         a, b = self.drop_width, self.knee_width
-        g1 = (wd * math.exp(-1.0 / a) / (a * cd) + wp + wk / (b * ck)) / (wd + wp + wk)
+        g1 = (wd * float(pm.exp(-1.0 / a)) / (a * cd) + wp + wk / (b * ck)) / (wd + wp + wk)
         return (self.v0 - self.v_cutoff) * g1 / T
 
 

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from taichi_cov import portable as pm
+
 #: keys of the sources' seed sequences (never reuse or renumber: it would change every draw)
 SOURCE_KEY = {"battery": 1, "gust": 2, "noise": 3, "dropout": 4, "loss": 5}
 STEP_SOURCES = ("gust", "noise", "dropout", "loss")  #: sources with a per-step generator (checkpointed)
@@ -160,7 +162,7 @@ def gust_step(spec: GustDisturbance, g: np.ndarray, u_max: np.ndarray, dt: float
     xi = rng.standard_normal((n, 3))
     if not spec.on:
         return g
-    a = math.exp(-dt / spec.tau)
+    a = float(pm.exp(-dt / spec.tau))
     sig = spec.sigma * u_max[:, None] * np.array([1.0, 1.0, spec.vertical])
     new = a * g + sig * math.sqrt(1.0 - a * a) * xi
     return cap_norm(new, spec.cap * u_max)
@@ -190,7 +192,7 @@ def dropout_step(spec: DropoutDisturbance, off_until: np.ndarray, airborne: np.n
     dur = rng.exponential(spec.mean_duration, n) if spec.on else np.zeros(n)
     if not spec.on:
         return off_until, np.zeros(n, dtype=bool)
-    start = airborne & (t >= off_until) & (u < -math.expm1(-spec.rate * dt))
+    start = airborne & (t >= off_until) & (u < -float(pm.expm1(-spec.rate * dt)))
     new = np.where(start, t + np.minimum(dur, spec.max_duration), off_until)
     return new, start
 
@@ -205,7 +207,7 @@ def random_losses(spec: LossDisturbance, airborne: np.ndarray, dt: float, rng: n
     u = rng.random(len(airborne))
     if spec.rate <= 0:
         return np.zeros(len(airborne), dtype=bool)
-    return airborne & (u < -math.expm1(-spec.rate * dt))
+    return airborne & (u < -float(pm.expm1(-spec.rate * dt)))
 
 
 def validate_disturbances(d: DisturbanceSpec, n_agents: int, t_star: float, check) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .reference import rotation
+from taichi_cov import portable as pm
 
 
 def rotation_batch(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -32,7 +33,7 @@ def to_world(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray
     """R_1 v for N body-frame vectors (N, 3) (eq. 1). Level flight skips the zero terms of R_1: the same
     numbers (up to the sign of an exact zero)."""
     if level_flight(roll, pitch):
-        cy, sy = np.cos(yaw), np.sin(yaw)
+        sy, cy = pm.sincos(yaw)
         out = np.empty((len(yaw), 3))
         out[:, 0] = cy * v[:, 0] - sy * v[:, 1]
         out[:, 1] = sy * v[:, 0] + cy * v[:, 1]
@@ -44,7 +45,7 @@ def to_world(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray
 def to_body(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """R_1ᵀ v for N world-frame vectors (N, 3); level flight as in :func:`to_world`."""
     if level_flight(roll, pitch):
-        cy, sy = np.cos(yaw), np.sin(yaw)
+        sy, cy = pm.sincos(yaw)
         out = np.empty((len(yaw), 3))
         out[:, 0] = cy * v[:, 0] + sy * v[:, 1]
         out[:, 1] = cy * v[:, 1] - sy * v[:, 0]
@@ -60,7 +61,8 @@ def world_velocity(cmd: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np
 
 def euler_rates(s: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
     """(Φ̇, Θ̇, Ψ̇) = R_2 [0 0 s]ᵀ (eq. 2 with q = r = 0), shape (N, 3)."""
-    return np.stack([np.cos(roll) * np.tan(pitch) * s, -np.sin(roll) * s, np.cos(roll) / np.cos(pitch) * s], -1)
+    (sf, cf), cp = pm.sincos(roll), pm.cos(pitch)
+    return np.stack([cf * pm.tan(pitch) * s, -sf * s, cf / cp * s], -1)
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -71,8 +73,8 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 def body_integrals(out: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray, vol: float) -> np.ndarray:
     """a_i0..a_i5 (eq. 16–21) as volume integrals from the kernel's raw sums (FOOTPRINT_DTYPE records) of agents
     whose attitudes are given; R_1ᵀ in its level-flight form when all of them fly level. Shape (N, 6)."""
-    cp = np.cos(pitch)
-    cf, sf = np.cos(roll), np.sin(roll)
+    cp = pm.cos(pitch)
+    sf, cf = pm.sincos(roll)
     a = np.zeros((len(out), 6))
     a[:, 0] = out["a0"]
     a[:, 1:4] = to_body(out["a_position"], roll, pitch, yaw)  # R_1ᵀ A

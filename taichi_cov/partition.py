@@ -44,6 +44,8 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
+from taichi_cov import portable as pm
+
 #: shell index of the power-critical agent in :attr:`Partition.shell`
 CRITICAL = 0
 #: shell index of an agent that is not airborne
@@ -165,7 +167,7 @@ def partition(voltages: ArrayLike, airborne: ArrayLike, v_cutoff: float, kappa: 
 
     i_cr = power_critical(v, v_cutoff, air)  # eq. 27
     n = n_agents if grounded == "hold" else n_air
-    cap = float(np.cbrt(R_D**3 / n))
+    cap = float(pm.cbrt(R_D * R_D * R_D / n))
     r_cr = max(0.0, min(cap, float(k[i_cr] * (v[i_cr] - v_cutoff))))  # eq. 30, clipped at 0
 
     ids = np.arange(n_agents)
@@ -226,7 +228,7 @@ def shell_bounds(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, ka
         return ShellBounds(inner, outer, None, None, 0)
     i_cr = int(np.argmin(np.where(air, v - v_cutoff, np.inf)))  # eq. 27
     n = n_agents if grounded == "hold" else n_air
-    cap = float(np.cbrt(R_D**3 / n))
+    cap = float(pm.cbrt(R_D * R_D * R_D / n))
     if volume is not None:
         cap = volume.to_r(cap)  # the ball holding 1/n of the volume
     r_cr = max(0.0, min(cap, float(kappa * (v[i_cr] - v_cutoff))))  # eq. 30, clipped at 0

@@ -62,6 +62,11 @@ def _hi_word_cleared(x: np.ndarray) -> np.ndarray:
     return (np.ascontiguousarray(x).view(_U) & _U(0xFFFFFFFF00000000)).view(_F)
 
 
+def _biased_exponent(x: np.ndarray) -> np.ndarray:
+    """The 11 exponent bits of each float64 (as fdlibm reads them), int64."""
+    return ((np.ascontiguousarray(x).view(_U) >> _U(52)) & _U(0x7FF)).astype(np.int64)
+
+
 def _pi_bits(bits: int) -> int:
     """floor(π · 2^bits), by Machin's formula in integers (for the exact reduction of huge arguments)."""
     one = 1 << (bits + 20)
@@ -99,15 +104,15 @@ def _rem_pio2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     r = x - fn * _PIO2_1  # exact: |fn| < 2^20 and _PIO2_1 has 33 bits
     w = fn * _PIO2_1T  # first round, good to 85 bits
     y0 = r - w
-    ex = np.frexp(x)[1]
-    second = ex - np.frexp(y0)[1] > 16  # cancellation: a second round (118 bits)
+    ex = _biased_exponent(x)
+    second = ex - _biased_exponent(y0) > 16  # cancellation: a second round (118 bits)
     t = r
     w2 = fn * _PIO2_2
     r2 = t - w2
     w2 = fn * _PIO2_2T - ((t - r2) - w2)
     r, w = np.where(second, r2, r), np.where(second, w2, w)
     y0 = r - w
-    third = second & (ex - np.frexp(y0)[1] > 49)  # and a third (151 bits, covers all cases)
+    third = second & (ex - _biased_exponent(y0) > 49)  # and a third (151 bits, covers all cases)
     t = r
     w3 = fn * _PIO2_3
     r3 = t - w3

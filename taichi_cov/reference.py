@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from taichi_cov import portable as pm
+
 #: below this sin(φ) the angular derivatives are set to zero (the centre line, a set of measure zero)
 SIN_PHI_EPS = 1e-9
 
@@ -34,12 +36,17 @@ class Sensor:
     c1_normalised: bool = False  # use c_1i / R_i² (dimensionless) in eq. 5; see README
 
 
+def _dot3(m: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """m @ v for (..., 3) rows and a 3-vector, summed (m0 v0 + m1 v1) + m2 v2 whatever the BLAS (issue 34)."""
+    return m[..., 0] * v[0] + m[..., 1] * v[1] + m[..., 2] * v[2]
+
+
 def rotation(roll, pitch, yaw) -> np.ndarray:
     """R_1 of eq. 1: body-frame vectors to the global frame G (3-2-1 Euler angles).
 
     Scalars give (3, 3); arrays of shape S give (*S, 3, 3) (``kinematics.rotation_batch`` is this).
     """
-    cf, sf, ct, st, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    (sf, cf), (st, ct), (sp, cp) = pm.sincos(roll), pm.sincos(pitch), pm.sincos(yaw)  # the same bits everywhere
     return np.stack([
         np.stack([ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp], -1),
         np.stack([ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp], -1),
@@ -49,7 +56,8 @@ def rotation(roll, pitch, yaw) -> np.ndarray:
 
 def heading(yaw: float, pitch: float = 0.0) -> np.ndarray:
     """x̂_B resolved in G (the footprint's centre line)."""
-    return np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
+    (sy, cy), (sp, cp) = pm.sincos(yaw), pm.sincos(pitch)
+    return np.array([cy * cp, sy * cp, -sp])
 
 
 def sensing(points: np.ndarray, pose: Pose, sensor: Sensor) -> np.ndarray:
@@ -65,19 +73,19 @@ def sensing_with_gradient(points: np.ndarray, pose: Pose, sensor: Sensor):
     r = np.sqrt(r2)
     R2 = sensor.sensing_range ** 2
     xb = heading(pose.yaw, pose.pitch)
-    dxb_dyaw = np.array([-np.sin(pose.yaw) * np.cos(pose.pitch), np.cos(pose.yaw) * np.cos(pose.pitch), 0.0])
-    dxb_dpitch = np.array([-np.cos(pose.yaw) * np.sin(pose.pitch), -np.sin(pose.yaw) * np.sin(pose.pitch),
-                           -np.cos(pose.pitch)])
+    (sy, cy), (sp, cp) = pm.sincos(pose.yaw), pm.sincos(pose.pitch)
+    dxb_dyaw = np.array([-sy * cp, cy * cp, 0.0])
+    dxb_dpitch = np.array([-cy * sp, -sy * sp, -cp])
     with np.errstate(divide="ignore", invalid="ignore"):
         u = np.where(r[:, None] > 0, d / np.where(r > 0, r, 1.0)[:, None], 0.0)
-    c = np.clip(u @ xb, -1.0, 1.0)
+    c = np.clip(_dot3(u, xb), -1.0, 1.0)
     # eq. 3a with β = min{1, μ r²} (see README: the printed minus sign on the z term is read as a slip)
     small = sensor.mu * r2 < 1.0
     c1 = np.where(small, r2 * (sensor.mu * R2 - 1.0), R2 - r2)
     dc1_dp = np.where(small[:, None], -2.0 * d * (sensor.mu * R2 - 1.0), 2.0 * d)
     if sensor.c1_normalised:
         c1, dc1_dp = c1 / R2, dc1_dp / R2
-    phi = np.arccos(c)  # eq. 4
+    phi = pm.acos(c)  # eq. 4
     c2 = sensor.half_angle - phi  # eq. 3b
     inside = (c1 > 0) & (c2 > 0) & (r > 0)
     C1 = np.where(inside, c1, 0.0)
@@ -92,8 +100,8 @@ def sensing_with_gradient(points: np.ndarray, pose: Pose, sensor: Sensor):
     rinv = np.where(ok, 1.0 / np.where(ok, r, 1.0), 0.0)
     # c = u·x̂ ; ∂c/∂p_i = −(x̂ − c u)/r ; ∂c2/∂q = (∂c/∂q)/sin φ
     dc2_dp = -(xb[None, :] - c[:, None] * u) * (rinv * inv)[:, None]
-    dc2_dyaw = (u @ dxb_dyaw) * inv
-    dc2_dpitch = (u @ dxb_dpitch) * inv
+    dc2_dyaw = _dot3(u, dxb_dyaw) * inv
+    dc2_dpitch = _dot3(u, dxb_dpitch) * inv
     grad_p = dS_dC1[:, None] * dc1_dp + dS_dC2[:, None] * dc2_dp
     grad_p = np.where(inside[:, None], grad_p, 0.0)
     return S, grad_p, dS_dC2 * dc2_dyaw, dS_dC2 * dc2_dpitch
@@ -117,8 +125,9 @@ def sensing_over_headings(points: np.ndarray, position, yaws, sensor: Sensor) ->
     with np.errstate(divide="ignore", invalid="ignore"):
         u = np.where(r[:, None] > 0, d / np.where(r > 0, r, 1.0)[:, None], 0.0)
     psi = np.atleast_1d(np.asarray(yaws, dtype=np.float64))
-    c = np.clip(np.cos(psi)[:, None] * u[None, :, 0] + np.sin(psi)[:, None] * u[None, :, 1], -1.0, 1.0)
-    c2 = sensor.half_angle - np.arccos(c)  # eq. 3b, 4
+    spsi, cpsi = pm.sincos(psi)
+    c = np.clip(cpsi[:, None] * u[None, :, 0] + spsi[:, None] * u[None, :, 1], -1.0, 1.0)
+    c2 = sensor.half_angle - pm.acos(c)  # eq. 3b, 4
     inside = (c1 > 0)[None, :] & (c2 > 0) & (r > 0)[None, :]
     C1 = np.where(inside, c1[None, :], 0.0)
     C2 = np.where(inside, c2, 0.0)
@@ -127,7 +136,7 @@ def sensing_over_headings(points: np.ndarray, position, yaws, sensor: Sensor) ->
 
 def h(w: np.ndarray) -> np.ndarray:
     """h(w) = max{0, w}³ (eq. 8)."""
-    return np.maximum(0.0, w) ** 3
+    return pm.cube(np.maximum(0.0, w))
 
 
 def h1(w: np.ndarray) -> np.ndarray:
@@ -192,8 +201,8 @@ def footprint_integrals(points: np.ndarray, Q: np.ndarray, weight: np.ndarray, p
     A = (w1[:, None] * gp).sum(axis=0)
     a_yaw, a_pitch = (w1 * gyaw).sum(), (w1 * gpitch).sum()
     R1 = rotation(pose.roll, pose.pitch, pose.yaw)
-    body = R1.T @ A  # eq. 17–19: projections on the body axes
-    sf, cf, sec = np.sin(pose.roll), np.cos(pose.roll), 1.0 / np.cos(pose.pitch)
+    body = _dot3(R1.T, A)  # eq. 17–19: projections on the body axes
+    (sf, cf), sec = pm.sincos(pose.roll), 1.0 / pm.cos(pose.pitch)
     v = voxel_volume
     return {
         "e_hat": float(-(h1(c_star - Q) * S).sum() * v),
@@ -220,7 +229,7 @@ def coverage_update(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, poses:
 
 def decay_factor(rate, dt: float) -> np.ndarray:
     """e^{−δ dt}: the exact decay of dQ/dt = −δ Q over dt (δ a number or an array of per-voxel rates)."""
-    return np.exp(-np.asarray(rate, dtype=np.float64) * dt)
+    return pm.exp(-np.asarray(rate, dtype=np.float64) * dt)
 
 
 def coverage_update_decay(Q: np.ndarray, mask: np.ndarray, centres: np.ndarray, poses: list[Pose],

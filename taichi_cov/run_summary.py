@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from taichi_cov import portable as pm
+
 from . import disturbances as DIST
 from .kernels import BLOCK
 from .results import CoverageBlocks, RunResult
@@ -214,7 +216,7 @@ def blocks_of_state(field, raw: dict) -> CoverageBlocks:
     lay = f.layout
     q = np.asarray(raw["q"], dtype=np.float64)
     if f.decay:  # eq. of the lazy decay: Q(now) = Q(t_q) e^{-δ (now - t_q)}
-        q = q * np.exp(-f.decay_rate * (float(raw["now"]) - np.asarray(raw["updated"], dtype=np.float64)))
+        q = q * pm.exp(-f.decay_rate * (float(raw["now"]) - np.asarray(raw["updated"], dtype=np.float64)))
     values = np.zeros(lay.cells.shape, dtype=np.float64)
     values[lay.cells] = q
     return blocks_of(f, np.asarray(raw["coords"]).copy(), values)

@@ -10,6 +10,7 @@ from scipy.optimize import minimize_scalar
 
 from .kinematics import wrap_angle
 from .reference import Pose, Sensor, h1, sensing, sensing_over_headings
+from taichi_cov import portable as pm
 
 
 def transfer_yaw(p) -> float:
@@ -17,14 +18,14 @@ def transfer_yaw(p) -> float:
     p = np.asarray(p, dtype=np.float64).reshape(3)
     if p[0] == 0.0 and p[1] == 0.0:
         return 0.0
-    return wrap_angle(float(np.arctan2(-p[1], -p[0])))  # eq. 57 (the positive ‖p_i‖ denominators cancel)
+    return wrap_angle(float(pm.atan2(-p[1], -p[0])))  # eq. 57 (the positive ‖p_i‖ denominators cancel)
 
 
 def transfer_yaws(p: np.ndarray) -> np.ndarray:
     """:func:`transfer_yaw` for (M, 3) positions at once: (M,)."""
     p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
     at_axis = (p[:, 0] == 0.0) & (p[:, 1] == 0.0)
-    return np.where(at_axis, 0.0, wrap_angle(np.arctan2(-p[:, 1], -p[:, 0])))  # eq. 57
+    return np.where(at_axis, 0.0, wrap_angle(pm.atan2(-p[:, 1], -p[:, 0])))  # eq. 57
 
 
 def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float) -> float:
@@ -76,7 +77,7 @@ def choose_waypoint(p_i, centroids, cube_weights, gamma_acc: float, lambda0: flo
 
 def arrival_objective(psi: float, points: np.ndarray, weight: np.ndarray, p_star, sensor: Sensor) -> float:
     """Σ_p w(p) S_i(q̃_*, p) with q̃_* = [p_*, 0, 0, Ψ] (the integral of eq. 51 up to the volume element)."""
-    return float(weight @ sensing(points, Pose(np.asarray(p_star, dtype=np.float64), float(psi)), sensor))
+    return float(np.sum(weight * sensing(points, Pose(np.asarray(p_star, dtype=np.float64), float(psi)), sensor)))
 
 
 #: points per block of eq. 51's sums: the (headings x points) arrays stay ~40 MB (72 headings, f64)
@@ -86,9 +87,10 @@ ARRIVAL_CHUNK = 1 << 16
 def _heading_scores(P: np.ndarray, w: np.ndarray, p_star: np.ndarray, yaws, sensor: Sensor) -> np.ndarray:
     """Σ_p w(p) S_i at each heading, ``ARRIVAL_CHUNK`` points at a time (one block, hence one dot product,
     up to that many points: the sum is then the same as over all points at once)."""
-    out = sensing_over_headings(P[:ARRIVAL_CHUNK], p_star, yaws, sensor) @ w[:ARRIVAL_CHUNK]
+    out = np.sum(sensing_over_headings(P[:ARRIVAL_CHUNK], p_star, yaws, sensor) * w[None, :ARRIVAL_CHUNK], axis=1)
     for a in range(ARRIVAL_CHUNK, len(P), ARRIVAL_CHUNK):
-        out = out + sensing_over_headings(P[a:a + ARRIVAL_CHUNK], p_star, yaws, sensor) @ w[a:a + ARRIVAL_CHUNK]
+        out = out + np.sum(sensing_over_headings(P[a:a + ARRIVAL_CHUNK], p_star, yaws, sensor) * w[None, a:a + ARRIVAL_CHUNK],
+                           axis=1)
     return out
 
 

@@ -31,6 +31,8 @@ import taichi as ti
 
 from geometry.blocks import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS, BlockLayout
 
+from . import portable_ti as _pt
+
 _M = BLOCK - 1  # a voxel's offset in its block: index & _M
 
 
@@ -56,6 +58,8 @@ class BlockStorage:
             if self.use_rate_map:
                 self.rate = ti.field(ti.f64)
                 fb.dense(ti.i, self.payload_size).place(self.rate)
+            self.zero_bits = ti.field(ti.u64)  # stays 0: portable_ti's fences read it at run time (issue 34)
+            fb.place(self.zero_bits)
 
     def _payload(self, per_block: np.ndarray, dtype) -> np.ndarray:
         """A (layout.n_blocks, BLOCK³) host array as the flat payload (padded with the unused block)."""
@@ -111,7 +115,10 @@ class BlockStorage:
             if ti.static(self.use_rate_map):
                 rate = self.rate[e]
             # the elapsed time in f64 (times grow, Q's precision is relative); the exponential at Q's precision
-            out = qv * ti.exp(ti.cast(-rate * (now - self.tq[e]), self.real))
+            if ti.static(self.real == ti.f64):  # taichi_cov.portable's exp, as the host's (issue 34)
+                out = qv * _pt.exp(-rate * (now - self.tq[e]), self.zero_bits[None])
+            else:
+                out = qv * ti.exp(ti.cast(-rate * (now - self.tq[e]), self.real))
         return out
 
     @ti.func

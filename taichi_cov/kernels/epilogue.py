@@ -80,11 +80,10 @@ class StepEpilogue:
         O = ti.static(self._sout)
         CO = ti.static(self._c_out)
         vol = ti.f64(self.voxel_volume)
-        yaw = io[a, P.yaw]
-        pitch = io[a, P.pitch]
-        roll = io[a, S.roll]
-        cp, sp, ct, st = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch)  # as reference.rotation's names
-        cf, sf = ti.cos(roll), ti.sin(roll)
+        # as reference.rotation's names; taichi_cov.portable's values, computed by the host (issue 34)
+        T = ti.static(self._trig)
+        cp, sp, ct, st = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch]
+        cf, sf = io[a, T.cos_roll], io[a, T.sin_roll]
         v0 = io[a, CO + _PART.a_position]
         v1 = io[a, CO + _PART.a_position + 1]
         v2 = io[a, CO + _PART.a_position + 2]

@@ -54,7 +54,9 @@ import numpy as np
 import taichi as ti
 
 from geometry.grid import Grid
+from taichi_cov import portable as pm
 
+from . import portable_ti as _pt
 from .block_field import BlockStorage
 from .env_slabs import EnvKernels
 from .epilogue import StepEpilogue
@@ -218,17 +220,17 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         # passed to the kernel as one float64 array (one argument: each one costs launch time)
         io = np.dtype([("agent", AGENT_DTYPE), ("active", _F8), ("neighbours", _F8, (n,)),
                        ("out", FOOTPRINT_DTYPE), ("stage_in", STAGE_IN_DTYPE), ("stage_out", STAGE_OUT_DTYPE)]
-                      + ([("trig", _F8, (_TRIG.width,))] if self.host_trig else []))
+                      + [("trig", _F8, (_TRIG.width,))])  # issue 34: the host's portable trigonometry, every arch
         col = {name: io.fields[name][1] // 8 for name in io.names}
         self._sin = _columns(STAGE_IN_DTYPE, col["stage_in"])  # the epilogue's columns, by name, in the kernel
         self._sout = _columns(STAGE_OUT_DTYPE, col["stage_out"])
-        self._trig = type(_TRIG)(*(col["trig"] + v for v in _TRIG)) if self.host_trig else None
+        self._trig = type(_TRIG)(*(col["trig"] + v for v in _TRIG))
         self._c_active, self._c_nbr, self._c_out = col["active"], col["neighbours"], col["out"]
         self._cin = _columns(AGENT_DTYPE, col["agent"])  # the agent's fields, by name, in the kernel
         self._host = _StepIO(np.zeros((rows, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
                              self._c_out + _PART.n_footprint, self.max_range,
-                             col["trig"] if self.host_trig else -1)
+                             col["trig"])
         recs = self._host.io.view(io)[:, 0]
         #: (N,) STAGE_IN_DTYPE view onto the kernel's I/O rows: what the epilogue reads (the caller writes it);
         #: with several environments, env 0's rows (:attr:`stage_rows` has them all)
@@ -311,7 +313,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         io[:, h.c_active] = active
         io[:, h.c_nbr:h.c_out] = neighbours
         if h.c_trig >= 0:
-            io[:, h.c_trig:h.c_trig + _TRIG.width] = _agent_trig(agents)
+            io[:, h.c_trig:h.c_trig + _TRIG.width] = _agent_trig(agents, io[:, self._sin.roll])
         self._step(h.io, dt, now, h.last_footprint >= self.parallel_min_voxels)
         h.now = now + dt  # the same f64 sum as the update stage's tq
         h.last_footprint = float(io[:, h.c_nfoot].sum())
@@ -355,12 +357,12 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         return t_lo, t_hi
 
     @ti.func
-    def _acos(self, c):
+    def _acos(self, c, zb):
         """arccos: libm at f64; at f32 Abramowitz & Stegun 4.4.46 (|error| ≤ 2e-8 rad; 4.6e-7 rad once
         evaluated in f32), its polynomial in Estrin's scheme: a shorter dependency chain than Horner's."""
         phi = c
         if ti.static(self.real == ti.f64):
-            phi = ti.acos(c)
+            phi = _pt.acos(c, zb)  # taichi_cov.portable's, not libm's (issue 34)
         else:
             x = ti.abs(c)
             x2 = x * x
@@ -390,12 +392,11 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         alpha = io[a, P.half_angle]
         R = io[a, P.sensing_range]
         cy, sy, cp, spi, ca = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
-        if ti.static(self.host_trig):  # SPIR-V has no 64-bit cos, sin, acos: the host computed them
-            T = ti.static(self._trig)
-            cy, sy, cp, spi, ca = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch], \
-                io[a, T.cos_alpha]
-        else:
-            cy, sy, cp, spi, ca = ti.cos(yaw), ti.sin(yaw), ti.cos(pitch), ti.sin(pitch), ti.cos(alpha)
+        # the host computed them (taichi_cov.portable: the same bits on every machine, issue 34; SPIR-V has no
+        # 64-bit cos, sin, acos at all)
+        T = ti.static(self._trig)
+        cy, sy, cp, spi, ca = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch], \
+            io[a, T.cos_alpha]
         h = ti.Vector([cy * cp, sy * cp, -spi])
         ag = ti.static(self.ag)
         for d in ti.static(range(3)):
@@ -410,6 +411,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         ag[a, _AG.cos_test_sq] = ct * ti.abs(ct)
         ag[a, _AG.cos_test] = ct
         ag[a, _AG.alpha] = alpha
+        ag[a, _AG.zero] = io[a, T.zero]
         ag[a, _AG.mu] = io[a, P.mu]
         ag[a, _AG.R] = R
         ag[a, _AG.inner] = io[a, P.shell_inner]
@@ -421,12 +423,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
             empty = 1
         for d in ti.static(range(3)):
             c_hi, c_lo = ti.f64(0.0), ti.f64(0.0)  # the sector's reach along ±e_d, in units of R
-            if ti.static(self.host_trig):
-                c_hi, c_lo = io[a, self._trig.box_hi + d], io[a, self._trig.box_lo + d]
-            else:
-                ang = ti.acos(ti.min(1.0, ti.max(-1.0, h[d])))
-                c_hi = ti.cos(ti.min(ti.max(0.0, ang - alpha), ti.f64(math.pi / 2)))
-                c_lo = ti.cos(ti.min(ti.max(0.0, (ti.f64(math.pi) - ang) - alpha), ti.f64(math.pi / 2)))
+            c_hi, c_lo = io[a, self._trig.box_hi + d], io[a, self._trig.box_lo + d]
             hi_ext = R * c_hi + BOX_SLACK * R
             lo_ext = R * c_lo + BOX_SLACK * R
             flo = ti.ceil((io[a, P.position + d] - lo_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
@@ -561,6 +558,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         i = self.chunks[t, _CH.i]
         j0 = self.chunks[t, _CH.j0]
         ag = ti.static(self.ag)
+        zb = ti.bit_cast(ag[a, _AG.zero], ti.u64)  # a zero the optimiser cannot see (portable_ti)
         agi = ti.static(self.agi)
         ax64 = ag[a, _AG.x]
         ay64 = ag[a, _AG.x + 1]
@@ -643,7 +641,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                     if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
                         ir = ti.rsqrt(r2)  # 1 / r
                         c = ti.min(dot * ir, real(1.0))
-                        c2 = alpha - self._acos(c)  # eq. 3b, 4
+                        c2 = alpha - self._acos(c, zb)  # eq. 3b, 4
                         c1 = R2 - r2
                         k1c = real(2.0)  # ∂c1/∂p = k1c · d
                         if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
@@ -802,19 +800,21 @@ def _describe(x) -> str:
 
 def _sector_reach(xb: np.ndarray, alpha: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
     """The spherical sector's reach along +e_d and −e_d in units of R, (N, 3) each: cos(max(0, ∠(±e_d, x̂_B) − α))."""
-    ang = np.arccos(np.clip(xb, -1.0, 1.0))  # angle to +e for each axis
+    ang = pm.acos(np.clip(xb, -1.0, 1.0))  # angle to +e for each axis (the same bits everywhere: issue 34)
     alpha = alpha[:, None]
-    return (np.cos(np.minimum(np.maximum(0.0, ang - alpha), np.pi / 2)),
-            np.cos(np.minimum(np.maximum(0.0, (np.pi - ang) - alpha), np.pi / 2)))
+    return (pm.cos(np.minimum(np.maximum(0.0, ang - alpha), np.pi / 2)),
+            pm.cos(np.minimum(np.maximum(0.0, (np.pi - ang) - alpha), np.pi / 2)))
 
 
-def _agent_trig(agents: np.ndarray) -> np.ndarray:
-    """The :data:`~.records._TRIG` columns of each agent, (N, width) float64 (backends without 64-bit trigonometry)."""
+def _agent_trig(agents: np.ndarray, roll=None) -> np.ndarray:
+    """The :data:`~.records._TRIG` columns of each agent, (N, width) float64: every arch reads them, computed by
+    :mod:`taichi_cov.portable` (issue 34); ``roll`` (N,) the epilogue's Φ (0 when not given)."""
     yaw, pitch = agents["yaw"], agents["pitch"]
-    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    (sy, cy), (sp, cp) = pm.sincos(yaw), pm.sincos(pitch)
+    sr, cr = pm.sincos(np.zeros(len(agents)) if roll is None else np.asarray(roll, dtype=np.float64))
     xb = np.stack([cy * cp, sy * cp, -sp], axis=1)
     hi, lo = _sector_reach(xb, agents["half_angle"])
-    return np.column_stack([cy, sy, cp, sp, np.cos(agents["half_angle"]), hi, lo])
+    return np.column_stack([cy, sy, cp, sp, pm.cos(agents["half_angle"]), hi, lo, cr, sr, np.zeros(len(agents))])
 
 
 def footprint_boxes(grid: Grid, agents: np.ndarray, active: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
@@ -825,7 +825,8 @@ def footprint_boxes(grid: Grid, agents: np.ndarray, active: np.ndarray) -> "tupl
     get an empty box. The kernel computes the same boxes.
     """
     yaw, pitch = agents["yaw"], agents["pitch"]
-    xb = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)], axis=1)
+    (sy, cy), (sp, cp) = pm.sincos(yaw), pm.sincos(pitch)
+    xb = np.stack([cy * cp, sy * cp, -sp], axis=1)
     hi, lo = _sector_reach(xb, agents["half_angle"])
     R = agents["sensing_range"][:, None]
     hi_ext = R * hi + BOX_SLACK * R

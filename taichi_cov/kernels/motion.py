@@ -23,7 +23,7 @@ like the scalars (dt, domain, flags), sit in row 0's parameter columns (:data:`_
 kernel for every team size and domain, one ndarray argument per launch.
 
 Arithmetic follows the NumPy reference operation by operation, so on the CPU the results are
-bitwise the same (Taichi's f64 cos, sin and tan are libm's): ``np.linalg.norm`` of rows sums
+bitwise the same (cos, sin and tan are taichi_cov.portable's, in kernels .portable_ti's: issue 34): ``np.linalg.norm`` of rows sums
 (x² + y²) + z²; the general R_1 v is ``einsum``'s ((0 + R_0 v_0) + R_2 v_2) + R_1 v_1; the eq. 49
 sum is :func:`~taichi_cov.waypoints.actuation_increments`'s (u + w) + (v + s) order. Taichi compiles with
 fast math (no NaNs assumed), so NaN, inf and the sign of zero are tested on the bits; and a Python float
@@ -37,6 +37,7 @@ import taichi as ti
 
 from .exact import finite as _finite, is_nan as _is_nan, is_zero as _is_zero, opaque as _k
 from .exact import wrap_angle as _wrap
+from . import portable_ti as _pt
 from .records import _table
 
 #: launch results (row 0, column ``_O.status``)
@@ -128,7 +129,7 @@ def _act(io: ti.template(), r0, n, dt, zb):
             u, v, w, s = (u + io[r0 + i, _C.noise], v + io[r0 + i, _C.noise + 1], w + io[r0 + i, _C.noise + 2],
                           s + io[r0 + i, _C.noise + 3])
         roll, pitch, yaw = io[r0 + i, _C.roll], io[r0 + i, _C.pitch], io[r0 + i, _C.yaw]
-        cp, sp = ti.cos(yaw), ti.sin(yaw)
+        sp, cp = _pt.sincos(yaw, zb)  # taichi_cov.portable's, as kinematics' (issue 34)
         vx, vy, vz = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
         roll_new, pitch_new, yaw_rate = roll, pitch, s
         if level:  # eq. 1 with Φ = Θ = 0
@@ -136,7 +137,8 @@ def _act(io: ti.template(), r0, n, dt, zb):
             vy = _mul(sp, u, zb) + _mul(cp, v, zb)
             vz = w
         else:  # eq. 1: R_1 [u v w]ᵀ (reference.rotation), then eq. 2
-            cf, sf, ct, st = ti.cos(roll), ti.sin(roll), ti.cos(pitch), ti.sin(pitch)
+            sf, cf = _pt.sincos(roll, zb)
+            st, ct = _pt.sincos(pitch, zb)
             sfst, cfst = _mul(sf, st, zb), _mul(cf, st, zb)
             r01 = _k(_mul(sfst, cp, zb) - _mul(cf, sp, zb), zb)
             r02 = _k(_mul(cfst, cp, zb) + _mul(sf, sp, zb), zb)
@@ -145,7 +147,7 @@ def _act(io: ti.template(), r0, n, dt, zb):
             vx = _k(_plus_zero(_mul(_mul(ct, cp, zb), u, zb)) + _mul(r02, w, zb), zb) + _mul(r01, v, zb)
             vy = _k(_plus_zero(_mul(_mul(ct, sp, zb), u, zb)) + _mul(r12, w, zb), zb) + _mul(r11, v, zb)
             vz = _k(_plus_zero(_mul(-st, u, zb)) + _mul(_mul(cf, ct, zb), w, zb), zb) + _mul(_mul(sf, ct, zb), v, zb)
-            roll_new = roll + _mul(_mul(_mul(cf, ti.tan(pitch), zb), s, zb), dt, zb)
+            roll_new = roll + _mul(_mul(_mul(cf, _pt.tan(pitch, zb), zb), s, zb), dt, zb)
             pitch_new = pitch + _mul(_mul(-sf, s, zb), dt, zb)
             yaw_rate = _mul(_k(cf / ct, zb), s, zb)
         air = io[r0 + i, _C.air] != 0.0

@@ -78,7 +78,7 @@ def _table(**widths: int) -> tuple:
 #: per-agent constants of one step, written by the prologue (``CoverageField.ag``, float64)
 _AG = _table(x=3, hx=3, dyaw_xy=2, dpitch=3,  # position, x̂_B, ∂x̂_B/∂Ψ (its z is 0), ∂x̂_B/∂Θ
              cos_test=1, cos_test_sq=1,  # ct = cos α − COS_SLACK and ct·|ct| (the cone tests)
-             alpha=1, mu=1, R=1, inner=1, outer=1)
+             alpha=1, mu=1, R=1, inner=1, outer=1, zero=1)  # zero: the bits of a run-time 0.0 (portable_ti's fences)
 #: per-agent integers of one step (``CoverageField.agi``): footprint box, its chunks, neighbours, wave
 _AGI = _table(lo=3, dim=3, first=1, n_chunks=1, n_neighbours=1, wave=1)
 #: one entry of an agent's neighbour table (``CoverageField.nbt``): a ball its augmented map excludes
@@ -90,4 +90,5 @@ _CNT = _table(chunks=1, tasks=1, items=1)
 #: per-agent trigonometry the host computes on backends without 64-bit cos, sin and acos (SPIR-V: Vulkan,
 #: Metal, OpenGL), after the FOOTPRINT_DTYPE columns of the I/O row: cos/sin of Ψ and Θ, cos α, and the
 #: sector's reach along +e_d and −e_d in units of R (as :func:`~.footprint.footprint_boxes`)
-_TRIG = _table(cos_yaw=1, sin_yaw=1, cos_pitch=1, sin_pitch=1, cos_alpha=1, box_hi=3, box_lo=3)
+_TRIG = _table(cos_yaw=1, sin_yaw=1, cos_pitch=1, sin_pitch=1, cos_alpha=1, box_hi=3, box_lo=3,
+               cos_roll=1, sin_roll=1, zero=1)  # issue 34: every arch reads them; Φ's for the epilogue; a zero for fences
