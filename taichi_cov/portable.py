@@ -16,6 +16,8 @@ NumPy float64 scalar, like a ufunc.
 """
 from __future__ import annotations
 
+import math as _math
+import struct as _struct
 from fractions import Fraction
 
 import numpy as np
@@ -491,3 +493,252 @@ def hypot(x, y):
         out = np.ldexp(np.sqrt(xs * xs + ys * ys), e)
         out = np.where(np.isinf(x) | np.isinf(y), np.inf, np.where(np.isnan(x) | np.isnan(y), np.nan, out))
     return _out(out, scalar)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scalar paths: the same operations on Python floats (IEEE doubles, each operation rounded once), for the
+# one-to-few-element calls of the step (a vectorised call costs ~100 NumPy calls). The tests check that
+# both paths give the same bits.
+
+_SMALL = 8  # arrays of at most this many elements go through the scalar path
+
+
+def _bits(x: float) -> int:
+    return _struct.unpack("<Q", _struct.pack("<d", x))[0]
+
+
+def _float(b: int) -> float:
+    return _struct.unpack("<d", _struct.pack("<Q", b))[0]
+
+
+def _s_hi(x: float) -> float:
+    return _float(_bits(x) & 0xFFFFFFFF00000000)
+
+
+def _s_bexp(x: float) -> int:
+    return (_bits(x) >> 52) & 0x7FF
+
+
+def _s_rem_pio2(x: float) -> tuple[float, float, int]:
+    fn = float(round(x * _INVPIO2))
+    r = x - fn * _PIO2_1
+    w = fn * _PIO2_1T
+    y0 = r - w
+    ex = _s_bexp(x)
+    if ex - _s_bexp(y0) > 16:
+        t = r
+        w = fn * _PIO2_2
+        r = t - w
+        w = fn * _PIO2_2T - ((t - r) - w)
+        y0 = r - w
+        if ex - _s_bexp(y0) > 49:
+            t = r
+            w = fn * _PIO2_3
+            r = t - w
+            w = fn * _PIO2_3T - ((t - r) - w)
+            y0 = r - w
+    y1 = (r - y0) - w
+    return y0, y1, int(fn) & 3
+
+
+def _s_sincos(x: float) -> tuple[float, float]:
+    if abs(x) < 7.450580596923828e-09:
+        return x, 1.0
+    small = abs(x) <= _PIO4
+    if small:
+        y0, y1, n = x, 0.0, 0
+    else:
+        y0, y1, n = _s_rem_pio2(x)
+    z = y0 * y0
+    w = z * z
+    r = _S2 + z * (_S3 + z * _S4) + z * w * (_S5 + z * _S6)
+    v = z * y0
+    if small:
+        s = y0 + v * (_S1 + z * r)
+    else:
+        s = y0 - ((z * (0.5 * y1 - v * r) - y1) - v * _S1)
+    rc = z * (_C1 + z * (_C2 + z * _C3)) + w * w * (_C4 + z * (_C5 + z * _C6))
+    hz = 0.5 * z
+    w1 = 1.0 - hz
+    c = w1 + (((1.0 - w1) - hz) + (z * rc - y0 * y1))
+    if n == 0:
+        return s, c
+    if n == 1:
+        return c, -s
+    if n == 2:
+        return -s, -c
+    return -c, s
+
+
+def _s_tan(x: float) -> float:
+    if abs(x) < 7.450580596923828e-09:
+        return x
+    if abs(x) <= _PIO4:
+        y0, y1, odd = x, 0.0, 0
+    else:
+        y0, y1, n = _s_rem_pio2(x)
+        odd = n & 1
+    big = abs(y0) >= 0.6744
+    neg = y0 < 0
+    xr, yr = y0, y1
+    if big:
+        xb, yb = (-y0, -y1) if neg else (y0, y1)
+        xr = (_PIO4 - xb) + (_PIO4LO - yb)
+        yr = 0.0
+    T = _T
+    z = xr * xr
+    w = z * z
+    r = T[1] + w * (T[3] + w * (T[5] + w * (T[7] + w * (T[9] + w * T[11]))))
+    v = z * (T[2] + w * (T[4] + w * (T[6] + w * (T[8] + w * (T[10] + w * T[12])))))
+    s = z * xr
+    r = yr + z * (s * (r + v) + yr) + s * T[0]
+    w = xr + r
+    if big:
+        sgn = 1.0 - 2.0 * odd
+        vb = sgn - 2.0 * (xr + (r - w * w / (w + sgn)))
+        return -vb if neg else vb
+    if odd:
+        w0 = _s_hi(w)
+        v = r - (w0 - xr)
+        a = -1.0 / w
+        a0 = _s_hi(a)
+        return a0 + a * (1.0 + a0 * w0 + a0 * v)
+    return w
+
+
+def _s_acos_r(z: float) -> float:
+    p = z * (_PS[0] + z * (_PS[1] + z * (_PS[2] + z * (_PS[3] + z * (_PS[4] + z * _PS[5])))))
+    q = 1.0 + z * (_QS[0] + z * (_QS[1] + z * (_QS[2] + z * _QS[3])))
+    return p / q
+
+
+def _s_acos(x: float) -> float:
+    ax = abs(x)
+    if ax < 0.5:
+        if ax < 6.938893903907228e-18:
+            return _PIO2_HI + _PIO2_LO
+        return _PIO2_HI - (x - (_PIO2_LO - x * _s_acos_r(x * x)))
+    if x == 1.0:
+        return 0.0
+    if x == -1.0:
+        return _PI + 2.0 * _PIO2_LO
+    if x < 0:
+        zn = (1.0 + x) * 0.5
+        sn = _math.sqrt(zn)
+        return _PI - 2.0 * (sn + (_s_acos_r(zn) * sn - _PIO2_LO))
+    zp = (1.0 - x) * 0.5
+    sp = _math.sqrt(zp)
+    df = _s_hi(sp)
+    c = (zp - df * df) / (sp + df)
+    return 2.0 * (df + (_s_acos_r(zp) * sp + c))
+
+
+def _s_exp(x: float) -> float:
+    if abs(x) < 3.725290298461914e-09:
+        return 1.0 + x
+    k = float(round(x * _INVLN2))
+    hi = x - k * _LN2_HI
+    lo = k * _LN2_LO
+    r = hi - lo
+    t = r * r
+    c = r - t * (_P1 + t * (_P2 + t * (_P3 + t * (_P4 + t * _P5))))
+    y = 1.0 - ((lo - (r * c) / (2.0 - c)) - hi)
+    return _math.ldexp(y, int(k))
+
+
+def _s_expm1(x: float) -> float:
+    ax = abs(x)
+    if ax < 5.551115123125783e-17:
+        return x
+    k = 0.0
+    c = 0.0
+    xr = x
+    if ax > 0.5 * 0.6931471805599453:
+        k = (1.0 if x > 0 else -1.0) if ax < 1.5 * 0.6931471805599453 else float(round(x * _INVLN2))
+        hi = x - k * _LN2_HI
+        lo = k * _LN2_LO
+        xr = hi - lo
+        c = (hi - xr) - lo
+    hfx = 0.5 * xr
+    hxs = xr * hfx
+    r1 = 1.0 + hxs * (_Q1 + hxs * (_Q2 + hxs * (_Q3 + hxs * (_Q4 + hxs * _Q5))))
+    t = 3.0 - r1 * hfx
+    e = hxs * ((r1 - t) / (6.0 - xr * t))
+    ki = int(k)
+    if ki == 0:
+        return xr - (xr * e - hxs)
+    e = xr * (e - c) - c
+    e = e - hxs
+    if ki == -1:
+        return 0.5 * (xr - e) - 0.5
+    if ki == 1:
+        return -2.0 * (e - (xr + 0.5)) if xr < -0.25 else 1.0 + 2.0 * (xr - e)
+    if ki <= -2 or ki > 56:
+        return _math.ldexp(1.0 - (e - xr), ki) - 1.0
+    two_mk = _math.ldexp(1.0, -ki)
+    if ki < 20:
+        return _math.ldexp((1.0 - two_mk) - (e - xr), ki)
+    return _math.ldexp((xr - (e + two_mk)) + 1.0, ki)
+
+
+def _s_log(x: float) -> float:
+    m, e = _math.frexp(x)
+    if m < _SQRT2_2:
+        m = 2.0 * m
+        e -= 1
+    k = float(e)
+    f = m - 1.0
+    if f == 0.0:
+        return k * _LN2_HI + k * _LN2_LO
+    s = f / (2.0 + f)
+    z = s * s
+    w = z * z
+    R = z * (_LG[0] + w * (_LG[2] + w * (_LG[4] + w * _LG[6]))) + w * (_LG[1] + w * (_LG[3] + w * _LG[5]))
+    if m > 1.3803710937 or m < 0.8759765625:
+        hfsq = 0.5 * f * f
+        return k * _LN2_HI - ((hfsq - (s * (hfsq + R) + k * _LN2_LO)) - f)
+    return k * _LN2_HI - ((s * (f - R) - k * _LN2_LO) - f)
+
+
+def _scalar_ok(a: np.ndarray, lo: float, hi: float) -> bool:
+    """Whether the scalar path takes ``a``: few elements, all in [lo, hi] (NaN fails)."""
+    if a.size > _SMALL:
+        return False
+    for v in a.flat:
+        if not lo <= v <= hi:
+            return False
+    return True
+
+
+def _scalarised(vector, scalar, lo: float, hi: float):
+    def f(x):
+        a = np.asarray(x, dtype=np.float64)
+        if _scalar_ok(a, lo, hi):
+            out = np.array([scalar(float(v)) for v in a.flat], dtype=np.float64).reshape(a.shape)
+            return out[()] if a.ndim == 0 else out
+        return vector(a)
+    f.__name__, f.__doc__ = vector.__name__, vector.__doc__
+    f.vector = vector
+    return f
+
+
+_sincos_vector = sincos
+
+
+def sincos(x):  # noqa: F811 - the scalar path in front of the vector one
+    """(sin x, cos x) of one argument reduction."""
+    a = np.asarray(x, dtype=np.float64)
+    if _scalar_ok(a, -_MEDIUM, _MEDIUM):
+        pairs = [_s_sincos(float(v)) for v in a.flat]
+        s = np.array([p[0] for p in pairs], dtype=np.float64).reshape(a.shape)
+        c = np.array([p[1] for p in pairs], dtype=np.float64).reshape(a.shape)
+        return (s[()], c[()]) if a.ndim == 0 else (s, c)
+    return _sincos_vector(a)
+
+
+sincos.vector = _sincos_vector
+tan = _scalarised(tan, _s_tan, -_MEDIUM, _MEDIUM)
+acos = _scalarised(acos, _s_acos, -1.0, 1.0)
+exp = _scalarised(exp, _s_exp, -708.0, 709.0)  # normal results: ldexp needs no rounding there
+expm1 = _scalarised(expm1, _s_expm1, -38.0, 709.0)
+log = _scalarised(log, _s_log, 2.2250738585072014e-308, 1.7976931348623157e308)

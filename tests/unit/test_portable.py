@@ -160,3 +160,23 @@ def test_the_bits_do_not_depend_on_numpys_simd_code():
     assert _fingerprint({"NPY_DISABLE_CPU_FEATURES": " ".join(feats)}) == plain
     if FINGERPRINT_SHA256 is not None:
         assert plain == FINGERPRINT_SHA256
+
+
+@pytest.mark.parametrize("name", ["sincos", "tan", "acos", "exp", "expm1", "log"])
+def test_the_scalar_path_gives_the_vector_paths_bits(name):
+    """Calls of at most portable._SMALL elements run on Python floats: the same operations, the same bits."""
+    f = getattr(P, name)
+    xs = {"sincos": np.concatenate([RNG.uniform(-4, 4, 3000), RNG.uniform(-1e6, 1e6, 3000)]),
+          "tan": np.concatenate([RNG.uniform(-4, 4, 3000), RNG.uniform(-1e6, 1e6, 3000)]),
+          "acos": np.concatenate([RNG.uniform(-1, 1, 3000), [-1.0, 1.0, 0.0, 0.5, -0.5]]),
+          "exp": RNG.uniform(-708, 709, 5000), "expm1": np.concatenate([RNG.uniform(-38, 50, 3000),
+                                                                        RNG.uniform(-1, 1, 3000)]),
+          "log": np.exp(RNG.uniform(-700, 700, 5000))}[name]
+    vec = f.vector(xs)
+    one = [f(float(v)) for v in xs[:2000]]
+    if name == "sincos":
+        assert np.array_equal(np.array([o[0] for o in one]), vec[0][:2000])
+        assert np.array_equal(np.array([o[1] for o in one]), vec[1][:2000])
+    else:
+        assert np.array_equal(np.array(one), vec[:2000])
+        assert np.array_equal(f(xs[:P._SMALL]), vec[:P._SMALL])
