@@ -500,7 +500,7 @@ def hypot(x, y):
 # one-to-few-element calls of the step (a vectorised call costs ~100 NumPy calls). The tests check that
 # both paths give the same bits.
 
-_SMALL = 8  # arrays of at most this many elements go through the scalar path
+_SMALL = 32  # arrays of at most this many elements go through the scalar path
 
 
 def _bits(x: float) -> int:
@@ -742,3 +742,32 @@ acos = _scalarised(acos, _s_acos, -1.0, 1.0)
 exp = _scalarised(exp, _s_exp, -708.0, 709.0)  # normal results: ldexp needs no rounding there
 expm1 = _scalarised(expm1, _s_expm1, -38.0, 709.0)
 log = _scalarised(log, _s_log, 2.2250738585072014e-308, 1.7976931348623157e308)
+
+
+def _s_cbrt(x: float) -> float:
+    b = _bits(x)
+    hx = ((b >> 32) & 0x7FFFFFFF) // 3 + _B1
+    t = _float((b & (1 << 63)) | (hx << 32))
+    r = (t * t) * (t / x)
+    t = t * ((_CP[0] + r * (_CP[1] + r * _CP[2])) + ((r * r) * r) * (_CP[3] + r * _CP[4]))
+    t = _float((_bits(t) + 0x80000000) & 0xFFFFFFFFC0000000)
+    s = t * t
+    r = x / s
+    w = t + t
+    r = (r - t) / (w + r)
+    return t + t * r
+
+
+_cbrt_vector = cbrt
+
+
+def cbrt(x):  # noqa: F811 - the scalar path in front of the vector one
+    """Real cube root, within 1 ulp, the same bits everywhere."""
+    a = np.asarray(x, dtype=np.float64)
+    if a.size <= _SMALL and all(2.2250738585072014e-308 <= abs(v) <= 1.7976931348623157e308 for v in a.flat):
+        out = np.array([_s_cbrt(float(v)) for v in a.flat], dtype=np.float64).reshape(a.shape)
+        return out[()] if a.ndim == 0 else out
+    return _cbrt_vector(a)
+
+
+cbrt.vector = _cbrt_vector

@@ -162,7 +162,7 @@ def test_the_bits_do_not_depend_on_numpys_simd_code():
         assert plain == FINGERPRINT_SHA256
 
 
-@pytest.mark.parametrize("name", ["sincos", "tan", "acos", "exp", "expm1", "log"])
+@pytest.mark.parametrize("name", ["sincos", "tan", "acos", "exp", "expm1", "log", "cbrt"])
 def test_the_scalar_path_gives_the_vector_paths_bits(name):
     """Calls of at most portable._SMALL elements run on Python floats: the same operations, the same bits."""
     f = getattr(P, name)
@@ -171,7 +171,8 @@ def test_the_scalar_path_gives_the_vector_paths_bits(name):
           "acos": np.concatenate([RNG.uniform(-1, 1, 3000), [-1.0, 1.0, 0.0, 0.5, -0.5]]),
           "exp": RNG.uniform(-708, 709, 5000), "expm1": np.concatenate([RNG.uniform(-38, 50, 3000),
                                                                         RNG.uniform(-1, 1, 3000)]),
-          "log": np.exp(RNG.uniform(-700, 700, 5000))}[name]
+          "log": np.exp(RNG.uniform(-700, 700, 5000)),
+          "cbrt": np.exp(RNG.uniform(-700, 700, 5000)) * _signs(5000)}[name]
     vec = f.vector(xs)
     one = [f(float(v)) for v in xs[:2000]]
     if name == "sincos":
