@@ -1,11 +1,13 @@
 """The waypoint plans (agent, time, cube, target, arrival yaw) of experiment and hemisphere-10 are the
-ones recorded on the code before planning read per-cube sums by block (tests/data/plans-*.npz, made
-with benchmarks/record_plans.py on main at 43b3f80): same cubes, bitwise the same targets and yaws.
+recorded ones (tests/data/plans-*.npz, made with benchmarks/record_plans.py): same cubes, bitwise the
+same targets and yaws.
 
-The closed loop amplifies a last-bit difference into other plans within a few minutes of flight, and
-NumPy's float64 sin/cos/exp/log differ in the last bit between its AVX-512 code and glibc's libm (its
-code elsewhere): so the old code's plans are recorded once per floating-point platform
-(:func:`float_platform`), each on a machine of that platform, and a machine compares with its own.
+One recording per scenario, for every machine (issue 34): the decision path computes its sin, cos, atan2,
+acos, exp, log and cube roots with :mod:`taichi_cov.portable` (in kernels ``portable_ti``), not with NumPy's
+SIMD code or the platform libm, whose last bits differ between machines and which the closed loop used to
+turn into other plans within minutes (there were two recordings, ``.avx512`` and ``.baseline``, before).
+Recorded on the issue-34 branch; re-record (``python benchmarks/record_plans.py NAME T OUT``) when a change
+of the arithmetic is meant to change the plans.
 """
 from __future__ import annotations
 
@@ -18,13 +20,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def float_platform() -> str:
-    """'avx512' where NumPy runs its AVX-512 (SKX) code for float64 transcendentals, else 'baseline'."""
-    from numpy._core._multiarray_umath import __cpu_features__
-
-    return "avx512" if __cpu_features__.get("AVX512_SKX") else "baseline"
-
-
 def _record():
     spec = importlib.util.spec_from_file_location("record_plans", ROOT / "benchmarks" / "record_plans.py")
     mod = importlib.util.module_from_spec(spec)
@@ -33,11 +28,7 @@ def _record():
 
 
 def _check(name: str, data: str, t_final: float) -> None:
-    path = ROOT / "tests" / "data" / f"{data}.{float_platform()}.npz"
-    if not path.exists():
-        pytest.skip(f"no plans of the old code recorded on this floating-point platform ({float_platform()}): "
-                    f"record them with benchmarks/record_plans.py on 43b3f80 into {path.name}")
-    want = np.load(path)
+    want = np.load(ROOT / "tests" / "data" / f"{data}.npz")
     got = _record()(name, t_final)
     n = int(np.count_nonzero(want["time"] <= t_final + 1e-9))
     assert n > 20 and len(got["agent"]) == n
@@ -45,14 +36,10 @@ def _check(name: str, data: str, t_final: float) -> None:
         np.testing.assert_array_equal(got[key], want[key][:n], err_msg=key)
 
 
-def test_the_recordings_of_the_two_platforms_differ_where_the_loop_amplifies_the_last_bit():
-    """Why there are two recordings: the same old code gives other plans from some point on (not at once:
-    both start with the same plans, so neither is broken)."""
-    a, b = (np.load(ROOT / "tests" / "data" / f"plans-hemisphere-10-1200s.{p}.npz") for p in ("avx512", "baseline"))
-    n = min(len(a["time"]), len(b["time"]))
-    same = (a["agent"][:n] == b["agent"][:n]) & (a["time"][:n] == b["time"][:n]) & (a["cube"][:n] == b["cube"][:n])
-    first = int(np.argmin(same)) if not same.all() else n
-    assert 50 < first < n
+def test_there_is_one_recording_per_scenario_for_every_machine():
+    assert not list((ROOT / "tests" / "data").glob("plans-*.*.npz"))  # no per-platform pairs any more
+    for data in ("plans-experiment-600s", "plans-hemisphere-10-1200s"):
+        assert (ROOT / "tests" / "data" / f"{data}.npz").exists()
 
 
 def test_hemisphere_10_plans_of_the_first_200_s_are_the_recorded_ones():
