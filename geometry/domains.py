@@ -18,6 +18,8 @@ from typing import Sequence, Union
 import numpy as np
 import trimesh
 
+from taichi_cov import portable as pm
+
 from .grid import Grid
 
 __all__ = ["Domain", "Hemisphere", "Cuboid", "MeshDomain", "SpacingLike"]
@@ -77,8 +79,9 @@ def _hemisphere_dome(radius: float, resolution: int) -> Dome:
     n_pol = max(2, n_az // 4)
     phi = 2.0 * np.pi * np.arange(n_az) / n_az
     theta = np.pi / 2 - np.arange(n_pol) * (np.pi / 2) / n_pol  # ring 0 is the equator
-    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
-    rings = np.stack([st * np.cos(phi), st * np.sin(phi), np.broadcast_to(ct, (n_pol, n_az))], axis=-1)
+    (st, ct), (sphi, cphi) = pm.sincos(theta), pm.sincos(phi)  # the same bits everywhere (issue 34)
+    st, ct = st[:, None], ct[:, None]
+    rings = np.stack([st * cphi, st * sphi, np.broadcast_to(ct, (n_pol, n_az))], axis=-1)
     vertices = np.vstack([rings.reshape(-1, 3), [[0.0, 0.0, 1.0]]]) * radius
     vertices[:n_az, 2] = 0.0  # equator exactly on the ground plane
     idx = np.arange(n_pol * n_az).reshape(n_pol, n_az)

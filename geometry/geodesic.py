@@ -321,7 +321,8 @@ class VolumeMap:
     def to_r(self, u: float) -> float:
         """The smallest voxel value of g whose ball holds the volume fraction (u / R_D)^3."""
         n = len(self.sorted_g)
-        k = int(math.ceil(n * min(1.0, max(0.0, u / self.R_D)) ** 3 - 1e-9))
+        f = min(1.0, max(0.0, u / self.R_D))
+        k = int(math.ceil(n * (f * f * f) - 1e-9))  # f·f·f, not pow: the same bits everywhere (issue 34)
         return 0.0 if k <= 0 else float(self.sorted_g[min(k, n) - 1])
 
     def boundaries(self, R_D: float, r_cr: float, n: int) -> np.ndarray:

@@ -262,4 +262,4 @@ def sensing_integral(sensor: Sensor, points_per_range: int = 40) -> float:
         X, Y, Z = np.meshgrid([x], ax, ax, indexing="ij")
         pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
         total += float(sensing(pts, Pose(np.zeros(3), 0.0), sensor).sum())
-    return total * h ** 3
+    return total * (h * h * h)

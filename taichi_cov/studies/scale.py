@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..arch import ARCHS
+from .. import portable as pm
 from ..errors import ScenarioError
 from ..scenario import AgentSpec, DomainSpec, Scenario, load_scenario, read_toml, validate
 from .runner import require_ray, run_all
@@ -101,7 +102,8 @@ def _ring_positions(n: int, R_D: float, z: float) -> list[tuple[float, float, fl
     while len(out) < n:
         r = R_D * 0.7 * ring / (1 + math.ceil(math.sqrt(n)))
         k = min(n - len(out), 6 * ring)
-        out += [(r * math.cos(2 * math.pi * j / k), r * math.sin(2 * math.pi * j / k), z) for j in range(k)]
+        s, c = pm.sincos(2 * math.pi * np.arange(k) / k)  # not libm's: the same positions everywhere (issue 34)
+        out += [(r * float(c[j]), r * float(s[j]), z) for j in range(k)]
         ring += 1
     return out
 
@@ -117,7 +119,7 @@ def scenario_variant(base: Scenario, radius: float | None, spacing: float | None
         n = int(agents)
         template: AgentSpec = base.agents[0]
         z = min(0.25 * R_D, template.sensing_range)
-        changes["agents"] = tuple(replace(template, position=p, yaw=math.atan2(p[1], p[0]))
+        changes["agents"] = tuple(replace(template, position=p, yaw=float(pm.atan2(p[1], p[0])))
                                   for p in _ring_positions(n, R_D, z))
         changes["protocol"] = "local"
     n = len(changes.get("agents", base.agents))
