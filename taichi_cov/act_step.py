@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import disturbances as DIST
+from . import portable as pm
 from .kernels.motion import NEEDS_CLAMP, TOO_CLOSE
 from .kinematics import euler_rates, level_flight, saturate, world_velocity, wrap_angle
 from .waypoints import actuation_increments
@@ -111,16 +112,16 @@ def separate(sim: "Simulation", new: np.ndarray, air: np.ndarray) -> np.ndarray:
     for attempt in range(len(air) + 2):
         bad = False
         for i, j in pairs:
-            if np.linalg.norm(new[i] - new[j]) > body[i] + body[j]:
+            if pm.norm3(new[i] - new[j]) > body[i] + body[j]:  # no BLAS (issue 34)
                 continue
             bad = True
             if attempt == 0:
                 # remove each agent's approach component toward the other; sliding past is allowed
                 n = pos[i] - pos[j]
-                n /= max(np.linalg.norm(n), 1e-12)
+                n /= max(pm.norm3(n), 1e-12)
                 for k, sgn in ((i, -1.0), (j, 1.0)):
                     step = new[k] - pos[k]
-                    approach = float(step @ (sgn * n))
+                    approach = pm.dot3(step, sgn * n)
                     if approach > 0:  # sliding may cross ∂D (the floor, say): back into the domain, and the
                         # next attempt reverts the pair if that brings it too close again
                         new[k] = sim.domain.clamp((pos[k] + step - approach * sgn * n)[None], 0.0)[0]

@@ -39,6 +39,7 @@ from .kinematics import wrap_angle
 from .partition import shell_bounds
 from .planning import CubeBoxes, CubeSums, ShellBlocks, arrival_points, in_balls, sums_from_kernel
 from .planning import cube_sums as planning_sums
+from . import portable as pm
 from .reference import Sensor
 from .state import AgentState, TeamState
 from .waypoints import actuation_increments, arrival_yaw, choose_waypoint, transfer_yaws
@@ -232,7 +233,7 @@ class HybridProtocol:
         self.takeoffs = retime_after_losses(self._nominal, self._waiting, team.losses, self.scenario.battery.t_star)
 
     def _land(self, st: AgentState, team: TeamState, i: int, t: float) -> None:
-        dist = float(np.linalg.norm(st.position[i]))
+        dist = pm.norm3(st.position[i])  # no BLAS: the same bits everywhere (issue 34)
         volts = float(self.curve.voltage(np.asarray(t, dtype=np.float64) - st.t_deploy[i], float(st.lifespan[i])))
         rec = {"agent": i, "time": t, "distance_from_O": dist, "voltage": volts}
         home = dist <= self.guards.eps2

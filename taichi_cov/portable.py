@@ -771,3 +771,16 @@ def cbrt(x):  # noqa: F811 - the scalar path in front of the vector one
 
 
 cbrt.vector = _cbrt_vector
+
+
+def dot3(a, b) -> float:
+    """a · b of two 3-vectors as (a0 b0 + a1 b1) + a2 b2: ``a @ b`` and ``np.linalg.norm`` of one vector are the
+    BLAS's ddot, whose order (and FMAs) depend on the CPU kernel OpenBLAS picks."""
+    a0, a1, a2 = (float(v) for v in a)
+    b0, b1, b2 = (float(v) for v in b)
+    return (a0 * b0 + a1 * b1) + a2 * b2
+
+
+def norm3(v) -> float:
+    """‖v‖ of a 3-vector, √((v0² + v1²) + v2²): the order of ``np.linalg.norm(rows, axis=1)``, no BLAS."""
+    return _math.sqrt(dot3(v, v))

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .disturbances import SUBSECTIONS as DISTURBANCE_SECTIONS, DisturbanceSpec, validate_disturbances
+from . import portable as pm
 from .errors import ScenarioError
 
 BUILTIN_PACKAGE = "taichi_cov.scenarios"
@@ -745,7 +746,7 @@ def _validate_placement(sc: Scenario) -> None:
     for i in range(len(pos)):
         for j in range(i + 1, len(pos)):
             dmin = sc.agents[i].body_radius + sc.agents[j].body_radius
-            dist = float(np.linalg.norm(pos[i] - pos[j]))
+            dist = pm.norm3(pos[i] - pos[j])  # no BLAS (issue 34)
             if sc.protocol == "local":
                 _check(dist > dmin, sc.source, f"agents[{j}].position", list(sc.agents[j].position),
                        f"overlaps agents[{i}]: distance {dist:.3g} m must exceed r_i + r_j = {dmin:.3g} m")
