@@ -89,7 +89,8 @@ def test_spot_checks_against_mpmath():
     for name, (mine, exact, xs) in fns.items():
         for v in xs:
             ref = exact(mpmath.mpf(float(v)))
-            err = abs(mpmath.mpf(float(mine(v))) - ref) / mpmath.mpf(np.spacing(abs(float(ref))))
+            ulp = mpmath.mpf(2) ** (mpmath.floor(mpmath.log(abs(ref), 2)) - 52)  # not np.spacing: FTZ (below)
+            err = abs(mpmath.mpf(float(mine(v))) - ref) / ulp
             assert err < 1.0, (name, v, float(err))
 
 
@@ -97,11 +98,19 @@ SPECIAL = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1.0, -1.0, 5e-324, 1e-31
                     2.0 ** -30, np.pi / 2, np.pi, 710.0, -746.0, 1e22])
 
 
+def _flushes_subnormals() -> bool:
+    """Whether this thread flushes subnormals to zero (FTZ/DAZ): Taichi's start-up sets them on x86-64, so a
+    test process that has started Taichi computes 0 for them, NumPy's libm calls as well as the basic operations."""
+    tiny = np.array([5e-324])
+    return bool((tiny * 1.0)[0] == 0.0 or np.spacing(np.float64(1e-310)) == 0.0)
+
+
 @pytest.mark.parametrize("name", ["sin", "cos", "tan", "atan", "acos", "exp", "expm1", "log"])
 def test_special_values_are_numpys(name):
     mine, ref, _ = CASES[name]
+    special = SPECIAL[np.abs(SPECIAL) >= 2.2250738585072014e-308] if _flushes_subnormals() else SPECIAL
     with np.errstate(all="ignore"):
-        got, want = mine(SPECIAL), ref(SPECIAL)
+        got, want = mine(special), ref(special)
     assert ulps(got, want).max() <= 1
     same_sign = np.signbit(got) == np.signbit(want)
     assert same_sign[~np.isnan(want)].all()
