@@ -75,7 +75,6 @@ class StepEpilogue:
     @ti.func
     def _body_integrals(self, io: ti.template(), a, level):
         """a_i0..a_i5 (eq. 16–21) in the body frame times the voxel volume, as Simulation.local_integrals."""
-        P = ti.static(self._cin)
         S = ti.static(self._sin)
         O = ti.static(self._sout)
         CO = ti.static(self._c_out)

@@ -387,8 +387,6 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         sp = ti.static(self.spacing)
         shape = ti.static(self.shape)
         pa = ti.static(self.per_axis)
-        yaw = io[a, P.yaw]
-        pitch = io[a, P.pitch]
         alpha = io[a, P.half_angle]
         R = io[a, P.sensing_range]
         cy, sy, cp, spi, ca = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)

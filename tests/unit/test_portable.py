@@ -3,7 +3,6 @@ the ranges the decision path uses and beyond, C99's special values, and the same
 NumPy runs (issue 34)."""
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
