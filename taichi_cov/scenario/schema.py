@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from geometry import portable as pm
+
 from ..protocol.disturbances import DisturbanceSpec, validate_disturbances
 from ..errors import ScenarioError
 
@@ -412,7 +414,7 @@ def _validate_placement(sc: Scenario) -> None:
     for i in range(len(pos)):
         for j in range(i + 1, len(pos)):
             dmin = sc.agents[i].body_radius + sc.agents[j].body_radius
-            dist = float(np.linalg.norm(pos[i] - pos[j]))
+            dist = pm.norm3(pos[i] - pos[j])  # no BLAS (issue 34)
             if sc.protocol == "local":
                 _check(dist > dmin, sc.source, f"agents[{j}].position", list(sc.agents[j].position),
                        f"overlaps agents[{i}]: distance {dist:.3g} m must exceed r_i + r_j = {dmin:.3g} m")
