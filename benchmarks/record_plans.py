@@ -1,7 +1,7 @@
 """Record every waypoint plan of a run: (agent, time, cube, target, target_yaw), for the recorded-plans test.
 
 usage: python benchmarks/record_plans.py SCENARIO T_FINAL OUT.npz
-One recording per scenario serves every machine (issue 34: the decision path uses taichi_cov.portable).
+One recording per scenario serves every machine (issue 34: the decision path uses geometry.portable).
 Works on any version of the code (it wraps HybridProtocol._plan_global), so plans of today's main
 and of a branch can be compared: ``cd /tmp && PYTHONPATH=/work/main python .../record_plans.py ...``.
 """

@@ -16,7 +16,7 @@ Bitwise the same numbers as the NumPy reference, on purpose:
   :func:`_fence` (``taichi_cov.kernels.exact.opaque``: an OR of its bits with a zero LLVM cannot see),
   so each operation is the reference's, in the reference's order — NumPy's ``einsum("ij,ij->i")`` over 3 columns sums
   ``(x₀² + x₂²) + x₁²`` (its SIMD pairing), :func:`_dot3` does the same;
-* ``x ** 3`` is ``portable.cube``, (x·x)·x, in both; log, cos and sin are :mod:`taichi_cov.portable`'s in the
+* ``x ** 3`` is ``portable.cube``, (x·x)·x, in both; log, cos and sin are :mod:`geometry.portable`'s in the
   reference and :mod:`taichi_cov.kernels.portable_ti`'s here, the same operations behind fences: the
   same bits on every machine (issue 34), no libm, no libdevice;
 * the yaw error's wrap to (−π, π] (``np.mod``) is computed on the host (Taichi has no exact fmod).

@@ -115,7 +115,7 @@ class BlockStorage:
             if ti.static(self.use_rate_map):
                 rate = self.rate[e]
             # the elapsed time in f64 (times grow, Q's precision is relative); the exponential at Q's precision
-            if ti.static(self.real == ti.f64):  # taichi_cov.portable's exp, as the host's (issue 34)
+            if ti.static(self.real == ti.f64):  # geometry.portable's exp, as the host's (issue 34)
                 out = qv * _pt.exp(-rate * (now - self.tq[e]), self.zero_bits[None])
             else:
                 out = qv * ti.exp(ti.cast(-rate * (now - self.tq[e]), self.real))

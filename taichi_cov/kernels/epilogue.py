@@ -78,7 +78,7 @@ class StepEpilogue:
         O = ti.static(self._sout)
         CO = ti.static(self._c_out)
         vol = ti.f64(self.voxel_volume)
-        # as reference.rotation's names; taichi_cov.portable's values, computed by the host (issue 34)
+        # as reference.rotation's names; geometry.portable's values, computed by the host (issue 34)
         T = ti.static(self._trig)
         cp, sp, ct, st = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch]
         cf, sf = io[a, T.cos_roll], io[a, T.sin_roll]

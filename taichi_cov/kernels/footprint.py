@@ -362,7 +362,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         evaluated in f32), its polynomial in Estrin's scheme: a shorter dependency chain than Horner's."""
         phi = c
         if ti.static(self.real == ti.f64):
-            phi = _pt.acos(c, zb)  # taichi_cov.portable's, not libm's (issue 34)
+            phi = _pt.acos(c, zb)  # geometry.portable's, not libm's (issue 34)
         else:
             x = ti.abs(c)
             x2 = x * x
@@ -390,7 +390,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         alpha = io[a, P.half_angle]
         R = io[a, P.sensing_range]
         cy, sy, cp, spi, ca = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
-        # the host computed them (taichi_cov.portable: the same bits on every machine, issue 34; SPIR-V has no
+        # the host computed them (geometry.portable: the same bits on every machine, issue 34; SPIR-V has no
         # 64-bit cos, sin, acos at all)
         T = ti.static(self._trig)
         cy, sy, cp, spi, ca = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch], \
@@ -806,7 +806,7 @@ def _sector_reach(xb: np.ndarray, alpha: np.ndarray) -> "tuple[np.ndarray, np.nd
 
 def _agent_trig(agents: np.ndarray, roll=None) -> np.ndarray:
     """The :data:`~.records._TRIG` columns of each agent, (N, width) float64: every arch reads them, computed by
-    :mod:`taichi_cov.portable` (issue 34); ``roll`` (N,) the epilogue's Φ (0 when not given)."""
+    :mod:`geometry.portable` (issue 34); ``roll`` (N,) the epilogue's Φ (0 when not given)."""
     yaw, pitch = agents["yaw"], agents["pitch"]
     (sy, cy), (sp, cp) = pm.sincos(yaw), pm.sincos(pitch)
     sr, cr = pm.sincos(np.zeros(len(agents)) if roll is None else np.asarray(roll, dtype=np.float64))

@@ -23,7 +23,7 @@ like the scalars (dt, domain, flags), sit in row 0's parameter columns (:data:`_
 kernel for every team size and domain, one ndarray argument per launch.
 
 Arithmetic follows the NumPy reference operation by operation, so on the CPU the results are
-bitwise the same (cos, sin and tan are taichi_cov.portable's, in kernels .portable_ti's: issue 34): ``np.linalg.norm`` of rows sums
+bitwise the same (cos, sin and tan are geometry.portable's, in kernels .portable_ti's: issue 34): ``np.linalg.norm`` of rows sums
 (x² + y²) + z²; the general R_1 v is ``einsum``'s ((0 + R_0 v_0) + R_2 v_2) + R_1 v_1; the eq. 49
 sum is :func:`~taichi_cov.model.waypoints.actuation_increments`'s (u + w) + (v + s) order. Taichi compiles with
 fast math (no NaNs assumed), so NaN, inf and the sign of zero are tested on the bits; and a Python float
@@ -129,7 +129,7 @@ def _act(io: ti.template(), r0, n, dt, zb):
             u, v, w, s = (u + io[r0 + i, _C.noise], v + io[r0 + i, _C.noise + 1], w + io[r0 + i, _C.noise + 2],
                           s + io[r0 + i, _C.noise + 3])
         roll, pitch, yaw = io[r0 + i, _C.roll], io[r0 + i, _C.pitch], io[r0 + i, _C.yaw]
-        sp, cp = _pt.sincos(yaw, zb)  # taichi_cov.portable's, as kinematics' (issue 34)
+        sp, cp = _pt.sincos(yaw, zb)  # geometry.portable's, as kinematics' (issue 34)
         vx, vy, vz = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
         roll_new, pitch_new, yaw_rate = roll, pitch, s
         if level:  # eq. 1 with Φ = Θ = 0

@@ -1,4 +1,4 @@
-"""taichi_cov.portable inside kernels: the same algorithms, operation by operation, so a kernel's cos, sin,
+"""geometry.portable inside kernels: the same algorithms, operation by operation, so a kernel's cos, sin,
 tan, acos, exp and log give the NumPy functions' bits, on every machine (issue 34).
 
 Taichi's own ``ti.cos`` etc. call the platform libm (glibc picks an FMA or an SSE2 variant by the CPU,
@@ -7,7 +7,7 @@ with other last bits) or CUDA's libdevice. Here every intermediate passes throug
 fuse a product into an FMA nor reassociate the polynomials; round-to-integer is the 1.5·2^52 trick
 behind a fence (``np.rint``'s round-half-even). f64 only, finite arguments: the callers test non-finite
 inputs on the bits. The trigonometric reduction is the three-part Cody–Waite one, exact for
-|x| < 1.6e6 (:data:`taichi_cov.portable._MEDIUM`); the kernels' angles are wrapped (yaw) or small
+|x| < 1.6e6 (:data:`geometry.portable._MEDIUM`); the kernels' angles are wrapped (yaw) or small
 (pitch, roll, half-angles), far below, where the NumPy functions take the same path.
 """
 import warnings

@@ -3,7 +3,7 @@ recorded ones (tests/data/plans-*.npz, made with benchmarks/record_plans.py): sa
 same targets and yaws.
 
 One recording per scenario, for every machine (issue 34): the decision path computes its sin, cos, atan2,
-acos, exp, log and cube roots with :mod:`taichi_cov.portable` (in kernels ``portable_ti``), not with NumPy's
+acos, exp, log and cube roots with :mod:`geometry.portable` (in kernels ``portable_ti``), not with NumPy's
 SIMD code or the platform libm, whose last bits differ between machines and which the closed loop used to
 turn into other plans within minutes (there were two recordings, ``.avx512`` and ``.baseline``, before).
 Recorded on the issue-34 branch; re-record (``python benchmarks/record_plans.py NAME T OUT``) when a change

@@ -1,6 +1,6 @@
 """Issue 34: a run's numbers do not depend on the machine's floating-point code paths.
 
-The decision path computes its transcendentals with :mod:`taichi_cov.portable` (kernels:
+The decision path computes its transcendentals with :mod:`geometry.portable` (kernels:
 ``taichi_cov.kernels.portable_ti``) and its short dot products in a fixed order, so a run gives the same
 bits whichever SIMD code NumPy dispatches to (``NPY_DISABLE_CPU_FEATURES``: AVX-512's SVML where the
 machine has it), whichever variant glibc's libm picks (``GLIBC_TUNABLES``: its FMA/AVX2 or SSE2 sin, cos,

@@ -1,4 +1,4 @@
-"""taichi_cov.portable: within 1 ulp of NumPy (and of a high-precision reference) on random inputs over
+"""geometry.portable: within 1 ulp of NumPy (and of a high-precision reference) on random inputs over
 the ranges the decision path uses and beyond, C99's special values, and the same bits whatever SIMD code
 NumPy runs (issue 34)."""
 from __future__ import annotations
