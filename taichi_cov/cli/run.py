@@ -36,13 +36,15 @@ def _cmd_run(args) -> int:
             remove_previous_run(out)
         prepare_out_dir(out, args.force)  # refuse a non-empty folder before any work starts
         from ..files.results import atomic_write_bytes
+        from ..files.run_logs import log_path
         from ..scenario import to_toml
         from ..step.simulation import Simulation
 
         sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)
-        record_files(out, [out / "scenario.toml", out / CHECKPOINT])
+        record_files(out, [out / "scenario.toml", out / CHECKPOINT, log_path(out / CHECKPOINT)])
         atomic_write_bytes(out / "scenario.toml", to_toml(sc).encode())  # resume needs it from the start
         (out / CHECKPOINT).unlink(missing_ok=True)
+        log_path(out / CHECKPOINT).unlink(missing_ok=True)  # deviation 100: the checkpoint's log
         return _drive(sim, out, args)
 
 

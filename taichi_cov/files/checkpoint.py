@@ -472,6 +472,10 @@ def check_field_format(state: Any, source: str | Path) -> None:
         raise CheckpointError(f"{source}: a checkpoint of the previous format (Q dense over the bounding box, "
                               "taichi-cov before block fields); refused. Resume it with the taichi-cov version that "
                               "wrote it, or start the run again")
+    if isinstance(state, dict) and "series" in state and "grown" not in state:
+        raise CheckpointError(f"{source}: a checkpoint of the previous format (the time series and events inside it, "
+                              "taichi-cov before their log beside it, deviation 100); refused. Resume it with the "
+                              "taichi-cov version that wrote it, or start the run again")
 
 
 def leaves_not_encodable(state: Any) -> list[str]:

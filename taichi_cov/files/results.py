@@ -137,7 +137,7 @@ MANIFEST_NAME = ".taichi-cov-manifest.json"  #: the files a run of ours wrote in
 #: what taichi-cov wrote into a results folder before manifests existed (``--force`` may remove these)
 KNOWN_NAMES = ("scenario.toml", "summary.json", "timeseries.csv", "coverage.npz", "slices.npz", "coverage.png",
                "distances.png", "battery_modes.png", "trajectories.png", "sensing.png", "cross_section.png",
-               "trajectories.mat", "covered_points.ply", "covered_voxels.ply", "checkpoint.pkl", "checkpoint.npz",
+               "trajectories.mat", "covered_points.ply", "covered_voxels.ply", "checkpoint.pkl", "checkpoint.npz", "checkpoint.log",
                "report.html", "agents.gif", "cross_section.gif", "persistent.png")
 _OURS = frozenset((LOCK_NAME, MANIFEST_NAME))
 
@@ -401,6 +401,29 @@ def remove_previous_run(folder: str | Path, flag: str = "--force") -> list[Path]
     return removed
 
 
+#: ``TAICHI_COV_KILL_AT=<point>[#<n>]``: SIGKILL this process the n-th time (default the first) it reaches
+#: ``point`` — ``log-appended`` (a checkpoint's log chunk is on disk, the checkpoint not yet; deviation 100),
+#: ``before-rename:<file name>`` / ``renamed:<file name>`` (:func:`atomic_write_bytes`: the temp file is written,
+#: not yet renamed / renamed): fault injection for the tests that kill a run at chosen moments
+KILL_ENV = "TAICHI_COV_KILL_AT"
+_reached: dict[str, int] = {}
+
+
+def kill_point(point: str) -> None:
+    """SIGKILL this process here when :data:`KILL_ENV` names ``point`` (fault injection for tests)."""
+    want = os.environ.get(KILL_ENV)
+    if not want:
+        return
+    name, _, nth = want.partition("#")
+    if name != point:
+        return
+    _reached[point] = _reached.get(point, 0) + 1
+    if _reached[point] >= int(nth or 1):
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write to a temp file in the same folder, fsync, rename: never a half-written file.
 
@@ -415,7 +438,9 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600
+        kill_point(f"before-rename:{path.name}")
         os.replace(tmp, path)
+        kill_point(f"renamed:{path.name}")
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

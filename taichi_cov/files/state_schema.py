@@ -259,7 +259,6 @@ def layout_of(sim) -> Layout:
 def state_schema(lay: Layout) -> Rule:
     """The rule tree of a simulation's state (:func:`taichi_cov.step.run_state.state_dict`)."""
     from ..model.modes import Mode
-    from .results import TimeSeries
 
     n = lay.n_agents
     modes = tuple(int(m) for m in Mode)
@@ -287,12 +286,6 @@ def state_schema(lay: Layout) -> Rule:
 
     fraction = real(0.0, 1.0)
     volts = real(0.0, shape=(n,), nan=not lay.hybrid)  # NaN: no battery (the local protocol)
-    series = obj(TimeSeries, table({
-        "n_agents": real(n, n, integer=True), "t": sequence(t), "E": sequence(t),
-        "covered_fraction": sequence(fraction), "error_reduction": sequence(real(hi=1.0)),
-        "sensed_fraction": sequence(real(0.0, 1.0, nan=True)), "extra": mapping(text(), sequence(real(nan=True))),
-        "pos": sequence(position), "yaw": sequence(real(shape=(n,))),
-        "mode": sequence(real(integer=True, shape=(n,), values=modes)), "voltage": sequence(volts)}))
     agents = table({
         "position": position, "yaw": real(shape=(n,)), "pitch": real(shape=(n,)), "roll": real(shape=(n,)),
         "mode": real(integer=True, shape=(n,), values=modes), "airborne": boolean((n,)),
@@ -309,8 +302,7 @@ def state_schema(lay: Layout) -> Rule:
     team = table({
         "outer_agent": real(-1, n - 1, integer=True), "lone_override": count,
         "watchdog_since": optional(t), "watchdog_last_t": real(inf=True), "watchdog_replans": count,
-        "plans": count, "plan_seconds": t, "landings": events, "strandings": events, "deployments": events,
-        "losses": events})
+        "plans": count, "plan_seconds": t})
     field = table({"coords": real(integer=True, shape=(lay.n_blocks if lay.n_blocks >= 0 else None, 3)),
                    "q": real(0.0, shape=(lay.n_domain,)), "now": t,
                    **({"updated": real(0.0, shape=(lay.n_domain,))} if lay.decay else {})})
@@ -318,14 +310,16 @@ def state_schema(lay: Layout) -> Rule:
         "time": t, "steps": count, "E": t, "covered": real(0, lay.n_domain, integer=True),
         "sensed": real(0, lay.n_domain, integer=True), "min_pair_distance": real(0.0, inf=True),
         "collisions": count, "_in_collision": boolean((n, n)), "safety_interventions": count,
-        "footprint_voxels": count, "series": series, "_next_log": t,
+        "footprint_voxels": count, "_next_log": t,
         "_time_to": mapping(text(), mapping(text(), optional(t))),
         "wall_seconds": t, "kernel_seconds": t,
         "local_laws": plugins("local", [c for c, _ in lay.local], [m for _, m in lay.local]),
         "trackers": plugins("tracker", [c for c, _ in lay.trackers], [m for _, m in lay.trackers]),
         "controller_time": mapping(text("local", "tracker"), pair(t, count, kind=list)),
-        "snapshots": sequence(pair(t, real(0.0, shape=(None, None)))), "_next_snapshot": t,
-        "disturbance_log": table({"dropouts": events, "losses": events, "repartitions": events}),
+        "_next_snapshot": t,
+        "grown": grown_rule(logged_rules(lay)), "open_deployments": events,
+        "log": table({"bytes": count, "chunks": count, "sha256": hex_digest,
+                      "counts": grown_rule(logged_rules(lay))}),
         "agents": agents, "team": team, "field": field, "rng": _rng(),
         "disturbance_rng": table({k: _rng() for k in lay.disturbance_streams}),
     }
@@ -333,6 +327,86 @@ def state_schema(lay: Layout) -> Rule:
         members["persistent"] = table({"full_passes": count, "full_pass_seconds": t, "q_mean": t,
                                        "age": sequence(real(), length=3)})
     return table(members)
+
+
+def hex_digest(v: Any, where: str) -> None:
+    if not isinstance(v, str) or len(v) != 64 or any(c not in "0123456789abcdef" for c in v):
+        raise _Bad(where, f"= {_short(v)}: must be a SHA-256 (64 hex digits)")
+
+
+def _rule_for(rules: dict[str, Rule], name: Any) -> Rule | None:
+    if not isinstance(name, str):
+        return None
+    if name.startswith("series.extra.") and len(name) > len("series.extra."):
+        return rules["series.extra."]
+    return rules.get(name) if name != "series.extra." else None
+
+
+def grown_rule(rules: dict[str, Rule]) -> Rule:
+    """A table of record counts by growing list (the state's ``grown``, the log mark's ``counts``)."""
+    count = real(0, integer=True)
+
+    def check(v: Any, where: str) -> None:
+        if not isinstance(v, dict):
+            raise _Bad(where, f"= {_short(v)}: must be a table")
+        for k, x in v.items():
+            if _rule_for(rules, k) is None:
+                raise _Bad(f"{where}[{k!r}]", "is not a growing list of the state (no rule for it): refused")
+            count(x, f"{where}[{k!r}]")
+    return check
+
+
+def logged_rules(lay: Layout) -> dict[str, Rule]:
+    """The rule of each record of the lists that only grow (deviation 100: in the checkpoint's log), by list name
+    (:func:`taichi_cov.step.run_state.growing`); ``series.extra.`` stands for every ``series.extra.<column>``."""
+    from ..model.modes import Mode
+
+    n = lay.n_agents
+    modes = tuple(int(m) for m in Mode)
+    t = real(0.0)
+    lo, hi = np.asarray(lay.lo), np.asarray(lay.hi)
+    pos = real(shape=(n, 3))
+
+    def position(v: Any, where: str) -> None:
+        pos(v, where)
+        outside = np.any((v < lo) | (v > hi), axis=-1)
+        if outside.any():
+            i = int(np.argmax(outside))
+            raise _Bad(where, f"holds {_short(v[i])} (agent {i}): must lie within {lo.round(3).tolist()} .. "
+                              f"{hi.round(3).tolist()} m (the domain's bounding box, widened by its diagonal)")
+
+    out: dict[str, Rule] = {
+        "series.t": t, "series.E": t, "series.covered_fraction": real(0.0, 1.0),
+        "series.error_reduction": real(hi=1.0), "series.sensed_fraction": real(0.0, 1.0, nan=True),
+        "series.extra.": real(nan=True), "series.pos": position, "series.yaw": real(shape=(n,)),
+        "series.mode": real(integer=True, shape=(n,), values=modes),
+        "series.voltage": real(0.0, shape=(n,), nan=not lay.hybrid),
+        "snapshots": pair(t, real(0.0, shape=(None, None))),
+    }
+    out.update({f"team.{k}": plain for k in ("landings", "strandings", "losses", "deployments")})
+    out.update({f"disturbance_log.{k}": plain for k in ("dropouts", "losses", "repartitions")})
+    return out
+
+
+def check_logged(lists: Any, grown: dict, source: str, lay: Layout) -> None:
+    """Refuse (CheckpointError naming ``source``, the log, and the record) a decoded log whose lists break their
+    rules (:func:`logged_rules`) or whose record counts are not the checkpoint's ``grown``."""
+    rules = logged_rules(lay)
+    try:
+        for name, items in lists.items():
+            rule = _rule_for(rules, name)
+            if rule is None:
+                raise _Bad(f"[{name!r}]", "is not a growing list of the state (no rule for it): refused")
+            if type(items) is not list:
+                raise _Bad(f"[{name!r}]", "must be a list")
+            for k, x in enumerate(items):
+                rule(x, f"[{name!r}][{k}]")
+        for name in set(lists) | set(grown):
+            if len(lists.get(name, [])) != grown.get(name, 0):
+                raise _Bad(f"[{name!r}]", f"holds {len(lists.get(name, []))} records, its checkpoint's state "
+                                          f"{grown.get(name, 0)}: refused")
+    except _Bad as bad:
+        raise CheckpointError(f"{source}: refused: log{bad.where} {bad.what}") from None
 
 
 def check_state(state: Any, source: str, lay: Layout) -> None:
@@ -343,4 +417,4 @@ def check_state(state: Any, source: str, lay: Layout) -> None:
         raise CheckpointError(f"{source}: refused: state{bad.where} {bad.what}") from None
 
 
-__all__ = ["Layout", "check_state", "layout_of", "state_schema"]
+__all__ = ["Layout", "check_logged", "check_state", "layout_of", "logged_rules", "state_schema"]

@@ -15,6 +15,7 @@ from typing import Callable
 from .plugin_calls import PluginCaller, when, whose
 from ..errors import counts_sigint
 from ..files.results import RunResult
+from .run_state import growing
 from .run_summary import result_from_state
 
 #: seconds a plug-in call may run past ``call_time_limit``, or go on after a second Ctrl-C, before the
@@ -94,13 +95,26 @@ def stderr(text: str) -> None:
 def write_checkpoint(sim: "Simulation", path: str | Path) -> dict:
     """:meth:`Simulation.checkpoint`, returning the state it wrote (``run`` keeps it as its last consistent
     state); the time it took is added to ``sim.checkpoint_seconds``."""
-    from ..files.checkpoint import write_checkpoint as write
-
     t0 = _time.perf_counter()
     st = sim.state_dict()
-    write(path, st, sim.scenario_digest)
+    write_state(sim, path, st)
     sim.checkpoint_seconds += _time.perf_counter() - t0
     return st
+
+
+def write_state(sim: "Simulation", path: str | Path, st: dict) -> None:
+    """Write the checkpoint of state ``st`` (from :meth:`Simulation.state_dict`) to ``path``: first the growing
+    lists' records up to its lengths appended to the log beside it and fsynced, then the checkpoint with the
+    log's mark, atomically (deviation 100: a kill between the two leaves the previous checkpoint, whose mark
+    the log is cut back to on resume)."""
+    from ..files.checkpoint import write_checkpoint as write
+    from ..files.run_logs import RunLog, log_path
+
+    log, where = sim._run_log, log_path(path)
+    if log is None or log.path != where:
+        log = sim._run_log = RunLog(where, sim.scenario_digest)
+    mark = log.append(growing(sim), st["grown"])
+    write(path, {**st, "log": mark}, sim.scenario_digest)
 
 
 def run(sim: "Simulation", t_final: float | None = None,
@@ -124,9 +138,7 @@ def run(sim: "Simulation", t_final: float | None = None,
             stderr(f"taichi-cov: error: {message}")
             return
         if checkpoint_path is not None and not last["on_disk"]:
-            from ..files.checkpoint import write_checkpoint as write
-
-            write(checkpoint_path, st, sim.scenario_digest)
+            write_state(sim, checkpoint_path, st)
         result = result_from_state(sim, st, message)
         if on_abandon is not None:
             on_abandon(result, message)

@@ -211,6 +211,7 @@ class Simulation:
         self.wall_seconds = 0.0
         self.kernel_seconds = 0.0  # wall time inside footprint_step (the Taichi launch and its I/O)
         self.checkpoint_seconds = 0.0  # wall time writing checkpoints in this process (not in the state)
+        self._run_log = None  # the checkpoint's log of the growing lists (files.run_logs.RunLog): deviation 100
         self._log()
         if sc.snapshot_every:
             self._snapshot()
@@ -645,10 +646,10 @@ class Simulation:
         run_state.set_state(self, st)
 
     def checkpoint(self, path: str | Path) -> Path:
-        """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`."""
-        from ..files.checkpoint import write_checkpoint
-
-        return write_checkpoint(path, self.state_dict(), self.scenario_digest)
+        """Write the state atomically (temp file, fsync, rename) in the code-free format of :mod:`.checkpoint`,
+        after appending the growing lists' new records to the log beside it (``checkpoint.log``: deviation 100)."""
+        run_loop.write_state(self, path, self.state_dict())
+        return Path(path)
 
     def restore(self, path: str | Path) -> None:
         """Continue from a checkpoint written by :meth:`checkpoint` for this scenario (else CheckpointError)."""
@@ -656,13 +657,21 @@ class Simulation:
 
         from ..files.state_schema import check_state, layout_of
 
+        from ..files.run_logs import read_log
+        from ..files.state_schema import check_logged
+
         st = read_checkpoint(path, self.scenario_digest)
         check_field_format(st, path)
-        check_state(st, str(path), layout_of(self))  # every leaf by value, plug-in classes (deviations 87, 88)
+        lay = layout_of(self)
+        check_state(st, str(path), lay)  # every leaf by value, plug-in classes (deviations 87, 88)
+        lists, log = read_log(path, st["log"], self.scenario_digest)  # deviation 100: the growing lists
+        check_logged(lists, st["grown"], str(log.path), lay)
         try:
+            run_state.load_lists(self, lists)
             self.set_state(st)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
             raise CheckpointError(f"{path}: the state does not fit this simulation: {type(exc).__name__}: {exc}") from None
+        self._run_log = log
 
     # ------------------------------------------------------------------ results
     @property
