@@ -51,11 +51,27 @@ def _call(argv) -> tuple[int, str]:
 
 
 def _roundtrip(sim) -> dict:
-    return decode_checkpoint(encode_checkpoint(sim.state_dict(), sim.scenario_digest), sim.scenario_digest, "ck")
+    """The state as a checkpoint holds it (the log's mark: deviation 100), encoded and decoded."""
+    from taichi_cov.files.run_logs import RunLog
+
+    st = {**sim.state_dict(), "log": RunLog("unused.log", sim.scenario_digest).mark()}
+    return decode_checkpoint(encode_checkpoint(st, sim.scenario_digest), sim.scenario_digest, "ck")
+
+
+def _check_log(sim, tmp_path) -> int:
+    """Checkpoint ``sim`` into ``tmp_path``; check its log's records by their rules; the records it holds."""
+    from taichi_cov.files.run_logs import read_log
+    from taichi_cov.files.state_schema import check_logged
+
+    ck = sim.checkpoint(tmp_path / "ck.npz")
+    st = read_checkpoint(ck, sim.scenario_digest)
+    lists, _ = read_log(ck, st["log"], sim.scenario_digest)
+    check_logged(lists, st["grown"], "ck.log", layout_of(sim))
+    return sum(map(len, lists.values()))
 
 
 @pytest.mark.parametrize("kind", ["local", "hybrid", "disturbed", "decaying"])
-def test_the_state_of_every_kind_of_run_passes_its_schema(kind):
+def test_the_state_of_every_kind_of_run_passes_its_schema(kind, tmp_path):
     if kind == "local":
         sc = scenario_from_dict(tomllib.loads(small_toml("s-local", "local", agents=LOCAL_PAIR)), source="s")
     elif kind == "disturbed":
@@ -67,8 +83,10 @@ def test_the_state_of_every_kind_of_run_passes_its_schema(kind):
                                      agents=sc.agents[:2])
     with Simulation(sc) as sim:
         check_state(_roundtrip(sim), "ck", layout_of(sim))  # the initial state
+        assert _check_log(sim, tmp_path) > 0  # the initial log sample (its records: deviation 100)
         sim.run(6.0)
         check_state(_roundtrip(sim), "ck", layout_of(sim))
+        assert _check_log(sim, tmp_path) > 0
 
 
 @pytest.fixture(scope="module")
