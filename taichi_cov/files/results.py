@@ -486,7 +486,6 @@ class RunResult:
         written = [out / "scenario.toml", out / "summary.json", out / "timeseries.csv", out / "coverage.npz"]
         record_files(out, written + ([out / "slices.npz"] if self.snapshots else []))  # listed before written
         atomic_write_bytes(out / "scenario.toml", to_toml(self.scenario).encode())
-        atomic_write_bytes(out / "summary.json", (json.dumps(self.summary, indent=2) + "\n").encode())
         self._write_csv(out / "timeseries.csv")
         import io
 
@@ -501,6 +500,9 @@ class RunResult:
                                 origin=self.grid.origin, spacing=self.grid.spacing,
                                 mask=self.grid.mask[:, self.slice_index, :])
             atomic_write_bytes(out / "slices.npz", buf.getvalue())
+        # last (deviation 100): a complete summary.json says every other file is written, so a run killed while
+        # writing them is resumed from its checkpoint, not taken for finished
+        atomic_write_bytes(out / "summary.json", (json.dumps(self.summary, indent=2) + "\n").encode())
         return out
 
     def _write_csv(self, path: Path) -> None:
