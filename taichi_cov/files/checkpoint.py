@@ -151,18 +151,24 @@ def _plugin_types() -> dict[str, type]:
 
 # ----------------------------------------------------------------------------- encoding
 
+#: the plug-in classes the encoder last found through the entry points: scanning them costs tens of ms, more than
+#: the rest of a checkpoint (issue 33); a class not in it is looked up again, so the answer is the scan's
+_encoder_plugins: dict[str, type] = {}
+
+
 class _Encoder:
     def __init__(self) -> None:
         self.arrays: dict[str, np.ndarray] = {}
-        self._plugins: dict[str, type] | None = None
 
     def allowed(self, cls: type) -> bool:
+        global _encoder_plugins
         name = _qualname(cls)
         if name in PROJECT_TYPES:
             return True
-        if self._plugins is None:
-            self._plugins = _plugin_types()
-        return self._plugins.get(name) is cls
+        if _encoder_plugins.get(name) is cls:
+            return True
+        _encoder_plugins = _plugin_types()
+        return _encoder_plugins.get(name) is cls
 
     def array(self, a: np.ndarray, where: str) -> str:
         if a.dtype.kind not in _ARRAY_KINDS or a.dtype.fields is not None:

@@ -62,12 +62,56 @@ def test_a_run_killed_at_any_moment_resumes_to_the_uninterrupted_run_bitwise(sce
         assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
 
 
-@pytest.fixture
-def checkpointed(scenario_and_ref, tmp_path):
+@pytest.fixture(scope="module")
+def pristine(scenario_and_ref, tmp_path_factory):
     sc, _ = scenario_and_ref
-    out = tmp_path / "out"
+    out = tmp_path_factory.mktemp("pristine") / "out"
     _run("run", str(sc), "--out", str(out), "--t-final", "6", "--checkpoint-every", "2")
     return out
+
+
+@pytest.fixture
+def checkpointed(pristine, tmp_path):
+    """A copy of a run's folder checkpointed at t = 6 s (its log: three chunks and the initial sample's)."""
+    import shutil
+
+    return shutil.copytree(pristine, tmp_path / "out")
+
+
+def _craft_log(out, change) -> None:
+    """Rewrite ``out``'s log with ``change(lists)`` applied and its checkpoint with the new mark, as an attacker
+    with the project's encoder would (every hash then matches)."""
+    from taichi_cov.files.checkpoint import encode_checkpoint, read_checkpoint, scenario_digest
+    from taichi_cov.files.run_logs import RunLog, read_log
+    from taichi_cov.scenario import load_scenario
+
+    digest = scenario_digest(load_scenario(out / "scenario.toml"))
+    ck = out / "checkpoint.npz"
+    st = read_checkpoint(ck, digest)
+    lists, _ = read_log(ck, st["log"], digest)
+    change(lists)
+    (out / "checkpoint.log").unlink()
+    st["log"] = RunLog(out / "checkpoint.log", digest).append(lists, {k: len(v) for k, v in lists.items()})
+    st["grown"] = {**st["grown"], **{k: len(v) for k, v in lists.items()}}
+    ck.write_bytes(encode_checkpoint(st, digest))
+
+
+def test_resume_refuses_a_crafted_log_record_naming_the_log_and_the_record(checkpointed):
+    _craft_log(checkpointed, lambda lists: lists["series.E"].__setitem__(1, float("nan")))
+    line = _resume_fails(checkpointed)
+    assert f"{checkpointed / 'checkpoint.log'}: refused: log['series.E'][1] holds nan: must be finite, >= 0" in line
+
+
+def test_resume_refuses_a_log_list_without_a_rule(checkpointed):
+    _craft_log(checkpointed, lambda lists: lists.__setitem__("surprise", [1.0]))
+    line = _resume_fails(checkpointed)
+    assert "refused: state['grown']['surprise'] is not a growing list of the state (no rule for it)" in line
+
+
+def test_resume_of_a_recrafted_but_unchanged_log_is_accepted(checkpointed):
+    _craft_log(checkpointed, lambda lists: None)
+    code, err = _call(["resume", str(checkpointed), "--t-final", "6.4", "--no-progress", "--no-plots"])
+    assert code == 0, err
 
 
 def _resume_fails(out) -> str:
