@@ -171,3 +171,18 @@ def test_the_checkpoint_does_not_grow_with_the_run(scenario_and_ref, tmp_path):
             assert "series" not in st and "snapshots" not in st and st["grown"]["series.t"] == len(sim.series.t)
     assert logs[0] < logs[1] < logs[2]  # the records grow in the log...
     assert max(sizes) - min(sizes) < 0.05 * min(sizes)  # ...not in the checkpoint
+
+
+def test_resume_refuses_a_checkpoint_of_the_previous_format_with_the_series_inside(checkpointed):
+    from taichi_cov.files.checkpoint import encode_checkpoint, read_checkpoint, scenario_digest
+    from taichi_cov.scenario import load_scenario
+
+    digest = scenario_digest(load_scenario(checkpointed / "scenario.toml"))
+    ck = checkpointed / "checkpoint.npz"
+    st = read_checkpoint(ck, digest)
+    for key in ("grown", "log", "open_deployments"):
+        st.pop(key)
+    st["series"] = []  # as taichi-cov wrote it before deviation 100
+    ck.write_bytes(encode_checkpoint(st, digest))
+    line = _resume_fails(checkpointed)
+    assert f"{ck}: a checkpoint of the previous format (the time series and events inside it" in line
