@@ -42,7 +42,8 @@ def scenario_and_ref(tmp_path_factory):
     return sc, d / "ref"
 
 
-@pytest.mark.parametrize("point", [KILLS[0]] + [pytest.param(k, marks=pytest.mark.slow) for k in KILLS[1:]])
+@pytest.mark.parametrize("point", [k if k in (KILLS[0], KILLS[1], KILLS[3]) else pytest.param(k, marks=pytest.mark.slow)
+                                   for k in KILLS])  # one of each kind unmarked (about 10 s each)
 def test_a_run_killed_at_any_moment_resumes_to_the_uninterrupted_run_bitwise(scenario_and_ref, tmp_path, point,
                                                                            monkeypatch):
     import os
