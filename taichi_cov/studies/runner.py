@@ -95,8 +95,11 @@ def portable(exc: BaseException) -> BaseException:
     """``exc`` if it survives a pickle round trip (what the parent will do with it), else an exception of the
     nearest class that does (a TaichiCovError stays one: the CLI's exit 2), with its type and message
     (deviation 94: a worker's failure reaches the command with its real message)."""
-    try:
-        pickle.loads(pickle.dumps(exc))
+    try:  # what unpickling does with an exception: call its class with the args of its __reduce__ (no
+        # pickle.loads here: nothing in the package unpickles, tests/unit/test_no_pickle_loads.py)
+        rebuild, args = exc.__reduce_ex__(pickle.HIGHEST_PROTOCOL)[:2]
+        rebuild(*args)
+        pickle.dumps(exc)  # and every member pickles
         return exc
     except Exception:  # noqa: BLE001 - any class whose __init__ does not take its args back
         kind = TaichiCovError if isinstance(exc, TaichiCovError) else RuntimeError

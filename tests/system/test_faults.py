@@ -18,6 +18,7 @@ What each fault does (pinned here):
 """
 from __future__ import annotations
 
+import signal
 import copy
 import errno
 import gc
@@ -684,7 +685,11 @@ def test_ctrl_c_inside_a_step_checkpoints_a_resumable_state(arch, tmp_path, monk
     def interrupted(self, view):
         calls["n"] += 1
         if calls["n"] == 3 * 60 + 1:  # agent 0's law in step 61 (three agents, all in LOCAL)
-            raise KeyboardInterrupt  # what SIGINT does while the plug-in runs
+            # the user's second Ctrl-C ("stop now") while the plug-in runs: a real SIGINT, counted by the run
+            # loop's handler (deviation 95: a KeyboardInterrupt with no SIGINT behind it is the plug-in's failure)
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)
         return real(self, view)
 
     monkeypatch.setattr(cls, "command", interrupted)
