@@ -14,6 +14,18 @@ DESCRIPTION = ("Simulate battery-limited quadrotor teams covering a 3-D volume (
                "Start with: taichi-cov run demo")
 
 
+def _batch(s: str) -> int | None:
+    """``sweep --batch``: auto (None), off (1: a process per run) or the most runs a batch holds (deviation 103)."""
+    if s == "auto":
+        return None
+    if s == "off":
+        return 1
+    if s.isdigit() and 1 <= int(s) <= 10_000:
+        return int(s)
+    raise argparse.ArgumentTypeError(f"--batch = {s!r}: must be auto, off or an integer from 1 to 10000 "
+                                     "(the most runs one batch holds)")
+
+
 def _positive_float(name: str, most: float | None = None, low: float = 0.0):
     """An argparse type: a finite number > ``low`` (>= it when ``low`` > 0) and, with ``most``, at most it."""
     def conv(s: str) -> float:
@@ -147,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--arch", default=None, choices=ARCHS, help="Taichi backend instead of the file's arch")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     sw.add_argument("--force", action="store_true", help="start over: run every point again, overwrite the tables")
+    sw.add_argument("--batch", type=_batch, default=None, metavar="auto|off|N",
+                    help="local backend: runs that differ only in seed (or disturbances) run as one batch in one "
+                    "process, each bitwise its run alone; auto (default): up to 32 a batch, split over the "
+                    "workers; off: a process per run; N: at most N a batch")
 
     sc_ = sub.add_parser("scale", help="scaling study: step time, memory, real-time factor over a grid")
     sc_.add_argument("study", help="study TOML (base, t_final, radius, spacing, agents, arch, allow_unsafe, executor)")

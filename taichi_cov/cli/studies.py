@@ -61,7 +61,7 @@ def _cmd_sweep(args) -> int:
     with FolderLock(out):
         try:
             rows = run_sweep(spec, out, backend=args.backend, address=args.address, force=args.force,
-                             log=log, on_start=on_start, on_done=lambda line: bar["done"](line))
+                             log=log, batch=args.batch, on_start=on_start, on_done=lambda line: bar["done"](line))
         except SweepInterrupted as stop:
             if bar["bar"] is not None:
                 bar["bar"].close()

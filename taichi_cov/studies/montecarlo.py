@@ -3,7 +3,9 @@
 A sweep's runs are grouped by their parameter values; within a group the seeds are the samples.
 For every figure the group reports how many runs gave a value (a time-to figure is missing when the
 threshold was not reached in the run), and over those the mean, the sample standard deviation and
-the 5/50/95th percentiles (linear interpolation, :func:`numpy.percentile`).
+the 5/50/95th percentiles (linear interpolation, :func:`numpy.percentile`), and the minimum, median and maximum
+(issue 32: the time to 50 / 80 / 90 % of sensed fraction, error reduction and covered fraction, and the final
+values, over the seeds).
 """
 from __future__ import annotations
 
@@ -17,18 +19,22 @@ from ..files.results import load_timeseries
 #: the figures whose distribution over seeds a sweep reports (columns of ``sweep.csv``)
 STAT_FIGURES = ("t_error_reduction_0.5", "t_error_reduction_0.8", "t_error_reduction_0.9", "t_covered_0.5",
                 "t_covered_0.8", "t_covered_0.9", "error_reduction", "covered_fraction", "strandings",
-                "collisions", "safety_interventions", "min_pair_distance", "agents_lost", "dropout_intervals")
+                "collisions", "safety_interventions", "min_pair_distance", "agents_lost", "dropout_intervals",
+                "t_sensed_0.5", "t_sensed_0.8", "t_sensed_0.9", "sensed_fraction")
 PERCENTILES = (5, 50, 95)
 BAND_KEYS = ("covered_fraction", "error_reduction")
 
 
 def describe(values) -> dict:
-    """n, mean, std (ddof = 1; None below 2 values) and the 5/50/95th percentiles of the values that are not None."""
+    """n, mean, std (ddof = 1; None below 2 values), the 5/50/95th percentiles, min, median and max of the values
+    that are not None."""
     x = np.asarray([float(v) for v in values if v is not None], dtype=np.float64)
     if len(x) == 0:
-        return {"n": 0, "mean": None, "std": None, **{f"p{p}": None for p in PERCENTILES}}
+        return {"n": 0, "mean": None, "std": None, **{f"p{p}": None for p in PERCENTILES}, "min": None,
+                "median": None, "max": None}
     return {"n": int(len(x)), "mean": float(x.mean()), "std": float(x.std(ddof=1)) if len(x) > 1 else None,
-            **{f"p{p}": float(np.percentile(x, p)) for p in PERCENTILES}}
+            **{f"p{p}": float(np.percentile(x, p)) for p in PERCENTILES}, "min": float(x.min()),
+            "median": float(np.median(x)), "max": float(x.max())}
 
 
 def _group_key(row: dict, param_keys: list[str]) -> str:

@@ -1,4 +1,5 @@
-"""Running a sweep: one fresh process per run (local or Ray), each run's folder, one table of them all.
+"""Running a sweep: one fresh process per run (local or Ray), or per batch of runs of one layout (deviation
+103: :mod:`.batch`), each run's folder, one table of them all.
 
 Runs that finish are written whole (``<run>/``, via a temporary folder); ``sweep.csv`` and
 ``sweep.json`` are written when the sweep ends, however it ends: on Ctrl-C the workers are
@@ -19,6 +20,7 @@ from ..files.results import atomic_write_bytes, prepare_out_dir
 from ..scenario import Scenario, load_scenario, read_toml, to_toml
 from .runner import BACKENDS, out_of_resources, require_ray, run_tasks
 from .sweep_spec import EXECUTION_KEYS, SWEEP_KEYS, SweepRun, SweepSpec, _thaw, sweep_doc, sweep_runs, sweep_to_toml
+from .batch import batch_groups, run_batch
 from .montecarlo import coverage_bands, format_statistics, seed_statistics
 from .tables import to_csv, to_json
 
@@ -27,7 +29,7 @@ SWEEP_FILE, BASE_FILE = "sweep.toml", "base_scenario.toml"
 FIGURES = ("error_reduction", "covered_fraction", "sensed_fraction", "collisions", "strandings",
            "t_error_reduction_0.5", "t_error_reduction_0.9", "t_covered_0.5", "t_covered_0.9", "t_sensed_0.5",
            "t_sensed_0.9", "wall_seconds", "t_error_reduction_0.8", "t_covered_0.8", "safety_interventions",
-           "min_pair_distance", "agents_lost", "dropout_intervals")
+           "min_pair_distance", "agents_lost", "dropout_intervals", "t_sensed_0.8")
 STATS_FILE, BAND_FILE = "sweep_stats.csv", "sweep_band.png"
 
 
@@ -108,11 +110,21 @@ def _failure(exc: BaseException, tb: str = "", prefix: str = "") -> dict:
     return {"status": "failed", "error": f"{prefix}{type(exc).__name__}: {first}", "traceback": tb}
 
 
-def _execute(todo: list[SweepRun], spec: SweepSpec, backend: str, address: str | None):
-    """The runner over ``todo``: local processes (``workers`` at a time) or one Ray task per run."""
+def sweep_task(scenarios: list[Scenario], arch: str, threads: int | None) -> dict:
+    """One task of a local sweep: one run (:func:`sweep_one`) or a batch of runs of one layout in this process
+    (:func:`~taichi_cov.studies.batch.run_batch`, deviation 103): ``{"outcomes": [...]}`` (one per scenario), or a
+    batch's ``{"status": "failed", ...}`` (its runs are then run alone)."""
+    if len(scenarios) == 1:
+        return {"status": "ok", "outcomes": [sweep_one(scenarios[0], arch, threads)]}
+    return run_batch(scenarios, arch, threads)
+
+
+def _execute(todo: list[SweepRun], tasks: list[list[int]], spec: SweepSpec, backend: str, address: str | None):
+    """The runner over ``tasks`` (lists of indices into ``todo``): local processes (``workers`` at a time, each a
+    run or a batch of runs) or one Ray task per run."""
     if backend == "local":
-        return run_tasks(sweep_one, [(r.scenario, spec.arch, spec.cpus_per_task) for r in todo], "local",
-                         workers=min(spec.workers, max(len(todo), 1)))
+        return run_tasks(sweep_task, [([todo[k].scenario for k in t], spec.arch, spec.cpus_per_task) for t in tasks],
+                         "local", workers=min(spec.workers, max(len(tasks), 1)))
     gpus = 1 if spec.arch in GPU_ARCHS else 0
 
     def check_cluster(nodes: list[dict]) -> None:
@@ -124,8 +136,19 @@ def _execute(todo: list[SweepRun], spec: SweepSpec, backend: str, address: str |
             raise ScenarioError(spec.source, "arch", spec.arch, "asks one GPU per Ray task, but the Ray cluster "
                                 "has no GPU (use cpu)")
 
-    return run_tasks(sweep_one, [(r.scenario, spec.arch, None) for r in todo], "ray", num_cpus=spec.cpus_per_task,
-                     num_gpus=gpus, address=address, check_cluster=check_cluster)
+    return run_tasks(sweep_one, [(todo[t[0]].scenario, spec.arch, None) for t in tasks], "ray",
+                     num_cpus=spec.cpus_per_task, num_gpus=gpus, address=address, check_cluster=check_cluster)
+
+
+def _outcomes(fin, task: list[int], backend: str) -> list[dict] | None:
+    """Each run's outcome of a finished task; None for a batch that failed (its runs are to be run alone)."""
+    if fin.error is not None:  # the worker died or could not be read: every run of the task failed with it
+        return [_failure(fin.error, fin.traceback, prefix="worker: ")] * len(task)
+    if backend != "local":
+        return [fin.value]
+    if fin.value["status"] != "ok":
+        return None
+    return fin.value["outcomes"]
 
 
 def _finished(d: Path, sc: Scenario) -> dict | None:
@@ -154,11 +177,11 @@ def _store(out: Path, run: SweepRun, outcome: dict) -> dict:
         shutil.rmtree(dest)
     os.replace(tmp, dest)
     return _record(run, "ok", res.summary, threads=outcome["threads"], taichi_threads=outcome["taichi_threads"],
-                   pid=outcome["pid"])
+                   pid=outcome["pid"], batch=outcome.get("batch", 1))
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, backend: str = "local", address: str | None = None,
-              force: bool = False, log=None, on_start=None, on_done=None) -> list[dict]:
+              force: bool = False, log=None, on_start=None, on_done=None, batch: int | None = None) -> list[dict]:
     """Run every point of ``spec``; write each run's folder, ``sweep.csv`` and ``sweep.json`` into ``out_dir``.
 
     Every combination is validated before any work starts. A run that fails is recorded with status
@@ -166,11 +189,19 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, backend: str = "local", addr
     scenario) is read back with status "skipped" unless ``force``. Returns one record per run, in grid
     order: ``run``, ``parameters``, ``seed``, ``status``, ``error``, ``summary``. ``on_start(n_todo, n_runs)``
     is called once the runs to do are known, ``on_done(line)`` after each one finishes (progress bars).
+
+    ``batch`` (local backend; deviation 103): runs that differ only in seed (or disturbances) run as batches of at
+    most ``batch`` in one process each (:mod:`~taichi_cov.studies.batch`), each run bitwise its run alone; None
+    (auto): batches of up to ``batch.AUTO_BATCH``, split evenly over the workers; 1: a process per run.
     """
     if backend not in BACKENDS:
         raise TaichiCovError(f"--backend = {backend!r}: must be one of {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
         raise TaichiCovError(f"--address = {address!r}: only with --backend ray")
+    if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
+        raise TaichiCovError(f"--batch = {batch!r}: must be auto, off or an integer >= 1 (runs per batch at most)")
+    if batch is not None and batch > 1 and backend != "local":
+        raise TaichiCovError(f"--batch = {batch}: only with --backend local (a Ray task holds one run)")
     runs = sweep_runs(spec)
     if backend == "ray":
         require_ray()
@@ -188,17 +219,31 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, backend: str = "local", addr
         log(f"{len(records)} of {len(runs)} runs already done in {out}: skipped")
     if on_start is not None:
         on_start(len(todo), len(runs))
-    execute = _execute(todo, spec, backend, address)
-    interrupted = False
+    tasks = (batch_groups([r.scenario for r in todo], batch, spec.workers) if backend == "local"
+             else [[k] for k in range(len(todo))])
+    batched = sum(len(t) for t in tasks if len(t) > 1)
+    if batched:
+        log(f"{batched} runs of one layout in {sum(len(t) > 1 for t in tasks)} batch(es) of one process each")
+    interrupted, execute, done = False, None, 0
     try:
-        for k, fin in enumerate(execute, 1):
-            run = todo[fin.index]
-            outcome = fin.value if fin.error is None else _failure(fin.error, fin.traceback, prefix="worker: ")
-            rec = records[run.name] = _store(out, run, outcome)
-            how = rec["error"] if rec["status"] == "failed" else f"{rec['summary']['wall_seconds']:.1f} s wall"
-            log(f"[{k}/{len(todo)}] {run.name}: {rec['status']} ({how})")
-            if on_done is not None:
-                on_done(f"{run.name}: {rec['status']}")
+        while tasks:
+            execute, alone = _execute(todo, tasks, spec, backend, address), []
+            for fin in execute:
+                task = tasks[fin.index]
+                outcomes = _outcomes(fin, task, backend)
+                if outcomes is None:  # the batch could not be carried through: each of its runs alone
+                    log(f"a batch of {len(task)} runs failed ({fin.value['error']}): running them one by one")
+                    alone += [[k] for k in task]
+                    continue
+                for k, outcome in zip(task, outcomes):
+                    run = todo[k]
+                    rec = records[run.name] = _store(out, run, outcome)
+                    done += 1
+                    how = rec["error"] if rec["status"] == "failed" else f"{rec['summary']['wall_seconds']:.1f} s wall"
+                    log(f"[{done}/{len(todo)}] {run.name}: {rec['status']} ({how})")
+                    if on_done is not None:
+                        on_done(f"{run.name}: {rec['status']}")
+            tasks = alone
     except KeyboardInterrupt:
         interrupted = True
     finally:  # stop the workers now; then the table, even when interrupted: runs not reached are "not run"
@@ -227,7 +272,8 @@ def _figures(summary: dict | None) -> dict:
             "t_covered_0.8": cf.get("0.8"), "safety_interventions": summary.get("safety_interventions"),
             "min_pair_distance": summary.get("min_pair_distance"),
             "agents_lost": len(summary.get("disturbances", {}).get("losses", [])),
-            "dropout_intervals": summary.get("disturbances", {}).get("dropout_intervals", 0)}
+            "dropout_intervals": summary.get("disturbances", {}).get("dropout_intervals", 0),
+            "t_sensed_0.8": sf.get("0.8")}
 
 
 def sweep_rows(records: list[dict]) -> list[dict]:
