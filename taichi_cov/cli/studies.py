@@ -36,6 +36,10 @@ def _cmd_sweep(args) -> int:
 
     from ..step.progress import say, task_bar
 
+    if args.batch is not None and args.batch > 1 and args.backend != "local":  # before any work (deviation 103)
+        from ..errors import TaichiCovError
+
+        raise TaichiCovError(f"--batch = {args.batch}: only with --backend local (a Ray task holds one run)")
     spec = load_sweep(args.sweep)
     if args.seed is not None or args.arch is not None:
         spec = replace(spec, seeds=spec.seeds if args.seed is None else (args.seed,),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
 import traceback
 
 from ..scenario import Scenario, to_toml
@@ -79,21 +80,26 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
         t_final = {sc.t_final for sc in scenarios}
         if len(t_final) != 1 or len({layout_of(sc) for sc in scenarios}) != 1 or layout_of(scenarios[0]) is None:
             raise ValueError("a batch needs runs of one layout and one t_final")
+        t0 = time.perf_counter()
         arch = init_taichi(arch, threads)
         slabs = batch_field(scenarios[0], len(scenarios), arch)
         try:
             sims = [Simulation(sc, arch=arch, threads=threads, field=slab) for sc, slab in zip(scenarios, slabs)]
             n_total = int(round(scenarios[0].t_final / sims[0].dt))  # Simulation.run's count from t = 0
             commands = [None] * len(sims)
+            t1 = time.perf_counter()
             for _ in range(max(0, n_total)):
                 step_together(sims, commands)
+            t2 = time.perf_counter()
             results = [sim.result() for sim in sims]
+            t3 = time.perf_counter()
         finally:
             for sim in sims:
                 sim.close()
             release_batch(slabs)
         info = {"threads": threads, "pid": os.getpid(), "taichi_threads": ti.lang.impl.current_cfg().cpu_max_num_threads,
-                "batch": len(scenarios)}
+                "batch": len(scenarios),  # where the batch's time went (benchmarks/montecarlo.py)
+                "batch_seconds": {"setup": t1 - t0, "stepping": t2 - t1, "results": t3 - t2}}
         return {"status": "ok", "outcomes": [{"status": "ok", "result": r, **info} for r in results]}
     except Exception as exc:  # noqa: BLE001 - the batch's runs are then run alone, each reporting its own outcome
         if out_of_resources(exc):

@@ -1,0 +1,94 @@
+"""Monte Carlo in one process (issue 32, item 5; deviation 103): the wall time of 1 seed alone, of 8 and 32 seeds as
+one batch, and their ratios, on experiment-hardware (300 s simulated by default).
+
+Every measurement is one sweep task in a freshly spawned process, as ``taichi-cov sweep`` runs it (start-up, imports,
+kernel compilation, the run(s) and the results sent back), timed from the parent; the configurations are interleaved
+over ``--rounds`` (the machine may be loaded) and the fastest of each is reported, with every round's figure. The
+issue's targets: 8 seeds <= 3x one seed, 32 seeds <= 8x. ``--alone`` also times today's way for comparison: 8 seeds
+as a process each, ``--workers`` at a time. ``--profile`` runs the 8-seed batch once more in this process under
+cProfile and prints where its stepping time goes.
+
+    PYTHONPATH=. python benchmarks/montecarlo.py [--t-final 300] [--rounds 2] [--alone] [--profile]
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+import time
+
+from taichi_cov.scenario import load_scenario
+from taichi_cov.studies.runner import run_local
+from taichi_cov.studies.sweep import sweep_task
+
+
+def scenarios(name: str, t_final: float, n: int):
+    base = load_scenario(name)
+    return [base.with_overrides(seed=s, t_final=t_final) for s in range(n)]
+
+
+def timed(tasks: list, workers: int = 1) -> tuple[float, list]:
+    t0 = time.perf_counter()
+    out = [None] * len(tasks)
+    for fin in run_local(sweep_task, tasks, workers=workers):
+        if fin.error is not None:
+            raise fin.error
+        if fin.value["status"] != "ok":
+            raise RuntimeError(fin.value["error"])
+        out[fin.index] = fin.value["outcomes"]
+    return time.perf_counter() - t0, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="experiment-hardware")
+    ap.add_argument("--t-final", type=float, default=300.0)
+    ap.add_argument("--sizes", default="8,32", help="batch sizes to time (comma separated)")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="Taichi CPU threads of every process (the sweep's cpus_per_task)")
+    ap.add_argument("--alone", action="store_true", help="also 8 seeds as a process each (today's sweep)")
+    ap.add_argument("--workers", type=int, default=2, help="processes at a time for --alone")
+    ap.add_argument("--profile", action="store_true")
+    a = ap.parse_args()
+    sizes = [int(x) for x in a.sizes.split(",")]
+    scs = scenarios(a.scenario, a.t_final, max(sizes + [8]))
+    walls: dict = {"1 alone": [], **{f"{b} batched": [] for b in sizes}}
+    if a.alone:
+        walls[f"8 alone ({a.workers} workers)"] = []
+    split: dict = {}
+    for r in range(a.rounds):
+        for key in walls:
+            if key == "1 alone":
+                w, _ = timed([([scs[0]], "cpu", a.threads)])
+            elif key.startswith("8 alone"):
+                w, _ = timed([([sc], "cpu", a.threads) for sc in scs[:8]], workers=a.workers)
+            else:
+                b = int(key.split()[0])
+                w, out = timed([(scs[:b], "cpu", a.threads)])
+                split[key] = out[0][0]["batch_seconds"]
+            walls[key].append(w)
+            print(f"round {r + 1}: {key:>22}: {w:7.1f} s", flush=True)
+    one = min(walls["1 alone"])
+    print(f"\n{a.scenario}, {a.t_final:g} s simulated, {a.threads} Taichi thread(s) per process; fastest of {a.rounds}:")
+    for key, ws in walls.items():
+        extra = ""
+        if key in split:
+            s = split[key]
+            extra = f"   (setup {s['setup']:.1f} s, stepping {s['stepping']:.1f} s, results {s['results']:.1f} s)"
+        print(f"  {key:>22}: {min(ws):7.1f} s  = {min(ws) / one:5.2f} x one seed{extra}")
+    if a.profile:
+        from taichi_cov.studies.batch import run_batch
+
+        prof = cProfile.Profile()
+        prof.enable()
+        run_batch(scs[:8], "cpu", a.threads)
+        prof.disable()
+        buf = io.StringIO()
+        pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(18)
+        print("\nprofile of the 8-seed batch in this process (by own time):")
+        print("\n".join(buf.getvalue().splitlines()[:45]))
+
+
+if __name__ == "__main__":
+    main()
