@@ -19,6 +19,7 @@ naming it, the original exception chained: ``--debug`` shows its traceback; the 
 """
 from __future__ import annotations
 
+import contextlib
 import difflib
 import inspect
 from dataclasses import dataclass
@@ -39,8 +40,28 @@ class PluginInfo:
     role: str | None = None
 
 
+#: the entry points while :func:`one_lookup` holds them (None: read at every lookup, as the module says)
+_held: dict | None = None
+
+
 def _eps():
+    if _held is not None:
+        return _held
     return {ep.name: ep for ep in entry_points(group=GROUP)}
+
+
+@contextlib.contextmanager
+def one_lookup():
+    """Read the entry points once for every lookup inside (deviation 103: a batch builds B simulations of one
+    scenario, 12 lookups each, ~40 ms apiece); outside, every lookup reads them again."""
+    global _held
+    outer = _held
+    if outer is None:
+        _held = {ep.name: ep for ep in entry_points(group=GROUP)}
+    try:
+        yield
+    finally:
+        _held = outer
 
 
 def available(load: bool = True) -> list[PluginInfo]:

@@ -16,6 +16,7 @@ it reports alone and the others still finish.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import time
 import traceback
@@ -73,6 +74,7 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
     try:
         import taichi as ti
 
+        from ..control.registry import one_lookup
         from ..step.arch import init_taichi
         from ..step.batch_step import batch_field, release_batch, step_together
         from ..step.simulation import Simulation
@@ -84,12 +86,18 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
         arch = init_taichi(arch, threads)
         slabs = batch_field(scenarios[0], len(scenarios), arch)
         try:
-            sims = [Simulation(sc, arch=arch, threads=threads, field=slab) for sc, slab in zip(scenarios, slabs)]
+            with one_lookup():  # the plug-ins' entry points read once for the B simulations
+                sims = [Simulation(sc, arch=arch, threads=threads, field=slab) for sc, slab in zip(scenarios, slabs)]
             n_total = int(round(scenarios[0].t_final / sims[0].dt))  # Simulation.run's count from t = 0
             commands = [None] * len(sims)
+            gc.collect()
+            gc.freeze()  # the B simulations' long-lived objects out of the collector's way (time only)
             t1 = time.perf_counter()
-            for _ in range(max(0, n_total)):
-                step_together(sims, commands)
+            try:
+                for _ in range(max(0, n_total)):
+                    step_together(sims, commands)
+            finally:
+                gc.unfreeze()
             t2 = time.perf_counter()
             results = [sim.result() for sim in sims]
             t3 = time.perf_counter()
