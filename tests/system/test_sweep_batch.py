@@ -150,3 +150,20 @@ def test_a_bad_batch_is_refused_in_one_line_before_any_work(tmp_path, capsys, ar
     assert len(err.strip().splitlines()) <= 2, err  # argparse's usage line and the one line
     assert says in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_failing_batch_runs_its_seeds_alone_and_each_reports_what_it_reports_alone(tmp_path, capsys):
+    pytest.importorskip("taichi_cov_testplugin", reason="needs the test plug-ins: pip install -e tests/plugin_pkg")
+    sweep = _write(tmp_path, 't_final = 10.0\nseeds = [0, 1]\n[parameters]\n"controllers.local" = ["test_badshape", '
+                   '"gradient"]\n')
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "batch"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "a batch of 2 runs failed (PluginError: controller 'test_badshape'" in err and "one by one" in err
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "alone"), "--no-progress", "--batch", "off"]) == 1
+    batch, alone = _runs(tmp_path / "batch"), _runs(tmp_path / "alone")
+    assert [batch[n]["status"] for n in sorted(batch)] == ["ok", "ok", "failed", "failed"]
+    for name in batch:
+        assert batch[name]["error"] == alone[name]["error"], name
+        if batch[name]["status"] == "ok":  # the other point's batch still ran as one
+            assert batch[name]["batch"] == 2
+            _same_files(tmp_path / "batch" / name, tmp_path / "alone" / name)
