@@ -66,7 +66,8 @@ def main() -> None:
             else:
                 b = int(key.split()[0])
                 w, out = timed([(scs[:b], "cpu", a.threads)])
-                split[key] = out[0][0]["batch_seconds"]
+                if w <= min(walls[key], default=w):  # the split of the fastest round, as reported
+                    split[key] = out[0][0]["batch_seconds"]
             walls[key].append(w)
             print(f"round {r + 1}: {key:>22}: {w:7.1f} s", flush=True)
     one = min(walls["1 alone"])
@@ -75,7 +76,8 @@ def main() -> None:
         extra = ""
         if key in split:
             s = split[key]
-            extra = f"   (setup {s['setup']:.1f} s, stepping {s['stepping']:.1f} s, results {s['results']:.1f} s)"
+            extra = (f"   (in the process: setup {s['setup']:.1f} s, stepping {s['stepping']:.1f} s with the first "
+                     f"launches' compilation, results {s['results']:.1f} s)")
         print(f"  {key:>22}: {min(ws):7.1f} s  = {min(ws) / one:5.2f} x one seed{extra}")
     if a.profile:
         from taichi_cov.studies.batch import run_batch
