@@ -9,7 +9,8 @@ alone, in the same order, on the same numbers: run b of a batch is bitwise the r
 folder holds the same files, but for the wall-clock figures; ``tests/system/test_sweep_batch.py``).
 
 Where a batch cannot hold a run exactly as it runs alone — information decay or a geodesic ρ (one field clock, a
-grid per run), a single run — the run keeps a process of its own. A batch that fails (a plug-in failure, a
+grid per run), a plug-in call time limit (the run loop's watchdog ends the process of a plug-in that ignores it),
+a single run — the run keeps a process of its own. A batch that fails (a plug-in failure, a
 simulation error) is given up whole and each of its runs is run again alone, so that the failing run reports what
 it reports alone and the others still finish.
 """
@@ -29,8 +30,9 @@ AUTO_BATCH = 32
 
 def layout_of(sc: Scenario) -> str | None:
     """What runs must share to be one batch (their scenario but for seed and disturbances, as TOML); None where
-    the scenario cannot share a field with others (information decay, a geodesic domain distance)."""
-    if sc.decay_rate or sc.decay_map or sc.domain.distance == "geodesic":
+    the scenario cannot share a field with others (information decay, a geodesic domain distance) or sets a
+    plug-in call time limit (its watchdog, which ends a process whose plug-in ignores the limit, is a run's own)."""
+    if sc.decay_rate or sc.decay_map or sc.domain.distance == "geodesic" or sc.call_time_limit is not None:
         return None
     from ..protocol.disturbances import DisturbanceSpec
 

@@ -22,6 +22,7 @@ def test_runs_that_differ_only_in_seed_or_disturbances_share_a_layout():
     assert layout_of(a) == layout_of(b) == layout_of(gusty)
     assert layout_of(a) != layout_of(a.with_overrides(c_star=4.0))
     assert layout_of(a.with_overrides(decay_rate=0.01)) is None  # one field clock: never shared
+    assert layout_of(a.with_overrides(call_time_limit=5.0)) is None  # a watchdog per run: a process each
 
 
 def test_seeds_of_one_layout_are_one_batch_and_other_points_are_batches_of_their_own():
