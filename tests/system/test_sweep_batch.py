@@ -65,17 +65,41 @@ def _same_files(a: Path, b: Path) -> None:
             assert za[k].dtype == zb[k].dtype and za[k].tobytes() == zb[k].tobytes(), (a.name, k)
 
 
-def test_each_seed_of_a_batched_sweep_is_bitwise_its_run_in_a_process_of_its_own(tmp_path):
-    sweep = _write(tmp_path, "t_final = 30.0\nseeds = [0, 1, 2]\n")
+@pytest.mark.slow
+def test_each_run_of_a_batched_sweep_is_bitwise_its_run_in_a_process_of_its_own(tmp_path):
+    # seeds and a disturbance parameter (which keeps the layout): the four runs are one batch
+    sweep = _write(tmp_path, 't_final = 30.0\nseeds = [0, 1]\n[parameters]\n"disturbances.gust.sigma" = [0.2, 0.1]\n')
     assert main(["sweep", str(sweep), "--out", str(tmp_path / "batch"), "--no-progress"]) == 0
     assert main(["sweep", str(sweep), "--out", str(tmp_path / "alone"), "--no-progress", "--batch", "off"]) == 0
     batch, alone = _runs(tmp_path / "batch"), _runs(tmp_path / "alone")
-    assert sorted(batch) == sorted(alone) == ["seed=0", "seed=1", "seed=2"]
-    assert {r["batch"] for r in batch.values()} == {3} and len({r["pid"] for r in batch.values()}) == 1
-    assert {r["batch"] for r in alone.values()} == {1} and len({r["pid"] for r in alone.values()}) == 3
+    assert sorted(batch) == sorted(alone) == ["sigma=0.1,seed=0", "sigma=0.1,seed=1", "sigma=0.2,seed=0",
+                                              "sigma=0.2,seed=1"]
+    assert {r["batch"] for r in batch.values()} == {4} and len({r["pid"] for r in batch.values()}) == 1
+    assert {r["batch"] for r in alone.values()} == {1} and len({r["pid"] for r in alone.values()}) == 4
     for name in batch:
         _same_files(tmp_path / "batch" / name, tmp_path / "alone" / name)
-    assert len({batch[n]["summary"]["error_reduction"] for n in batch}) == 3  # the seeds differ
+    assert len({batch[n]["summary"]["error_reduction"] for n in batch}) == 4  # the runs differ
+
+
+def test_row_b_of_a_batch_is_bitwise_the_run_of_its_seed_alone():
+    import tomllib
+
+    from taichi_cov.scenario import scenario_from_dict
+    from taichi_cov.studies.batch import run_batch
+    from taichi_cov.studies.sweep import sweep_one
+
+    base = scenario_from_dict(tomllib.loads(DISTURBED), source="batch-test")
+    scs = [base.with_overrides(seed=s, t_final=12.0) for s in (3, 4, 5)]
+    got = run_batch(scs, "cpu", 1)
+    assert got["status"] == "ok", got.get("traceback")
+    for sc, row in zip(scs, got["outcomes"]):
+        alone = sweep_one(sc, "cpu", 1)["result"]
+        res = row["result"]
+        assert comparable(res.summary) == comparable(alone.summary), sc.seed
+        for k in ("t", "E", "error_reduction", "covered_fraction", "sensed_fraction", "pos", "yaw", "mode", "voltage"):
+            assert np.asarray(getattr(res.series, k)).tobytes() == np.asarray(getattr(alone.series, k)).tobytes(), k
+        assert res.blocks.q.tobytes() == alone.blocks.q.tobytes() and res.blocks.coords.tobytes() == alone.blocks.coords.tobytes()
+    assert len({row["result"].summary["error_reduction"] for row in got["outcomes"]}) == 3
 
 
 def test_sweep_stats_give_min_median_max_of_the_time_to_each_fraction_and_the_final_values(tmp_path):
