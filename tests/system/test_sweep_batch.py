@@ -176,6 +176,7 @@ def test_a_bad_batch_is_refused_in_one_line_before_any_work(tmp_path, capsys, ar
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_a_failing_batch_runs_its_seeds_alone_and_each_reports_what_it_reports_alone(tmp_path, capsys):
     pytest.importorskip("taichi_cov_testplugin", reason="needs the test plug-ins: pip install -e tests/plugin_pkg")
     sweep = _write(tmp_path, 't_final = 10.0\nseeds = [0, 1]\n[parameters]\n"controllers.local" = ["test_badshape", '
