@@ -234,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="keep the runs in this folder (default: a temporary one)")
     p.add_argument("--check", action="store_true",
                    help="compare with docs/readme_numbers/ instead of rewriting it and the blocks; exit 1 on a difference")
+    p.add_argument("--wall-factor", type=float, default=WALL_FACTOR,
+                   help=f"with --check: how far a wall time may be from the recorded one (default x{WALL_FACTOR:g}; "
+                        "every other figure must be equal)")
     args = p.parse_args(argv)
     unknown = [s for s in args.sections if s not in SECTIONS]
     if unknown:
@@ -244,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         text = RUNS[section](out, record=not args.check)
         rec = RECORDED / f"{section}.txt"
         if args.check:
-            bad += differences(rec.read_text(encoding="utf-8"), text, section)
+            bad += differences(rec.read_text(encoding="utf-8"), text, section, args.wall_factor)
         else:
             RECORDED.mkdir(exist_ok=True)
             rec.write_text(text, encoding="utf-8")
