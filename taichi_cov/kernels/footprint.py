@@ -16,9 +16,13 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
    visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before S_i, its
    derivatives and the augmented weight are evaluated, and Q is read only where S_i > 0.
    Each chunk reduces ê_i and the a_ik integrands into its own partial sums (no atomics, so the
-   result does not depend on thread scheduling) and keeps a compact list of its footprint voxels
-   (payload index, S_i dt);
-2. Q += S_i dt over those lists, chunk by chunk in agent order (serial on the CPU; on a GPU in
+   result does not depend on thread scheduling). A *solo* chunk, one that no other agent's footprint
+   box meets (:meth:`CoverageField._chunk_is_solo`; most chunks when agents are spread out), adds
+   S_i dt to its voxels right there, with its exact ΔE, Δcovered and Δsensed (no other chunk reads or
+   writes them this step, so the result is stage 2's); any other chunk keeps a compact list of its
+   footprint voxels (payload index, S_i dt) for stage 2 (issue 35: the list's 8 B a voxel written and
+   read back was most of the step's memory traffic);
+2. Q += S_i dt over the lists of the chunks that are not solo, chunk by chunk in agent order (serial on the CPU; on a GPU in
    "waves" of agents whose boxes are pairwise disjoint, an agent always in a later wave than
    every lower-numbered agent whose box overlaps its own, so every voxel sees its additions in
    agent order either way), with the exact change of E and of the covered count per chunk;
@@ -594,7 +598,12 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         j1 = ti.min(j0 + JB, agi[a, _AGI.lo + 1] + agi[a, _AGI.dim + 1])
         base = t * ti.static(self.chunk)
         slab = self._env_of(a) * ti.static(self.payload_size)
+        solo = self._chunk_is_solo(a, i, j0, j1, klo, khi)
+        de = ti.f64(0.0)  # a solo chunk's exact ΔE, Δcovered, Δsensed (stage 2's, fused: see _update_voxel)
+        dcov = ti.f64(0.0)
+        dsen = ti.f64(0.0)
         cnt = 0
+        n_solo = 0  # footprint voxels of a solo chunk (updated here, not listed)
         e_true = ti.f64(0.0)
         e_aug = ti.f64(0.0)
         a0 = ti.f64(0.0)
@@ -690,9 +699,17 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                                     r_gz += gw * dz
                                     r_f += fw
                                     r_fz += fw * dz
-                                self.cidx[base + cnt] = e
-                                self.cs[base + cnt] = real(ti.cast(S, ti.f64) * dt)
-                                cnt += 1
+                                sdt = real(ti.cast(S, ti.f64) * dt)
+                                if solo == 1:  # no other agent's box meets this chunk: update Q now
+                                    d0, d1, d2 = self._update_voxel(e, v, sdt, dt, now)
+                                    de += d0
+                                    dcov += d1
+                                    dsen += d2
+                                    n_solo += 1
+                                else:
+                                    self.cidx[base + cnt] = e
+                                    self.cs[base + cnt] = sdt
+                                    cnt += 1
                 # the row's sums into the chunk's (f64): eq. 16–21 integrands, see above
                 e_true += ti.cast(r_e, ti.f64)
                 e_aug += ti.cast(r_eaug, ti.f64)
@@ -705,6 +722,11 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 syaw += (dx64 * yx64 + dy64 * yy64) * f64_
                 spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
         self.chunks[t, _CH.count] = cnt
+        self.chunks[t, _CH.solo] = solo
+        if solo == 1:
+            self.partial[t, _PART.delta_E] = de
+            self.partial[t, _PART.delta_covered] = dcov
+            self.partial[t, _PART.delta_sensed] = dsen
         self.partial[t, _PART.e_hat] = e_true
         self.partial[t, _PART.e_hat_aug] = e_aug
         self.partial[t, _PART.a0] = a0
@@ -713,35 +735,63 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         self.partial[t, _PART.a_position + 2] = sz
         self.partial[t, _PART.a_yaw] = syaw
         self.partial[t, _PART.a_pitch] = spitch
-        self.partial[t, _PART.n_footprint] = ti.cast(cnt, ti.f64)
+        self.partial[t, _PART.n_footprint] = ti.cast(cnt + n_solo, ti.f64)
+
+    @ti.func
+    def _chunk_is_solo(self, a, i, j0, j1, klo, khi):
+        """1 when chunk (plane i, rows j0 … j1 − 1, the agent's z-range klo … khi) of agent row a meets no other
+        footprint box of its team: no other agent reads or adds to its voxels this step, so stage 1 adds
+        S dt to them itself (in the order stage 2 would: the chunk's voxels once each, in visiting order)."""
+        agi = ti.static(self.agi)
+        first = self._env_of(a) * ti.static(self.n_agents)
+        solo = 1
+        for b in range(first, first + ti.static(self.n_agents)):
+            if b != a and agi[b, _AGI.dim] > 0:
+                if (agi[b, _AGI.lo] <= i < agi[b, _AGI.lo] + agi[b, _AGI.dim]
+                        and j0 < agi[b, _AGI.lo + 1] + agi[b, _AGI.dim + 1] and agi[b, _AGI.lo + 1] < j1
+                        and klo < agi[b, _AGI.lo + 2] + agi[b, _AGI.dim + 2] and agi[b, _AGI.lo + 2] <= khi):
+                    solo = 0
+        return solo
+
+    @ti.func
+    def _update_voxel(self, p, v, sdt, dt: ti.f64, now: ti.f64):
+        """Q += S dt at payload index p whose stored word is v: returns its exact (ΔE, Δcovered, Δsensed) terms.
+        With decay: Q(now + dt) = Q(now)·e^{−δ dt} + S dt and tq = now + dt (a voxel already updated this step
+        has tq = now + dt, so it adds S dt undecayed); ΔE, Δcovered and Δsensed are then sensing's part."""
+        cstar = ti.f64(self.c_star)
+        old = self.decayed(-v, p, now + dt)  # -v without decay
+        new = old + sdt
+        self.q[p] = -new
+        if ti.static(self.decay):
+            self.tq[p] = now + dt
+        wo = ti.max(0.0, cstar - ti.cast(old, ti.f64))
+        wn = ti.max(0.0, cstar - ti.cast(new, ti.f64))
+        dcov = ti.f64(0.0)
+        dsen = ti.f64(0.0)
+        if old < cstar and new >= cstar:
+            dcov = 1.0
+        if old <= 0 and new > 0:  # first sensed (Q > 0)
+            dsen = 1.0
+        return wn * wn * wn - wo * wo * wo, dcov, dsen
 
     @ti.func
     def _update_chunk(self, t, dt: ti.f64, now: ti.f64):
-        """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE, Δcovered and Δsensed into the
-        partials. With decay: Q(now + dt) = Q(now)·e^{−δ dt} + S dt and tq = now + dt (a voxel already updated
-        this step has tq = now + dt, so it adds S dt undecayed); ΔE, Δcovered and Δsensed are then sensing's part."""
-        cstar = ti.f64(self.c_star)
-        base = t * ti.static(self.chunk)
-        de = ti.f64(0.0)
-        dcov = ti.f64(0.0)
-        dsen = ti.f64(0.0)
-        for e in range(self.chunks[t, _CH.count]):
-            p = self.cidx[base + e]  # the voxel's payload index
-            old = self.decayed(-self.q[p], p, now + dt)  # -q[p] without decay
-            new = old + self.cs[base + e]
-            self.q[p] = -new
-            if ti.static(self.decay):
-                self.tq[p] = now + dt
-            wo = ti.max(0.0, cstar - ti.cast(old, ti.f64))
-            wn = ti.max(0.0, cstar - ti.cast(new, ti.f64))
-            de += wn * wn * wn - wo * wo * wo
-            if old < cstar and new >= cstar:
-                dcov += 1.0
-            if old <= 0 and new > 0:  # first sensed (Q > 0)
-                dsen += 1.0
-        self.partial[t, _PART.delta_E] = de
-        self.partial[t, _PART.delta_covered] = dcov
-        self.partial[t, _PART.delta_sensed] = dsen
+        """Stage 2, chunk t (not solo: a solo chunk updated its voxels in stage 1): Q += S dt over its footprint
+        list; its exact ΔE, Δcovered and Δsensed into the partials (:meth:`_update_voxel`)."""
+        if self.chunks[t, _CH.solo] == 0:
+            base = t * ti.static(self.chunk)
+            de = ti.f64(0.0)
+            dcov = ti.f64(0.0)
+            dsen = ti.f64(0.0)
+            for e in range(self.chunks[t, _CH.count]):
+                p = self.cidx[base + e]  # the voxel's payload index
+                d0, d1, d2 = self._update_voxel(p, self.q[p], self.cs[base + e], dt, now)
+                de += d0
+                dcov += d1
+                dsen += d2
+            self.partial[t, _PART.delta_E] = de
+            self.partial[t, _PART.delta_covered] = dcov
+            self.partial[t, _PART.delta_sensed] = dsen
 
     @ti.func
     def _reduce_agent(self, io: ti.template(), a):

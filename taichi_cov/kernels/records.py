@@ -84,7 +84,7 @@ _AGI = _table(lo=3, dim=3, first=1, n_chunks=1, n_neighbours=1, wave=1)
 #: one entry of an agent's neighbour table (``CoverageField.nbt``): a ball its augmented map excludes
 _NBR = _table(centre=3, radius=1)  # radius R_a + r_a + r_b (eq. 24)
 #: one chunk (``CoverageField.chunks``): ``rows_per_chunk`` z-rows of plane i of one agent's box
-_CH = _table(agent=1, i=1, j0=1, count=1)  # count: its footprint voxels
+_CH = _table(agent=1, i=1, j0=1, count=1, solo=1)  # count: its listed footprint voxels; solo: 1 where no other box meets it
 #: the step's counters (``CoverageField.counts``): chunks, CPU tasks and work items of the chunk loop
 _CNT = _table(chunks=1, tasks=1, items=1)
 #: per-agent trigonometry the host computes on backends without 64-bit cos, sin and acos (SPIR-V: Vulkan,
