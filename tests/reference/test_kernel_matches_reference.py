@@ -202,3 +202,42 @@ def test_more_layouts_than_pointer_fields_survived_build_step_and_free_in_one_pr
 def test_two_hundred_layouts_in_one_process_build_step_and_free(arch):
     """200 layouts: about 3 minutes on the 2-core VM (each layout compiles its own step kernel)."""
     _many_layouts(200)
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("dtype,tol", [("f64", 1e-12), ("f32", 1e-5)])
+def test_solo_and_listed_chunks_in_one_step_match_reference(arch, seed, dtype, tol):
+    """Issue 35: a chunk no other footprint box meets updates Q in stage 1, the others through stage 2's lists;
+    a step with both kinds (two overlapping agents, one apart) gives the reference's Q, ΔE, Δcovered, Δsensed."""
+    rng = np.random.default_rng(100 + seed)
+    grid, field, Q0, p = _setup(rng, dtype, n_agents=4)
+    Q0 = np.where(rng.uniform(size=Q0.shape) < 0.3, 0.0, Q0)  # some voxels unsensed
+    field.load(Q0)
+    Q0 = field.to_numpy()
+    p["position"][0] = [-0.6, -0.6, 0.3]
+    p["yaw"][0] = np.pi + np.pi / 4  # looking into its own corner
+    p["position"][1] = [0.5, 0.5, 0.5]
+    p["position"][2] = [0.6, 0.4, 0.6]  # overlaps agent 1
+    p["yaw"][1:3] = np.pi / 4
+    p["position"][3] = [-0.6, 0.6, 0.3]
+    p["yaw"][3] = 3 * np.pi / 4
+    p["pitch"][:] = rng.uniform(-0.2, 0.2, 4)
+    p["sensing_range"][:] = rng.uniform(0.5, 0.7, 4)
+    active = np.array([True, True, True, rng.uniform() < 0.5])
+    dt = 0.7
+    out = field.footprint_step(p, active, _all_neighbours(4), dt=dt)
+    solo = field.chunks.to_numpy()[: field.counts.to_numpy()[0], 4]
+    assert 0 < solo.sum() < len(solo)
+    idx = np.flatnonzero(active)
+    Q1 = ref.coverage_update(Q0, grid.mask, grid.centres(), [_pose(p, i) for i in idx], [_sensor(p, i) for i in idx], dt)
+    got = field.to_numpy()
+    K.release_field(field)
+    assert np.max(np.abs(got - Q1)) <= tol * C_STAR
+    dE_ref = ref.coverage_error(Q1, grid.mask, C_STAR, 1.0) - ref.coverage_error(Q0, grid.mask, C_STAR, 1.0)
+    assert out["delta_E"].sum() == pytest.approx(dE_ref, rel=1e-9 if dtype == "f64" else 1e-4)
+    dcov = int(((Q1 >= C_STAR) & grid.mask).sum() - ((Q0 >= C_STAR) & grid.mask).sum())
+    assert abs(out["delta_covered"].sum() - dcov) <= (0 if dtype == "f64" else 2)
+    assert out["delta_sensed"].sum() == ref.sensed_count(Q1, grid.mask) - ref.sensed_count(Q0, grid.mask)
+    assert np.all(out["n_footprint"][~active] == 0)
+    for i in idx:
+        assert out["n_footprint"][i] == _reference(grid, Q0, p, i)["footprint_voxels"]
