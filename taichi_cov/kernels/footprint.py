@@ -614,6 +614,13 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         spitch = ti.f64(0.0)
         row_nz = ti.Vector([0.0] * N, dt=real)  # per row: neighbour balls' z and rb² − e_xy²
         row_left = ti.Vector([0.0] * N, dt=real)
+        # the geometry of a row's voxels, k − k0 (see the row's first loop); once per chunk, not per row
+        PZ = ti.static(self.per_axis[2])
+        g_ok = ti.Vector([0] * PZ, dt=ti.i32)
+        g_S = ti.Vector([0.0] * PZ, dt=real)
+        g_s1 = ti.Vector([0.0] * PZ, dt=real)
+        g_f = ti.Vector([0.0] * PZ, dt=real)
+        g_cr = ti.Vector([0.0] * PZ, dt=real)
         px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
         dx64 = px64 - ax64
         px = real(px64)
@@ -645,23 +652,39 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 r_gz = real(0.0)
                 r_f = real(0.0)
                 r_fz = real(0.0)
+                # the row's geometry first, a loop without memory reads or data-dependent branches (masks and
+                # ti.select; masked-out voxels compute on safe values) that LLVM can vectorise (issue 35); a voxel
+                # that passes gets the values of the scalar tests' operations in their order
                 for k in range(k0, k1 + 1):
                     dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
                     r2 = rxy2 + dz * dz
                     dot = dxy + dz * hz
-                    if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
-                        ir = ti.rsqrt(r2)  # 1 / r
-                        c = ti.min(dot * ir, real(1.0))
-                        c2 = alpha - self._acos(c)  # eq. 3b, 4
-                        c1 = R2 - r2
-                        k1c = real(2.0)  # ∂c1/∂p = k1c · d
-                        if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
-                            c1 = r2 * muk
-                            k1c = -2 * muk
-                        if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
-                            c1 /= R2
-                            k1c /= R2
-                        if c1 > 0 and c2 > 0:
+                    cone = (r2 < R2) & (r2 > 0) & (dot * ti.abs(dot) > ctq * r2)
+                    r2s = ti.select(cone, r2, R2)
+                    ir = ti.rsqrt(r2s)  # 1 / r
+                    c = ti.min(dot * ir, real(1.0))
+                    c2 = alpha - self._acos(c)  # eq. 3b, 4
+                    near = mu * r2s < 1  # β = μ r² < 1 (eq. 3a)
+                    c1 = ti.select(near, r2s * muk, R2 - r2s)
+                    k1c = ti.select(near, -2 * muk, real(2.0))  # ∂c1/∂p = k1c · d
+                    if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
+                        c1 /= R2
+                        k1c /= R2
+                    ok = cone & (c1 > 0) & (c2 > 0)
+                    itot = 1 / ti.select(ok, c1 + c2, real(1.0))
+                    f1 = c2 * itot
+                    f2 = c1 * itot
+                    q2 = r2s - dot * dot  # r² sin² φ
+                    sin_ok = q2 > real(SIN2_EPS) * r2s  # sin φ > SIN_PHI_EPS, as the reference
+                    g_ok[k - k0] = ti.select(ok, 1, 0)
+                    g_S[k - k0] = c1 * c2 * itot  # eq. 5
+                    g_s1[k - k0] = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
+                    g_f[k - k0] = ti.select(sin_ok, f2 * f2 * ti.rsqrt(ti.select(sin_ok, q2, real(1.0))), real(0.0))
+                    g_cr[k - k0] = ti.select(sin_ok, c * ir, real(0.0))
+                for k in range(k0, k1 + 1):
+                    dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
+                    if g_ok[k - k0] != 0:
+                        if True:
                             e = self.payload_index(i, j, k)
                             v = self.real(0.0)  # +0.0: outside the domain
                             if e >= 0:
@@ -669,26 +692,19 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                                 v = self.q[e]
                             if self.is_inside(v):
                                 qv = self.decayed(-v, e, now)  # Q(t): -v without decay
-                                itot = 1 / (c1 + c2)
-                                S = c1 * c2 * itot  # eq. 5
+                                S = g_S[k - k0]  # eq. 5
                                 # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
                                 if ti.cast(qv, ti.f64) < cstar:
-                                    f1 = c2 * itot
-                                    f2 = c1 * itot
-                                    s1 = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
-                                    f = real(0.0)  # ∂S/∂c2 / (r sin φ)
-                                    cr = real(0.0)
-                                    q2 = r2 - dot * dot  # r² sin² φ
-                                    if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
-                                        f = f2 * f2 * ti.rsqrt(q2)
-                                        cr = c * ir
+                                    s1 = g_s1[k - k0]  # ∂S/∂c1 · k1c
+                                    f = g_f[k - k0]  # ∂S/∂c2 / (r sin φ)
+                                    cr = g_cr[k - k0]
                                     pz = pz0_r + ti.cast(k - k0, real) * hz_step
                                     weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
                                                                     row_nz, row_left)
                                     dtrue = cstar_r - qv
                                     dfa = dtrue * weight
                                     w1 = 3 * dfa * dfa  # h'
-                                    r_e -= 3 * dtrue * dtrue * S  # eq. 12
+                                    r_e -= (dtrue * dtrue) * (S * 3)  # eq. 12 (the order LLVM picked for 3 dtrue² S before: bitwise)
                                     r_eaug -= w1 * S
                                     r_a0 += 6 * dfa * S * S  # eq. 16, h''
                                     # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
