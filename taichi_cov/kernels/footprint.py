@@ -618,6 +618,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         PZ = ti.static(self.per_axis[2])
         g_ok = ti.Vector([0] * PZ, dt=ti.i32)
         g_S = ti.Vector([0.0] * PZ, dt=real)
+        g_S3 = ti.Vector([0.0] * PZ, dt=real)
         g_s1 = ti.Vector([0.0] * PZ, dt=real)
         g_f = ti.Vector([0.0] * PZ, dt=real)
         g_cr = ti.Vector([0.0] * PZ, dt=real)
@@ -677,7 +678,9 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                     q2 = r2s - dot * dot  # r² sin² φ
                     sin_ok = q2 > real(SIN2_EPS) * r2s  # sin φ > SIN_PHI_EPS, as the reference
                     g_ok[k - k0] = ti.select(ok, 1, 0)
-                    g_S[k - k0] = c1 * c2 * itot  # eq. 5
+                    S = c1 * c2 * itot  # eq. 5
+                    g_S[k - k0] = S
+                    g_S3[k - k0] = S * 3  # ê_i's 3 (C* − Q)² S as (C* − Q)² (3 S): the rounding it had before (see r_e)
                     g_s1[k - k0] = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
                     g_f[k - k0] = ti.select(sin_ok, f2 * f2 * ti.rsqrt(ti.select(sin_ok, q2, real(1.0))), real(0.0))
                     g_cr[k - k0] = ti.select(sin_ok, c * ir, real(0.0))
@@ -704,7 +707,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                                     dtrue = cstar_r - qv
                                     dfa = dtrue * weight
                                     w1 = 3 * dfa * dfa  # h'
-                                    r_e -= (dtrue * dtrue) * (S * 3)  # eq. 12 (the order LLVM picked for 3 dtrue² S before: bitwise)
+                                    r_e -= dtrue * dtrue * g_S3[k - k0]  # eq. 12
                                     r_eaug -= w1 * S
                                     r_a0 += 6 * dfa * S * S  # eq. 16, h''
                                     # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
