@@ -12,9 +12,11 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
    and acos, the host computes it: README deviation 57), the tight footprint bounding box (as
    :func:`footprint_boxes`), each agent's neighbour table and the chunk table. A chunk is
    ``rows_per_chunk`` z-rows of one x-plane of one agent's box;
-1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere is
-   visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before S_i, its
-   derivatives and the augmented weight are evaluated, and Q is read only where S_i > 0.
+1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere and cone
+   (analytic bounds, one voxel wider) is visited, in two loops (issue 35): the first evaluates the
+   sphere and cone tests, c1, c2, S_i and its derivatives for every voxel of the range with masks and
+   ``ti.select`` and no memory read, a loop LLVM vectorises (8 f32 lanes on AVX2); the second reads Q,
+   evaluates the augmented weight and sums only where the first loop's tests pass (S_i > 0).
    Each chunk reduces ê_i and the a_ik integrands into its own partial sums (no atomics, so the
    result does not depend on thread scheduling). A *solo* chunk, one that no other agent's footprint
    box meets (:meth:`CoverageField._chunk_is_solo`; most chunks when agents are spread out), adds
@@ -553,8 +555,10 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
     def _chunk_integrals(self, t, dt: ti.f64, now: ti.f64):
         """Stage 1, chunk t: its partial sums of ê_i and the a_ik integrands at Q(t) (no atomics) and its
         footprint list (index, S_i dt). Along each z-row only the k-range inside the sensing sphere
-        and cone is visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before
-        S_i, its derivatives and the augmented weight are evaluated; Q is read only where S_i > 0."""
+        and cone is visited, in two loops: the geometry (tests, S_i and its derivatives) of every voxel of the
+        range, branch-free and vectorised, into the chunk's per-row arrays (``g_*``); then, where its tests pass,
+        Q, the augmented weight, the sums and the update. Each voxel's operations are those of the one scalar
+        loop before (issue 35; benchmarks/footprint_ab.py checks Q and every output bitwise)."""
         real = self.real
         N = ti.static(self.n_agents)
         JB = ti.static(self.rows_per_chunk)
@@ -686,49 +690,48 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                     g_cr[k - k0] = ti.select(sin_ok, c * ir, real(0.0))
                 for k in range(k0, k1 + 1):
                     dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
-                    if g_ok[k - k0] != 0:
-                        if True:
-                            e = self.payload_index(i, j, k)
-                            v = self.real(0.0)  # +0.0: outside the domain
-                            if e >= 0:
-                                e += slab
-                                v = self.q[e]
-                            if self.is_inside(v):
-                                qv = self.decayed(-v, e, now)  # Q(t): -v without decay
-                                S = g_S[k - k0]  # eq. 5
-                                # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
-                                if ti.cast(qv, ti.f64) < cstar:
-                                    s1 = g_s1[k - k0]  # ∂S/∂c1 · k1c
-                                    f = g_f[k - k0]  # ∂S/∂c2 / (r sin φ)
-                                    cr = g_cr[k - k0]
-                                    pz = pz0_r + ti.cast(k - k0, real) * hz_step
-                                    weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
-                                                                    row_nz, row_left)
-                                    dtrue = cstar_r - qv
-                                    dfa = dtrue * weight
-                                    w1 = 3 * dfa * dfa  # h'
-                                    r_e -= dtrue * dtrue * g_S3[k - k0]  # eq. 12
-                                    r_eaug -= w1 * S
-                                    r_a0 += 6 * dfa * S * S  # eq. 16, h''
-                                    # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
-                                    # along a row d_x, d_y are fixed, so four sums carry all five a_ik
-                                    gw = w1 * (s1 + f * cr)
-                                    fw = w1 * f
-                                    r_g += gw
-                                    r_gz += gw * dz
-                                    r_f += fw
-                                    r_fz += fw * dz
-                                sdt = real(ti.cast(S, ti.f64) * dt)
-                                if solo == 1:  # no other agent's box meets this chunk: update Q now
-                                    d0, d1, d2 = self._update_voxel(e, v, sdt, dt, now)
-                                    de += d0
-                                    dcov += d1
-                                    dsen += d2
-                                    n_solo += 1
-                                else:
-                                    self.cidx[base + cnt] = e
-                                    self.cs[base + cnt] = sdt
-                                    cnt += 1
+                    if g_ok[k - k0] != 0:  # the sphere, cone, c1 > 0 and c2 > 0 tests of the first loop
+                        e = self.payload_index(i, j, k)
+                        v = self.real(0.0)  # +0.0: outside the domain
+                        if e >= 0:
+                            e += slab
+                            v = self.q[e]
+                        if self.is_inside(v):
+                            qv = self.decayed(-v, e, now)  # Q(t): -v without decay
+                            S = g_S[k - k0]  # eq. 5
+                            # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
+                            if ti.cast(qv, ti.f64) < cstar:
+                                s1 = g_s1[k - k0]  # ∂S/∂c1 · k1c
+                                f = g_f[k - k0]  # ∂S/∂c2 / (r sin φ)
+                                cr = g_cr[k - k0]
+                                pz = pz0_r + ti.cast(k - k0, real) * hz_step
+                                weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
+                                                                row_nz, row_left)
+                                dtrue = cstar_r - qv
+                                dfa = dtrue * weight
+                                w1 = 3 * dfa * dfa  # h'
+                                r_e -= dtrue * dtrue * g_S3[k - k0]  # eq. 12
+                                r_eaug -= w1 * S
+                                r_a0 += 6 * dfa * S * S  # eq. 16, h''
+                                # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
+                                # along a row d_x, d_y are fixed, so four sums carry all five a_ik
+                                gw = w1 * (s1 + f * cr)
+                                fw = w1 * f
+                                r_g += gw
+                                r_gz += gw * dz
+                                r_f += fw
+                                r_fz += fw * dz
+                            sdt = real(ti.cast(S, ti.f64) * dt)
+                            if solo == 1:  # no other agent's box meets this chunk: update Q now
+                                d0, d1, d2 = self._update_voxel(e, v, sdt, dt, now)
+                                de += d0
+                                dcov += d1
+                                dsen += d2
+                                n_solo += 1
+                            else:
+                                self.cidx[base + cnt] = e
+                                self.cs[base + cnt] = sdt
+                                cnt += 1
                 # the row's sums into the chunk's (f64): eq. 16–21 integrands, see above
                 e_true += ti.cast(r_e, ti.f64)
                 e_aug += ti.cast(r_eaug, ti.f64)
