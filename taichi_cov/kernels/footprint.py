@@ -619,7 +619,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         row_nz = ti.Vector([0.0] * N, dt=real)  # per row: neighbour balls' z and rb² − e_xy²
         row_left = ti.Vector([0.0] * N, dt=real)
         # the geometry of a row's voxels, k − k0 (see the row's first loop); once per chunk, not per row
-        PZ = ti.static(self.per_axis[2])
+        PZ = ti.static(-(-self.per_axis[2] // 8) * 8)  # whole groups of 8 lanes (the geometry loop's)
         g_ok = ti.Vector([0] * PZ, dt=ti.i32)
         g_S = ti.Vector([0.0] * PZ, dt=real)
         g_S3 = ti.Vector([0.0] * PZ, dt=real)
@@ -660,34 +660,38 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 # the row's geometry first, a loop without memory reads or data-dependent branches (masks and
                 # ti.select; masked-out voxels compute on safe values) that LLVM can vectorise (issue 35); a voxel
                 # that passes gets the values of the scalar tests' operations in their order
-                for k in range(k0, k1 + 1):
-                    dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
-                    r2 = rxy2 + dz * dz
-                    dot = dxy + dz * hz
-                    cone = (r2 < R2) & (r2 > 0) & (dot * ti.abs(dot) > ctq * r2)
-                    r2s = ti.select(cone, r2, R2)
-                    ir = ti.rsqrt(r2s)  # 1 / r
-                    c = ti.min(dot * ir, real(1.0))
-                    c2 = alpha - self._acos(c)  # eq. 3b, 4
-                    near = mu * r2s < 1  # β = μ r² < 1 (eq. 3a)
-                    c1 = ti.select(near, r2s * muk, R2 - r2s)
-                    k1c = ti.select(near, -2 * muk, real(2.0))  # ∂c1/∂p = k1c · d
-                    if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
-                        c1 /= R2
-                        k1c /= R2
-                    ok = cone & (c1 > 0) & (c2 > 0)
-                    itot = 1 / ti.select(ok, c1 + c2, real(1.0))
-                    f1 = c2 * itot
-                    f2 = c1 * itot
-                    q2 = r2s - dot * dot  # r² sin² φ
-                    sin_ok = q2 > real(SIN2_EPS) * r2s  # sin φ > SIN_PHI_EPS, as the reference
-                    g_ok[k - k0] = ti.select(ok, 1, 0)
-                    S = c1 * c2 * itot  # eq. 5
-                    g_S[k - k0] = S
-                    g_S3[k - k0] = S * 3  # ê_i's 3 (C* − Q)² S as (C* − Q)² (3 S): the rounding it had before (see r_e)
-                    g_s1[k - k0] = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
-                    g_f[k - k0] = ti.select(sin_ok, f2 * f2 * ti.rsqrt(ti.select(sin_ok, q2, real(1.0))), real(0.0))
-                    g_cr[k - k0] = ti.select(sin_ok, c * ir, real(0.0))
+                nk = k1 - k0 + 1
+                for grp in range((nk + 7) // 8):  # 8 lanes unrolled, lanes past k1 masked: straight-line code
+                    for l in ti.static(range(8)):  # that LLVM packs into 8-wide vectors (rows shorter than 16)
+                        kk = grp * 8 + l  # k − k0
+                        lane = kk < nk
+                        dz = dz0 + ti.cast(kk, real) * hz_step  # centre of voxel k, from the apex
+                        r2 = rxy2 + dz * dz
+                        dot = dxy + dz * hz
+                        cone = lane & (r2 < R2) & (r2 > 0) & (dot * ti.abs(dot) > ctq * r2)
+                        r2s = ti.select(cone, r2, R2)
+                        ir = ti.rsqrt(r2s)  # 1 / r
+                        c = ti.min(dot * ir, real(1.0))
+                        c2 = alpha - self._acos(c)  # eq. 3b, 4
+                        near = mu * r2s < 1  # β = μ r² < 1 (eq. 3a)
+                        c1 = ti.select(near, r2s * muk, R2 - r2s)
+                        k1c = ti.select(near, -2 * muk, real(2.0))  # ∂c1/∂p = k1c · d
+                        if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
+                            c1 /= R2
+                            k1c /= R2
+                        ok = cone & (c1 > 0) & (c2 > 0)
+                        itot = 1 / ti.select(ok, c1 + c2, real(1.0))
+                        f1 = c2 * itot
+                        f2 = c1 * itot
+                        q2 = r2s - dot * dot  # r² sin² φ
+                        sin_ok = q2 > real(SIN2_EPS) * r2s  # sin φ > SIN_PHI_EPS, as the reference
+                        g_ok[kk] = ti.select(ok, 1, 0)
+                        S = c1 * c2 * itot  # eq. 5
+                        g_S[kk] = S
+                        g_S3[kk] = S * 3  # ê_i's 3 (C* − Q)² S as (C* − Q)² (3 S): the rounding it had before (see r_e)
+                        g_s1[kk] = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
+                        g_f[kk] = ti.select(sin_ok, f2 * f2 * ti.rsqrt(ti.select(sin_ok, q2, real(1.0))), real(0.0))
+                        g_cr[kk] = ti.select(sin_ok, c * ir, real(0.0))
                 for k in range(k0, k1 + 1):
                     dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
                     if g_ok[k - k0] != 0:  # the sphere, cone, c1 > 0 and c2 > 0 tests of the first loop
