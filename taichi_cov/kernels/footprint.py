@@ -12,13 +12,19 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
    and acos, the host computes it: README deviation 57), the tight footprint bounding box (as
    :func:`footprint_boxes`), each agent's neighbour table and the chunk table. A chunk is
    ``rows_per_chunk`` z-rows of one x-plane of one agent's box;
-1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere is
-   visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before S_i, its
-   derivatives and the augmented weight are evaluated, and Q is read only where S_i > 0.
+1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere and cone
+   (analytic bounds, one voxel wider) is visited, in two loops (issue 35): the first evaluates the
+   sphere and cone tests, c1, c2, S_i and its derivatives for every voxel of the range with masks and
+   ``ti.select`` and no memory read, a loop LLVM vectorises (8 f32 lanes on AVX2); the second reads Q,
+   evaluates the augmented weight and sums only where the first loop's tests pass (S_i > 0).
    Each chunk reduces ê_i and the a_ik integrands into its own partial sums (no atomics, so the
-   result does not depend on thread scheduling) and keeps a compact list of its footprint voxels
-   (payload index, S_i dt);
-2. Q += S_i dt over those lists, chunk by chunk in agent order (serial on the CPU; on a GPU in
+   result does not depend on thread scheduling). A *solo* chunk, one that no other agent's footprint
+   box meets (:meth:`CoverageField._chunk_is_solo`; most chunks when agents are spread out), adds
+   S_i dt to its voxels right there, with its exact ΔE, Δcovered and Δsensed (no other chunk reads or
+   writes them this step, so the result is stage 2's); any other chunk keeps a compact list of its
+   footprint voxels (payload index, S_i dt) for stage 2 (issue 35: the list's 8 B a voxel written and
+   read back was most of the step's memory traffic);
+2. Q += S_i dt over the lists of the chunks that are not solo, chunk by chunk in agent order (serial on the CPU; on a GPU in
    "waves" of agents whose boxes are pairwise disjoint, an agent always in a later wave than
    every lower-numbered agent whose box overlaps its own, so every voxel sees its additions in
    agent order either way), with the exact change of E and of the covered count per chunk;
@@ -544,8 +550,10 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
     def _chunk_integrals(self, t, dt: ti.f64, now: ti.f64):
         """Stage 1, chunk t: its partial sums of ê_i and the a_ik integrands at Q(t) (no atomics) and its
         footprint list (index, S_i dt). Along each z-row only the k-range inside the sensing sphere
-        and cone is visited; a voxel is rejected by the sphere and cone tests (no sqrt/acos) before
-        S_i, its derivatives and the augmented weight are evaluated; Q is read only where S_i > 0."""
+        and cone is visited, in two loops: the geometry (tests, S_i and its derivatives) of every voxel of the
+        range, branch-free and vectorised, into the chunk's per-row arrays (``g_*``); then, where its tests pass,
+        Q, the augmented weight, the sums and the update. Each voxel's operations are those of the one scalar
+        loop before (issue 35; benchmarks/footprint_ab.py checks Q and every output bitwise)."""
         real = self.real
         N = ti.static(self.n_agents)
         JB = ti.static(self.rows_per_chunk)
@@ -590,7 +598,12 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         j1 = ti.min(j0 + JB, agi[a, _AGI.lo + 1] + agi[a, _AGI.dim + 1])
         base = t * ti.static(self.chunk)
         slab = self._env_of(a) * ti.static(self.payload_size)
+        solo = self._chunk_is_solo(a, i, j0, j1, klo, khi)
+        de = ti.f64(0.0)  # a solo chunk's exact ΔE, Δcovered, Δsensed (stage 2's, fused: see _update_voxel)
+        dcov = ti.f64(0.0)
+        dsen = ti.f64(0.0)
         cnt = 0
+        n_solo = 0  # footprint voxels of a solo chunk (updated here, not listed)
         e_true = ti.f64(0.0)
         e_aug = ti.f64(0.0)
         a0 = ti.f64(0.0)
@@ -601,6 +614,14 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         spitch = ti.f64(0.0)
         row_nz = ti.Vector([0.0] * N, dt=real)  # per row: neighbour balls' z and rb² − e_xy²
         row_left = ti.Vector([0.0] * N, dt=real)
+        # the geometry of a row's voxels, k − k0 (see the row's first loop); once per chunk, not per row
+        PZ = ti.static(-(-self.per_axis[2] // 8) * 8)  # whole groups of 8 lanes (the geometry loop's)
+        g_ok = ti.Vector([0] * PZ, dt=ti.i32)
+        g_S = ti.Vector([0.0] * PZ, dt=real)
+        g_S3 = ti.Vector([0.0] * PZ, dt=real)
+        g_s1 = ti.Vector([0.0] * PZ, dt=real)
+        g_f = ti.Vector([0.0] * PZ, dt=real)
+        g_cr = ti.Vector([0.0] * PZ, dt=real)
         px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
         dx64 = px64 - ax64
         px = real(px64)
@@ -632,62 +653,84 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 r_gz = real(0.0)
                 r_f = real(0.0)
                 r_fz = real(0.0)
-                for k in range(k0, k1 + 1):
-                    dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
-                    r2 = rxy2 + dz * dz
-                    dot = dxy + dz * hz
-                    if r2 < R2 and r2 > 0 and dot * ti.abs(dot) > ctq * r2:
-                        ir = ti.rsqrt(r2)  # 1 / r
+                # the row's geometry first, a loop without memory reads or data-dependent branches (masks and
+                # ti.select; masked-out voxels compute on safe values) that LLVM can vectorise (issue 35); a voxel
+                # that passes gets the values of the scalar tests' operations in their order
+                nk = k1 - k0 + 1
+                for grp in range((nk + 7) // 8):  # 8 lanes unrolled, lanes past k1 masked: straight-line code
+                    for l in ti.static(range(8)):  # that LLVM packs into 8-wide vectors (rows shorter than 16)
+                        kk = grp * 8 + l  # k − k0
+                        lane = kk < nk
+                        dz = dz0 + ti.cast(kk, real) * hz_step  # centre of voxel k, from the apex
+                        r2 = rxy2 + dz * dz
+                        dot = dxy + dz * hz
+                        cone = lane & (r2 < R2) & (r2 > 0) & (dot * ti.abs(dot) > ctq * r2)
+                        r2s = ti.select(cone, r2, R2)
+                        ir = ti.rsqrt(r2s)  # 1 / r
                         c = ti.min(dot * ir, real(1.0))
                         c2 = alpha - self._acos(c, zb)  # eq. 3b, 4
-                        c1 = R2 - r2
-                        k1c = real(2.0)  # ∂c1/∂p = k1c · d
-                        if mu * r2 < 1:  # β = μ r² < 1 (eq. 3a)
-                            c1 = r2 * muk
-                            k1c = -2 * muk
+                        near = mu * r2s < 1  # β = μ r² < 1 (eq. 3a)
+                        c1 = ti.select(near, r2s * muk, R2 - r2s)
+                        k1c = ti.select(near, -2 * muk, real(2.0))  # ∂c1/∂p = k1c · d
                         if ti.static(self.c1_normalised):  # eq. 3a divided by R² (README)
                             c1 /= R2
                             k1c /= R2
-                        if c1 > 0 and c2 > 0:
-                            e = self.payload_index(i, j, k)
-                            v = self.real(0.0)  # +0.0: outside the domain
-                            if e >= 0:
-                                e += slab
-                                v = self.q[e]
-                            if self.is_inside(v):
-                                qv = self.decayed(-v, e, now)  # Q(t): -v without decay
-                                itot = 1 / (c1 + c2)
-                                S = c1 * c2 * itot  # eq. 5
-                                # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
-                                if ti.cast(qv, ti.f64) < cstar:
-                                    f1 = c2 * itot
-                                    f2 = c1 * itot
-                                    s1 = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
-                                    f = real(0.0)  # ∂S/∂c2 / (r sin φ)
-                                    cr = real(0.0)
-                                    q2 = r2 - dot * dot  # r² sin² φ
-                                    if q2 > real(SIN2_EPS) * r2:  # sin φ > SIN_PHI_EPS, as the reference
-                                        f = f2 * f2 * ti.rsqrt(q2)
-                                        cr = c * ir
-                                    pz = pz0_r + ti.cast(k - k0, real) * hz_step
-                                    weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
-                                                                    row_nz, row_left)
-                                    dtrue = cstar_r - qv
-                                    dfa = dtrue * weight
-                                    w1 = 3 * dfa * dfa  # h'
-                                    r_e -= 3 * dtrue * dtrue * S  # eq. 12
-                                    r_eaug -= w1 * S
-                                    r_a0 += 6 * dfa * S * S  # eq. 16, h''
-                                    # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
-                                    # along a row d_x, d_y are fixed, so four sums carry all five a_ik
-                                    gw = w1 * (s1 + f * cr)
-                                    fw = w1 * f
-                                    r_g += gw
-                                    r_gz += gw * dz
-                                    r_f += fw
-                                    r_fz += fw * dz
+                        ok = cone & (c1 > 0) & (c2 > 0)
+                        itot = 1 / ti.select(ok, c1 + c2, real(1.0))
+                        f1 = c2 * itot
+                        f2 = c1 * itot
+                        q2 = r2s - dot * dot  # r² sin² φ
+                        sin_ok = q2 > real(SIN2_EPS) * r2s  # sin φ > SIN_PHI_EPS, as the reference
+                        g_ok[kk] = ti.select(ok, 1, 0)
+                        S = c1 * c2 * itot  # eq. 5
+                        g_S[kk] = S
+                        g_S3[kk] = S * 3  # ê_i's 3 (C* − Q)² S as (C* − Q)² (3 S): the rounding it had before (see r_e)
+                        g_s1[kk] = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
+                        g_f[kk] = ti.select(sin_ok, f2 * f2 * ti.rsqrt(ti.select(sin_ok, q2, real(1.0))), real(0.0))
+                        g_cr[kk] = ti.select(sin_ok, c * ir, real(0.0))
+                for k in range(k0, k1 + 1):
+                    dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
+                    if g_ok[k - k0] != 0:  # the sphere, cone, c1 > 0 and c2 > 0 tests of the first loop
+                        e = self.payload_index(i, j, k)
+                        v = self.real(0.0)  # +0.0: outside the domain
+                        if e >= 0:
+                            e += slab
+                            v = self.q[e]
+                        if self.is_inside(v):
+                            qv = self.decayed(-v, e, now)  # Q(t): -v without decay
+                            S = g_S[k - k0]  # eq. 5
+                            # where Q ≥ C* every integrand of ê_i and the a_ik vanishes (h' = h'' = 0)
+                            if ti.cast(qv, ti.f64) < cstar:
+                                s1 = g_s1[k - k0]  # ∂S/∂c1 · k1c
+                                f = g_f[k - k0]  # ∂S/∂c2 / (r sin φ)
+                                cr = g_cr[k - k0]
+                                pz = pz0_r + ti.cast(k - k0, real) * hz_step
+                                weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
+                                                                row_nz, row_left)
+                                dtrue = cstar_r - qv
+                                dfa = dtrue * weight
+                                w1 = 3 * dfa * dfa  # h'
+                                r_e -= dtrue * dtrue * g_S3[k - k0]  # eq. 12
+                                r_eaug -= w1 * S
+                                r_a0 += 6 * dfa * S * S  # eq. 16, h''
+                                # ∂S/∂p = (s1 + f c/r) d − f x̂, ∂S/∂Ψ = f d·∂x̂/∂Ψ, ∂S/∂Θ = f d·∂x̂/∂Θ:
+                                # along a row d_x, d_y are fixed, so four sums carry all five a_ik
+                                gw = w1 * (s1 + f * cr)
+                                fw = w1 * f
+                                r_g += gw
+                                r_gz += gw * dz
+                                r_f += fw
+                                r_fz += fw * dz
+                            sdt = real(ti.cast(S, ti.f64) * dt)
+                            if solo == 1:  # no other agent's box meets this chunk: update Q now
+                                d0, d1, d2 = self._update_voxel(e, v, sdt, dt, now)
+                                de += d0
+                                dcov += d1
+                                dsen += d2
+                                n_solo += 1
+                            else:
                                 self.cidx[base + cnt] = e
-                                self.cs[base + cnt] = real(ti.cast(S, ti.f64) * dt)
+                                self.cs[base + cnt] = sdt
                                 cnt += 1
                 # the row's sums into the chunk's (f64): eq. 16–21 integrands, see above
                 e_true += ti.cast(r_e, ti.f64)
@@ -701,6 +744,11 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 syaw += (dx64 * yx64 + dy64 * yy64) * f64_
                 spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
         self.chunks[t, _CH.count] = cnt
+        self.chunks[t, _CH.solo] = solo
+        if solo == 1:
+            self.partial[t, _PART.delta_E] = de
+            self.partial[t, _PART.delta_covered] = dcov
+            self.partial[t, _PART.delta_sensed] = dsen
         self.partial[t, _PART.e_hat] = e_true
         self.partial[t, _PART.e_hat_aug] = e_aug
         self.partial[t, _PART.a0] = a0
@@ -709,35 +757,63 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         self.partial[t, _PART.a_position + 2] = sz
         self.partial[t, _PART.a_yaw] = syaw
         self.partial[t, _PART.a_pitch] = spitch
-        self.partial[t, _PART.n_footprint] = ti.cast(cnt, ti.f64)
+        self.partial[t, _PART.n_footprint] = ti.cast(cnt + n_solo, ti.f64)
+
+    @ti.func
+    def _chunk_is_solo(self, a, i, j0, j1, klo, khi):
+        """1 when chunk (plane i, rows j0 … j1 − 1, the agent's z-range klo … khi) of agent row a meets no other
+        footprint box of its team: no other agent reads or adds to its voxels this step, so stage 1 adds
+        S dt to them itself (in the order stage 2 would: the chunk's voxels once each, in visiting order)."""
+        agi = ti.static(self.agi)
+        first = self._env_of(a) * ti.static(self.n_agents)
+        solo = 1
+        for b in range(first, first + ti.static(self.n_agents)):
+            if b != a and agi[b, _AGI.dim] > 0:
+                if (agi[b, _AGI.lo] <= i < agi[b, _AGI.lo] + agi[b, _AGI.dim]
+                        and j0 < agi[b, _AGI.lo + 1] + agi[b, _AGI.dim + 1] and agi[b, _AGI.lo + 1] < j1
+                        and klo < agi[b, _AGI.lo + 2] + agi[b, _AGI.dim + 2] and agi[b, _AGI.lo + 2] <= khi):
+                    solo = 0
+        return solo
+
+    @ti.func
+    def _update_voxel(self, p, v, sdt, dt: ti.f64, now: ti.f64):
+        """Q += S dt at payload index p whose stored word is v: returns its exact (ΔE, Δcovered, Δsensed) terms.
+        With decay: Q(now + dt) = Q(now)·e^{−δ dt} + S dt and tq = now + dt (a voxel already updated this step
+        has tq = now + dt, so it adds S dt undecayed); ΔE, Δcovered and Δsensed are then sensing's part."""
+        cstar = ti.f64(self.c_star)
+        old = self.decayed(-v, p, now + dt)  # -v without decay
+        new = old + sdt
+        self.q[p] = -new
+        if ti.static(self.decay):
+            self.tq[p] = now + dt
+        wo = ti.max(0.0, cstar - ti.cast(old, ti.f64))
+        wn = ti.max(0.0, cstar - ti.cast(new, ti.f64))
+        dcov = ti.f64(0.0)
+        dsen = ti.f64(0.0)
+        if old < cstar and new >= cstar:
+            dcov = 1.0
+        if old <= 0 and new > 0:  # first sensed (Q > 0)
+            dsen = 1.0
+        return wn * wn * wn - wo * wo * wo, dcov, dsen
 
     @ti.func
     def _update_chunk(self, t, dt: ti.f64, now: ti.f64):
-        """Stage 2, chunk t: Q += S dt over its footprint list; its exact ΔE, Δcovered and Δsensed into the
-        partials. With decay: Q(now + dt) = Q(now)·e^{−δ dt} + S dt and tq = now + dt (a voxel already updated
-        this step has tq = now + dt, so it adds S dt undecayed); ΔE, Δcovered and Δsensed are then sensing's part."""
-        cstar = ti.f64(self.c_star)
-        base = t * ti.static(self.chunk)
-        de = ti.f64(0.0)
-        dcov = ti.f64(0.0)
-        dsen = ti.f64(0.0)
-        for e in range(self.chunks[t, _CH.count]):
-            p = self.cidx[base + e]  # the voxel's payload index
-            old = self.decayed(-self.q[p], p, now + dt)  # -q[p] without decay
-            new = old + self.cs[base + e]
-            self.q[p] = -new
-            if ti.static(self.decay):
-                self.tq[p] = now + dt
-            wo = ti.max(0.0, cstar - ti.cast(old, ti.f64))
-            wn = ti.max(0.0, cstar - ti.cast(new, ti.f64))
-            de += wn * wn * wn - wo * wo * wo
-            if old < cstar and new >= cstar:
-                dcov += 1.0
-            if old <= 0 and new > 0:  # first sensed (Q > 0)
-                dsen += 1.0
-        self.partial[t, _PART.delta_E] = de
-        self.partial[t, _PART.delta_covered] = dcov
-        self.partial[t, _PART.delta_sensed] = dsen
+        """Stage 2, chunk t (not solo: a solo chunk updated its voxels in stage 1): Q += S dt over its footprint
+        list; its exact ΔE, Δcovered and Δsensed into the partials (:meth:`_update_voxel`)."""
+        if self.chunks[t, _CH.solo] == 0:
+            base = t * ti.static(self.chunk)
+            de = ti.f64(0.0)
+            dcov = ti.f64(0.0)
+            dsen = ti.f64(0.0)
+            for e in range(self.chunks[t, _CH.count]):
+                p = self.cidx[base + e]  # the voxel's payload index
+                d0, d1, d2 = self._update_voxel(p, self.q[p], self.cs[base + e], dt, now)
+                de += d0
+                dcov += d1
+                dsen += d2
+            self.partial[t, _PART.delta_E] = de
+            self.partial[t, _PART.delta_covered] = dcov
+            self.partial[t, _PART.delta_sensed] = dsen
 
     @ti.func
     def _reduce_agent(self, io: ti.template(), a):
