@@ -58,6 +58,27 @@ plt = _Pyplot()
 
 #: pastel (ColorBrewer Set2) so the bands do not read as the agents' line colours
 MODE_COLOURS = ("#66c2a5", "#8da0cb", "#fc8d62", "#e78ac3", "#ffd92f", "#e0e0e0")
+#: issue 34: an agent stranded away from O is drawn as such, not as "on the ground at O" (its mode column reads GROUND)
+STRANDED_COLOUR = "#000000"
+STRANDED_LABEL = "stranded away from O (out for good)"
+
+
+def stranded_since(data: RunData) -> np.ndarray:
+    """(n,) the time each agent was stranded (``summary.json`` → ``strandings``), +inf for one never stranded."""
+    out = np.full(data.n, np.inf)
+    for rec in data.summary.get("strandings", []) or []:
+        i = int(rec.get("agent", -1))
+        if 0 <= i < data.n:
+            out[i] = min(out[i], float(rec.get("time", np.inf)))
+    return out
+
+
+def mode_band(data: RunData) -> np.ndarray:
+    """(T, n) the band's codes: the mode, and ``len(MODE_NAMES)`` from an agent's stranding on."""
+    band = np.array(data.mode, dtype=np.int64, copy=True)
+    since = stranded_since(data)
+    band[data.t[:, None] >= since[None, :]] = len(MODE_NAMES)
+    return band
 
 #: the figures :func:`plot_run` writes, in order, with a caption for the report
 FIGURES = (
@@ -288,15 +309,22 @@ def plot_battery_modes(data: RunData) -> Path:
     ax.set_xlim(data.t[0], data.t[-1])
     ax.legend(loc="best", fontsize=8, ncol=min(4, n + 1), framealpha=0.85)
     ax.tick_params(labelbottom=False)
-    cmap = ListedColormap(MODE_COLOURS)
-    norm = BoundaryNorm(np.arange(-0.5, len(MODE_NAMES)), cmap.N)
+    band = mode_band(data)
+    since = stranded_since(data)
+    for i in np.flatnonzero(np.isfinite(since)):  # the voltage line ends with a cross where the agent was lost
+        k = min(int(np.searchsorted(data.t, since[i])), len(data.t) - 1)
+        prior = np.flatnonzero(np.isfinite(np.where(data.airborne[:k + 1, i], data.voltage[:k + 1, i], np.nan)))
+        if len(prior):
+            ax.plot([data.t[prior[-1]]], [data.voltage[prior[-1], i]], "x", color="black", ms=9, mew=2)
+    cmap = ListedColormap(MODE_COLOURS + (STRANDED_COLOUR,))
+    norm = BoundaryNorm(np.arange(-0.5, len(MODE_NAMES) + 1), cmap.N)
     # band pixels span the sample intervals: extend by half a step at both ends
     dt = np.diff(data.t).mean() if len(data.t) > 1 else 1.0
     extent = (data.t[0] - dt / 2, data.t[-1] + dt / 2, 0, 1)
     last = ax
     for i in range(n):
         b = fig.add_subplot(gs[1 + i], sharex=ax)
-        b.imshow(np.ma.masked_less(data.mode[:, i][None, :], 0), aspect="auto", cmap=cmap, norm=norm,
+        b.imshow(np.ma.masked_less(band[:, i][None, :], 0), aspect="auto", cmap=cmap, norm=norm,
                  extent=extent, interpolation="nearest")
         b.set_yticks([0.5])
         b.set_yticklabels([_agent_label(i)], fontsize=8)
@@ -305,6 +333,8 @@ def plot_battery_modes(data: RunData) -> Path:
     ax.set_xlim(data.t[0], data.t[-1])
     last.set_xlabel("time t [s]")
     handles = [Patch(color=c, label=MODE_LABELS[m]) for m, c in zip(MODE_NAMES, MODE_COLOURS)]
+    if np.isfinite(since).any():
+        handles.append(Patch(color=STRANDED_COLOUR, label=STRANDED_LABEL))
     fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, title="automaton mode",
                title_fontsize=8)
     return _save(fig, data.dir / "battery_modes.png")

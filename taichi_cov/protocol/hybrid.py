@@ -40,6 +40,7 @@ from .deployment import retime_after_losses, schedule_for
 from .disturbances import sortie_lifespan
 from ..model.kinematics import wrap_angle
 from .partition import shell_bounds
+from .right_of_way import give_way
 from .planning import CubeBoxes, CubeSums, ShellBlocks, arrival_points, in_balls, sums_from_kernel
 from .planning import cube_sums as planning_sums
 from ..model.reference import Sensor
@@ -365,6 +366,9 @@ class HybridProtocol:
             steer[sm] = False
         if self.geodesic is not None and len(track):  # issue 23: along the shortest path, the route smoothed
             target = self.geodesic.next_points(st.position[track], target, 0.0)
+            # issue 34: a stopped flight with another agent in its way yields by the right of way (deviation 98)
+            target = give_way(self.geodesic, st, track, target, tr, self.body, self.R, self.u_max,
+                              self.scenario.global_mode.r_z_fraction)
         return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
 
     def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q) -> None:

@@ -1,0 +1,106 @@
+"""Right of way between flights that meet head-on along the geodesic routes (issue 34, README deviation 98).
+
+Under ``domain.distance = "geodesic"`` every flight round an inner corner of the domain aims at the same
+route points (the voxel chain hugs the corner), so two agents rounding it in opposite directions meet
+head-on, each aiming through the other. The barrier tracker (eq. 52–56) then holds both still: the
+attraction to the aim point and the barrier's repulsion cancel on the line between them, a stable
+equilibrium, not a saddle that noise breaks. In a courtyard building two agents so stopped at the
+court's corner for 110 s left one stranded 7.2 m from O with a full reserve: the guard's reserve was
+right about the route, the route was blocked.
+
+:func:`give_way` breaks the tie from the state alone (no memory, so checkpoints and resume are
+unchanged): a tracking agent that is *stopped* (its last step slower than ``STOPPED_FRACTION`` U_max)
+with another airborne agent *in its way* (within the barrier's reach R_z plus both bodies, ahead of it,
+closer than its aim point and within R_z of its line of flight) yields, unless the other is stopped
+by it too and has the lower right of way; yielding is a side step of R_z off the other's line of
+flight (or round it, if the other does not track), on a segment inside the domain's voxels, else
+a step back. The right of way: a transfer (ζ2, a critical agent on its way home) over anything else,
+then the lower agent id. A run in which no tracking agent is ever so stopped is unchanged bitwise.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: a tracking agent whose last step was slower than this fraction of U_max is stopped (README deviation 98)
+STOPPED_FRACTION = 0.05
+
+
+def _blockers(i: int, pos: np.ndarray, aim: np.ndarray, airborne: np.ndarray, reach: np.ndarray,
+              r_z: np.ndarray) -> list[int]:
+    """The airborne agents in agent i's way to ``aim``, nearest first."""
+    u = aim - pos[i]
+    L = float(np.linalg.norm(u))
+    if L <= 1e-9:
+        return []
+    u = u / L
+    d = pos - pos[i]
+    dist = np.linalg.norm(d, axis=1)
+    ahead = d @ u
+    lateral = np.linalg.norm(d - ahead[:, None] * u[None, :], axis=1)
+    way = airborne & (dist <= reach[i]) & (ahead > 0.0) & (ahead < L) & (lateral < r_z[i])
+    way[i] = False
+    js = np.flatnonzero(way)
+    return [int(j) for j in js[np.argsort(dist[js], kind="stable")]]
+
+
+def _segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip((q - a) @ ab / max(float(ab @ ab), 1e-18), 0.0, 1.0))
+    return float(np.linalg.norm(q - (a + t * ab)))
+
+
+def give_way(geodesic, st, track: np.ndarray, aims: np.ndarray, transfer: np.ndarray, body: np.ndarray,
+             sensing_range: np.ndarray, u_max: np.ndarray, r_z_fraction: float) -> np.ndarray:
+    """The aim points of the tracking agents ``track`` (rows of ``aims``, ``transfer`` where in ζ2) after
+    the right of way; ``aims`` itself when nobody yields (the usual case: no copy, the same numbers)."""
+    stopped = st.last_speed[track] < STOPPED_FRACTION * u_max[track]
+    if not stopped.any():
+        return aims
+    pos, air = st.position, st.airborne
+    n = len(pos)
+    row = np.full(n, -1, dtype=np.int64)
+    row[track] = np.arange(len(track))
+    # R_z of the barrier for agent i against a neighbour of its own body (eq. 52's zone), per agent
+    r_z = 2.0 * body + r_z_fraction * (sensing_range - 2.0 * body)
+    reach = r_z + 2.0 * body
+    is_transfer = np.zeros(n, dtype=bool)
+    is_transfer[track] = transfer
+    blocked = {int(track[k]): _blockers(int(track[k]), pos, aims[k], air, reach, r_z)
+               for k in np.flatnonzero(stopped)}
+    out = aims
+    for i, ways in blocked.items():
+        if not ways:
+            continue
+        j = ways[0]
+        mutual = i in blocked.get(j, ())
+        if mutual and (is_transfer[i], -i) > (is_transfer[j], -j):
+            continue  # j yields to i
+        if out is aims:
+            out = aims.copy()
+        out[row[i]] = _side_step(geodesic, pos, i, j, aims[row[i]], None if row[j] < 0 else aims[row[j]], r_z[i])
+    return out
+
+
+def _side_step(geodesic, pos: np.ndarray, i: int, j: int, aim_i: np.ndarray, aim_j: "np.ndarray | None",
+               step: float) -> np.ndarray:
+    """Where agent i yields to j: a step of ``step`` sideways (horizontal, across the line i-j) or back,
+    in sight inside the domain; off j's line of flight when j tracks (``aim_j``), else round j towards i's aim."""
+    p = pos[i]
+    d = pos[j] - p
+    dn = d / max(float(np.linalg.norm(d)), 1e-12)
+    side = np.array([-dn[1], dn[0], 0.0])
+    if float(np.linalg.norm(side)) < 1e-9:
+        side = np.array([1.0, 0.0, 0.0])
+    side /= float(np.linalg.norm(side))
+    cands = np.stack([p + step * side, p - step * side, p - step * dn])
+    ok = geodesic.visible(np.broadcast_to(p, cands.shape), cands, 0.0)
+    if not ok.any():
+        return p.copy()  # hold: nowhere to go this step
+    if aim_j is not None:
+        score = np.array([_segment_distance(c, pos[j], aim_j) for c in cands])  # largest: off j's way
+        score[2] -= 1e-6  # a side step before a step back when they tie
+    else:
+        score = -np.linalg.norm(cands - aim_i, axis=1)  # round j, on the side nearer the aim
+        score[2] = -np.inf if ok[:2].any() else score[2]
+    score = np.where(ok, score, -np.inf)
+    return cands[int(np.argmax(score))].copy()
