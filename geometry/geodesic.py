@@ -27,7 +27,7 @@ import numpy as np
 
 from .grid import Grid
 
-__all__ = ["GeodesicField", "VolumeMap", "geodesic_field", "hidden_voxels", "GeodesicInputError", "ROUTE_FACTOR"]
+__all__ = ["GeodesicField", "VolumeMap", "geodesic_field", "hidden_voxels", "GeodesicInputError", "ROUTE_FACTOR", "narrow_passages"]
 
 #: a smoothed route is at most this factor times g (pinned by the property test; README deviation 78)
 ROUTE_FACTOR = 1.05
@@ -447,3 +447,31 @@ def hidden_voxels(domain, grid: Grid) -> int:
                 if len(c) == 0:
                     break
     return hidden
+
+
+def narrow_passages(geo: GeodesicField, width: float) -> int:
+    """How many reachable voxels lie beyond a passage narrower than ``width`` [m] from O (README deviation 99).
+
+    The horizontal width at a voxel is estimated per z layer as 2 d − h, d the distance from its centre to
+    the nearest voxel centre outside the domain (x, y only: floors and ceilings do not narrow a door),
+    h the larger of the x and y spacings (so a passage of k voxels reads (k − 1) h to k h wide). The
+    voxels whose estimate reaches ``width`` (the wide ones) and that connect (6-connected, through wide
+    voxels) to one within two voxel diagonals of O are served; the other wide voxels are counted: an
+    agent there has a way home only through a passage two agents cannot pass in. (Voxels by a wall are
+    not wide, and not counted: they are not a passage.)"""
+    from scipy import ndimage
+
+    gr = geo.grid
+    mask = gr.mask
+    h = gr.spacing
+    padded = np.pad(mask, ((1, 1), (1, 1), (0, 0)))
+    d = np.zeros(mask.shape)
+    for k in range(mask.shape[2]):
+        d[:, :, k] = ndimage.distance_transform_edt(padded[:, :, k], sampling=h[:2])[1:-1, 1:-1]
+    wide = mask & (2.0 * d - float(max(h[0], h[1])) >= width - 1e-9)
+    labels, _ = ndimage.label(wide)
+    near_o = gr.domain_voxels_in_ball(np.zeros(3), 2.0 * float(np.linalg.norm(h)))
+    flat = np.flatnonzero(mask.ravel())[near_o]
+    keep = np.unique(labels.ravel()[flat])
+    served = np.isin(labels, keep[keep > 0])
+    return int(np.count_nonzero(wide & ~served))

@@ -81,11 +81,13 @@ class Simulation:
         #: issue 23: g from O through the domain (domain.distance = "geodesic"), before anything else, so a
         #: station that reaches too little is refused first; its grid holds only the voxels O reaches
         self.geodesic = None
+        self.load_warnings: list[str] = []  #: issue 34: why the domain may not be served safely (logged once)
         if sc.domain.distance == "geodesic":
             from ..domain import geodesic_for
 
             dom = build_domain(sc)
             self.geodesic = geodesic_for(sc, dom, build_grid(sc, dom))
+            self.load_warnings += narrow_passage_warnings(sc, self.geodesic)
         if sc.protocol == "hybrid":
             from ..scenario import team_size_check
 
@@ -705,3 +707,26 @@ def _fresh(a: np.ndarray) -> np.ndarray:
     """Mark an array nobody else holds (a fancy-indexing or arithmetic result) read-only, without a copy."""
     a.setflags(write=False)
     return a
+
+
+def narrow_passage_warnings(sc, geo) -> "list[str]":
+    """Issue 34 (README deviation 99): a warning, logged at load, when some of the domain lies beyond a passage
+    narrower than the barrier's zone R_z (eq. 52), where two agents cannot pass each other and one may strand."""
+    import logging
+
+    from geometry.geodesic import narrow_passages
+
+    r = np.array([a.body_radius for a in sc.agents], dtype=np.float64)
+    R = np.array([a.sensing_range for a in sc.agents], dtype=np.float64)
+    if len(r) < 2:
+        return []
+    r_z = float(np.max(2.0 * r + sc.global_mode.r_z_fraction * (R - 2.0 * r)))
+    beyond = narrow_passages(geo, r_z)
+    if not beyond:
+        return []
+    msg = (f"{sc.name}: domain: {beyond} of {geo.grid.n_domain} domain voxels lie beyond a passage narrower than "
+           f"the barrier's zone R_z = {r_z:.3g} m (global.r_z_fraction = {sc.global_mode.r_z_fraction:g}): two agents "
+           f"cannot pass each other there and an agent on its way home may strand; widen the doors or lower "
+           f"global.r_z_fraction")
+    logging.getLogger("taichi_cov").warning("taichi-cov: warning: %s", msg)
+    return [msg]
