@@ -1,0 +1,124 @@
+"""Courtyards and rings bring everyone home (issue 34, item 4; README deviations 98–99).
+
+A ring-shaped building has two ways home round its court, and every flight round the court's inner
+corners aims at the same route points: two agents meeting there head-on used to hold each other still
+under the barrier until one stranded. The right of way (`protocol.right_of_way.give_way`) makes one
+yield; a domain with a passage two agents cannot pass in gets a warning at load; battery_modes.png
+draws a stranded agent as stranded.
+"""
+from __future__ import annotations
+
+import json
+import types
+
+import numpy as np
+import pytest
+
+from taichi_cov.domain import build_domain, build_grid, geodesic_for
+from taichi_cov.scenario.loading import load_scenario, scenario_from_dict
+from geometry.geodesic import narrow_passages
+from taichi_cov.protocol.right_of_way import give_way
+
+
+def ring(court: float = 12.0, wing: float = 6.0, height: float = 3.0) -> list[list[float]]:
+    """Four wings ``wing`` wide round a square court ``court`` wide, centred on the world origin."""
+    a, b = court / 2, court / 2 + wing
+    return [[-b, -b, 0.0, b, -a, height], [-b, a, 0.0, b, b, height],
+            [-b, -a, 0.0, -a, a, height], [a, -a, 0.0, b, a, height]]
+
+
+def ring_scenario(tmp_path, name: str, boxes, station, agents: int = 6, extra: str = "") -> str:
+    p = tmp_path / f"{name}.toml"
+    p.write_text(f'base = "building"\nname = "{name}"\n{extra}\n[domain]\nkind = "boxes"\n'
+                 f"boxes = {json.dumps(boxes)}\nstation = {json.dumps(station)}\n"
+                 + "\n[[agents]]" * 0)
+    return str(p)
+
+
+def field_of(path):
+    sc = load_scenario(path)
+    dom = build_domain(sc)
+    return sc, geodesic_for(sc, dom, build_grid(sc, dom))
+
+
+def _state(pos, speed, airborne=None):
+    pos = np.asarray(pos, dtype=np.float64)
+    n = len(pos)
+    return types.SimpleNamespace(position=pos, last_speed=np.asarray(speed, dtype=np.float64),
+                                 airborne=np.ones(n, bool) if airborne is None else np.asarray(airborne))
+
+
+# the court of the issue, station [0, -9, 0] in the south wing: the court's south-west corner is at
+# (-6, 3) from O; agent 0 in the west wing above it, agent 1 in the south wing beside it
+HEAD_ON = [[-6.18, 3.33, 1.73], [-5.77, 2.83, 1.69]]
+
+
+@pytest.fixture(scope="module")
+def court(tmp_path_factory):
+    return field_of(ring_scenario(tmp_path_factory.mktemp("court"), "court", ring(), [0.0, -9.0, 0.0]))
+
+
+def test_stopped_head_on_pair_at_the_court_corner_makes_the_lower_right_of_way_yield(court):
+    sc, geo = court
+    st = _state(HEAD_ON, [0.0, 0.0])
+    aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])  # each aims through the other (the corner)
+    body, R, u = np.full(2, 0.3), np.full(2, 2.5), np.ones(2)
+    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), body, R, u, sc.global_mode.r_z_fraction)
+    np.testing.assert_array_equal(out[0], aims[0])  # agent 0 (lower id) keeps its way
+    assert not np.allclose(out[1], aims[1])  # agent 1 steps aside
+    assert geo.visible(st.position[1], out[1])[0]  # inside the domain
+    # off agent 0's line of flight by at least the barrier's zone less a voxel
+    a, b = st.position[0], aims[0]
+    t = np.clip((out[1] - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+    assert np.linalg.norm(out[1] - (a + t * (b - a))) > 0.5
+
+
+def test_a_critical_agent_on_its_way_home_has_the_right_of_way_over_a_lower_id(court):
+    sc, geo = court
+    st = _state(HEAD_ON[::-1], [0.0, 0.0])
+    aims = np.array([[-6.25, 3.40, 1.74], [-5.77, 2.80, 1.70]])
+    transfer = np.array([False, True])
+    out = give_way(geo, st, np.arange(2), aims, transfer, np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
+    np.testing.assert_array_equal(out[1], aims[1])
+    assert not np.allclose(out[0], aims[0])
+
+
+def test_flights_under_way_are_left_alone_and_not_copied(court):
+    sc, geo = court
+    st = _state(HEAD_ON, [1.0, 0.04])  # agent 1 slow but agent 0 (in its way) is moving: agent 1 yields...
+    aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])
+    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
+    assert not np.allclose(out[1], aims[1]) and np.array_equal(out[0], aims[0])
+    st = _state(HEAD_ON, [1.0, 0.5])  # nobody stopped: the very array comes back
+    assert give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5),
+                    np.ones(2), 0.25) is aims
+
+
+@pytest.mark.parametrize("court_w, wing_w, station", [(12.0, 6.0, [0.0, -9.0, 0.0]), (8.0, 4.0, [-7.0, -7.0, 0.0]),
+                                                      (16.0, 5.0, [10.5, 0.0, 0.0])])
+def test_rings_with_doors_wider_than_the_barrier_zone_load_without_a_warning(tmp_path, court_w, wing_w, station):
+    sc, geo = field_of(ring_scenario(tmp_path, "ring", ring(court_w, wing_w), station))
+    assert narrow_passages(geo, 1.075) == 0
+
+
+def test_building_with_the_default_barrier_zone_is_warned_about_at_load(caplog):
+    from taichi_cov.step.simulation import narrow_passage_warnings
+
+    sc = scenario_from_dict({"base": "building", "global": {"r_z_fraction": 0.5}})
+    dom = build_domain(sc)
+    geo = geodesic_for(sc, dom, build_grid(sc, dom))
+    with caplog.at_level("WARNING", logger="taichi_cov"):
+        msgs = narrow_passage_warnings(sc, geo)
+    assert len(msgs) == 1 and "R_z = 1.55 m" in msgs[0] and "global.r_z_fraction = 0.5" in msgs[0]
+    assert "1386 of 9894 domain voxels" in caplog.text
+    assert narrow_passage_warnings(load_scenario("building"), geo) == []  # its own 0.25: no warning
+
+
+def test_battery_modes_draws_a_stranded_agent_as_stranded(tmp_path):
+    from taichi_cov.pictures.plots import MODE_NAMES, mode_band
+
+    data = types.SimpleNamespace(n=2, t=np.arange(5.0), mode=np.full((5, 2), MODE_NAMES.index("GROUND")),
+                                 summary={"strandings": [{"agent": 1, "time": 3.0}]})
+    band = mode_band(data)
+    assert list(band[:, 1]) == [5, 5, 5, len(MODE_NAMES), len(MODE_NAMES)]
+    assert list(band[:, 0]) == [5] * 5
