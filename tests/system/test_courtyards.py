@@ -122,3 +122,15 @@ def test_battery_modes_draws_a_stranded_agent_as_stranded(tmp_path):
     band = mode_band(data)
     assert list(band[:, 1]) == [5, 5, 5, len(MODE_NAMES), len(MODE_NAMES)]
     assert list(band[:, 0]) == [5] * 5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("court_w, wing_w, station", [(12.0, 6.0, [0.0, -9.0, 0.0]), (8.0, 4.0, [-7.0, -7.0, 0.0])])
+def test_courtyard_runs_bring_everyone_home(tmp_path, court_w, wing_w, station):
+    """The issue's courtyard (one agent stranded at 510 s, 7.2 m from O, before deviation 98) and a smaller
+    ring with the station in a corner: 600 s, no stranding, no collision."""
+    from taichi_cov.step.simulation import Simulation
+
+    sc = load_scenario(ring_scenario(tmp_path, "ring", ring(court_w, wing_w), station))
+    res = Simulation(sc).run(t_final=600.0)
+    assert res.summary["strandings"] == [] and res.summary["collisions"] == 0
