@@ -11,10 +11,12 @@ right about the route, the route was blocked.
 :func:`give_way` breaks the tie from the state alone (no memory, so checkpoints and resume are
 unchanged): a tracking agent that is *stopped* (its last step slower than ``STOPPED_FRACTION`` U_max)
 with another airborne agent *in its way* (within the barrier's reach R_z plus both bodies, ahead of it,
-closer than its aim point and within R_z of its line of flight) yields, unless the other is stopped
-by it too and has the lower right of way; yielding is a side step of R_z off the other's line of
-flight (or round it, if the other does not track), on a segment inside the domain's voxels, else
-a step back. The right of way: a transfer (ζ2, a critical agent on its way home) over anything else,
+closer than its aim point and within R_z of its line of flight) that tracks, is stopped too and has
+the first agent in its way (a head-on stop) yields when it has the lower right of way; yielding is a
+side step of R_z off the other's line of flight, on a segment inside the domain's voxels, else a step
+back. Nothing else yields: a stopped agent behind one under way, or before one that hovers (a scan's
+yaw sweep, local mode) or has just taken off, is no deadlock (the built-in ``building`` meets these
+at its deployments at O, and yielding there changed its numbers). The right of way: a transfer (ζ2, a critical agent on its way home) over anything else,
 then the lower agent id. A run in which no tracking agent is ever so stopped is unchanged bitwise.
 """
 from __future__ import annotations
@@ -72,19 +74,22 @@ def give_way(geodesic, st, track: np.ndarray, aims: np.ndarray, transfer: np.nda
         if not ways:
             continue
         j = ways[0]
-        mutual = i in blocked.get(j, ())
-        if mutual and (is_transfer[i], -i) > (is_transfer[j], -j):
+        # only a head-on stop yields: j tracks, is stopped and has i in its way too. A stopped agent
+        # behind one under way, or before one that hovers (a scan's yaw sweep, local mode) or has just
+        # taken off, waits: that is no deadlock, and the built-in runs meet it at every deployment
+        if i not in blocked.get(j, ()):
+            continue
+        if (is_transfer[i], -i) > (is_transfer[j], -j):
             continue  # j yields to i
         if out is aims:
             out = aims.copy()
-        out[row[i]] = _side_step(geodesic, pos, i, j, aims[row[i]], None if row[j] < 0 else aims[row[j]], r_z[i])
+        out[row[i]] = _side_step(geodesic, pos, i, j, aims[row[j]], r_z[i])
     return out
 
 
-def _side_step(geodesic, pos: np.ndarray, i: int, j: int, aim_i: np.ndarray, aim_j: "np.ndarray | None",
-               step: float) -> np.ndarray:
+def _side_step(geodesic, pos: np.ndarray, i: int, j: int, aim_j: np.ndarray, step: float) -> np.ndarray:
     """Where agent i yields to j: a step of ``step`` sideways (horizontal, across the line i-j) or back,
-    in sight inside the domain; off j's line of flight when j tracks (``aim_j``), else round j towards i's aim."""
+    in sight inside the domain, the one farthest off j's line of flight (to ``aim_j``)."""
     p = pos[i]
     d = pos[j] - p
     dn = d / max(float(np.linalg.norm(d)), 1e-12)
@@ -96,11 +101,7 @@ def _side_step(geodesic, pos: np.ndarray, i: int, j: int, aim_i: np.ndarray, aim
     ok = geodesic.visible(np.broadcast_to(p, cands.shape), cands, 0.0)
     if not ok.any():
         return p.copy()  # hold: nowhere to go this step
-    if aim_j is not None:
-        score = np.array([_segment_distance(c, pos[j], aim_j) for c in cands])  # largest: off j's way
-        score[2] -= 1e-6  # a side step before a step back when they tie
-    else:
-        score = -np.linalg.norm(cands - aim_i, axis=1)  # round j, on the side nearer the aim
-        score[2] = -np.inf if ok[:2].any() else score[2]
+    score = np.array([_segment_distance(c, pos[j], aim_j) for c in cands])  # largest: off j's way
+    score[2] -= 1e-6  # a side step before a step back when they tie
     score = np.where(ok, score, -np.inf)
     return cands[int(np.argmax(score))].copy()

@@ -27,11 +27,11 @@ def ring(court: float = 12.0, wing: float = 6.0, height: float = 3.0) -> list[li
             [-b, -a, 0.0, -a, a, height], [a, -a, 0.0, b, a, height]]
 
 
-def ring_scenario(tmp_path, name: str, boxes, station, agents: int = 6, extra: str = "") -> str:
+def ring_scenario(tmp_path, name: str, boxes, station) -> str:
+    """A scenario on ``building``'s team and settings with its domain swapped for ``boxes``."""
     p = tmp_path / f"{name}.toml"
-    p.write_text(f'base = "building"\nname = "{name}"\n{extra}\n[domain]\nkind = "boxes"\n'
-                 f"boxes = {json.dumps(boxes)}\nstation = {json.dumps(station)}\n"
-                 + "\n[[agents]]" * 0)
+    p.write_text(f'base = "building"\nname = "{name}"\n[domain]\nkind = "boxes"\n'
+                 f"boxes = {json.dumps(boxes)}\nstation = {json.dumps(station)}\n")
     return str(p)
 
 
@@ -83,15 +83,34 @@ def test_a_critical_agent_on_its_way_home_has_the_right_of_way_over_a_lower_id(c
     assert not np.allclose(out[0], aims[0])
 
 
-def test_flights_under_way_are_left_alone_and_not_copied(court):
+def test_a_stopped_flight_behind_one_under_way_waits_and_nothing_is_copied(court):
     sc, geo = court
-    st = _state(HEAD_ON, [1.0, 0.04])  # agent 1 slow but agent 0 (in its way) is moving: agent 1 yields...
     aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])
-    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
-    assert not np.allclose(out[1], aims[1]) and np.array_equal(out[0], aims[0])
-    st = _state(HEAD_ON, [1.0, 0.5])  # nobody stopped: the very array comes back
-    assert give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5),
-                    np.ones(2), 0.25) is aims
+    args = (np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
+    st = _state(HEAD_ON, [1.0, 0.04])  # agent 1 stopped, agent 0 in its way under way: no deadlock
+    assert give_way(geo, st, np.arange(2), aims, *args) is aims
+    st = _state(HEAD_ON, [1.0, 0.5])  # nobody stopped
+    assert give_way(geo, st, np.arange(2), aims, *args) is aims
+
+
+def test_a_take_off_under_a_hovering_scan_waits(court):
+    """The built-in building's deployments: an agent leaving O (last step on the ground: speed 0) with one
+    hovering in its yaw sweep (not tracking) in its way is no deadlock; yielding there changed the run."""
+    sc, geo = court
+    st = _state([[0.0, 0.0, 0.0], [0.40, 1.04, 0.48]], [0.0, 0.0])
+    aims = np.array([[0.8, 2.1, 1.0]])  # agent 0's aim, through agent 1
+    out = give_way(geo, st, np.array([0]), aims, np.zeros(1, bool), np.full(2, 0.3), np.full(2, 2.5),
+                   np.ones(2), 0.25)
+    assert out is aims
+
+
+def test_two_stopped_flights_that_are_not_head_on_wait(court):
+    sc, geo = court
+    st = _state(HEAD_ON, [0.0, 0.0])
+    aims = np.array([[-6.9, 4.2, 1.73], [-6.25, 3.40, 1.74]])  # agent 0 aims away from agent 1; 1 through 0
+    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5),
+                   np.ones(2), 0.25)
+    assert out is aims
 
 
 @pytest.mark.parametrize("court_w, wing_w, station", [(12.0, 6.0, [0.0, -9.0, 0.0]), (8.0, 4.0, [-7.0, -7.0, 0.0]),
