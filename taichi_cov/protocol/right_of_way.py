@@ -10,11 +10,11 @@ right about the route, the route was blocked.
 
 :func:`give_way` breaks the tie from the state alone (no memory, so checkpoints and resume are
 unchanged): a tracking agent that is *stopped* (its last step slower than ``STOPPED_FRACTION`` U_max)
-with another airborne agent *in its way* (within the barrier's reach R_z plus both bodies, ahead of it,
-closer than its aim point and within R_z of its line of flight) that tracks, is stopped too and has
+with another airborne agent *in its way* (within the barrier's reach R_z plus both bodies, ahead of it
+and within R_z of its line to its aim point) that tracks, is stopped too and has
 the first agent in its way (a head-on stop) yields when it has the lower right of way; yielding is a
-side step of R_z off the other's line of flight, on a segment inside the domain's voxels, else a step
-back. Nothing else yields: a stopped agent behind one under way, or before one that hovers (a scan's
+side step of R_z off the other's line of flight, on a segment inside the domain's voxels, else (no
+side in the domain) a step back. Nothing else yields: a stopped agent behind one under way, or before one that hovers (a scan's
 yaw sweep, local mode) or has just taken off, is no deadlock (the built-in ``building`` meets these
 at its deployments at O, and yielding there changed its numbers). The right of way: a transfer (ζ2, a critical agent on its way home) over anything else,
 then the lower agent id. A run in which no tracking agent is ever so stopped is unchanged bitwise.
@@ -39,7 +39,9 @@ def _blockers(i: int, pos: np.ndarray, aim: np.ndarray, airborne: np.ndarray, re
     dist = np.linalg.norm(d, axis=1)
     ahead = d @ u
     lateral = np.linalg.norm(d - ahead[:, None] * u[None, :], axis=1)
-    way = airborne & (dist <= reach[i]) & (ahead > 0.0) & (ahead < L) & (lateral < r_z[i])
+    # not "nearer than the aim": the aim is the route's next point, the route goes on through the other
+    # (the building's stairwell door: the aim 0.5 m ahead, the other 0.8 m, both held still 25 s)
+    way = airborne & (dist <= reach[i]) & (ahead > 0.0) & (lateral < r_z[i])
     way[i] = False
     js = np.flatnonzero(way)
     return [int(j) for j in js[np.argsort(dist[js], kind="stable")]]
@@ -88,8 +90,8 @@ def give_way(geodesic, st, track: np.ndarray, aims: np.ndarray, transfer: np.nda
 
 
 def _side_step(geodesic, pos: np.ndarray, i: int, j: int, aim_j: np.ndarray, step: float) -> np.ndarray:
-    """Where agent i yields to j: a step of ``step`` sideways (horizontal, across the line i-j) or back,
-    in sight inside the domain, the one farthest off j's line of flight (to ``aim_j``)."""
+    """Where agent i yields to j: a step of ``step`` sideways (horizontal, across the line i-j), in sight
+    inside the domain, the side farther off j's line of flight (to ``aim_j``); back only where neither side is."""
     p = pos[i]
     d = pos[j] - p
     dn = d / max(float(np.linalg.norm(d)), 1e-12)
@@ -102,6 +104,7 @@ def _side_step(geodesic, pos: np.ndarray, i: int, j: int, aim_j: np.ndarray, ste
     if not ok.any():
         return p.copy()  # hold: nowhere to go this step
     score = np.array([_segment_distance(c, pos[j], aim_j) for c in cands])  # largest: off j's way
-    score[2] -= 1e-6  # a side step before a step back when they tie
+    if ok[:2].any():  # a step back only where neither side is in the domain: j's route follows it back
+        ok[2] = False
     score = np.where(ok, score, -np.inf)
     return cands[int(np.argmax(score))].copy()
