@@ -9,15 +9,17 @@ court's corner for 110 s left one stranded 7.2 m from O with a full reserve: the
 right about the route, the route was blocked.
 
 :func:`give_way` breaks the tie from the state alone (no memory, so checkpoints and resume are
-unchanged): a tracking agent that is *stopped* (its last step slower than ``STOPPED_FRACTION`` U_max)
-with another airborne agent *in its way* (within the barrier's reach R_z plus both bodies, ahead of it
-and within R_z of its line to its aim point) that tracks, is stopped too and has
-the first agent in its way (a head-on stop) yields when it has the lower right of way; yielding is a
-side step of R_z off the other's line of flight, on a segment inside the domain's voxels, else (no
-side in the domain) a step back. Nothing else yields: a stopped agent behind one under way, or before one that hovers (a scan's
-yaw sweep, local mode) or has just taken off, is no deadlock (the built-in ``building`` meets these
-at its deployments at O, and yielding there changed its numbers). The right of way: a transfer (ζ2, a critical agent on its way home) over anything else,
-then the lower agent id. A run in which no tracking agent is ever so stopped is unchanged bitwise.
+unchanged). A tracking agent j is *stopped* when its last step was slower than ``STOPPED_FRACTION``
+U_max; another airborne agent i is *in its way* when within the barrier's reach (R_z plus both
+bodies), ahead of j and within R_z of j's line to its aim point (the route's next point: the route
+goes on past it). A tracking agent i in the way of a stopped j that has the right of way over it, j
+lying ahead on i's own way (a head-on stop), yields: it aims a side step of R_z off j's line of
+flight, on a segment inside the domain's voxels, else (no side in the domain) a step back. i need not
+be stopped itself, so it goes on yielding under way until it is out of j's way. The right of way: a
+transfer (ζ2, a critical agent on its way home) over anything else, then the lower agent id. Nothing
+else yields: a stopped agent behind one under way, or before one that hovers (a scan's yaw sweep,
+local mode) or has just taken off, is no deadlock (a first version yielded there too and changed the
+built-in ``building`` at its deployments at O). A run with no head-on stop is unchanged bitwise.
 """
 from __future__ import annotations
 
@@ -67,25 +69,25 @@ def give_way(geodesic, st, track: np.ndarray, aims: np.ndarray, transfer: np.nda
     # R_z of the barrier for agent i against a neighbour of its own body (eq. 52's zone), per agent
     r_z = 2.0 * body + r_z_fraction * (sensing_range - 2.0 * body)
     reach = r_z + 2.0 * body
-    is_transfer = np.zeros(n, dtype=bool)
-    is_transfer[track] = transfer
+    rank = {int(i): (bool(t), -int(i)) for i, t in zip(track, transfer)}  # the right of way: larger goes first
     blocked = {int(track[k]): _blockers(int(track[k]), pos, aims[k], air, reach, r_z)
                for k in np.flatnonzero(stopped)}
     out = aims
-    for i, ways in blocked.items():
-        if not ways:
+    for k, i in enumerate(track.tolist()):
+        # i yields to the nearest j that goes before it, is stopped with i in its way, and lies ahead of i
+        # on i's own way (a head-on stop). i itself need not be stopped: it goes on yielding, under way,
+        # while j is held by it, until it is out of j's way (a memoryless yield of one step at a time only
+        # stepped aside and back). Nothing else yields: a stopped agent behind one under way, or before
+        # one that hovers (a scan's yaw sweep, local mode) or has just taken off, is no deadlock
+        ahead = aims[k] - pos[i]
+        js = [j for j, ways in blocked.items() if i in ways and rank[j] > rank[i]
+              and float((pos[j] - pos[i]) @ ahead) > 0.0 and float(np.linalg.norm(pos[j] - pos[i])) <= reach[i]]
+        if not js:
             continue
-        j = ways[0]
-        # only a head-on stop yields: j tracks, is stopped and has i in its way too. A stopped agent
-        # behind one under way, or before one that hovers (a scan's yaw sweep, local mode) or has just
-        # taken off, waits: that is no deadlock, and the built-in runs meet it at every deployment
-        if i not in blocked.get(j, ()):
-            continue
-        if (is_transfer[i], -i) > (is_transfer[j], -j):
-            continue  # j yields to i
+        j = min(js, key=lambda j: (float(np.linalg.norm(pos[j] - pos[i])), j))
         if out is aims:
             out = aims.copy()
-        out[row[i]] = _side_step(geodesic, pos, i, j, aims[row[j]], r_z[i])
+        out[k] = _side_step(geodesic, pos, i, j, aims[row[j]], r_z[i])
     return out
 
 

@@ -83,6 +83,17 @@ def test_a_critical_agent_on_its_way_home_has_the_right_of_way_over_a_lower_id(c
     assert not np.allclose(out[0], aims[0])
 
 
+def test_the_yielding_agent_goes_on_yielding_under_way_while_the_other_is_held(court):
+    """A yield of one step (only while the yielder itself is stopped) stepped aside and back every 0.6 s
+    for 25 s in the courtyard: the yielder keeps its side step while the other is stopped with it in its way."""
+    sc, geo = court
+    st = _state(HEAD_ON, [0.0, 1.0])  # agent 0 held, agent 1 (lower right of way) already under way aside
+    aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])
+    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
+    np.testing.assert_array_equal(out[0], aims[0])
+    assert not np.allclose(out[1], aims[1])
+
+
 def test_a_stopped_flight_behind_one_under_way_waits_and_nothing_is_copied(court):
     sc, geo = court
     aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])
