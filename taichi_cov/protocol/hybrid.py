@@ -366,8 +366,8 @@ class HybridProtocol:
             steer[sm] = False
         if self.geodesic is not None and len(track):  # issue 23: along the shortest path, the route smoothed
             target = self.geodesic.next_points(st.position[track], target, 0.0)
-            # issue 34: a stopped flight with another agent in its way yields by the right of way (deviation 98)
-            target = give_way(self.geodesic, st, track, target, tr, self.body, self.R, self.u_max,
+            # issue 34: of two flights meeting head-on, the lower right of way steps aside (deviation 98)
+            target = give_way(self.geodesic, st, track, target, tr, self.body, self.R,
                               self.scenario.global_mode.r_z_fraction)
         return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
 

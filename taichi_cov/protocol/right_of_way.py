@@ -9,24 +9,25 @@ court's corner for 110 s left one stranded 7.2 m from O with a full reserve: the
 right about the route, the route was blocked.
 
 :func:`give_way` breaks the tie from the state alone (no memory, so checkpoints and resume are
-unchanged). A tracking agent j is *stopped* when its last step was slower than ``STOPPED_FRACTION``
-U_max; another airborne agent i is *in its way* when within the barrier's reach (R_z plus both
-bodies), ahead of j and within R_z of j's line to its aim point (the route's next point: the route
-goes on past it). A tracking agent i in the way of a stopped j that has the right of way over it, j
-lying ahead on i's own way (a head-on stop), yields: it aims a side step of R_z off j's line of
-flight, on a segment inside the domain's voxels, else (no side in the domain) a step back. i need not
-be stopped itself, so it goes on yielding under way until it is out of j's way. The right of way: a
-transfer (ζ2, a critical agent on its way home) over anything else, then the lower agent id. Nothing
-else yields: a stopped agent behind one under way, or before one that hovers (a scan's yaw sweep,
-local mode) or has just taken off, is no deadlock (a first version yielded there too and changed the
-built-in ``building`` at its deployments at O). A run with no head-on stop is unchanged bitwise.
+unchanged). Another airborne agent is *in the way* of a tracking agent when within the barrier's
+reach (R_z plus both bodies), ahead of it and within R_z of its line to its aim point (the route's
+next point: the route goes on past it). Two tracking agents each in the other's way meet head-on:
+the one with the lower right of way aims a side step of R_z off the other's line of flight, on a
+segment inside the domain's voxels, else (no side in the domain) a step back, every step while they
+so meet, until it is out of the other's way. The right of way: a transfer (ζ2, a critical agent on
+its way home) over anything else, then the lower agent id. Nothing else yields: an agent behind one
+under way, or before one that hovers (a scan's yaw sweep, local mode), keeps its route.
+
+Why not only once they are *stopped* (the first versions): a yield while the yielder was stopped
+fired at every deployment at O (speed 0 from the ground or a yaw sweep); a yield to a held agent
+never held: the discrete safety guard reverts the pair's steps on alternate steps, so the held
+agent's ``last_speed`` (computed before the guard) reads U_max every other step, and the yielder
+stepped aside and back every 0.6 s for 110 s in the courtyard and stranded the other as before.
+A run with no head-on meeting within R_z + 2 r is unchanged bitwise.
 """
 from __future__ import annotations
 
 import numpy as np
-
-#: a tracking agent whose last step was slower than this fraction of U_max is stopped (README deviation 98)
-STOPPED_FRACTION = 0.05
 
 
 def _blockers(i: int, pos: np.ndarray, aim: np.ndarray, airborne: np.ndarray, reach: np.ndarray,
@@ -42,7 +43,7 @@ def _blockers(i: int, pos: np.ndarray, aim: np.ndarray, airborne: np.ndarray, re
     ahead = d @ u
     lateral = np.linalg.norm(d - ahead[:, None] * u[None, :], axis=1)
     # not "nearer than the aim": the aim is the route's next point, the route goes on through the other
-    # (the building's stairwell door: the aim 0.5 m ahead, the other 0.8 m, both held still 25 s)
+    # (the building's stairwell door: the aim 0.5 m ahead, the other 0.8 m, both held still)
     way = airborne & (dist <= reach[i]) & (ahead > 0.0) & (lateral < r_z[i])
     way[i] = False
     js = np.flatnonzero(way)
@@ -56,35 +57,27 @@ def _segment_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 
 def give_way(geodesic, st, track: np.ndarray, aims: np.ndarray, transfer: np.ndarray, body: np.ndarray,
-             sensing_range: np.ndarray, u_max: np.ndarray, r_z_fraction: float) -> np.ndarray:
+             sensing_range: np.ndarray, r_z_fraction: float) -> np.ndarray:
     """The aim points of the tracking agents ``track`` (rows of ``aims``, ``transfer`` where in ζ2) after
     the right of way; ``aims`` itself when nobody yields (the usual case: no copy, the same numbers)."""
-    stopped = st.last_speed[track] < STOPPED_FRACTION * u_max[track]
-    if not stopped.any():
-        return aims
     pos, air = st.position, st.airborne
     n = len(pos)
+    if len(track) < 2:
+        return aims
     row = np.full(n, -1, dtype=np.int64)
     row[track] = np.arange(len(track))
     # R_z of the barrier for agent i against a neighbour of its own body (eq. 52's zone), per agent
     r_z = 2.0 * body + r_z_fraction * (sensing_range - 2.0 * body)
     reach = r_z + 2.0 * body
     rank = {int(i): (bool(t), -int(i)) for i, t in zip(track, transfer)}  # the right of way: larger goes first
-    blocked = {int(track[k]): _blockers(int(track[k]), pos, aims[k], air, reach, r_z)
-               for k in np.flatnonzero(stopped)}
+    ways = {int(track[k]): _blockers(int(track[k]), pos, aims[k], air, reach, r_z) for k in range(len(track))}
     out = aims
     for k, i in enumerate(track.tolist()):
-        # i yields to the nearest j that goes before it, is stopped with i in its way, and lies ahead of i
-        # on i's own way (a head-on stop). i itself need not be stopped: it goes on yielding, under way,
-        # while j is held by it, until it is out of j's way (a memoryless yield of one step at a time only
-        # stepped aside and back). Nothing else yields: a stopped agent behind one under way, or before
-        # one that hovers (a scan's yaw sweep, local mode) or has just taken off, is no deadlock
-        ahead = aims[k] - pos[i]
-        js = [j for j, ways in blocked.items() if i in ways and rank[j] > rank[i]
-              and float((pos[j] - pos[i]) @ ahead) > 0.0 and float(np.linalg.norm(pos[j] - pos[i])) <= reach[i]]
+        # head-on: j tracks, each is in the other's way, and j goes first (nearest such j)
+        js = [j for j in ways[i] if j in ways and i in ways[j] and rank[j] > rank[i]]
         if not js:
             continue
-        j = min(js, key=lambda j: (float(np.linalg.norm(pos[j] - pos[i])), j))
+        j = js[0]
         if out is aims:
             out = aims.copy()
         out[k] = _side_step(geodesic, pos, i, j, aims[row[j]], r_z[i])

@@ -58,17 +58,25 @@ def court(tmp_path_factory):
     return field_of(ring_scenario(tmp_path_factory.mktemp("court"), "court", ring(), [0.0, -9.0, 0.0]))
 
 
-def test_stopped_head_on_pair_at_the_court_corner_makes_the_lower_right_of_way_yield(court):
+def _give_way(geo, st, track, aims, transfer=None):
+    transfer = np.zeros(len(track), bool) if transfer is None else transfer
+    return give_way(geo, st, np.asarray(track), aims, transfer, np.full(len(st.position), 0.3),
+                    np.full(len(st.position), 2.5), 0.25)
+
+
+# each aims through the other round the corner
+THROUGH = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])
+
+
+def test_head_on_pair_at_the_court_corner_makes_the_lower_right_of_way_step_aside(court):
     sc, geo = court
     st = _state(HEAD_ON, [0.0, 0.0])
-    aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])  # each aims through the other (the corner)
-    body, R, u = np.full(2, 0.3), np.full(2, 2.5), np.ones(2)
-    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), body, R, u, sc.global_mode.r_z_fraction)
-    np.testing.assert_array_equal(out[0], aims[0])  # agent 0 (lower id) keeps its way
-    assert not np.allclose(out[1], aims[1])  # agent 1 steps aside
+    out = _give_way(geo, st, [0, 1], THROUGH)
+    np.testing.assert_array_equal(out[0], THROUGH[0])  # agent 0 (lower id) keeps its way
+    assert not np.allclose(out[1], THROUGH[1])  # agent 1 steps aside
     assert geo.visible(st.position[1], out[1])[0]  # inside the domain
     # off agent 0's line of flight by at least the barrier's zone less a voxel
-    a, b = st.position[0], aims[0]
+    a, b = st.position[0], THROUGH[0]
     t = np.clip((out[1] - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
     assert np.linalg.norm(out[1] - (a + t * (b - a))) > 0.5
 
@@ -76,52 +84,43 @@ def test_stopped_head_on_pair_at_the_court_corner_makes_the_lower_right_of_way_y
 def test_a_critical_agent_on_its_way_home_has_the_right_of_way_over_a_lower_id(court):
     sc, geo = court
     st = _state(HEAD_ON[::-1], [0.0, 0.0])
-    aims = np.array([[-6.25, 3.40, 1.74], [-5.77, 2.80, 1.70]])
-    transfer = np.array([False, True])
-    out = give_way(geo, st, np.arange(2), aims, transfer, np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
+    aims = THROUGH[::-1].copy()
+    out = _give_way(geo, st, [0, 1], aims, np.array([False, True]))
     np.testing.assert_array_equal(out[1], aims[1])
     assert not np.allclose(out[0], aims[0])
 
 
-def test_the_yielding_agent_goes_on_yielding_under_way_while_the_other_is_held(court):
-    """A yield of one step (only while the yielder itself is stopped) stepped aside and back every 0.6 s
-    for 25 s in the courtyard: the yielder keeps its side step while the other is stopped with it in its way."""
+def test_the_yield_does_not_wait_for_a_stop(court):
+    """The held agent's last_speed (before the safety guard) reads U_max every other step in a held pair:
+    a yield only to a stopped agent stepped aside and back every 0.6 s for 110 s in the courtyard."""
     sc, geo = court
-    st = _state(HEAD_ON, [0.0, 1.0])  # agent 0 held, agent 1 (lower right of way) already under way aside
-    aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])
-    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
-    np.testing.assert_array_equal(out[0], aims[0])
-    assert not np.allclose(out[1], aims[1])
+    for speeds in ([1.0, 1.0], [1.0, 0.0], [0.0, 1.0]):
+        out = _give_way(geo, _state(HEAD_ON, speeds), [0, 1], THROUGH)
+        np.testing.assert_array_equal(out[0], THROUGH[0])
+        assert not np.allclose(out[1], THROUGH[1])
 
 
-def test_a_stopped_flight_behind_one_under_way_waits_and_nothing_is_copied(court):
+def test_a_flight_behind_one_going_its_way_keeps_its_route_and_nothing_is_copied(court):
     sc, geo = court
-    aims = np.array([[-5.77, 2.80, 1.70], [-6.25, 3.40, 1.74]])
-    args = (np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5), np.ones(2), 0.25)
-    st = _state(HEAD_ON, [1.0, 0.04])  # agent 1 stopped, agent 0 in its way under way: no deadlock
-    assert give_way(geo, st, np.arange(2), aims, *args) is aims
-    st = _state(HEAD_ON, [1.0, 0.5])  # nobody stopped
-    assert give_way(geo, st, np.arange(2), aims, *args) is aims
+    st = _state(HEAD_ON, [1.0, 1.0])
+    aims = np.array([[-6.9, 4.2, 1.73], THROUGH[1]])  # agent 0 flies on away from agent 1; 1 follows it
+    assert _give_way(geo, st, [0, 1], aims) is aims
 
 
-def test_a_take_off_under_a_hovering_scan_waits(court):
-    """The built-in building's deployments: an agent leaving O (last step on the ground: speed 0) with one
-    hovering in its yaw sweep (not tracking) in its way is no deadlock; yielding there changed the run."""
+def test_a_flight_before_one_hovering_in_its_yaw_sweep_keeps_its_route(court):
+    """The built-in building's deployments: an agent leaving O with one hovering in its yaw sweep (not
+    tracking) in its way: no yield (the barrier takes it round; a yield there changed the run)."""
     sc, geo = court
     st = _state([[0.0, 0.0, 0.0], [0.40, 1.04, 0.48]], [0.0, 0.0])
     aims = np.array([[0.8, 2.1, 1.0]])  # agent 0's aim, through agent 1
-    out = give_way(geo, st, np.array([0]), aims, np.zeros(1, bool), np.full(2, 0.3), np.full(2, 2.5),
-                   np.ones(2), 0.25)
-    assert out is aims
+    assert _give_way(geo, st, [0], aims) is aims
 
 
-def test_two_stopped_flights_that_are_not_head_on_wait(court):
+def test_flights_farther_apart_than_the_barriers_reach_keep_their_routes(court):
     sc, geo = court
-    st = _state(HEAD_ON, [0.0, 0.0])
-    aims = np.array([[-6.9, 4.2, 1.73], [-6.25, 3.40, 1.74]])  # agent 0 aims away from agent 1; 1 through 0
-    out = give_way(geo, st, np.arange(2), aims, np.zeros(2, bool), np.full(2, 0.3), np.full(2, 2.5),
-                   np.ones(2), 0.25)
-    assert out is aims
+    far = [[-6.18, 5.33, 1.73], [-5.77, 0.83, 1.69]]  # 4.5 m apart, each aiming at the other
+    aims = np.array([far[1], far[0]])
+    assert _give_way(geo, _state(far, [0.0, 0.0]), [0, 1], aims) is aims
 
 
 @pytest.mark.parametrize("court_w, wing_w, station", [(12.0, 6.0, [0.0, -9.0, 0.0]), (8.0, 4.0, [-7.0, -7.0, 0.0]),
