@@ -154,10 +154,12 @@ def test_battery_modes_draws_a_stranded_agent_as_stranded(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("court_w, wing_w, station", [(12.0, 6.0, [0.0, -9.0, 0.0]), (8.0, 4.0, [-7.0, -7.0, 0.0])])
+@pytest.mark.parametrize("court_w, wing_w, station", [(12.0, 6.0, [0.0, -9.0, 0.0]), (8.0, 4.0, [-7.0, -7.0, 0.0]),
+                                                      (16.0, 5.0, [10.5, 0.0, 0.0])])
 def test_courtyard_runs_bring_everyone_home(tmp_path, court_w, wing_w, station):
-    """The issue's courtyard (one agent stranded at 510 s, 7.2 m from O, before deviation 98) and a smaller
-    ring with the station in a corner: 600 s, no stranding, no collision."""
+    """The issue's courtyard (one agent stranded at 510 s, 7.2 m from O, before deviation 98), a smaller
+    ring with the station in a corner, and a larger one with the station in a wing (one agent stranded
+    at 390 s, 8.75 m from O, before): 600 s, no stranding, no collision."""
     from taichi_cov.step.simulation import Simulation
 
     sc = load_scenario(ring_scenario(tmp_path, "ring", ring(court_w, wing_w), station))
