@@ -488,12 +488,14 @@ def test_save_refused_on_the_second_rename_leaves_no_partial_file(small_result, 
 
 def test_save_refused_on_fsync_leaves_no_partial_file(small_result, tmp_path, monkeypatch):
     out = tmp_path / "run"
-    _fail_nth(monkeypatch, "fsync", 4)  # manifest, scenario.toml, summary.json ok; timeseries.csv refused
+    # manifest, scenario.toml, timeseries.csv ok; the next file refused (summary.json comes last, deviation 100:
+    # a folder without it is an unfinished run, which resume continues)
+    _fail_nth(monkeypatch, "fsync", 4)
     with pytest.raises(OSError, match="No space left"):
         small_result.save(out)
     monkeypatch.undo()
-    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "scenario.toml", "summary.json"]
-    json.loads((out / "summary.json").read_text())
+    assert sorted(p.name for p in out.iterdir()) == sorted([MANIFEST_NAME, "scenario.toml", "timeseries.csv"])
+    assert (out / "timeseries.csv").read_text().count("\n") == len(small_result.series.t) + 1  # whole, not partial
     FAULTS_INJECTED.append("save: fsync refused")
 
 

@@ -2,6 +2,8 @@
 (fast), a fresh run (slow). Each block is found in whichever document holds it."""
 from __future__ import annotations
 
+import re
+
 import importlib.util
 from pathlib import Path
 
@@ -70,7 +72,8 @@ def test_the_comparison_allows_wall_times_within_the_factor_and_nothing_else():
     slower = demo.replace(f"in {rest.split(' s ')[0]} s", f"in {wall * 2:.1f} s", 1)
     assert numbers.differences(demo, slower, "demo") == []
     assert numbers.differences(demo, demo.replace(f"in {rest.split(' s ')[0]} s", f"in {wall * 9:.1f} s", 1), "demo")
-    assert numbers.differences(demo, demo.replace("93.6 %", "93.7 %"), "demo")  # a figure, not a time
+    figure = re.search(r"error reduction\s+(\d+\.\d) %", demo).group(1)  # a figure, not a time
+    assert numbers.differences(demo, demo.replace(f"{figure} %", f"{float(figure) + 0.1:.1f} %", 1), "demo")
     sweep = (numbers.RECORDED / "sweep.txt").read_text(encoding="utf-8")
     lines = sweep.splitlines()
     wall_cell = lines[1].split()[-1]
