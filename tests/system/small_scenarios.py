@@ -64,3 +64,22 @@ def small_toml(name: str, protocol: str = "hybrid", *, seed: int | None = 1, tim
 def small_hybrid_toml(name: str, seed: int, time: dict) -> str:
     """The small hybrid scenario file with its own ``name``, ``seed`` and ``[time]`` table."""
     return small_toml(name, "hybrid", seed=seed, time=time)
+
+
+#: every kind of disturbance at once, as a TOML fragment to append to a scenario (the disturbed-run tests)
+ALL_DISTURBANCES = """
+[disturbances.battery]
+spread = 3.0
+[disturbances.gust]
+sigma = 0.2
+tau = 3.0
+cap = 0.3
+[disturbances.noise]
+sigma = 0.05
+cap = 0.1
+[disturbances.dropout]
+rate = 0.05
+mean_duration = 2.0
+[disturbances.loss]
+rate = 0.004
+"""

@@ -6,7 +6,7 @@ import tomllib
 
 import numpy as np
 import pytest
-from small_scenarios import small_hybrid_toml
+from small_scenarios import ALL_DISTURBANCES, small_hybrid_toml
 
 from taichi_cov.protocol.automaton import Mode
 from taichi_cov.cli import main
@@ -16,22 +16,7 @@ from taichi_cov.studies import comparable
 
 BASE = small_hybrid_toml("disturb-test", 4, {"dt": 0.2, "t_final": 90.0})
 
-ALL = """
-[disturbances.battery]
-spread = 3.0
-[disturbances.gust]
-sigma = 0.2
-tau = 3.0
-cap = 0.3
-[disturbances.noise]
-sigma = 0.05
-cap = 0.1
-[disturbances.dropout]
-rate = 0.05
-mean_duration = 2.0
-[disturbances.loss]
-rate = 0.004
-"""
+ALL = ALL_DISTURBANCES
 
 
 def _scenario(extra: str = "", **top):

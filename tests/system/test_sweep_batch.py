@@ -12,28 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from small_scenarios import small_hybrid_toml
+from small_scenarios import ALL_DISTURBANCES, small_hybrid_toml
 
 from taichi_cov.cli import main
 from taichi_cov.studies import comparable
 
 ROOT = Path(__file__).resolve().parents[2]
-DISTURBED = small_hybrid_toml("batch-test", 4, {"dt": 0.2, "t_final": 90.0}) + """
-[disturbances.battery]
-spread = 3.0
-[disturbances.gust]
-sigma = 0.2
-tau = 3.0
-cap = 0.3
-[disturbances.noise]
-sigma = 0.05
-cap = 0.1
-[disturbances.dropout]
-rate = 0.05
-mean_duration = 2.0
-[disturbances.loss]
-rate = 0.004
-"""
+DISTURBED = small_hybrid_toml("batch-test", 4, {"dt": 0.2, "t_final": 90.0}) + ALL_DISTURBANCES
 
 
 def _write(tmp_path: Path, body: str) -> Path:
