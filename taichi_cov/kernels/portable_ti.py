@@ -305,3 +305,17 @@ def cube(x, z):
     """portable.cube: (x·x)·x."""
     x, z = _v(x), _v(z)
     return _m(_m(x, x, z), x, z)
+
+
+def _traced_inline(namespace: dict) -> None:
+    """Mark this module's plain helpers as traced inline: Taichi's AST transformer warns (a SyntaxWarning,
+    an error under ``-W error`` or a caller's ``warnings.simplefilter("error")``) at every call of a plain
+    Python function inside a kernel, except those of a module under ``taichi.``. These helpers are meant to
+    be traced that way (straight-line operations on Taichi expressions: fast compiles, deviation 108), so
+    they carry such a module name; nothing else reads it."""
+    for name, f in list(namespace.items()):
+        if callable(f) and getattr(f, "__module__", None) == __name__ and not name.startswith("_traced"):
+            f.__module__ = "taichi.inline." + __name__
+
+
+_traced_inline(globals())
