@@ -256,15 +256,9 @@ def layout_of(sim) -> Layout:
                   [(type(x), n) for x, n in zip(sim.trackers, sim._tracker_names)], tuple(sim._dist_rng))
 
 
-def state_schema(lay: Layout) -> Rule:
-    """The rule tree of a simulation's state (:func:`taichi_cov.step.run_state.state_dict`)."""
-    from ..model.modes import Mode
-
-    n = lay.n_agents
-    modes = tuple(int(m) for m in Mode)
-    t = real(0.0)  # a time, a duration or a non-negative quantity [s, ...]
-    count = real(0, integer=True)
-    pos = real(shape=(n, 3))
+def agent_positions(lay: Layout) -> Rule:
+    """The rule of the team's (N, 3) positions: finite, within the domain's box widened by its diagonal."""
+    pos = real(shape=(lay.n_agents, 3))
     lo, hi = np.asarray(lay.lo), np.asarray(lay.hi)
 
     def position(v: Any, where: str) -> None:
@@ -274,6 +268,19 @@ def state_schema(lay: Layout) -> Rule:
             i = int(np.argmax(outside))
             raise _Bad(where, f"holds {_short(v[i])} (agent {i}): must lie within {lo.round(3).tolist()} .. "
                               f"{hi.round(3).tolist()} m (the domain's bounding box, widened by its diagonal)")
+    return position
+
+
+def state_schema(lay: Layout) -> Rule:
+    """The rule tree of a simulation's state (:func:`taichi_cov.step.run_state.state_dict`)."""
+    from ..model.modes import Mode
+
+    n = lay.n_agents
+    modes = tuple(int(m) for m in Mode)
+    t = real(0.0)  # a time, a duration or a non-negative quantity [s, ...]
+    count = real(0, integer=True)
+    lo, hi = np.asarray(lay.lo), np.asarray(lay.hi)
+    position = agent_positions(lay)
 
     def positions(shape: tuple) -> Rule:
         base = real(shape=shape)
@@ -284,7 +291,6 @@ def state_schema(lay: Layout) -> Rule:
                 raise _Bad(where, f"holds a point outside {lo.round(3).tolist()} .. {hi.round(3).tolist()} m")
         return check
 
-    fraction = real(0.0, 1.0)
     volts = real(0.0, shape=(n,), nan=not lay.hybrid)  # NaN: no battery (the local protocol)
     agents = table({
         "position": position, "yaw": real(shape=(n,)), "pitch": real(shape=(n,)), "roll": real(shape=(n,)),
@@ -364,16 +370,7 @@ def logged_rules(lay: Layout) -> dict[str, Rule]:
     n = lay.n_agents
     modes = tuple(int(m) for m in Mode)
     t = real(0.0)
-    lo, hi = np.asarray(lay.lo), np.asarray(lay.hi)
-    pos = real(shape=(n, 3))
-
-    def position(v: Any, where: str) -> None:
-        pos(v, where)
-        outside = np.any((v < lo) | (v > hi), axis=-1)
-        if outside.any():
-            i = int(np.argmax(outside))
-            raise _Bad(where, f"holds {_short(v[i])} (agent {i}): must lie within {lo.round(3).tolist()} .. "
-                              f"{hi.round(3).tolist()} m (the domain's bounding box, widened by its diagonal)")
+    position = agent_positions(lay)
 
     out: dict[str, Rule] = {
         "series.t": t, "series.E": t, "series.covered_fraction": real(0.0, 1.0),
