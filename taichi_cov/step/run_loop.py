@@ -114,7 +114,23 @@ def write_state(sim: "Simulation", path: str | Path, st: dict) -> None:
     if log is None or log.path != where:
         log = sim._run_log = RunLog(where, sim.scenario_digest)
     mark = log.append(growing(sim), st["grown"])
-    write(path, {**st, "log": mark}, sim.scenario_digest)
+    chain = field_chain(sim, path)
+    if chain.inline(st["field"]):
+        chain.drop()
+        write(path, {**st, "log": mark}, sim.scenario_digest)
+    else:  # a big field: the blocks changed since the last checkpoint, in a file of its chain (deviation 117)
+        write(path, {**st, "log": mark, "field": chain.write(st["field"])}, sim.scenario_digest)
+    chain.commit()
+
+
+def field_chain(sim: "Simulation", path: str | Path) -> "FieldChain":
+    """The simulation's writer of the field chain beside the checkpoint ``path`` (made on first use)."""
+    from ..files.field_chain import FieldChain, block_offsets
+
+    chain = sim._field_chain
+    if chain is None or chain.path != Path(path):
+        chain = sim._field_chain = FieldChain(path, sim.scenario_digest, block_offsets(sim.field.layout.cells))
+    return chain
 
 
 def run(sim: "Simulation", t_final: float | None = None,

@@ -214,6 +214,7 @@ class Simulation:
         self.kernel_seconds = 0.0  # wall time inside footprint_step (the Taichi launch and its I/O)
         self.checkpoint_seconds = 0.0  # wall time writing checkpoints in this process (not in the state)
         self._run_log = None  # the checkpoint's log of the growing lists (files.run_logs.RunLog): deviation 100
+        self._field_chain = None  # the writer of a big field's checkpoint files (files.field_chain): deviation 117
         self._log()
         if sc.snapshot_every:
             self._snapshot()
@@ -661,9 +662,13 @@ class Simulation:
 
         from ..files.run_logs import read_log
         from ..files.state_schema import check_logged
+        from ..files.field_chain import block_offsets, is_chain, read_chain
 
         st = read_checkpoint(path, self.scenario_digest)
         check_field_format(st, path)
+        chain = st.get("field") if is_chain(st.get("field")) else None
+        if chain is not None:  # a big field: its full file and deltas beside the checkpoint (deviation 117)
+            st["field"] = read_chain(path, chain, self.scenario_digest, block_offsets(self.field.layout.cells))
         lay = layout_of(self)
         check_state(st, str(path), lay)  # every leaf by value, plug-in classes (deviations 87, 88)
         lists, log = read_log(path, st["log"], self.scenario_digest)  # deviation 100: the growing lists
@@ -674,6 +679,9 @@ class Simulation:
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
             raise CheckpointError(f"{path}: the state does not fit this simulation: {type(exc).__name__}: {exc}") from None
         self._run_log = log
+        writer = run_loop.field_chain(self, path)
+        if chain is not None:
+            writer.adopt(chain["chain"], st["field"])
 
     # ------------------------------------------------------------------ results
     @property
