@@ -36,6 +36,7 @@ def _cmd_run(args) -> int:
             remove_previous_run(out)
         prepare_out_dir(out, args.force)  # refuse a non-empty folder before any work starts
         from ..files.results import atomic_write_bytes
+        from ..files.field_chain import field_files
         from ..files.run_logs import log_path
         from ..scenario import to_toml
         from ..step.simulation import Simulation
@@ -45,6 +46,8 @@ def _cmd_run(args) -> int:
         atomic_write_bytes(out / "scenario.toml", to_toml(sc).encode())  # resume needs it from the start
         (out / CHECKPOINT).unlink(missing_ok=True)
         log_path(out / CHECKPOINT).unlink(missing_ok=True)  # deviation 100: the checkpoint's log
+        for f in field_files(out / CHECKPOINT):  # deviation 117: a big field's chain
+            f.unlink(missing_ok=True)
         return _drive(sim, out, args)
 
 

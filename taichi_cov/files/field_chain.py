@@ -53,6 +53,16 @@ def field_file(checkpoint_path: str | Path, n: int) -> Path:
     return p.with_name(f"{p.stem}.field-{n}.npz")
 
 
+def field_files(checkpoint_path: str | Path) -> list[Path]:
+    """The field files beside a checkpoint, whichever chain names them (a new run deletes them)."""
+    p = Path(checkpoint_path)
+    try:
+        names = os.listdir(p.parent)
+    except OSError:
+        return []
+    return sorted(p.with_name(n) for n in names if (m := _NAME.match(n)) and m.group("stem") == p.stem)
+
+
 def _bits(a: np.ndarray) -> np.ndarray:
     """The words of a float array as unsigned integers (compared bitwise: -0.0 is not +0.0, NaN equals itself)."""
     a = np.ascontiguousarray(a)
@@ -85,11 +95,7 @@ class FieldChain:
         self.bytes_written = 0
 
     def _found(self) -> set[str]:
-        try:
-            names = os.listdir(self.path.parent)
-        except OSError:
-            return set()
-        return {n for n in names if (m := _NAME.match(n)) and m.group("stem") == self.path.stem}
+        return {f.name for f in field_files(self.path)}
 
     def inline(self, raw: dict) -> bool:
         """Whether a field of this size goes into the state file itself (below :attr:`delta_from` bytes)."""
@@ -264,4 +270,4 @@ def read_chain(checkpoint_path: str | Path, record: Any, scenario_digest: str, o
     return field
 
 
-__all__ = ["DELTA_FROM_BYTES", "FULL_EVERY", "FieldChain", "block_offsets", "field_file", "is_chain", "read_chain"]
+__all__ = ["DELTA_FROM_BYTES", "FULL_EVERY", "FieldChain", "block_offsets", "field_file", "field_files", "is_chain", "read_chain"]

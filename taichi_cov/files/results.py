@@ -364,8 +364,14 @@ def written_by_us(name: str) -> bool:
     return name in KNOWN_NAMES or (name.endswith(".gif") and not name.startswith("."))
 
 
+#: the field files of a big domain's checkpoint (:mod:`.field_chain`, deviation 117)
+_FIELD_NAME = re.compile(r"^checkpoint\.field-[0-9]{1,12}\.npz$")
+
+
 def _ours_by_pattern(name: str) -> bool:
-    """Leftovers of our own writers: temp files of the names we write, and stale lock renames."""
+    """Leftovers of our own writers: temp files of the names we write, stale lock renames, checkpoint field files."""
+    if _FIELD_NAME.match(name):
+        return True
     m = _TMP_NAME.match(name)
     if m:
         return written_by_us(m.group("name")) or m.group("name") == MANIFEST_NAME

@@ -187,3 +187,135 @@ def test_resume_refuses_a_checkpoint_of_the_previous_format_with_the_series_insi
     ck.write_bytes(encode_checkpoint(st, digest))
     line = _resume_fails(checkpointed)
     assert f"{ck}: a checkpoint of the previous format (the time series and events inside it" in line
+
+
+# ----------------------------------------------------------------------------- a big field's chain (deviation 117)
+#: the chain on the small scenario: every field is "big" (TAICHI_COV_DELTA_FROM=0), a full file after two deltas
+CHAIN_ENV = {"TAICHI_COV_DELTA_FROM": "0", "TAICHI_COV_FULL_EVERY": "2"}
+#: kill points in the chain's writes: halfway through a delta, right after one, before and after the old chain's
+#: files are deleted (the full file after two deltas: checkpoint 4, at t = 8 s)
+CHAIN_KILLS = ["field-half:checkpoint.field-2.npz", "field-written:checkpoint.field-1.npz", "field-before-prune",
+               "field-pruned"]
+
+
+def _chain_kinds(out) -> list[str]:
+    from taichi_cov.files.checkpoint import read_checkpoint
+
+    st = read_checkpoint(out / "checkpoint.npz", None)
+    return [read_checkpoint(out / name, None)["kind"] for name, _ in st["field"]["chain"]]
+
+
+@pytest.mark.parametrize("point", [k if k in (CHAIN_KILLS[0], CHAIN_KILLS[2]) else pytest.param(k, marks=pytest.mark.slow)
+                                   for k in CHAIN_KILLS])
+def test_a_run_killed_in_its_field_chain_writes_resumes_to_the_uninterrupted_run_bitwise(scenario_and_ref, tmp_path,
+                                                                                        point, monkeypatch):
+    import os
+
+    sc, ref = scenario_and_ref
+    out = tmp_path / "killed"
+    env = dict(os.environ, TAICHI_COV_KILL_AT=point, **CHAIN_ENV)
+    proc = subprocess.run(cli("run", str(sc), "--out", str(out), "--no-progress", "--no-plots",
+                              "--checkpoint-every", "2"), env=env, capture_output=True, timeout=300)
+    assert proc.returncode == -9, proc.stderr.decode()[-2000:]  # killed where asked
+    assert not (out / "summary.json").exists()
+    for k, v in CHAIN_ENV.items():
+        monkeypatch.setenv(k, v)
+    _run("resume", str(out), "--checkpoint-every", "2")
+    assert_same_run(ref, out)
+
+
+@pytest.fixture(scope="module")
+def chained(scenario_and_ref, tmp_path_factory):
+    """A run's folder checkpointed every 2 s to t = 6 s with its field as a chain (a full file and two deltas)."""
+    import os
+
+    sc, _ = scenario_and_ref
+    out = tmp_path_factory.mktemp("chained") / "out"
+    env = dict(os.environ, **CHAIN_ENV)
+    proc = subprocess.run(cli("run", str(sc), "--out", str(out), "--no-progress", "--no-plots", "--t-final", "6",
+                              "--checkpoint-every", "2"), env=env, capture_output=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr.decode()[-2000:]
+    return out
+
+
+@pytest.fixture
+def chain_copy(chained, tmp_path):
+    import shutil
+
+    return shutil.copytree(chained, tmp_path / "out")
+
+
+def test_resume_from_a_chain_of_deltas_is_the_uninterrupted_run_bitwise(scenario_and_ref, chain_copy, monkeypatch):
+    assert _chain_kinds(chain_copy) == ["full", "delta", "delta"]
+    for k, v in CHAIN_ENV.items():
+        monkeypatch.setenv(k, v)
+    _run("resume", str(chain_copy), "--checkpoint-every", "2", "--t-final", "12")
+    assert_same_run(scenario_and_ref[1], chain_copy)
+    names = sorted(p.name for p in chain_copy.glob("checkpoint.field-*.npz"))
+    assert names == ["checkpoint.field-3.npz", "checkpoint.field-4.npz", "checkpoint.field-5.npz"]  # the old chain deleted
+
+
+def test_a_delta_holds_only_the_blocks_whose_words_changed(scenario_and_ref, tmp_path):
+    from taichi_cov.files.checkpoint import read_checkpoint
+    from taichi_cov.files.field_chain import FieldChain, block_offsets
+    from taichi_cov.scenario import load_scenario
+    from taichi_cov.step.simulation import Simulation
+
+    with Simulation(load_scenario(scenario_and_ref[0])) as sim:
+        cells = sim.field.layout.cells
+        chain = FieldChain(tmp_path / "ck.npz", sim.scenario_digest, block_offsets(cells), delta_from=0)
+        before = sim.field.raw_state()
+        chain.write(before)
+        chain.commit()
+        chain.write(sim.field.raw_state())  # nothing changed: an empty delta
+        chain.commit()
+        sim.run(1.0)
+        after = sim.field.raw_state()
+        rec = chain.write(after)
+    empty = read_checkpoint(tmp_path / rec["chain"][1][0], None)
+    assert empty["kind"] == "delta" and empty["blocks"].size == 0 and empty["q"].size == 0
+    q0, q1 = (np.zeros(cells.shape, np.float32) for _ in range(2))
+    q0[cells], q1[cells] = before["q"], after["q"]
+    want = np.flatnonzero(np.any(q0.view(np.uint32) != q1.view(np.uint32), axis=1))
+    delta = read_checkpoint(tmp_path / rec["chain"][2][0], None)
+    assert 0 < len(want) < len(cells) // 2 and np.array_equal(delta["blocks"], want)
+    assert np.array_equal(delta["q"].view(np.uint32), q1[want][cells[want]].view(np.uint32))
+
+
+def test_resume_refuses_an_altered_field_base_naming_it(chain_copy):
+    base = chain_copy / "checkpoint.field-0.npz"
+    data = bytearray(base.read_bytes())
+    data[len(data) // 2] ^= 1
+    base.write_bytes(bytes(data))
+    assert f"{base}: damaged checkpoint: the SHA-256 over its bytes does not match" in _resume_fails(chain_copy)
+
+
+def test_resume_refuses_a_replaced_field_file_naming_it(chain_copy):
+    delta = chain_copy / "checkpoint.field-1.npz"
+    delta.write_bytes((chain_copy / "checkpoint.field-2.npz").read_bytes())  # a sound file, not the one named
+    assert f"{delta}: its SHA-256 is not the one its checkpoint {chain_copy / 'checkpoint.npz'} records" \
+        in _resume_fails(chain_copy)
+
+
+def test_resume_refuses_a_missing_field_base_naming_it(chain_copy):
+    (chain_copy / "checkpoint.field-0.npz").unlink()
+    line = _resume_fails(chain_copy)
+    assert f"{chain_copy / 'checkpoint.field-0.npz'}: missing: the checkpoint {chain_copy / 'checkpoint.npz'} needs it" \
+        in line
+
+
+def test_resume_refuses_a_delta_naming_another_base(chain_copy):
+    from taichi_cov.files.checkpoint import encode_checkpoint, read_checkpoint, scenario_digest
+    from taichi_cov.scenario import load_scenario
+
+    digest = scenario_digest(load_scenario(chain_copy / "scenario.toml"))
+    ck = chain_copy / "checkpoint.npz"
+    st = read_checkpoint(ck, digest)
+    delta = chain_copy / "checkpoint.field-2.npz"
+    body = read_checkpoint(delta, digest)
+    body["base"] = "checkpoint.field-0.npz"  # skips the delta before it
+    data = encode_checkpoint(body, digest)
+    delta.write_bytes(data)
+    st["field"]["chain"][2][1] = data[-64:].decode()
+    ck.write_bytes(encode_checkpoint(st, digest))
+    assert f"{delta}: refused: a delta must name its base checkpoint.field-1.npz" in _resume_fails(chain_copy)
