@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..protocol.automaton import MODE_NAMES
-from .results import RunData, atomic_write_bytes
+from .results import CoverageBlocks, RunData, atomic_write_bytes
 
 #: files the exporters write into the results folder
 MAT_NAME = "trajectories.mat"
@@ -72,9 +72,14 @@ def covered_voxels(run_dir: str | Path) -> tuple[np.ndarray, np.ndarray, float]:
     b = data.blocks
     if b is None:
         raise FileNotFoundError(f"{data.dir / 'coverage.npz'}: no final field in this results folder")
-    idx, _ = b.voxels(b.mask & (b.q >= data.c_star))  # by block: never the dense box
+    idx, _ = b.voxels(_covered(data))  # by block: never the dense box
     centres = data.origin + (idx + 0.5) * data.spacing
     return centres, data.spacing, data.c_star
+
+
+def _covered(data: RunData) -> np.ndarray:
+    """(n, B, B, B) bool: the domain voxels of each block with Q ≥ C*."""
+    return data.blocks.mask & (data.blocks.q >= data.c_star)
 
 
 def export_field_mesh(run_dir: str | Path, kind: str = "points") -> Path:
@@ -91,6 +96,9 @@ def export_field_mesh(run_dir: str | Path, kind: str = "points") -> Path:
         raise ValueError(f"kind = {kind!r}: must be 'points' or 'voxels'")
     centres, spacing, _ = covered_voxels(run_dir)
     d = Path(run_dir)
+    if kind == "voxels" and len(centres):
+        data = RunData(run_dir)
+        mesh = voxel_surface(data.blocks, _covered(data), centres, spacing)
     out = d / (POINTS_NAME if kind == "points" else VOXELS_NAME)
     if not len(centres):  # trimesh cannot export an empty geometry: a valid PLY with no vertices
         faces = "element face 0\nproperty list uchar int vertex_indices\n" if kind == "voxels" else ""
@@ -100,28 +108,57 @@ def export_field_mesh(run_dir: str | Path, kind: str = "points") -> Path:
     elif kind == "points":
         atomic_write_bytes(out, trimesh.PointCloud(centres).export(file_type="ply"))
     else:
-        atomic_write_bytes(out, trimesh.exchange.ply.export_ply(_voxel_surface(centres, spacing), encoding="binary"))
+        atomic_write_bytes(out, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
     return out
 
 
-def _voxel_surface(centres: np.ndarray, spacing: np.ndarray):
-    """Boundary faces of a set of axis-aligned boxes (shared faces dropped), as one trimesh."""
+def exposed_voxels(blocks: CoverageBlocks, covered: np.ndarray, axis: int, side: int) -> np.ndarray:
+    """(M, 3) int64 indices, in C order of the box, of the ``covered`` voxels ((n, B, B, B) bool by block) whose
+    neighbour at ``side`` (±1) along ``axis`` is not covered: found block by block, the neighbour block's face
+    layer looked up by its coordinates, never over the dense box (issue 33, item 3)."""
+    B, coords = blocks.block, blocks.coords.astype(np.int64)
+    a = axis + 1  # the voxel axis in the (n, B, B, B) arrays
+    nbr = np.zeros_like(covered)
+    inner, outer = [slice(None)] * 4, [slice(None)] * 4
+    inner[a], outer[a] = (slice(0, B - 1), slice(1, B)) if side > 0 else (slice(1, B), slice(0, B - 1))
+    nbr[tuple(inner)] = covered[tuple(outer)]  # the neighbour inside the block
+    if len(coords):
+        lo = coords.min(axis=0) - 1
+        ext = coords.max(axis=0) - lo + 2
+        key = lambda c: ((c[:, 0] - lo[0]) * ext[1] + (c[:, 1] - lo[1])) * ext[2] + (c[:, 2] - lo[2])  # noqa: E731
+        order = np.argsort(key(coords))
+        keys = key(coords)[order]
+        step = np.zeros(3, dtype=np.int64)
+        step[axis] = side
+        want = key(coords + step)
+        at = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+        has = keys[at] == want
+        face, other = [slice(None)] * 4, [slice(None)] * 4
+        face[a], other[a] = (B - 1, 0) if side > 0 else (0, B - 1)  # this block's face layer, the neighbour's
+        layer = np.zeros_like(covered[tuple(face)])
+        layer[has] = covered[order[at[has]]][tuple([slice(None)] + other[1:])]
+        nbr[tuple(face)] = layer
+    idx, _ = blocks.voxels(covered & ~nbr)
+    return idx
+
+
+def voxel_surface(blocks: CoverageBlocks, covered: np.ndarray, centres: np.ndarray, spacing: np.ndarray):
+    """Boundary faces of the ``covered`` voxels' boxes (shared faces dropped), as one trimesh: the faces of each
+    axis and side in C order of the box, as a dense occupancy grid would give them, but found by block
+    (:func:`exposed_voxels`). ``centres`` are the covered voxels' centres (C order), for the mesh's origin."""
     import trimesh
 
     if len(centres) == 0:
         return trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64), process=False)
     h = np.asarray(spacing, dtype=float) / 2
     lo = centres.min(axis=0)
-    key = np.round((centres - lo) / (2 * h)).astype(np.int64)
-    occ = np.zeros(tuple(key.max(axis=0) + 3), dtype=bool)  # one empty layer on every side
-    occ[tuple((key + 1).T)] = True
+    first = blocks.voxels(covered)[0].min(axis=0)  # the voxel index of lo
     verts, faces = [], []
     n_verts = 0
     for axis in range(3):
         u, v = (axis + 1) % 3, (axis + 2) % 3
         for side in (-1, 1):
-            exposed = occ & ~np.roll(occ, -side, axis=axis)  # neighbour at +side along axis is empty
-            c = lo + (np.argwhere(exposed) - 1) * 2 * h
+            c = lo + (exposed_voxels(blocks, covered, axis, side) - first) * 2 * h
             if not len(c):
                 continue
             # corners counter-clockwise seen from outside, so the normals point out

@@ -72,6 +72,10 @@ class TimeSeries:
                 "voltage": np.asarray(self.voltage).reshape(-1, self.n_agents)}
 
 
+#: blocks of Q converted and compressed at a time when coverage.npz is written (8 MiB of float64 Q of 8³ blocks)
+STREAM_BLOCKS = 2048
+
+
 @dataclass(frozen=True)
 class CoverageBlocks:
     """Q by block, as ``coverage.npz`` holds it: the domain's ``block``³ blocks of the grid's box.
@@ -114,6 +118,35 @@ class CoverageBlocks:
         idx = self.coords[n].astype(np.int64) * self.block + np.stack([di, dj, dk], axis=1)
         order = np.lexsort((idx[:, 2], idx[:, 1], idx[:, 0]))
         return idx[order], self.q[n, di, dj, dk][order]
+
+    def write_npz(self, fh, **more: np.ndarray) -> None:
+        """Write ``coverage.npz`` (the arrays of :meth:`save_arrays`, then ``more``) into the open binary file
+        ``fh``, as ``np.savez_compressed`` does, byte for byte but for the members' time stamps; ``block_Q`` and
+        ``block_mask`` are converted and compressed :data:`STREAM_BLOCKS` blocks at a time, so no float32 copy
+        of Q, no unpacked mask and no compressed file are held whole (issue 33, item 3)."""
+        import zipfile
+
+        fmt = np.lib.format
+        n, step = len(self.coords), STREAM_BLOCKS
+        streamed = {
+            "block_Q": (np.float32, (n,) + self.q.shape[1:], lambda a, b: self.q[a:b].astype(np.float32)),
+            "block_mask": (np.uint8, (-(-self.mask.size // 8),), lambda a, b: np.packbits(self.mask[a:b].ravel())),
+        }
+        if self.q.shape[1:] and int(np.prod(self.q.shape[1:])) % 8:  # a block's bits not whole bytes: one part
+            step = max(n, 1)
+        plain = {"block_coords": self.coords.astype(np.int32), "shape": np.asarray(self.shape, dtype=np.int64),
+                 "block": np.int64(self.block), **more}
+        with zipfile.ZipFile(fh, mode="w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+            for key in ("block_coords", "block_Q", "block_mask", "shape", "block", *more):
+                with zf.open(key + ".npy", "w", force_zip64=True) as out:
+                    if key not in streamed:
+                        fmt.write_array(out, np.asanyarray(plain[key]), allow_pickle=False)
+                        continue
+                    dtype, shape, part = streamed[key]
+                    head = fmt.header_data_from_array_1_0(np.empty(0, dtype=dtype))
+                    fmt.write_array_header_1_0(out, {**head, "shape": shape})
+                    for a in range(0, n, step):
+                        out.write(part(a, min(a + step, n)).tobytes())
 
     def save_arrays(self) -> dict:
         """The arrays ``coverage.npz`` holds (Q as float32, the mask bit-packed)."""
@@ -436,11 +469,17 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     Permission policy (every file taichi-cov writes): ``0o666`` less the process umask, as
     ``open()`` would create it — results are for sharing, and a user's umask (e.g. 077) is obeyed.
     """
+    atomic_write_with(path, lambda fh: fh.write(data))
+
+
+def atomic_write_with(path: str | Path, fill: Callable) -> None:
+    """:func:`atomic_write_bytes` of what ``fill(fh)`` writes into the open temp file (a writer that streams a
+    big file by parts, never holding all of it: ``coverage.npz``, issue 33)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            fill(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600
@@ -495,9 +534,8 @@ class RunResult:
         self._write_csv(out / "timeseries.csv")
         import io
 
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **self.blocks.save_arrays(), origin=self.grid.origin, spacing=self.grid.spacing)
-        atomic_write_bytes(out / "coverage.npz", buf.getvalue())
+        atomic_write_with(out / "coverage.npz",  # by block, straight into the file (issue 33, item 3)
+                          lambda fh: self.blocks.write_npz(fh, origin=self.grid.origin, spacing=self.grid.spacing))
         if self.snapshots:
             buf = io.BytesIO()
             np.savez_compressed(buf, t=np.array([t for t, _ in self.snapshots]),
@@ -746,13 +784,13 @@ def read_coverage(path: str | Path):
                 raise bad(f"block = {B.tolist()}: must be one integer in [1, {MAX_COVERAGE_BLOCK}]")
             B = int(B[0])
             nb = [-(-int(n) // B) for n in shape]
-            dense_bytes = 8 * math.prod(nb) * B ** 3
-            if not dense_bytes <= memory_limit():
-                raise bad(f"shape = {shape.tolist()}: its dense Q would take {dense_bytes} bytes, above {limit_words()}")
             n = h["block_coords"].shape[0] if len(h["block_coords"].shape) == 2 else -1
             if h["block_coords"].shape != (n, 3) or not 0 <= n <= math.prod(nb):
                 raise bad(f"block_coords has shape {h['block_coords'].shape} (from its header); expected (n, 3) with "
                           f"n <= {math.prod(nb)} blocks of the box")
+            block_bytes = 9 * n * B ** 3  # what is read: Q as float64 and the mask, by block (never the dense box)
+            if not block_bytes <= memory_limit():
+                raise bad(f"{n} blocks of {B}³ voxels would take {block_bytes} bytes, above {limit_words()}")
             if h["block_Q"].shape != (n, B, B, B):
                 raise bad(f"block_Q has shape {h['block_Q'].shape} (from its header; not read); expected {(n, B, B, B)}")
             if h["block_mask"].shape != (-(-n * B ** 3 // 8),):

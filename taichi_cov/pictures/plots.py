@@ -406,10 +406,10 @@ def cross_section_index(data: RunData) -> int:
         from ..files.results import read_slices
 
         j = int(read_slices(src)["j"])
-        if data.Q is not None and j >= data.Q.shape[1]:
+        if data.shape is not None and j >= data.shape[1]:
             from ..files.results import ResultsFolderError
 
-            raise ResultsFolderError(f"{src}: j = {j} is outside coverage.npz's grid (ny = {data.Q.shape[1]})")
+            raise ResultsFolderError(f"{src}: j = {j} is outside coverage.npz's grid (ny = {data.shape[1]})")
         return j
     j = np.floor((0.0 - data.origin[1]) / data.spacing[1])
     return int(np.clip(j, 0, data.shape[1] - 1))
