@@ -121,7 +121,7 @@ class CoverageBlocks:
 
     def write_npz(self, fh, **more: np.ndarray) -> None:
         """Write ``coverage.npz`` (the arrays of :meth:`save_arrays`, then ``more``) into the open binary file
-        ``fh``, as ``np.savez_compressed`` does, byte for byte but for the members' time stamps; ``block_Q`` and
+        ``fh``, as ``np.savez_compressed`` does, byte for byte; ``block_Q`` and
         ``block_mask`` are converted and compressed :data:`STREAM_BLOCKS` blocks at a time, so no float32 copy
         of Q, no unpacked mask and no compressed file are held whole (issue 33, item 3)."""
         import zipfile

@@ -1,7 +1,6 @@
 """Issue 33, item 3: the exports work block by block, with no temporary of the box's size.
 
-coverage.npz is written by parts straight into its file (the bytes ``np.savez_compressed`` writes, but for the
-members' time stamps); the covered-voxel mesh is found block by block (the mesh a dense occupancy grid gives,
+coverage.npz is written by parts straight into its file (the bytes ``np.savez_compressed`` writes); the covered-voxel mesh is found block by block (the mesh a dense occupancy grid gives,
 byte for byte as PLY); a field of a few blocks in a box far too big to hold densely exports and reads.
 """
 from __future__ import annotations
@@ -26,7 +25,7 @@ def _blocks(rng, n: int, B: int = 8) -> CoverageBlocks:
 
 
 @pytest.mark.parametrize("n,step", [(0, 3), (1, 3), (300, 7), (300, 4096)])
-def test_a_streamed_coverage_npz_holds_the_bytes_savez_compressed_writes(monkeypatch, n, step):
+def test_a_streamed_coverage_npz_is_the_bytes_savez_compressed_writes(monkeypatch, n, step):
     b = _blocks(np.random.default_rng(n), n)
     more = {"origin": np.array([-1.0, -2.0, 0.0]), "spacing": np.array([0.25, 0.25, 0.25])}
     whole = io.BytesIO()
@@ -39,7 +38,7 @@ def test_a_streamed_coverage_npz_holds_the_bytes_savez_compressed_writes(monkeyp
     for ia, ib in zip(za.infolist(), zb.infolist()):
         assert (ia.CRC, ia.compress_size, ia.file_size) == (ib.CRC, ib.compress_size, ib.file_size), ia.filename
         assert za.read(ia) == zb.read(ib)
-    assert len(whole.getvalue()) == len(parts.getvalue())
+    assert whole.getvalue() == parts.getvalue()  # the members' time stamps too: zipfile's fixed 1980-01-01
 
 
 def _dense_voxel_surface(centres: np.ndarray, spacing: np.ndarray):
