@@ -220,7 +220,7 @@ def _content_hash(tree: Any, arrays: dict[str, np.ndarray]) -> str:
     for key in sorted(arrays, key=lambda k: int(k[1:])):
         a = arrays[key]
         h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
+        h.update(a.tobytes() if not a.flags.c_contiguous or a.ndim == 0 else a.reshape(-1).view(np.uint8))  # no copy
     return h.hexdigest()
 
 
@@ -239,9 +239,13 @@ def encode_checkpoint(state: Any, scenario_digest: str) -> bytes:
             with zf.open(f"{key}.npy", "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, arr, allow_pickle=False)
         zf.comment = b"0" * _HASH_LEN
-    data = buf.getvalue()
-    digest = hashlib.sha256(data[:-_HASH_LEN]).hexdigest().encode("ascii")
-    return data[:-_HASH_LEN] + digest
+    with buf.getbuffer() as view:  # hashed in place: one copy of the archive, the one returned (issue 33)
+        size = len(view)
+        with view[: size - _HASH_LEN] as body:
+            digest = hashlib.sha256(body).hexdigest().encode("ascii")
+    buf.seek(size - _HASH_LEN)
+    buf.write(digest)
+    return buf.getvalue()
 
 
 def write_checkpoint(path: str | Path, state: Any, scenario_digest: str) -> Path:
