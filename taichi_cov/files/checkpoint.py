@@ -248,12 +248,13 @@ def encode_checkpoint(state: Any, scenario_digest: str) -> bytes:
     return buf.getvalue()
 
 
-def write_checkpoint(path: str | Path, state: Any, scenario_digest: str) -> Path:
-    """Write ``state`` to ``path`` atomically (temp file, fsync, rename)."""
+def write_checkpoint(path: str | Path, state: Any, scenario_digest: str, before_rename=None) -> Path:
+    """Write ``state`` to ``path`` atomically (temp file, fsync, rename); ``before_rename()`` runs just before
+    the rename (:func:`taichi_cov.files.results.atomic_write_bytes`)."""
     from .results import atomic_write_bytes
 
     path = Path(path)
-    atomic_write_bytes(path, encode_checkpoint(state, scenario_digest))
+    atomic_write_bytes(path, encode_checkpoint(state, scenario_digest), before_rename)
     return path
 
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -114,6 +114,13 @@ class FieldChain:
     def write(self, raw: dict) -> dict:
         """Write what the field ``raw`` (:meth:`CoverageField.raw_state`) needs beyond the chain on disk (a delta,
         or a full file) and return the state file's chain record; :meth:`commit` once that state file is renamed."""
+        record, flush = self.prepare(raw)
+        flush()
+        return record
+
+    def prepare(self, raw: dict) -> "tuple[dict, Callable[[], None]]":
+        """:meth:`write` in two halves: the file encoded and the chain record, now; and the function that writes
+        and fsyncs it, which must have returned before the state file naming the record is renamed into place."""
         n_blocks = len(self.offsets) - 1
         full = self.last is None or not self.chain or len(self.chain) > self.full_every
         blocks = None
@@ -132,12 +139,14 @@ class FieldChain:
                     **({"updated": raw["updated"][sel]} if "updated" in raw else {})}
             chain = list(self.chain)
         data = encode_checkpoint(body, self.digest)
-        _write_new(self.path.with_name(name), data)
-        self.files_written += 1
-        self.bytes_written += len(data)
         chain.append([name, data[-_HASH_LEN:].decode("ascii")])
         self._pending = (chain, raw)
-        return {"chain": [list(x) for x in chain]}
+
+        def flush() -> None:
+            _write_new(self.path.with_name(name), data)
+            self.files_written += 1
+            self.bytes_written += len(data)
+        return {"chain": [list(x) for x in chain]}, flush
 
     def commit(self) -> None:
         """The state file naming the last :meth:`write`'s chain is in place: that chain is the one on disk now;

@@ -463,16 +463,17 @@ def kill_point(point: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write to a temp file in the same folder, fsync, rename: never a half-written file.
+def atomic_write_bytes(path: str | Path, data: bytes, before_rename: Callable[[], None] | None = None) -> None:
+    """Write to a temp file in the same folder, fsync, rename: never a half-written file. ``before_rename()``
+    runs between the fsync and the rename (a checkpoint waits there for the files it names: deviation 119).
 
     Permission policy (every file taichi-cov writes): ``0o666`` less the process umask, as
     ``open()`` would create it — results are for sharing, and a user's umask (e.g. 077) is obeyed.
     """
-    atomic_write_with(path, lambda fh: fh.write(data))
+    atomic_write_with(path, lambda fh: fh.write(data), before_rename)
 
 
-def atomic_write_with(path: str | Path, fill: Callable) -> None:
+def atomic_write_with(path: str | Path, fill: Callable, before_rename: Callable[[], None] | None = None) -> None:
     """:func:`atomic_write_bytes` of what ``fill(fh)`` writes into the open temp file (a writer that streams a
     big file by parts, never holding all of it: ``coverage.npz``, issue 33)."""
     path = Path(path)
@@ -483,6 +484,8 @@ def atomic_write_with(path: str | Path, fill: Callable) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600
+        if before_rename is not None:
+            before_rename()
         kill_point(f"before-rename:{path.name}")
         os.replace(tmp, path)
         kill_point(f"renamed:{path.name}")

@@ -20,7 +20,7 @@ import hashlib
 import os
 import struct
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -81,30 +81,41 @@ class RunLog:
     def append(self, lists: dict[str, list], marks: dict[str, int]) -> dict:
         """Append, as one chunk, ``lists[name][on disk : marks[name]]`` for every list, fsync; return the mark.
         A list shorter on disk than written (a state put back to before a flushed one) starts the log anew."""
+        mark, flush = self.prepare(lists, marks)
+        flush()
+        return mark
+
+    def prepare(self, lists: dict[str, list], marks: dict[str, int]) -> "tuple[dict, Callable[[], None]]":
+        """:meth:`append` in two halves: the chunk encoded and the mark it gives, now; and the function that
+        writes and fsyncs it (and then counts it as on disk), which must have returned before a checkpoint naming
+        that mark is renamed into place. The checkpoint's own write runs beside it (deviation 119)."""
         if any(marks.get(k, 0) < n for k, n in self.counts.items()):
             self.__init__(self.path, self.digest)
         tails = {k: lists[k][self.counts.get(k, 0):n] for k, n in marks.items() if n > self.counts.get(k, 0)}
-        if tails or not self.path.exists():
-            data = encode_chunk(tails, self.digest) if tails else b""
-            rec = (_LEN.pack(len(data)) + data) if tails else b""
+        if not tails and self.path.exists():
+            return self.mark(), lambda: None
+        data = encode_chunk(tails, self.digest) if tails else b""
+        rec = (_LEN.pack(len(data)) + data) if tails else b""
+        sha = self.sha.copy()
+        sha.update(rec)
+        at, size, chunks = self.size, self.size + len(rec), self.chunks + (1 if tails else 0)
+        counts = {**self.counts, **{k: marks[k] for k in tails}}
+        mark = {"bytes": size, "chunks": chunks, "sha256": sha.hexdigest(), "counts": dict(counts)}
+
+        def flush() -> None:
             fd = os.open(self.path, os.O_WRONLY | os.O_CREAT, 0o666)
             try:
-                os.ftruncate(fd, self.size)  # anything past the mark (a killed process's) goes
-                os.lseek(fd, self.size, os.SEEK_SET)
+                os.ftruncate(fd, at)  # anything past the mark (a killed process's) goes
+                os.lseek(fd, at, os.SEEK_SET)
                 view = memoryview(rec)
                 while view:
                     view = view[os.write(fd, view):]
                 os.fsync(fd)
             finally:
                 os.close(fd)
-            if tails:
-                self.sha.update(rec)
-                self.size += len(rec)
-                self.chunks += 1
-                for k in tails:
-                    self.counts[k] = marks[k]
+            self.sha, self.size, self.chunks, self.counts = sha, size, chunks, counts
             kill_point("log-appended")
-        return self.mark()
+        return mark, flush
 
 
 def encode_chunk(tails: dict[str, list], scenario_digest: str) -> bytes:

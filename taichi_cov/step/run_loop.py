@@ -113,14 +113,53 @@ def write_state(sim: "Simulation", path: str | Path, st: dict) -> None:
     log, where = sim._run_log, log_path(path)
     if log is None or log.path != where:
         log = sim._run_log = RunLog(where, sim.scenario_digest)
-    mark = log.append(growing(sim), st["grown"])
+    mark, flush_log = log.prepare(growing(sim), st["grown"])
     chain = field_chain(sim, path)
+    state = {**st, "log": mark}
+    flushes = [flush_log]
     if chain.inline(st["field"]):
         chain.drop()
-        write(path, {**st, "log": mark}, sim.scenario_digest)
     else:  # a big field: the blocks changed since the last checkpoint, in a file of its chain (deviation 117)
-        write(path, {**st, "log": mark, "field": chain.write(st["field"])}, sim.scenario_digest)
+        state["field"], flush_field = chain.prepare(st["field"])
+        flushes.append(flush_field)
+    # the log's chunk and the field's file are written and fsynced in threads beside the checkpoint's own write,
+    # and joined before its rename: the fsyncs overlap, the order on disk is kept (deviation 119)
+    with Beside(flushes) as beside:
+        write(path, state, sim.scenario_digest, before_rename=beside.join)
     chain.commit()
+
+
+class Beside:
+    """Run functions (file writes) in threads beside the caller's work; :meth:`join` waits for them and raises
+    the first one's error. Leaving the ``with`` block joins them too (a failed caller's error is the one raised)."""
+
+    def __init__(self, fns: list) -> None:
+        self._errors: list[BaseException] = []
+        self._threads = [threading.Thread(target=self._run, args=(f,), name="taichi-cov-checkpoint-io", daemon=True)
+                         for f in fns]
+
+    def _run(self, fn) -> None:
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001 - raised again in the caller's thread by join
+            self._errors.append(exc)
+
+    def __enter__(self) -> "Beside":
+        for t in self._threads:
+            t.start()
+        return self
+
+    def join(self) -> None:
+        for t in self._threads:
+            t.join()
+        if self._errors:
+            raise self._errors[0]
+
+    def __exit__(self, kind, exc, tb) -> None:
+        for t in self._threads:
+            t.join()
+        if kind is None and self._errors:
+            raise self._errors[0]
 
 
 def field_chain(sim: "Simulation", path: str | Path) -> "FieldChain":

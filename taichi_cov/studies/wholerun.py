@@ -87,7 +87,10 @@ def measure_run(base: str, radius: float | None, spacing: float | None, t_final:
             t2 = time.perf_counter()
             path = sim.checkpoint(os.path.join(d, "checkpoint.npz"))
             row["checkpoint_s"] = time.perf_counter() - t2
-            row["checkpoint_bytes"] = os.path.getsize(path)
+            from taichi_cov.files.field_chain import field_files
+
+            # with a big field's chain beside it (deviation 117): the first checkpoint's full file
+            row["checkpoint_bytes"] = os.path.getsize(path) + sum(f.stat().st_size for f in field_files(path))
     row["memory_bytes"] = int(sim.field.memory_bytes())
     row["arch"] = sim.arch
     row["peak_rss"] = peak_rss()
