@@ -150,10 +150,10 @@ def test_the_estimate_covers_the_measured_peak():
 def _fail_writes_of(monkeypatch, name: str, err: int):
     real = results_mod.atomic_write_bytes
 
-    def failing(path, data):
+    def failing(path, data, *more):  # more: a checkpoint's before_rename (deviation 119)
         if Path(path).name == name:
             raise OSError(err, __import__("os").strerror(err), str(path))
-        return real(path, data)
+        return real(path, data, *more)
 
     monkeypatch.setattr(results_mod, "atomic_write_bytes", failing)
 
