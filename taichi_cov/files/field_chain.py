@@ -37,7 +37,7 @@ from .checkpoint import CheckpointError, decode_checkpoint, encode_checkpoint
 from .results import kill_point
 
 #: a field whose raw state holds at least this many bytes is checkpointed as a chain (smaller ones inline)
-DELTA_FROM_BYTES = 8 << 20
+DELTA_FROM_BYTES = 2 << 20  # benchmarks/checkpoint_chain.py: where a delta of 10 % of the blocks wins 6x
 #: deltas after a full file before the next full one (the chain's length is at most FULL_EVERY + 1)
 FULL_EVERY = 8
 #: test hooks (as ``TAICHI_COV_KILL_AT``): override DELTA_FROM_BYTES and FULL_EVERY for a process
