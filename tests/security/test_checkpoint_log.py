@@ -319,3 +319,33 @@ def test_resume_refuses_a_delta_naming_another_base(chain_copy):
     st["field"]["chain"][2][1] = data[-64:].decode()
     ck.write_bytes(encode_checkpoint(st, digest))
     assert f"{delta}: refused: a delta must name its base checkpoint.field-1.npz" in _resume_fails(chain_copy)
+
+
+def test_a_decaying_field_resumes_from_its_chain_bitwise(tmp_path, monkeypatch):
+    """With decay a delta carries the changed blocks' update times too; a chain restored in a fresh simulation
+    goes on to the uninterrupted run's state, field words and update times bitwise."""
+    import dataclasses
+
+    from small_scenarios import small_hybrid
+    from taichi_cov.step.simulation import Simulation
+
+    for k, v in CHAIN_ENV.items():
+        monkeypatch.setenv(k, v)
+    sc = small_hybrid()
+    sc = dataclasses.replace(sc, decay_rate=0.01, accumulation="continuous", protocol="local", agents=sc.agents[:2])
+    ck = tmp_path / "checkpoint.npz"
+    with Simulation(sc) as sim:
+        for _ in range(3):
+            sim.run(sim.time + 1.0)
+            sim.checkpoint(ck)
+        kinds = _chain_kinds(tmp_path)
+        sim.run(sim.time + 2.0)
+        want = sim.state_dict()
+    with Simulation(sc) as again:
+        again.restore(ck)
+        again.run(again.time + 2.0)
+        got = again.state_dict()
+    assert kinds == ["full", "delta", "delta"]
+    for key in ("q", "updated"):
+        assert want["field"][key].tobytes() == got["field"][key].tobytes(), key
+    assert (want["time"], want["E"], want["covered"]) == (got["time"], got["E"], got["covered"])
