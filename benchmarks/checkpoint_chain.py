@@ -13,7 +13,6 @@ the field encoded into one file written atomically (temp file, fsync, rename: wh
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time

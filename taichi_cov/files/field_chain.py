@@ -1,4 +1,4 @@
-"""The coverage field of a big domain's checkpoints as a chain of files: a full one, then deltas (issue 33, deviation 117).
+"""A big domain's coverage field in its checkpoints: a chain of files, a full one, then deltas (deviation 117).
 
 A field whose stored state (Q, and with decay the update times, of the domain voxels) is at least
 :data:`DELTA_FROM_BYTES` is not written into ``checkpoint.npz`` each time: the state file holds a *chain record*
@@ -279,4 +279,5 @@ def read_chain(checkpoint_path: str | Path, record: Any, scenario_digest: str, o
     return field
 
 
-__all__ = ["DELTA_FROM_BYTES", "FULL_EVERY", "FieldChain", "block_offsets", "field_file", "field_files", "is_chain", "read_chain"]
+__all__ = ["DELTA_FROM_BYTES", "FULL_EVERY", "FieldChain", "block_offsets", "field_file", "field_files", "is_chain",
+           "read_chain"]

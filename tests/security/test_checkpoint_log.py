@@ -205,8 +205,8 @@ def _chain_kinds(out) -> list[str]:
     return [read_checkpoint(out / name, None)["kind"] for name, _ in st["field"]["chain"]]
 
 
-@pytest.mark.parametrize("point", [k if k in (CHAIN_KILLS[0], CHAIN_KILLS[2]) else pytest.param(k, marks=pytest.mark.slow)
-                                   for k in CHAIN_KILLS])
+@pytest.mark.parametrize("point", [k if k in (CHAIN_KILLS[0], CHAIN_KILLS[2])
+                                   else pytest.param(k, marks=pytest.mark.slow) for k in CHAIN_KILLS])
 def test_a_run_killed_in_its_field_chain_writes_resumes_to_the_uninterrupted_run_bitwise(scenario_and_ref, tmp_path,
                                                                                         point, monkeypatch):
     import os
@@ -252,7 +252,8 @@ def test_resume_from_a_chain_of_deltas_is_the_uninterrupted_run_bitwise(scenario
     _run("resume", str(chain_copy), "--checkpoint-every", "2", "--t-final", "12")
     assert_same_run(scenario_and_ref[1], chain_copy)
     names = sorted(p.name for p in chain_copy.glob("checkpoint.field-*.npz"))
-    assert names == ["checkpoint.field-3.npz", "checkpoint.field-4.npz", "checkpoint.field-5.npz"]  # the old chain deleted
+    # the full file after two deltas, then two more: the old chain is deleted
+    assert names == ["checkpoint.field-3.npz", "checkpoint.field-4.npz", "checkpoint.field-5.npz"]
 
 
 def test_a_delta_holds_only_the_blocks_whose_words_changed(scenario_and_ref, tmp_path):

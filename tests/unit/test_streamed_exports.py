@@ -1,7 +1,7 @@
 """Issue 33, item 3: the exports work block by block, with no temporary of the box's size.
 
-coverage.npz is written by parts straight into its file (the bytes ``np.savez_compressed`` writes); the covered-voxel mesh is found block by block (the mesh a dense occupancy grid gives,
-byte for byte as PLY); a field of a few blocks in a box far too big to hold densely exports and reads.
+coverage.npz is written by parts straight into its file (the bytes ``np.savez_compressed`` writes); the
+covered-voxel mesh is found block by block (the mesh a dense occupancy grid gives, byte for byte as PLY); a field of a few blocks in a box far too big to hold densely exports and reads.
 """
 from __future__ import annotations
 
