@@ -12,8 +12,11 @@ coordinates (bi, bj, bk). The layout is
   the order of a dense B³ array (z fastest).
 
 Everything is computed one slab of BLOCK x-planes at a time, so no box-sized temporary beyond the
-mask itself is made. :func:`check_index_limit` refuses a box whose block table, and
-:class:`BlockLayout` a domain whose payload, would pass Taichi's 32-bit index range.
+mask itself is made, nor a payload-sized one beyond 1 bit a stored voxel (README deviation 113).
+Host index arithmetic is 64-bit (:func:`payload_index`, :func:`voxel_of`): a box may hold any number of
+voxels (2^31 and more); :func:`check_index_limit` refuses only a box whose block table, and
+:func:`check_payload_limit` a domain whose payload, would pass Taichi's 32-bit field index range
+(deviation 114).
 """
 from __future__ import annotations
 
@@ -45,6 +48,37 @@ def check_index_limit(shape) -> None:
             "use a coarser grid.spacing or a smaller domain")
 
 
+def check_payload_limit(n_blocks: int, n_envs: int = 1) -> None:
+    """Refuse a payload of ``n_envs`` slabs of ``n_blocks`` blocks whose word index would pass Taichi's 32-bit
+    range (a Taichi 1.7 field holds < 2^31 elements: README deviation 114), naming the sizes."""
+    words = int(n_envs) * int(n_blocks) * BLOCK_VOXELS
+    if words >= INDEX_LIMIT:
+        per = f"{n_envs} environments of " if n_envs > 1 else ""
+        raise ValueError(
+            f"domain of {per}{int(n_blocks)} blocks of {BLOCK}³ ({words:.3g} stored voxels) exceeds Taichi's 32-bit "
+            f"field index limit of 2^31 = {INDEX_LIMIT:.3g} entries per field; "
+            "use a coarser grid.spacing or a smaller domain")
+
+
+def payload_index(table: np.ndarray, ijk: np.ndarray) -> np.ndarray:
+    """int64 payload index of each box voxel ``ijk`` ((M, 3), any integer width) under the block ``table``, −1 where
+    its block holds no domain voxel: the host twin of the kernels' accessor, in 64-bit arithmetic (deviation 114)."""
+    ijk = np.asarray(ijk, dtype=np.int64).reshape(-1, 3)
+    b = np.asarray(table)[ijk[:, 0] >> BLOCK_SHIFT, ijk[:, 1] >> BLOCK_SHIFT, ijk[:, 2] >> BLOCK_SHIFT].astype(np.int64)
+    m = BLOCK - 1
+    local = ((ijk[:, 0] & m) * BLOCK + (ijk[:, 1] & m)) * BLOCK + (ijk[:, 2] & m)
+    return np.where(b >= 0, b * BLOCK_VOXELS + local, -1)
+
+
+def voxel_of(coords: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """int64 (M, 3) box voxel of each payload index ``e`` given the blocks' ``coords``: the inverse of
+    :func:`payload_index`, in 64-bit arithmetic."""
+    e = np.asarray(e, dtype=np.int64).reshape(-1)
+    b, r = np.divmod(e, BLOCK_VOXELS)
+    local = np.stack([r // (BLOCK * BLOCK), (r // BLOCK) % BLOCK, r % BLOCK], axis=1)
+    return np.asarray(coords)[b].astype(np.int64) * BLOCK + local
+
+
 def _slab(a: np.ndarray, bi: int, nb: tuple, fill=0) -> np.ndarray:
     """Block slab ``bi`` of the box-sized array ``a``, padded to whole blocks, as (nb_y, nb_z, B, B, B)."""
     B = BLOCK
@@ -55,7 +89,14 @@ def _slab(a: np.ndarray, bi: int, nb: tuple, fill=0) -> np.ndarray:
 
 
 class BlockLayout:
-    """The block table and the domain blocks of a mask (see the module docstring)."""
+    """The block table and the domain blocks of a mask (see the module docstring).
+
+    Built one slab of BLOCK x-planes at a time (README deviation 113): the occupancy, the table and the
+    domain-voxel bits of each block (:attr:`cell_bits`, 1 bit a stored voxel) never need a temporary of
+    the box's or the payload's size; :attr:`cells` unpacks the bits for callers that want the bool form.
+    Block numbers are C order of (bi, bj, bk), so the blocks of one slab are one run of numbers
+    (:meth:`slab_runs`): a payload can be written slab by slab, chunk by chunk.
+    """
 
     def __init__(self, mask: np.ndarray) -> None:
         mask = np.asarray(mask, dtype=bool)
@@ -72,17 +113,44 @@ class BlockLayout:
             plane[: self.shape[1], : self.shape[2]] = mask[bi * B:(bi + 1) * B].max(axis=0)
             occupied[bi] = plane.reshape(nb[1], B, nb[2], B).any(axis=(1, 3))
         self.n_blocks = int(np.count_nonzero(occupied))
-        if self.n_blocks * BLOCK_VOXELS >= INDEX_LIMIT:
-            raise ValueError(
-                f"domain of {self.n_blocks} blocks of {BLOCK}³ ({self.n_blocks * BLOCK_VOXELS:.3g} stored voxels) exceeds "
-                f"Taichi's 32-bit field index limit of 2^31 = {INDEX_LIMIT:.3g} entries per field; "
-                "use a coarser grid.spacing or a smaller domain")
+        check_payload_limit(self.n_blocks)
         self.coords = np.stack(np.nonzero(occupied), axis=1).astype(np.int32)  # C order of (bi, bj, bk)
+        del occupied
         self.table = np.full(nb, -1, dtype=np.int32)
         self.table[tuple(self.coords.T)] = np.arange(self.n_blocks, dtype=np.int32)
-        #: (n_blocks, BLOCK³) bool: which payload voxels are domain voxels
-        self.cells = self.to_blocks(mask)
-        self.n_domain = int(np.count_nonzero(self.cells))
+        #: (n_blocks, BLOCK³ / 8) uint8: which payload voxels are domain voxels, packed (np.packbits, axis 1)
+        self.cell_bits = np.empty((self.n_blocks, BLOCK_VOXELS // 8), dtype=np.uint8)
+        n = 0
+        for _bi, first, blocks in self.iter_blocks(mask):
+            self.cell_bits[first:first + len(blocks)] = np.packbits(blocks, axis=1)
+            n += int(np.count_nonzero(blocks))
+        self.n_domain = n
+
+    @property
+    def cells(self) -> np.ndarray:
+        """(n_blocks, BLOCK³) bool: which payload voxels are domain voxels (unpacked from :attr:`cell_bits`)."""
+        return self.cells_of(0, self.n_blocks)
+
+    def cells_of(self, first: int, stop: int) -> np.ndarray:
+        """:attr:`cells` of blocks ``first``..``stop - 1`` only (a chunk's worth)."""
+        return np.unpackbits(self.cell_bits[first:stop], axis=1, count=BLOCK_VOXELS).view(bool)
+
+    def slab_runs(self):
+        """(bi, first block, number of blocks) of each block slab that holds a domain block, in block order."""
+        for bi in self._slabs():
+            row = self.table[bi]
+            sel = row >= 0
+            yield int(bi), int(row[sel].min()), int(np.count_nonzero(sel))
+
+    def iter_blocks(self, dense: np.ndarray, fill=0):
+        """A box-sized array as the payload, one slab at a time: (bi, first block, (m, BLOCK³) values) per block
+        slab that holds a domain block, in block order (``fill`` where a block leaves the box)."""
+        dense = np.asarray(dense)
+        if dense.shape != self.shape:
+            raise ValueError(f"array of shape {dense.shape}, expected the grid's {self.shape}")
+        for bi, first, m in self.slab_runs():
+            sel = self.table[bi] >= 0
+            yield bi, first, _slab(dense, bi, self.nblocks, fill)[sel].reshape(m, BLOCK_VOXELS)
 
     @property
     def payload_size(self) -> int:
@@ -92,12 +160,9 @@ class BlockLayout:
     def to_blocks(self, dense: np.ndarray, fill=0) -> np.ndarray:
         """A box-sized array as the payload: (n_blocks, BLOCK³), its dtype, ``fill`` where a block leaves the box."""
         dense = np.asarray(dense)
-        if dense.shape != self.shape:
-            raise ValueError(f"array of shape {dense.shape}, expected the grid's {self.shape}")
         out = np.empty((self.n_blocks, BLOCK_VOXELS), dtype=dense.dtype)
-        for bi in self._slabs():
-            sel = self.table[bi] >= 0
-            out[self.table[bi][sel]] = _slab(dense, bi, self.nblocks, fill)[sel].reshape(-1, BLOCK_VOXELS)
+        for _bi, first, blocks in self.iter_blocks(dense, fill):
+            out[first:first + len(blocks)] = blocks
         return out
 
     def to_dense(self, payload: np.ndarray, fill=0) -> np.ndarray:

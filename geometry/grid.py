@@ -77,6 +77,20 @@ class Grid:
         order[self.mask] = np.arange(int(self.mask.sum()))
         return order
 
+    def mask_digest(self) -> str:
+        """SHA-1 of the mask, packed to bits one x plane at a time (no box-sized temporary: README deviation 113);
+        equal masks of equal shapes give equal digests. Cached on the grid."""
+        digest = self.__dict__.get("_mask_digest")
+        if digest is None:
+            import hashlib
+
+            h = hashlib.sha1(repr(self.shape).encode())
+            for i in range(self.shape[0]):
+                h.update(np.packbits(self.mask[i]).tobytes())
+            digest = h.hexdigest()
+            object.__setattr__(self, "_mask_digest", digest)
+        return digest
+
     def column_starts(self) -> np.ndarray:
         """int64 (nx, ny): the ``mask``-order position of the first domain voxel of each z column (8 B per column)."""
         starts = self.__dict__.get("_column_starts")

@@ -34,6 +34,8 @@ from geometry.blocks import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS, BlockLayout
 from . import portable_ti as _pt
 
 _M = BLOCK - 1  # a voxel's offset in its block: index & _M
+#: blocks of the payload written per chunk when a field is filled (1 Mi words: 4-8 MiB of host words at a time)
+FILL_BLOCKS = 1 << 14
 
 
 class BlockStorage:
@@ -68,15 +70,36 @@ class BlockStorage:
         return out
 
     def _fill_storage(self, decay_map: "np.ndarray | None") -> None:
-        """Write the layout into the fields: the table, the coordinates, Q = 0 (−0.0) on the domain voxels."""
+        """Write the layout into the fields: the table, the coordinates, Q = 0 (−0.0) on the domain voxels.
+
+        The payload is written FILL_BLOCKS blocks at a time by :meth:`_write_words` (README deviation 113): no
+        host array of the payload's size is made, only the chunk's words (the same words a whole-payload
+        ``from_numpy`` wrote)."""
         lay = self.layout
         self.block_table.from_numpy(lay.table)
         coords = np.zeros((self.n_blocks, 3), dtype=np.int32)
         coords[: lay.n_blocks] = lay.coords
         self.block_coords.from_numpy(coords)
-        self.q.from_numpy(np.tile(self._payload(np.where(lay.cells, -0.0, 0.0), self._real_np()), self.n_envs))
+        real = self._real_np()
+        for a in range(0, self.n_blocks, FILL_BLOCKS):  # every block (the unused one too), in every environment's slab
+            b = min(self.n_blocks, a + FILL_BLOCKS)
+            cells = np.zeros((b - a, BLOCK_VOXELS), dtype=bool)
+            m = max(0, min(b, lay.n_blocks) - a)
+            cells[:m] = lay.cells_of(a, a + m)
+            words = np.where(cells, real(-0.0), real(0.0)).reshape(-1)
+            self._write_words(self.q, words, a * BLOCK_VOXELS, self.payload_size, self.n_envs)
         if self.use_rate_map:
-            self.rate.from_numpy(self._payload(lay.to_blocks(np.asarray(decay_map, dtype=np.float64)), np.float64))
+            for _bi, first, rates in lay.iter_blocks(np.asarray(decay_map, dtype=np.float64)):
+                self._write_words(self.rate, np.ascontiguousarray(rates.reshape(-1)), first * BLOCK_VOXELS,
+                                  self.payload_size, 1)
+
+    @ti.kernel
+    def _write_words(self, dst: ti.template(), src: ti.types.ndarray(ndim=1), start: ti.i32, stride: ti.i32,
+                     copies: ti.i32):
+        """dst[c · stride + start + n] = src[n] for each of ``copies`` slabs: one chunk of a payload field."""
+        for n in range(src.shape[0]):
+            for c in range(copies):
+                dst[c * stride + start + n] = src[n]
 
     def _real_np(self):
         return np.float64 if self.real == ti.f64 else np.float32

@@ -69,7 +69,11 @@ class HostIO:
 
     def blocks(self) -> "tuple[np.ndarray, np.ndarray]":
         """Q (decayed to :attr:`now`) by block: the block coordinates (n, 3) int32 and Q (n, BLOCK³) float64."""
-        return self.layout.coords.copy(), self._values().astype(np.float64)
+        # the kernel writes float64 straight away (the same values as f32 words widened): one payload-sized host
+        # array, not a copy at the field's precision and its float64 copy (README deviation 113)
+        out = np.empty(self.payload_size, dtype=np.float64)
+        self._payload_values(out, self._host.now)
+        return self.layout.coords.copy(), out[: self.layout.payload_size].reshape(self.layout.n_blocks, -1)
 
     def to_numpy(self) -> np.ndarray:
         """Q (decayed to :attr:`now`) as a dense float64 array on the grid's shape (0 outside the domain)."""

@@ -24,7 +24,7 @@ POOL_MAX_IDLE = 16  #: idle fields kept in all (their memory is the domain's: a 
 
 def _layout_key(grid: Grid, c_star: float, n_agents: int, max_range: float, dtype: str, shell_scale, chunk: int,
                 update, c1_normalised: bool = False, decay_rate: float = 0.0, decay_map=None, n_envs: int = 1) -> tuple:
-    digest = hashlib.sha1(np.packbits(grid.mask).tobytes()).hexdigest()
+    digest = grid.mask_digest()  # by x plane: no box-sized temporary (README deviation 113)
     scale = None if shell_scale is None else tuple(float(v) for v in np.asarray(shell_scale).ravel())
     key = (tuple(grid.origin.tolist()), tuple(grid.spacing.tolist()), grid.shape, digest, float(c_star),
            int(n_agents), float(max_range), dtype, scale, int(chunk), update, bool(c1_normalised))
