@@ -13,20 +13,34 @@ from geometry.grid import Grid
 
 from .errors import ScenarioError, TaichiCovError
 
-#: The peak-memory model of a run (`estimate_memory`), fitted on measured whole `taichi-cov run`s
-#: (`benchmarks/memory.py [--cuboid]`: hemispheres and boxes of 2e5..3.2e7 box voxels, peak RSS in a fresh
-#: process per size; README deviation 65): BASE_BYTES for the modules and the Taichi runtime, then
-#: what a run adds — RUN_BYTES whatever the grid (kernel compilation, plotting), BYTES_PER_BOX_VOXEL
-#: per voxel of the bounding box (the mask, dense copies for the cross-section and the results) and
-#: BYTES_PER_DOMAIN_VOXEL per voxel of the domain (the field's blocks and what is built from them).
+#: The peak-memory model of a run (`estimate_memory`; README deviation 115): what the streamed build allocates,
+#: counted part by part (docs/deviations.md 113: the build makes no float or int temporary of the box's size),
+#: and two constants fitted on measured whole `taichi-cov run`s (`benchmarks/memory.py`, one fresh process per size).
+#: BASE_BYTES: the modules and the Taichi runtime; RUN_BYTES: whatever the grid (kernel compilation, plotting).
 BASE_BYTES = 128 * 2 ** 20
 RUN_BYTES = 154 * 2 ** 20
-BYTES_PER_BOX_VOXEL = 5.4
-BYTES_PER_DOMAIN_VOXEL = 26.7
+#: per box voxel: the mask (1 B) and, at block resolution (one entry per 4³ voxels), the block table (int32),
+#: its occupancy (bool) and the planner's blocks (geometry.blocks, protocol.planning)
+BYTES_PER_BOX_VOXEL = 1.0 + 6.0 / 64
+#: per stored voxel (the domain's blocks, voxels of the blocks at its boundary included), besides the payload's
+#: words: the layout's cell bits (1/8 B) and block coordinates (12 B a block)
+LAYOUT_BYTES_PER_STORED_VOXEL = 1.0 / 8 + 12.0 / 64
+#: per stored voxel, fitted: what the run's end and its checkpoints copy of the field while it lives (Q by block in
+#: float64, the cells, coverage.npz's float32 Q; the checkpoint's Q of the domain voxels)
+RESULT_BYTES_PER_STORED_VOXEL = 14.0
+#: stored voxels ≈ domain voxels + this × the domain's surface in voxel faces (A / h²): a block the boundary cuts
+#: stores its outside voxels too (measured 1.27-1.72 on hemispheres and boxes of 1e4..4e6 voxels)
+STORED_PER_SURFACE_FACE = 2.0
+#: the footprint kernel's scratch (CoverageField: cidx int32 and cs at Q's precision per listed voxel; per chunk
+#: its partial sums, FOOTPRINT_WORDS float64, and its row of the chunk table, 5 int32)
+SCRATCH_BYTES_PER_CHUNK = 12 * 8 + 5 * 4
 BYTES_PER_MESH_FACE = 2048  #: trimesh's caches and ray-test structures per mesh face (rough)
 #: domain.distance = "geodesic" only, added to the fitted model: g, the parent tree, the clearance and the
 #: marching's work arrays per box voxel (measured 42-63 B by benchmarks/geodesic.py, README "Performance")
 GEODESIC_BYTES_PER_BOX_VOXEL = 64
+#: coverage.decay_map only: the box-sized float64 rate map and its making (scenario.decay_rates: the rates, the
+#: voxel centres and the box tests; rough)
+DECAY_MAP_BYTES_PER_BOX_VOXEL = 48
 
 
 def build_domain(sc) -> Hemisphere | Cuboid | MeshDomain | BoxUnion:
@@ -78,12 +92,15 @@ class MemoryLimitError(TaichiCovError):
 
 @dataclass(frozen=True)
 class MemoryEstimate:
-    """Estimated peak bytes of a run, from the grid's bounding box, the domain's volume and the mesh's face count."""
+    """Estimated peak bytes of a run, from the grid's bounding box, the domain's volume and surface, the team's
+    footprint scratch and the mesh's face count."""
 
     bytes: float
     shape: tuple[float, float, float]  #: voxels along x, y, z of the bounding box (may be huge)
     faces: int = 0
-    domain_voxels: float = 0.0  #: the domain's volume in voxels (what the field stores)
+    domain_voxels: float = 0.0  #: the domain's volume in voxels
+    stored_voxels: float = 0.0  #: what the field stores: the domain's voxels rounded up to whole blocks (estimated)
+    scratch_bytes: float = 0.0  #: the footprint kernel's scratch (the team's footprint boxes, not the domain)
 
     @property
     def voxels(self) -> float:
@@ -114,20 +131,54 @@ def format_bytes(n: float) -> str:
     return f"{n:.3g} PiB"  # pragma: no cover
 
 
+def footprint_scratch_bytes(n_agents: int, max_range: float, spacing, dtype: str = "f32", chunk: int = 256) -> float:
+    """Bytes of the footprint kernel's scratch for ``n_agents`` of sensing range ``max_range`` on a grid of
+    ``spacing``: :class:`~taichi_cov.kernels.footprint.CoverageField`'s sizing, without importing Taichi."""
+    per_axis = [math.ceil(2 * float(max_range) * (1 + 1e-9) / float(h)) + 3 for h in spacing]
+    px, py, pz = per_axis
+    rows = max(1, min(py, int(chunk) // pz))
+    max_chunks = int(n_agents) * px * -(-py // rows)
+    return float(max_chunks * rows * pz * (4 + (4 if dtype == "f32" else 8)) + max_chunks * SCRATCH_BYTES_PER_CHUNK)
+
+
+def domain_surface(domain) -> float:
+    """The domain's surface area [m²] (its mesh's for a mesh or a box union), for the stored-voxel estimate."""
+    if isinstance(domain, Hemisphere):
+        return 3.0 * math.pi * domain.radius ** 2  # the dome 2πR² and the floor πR²
+    if isinstance(domain, Cuboid):
+        lx, ly, lz = domain.size
+        return 2.0 * (lx * ly + ly * lz + lx * lz)
+    if isinstance(domain, MeshDomain):
+        return float(domain.mesh.area)
+    return float(domain.to_trimesh().area)
+
+
 def estimate_memory(sc, domain=None) -> MemoryEstimate:
-    """Peak bytes of a run of ``sc``, computed before anything grid-sized is allocated."""
+    """Peak bytes of a run of ``sc``, computed before anything grid-sized is allocated (deviation 115): the mask and
+    the block-resolution tables per box voxel; the field's payload, layout and end-of-run copies per stored voxel;
+    the footprint kernel's scratch; a mesh's faces; the geodesic field and a decay map per box voxel."""
     domain = domain or build_domain(sc)
     lo, hi = domain.bounds
-    shape = tuple(max(1.0, float(math.ceil((float(hi[d]) - float(lo[d])) / float(sc.spacing[d]) - 1e-9)))
-                  if math.isfinite((float(hi[d]) - float(lo[d])) / float(sc.spacing[d])) else math.inf
+    h = [float(v) for v in sc.spacing]
+    shape = tuple(max(1.0, float(math.ceil((float(hi[d]) - float(lo[d])) / h[d] - 1e-9)))
+                  if math.isfinite((float(hi[d]) - float(lo[d])) / h[d]) else math.inf
                   for d in range(3))
     faces = int(len(domain.mesh.faces)) if isinstance(domain, MeshDomain) else 0
     box = math.prod(shape)
-    inside = min(box, float(domain.volume) / math.prod(float(h) for h in sc.spacing)) if math.isfinite(box) else box
-    per_box = BYTES_PER_BOX_VOXEL + (GEODESIC_BYTES_PER_BOX_VOXEL if sc.domain.distance == "geodesic" else 0)
-    total = (BASE_BYTES + per_box * box + BYTES_PER_DOMAIN_VOXEL * inside + BYTES_PER_MESH_FACE * faces
-             + RUN_BYTES)  # floats: inf if huge
-    return MemoryEstimate(total, shape, faces, inside)  # type: ignore[arg-type]
+    if not math.isfinite(box):
+        return MemoryEstimate(math.inf, shape, faces, box, box, 0.0)  # type: ignore[arg-type]
+    inside = min(box, float(domain.volume) / math.prod(h))
+    face = math.prod(h) ** (2.0 / 3.0)  # a voxel face's area (the geometric mean for an anisotropic grid)
+    blocks_box = math.prod(-(-int(n) // 4) for n in shape) * 64.0
+    stored = min(blocks_box, inside + STORED_PER_SURFACE_FACE * domain_surface(domain) / face)
+    word = (4 if sc.dtype == "f32" else 8) + (8 if (sc.decay_rate or sc.decay_map) else 0) + (8 if sc.decay_map else 0)
+    per_box = (BYTES_PER_BOX_VOXEL + (GEODESIC_BYTES_PER_BOX_VOXEL if sc.domain.distance == "geodesic" else 0)
+               + (DECAY_MAP_BYTES_PER_BOX_VOXEL if sc.decay_map else 0))
+    per_stored = word + LAYOUT_BYTES_PER_STORED_VOXEL + RESULT_BYTES_PER_STORED_VOXEL
+    R = max((a.sensing_range for a in sc.agents), default=0.0)
+    scratch = footprint_scratch_bytes(sc.n_agents, R, h, sc.dtype) if sc.n_agents else 0.0
+    total = (BASE_BYTES + RUN_BYTES + per_box * box + per_stored * stored + scratch + BYTES_PER_MESH_FACE * faces)
+    return MemoryEstimate(total, shape, faces, inside, stored, scratch)  # type: ignore[arg-type]
 
 
 def available_memory() -> int:
