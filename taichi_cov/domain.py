@@ -28,6 +28,9 @@ LAYOUT_BYTES_PER_STORED_VOXEL = 1.0 / 8 + 12.0 / 64
 #: per stored voxel, fitted: what the run's end and its checkpoints copy of the field while it lives (Q by block in
 #: float64, the cells, coverage.npz's float32 Q; the checkpoint's Q of the domain voxels)
 RESULT_BYTES_PER_STORED_VOXEL = 14.0
+#: per stored voxel, fitted, only for a run that draws its figures and writes its exports (not ``--no-plots``): the
+#: cross-sections, the 3-D view, the PLY of the covered voxels (taichi_cov.pictures, taichi_cov.files)
+PLOT_BYTES_PER_STORED_VOXEL = 24.0
 #: stored voxels ≈ domain voxels + this × the domain's surface in voxel faces (A / h²): a block the boundary cuts
 #: stores its outside voxels too (measured 1.27-1.72 on hemispheres and boxes of 1e4..4e6 voxels)
 STORED_PER_SURFACE_FACE = 2.0
@@ -80,9 +83,10 @@ def station_ok(domain) -> bool:
 
 
 def build_grid(sc, domain=None, max_memory: float | None = None) -> Grid:
-    """The voxel grid over the scenario's domain, after :func:`check_memory` (refused if it cannot fit)."""
+    """The voxel grid over the scenario's domain, after :func:`check_memory` of the start-up and the steps (refused if
+    they cannot fit: the CLI has held the whole run, its end included, to its limit before)."""
     domain = domain or build_domain(sc)
-    check_memory(sc, max_memory, domain)
+    check_memory(sc, max_memory, domain, build_only=True)  # the start-up and the steps (deviation 115)
     return domain.make_grid(sc.spacing)
 
 
@@ -101,6 +105,12 @@ class MemoryEstimate:
     domain_voxels: float = 0.0  #: the domain's volume in voxels
     stored_voxels: float = 0.0  #: what the field stores: the domain's voxels rounded up to whole blocks (estimated)
     scratch_bytes: float = 0.0  #: the footprint kernel's scratch (the team's footprint boxes, not the domain)
+    end_bytes: float = 0.0  #: of ``bytes``, what the run's end adds (results, checkpoints, figures and exports)
+
+    @property
+    def build_bytes(self) -> float:
+        """Peak bytes of the start-up and the steps: ``bytes`` without what the run's end adds."""
+        return self.bytes - self.end_bytes
 
     @property
     def voxels(self) -> float:
@@ -153,10 +163,11 @@ def domain_surface(domain) -> float:
     return float(domain.to_trimesh().area)
 
 
-def estimate_memory(sc, domain=None) -> MemoryEstimate:
+def estimate_memory(sc, domain=None, plots: bool = True) -> MemoryEstimate:
     """Peak bytes of a run of ``sc``, computed before anything grid-sized is allocated (deviation 115): the mask and
-    the block-resolution tables per box voxel; the field's payload, layout and end-of-run copies per stored voxel;
-    the footprint kernel's scratch; a mesh's faces; the geodesic field and a decay map per box voxel."""
+    the block-resolution tables per box voxel; the field's payload, layout and end-of-run copies per stored voxel
+    (with ``plots``, the figures' and exports' too); the footprint kernel's scratch; a mesh's faces; the geodesic
+    field and a decay map per box voxel."""
     domain = domain or build_domain(sc)
     lo, hi = domain.bounds
     h = [float(v) for v in sc.spacing]
@@ -174,11 +185,13 @@ def estimate_memory(sc, domain=None) -> MemoryEstimate:
     word = (4 if sc.dtype == "f32" else 8) + (8 if (sc.decay_rate or sc.decay_map) else 0) + (8 if sc.decay_map else 0)
     per_box = (BYTES_PER_BOX_VOXEL + (GEODESIC_BYTES_PER_BOX_VOXEL if sc.domain.distance == "geodesic" else 0)
                + (DECAY_MAP_BYTES_PER_BOX_VOXEL if sc.decay_map else 0))
-    per_stored = word + LAYOUT_BYTES_PER_STORED_VOXEL + RESULT_BYTES_PER_STORED_VOXEL
+    per_stored = word + LAYOUT_BYTES_PER_STORED_VOXEL
+    end = (RESULT_BYTES_PER_STORED_VOXEL + (PLOT_BYTES_PER_STORED_VOXEL if plots else 0.0)) * stored
     R = max((a.sensing_range for a in sc.agents), default=0.0)
     scratch = footprint_scratch_bytes(sc.n_agents, R, h, sc.dtype) if sc.n_agents else 0.0
-    total = (BASE_BYTES + RUN_BYTES + per_box * box + per_stored * stored + scratch + BYTES_PER_MESH_FACE * faces)
-    return MemoryEstimate(total, shape, faces, inside, stored, scratch)  # type: ignore[arg-type]
+    total = (BASE_BYTES + RUN_BYTES + per_box * box + per_stored * stored + scratch + BYTES_PER_MESH_FACE * faces
+             + end)
+    return MemoryEstimate(total, shape, faces, inside, stored, scratch, end)  # type: ignore[arg-type]
 
 
 def available_memory() -> int:
@@ -188,13 +201,18 @@ def available_memory() -> int:
     return avail()
 
 
-def check_memory(sc, max_memory: float | None = None, domain=None) -> MemoryEstimate:
+def check_memory(sc, max_memory: float | None = None, domain=None, plots: bool = True,
+                 build_only: bool = False) -> MemoryEstimate:
     """Refuse (:class:`MemoryLimitError`) a run whose grid passes the field's 32-bit index range, or whose
-    estimate exceeds ``max_memory`` or the available memory: before anything grid-sized is allocated."""
-    est = estimate_memory(sc, domain)
+    estimate exceeds ``max_memory`` or the available memory: before anything grid-sized is allocated.
+    ``plots``: the run draws its figures and writes its exports (the CLI's default; ``--no-plots`` turns it off);
+    ``build_only``: hold only the start-up and the steps to the limit (:func:`build_grid`: a simulation's own check;
+    the CLI checks the whole run first)."""
+    est = estimate_memory(sc, domain, plots)
     avail = available_memory()
     limit = avail if max_memory is None else min(float(max_memory), avail)
-    if not est.bytes <= limit:
+    need = est.build_bytes if build_only else est.bytes
+    if not need <= limit:
         why = (f"the --max-memory limit {format_bytes(limit)}" if max_memory is not None and limit < avail
                else f"the available memory {format_bytes(limit)}")
         raise MemoryLimitError(f"{sc.source}: grid.spacing = {list(sc.spacing)} needs {est.describe()}, above "

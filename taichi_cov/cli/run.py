@@ -28,7 +28,7 @@ def _cmd_run(args) -> int:
         changes["seed"] = args.seed
     if changes:
         sc = sc.with_overrides(**changes)
-    check_memory(sc, args.max_memory)  # before anything grid-sized exists
+    check_memory(sc, args.max_memory, plots=not args.no_plots)  # before anything grid-sized exists
     out = Path(args.out) if args.out else default_out_dir(sc.name)
     check_out_dir(out)
     with FolderLock(out):  # exclusive from here on: a second run into `out` is refused
@@ -242,7 +242,7 @@ def _cmd_resume(args) -> int:
             raise TaichiCovError(f"{ck}: checkpoint missing: the run stopped before its first checkpoint (written "
                                  "every --checkpoint-every simulated seconds); nothing to resume, start it again with "
                                  "`taichi-cov run ... --force`")
-        check_memory(sc, args.max_memory)
+        check_memory(sc, args.max_memory, plots=not args.no_plots)
         from ..step.simulation import Simulation
 
         sim = Simulation(sc, arch=args.arch, threads=args.threads, allow_unsafe=args.allow_unsafe)

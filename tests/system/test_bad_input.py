@@ -228,24 +228,24 @@ def test_an_old_pickle_checkpoint_folder_is_refused(finished_run, capsys):
     assert code == 2 and "old pickle format" in err
 
 
-def test_the_estimate_counts_mesh_faces(tmp_path):
+def test_the_estimate_counts_mesh_faces(tmp_path, monkeypatch):
     import trimesh
 
-    from taichi_cov.domain import (BASE_BYTES, BYTES_PER_BOX_VOXEL, BYTES_PER_DOMAIN_VOXEL, BYTES_PER_MESH_FACE,
-                                   GEODESIC_BYTES_PER_BOX_VOXEL, RUN_BYTES, estimate_memory)
+    from taichi_cov import domain
+    from taichi_cov.domain import BYTES_PER_MESH_FACE, estimate_memory
 
     mesh = tmp_path / "ball.stl"
     trimesh.creation.icosphere(subdivisions=3, radius=3.0).apply_translation([0, 0, 3.0]).export(mesh)
     p = write(tmp_path)
     p.write_text(p.read_text().replace('kind = "hemisphere"\nradius = 4.0', f'kind = "mesh"\npath = "{mesh}"')
                  .replace("[1.0, 0.0, 1.0]", "[1.0, 0.0, 3.0]").replace("[-1.0, 0.0, 1.0]", "[-1.0, 0.0, 3.0]"))
-    est = estimate_memory(load_scenario(p))
+    sc = load_scenario(p)
+    est = estimate_memory(sc)
     assert est.faces == 1280
     inside = est.domain_voxels
-    assert 0 < inside < est.voxels
-    per_box = BYTES_PER_BOX_VOXEL + GEODESIC_BYTES_PER_BOX_VOXEL  # a mesh's distance is geodesic by default
-    assert est.bytes == pytest.approx(BASE_BYTES + RUN_BYTES + per_box * est.voxels
-                                      + BYTES_PER_DOMAIN_VOXEL * inside + BYTES_PER_MESH_FACE * 1280)
+    assert 0 < inside < est.stored_voxels  # boundary blocks store their outside voxels too
+    monkeypatch.setattr(domain, "BYTES_PER_MESH_FACE", 0)
+    assert est.bytes - estimate_memory(sc).bytes == pytest.approx(BYTES_PER_MESH_FACE * 1280)
 
 
 def test_a_box_past_the_fields_index_range_is_refused_before_the_grid_exists(tmp_path, capsys, monkeypatch):
