@@ -27,6 +27,10 @@ __all__ = ["Domain", "Hemisphere", "Cuboid", "MeshDomain", "SpacingLike"]
 SpacingLike = Union[float, Sequence[float], np.ndarray]
 
 _CHUNK = 1 << 16  # points per contains() call when building a mask
+_PLANE_CHUNK = 1 << 21  # points per batch of x planes when building a mask
+#: |p|² by broadcasting is within a few ulps of contains()'s einsum; points within this relative band of R_D² are
+#: asked of contains() itself, so the mask is contains()'s booleans exactly (README deviation 113)
+_BAND = 1e-9
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -182,20 +186,31 @@ class Domain(ABC):
         h = _as_spacing(spacing)
         lo, hi = self.bounds
         shape = tuple(int(n) for n in np.maximum(1, np.ceil((hi - lo) / h - 1e-9)))
-        # a few x planes at a time (about _CHUNK points): the only box-sized array is the mask (1 B per voxel)
+        # a few x planes at a time (about _CHUNK points, or _PLANE_CHUNK where a domain classifies whole planes):
+        # the only box-sized array is the mask (1 B per voxel; README deviation 113)
         mask = np.empty(shape, dtype=bool)
         x, y, z = (lo[d] + (np.arange(shape[d]) + 0.5) * h[d] for d in range(3))
-        yz = np.stack(np.meshgrid(y, z, indexing="ij"), axis=-1).reshape(-1, 2)
-        per = max(1, _CHUNK // len(yz))
+        per = max(1, _PLANE_CHUNK // (shape[1] * shape[2]))
         for i in range(0, shape[0], per):
-            xs = x[i : i + per]
-            pts = np.empty((len(xs), len(yz), 3))
-            pts[:, :, 0] = xs[:, None]
+            mask[i : i + per] = self._planes_mask(x[i : i + per], y, z)
+        return Grid(lo, h, mask)
+
+    def _planes_mask(self, xs: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``contains`` of every point of the x planes ``xs`` × ``y`` × ``z``, (len(xs), len(y), len(z)) bool; this
+        generic form asks :meth:`contains` about _CHUNK points at a time (a kind may answer whole planes at once,
+        giving the same booleans)."""
+        yz = np.stack(np.meshgrid(y, z, indexing="ij"), axis=-1).reshape(-1, 2)
+        out = np.empty((len(xs), len(y), len(z)), dtype=bool)
+        per = max(1, _CHUNK // len(yz))
+        for i in range(0, len(xs), per):
+            part = xs[i : i + per]
+            pts = np.empty((len(part), len(yz), 3))
+            pts[:, :, 0] = part[:, None]
             pts[:, :, 1:] = yz[None]
             pts = pts.reshape(-1, 3)
-            mask[i : i + per] = np.concatenate([self.contains(pts[a : a + _CHUNK]) for a in range(0, len(pts), _CHUNK)]
-                                               ).reshape(len(xs), shape[1], shape[2])
-        return Grid(lo, h, mask)
+            out[i : i + per] = np.concatenate([self.contains(pts[a : a + _CHUNK]) for a in range(0, len(pts), _CHUNK)]
+                                              ).reshape(len(part), len(y), len(z))
+        return out
 
     def export(self, path: str | os.PathLike, overwrite: bool = False) -> Path:
         """Write ``to_trimesh()`` to ``path`` in the format its extension names (.stl, .obj, .ply, ...).
@@ -217,6 +232,28 @@ class Hemisphere(Domain):
     def contains(self, points: np.ndarray) -> np.ndarray:
         p = _as_points(points)
         return (np.einsum("ij,ij->i", p, p) <= self.radius**2) & (p[:, 2] >= 0.0)
+
+    def _planes_mask(self, xs: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """:meth:`contains` of whole x planes (same booleans, ~20× faster): per (x, y) column the z range inside is
+        found from z² against R_D² − x² − y² (z ascending, ≥ 0, as a grid's centres are); the few voxels within a
+        relative _BAND of the sphere, where that order of the sums might round otherwise, are asked of
+        :meth:`contains` itself."""
+        if len(z) == 0 or z[0] < 0.0 or np.any(np.diff(z) < 0):
+            return super()._planes_mask(xs, y, z)
+        r2 = self.radius**2
+        z2 = z * z
+        t = r2 - ((xs * xs)[:, None] + (y * y)[None, :])  # (len(xs), len(y)): z² up to t is inside
+        k_in = np.searchsorted(z2, t - _BAND * r2, side="right")  # z² ≤ t − band: surely inside
+        k_out = np.searchsorted(z2, t + _BAND * r2, side="right")  # z² > t + band: surely outside
+        out = np.arange(len(z))[None, None, :] < k_in[:, :, None]
+        i, j = np.nonzero(k_out > k_in)
+        if len(i):
+            n = k_out[i, j] - k_in[i, j]
+            rows = np.repeat(np.arange(len(i)), n)
+            k = k_in[i, j][rows] + np.arange(len(rows)) - np.repeat(np.cumsum(n) - n, n)
+            ii, jj = i[rows], j[rows]
+            out[ii, jj, k] = self.contains(np.stack([xs[ii], y[jj], z[k]], axis=1))
+        return out
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -294,6 +331,12 @@ class Cuboid(Domain):
         p = _as_points(points)
         hx, hy, lz = self.half
         return (np.abs(p[:, 0]) <= hx) & (np.abs(p[:, 1]) <= hy) & (p[:, 2] >= 0.0) & (p[:, 2] <= lz)
+
+    def _planes_mask(self, xs: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """:meth:`contains` of whole x planes by broadcasting (the same comparisons of the same numbers)."""
+        hx, hy, lz = self.half
+        return ((np.abs(xs) <= hx)[:, None, None] & (np.abs(y) <= hy)[None, :, None]
+                & ((z >= 0.0) & (z <= lz))[None, None, :])
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -124,3 +124,17 @@ def test_payload_indices_past_2_31_words_are_computed_in_64_bits():
     layout.check_payload_limit(2 ** 25 - 1)
     with pytest.raises(ValueError, match=r"2 environments of"):
         layout.check_payload_limit(2 ** 24, n_envs=2)
+
+
+@pytest.mark.parametrize("band", [1e-9, 1e-2])
+def test_a_hemispheres_and_a_cuboids_whole_plane_masks_are_contains_booleans(rng, monkeypatch, band):
+    from geometry import domains
+
+    monkeypatch.setattr(domains, "_BAND", band)  # 1e-2: many points decided by contains() itself
+    for _ in range(6):
+        for dom, h in ((Hemisphere(float(rng.uniform(0.5, 3.0))), float(rng.uniform(0.05, 0.3))),
+                       (Cuboid(tuple(rng.uniform(0.3, 2.0, 3))), float(rng.uniform(0.05, 0.3)))):
+            g = dom.make_grid(h)
+            x, y, z = g.axes()
+            assert np.array_equal(dom._planes_mask(x, y, z), domains.Domain._planes_mask(dom, x, y, z))
+            assert np.array_equal(g.mask, _dense_mask(dom, h))
