@@ -8,7 +8,8 @@ checks the start-up against ``--max-memory`` as a run does (:func:`taichi_cov.do
 makes the :class:`~taichi_cov.step.simulation.Simulation` (the grid, the block layout, the field filled by chunks,
 the protocol's shells; README deviations 113-115) and takes ``--steps`` steps. Printed per size: box and domain
 voxels, the start-up and step seconds, the peak RSS (``VmHWM``), the bytes per domain voxel of the peak over the
-base, start-up seconds per million domain voxels and the estimate of the build. ``--big`` adds R_D = 45 m at
+base, start-up seconds per million domain voxels and the estimate of the build; "(cpu)" is the process's CPU time
+(all threads), which on a shared machine says more than the wall time. ``--big`` adds R_D = 45 m at
 0.05 m (1.5e9 domain voxels, 2.9e9 box voxels: ~15 GiB and minutes; run it alone on the machine).
 """
 from __future__ import annotations
@@ -37,13 +38,14 @@ from taichi_cov.step.simulation import Simulation
 base = rss()
 sc = load_scenario(sys.argv[1])
 est = check_memory(sc, float(sys.argv[2]), build_only=True)
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 sim = Simulation(sc, allow_unsafe=True)
-t1 = time.perf_counter()
+t1, c1 = time.perf_counter(), time.process_time()
 sim.step(int(sys.argv[3]))
-t2 = time.perf_counter()
+t2, c2 = time.perf_counter(), time.process_time()
 peak = next(int(ln.split()[1]) * 1024 for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
 print("ROW " + json.dumps({"base": base, "peak": peak, "startup_s": t1 - t0, "steps_s": t2 - t1,
+                           "startup_cpu_s": c1 - c0, "steps_cpu_s": c2 - c1,
                            "domain_voxels": int(sim.n_domain), "box_voxels": int(sim.grid.mask.size),
                            "stored_voxels": int(sim.field.layout.payload_size), "estimate_build": est.build_bytes,
                            "E": sim.E}))
@@ -90,13 +92,13 @@ def main() -> None:
     args = ap.parse_args()
     sizes = [tuple(float(v) for v in s.split(":")) for s in args.sizes] + ([(45.0, 0.05)] if args.big else [])
     gib, out = 2 ** 30, []
-    print(f"{'R':>4} {'h':>6} {'box vox':>9} {'domain':>9} {'start s':>8} {'steps s':>8} {'peak GiB':>8} "
-          f"{'est GiB':>7} {'B/voxel':>7} {'s/Mvox':>7}", flush=True)
+    print(f"{'R':>4} {'h':>6} {'box vox':>9} {'domain':>9} {'start s':>8} {'(cpu)':>7} {'steps s':>8} {'(cpu)':>7} "
+          f"{'peak GiB':>8} {'est GiB':>7} {'B/voxel':>7} {'s/Mvox':>7}", flush=True)
     for r, h in sizes:
         row = measure(r, h, args.steps, args.max_memory)
         out.append(row)
         print(f"{r:>4g} {h:>6g} {row['box_voxels']:>9.3g} {row['domain_voxels']:>9.3g} {row['startup_s']:>8.1f} "
-              f"{row['steps_s']:>8.2f} {row['peak'] / gib:>8.2f} {row['estimate_build'] / gib:>7.2f} "
+              f"{row['startup_cpu_s']:>7.1f} {row['steps_s']:>8.2f} {row['steps_cpu_s']:>7.2f} {row['peak'] / gib:>8.2f} {row['estimate_build'] / gib:>7.2f} "
               f"{row['bytes_per_domain_voxel']:>7.1f} {row['startup_s_per_mvoxel']:>7.3f}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
