@@ -7,7 +7,8 @@ Each size ``R:h`` is hemisphere-10 with radius R and spacing h, built and steppe
 checks the start-up against ``--max-memory`` as a run does (:func:`taichi_cov.domain.check_memory` of the build),
 makes the :class:`~taichi_cov.step.simulation.Simulation` (the grid, the block layout, the field filled by chunks,
 the protocol's shells; README deviations 113-115) and takes ``--steps`` steps. Printed per size: box and domain
-voxels, the start-up and step seconds, the peak RSS (``VmHWM``), the bytes per domain voxel of the peak over the
+voxels, the start-up and step seconds (the taichi-cov imported is PYTHONPATH's: run it with another checkout's
+path for a before/after), the peak RSS (``VmHWM``), the bytes per domain voxel of the peak over the
 base, start-up seconds per million domain voxels and the estimate of the build; "(cpu)" is the process's CPU time
 (all threads), which on a shared machine says more than the wall time. ``--big`` adds R_D = 45 m at
 0.05 m (1.5e9 domain voxels, 2.9e9 box voxels: ~15 GiB and minutes; run it alone on the machine).
@@ -37,7 +38,12 @@ from taichi_cov.domain import check_memory
 from taichi_cov.step.simulation import Simulation
 base = rss()
 sc = load_scenario(sys.argv[1])
-est = check_memory(sc, float(sys.argv[2]), build_only=True)
+try:
+    est = check_memory(sc, float(sys.argv[2]), build_only=True)
+    build = est.build_bytes
+except TypeError:  # a checkout from before the streamed build (no build_only): its whole-run estimate
+    est = check_memory(sc, float(sys.argv[2]))
+    build = est.bytes
 t0, c0 = time.perf_counter(), time.process_time()
 sim = Simulation(sc, allow_unsafe=True)
 t1, c1 = time.perf_counter(), time.process_time()
@@ -47,7 +53,7 @@ peak = next(int(ln.split()[1]) * 1024 for ln in open("/proc/self/status") if ln.
 print("ROW " + json.dumps({"base": base, "peak": peak, "startup_s": t1 - t0, "steps_s": t2 - t1,
                            "startup_cpu_s": c1 - c0, "steps_cpu_s": c2 - c1,
                            "domain_voxels": int(sim.n_domain), "box_voxels": int(sim.grid.mask.size),
-                           "stored_voxels": int(sim.field.layout.payload_size), "estimate_build": est.build_bytes,
+                           "stored_voxels": int(sim.field.layout.payload_size), "estimate_build": build,
                            "E": sim.E}))
 """
 
