@@ -138,3 +138,24 @@ def test_a_hemispheres_and_a_cuboids_whole_plane_masks_are_contains_booleans(rng
             x, y, z = g.axes()
             assert np.array_equal(dom._planes_mask(x, y, z), domains.Domain._planes_mask(dom, x, y, z))
             assert np.array_equal(g.mask, _dense_mask(dom, h))
+
+
+def test_the_memory_estimate_counts_the_fields_scratch_and_stored_voxels(arch):
+    from taichi_cov import kernels as K
+    from taichi_cov.domain import estimate_memory, footprint_scratch_bytes
+    from taichi_cov.scenario import load_scenario
+
+    sc = load_scenario("demo")
+    grid = Hemisphere(sc.domain.radius).make_grid(sc.spacing)
+    R = max(a.sensing_range for a in sc.agents)
+    for dtype, real in (("f32", 4), ("f64", 8)):
+        f = K.CoverageField(grid, sc.c_star, sc.n_agents, max_range=R, dtype=dtype)
+        try:  # the kernel's own sizing: cidx (int32) and cs per listed voxel; partial sums and chunk table per chunk
+            want = f.max_chunks * f.chunk * (4 + real) + f.max_chunks * (K.FOOTPRINT_WORDS * 8 + 5 * 4)
+            assert footprint_scratch_bytes(sc.n_agents, R, sc.spacing, dtype) == want
+        finally:
+            f.close()
+    est = estimate_memory(sc, plots=False)
+    stored = K.BlockLayout(grid.mask).payload_size
+    assert est.domain_voxels < est.stored_voxels and abs(est.stored_voxels / stored - 1) < 0.25
+    assert est.build_bytes < est.bytes < estimate_memory(sc).bytes  # the run's end, and figures and exports on top
