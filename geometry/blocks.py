@@ -29,6 +29,8 @@ BLOCK = 4
 BLOCK_SHIFT = 2  # log2(BLOCK)
 BLOCK_VOXELS = BLOCK ** 3
 INDEX_LIMIT = 2 ** 31  # Taichi indexes a field with 32-bit integers
+#: box voxels per batch of block slabs when a layout is built (4 Mi: a few MiB of temporaries, few Python steps)
+SLAB_BATCH_VOXELS = 1 << 22
 
 
 def block_counts(shape) -> tuple:
@@ -108,10 +110,23 @@ class BlockLayout:
         self.nblocks = nb
         occupied = np.zeros(nb, dtype=bool)
         B = BLOCK
-        plane = np.zeros((nb[1] * B, nb[2] * B), dtype=bool)
-        for bi in range(nb[0]):
-            plane[: self.shape[1], : self.shape[2]] = mask[bi * B:(bi + 1) * B].max(axis=0)
-            occupied[bi] = plane.reshape(nb[1], B, nb[2], B).any(axis=(1, 3))
+        # one pass, a batch of block slabs (~4 Mi voxels) at a time: each block's occupancy and, for the occupied
+        # ones (in C order of (bi, bj, bk): their numbers' order), its domain-voxel bits packed
+        per = max(1, SLAB_BATCH_VOXELS // (B ** 3 * nb[1] * nb[2]))
+        bits, n = [], 0
+        for b0 in range(0, nb[0], per):
+            b1 = min(nb[0], b0 + per)
+            part = mask[b0 * B:b1 * B]
+            pad = np.zeros(((b1 - b0) * B, nb[1] * B, nb[2] * B), dtype=bool)
+            pad[: part.shape[0], : part.shape[1], : part.shape[2]] = part
+            blocks = pad.reshape(b1 - b0, B, nb[1], B, nb[2], B).transpose(0, 2, 4, 1, 3, 5).reshape(
+                b1 - b0, nb[1], nb[2], BLOCK_VOXELS)
+            occ = blocks.any(axis=-1)
+            occupied[b0:b1] = occ
+            cells = blocks[occ]
+            bits.append(np.packbits(cells, axis=1))
+            n += int(np.count_nonzero(cells))
+            del pad, blocks, cells
         self.n_blocks = int(np.count_nonzero(occupied))
         check_payload_limit(self.n_blocks)
         self.coords = np.stack(np.nonzero(occupied), axis=1).astype(np.int32)  # C order of (bi, bj, bk)
@@ -119,11 +134,7 @@ class BlockLayout:
         self.table = np.full(nb, -1, dtype=np.int32)
         self.table[tuple(self.coords.T)] = np.arange(self.n_blocks, dtype=np.int32)
         #: (n_blocks, BLOCK³ / 8) uint8: which payload voxels are domain voxels, packed (np.packbits, axis 1)
-        self.cell_bits = np.empty((self.n_blocks, BLOCK_VOXELS // 8), dtype=np.uint8)
-        n = 0
-        for _bi, first, blocks in self.iter_blocks(mask):
-            self.cell_bits[first:first + len(blocks)] = np.packbits(blocks, axis=1)
-            n += int(np.count_nonzero(blocks))
+        self.cell_bits = (np.concatenate(bits) if bits else np.zeros((0, BLOCK_VOXELS // 8), np.uint8))
         self.n_domain = n
 
     @property
