@@ -60,15 +60,17 @@ class CubeGrid:
         sums = np.zeros((3, n_cells))
         every = np.arange(n_cells)
         yz_cell = (axis_cubes[1][:, None] * n_lat[2] + axis_cubes[2][None, :])  # (ny, nz)
+        # the plane's y and z of every voxel, picked by the mask (a boolean gather: no index arrays; deviation 113)
+        ys = np.broadcast_to(axes[1][:, None], yz_cell.shape).copy()
+        zs = np.broadcast_to(axes[2][None, :], yz_cell.shape).copy()
         for i in range(grid.shape[0]):
             inside = grid.mask[i]
             if not inside.any():
                 continue
-            jj, kk = np.nonzero(inside)
-            cell = axis_cubes[0][i] * (n_lat[1] * n_lat[2]) + yz_cell[jj, kk]
+            cell = axis_cubes[0][i] * (n_lat[1] * n_lat[2]) + yz_cell[inside]
             counts += np.bincount(cell, minlength=n_cells)
             lab = np.concatenate([every, cell])  # the running sums first: they continue in C order
-            for d, coord in enumerate((np.full(len(jj), axes[0][i]), axes[1][jj], axes[2][kk])):
+            for d, coord in enumerate((np.full(len(cell), axes[0][i]), ys[inside], zs[inside])):
                 sums[d] = np.bincount(lab, weights=np.concatenate([sums[d], coord]), minlength=n_cells)
         used = np.flatnonzero(counts)  # cubes in x-major order
         lattice = np.full(n_cells, -1, dtype=np.int32)

@@ -159,3 +159,21 @@ def test_the_memory_estimate_counts_the_fields_scratch_and_stored_voxels(arch):
     stored = K.BlockLayout(grid.mask).payload_size
     assert est.domain_voxels < est.stored_voxels and abs(est.stored_voxels / stored - 1) < 0.25
     assert est.build_bytes < est.bytes < estimate_memory(sc).bytes  # the run's end, and figures and exports on top
+
+
+def test_the_cube_grid_built_plane_by_plane_has_the_dense_c_order_centroids(rng):
+    from geometry.cubes import CubeGrid
+
+    for domain, h in _random_domains(rng):
+        grid = domain.make_grid(h)
+        side = float(rng.uniform(0.6, 1.5))
+        cubes = CubeGrid.build(grid, side)
+        ijk = np.argwhere(grid.mask)  # C order, all at once
+        centres = grid.origin + (ijk + 0.5) * grid.spacing
+        cell = np.floor((centres - grid.origin) / side).astype(np.int64)
+        label = cubes.lattice[cell[:, 0], cell[:, 1], cell[:, 2]]
+        for c in range(len(cubes.n_voxels)):
+            mine = centres[label == c]
+            assert len(mine) == cubes.n_voxels[c]
+            # the sums are sequential in C order (np.cumsum adds left to right): bitwise
+            assert np.array_equal(np.cumsum(mine, axis=0)[-1] / len(mine), cubes.centroids[c]), (domain.describe(), c)
