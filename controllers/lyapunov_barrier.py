@@ -193,7 +193,7 @@ class LyapunovBarrierTracker:
 
     role = "tracker"
     #: ``command_batch`` is a function of the views alone, row by row (given the batch's level-flight flag): a
-    #: batch of simulations may call it once for all of their tracking agents (``taichi_cov.step.batch_step``)
+    #: batch of simulations may call it once for all of their tracking agents (``taichi_cov.step.teams``)
     pure_batch = True
 
     #: the keys a ``[settings.lyapunov_barrier]`` table may hold

@@ -136,7 +136,7 @@ class HybridProtocol:
 
     def voltages(self, st: AgentState, t: float) -> None:
         """The airborne batteries' voltages at time t (the curve is element-wise in (tau, lifespan): a batch of
-        simulations may evaluate theirs at once, :func:`taichi_cov.step.batch_step.step_together`)."""
+        simulations may evaluate theirs at once, :func:`taichi_cov.step.teams.step_teams`)."""
         air = st.airborne.nonzero()[0]
         if len(air):
             st.voltage[air] = self.curve.voltage(t - st.t_deploy[air], st.lifespan[air])

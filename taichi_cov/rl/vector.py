@@ -3,7 +3,7 @@
 Each environment is its own :class:`~taichi_cov.step.simulation.Simulation`, on its slab of one coverage
 field with an environment axis (:mod:`taichi_cov.kernels.env_slabs`): a step is every simulation's
 Python up to the kernel, one footprint launch for all B, then every simulation's Python after it
-(:func:`taichi_cov.step.batch_step.step_together`); the actions are checked and scaled, and the rewards,
+(:func:`taichi_cov.step.teams.step_teams`); the actions are checked and scaled, and the rewards,
 flags and observations gathered, for all B at once. A scenario with information decay keeps one
 field per environment (its field has one clock), at most ``max_fields`` of them (README deviation 73).
 """
@@ -100,7 +100,7 @@ class CoverageVectorEnv(VectorEnv):
                              "decay or a geodesic distance keeps one coverage field per environment; lower num_envs")
         check_batch_memory(base, self.num_envs, max_memory, shared)
         if shared:
-            from ..step.batch_step import batch_field
+            from ..step.teams import batch_field
 
             self.slabs = batch_field(base, self.num_envs)
         self.envs = [EnvCore(base, seed0 + i, opts, slab=None if self.slabs is None else self.slabs[i])
@@ -165,13 +165,9 @@ class CoverageVectorEnv(VectorEnv):
         stepping = [i for i in range(b) if not self._needs_reset[i]]
         envs = [self.envs[i] for i in stepping]
         E_before = [e.sim.E for e in envs]
-        if self.slabs is None:
-            for e, i in zip(envs, stepping):
-                e.sim.step(1, local_commands=e.commands(a[i]))
-        else:
-            from ..step.batch_step import step_together
+        from ..step.teams import step_teams  # the one step path: fields of their own or slabs of one (deviation 120)
 
-            step_together([e.sim for e in envs], [e.commands(a[i]) for e, i in zip(envs, stepping)])
+        step_teams([e.sim for e in envs], [e.commands(a[i]) for e, i in zip(envs, stepping)])
         for e, i, E in zip(envs, stepping, E_before):
             rewards[i], term[i], trunc[i] = e.outcome(E)
         self.clipped_actions += clipped
@@ -187,7 +183,7 @@ class CoverageVectorEnv(VectorEnv):
         for e in self.envs:
             e.close()
         if self.slabs is not None:
-            from ..step.batch_step import release_batch
+            from ..step.teams import release_batch
 
             release_batch(self.slabs)
             self.slabs = None

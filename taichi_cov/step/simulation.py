@@ -3,7 +3,8 @@
 No physics lives here: sensing and coverage are in :mod:`taichi_cov.kernels`, the control laws
 in ``controllers/``, the equations of motion in :mod:`taichi_cov.model.kinematics`, the hybrid protocol
 in :mod:`taichi_cov.protocol.hybrid`. The team's state is one :class:`~taichi_cov.protocol.state.AgentState` owned
-here; :meth:`Simulation._step_once` is the whole step, one stage per line. Around the step, in modules
+here; its step is the step of a batch of one team (:func:`taichi_cov.step.teams.step_teams`, the one path every
+step takes: README deviation 120). Around the step, in modules
 of their own that take the simulation: the run loop (checkpoints, Ctrl-C, the watchdog) in
 :mod:`taichi_cov.step.run_loop`, the plug-in calls (batches, timing, the time limit) in
 :mod:`taichi_cov.step.plugin_calls`, logging, summary and result in :mod:`taichi_cov.step.run_summary`, the state
@@ -31,12 +32,13 @@ from ..protocol.automaton import N_MODES, Mode
 from . import act_step, disturbance_step, run_loop, run_state, run_summary
 from .act_step import pair_distances
 from ..protocol import disturbances as DIST
-from ..control import LinearLocalLaw, LocalViews, TrackerViews
+from ..control import LinearLocalLaw
 from ..domain import build_domain, build_grid
 from ..errors import SimulationError
 from ..model.kinematics import body_integrals
 from ..kernels.motion import MotionStage
-from .plugin_calls import PluginCaller, read_only as _ro
+from .plugin_calls import PluginCaller
+from .teams import step_teams
 from ..control.registry import build as build_plugin
 from ..control.registry import require as require_plugin
 from ..files.results import CoverageBlocks, RunResult, TimeSeries
@@ -74,8 +76,8 @@ class Simulation:
         deviation 82); True on a backend without 64-bit trigonometry (Vulkan) is refused.
 
         ``field``: an environment's slab of a field of several (:class:`~taichi_cov.kernels.env_slabs.EnvSlab`,
-        made for this scenario's layout by :func:`taichi_cov.step.batch_step.batch_field`) to sense on instead of a
-        field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.step.batch_step.step_together`)."""
+        made for this scenario's layout by :func:`taichi_cov.step.teams.batch_field`) to sense on instead of a
+        field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.step.teams.step_teams`)."""
         self.scenario = sc = scenario
         self.allow_unsafe = allow_unsafe
         self.bound = None
@@ -135,7 +137,7 @@ class Simulation:
         else:
             if field.layout_key is None or field.layout_key != K.layout_key(self.grid, **args):
                 raise ValueError("field: this environment slab's field was made for another layout (grid, team size, "
-                                 "sensing range, dtype or chunk): make it with batch_step.batch_field")
+                                 "sensing range, dtype or chunk): make it with teams.batch_field")
             field.reset()
             self.field = field
         #: information decay (issue 16): E and the covered count then come from a full pass when logged
@@ -185,7 +187,6 @@ class Simulation:
         self.safety_interventions = 0
         self.footprint_voxels = 0
         self.acting = np.zeros(n, dtype=bool)  #: agents in local coverage on the last step (their law's command used)
-        self.deferred_trackers = None  # (agents, views) whose tracker call a batch makes (_commands' defer_trackers)
         self.protocol = None
         if sc.protocol == "hybrid":
             from ..protocol.hybrid import HybridProtocol
@@ -288,11 +289,10 @@ class Simulation:
             local_commands = np.asarray(local_commands, dtype=np.float64)
             if local_commands.shape != (self.state.n, 4):
                 raise ValueError(f"local_commands: shape {local_commands.shape}, expected ({self.state.n}, 4)")
-        t0 = _time.perf_counter()
+        one, given = [self], [local_commands]
         with self.plugins.time_limit():
             for _ in range(n):
-                self._step_once(local_commands)
-        self.wall_seconds += _time.perf_counter() - t0
+                step_teams(one, given)  # the step of a batch of one (README deviation 120)
 
     def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
             progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
@@ -320,121 +320,6 @@ class Simulation:
         """
         return run_loop.run(self, t_final, progress, progress_every, checkpoint_path, checkpoint_every,
                             on_interrupt, on_abandon)
-
-    def _step_once(self, local_commands: np.ndarray | None = None) -> None:
-        """One step: protocol events -> kernel -> integrals -> guards and controllers -> move -> protocol -> log."""
-        self._step_begin()
-        out = self._sense()  # the footprint kernel: Q += S dt, ê_i and the a_ik integrands
-        self._step_end(out, local_commands)
-
-    def _step_begin(self) -> None:
-        """The step up to the kernel: state checks, disturbances, the protocol's events."""
-        lost = self._step_events()
-        if self.protocol is not None:
-            self.protocol.voltages(self.state, self.time)
-        self._step_partition(lost)
-
-    def _step_events(self) -> bool:
-        """:meth:`_step_begin` up to the voltages (a batch evaluates those for all its simulations, then calls
-        :meth:`_step_partition`); whether an agent was lost."""
-        self._check_state(self.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
-        lost = self._disturb() if self._dist_rng else False  # issue 17: agent losses, sensor dropouts
-        if self.protocol is not None:
-            self.protocol.flight_events(self.state, self.team, self.time)  # landings at cutoff, take-offs
-        return lost
-
-    def _step_partition(self, lost: bool) -> None:
-        """:meth:`_step_begin` after the voltages: the partition."""
-        if self.protocol is not None:
-            self.protocol.partition(self.state, self.team, self.time)
-            if lost:
-                self._note_repartition()
-
-    def _step_end(self, out: np.ndarray, local_commands: np.ndarray | None) -> None:
-        """The step after the kernel: guards and controllers, the move, the clock, the log."""
-        self._move_team(self._commands(out, local_commands))  # guards for the whole team, then the controllers
-        self._act_end(None)
-
-    def _move_team(self, cmd: np.ndarray) -> None:
-        """The move (:meth:`_move`: saturation, eq. 1–2, the discrete safety guard) and the protocol's after_move."""
-        st, proto = self.state, self.protocol
-        old = st.position.copy() if self.motion is None else None
-        applied = self._move(cmd)
-        if proto is not None and self.motion is None:  # (the motion stage does after_move itself)
-            proto.after_move(st, applied, old, self.dt)  # Γ_i and the swept yaw integrate the applied inputs
-
-    def _move_begin(self, cmd: np.ndarray) -> bool:
-        """:meth:`_step_end`'s move, for a batch (:func:`taichi_cov.step.batch_step.step_together`, after :meth:`_commands`):
-        with a motion stage, its inputs for a launch from phase 0 (True: :meth:`_act_end` takes that launch's
-        status), else the move in NumPy (False)."""
-        if self.motion is not None:
-            act_step.begin_move(self, cmd)
-            return True
-        self._move_team(cmd)
-        return False
-
-    def _act_end(self, motion_status: int | None) -> None:
-        """The motion stage's end (with its phase-0 status), the clock, the checks, the log."""
-        if motion_status is not None:
-            act_step.end_move(self, motion_status)
-        self._advance_clock()
-        self._check_state()
-        self._track_distances()
-        if self.time + 1e-9 >= self._next_log:
-            self._log()
-        if self.scenario.snapshot_every and self.time + 1e-9 >= self._next_snapshot:
-            self._snapshot()
-
-    def _sense(self) -> np.ndarray:
-        """Run the footprint kernel for the current poses and shells; accumulate E and the covered count."""
-        kin, active, neighbours, epi, guards = self._sense_inputs()
-        t_k = _time.perf_counter()
-        out = self.field.footprint_step(kin, active, neighbours, self.q_dt, t=self.time)
-        self.kernel_seconds += _time.perf_counter() - t_k
-        return self._sense_outputs(out, None if epi is None else epi[1](), guards)
-
-    def _sense_inputs(self) -> tuple:
-        """The kernel's inputs of this step: (agent records, active, neighbours, epilogue I/O or None, guards)."""
-        st, kin = self.state, self._kernel_in
-        kin["position"] = st.position
-        kin["yaw"] = st.yaw
-        kin["pitch"] = st.pitch
-        if self.geodesic is None:
-            kin["shell_inner"] = st.shell[:, 0]
-            kin["shell_outer"] = st.shell[:, 1]
-        else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
-            kin["shell_inner"] = -1.0
-            kin["shell_outer"] = st.shell[:, 1]
-        field = self.field  # an RL vector env swaps in a shared field after construction
-        if field is not self._epilogue_of[0]:  # (attribute reads of a Taichi data-oriented object cost ~1 µs)
-            self._epilogue_of = (field, (field.stage_inputs, field.stage_outputs) if field.epilogue else None)
-        epi = self._epilogue_of[1] if self._use_epilogue else None
-        stage = None if epi is None else epi[0]
-        guards = False
-        if stage is not None:  # the epilogue's inputs: attitude, the guards' (hybrid), the linear local law
-            stage["roll"] = st.roll
-            if self.protocol is not None:
-                guards = self.protocol.stage_guard_inputs(st, self.team, stage)
-            law = self._compiled_laws()
-            if law is not None:
-                stage["gains"] = law[0]
-                stage["a_columns"] = law[1]
-        active = st.airborne.copy()
-        if self.scenario.disturbances.dropout.on:
-            active &= ~(self.time < st.sensor_off_until)  # S_i off during a dropout
-        return kin, active, self._neighbours(), epi, guards
-
-    def _sense_outputs(self, out: np.ndarray, stage_out: "np.ndarray | None", guards: bool) -> np.ndarray:
-        """Take the kernel's records (and epilogue outputs) of this step: integrals, E, the covered count."""
-        self._stage_out = so = stage_out
-        self._proposed = so["next_mode"] if guards else None
-        self.integrals = out
-        self.footprint_voxels += int(out["n_footprint"].sum())
-        if not self.decay:  # with decay E changes where nobody senses: _full_pass at log times instead
-            self.E += float(out["delta_E"].sum()) * self.vol
-            self.covered += int(round(out["delta_covered"].sum()))
-        self.sensed += int(round(out["delta_sensed"].sum()))  # ever sensed: decay never brings Q back to 0
-        return out
 
     def _full_pass(self) -> None:
         """With decay: E, the covered count, the mean level and the age of information over the whole domain at
@@ -484,59 +369,6 @@ class Simulation:
         return body_integrals(out, st.roll, st.pitch, st.yaw, self.vol)
 
     # ------------------------------------------------------------------ controllers
-    def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None,
-                  defer_trackers: bool = False) -> np.ndarray:
-        """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins (or, for the agents in
-        local coverage, ``local_commands``) compute them. ``defer_trackers``: leave the tracking agents' rows to
-        the caller, their views in :attr:`deferred_trackers` ((agents, views), built before the watchdog as
-        the call would be; a batch of simulations calls the tracker once for all of them)."""
-        st, proto = self.state, self.protocol
-        cmd = np.zeros((st.n, 4))
-        e_aug = out["e_hat_aug"] * self.vol
-        if proto is None:
-            local = np.flatnonzero(st.airborne)
-        else:
-            plan = proto.plan_commands(st, self.team, e_aug, self.field.values_at, proposed=self._proposed)
-            local = plan.local
-        self.acting = np.zeros(st.n, dtype=bool)
-        self.acting[local] = True
-        if len(local) and local_commands is not None:
-            cmd[local] = local_commands[local]
-        elif len(local):
-            cmd[local] = self._local_commands(local, out, e_aug)
-        self.deferred_trackers = None
-        if proto is not None:
-            cmd[plan.fixed] = plan.fixed_command
-            if len(plan.track):
-                views = self._tracker_views(plan)
-                if defer_trackers:
-                    self.deferred_trackers = (plan.track, views)
-                else:
-                    cmd[plan.track] = self._call_grouped("tracker", plan.track, views, self._tracker_names,
-                                                         self.trackers)
-            proto.watchdog(st, self.team, self.time, self.field.values_at)
-        return cmd
-
-    def _local_commands(self, idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray) -> np.ndarray:
-        """The local laws' commands for the agents ``idx``: the kernel's (issue 22) when every law offers a
-        compiled form (:class:`~taichi_cov.control.LinearLocalLaw`), else the plug-ins' on the kernel's a_ik
-        (or, without an epilogue, on :meth:`local_integrals`)."""
-        st = self.state
-        so = self._stage_out
-        if so is not None and self._compiled is not None and self._compiled[1] is not None:
-            t0 = _time.perf_counter()
-            cmd = so["command"][idx]
-            if np.isfinite(cmd).all():  # else the plug-ins are called: their checked commands name the bad row
-                acc = self.controller_time["local"]  # no plug-in call: ~0 s, counted as batch rows are
-                acc[0] += _time.perf_counter() - t0
-                acc[1] += len(idx)
-                return cmd
-        a = self.local_integrals(out) if so is None else so["a"]
-        views = LocalViews(agent=idx, time=self.time, position=_fresh(st.position[idx]), yaw=_fresh(st.yaw[idx]),
-                           a=_fresh(a[idx]), e_hat=_fresh(out["e_hat"][idx] * self.vol), e_hat_aug=_fresh(e_aug[idx]),
-                           positions=_ro(st.position), voltages=_ro(st.voltage), specs=self.scenario.agents)
-        return self._call_grouped("local", idx, views, self._law_names, self.local_laws)
-
     def _compiled_laws(self) -> "tuple[np.ndarray, np.ndarray] | None":
         """Per agent, the gains and a columns of its local law's compiled form, (N, 4) each; None when some
         plug-in offers none (``compiled_form()`` missing or None). Asked again only when the instances change."""
@@ -553,29 +385,6 @@ class Simulation:
                    np.array([f.a_columns for f in forms], dtype=np.float64))
         self._compiled = (tuple(laws), out, key)
         return out
-
-    def _tracker_views(self, plan) -> "TrackerViews":
-        """The views of the plan's tracking agents (``plan.track``) for the tracker plug-ins."""
-        st, sc = self.state, self.scenario
-        idx = plan.track
-        pos = st.position
-        d = self._pair_distances()[idx]
-        near = st.airborne[None, :] & (d < self.R[idx, None])  # σ_ij vanishes beyond R_i
-        near[np.arange(len(idx)), idx] = False
-        owner, j = np.nonzero(near)
-        counts = np.bincount(owner, minlength=len(idx))
-        m = len(idx)
-        views = TrackerViews(position=_fresh(pos[idx]), yaw=_fresh(st.yaw[idx]), target=_fresh(plan.target),
-                             target_yaw=_fresh(plan.target_yaw), steer=_fresh(plan.steer), others=_fresh(pos[j]),
-                             r_others=_fresh(self.body[j]), owner=_fresh(owner),
-                             offsets=_fresh(np.concatenate([[0], np.cumsum(counts)])), r_self=_fresh(self.body[idx]),
-                             sensing_range=_fresh(self.R[idx]), u_max=_fresh(self.u_max[idx]),
-                             yaw_rate_max=_fresh(self.yaw_rate_max[idx]),
-                             yaw_gain=_fresh(np.full(m, sc.automaton.yaw_gain)),
-                             r_z_fraction=_fresh(np.full(m, sc.global_mode.r_z_fraction)),
-                             slow_radius=_fresh(2.0 * self.u_max[idx] * sc.dt), roll=_fresh(st.roll[idx]),
-                             pitch=_fresh(st.pitch[idx]))
-        return views
 
     def _call_grouped(self, role: str, idx: np.ndarray, views, names: list, plugins: list) -> np.ndarray:
         """Commands for the agents ``idx``, batched by plug-in class and settings (:meth:`PluginCaller.grouped`)."""
@@ -721,12 +530,6 @@ def _compiled(choice: bool | None, arch: str) -> bool:
     if choice and arch == "vulkan":
         raise ValueError("compiled_stages=True: the Vulkan backend has no 64-bit cos and sin; use arch cpu")
     return bool(choice)
-
-
-def _fresh(a: np.ndarray) -> np.ndarray:
-    """Mark an array nobody else holds (a fancy-indexing or arithmetic result) read-only, without a copy."""
-    a.setflags(write=False)
-    return a
 
 
 def narrow_passage_warnings(sc, geo) -> "list[str]":

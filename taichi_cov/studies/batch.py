@@ -3,8 +3,8 @@
 
 Runs of one layout (the same scenario but for ``seed`` and ``[disturbances]``) are grouped (:func:`batch_groups`);
 each group, in chunks of at most ``batch`` runs, is one task of the sweep's runner: one spawned process compiles
-the kernels once, builds one field of B environments (:func:`taichi_cov.step.batch_step.batch_field`) and steps
-the B simulations with :func:`taichi_cov.step.batch_step.step_together`, whose every step is each simulation's step
+the kernels once, builds one field of B environments (:func:`taichi_cov.step.teams.batch_field`) and steps
+the B simulations with :func:`taichi_cov.step.teams.step_teams`, whose every step is each simulation's step
 alone, in the same order, on the same numbers: run b of a batch is bitwise the run of its seed alone (its results
 folder holds the same files, but for the wall-clock figures; ``tests/system/test_sweep_batch.py``).
 
@@ -78,7 +78,7 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
 
         from ..control.registry import one_lookup
         from ..step.arch import init_taichi
-        from ..step.batch_step import batch_field, release_batch, step_together
+        from ..step.teams import batch_field, release_batch, step_teams
         from ..step.simulation import Simulation
 
         t_final = {sc.t_final for sc in scenarios}
@@ -97,7 +97,7 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
             t1 = time.perf_counter()
             try:
                 for _ in range(max(0, n_total)):
-                    step_together(sims, commands)
+                    step_teams(sims, commands)
             finally:
                 gc.unfreeze()
             t2 = time.perf_counter()

@@ -172,7 +172,7 @@ def test_with_information_decay_each_environment_keeps_a_field_of_its_own_and_ob
 
 
 def test_a_simulation_refuses_an_environment_slab_made_for_another_layout():
-    from taichi_cov.step.batch_step import batch_field, release_batch
+    from taichi_cov.step.teams import batch_field, release_batch
     from taichi_cov.step.simulation import Simulation
 
     slabs = batch_field(small_hybrid(), 2)

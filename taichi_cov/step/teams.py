@@ -1,0 +1,478 @@
+"""The step of a list of teams: the one path every step takes (issue 32, README deviation 120).
+
+A *team* is one :class:`~taichi_cov.step.simulation.Simulation`'s state, sensing on a field of its own or on
+its environment's slab of a field of several (:mod:`taichi_cov.kernels.env_slabs`, :func:`batch_field`).
+:func:`step_teams` steps them stage by stage: the flight events of every team, the batteries' voltages (one
+evaluation for all teams), the partition and the kernel's inputs, the footprint kernel (one launch per shared
+field), its outputs, the commands (the protocol's plan per team, then every plug-in call of every team in one
+place, :func:`_plugin_commands`), the motion stage (one launch for the teams that share a
+:class:`~taichi_cov.kernels.motion.MotionBatch`) and the end (clock, checks, log). ``Simulation.step`` is the
+step of a batch of one; the learning environments, the Monte Carlo batches and ``compare`` call it with B.
+Each team's numbers are those of its run alone, bitwise (``tests/system/test_rl_vector.py``,
+``tests/system/test_sweep_batch.py``): no stage mixes teams' numbers, only their calls.
+
+The stages are this module's private functions of a team; nothing outside this module calls them
+(``tests/unit/test_one_step_path.py``).
+"""
+from __future__ import annotations
+
+import contextlib
+import time as _time
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from .. import kernels as K
+from . import act_step
+from .act_step import clamped_candidates
+from .arch import init_taichi
+from .plugin_calls import read_only as _ro, when, whose
+from ..control import LocalViews, TrackerViews, checked_commands, concatenate_tracker_views
+from ..domain import build_domain, build_grid
+from ..kernels.env_slabs import EnvSlab
+from ..kernels.motion import NEEDS_CLAMP, MotionBatch
+from ..kernels.pool import layout_key
+from ..model.kinematics import level_flight
+from ..scenario import Scenario
+
+if TYPE_CHECKING:  # (simulation.py imports this module)
+    from .simulation import Simulation
+
+
+# ====================================================================== fields of several teams
+def batch_field(scenario: Scenario, n_envs: int, arch: str = "cpu") -> "list[EnvSlab]":
+    """A field of ``n_envs`` environments for ``scenario``'s layout, as its slabs (one per environment). Refused
+    for a scenario with information decay or a geodesic ρ (one clock per field; a grid of its own per run)."""
+    from .simulation import field_arguments
+
+    if scenario.decay_rate or scenario.decay_map:
+        raise ValueError("num_envs: one field for several environments needs a scenario without information decay")
+    if scenario.domain.distance == "geodesic":
+        raise ValueError("num_envs: one field for several environments needs a Euclidean domain.distance")
+    arch = init_taichi(arch)
+    domain = build_domain(scenario)
+    grid = build_grid(scenario, domain)
+    args = field_arguments(scenario, grid, domain, arch)
+    # from the pool, and back to it (release_batch): destroying a Taichi field tree makes Taichi 1.7 recompile
+    # every kernel of the process (0.5–1 s each for the large ones) on its next use
+    field = K.acquire_field(grid, n_envs=int(n_envs), **args)
+    field.layout_key = layout_key(grid, **args)
+    return [EnvSlab(field, e) for e in range(int(n_envs))]
+
+
+def release_batch(slabs: "list[EnvSlab]") -> None:
+    """Give the field of :func:`batch_field`'s slabs back to the process's pool (its simulations closed first)."""
+    if slabs:
+        K.release_field(slabs[0].field)
+
+
+# ====================================================================== the step
+def step_teams(teams: "Sequence[Simulation]", local_commands: "Sequence[np.ndarray | None] | None" = None) -> None:
+    """One step of every team in ``teams`` (each on a field of its own, or on slabs of shared fields: any subset
+    of a field's environments), with ``local_commands[k]`` (checked (N, 4) float64 or None) replacing the local
+    law's commands of team k's agents in local coverage (``Simulation.step``'s ``local_commands``)."""
+    if not teams:
+        return
+    if local_commands is None:
+        local_commands = [None] * len(teams)
+    t0 = _time.perf_counter()
+    lost = []
+    for team in teams:
+        with _limited(team):
+            lost.append(_events(team))
+    _voltages(teams)
+    inputs = []
+    for team, was_lost in zip(teams, lost):
+        with _limited(team):
+            _partition(team, was_lost)
+            inputs.append(_kernel_inputs(team))
+    outs = _kernels(teams, inputs)
+    commands = _commands(teams, outs, local_commands)
+    _motion(teams, commands)
+    wall = (_time.perf_counter() - t0) / len(teams)
+    for team in teams:
+        team.wall_seconds += wall
+
+
+_UNLIMITED = contextlib.nullcontext()
+
+
+def _limited(team: "Simulation"):
+    """``team.plugins.time_limit()``, or a no-op context where the scenario sets no call time limit."""
+    return _UNLIMITED if team.plugins.call_time_limit is None else team.plugins.time_limit()
+
+
+# ---------------------------------------------------------------------- before the kernel
+def _events(team: "Simulation") -> bool:
+    """State checks, disturbances (losses, dropouts) and the protocol's flight events (landings at cutoff,
+    take-offs); whether an agent was lost."""
+    team._check_state(team.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
+    lost = team._disturb() if team._dist_rng else False  # issue 17: agent losses, sensor dropouts
+    if team.protocol is not None:
+        team.protocol.flight_events(team.state, team.team, team.time)
+    return lost
+
+
+def _voltages(teams: "Sequence[Simulation]") -> None:
+    """Every airborne battery's voltage at its team's time, as ``HybridProtocol.voltages`` sets it: one
+    evaluation of the (element-wise) discharge curve for all teams that share it."""
+    hybrid = [s for s in teams if s.protocol is not None]
+    if not hybrid:
+        return
+    if len(hybrid) == 1:
+        hybrid[0].protocol.voltages(hybrid[0].state, hybrid[0].time)
+        return
+    curve = hybrid[0].protocol.curve
+    groups = [hybrid] if all(s.protocol.curve == curve for s in hybrid) else [[s] for s in hybrid]
+    for group in groups:
+        air = [s.state.airborne.nonzero()[0] for s in group]
+        tau = np.concatenate([s.time - s.state.t_deploy[a] for s, a in zip(group, air)])
+        if not len(tau):
+            continue
+        life = np.concatenate([s.state.lifespan[a] for s, a in zip(group, air)])
+        v = group[0].protocol.curve.voltage(tau, life)
+        k = 0
+        for s, a in zip(group, air):
+            s.state.voltage[a] = v[k:k + len(a)]
+            k += len(a)
+
+
+def _partition(team: "Simulation", lost: bool) -> None:
+    """The partition (shell bounds) after the voltages; a loss is noted as a repartition."""
+    if team.protocol is not None:
+        team.protocol.partition(team.state, team.team, team.time)
+        if lost:
+            team._note_repartition()
+
+
+def _kernel_inputs(team: "Simulation") -> tuple:
+    """The kernel's inputs of this step: (agent records, active, neighbours, epilogue I/O or None, guards)."""
+    st, kin = team.state, team._kernel_in
+    kin["position"] = st.position
+    kin["yaw"] = st.yaw
+    kin["pitch"] = st.pitch
+    if team.geodesic is None:
+        kin["shell_inner"] = st.shell[:, 0]
+        kin["shell_outer"] = st.shell[:, 1]
+    else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
+        kin["shell_inner"] = -1.0
+        kin["shell_outer"] = st.shell[:, 1]
+    field = team.field  # an RL vector env swaps in a shared field after construction
+    if field is not team._epilogue_of[0]:  # (attribute reads of a Taichi data-oriented object cost ~1 µs)
+        team._epilogue_of = (field, (field.stage_inputs, field.stage_outputs) if field.epilogue else None)
+    epi = team._epilogue_of[1] if team._use_epilogue else None
+    stage = None if epi is None else epi[0]
+    guards = False
+    if stage is not None:  # the epilogue's inputs: attitude, the guards' (hybrid), the linear local law
+        stage["roll"] = st.roll
+        if team.protocol is not None:
+            guards = team.protocol.stage_guard_inputs(st, team.team, stage)
+        law = team._compiled_laws()
+        if law is not None:
+            stage["gains"] = law[0]
+            stage["a_columns"] = law[1]
+    active = st.airborne.copy()
+    if team.scenario.disturbances.dropout.on:
+        active &= ~(team.time < st.sensor_off_until)  # S_i off during a dropout
+    return kin, active, team._neighbours(), epi, guards
+
+
+# ---------------------------------------------------------------------- the kernel
+def _kernels(teams: "Sequence[Simulation]", inputs: list) -> list:
+    """The footprint kernel for every team: one launch per field (a team's own, or the shared field of its
+    slab), then each team's outputs taken (:func:`_kernel_outputs`); the teams' (N,) records."""
+    outs: list = [None] * len(teams)
+    shared: dict = {}
+    for k, team in enumerate(teams):
+        if isinstance(team.field, EnvSlab):
+            shared.setdefault(id(team.field.field), []).append(k)
+            continue
+        kin, active, nb, epi, guards = inputs[k]
+        t_k = _time.perf_counter()
+        out = team.field.footprint_step(kin, active, nb, team.q_dt, t=team.time)
+        team.kernel_seconds += _time.perf_counter() - t_k
+        outs[k] = _kernel_outputs(team, out, None if epi is None else epi[1](), guards)
+    for members in shared.values():
+        field = teams[members[0]].field.field
+        q_dt = teams[members[0]].q_dt
+        if any(teams[k].q_dt != q_dt for k in members):
+            raise ValueError("step_teams: the teams on one field must have one time step (q_dt)")
+        rows = np.zeros(field.n_rows, dtype=K.AGENT_DTYPE)
+        active = np.zeros(field.n_rows, dtype=bool)
+        nbrs = np.zeros((field.n_rows, field.n_agents), dtype=bool)
+        for k in members:
+            slab = teams[k].field
+            rows[slab.rows], active[slab.rows], nbrs[slab.rows] = inputs[k][:3]
+        t_k = _time.perf_counter()
+        out = field.footprint_batch(rows, active, nbrs, q_dt)
+        stage = field.stage_outputs_all() if any(inputs[k][3] is not None for k in members) else None
+        share = (_time.perf_counter() - t_k) / len(members)
+        for k in members:
+            team, slab = teams[k], teams[k].field
+            team.kernel_seconds += share
+            so = None if inputs[k][3] is None else stage[slab.rows]
+            with _limited(team):
+                outs[k] = _kernel_outputs(team, out[slab.rows], so, inputs[k][4])
+    return outs
+
+
+def _kernel_outputs(team: "Simulation", out: np.ndarray, stage_out: "np.ndarray | None", guards: bool) -> np.ndarray:
+    """Take the kernel's records (and epilogue outputs) of this step: integrals, E, the covered count."""
+    team._stage_out = so = stage_out
+    team._proposed = so["next_mode"] if guards else None
+    team.integrals = out
+    team.footprint_voxels += int(out["n_footprint"].sum())
+    if not team.decay:  # with decay E changes where nobody senses: _full_pass at log times instead
+        team.E += float(out["delta_E"].sum()) * team.vol
+        team.covered += int(round(out["delta_covered"].sum()))
+    team.sensed += int(round(out["delta_sensed"].sum()))  # ever sensed: decay never brings Q back to 0
+    return out
+
+
+# ---------------------------------------------------------------------- the commands
+def _commands(teams: "Sequence[Simulation]", outs: list, local_commands: Sequence) -> "list[np.ndarray]":
+    """Every team's (N, 4) body-frame commands: the protocol's plan per team (who needs which command; the
+    fixed ones; the kernel's compiled local law), then the plug-ins for the rows still open, for all teams in
+    one place (:func:`_plugin_commands`)."""
+    commands, asks = [], []
+    for team, out, given in zip(teams, outs, local_commands):
+        with _limited(team):
+            cmd, ask = _plan(team, out, given)
+        commands.append(cmd)
+        asks.append(ask)
+    _plugin_commands(teams, commands, asks)
+    return commands
+
+
+def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None") -> tuple:
+    """Team ``team``'s commands as far as they need no plug-in, and what its plug-ins are asked: a list of
+    (role, agents, views) whose rows :func:`_plugin_commands` fills. The protocol's watchdog runs here, after
+    the views are built (the plug-ins see the state the plan saw: views are copies, the live arrays
+    read-only and not written by the watchdog)."""
+    st, proto = team.state, team.protocol
+    cmd = np.zeros((st.n, 4))
+    e_aug = out["e_hat_aug"] * team.vol
+    if proto is None:
+        local = np.flatnonzero(st.airborne)
+    else:
+        plan = proto.plan_commands(st, team.team, e_aug, team.field.values_at, proposed=team._proposed)
+        local = plan.local
+    team.acting = np.zeros(st.n, dtype=bool)
+    team.acting[local] = True
+    ask = []
+    if len(local) and given is not None:
+        cmd[local] = given[local]
+    elif len(local):
+        done = _compiled_local(team, local)
+        if done is not None:
+            cmd[local] = done
+        else:
+            ask.append(("local", local, _local_views(team, local, out, e_aug)))
+    if proto is not None:
+        cmd[plan.fixed] = plan.fixed_command
+        if len(plan.track):
+            ask.append(("tracker", plan.track, _tracker_views(team, plan)))
+        proto.watchdog(st, team.team, team.time, team.field.values_at)
+    return cmd, ask
+
+
+def _compiled_local(team: "Simulation", idx: np.ndarray) -> "np.ndarray | None":
+    """The local laws' commands for the agents ``idx`` from the kernel's epilogue (issue 22) when every law
+    offers a compiled form (:class:`~taichi_cov.control.LinearLocalLaw`) and they are finite; None: call the
+    plug-ins (their checked commands then name the bad row)."""
+    so = team._stage_out
+    if so is None or team._compiled is None or team._compiled[1] is None:
+        return None
+    t0 = _time.perf_counter()
+    cmd = so["command"][idx]
+    if not np.isfinite(cmd).all():
+        return None
+    acc = team.controller_time["local"]  # no plug-in call: ~0 s, counted as batch rows are
+    acc[0] += _time.perf_counter() - t0
+    acc[1] += len(idx)
+    return cmd
+
+
+def _local_views(team: "Simulation", idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray) -> LocalViews:
+    """The local laws' views of the agents ``idx``: on the kernel's a_ik (or, without an epilogue, on
+    ``Simulation.local_integrals``)."""
+    st, so = team.state, team._stage_out
+    a = team.local_integrals(out) if so is None else so["a"]
+    return LocalViews(agent=idx, time=team.time, position=_fresh(st.position[idx]), yaw=_fresh(st.yaw[idx]),
+                      a=_fresh(a[idx]), e_hat=_fresh(out["e_hat"][idx] * team.vol), e_hat_aug=_fresh(e_aug[idx]),
+                      positions=_ro(st.position), voltages=_ro(st.voltage), specs=team.scenario.agents)
+
+
+def _tracker_views(team: "Simulation", plan) -> TrackerViews:
+    """The views of the plan's tracking agents (``plan.track``) for the tracker plug-ins."""
+    st, sc = team.state, team.scenario
+    idx = plan.track
+    pos = st.position
+    d = team._pair_distances()[idx]
+    near = st.airborne[None, :] & (d < team.R[idx, None])  # σ_ij vanishes beyond R_i
+    near[np.arange(len(idx)), idx] = False
+    owner, j = np.nonzero(near)
+    counts = np.bincount(owner, minlength=len(idx))
+    m = len(idx)
+    return TrackerViews(position=_fresh(pos[idx]), yaw=_fresh(st.yaw[idx]), target=_fresh(plan.target),
+                        target_yaw=_fresh(plan.target_yaw), steer=_fresh(plan.steer), others=_fresh(pos[j]),
+                        r_others=_fresh(team.body[j]), owner=_fresh(owner),
+                        offsets=_fresh(np.concatenate([[0], np.cumsum(counts)])), r_self=_fresh(team.body[idx]),
+                        sensing_range=_fresh(team.R[idx]), u_max=_fresh(team.u_max[idx]),
+                        yaw_rate_max=_fresh(team.yaw_rate_max[idx]),
+                        yaw_gain=_fresh(np.full(m, sc.automaton.yaw_gain)),
+                        r_z_fraction=_fresh(np.full(m, sc.global_mode.r_z_fraction)),
+                        slow_radius=_fresh(2.0 * team.u_max[idx] * sc.dt), roll=_fresh(st.roll[idx]),
+                        pitch=_fresh(st.pitch[idx]))
+
+
+def _plugin_commands(teams: "Sequence[Simulation]", commands: "list[np.ndarray]", asks: list) -> None:
+    """The one place the commands stage calls plug-ins, for every team at once: ``asks[k]`` lists team k's
+    (role, agents, views) and their rows of ``commands[k]`` are written here. Local laws: each team's call
+    grouped by plug-in class and settings (``PluginCaller.grouped``); trackers: one joint call for the teams
+    that can share it (:func:`_trackers_together`), each team's own call otherwise."""
+    trackers = []
+    for team, cmd, ask in zip(teams, commands, asks):
+        for role, idx, views in ask:
+            if role == "local":
+                with _limited(team):
+                    cmd[idx] = team._call_grouped("local", idx, views, team._law_names, team.local_laws)
+            else:
+                trackers.append((team, cmd, idx, views))
+    if trackers:
+        _trackers_together(trackers)
+
+
+def _trackers_together(members: list) -> None:
+    """The tracking agents' rows of each (team, commands, agents, views) in ``members``: one ``command_batch`` call
+    for the teams whose tracking agents all use one plug-in group that declares ``pure_batch`` (its batch a
+    function of the views alone, row by row), of one class, name and settings, with the same level-flight flag;
+    each team's own call otherwise, or when the joint call fails (its own call then reports the failure,
+    naming its agents)."""
+    groups: dict = {}
+    for m in members:
+        key = _joint_key(m[0], m[2], m[3]) if len(members) > 1 else None
+        groups.setdefault(key, []).append(m)
+    for key, group in groups.items():
+        if key is None or len(group) == 1 or not _joint_call(group):
+            for team, cmd, idx, views in group:
+                with _limited(team):
+                    cmd[idx] = team._call_grouped("tracker", idx, views, team._tracker_names, team.trackers)
+
+
+def _joint_key(team: "Simulation", idx: np.ndarray, views) -> "tuple | None":
+    """What teams must share to have their trackers called together (None: this one calls its own): the
+    batch group's (name, class, settings) as ``PluginCaller.batch_groups`` caches it, the level-flight flag and
+    the call time limit."""
+    gid, keys = team.plugins.batch_groups("tracker", team._tracker_names, team.trackers)
+    g = gid[idx]
+    if g[0] < 0 or not (g == g[0]).all() or not getattr(keys[g[0]][1], "pure_batch", False):
+        return None
+    return keys[g[0]], level_flight(views.roll, views.pitch), team.plugins.call_time_limit
+
+
+def _joint_call(members: list) -> bool:
+    """One checked call for every member's tracking agents; False (nothing written) if it fails."""
+    team0, _, idx0, _ = members[0]
+    views = concatenate_tracker_views([m[3] for m in members])
+    name, plug = team0._tracker_names[int(idx0[0])], team0.trackers[int(idx0[0])]
+    t0 = _time.perf_counter()
+    try:
+        with _limited(team0):
+            c = team0.plugins._guarded("tracker", name, (), plug.command_batch, views, team0.time, team0.steps + 1)
+        c = checked_commands(name, c, len(views), whose("tracker", ()), when(team0.time, team0.steps + 1), ())
+    except Exception:  # noqa: BLE001 - each team's own call reports it, naming its agents
+        return False
+    dt = (_time.perf_counter() - t0) / len(views)
+    k = 0
+    for team, cmd, idx, _ in members:
+        cmd[idx] = c[k:k + len(idx)]
+        k += len(idx)
+        acc = team.plugins.controller_time["tracker"]
+        acc[0] += dt * len(idx)
+        acc[1] += len(idx)
+    return True
+
+
+# ---------------------------------------------------------------------- the motion stage and the end
+def _motion(teams: "Sequence[Simulation]", commands: "list[np.ndarray]") -> None:
+    """The move of every team (saturation, eq. 1–2, the safety guard, the protocol's after_move): the compiled
+    motion stages of the teams on one shared field in one launch (their ``MotionBatch``), a team on a field of
+    its own through ``Simulation._move``; then each team's end (:func:`_end`)."""
+    status: dict = {}
+    batches: dict = {}
+    for k, (team, cmd) in enumerate(zip(teams, commands)):
+        with _limited(team):
+            if team.motion is not None and isinstance(team.field, EnvSlab):
+                act_step.begin_move(team, cmd)
+                field = team.field.field
+                motion = getattr(field, "motion_batch", None)
+                if motion is None:
+                    motion = field.motion_batch = MotionBatch(field.n_envs)
+                motion.attach(team.motion, team.field.env)
+                batches.setdefault(id(motion), (motion, []))[1].append(k)
+            else:
+                _move_alone(team, cmd)
+    for motion, members in batches.values():  # the motion stages of every team that has one: one launch
+        motion.launch([teams[k].field.env for k in members])
+        for k in members:
+            status[k] = teams[k].motion.status()
+        clamp = [teams[k] for k in members if status[k] == NEEDS_CLAMP]
+        if clamp:  # points outside the domain: clamped on the host together (clamp is per point), resumed together
+            _clamp_together(clamp)
+            motion.launch([team.field.env for team in clamp])
+            for k in members:
+                if status[k] == NEEDS_CLAMP:
+                    status[k] = teams[k].motion.status()
+    for k, team in enumerate(teams):
+        with _limited(team):
+            _end(team, status.get(k))
+        if isinstance(team.field, EnvSlab):
+            team.field.now = team.time
+
+
+def _move_alone(team: "Simulation", cmd: np.ndarray) -> None:
+    """The move of a team on its own (``Simulation._move``: the motion stage's launch, or its NumPy reference)
+    and, for the NumPy path, the protocol's after_move (the motion stage does after_move itself)."""
+    st, proto = team.state, team.protocol
+    old = st.position.copy() if team.motion is None else None
+    applied = team._move(cmd)
+    if proto is not None and team.motion is None:
+        proto.after_move(st, applied, old, team.dt)  # Γ_i and the swept yaw integrate the applied inputs
+
+
+def _clamp_together(teams: "Sequence[Simulation]") -> None:
+    """Each team's motion candidates clamped into its domain (``domain.clamp`` is per point: one call for the
+    teams whose domains are equal), prepared for a launch from phase 1."""
+    groups: list = []
+    for team in teams:
+        for g in groups:
+            if g[0].domain == team.domain:
+                g.append(team)
+                break
+        else:
+            groups.append([team])
+    for g in groups:
+        clamped = g[0].domain.clamp(np.concatenate([s.motion.candidates for s in g]), 0.0)
+        for k, team in enumerate(g):
+            n = team.state.n
+            team.motion.prepare(1, clamped_candidates(team, clamped[k * n:(k + 1) * n]))
+
+
+def _end(team: "Simulation", motion_status: "int | None") -> None:
+    """The motion stage's end (with its phase-0 status, for a batch's launch), the clock, the checks, the log."""
+    if motion_status is not None:
+        act_step.end_move(team, motion_status)
+    team._advance_clock()
+    team._check_state()
+    team._track_distances()
+    if team.time + 1e-9 >= team._next_log:
+        team._log()
+    if team.scenario.snapshot_every and team.time + 1e-9 >= team._next_snapshot:
+        team._snapshot()
+
+
+def _fresh(a: np.ndarray) -> np.ndarray:
+    """Mark an array nobody else holds (a fancy-indexing or arithmetic result) read-only, without a copy."""
+    a.setflags(write=False)
+    return a
