@@ -24,8 +24,6 @@ from typing import Callable
 
 import numpy as np
 
-from geometry.shells import shell_scale
-
 from .. import kernels as K
 from .arch import init_taichi
 from ..protocol.automaton import N_MODES, Mode
@@ -38,7 +36,7 @@ from ..errors import SimulationError
 from ..model.kinematics import body_integrals
 from ..kernels.motion import MotionStage
 from .plugin_calls import PluginCaller
-from .teams import step_teams
+from .teams import field_arguments, step_teams
 from ..control.registry import build as build_plugin
 from ..control.registry import require as require_plugin
 from ..files.results import CoverageBlocks, RunResult, TimeSeries
@@ -502,16 +500,6 @@ class Simulation:
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
         return run_summary.coverage_blocks(self.field)
-
-
-def field_arguments(sc: Scenario, grid, domain, arch: str, chunk: int | None = None) -> dict:
-    """What the coverage field of a scenario's simulation is made with (besides its grid): the pool's layout key."""
-    from ..scenario import decay_rates
-
-    R = np.array([a.sensing_range for a in sc.agents])
-    return dict(c_star=sc.c_star, n_agents=sc.n_agents, max_range=float(R.max()), dtype=sc.dtype,
-                shell_scale=shell_scale(domain), chunk=chunk or (256 if arch == "cpu" else 32),
-                c1_normalised=sc.c1_units == "normalised", decay_rate=sc.decay_rate, decay_map=decay_rates(sc, grid))
 
 
 def _entry_points(laws: list) -> tuple:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import time as _time
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -34,17 +34,15 @@ from ..kernels.motion import NEEDS_CLAMP, MotionBatch
 from ..kernels.pool import layout_key
 from ..model.kinematics import level_flight
 from ..scenario import Scenario
+from geometry.shells import shell_scale
 
-if TYPE_CHECKING:  # (simulation.py imports this module)
-    from .simulation import Simulation
+#: (the teams are ``taichi_cov.step.simulation.Simulation``s; that module imports this one, never the reverse)
 
 
 # ====================================================================== fields of several teams
 def batch_field(scenario: Scenario, n_envs: int, arch: str = "cpu") -> "list[EnvSlab]":
     """A field of ``n_envs`` environments for ``scenario``'s layout, as its slabs (one per environment). Refused
     for a scenario with information decay or a geodesic ρ (one clock per field; a grid of its own per run)."""
-    from .simulation import field_arguments
-
     if scenario.decay_rate or scenario.decay_map:
         raise ValueError("num_envs: one field for several environments needs a scenario without information decay")
     if scenario.domain.distance == "geodesic":
@@ -58,6 +56,16 @@ def batch_field(scenario: Scenario, n_envs: int, arch: str = "cpu") -> "list[Env
     field = K.acquire_field(grid, n_envs=int(n_envs), **args)
     field.layout_key = layout_key(grid, **args)
     return [EnvSlab(field, e) for e in range(int(n_envs))]
+
+
+def field_arguments(sc: Scenario, grid, domain, arch: str, chunk: int | None = None) -> dict:
+    """What the coverage field of a scenario's simulation is made with (besides its grid): the pool's layout key."""
+    from ..scenario import decay_rates
+
+    R = np.array([a.sensing_range for a in sc.agents])
+    return dict(c_star=sc.c_star, n_agents=sc.n_agents, max_range=float(R.max()), dtype=sc.dtype,
+                shell_scale=shell_scale(domain), chunk=chunk or (256 if arch == "cpu" else 32),
+                c1_normalised=sc.c1_units == "normalised", decay_rate=sc.decay_rate, decay_map=decay_rates(sc, grid))
 
 
 def release_batch(slabs: "list[EnvSlab]") -> None:
