@@ -516,7 +516,11 @@ def _s_hi(x: float) -> float:
 
 
 def _s_bexp(x: float) -> int:
-    return (_bits(x) >> 52) & 0x7FF
+    """The 11 exponent bits of a finite float (fdlibm's reading; 0 for zero and subnormals): frexp's exponent
+    + 1022 for a normal number, without packing the bits (deviation 121)."""
+    if -2.2250738585072014e-308 < x < 2.2250738585072014e-308:
+        return 0
+    return _math.frexp(x)[1] + 1022
 
 
 def _s_rem_pio2(x: float) -> tuple[float, float, int]:
@@ -700,22 +704,32 @@ def _s_log(x: float) -> float:
     return k * _LN2_HI - ((s * (f - R) - k * _LN2_LO) - f)
 
 
+def _scalar_values(a: np.ndarray, lo: float, hi: float) -> "list[float] | None":
+    """The elements of ``a`` as Python floats when the scalar path takes it (few elements, all in [lo, hi]; NaN
+    fails), else None. ``tolist`` and ``min``/``max`` of a list: a few µs for a few elements (deviation 121)."""
+    if a.size > _SMALL or a.size == 0:
+        return None
+    vals = a.ravel().tolist()
+    if lo <= min(vals) and max(vals) <= hi:
+        total = sum(vals)  # a NaN makes min and max arbitrary, and the sum NaN
+        if total == total:
+            return vals
+    return None
+
+
 def _scalar_ok(a: np.ndarray, lo: float, hi: float) -> bool:
     """Whether the scalar path takes ``a``: few elements, all in [lo, hi] (NaN fails)."""
-    if a.size > _SMALL:
-        return False
-    for v in a.flat:
-        if not lo <= v <= hi:
-            return False
-    return True
+    return _scalar_values(a, lo, hi) is not None
 
 
 def _scalarised(vector, scalar, lo: float, hi: float):
     def f(x):
         a = np.asarray(x, dtype=np.float64)
-        if _scalar_ok(a, lo, hi):
-            out = np.array([scalar(float(v)) for v in a.flat], dtype=np.float64).reshape(a.shape)
-            return out[()] if a.ndim == 0 else out
+        vals = _scalar_values(a, lo, hi)
+        if vals is not None:
+            if a.ndim == 0:
+                return np.float64(scalar(vals[0]))
+            return np.array([scalar(v) for v in vals], dtype=np.float64).reshape(a.shape)
         return vector(a)
     f.__name__, f.__doc__ = vector.__name__, vector.__doc__
     f.vector = vector
@@ -728,11 +742,13 @@ _sincos_vector = sincos
 def sincos(x):  # noqa: F811 - the scalar path in front of the vector one
     """(sin x, cos x) of one argument reduction."""
     a = np.asarray(x, dtype=np.float64)
-    if _scalar_ok(a, -_MEDIUM, _MEDIUM):
-        pairs = [_s_sincos(float(v)) for v in a.flat]
-        s = np.array([p[0] for p in pairs], dtype=np.float64).reshape(a.shape)
-        c = np.array([p[1] for p in pairs], dtype=np.float64).reshape(a.shape)
-        return (s[()], c[()]) if a.ndim == 0 else (s, c)
+    vals = _scalar_values(a, -_MEDIUM, _MEDIUM)
+    if vals is not None:
+        if a.ndim == 0:
+            s, c = _s_sincos(vals[0])
+            return np.float64(s), np.float64(c)
+        sc = np.array([_s_sincos(v) for v in vals], dtype=np.float64).T.copy()  # (2, M): two contiguous rows
+        return sc[0].reshape(a.shape), sc[1].reshape(a.shape)
     return _sincos_vector(a)
 
 
@@ -764,13 +780,81 @@ _cbrt_vector = cbrt
 def cbrt(x):  # noqa: F811 - the scalar path in front of the vector one
     """Real cube root, within 1 ulp, the same bits everywhere."""
     a = np.asarray(x, dtype=np.float64)
-    if a.size <= _SMALL and all(2.2250738585072014e-308 <= abs(v) <= 1.7976931348623157e308 for v in a.flat):
-        out = np.array([_s_cbrt(float(v)) for v in a.flat], dtype=np.float64).reshape(a.shape)
-        return out[()] if a.ndim == 0 else out
+    if 0 < a.size <= _SMALL:
+        vals = a.ravel().tolist()
+        if all(2.2250738585072014e-308 <= abs(v) <= 1.7976931348623157e308 for v in vals):
+            if a.ndim == 0:
+                return np.float64(_s_cbrt(vals[0]))
+            return np.array([_s_cbrt(v) for v in vals], dtype=np.float64).reshape(a.shape)
     return _cbrt_vector(a)
 
 
 cbrt.vector = _cbrt_vector
+
+
+def _s_atan(x: float) -> float:
+    """:func:`_atan` of one finite float: the same operations in the same order."""
+    ax = abs(x)
+    if ax >= 7.378697629483821e19:  # ≥ 2^66
+        return -_ATANHI[3] if x < 0 else _ATANHI[3]
+    if ax < 3.725290298461914e-09:  # < 2^-28
+        return x
+    ident = ax < 0.4375
+    if ident:
+        xr, i = x, 0
+    elif ax < 0.6875:
+        xr, i = (2.0 * ax - 1.0) / (2.0 + ax), 0
+    elif ax < 1.1875:
+        xr, i = (ax - 1.0) / (ax + 1.0), 1
+    elif ax < 2.4375:
+        xr, i = (ax - 1.5) / (1.0 + 1.5 * ax), 2
+    else:
+        xr, i = -1.0 / ax, 3
+    z = xr * xr
+    w = z * z
+    A = _AT
+    s1 = z * (A[0] + w * (A[2] + w * (A[4] + w * (A[6] + w * (A[8] + w * A[10])))))
+    s2 = w * (A[1] + w * (A[3] + w * (A[5] + w * (A[7] + w * A[9]))))
+    if ident:
+        return xr - xr * (s1 + s2)
+    zz = _ATANHI[i] - (xr * (s1 + s2) - _ATANLO[i] - xr)
+    return -zz if x < 0 else zz
+
+
+def _s_atan2(y: float, x: float) -> float:
+    """:func:`atan2` of two finite, non-zero floats: the vector path's operations for them, in its order."""
+    xneg = x < 0
+    k = _math.frexp(y)[1] - _math.frexp(x)[1]
+    if k > 60:
+        z = _PI_O_2 + 0.5 * _PI_LO
+    elif xneg and k < -60:
+        z = 0.0
+    else:
+        z = _s_atan(abs(y / x))
+    if y < 0:
+        return (z - _PI_LO) - _PI if xneg else -z
+    return _PI - (z - _PI_LO) if xneg else z
+
+
+_atan_vector = atan
+atan = _scalarised(atan, _s_atan, -1.7976931348623157e308, 1.7976931348623157e308)
+_atan2_vector = atan2
+
+
+def atan2(y, x):  # noqa: F811 - the scalar path in front of the vector one
+    """arctan2(y, x) with fdlibm's (and C99's) special values, within 1 ulp, the same bits everywhere."""
+    yb, xb = np.broadcast_arrays(np.asarray(y, dtype=np.float64), np.asarray(x, dtype=np.float64))
+    if 0 < yb.size <= _SMALL:
+        ys, xs = yb.ravel().tolist(), xb.ravel().tolist()
+        # finite and non-zero (the special values stay the vector path's): 0 < |v| < inf, NaN fails
+        if all(0.0 < abs(v) < _math.inf for v in ys) and all(0.0 < abs(v) < _math.inf for v in xs):
+            if yb.ndim == 0:
+                return np.float64(_s_atan2(ys[0], xs[0]))
+            return np.array([_s_atan2(a, b) for a, b in zip(ys, xs)], dtype=np.float64).reshape(yb.shape)
+    return _atan2_vector(yb, xb)
+
+
+atan2.vector = _atan2_vector
 
 
 def dot3(a, b) -> float:

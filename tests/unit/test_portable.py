@@ -170,7 +170,7 @@ def test_the_bits_do_not_depend_on_numpys_simd_code():
         assert plain == FINGERPRINT_SHA256
 
 
-@pytest.mark.parametrize("name", ["sincos", "tan", "acos", "exp", "expm1", "log", "cbrt"])
+@pytest.mark.parametrize("name", ["sincos", "tan", "acos", "exp", "expm1", "log", "cbrt", "atan"])
 def test_the_scalar_path_gives_the_vector_paths_bits(name):
     """Calls of at most portable._SMALL elements run on Python floats: the same operations, the same bits."""
     f = getattr(P, name)
@@ -180,7 +180,9 @@ def test_the_scalar_path_gives_the_vector_paths_bits(name):
           "exp": RNG.uniform(-708, 709, 5000), "expm1": np.concatenate([RNG.uniform(-38, 50, 3000),
                                                                         RNG.uniform(-1, 1, 3000)]),
           "log": np.exp(RNG.uniform(-700, 700, 5000)),
-          "cbrt": np.exp(RNG.uniform(-700, 700, 5000)) * _signs(5000)}[name]
+          "cbrt": np.exp(RNG.uniform(-700, 700, 5000)) * _signs(5000),
+          "atan": np.concatenate([np.exp(RNG.uniform(-60, 60, 3000)) * _signs(3000), RNG.uniform(-3, 3, 3000),
+                                  [0.4375, 0.6875, 1.1875, 2.4375, -0.4375, 2.0 ** -28, 2.0 ** 66, 0.0, -0.0]])}[name]
     vec = f.vector(xs)
     one = [f(float(v)) for v in xs[:2000]]
     if name == "sincos":
@@ -189,3 +191,24 @@ def test_the_scalar_path_gives_the_vector_paths_bits(name):
     else:
         assert np.array_equal(np.array(one), vec[:2000])
         assert np.array_equal(f(xs[:P._SMALL]), vec[:P._SMALL])
+
+
+def test_the_scalar_path_of_atan2_gives_the_vector_paths_bits():
+    """Deviation 121: atan2 of at most portable._SMALL finite, non-zero pairs runs on Python floats, with the
+    vector path's bits in every quadrant, at the |k| > 60 exponent gaps and for subnormal quotients."""
+    m = 6000
+    y = np.exp(RNG.uniform(-50, 50, m)) * _signs(m)
+    x = np.exp(RNG.uniform(-50, 50, m)) * _signs(m)
+    y[:200] = RNG.uniform(-3, 3, 200)
+    x[:200] = RNG.uniform(-3, 3, 200)
+    y[200:300], x[200:300] = 1e300 * _signs(100), 1e-300 * _signs(100)  # k > 60
+    y[300:400], x[300:400] = 1e-300 * _signs(100), 1e300 * _signs(100)  # k < -60, both signs of x
+    y[400:410], x[400:410] = 5e-324 * _signs(10), 3.0 * _signs(10)  # a subnormal y
+    vec = P.atan2.vector(y, x)
+    one = np.array([P.atan2(float(a), float(b)) for a, b in zip(y, x)])
+    assert np.array_equal(one, vec)
+    for k in range(0, 600, P._SMALL):
+        assert np.array_equal(P.atan2(y[k:k + P._SMALL], x[k:k + P._SMALL]), vec[k:k + P._SMALL])
+    specials = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1.0, -1.0])
+    yy, xx = np.meshgrid(specials, specials)
+    assert np.array_equal(P.atan2(yy, xx), P.atan2.vector(yy, xx), equal_nan=True)  # (the vector path's)
