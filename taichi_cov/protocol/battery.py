@@ -13,6 +13,7 @@ and :class:`TraceCurve`, a recorded discharge read from a CSV file.
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,25 +123,34 @@ class LipoCurve:
         return max(0.0, 1.0 - self.plateau - self.knee)
 
     def _weights(self) -> tuple[float, float, float, float, float]:
+        return self._constants[:5]
+
+    @functools.cached_property
+    def _constants(self) -> tuple[float, ...]:
+        """(w_d, w_p, w_k, 1 − e^{−1/a}, 1 − e^{−1/b}, e^{−1/a}, g1 of :meth:`rate_at_cutoff`): functions of the
+        fields alone, computed once per curve (the voltages of every step read them; README deviation 122)."""
         wd, wp, wk = self.drop, self.plateau, self.knee
         cd = -float(pm.expm1(-1.0 / self.drop_width))  # 1 - e^{-1/a}
         ck = -float(pm.expm1(-1.0 / self.knee_width))  # 1 - e^{-1/b}
-        return wd, wp, wk, cd, ck
+        a, b = self.drop_width, self.knee_width
+        e1a = float(pm.exp(-1.0 / a))
+        g1 = (wd * e1a / (a * cd) + wp + wk / (b * ck)) / (wd + wp + wk)
+        return wd, wp, wk, cd, ck, e1a, g1
 
     def voltage(self, tau: ArrayLike, lifespan: float) -> np.ndarray:
         """V(tau) [V]; V(0) = v0, V(T) = v_cutoff exactly, linear extrapolation past T."""
         T = _positive_lifespan(type(self).__name__, lifespan)
         t = np.asarray(tau, dtype=np.float64)
         s = np.clip(t / T, 0.0, 1.0)
-        wd, wp, wk, cd, ck = self._weights()
+        wd, wp, wk, cd, ck, e1a, g1 = self._constants
         a, b = self.drop_width, self.knee_width
-        h = (wd * (pm.exp(-s / a) - float(pm.exp(-1.0 / a))) / cd
+        h = (wd * (pm.exp(-s / a) - e1a) / cd
              + wp * (1.0 - s)
              - wk * pm.expm1((s - 1.0) / b) / ck) / (wd + wp + wk)
         v = self.v_cutoff + (self.v0 - self.v_cutoff) * h
         v = np.where(s <= 0.0, self.v0, v)  # V_i(t_i^d) = V_0 (§2.2)
         v = np.where(s >= 1.0, self.v_cutoff, v)  # V_i(t_i^co) = V^co, T_i = t_i^co - t_i^d (§2.2)
-        return np.where(t > T, self.v_cutoff - self.rate_at_cutoff(T) * (t - T), v)
+        return np.where(t > T, self.v_cutoff - ((self.v0 - self.v_cutoff) * g1 / T) * (t - T), v)  # rate_at_cutoff(T)
 
     def rate(self, tau: ArrayLike, lifespan: float) -> np.ndarray:
         """dV/dtau [V/s]: 0 before deployment, the cutoff slope after T."""
@@ -156,10 +166,7 @@ class LipoCurve:
     def rate_at_cutoff(self, lifespan: float) -> float:
         """|dV/dt| at tau = T [V/s] (Theorem 2, eq. 32)."""
         T = _positive_lifespan(type(self).__name__, lifespan)
-        wd, wp, wk, cd, ck = self._weights()
-        a, b = self.drop_width, self.knee_width
-        g1 = (wd * float(pm.exp(-1.0 / a)) / (a * cd) + wp + wk / (b * ck)) / (wd + wp + wk)
-        return (self.v0 - self.v_cutoff) * g1 / T
+        return (self.v0 - self.v_cutoff) * self._constants[6] / T
 
 
 # ---------------------------------------------------------------------------------------------
