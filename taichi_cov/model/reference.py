@@ -6,6 +6,7 @@ agent's own state (x_i, y_i, z_i, Ψ_i, Θ_i); the body is held level (Φ_i = Θ
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,6 +114,13 @@ def sensing_over_headings(points: np.ndarray, position, yaws, sensor: Sensor) ->
     The same equations as :func:`sensing` with Θ = Φ = 0; c_1i and the unit vectors do not depend
     on Ψ, so they are computed once (eq. 51's grid search over headings needs only this).
     """
+    return sensing_at_headings(level_geometry(points, position, sensor), yaws, sensor)
+
+
+def level_geometry(points: np.ndarray, position, sensor: Sensor) -> tuple:
+    """What :func:`sensing_over_headings` computes before the headings (c_1i, the unit vectors, r > 0): a
+    search over headings at one position computes it once (``waypoints.arrival_yaw``'s refinement), with the
+    same bits as computing it per call (deviation 122)."""
     P = np.atleast_2d(np.asarray(points, dtype=np.float64))
     d = P - np.asarray(position, dtype=np.float64).reshape(3)
     r2 = np.einsum("ij,ij->i", d, d)
@@ -124,14 +132,34 @@ def sensing_over_headings(points: np.ndarray, position, yaws, sensor: Sensor) ->
         c1 = c1 / R2
     with np.errstate(divide="ignore", invalid="ignore"):
         u = np.where(r[:, None] > 0, d / np.where(r > 0, r, 1.0)[:, None], 0.0)
+    return c1, np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1]), (c1 > 0) & (r > 0)
+
+
+def sensing_at_headings(geometry: tuple, yaws, sensor: Sensor) -> np.ndarray:
+    """:func:`sensing_over_headings` from its :func:`level_geometry`: shape (len(yaws), n)."""
+    c1, ux, uy, ahead = geometry
     psi = np.atleast_1d(np.asarray(yaws, dtype=np.float64))
     spsi, cpsi = pm.sincos(psi)
-    c = np.clip(cpsi[:, None] * u[None, :, 0] + spsi[:, None] * u[None, :, 1], -1.0, 1.0)
-    c2 = sensor.half_angle - pm.acos(c)  # eq. 3b, 4
-    inside = (c1 > 0)[None, :] & (c2 > 0) & (r > 0)[None, :]
-    C1 = np.where(inside, c1[None, :], 0.0)
+    c = np.clip(cpsi[:, None] * ux[None, :] + spsi[:, None] * uy[None, :], -1.0, 1.0)
+    alpha = sensor.half_angle
+    if _CONE_MARGIN <= alpha < math.pi - 2.0 * _CONE_MARGIN:
+        # deviation 122: a direction with cos below cos(α + margin) has acos(c) > α by far more than acos's 1 ulp,
+        # so it is outside (S = 0) whatever acos gives; the acos and eq. 5 run on the others only
+        cand = ahead[None, :] & (c > float(pm.cos(alpha + _CONE_MARGIN)))
+    else:
+        cand = np.broadcast_to(ahead[None, :], c.shape)
+    row, col = np.nonzero(cand)
+    c2 = alpha - pm.acos(c[row, col])  # eq. 3b, 4
+    inside = c2 > 0
+    C1 = np.where(inside, c1[col], 0.0)
     C2 = np.where(inside, c2, 0.0)
-    return np.where(inside, C1 * C2 / np.where(inside, C1 + C2, 1.0), 0.0)  # eq. 5
+    out = np.zeros(c.shape)
+    out[row, col] = np.where(inside, C1 * C2 / np.where(inside, C1 + C2, 1.0), 0.0)  # eq. 5
+    return out
+
+
+#: the angle beyond the cone past which :func:`sensing_at_headings` skips a direction's acos (deviation 122)
+_CONE_MARGIN = 1e-6
 
 
 def h(w: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .kinematics import wrap_angle
-from .reference import Pose, Sensor, h1, sensing, sensing_over_headings
+from .reference import Pose, Sensor, h1, level_geometry, sensing, sensing_at_headings
 from geometry import portable as pm
 
 
@@ -84,14 +84,22 @@ def arrival_objective(psi: float, points: np.ndarray, weight: np.ndarray, p_star
 ARRIVAL_CHUNK = 1 << 16
 
 
-def _heading_scores(P: np.ndarray, w: np.ndarray, p_star: np.ndarray, yaws, sensor: Sensor) -> np.ndarray:
+def _heading_scores(P: np.ndarray, w: np.ndarray, p_star: np.ndarray, yaws, sensor: Sensor,
+                    geometry: "list | None" = None) -> np.ndarray:
     """Σ_p w(p) S_i at each heading, ``ARRIVAL_CHUNK`` points at a time (one block, hence one dot product,
-    up to that many points: the sum is then the same as over all points at once)."""
-    out = np.sum(sensing_over_headings(P[:ARRIVAL_CHUNK], p_star, yaws, sensor) * w[None, :ARRIVAL_CHUNK], axis=1)
-    for a in range(ARRIVAL_CHUNK, len(P), ARRIVAL_CHUNK):
-        out = out + np.sum(sensing_over_headings(P[a:a + ARRIVAL_CHUNK], p_star, yaws, sensor) * w[None, a:a + ARRIVAL_CHUNK],
-                           axis=1)
+    up to that many points: the sum is then the same as over all points at once). ``geometry``: the chunks'
+    :func:`level_geometry` (:func:`_chunk_geometry`), for many calls at one position."""
+    if geometry is None:
+        geometry = _chunk_geometry(P, p_star, sensor)
+    out = np.sum(sensing_at_headings(geometry[0], yaws, sensor) * w[None, :ARRIVAL_CHUNK], axis=1)
+    for k, a in enumerate(range(ARRIVAL_CHUNK, len(P), ARRIVAL_CHUNK), start=1):
+        out = out + np.sum(sensing_at_headings(geometry[k], yaws, sensor) * w[None, a:a + ARRIVAL_CHUNK], axis=1)
     return out
+
+
+def _chunk_geometry(P: np.ndarray, p_star: np.ndarray, sensor: Sensor) -> list:
+    """:func:`level_geometry` of each ``ARRIVAL_CHUNK`` of the points (at least one, possibly empty)."""
+    return [level_geometry(P[a:a + ARRIVAL_CHUNK], p_star, sensor) for a in range(0, max(len(P), 1), ARRIVAL_CHUNK)]
 
 
 def arrival_yaw(points, Qhat_at_points, c_star: float, p_star, sensor: Sensor, n_yaw: int = 72,
@@ -118,13 +126,14 @@ def arrival_yaw(points, Qhat_at_points, c_star: float, p_star, sensor: Sensor, n
     if len(P) == 0:
         return float(default)
     grid = -np.pi + 2.0 * np.pi * np.arange(n_yaw) / n_yaw
-    vals = _heading_scores(P, w, ps, grid, sensor)  # eq. 51 on the grid, all headings at once
+    geometry = _chunk_geometry(P, ps, sensor)  # what does not depend on the heading, once (deviation 122)
+    vals = _heading_scores(P, w, ps, grid, sensor, geometry)  # eq. 51 on the grid, all headings at once
     k = int(np.argmax(vals))
     best, best_val = float(grid[k]), float(vals[k])
     if not best_val > 0.0:
         return float(default)
     step = 2.0 * np.pi / n_yaw
-    res = minimize_scalar(lambda a: -float(_heading_scores(P, w, ps, a, sensor)[0]),
+    res = minimize_scalar(lambda a: -float(_heading_scores(P, w, ps, a, sensor, geometry)[0]),
                           bounds=(best - step, best + step), method="bounded", options={"xatol": 1e-4})
     if res.success and -res.fun > best_val:
         best = float(res.x)
