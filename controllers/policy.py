@@ -28,6 +28,9 @@ class PolicyLaw:
     """u, v, w, s = MLP(integral features) · (U_max, U_max, U_max, yaw-rate max); the core saturates and guards."""
 
     role = "local"
+    #: ``command_batch`` is a function of the views alone, row by row (one row-stable matrix product per layer):
+    #: a batch of teams evaluates all their local agents in one call (docs/deviations.md 123)
+    pure_batch = True
 
     def __init__(self, spec: AgentSpec, settings: Mapping[str, Any] | None = None) -> None:
         settings = dict(settings or {})
@@ -80,7 +83,8 @@ class PolicyLaw:
         return self.command_batch(LocalViews.of([view]))[0]
 
     def command_batch(self, views: LocalViews) -> np.ndarray:
-        """(M, 4) commands for M agents of the same spec and file at once."""
+        """(M, 4) commands for M agents of the same spec and file at once (of one team or of several: the
+        MLP's rows are independent, bitwise)."""
         v = LocalViews.of(views)
         x = integral_features(v.a, v.e_hat, v.e_hat_aug, *self.sensor)
         return self.net(x) * self.scale

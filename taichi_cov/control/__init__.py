@@ -45,11 +45,29 @@ def _frozen(a) -> np.ndarray:
     return a
 
 
+def _zeros_team(m: int) -> np.ndarray:
+    """The ``team`` of a call for one team: M zeros, read-only."""
+    t = np.zeros(m, dtype=np.int64)
+    t.setflags(write=False)
+    return t
+
+
+def _teams_of(lengths: "Sequence[int]") -> np.ndarray:
+    """The ``team`` of a call for several teams: team b's index repeated for its rows, read-only."""
+    t = np.repeat(np.arange(len(lengths), dtype=np.int64), np.asarray(lengths, dtype=np.int64))
+    t.setflags(write=False)
+    return t
+
+
 @dataclass(frozen=True)
 class LocalViews(Sequence[LocalView]):
     """M local-mode agents' views as arrays (what ``command_batch`` gets); ``views[k]`` is agent k's LocalView.
 
-    A plug-in may index or iterate it like a list of views, or read the arrays at once.
+    A plug-in may index or iterate it like a list of views, or read the arrays at once. ``team[k]`` is the
+    team of row k (0 in a call for one team). Only a plug-in that sets ``pure_batch = True`` is called with
+    the rows of several teams at once (T teams of one layout, stepped together; docs/deviations.md 123):
+    then ``positions`` is (T, N, 3) and ``voltages`` (T, N), row k's team's being ``positions[team[k]]``
+    (``views[k]`` picks it), and ``agent[k]`` is row k's agent within its team.
     """
 
     agent: np.ndarray  # (M,) agent indices
@@ -62,6 +80,11 @@ class LocalViews(Sequence[LocalView]):
     positions: np.ndarray  # (N, 3) every agent
     voltages: np.ndarray  # (N,)
     specs: tuple  # (N,) every agent's AgentSpec: agent k's is specs[agent[k]]
+    team: "np.ndarray | None" = None  # (M,) each row's team (None given: all 0); positions (T, N, 3) when T > 1
+
+    def __post_init__(self) -> None:
+        if self.team is None:
+            object.__setattr__(self, "team", _zeros_team(len(self.agent)))
 
     def __len__(self) -> int:
         return len(self.agent)
@@ -69,8 +92,11 @@ class LocalViews(Sequence[LocalView]):
     def __getitem__(self, k):
         if isinstance(k, slice):
             return [self[j] for j in range(*k.indices(len(self)))]
+        positions, voltages = self.positions, self.voltages
+        if np.ndim(positions) == 3:  # several teams' rows: row k's team's agents
+            positions, voltages = positions[int(self.team[k])], voltages[int(self.team[k])]
         return LocalView(int(self.agent[k]), self.time, self.position[k], float(self.yaw[k]), self.a[k],
-                         float(self.e_hat[k]), float(self.e_hat_aug[k]), self.positions, self.voltages,
+                         float(self.e_hat[k]), float(self.e_hat_aug[k]), positions, voltages,
                          self.specs[int(self.agent[k])])
 
     def __iter__(self) -> Iterator[LocalView]:
@@ -95,6 +121,19 @@ class LocalViews(Sequence[LocalView]):
                    _frozen([v.a for v in views]).reshape(-1, 6), _frozen([v.e_hat for v in views]),
                    _frozen([v.e_hat_aug for v in views]), _frozen(v0.positions), _frozen(v0.voltages),
                    tuple(specs))
+
+
+def concatenate_local_views(parts: "Sequence[LocalViews]") -> LocalViews:
+    """One batch of T teams' rows, in order, ``team`` their index in ``parts`` (deviation 123): the teams share
+    the time, the agents' specs and the team size N; ``positions`` (T, N, 3) and ``voltages`` (T, N) stack theirs."""
+    v0 = parts[0]
+    cat = lambda name: _frozen(np.concatenate([getattr(v, name) for v in parts]))  # noqa: E731
+    agent = np.concatenate([v.agent for v in parts]).astype(np.int64)
+    return LocalViews(agent=agent, time=v0.time, position=cat("position"), yaw=cat("yaw"), a=cat("a"),
+                      e_hat=cat("e_hat"), e_hat_aug=cat("e_hat_aug"),
+                      positions=_frozen(np.stack([v.positions for v in parts])),
+                      voltages=_frozen(np.stack([v.voltages for v in parts])), specs=v0.specs,
+                      team=_teams_of([len(v) for v in parts]))
 
 
 #: the integrals a_i1, a_i2, a_i3, a_i5 that the paper's law (eq. 39a–d) maps to u, v, w, s
@@ -179,6 +218,8 @@ class TrackerViews(Sequence[TrackerView]):
 
     Neighbours are stored flat: agent k's are rows ``offsets[k]:offsets[k + 1]`` of ``others`` and
     ``r_others`` (``owner`` gives each row's k). ``steer[k]`` is False where ``target_yaw`` is None.
+    ``team[k]`` is row k's team (0 in a call for one team; a ``pure_batch`` tracker gets the rows of
+    several teams in one call, each row's neighbours its own team's: docs/deviations.md 123).
     """
 
     position: np.ndarray  # (M, 3)
@@ -199,6 +240,11 @@ class TrackerViews(Sequence[TrackerView]):
     slow_radius: np.ndarray
     roll: np.ndarray
     pitch: np.ndarray
+    team: "np.ndarray | None" = None  # (M,) each row's team (None given: all 0)
+
+    def __post_init__(self) -> None:
+        if self.team is None:
+            object.__setattr__(self, "team", _zeros_team(len(self.yaw)))
 
     def __len__(self) -> int:
         return len(self.yaw)
@@ -242,8 +288,9 @@ class TrackerViews(Sequence[TrackerView]):
                    slow_radius=col("slow_radius"), roll=col("roll"), pitch=col("pitch"))
 
 
-def concatenate_tracker_views(parts: "Sequence[TrackerViews]") -> TrackerViews:
-    """One batch of several batches' agents, in order (each agent's neighbours stay its own, in their order)."""
+def concatenate_tracker_views(parts: "Sequence[TrackerViews]", teams: bool = False) -> TrackerViews:
+    """One batch of several batches' agents, in order (each agent's neighbours stay its own, in their order);
+    ``teams``: each part is a team, ``team`` its index in ``parts`` (deviation 123), else the parts' own."""
     m = np.cumsum([0] + [len(v) for v in parts])
     p = np.cumsum([0] + [len(v.owner) for v in parts])
     cat = lambda name: _frozen(np.concatenate([getattr(v, name) for v in parts]))  # noqa: E731
@@ -252,7 +299,8 @@ def concatenate_tracker_views(parts: "Sequence[TrackerViews]") -> TrackerViews:
                                             "r_z_fraction", "slow_radius", "roll", "pitch")}
     owner = np.concatenate([v.owner + m[k] for k, v in enumerate(parts)])
     offsets = np.concatenate([[0]] + [v.offsets[1:] + p[k] for k, v in enumerate(parts)]).astype(np.int64)
-    return TrackerViews(owner=owner, offsets=offsets, **fields)
+    team = _teams_of([len(v) for v in parts]) if teams else np.concatenate([v.team for v in parts])
+    return TrackerViews(owner=owner, offsets=offsets, team=team, **fields)
 
 
 @runtime_checkable

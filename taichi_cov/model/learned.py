@@ -55,6 +55,14 @@ def integral_features(a: np.ndarray, e_hat: np.ndarray, e_hat_aug: np.ndarray, s
     return out
 
 
+def row_stable_matmul(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``x @ w`` with each output summed as ((x_0 w_0 + x_1 w_1) + x_2 w_2) + … (no FMA, no blocking): a row's
+    result does not depend on the other rows (deviation 123). BLAS's ``@`` does not promise that (a gemv for
+    one row, tiles and threads for many: rows of one batch differ in the last bit from the same rows alone);
+    NumPy's einsum without ``optimize`` is this loop, about as fast as BLAS at the MLP's sizes."""
+    return np.einsum("mk,kn->mn", x, w, optimize=False)
+
+
 class PolicyFileError(ValueError):
     """A policy file that cannot be used: missing, unreadable, of the wrong shapes or non-finite."""
 
@@ -62,7 +70,10 @@ class PolicyFileError(ValueError):
 @dataclass(frozen=True, repr=False)
 class MLPPolicy:
     """y = clip(W_L tanh(… tanh(W_0 x + b_0) …) + b_L, −1, 1): tanh hidden layers, a linear output clipped to
-    the action box (SB3's PPO actor mean, deterministic)."""
+    the action box (SB3's PPO actor mean, deterministic).
+
+    Each layer is one matrix product over all rows, summed in input order (:func:`row_stable_matmul`), so a
+    row's output is bitwise the same alone or among the rows of many teams (docs/deviations.md 123)."""
 
     weights: tuple  # (in_k, out_k) float64 arrays
     biases: tuple  # (out_k,)
@@ -73,7 +84,7 @@ class MLPPolicy:
         h = np.atleast_2d(np.asarray(x, dtype=np.float64))
         last = len(self.weights) - 1
         for k, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = h @ w + b
+            h = row_stable_matmul(h, w) + b
             if k < last:
                 h = np.tanh(h)
         return np.clip(h, -1.0, 1.0)

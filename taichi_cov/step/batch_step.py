@@ -17,13 +17,11 @@ import numpy as np
 from .. import kernels as K
 from .act_step import clamped_candidates
 from .arch import init_taichi
-from ..control import checked_commands, concatenate_tracker_views
 from ..domain import build_domain, build_grid
 from ..kernels.env_slabs import EnvSlab
 from ..kernels.motion import NEEDS_CLAMP, MotionBatch
 from ..kernels.pool import layout_key
-from ..model.kinematics import level_flight
-from .plugin_calls import when, whose
+from .plugin_calls import TeamRows, commands_for_teams
 from ..scenario import Scenario
 from .simulation import Simulation, field_arguments
 
@@ -96,8 +94,8 @@ def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarr
         so = None if epi is None else stage[slab.rows]
         with _limited(sim):
             res = sim._sense_outputs(out[slab.rows], so, guards)
-            commands.append(sim._commands(res, cmd, defer_trackers=True))
-    _trackers_together(sims, commands)
+            commands.append(sim._commands(res, cmd, defer_trackers=True, defer_local=True))
+    _plugins_together(sims, commands)
     launch = []
     for sim, cmd in zip(sims, commands):
         with _limited(sim):
@@ -130,59 +128,23 @@ def _limited(sim: Simulation):
     return _UNLIMITED if sim.plugins.call_time_limit is None else sim.plugins.time_limit()
 
 
-def _trackers_together(sims: Sequence[Simulation], commands: "list[np.ndarray]") -> None:
-    """The tracking agents' rows of each simulation's commands (``Simulation.deferred_trackers``): one
-    ``command_batch`` call for the simulations whose tracking agents all use one plug-in group that declares
-    ``pure_batch`` (its batch a function of the views alone, row by row), of one class, name and settings, with
-    the same level-flight flag; each simulation's own call otherwise, or when the joint call fails (its own
-    call then reports the failure, naming its agents)."""
-    groups: dict = {}
-    for sim, cmd in zip(sims, commands):
-        deferred = sim.deferred_trackers
-        if deferred is None:
-            continue
-        idx, views = deferred
-        key = _joint_key(sim, idx, views)
-        groups.setdefault(key, []).append((sim, cmd, idx, views))
-    for key, members in groups.items():
-        if key is None or len(members) == 1 or not _joint_call(members):
-            for sim, cmd, idx, views in members:
-                with _limited(sim):
-                    cmd[idx] = sim._call_grouped("tracker", idx, views, sim._tracker_names, sim.trackers)
-
-
-def _joint_key(sim: Simulation, idx: np.ndarray, views) -> "tuple | None":
-    """What simulations must share to have their trackers called together (None: this one calls its own): the
-    batch group's (name, class, settings) as ``PluginCaller.batch_groups`` caches it, the level-flight flag and
-    the call time limit."""
-    gid, keys = sim.plugins.batch_groups("tracker", sim._tracker_names, sim.trackers)
-    g = gid[idx]
-    if g[0] < 0 or not (g == g[0]).all() or not getattr(keys[g[0]][1], "pure_batch", False):
-        return None
-    return keys[g[0]], level_flight(views.roll, views.pitch), sim.plugins.call_time_limit
-
-
-def _joint_call(members: list) -> bool:
-    """One checked call for every member's tracking agents; False (nothing written) if it fails."""
-    sim0, _, idx0, _ = members[0]
-    views = concatenate_tracker_views([m[3] for m in members])
-    name, plug = sim0._tracker_names[int(idx0[0])], sim0.trackers[int(idx0[0])]
-    t0 = _time.perf_counter()
-    try:
-        with _limited(sim0):
-            c = sim0.plugins._guarded("tracker", name, (), plug.command_batch, views, sim0.time, sim0.steps + 1)
-        c = checked_commands(name, c, len(views), whose("tracker", ()), when(sim0.time, sim0.steps + 1), ())
-    except Exception:  # noqa: BLE001 - each simulation's own call reports it, naming its agents
-        return False
-    dt = (_time.perf_counter() - t0) / len(views)
-    k = 0
-    for sim, cmd, idx, _ in members:
-        cmd[idx] = c[k:k + len(idx)]
-        k += len(idx)
-        acc = sim.plugins.controller_time["tracker"]
-        acc[0] += dt * len(idx)
-        acc[1] += len(idx)
-    return True
+def _plugins_together(sims: Sequence[Simulation], commands: "list[np.ndarray]") -> None:
+    """The rows each simulation's step left to the batch (``Simulation.deferred_local``, then
+    ``deferred_trackers``, the order of a step alone): each role's plug-ins called for all teams at once
+    (:func:`~taichi_cov.step.plugin_calls.commands_for_teams`; deviation 123), written into ``commands``."""
+    for role, attr, names, plugins in (("local", "deferred_local", "_law_names", "local_laws"),
+                                       ("tracker", "deferred_trackers", "_tracker_names", "trackers")):
+        rows, owners = [], []
+        for sim, cmd in zip(sims, commands):
+            deferred = getattr(sim, attr)
+            if deferred is not None:
+                idx, views = deferred
+                rows.append(TeamRows(sim.plugins, idx, views, getattr(sim, names), getattr(sim, plugins), sim.time,
+                                     sim.steps + 1))
+                owners.append(cmd)
+        if rows:
+            for cmd, tr, c in zip(owners, rows, commands_for_teams(role, rows)):
+                cmd[tr.idx] = c
 
 
 def _clamp_together(sims: Sequence[Simulation]) -> None:

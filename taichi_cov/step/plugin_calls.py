@@ -17,7 +17,11 @@ from typing import Iterator
 
 import numpy as np
 
-from ..control import LocalViews, TrackerViews, checked_command, checked_commands
+from dataclasses import dataclass
+from typing import Sequence
+
+from ..control import (LocalViews, TrackerViews, checked_command, checked_commands, concatenate_local_views,
+                       concatenate_tracker_views)
 from ..errors import PluginFailure, PluginTimeout, interrupt_is_users, sigints
 
 
@@ -161,6 +165,114 @@ class PluginCaller:
                                 name, role, agents) from exc
 
 
+@dataclass(frozen=True)
+class TeamRows:
+    """One team's rows for a role's plug-ins at one step: what its :class:`PluginCaller` would call alone."""
+
+    caller: PluginCaller
+    idx: np.ndarray  # (M,) the team's agents of these rows
+    views: "LocalViews | TrackerViews"  # their views (one team's: ``team`` all 0)
+    names: list  # (N,) each agent's plug-in name for the role
+    plugins: list  # (N,) each agent's plug-in instance for the role
+    t: float  # the time and step being computed, for messages
+    step: int
+
+
+def commands_for_teams(role: str, teams: "Sequence[TeamRows]") -> "list[np.ndarray]":
+    """Every team's commands for its rows of ``role`` (``"local"`` or ``"tracker"``), (M_b, 4) each, bitwise
+    what each team's own :meth:`PluginCaller.grouped` gives (deviation 123).
+
+    Teams whose rows all use one ``command_batch`` group of a plug-in class that sets ``pure_batch = True`` (each
+    row a function of its own view: no state on the instance, so nothing is shared across teams), of one name,
+    class and settings, with one call time limit (trackers: the same level-flight flag; local laws: the same
+    time, team size and agents' specs), are called **once** for all their rows, the views of team b marked
+    ``team == b``, on the instance of the first team's first row. Every other team is called as alone:
+    ``command_batch`` per group on its own instances, and a plug-in without one through the per-agent adapter
+    (``command`` on each agent's own instance). A joint call that fails is made again team by team, so the
+    failure is reported naming the team's agents."""
+    out: list = [None] * len(teams)
+    joint: dict = {}
+    for b, tr in enumerate(teams):
+        key = _joint_key(role, tr)
+        if key is None:
+            out[b] = _alone(role, tr)
+        else:
+            joint.setdefault(key, []).append(b)
+    for members in joint.values():
+        done = len(members) > 1 and _joint_call(role, [teams[b] for b in members])
+        for k, b in enumerate(members):
+            out[b] = done[k] if done else _alone(role, teams[b])
+    return out
+
+
+def _limited(caller: PluginCaller):
+    """``caller.time_limit()``, or a no-op context where the scenario sets no call time limit."""
+    return contextlib.nullcontext() if caller.call_time_limit is None else caller.time_limit()
+
+
+def _alone(role: str, tr: TeamRows) -> np.ndarray:
+    """The team's commands as its own step computes them (``PluginCaller.grouped``)."""
+    with _limited(tr.caller):
+        return tr.caller.grouped(role, tr.idx, tr.views, tr.names, tr.plugins, tr.t, tr.step)
+
+
+def _joint_key(role: str, tr: TeamRows) -> "tuple | None":
+    """What teams must share to be called together (None: this one is called alone)."""
+    gid, keys = tr.caller.batch_groups(role, tr.names, tr.plugins)
+    g = gid[tr.idx]
+    if not len(g) or g[0] < 0 or not (g == g[0]).all() or not getattr(keys[g[0]][1], "pure_batch", False):
+        return None
+    v = tr.views
+    if role == "tracker":
+        from ..model.kinematics import level_flight  # the batch's level-flight flag picks the tracker's formulas
+
+        return role, keys[g[0]], level_flight(v.roll, v.pitch), tr.caller.call_time_limit, tr.t, tr.step
+    return role, keys[g[0]], tr.caller.call_time_limit, tr.t, tr.step, np.shape(v.positions), _SpecsKey(v.specs)
+
+
+class _SpecsKey:
+    """A team's agents' specs as a dict key: equal when the specs are (identity first; compared at most once
+    per other team of the step, never hashed field by field)."""
+
+    __slots__ = ("specs",)
+
+    def __init__(self, specs: tuple) -> None:
+        self.specs = specs
+
+    def __hash__(self) -> int:
+        return len(self.specs)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _SpecsKey) and (self.specs is other.specs or self.specs == other.specs)
+
+
+def _joint_call(role: str, members: "list[TeamRows]") -> "list[np.ndarray] | bool":
+    """One checked ``command_batch`` call for every member team's rows; False (nothing counted) if it fails."""
+    tr0 = members[0]
+    if role == "tracker":
+        views = concatenate_tracker_views([m.views for m in members], teams=True)
+    else:
+        views = concatenate_local_views([m.views for m in members])
+    i0 = int(tr0.idx[0])
+    name, plug = tr0.names[i0], tr0.plugins[i0]
+    t0 = _time.perf_counter()
+    try:
+        with _limited(tr0.caller):
+            c = tr0.caller._guarded(role, name, (), plug.command_batch, views, tr0.t, tr0.step)
+        c = checked_commands(name, c, len(views), whose(role, ()), when(tr0.t, tr0.step), ())
+    except Exception:  # noqa: BLE001 - each team's own call reports it, naming its agents
+        return False
+    dt = (_time.perf_counter() - t0) / len(views)
+    parts, k = [], 0
+    for m in members:
+        parts.append(c[k:k + len(m.idx)])
+        k += len(m.idx)
+        acc = m.caller.controller_time[role]
+        acc[0] += dt * len(m.idx)
+        acc[1] += len(m.idx)
+    return parts
+
+
 def when(t: float, step: int) -> str:
     """'at t = 3.2 s (step 17)': the step being computed, for messages."""
     return f"at t = {t:g} s (step {step})"
@@ -183,7 +295,7 @@ def take(views, ks: np.ndarray):
     return LocalViews(agent=views.agent[ks], time=views.time, position=read_only(views.position[ks]),
                       yaw=read_only(views.yaw[ks]), a=read_only(views.a[ks]), e_hat=read_only(views.e_hat[ks]),
                       e_hat_aug=read_only(views.e_hat_aug[ks]), positions=views.positions, voltages=views.voltages,
-                      specs=views.specs)
+                      specs=views.specs, team=read_only(views.team[ks]))
 
 
 def settings_key(plugin) -> str:

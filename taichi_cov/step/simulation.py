@@ -186,6 +186,7 @@ class Simulation:
         self.footprint_voxels = 0
         self.acting = np.zeros(n, dtype=bool)  #: agents in local coverage on the last step (their law's command used)
         self.deferred_trackers = None  # (agents, views) whose tracker call a batch makes (_commands' defer_trackers)
+        self.deferred_local = None  # (agents, views) whose local-law call a batch makes (_commands' defer_local)
         self.protocol = None
         if sc.protocol == "hybrid":
             from ..protocol.hybrid import HybridProtocol
@@ -485,11 +486,12 @@ class Simulation:
 
     # ------------------------------------------------------------------ controllers
     def _commands(self, out: np.ndarray, local_commands: np.ndarray | None = None,
-                  defer_trackers: bool = False) -> np.ndarray:
+                  defer_trackers: bool = False, defer_local: bool = False) -> np.ndarray:
         """(N, 4) body-frame commands: the protocol says who needs which, the plug-ins (or, for the agents in
         local coverage, ``local_commands``) compute them. ``defer_trackers``: leave the tracking agents' rows to
         the caller, their views in :attr:`deferred_trackers` ((agents, views), built before the watchdog as
-        the call would be; a batch of simulations calls the tracker once for all of them)."""
+        the call would be; a batch of simulations calls the tracker once for all of them); ``defer_local``: the
+        same for the local laws' plug-in call (:attr:`deferred_local`; deviation 123)."""
         st, proto = self.state, self.protocol
         cmd = np.zeros((st.n, 4))
         e_aug = out["e_hat_aug"] * self.vol
@@ -500,10 +502,11 @@ class Simulation:
             local = plan.local
         self.acting = np.zeros(st.n, dtype=bool)
         self.acting[local] = True
+        self.deferred_local = None
         if len(local) and local_commands is not None:
             cmd[local] = local_commands[local]
         elif len(local):
-            cmd[local] = self._local_commands(local, out, e_aug)
+            cmd[local] = self._local_commands(local, out, e_aug, defer_local)
         self.deferred_trackers = None
         if proto is not None:
             cmd[plan.fixed] = plan.fixed_command
@@ -517,10 +520,12 @@ class Simulation:
             proto.watchdog(st, self.team, self.time, self.field.values_at)
         return cmd
 
-    def _local_commands(self, idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray) -> np.ndarray:
+    def _local_commands(self, idx: np.ndarray, out: np.ndarray, e_aug: np.ndarray, defer: bool = False
+                        ) -> np.ndarray:
         """The local laws' commands for the agents ``idx``: the kernel's (issue 22) when every law offers a
         compiled form (:class:`~taichi_cov.control.LinearLocalLaw`), else the plug-ins' on the kernel's a_ik
-        (or, without an epilogue, on :meth:`local_integrals`)."""
+        (or, without an epilogue, on :meth:`local_integrals`); ``defer``: the plug-ins' call left to the caller
+        (zeros returned, the views in :attr:`deferred_local`)."""
         st = self.state
         so = self._stage_out
         if so is not None and self._compiled is not None and self._compiled[1] is not None:
@@ -535,6 +540,9 @@ class Simulation:
         views = LocalViews(agent=idx, time=self.time, position=_fresh(st.position[idx]), yaw=_fresh(st.yaw[idx]),
                            a=_fresh(a[idx]), e_hat=_fresh(out["e_hat"][idx] * self.vol), e_hat_aug=_fresh(e_aug[idx]),
                            positions=_ro(st.position), voltages=_ro(st.voltage), specs=self.scenario.agents)
+        if defer:
+            self.deferred_local = (idx, views)
+            return np.zeros((len(idx), 4))
         return self._call_grouped("local", idx, views, self._law_names, self.local_laws)
 
     def _compiled_laws(self) -> "tuple[np.ndarray, np.ndarray] | None":

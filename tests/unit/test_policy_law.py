@@ -36,8 +36,17 @@ def test_the_mlp_is_tanh_layers_and_a_linear_output_clipped_to_the_action_box(tm
     ws, bs = _layers(rng)
     net = load_policy(save_policy(tmp_path / "p.npz", ws, bs, trainer=np.array("test")))
     x = rng.normal(size=(5, N_FEATURES))
-    want = np.clip(np.tanh(np.tanh(x @ ws[0] + bs[0]) @ ws[1] + bs[1]) @ ws[2] + bs[2], -1, 1)
+
+    def layer(h, w):  # each output summed in input order, ((h_0 w_0 + h_1 w_1) + h_2 w_2) + … (deviation 123)
+        out = h[:, 0:1] * w[0]
+        for k in range(1, len(w)):
+            out = out + h[:, k:k + 1] * w[k]
+        return out
+
+    want = np.clip(layer(np.tanh(layer(np.tanh(layer(x, ws[0]) + bs[0]), ws[1]) + bs[1]), ws[2]) + bs[2], -1, 1)
     np.testing.assert_array_equal(net(x), want)
+    np.testing.assert_allclose(net(x), np.clip(np.tanh(np.tanh(x @ ws[0] + bs[0]) @ ws[1] + bs[1]) @ ws[2] + bs[2],
+                                               -1, 1), rtol=1e-13, atol=1e-15)  # the same product as BLAS's @
     assert "sha256=" in repr(net) and "p.npz" in repr(net)
 
 
