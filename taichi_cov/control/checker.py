@@ -10,7 +10,8 @@ rejects, a command that raises (``SystemExit`` and any BaseException included), 
 time limit (each call runs in a daemon thread, joined with ``call_time_limit``), is not 4 finite
 numbers, mutates its view, a ``command_batch`` that disagrees with ``command`` (by more than 1e-9
 relative to the row's largest entry) or whose rows change when the same views are batched in another
-order or grouping (deviation 96).
+order or grouping (deviation 96), and, for a class that sets ``pure_batch = True``, a ``command_batch`` whose
+rows for two teams in one call are not bitwise each team's rows alone (deviation 123).
 ``taichi-cov check-controller NAME`` runs the same from the command line.
 """
 from __future__ import annotations
@@ -22,7 +23,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import LocalView, TrackerView, checked_command, checked_commands
+from . import (LocalView, LocalViews, TrackerView, TrackerViews, checked_command, checked_commands,
+               concatenate_local_views, concatenate_tracker_views)
 from ..errors import PluginError, ScenarioError
 from .registry import ROLES, construct, load
 from ..scenario import AgentSpec
@@ -282,6 +284,10 @@ def check_controller(name_or_class, settings: Mapping[str, Any] | None = None, r
         _check_batch(name, batched, views, commands, problems, call)
         if call.hung:
             raise PluginCheckError(name, problems.lines(), hung=True)
+        if getattr(cls, "pure_batch", False):
+            _check_teams(name, batched, views, problems, call)
+            if call.hung:
+                raise PluginCheckError(name, problems.lines(), hung=True)
     elif hasattr(batched, "command_batch"):
         problems.add("command_batch", "the attribute exists but is not callable")
     if problems:
@@ -360,3 +366,66 @@ def _check_batch(name: str, ctl, views: list, commands: list, problems: _Problem
                      f"batch of views {index}, {seen[k].tolist()} before (views {', '.join(map(str, sorted(moved)))}"
                      "); a step batches whichever agents share the plug-in, in agent order, on one instance: "
                      "keep no state between rows or calls")
+
+
+def twin_team(views: list, shift: float = 1.5):
+    """Another team of the same layout as ``views`` (one team's views at one time): every position, target and
+    neighbour moved by one vector, the yaws turned, the integrals and deficits rescaled, other voltages; as
+    valid as the original (the relative geometry is kept)."""
+    d = np.array([shift, -0.5 * shift, 0.25 * shift])
+    if isinstance(views[0], LocalView):
+        v0 = views[0]
+        positions = np.asarray(v0.positions) + d
+        voltages = np.asarray(v0.voltages)[::-1].copy()
+        return [LocalView(agent=v.agent, time=v.time, position=positions[v.agent], yaw=float(-v.yaw),
+                          a=np.asarray(v.a) * 0.7, e_hat=0.9 * v.e_hat, e_hat_aug=0.8 * v.e_hat_aug,
+                          positions=positions, voltages=voltages, spec=v.spec) for v in views]
+    return [TrackerView(position=np.asarray(v.position) + d, yaw=float(-v.yaw), target=np.asarray(v.target) + d,
+                        target_yaw=None if v.target_yaw is None else float(-v.target_yaw),
+                        others=np.asarray(v.others).reshape(-1, 3) + d, r_self=v.r_self, r_others=v.r_others,
+                        sensing_range=v.sensing_range, u_max=v.u_max, yaw_rate_max=v.yaw_rate_max,
+                        yaw_gain=v.yaw_gain, r_z_fraction=v.r_z_fraction, slow_radius=v.slow_radius, roll=v.roll,
+                        pitch=v.pitch) for v in views]
+
+
+def _team_batches(views: list) -> list[list[int]]:
+    """The views a step would give one team's ``pure_batch`` call: a local team's agents at one time; the
+    trackers' views of one level-flight flag (a batch's flag picks the tracker's formulas)."""
+    if isinstance(views[0], LocalView):
+        return [g for g in teams(views) if len(g) > 0]
+    level = [k for k, v in enumerate(views) if v.roll == 0.0 and v.pitch == 0.0]
+    tilted = [k for k in range(len(views)) if k not in set(level)]
+    return [g for g in (level, tilted) if g]
+
+
+def _check_teams(name: str, ctl, views: list, problems: _Problems, call) -> None:
+    """A ``pure_batch`` plug-in is called once for the rows of several teams (``team`` marks each row's): each
+    team's rows must be bitwise its rows alone (deviation 123), or a batch of runs is not each run alone."""
+    for index in _team_batches(views):
+        a = [views[k] for k in index]
+        b = twin_team(a)
+        if isinstance(a[0], LocalView):
+            pa, pb = LocalViews.of(a), LocalViews.of(b)
+            joint = concatenate_local_views([pa, pb])
+        else:
+            pa, pb = TrackerViews.of(a), TrackerViews.of(b)
+            joint = concatenate_tracker_views([pa, pb], teams=True)
+        where = f"command_batch of two teams of {len(a)} (pure_batch)"
+        try:
+            alone = [checked_commands(name, call(ctl.command_batch, p), len(p)) for p in (pa, pb)]
+            both = checked_commands(name, call(ctl.command_batch, joint), len(joint))
+        except PluginError as exc:
+            problems.add(where, str(exc))
+            continue
+        except _CallFailed as exc:
+            problems.add(where, str(exc))
+            if call.hung:
+                return
+            continue
+        want = np.concatenate(alone)
+        if not np.array_equal(both, want):
+            k = int(np.flatnonzero((both != want).any(axis=1))[0])
+            team, row = (0, k) if k < len(a) else (1, k - len(a))
+            problems.add(where, f"row {row} of team {team} is {both[k].tolist()} in one call with the other team and "
+                         f"{want[k].tolist()} alone; a plug-in that sets pure_batch must give each row bitwise from "
+                         "its own view (a batch of runs calls it once for all their teams' agents)")

@@ -177,3 +177,41 @@ def test_a_failing_batch_runs_its_seeds_alone_and_each_reports_what_it_reports_a
         if batch[name]["status"] == "ok":  # the other point's batch still ran as one
             assert batch[name]["batch"] == 2
             _same_files(tmp_path / "batch" / name, tmp_path / "alone" / name)
+
+
+def test_a_batch_flying_the_learned_law_calls_it_once_a_step_for_all_teams_and_each_run_is_its_seed_alone(
+        monkeypatch):
+    # issue 32 item 4 (deviation 123): the policy law is pure_batch, so the batch evaluates every team's
+    # local agents in one matrix product; each run stays bitwise its run alone
+    import tomllib
+
+    from small_scenarios import small_toml
+
+    from controllers.policy import PolicyLaw
+    from taichi_cov.scenario import scenario_from_dict
+    from taichi_cov.studies.batch import run_batch
+    from taichi_cov.studies.sweep import sweep_one
+
+    text = small_toml("batch-policy", "hybrid", seed=1, time={"dt": 0.2, "t_final": 90.0},
+                      extra='[controllers]\nlocal = "policy"') + ALL_DISTURBANCES
+    base = scenario_from_dict(tomllib.loads(text), source="batch-policy")
+    scs = [base.with_overrides(seed=s, t_final=24.0) for s in (3, 4, 5)]
+    real = PolicyLaw.command_batch
+    rows = []
+
+    def counted(self, views):
+        rows.append(len(set(views.team.tolist())))  # the teams whose rows this call holds
+        return real(self, views)
+
+    monkeypatch.setattr(PolicyLaw, "command_batch", counted)
+    got = run_batch(scs, "cpu", 1)
+    assert got["status"] == "ok", got.get("traceback")
+    assert max(rows) == 3  # joint calls: the rows of all three teams in one
+    for sc, row in zip(scs, got["outcomes"]):
+        alone = sweep_one(sc, "cpu", 1)["result"]
+        res = row["result"]
+        assert comparable(res.summary) == comparable(alone.summary), sc.seed
+        for k in ("t", "E", "error_reduction", "pos", "yaw", "mode", "voltage"):
+            assert np.asarray(getattr(res.series, k)).tobytes() == np.asarray(getattr(alone.series, k)).tobytes(), k
+        assert res.blocks.q.tobytes() == alone.blocks.q.tobytes()
+    assert len({row["result"].summary["error_reduction"] for row in got["outcomes"]}) == 3
