@@ -48,3 +48,30 @@ def test_the_shipped_controllers_use_only_the_plug_in_api():
             used |= {(m.group(1), n) for n in names if n != "as"}
     extra = sorted(u for u in used if u not in allowed and not u[1].startswith("_"))
     assert extra == []
+
+
+def test_the_views_carry_each_rows_team_as_the_guide_says():
+    """Batched plug-ins (deviation 123): ``team`` is a field of both batch views, all 0 unless given, so a plug-in
+    written before it is unchanged; a call for several teams stacks the local views' ``positions`` by team."""
+    from dataclasses import fields
+
+    import numpy as np
+
+    from taichi_cov.control import LocalViews, TrackerView, TrackerViews, concatenate_local_views, concatenate_tracker_views
+
+    text = GUIDE.read_text(encoding="utf-8")
+    assert "`pure_batch = True`" in text and "`views.team[k]`" in text and "(T, N, 3)" in text
+    assert "team" in {f.name for f in fields(LocalViews)} and "team" in {f.name for f in fields(TrackerViews)}
+    z = np.zeros
+    local = LocalViews(agent=np.arange(2), time=0.0, position=z((2, 3)), yaw=z(2), a=z((2, 6)), e_hat=z(2),
+                       e_hat_aug=z(2), positions=z((2, 3)), voltages=z(2), specs=(None, None))
+    assert local.team.tolist() == [0, 0]
+    joint = concatenate_local_views([local, local])
+    assert joint.team.tolist() == [0, 0, 1, 1] and joint.positions.shape == (2, 2, 3)
+    assert joint[3].positions.shape == (2, 3)
+    view = TrackerView(position=z(3), yaw=0.0, target=z(3), target_yaw=None, others=z((0, 3)), r_self=0.1,
+                       r_others=z(0), sensing_range=1.0, u_max=1.0, yaw_rate_max=1.0, yaw_gain=1.0, r_z_fraction=0.5,
+                       slow_radius=0.0)
+    one = TrackerViews.of([view, view])
+    assert one.team.tolist() == [0, 0]
+    assert concatenate_tracker_views([one, one], teams=True).team.tolist() == [0, 0, 1, 1]
