@@ -41,7 +41,7 @@ from .disturbances import sortie_lifespan
 from ..model.kinematics import wrap_angle
 from .partition import shell_bounds
 from .right_of_way import give_way
-from .planning import CubeBoxes, CubeSums, ShellBlocks, arrival_points, in_balls, sums_from_kernel
+from .planning import CubeBoxes, CubeSums, PlanCache, ShellBlocks, arrival_points, in_balls, sums_from_kernel
 from .planning import cube_sums as planning_sums
 from ..model.reference import Sensor
 from geometry import portable as pm
@@ -119,6 +119,8 @@ class HybridProtocol:
         #: the per-cube sums kernel on the coverage field (:meth:`use_field`); None: NumPy by block
         self._kernel = None
         self._ids = np.arange(n)  # agent ids (stage_guard_inputs)
+        #: the plans' parts that do not read Q, by their inputs (deviation 124); a batch of one layout may share one
+        self.plan_cache = PlanCache()
 
     def reset(self, st: AgentState) -> None:
         """The protocol's initial state: every agent on the pad at O with a fresh pack."""
@@ -469,7 +471,7 @@ class HybridProtocol:
         if self._kernel is not None and kernel:
             if side not in self._boxes:
                 self._boxes[side] = CubeBoxes.of(cubes, self.domain)
-            which = self._boxes[side].select(inner, outer)
+            which = self.plan_cache.select(self._boxes[side], side, inner, outer)
             out = self._kernel(self._boxes[side].ranges[which], inner, outer, c, r, self.scenario.c_star)
             return sums_from_kernel(cubes, which, out)
         return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
@@ -519,7 +521,8 @@ class HybridProtocol:
         # eq. 51 weighs h'(C* − Q̂_i), zero outside the shell: the shell's voxels within R_i of p_*
         c, r = self.avoidance_balls(st, i)
         pts, qhat = arrival_points(self.grid, self.domain, st.target[i], spec.sensing_range, float(inner),
-                                   float(outer), c, r, sc.c_star, read_q, geodesic=self.geodesic)
+                                   float(outer), c, r, sc.c_star, read_q, geodesic=self.geodesic,
+                                   cache=self.plan_cache)
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
         st.target_yaw[i] = arrival_yaw(pts, qhat, sc.c_star, st.target[i], sensor, default=float(st.yaw[i]))
 

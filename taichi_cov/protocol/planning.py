@@ -135,17 +135,73 @@ def cube_sums(blocks: ShellBlocks, cubes: CubeGrid, inner: float, outer: float, 
                     coord_sums=coord_sums, counts=counts)
 
 
-def arrival_points(grid: Grid, domain, p_star, radius: float, inner: float, outer: float,
-                   ball_centres: np.ndarray, ball_radii: np.ndarray, c_star: float, read_q, geodesic=None
-                   ) -> "tuple[np.ndarray, np.ndarray]":
-    """What eq. 51 reads: the shell's domain voxels within ``radius`` of ``p_star`` — their centres (M, 3)
-    and Q̂_i there (Q raised to C* in the avoidance balls) — ordered by ρ, ties in C order."""
+def arrival_geometry(grid: Grid, domain, p_star, radius: float, inner: float, outer: float, geodesic=None
+                     ) -> "tuple[np.ndarray, np.ndarray]":
+    """The shell's domain voxels within ``radius`` of ``p_star``, ordered by ρ, ties in C order: indices (M, 3) and
+    centres (M, 3). A function of the layout and these numbers alone (no Q): what :class:`PlanCache` keeps."""
     ijk = grid.domain_ijk_in_ball(p_star, radius)
     cen = grid.origin + (ijk + 0.5) * grid.spacing
     rho = voxel_rho(domain, geodesic, ijk, cen)
     s = (rho > inner) & (rho <= outer)
     order = np.flatnonzero(s)[np.argsort(rho[s], kind="stable")]
-    ijk, cen = ijk[order], cen[order]
+    return ijk[order], cen[order]
+
+
+class PlanCache:
+    """The parts of a plan that do not read Q, kept by their inputs (issue 32 item 3, deviation 124): eq. 51's
+    points (:func:`arrival_geometry`: a waypoint is a cube's centroid, so the same cubes recur) and the cubes a
+    shell selects. Whoever holds one uses it for one layout (grid, domain, ρ); a batch of teams of one layout
+    may share it. The arrays it returns are read-only; ``lookups``/``hits`` count its use. At most ``limit``
+    entries of each kind (then it starts again empty)."""
+
+    def __init__(self, limit: int = 4096) -> None:
+        self.limit = int(limit)
+        self._arrival: dict = {}
+        self._select: dict = {}
+        self.lookups = 0
+        self.hits = 0
+
+    def arrival(self, grid: Grid, domain, p_star, radius: float, inner: float, outer: float, geodesic=None
+                ) -> "tuple[np.ndarray, np.ndarray]":
+        """:func:`arrival_geometry`, computed once per (p_*, radius, inner, outer)."""
+        p = np.asarray(p_star, dtype=np.float64).reshape(3)
+        key = (p.tobytes(), float(radius), float(inner), float(outer))
+        return self._get(self._arrival, key, lambda: arrival_geometry(grid, domain, p, radius, inner, outer,
+                                                                        geodesic))
+
+    def select(self, boxes: "CubeBoxes", side: float, inner: float, outer: float) -> np.ndarray:
+        """``boxes.select(inner, outer)`` for the cube grid of edge ``side``, computed once per shell."""
+        return self._get(self._select, (float(side), float(inner), float(outer)), lambda: boxes.select(inner, outer))
+
+    def _get(self, table: dict, key, make):
+        self.lookups += 1
+        got = table.get(key)
+        if got is not None:
+            self.hits += 1
+            return got
+        if len(table) >= self.limit:
+            table.clear()
+        got = make()
+        for a in (got if isinstance(got, tuple) else (got,)):
+            a.setflags(write=False)
+        table[key] = got
+        return got
+
+    def hit_rate(self) -> float | None:
+        """Hits over lookups (None before the first)."""
+        return self.hits / self.lookups if self.lookups else None
+
+
+def arrival_points(grid: Grid, domain, p_star, radius: float, inner: float, outer: float,
+                   ball_centres: np.ndarray, ball_radii: np.ndarray, c_star: float, read_q, geodesic=None,
+                   cache: "PlanCache | None" = None) -> "tuple[np.ndarray, np.ndarray]":
+    """What eq. 51 reads: the shell's domain voxels within ``radius`` of ``p_star`` — their centres (M, 3)
+    and Q̂_i there (Q raised to C* in the avoidance balls) — ordered by ρ, ties in C order (the voxels from
+    ``cache`` where one is given: the same arrays)."""
+    if cache is None:
+        ijk, cen = arrival_geometry(grid, domain, p_star, radius, inner, outer, geodesic)
+    else:
+        ijk, cen = cache.arrival(grid, domain, p_star, radius, inner, outer, geodesic)
     q = read_q(ijk)
     if len(ball_radii):
         q = np.where(in_balls(cen, ball_centres, ball_radii), np.maximum(q, c_star), q)
