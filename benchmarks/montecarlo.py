@@ -6,9 +6,11 @@ kernel compilation, the run(s) and the results sent back), timed from the parent
 over ``--rounds`` (the machine may be loaded) and the fastest of each is reported, with every round's figure. The
 issue's targets: 8 seeds <= 3x one seed, 32 seeds <= 8x. ``--alone`` also times today's way for comparison: 8 seeds
 as a process each, ``--workers`` at a time. ``--profile`` runs the 8-seed batch once more in this process under
-cProfile and prints where its stepping time goes.
+cProfile and prints where its stepping time goes. ``--plans`` runs the 8-seed batch in this process twice, with its
+plan cache shared by the batch's teams and with a cache per team (deviation 124), and prints the plans, the cache's
+lookups and hit rate and the time in planning.
 
-    PYTHONPATH=. python benchmarks/montecarlo.py [--t-final 300] [--rounds 2] [--alone] [--profile]
+    PYTHONPATH=. python benchmarks/montecarlo.py [--t-final 300] [--rounds 2] [--alone] [--profile] [--plans]
 """
 from __future__ import annotations
 
@@ -40,6 +42,40 @@ def timed(tasks: list, workers: int = 1) -> tuple[float, list]:
     return time.perf_counter() - t0, out
 
 
+def plan_hits(scs: list, threads: int) -> None:
+    """The batch's plans and its plan cache's use, shared by the teams and per team (deviation 124)."""
+    from taichi_cov.protocol import planning
+    from taichi_cov.step import batch_step
+    from taichi_cov.studies import batch
+
+    made: list = []
+    real_init = planning.PlanCache.__init__
+
+    def recording(self, *args, **kw):
+        real_init(self, *args, **kw)
+        made.append(self)
+
+    planning.PlanCache.__init__ = recording
+    try:
+        for shared in (True, False):
+            made.clear()
+            batch.share_plan_cache = batch_step.share_plan_cache if shared else (lambda sims: None)
+            got = batch.run_batch(scs, "cpu", threads)
+            if got["status"] != "ok":
+                raise RuntimeError(got.get("traceback"))
+            caches = {id(c): c for c in made}.values() if not shared else [made[0]]
+            lookups, hits = sum(c.lookups for c in caches), sum(c.hits for c in caches)
+            summaries = [o["result"].summary for o in got["outcomes"]]
+            plans = sum(s["waypoint_plans"] for s in summaries)
+            seconds = sum(s["wall_breakdown"]["planning_seconds"] for s in summaries)
+            print(f"{len(scs)} seeds, cache {'shared by the batch' if shared else 'per team':>19}: {plans} plans, "
+                  f"{seconds:.2f} s planning, {lookups} cache lookups, {hits} hits = "
+                  f"{100 * hits / max(lookups, 1):.1f} %", flush=True)
+    finally:
+        planning.PlanCache.__init__ = real_init
+        batch.share_plan_cache = batch_step.share_plan_cache
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="experiment-hardware")
@@ -50,7 +86,11 @@ def main() -> None:
     ap.add_argument("--alone", action="store_true", help="also 8 seeds as a process each (today's sweep)")
     ap.add_argument("--workers", type=int, default=2, help="processes at a time for --alone")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--plans", action="store_true", help="only the plan cache's hit rate on the 8-seed batch")
     a = ap.parse_args()
+    if a.plans:
+        plan_hits(scenarios(a.scenario, a.t_final, 8), a.threads)
+        return
     sizes = [int(x) for x in a.sizes.split(",")]
     scs = scenarios(a.scenario, a.t_final, max(sizes + [8]))
     walls: dict = {"1 alone": [], **{f"{b} batched": [] for b in sizes}}

@@ -50,6 +50,27 @@ def release_batch(slabs: "list[EnvSlab]") -> None:
         K.release_field(slabs[0].field)
 
 
+def share_plan_cache(sims: Sequence[Simulation]) -> None:
+    """One :class:`~taichi_cov.protocol.planning.PlanCache` for the simulations of one layout (equal domain and
+    grid spacing; deviation 124): what one team's plan computes without Q, another team's plan with the same inputs
+    reads. Each cached value is a function of the layout and its key alone, so every run stays bitwise as alone."""
+    groups: list = []
+    for sim in sims:
+        proto = sim.protocol
+        if proto is None or getattr(proto, "plan_cache", None) is None or proto.geodesic is not None:
+            continue
+        key = (sim.scenario.domain, sim.scenario.spacing)
+        for k, members in groups:
+            if k == key:
+                members.append(proto)
+                break
+        else:
+            groups.append((key, [proto]))
+    for _, members in groups:
+        for proto in members[1:]:
+            proto.plan_cache = members[0].plan_cache
+
+
 def step_together(sims: Sequence[Simulation], local_commands: Sequence["np.ndarray | None"]) -> None:
     """One step of each simulation in ``sims`` (all on slabs of one field, any subset of its environments), with
     ``local_commands[i]`` as :meth:`Simulation.step`'s ``local_commands`` of simulation i."""

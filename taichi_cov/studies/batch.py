@@ -78,7 +78,7 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
 
         from ..control.registry import one_lookup
         from ..step.arch import init_taichi
-        from ..step.batch_step import batch_field, release_batch, step_together
+        from ..step.batch_step import batch_field, release_batch, share_plan_cache, step_together
         from ..step.simulation import Simulation
 
         t_final = {sc.t_final for sc in scenarios}
@@ -90,6 +90,7 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
         try:
             with one_lookup():  # the plug-ins' entry points read once for the B simulations
                 sims = [Simulation(sc, arch=arch, threads=threads, field=slab) for sc, slab in zip(scenarios, slabs)]
+            share_plan_cache(sims)  # the plans' Q-free parts computed once for the batch (deviation 124)
             n_total = int(round(scenarios[0].t_final / sims[0].dt))  # Simulation.run's count from t = 0
             commands = [None] * len(sims)
             gc.collect()

@@ -59,3 +59,20 @@ def test_a_run_with_the_plan_cache_is_bitwise_the_run_without_it_and_its_plans_h
     monkeypatch.setattr(PlanCache, "_get", lambda self, table, key, make: make())  # every lookup computes
     _, plans_off, *uncached = run()
     assert plans_off == plans and cached == uncached
+
+
+def test_the_teams_of_a_batch_of_one_layout_share_one_plan_cache():
+    from taichi_cov.step.batch_step import batch_field, release_batch, share_plan_cache
+    from taichi_cov.step.simulation import Simulation
+
+    base = small_hybrid()
+    slabs = batch_field(base, 3)
+    sims = [Simulation(base.with_overrides(seed=s), field=slab) for s, slab in zip((1, 2, 3), slabs)]
+    try:
+        assert len({id(s.protocol.plan_cache) for s in sims}) == 3
+        share_plan_cache(sims)
+        assert len({id(s.protocol.plan_cache) for s in sims}) == 1
+    finally:
+        for s in sims:
+            s.close()
+        release_batch(slabs)
