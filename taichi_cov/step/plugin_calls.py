@@ -23,6 +23,7 @@ from typing import Sequence
 from ..control import (LocalViews, TrackerViews, checked_command, checked_commands, concatenate_local_views,
                        concatenate_tracker_views)
 from ..errors import PluginFailure, PluginTimeout, interrupt_is_users, sigints
+from ..model.kinematics import level_flight
 
 
 class CallTimeUp(BaseException):
@@ -223,9 +224,7 @@ def _joint_key(role: str, tr: TeamRows) -> "tuple | None":
     if not len(g) or g[0] < 0 or not (g == g[0]).all() or not getattr(keys[g[0]][1], "pure_batch", False):
         return None
     v = tr.views
-    if role == "tracker":
-        from ..model.kinematics import level_flight  # the batch's level-flight flag picks the tracker's formulas
-
+    if role == "tracker":  # the batch's level-flight flag picks the tracker's formulas
         return role, keys[g[0]], level_flight(v.roll, v.pitch), tr.caller.call_time_limit, tr.t, tr.step
     return role, keys[g[0]], tr.caller.call_time_limit, tr.t, tr.step, np.shape(v.positions), _SpecsKey(v.specs)
 
