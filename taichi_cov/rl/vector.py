@@ -31,8 +31,10 @@ MAX_FIELDS = 16
 #: to psutil's RSS after a reset and three steps of B = 10 and B = 90 environments (separate processes, Linux
 #: x86-64, Taichi 1.7 CPU), per environment: demo 0.41 MiB, hemisphere-10 2.48 MiB, experiment 1.38 MiB, the
 #: tests' small hemisphere 0.19 MiB (B = 90 and 300); the fit, 120 KiB + 8.2 B a box voxel + 2.8 B a domain
-#: voxel, rounded up here (the estimate is 4-5 % above each measurement)
-PER_ENV_BYTES = 128 * 2 ** 10
+#: voxel, rounded up here (the estimate is 4-5 % above each measurement). At B = 512 a demo team takes more:
+#: 0.662 MiB per team between B = 8 and B = 512 (``benchmarks/rl.py --memory 8,512``, issue 32; 0.405 MiB between
+#: 8 and 64), so the fixed part is 400 KiB, not 120 KiB: the demo's estimate is then 0.70 MiB a team, 6 % above
+PER_ENV_BYTES = 400 * 2 ** 10
 PER_ENV_BYTES_PER_BOX_VOXEL = 8.5
 PER_ENV_BYTES_PER_DOMAIN_VOXEL = 3.0
 

@@ -117,7 +117,8 @@ def test_the_batch_estimate_grows_by_one_environments_share_per_environment():
     one, per_env = V.estimate_batch_memory(demo, 1)
     many, per_env2 = V.estimate_batch_memory(demo, 20001)
     assert per_env2 == per_env and many - one == pytest.approx(20000 * per_env, rel=1e-12)
-    # measured (psutil RSS): ~0.43 MiB per environment of demo; 20 000 of them passed 3 GB and kept growing
+    # measured (psutil RSS): ~0.43 MiB per environment of demo at B = 90, 0.66 MiB at B = 512 (benchmarks/rl.py
+    # --memory 8,512); 20 000 of them passed 3 GB and kept growing
     assert 0.4 * 2 ** 20 < per_env < 2 * 2 ** 20 and many > 8e9
     # with information decay every environment has a field and a grid of its own: a run's grid part more
     _, alone = V.estimate_batch_memory(demo, 4, shared=False)
