@@ -43,13 +43,13 @@ def timed(tasks: list, workers: int = 1) -> tuple[float, list]:
 
 
 def plan_hits(scs: list, threads: int) -> None:
-    """The batch's plans and its plan cache's use, shared by the teams and per team (deviation 124)."""
+    """The batch's plans and its plan cache's use: shared by the teams, per team, and off (deviation 124)."""
     from taichi_cov.protocol import planning
     from taichi_cov.step import batch_step
     from taichi_cov.studies import batch
 
     made: list = []
-    real_init = planning.PlanCache.__init__
+    real_init, real_get, real_share = planning.PlanCache.__init__, planning.PlanCache._get, batch_step.share_plan_cache
 
     def recording(self, *args, **kw):
         real_init(self, *args, **kw)
@@ -57,23 +57,24 @@ def plan_hits(scs: list, threads: int) -> None:
 
     planning.PlanCache.__init__ = recording
     try:
-        for shared in (True, False):
+        for mode in ("shared by the batch", "per team", "off"):
             made.clear()
-            batch.share_plan_cache = batch_step.share_plan_cache if shared else (lambda sims: None)
+            batch_step.share_plan_cache = real_share if mode == "shared by the batch" else (lambda sims: None)
+            planning.PlanCache._get = real_get if mode != "off" else (lambda self, table, key, make: make())
             got = batch.run_batch(scs, "cpu", threads)
             if got["status"] != "ok":
                 raise RuntimeError(got.get("traceback"))
-            caches = {id(c): c for c in made}.values() if not shared else [made[0]]
+            caches = list({id(c): c for c in made}.values())
             lookups, hits = sum(c.lookups for c in caches), sum(c.hits for c in caches)
             summaries = [o["result"].summary for o in got["outcomes"]]
             plans = sum(s["waypoint_plans"] for s in summaries)
             seconds = sum(s["wall_breakdown"]["planning_seconds"] for s in summaries)
-            print(f"{len(scs)} seeds, cache {'shared by the batch' if shared else 'per team':>19}: {plans} plans, "
-                  f"{seconds:.2f} s planning, {lookups} cache lookups, {hits} hits = "
-                  f"{100 * hits / max(lookups, 1):.1f} %", flush=True)
+            rate = f"{lookups} lookups, {hits} hits = {100 * hits / max(lookups, 1):.1f} %" if mode != "off" else ""
+            print(f"{len(scs)} seeds, plan cache {mode:>19}: {plans} plans, {seconds:.3f} s planning "
+                  f"({1e3 * seconds / max(plans, 1):.2f} ms a plan); {rate}", flush=True)
     finally:
-        planning.PlanCache.__init__ = real_init
-        batch.share_plan_cache = batch_step.share_plan_cache
+        planning.PlanCache.__init__, planning.PlanCache._get = real_init, real_get
+        batch_step.share_plan_cache = real_share
 
 
 def main() -> None:
