@@ -26,13 +26,12 @@ from .. import kernels as K
 from . import act_step
 from .act_step import clamped_candidates
 from .arch import init_taichi
-from .plugin_calls import read_only as _ro, when, whose
-from ..control import LocalViews, TrackerViews, checked_commands, concatenate_tracker_views
+from .plugin_calls import TeamRows, commands_for_teams, read_only as _ro
+from ..control import LocalViews, TrackerViews
 from ..domain import build_domain, build_grid
 from ..kernels.env_slabs import EnvSlab
 from ..kernels.motion import NEEDS_CLAMP, MotionBatch
 from ..kernels.pool import layout_key
-from ..model.kinematics import level_flight
 from ..scenario import Scenario
 from geometry.shells import shell_scale
 
@@ -336,70 +335,46 @@ def _tracker_views(team: "Simulation", plan) -> TrackerViews:
 
 def _plugin_commands(teams: "Sequence[Simulation]", commands: "list[np.ndarray]", asks: list) -> None:
     """The one place the commands stage calls plug-ins, for every team at once: ``asks[k]`` lists team k's
-    (role, agents, views) and their rows of ``commands[k]`` are written here. Local laws: each team's call
-    grouped by plug-in class and settings (``PluginCaller.grouped``); trackers: one joint call for the teams
-    that can share it (:func:`_trackers_together`), each team's own call otherwise."""
-    trackers = []
-    for team, cmd, ask in zip(teams, commands, asks):
-        for role, idx, views in ask:
-            if role == "local":
-                with _limited(team):
-                    cmd[idx] = team._call_grouped("local", idx, views, team._law_names, team.local_laws)
-            else:
-                trackers.append((team, cmd, idx, views))
-    if trackers:
-        _trackers_together(trackers)
+    (role, agents, views) and their rows of ``commands[k]`` are written here. Each role's plug-ins for all teams
+    in one call where they can share it (:func:`~taichi_cov.step.plugin_calls.commands_for_teams`, deviation
+    123), local laws before trackers (a team's order alone); a batch of one is its own grouped call."""
+    for role in ("local", "tracker"):
+        rows, owners = [], []
+        for team, cmd, ask in zip(teams, commands, asks):
+            for r, idx, views in ask:
+                if r == role:
+                    names, plugins = ((team._law_names, team.local_laws) if role == "local"
+                                      else (team._tracker_names, team.trackers))
+                    rows.append(TeamRows(team.plugins, idx, views, names, plugins, team.time, team.steps + 1))
+                    owners.append((team, cmd))
+        if len(rows) == 1:  # alone: the team's own grouped call, no joint key to build
+            (team, cmd), tr = owners[0], rows[0]
+            with _limited(team):
+                cmd[tr.idx] = tr.caller.grouped(role, tr.idx, tr.views, tr.names, tr.plugins, tr.t, tr.step)
+        elif rows:
+            for (_, cmd), tr, c in zip(owners, rows, commands_for_teams(role, rows)):
+                cmd[tr.idx] = c
 
 
-def _trackers_together(members: list) -> None:
-    """The tracking agents' rows of each (team, commands, agents, views) in ``members``: one ``command_batch`` call
-    for the teams whose tracking agents all use one plug-in group that declares ``pure_batch`` (its batch a
-    function of the views alone, row by row), of one class, name and settings, with the same level-flight flag;
-    each team's own call otherwise, or when the joint call fails (its own call then reports the failure,
-    naming its agents)."""
-    groups: dict = {}
-    for m in members:
-        key = _joint_key(m[0], m[2], m[3]) if len(members) > 1 else None
-        groups.setdefault(key, []).append(m)
-    for key, group in groups.items():
-        if key is None or len(group) == 1 or not _joint_call(group):
-            for team, cmd, idx, views in group:
-                with _limited(team):
-                    cmd[idx] = team._call_grouped("tracker", idx, views, team._tracker_names, team.trackers)
-
-
-def _joint_key(team: "Simulation", idx: np.ndarray, views) -> "tuple | None":
-    """What teams must share to have their trackers called together (None: this one calls its own): the
-    batch group's (name, class, settings) as ``PluginCaller.batch_groups`` caches it, the level-flight flag and
-    the call time limit."""
-    gid, keys = team.plugins.batch_groups("tracker", team._tracker_names, team.trackers)
-    g = gid[idx]
-    if g[0] < 0 or not (g == g[0]).all() or not getattr(keys[g[0]][1], "pure_batch", False):
-        return None
-    return keys[g[0]], level_flight(views.roll, views.pitch), team.plugins.call_time_limit
-
-
-def _joint_call(members: list) -> bool:
-    """One checked call for every member's tracking agents; False (nothing written) if it fails."""
-    team0, _, idx0, _ = members[0]
-    views = concatenate_tracker_views([m[3] for m in members])
-    name, plug = team0._tracker_names[int(idx0[0])], team0.trackers[int(idx0[0])]
-    t0 = _time.perf_counter()
-    try:
-        with _limited(team0):
-            c = team0.plugins._guarded("tracker", name, (), plug.command_batch, views, team0.time, team0.steps + 1)
-        c = checked_commands(name, c, len(views), whose("tracker", ()), when(team0.time, team0.steps + 1), ())
-    except Exception:  # noqa: BLE001 - each team's own call reports it, naming its agents
-        return False
-    dt = (_time.perf_counter() - t0) / len(views)
-    k = 0
-    for team, cmd, idx, _ in members:
-        cmd[idx] = c[k:k + len(idx)]
-        k += len(idx)
-        acc = team.plugins.controller_time["tracker"]
-        acc[0] += dt * len(idx)
-        acc[1] += len(idx)
-    return True
+def share_plan_cache(teams: "Sequence[Simulation]") -> None:
+    """One :class:`~taichi_cov.protocol.planning.PlanCache` for the teams of one layout (equal domain and grid
+    spacing; deviation 124): what one team's plan computes without Q, another team's plan with the same inputs
+    reads. Each cached value is a function of the layout and its key alone, so every run stays bitwise as alone."""
+    groups: list = []
+    for team in teams:
+        proto = team.protocol
+        if proto is None or getattr(proto, "plan_cache", None) is None or proto.geodesic is not None:
+            continue
+        key = (team.scenario.domain, team.scenario.spacing)
+        for k, members in groups:
+            if k == key:
+                members.append(proto)
+                break
+        else:
+            groups.append((key, [proto]))
+    for _, members in groups:
+        for proto in members[1:]:
+            proto.plan_cache = members[0].plan_cache
 
 
 # ---------------------------------------------------------------------- the motion stage and the end
