@@ -17,7 +17,7 @@ HALF_STEPS = ("_step_once", "_step_begin", "_step_end", "_step_events", "_step_p
               "_sense_outputs", "_commands", "_local_commands", "_tracker_views", "_move_begin", "_move_team",
               "_act_end")
 STAGES = ("_events", "_voltages", "_partition", "_kernel_inputs", "_kernels", "_kernel_outputs", "_commands", "_plan",
-          "_plugin_commands", "_trackers_together", "_motion", "_move_alone", "_end")
+          "_plugin_commands", "_motion", "_move_alone", "_end")
 
 
 def _sources():
