@@ -11,7 +11,7 @@
 * :mod:`.motion` — the step's motion stage (saturation, eq. 1–2, the guards' fast paths, Γ_i, distances), and
   :class:`~.motion.MotionBatch`: the stages of B teams in one launch;
 * :mod:`.env_slabs` — several environments on one field (one payload slab each, one footprint launch for all);
-* :mod:`.pool` — idle fields reused across simulations of one layout (a compile cache).
+* :mod:`.pool` — idle fields reused across simulations of one capacity class, any layout (a compile cache).
 
 May import: ``geometry``, :mod:`taichi_cov.model` (the modes' names, the reference's constants) and errors;
 never the protocol or anything above it.
@@ -19,10 +19,11 @@ never the protocol or anything above it.
 from .full_pass import AGE_BINS
 from .footprint import (BOX_SLACK, COS_SLACK, PARALLEL_MIN_VOXELS, CoverageField, footprint_boxes)
 from geometry.blocks import BLOCK, BLOCK_VOXELS, INDEX_LIMIT, BlockLayout, check_index_limit
-from .pool import FIELD_POOL, POOL_MAX_IDLE, POOL_PER_LAYOUT, FieldPool, acquire_field, layout_key, release_field
+from .pool import (FIELD_POOL, POOL_MAX_IDLE, POOL_PER_LAYOUT, FieldPool, acquire_field, compiled_kernel_count, layout_key,
+                   release_field)
 from .records import AGENT_DTYPE, AGENT_WORDS, FOOTPRINT_DTYPE, FOOTPRINT_WORDS
 
 __all__ = ["AGE_BINS", "AGENT_DTYPE", "AGENT_WORDS", "BLOCK", "BLOCK_VOXELS", "BOX_SLACK", "BlockLayout", "COS_SLACK",
-           "CoverageField", "FIELD_POOL", "FOOTPRINT_DTYPE", "FOOTPRINT_WORDS", "FieldPool", "INDEX_LIMIT",
+           "CoverageField", "FIELD_POOL", "compiled_kernel_count", "FOOTPRINT_DTYPE", "FOOTPRINT_WORDS", "FieldPool", "INDEX_LIMIT",
            "PARALLEL_MIN_VOXELS", "POOL_MAX_IDLE", "POOL_PER_LAYOUT", "acquire_field", "check_index_limit",
            "footprint_boxes", "layout_key", "release_field"]

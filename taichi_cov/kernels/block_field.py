@@ -26,40 +26,89 @@ Accessors for other kernels (``@ti.func``, stable names): :meth:`payload_index` 
 ``for l in range(BLOCK³)`` at ``e = b · BLOCK³ + l``.
 """
 
+from collections import namedtuple
+
 import numpy as np
 import taichi as ti
 
 from geometry.blocks import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS, BlockLayout
 
 from . import portable_ti as _pt
+from .records import _table
 
 _M = BLOCK - 1  # a voxel's offset in its block: index & _M
 
+#: the layout's values the kernels read at run time (``lay``, float64: every integer here is exact in it), so
+#: that one compiled kernel serves every layout of its capacity class (deviation 110)
+_LAY = _table(origin=3, spacing=3, voxel_volume=1, shape=3, payload=1, per_axis=3, rows_per_chunk=1, chunk=1)
+
+#: below this many entries a capacity doubles; above it, it steps by a quarter of its leading power of two
+#: (≤ 25 % over the need; deviation 110)
+CLASS_FINE_ABOVE = 2 ** 24
+#: the smallest classes: payload words per environment, box blocks per axis, chunks, footprint scratch voxels
+MIN_PAYLOAD = 2 ** 18
+MIN_TABLE_AXIS = 16
+MIN_CHUNKS = 2 ** 10
+MIN_SCRATCH = 2 ** 16
+MIN_ROW = 32  # the per-row geometry arrays of the footprint loop (voxels along z, whole groups of 8)
+
+
+def capacity_class(n: int, minimum: int) -> int:
+    """The capacity of the class of a need of ``n`` entries (deviation 110): ``minimum`` doubled until it holds
+    ``n`` while that stays ≤ :data:`CLASS_FINE_ABOVE`; past it, ``n`` rounded up to a multiple of a quarter of
+    its leading power of two (steps of ×1.25 … ×1.14)."""
+    n = max(int(n), 1)
+    if n <= max(minimum, CLASS_FINE_ABOVE):
+        c = int(minimum)
+        while c < n:
+            c *= 2
+        if c <= max(minimum, CLASS_FINE_ABOVE):
+            return c
+    step = 2 ** max(0, n.bit_length() - 1 - 2)
+    return -(-n // step) * step
+
+
+#: the capacities a field is allocated with (every entry a :func:`capacity_class`): box blocks along each axis
+#: (the block table), payload words per environment (the domain blocks' coordinates: payload / BLOCK³), the
+#: footprint's chunks, its scratch voxels (cidx, cs) and its per-row geometry arrays (voxels along z)
+Capacity = namedtuple("Capacity", "table payload chunks scratch row")
+
 
 class BlockStorage:
-    """Mixin of :class:`~.footprint.CoverageField`: the layout's Taichi fields and their accessors."""
+    """Mixin of :class:`~.footprint.CoverageField`: the layout's Taichi fields and their accessors.
 
-    def _place_storage(self, fb: "ti.FieldsBuilder", layout: BlockLayout) -> None:
-        """Declare the layout's fields in the field's SNode tree ``fb`` (filled by :meth:`_fill_storage`)."""
-        self.layout = layout
-        self.nblocks = layout.nblocks
-        # Taichi has no empty fields: a domain without a block gets one unused block (nothing is inside it)
-        self.n_blocks = max(layout.n_blocks, 1)
-        self.payload_size = self.n_blocks * BLOCK_VOXELS
-        self.block_table = ti.field(ti.i32)
-        fb.dense(ti.ijk, layout.nblocks).place(self.block_table)
+    The fields are allocated by capacity class (:class:`Capacity`, deviation 110), not by layout: any layout
+    that fits is loaded into them (:meth:`_fill_storage`) and the layout's values the kernels need (origin,
+    spacing, shape, payload size, the footprint's extents) sit in the small field ``lay`` (:data:`_LAY`), so a
+    field of one class serves many layouts with the kernels it compiled once."""
+
+    def _place_storage(self, fb: "ti.FieldsBuilder", cap: Capacity) -> None:
+        """Declare the fields of capacity ``cap`` in the field's SNode tree ``fb`` (filled by :meth:`_fill_storage`)."""
+        self.capacity = cap
+        self.block_table = ti.field(ti.i32)  # −1 past the layout's blocks: no domain voxel there
+        fb.dense(ti.ijk, cap.table).place(self.block_table)
         self.block_coords = ti.field(ti.i32)
-        fb.dense(ti.ij, (self.n_blocks, 3)).place(self.block_coords)
+        fb.dense(ti.ij, (cap.payload // BLOCK_VOXELS, 3)).place(self.block_coords)
         self.q = ti.field(self.real)  # n_envs slabs of payload_size words (issue 21), one without environments
-        fb.dense(ti.i, self.n_envs * self.payload_size).place(self.q)
+        fb.dense(ti.i, self.n_envs * cap.payload).place(self.q)
         if self.decay:  # per voxel: the time of its last update (and its own rate)
             self.tq = ti.field(ti.f64)
-            fb.dense(ti.i, self.payload_size).place(self.tq)
+            fb.dense(ti.i, cap.payload).place(self.tq)
             if self.use_rate_map:
                 self.rate = ti.field(ti.f64)
-                fb.dense(ti.i, self.payload_size).place(self.rate)
+                fb.dense(ti.i, cap.payload).place(self.rate)
             self.zero_bits = ti.field(ti.u64)  # stays 0: portable_ti's fences read it at run time (issue 34)
             fb.place(self.zero_bits)
+        self.lay = ti.field(ti.f64)  # the layout's values (_LAY), written by _fill_storage
+        fb.dense(ti.i, _LAY.width).place(self.lay)
+
+    def _set_layout(self, layout: BlockLayout) -> None:
+        """The host's view of the layout now in the fields (its sizes; the kernels read ``lay``)."""
+        self.layout = layout
+        self.nblocks = layout.nblocks
+        # a domain without a block gets one unused block (nothing is inside it)
+        self.n_blocks = max(layout.n_blocks, 1)
+        self.payload_size = self.n_blocks * BLOCK_VOXELS
 
     def _payload(self, per_block: np.ndarray, dtype) -> np.ndarray:
         """A (layout.n_blocks, BLOCK³) host array as the flat payload (padded with the unused block)."""
@@ -68,15 +117,49 @@ class BlockStorage:
         return out
 
     def _fill_storage(self, decay_map: "np.ndarray | None") -> None:
-        """Write the layout into the fields: the table, the coordinates, Q = 0 (−0.0) on the domain voxels."""
+        """Write the layout into the fields: the table, the coordinates, Q = 0 (−0.0) on the domain voxels, and
+        its values in ``lay``. Past the layout (up to the capacity) the table is −1 and the payload +0.0."""
         lay = self.layout
-        self.block_table.from_numpy(lay.table)
-        coords = np.zeros((self.n_blocks, 3), dtype=np.int32)
+        cap = self.capacity
+        table = np.full(cap.table, -1, dtype=np.int32)
+        table[tuple(slice(0, n) for n in lay.table.shape)] = lay.table
+        self.block_table.from_numpy(table)
+        coords = np.zeros((cap.payload // BLOCK_VOXELS, 3), dtype=np.int32)
         coords[: lay.n_blocks] = lay.coords
         self.block_coords.from_numpy(coords)
-        self.q.from_numpy(np.tile(self._payload(np.where(lay.cells, -0.0, 0.0), self._real_np()), self.n_envs))
+        q = np.zeros(self.n_envs * cap.payload, dtype=self._real_np())
+        q[: self.n_envs * self.payload_size] = np.tile(self._payload(np.where(lay.cells, -0.0, 0.0), self._real_np()),
+                                                       self.n_envs)
+        self.q.from_numpy(q)
         if self.use_rate_map:
-            self.rate.from_numpy(self._payload(lay.to_blocks(np.asarray(decay_map, dtype=np.float64)), np.float64))
+            rate = np.zeros(cap.payload, dtype=np.float64)
+            rate[: self.payload_size] = self._payload(lay.to_blocks(np.asarray(decay_map, dtype=np.float64)), np.float64)
+            self.rate.from_numpy(rate)
+        self.lay.from_numpy(self._lay_values())
+
+    def _lay_values(self) -> np.ndarray:
+        """The :data:`_LAY` row of the layout now in the fields (the footprint's columns from :attr:`per_axis` etc.)."""
+        v = np.zeros(_LAY.width, dtype=np.float64)
+        v[_LAY.origin:_LAY.origin + 3] = self.origin
+        v[_LAY.spacing:_LAY.spacing + 3] = self.spacing
+        v[_LAY.voxel_volume] = self.voxel_volume
+        v[_LAY.shape:_LAY.shape + 3] = self.shape
+        v[_LAY.payload] = self.payload_size
+        v[_LAY.per_axis:_LAY.per_axis + 3] = self.per_axis
+        v[_LAY.rows_per_chunk] = self.rows_per_chunk
+        v[_LAY.chunk] = self.chunk
+        return v
+
+    # ------------------------------------------------------------------ the layout's values, in kernels
+    @ti.func
+    def _lay_i(self, col):
+        """An integer of ``lay`` (column ``col``, a compile-time constant) as i32."""
+        return ti.cast(self.lay[col], ti.i32)
+
+    @ti.func
+    def _payload_words(self):
+        """The layout's payload size (stored words per environment; the slab stride)."""
+        return ti.cast(self.lay[_LAY.payload], ti.i32)
 
     def _real_np(self):
         return np.float64 if self.real == ti.f64 else np.float32
@@ -132,6 +215,14 @@ class BlockStorage:
 
     # ------------------------------------------------------------------ sizes
     def memory_bytes(self) -> int:
-        """Bytes of the field's storage: the payload (Q, with decay tq and the rates), the block table and coordinates."""
+        """Bytes of the layout's storage: the payload (Q, with decay tq and the rates), the block table and coordinates
+        (the layout's need; its capacity class holds up to 2× that, 1.25× for big fields: :meth:`allocated_bytes`)."""
         per_voxel = (4 if self.real == ti.f32 else 8) + (8 if self.decay else 0) + (8 if self.use_rate_map else 0)
         return self.n_envs * self.payload_size * per_voxel + 4 * int(np.prod(self.nblocks)) + 12 * self.n_blocks
+
+    def allocated_bytes(self) -> int:
+        """Bytes the field's storage is allocated with: :meth:`memory_bytes` of its capacity class (deviation 110)."""
+        cap = self.capacity
+        per_voxel = (4 if self.real == ti.f32 else 8) + (8 if self.decay else 0) + (8 if self.use_rate_map else 0)
+        return (self.n_envs * cap.payload * per_voxel + 4 * int(np.prod(cap.table))
+                + 12 * (cap.payload // BLOCK_VOXELS))

@@ -14,6 +14,7 @@ environment's simulation runs on its slab unchanged. Not with information decay 
 import numpy as np
 import taichi as ti
 
+from .block_field import _LAY
 from .planning import ShellCubeSums
 from .records import STAGE_OUT_DTYPE
 
@@ -27,27 +28,29 @@ class EnvKernels:
         """out[n] = Q of env ijk[n, 3] at voxel ijk[n, :3], ``outside`` where that is no domain voxel (or off the
         box); no decay."""
         ti.loop_config(serialize=ti.static(self.interleave))
-        shape = ti.static(self.shape)
+        L = ti.static(_LAY)
+        shape = ti.Vector([self._lay_i(L.shape), self._lay_i(L.shape + 1), self._lay_i(L.shape + 2)])
+        words = self._payload_words()
         for n in range(ijk.shape[0]):
             v = self.real(outside)
             i, j, k = ijk[n, 0], ijk[n, 1], ijk[n, 2]
             if 0 <= i < shape[0] and 0 <= j < shape[1] and 0 <= k < shape[2]:
                 e = self.payload_index(i, j, k)
                 if e >= 0:
-                    w = self.q[ijk[n, 3] * ti.static(self.payload_size) + e]
+                    w = self.q[ijk[n, 3] * words + e]
                     if self.is_inside(w):
                         v = -w
             out[n] = v
 
     @ti.kernel
     def _clear_slab(self, base: ti.i32):
-        for e in range(base, base + self.payload_size):
+        for e in range(base, base + self._payload_words()):
             if self.is_inside(self.q[e]):
                 self.q[e] = -self.real(0.0)
 
     @ti.kernel
     def _slab_values(self, out: ti.types.ndarray(ndim=1), base: ti.i32):
-        for e in range(self.payload_size):
+        for e in range(self._payload_words()):
             v = self.q[base + e]
             w = self.real(0.0)
             if self.is_inside(v):

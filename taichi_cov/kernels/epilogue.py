@@ -25,6 +25,7 @@ import taichi as ti
 
 from ..model.modes import EDGE_NAMES, N_SUBWAYPOINTS, Mode
 from .exact import wrap_angle
+from .block_field import _LAY
 from .records import _PART
 
 #: the automaton's guards (automaton.g_*) in the order :meth:`StepEpilogue._guards` computes them
@@ -77,7 +78,7 @@ class StepEpilogue:
         S = ti.static(self._sin)
         O = ti.static(self._sout)
         CO = ti.static(self._c_out)
-        vol = ti.f64(self.voxel_volume)
+        vol = self.lay[_LAY.voxel_volume]  # the layout's, at run time (deviation 110)
         # as reference.rotation's names; geometry.portable's values, computed by the host (issue 34)
         T = ti.static(self._trig)
         cp, sp, ct, st = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch]
@@ -125,7 +126,7 @@ class StepEpilogue:
         mode = ti.cast(io[a, S.mode], ti.i32)
         is_outer = ti.cast(io[a, S.outer_agent] != 0, ti.i32)
         in_sub = is_outer | ti.cast(self._shell_norm(x, y, z, ti.f64) <= io[a, P.shell_outer], ti.i32)  # one-sided
-        e = io[a, CO + _PART.e_hat_aug] * ti.f64(self.voxel_volume)  # ê_i on Q̂_i (eq. 12)
+        e = io[a, CO + _PART.e_hat_aug] * self.lay[_LAY.voxel_volume]  # ê_i on Q̂_i (eq. 12)
         # the distance to the target: the waypoint (ζ1) or the current sub-waypoint (ζ3, ζ4); none (+inf) else
         has_target = 0
         tc = ti.i32(S.target)  # the target's first column

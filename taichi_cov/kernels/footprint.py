@@ -63,7 +63,8 @@ from geometry.grid import Grid
 from geometry import portable as pm
 
 from . import portable_ti as _pt
-from .block_field import BlockStorage
+from .block_field import (_LAY, MIN_CHUNKS, MIN_PAYLOAD, MIN_ROW, MIN_SCRATCH, MIN_TABLE_AXIS, BlockStorage, Capacity,
+                          capacity_class)
 from .env_slabs import EnvKernels
 from .epilogue import StepEpilogue
 from .full_pass import FullPass
@@ -121,17 +122,14 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
     def __init__(self, grid: Grid, c_star: float, n_agents: int, max_range: float,
                  dtype: str = "f32", shell_scale: "np.ndarray | None" = None, chunk: int = 256,
                  update: "str | None" = None, c1_normalised: bool = False, decay_rate: float = 0.0,
-                 decay_map: "np.ndarray | None" = None, n_envs: int = 1) -> None:
-        layout = BlockLayout(grid.mask)  # refuses a box or a domain past the 32-bit index range
+                 decay_map: "np.ndarray | None" = None, n_envs: int = 1, layout: "BlockLayout | None" = None,
+                 capacity: "Capacity | None" = None) -> None:
+        if layout is None:
+            layout = BlockLayout(grid.mask)  # refuses a box or a domain past the 32-bit index range
         self.decay_rate = float(decay_rate)
         if not 0.0 <= self.decay_rate < math.inf:
             raise ValueError(f"decay_rate = {decay_rate}: must be finite and >= 0 1/s")
-        if decay_map is not None:
-            decay_map = np.asarray(decay_map, dtype=np.float64)
-            if decay_map.shape != tuple(grid.shape):
-                raise ValueError(f"decay_map of shape {decay_map.shape}, expected the grid's {tuple(grid.shape)}")
-            if not np.all(np.isfinite(decay_map)) or np.any(decay_map < 0):
-                raise ValueError("decay_map: rates must be finite and >= 0 1/s")
+        decay_map = _checked_decay_map(decay_map, grid)
         self.use_rate_map = decay_map is not None
         #: compile the lazy decay in (a static flag: without decay the kernels are the code of no decay)
         self.decay = self.use_rate_map or self.decay_rate > 0
@@ -147,16 +145,15 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         if self.n_envs > 1 and self.decay:
             raise ValueError("n_envs > 1: a field with information decay keeps one clock; use one field per environment")
         self.n_rows = self.n_envs * self.n_agents  #: agent rows of a step: every environment's team
-        slab = max(layout.n_blocks, 1) * BLOCK_VOXELS
-        if self.n_envs * slab >= INDEX_LIMIT:
-            raise ValueError(f"{self.n_envs} environments of {slab} stored voxels exceed Taichi's 2^31 index limit: "
-                             "fewer environments or a coarser grid")
         self.max_range = float(max_range)
+        self.chunk_target = int(chunk)  #: the ``chunk`` asked for: the extents of each layout follow from it
+        need = field_capacity(layout, grid.spacing, self.max_range, self.chunk_target, self.n_agents, self.n_envs)
+        if capacity is None:
+            capacity = need
+        elif not capacity_holds(capacity, need):
+            raise ValueError(f"capacity {tuple(capacity)} does not hold this layout's {tuple(need)}")
         self.real = ti.f32 if dtype == "f32" else ti.f64
         self.itype = ti.i32 if dtype == "f32" else ti.i64
-        self.origin = [float(v) for v in grid.origin]
-        self.spacing = [float(v) for v in grid.spacing]
-        self.shape = grid.shape
         self.use_scale = shell_scale is not None
         sc = np.ones(3) if shell_scale is None else np.asarray(shell_scale, dtype=np.float64)
         self.shell_scale = [float(v) for v in sc]
@@ -174,7 +171,6 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         #: the kernel computes the step's epilogue (:mod:`.epilogue`): not where the host computes the trigonometry
         #: (there the caller keeps the NumPy references; :meth:`stage_outputs` then proposes no mode)
         self.epilogue = not self.host_trig
-        self.voxel_volume = float(grid.voxel_volume)
         if self.host_trig and dtype != "f32":
             raise ValueError(f"dtype = {dtype!r}: the {cfg.arch.name} backend has no 64-bit cos, acos or exp; "
                              "use dtype = 'f32' there, or arch cpu or cuda for 'f64'")
@@ -184,17 +180,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         self.parallel_min_voxels = PARALLEL_MIN_VOXELS if self.interleave else 0
         if self.interleave and self.threads == 1:
             self.parallel_min_voxels = math.inf  # one thread: the pool would only add its wake-up cost
-        # scratch: the bounding box of one footprint has at most per_axis voxels along each axis
-        self.per_axis = [int(math.ceil(2 * self.max_range * (1 + BOX_SLACK) / h)) + 3 for h in self.spacing]
-        px, py, pz = self.per_axis
-        if max(py, pz) >= 2 ** 15:
-            raise ValueError(f"sensing range {max_range} spans {max(py, pz)} voxels: at most 32767 per axis")
-        self.rows_per_chunk = max(1, min(py, int(chunk) // pz))
-        self.chunk = self.rows_per_chunk * pz  # most voxels one chunk visits
-        self.max_chunks = self.n_rows * px * (-(-py // self.rows_per_chunk))
-        if self.max_chunks * self.chunk >= INDEX_LIMIT:
-            raise ValueError(f"footprint scratch of {self.max_chunks * self.chunk:.3g} voxels exceeds Taichi's 2^31 "
-                             "index limit: fewer agents, a shorter sensing range or a coarser grid")
+        self._set_grid(grid, layout)
         n = max(self.n_agents, 1)
         rows = max(self.n_rows, 1)
         # every field of this object lives in one SNode tree that close() frees: Taichi 1.7 allows
@@ -211,15 +197,15 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 fb.place(f)
             return f
 
-        self._place_storage(fb, layout)
+        self._place_storage(fb, capacity)
         self.ag = dense(ti.f64, (rows, _AG.width))
         self.agi = dense(ti.i32, (rows, _AGI.width))
         self.nbt = dense(ti.f64, (rows, n, _NBR.width))
-        self.chunks = dense(ti.i32, (self.max_chunks, _CH.width))
+        self.chunks = dense(ti.i32, (capacity.chunks, _CH.width))
         self.counts = dense(ti.i32, _CNT.width)
-        self.partial = dense(ti.f64, (self.max_chunks, FOOTPRINT_WORDS))  # columns _PART
-        self.cidx = dense(ti.i32, self.max_chunks * self.chunk)
-        self.cs = dense(self.real, self.max_chunks * self.chunk)
+        self.partial = dense(ti.f64, (capacity.chunks, FOOTPRINT_WORDS))  # columns _PART
+        self.cidx = dense(ti.i32, capacity.scratch)  # chunk t's list at t · chunk (the layout's chunk: _LAY)
+        self.cs = dense(self.real, capacity.scratch)
         self._place_full_pass(dense)
         self._tree = fb.finalize()
         # host-side I/O buffer, one row per agent (of every environment): AGENT_DTYPE | active | neighbour row | FOOTPRINT_DTYPE,
@@ -245,6 +231,49 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         self._stage_out = recs["stage_out"]
         self._stage_out["next_mode"] = -1.0  # no mode proposed until an epilogue has run
         self._fill_storage(decay_map)
+
+    def _set_grid(self, grid: Grid, layout: BlockLayout) -> None:
+        """The host's values of a layout (its grid and the footprint's extents), for :meth:`_fill_storage`."""
+        self.grid = grid
+        self.origin = [float(v) for v in grid.origin]
+        self.spacing = [float(v) for v in grid.spacing]
+        self.shape = grid.shape
+        self.voxel_volume = float(grid.voxel_volume)
+        # scratch: the bounding box of one footprint has at most per_axis voxels along each axis
+        self.per_axis, self.rows_per_chunk, self.chunk, self.max_chunks = _extents(
+            self.spacing, self.max_range, self.chunk_target, self.n_rows)
+        self._set_layout(layout)
+
+    @property
+    def capacity_class(self) -> tuple:
+        """The field's capacity class (:class:`~.block_field.Capacity`, flattened): fields of one class share their
+        compiled kernels' shape, and a field serves every layout whose :func:`field_capacity` is its class."""
+        c = self.capacity
+        return (*c.table, c.payload, c.chunks, c.scratch, c.row)
+
+    def fits(self, grid: Grid, layout: "BlockLayout | None" = None) -> bool:
+        """Whether the layout of ``grid`` fits this field's capacity (:meth:`relayout` can load it)."""
+        layout = BlockLayout(grid.mask) if layout is None else layout
+        need = field_capacity(layout, grid.spacing, self.max_range, self.chunk_target, self.n_agents, self.n_envs)
+        return capacity_holds(self.capacity, need)
+
+    def relayout(self, grid: Grid, layout: "BlockLayout | None" = None,
+                 decay_map: "np.ndarray | None" = None) -> None:
+        """Load another layout into this field's storage (deviation 110): Q = 0 on its domain voxels at time 0, the
+        kernels already compiled for the field run on it unchanged. ``decay_map``: as the constructor's (a field
+        made with one needs one). Refused with one line when the layout does not fit the field's capacity."""
+        layout = BlockLayout(grid.mask) if layout is None else layout
+        decay_map = _checked_decay_map(decay_map, grid)
+        if (decay_map is not None) != self.use_rate_map:
+            raise ValueError("decay_map: give one exactly when the field was made with one")
+        need = field_capacity(layout, grid.spacing, self.max_range, self.chunk_target, self.n_agents, self.n_envs)
+        if not capacity_holds(self.capacity, need):
+            raise ValueError(f"layout needs capacity {tuple(need)}, this field holds {tuple(self.capacity)}")
+        self._set_grid(grid, layout)
+        self._fill_storage(decay_map)
+        self._host.now = 0.0
+        self._host.last_footprint = 0.0
+        self._stage_out["next_mode"] = -1.0
 
     def close(self) -> None:
         """Free the Taichi memory of this field (it cannot be used afterwards)."""
@@ -389,10 +418,6 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
     def _agent_prologue(self, io: ti.template(), a):
         """Stage 0, agent a: its constants (ag), tight footprint box (agi), neighbour table and wave."""
         P = ti.static(self._cin)
-        org = ti.static(self.origin)
-        sp = ti.static(self.spacing)
-        shape = ti.static(self.shape)
-        pa = ti.static(self.per_axis)
         alpha = io[a, P.half_angle]
         R = io[a, P.sensing_range]
         cy, sy, cp, spi, ca = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
@@ -430,11 +455,14 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
             c_hi, c_lo = io[a, self._trig.box_hi + d], io[a, self._trig.box_lo + d]
             hi_ext = R * c_hi + BOX_SLACK * R
             lo_ext = R * c_lo + BOX_SLACK * R
-            flo = ti.ceil((io[a, P.position + d] - lo_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
-            fhi = ti.floor((io[a, P.position + d] + hi_ext - ti.f64(org[d])) / ti.f64(sp[d]) - 0.5)
-            lo = ti.cast(ti.min(ti.max(flo, 0.0), ti.f64(shape[d] - 1.0)), ti.i32)
-            hi = ti.cast(ti.min(ti.max(fhi, -1.0), ti.f64(shape[d] - 1.0)), ti.i32)
-            dim = ti.min(ti.max(0, hi - lo + 1), pa[d])
+            org_d = self.lay[_LAY.origin + d]  # the layout's values, read at run time (deviation 110)
+            sp_d = self.lay[_LAY.spacing + d]
+            last = self.lay[_LAY.shape + d] - 1.0
+            flo = ti.ceil((io[a, P.position + d] - lo_ext - org_d) / sp_d - 0.5)
+            fhi = ti.floor((io[a, P.position + d] + hi_ext - org_d) / sp_d - 0.5)
+            lo = ti.cast(ti.min(ti.max(flo, 0.0), last), ti.i32)
+            hi = ti.cast(ti.min(ti.max(fhi, -1.0), last), ti.i32)
+            dim = ti.min(ti.max(0, hi - lo + 1), self._lay_i(_LAY.per_axis + d))
             if dim == 0:
                 empty = 1
             agi[a, _AGI.lo + d] = lo
@@ -478,7 +506,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
     @ti.func
     def _chunk_table(self):
         """Stage 0, all agents: number the chunks in agent order; the work items of the chunk loop."""
-        JB = ti.static(self.rows_per_chunk)
+        JB = self._lay_i(_LAY.rows_per_chunk)
         agi = ti.static(self.agi)
         total = 0
         for a in range(ti.static(self.n_rows)):
@@ -556,9 +584,9 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         loop before (issue 35; benchmarks/footprint_ab.py checks Q and every output bitwise)."""
         real = self.real
         N = ti.static(self.n_agents)
-        JB = ti.static(self.rows_per_chunk)
-        org = ti.static(self.origin)
-        sp = ti.static(self.spacing)
+        JB = self._lay_i(_LAY.rows_per_chunk)  # the layout's values, read at run time (deviation 110)
+        org = ti.Vector([self.lay[_LAY.origin], self.lay[_LAY.origin + 1], self.lay[_LAY.origin + 2]])
+        sp = ti.Vector([self.lay[_LAY.spacing], self.lay[_LAY.spacing + 1], self.lay[_LAY.spacing + 2]])
         cstar = ti.f64(self.c_star)
         a = self.chunks[t, _CH.agent]
         i = self.chunks[t, _CH.i]
@@ -596,8 +624,8 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         klo = agi[a, _AGI.lo + 2]
         khi = klo + agi[a, _AGI.dim + 2] - 1
         j1 = ti.min(j0 + JB, agi[a, _AGI.lo + 1] + agi[a, _AGI.dim + 1])
-        base = t * ti.static(self.chunk)
-        slab = self._env_of(a) * ti.static(self.payload_size)
+        base = t * self._lay_i(_LAY.chunk)
+        slab = self._env_of(a) * self._payload_words()
         solo = self._chunk_is_solo(a, i, j0, j1, klo, khi)
         de = ti.f64(0.0)  # a solo chunk's exact ΔE, Δcovered, Δsensed (stage 2's, fused: see _update_voxel)
         dcov = ti.f64(0.0)
@@ -615,7 +643,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         row_nz = ti.Vector([0.0] * N, dt=real)  # per row: neighbour balls' z and rb² − e_xy²
         row_left = ti.Vector([0.0] * N, dt=real)
         # the geometry of a row's voxels, k − k0 (see the row's first loop); once per chunk, not per row
-        PZ = ti.static(-(-self.per_axis[2] // 8) * 8)  # whole groups of 8 lanes (the geometry loop's)
+        PZ = ti.static(self.capacity.row)  # whole groups of 8 lanes (the geometry loop's), the class's most
         g_ok = ti.Vector([0] * PZ, dt=ti.i32)
         g_S = ti.Vector([0.0] * PZ, dt=real)
         g_S3 = ti.Vector([0.0] * PZ, dt=real)
@@ -801,7 +829,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         """Stage 2, chunk t (not solo: a solo chunk updated its voxels in stage 1): Q += S dt over its footprint
         list; its exact ΔE, Δcovered and Δsensed into the partials (:meth:`_update_voxel`)."""
         if self.chunks[t, _CH.solo] == 0:
-            base = t * ti.static(self.chunk)
+            base = t * self._lay_i(_LAY.chunk)
             de = ti.f64(0.0)
             dcov = ti.f64(0.0)
             dsen = ti.f64(0.0)
@@ -863,6 +891,62 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 self._reduce_agent(io, a)
             if ti.static(self.epilogue):
                 self._epilogue(io)
+
+
+def _checked_decay_map(decay_map, grid: Grid) -> "np.ndarray | None":
+    """``decay_map`` as float64 on the grid's shape, finite and ≥ 0 (one line naming what is wrong otherwise)."""
+    if decay_map is None:
+        return None
+    decay_map = np.asarray(decay_map, dtype=np.float64)
+    if decay_map.shape != tuple(grid.shape):
+        raise ValueError(f"decay_map of shape {decay_map.shape}, expected the grid's {tuple(grid.shape)}")
+    if not np.all(np.isfinite(decay_map)) or np.any(decay_map < 0):
+        raise ValueError("decay_map: rates must be finite and >= 0 1/s")
+    return decay_map
+
+
+def _extents(spacing, max_range: float, chunk: int, n_rows: int) -> "tuple[list[int], int, int, int]":
+    """The footprint's extents on a grid of ``spacing``: voxels per axis of one footprint's box (``per_axis``),
+    z-rows per chunk, voxels per chunk and the most chunks of a step (of ``n_rows`` agent rows)."""
+    per_axis = [int(math.ceil(2 * max_range * (1 + BOX_SLACK) / float(h))) + 3 for h in spacing]
+    px, py, pz = per_axis
+    if max(py, pz) >= 2 ** 15:
+        raise ValueError(f"sensing range {max_range} spans {max(py, pz)} voxels: at most 32767 per axis")
+    rows_per_chunk = max(1, min(py, int(chunk) // pz))
+    voxels = rows_per_chunk * pz  # most voxels one chunk visits
+    max_chunks = n_rows * px * (-(-py // rows_per_chunk))
+    if max_chunks * voxels >= INDEX_LIMIT:
+        raise ValueError(f"footprint scratch of {max_chunks * voxels:.3g} voxels exceeds Taichi's 2^31 "
+                         "index limit: fewer agents, a shorter sensing range or a coarser grid")
+    return per_axis, rows_per_chunk, voxels, max_chunks
+
+
+def field_capacity(layout: BlockLayout, spacing, max_range: float, chunk: int, n_agents: int,
+                   n_envs: int = 1) -> Capacity:
+    """The capacity class (deviation 110) of a field for ``layout`` on a grid of ``spacing``: each need rounded up
+    by :func:`~.block_field.capacity_class`. Refuses (one line) what passes Taichi's 2^31 index limit."""
+    per_axis, _, voxels, max_chunks = _extents(spacing, max_range, chunk, n_envs * n_agents)
+    slab = max(layout.n_blocks, 1) * BLOCK_VOXELS
+    if n_envs * slab >= INDEX_LIMIT:
+        raise ValueError(f"{n_envs} environments of {slab} stored voxels exceed Taichi's 2^31 index limit: "
+                         "fewer environments or a coarser grid")
+    payload = capacity_class(slab, MIN_PAYLOAD)
+    if n_envs * payload >= INDEX_LIMIT:  # the class's rounding must not pass the limit the need is under
+        payload = slab
+    table = tuple(capacity_class(n, MIN_TABLE_AXIS) for n in layout.nblocks)
+    if int(np.prod(table)) >= INDEX_LIMIT:
+        table = tuple(int(n) for n in layout.nblocks)
+    scratch = capacity_class(max_chunks * voxels, MIN_SCRATCH)
+    if scratch >= INDEX_LIMIT:
+        scratch = max_chunks * voxels
+    row = capacity_class(-(-per_axis[2] // 8) * 8, MIN_ROW)
+    return Capacity(table, payload, capacity_class(max_chunks, MIN_CHUNKS), scratch, row)
+
+
+def capacity_holds(cap: Capacity, need: Capacity) -> bool:
+    """Whether a field of capacity ``cap`` holds a layout that needs ``need`` (every entry at least as large)."""
+    return (all(c >= n for c, n in zip(cap.table, need.table)) and cap.payload >= need.payload
+            and cap.chunks >= need.chunks and cap.scratch >= need.scratch and cap.row >= need.row)
 
 
 def _describe(x) -> str:

@@ -36,7 +36,7 @@ class FullPass:
         bin_scale = ti.f64(0.0)  # histogram bins per second of age (all ages are 0 while now = 0)
         if now > 0:
             bin_scale = ti.f64(float(AGE_BINS)) / now
-        for p in range(self.payload_size):
+        for p in range(self._payload_words()):
             v = self.q[p]
             if self.is_inside(v):
                 qv = ti.cast(self.decayed(-v, p, now), ti.f64)

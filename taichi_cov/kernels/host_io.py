@@ -16,12 +16,12 @@ class HostIO:
     # ------------------------------------------------------------------ kernels
     @ti.kernel
     def _payload_values(self, out: ti.types.ndarray(ndim=1), now: ti.f64):
-        for e in range(self.payload_size):
+        for e in range(self._payload_words()):
             out[e] = self.coverage_at(e, now)
 
     @ti.kernel
     def _plane(self, out: ti.types.ndarray(ndim=2), now: ti.f64, j: ti.i32):
-        for i, k in ti.ndrange(self.shape[0], self.shape[2]):
+        for i, k in ti.ndrange(out.shape[0], out.shape[1]):  # the layout's (nx, nz)
             e = self.payload_index(i, j, k)
             v = self.real(0.0)
             if e >= 0:
@@ -40,7 +40,7 @@ class HostIO:
 
     @ti.kernel
     def _load_payload(self, src: ti.types.ndarray(ndim=1), now: ti.f64):
-        for e in range(self.payload_size):
+        for e in range(self._payload_words()):
             if self.is_inside(self.q[e]):
                 self.q[e] = -src[e]  # src ≥ 0 (+0.0 gives −0.0)
                 if ti.static(self.decay):
@@ -48,7 +48,7 @@ class HostIO:
 
     @ti.kernel
     def _load_raw(self, src: ti.types.ndarray(ndim=1), updated: ti.types.ndarray(dtype=ti.f64, ndim=1)):
-        for e in range(self.payload_size):
+        for e in range(self._payload_words()):
             if self.is_inside(self.q[e]):
                 self.q[e] = -src[e]
                 if ti.static(self.decay):
@@ -114,13 +114,15 @@ class HostIO:
         bitwise, with no dense array and no checks. For environments that take turns on one field."""
         if self.decay:
             raise ValueError("words: a field with decay keeps per-voxel update times too; use raw_state")
-        return self.q.to_numpy()
+        return self.q.to_numpy()[: self.n_envs * self.payload_size]
 
     def load_words(self, words: np.ndarray, now: float) -> None:
         """Put back what :meth:`words` returned (of a field of this layout), the field then at time ``now``."""
         if words.shape != (self.payload_size,):
             raise ValueError(f"payload words of shape {words.shape}, expected ({self.payload_size},)")
-        self.q.from_numpy(words)
+        full = np.zeros(self.n_envs * self.capacity.payload, dtype=words.dtype)  # +0.0 past the layout
+        full[: words.size] = words
+        self.q.from_numpy(full)
         self._host.now = float(now)
 
     def last_updated(self) -> np.ndarray:
@@ -174,7 +176,7 @@ class HostIO:
 
     @ti.kernel
     def _clear(self):
-        for e in range(self.n_envs * self.payload_size):  # every environment's slab
+        for e in range(ti.static(self.n_envs) * self._payload_words()):  # every environment's slab
             if self.is_inside(self.q[e]):
                 self.q[e] = -self.real(0.0)
                 if ti.static(self.decay):

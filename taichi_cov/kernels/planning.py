@@ -18,6 +18,8 @@ import taichi as ti
 
 from geometry.blocks import BLOCK, BLOCK_SHIFT, BLOCK_VOXELS
 
+from .block_field import _LAY
+
 _M = BLOCK - 1  # a voxel's offset in its block: index & _M
 
 #: columns of the kernel's output, per cube
@@ -26,7 +28,8 @@ _OUT = ("capped", "listed", "short", "si", "sj", "sk", "count")
 
 @ti.data_oriented
 class ShellCubeSums:
-    """The per-cube sums kernel of one coverage field (compiled on first use, for its layout).
+    """The per-cube sums kernel of one coverage field (compiled on first use, for the field's capacity class: it
+    reads the layout's origin and spacing at run time, so it serves every layout the field is given).
     Get it with :meth:`of`, which keeps one with the field: pooled fields serve many simulations,
     and each kernel object compiles once."""
 
@@ -40,8 +43,6 @@ class ShellCubeSums:
 
     def __init__(self, field) -> None:
         self.field = field
-        self.origin = [float(v) for v in field.origin]
-        self.spacing = [float(v) for v in field.spacing]
         self.use_scale = bool(field.use_scale)
         self.shell_scale = [float(v) for v in field.shell_scale]
 
@@ -56,10 +57,17 @@ class ShellCubeSums:
         return r
 
     @ti.func
+    def _grid(self):
+        """The field's origin and spacing, read at run time (deviation 110: one compile for every layout)."""
+        lay = ti.static(self.field.lay)
+        L = ti.static(_LAY)
+        return (ti.Vector([lay[L.origin], lay[L.origin + 1], lay[L.origin + 2]]),
+                ti.Vector([lay[L.spacing], lay[L.spacing + 1], lay[L.spacing + 2]]))
+
+    @ti.func
     def _block_rho(self, bi, bj, bk):
         """(min, max) of ρ over the voxel centres of block (bi, bj, bk), widened by a few ulps' worth."""
-        o = ti.static(self.origin)
-        h = ti.static(self.spacing)
+        o, h = self._grid()
         lo = ti.Vector([o[0] + (bi * BLOCK + 0.5) * h[0], o[1] + (bj * BLOCK + 0.5) * h[1],
                         o[2] + (bk * BLOCK + 0.5) * h[2]])
         hi = lo + ti.Vector([(BLOCK - 1) * h[0], (BLOCK - 1) * h[1], (BLOCK - 1) * h[2]])
@@ -80,9 +88,8 @@ class ShellCubeSums:
               n_balls: ti.i32, inner: ti.f64, outer: ti.f64, c_star: ti.f64, now: ti.f64, slab: ti.i32,
               out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
 
-        o = ti.static(self.origin)
-        h = ti.static(self.spacing)
         for m in range(ranges.shape[0]):
+            o, h = self._grid()
             capped = ti.f64(0.0)
             listed = ti.f64(0.0)
             short = ti.f64(0.0)
