@@ -3,6 +3,11 @@ process, same inputs: one step of dt = 0.2 s from the same random Q (is Q bitwis
 difference of Q and of every output), then interleaved timings.
 
     python benchmarks/footprint_ab.py [--rev f8e5d72] [spacing ...]
+    python benchmarks/footprint_ab.py --base /path/to/other/checkout [spacing ...]
+
+``--rev`` loads only that revision's ``footprint.py`` (beside this checkout's other kernel modules); ``--base``
+loads another checkout's whole ``taichi_cov`` package under another name, for revisions whose kernel modules
+changed together (issue 33: the storage's capacity classes).
 """
 import importlib.util, os, subprocess, sys, tempfile
 import numpy as np
@@ -12,17 +17,27 @@ rev = "f8e5d72"
 if len(sys.argv) > 2 and sys.argv[1] == "--rev":
     rev = sys.argv[2]
     del sys.argv[1:3]
-src = subprocess.run(["git", "-C", HERE, "show", f"{rev}:taichi_cov/kernels/footprint.py"], check=True,
-                     capture_output=True, text=True).stdout
-base_path = os.path.join(tempfile.mkdtemp(), "base_footprint.py")
-with open(base_path, "w") as fh:
-    fh.write(src)
+base_dir = None
+if len(sys.argv) > 2 and sys.argv[1] == "--base":
+    base_dir = sys.argv[2]
+    del sys.argv[1:3]
 from taichi_cov.step.arch import init_taichi
 init_taichi("cpu", None)
 import taichi_cov.kernels as K
 from taichi_cov.kernels import footprint as new
-spec = importlib.util.spec_from_file_location("taichi_cov.kernels._base_fp", base_path)
-base = importlib.util.module_from_spec(spec); sys.modules[spec.name] = base; spec.loader.exec_module(base)
+if base_dir is not None:  # the other checkout's package as _base_taichi_cov (its relative imports stay inside it)
+    link_dir = tempfile.mkdtemp()
+    os.symlink(os.path.join(os.path.abspath(base_dir), "taichi_cov"), os.path.join(link_dir, "_base_taichi_cov"))
+    sys.path.insert(0, link_dir)
+    base = importlib.import_module("_base_taichi_cov.kernels.footprint")
+else:
+    src = subprocess.run(["git", "-C", HERE, "show", f"{rev}:taichi_cov/kernels/footprint.py"], check=True,
+                         capture_output=True, text=True).stdout
+    base_path = os.path.join(tempfile.mkdtemp(), "base_footprint.py")
+    with open(base_path, "w") as fh:
+        fh.write(src)
+    spec = importlib.util.spec_from_file_location("taichi_cov.kernels._base_fp", base_path)
+    base = importlib.util.module_from_spec(spec); sys.modules[spec.name] = base; spec.loader.exec_module(base)
 from taichi_cov import load_scenario
 from geometry.domains import Hemisphere
 import _workload as W

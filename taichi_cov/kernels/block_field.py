@@ -1,12 +1,15 @@
 """The coverage field's storage in Taichi: the block layout's fields and the accessors kernels use.
 
 All fields are dense (no pointer SNodes: they run on every backend, and Taichi 1.7 corrupts its
-heap after a few dozen pointer trees per process). For a :class:`~.layout.BlockLayout` with
-``n_blocks`` domain blocks:
+heap after a few dozen pointer trees per process). The fields are allocated by capacity class
+(:class:`Capacity`, :func:`capacity_class`: deviation 110), so one field, and the kernels compiled for it, serves
+every layout that fits; the layout's values the kernels need are read at run time from ``lay`` (:data:`_LAY`).
+For a :class:`~.layout.BlockLayout` with ``n_blocks`` domain blocks, loaded by :meth:`BlockStorage._fill_storage`:
 
-* ``block_table`` — i32, dense over the box at block resolution ``nblocks``: each block's
-  domain-block number b, −1 for a block without a domain voxel (4 B per BLOCK³ box voxels);
-* ``block_coords`` — i32 (n_blocks, 3): the block coordinates of domain block b;
+* ``block_table`` — i32, dense of shape ``capacity.table`` (≥ the box at block resolution ``nblocks``,
+  the layout in its low corner): each block's domain-block number b, −1 for a block without a domain
+  voxel and past the layout (4 B per BLOCK³ box voxels);
+* ``block_coords`` — i32 (capacity.payload / BLOCK³, 3): the block coordinates of domain block b;
 * ``q`` — the payload, f32 or f64, flat ``n_blocks · BLOCK³`` (times ``n_envs``: one slab per environment
   stepped together, env e's at offset ``e · payload_size``; the accessors below address env 0's): voxel (i, j, k) of block b at
   ``b · BLOCK³ + ((i % B) · B + j % B) · B + k % B`` (:meth:`payload_index`). A domain voxel stores
@@ -14,6 +17,11 @@ heap after a few dozen pointer trees per process). For a :class:`~.layout.BlockL
   +0.0: "inside the domain" is the sign bit of the stored word (:meth:`is_inside`);
 * with decay, ``tq`` (f64, the time of the voxel's last update) and with a decay map ``rate``
   (f64, its δ), in the payload's order.
+* ``lay`` — f64 (:data:`_LAY`): the layout's origin, spacing, voxel volume, shape, payload size and the
+  footprint's extents, the values every kernel reads at run time instead of folding them in.
+
+The payload arrays have ``capacity.payload`` words per environment; the words past the layout's
+``payload_size`` are +0.0 (outside the domain) and no loop visits them.
 
 Bytes per stored voxel: 4 (f32 Q) or 8 (f64), + 8 with decay, + 8 with a decay map; per domain
 block 12 more (its coordinates), per box block 4 (the table). Stored voxels are the domain's
@@ -22,7 +30,8 @@ voxels rounded up to whole blocks (``memory_bytes`` counts all of it).
 Accessors for other kernels (``@ti.func``, stable names): :meth:`payload_index` (i, j, k) → e or −1,
 :meth:`voxel_of` e → (i, j, k), :meth:`is_inside` (a stored word), :meth:`decayed` and
 :meth:`coverage_at` e → Q(now) (0 outside the domain). A loop over the domain is
-``for e in range(self.payload_size)`` (block b = e // BLOCK³); a loop over one block's voxels is
+``for e in range(self._payload_words())`` (block b = e // BLOCK³; never ``self.payload_size`` in a kernel: that is
+the host's copy, and a kernel would fold the first layout's value in); a loop over one block's voxels is
 ``for l in range(BLOCK³)`` at ``e = b · BLOCK³ + l``.
 """
 

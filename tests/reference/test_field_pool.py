@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from geometry.grid import Grid
 from taichi_cov import kernels as K
@@ -43,13 +44,93 @@ def test_the_pool_keeps_at_most_per_layout_idle_fields_and_frees_the_rest(arch):
 
 def test_the_pool_frees_the_longest_idle_fields_past_max_idle_and_never_refuses_a_layout(arch):
     pool = K.FieldPool(max_idle=2)
-    fields = [pool.acquire(_grid(n), C_STAR, 2, max_range=1.0) for n in (8, 9, 10)]  # three layouts
+    fields = [pool.acquire(_grid(), C_STAR, n, max_range=1.0) for n in (2, 3, 4)]  # three classes (team sizes)
     assert pool.fields_made == 3
     for f in fields:
         pool.release(f)
     assert pool.idle() == 2 and fields[0].closed and not fields[1].closed and not fields[2].closed
-    assert pool.acquire(_grid(9), C_STAR, 2, max_range=1.0) is fields[1]  # still cached: no new compile
-    assert pool.acquire(_grid(8), C_STAR, 2, max_range=1.0) is not fields[0] and pool.fields_made == 4
+    assert pool.acquire(_grid(), C_STAR, 3, max_range=1.0) is fields[1]  # still cached: no new compile
+    assert pool.acquire(_grid(), C_STAR, 2, max_range=1.0) is not fields[0] and pool.fields_made == 4
+
+
+def _hemisphere_grid(h: float, radius: float = 3.0) -> Grid:
+    """A hemisphere of ``radius`` on voxels of ``h``: layouts of another origin, spacing, shape and block table."""
+    n = int(np.ceil(radius / h))
+    origin = np.array([-n * h, -n * h, 0.0])
+    c = origin + (np.indices((2 * n, 2 * n, n)).transpose(1, 2, 3, 0) + 0.5) * h
+    return Grid(origin, [h] * 3, np.linalg.norm(c, axis=-1) <= radius)
+
+
+def _one_step(field) -> "tuple[np.ndarray, np.ndarray, dict]":
+    """A step of three agents (two of them overlapping: solo and listed chunks) and what it leaves."""
+    agents = np.zeros(3, dtype=K.AGENT_DTYPE)
+    agents["position"] = [[0.4, 0.1, 1.0], [0.9, -0.3, 1.2], [-1.5, 1.0, 0.8]]
+    agents["yaw"] = [0.3, 2.0, -1.0]
+    agents["pitch"] = [0.2, 0.0, 0.1]
+    agents["half_angle"] = 0.7
+    agents["sensing_range"] = 1.5
+    agents["mu"] = 20.0
+    agents["body_radius"] = 0.3
+    agents["shell_outer"] = 10.0
+    agents["shell_inner"] = -1.0
+    nbrs = ~np.eye(3, dtype=bool)
+    out = field.footprint_step(agents, np.ones(3, bool), nbrs, 0.2)
+    return out, field.to_numpy(), field.full_pass()
+
+
+def test_a_field_given_another_layout_steps_it_bitwise_as_a_new_field_of_that_layout(arch):
+    pool = K.FieldPool()
+    first = pool.acquire(_hemisphere_grid(0.25), C_STAR, 3, max_range=1.5)
+    _one_step(first)  # compiled, and Q left non-zero on the first layout
+    pool.release(first)
+    grid = _hemisphere_grid(0.2)  # another origin, spacing, shape, block table, footprint extent and chunk
+    moved = pool.acquire(grid, C_STAR, 3, max_range=1.5)
+    assert moved is first and pool.fields_made == 1 and moved.capacity_class == first.capacity_class
+    fresh = K.CoverageField(grid, C_STAR, 3, max_range=1.5)
+    try:
+        assert fresh.capacity_class == moved.capacity_class
+        (o1, q1, p1), (o2, q2, p2) = _one_step(moved), _one_step(fresh)
+        assert o1.tobytes() == o2.tobytes() and q1.tobytes() == q2.tobytes() and p1 == p2
+        assert np.count_nonzero(q1) > 0 and moved.shape == grid.shape
+    finally:
+        fresh.close()
+
+
+def test_two_layouts_of_different_spacing_share_the_compiled_kernels(arch):
+    pool = K.FieldPool()
+    field = pool.acquire(_hemisphere_grid(0.25), C_STAR, 3, max_range=1.5)
+    _one_step(field)
+    field.plane(0)
+    field.values_at(np.zeros((1, 3), np.int32))
+    pool.release(field)
+    compiled = K.compiled_kernel_count()
+    for h in (0.24, 0.22, 0.2):  # three more layouts of the class: no kernel compiles again
+        field = pool.acquire(_hemisphere_grid(h), C_STAR, 3, max_range=1.5)
+        _one_step(field)
+        field.plane(0)
+        field.values_at(np.zeros((1, 3), np.int32))
+        pool.release(field)
+    assert K.compiled_kernel_count() == compiled and pool.fields_made == 1
+
+
+def test_capacity_classes_double_and_step_finer_for_big_fields():
+    from taichi_cov.kernels.block_field import CLASS_FINE_ABOVE, capacity_class
+
+    assert [capacity_class(n, 16) for n in (1, 16, 17, 100, 1000)] == [16, 16, 32, 128, 1024]
+    big = CLASS_FINE_ABOVE + 1  # past the threshold: a quarter of the leading power of two, ≤ 25 % over
+    assert capacity_class(big, 16) == CLASS_FINE_ABOVE + CLASS_FINE_ABOVE // 4
+    for n in (3 * 10 ** 7, 10 ** 8, 1_500_000_000):
+        c = capacity_class(n, 16)
+        assert n <= c <= 1.25 * n and capacity_class(c, 16) == c
+
+
+def test_a_layout_that_does_not_fit_the_field_is_refused_in_one_line(arch):
+    field = K.CoverageField(_hemisphere_grid(0.25), C_STAR, 3, max_range=1.5)
+    try:
+        with pytest.raises(ValueError, match="layout needs capacity"):
+            field.relayout(_hemisphere_grid(0.05, radius=4.0))
+    finally:
+        field.close()
 
 
 def test_a_field_of_another_pool_or_a_closed_field_is_not_taken(arch):
