@@ -4,7 +4,9 @@ For each spacing of one scenario, in one process and in order, it builds a :clas
 step and closes it, and prints the seconds from ``Simulation(...)`` to the end of that step, the domain voxels,
 the kernels Taichi compiled for it (the footprint field's kernel cache) and the field's capacity class. The
 first layout pays the compile (or Taichi's offline cache serves it, in a second process); the layouts after
-it should not (deviation 110). The median and the largest of the layouts after the first are the figures.
+it should not (deviation 110). The median and the largest of the layouts after the first are the figures; the
+seconds the controller registry spends reading the plug-ins' entry points (every lookup reads them: no compile) are
+printed apart.
 
     python benchmarks/compile.py [--scenario demo] [--spacings 1 0.95 0.9 0.85 0.8 0.75 0.7] [--json out.json]
 """
@@ -44,13 +46,28 @@ def main() -> None:
 
     init_taichi(args.arch, None)
     t_import = time.perf_counter() - t_import
+    from taichi_cov.control import registry
+
+    reads = [0.0]  # seconds in the plug-ins' entry-point reads (no compile: printed apart)
+    plain = registry.entry_points
+
+    def timed_entry_points(*a, **kw):
+        t = time.perf_counter()
+        try:
+            return plain(*a, **kw)
+        finally:
+            reads[0] += time.perf_counter() - t
+
+    registry.entry_points = timed_entry_points
     base = load_scenario(args.scenario)
     print(f"scenario {base.name}, arch {args.arch}; import and ti.init {t_import:.2f} s")
-    print(f"{'spacing':>8s} {'voxels':>9s} {'to 1st step s':>13s} {'build s':>8s} {'kernels':>8s} {'class':>s}")
+    print(f"{'spacing':>8s} {'voxels':>9s} {'to 1st step s':>13s} {'build s':>8s} {'entry pts s':>11s} {'kernels':>8s} "
+          "class")
     rows = []
     for h in args.spacings:
         sc = base.with_overrides(spacing=(h, h, h))
         k0 = compiled_kernels()
+        reads[0] = 0.0
         t0 = time.perf_counter()
         sim = Simulation(sc)
         t1 = time.perf_counter()
@@ -58,11 +75,11 @@ def main() -> None:
         t2 = time.perf_counter()
         cls = getattr(sim.field, "capacity_class", None)
         row = {"spacing": h, "voxels": int(sim.grid.n_domain), "seconds_to_first_step": t2 - t0,
-               "build_seconds": t1 - t0, "kernels_compiled": compiled_kernels() - k0,
+               "build_seconds": t1 - t0, "entry_point_seconds": reads[0], "kernels_compiled": compiled_kernels() - k0,
                "capacity_class": None if cls is None else list(cls)}
         rows.append(row)
         print(f"{h:8.3g} {row['voxels']:9d} {row['seconds_to_first_step']:13.3f} {row['build_seconds']:8.3f} "
-              f"{row['kernels_compiled']:8d} {'' if cls is None else cls}")
+              f"{reads[0]:11.3f} {row['kernels_compiled']:8d} {'' if cls is None else cls}")
         sim.close()
     later = [r["seconds_to_first_step"] for r in rows[1:]]
     if later:

@@ -56,9 +56,9 @@ _LAY = _table(origin=3, spacing=3, voxel_volume=1, shape=3, payload=1, per_axis=
 CLASS_FINE_ABOVE = 2 ** 24
 #: the smallest classes: payload words per environment, box blocks per axis, chunks, footprint scratch voxels
 MIN_PAYLOAD = 2 ** 18
-MIN_TABLE_AXIS = 16
-MIN_CHUNKS = 2 ** 10
-MIN_SCRATCH = 2 ** 16
+MIN_TABLE_AXIS = 32
+MIN_CHUNKS = 2 ** 12
+MIN_SCRATCH = 2 ** 18
 MIN_ROW = 32  # the per-row geometry arrays of the footprint loop (voxels along z, whole groups of 8)
 
 
