@@ -49,7 +49,7 @@ _M = BLOCK - 1  # a voxel's offset in its block: index & _M
 
 #: the layout's values the kernels read at run time (``lay``, float64: every integer here is exact in it), so
 #: that one compiled kernel serves every layout of its capacity class (deviation 110)
-_LAY = _table(origin=3, spacing=3, voxel_volume=1, shape=3, payload=1, per_axis=3, rows_per_chunk=1, chunk=1)
+_LAY = _table(origin=3, spacing=3, centre=3, voxel_volume=1, shape=3, payload=1, per_axis=3, rows_per_chunk=1, chunk=1)
 
 #: below this many entries a capacity doubles; above it, it steps by a quarter of its leading power of two
 #: (≤ 25 % over the need; deviation 110)
@@ -151,6 +151,9 @@ class BlockStorage:
         v = np.zeros(_LAY.width, dtype=np.float64)
         v[_LAY.origin:_LAY.origin + 3] = self.origin
         v[_LAY.spacing:_LAY.spacing + 3] = self.spacing
+        # the centre of voxel 0: voxel i's centre is i·h + (origin + h/2), the form LLVM's fast math gave
+        # origin + (i + ½)·h when origin and h were constants (the same bits for every spacing: deviation 110)
+        v[_LAY.centre:_LAY.centre + 3] = [o + 0.5 * h for o, h in zip(self.origin, self.spacing)]
         v[_LAY.voxel_volume] = self.voxel_volume
         v[_LAY.shape:_LAY.shape + 3] = self.shape
         v[_LAY.payload] = self.payload_size

@@ -587,6 +587,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         JB = self._lay_i(_LAY.rows_per_chunk)  # the layout's values, read at run time (deviation 110)
         org = ti.Vector([self.lay[_LAY.origin], self.lay[_LAY.origin + 1], self.lay[_LAY.origin + 2]])
         sp = ti.Vector([self.lay[_LAY.spacing], self.lay[_LAY.spacing + 1], self.lay[_LAY.spacing + 2]])
+        c0 = ti.Vector([self.lay[_LAY.centre], self.lay[_LAY.centre + 1], self.lay[_LAY.centre + 2]])  # voxel 0's
         cstar = ti.f64(self.c_star)
         a = self.chunks[t, _CH.agent]
         i = self.chunks[t, _CH.i]
@@ -650,12 +651,12 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         g_s1 = ti.Vector([0.0] * PZ, dt=real)
         g_f = ti.Vector([0.0] * PZ, dt=real)
         g_cr = ti.Vector([0.0] * PZ, dt=real)
-        px64 = ti.f64(org[0]) + (ti.cast(i, ti.f64) + 0.5) * ti.f64(sp[0])
+        px64 = ti.cast(i, ti.f64) * sp[0] + c0[0]  # origin + (i + ½) h, as folded (see _LAY.centre)
         dx64 = px64 - ax64
         px = real(px64)
         dx = real(dx64)
         for j in range(j0, j1):
-            py64 = ti.f64(org[1]) + (ti.cast(j, ti.f64) + 0.5) * ti.f64(sp[1])
+            py64 = ti.cast(j, ti.f64) * sp[1] + c0[1]
             dy64 = py64 - ay64
             rem = R64 * R64 - dx64 * dx64 - dy64 * dy64
             if rem > 0:
@@ -671,7 +672,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 dxy = dx * hx + dy * hy
                 nrow = self._row_neighbours(a, nn if k0 <= k1 else 0, px, py, row_nz, row_left)
                 pxy2 = px * px + py * py
-                pz0 = ti.f64(org[2]) + (ti.cast(k0, ti.f64) + 0.5) * ti.f64(sp[2])
+                pz0 = ti.cast(k0, ti.f64) * sp[2] + c0[2]
                 dz0 = real(pz0 - az64)
                 pz0_r = real(pz0)
                 r_e = real(0.0)  # this row's sums (at most per_axis voxels, at the field's precision)
@@ -925,11 +926,11 @@ def field_capacity(layout: BlockLayout, spacing, max_range: float, chunk: int, n
                    n_envs: int = 1) -> Capacity:
     """The capacity class (deviation 110) of a field for ``layout`` on a grid of ``spacing``: each need rounded up
     by :func:`~.block_field.capacity_class`. Refuses (one line) what passes Taichi's 2^31 index limit."""
-    per_axis, _, voxels, max_chunks = _extents(spacing, max_range, chunk, n_envs * n_agents)
     slab = max(layout.n_blocks, 1) * BLOCK_VOXELS
     if n_envs * slab >= INDEX_LIMIT:
         raise ValueError(f"{n_envs} environments of {slab} stored voxels exceed Taichi's 2^31 index limit: "
                          "fewer environments or a coarser grid")
+    per_axis, _, voxels, max_chunks = _extents(spacing, max_range, chunk, n_envs * n_agents)
     payload = capacity_class(slab, MIN_PAYLOAD)
     if n_envs * payload >= INDEX_LIMIT:  # the class's rounding must not pass the limit the need is under
         payload = slab

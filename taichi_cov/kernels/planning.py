@@ -61,15 +61,17 @@ class ShellCubeSums:
         """The field's origin and spacing, read at run time (deviation 110: one compile for every layout)."""
         lay = ti.static(self.field.lay)
         L = ti.static(_LAY)
-        return (ti.Vector([lay[L.origin], lay[L.origin + 1], lay[L.origin + 2]]),
+        # voxel i's centre as i·h + c0 with c0 = origin + h/2: the form fast math folded it to when origin and h
+        # were constants (block_field._LAY.centre), so the sums keep their bits
+        return (ti.Vector([lay[L.centre], lay[L.centre + 1], lay[L.centre + 2]]),
                 ti.Vector([lay[L.spacing], lay[L.spacing + 1], lay[L.spacing + 2]]))
 
     @ti.func
     def _block_rho(self, bi, bj, bk):
         """(min, max) of ρ over the voxel centres of block (bi, bj, bk), widened by a few ulps' worth."""
         o, h = self._grid()
-        lo = ti.Vector([o[0] + (bi * BLOCK + 0.5) * h[0], o[1] + (bj * BLOCK + 0.5) * h[1],
-                        o[2] + (bk * BLOCK + 0.5) * h[2]])
+        lo = ti.Vector([ti.f64(bi * BLOCK) * h[0] + o[0], ti.f64(bj * BLOCK) * h[1] + o[1],
+                        ti.f64(bk * BLOCK) * h[2] + o[2]])  # o: the centre of voxel 0 (_grid)
         hi = lo + ti.Vector([(BLOCK - 1) * h[0], (BLOCK - 1) * h[1], (BLOCK - 1) * h[2]])
         near = ti.Vector([0.0, 0.0, 0.0], dt=ti.f64)
         far = ti.Vector([0.0, 0.0, 0.0], dt=ti.f64)
@@ -109,8 +111,8 @@ class ShellCubeSums:
                     continue
                 whole = rmin > inner and rmax <= outer  # every voxel centre of the block is in the shell
                 # the avoidance balls that reach the block's box of voxel centres
-                lo = ti.Vector([o[0] + (bi * BLOCK + 0.5) * h[0], o[1] + (bj * BLOCK + 0.5) * h[1],
-                                o[2] + (bk * BLOCK + 0.5) * h[2]])
+                lo = ti.Vector([ti.f64(bi * BLOCK) * h[0] + o[0], ti.f64(bj * BLOCK) * h[1] + o[1],
+                                ti.f64(bk * BLOCK) * h[2] + o[2]])
                 hi = lo + ti.Vector([(BLOCK - 1) * h[0], (BLOCK - 1) * h[1], (BLOCK - 1) * h[2]])
                 touching = 0
                 for a in range(n_balls):
@@ -121,15 +123,15 @@ class ShellCubeSums:
                     if d2 <= balls[a, 3] * balls[a, 3] * (1 + 1e-9) + 1e-9:
                         touching += 1
                 for i in range(ti.max(i0, bi * BLOCK), ti.min(i1, bi * BLOCK + BLOCK)):
-                    x = o[0] + (ti.f64(i) + 0.5) * h[0]
+                    x = ti.f64(i) * h[0] + o[0]
                     for j in range(ti.max(j0, bj * BLOCK), ti.min(j1, bj * BLOCK + BLOCK)):
-                        y = o[1] + (ti.f64(j) + 0.5) * h[1]
+                        y = ti.f64(j) * h[1] + o[1]
                         for k in range(ti.max(k0, bk * BLOCK), ti.min(k1, bk * BLOCK + BLOCK)):
                             e = b * BLOCK_VOXELS + (((i & _M) * BLOCK + (j & _M)) * BLOCK + (k & _M))
                             v = self.field.q[slab + e]  # slab: the environment's payload offset (issue 21)
                             if not self.field.is_inside(v):
                                 continue
-                            z = o[2] + (ti.f64(k) + 0.5) * h[2]
+                            z = ti.f64(k) * h[2] + o[2]
                             if not whole:
                                 rho = self._rho(x, y, z)
                                 if rho <= inner or rho > outer:
