@@ -251,12 +251,6 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         c = self.capacity
         return (*c.table, c.payload, c.chunks, c.scratch, c.row)
 
-    def fits(self, grid: Grid, layout: "BlockLayout | None" = None) -> bool:
-        """Whether the layout of ``grid`` fits this field's capacity (:meth:`relayout` can load it)."""
-        layout = BlockLayout(grid.mask) if layout is None else layout
-        need = field_capacity(layout, grid.spacing, self.max_range, self.chunk_target, self.n_agents, self.n_envs)
-        return capacity_holds(self.capacity, need)
-
     def relayout(self, grid: Grid, layout: "BlockLayout | None" = None,
                  decay_map: "np.ndarray | None" = None) -> None:
         """Load another layout into this field's storage (deviation 110): Q = 0 on its domain voxels at time 0, the
