@@ -1,6 +1,6 @@
 """Moving Q between the field's block payload and the host: by block, dense where it fits, planes, points.
 
-Mixin of :class:`~.footprint.CoverageField` (the kernels are the field's, compiled per layout).
+Mixin of :class:`~.footprint.CoverageField` (the kernels are the field's, compiled once per capacity class: deviation 110).
 The block form is what files hold: ``coords`` (n, 3) int32 block coordinates and the payload
 (n, BLOCK³) in :mod:`.layout`'s order. Readers see Q decayed to :attr:`now`; the raw state (the
 stored words and update times) is what a bitwise checkpoint needs.
