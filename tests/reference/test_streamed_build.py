@@ -79,13 +79,16 @@ def test_the_payload_filled_chunk_by_chunk_holds_the_dense_fills_words(arch, rng
     _, _, cells = _dense_layout(grid.mask)
     field = K.CoverageField(grid, 10.0, 2, max_range=1.0, n_envs=n_envs)
     try:
-        words = field.q.to_numpy()
+        words = field.q.to_numpy()  # the capacity class's words (deviation 110): the layout's slabs first
         want = np.tile(np.where(cells, np.float32(-0.0), np.float32(0.0)).ravel(), n_envs)
-        assert words.view(np.uint32).tolist() == want.view(np.uint32).tolist()  # the sign bits too
+        assert words[: want.size].view(np.uint32).tolist() == want.view(np.uint32).tolist()  # the sign bits too
+        assert not words[want.size:].view(np.uint32).any()  # past the layout: +0.0, outside
         rate = np.where(grid.mask, rng.uniform(0.0, 0.1, grid.shape), 0.0)
         decaying = K.CoverageField(grid, 10.0, 2, max_range=1.0, decay_map=rate) if n_envs == 1 else None
         if decaying is not None:
-            assert np.array_equal(decaying.rate.to_numpy(), K.BlockLayout(grid.mask).to_blocks(rate).ravel())
+            blocks = K.BlockLayout(grid.mask).to_blocks(rate).ravel()
+            got = decaying.rate.to_numpy()
+            assert np.array_equal(got[: blocks.size], blocks) and not got[blocks.size:].any()
             decaying.close()
     finally:
         field.close()
