@@ -38,7 +38,7 @@ from ..kernels.motion import MotionStage
 from .plugin_calls import PluginCaller
 from .teams import field_arguments, step_teams
 from ..control.registry import build as build_plugin
-from ..control.registry import require as require_plugin
+from ..control.registry import one_lookup, require as require_plugin
 from ..files.results import CoverageBlocks, RunResult, TimeSeries
 from ..scenario import Scenario
 from ..protocol.state import AgentState, TeamState
@@ -75,7 +75,16 @@ class Simulation:
 
         ``field``: an environment's slab of a field of several (:class:`~taichi_cov.kernels.env_slabs.EnvSlab`,
         made for this scenario's layout by :func:`taichi_cov.step.teams.batch_field`) to sense on instead of a
-        field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.step.teams.step_teams`)."""
+        field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.step.teams.step_teams`).
+
+        The plug-ins' entry points are read once for the whole construction (``registry.one_lookup``: each of its
+        ~18 lookups read them again, ~20 ms apiece, most of a new layout's start-up once nothing compiles)."""
+        with one_lookup():
+            self._build(scenario, arch, threads, chunk, allow_unsafe, compiled_stages, field)
+
+    def _build(self, scenario: Scenario, arch: str, threads: int | None, chunk: int | None, allow_unsafe: bool,
+               compiled_stages: bool | None, field) -> None:
+        """The body of :meth:`__init__`."""
         self.scenario = sc = scenario
         self.allow_unsafe = allow_unsafe
         self.bound = None
