@@ -1,6 +1,6 @@
 """Regenerate the numbers README.md and docs/*.md print, record them in docs/readme_numbers/, and compare.
 
-    python docs/readme_numbers.py                      # every section: demo, compare, sweep (about 5 min)
+    python docs/readme_numbers.py                      # every section: demo, compare, sweep, bands, perf (about 8 min)
     python docs/readme_numbers.py demo sweep --out DIR # some sections, runs kept in DIR
     python docs/readme_numbers.py --check              # run them and compare with the recorded files
 
@@ -28,13 +28,13 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RECORDED = HERE / "readme_numbers"
-SECTIONS = ("demo", "compare", "sweep", "bands")
+SECTIONS = ("demo", "compare", "sweep", "bands", "perf")
 WALL_FACTOR = 4.0  #: a wall time may be this many times larger or smaller (a shared, loaded 2-core VM)
 _NUMBER = re.compile(r"\d+(?:\.\d+)?")
 #: the compare table (docs/controllers.md): compare.md without these columns
 COMPARE_DROPPED = ("80 % error reduction", "90 % error reduction", "95 % error reduction", "sensed fraction")
 #: table columns that are wall-clock times
-WALL_COLUMNS = ("tracker ms/call", "local ms/call", "controller ms/call", "wall [s]")
+WALL_COLUMNS = ("tracker ms/call", "local ms/call", "controller ms/call", "wall [s]", "measured")
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -124,7 +124,54 @@ def run_bands(out: Path, record: bool = False) -> str:
     return bands_table(_band_runs(out))
 
 
-RUNS = {"demo": run_demo, "compare": run_compare, "sweep": run_sweep, "bands": run_bands}
+#: the checkpoint figure's run: hemisphere-10 from take-off, a checkpoint every 100 s (issue 33's set-up, shorter)
+_CHECKPOINT_CHILD = """
+import json, sys, tempfile
+from pathlib import Path
+from taichi_cov import Simulation, load_scenario
+sc = load_scenario("hemisphere-10")
+with tempfile.TemporaryDirectory() as d, Simulation(sc) as sim:
+    path = Path(d) / "checkpoint.npz"
+    sim.run(float(sys.argv[1]), checkpoint_path=path, checkpoint_every=100.0)
+    n = int(round(float(sys.argv[1]) / 100.0))
+    print("ROW " + json.dumps({"checkpoints": n, "seconds": sim.checkpoint_seconds, "stepping": sim.wall_seconds,
+                               "bytes": path.stat().st_size}))
+"""
+
+
+def _python(*args: str) -> str:
+    p = subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT)
+    if p.returncode != 0:
+        raise SystemExit(f"python {' '.join(args[:2])} failed ({p.returncode}): {p.stderr.strip()[-2000:]}")
+    return p.stdout
+
+
+def run_perf(out: Path, record: bool = False) -> str:
+    """README's performance block of issue 33: a new layout's seconds before its first step (benchmarks/compile.py,
+    demo at seven spacings in one process), memory and start-up per domain voxel (benchmarks/bigdomain.py,
+    hemisphere-10's team in R_D = 40 m at 0.25 m), and hemisphere-10's checkpoints to 1000 s, every 100 s. Every
+    figure is a measurement of the machine it ran on (checked within the wall factor)."""
+    out.mkdir(parents=True, exist_ok=True)
+    _python("benchmarks/compile.py", "--scenario", "demo", "--json", str(out / "compile.json"))
+    rows = json.loads((out / "compile.json").read_text())["rows"]
+    later = sorted(r["seconds_to_first_step"] for r in rows[1:])
+    median = later[len(later) // 2] if len(later) % 2 else 0.5 * (later[len(later) // 2 - 1] + later[len(later) // 2])
+    _python("benchmarks/bigdomain.py", "--sizes", "40:0.25", "--json", str(out / "bigdomain.json"))
+    big = json.loads((out / "bigdomain.json").read_text())[-1]
+    text = _python("-c", _CHECKPOINT_CHILD, "1000")
+    ck = json.loads([ln[4:] for ln in text.splitlines() if ln.startswith("ROW ")][-1])
+    lines = ["| what | measured |", "| --- | --- |",
+             f"| a new layout in a running process: seconds before its first step (demo, {len(later)} spacings after "
+             f"the first; `benchmarks/compile.py`) | median {median:.2f} s, largest {later[-1]:.2f} s (first layout, "
+             f"compiling: {rows[0]['seconds_to_first_step']:.1f} s) |",
+             f"| start-up and two steps, R_D = 40 m at 0.25 m ({big['domain_voxels'] / 1e6:.1f} M domain voxels; "
+             f"`benchmarks/bigdomain.py`) | {big['bytes_per_domain_voxel']:.1f} B per domain voxel, "
+             f"{big['startup_s_per_mvoxel']:.2f} s per million voxels |",
+             f"| `hemisphere-10` to 1000 s, a checkpoint every 100 s | {1e3 * ck['seconds'] / ck['checkpoints']:.0f} ms "
+             f"each, {ck['bytes'] / 1e6:.2f} MB, {100 * ck['seconds'] / ck['stepping']:.1f} % of stepping |"]
+    return "\n".join(lines) + "\n"
+
+RUNS = {"demo": run_demo, "compare": run_compare, "sweep": run_sweep, "bands": run_bands, "perf": run_perf}
 
 
 def drop_columns(table: str, names) -> str:
