@@ -149,14 +149,14 @@ def _python(*args: str) -> str:
 def run_perf(out: Path, record: bool = False) -> str:
     """README's performance block of issue 33: a new layout's seconds before its first step (benchmarks/compile.py,
     demo at seven spacings in one process), memory and start-up per domain voxel (benchmarks/bigdomain.py,
-    hemisphere-10's team in R_D = 40 m at 0.25 m), and hemisphere-10's checkpoints to 1000 s, every 100 s. Every
+    hemisphere-10's team in R_D = 40 m at 0.125 m), and hemisphere-10's checkpoints to 1000 s, every 100 s. Every
     figure is a measurement of the machine it ran on (checked within the wall factor)."""
     out.mkdir(parents=True, exist_ok=True)
     _python("benchmarks/compile.py", "--scenario", "demo", "--json", str(out / "compile.json"))
     rows = json.loads((out / "compile.json").read_text())["rows"]
     later = sorted(r["seconds_to_first_step"] for r in rows[1:])
     median = later[len(later) // 2] if len(later) % 2 else 0.5 * (later[len(later) // 2 - 1] + later[len(later) // 2])
-    _python("benchmarks/bigdomain.py", "--sizes", "40:0.25", "--json", str(out / "bigdomain.json"))
+    _python("benchmarks/bigdomain.py", "--sizes", "40:0.125", "--json", str(out / "bigdomain.json"))
     big = json.loads((out / "bigdomain.json").read_text())[-1]
     text = _python("-c", _CHECKPOINT_CHILD, "1000")
     ck = json.loads([ln[4:] for ln in text.splitlines() if ln.startswith("ROW ")][-1])
@@ -164,7 +164,7 @@ def run_perf(out: Path, record: bool = False) -> str:
              f"| a new layout in a running process: seconds before its first step (demo, {len(later)} spacings after "
              f"the first; `benchmarks/compile.py`) | median {median:.2f} s, largest {later[-1]:.2f} s (first layout, "
              f"compiling: {rows[0]['seconds_to_first_step']:.1f} s) |",
-             f"| start-up and two steps, R_D = 40 m at 0.25 m ({big['domain_voxels'] / 1e6:.1f} M domain voxels; "
+             f"| start-up and two steps, R_D = 40 m at 0.125 m ({big['domain_voxels'] / 1e6:.1f} M domain voxels; "
              f"`benchmarks/bigdomain.py`) | {big['bytes_per_domain_voxel']:.1f} B per domain voxel, "
              f"{big['startup_s_per_mvoxel']:.2f} s per million voxels |",
              f"| `hemisphere-10` to 1000 s, a checkpoint every 100 s | {1e3 * ck['seconds'] / ck['checkpoints']:.0f} ms "
