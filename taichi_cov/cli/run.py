@@ -88,13 +88,13 @@ def _drive(sim, out: Path, args) -> int:
         try:
             result = sim.run(sc.t_final, progress=progress, checkpoint_path=out / CHECKPOINT,
                              checkpoint_every=args.checkpoint_every, on_interrupt=on_interrupt,
-                             on_abandon=on_abandon)
+                             on_abandon=on_abandon, streamed=True)  # saved at once: Q read by chunk (dev. 126)
         except KeyboardInterrupt:
             interrupted = True
-            result = sim.result(complete=False)
+            result = sim.result(complete=False, streamed=True)
         except PluginError as exc:  # a plug-in raised, exited, hung past the limit or returned garbage
             failure = exc
-            result = sim.result(complete=False)
+            result = sim.result(complete=False, streamed=True)
             result.summary["error"] = _one_line(exc)
         finally:
             if bar is not None:

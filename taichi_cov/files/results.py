@@ -129,10 +129,10 @@ class CoverageBlocks:
         fmt = np.lib.format
         n, step = len(self.coords), STREAM_BLOCKS
         streamed = {
-            "block_Q": (np.float32, (n,) + self.q.shape[1:], lambda a, b: self.q[a:b].astype(np.float32)),
+            "block_Q": (np.float32, (n,) + self.mask.shape[1:], lambda a, b: self.q_chunk(a, b).astype(np.float32)),
             "block_mask": (np.uint8, (-(-self.mask.size // 8),), lambda a, b: np.packbits(self.mask[a:b].ravel())),
         }
-        if self.q.shape[1:] and int(np.prod(self.q.shape[1:])) % 8:  # a block's bits not whole bytes: one part
+        if self.mask.shape[1:] and int(np.prod(self.mask.shape[1:])) % 8:  # a block's bits not whole bytes: one part
             step = max(n, 1)
         plain = {"block_coords": self.coords.astype(np.int32), "shape": np.asarray(self.shape, dtype=np.int64),
                  "block": np.int64(self.block), **more}
@@ -147,6 +147,11 @@ class CoverageBlocks:
                     fmt.write_array_header_1_0(out, {**head, "shape": shape})
                     for a in range(0, n, step):
                         out.write(part(a, min(a + step, n)).tobytes())
+
+    def q_chunk(self, a: int, b: int) -> np.ndarray:
+        """Q of blocks ``a`` to ``b`` (exclusive), (b - a, block, block, block) float64: what the streamed writer
+        reads, so that a subclass (:class:`StreamedBlocks`) can read it from elsewhere chunk by chunk."""
+        return self.q[a:b]
 
     def save_arrays(self) -> dict:
         """The arrays ``coverage.npz`` holds (Q as float32, the mask bit-packed)."""
@@ -163,6 +168,30 @@ class CoverageBlocks:
         q = np.asarray(z["block_Q"], dtype=np.float64).reshape(n, B, B, B)
         mask = np.unpackbits(np.asarray(z["block_mask"], dtype=np.uint8), count=n * B ** 3).astype(bool)
         return cls(coords, q, mask.reshape(n, B, B, B), tuple(int(v) for v in z["shape"]), B)
+
+
+class StreamedBlocks(CoverageBlocks):
+    """:class:`CoverageBlocks` whose Q is read on demand, ``read(a, b)`` giving blocks a to b (exclusive) as
+    (b - a, block, block, block) float64: the end of a run writes coverage.npz from the live field chunk by
+    chunk with no whole-domain float64 copy (issue 33, item 3; deviation 126). ``q`` reads it whole when asked
+    (tests, callers that want the array), once; ``read`` may refuse (raise) once its source has moved on."""
+
+    def __init__(self, coords: np.ndarray, mask: np.ndarray, shape: tuple, block: int,
+                 read: "Callable[[int, int], np.ndarray]") -> None:
+        for k, v in (("coords", coords), ("mask", mask), ("shape", shape), ("block", block), ("_read", read),
+                     ("_q", None)):
+            object.__setattr__(self, k, v)  # frozen like its base; _q is the whole read, once
+
+    @property
+    def q(self) -> np.ndarray:  # type: ignore[override]
+        """Q of every block, read whole on first use and kept."""
+        if self._q is None:
+            object.__setattr__(self, "_q", np.asarray(self._read(0, len(self.coords))))
+        return self._q
+
+    def q_chunk(self, a: int, b: int) -> np.ndarray:
+        """Q of blocks a to b, from the array if it was read whole, else straight from the source."""
+        return self._q[a:b] if self._q is not None else self._read(a, b)
 
 
 LOCK_NAME = ".taichi-cov.lock"  #: the exclusive claim on a results folder while a command writes to it

@@ -10,6 +10,10 @@ import numpy as np
 import taichi as ti
 
 
+#: blocks of the payload read at a time by :meth:`HostIO.raw_state` (1 Mi words of 8³ blocks: 4 MiB of f32)
+RAW_CHUNK_BLOCKS = 2048
+
+
 class HostIO:
     """Host reads and writes of a :class:`~.footprint.CoverageField`."""
 
@@ -18,6 +22,22 @@ class HostIO:
     def _payload_values(self, out: ti.types.ndarray(ndim=1), now: ti.f64):
         for e in range(self._payload_words()):
             out[e] = self.coverage_at(e, now)
+
+    @ti.kernel
+    def _payload_range(self, out: ti.types.ndarray(ndim=1), start: ti.i64, now: ti.f64):
+        for e in range(out.shape[0]):  # words start .. start + len(out) of environment 0's slab
+            out[e] = self.coverage_at(start + e, now)
+
+    @ti.kernel
+    def _words_range(self, out: ti.types.ndarray(ndim=1), start: ti.i64):
+        for e in range(out.shape[0]):  # the stored words as they are (the domain sign bit too)
+            out[e] = self.q[start + e]
+
+    @ti.kernel
+    def _times_range(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1), start: ti.i64):
+        for e in range(out.shape[0]):
+            if ti.static(self.decay):
+                out[e] = self.tq[start + e]
 
     @ti.kernel
     def _plane(self, out: ti.types.ndarray(ndim=2), now: ti.f64, j: ti.i32):
@@ -74,6 +94,19 @@ class HostIO:
         out = np.empty(self.payload_size, dtype=np.float64)
         self._payload_values(out, self._host.now)
         return self.layout.coords.copy(), out[: self.layout.payload_size].reshape(self.layout.n_blocks, -1)
+
+    def read_blocks(self, a: int, b: int) -> np.ndarray:
+        """Q (decayed to :attr:`now`) of the layout's blocks ``a`` to ``b`` (exclusive), (b - a, BLOCK³) float64:
+        the same values as :meth:`blocks`' rows a to b, read chunk by chunk so that the end of a run needs no
+        whole-domain float64 array (issue 33, item 3; deviation 126)."""
+        n = self.layout.n_blocks
+        if not 0 <= a <= b <= n:
+            raise ValueError(f"blocks {a} to {b}: must satisfy 0 <= a <= b <= {n} (the layout's blocks)")
+        per = self.layout.payload_size // max(n, 1)
+        out = np.empty((b - a) * per, dtype=np.float64)
+        if out.size:
+            self._payload_range(out, a * per, self._host.now)
+        return out.reshape(b - a, per)
 
     def to_numpy(self) -> np.ndarray:
         """Q (decayed to :attr:`now`) as a dense float64 array on the grid's shape (0 outside the domain)."""
@@ -146,11 +179,29 @@ class HostIO:
         """The state a bitwise resume needs, by block: the block ``coords`` and, for the domain voxels in the
         payload's order (block by block), ``q`` (the stored Q, at each voxel's last update) and with decay
         ``updated`` (that time); and ``now``."""
-        q, tq = self._raw_blocks()
-        cells = self.layout.cells
-        out = {"coords": self.layout.coords.copy(), "q": q[cells], "now": self._host.now}
+        # read RAW_CHUNK_BLOCKS blocks at a time into the domain-voxel arrays: no copy of the whole payload (or of
+        # the capacity class past it) beside them; the same bits as |words|[cells] (issue 33, item 3; deviation 127)
+        lay = self.layout
+        q = np.empty(lay.n_domain, dtype=self._real_np())
+        tq = np.empty(lay.n_domain, dtype=np.float64) if self.decay else None
+        per, at = lay.payload_size // max(lay.n_blocks, 1), 0
+        for a in range(0, lay.n_blocks, RAW_CHUNK_BLOCKS):
+            b = min(a + RAW_CHUNK_BLOCKS, lay.n_blocks)
+            sel = lay.cells_of(a, b).ravel()
+            k = int(np.count_nonzero(sel))
+            words = np.empty((b - a) * per, dtype=self._real_np())
+            self._words_range(words, a * per)
+            q[at: at + k] = np.abs(words[sel])
+            if self.decay:
+                times = np.empty((b - a) * per, dtype=np.float64)
+                self._times_range(times, a * per)
+                tq[at: at + k] = times[sel]
+            at += k
+        if at != lay.n_domain:
+            raise AssertionError(f"raw_state read {at} domain voxels of {lay.n_domain}")
+        out = {"coords": lay.coords.copy(), "q": q, "now": self._host.now}
         if self.decay:
-            out["updated"] = tq[cells]
+            out["updated"] = tq
         return out
 
     def load_raw_state(self, raw: dict) -> None:

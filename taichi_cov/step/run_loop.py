@@ -176,7 +176,7 @@ def run(sim: "Simulation", t_final: float | None = None,
         progress: Callable[["Simulation"], None] | None = None,
         progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
         checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None,
-        on_abandon: Callable[[RunResult, str], None] | None = None) -> RunResult:
+        on_abandon: Callable[[RunResult, str], None] | None = None, streamed: bool = False) -> RunResult:
     """:meth:`Simulation.run` (its docstring says what each argument does)."""
     t_end = sim.scenario.t_final if t_final is None else float(t_final)
     n_total = int(round((t_end - sim.time) / sim.dt))
@@ -248,4 +248,8 @@ def run(sim: "Simulation", t_final: float | None = None,
             signal.signal(signal.SIGINT, previous)
     if progress is not None:
         progress(sim)
-    return sim.result()
+    # the last consistent state (a copy of the field's words) is not needed past the loop: let it go before
+    # the result reads Q, so the end of a run holds the field and one chunk only (deviation 126)
+    consistent = None
+    last["state"] = None
+    return sim.result(streamed=streamed)

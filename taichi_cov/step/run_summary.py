@@ -12,7 +12,7 @@ import numpy as np
 
 from ..protocol import disturbances as DIST
 from ..kernels import BLOCK
-from ..files.results import CoverageBlocks, RunResult
+from ..files.results import CoverageBlocks, RunResult, StreamedBlocks
 from geometry import portable as pm
 from .run_state import load_host_state
 
@@ -186,14 +186,33 @@ def persistent_summary(sim: "Simulation") -> dict:
 
 
 # ------------------------------------------------------------------ results
-def result(sim: "Simulation", complete: bool = True) -> RunResult:
-    """The run's result now (a last log sample first, unless this step was logged)."""
+def result(sim: "Simulation", complete: bool = True, streamed: bool = False) -> RunResult:
+    """The run's result now (a last log sample first, unless this step was logged). ``streamed``: its blocks
+    read Q from the field chunk by chunk when saved (:func:`streamed_blocks`), for a result saved at once."""
     if sim.series.t[-1] < sim.time - 1e-9:
         log(sim)
     out = summary(sim)
     out["complete"] = complete
-    return RunResult(sim.scenario, out, sim.series, coverage_blocks(sim.field), sim.grid, sim.snapshots,
-                     sim._slice_j)
+    blocks = streamed_blocks(sim) if streamed else coverage_blocks(sim.field)
+    return RunResult(sim.scenario, out, sim.series, blocks, sim.grid, sim.snapshots, sim._slice_j)
+
+
+def streamed_blocks(sim: "Simulation") -> StreamedBlocks:
+    """The field's Q by block, read from the field only when written or asked for (deviation 126): the end of a
+    run then holds no whole-domain float64 array. Reading after the simulation has stepped or been reset on is
+    refused, as the field no longer holds this result's Q."""
+    f = sim.field
+    B = BLOCK
+    lay = f.layout
+    mark = (sim.steps, sim.time, f.now)
+
+    def read(a: int, b: int) -> np.ndarray:
+        if (sim.steps, sim.time, f.now) != mark:
+            raise RuntimeError(f"this result's coverage was at t = {mark[1]:g} s (step {mark[0]}); the "
+                               f"simulation is now at t = {sim.time:g} s: take a result after each run")
+        return f.read_blocks(a, b).reshape(-1, B, B, B)
+
+    return StreamedBlocks(lay.coords.copy(), lay.cells.reshape(-1, B, B, B), lay.shape, B, read)
 
 
 def result_from_state(sim: "Simulation", st: dict, error: str) -> RunResult:

@@ -305,8 +305,9 @@ class Simulation:
     def run(self, t_final: float | None = None, progress: Callable[["Simulation"], None] | None = None,
             progress_every: float = 1.0, checkpoint_path: str | Path | None = None,
             checkpoint_every: float | None = None, on_interrupt: Callable[[], None] | None = None,
-            on_abandon: Callable[[RunResult, str], None] | None = None) -> RunResult:
-        """Step until ``t_final`` (default: the scenario's) and return the result.
+            on_abandon: Callable[[RunResult, str], None] | None = None, streamed: bool = False) -> RunResult:
+        """Step until ``t_final`` (default: the scenario's) and return the result (``streamed``: its Q read from
+        the field when saved, for a result saved before the simulation steps on: :meth:`result`).
 
         With ``checkpoint_path``, the state is written atomically every ``checkpoint_every``
         simulated seconds. Ctrl-C (SIGINT, main thread only) finishes the current step, writes a
@@ -327,7 +328,7 @@ class Simulation:
         main thread).
         """
         return run_loop.run(self, t_final, progress, progress_every, checkpoint_path, checkpoint_every,
-                            on_interrupt, on_abandon)
+                            on_interrupt, on_abandon, streamed)
 
     def _full_pass(self) -> None:
         """With decay: E, the covered count, the mean level and the age of information over the whole domain at
@@ -510,9 +511,11 @@ class Simulation:
         """What summary.json holds for the current state (:func:`taichi_cov.step.run_summary.summary`)."""
         return run_summary.summary(self)
 
-    def result(self, complete: bool = True) -> RunResult:
-        """The run's result now: summary, time series, Q by block, snapshots."""
-        return run_summary.result(self, complete)
+    def result(self, complete: bool = True, streamed: bool = False) -> RunResult:
+        """The run's result now: summary, time series, Q by block, snapshots. ``streamed``: Q is read from the
+        field block-chunk by block-chunk when the result is saved, with no whole-domain float64 copy
+        (deviation 126); such a result refuses to read Q once the simulation has stepped on."""
+        return run_summary.result(self, complete, streamed)
 
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
