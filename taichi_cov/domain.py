@@ -25,12 +25,15 @@ BYTES_PER_BOX_VOXEL = 1.0 + 6.0 / 64
 #: per stored voxel (the domain's blocks, voxels of the blocks at its boundary included), besides the payload's
 #: words: the layout's cell bits (1/8 B) and block coordinates (12 B a block)
 LAYOUT_BYTES_PER_STORED_VOXEL = 1.0 / 8 + 12.0 / 64
-#: per stored voxel, fitted: what the run's end and its checkpoints copy of the field while it lives (Q by block in
-#: float64, the cells, coverage.npz's float32 Q; the checkpoint's Q of the domain voxels)
-RESULT_BYTES_PER_STORED_VOXEL = 14.0
+#: per stored voxel, fitted (benchmarks/memory.py, --no-plots, 0.25 and 0.125 m): what a run holds beside the field
+#: and its last consistent state (Q's word and, with decay, the update time per domain voxel: HostIO.raw_state,
+#: deviation 127, counted from the dtype in estimate_memory) while it steps and ends: the streamed result's cell
+#: mask, the chunks, the allocator's slack. The end reads Q by block-chunk (deviation 126): no float64 Q whole
+RESULT_BYTES_PER_STORED_VOXEL = 2.0
 #: per stored voxel, fitted, only for a run that draws its figures and writes its exports (not ``--no-plots``): the
-#: cross-sections, the 3-D view, the PLY of the covered voxels (taichi_cov.pictures, taichi_cov.files)
-PLOT_BYTES_PER_STORED_VOXEL = 24.0
+#: cross-sections, the 3-D view, the PLY of the covered voxels (taichi_cov.pictures, taichi_cov.files), which read
+#: coverage.npz back (benchmarks/memory.py at 0.5-0.2 m, after deviation 126)
+PLOT_BYTES_PER_STORED_VOXEL = 16.0
 #: stored voxels ≈ domain voxels + this × the domain's surface in voxel faces (A / h²): a block the boundary cuts
 #: stores its outside voxels too (measured 1.27-1.72 on hemispheres and boxes of 1e4..4e6 voxels)
 STORED_PER_SURFACE_FACE = 2.0
@@ -186,7 +189,8 @@ def estimate_memory(sc, domain=None, plots: bool = True) -> MemoryEstimate:
     per_box = (BYTES_PER_BOX_VOXEL + (GEODESIC_BYTES_PER_BOX_VOXEL if sc.domain.distance == "geodesic" else 0)
                + (DECAY_MAP_BYTES_PER_BOX_VOXEL if sc.decay_map else 0))
     per_stored = word + LAYOUT_BYTES_PER_STORED_VOXEL
-    end = (RESULT_BYTES_PER_STORED_VOXEL + (PLOT_BYTES_PER_STORED_VOXEL if plots else 0.0)) * stored
+    state = (4 if sc.dtype == "f32" else 8) + (8 if (sc.decay_rate or sc.decay_map) else 0)  # deviation 127's copy
+    end = state * inside + (RESULT_BYTES_PER_STORED_VOXEL + (PLOT_BYTES_PER_STORED_VOXEL if plots else 0.0)) * stored
     R = max((a.sensing_range for a in sc.agents), default=0.0)
     scratch = footprint_scratch_bytes(sc.n_agents, R, h, sc.dtype) if sc.n_agents else 0.0
     total = (BASE_BYTES + RUN_BYTES + per_box * box + per_stored * stored + scratch + BYTES_PER_MESH_FACE * faces
