@@ -773,6 +773,10 @@ def read_summary(path: str | Path) -> dict:
 MAX_COVERAGE_BLOCK = 64
 
 
+#: the most box cells a coverage.npz may describe: its voxel indices are 64-bit (deviation 114)
+MAX_BOX_CELLS = 2 ** 62
+
+
 def read_coverage(path: str | Path):
     """``coverage.npz`` checked from its headers before a member is inflated, then its values: ``shape`` three
     voxel counts >= 1 whose dense box fits the memory limit, ``block`` in [1, MAX_COVERAGE_BLOCK],
@@ -812,6 +816,9 @@ def read_coverage(path: str | Path):
             shape, B = np.asarray(z["shape"]).reshape(-1), np.asarray(z["block"]).reshape(-1)
             if shape.shape != (3,) or shape.dtype.kind not in "iu" or not np.all(shape >= 1):
                 raise bad(f"shape = {shape.tolist()}: must be three voxel counts >= 1")
+            if math.prod(int(v) for v in shape) > MAX_BOX_CELLS:  # the voxel indices are 64-bit (deviation 114)
+                raise bad(f"shape = {shape.tolist()}: {math.prod(int(v) for v in shape):.3g} box cells, more than "
+                          f"2^62 (voxel indices are 64-bit)")
             if B.shape != (1,) or B.dtype.kind not in "iu" or not 1 <= int(B[0]) <= MAX_COVERAGE_BLOCK:
                 raise bad(f"block = {B.tolist()}: must be one integer in [1, {MAX_COVERAGE_BLOCK}]")
             B = int(B[0])

@@ -56,11 +56,17 @@ def integral_features(a: np.ndarray, e_hat: np.ndarray, e_hat_aug: np.ndarray, s
 
 
 def row_stable_matmul(x: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """``x @ w`` with each output summed as ((x_0 w_0 + x_1 w_1) + x_2 w_2) + … (no FMA, no blocking): a row's
-    result does not depend on the other rows (deviation 123). BLAS's ``@`` does not promise that (a gemv for
-    one row, tiles and threads for many: rows of one batch differ in the last bit from the same rows alone);
-    NumPy's einsum without ``optimize`` is this loop, about as fast as BLAS at the MLP's sizes."""
-    return np.einsum("mk,kn->mn", x, w, optimize=False)
+    """``x @ w`` with each output summed as ((x_0 w_0 + x_1 w_1) + x_2 w_2) + … in element-wise NumPy operations
+    (a product, then a sum: no FMA, no blocking, no reduction kernel): a row's result depends neither on the
+    other rows nor on where the arrays lie in memory (deviation 123). BLAS's ``@`` does not promise the first (a
+    gemv for one row, tiles and threads for many), and NumPy's ``einsum`` not the second (it sums a
+    Fortran-ordered right operand in another order: a resumed run's commands moved in the last bit)."""
+    x = np.asarray(x, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    out = x[:, :1] * w[0]
+    for k in range(1, w.shape[0]):
+        out += x[:, k:k + 1] * w[k]
+    return out
 
 
 class PolicyFileError(ValueError):

@@ -733,12 +733,12 @@ def test_a_second_ctrl_c_during_a_checkpoint_write_waits_for_it(arch, tmp_path, 
     real = checkpoint_mod.write_checkpoint
     writes = []
 
-    def interrupted_write(path, state, digest):
+    def interrupted_write(path, state, digest, **kw):
         if not writes:
             os.kill(os.getpid(), signal.SIGINT)
             os.kill(os.getpid(), signal.SIGINT)
         writes.append(state["steps"])
-        return real(path, state, digest)
+        return real(path, state, digest, **kw)
 
     monkeypatch.setattr(checkpoint_mod, "write_checkpoint", interrupted_write)
     ck = tmp_path / "ck.npz"

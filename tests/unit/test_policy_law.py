@@ -135,3 +135,34 @@ def test_flying_the_policy_law_imports_neither_torch_nor_the_learning_libraries(
     root = Path(__file__).resolve().parents[2]
     r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_mlp_gives_the_same_bits_wherever_its_input_lies_in_memory(tmp_path, rng):
+    """Deviation 123: a resumed run's arrays lie elsewhere; a product whose order follows the operands' alignment
+    (NumPy's einsum: its SIMD sum of products) moved a resumed policy run's commands in the last bit."""
+    ws, bs = _layers(rng)
+    net = load_policy(save_policy(tmp_path / "p.npz", ws, bs, trainer=np.array("test")))
+    x = rng.normal(size=(7, N_FEATURES))
+    want = net(x)
+    for offset in range(1, 4):  # the same values 8, 16, 24 bytes off the allocation's alignment
+        buf = np.empty(x.size + offset, dtype=np.float64)
+        moved = buf[offset:].reshape(x.shape)
+        moved[...] = x
+        assert np.array_equal(net(moved), want), offset
+        for k in range(len(x)):  # and each row alone, anywhere
+            assert np.array_equal(net(moved[k:k + 1]), want[k:k + 1]), (offset, k)
+
+
+def test_the_row_stable_product_does_not_follow_the_operands_layout(rng):
+    """Deviation 123: the product's bits do not depend on C or Fortran order, strides or alignment of either
+    operand (NumPy's einsum sums a Fortran-ordered right operand in another order)."""
+    from taichi_cov.model.learned import row_stable_matmul
+
+    for m, k, n in [(1, 8, 64), (3, 64, 64), (5, 64, 4)]:
+        x, w = rng.normal(size=(m, k)), rng.normal(size=(k, n))
+        want = row_stable_matmul(x, w)
+        wide = np.zeros((m, 2 * k))
+        wide[:, ::2] = x
+        for xv in (np.asfortranarray(x), wide[:, ::2]):
+            for wv in (np.asfortranarray(w), np.ascontiguousarray(w)):
+                assert np.array_equal(row_stable_matmul(xv, wv), want), (m, k, n)
