@@ -156,24 +156,30 @@ def voxel_surface(blocks: CoverageBlocks, covered: np.ndarray, centres: np.ndarr
     verts, faces = [], []
     n_verts = 0
     for axis in range(3):
-        u, v = (axis + 1) % 3, (axis + 2) % 3
         for side in (-1, 1):
             c = lo + (exposed_voxels(blocks, covered, axis, side) - first) * 2 * h
-            if not len(c):
-                continue
-            # corners counter-clockwise seen from outside, so the normals point out
-            quad = np.zeros((4, 3))
-            for q, (du, dv) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
-                quad[q, axis], quad[q, u], quad[q, v] = side * h[axis], du * h[u], dv * h[v]
-            if side < 0:
-                quad = quad[::-1]
-            verts.append((c[:, None, :] + quad[None]).reshape(-1, 3))
-            base = n_verts + 4 * np.arange(len(c))[:, None]
-            faces.append(np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], axis=0))
-            n_verts += 4 * len(c)
+            n_verts = add_faces(verts, faces, n_verts, c, axis, side, h)
     mesh = trimesh.Trimesh(vertices=np.concatenate(verts), faces=np.concatenate(faces), process=False)
     mesh.merge_vertices()
     return mesh
+
+
+def add_faces(verts: list, faces: list, n_verts: int, c: np.ndarray, axis: int, side: int, h: np.ndarray) -> int:
+    """Append the square faces on the ``side`` (−1 or +1) of ``axis`` of the voxels centred at ``c`` (half-edges
+    ``h``) to ``verts`` and ``faces`` (two triangles each, corners counter-clockwise seen from outside, so the
+    normals point out); the vertex count after them."""
+    if not len(c):
+        return n_verts
+    u, v = (axis + 1) % 3, (axis + 2) % 3
+    quad = np.zeros((4, 3))
+    for q, (du, dv) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
+        quad[q, axis], quad[q, u], quad[q, v] = side * h[axis], du * h[u], dv * h[v]
+    if side < 0:
+        quad = quad[::-1]
+    verts.append((c[:, None, :] + quad[None]).reshape(-1, 3))
+    base = n_verts + 4 * np.arange(len(c))[:, None]
+    faces.append(np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], axis=0))
+    return n_verts + 4 * len(c)
 
 
 def export_all(run_dir: str | Path) -> list[Path]:

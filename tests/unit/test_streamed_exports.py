@@ -14,7 +14,7 @@ import pytest
 import trimesh
 
 from taichi_cov.files import results
-from taichi_cov.files.export import covered_voxels, export_field_mesh, voxel_surface
+from taichi_cov.files.export import add_faces, covered_voxels, export_field_mesh, voxel_surface
 from taichi_cov.files.results import CoverageBlocks, RunData, _blocks_of_dense
 
 
@@ -49,21 +49,10 @@ def _dense_voxel_surface(centres: np.ndarray, spacing: np.ndarray):
     occ = np.zeros(tuple(key.max(axis=0) + 3), dtype=bool)
     occ[tuple((key + 1).T)] = True
     verts, faces, n_verts = [], [], 0
-    for axis in range(3):
-        u, v = (axis + 1) % 3, (axis + 2) % 3
+    for axis in range(3):  # the exposed faces from the dense grid and its rolled copies (the faces' corners: add_faces)
         for side in (-1, 1):
             c = lo + (np.argwhere(occ & ~np.roll(occ, -side, axis=axis)) - 1) * 2 * h
-            if not len(c):
-                continue
-            quad = np.zeros((4, 3))
-            for q, (du, dv) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
-                quad[q, axis], quad[q, u], quad[q, v] = side * h[axis], du * h[u], dv * h[v]
-            if side < 0:
-                quad = quad[::-1]
-            verts.append((c[:, None, :] + quad[None]).reshape(-1, 3))
-            base = n_verts + 4 * np.arange(len(c))[:, None]
-            faces.append(np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], axis=0))
-            n_verts += 4 * len(c)
+            n_verts = add_faces(verts, faces, n_verts, c, axis, side, h)
     mesh = trimesh.Trimesh(vertices=np.concatenate(verts), faces=np.concatenate(faces), process=False)
     mesh.merge_vertices()
     return mesh
