@@ -1,6 +1,8 @@
 """check_memory's estimate against the measured peak RSS of whole `taichi-cov run`s, one fresh process per
 size (benchmarks/memory.py): the estimate's grid part is within ±25 % of the peak RSS increase over a
-process that has imported taichi-cov and started Taichi."""
+process that has imported taichi-cov and started Taichi. Measured on the second of two runs of the layout: the
+first run of a capacity class on a machine compiles its kernels (LLVM's ~100 MiB, once: Taichi's offline cache
+serves every later process), which the estimate leaves out (docs/deviations.md 126)."""
 from __future__ import annotations
 
 import importlib.util
@@ -19,7 +21,9 @@ def _measure():
 
 
 def _check(spacing: float) -> dict:
-    row = _measure()(40.0, spacing, t_final=1.0)
+    measure = _measure()
+    assert measure(40.0, spacing, t_final=0.2)["rc"] == 0  # compiles the class's kernels if no process has yet
+    row = measure(40.0, spacing, t_final=1.0)
     assert row["rc"] == 0
     assert 0.75 <= row["ratio"] <= 1.25, (f"h = {spacing}: estimate {row['estimate_grid'] / 2**20:.0f} MiB, "
                                           f"measured increase {row['increase'] / 2**20:.0f} MiB")
