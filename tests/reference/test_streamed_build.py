@@ -143,7 +143,7 @@ def test_a_hemispheres_and_a_cuboids_whole_plane_masks_are_contains_booleans(rng
             assert np.array_equal(g.mask, _dense_mask(dom, h))
 
 
-def test_the_memory_estimate_counts_the_fields_scratch_and_stored_voxels(arch):
+def test_the_memory_estimate_counts_the_fields_scratch_and_stored_voxels(arch, dtypes):
     from taichi_cov import kernels as K
     from taichi_cov.domain import estimate_memory, footprint_scratch_bytes
     from taichi_cov.scenario import load_scenario
@@ -152,6 +152,8 @@ def test_the_memory_estimate_counts_the_fields_scratch_and_stored_voxels(arch):
     grid = Hemisphere(sc.domain.radius).make_grid(sc.spacing)
     R = max(a.sensing_range for a in sc.agents)
     for dtype, real in (("f32", 4), ("f64", 8)):
+        if dtype not in dtypes:  # the arch under test computes f32 only (SPIR-V: deviation 57)
+            continue
         f = K.CoverageField(grid, sc.c_star, sc.n_agents, max_range=R, dtype=dtype)
         try:  # the kernel's own sizing: cidx (int32) and cs per listed voxel; partial sums and chunk table per chunk
             want = f.max_chunks * f.chunk * (4 + real) + f.max_chunks * (K.FOOTPRINT_WORDS * 8 + 5 * 4)
