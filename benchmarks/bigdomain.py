@@ -25,14 +25,11 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
 
-_CHILD = r"""
-import json, os, sys, time
-def rss():
-    with open("/proc/self/statm") as fh:
-        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-from taichi_cov.step.arch import init_taichi
-init_taichi("cpu", None)
+from _child import RSS_PRELUDE  # noqa: E402
+
+_CHILD = RSS_PRELUDE + r"""
 from taichi_cov.scenario import load_scenario
 from taichi_cov.domain import check_memory
 from taichi_cov.step.simulation import Simulation

@@ -21,16 +21,12 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-_CHILD = r"""
-import json, os, sys
-def rss():
-    with open("/proc/self/statm") as fh:
-        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-import taichi as ti
+from _child import RSS_PRELUDE  # noqa: E402
+
+_CHILD = RSS_PRELUDE + r"""
 from taichi_cov import cli
-from taichi_cov.step.arch import init_taichi
-init_taichi("cpu", None)
 base = rss()
 rc = cli.main(sys.argv[1:])
 # VmHWM, this address space's peak: ru_maxrss would also count the parent's RSS when it was vforked

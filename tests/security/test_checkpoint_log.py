@@ -15,16 +15,10 @@ import numpy as np
 import pytest
 
 from hostile import cli
-from small_scenarios import small_toml
+from small_scenarios import disturbances_toml, small_toml
 from test_every_controller_resumes import _call, _run, assert_same_run
 
-DISTURBED = """
-[disturbances.dropout]
-rate = 0.2
-mean_duration = 2.0
-[disturbances.loss]
-rate = 0.02
-"""
+DISTURBED = disturbances_toml(dropout_rate=0.2, loss_rate=0.02, kinds=("dropout", "loss"))
 #: the kill points and the n-th time each is reached, drawn once with a fixed seed (a random moment of each kind)
 _R = random.Random(33)
 KILLS = [f"log-appended#{_R.randint(2, 5)}", f"before-rename:checkpoint.npz#{_R.randint(2, 5)}",
@@ -123,6 +117,14 @@ def _resume_fails(out) -> str:
     return lines[0]
 
 
+def _flip_a_middle_bit(path) -> int:
+    """Alter one bit in the middle of the file ``path`` (what a damaged disk or a hand edit leaves); its size."""
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 1
+    path.write_bytes(bytes(data))
+    return len(data)
+
+
 def test_resume_refuses_a_log_cut_short_of_its_checkpoint(checkpointed):
     log = checkpointed / "checkpoint.log"
     log.write_bytes(log.read_bytes()[:-10])
@@ -131,10 +133,8 @@ def test_resume_refuses_a_log_cut_short_of_its_checkpoint(checkpointed):
 
 def test_resume_refuses_an_altered_log(checkpointed):
     log = checkpointed / "checkpoint.log"
-    data = bytearray(log.read_bytes())
-    data[len(data) // 2] ^= 1
-    log.write_bytes(bytes(data))
-    assert f"{log}: its first {len(data)} bytes do not hash to the SHA-256" in _resume_fails(checkpointed)
+    size = _flip_a_middle_bit(log)
+    assert f"{log}: its first {size} bytes do not hash to the SHA-256" in _resume_fails(checkpointed)
 
 
 def test_resume_refuses_a_missing_log(checkpointed):
@@ -285,9 +285,7 @@ def test_a_delta_holds_only_the_blocks_whose_words_changed(scenario_and_ref, tmp
 
 def test_resume_refuses_an_altered_field_base_naming_it(chain_copy):
     base = chain_copy / "checkpoint.field-0.npz"
-    data = bytearray(base.read_bytes())
-    data[len(data) // 2] ^= 1
-    base.write_bytes(bytes(data))
+    _flip_a_middle_bit(base)
     assert f"{base}: damaged checkpoint: the SHA-256 over its bytes does not match" in _resume_fails(chain_copy)
 
 

@@ -18,29 +18,14 @@ import numpy as np
 import pytest
 
 from hostile import LOCAL_PAIR, small_toml
-from small_scenarios import small_hybrid
+from small_scenarios import disturbances_toml, small_hybrid
 from taichi_cov.cli import main
 from taichi_cov.files.checkpoint import CheckpointError, decode_checkpoint, encode_checkpoint, read_checkpoint
 from taichi_cov.files.state_schema import check_state, layout_of
 from taichi_cov.scenario import scenario_from_dict
 from taichi_cov.step.simulation import Simulation
 
-DISTURBED = """
-[disturbances.battery]
-spread = 3.0
-[disturbances.gust]
-sigma = 0.2
-tau = 3.0
-cap = 0.3
-[disturbances.noise]
-sigma = 0.05
-cap = 0.1
-[disturbances.dropout]
-rate = 0.2
-mean_duration = 2.0
-[disturbances.loss]
-rate = 0.01
-"""
+DISTURBED = disturbances_toml(dropout_rate=0.2, loss_rate=0.01)
 
 
 def _call(argv) -> tuple[int, str]:

@@ -66,20 +66,48 @@ def small_hybrid_toml(name: str, seed: int, time: dict) -> str:
     return small_toml(name, "hybrid", seed=seed, time=time)
 
 
+def disturbances_toml(*, dropout_rate: float = 0.05, loss_rate: float = 0.004, kinds: tuple = ("battery", "gust",
+                      "noise", "dropout", "loss")) -> str:
+    """A ``[disturbances]`` TOML fragment to append to a scenario: the listed kinds with the tests' usual
+    parameters, the dropout and loss rates given (tests that need events often raise them)."""
+    tables = {"battery": {"spread": 3.0}, "gust": {"sigma": 0.2, "tau": 3.0, "cap": 0.3},
+              "noise": {"sigma": 0.05, "cap": 0.1}, "dropout": {"rate": dropout_rate, "mean_duration": 2.0},
+              "loss": {"rate": loss_rate}}
+    return "\n" + tomli_w.dumps({"disturbances": {k: tables[k] for k in kinds}})
+
+
 #: every kind of disturbance at once, as a TOML fragment to append to a scenario (the disturbed-run tests)
-ALL_DISTURBANCES = """
-[disturbances.battery]
-spread = 3.0
-[disturbances.gust]
-sigma = 0.2
-tau = 3.0
-cap = 0.3
-[disturbances.noise]
-sigma = 0.05
-cap = 0.1
-[disturbances.dropout]
-rate = 0.05
-mean_duration = 2.0
-[disturbances.loss]
-rate = 0.004
+ALL_DISTURBANCES = disturbances_toml()
+
+
+_LOCAL_PAIR_TOML = """
+name = "{name}"
+protocol = "local"
+seed = 1
+[domain]
+kind = "hemisphere"
+radius = 4.0
+[grid]
+spacing = {spacing}
+[time]
+dt = {dt}
+t_final = {t_final}
+[coverage]
+c_star = 3.0
+[defaults]
+sensing_range = {sensing}
+body_radius = 0.3
+mu = 20.0
+u_max = 1.0
+[[agents]]
+position = [1.0, 0.0, 1.0]
+[[agents]]
+position = [-1.0, 0.0, 1.0]
+{extra}
 """
+
+
+def local_pair_toml(name: str, *, spacing="0.5", dt="0.1", t_final="2.0", sensing="2.0", extra="") -> str:
+    """Two agents of the local protocol in a 4 m hemisphere, as a scenario file's text; every field is written as
+    given (a bad-input test passes the text it wants to see refused)."""
+    return _LOCAL_PAIR_TOML.format(name=name, spacing=spacing, dt=dt, t_final=t_final, sensing=sensing, extra=extra)

@@ -12,39 +12,14 @@ from taichi_cov.files import results as results_mod
 from taichi_cov.cli import CHECKPOINT, main
 from taichi_cov.errors import ScenarioError
 from taichi_cov.files.results import LOCK_NAME
+from small_scenarios import local_pair_toml
 from taichi_cov.scenario import MAX_STEPS, load_scenario
-
-BASE = """
-name = "bad-input"
-protocol = "local"
-seed = 1
-[domain]
-kind = "hemisphere"
-radius = 4.0
-[grid]
-spacing = {spacing}
-[time]
-dt = {dt}
-t_final = {t_final}
-[coverage]
-c_star = 3.0
-[defaults]
-sensing_range = {sensing}
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-position = [1.0, 0.0, 1.0]
-[[agents]]
-position = [-1.0, 0.0, 1.0]
-{extra}
-"""
 
 
 def write(tmp_path: Path, name: str = "sc.toml", spacing="0.5", dt="0.1", t_final="2.0", sensing="2.0",
           extra="") -> Path:
     p = tmp_path / name
-    p.write_text(BASE.format(spacing=spacing, dt=dt, t_final=t_final, sensing=sensing, extra=extra))
+    p.write_text(local_pair_toml("bad-input", spacing=spacing, dt=dt, t_final=t_final, sensing=sensing, extra=extra))
     return p
 
 
@@ -263,14 +238,15 @@ def test_a_box_past_the_fields_index_range_is_refused_before_the_grid_exists(tmp
 
 def test_an_unknown_controller_names_the_file_the_field_and_the_nearest_name(tmp_path, capsys):
     path = tmp_path / "bad.toml"
-    path.write_text(BASE.format(spacing=0.25, dt=0.1, t_final=1.0, sensing=1.0,
-                                extra='[controllers]\nlocal = "gradiant"\n'))
+    path.write_text(local_pair_toml("bad-input", spacing=0.25, dt=0.1, t_final=1.0, sensing=1.0,
+                                     extra='[controllers]\nlocal = "gradiant"\n'))
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-plots", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{path}: controllers.local = 'gradiant': controller 'gradiant' is not installed " \
                               "(did you mean 'gradient'? entry-point group taichi_cov.controllers" in err[0]
     assert not (tmp_path / "o").exists()
-    path.write_text(BASE.format(spacing=0.25, dt=0.1, t_final=1.0, sensing=1.0, extra="[controllers]\nlocal = \"paper\"\n"))
+    path.write_text(local_pair_toml("bad-input", spacing=0.25, dt=0.1, t_final=1.0, sensing=1.0,
+                                     extra="[controllers]\nlocal = \"paper\"\n"))
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-plots", "--no-progress"]) == 2
     assert f"{path}: controllers.local = 'paper': controller 'paper' has role 'tracker'; controllers.local takes " \
            "a local law" in capsys.readouterr().err

@@ -14,36 +14,12 @@ import pytest
 from taichi_cov.cli import CHECKPOINT, main
 from taichi_cov.files.results import (LOCK_NAME, MANIFEST_NAME, FolderLock, ResultsFolderError, default_out_dir,
                                 read_manifest, remove_previous_run, safe_name)
-
-SCENARIO = """
-name = "folder-test"
-protocol = "local"
-seed = 1
-[domain]
-kind = "hemisphere"
-radius = 4.0
-[grid]
-spacing = 0.5
-[time]
-dt = 0.1
-t_final = {t_final}
-[coverage]
-c_star = 3.0
-[defaults]
-sensing_range = 2.0
-body_radius = 0.3
-mu = 20.0
-u_max = 1.0
-[[agents]]
-position = [1.0, 0.0, 1.0]
-[[agents]]
-position = [-1.0, 0.0, 1.0]
-"""
+from small_scenarios import local_pair_toml
 
 
 def _scenario(tmp_path: Path, t_final: float = 2.0, name: str = "sc.toml") -> Path:
     p = tmp_path / name
-    p.write_text(SCENARIO.format(t_final=t_final))
+    p.write_text(local_pair_toml("folder-test", t_final=str(t_final)))
     return p
 
 
@@ -130,7 +106,7 @@ def test_safe_name_keeps_ordinary_names():
 
 def test_run_with_a_hostile_name_writes_under_runs(tmp_path):
     sc = tmp_path / "sc.toml"
-    sc.write_text(SCENARIO.format(t_final=1.0).replace('name = "folder-test"', 'name = "../../escaped\\nname"'))
+    sc.write_text(local_pair_toml("../../escaped\\nname", t_final="1.0"))
     r = _cli("run", str(sc), "--no-progress", "--no-plots", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "runs" / "escaped_name" / "summary.json").is_file()
