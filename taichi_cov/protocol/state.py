@@ -107,3 +107,57 @@ class TeamState:
 
         for f in fields(self):
             setattr(self, f.name, copy.deepcopy(data[f.name]))
+
+
+class _Origin:
+    """An agent spec at the origin (what :class:`BatchState` fills a row with before its team adopts it)."""
+
+    position = (0.0, 0.0, 0.0)
+    yaw = 0.0
+
+
+class BatchState:
+    """B teams' :class:`AgentState` arrays with a leading team axis, (B, N, …), owned here (issue 32, item 1;
+    deviation 134). :meth:`row` is team b's :class:`AgentState` whose every array is a *view* of row b, so the
+    per-team code (the protocol, the motion stage, checkpoints) reads and writes the batch in place, and a stage
+    over all teams (:func:`taichi_cov.step.teams.step_teams`) reads the (B, N, …) arrays at once. A single
+    simulation is a batch of one. Nothing may rebind a row's array (``st.x = …``): every write is in place
+    (``st.x[...] = …``, :meth:`AgentState.load`); ``tests/system/test_batch_state.py`` pins it."""
+
+    def __init__(self, n_teams: int, n_agents: int) -> None:
+        if not (int(n_teams) >= 1 and int(n_agents) >= 1):
+            raise ValueError(f"BatchState: n_teams = {n_teams}, n_agents = {n_agents}: expected integers >= 1")
+        self.n_teams, self.n_agents = int(n_teams), int(n_agents)
+        tmpl = AgentState.initial([_Origin] * self.n_agents)
+        self.arrays: dict[str, np.ndarray] = {}
+        for f in fields(AgentState):
+            a = getattr(tmpl, f.name)
+            self.arrays[f.name] = np.repeat(a[None], self.n_teams, axis=0)  # C-contiguous: row b is contiguous
+        self._rows = [self._make_row(b) for b in range(self.n_teams)]
+
+    def _make_row(self, b: int) -> AgentState:
+        st = AgentState(**{name: arr[b] for name, arr in self.arrays.items()})
+        st.batch, st.batch_row = self, b  # plain attributes (not dataclass fields: the checkpoint is unchanged)
+        return st
+
+    def row(self, b: int) -> AgentState:
+        """Team b's state: views of row b of every array (the same object on every call)."""
+        return self._rows[b]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        """The (B, N, …) array of an :class:`AgentState` field by its name (``batch.position``)."""
+        arrays = self.__dict__.get("arrays")
+        if arrays is not None and name in arrays:
+            return arrays[name]
+        raise AttributeError(name)
+
+    def is_view(self, st: AgentState, b: int) -> bool:
+        """Whether every array of ``st`` is still row b of this batch (no array rebound)."""
+        return all(getattr(st, name) is not None and np.shares_memory(getattr(st, name), arr[b])
+                   and getattr(st, name).__array_interface__["data"][0] == arr[b].__array_interface__["data"][0]
+                   and getattr(st, name).shape == arr[b].shape for name, arr in self.arrays.items())
+
+
+def batch_of(st: AgentState) -> "tuple[BatchState, int] | tuple[None, int]":
+    """(the batch ``st`` is a row of, its row), or (None, 0) for a state of its own (``AgentState.initial``)."""
+    return getattr(st, "batch", None), getattr(st, "batch_row", 0)

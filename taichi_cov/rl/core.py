@@ -138,7 +138,7 @@ class EnvCore:
     """A Simulation, its observation arrays and its reward: what every environment API wraps."""
 
     def __init__(self, scenario: "str | Path | Scenario", seed: int | None = None, options: EnvOptions | None = None,
-                 slab=None):
+                 slab=None, state=None):
         self.base = resolve_scenario(scenario)
         self.options = options or EnvOptions()
         self.n = self.base.n_agents
@@ -146,6 +146,8 @@ class EnvCore:
         self.seed = self.base.seed if seed is None else seed
         self._seeder = np.random.default_rng(self.seed)
         self.slab = slab  # this environment's slab of a vector env's field (kernels.env_slabs), or None: a field of its own
+        #: this environment's row of its vector env's BatchState (every episode's Simulation holds it), or None
+        self.row = state
         self.sim = None
         self.closed = False  #: after close(): reset and step refuse (README deviation 89)
         self.clipped_actions = 0  #: agents' actions clipped to [-1, 1] since the last reset
@@ -179,7 +181,7 @@ class EnvCore:
         if self.options.t_final is not None:
             over["t_final"] = float(self.options.t_final)
         sc = self.base.with_overrides(**over)
-        self.sim = sim = Simulation(sc, field=self.slab)
+        self.sim = sim = Simulation(sc, field=self.slab, state=self.row)
         self.t_final = sc.t_final
         grid = sim.grid
         self._lo = grid.origin

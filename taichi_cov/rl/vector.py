@@ -105,8 +105,12 @@ class CoverageVectorEnv(VectorEnv):
             from ..step.teams import batch_field
 
             self.slabs = batch_field(base, self.num_envs)
-        self.envs = [EnvCore(base, seed0 + i, opts, slab=None if self.slabs is None else self.slabs[i])
-                     for i in range(self.num_envs)]
+        from ..protocol.state import BatchState
+
+        #: every environment's agent state as rows of one (B, N, …) batch (deviation 134)
+        self.batch = BatchState(self.num_envs, first.n)
+        self.envs = [EnvCore(base, seed0 + i, opts, slab=None if self.slabs is None else self.slabs[i],
+                             state=self.batch.row(i)) for i in range(self.num_envs)]
         self.n = first.n
         self.single_observation_space = team_observation_space(first)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(self.n, 4), dtype=np.float32)

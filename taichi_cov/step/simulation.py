@@ -41,7 +41,7 @@ from ..control.registry import build as build_plugin
 from ..control.registry import one_lookup, require as require_plugin
 from ..files.results import CoverageBlocks, RunResult, TimeSeries
 from ..scenario import Scenario
-from ..protocol.state import AgentState, TeamState
+from ..protocol.state import AgentState, BatchState, TeamState, batch_of
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 #: the three coverage figures (summary.json ``time_to`` keys): Q ≥ C*, 1 − E/E(0), Q > 0
@@ -68,7 +68,8 @@ class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
 
     def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
-                 allow_unsafe: bool = False, compiled_stages: bool | None = None, field=None):
+                 allow_unsafe: bool = False, compiled_stages: bool | None = None, field=None,
+                 state: AgentState | None = None):
         """``compiled_stages``: run the step's compiled stages (:mod:`taichi_cov.kernels.motion`) instead of their
         NumPy references; None (default): on the CPU only, where Taichi's 64-bit cos and sin are libm's (README
         deviation 82); True on a backend without 64-bit trigonometry (Vulkan) is refused.
@@ -77,13 +78,17 @@ class Simulation:
         made for this scenario's layout by :func:`taichi_cov.step.teams.batch_field`) to sense on instead of a
         field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.step.teams.step_teams`).
 
+        ``state``: a row of a :class:`~taichi_cov.protocol.state.BatchState` (its ``row(b)``) to hold this run's
+        agent state, set here to the scenario's initial state in place; None: a batch of one of its own
+        (deviation 134). The teams of one batch are stepped over its (B, N, …) arrays.
+
         The plug-ins' entry points are read once for the whole construction (``registry.one_lookup``: each of its
         ~18 lookups read them again, ~20 ms apiece, most of a new layout's start-up once nothing compiles)."""
         with one_lookup():
-            self._build(scenario, arch, threads, chunk, allow_unsafe, compiled_stages, field)
+            self._build(scenario, arch, threads, chunk, allow_unsafe, compiled_stages, field, state)
 
     def _build(self, scenario: Scenario, arch: str, threads: int | None, chunk: int | None, allow_unsafe: bool,
-               compiled_stages: bool | None, field) -> None:
+               compiled_stages: bool | None, field, state: AgentState | None = None) -> None:
         """The body of :meth:`__init__`."""
         self.scenario = sc = scenario
         self.allow_unsafe = allow_unsafe
@@ -120,7 +125,14 @@ class Simulation:
         self.dt = sc.dt
         self.time = 0.0
         self.steps = 0
-        self.state = AgentState.initial(specs)
+        if state is None:  # a batch of one (deviation 134)
+            state = BatchState(1, n).row(0)
+        elif batch_of(state)[0] is None or state.n != n:
+            raise ValueError(f"state: expected a row of a BatchState of {n} agents (BatchState.row(b))")
+        state.load(AgentState.initial(specs).arrays())  # in place: the row stays a view of its batch
+        self.state = state
+        #: the batch this team's state is a row of, and its row (deviation 134)
+        self.batch, self.batch_row = batch_of(state)
         self.team = TeamState()
         # fixed per-agent parameters
         self.body = np.array([a.body_radius for a in specs])

@@ -89,7 +89,11 @@ def run_batch(scenarios: list[Scenario], arch: str, threads: int | None) -> dict
         slabs = batch_field(scenarios[0], len(scenarios), arch)
         try:
             with one_lookup():  # the plug-ins' entry points read once for the B simulations
-                sims = [Simulation(sc, arch=arch, threads=threads, field=slab) for sc, slab in zip(scenarios, slabs)]
+                from ..protocol.state import BatchState
+
+                batch = BatchState(len(scenarios), scenarios[0].n_agents)  # one (B, N, …) state (deviation 134)
+                sims = [Simulation(sc, arch=arch, threads=threads, field=slab, state=batch.row(b))
+                        for b, (sc, slab) in enumerate(zip(scenarios, slabs))]
             share_plan_cache(sims)  # the plans' Q-free parts computed once for the batch (deviation 124)
             n_total = int(round(scenarios[0].t_final / sims[0].dt))  # Simulation.run's count from t = 0
             commands = [None] * len(sims)

@@ -1,0 +1,93 @@
+"""The teams' agent state as rows of one (B, N, …) BatchState (issue 32, item 1; deviation 134): every team's
+arrays stay views of its row through reset, checkpoint load and agent loss (a rebind would detach them silently)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from small_scenarios import small_hybrid
+
+from taichi_cov.protocol.state import AgentState, BatchState, batch_of
+from taichi_cov.step.simulation import Simulation
+
+LOSS = {"loss": {"times": [2.0], "agents": [1]}, "noise": {"sigma": 0.05, "cap": 0.2}}
+
+
+def _all_views(sims) -> bool:
+    return all(s.batch is not None and s.batch.is_view(s.state, s.batch_row) for s in sims)
+
+
+def test_a_row_is_views_of_the_batch_and_writes_through_both_ways():
+    batch = BatchState(3, 4)
+    st = batch.row(1)
+    assert batch.row(1) is st and batch_of(st) == (batch, 1)
+    st.position[2] = (1.0, 2.0, 3.0)
+    assert batch.position[1, 2].tolist() == [1.0, 2.0, 3.0] and not batch.position[0].any()
+    batch.voltage[1, 3] = 7.0
+    assert st.voltage[3] == 7.0
+    assert batch.is_view(st, 1) and not batch.is_view(st, 0)
+
+
+def test_rebinding_a_rows_array_is_detected():
+    batch = BatchState(2, 3)
+    st = batch.row(0)
+    st.yaw = st.yaw.copy()  # what no code may do
+    assert not batch.is_view(st, 0)
+
+
+def test_a_bad_batch_size_names_the_field():
+    with pytest.raises(ValueError, match="n_teams = 0"):
+        BatchState(0, 3)
+
+
+def test_a_simulation_alone_is_a_batch_of_one():
+    sim = Simulation(small_hybrid())
+    try:
+        assert sim.batch.n_teams == 1 and sim.batch_row == 0 and _all_views([sim])
+    finally:
+        sim.close()
+
+
+def test_a_state_of_its_own_is_refused_as_a_simulations_state():
+    sc = small_hybrid()
+    with pytest.raises(ValueError, match="state: expected a row of a BatchState"):
+        Simulation(sc, state=AgentState.initial(sc.agents))
+
+
+def test_the_rows_stay_views_of_the_batch_after_steps_agent_loss_and_checkpoint_load(tmp_path):
+    sc = small_hybrid(disturbances=LOSS)
+    batch = BatchState(2, sc.n_agents)
+    sims = [Simulation(sc.with_overrides(seed=s), state=batch.row(b)) for b, s in enumerate((1, 2))]
+    try:
+        for _ in range(15):  # past the loss at t = 2 s
+            for s in sims:
+                s.step()
+        assert all(s.team.losses for s in sims) and batch.lost[:, 1].all()
+        assert _all_views(sims)
+        path = sims[0].checkpoint(tmp_path / "a.ckpt")
+        want = {k: v.copy() for k, v in sims[0].state.arrays().items()}
+        for _ in range(5):
+            sims[0].step()
+        sims[0].restore(path)
+        assert _all_views(sims)
+        for k, v in want.items():
+            assert np.array_equal(batch.arrays[k][0], v, equal_nan=True), k
+    finally:
+        for s in sims:
+            s.close()
+
+
+def test_the_vector_envs_rows_stay_views_after_autoreset():
+    pytest.importorskip("gymnasium")
+    from taichi_cov import rl
+
+    venv = rl.vector_env(small_hybrid(), 2, seed=0, t_final=1.0)  # 5 steps an episode
+    try:
+        venv.reset(seed=0)
+        for _ in range(7):  # through one autoreset
+            venv.step(np.zeros((2, venv.n, 4)))
+        sims = [e.sim for e in venv.envs]
+        assert _all_views(sims) and all(s.batch is venv.batch for s in sims)
+        assert np.array_equal(venv.batch.position[1], sims[1].state.position)
+    finally:
+        venv.close()
