@@ -39,7 +39,7 @@ from .battery import battery_curve
 from .deployment import retime_after_losses, schedule_for
 from .disturbances import sortie_lifespan
 from ..model.kinematics import wrap_angle
-from .partition import shell_bounds
+from .partition import shell_bounds, shell_bounds_batch
 from .right_of_way import give_way
 from .planning import CubeBoxes, CubeSums, PlanCache, ShellBlocks, arrival_points, in_balls, sums_from_kernel
 from .planning import cube_sums as planning_sums
@@ -276,15 +276,30 @@ class HybridProtocol:
             team.outer_agent = b.outer_agent
             st.shell[b.outer_agent, 1] = 1e30  # the paper's i = 1 patrols up to ∂D
         if b.n_air == 1:
-            # A lone flier patrols all of D while it still has time to fly home from anywhere
-            # (README: "Lone agent"); then it becomes i_cr and retracts by eq. 30.
-            i = b.i_cr
-            remaining = (st.t_deploy[i] + st.lifespan[i]) - t
-            home = 1.5 * self.R_D / float(self.u_max[i]) + sc.battery.t_star / sc.n_agents
-            if remaining > home:
-                st.shell[i] = [-1.0, 1e30]
-                team.outer_agent = i
-                team.lone_override += 1
+            self._lone_flier(st, team, t, b.i_cr)
+
+    def _lone_flier(self, st: AgentState, team: TeamState, t: float, i: int) -> None:
+        """A lone flier ``i`` patrols all of D while it still has time to fly home from anywhere
+        (README: "Lone agent"); then it becomes i_cr and retracts by eq. 30."""
+        sc = self.scenario
+        remaining = (st.t_deploy[i] + st.lifespan[i]) - t
+        home = 1.5 * self.R_D / float(self.u_max[i]) + sc.battery.t_star / sc.n_agents
+        if remaining > home:
+            st.shell[i] = [-1.0, 1e30]
+            team.outer_agent = i
+            team.lone_override += 1
+
+    def partition_key(self) -> "tuple | None":
+        """What teams must share for :func:`partition_teams` to partition them in one call; None: this team
+        partitions alone (a geodesic ρ: its volume map)."""
+        if self.geodesic is not None:
+            return None
+        return (self.scenario.battery.v_cutoff, self.scenario.automaton.kappa, self.R_D, self.scenario.n_agents)
+
+    def sync_schedule(self, team: TeamState) -> np.ndarray:
+        """The take-off times re-timed for ``team.losses`` (what :meth:`flight_events` reads), (N, sorties + 1)."""
+        self._sync_schedule(team)
+        return self.takeoffs
 
     # ------------------------------------------------------------------ after the kernel
     def guard_input(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray, agents: np.ndarray) -> GuardInput:
@@ -554,3 +569,57 @@ class HybridProtocol:
             "watchdog_replans": team.watchdog_replans,
             "waypoint_plans": team.plans,
         }
+
+
+# ====================================================================== stages over a batch of teams (issue 32)
+def partition_teams(protocols: list, teams: list, voltage: np.ndarray, airborne: np.ndarray) -> "tuple[np.ndarray, list]":
+    """:meth:`HybridProtocol.partition` of B teams of one :meth:`~HybridProtocol.partition_key` at once, bitwise
+    each alone (deviation 135): ``voltage`` and ``airborne`` are their (B, N) rows of a batch. Returns their
+    (B, N, 2) shells, which the caller writes into the batch, and the lone fliers ((k, i_cr) of team k), which
+    :func:`lone_fliers` then handles per team; sets each ``teams[k].outer_agent``."""
+    p0 = protocols[0]
+    sc = p0.scenario
+    b = shell_bounds_batch(voltage, airborne, sc.battery.v_cutoff, sc.automaton.kappa, p0.R_D)
+    sh = np.zeros(voltage.shape + (2,))
+    sh[..., 0] = np.where(airborne, b.inner, 0.0)
+    sh[..., 1] = np.where(airborne, b.outer, 0.0)
+    rows = np.arange(len(teams))
+    fly = b.i_cr >= 0
+    sh[rows[fly], b.i_cr[fly], 0] = -1.0
+    has = b.outer_agent >= 0
+    sh[rows[has], b.outer_agent[has], 1] = 1e30  # the paper's i = 1 patrols up to ∂D
+    for team, o in zip(teams, b.outer_agent.tolist()):
+        team.outer_agent = o
+    lone = np.flatnonzero(b.n_air == 1)
+    return sh, [(k, int(b.i_cr[k])) for k in lone.tolist()]
+
+
+def lone_fliers(protocols: list, states: list, teams: list, times: list, lone: list) -> None:
+    """The lone-flier override of :meth:`HybridProtocol.partition` for the teams ``lone`` ((k, its i_cr)) of a
+    :func:`partition_teams` call, once their shells are written."""
+    for k, i in lone:
+        protocols[k]._lone_flier(states[k], teams[k], times[k], i)
+
+
+def stage_guard_rows(stage: np.ndarray, sel, batch, outer: np.ndarray, protocols: list) -> None:
+    """:meth:`HybridProtocol.stage_guard_inputs` of B teams at once (deviation 135): ``stage`` is the field's
+    (n_envs, N) STAGE_IN_DTYPE rows, ``sel`` the teams' rows of it and of ``batch`` (row b on environment b),
+    ``outer`` their (B,) outer agents (−1: none); every protocol's ρ the shell norm."""
+    n = batch.n_agents
+    stage["airborne"][sel] = batch.airborne[sel]
+    stage["mode"][sel] = batch.mode[sel]
+    stage["outer_agent"][sel] = np.arange(n)[None, :] == outer[:, None]
+    stage["target"][sel] = batch.target[sel]
+    sub = batch.subwaypoints[sel]
+    k = np.minimum(batch.wp_index[sel], sub.shape[2]) - 1
+    stage["subwaypoint"][sel] = np.take_along_axis(sub, k[..., None, None], axis=2)[:, :, 0]
+    stage["has_subwaypoints"][sel] = batch.has_subwaypoints[sel]
+    stage["target_yaw"][sel] = batch.target_yaw[sel]
+    stage["wp_index"][sel] = batch.wp_index[sel]
+    stage["yaw_swept"][sel] = batch.yaw_swept[sel]
+    g0 = protocols[0].guards
+    if all(p.guards is g0 or p.guards == g0 for p in protocols):
+        stage["thresholds"][sel] = (g0.eps1, g0.eps2, g0.eps3, TWO_PI - g0.dpsi)
+    else:
+        stage["thresholds"][sel] = np.array([(p.guards.eps1, p.guards.eps2, p.guards.eps3, TWO_PI - p.guards.dpsi)
+                                             for p in protocols])[:, None, :]

@@ -243,3 +243,65 @@ def shell_bounds(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, ka
     outer[i_cr] = r_cr
     outer_agent = int(order[0]) if len(order) and air[order[0]] else None
     return ShellBounds(inner, outer, i_cr, outer_agent, n_air)
+
+
+@dataclass(frozen=True)
+class BatchShellBounds:
+    """:func:`shell_bounds_batch`'s subdomains of B teams: (B, N) radii and (B,) agents (−1: none)."""
+
+    inner: np.ndarray  #: (B, N)
+    outer: np.ndarray  #: (B, N)
+    i_cr: np.ndarray  #: (B,) int64, −1 where nobody flies
+    outer_agent: np.ndarray  #: (B,) int64, −1 where shell 1 has no flier
+    n_air: np.ndarray  #: (B,) int64
+
+
+@functools.lru_cache(maxsize=64)
+def _caps(R_D: float, n_agents: int) -> np.ndarray:
+    """Eq. 30's cap ``cbrt(R_D³ / n)`` for n = 0 … n_agents (entry 0 unused), as :func:`shell_bounds` computes it."""
+    caps = np.zeros(n_agents + 1)
+    for n in range(1, n_agents + 1):
+        caps[n] = float(pm.cbrt(R_D * R_D * R_D / n))
+    caps.setflags(write=False)
+    return caps
+
+
+def shell_bounds_batch(voltages: np.ndarray, airborne: np.ndarray, v_cutoff: float, kappa: float,
+                       R_D: float) -> BatchShellBounds:
+    """:func:`shell_bounds` (``grounded="release"``, no volume map) of B teams at once from (B, N) voltages and
+    airborne flags, bitwise each team's alone (issue 32, item 2; deviation 135): the same IEEE operations element
+    by element (eq. 27's argmin per row, eq. 30's clip as Python's ``min``/``max`` pick, the fliers ordered by a
+    per-row lexsort, eq. 34's radii by the closed form ``cbrt(R_D³ − ρ·step)`` with ``pm.cbrt``)."""
+    v = np.asarray(voltages, dtype=np.float64)
+    air = np.asarray(airborne, dtype=bool)
+    b, n_agents = v.shape
+    n_air = np.count_nonzero(air, axis=1)
+    inner = np.zeros((b, n_agents))
+    outer = np.zeros((b, n_agents))
+    fly = n_air > 0
+    i_cr = np.argmin(np.where(air, v - v_cutoff, np.inf), axis=1)  # eq. 27 (rows without fliers: masked below)
+    rows = np.arange(b)
+    cap = _caps(float(R_D), n_agents)[n_air]
+    x = kappa * (v[rows, i_cr] - v_cutoff)
+    y = np.where(x < cap, x, cap)  # min(cap, x)
+    r_cr = np.where(y > 0.0, y, 0.0)  # max(0.0, y): eq. 30, clipped at 0
+    ids = np.broadcast_to(np.arange(n_agents), (b, n_agents))
+    fliers = air & (ids != i_cr[:, None])
+    perm = np.lexsort((ids, np.where(fliers, -v, np.inf)), axis=-1)  # V_i1 > V_i2 > ..., ties by id; then the rest
+    rank = np.empty_like(perm)
+    np.put_along_axis(rank, perm, ids, axis=-1)
+    n = np.maximum(n_air, 2).astype(np.float64)
+    R3 = R_D * R_D * R_D
+    step = (R3 - r_cr * r_cr * r_cr) / (n - 1.0)  # geometry.shells.shell_radii
+
+    def edge(k: np.ndarray, bi: np.ndarray) -> np.ndarray:  # (R_D, R_1, …, R_{n-2}, R_cr)[k] of team bi
+        radius = pm.cbrt(R3 - k.astype(np.float64) * step[bi]) if len(k) else np.zeros(0)
+        return np.where(k == 0, float(R_D), np.where(k == n_air[bi] - 1, r_cr[bi], radius))
+
+    bi, ai = np.nonzero(fliers)  # only where n_air >= 2
+    k = rank[bi, ai]
+    outer[bi, ai] = edge(k, bi)
+    inner[bi, ai] = edge(k + 1, bi)
+    outer[rows[fly], i_cr[fly]] = r_cr[fly]
+    outer_agent = np.where(n_air >= 2, perm[:, 0], -1)
+    return BatchShellBounds(inner, outer, np.where(fly, i_cr, -1), outer_agent, n_air)

@@ -134,6 +134,9 @@ class BatchState:
             a = getattr(tmpl, f.name)
             self.arrays[f.name] = np.repeat(a[None], self.n_teams, axis=0)  # C-contiguous: row b is contiguous
         self._rows = [self._make_row(b) for b in range(self.n_teams)]
+        #: values derived from the teams for the batch's stages (e.g. their stacked take-off schedules), refreshed
+        #: by their users when a team's source object changes; never part of a checkpoint
+        self.derived: dict = {}
 
     def _make_row(self, b: int) -> AgentState:
         st = AgentState(**{name: arr[b] for name, arr in self.arrays.items()})

@@ -77,23 +77,22 @@ def release_batch(slabs: "list[EnvSlab]") -> None:
 def step_teams(teams: "Sequence[Simulation]", local_commands: "Sequence[np.ndarray | None] | None" = None) -> None:
     """One step of every team in ``teams`` (each on a field of its own, or on slabs of shared fields: any subset
     of a field's environments), with ``local_commands[k]`` (checked (N, 4) float64 or None) replacing the local
-    law's commands of team k's agents in local coverage (``Simulation.step``'s ``local_commands``)."""
+    law's commands of team k's agents in local coverage (``Simulation.step``'s ``local_commands``).
+
+    The stages before and after the commands run over the teams' rows of their :class:`BatchState` (deviations
+    134, 135): the state checks, event detection, voltages, partition, the kernel's inputs and its outputs' sums
+    are array operations over (B, N); per-team Python runs only for the teams with an event this step (a take-off,
+    a landing, a lone flier), with disturbances, or where no batch form applies (a geodesic ρ)."""
     if not teams:
         return
     if local_commands is None:
         local_commands = [None] * len(teams)
     t0 = _time.perf_counter()
-    lost = []
-    for team in teams:
-        with _limited(team):
-            lost.append(_events(team))
-    _voltages(teams)
-    inputs = []
-    for team, was_lost in zip(teams, lost):
-        with _limited(team):
-            _partition(team, was_lost)
-            inputs.append(_kernel_inputs(team))
-    outs = _kernels(teams, inputs)
+    groups = _by_batch(teams)
+    lost = _events(teams, groups)
+    _voltages(teams, groups)
+    _partition(teams, groups, lost)
+    outs = _kernels(teams)
     commands = _commands(teams, outs, local_commands)
     _motion(teams, commands)
     wall = (_time.perf_counter() - t0) / len(teams)
@@ -109,52 +108,153 @@ def _limited(team: "Simulation"):
     return _UNLIMITED if team.plugins.call_time_limit is None else team.plugins.time_limit()
 
 
+def _by_batch(teams: "Sequence[Simulation]") -> list:
+    """The teams by the :class:`BatchState` their state is a row of: (batch, their indices in ``teams``, their
+    rows: a slice for all of the batch's rows in order, else an index array)."""
+    b0 = teams[0].batch
+    if all(team.batch is b0 for team in teams):
+        found = [(b0, list(range(len(teams))))]
+    else:
+        by: dict = {}
+        for k, team in enumerate(teams):
+            by.setdefault(id(team.batch), (team.batch, []))[1].append(k)
+        found = list(by.values())
+    out = []
+    for batch, ks in found:
+        rows = np.fromiter((teams[k].batch_row for k in ks), dtype=np.intp, count=len(ks))
+        full = len(ks) == batch.n_teams and bool((rows == np.arange(len(ks))).all())
+        out.append((batch, ks, slice(None) if full else rows))
+    return out
+
+
+def _rows(sel, n: int) -> np.ndarray:
+    """A group's rows as an index array."""
+    return np.arange(n) if isinstance(sel, slice) else sel
+
+
 # ---------------------------------------------------------------------- before the kernel
-def _events(team: "Simulation") -> bool:
-    """State checks, disturbances (losses, dropouts) and the protocol's flight events (landings at cutoff,
-    take-offs); whether an agent was lost."""
-    team._check_state(team.steps + 1)  # a corrupted state is reported as such, before any plug-in sees it
-    lost = team._disturb() if team._dist_rng else False  # issue 17: agent losses, sensor dropouts
-    if team.protocol is not None:
-        team.protocol.flight_events(team.state, team.team, team.time)
+def _events(teams: "Sequence[Simulation]", groups: list) -> list:
+    """State checks (over the batch; a corrupted state is reported per team, before any plug-in sees it),
+    disturbances (losses, dropouts) of the teams that have them, and the protocol's flight events (landings at
+    cutoff, take-offs) of the teams that have one due this step (detected over the batch); per team, whether an
+    agent was lost."""
+    lost = [False] * len(teams)
+    for batch, ks, sel in groups:
+        if not (np.isfinite(batch.position[sel]).all() and np.isfinite(batch.yaw[sel]).all()):
+            for k in ks:
+                teams[k]._check_state(teams[k].steps + 1)
+        hybrid = []
+        for k in ks:
+            team = teams[k]
+            if team._dist_rng:  # issue 17: agent losses, sensor dropouts
+                lost[k] = team._disturb()
+                if team.protocol is not None:
+                    team.protocol.sync_schedule(team.team)  # a loss (or a restored state's losses) re-times it
+            if team.protocol is not None:
+                hybrid.append(k)
+        if hybrid:
+            for j in _flight_events_due(teams, hybrid, batch):
+                team = teams[hybrid[j]]
+                team.protocol.flight_events(team.state, team.team, team.time)
     return lost
 
 
-def _voltages(teams: "Sequence[Simulation]") -> None:
+def _flight_events_due(teams: "Sequence[Simulation]", ks: list, batch) -> np.ndarray:
+    """Which of the hybrid teams ``ks`` (rows of ``batch``) have a landing at cutoff or a take-off due now, as
+    ``HybridProtocol.flight_events`` tests them, over their (B, N) rows at once (their positions in ``ks``)."""
+    rows = np.fromiter((teams[k].batch_row for k in ks), dtype=np.intp, count=len(ks))
+    takeoffs, last = _takeoff_stack(batch, [teams[k].protocol.takeoffs for k in ks], rows)
+    t = np.fromiter((teams[k].time for k in ks), dtype=np.float64, count=len(ks))[:, None]
+    air = batch.airborne[rows]
+    land = air & (t + 1e-9 >= batch.t_deploy[rows] + batch.lifespan[rows])
+    nxt = np.take_along_axis(takeoffs, np.minimum(batch.next_sortie[rows], last[:, None])[..., None], axis=2)[..., 0]
+    take = ~air & ~batch.stranded[rows] & ~batch.lost[rows] & (t + 1e-9 >= nxt)
+    return np.flatnonzero((land | take).any(axis=1))
+
+
+def _takeoff_stack(batch, schedules: list, rows: np.ndarray) -> tuple:
+    """The teams' take-off schedules (``HybridProtocol.takeoffs``, (N, S_b) each) as one (len(rows), N, S) array
+    padded with +inf, and each team's last column S_b − 1; kept in ``batch.derived`` and refreshed for a row
+    whose schedule object changed (a re-timing, a new episode's protocol)."""
+    stack, last, src = batch.derived.get("takeoffs", (None, None, None))
+    width = max(s.shape[1] for s in schedules)
+    if stack is None or stack.shape[2] < width:
+        stack = np.full((batch.n_teams, batch.n_agents, width), np.inf)
+        last = np.zeros(batch.n_teams, dtype=np.intp)
+        src = [None] * batch.n_teams
+        batch.derived["takeoffs"] = (stack, last, src)
+    for b, s in zip(rows.tolist(), schedules):
+        if src[b] is not s:
+            stack[b] = np.inf
+            stack[b, :, :s.shape[1]] = s
+            last[b] = s.shape[1] - 1
+            src[b] = s
+    return stack[rows], last[rows]
+
+
+def _voltages(teams: "Sequence[Simulation]", groups: list) -> None:
     """Every airborne battery's voltage at its team's time, as ``HybridProtocol.voltages`` sets it: one
-    evaluation of the (element-wise) discharge curve for all teams that share it."""
-    hybrid = [s for s in teams if s.protocol is not None]
-    if not hybrid:
-        return
-    if len(hybrid) == 1:
-        hybrid[0].protocol.voltages(hybrid[0].state, hybrid[0].time)
-        return
-    curve = hybrid[0].protocol.curve
-    groups = [hybrid] if all(s.protocol.curve == curve for s in hybrid) else [[s] for s in hybrid]
-    for group in groups:
-        air = [s.state.airborne.nonzero()[0] for s in group]
-        tau = np.concatenate([s.time - s.state.t_deploy[a] for s, a in zip(group, air)])
-        if not len(tau):
+    evaluation of the (element-wise) discharge curve over the (B, N) rows of the teams that share it."""
+    for batch, ks, _ in groups:
+        hybrid = [k for k in ks if teams[k].protocol is not None]
+        if not hybrid:
             continue
-        life = np.concatenate([s.state.lifespan[a] for s, a in zip(group, air)])
-        v = group[0].protocol.curve.voltage(tau, life)
-        k = 0
-        for s, a in zip(group, air):
-            s.state.voltage[a] = v[k:k + len(a)]
-            k += len(a)
+        curve = teams[hybrid[0]].protocol.curve
+        same = all(teams[k].protocol.curve is curve or teams[k].protocol.curve == curve for k in hybrid)
+        for members in ([hybrid] if same else [[k] for k in hybrid]):
+            rows = np.fromiter((teams[k].batch_row for k in members), dtype=np.intp, count=len(members))
+            t = np.fromiter((teams[k].time for k in members), dtype=np.float64, count=len(members))
+            bi, ai = np.nonzero(batch.airborne[rows])
+            if not len(bi):
+                continue
+            br = rows[bi]
+            batch.voltage[br, ai] = teams[members[0]].protocol.curve.voltage(t[bi] - batch.t_deploy[br, ai],
+                                                                             batch.lifespan[br, ai])
 
 
-def _partition(team: "Simulation", lost: bool) -> None:
-    """The partition (shell bounds) after the voltages; a loss is noted as a repartition."""
-    if team.protocol is not None:
-        team.protocol.partition(team.state, team.team, team.time)
-        if lost:
-            team._note_repartition()
+def _partition(teams: "Sequence[Simulation]", groups: list, lost: list) -> None:
+    """The partition (shell bounds) after the voltages, for the teams of one battery and automaton in one call
+    (``protocol.hybrid.partition_teams``, deviation 135; a geodesic ρ alone); a loss is noted as a repartition."""
+    from ..protocol.hybrid import lone_fliers, partition_teams
+
+    for batch, ks, _ in groups:
+        keyed: dict = {}
+        for k in ks:
+            proto = teams[k].protocol
+            if proto is None:
+                continue
+            key = proto.partition_key()
+            if key is None:
+                proto.partition(teams[k].state, teams[k].team, teams[k].time)
+            else:
+                keyed.setdefault(key, []).append(k)
+        for members in keyed.values():
+            rows = np.fromiter((teams[k].batch_row for k in members), dtype=np.intp, count=len(members))
+            protos = [teams[k].protocol for k in members]
+            tms = [teams[k].team for k in members]
+            shells, lone = partition_teams(protos, tms, batch.voltage[rows], batch.airborne[rows])
+            batch.shell[rows] = shells
+            if lone:
+                lone_fliers(protos, [teams[k].state for k in members], tms, [teams[k].time for k in members], lone)
+    for k, was_lost in enumerate(lost):
+        if was_lost and teams[k].protocol is not None:
+            teams[k]._note_repartition()
 
 
-def _kernel_inputs(team: "Simulation") -> tuple:
-    """The kernel's inputs of this step: (agent records, active, neighbours, epilogue I/O or None, guards)."""
+def _kernel_inputs(team: "Simulation", batched: bool = False) -> tuple:
+    """The kernel's inputs of this step: (agent records, active, neighbours, epilogue I/O or None, guards).
+    ``batched``: the team's rows of a shared field are written over the batch (:func:`_batch_inputs`): only its
+    neighbours, epilogue I/O, guard flag and compiled law are taken here (records and active None)."""
     st, kin = team.state, team._kernel_in
+    field = team.field  # an RL vector env swaps in a shared field after construction
+    if field is not team._epilogue_of[0]:  # (attribute reads of a Taichi data-oriented object cost ~1 µs)
+        team._epilogue_of = (field, (field.stage_inputs, field.stage_outputs) if field.epilogue else None)
+    epi = team._epilogue_of[1] if team._use_epilogue else None
+    stage = None if epi is None else epi[0]
+    if batched:
+        law = team._compiled_laws() if stage is not None else None
+        guards = stage is not None and team.protocol is not None
+        return None, None, team._neighbours(), epi, guards, law
     kin["position"] = st.position
     kin["yaw"] = st.yaw
     kin["pitch"] = st.pitch
@@ -164,11 +264,6 @@ def _kernel_inputs(team: "Simulation") -> tuple:
     else:  # README deviation 80: the kernel's Euclidean test keeps {|p| <= outer}, a superset of {g <= outer}
         kin["shell_inner"] = -1.0
         kin["shell_outer"] = st.shell[:, 1]
-    field = team.field  # an RL vector env swaps in a shared field after construction
-    if field is not team._epilogue_of[0]:  # (attribute reads of a Taichi data-oriented object cost ~1 µs)
-        team._epilogue_of = (field, (field.stage_inputs, field.stage_outputs) if field.epilogue else None)
-    epi = team._epilogue_of[1] if team._use_epilogue else None
-    stage = None if epi is None else epi[0]
     guards = False
     if stage is not None:  # the epilogue's inputs: attitude, the guards' (hybrid), the linear local law
         stage["roll"] = st.roll
@@ -185,7 +280,7 @@ def _kernel_inputs(team: "Simulation") -> tuple:
 
 
 # ---------------------------------------------------------------------- the kernel
-def _kernels(teams: "Sequence[Simulation]", inputs: list) -> list:
+def _kernels(teams: "Sequence[Simulation]") -> list:
     """The footprint kernel for every team: one launch per field (a team's own, or the shared field of its
     slab), then each team's outputs taken (:func:`_kernel_outputs`); the teams' (N,) records."""
     outs: list = [None] * len(teams)
@@ -194,7 +289,8 @@ def _kernels(teams: "Sequence[Simulation]", inputs: list) -> list:
         if isinstance(team.field, EnvSlab):
             shared.setdefault(id(team.field.field), []).append(k)
             continue
-        kin, active, nb, epi, guards = inputs[k]
+        with _limited(team):
+            kin, active, nb, epi, guards = _kernel_inputs(team)
         t_k = _time.perf_counter()
         out = team.field.footprint_step(kin, active, nb, team.q_dt, t=team.time)
         team.kernel_seconds += _time.perf_counter() - t_k
@@ -204,35 +300,151 @@ def _kernels(teams: "Sequence[Simulation]", inputs: list) -> list:
         q_dt = teams[members[0]].q_dt
         if any(teams[k].q_dt != q_dt for k in members):
             raise ValueError("step_teams: the teams on one field must have one time step (q_dt)")
-        rows = np.zeros(field.n_rows, dtype=K.AGENT_DTYPE)
-        active = np.zeros(field.n_rows, dtype=bool)
-        nbrs = np.zeros((field.n_rows, field.n_agents), dtype=bool)
-        for k in members:
-            slab = teams[k].field
-            rows[slab.rows], active[slab.rows], nbrs[slab.rows] = inputs[k][:3]
-        t_k = _time.perf_counter()
-        out = field.footprint_batch(rows, active, nbrs, q_dt)
-        stage = field.stage_outputs_all() if any(inputs[k][3] is not None for k in members) else None
-        share = (_time.perf_counter() - t_k) / len(members)
-        for k in members:
-            team, slab = teams[k], teams[k].field
-            team.kernel_seconds += share
-            so = None if inputs[k][3] is None else stage[slab.rows]
-            with _limited(team):
-                outs[k] = _kernel_outputs(team, out[slab.rows], so, inputs[k][4])
+        if _batchable(teams, members, field):
+            _shared_batch(teams, members, field, q_dt, outs)
+        else:
+            _shared_teams(teams, members, field, q_dt, outs)
     return outs
+
+
+def _shared_teams(teams: "Sequence[Simulation]", members: list, field, q_dt: float, outs: list) -> None:
+    """One launch of a shared field for teams whose states are no rows of one batch in the field's order: each
+    team's inputs copied into its rows, each team's outputs taken."""
+    rows = np.zeros(field.n_rows, dtype=K.AGENT_DTYPE)
+    active = np.zeros(field.n_rows, dtype=bool)
+    nbrs = np.zeros((field.n_rows, field.n_agents), dtype=bool)
+    inputs = {}
+    for k in members:
+        slab = teams[k].field
+        with _limited(teams[k]):
+            inputs[k] = _kernel_inputs(teams[k])
+        rows[slab.rows], active[slab.rows], nbrs[slab.rows] = inputs[k][:3]
+    t_k = _time.perf_counter()
+    out = field.footprint_batch(rows, active, nbrs, q_dt)
+    stage = field.stage_outputs_all() if any(inputs[k][3] is not None for k in members) else None
+    share = (_time.perf_counter() - t_k) / len(members)
+    for k in members:
+        team, slab = teams[k], teams[k].field
+        team.kernel_seconds += share
+        so = None if inputs[k][3] is None else stage[slab.rows]
+        with _limited(team):
+            outs[k] = _kernel_outputs(team, out[slab.rows], so, inputs[k][4])
+
+
+def _batchable(teams: "Sequence[Simulation]", members: list, field) -> bool:
+    """Whether the teams on ``field`` are rows of one batch laid out as the field's environments (row b on env b)
+    with one protocol kind and a Euclidean ρ: then :func:`_shared_batch` writes their inputs in one assignment."""
+    b0 = teams[members[0]].batch
+    if b0 is None or b0.n_agents != field.n_agents or b0.n_teams != field.n_envs:
+        return False
+    hybrid = teams[members[0]].protocol is not None
+    return all(teams[k].batch is b0 and teams[k].batch_row == teams[k].field.env and teams[k].geodesic is None
+               and (teams[k].protocol is not None) == hybrid and not teams[k].decay for k in members)
+
+
+def _shared_batch(teams: "Sequence[Simulation]", members: list, field, q_dt: float, outs: list) -> None:
+    """One launch of a shared field whose teams are rows of one batch (deviation 135): the agent records, active
+    flags and epilogue inputs of all of them written from the (B, N, …) arrays in one assignment each, the
+    outputs' sums (E, covered, sensed, footprint) per team by one reshape-sum."""
+    batch = teams[members[0]].batch
+    n_envs, n = field.n_envs, field.n_agents
+    ms = [teams[k] for k in members]
+    envs = np.fromiter((t.batch_row for t in ms), dtype=np.intp, count=len(ms))
+    full = len(ms) == n_envs and bool((envs == np.arange(n_envs)).all())
+    sel = slice(None) if full else envs
+    consts, src = _agent_constants(field, ms)
+    rows = consts.copy() if full else np.zeros(field.n_rows, dtype=K.AGENT_DTYPE)
+    R = rows.reshape(n_envs, n)
+    if not full:
+        R[sel] = consts.reshape(n_envs, n)[sel]
+    R["position"][sel] = batch.position[sel]
+    R["yaw"][sel] = batch.yaw[sel]
+    R["pitch"][sel] = batch.pitch[sel]
+    R["shell_inner"][sel] = batch.shell[sel][..., 0]
+    R["shell_outer"][sel] = batch.shell[sel][..., 1]
+    active = np.zeros((n_envs, n), dtype=bool)
+    on = batch.airborne[sel]
+    drop = np.fromiter((t.scenario.disturbances.dropout.on for t in ms), dtype=bool, count=len(ms))
+    if drop.any():  # S_i off during a dropout
+        t_now = np.fromiter((t.time for t in ms), dtype=np.float64, count=len(ms))[:, None]
+        on = on & ~(drop[:, None] & (t_now < batch.sensor_off_until[sel]))
+    active[sel] = on
+    inputs = []
+    for team in ms:
+        with _limited(team):
+            inputs.append(_kernel_inputs(team, batched=True))
+    nbrs = np.zeros((n_envs, n, n), dtype=bool)
+    nbrs[sel] = np.stack([i[2] for i in inputs])
+    epi = [i[3] is not None for i in inputs]
+    if any(epi):
+        _stage_inputs(field, ms, inputs, batch, sel, envs)
+    t_k = _time.perf_counter()
+    out = field.footprint_batch(rows, active.reshape(-1), nbrs.reshape(field.n_rows, n), q_dt)
+    stage = field.stage_outputs_all() if any(epi) else None
+    share = (_time.perf_counter() - t_k) / len(ms)
+    O = out.reshape(n_envs, n)[sel]
+    sums = {f: O[f].sum(axis=1).tolist() for f in ("n_footprint", "delta_E", "delta_covered", "delta_sensed")}
+    S = None if stage is None else stage.reshape(n_envs, n)
+    for j, (k, team) in enumerate(zip(members, ms)):
+        team.kernel_seconds += share
+        so = None if not epi[j] else S[envs[j]]
+        outs[k] = _take_outputs(team, O[j], so, inputs[j][4], {f: v[j] for f, v in sums.items()})
+
+
+def _agent_constants(field, ms: list) -> tuple:
+    """The field's (n_rows,) agent records with each team's fixed entries (sensing range, half angle, μ, body
+    radius) from its ``_kernel_in``, kept on the field and refreshed for an environment whose team changed."""
+    cached = getattr(field, "agent_constants", None)
+    if cached is None:
+        cached = field.agent_constants = (np.zeros(field.n_rows, dtype=K.AGENT_DTYPE), [None] * field.n_envs)
+    consts, src = cached
+    for team in ms:
+        e = team.field.env
+        if src[e] is not team:
+            consts[team.field.rows] = team._kernel_in
+            src[e] = team
+    return cached
+
+
+def _stage_inputs(field, ms: list, inputs: list, batch, sel, envs: np.ndarray) -> None:
+    """The epilogue inputs of the teams ``ms`` (rows ``sel`` of ``batch``, environments ``envs``) written into
+    the field's stage rows from the batch arrays: attitude, the guards' inputs (``HybridProtocol.stage_guard_inputs``
+    over (B, N)) and the compiled local laws (stacked: one assignment)."""
+    n_envs, n = field.n_envs, field.n_agents
+    S = field.stage_rows.reshape(n_envs, n)
+    S["roll"][sel] = batch.roll[sel]
+    if ms[0].protocol is not None:
+        from ..protocol.hybrid import stage_guard_rows
+
+        outer = np.fromiter((t.team.outer_agent for t in ms), dtype=np.int64, count=len(ms))
+        stage_guard_rows(S, sel, batch, outer, [t.protocol for t in ms])
+    laws = [i[5] for i in inputs]
+    if all(law is not None for law in laws):
+        S["gains"][sel] = np.stack([law[0] for law in laws])
+        S["a_columns"][sel] = np.stack([law[1] for law in laws])
+    else:
+        for e, law in zip(envs.tolist(), laws):
+            if law is not None:
+                S["gains"][e] = law[0]
+                S["a_columns"][e] = law[1]
 
 
 def _kernel_outputs(team: "Simulation", out: np.ndarray, stage_out: "np.ndarray | None", guards: bool) -> np.ndarray:
     """Take the kernel's records (and epilogue outputs) of this step: integrals, E, the covered count."""
-    team._stage_out = so = stage_out
+    sums = {f: out[f].sum() for f in ("n_footprint", "delta_E", "delta_covered", "delta_sensed")}
+    return _take_outputs(team, out, stage_out, guards, sums)
+
+
+def _take_outputs(team: "Simulation", out: np.ndarray, so: "np.ndarray | None", guards: bool, sums: dict) -> np.ndarray:
+    """A team's outputs of this step from its records and their sums (``sums``: by field, over its agents)."""
+    team._stage_out = so
     team._proposed = so["next_mode"] if guards else None
     team.integrals = out
-    team.footprint_voxels += int(out["n_footprint"].sum())
+    team.footprint_voxels += int(sums["n_footprint"])
     if not team.decay:  # with decay E changes where nobody senses: _full_pass at log times instead
-        team.E += float(out["delta_E"].sum()) * team.vol
-        team.covered += int(round(out["delta_covered"].sum()))
-    team.sensed += int(round(out["delta_sensed"].sum()))  # ever sensed: decay never brings Q back to 0
+        team.E += float(sums["delta_E"]) * team.vol
+        team.covered += int(round(sums["delta_covered"]))
+    team.sensed += int(round(sums["delta_sensed"]))  # ever sensed: decay never brings Q back to 0
     return out
 
 

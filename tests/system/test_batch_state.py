@@ -91,3 +91,57 @@ def test_the_vector_envs_rows_stay_views_after_autoreset():
         assert np.array_equal(venv.batch.position[1], sims[1].state.position)
     finally:
         venv.close()
+
+
+def _snapshot(sim) -> dict:
+    """What a team's run is: its agent arrays, figures, event records and Q, as bytes."""
+    out = {k: v.tobytes() for k, v in sim.state.arrays().items()}
+    out.update(E=sim.E, covered=sim.covered, sensed=sim.sensed, time=sim.time, team=repr({k: v for k, v in sim.team.to_dict().items() if k != "plan_seconds"}),
+               log=repr(sim.disturbance_log), q=sim.coverage.tobytes(), safety=sim.safety_interventions,
+               time_to=repr(sim._time_to), voxels=sim.footprint_voxels)
+    return out
+
+
+def test_a_random_batch_with_disturbances_and_agent_loss_is_bitwise_each_team_alone_with_subsets_stepped():
+    import tomllib
+
+    from small_scenarios import ALL_DISTURBANCES, small_hybrid_toml
+
+    from taichi_cov.scenario import scenario_from_dict
+    from taichi_cov.step.teams import batch_field, release_batch, step_teams
+
+    text = small_hybrid_toml("batch-loss", 0, {"dt": 0.2, "t_final": 100.0}) + ALL_DISTURBANCES.replace(
+        "rate = 0.004", "rate = 0.004\nagents = [1]\ntimes = [31.0]")
+    base = scenario_from_dict(tomllib.loads(text), source="batch-loss")
+    seeds = np.random.default_rng(32).integers(0, 10 ** 6, 4).tolist()
+    scs = [base.with_overrides(seed=s) for s in seeds]
+    import dataclasses
+
+    d = scs[3].disturbances  # another disturbance parameter keeps the layout
+    scs[3] = scs[3].with_overrides(disturbances=dataclasses.replace(d, gust=dataclasses.replace(d.gust, sigma=0.1)))
+    slabs = batch_field(base, 4)
+    batch = BatchState(4, base.n_agents)
+    sims = [Simulation(sc, field=slab, state=batch.row(b)) for b, (sc, slab) in enumerate(zip(scs, slabs))]
+    steps = [0] * 4
+    try:
+        for s in range(460):  # through take-offs, landings at cutoff, the loss at 31 s, dropouts
+            ks = [0, 2, 3] if s < 25 else ([3, 1] if s % 7 == 0 else [0, 1, 2, 3])  # subsets: rows by index
+            step_teams([sims[k] for k in ks])
+            for k in ks:
+                steps[k] += 1
+        got = [_snapshot(s) for s in sims]
+        assert all(s.team.losses for s in sims), [len(s.team.losses) for s in sims]
+        assert sum(len(s.team.landings) + len(s.team.strandings) for s in sims) >= 2, [
+            (len(s.team.landings), len(s.team.strandings), len(s.team.deployments)) for s in sims]
+        assert all(s.disturbance_log["dropouts"] for s in sims) and _all_views(sims)
+    finally:
+        for s in sims:
+            s.close()
+        release_batch(slabs)
+    for k, sc in enumerate(scs):
+        with Simulation(sc) as alone:
+            alone.step(steps[k])
+            want = _snapshot(alone)
+        for key in want:
+            assert got[k][key] == want[key], (k, seeds[k], key)
+    assert len({g["E"] for g in got}) == 4
