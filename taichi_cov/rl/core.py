@@ -237,6 +237,29 @@ class EnvCore:
                      or (opt.max_cycles is not None and self.cycles >= opt.max_cycles)) and not terminated
         return rewards, bool(terminated), bool(truncated)
 
+    @staticmethod
+    def outcome_batch(envs: "list[EnvCore]", E_before: "list[float]") -> "tuple[np.ndarray, np.ndarray, np.ndarray]":
+        """:meth:`outcome` of B environments of one scenario and options at once: (B, N) rewards, (B,) terminated
+        and truncated flags, each row bitwise its environment's :meth:`outcome` (the same element-wise operations
+        on the stacked (B, N) arrays)."""
+        sims = [e.sim for e in envs]
+        b = len(sims)
+        for e in envs:
+            e.cycles += 1
+        opt = envs[0].options
+        vol = np.fromiter((s.vol for s in sims), dtype=np.float64, count=b)[:, None]
+        E0 = np.fromiter((s.E0 for s in sims), dtype=np.float64, count=b)[:, None]
+        dE = np.stack([s.integrals["delta_E"] for s in sims]) * vol  # per agent; Σ = E(t+dt) − E(t) without decay
+        if opt.team_reward:
+            team = [float(dE[k].sum()) if s.decay else s.E - E_before[k] for k, s in enumerate(sims)]
+            dE = np.repeat(np.asarray(team, dtype=np.float64)[:, None], dE.shape[1], axis=1)
+        rewards = -dE / E0 * opt.reward_scale
+        terminated = np.fromiter((s.covered >= s.n_domain for s in sims), dtype=bool, count=b)
+        t_end = np.fromiter((s.time + 1e-9 >= e.t_final for s, e in zip(sims, envs)), dtype=bool, count=b)
+        if opt.max_cycles is not None:
+            t_end |= np.fromiter((e.cycles >= opt.max_cycles for e in envs), dtype=bool, count=b)
+        return rewards, terminated, t_end & ~terminated
+
     # ------------------------------------------------------------------ observation
     def observe(self) -> dict[str, np.ndarray]:
         """The team's observation: own (N, 12), deficit (N, K, K, K), neighbours (N, Kn, 3),
@@ -283,15 +306,22 @@ def observe_batch(envs: "list[EnvCore]") -> dict[str, np.ndarray]:
         own[..., 4:6] = 1.0
     own.reshape(b * n, -1)[np.arange(b * n), 6 + st.mode.ravel()] = 1.0
     return {"own": own.astype(np.float32), "deficit": _deficit(envs, st), **_neighbours(e0, st),
-            "integrals": _integrals(envs)}
+            "integrals": _integrals(envs, st)}
 
 
 class _Stacked:
-    """The agents' state arrays of B environments stacked: (B, N, …) each, read once."""
+    """The agents' state arrays of B environments: (B, N, …) each. Where the states are the rows of one
+    :class:`~taichi_cov.protocol.state.BatchState` in order (a vector env's), its arrays themselves (read-only
+    here, no copy: deviation 134); else stacked."""
+
+    NAMES = ("position", "yaw", "voltage", "t_deploy", "lifespan", "mode", "airborne", "roll", "pitch")
 
     def __init__(self, states) -> None:
-        for name in ("position", "yaw", "voltage", "t_deploy", "lifespan", "mode", "airborne"):
-            setattr(self, name, np.stack([getattr(s, name) for s in states]))
+        batch = getattr(states[0], "batch", None)
+        whole = (batch is not None and batch.n_teams == len(states)
+                 and all(getattr(s, "batch", None) is batch and s.batch_row == b for b, s in enumerate(states)))
+        for name in self.NAMES:
+            setattr(self, name, batch.arrays[name] if whole else np.stack([getattr(s, name) for s in states]))
 
 
 def _deficit(envs: "list[EnvCore]", st: _Stacked) -> np.ndarray:
@@ -356,14 +386,12 @@ def _neighbours(e0: EnvCore, st: _Stacked) -> dict[str, np.ndarray]:
     return {"neighbours": rel.astype(np.float32), "neighbour_mask": mask.astype(np.float32)}
 
 
-def _integrals(envs: "list[EnvCore]") -> np.ndarray:
+def _integrals(envs: "list[EnvCore]", st: _Stacked) -> np.ndarray:
     """:func:`taichi_cov.model.learned.integral_features` of the last kernel pass (zeros before the first step)."""
     b, n = len(envs), envs[0].n
     out = np.concatenate([e.sim.integrals for e in envs])
-    level = [level_flight(e.sim.state.roll, e.sim.state.pitch) for e in envs]
-    if all(level):  # Simulation.local_integrals of each, at once (its level-flight form is per agent)
-        a = body_integrals(out, *(np.concatenate([getattr(e.sim.state, k) for e in envs])
-                                  for k in ("roll", "pitch", "yaw")), envs[0].sim.vol)
+    if level_flight(st.roll, st.pitch):  # every team level: Simulation.local_integrals of each, at once (per agent)
+        a = body_integrals(out, *(getattr(st, k).reshape(b * n) for k in ("roll", "pitch", "yaw")), envs[0].sim.vol)
     else:  # a team's frame: per environment
         a = np.concatenate([e.sim.local_integrals(e.sim.integrals) for e in envs])
     vol = envs[0].sim.vol

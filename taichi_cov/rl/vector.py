@@ -174,8 +174,8 @@ class CoverageVectorEnv(VectorEnv):
         from ..step.teams import step_teams  # the one step path: fields of their own or slabs of one (deviation 120)
 
         step_teams([e.sim for e in envs], [e.commands(a[i]) for e, i in zip(envs, stepping)])
-        for e, i, E in zip(envs, stepping, E_before):
-            rewards[i], term[i], trunc[i] = e.outcome(E)
+        if envs:  # for all stepped environments at once (their rows of the batch)
+            rewards[stepping], term[stepping], trunc[stepping] = EnvCore.outcome_batch(envs, E_before)
         self.clipped_actions += clipped
         self._needs_reset = term | trunc
         return observe_batch(self.envs), rewards, term, trunc, self._infos(clipped)

@@ -94,7 +94,7 @@ def step_teams(teams: "Sequence[Simulation]", local_commands: "Sequence[np.ndarr
     _partition(teams, groups, lost)
     outs = _kernels(teams)
     commands = _commands(teams, outs, local_commands)
-    _motion(teams, commands)
+    _motion(teams, commands, groups)
     wall = (_time.perf_counter() - t0) / len(teams)
     for team in teams:
         team.wall_seconds += wall
@@ -590,7 +590,7 @@ def share_plan_cache(teams: "Sequence[Simulation]") -> None:
 
 
 # ---------------------------------------------------------------------- the motion stage and the end
-def _motion(teams: "Sequence[Simulation]", commands: "list[np.ndarray]") -> None:
+def _motion(teams: "Sequence[Simulation]", commands: "list[np.ndarray]", groups: list) -> None:
     """The move of every team (saturation, eq. 1–2, the safety guard, the protocol's after_move): the compiled
     motion stages of the teams on one shared field in one launch (their ``MotionBatch``), a team on a field of
     its own through ``Simulation._move``; then each team's end (:func:`_end`)."""
@@ -619,11 +619,7 @@ def _motion(teams: "Sequence[Simulation]", commands: "list[np.ndarray]") -> None
             for k in members:
                 if status[k] == NEEDS_CLAMP:
                     status[k] = teams[k].motion.status()
-    for k, team in enumerate(teams):
-        with _limited(team):
-            _end(team, status.get(k))
-        if isinstance(team.field, EnvSlab):
-            team.field.now = team.time
+    _end(teams, status, groups)
 
 
 def _move_alone(team: "Simulation", cmd: np.ndarray) -> None:
@@ -654,17 +650,28 @@ def _clamp_together(teams: "Sequence[Simulation]") -> None:
             team.motion.prepare(1, clamped_candidates(team, clamped[k * n:(k + 1) * n]))
 
 
-def _end(team: "Simulation", motion_status: "int | None") -> None:
-    """The motion stage's end (with its phase-0 status, for a batch's launch), the clock, the checks, the log."""
-    if motion_status is not None:
-        act_step.end_move(team, motion_status)
-    team._advance_clock()
-    team._check_state()
-    team._track_distances()
-    if team.time + 1e-9 >= team._next_log:
-        team._log()
-    if team.scenario.snapshot_every and team.time + 1e-9 >= team._next_snapshot:
-        team._snapshot()
+def _end(teams: "Sequence[Simulation]", status: dict, groups: list) -> None:
+    """The motion stage's end of each team (with its phase-0 status, for a batch's launch) and its clock; the
+    state checks over each batch's rows at once (a corrupted state then reported per team, as
+    ``Simulation._check_state`` words it); then each team's distances, log and snapshot when due."""
+    for k, team in enumerate(teams):
+        with _limited(team):
+            if status.get(k) is not None:
+                act_step.end_move(team, status[k])
+            team._advance_clock()
+    for batch, ks, sel in groups:
+        if not (np.isfinite(batch.position[sel]).all() and np.isfinite(batch.yaw[sel]).all()):
+            for k in ks:
+                teams[k]._check_state()
+    for team in teams:
+        with _limited(team):
+            team._track_distances()
+            if team.time + 1e-9 >= team._next_log:
+                team._log()
+            if team.scenario.snapshot_every and team.time + 1e-9 >= team._next_snapshot:
+                team._snapshot()
+        if isinstance(team.field, EnvSlab):
+            team.field.now = team.time
 
 
 def _fresh(a: np.ndarray) -> np.ndarray:

@@ -145,3 +145,27 @@ def test_a_random_batch_with_disturbances_and_agent_loss_is_bitwise_each_team_al
         for key in want:
             assert got[k][key] == want[key], (k, seeds[k], key)
     assert len({g["E"] for g in got}) == 4
+
+
+def test_the_vector_envs_rewards_and_flags_are_each_environments_own_with_team_reward_and_max_cycles():
+    pytest.importorskip("gymnasium")
+    from taichi_cov import rl
+    from taichi_cov.rl.core import EnvCore, EnvOptions, check_actions
+
+    sc = small_hybrid()
+    rng = np.random.default_rng(5)
+    actions = rng.uniform(-1.0, 1.0, (6, 2, sc.n_agents, 4))
+    venv = rl.vector_env(sc, 2, seed=5, team_reward=True, max_cycles=6)
+    try:
+        venv.reset(seed=5)
+        got = [venv.step(a)[1:4] for a in actions]
+    finally:
+        venv.close()
+    assert got[-1][2].all() and not got[0][2].any()  # truncated at the sixth cycle
+    for i in range(2):
+        core = EnvCore(sc, 5 + i, EnvOptions(team_reward=True, max_cycles=6))
+        core.reset(5 + i)
+        for t in range(6):
+            _, rew, term, trunc = core.step(check_actions(actions[t, i], sc.n_agents)[0])
+            assert rew.tobytes() == got[t][0][i].tobytes() and (term, trunc) == (got[t][1][i], got[t][2][i]), (i, t)
+        core.close()
