@@ -224,6 +224,7 @@ class Simulation:
                                       self.domain, noise=sc.disturbances.noise.on, gust=sc.disturbances.gust.on,
                                       hybrid=self.protocol is not None, n_modes=N_MODES, scan_mode=int(Mode.SCAN_YAW))
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
+        self._open_floor = None  # (the _time_to dict, its lowest open threshold per figure): _advance_clock
         self.series = TimeSeries(n)
         self.snapshots: list[tuple[float, np.ndarray]] = []  # (t, Q on the y = 0 plane)
         self._slice_j = int(np.clip(np.floor((0.0 - self.grid.origin[1]) / self.grid.spacing[1]), 0,
@@ -356,13 +357,22 @@ class Simulation:
         p["full_pass_seconds"] += _time.perf_counter() - t0
 
     def _advance_clock(self) -> None:
+        """The clock one step on, and the first time each figure reached each threshold (``summary.json``'s
+        ``time_to``). The lowest threshold still open per figure is kept beside the dict it was read from (a
+        restored state brings a new dict, read again), so a step that reaches none skips the dict."""
         self.time = (self.steps + 1) * self.dt
         self.steps += 1
-        for key, val in (("covered_fraction", self.covered_fraction), ("error_reduction", self.error_reduction),
-                         ("sensed_fraction", self.sensed_fraction)):
+        vals = (self.covered_fraction, self.error_reduction, self.sensed_fraction)
+        floor = self._open_floor
+        if floor is None or floor[0] is not self._time_to:
+            floor = self._open_floor = (self._time_to, _open_thresholds(self._time_to))
+        if vals[0] < floor[1][0] and vals[1] < floor[1][1] and vals[2] < floor[1][2]:
+            return
+        for key, val in zip(METRICS, vals):
             for thr, when in self._time_to[key].items():
                 if when is None and val >= float(thr):
                     self._time_to[key][thr] = self.time
+        self._open_floor = (self._time_to, _open_thresholds(self._time_to))
 
     def _neighbours(self) -> np.ndarray:
         """(N, N) bool: row i marks the airborne agents j ≠ i whose avoidance ball (radius R_i + r_i + r_j,
@@ -532,6 +542,12 @@ class Simulation:
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
         return run_summary.coverage_blocks(self.field)
+
+
+def _open_thresholds(time_to: dict) -> tuple:
+    """The lowest threshold not yet reached of each figure of ``METRICS`` (inf: all reached)."""
+    return tuple(min((float(thr) for thr, when in time_to[key].items() if when is None), default=math.inf)
+                 for key in METRICS)
 
 
 def _entry_points(laws: list) -> tuple:
