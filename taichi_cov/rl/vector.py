@@ -105,8 +105,12 @@ class CoverageVectorEnv(VectorEnv):
             from ..step.teams import batch_field
 
             self.slabs = batch_field(base, self.num_envs)
-        self.envs = [EnvCore(base, seed0 + i, opts, slab=None if self.slabs is None else self.slabs[i])
-                     for i in range(self.num_envs)]
+        from ..protocol.state import BatchState
+
+        #: every environment's agent state as rows of one (B, N, …) batch (deviation 134)
+        self.batch = BatchState(self.num_envs, first.n)
+        self.envs = [EnvCore(base, seed0 + i, opts, slab=None if self.slabs is None else self.slabs[i],
+                             state=self.batch.row(i)) for i in range(self.num_envs)]
         self.n = first.n
         self.single_observation_space = team_observation_space(first)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(self.n, 4), dtype=np.float32)
@@ -170,8 +174,8 @@ class CoverageVectorEnv(VectorEnv):
         from ..step.teams import step_teams  # the one step path: fields of their own or slabs of one (deviation 120)
 
         step_teams([e.sim for e in envs], [e.commands(a[i]) for e, i in zip(envs, stepping)])
-        for e, i, E in zip(envs, stepping, E_before):
-            rewards[i], term[i], trunc[i] = e.outcome(E)
+        if envs:  # for all stepped environments at once (their rows of the batch)
+            rewards[stepping], term[stepping], trunc[stepping] = EnvCore.outcome_batch(envs, E_before)
         self.clipped_actions += clipped
         self._needs_reset = term | trunc
         return observe_batch(self.envs), rewards, term, trunc, self._infos(clipped)

@@ -41,7 +41,7 @@ from ..control.registry import build as build_plugin
 from ..control.registry import one_lookup, require as require_plugin
 from ..files.results import CoverageBlocks, RunResult, TimeSeries
 from ..scenario import Scenario
-from ..protocol.state import AgentState, TeamState
+from ..protocol.state import AgentState, BatchState, TeamState, batch_of
 
 THRESHOLDS = (0.5, 0.8, 0.9, 0.95)
 #: the three coverage figures (summary.json ``time_to`` keys): Q ≥ C*, 1 − E/E(0), Q > 0
@@ -68,7 +68,8 @@ class Simulation:
     """One run of a scenario: ``step(n)``, ``run(t_final)``; state readable between steps."""
 
     def __init__(self, scenario: Scenario, arch: str = "cpu", threads: int | None = None, chunk: int | None = None,
-                 allow_unsafe: bool = False, compiled_stages: bool | None = None, field=None):
+                 allow_unsafe: bool = False, compiled_stages: bool | None = None, field=None,
+                 state: AgentState | None = None):
         """``compiled_stages``: run the step's compiled stages (:mod:`taichi_cov.kernels.motion`) instead of their
         NumPy references; None (default): on the CPU only, where Taichi's 64-bit cos and sin are libm's (README
         deviation 82); True on a backend without 64-bit trigonometry (Vulkan) is refused.
@@ -77,13 +78,17 @@ class Simulation:
         made for this scenario's layout by :func:`taichi_cov.step.teams.batch_field`) to sense on instead of a
         field of its own; such a simulation is stepped with its batch (:func:`taichi_cov.step.teams.step_teams`).
 
+        ``state``: a row of a :class:`~taichi_cov.protocol.state.BatchState` (its ``row(b)``) to hold this run's
+        agent state, set here to the scenario's initial state in place; None: a batch of one of its own
+        (deviation 134). The teams of one batch are stepped over its (B, N, …) arrays.
+
         The plug-ins' entry points are read once for the whole construction (``registry.one_lookup``: each of its
         ~18 lookups read them again, ~20 ms apiece, most of a new layout's start-up once nothing compiles)."""
         with one_lookup():
-            self._build(scenario, arch, threads, chunk, allow_unsafe, compiled_stages, field)
+            self._build(scenario, arch, threads, chunk, allow_unsafe, compiled_stages, field, state)
 
     def _build(self, scenario: Scenario, arch: str, threads: int | None, chunk: int | None, allow_unsafe: bool,
-               compiled_stages: bool | None, field) -> None:
+               compiled_stages: bool | None, field, state: AgentState | None = None) -> None:
         """The body of :meth:`__init__`."""
         self.scenario = sc = scenario
         self.allow_unsafe = allow_unsafe
@@ -120,7 +125,14 @@ class Simulation:
         self.dt = sc.dt
         self.time = 0.0
         self.steps = 0
-        self.state = AgentState.initial(specs)
+        if state is None:  # a batch of one (deviation 134)
+            state = BatchState(1, n).row(0)
+        elif batch_of(state)[0] is None or state.n != n:
+            raise ValueError(f"state: expected a row of a BatchState of {n} agents (BatchState.row(b))")
+        state.load(AgentState.initial(specs).arrays())  # in place: the row stays a view of its batch
+        self.state = state
+        #: the batch this team's state is a row of, and its row (deviation 134)
+        self.batch, self.batch_row = batch_of(state)
         self.team = TeamState()
         # fixed per-agent parameters
         self.body = np.array([a.body_radius for a in specs])
@@ -212,6 +224,7 @@ class Simulation:
                                       self.domain, noise=sc.disturbances.noise.on, gust=sc.disturbances.gust.on,
                                       hybrid=self.protocol is not None, n_modes=N_MODES, scan_mode=int(Mode.SCAN_YAW))
         self._time_to = {k: {f"{x:g}": None for x in THRESHOLDS} for k in METRICS}
+        self._open_floor = None  # (the _time_to dict, its lowest open threshold per figure): _advance_clock
         self.series = TimeSeries(n)
         self.snapshots: list[tuple[float, np.ndarray]] = []  # (t, Q on the y = 0 plane)
         self._slice_j = int(np.clip(np.floor((0.0 - self.grid.origin[1]) / self.grid.spacing[1]), 0,
@@ -344,13 +357,22 @@ class Simulation:
         p["full_pass_seconds"] += _time.perf_counter() - t0
 
     def _advance_clock(self) -> None:
+        """The clock one step on, and the first time each figure reached each threshold (``summary.json``'s
+        ``time_to``). The lowest threshold still open per figure is kept beside the dict it was read from (a
+        restored state brings a new dict, read again), so a step that reaches none skips the dict."""
         self.time = (self.steps + 1) * self.dt
         self.steps += 1
-        for key, val in (("covered_fraction", self.covered_fraction), ("error_reduction", self.error_reduction),
-                         ("sensed_fraction", self.sensed_fraction)):
+        vals = (self.covered_fraction, self.error_reduction, self.sensed_fraction)
+        floor = self._open_floor
+        if floor is None or floor[0] is not self._time_to:
+            floor = self._open_floor = (self._time_to, _open_thresholds(self._time_to))
+        if vals[0] < floor[1][0] and vals[1] < floor[1][1] and vals[2] < floor[1][2]:
+            return
+        for key, val in zip(METRICS, vals):
             for thr, when in self._time_to[key].items():
                 if when is None and val >= float(thr):
                     self._time_to[key][thr] = self.time
+        self._open_floor = (self._time_to, _open_thresholds(self._time_to))
 
     def _neighbours(self) -> np.ndarray:
         """(N, N) bool: row i marks the airborne agents j ≠ i whose avoidance ball (radius R_i + r_i + r_j,
@@ -520,6 +542,12 @@ class Simulation:
     def coverage_blocks(self) -> CoverageBlocks:
         """Q (at the field's time) by block: what coverage.npz holds."""
         return run_summary.coverage_blocks(self.field)
+
+
+def _open_thresholds(time_to: dict) -> tuple:
+    """The lowest threshold not yet reached of each figure of ``METRICS`` (inf: all reached)."""
+    return tuple(min((float(thr) for thr, when in time_to[key].items() if when is None), default=math.inf)
+                 for key in METRICS)
 
 
 def _entry_points(laws: list) -> tuple:
