@@ -158,6 +158,27 @@ def sensing_at_headings(geometry: tuple, yaws, sensor: Sensor) -> np.ndarray:
     return out
 
 
+def sensing_at_own_headings(geometry: tuple, sin_yaw: np.ndarray, cos_yaw: np.ndarray, sensor: Sensor) -> np.ndarray:
+    """:func:`sensing_at_headings` with a heading of each point's own (its sine and cosine, (n,) each): (n,).
+    Element by element the same operations as :func:`sensing_at_headings` at that point's heading, so the same
+    bits (deviation 140: the refinements of several eq. 51 searches, each at its own heading, in one call)."""
+    c1, ux, uy, ahead = geometry
+    c = np.clip(cos_yaw * ux + sin_yaw * uy, -1.0, 1.0)
+    alpha = sensor.half_angle
+    if _CONE_MARGIN <= alpha < math.pi - 2.0 * _CONE_MARGIN:  # deviation 122, as in sensing_at_headings
+        cand = ahead & (c > float(pm.cos(alpha + _CONE_MARGIN)))
+    else:
+        cand = ahead
+    col = np.flatnonzero(cand)
+    c2 = alpha - pm.acos(c[col])  # eq. 3b, 4
+    inside = c2 > 0
+    C1 = np.where(inside, c1[col], 0.0)
+    C2 = np.where(inside, c2, 0.0)
+    out = np.zeros(c.shape)
+    out[col] = np.where(inside, C1 * C2 / np.where(inside, C1 + C2, 1.0), 0.0)  # eq. 5
+    return out
+
+
 #: the angle beyond the cone past which :func:`sensing_at_headings` skips a direction's acos (deviation 122)
 _CONE_MARGIN = 1e-6
 

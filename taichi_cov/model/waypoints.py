@@ -5,11 +5,14 @@ fully covered cube) are taken as plain arrays so this module does not depend on 
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Sequence
+
 import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .kinematics import wrap_angle
-from .reference import Pose, Sensor, h1, level_geometry, sensing, sensing_at_headings
+from .reference import Pose, Sensor, h1, level_geometry, sensing, sensing_at_headings, sensing_at_own_headings
 from geometry import portable as pm
 
 
@@ -139,3 +142,206 @@ def arrival_yaw(points, Qhat_at_points, c_star: float, p_star, sensor: Sensor, n
         best = float(res.x)
     w_ = float(np.mod(best + np.pi, 2.0 * np.pi) - np.pi)
     return np.pi if w_ == -np.pi else w_
+
+
+# ---------------------------------------------------------------------- eq. 51 for many plans at once (issue 32)
+@dataclass(frozen=True)
+class ArrivalProblem:
+    """One eq. 51 search: :func:`arrival_yaw`'s arguments (``n_yaw`` headings, ``default`` where none scores)."""
+
+    points: np.ndarray
+    qhat: np.ndarray
+    c_star: float
+    p_star: np.ndarray
+    sensor: Sensor
+    n_yaw: int = 72
+    default: float = 0.0
+
+
+def arrival_yaws(problems: "Sequence[ArrivalProblem]") -> "list[float]":
+    """:func:`arrival_yaw` of each problem, bitwise, with the heading evaluations of all of them together
+    (deviation 140): the grid search of every problem in one evaluation over their concatenated points, then
+    each problem's bounded refinement (scipy's ``method="bounded"``, :func:`_bounded_search`, step by step the
+    same arithmetic) in lockstep, one evaluation per round for every problem still searching. Every element is
+    computed by the same elementwise operations as alone, and each problem's sums over a fresh array of its
+    own points, so the bits do not depend on the other problems. Problems of one half-angle and ``n_yaw``
+    share an evaluation; at most :data:`ARRIVAL_CHUNK` points per evaluation (the arrays stay ~40 MB)."""
+    out: "list[float | None]" = [None] * len(problems)
+    groups: dict = {}
+    for k, pb in enumerate(problems):
+        if pb.n_yaw < 1:
+            raise ValueError(f"n_yaw must be ≥ 1, got {pb.n_yaw}")
+        P = np.asarray(pb.points, dtype=np.float64).reshape(-1, 3)
+        Qh = np.asarray(pb.qhat, dtype=np.float64).reshape(-1)
+        if len(Qh) != len(P):
+            raise ValueError(f"{len(P)} points but {len(Qh)} coverage values")
+        w = h1(pb.c_star - Qh)  # h'(C* − Q̂_i) of eq. 51
+        ps = np.asarray(pb.p_star, dtype=np.float64).reshape(3)
+        near = (w > 0) & (np.linalg.norm(P - ps[None, :], axis=1) < pb.sensor.sensing_range)
+        P, w = P[near], w[near]
+        if len(P) == 0:
+            out[k] = float(pb.default)
+            continue
+        chunks = [(level_geometry(P[a:a + ARRIVAL_CHUNK], ps, pb.sensor), w[a:a + ARRIVAL_CHUNK])
+                  for a in range(0, len(P), ARRIVAL_CHUNK)]
+        groups.setdefault((float(pb.sensor.half_angle), int(pb.n_yaw)), []).append((k, chunks))
+    for (_, n_yaw), members in groups.items():
+        sensor = problems[members[0][0]].sensor
+        grid = -np.pi + 2.0 * np.pi * np.arange(n_yaw) / n_yaw
+        scores = _scores_together([chunks for _, chunks in members], grid, sensor, per_problem=False)
+        searches = []
+        for (k, chunks), vals in zip(members, scores):
+            j = int(np.argmax(vals))
+            best, best_val = float(grid[j]), float(vals[j])
+            if not best_val > 0.0:
+                out[k] = float(problems[k].default)
+                continue
+            step = 2.0 * np.pi / n_yaw
+            gen = _bounded_search(best - step, best + step, 1e-4)
+            searches.append([k, chunks, best, best_val, gen, next(gen)])
+        while searches:  # one evaluation per round for every search still running
+            x = np.array([float(s[5]) for s in searches])
+            f = _scores_together([s[1] for s in searches], x, sensor, per_problem=True)
+            running = []
+            for s, fk in zip(searches, f):
+                try:
+                    s[5] = s[4].send(-float(fk))
+                    running.append(s)
+                except StopIteration as stop:
+                    k, best, best_val = s[0], s[2], s[3]
+                    xf, fx, success = stop.value
+                    if success and -np.asarray(fx)[()] > best_val:
+                        best = float(np.reshape(xf, np.asarray(fx).shape)[()])
+                    w_ = float(np.mod(best + np.pi, 2.0 * np.pi) - np.pi)
+                    out[k] = np.pi if w_ == -np.pi else w_
+            searches = running
+    return out  # type: ignore[return-value]
+
+
+def _scores_together(problems: list, yaws: np.ndarray, sensor: Sensor, per_problem: bool) -> list:
+    """Σ_p w(p) S_i of each problem (a list of its chunks: (level geometry, weights)): at every heading of
+    ``yaws`` ((H,) scores each, ``per_problem`` False) or at its own heading ``yaws[k]`` (a number each). The
+    chunks of several problems are evaluated in one :func:`sensing_at_headings` (up to ``ARRIVAL_CHUNK``
+    points at a time); each chunk's products then summed on a fresh array of that chunk alone and a problem's
+    chunks added in order, as :func:`_heading_scores` does."""
+    sums: list = [[] for _ in problems]
+    batch: list = []
+    size = 0
+
+    def flush():
+        if not batch:
+            return
+        geo = tuple(np.concatenate([g[i] for _, _, g, _ in batch]) for i in range(4))
+        if per_problem:
+            lens = np.array([len(w) for _, _, _, w in batch])
+            k_of = np.array([k for k, _, _, _ in batch])
+            s, c = pm.sincos(yaws[k_of])
+            S = sensing_at_own_headings(geo, np.repeat(s, lens), np.repeat(c, lens), sensor)
+        else:
+            S = sensing_at_headings(geo, yaws, sensor)
+        a = 0
+        for k, _, _, w in batch:
+            b = a + len(w)
+            if per_problem:
+                sums[k].append(float(np.sum((S[a:b] * w)[None, :], axis=1)[0]))
+            else:
+                sums[k].append(np.sum(S[:, a:b] * w[None, :], axis=1))
+            a = b
+        batch.clear()
+
+    for k, chunks in enumerate(problems):
+        for c, (geo, w) in enumerate(chunks):
+            if size + len(w) > ARRIVAL_CHUNK:
+                flush()
+                size = 0
+            batch.append((k, c, geo, w))
+            size += len(w)
+    flush()
+    out = []
+    for parts in sums:
+        tot = parts[0]
+        for p in parts[1:]:
+            tot = tot + p
+        out.append(tot)
+    return out
+
+
+def _bounded_search(x1: float, x2: float, xatol: float, maxiter: int = 500):
+    """scipy.optimize's ``_minimize_scalar_bounded`` (scipy 1.17) as a generator: it yields each x to evaluate,
+    is sent f(x), and returns (xf, fx, success). The same operations in the same order, so the same bits as
+    ``minimize_scalar(f, bounds=(x1, x2), method="bounded", options={"xatol": xatol})`` (deviation 140;
+    ``tests/reference/test_heading_search.py`` compares the two)."""
+    maxfun = maxiter
+    flag = 0
+    sqrt_eps = np.sqrt(2.2e-16)
+    golden_mean = 0.5 * (3.0 - np.sqrt(5.0))
+    a, b = x1, x2
+    fulc = a + golden_mean * (b - a)
+    nfc, xf = fulc, fulc
+    rat = e = 0.0
+    x = xf
+    fx = yield x
+    num = 1
+    fu = np.inf
+    ffulc = fnfc = fx
+    xm = 0.5 * (a + b)
+    tol1 = sqrt_eps * np.abs(xf) + xatol / 3.0
+    tol2 = 2.0 * tol1
+    while np.abs(xf - xm) > (tol2 - 0.5 * (b - a)):
+        golden = 1
+        if np.abs(e) > tol1:  # parabolic fit
+            golden = 0
+            r = (xf - nfc) * (fx - ffulc)
+            q = (xf - fulc) * (fx - fnfc)
+            p = (xf - fulc) * q - (xf - nfc) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = np.abs(q)
+            r = e
+            e = rat
+            if (np.abs(p) < np.abs(0.5 * q * r)) and (p > q * (a - xf)) and (p < q * (b - xf)):
+                rat = (p + 0.0) / q
+                x = xf + rat
+                if ((x - a) < tol2) or ((b - x) < tol2):
+                    si = np.sign(xm - xf) + ((xm - xf) == 0)
+                    rat = tol1 * si
+            else:
+                golden = 1
+        if golden:  # golden-section step
+            if xf >= xm:
+                e = a - xf
+            else:
+                e = b - xf
+            rat = golden_mean * e
+        si = np.sign(rat) + (rat == 0)
+        x = xf + si * np.maximum(np.abs(rat), tol1)
+        fu = yield x
+        num += 1
+        if fu <= fx:
+            if x >= xf:
+                a = xf
+            else:
+                b = xf
+            fulc, ffulc = nfc, fnfc
+            nfc, fnfc = xf, fx
+            xf, fx = x, fu
+        else:
+            if x < xf:
+                a = x
+            else:
+                b = x
+            if (fu <= fnfc) or (nfc == xf):
+                fulc, ffulc = nfc, fnfc
+                nfc, fnfc = x, fu
+            elif (fu <= ffulc) or (fulc == xf) or (fulc == nfc):
+                fulc, ffulc = x, fu
+        xm = 0.5 * (a + b)
+        tol1 = sqrt_eps * np.abs(xf) + xatol / 3.0
+        tol2 = 2.0 * tol1
+        if num >= maxfun:
+            flag = 1
+            break
+    if np.isnan(xf) or np.isnan(fx) or np.isnan(fu):
+        flag = 2
+    return xf, fx, flag == 0

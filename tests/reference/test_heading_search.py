@@ -59,3 +59,51 @@ def test_arrival_yaw_is_unchanged_on_a_random_map():
     got = [arrival_yaw(pts, q, 1.0, np.array([0.3, 0.1, 0.2]) * k, sensor) for k in range(1, 4)]
     # recorded from the plain formula (before deviation 122) on this map
     assert got == [-0.996577896560471, -1.2104729106705192, -1.3405928525886075]
+
+
+def _random_problems(rng, n, sensors):
+    from taichi_cov.model.waypoints import ArrivalProblem
+
+    out = []
+    for k in range(n):
+        m = int(rng.choice([0, 5, 200, 3000, 30000]))
+        pts = rng.uniform(-4, 4, (m, 3))
+        q = rng.uniform(0, 1.2, m)
+        if k % 7 == 3:
+            q[:] = 2.0  # nothing below C*: the default
+        p_star = rng.uniform(-1, 1, 3)
+        out.append(ArrivalProblem(pts, q, 1.0, p_star, sensors[k % len(sensors)], int(rng.choice([72, 72, 36])),
+                                  float(rng.uniform(-3, 3))))
+    return out
+
+
+def test_many_heading_searches_together_give_each_ones_bits_alone():
+    """Deviation 140: arrival_yaws (grid searches in one evaluation, the refinements in lockstep) is bitwise
+    arrival_yaw (scipy's bounded search) of each problem, whatever the other problems in the batch."""
+    from taichi_cov.model.waypoints import arrival_yaws
+
+    rng = np.random.default_rng(140)
+    sensors = [Sensor(3.0, 0.6, 20.0), Sensor(2.0, 1.1, 5.0, True), Sensor(3.0, 0.6, 4.0)]
+    problems = _random_problems(rng, 23, sensors)
+    want = [arrival_yaw(p.points, p.qhat, p.c_star, p.p_star, p.sensor, n_yaw=p.n_yaw, default=p.default)
+            for p in problems]
+    got = arrival_yaws(problems)
+    assert np.array_equal(np.array(got).view(np.int64), np.array(want).view(np.int64))
+    assert len({w for w, p in zip(want, problems) if w != p.default}) > 10  # most searches found a heading
+    # in another company (a subset, reversed): each answer the same
+    sub = problems[::-2]
+    assert arrival_yaws(sub) == want[::-2]
+    assert arrival_yaws([]) == []
+
+
+def test_more_than_a_chunk_of_points_is_searched_like_alone(monkeypatch):
+    """A problem with more points than ARRIVAL_CHUNK (its chunks summed in order) beside small ones."""
+    from taichi_cov.model import waypoints as W
+
+    monkeypatch.setattr(W, "ARRIVAL_CHUNK", 1000)
+    rng = np.random.default_rng(5)
+    sensor = Sensor(3.0, 0.6, 20.0)
+    problems = [W.ArrivalProblem(rng.uniform(-4, 4, (m, 3)), rng.uniform(0, 1, m), 1.0, rng.uniform(-1, 1, 3), sensor)
+                for m in (4500, 300, 999, 1001)]
+    want = [W.arrival_yaw(p.points, p.qhat, 1.0, p.p_star, sensor) for p in problems]
+    assert W.arrival_yaws(problems) == want
