@@ -46,7 +46,8 @@ from .planning import cube_sums as planning_sums
 from ..model.reference import Sensor
 from geometry import portable as pm
 from .state import AgentState, TeamState
-from ..model.waypoints import actuation_increments, arrival_yaw, choose_waypoint, transfer_yaws
+from ..model.waypoints import (ArrivalProblem, actuation_increments, arrival_yaw, arrival_yaws, choose_waypoint,
+                               transfer_yaws)
 
 #: per mode code: does an agent in it fly to a target with the tracker (ζ1, ζ2, ζ3)?
 _TRACKING = np.isin(np.arange(N_MODES), (int(Mode.GLOBAL), int(Mode.TRANSFER), int(Mode.SCAN_MOVE)))
@@ -336,6 +337,17 @@ class HybridProtocol:
         run here. Every guard reads the state before any entry; the entries are then applied in agent order,
         so a plan sees the entries of lower ids.
         """
+        yaws: list = []
+        self.enter_modes(st, team, e_hat_aug, read_q, proposed, yaws)
+        settle_arrival_yaws(yaws)
+        return self.command_plan(st)
+
+    def enter_modes(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray, read_q,
+                    proposed: "np.ndarray | None" = None, yaws: "list | None" = None) -> None:
+        """The first half of :meth:`plan_commands`: the guards' edges and the mode entries in agent order. With
+        ``yaws`` (a list), the entries' eq. 51 arrival yaws are not searched here but appended to it as
+        requests, for :func:`settle_arrival_yaws` to search together with other teams' (deviation 140): no
+        entry reads another's arrival yaw, so they may wait until every entry of the step is made."""
         air = st.airborne.nonzero()[0]
         if len(air):
             old = st.mode[air]
@@ -343,7 +355,11 @@ class HybridProtocol:
             if new is None or new.min() < 0:
                 new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
             for k in (new != old).nonzero()[0]:
-                self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q)
+                self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q, yaws)
+
+    def command_plan(self, st: AgentState) -> CommandPlan:
+        """The second half of :meth:`plan_commands`, after the entries and their arrival yaws: which command
+        each agent needs (local law, tracker with its target, fixed sweep)."""
         mode = np.where(st.airborne, st.mode, int(Mode.GROUND))
         local = (mode == int(Mode.LOCAL)).nonzero()[0]
         if len(local) + np.count_nonzero(mode == int(Mode.GROUND)) == st.n:  # nobody tracks or sweeps (common)
@@ -374,27 +390,30 @@ class HybridProtocol:
                               self.scenario.global_mode.r_z_fraction)
         return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
 
-    def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q) -> None:
+    def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q,
+               yaws: "list | None" = None) -> None:
         st.wp_index[i], st.yaw_swept[i] = scan_counters_after(old, new, int(st.wp_index[i]), float(st.yaw_swept[i]))
         st.mode[i] = int(new)
         if new == Mode.GLOBAL:
-            self._plan_global(st, team, i, read_q)
+            self._plan_global(st, team, i, read_q, yaws=yaws)
         elif new == Mode.SCAN_MOVE and old == Mode.GLOBAL:
             spec = self.scenario.agents[i]
             pts = sub_waypoints(st.target[i], spec.sensing_range, spec.half_angle)
             st.subwaypoints[i] = self.domain.clamp(pts, float(self.body[i]))
             st.has_subwaypoints[i] = True
 
-    def watchdog(self, st: AgentState, team: TeamState, t: float, read_q) -> bool:
+    def watchdog(self, st: AgentState, team: TeamState, t: float, read_q, yaws: "list | None" = None) -> bool:
         """The deadlock watchdog (§3.2): when every global-mode agent has halted, the local-mode agents
         switch to global coverage and the global-mode team is re-planned by priority (prioritised planning,
         Ma et al. 2016, on waypoint cubes): the lowest battery first, each agent offered only the cubes the
-        agents before it left free; an agent that was already in global mode is not sent back to its cube."""
+        agents before it left free; an agent that was already in global mode is not sent back to its cube.
+        ``yaws``: as in :meth:`enter_modes` (the re-plans' arrival yaws as requests; None: searched here)."""
         a = self.scenario.automaton
         glob = (st.mode == int(Mode.GLOBAL)).nonzero()[0]
         fire, team.watchdog_since, team.watchdog_last_t = watchdog_update(
             team.watchdog_since, team.watchdog_last_t, t, st.last_speed[glob], a.watchdog_time, a.watchdog_speed)
         if fire:
+            local: list = []
             team.watchdog_replans += 1
             for i in np.flatnonzero(st.airborne & (st.mode == int(Mode.LOCAL))):
                 st.wp_index[i], st.yaw_swept[i] = scan_counters_after(Mode.LOCAL, Mode.GLOBAL, int(st.wp_index[i]),
@@ -408,7 +427,11 @@ class HybridProtocol:
             for k in np.lexsort((team_ids, st.voltage[team_ids])):
                 i = int(team_ids[k])
                 st.cube[i] = old[k] if was_global[k] else -1
-                self._plan_global(st, team, i, read_q, exclude_current=bool(was_global[k]))
+                self._plan_global(st, team, i, read_q, exclude_current=bool(was_global[k]), yaws=local)
+            if yaws is None:
+                settle_arrival_yaws(local)
+            else:
+                yaws.extend(local)
         return fire
 
     # ------------------------------------------------------------------ global-coverage planning
@@ -476,15 +499,18 @@ class HybridProtocol:
             return sums_from_kernel(cubes, which, out)
         return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
 
-    def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False) -> None:
-        """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
+    def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False,
+                     yaws: "list | None" = None) -> None:
+        """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage; with ``yaws`` (a
+        list) the arrival yaw's search is appended to it (:func:`settle_arrival_yaws`, deviation 140)."""
         t0 = time.perf_counter()
         try:
-            self._plan_waypoint(st, team, i, read_q, exclude_current)
+            self._plan_waypoint(st, team, i, read_q, exclude_current, yaws)
         finally:
             team.plan_seconds += time.perf_counter() - t0
 
-    def _plan_waypoint(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool) -> None:
+    def _plan_waypoint(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool,
+                       yaws: "list | None" = None) -> None:
         sc = self.scenario
         team.plans += 1
         spec = sc.agents[i]
@@ -524,6 +550,10 @@ class HybridProtocol:
                                    float(outer), c, r, sc.c_star, read_q, geodesic=self.geodesic,
                                    cache=self.plan_cache)
         sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
+        if yaws is not None:  # deviation 140: searched later, with the other plans of this step
+            yaws.append((st, team, i, ArrivalProblem(pts, qhat, sc.c_star, st.target[i].copy(), sensor,
+                                                     default=float(st.yaw[i]))))
+            return
         st.target_yaw[i] = arrival_yaw(pts, qhat, sc.c_star, st.target[i], sensor, default=float(st.yaw[i]))
 
     def _hold(self, st: AgentState, i: int) -> None:
@@ -554,3 +584,20 @@ class HybridProtocol:
             "watchdog_replans": team.watchdog_replans,
             "waypoint_plans": team.plans,
         }
+
+
+def settle_arrival_yaws(requests: list) -> None:
+    """Search the eq. 51 arrival yaws that :meth:`HybridProtocol.enter_modes` / :meth:`~HybridProtocol.watchdog`
+    appended as requests ((agent state, team state, agent, :class:`ArrivalProblem`)), of one team or of many,
+    in one :func:`~taichi_cov.model.waypoints.arrival_yaws` (deviation 140), and write each agent's
+    ``target_yaw`` in place; each bitwise what :func:`arrival_yaw` alone gives. The search's time is counted in
+    the teams' ``plan_seconds``, shared by request."""
+    if not requests:
+        return
+    t0 = time.perf_counter()
+    got = arrival_yaws([r[3] for r in requests])
+    for (st, _, i, _), yaw in zip(requests, got):
+        st.target_yaw[i] = yaw
+    share = (time.perf_counter() - t0) / len(requests)
+    for _, team, _, _ in requests:
+        team.plan_seconds += share

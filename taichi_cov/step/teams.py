@@ -32,6 +32,7 @@ from ..domain import build_domain, build_grid
 from ..kernels.env_slabs import EnvSlab
 from ..kernels.motion import NEEDS_CLAMP, MotionBatch
 from ..kernels.pool import layout_key
+from ..protocol.hybrid import settle_arrival_yaws
 from ..scenario import Scenario
 from geometry.shells import shell_scale
 
@@ -241,28 +242,39 @@ def _commands(teams: "Sequence[Simulation]", outs: list, local_commands: Sequenc
     """Every team's (N, 4) body-frame commands: the protocol's plan per team (who needs which command; the
     fixed ones; the kernel's compiled local law), then the plug-ins for the rows still open, for all teams in
     one place (:func:`_plugin_commands`)."""
-    commands, asks = [], []
-    for team, out, given in zip(teams, outs, local_commands):
+    e_augs, yaws = [], []
+    for team, out in zip(teams, outs):  # every team's mode entries, their waypoints in each team's agent order
+        e_aug = out["e_hat_aug"] * team.vol
+        e_augs.append(e_aug)
+        if team.protocol is not None:
+            with _limited(team):
+                team.protocol.enter_modes(team.state, team.team, e_aug, team.field.values_at,
+                                          proposed=team._proposed, yaws=yaws)
+    settle_arrival_yaws(yaws)  # the entries' eq. 51 searches of all teams in one (deviation 140)
+    commands, asks, replans = [], [], []
+    for team, out, given, e_aug in zip(teams, outs, local_commands, e_augs):
         with _limited(team):
-            cmd, ask = _plan(team, out, given)
+            cmd, ask = _plan(team, out, given, e_aug, replans)
         commands.append(cmd)
         asks.append(ask)
+    settle_arrival_yaws(replans)  # the watchdogs' re-plans' searches, before any plug-in or move
     _plugin_commands(teams, commands, asks)
     return commands
 
 
-def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None") -> tuple:
-    """Team ``team``'s commands as far as they need no plug-in, and what its plug-ins are asked: a list of
+def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None", e_aug: np.ndarray,
+          replans: list) -> tuple:
+    """Team ``team``'s commands as far as they need no plug-in, after its mode entries
+    (``HybridProtocol.enter_modes``, :func:`_commands`), and what its plug-ins are asked: a list of
     (role, agents, views) whose rows :func:`_plugin_commands` fills. The protocol's watchdog runs here, after
     the views are built (the plug-ins see the state the plan saw: views are copies, the live arrays
-    read-only and not written by the watchdog)."""
+    read-only and not written by the watchdog); its re-plans' arrival-yaw searches go to ``replans``."""
     st, proto = team.state, team.protocol
     cmd = np.zeros((st.n, 4))
-    e_aug = out["e_hat_aug"] * team.vol
     if proto is None:
         local = np.flatnonzero(st.airborne)
     else:
-        plan = proto.plan_commands(st, team.team, e_aug, team.field.values_at, proposed=team._proposed)
+        plan = proto.command_plan(st)
         local = plan.local
     team.acting = np.zeros(st.n, dtype=bool)
     team.acting[local] = True
@@ -279,7 +291,7 @@ def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None") -> tu
         cmd[plan.fixed] = plan.fixed_command
         if len(plan.track):
             ask.append(("tracker", plan.track, _tracker_views(team, plan)))
-        proto.watchdog(st, team.team, team.time, team.field.values_at)
+        proto.watchdog(st, team.team, team.time, team.field.values_at, yaws=replans)
     return cmd, ask
 
 
