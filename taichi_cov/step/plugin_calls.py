@@ -179,7 +179,8 @@ class TeamRows:
     step: int
 
 
-def commands_for_teams(role: str, teams: "Sequence[TeamRows]") -> "list[np.ndarray]":
+def commands_for_teams(role: str, teams: "Sequence[TeamRows]", joint: "TrackerViews | None" = None
+                       ) -> "list[np.ndarray]":
     """Every team's commands for its rows of ``role`` (``"local"`` or ``"tracker"``), (M_b, 4) each, bitwise
     what each team's own :meth:`PluginCaller.grouped` gives (deviation 123).
 
@@ -190,17 +191,20 @@ def commands_for_teams(role: str, teams: "Sequence[TeamRows]") -> "list[np.ndarr
     ``team == b``, on the instance of the first team's first row. Every other team is called as alone:
     ``command_batch`` per group on its own instances, and a plug-in without one through the per-agent adapter
     (``command`` on each agent's own instance). A joint call that fails is made again team by team, so the
-    failure is reported naming the team's agents."""
+    failure is reported naming the team's agents. ``joint``: the views of all of ``teams``' rows as one batch,
+    exactly what ``concatenate_tracker_views`` makes of theirs (``teams.py``'s one pass, deviation 141), used
+    when one joint call takes every team."""
     out: list = [None] * len(teams)
-    joint: dict = {}
+    groups: dict = {}
     for b, tr in enumerate(teams):
         key = _joint_key(role, tr)
         if key is None:
             out[b] = _alone(role, tr)
         else:
-            joint.setdefault(key, []).append(b)
-    for members in joint.values():
-        done = len(members) > 1 and _joint_call(role, [teams[b] for b in members])
+            groups.setdefault(key, []).append(b)
+    for members in groups.values():
+        whole = joint if len(members) == len(teams) else None
+        done = len(members) > 1 and _joint_call(role, [teams[b] for b in members], whole)
         for k, b in enumerate(members):
             out[b] = done[k] if done else _alone(role, teams[b])
     return out
@@ -245,10 +249,13 @@ class _SpecsKey:
         return isinstance(other, _SpecsKey) and (self.specs is other.specs or self.specs == other.specs)
 
 
-def _joint_call(role: str, members: "list[TeamRows]") -> "list[np.ndarray] | bool":
-    """One checked ``command_batch`` call for every member team's rows; False (nothing counted) if it fails."""
+def _joint_call(role: str, members: "list[TeamRows]", joint=None) -> "list[np.ndarray] | bool":
+    """One checked ``command_batch`` call for every member team's rows (on ``joint``, their views concatenated,
+    where given); False (nothing counted) if it fails."""
     tr0 = members[0]
-    if role == "tracker":
+    if joint is not None:
+        views = joint
+    elif role == "tracker":
         views = concatenate_tracker_views([m.views for m in members], teams=True)
     else:
         views = concatenate_local_views([m.views for m in members])

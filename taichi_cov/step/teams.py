@@ -251,24 +251,33 @@ def _commands(teams: "Sequence[Simulation]", outs: list, local_commands: Sequenc
                 team.protocol.enter_modes(team.state, team.team, e_aug, team.field.values_at,
                                           proposed=team._proposed, yaws=yaws)
     settle_arrival_yaws(yaws)  # the entries' eq. 51 searches of all teams in one (deviation 140)
-    commands, asks, replans = [], [], []
-    for team, out, given, e_aug in zip(teams, outs, local_commands, e_augs):
+    commands, asks, tracking = [], [], []
+    for k, (team, out, given, e_aug) in enumerate(zip(teams, outs, local_commands, e_augs)):
         with _limited(team):
-            cmd, ask = _plan(team, out, given, e_aug, replans)
+            cmd, ask, plan = _plan(team, out, given, e_aug)
         commands.append(cmd)
         asks.append(ask)
+        if plan is not None and len(plan.track):
+            tracking.append((k, plan))
+    # the tracker views of every team in one pass (deviation 141), before the watchdogs (which write no
+    # array the views read: the plug-ins see the state the plan saw)
+    views, joint = _tracker_views_all([(teams[k], plan) for k, plan in tracking])
+    for (k, plan), v in zip(tracking, views):
+        asks[k].append(("tracker", plan.track, v))
+    replans: list = []
+    for team in teams:
+        if team.protocol is not None:
+            team.protocol.watchdog(team.state, team.team, team.time, team.field.values_at, yaws=replans)
     settle_arrival_yaws(replans)  # the watchdogs' re-plans' searches, before any plug-in or move
-    _plugin_commands(teams, commands, asks)
+    _plugin_commands(teams, commands, asks, joint)
     return commands
 
 
-def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None", e_aug: np.ndarray,
-          replans: list) -> tuple:
+def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None", e_aug: np.ndarray) -> tuple:
     """Team ``team``'s commands as far as they need no plug-in, after its mode entries
-    (``HybridProtocol.enter_modes``, :func:`_commands`), and what its plug-ins are asked: a list of
-    (role, agents, views) whose rows :func:`_plugin_commands` fills. The protocol's watchdog runs here, after
-    the views are built (the plug-ins see the state the plan saw: views are copies, the live arrays
-    read-only and not written by the watchdog); its re-plans' arrival-yaw searches go to ``replans``."""
+    (``HybridProtocol.enter_modes``, :func:`_commands`), what its local laws are asked (a list of (role,
+    agents, views) whose rows :func:`_plugin_commands` fills) and its ``CommandPlan`` (None without a protocol):
+    :func:`_commands` adds the trackers' asks of all teams and runs the watchdogs after."""
     st, proto = team.state, team.protocol
     cmd = np.zeros((st.n, 4))
     if proto is None:
@@ -287,12 +296,10 @@ def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None", e_aug
             cmd[local] = done
         else:
             ask.append(("local", local, _local_views(team, local, out, e_aug)))
-    if proto is not None:
-        cmd[plan.fixed] = plan.fixed_command
-        if len(plan.track):
-            ask.append(("tracker", plan.track, _tracker_views(team, plan)))
-        proto.watchdog(st, team.team, team.time, team.field.values_at, yaws=replans)
-    return cmd, ask
+    if proto is None:
+        return cmd, ask, None
+    cmd[plan.fixed] = plan.fixed_command
+    return cmd, ask, plan
 
 
 def _compiled_local(team: "Simulation", idx: np.ndarray) -> "np.ndarray | None":
@@ -345,11 +352,67 @@ def _tracker_views(team: "Simulation", plan) -> TrackerViews:
                         pitch=_fresh(st.pitch[idx]))
 
 
-def _plugin_commands(teams: "Sequence[Simulation]", commands: "list[np.ndarray]", asks: list) -> None:
+def _tracker_views_all(entries: list) -> "tuple[list[TrackerViews], TrackerViews | None]":
+    """The tracker views of several teams' plans (``entries``: (team, plan) with tracking agents), each what
+    :func:`_tracker_views` gives it, bitwise, and their joint views (None: not built): for teams of one size N
+    in one pass over their stacked arrays (deviation 141), each team's views then slices of the joint arrays,
+    the joint views what ``concatenate_tracker_views(views, teams=True)`` makes of them, for the plug-in call
+    that takes all the teams at once (:func:`~taichi_cov.step.plugin_calls.commands_for_teams`)."""
+    if len(entries) < 2 or any(team.state.n != entries[0][0].state.n for team, _ in entries):
+        return [_tracker_views(team, plan) for team, plan in entries], None
+    teams = [team for team, _ in entries]
+    sts = [team.state for team in teams]
+    lens = np.array([len(plan.track) for _, plan in entries])
+    m = len(lens)
+    tk = np.repeat(np.arange(m), lens)
+    ia = np.concatenate([plan.track for _, plan in entries])
+    rows = np.arange(len(ia))
+    P = np.stack([st.position for st in sts])
+    R = np.stack([team.R for team in teams])
+    body = np.stack([team.body for team in teams])
+    u_max = np.stack([team.u_max for team in teams])[tk, ia]
+    d = np.stack([team._pair_distances() for team in teams])[tk, ia]
+    near = np.stack([st.airborne for st in sts])[tk] & (d < R[tk, ia][:, None])  # σ_ij vanishes beyond R_i
+    near[rows, ia] = False
+    owner, j = np.nonzero(near)
+    counts = np.bincount(owner, minlength=len(ia))
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    sc = [team.scenario for team in teams]
+    cat = dict(position=P[tk, ia], yaw=np.stack([st.yaw for st in sts])[tk, ia],
+               target=np.concatenate([plan.target for _, plan in entries]),
+               target_yaw=np.concatenate([plan.target_yaw for _, plan in entries]),
+               steer=np.concatenate([plan.steer for _, plan in entries]),
+               others=P[tk[owner], j], r_others=body[tk[owner], j], r_self=body[tk, ia], sensing_range=R[tk, ia],
+               u_max=u_max, yaw_rate_max=np.stack([team.yaw_rate_max for team in teams])[tk, ia],
+               yaw_gain=np.repeat(np.array([s.automaton.yaw_gain for s in sc], dtype=np.float64), lens),
+               r_z_fraction=np.repeat(np.array([s.global_mode.r_z_fraction for s in sc], dtype=np.float64), lens),
+               slow_radius=2.0 * u_max * np.repeat(np.array([s.dt for s in sc], dtype=np.float64), lens),
+               roll=np.stack([st.roll for st in sts])[tk, ia], pitch=np.stack([st.pitch for st in sts])[tk, ia])
+    for a in (*cat.values(), owner, offsets):
+        a.setflags(write=False)
+    mk = np.concatenate([[0], np.cumsum(lens)])
+    out = []
+    for k in range(m):
+        a, b = mk[k], mk[k + 1]
+        pa, pb = offsets[a], offsets[b]
+        out.append(TrackerViews(owner=_fresh(owner[pa:pb] - a), offsets=_fresh(offsets[a:b + 1] - pa),
+                                **{name: v[a:b] if name not in ("others", "r_others") else v[pa:pb]
+                                   for name, v in cat.items()}))
+    # the joint call's views, as concatenate_tracker_views(out, teams=True) makes them (float64 fields)
+    joint = TrackerViews(owner=owner, offsets=offsets, team=_fresh(tk),
+                         **{name: _fresh(np.asarray(v, dtype=np.float64)) if v.dtype != np.float64 else v
+                            for name, v in cat.items()})
+    return out, joint
+
+
+def _plugin_commands(teams: "Sequence[Simulation]", commands: "list[np.ndarray]", asks: list,
+                     joint_trackers: "TrackerViews | None" = None) -> None:
     """The one place the commands stage calls plug-ins, for every team at once: ``asks[k]`` lists team k's
     (role, agents, views) and their rows of ``commands[k]`` are written here. Each role's plug-ins for all teams
     in one call where they can share it (:func:`~taichi_cov.step.plugin_calls.commands_for_teams`, deviation
-    123), local laws before trackers (a team's order alone); a batch of one is its own grouped call."""
+    123), local laws before trackers (a team's order alone); a batch of one is its own grouped call.
+    ``joint_trackers``: the tracker rows of all teams' asks as one batch (:func:`_tracker_views_all`), for a
+    joint call of them all (deviation 141)."""
     for role in ("local", "tracker"):
         rows, owners = [], []
         for team, cmd, ask in zip(teams, commands, asks):
@@ -364,7 +427,8 @@ def _plugin_commands(teams: "Sequence[Simulation]", commands: "list[np.ndarray]"
             with _limited(team):
                 cmd[tr.idx] = tr.caller.grouped(role, tr.idx, tr.views, tr.names, tr.plugins, tr.t, tr.step)
         elif rows:
-            for (_, cmd), tr, c in zip(owners, rows, commands_for_teams(role, rows)):
+            joint = joint_trackers if role == "tracker" else None
+            for (_, cmd), tr, c in zip(owners, rows, commands_for_teams(role, rows, joint)):
                 cmd[tr.idx] = c
 
 
