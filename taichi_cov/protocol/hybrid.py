@@ -348,14 +348,34 @@ class HybridProtocol:
         ``yaws`` (a list), the entries' eq. 51 arrival yaws are not searched here but appended to it as
         requests, for :func:`settle_arrival_yaws` to search together with other teams' (deviation 140): no
         entry reads another's arrival yaw, so they may wait until every entry of the step is made."""
+        self.apply_edges(st, team, self.mode_edges(st, team, e_hat_aug, proposed), read_q, yaws)
+
+    def mode_edges(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray,
+                   proposed: "np.ndarray | None" = None) -> "tuple[np.ndarray, np.ndarray, np.ndarray]":
+        """This step's mode edges from the guards (every guard reads the state before any entry): the agents
+        that change mode, in id order, their old and their new modes (see :meth:`plan_commands`)."""
         air = st.airborne.nonzero()[0]
-        if len(air):
-            old = st.mode[air]
-            new = None if proposed is None else proposed[air]
-            if new is None or new.min() < 0:
-                new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
-            for k in (new != old).nonzero()[0]:
-                self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q, yaws)
+        if not len(air):
+            return air, air, air
+        old = st.mode[air]
+        new = None if proposed is None else proposed[air]
+        if new is None or new.min() < 0:
+            new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
+        k = (new != old).nonzero()[0]
+        return air[k], old[k], new[k]
+
+    def global_entries(self, edges: tuple) -> np.ndarray:
+        """The agents of :meth:`mode_edges`' edges that enter global coverage (each plans a waypoint)."""
+        return edges[0][edges[2] == int(Mode.GLOBAL)]
+
+    def apply_edges(self, st: AgentState, team: TeamState, edges: tuple, read_q, yaws: "list | None" = None,
+                    sums: "dict | None" = None) -> None:
+        """The entries of :meth:`mode_edges`' edges in agent order (a plan sees the entries of lower ids).
+        ``yaws``: as in :meth:`enter_modes`; ``sums``: agent -> its plan's :class:`CubeSums` computed
+        beforehand (:func:`prefetch_cube_sums`, deviation 142: they read the shell, the other agents' balls and
+        Q, which no entry changes), else computed by each plan."""
+        for i, o, n in zip(edges[0].tolist(), edges[1].tolist(), edges[2].tolist()):
+            self._enter(st, team, i, Mode(o), Mode(n), read_q, yaws, sums)
 
     def command_plan(self, st: AgentState) -> CommandPlan:
         """The second half of :meth:`plan_commands`, after the entries and their arrival yaws: which command
@@ -391,11 +411,11 @@ class HybridProtocol:
         return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
 
     def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q,
-               yaws: "list | None" = None) -> None:
+               yaws: "list | None" = None, sums: "dict | None" = None) -> None:
         st.wp_index[i], st.yaw_swept[i] = scan_counters_after(old, new, int(st.wp_index[i]), float(st.yaw_swept[i]))
         st.mode[i] = int(new)
         if new == Mode.GLOBAL:
-            self._plan_global(st, team, i, read_q, yaws=yaws)
+            self._plan_global(st, team, i, read_q, yaws=yaws, sums=None if sums is None else sums.get(i))
         elif new == Mode.SCAN_MOVE and old == Mode.GLOBAL:
             spec = self.scenario.agents[i]
             pts = sub_waypoints(st.target[i], spec.sensing_range, spec.half_angle)
@@ -487,35 +507,52 @@ class HybridProtocol:
     def cube_sums(self, st: AgentState, i: int, read_q, kernel: bool = True) -> CubeSums:
         """Per-cube sums of eq. 48 and of the truncated waypoints over agent i's shell (see :mod:`.planning`):
         by the kernel when one is attached (and ``kernel``), else in NumPy over the shell's blocks."""
+        req = self.cube_sums_request(st, i) if kernel else None
+        if req is not None:
+            base, (ranges, inner, outer, c, r, env), cubes, which, c_star = req
+            return sums_from_kernel(cubes, which, base(ranges, inner, outer, c, r, c_star, env=env))
+        inner, outer = (float(v) for v in st.shell[i])
+        c, r = self.avoidance_balls(st, i)
+        cubes = self._cube_grid(math.sqrt(2.0) * self.scenario.agents[i].sensing_range)
+        return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
+
+    def cube_sums_request(self, st: AgentState, i: int) -> "tuple | None":
+        """What :meth:`cube_sums` launches for agent i, for one launch of several plans (:func:`prefetch_cube_sums`,
+        deviation 142): (the field's ShellCubeSums, (ranges, inner, outer, ball centres, ball radii, env), the
+        cube grid, the cubes listed, C*); None without a kernel (NumPy by block)."""
+        if self._kernel is None:
+            return None
+        from ..kernels.planning import ShellCubeSums
+
         inner, outer = (float(v) for v in st.shell[i])
         c, r = self.avoidance_balls(st, i)
         side = math.sqrt(2.0) * self.scenario.agents[i].sensing_range
         cubes = self._cube_grid(side)
-        if self._kernel is not None and kernel:
-            if side not in self._boxes:
-                self._boxes[side] = CubeBoxes.of(cubes, self.domain)
-            which = self.plan_cache.select(self._boxes[side], side, inner, outer)
-            out = self._kernel(self._boxes[side].ranges[which], inner, outer, c, r, self.scenario.c_star)
-            return sums_from_kernel(cubes, which, out)
-        return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
+        if side not in self._boxes:
+            self._boxes[side] = CubeBoxes.of(cubes, self.domain)
+        which = self.plan_cache.select(self._boxes[side], side, inner, outer)
+        k = self._kernel  # the field's kernel, or an environment slab's (kernels.env_slabs: the kernel, its env)
+        base, env = (k, 0) if isinstance(k, ShellCubeSums) else (k.kernel, k.env)
+        return base, (self._boxes[side].ranges[which], inner, outer, c, r, env), cubes, which, self.scenario.c_star
 
     def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False,
-                     yaws: "list | None" = None) -> None:
+                     yaws: "list | None" = None, sums: "CubeSums | None" = None) -> None:
         """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage; with ``yaws`` (a
         list) the arrival yaw's search is appended to it (:func:`settle_arrival_yaws`, deviation 140)."""
         t0 = time.perf_counter()
         try:
-            self._plan_waypoint(st, team, i, read_q, exclude_current, yaws)
+            self._plan_waypoint(st, team, i, read_q, exclude_current, yaws, sums)
         finally:
             team.plan_seconds += time.perf_counter() - t0
 
     def _plan_waypoint(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool,
-                       yaws: "list | None" = None) -> None:
+                       yaws: "list | None" = None, sums: "CubeSums | None" = None) -> None:
         sc = self.scenario
         team.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
-        sums = self.cube_sums(st, i, read_q)
+        if sums is None:
+            sums = self.cube_sums(st, i, read_q)
         w = sums.weights(cubes, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
         inner, outer = st.shell[i]
         g = sc.global_mode
@@ -601,3 +638,19 @@ def settle_arrival_yaws(requests: list) -> None:
     share = (time.perf_counter() - t0) / len(requests)
     for _, team, _, _ in requests:
         team.plan_seconds += share
+
+
+def prefetch_cube_sums(requests: list) -> "list[CubeSums]":
+    """The :class:`CubeSums` of several plans' :meth:`HybridProtocol.cube_sums_request` (of one team or many; not
+    None) with one kernel launch per field and C* (deviation 142), each bitwise what its own
+    :meth:`~HybridProtocol.cube_sums` gives."""
+    out: list = [None] * len(requests)
+    groups: dict = {}
+    for k, req in enumerate(requests):
+        groups.setdefault((id(req[0]), req[4]), []).append(k)
+    for members in groups.values():
+        base, c_star = requests[members[0]][0], requests[members[0]][4]
+        rows = base.many([requests[k][1] for k in members], c_star)
+        for k, got in zip(members, rows):
+            out[k] = sums_from_kernel(requests[k][2], requests[k][3], got)
+    return out

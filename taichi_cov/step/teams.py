@@ -32,7 +32,7 @@ from ..domain import build_domain, build_grid
 from ..kernels.env_slabs import EnvSlab
 from ..kernels.motion import NEEDS_CLAMP, MotionBatch
 from ..kernels.pool import layout_key
-from ..protocol.hybrid import settle_arrival_yaws
+from ..protocol.hybrid import prefetch_cube_sums, settle_arrival_yaws
 from ..scenario import Scenario
 from geometry.shells import shell_scale
 
@@ -242,14 +242,30 @@ def _commands(teams: "Sequence[Simulation]", outs: list, local_commands: Sequenc
     """Every team's (N, 4) body-frame commands: the protocol's plan per team (who needs which command; the
     fixed ones; the kernel's compiled local law), then the plug-ins for the rows still open, for all teams in
     one place (:func:`_plugin_commands`)."""
-    e_augs, yaws = [], []
-    for team, out in zip(teams, outs):  # every team's mode entries, their waypoints in each team's agent order
+    e_augs, edges, asked = [], [], []
+    for k, (team, out) in enumerate(zip(teams, outs)):  # every team's mode edges, from the guards
         e_aug = out["e_hat_aug"] * team.vol
         e_augs.append(e_aug)
-        if team.protocol is not None:
+        proto = team.protocol
+        edges.append(None if proto is None else proto.mode_edges(team.state, team.team, e_aug, team._proposed))
+        if proto is not None:
+            for i in proto.global_entries(edges[-1]).tolist():
+                req = proto.cube_sums_request(team.state, i)
+                if req is not None:
+                    asked.append((k, i, req))
+    sums: list = [{} for _ in teams]
+    if asked:  # the per-cube sums of every plan of the step, one launch per field (deviation 142)
+        t0 = _time.perf_counter()
+        for (k, i, _), got in zip(asked, prefetch_cube_sums([req for _, _, req in asked])):
+            sums[k][i] = got
+        share = (_time.perf_counter() - t0) / len(asked)
+        for k, _, _ in asked:
+            teams[k].team.plan_seconds += share
+    yaws: list = []
+    for team, e, got in zip(teams, edges, sums):  # the entries, each team's in its agents' order
+        if e is not None:
             with _limited(team):
-                team.protocol.enter_modes(team.state, team.team, e_aug, team.field.values_at,
-                                          proposed=team._proposed, yaws=yaws)
+                team.protocol.apply_edges(team.state, team.team, e, team.field.values_at, yaws, got)
     settle_arrival_yaws(yaws)  # the entries' eq. 51 searches of all teams in one (deviation 140)
     commands, asks, tracking = [], [], []
     for k, (team, out, given, e_aug) in enumerate(zip(teams, outs, local_commands, e_augs)):

@@ -56,3 +56,35 @@ def test_kernel_cube_sums_equal_numpy_and_the_eq_48_reference(arch, kind, decay)
         assert finite > 10
     finally:
         field.close()
+
+
+@pytest.mark.parametrize("decay", [0.0, 0.05])
+def test_many_plans_sums_in_one_launch_are_each_plans_own_bitwise(arch, decay):
+    """Deviation 142: ShellCubeSums.many (several plans' shells, balls and environments in one launch) gives each
+    plan's rows bitwise as its own launch (the environments' offsets: tests/system/test_rl_vector.py's batches)."""
+    rng = np.random.default_rng(142)
+    dom, R = Hemisphere(8.0), 2.0
+    grid = dom.make_grid(0.5)
+    field = CoverageField(grid, 1.0, 3, R, dtype="f32", shell_scale=shell_scale(dom), decay_rate=decay)
+    try:
+        field.load(np.where(grid.mask, rng.uniform(0, 1.6, grid.shape), 0.0), now=-2.0 if decay else 0.0)
+        cubes = CubeGrid.build(grid, math.sqrt(2) * R)
+        boxes, kernel = CubeBoxes.of(cubes, dom), ShellCubeSums(field)
+        top = float(shell_norm(dom, grid.centres()[grid.mask]).max())
+        requests = []
+        for case in range(9):
+            inner = float(rng.uniform(-1, 0.8 * top))
+            outer = inner + float(rng.uniform(0.2, top)) if case % 4 else 1e30
+            centres = rng.uniform(grid.origin, grid.upper, (int(rng.integers(0, 5)), 3))
+            radii = rng.uniform(0.2, 2.0, len(centres)) * R
+            which = boxes.select(inner, outer)
+            requests.append((boxes.ranges[which], inner, outer, centres, radii, 0))
+        requests.append((boxes.ranges[:0], 0.0, 1.0, np.zeros((0, 3)), np.zeros(0), 0))  # no cube listed
+        alone = [kernel(r[0], r[1], r[2], r[3], r[4], 1.0, env=r[5]) for r in requests]
+        together = kernel.many(requests, 1.0)
+        assert [a.shape for a in alone] == [t.shape for t in together]
+        for k, (a, t) in enumerate(zip(alone, together)):
+            assert a.tobytes() == t.tobytes(), k
+        assert sum(int((a[:, 1] > 0).sum()) for a in alone) > 20  # the shells really listed voxels
+    finally:
+        field.close()
