@@ -654,3 +654,51 @@ def prefetch_cube_sums(requests: list) -> "list[CubeSums]":
         for k, got in zip(members, rows):
             out[k] = sums_from_kernel(requests[k][2], requests[k][3], got)
     return out
+
+
+def command_plans(protocols: "list[HybridProtocol]", states: "list[AgentState]") -> "list[CommandPlan]":
+    """:meth:`HybridProtocol.command_plan` of each (protocol, state), bitwise, the mode bookkeeping of all the teams
+    as masked array operations over their stacked arrays (deviation 143): who is in local coverage, who tracks
+    which target, who sweeps, for every team in one pass; each team's arrays then slices. Teams of different
+    sizes, a geodesic ρ or a batch of one take their own :meth:`~HybridProtocol.command_plan`."""
+    n = states[0].n if states else 0
+    if (len(states) < 2 or any(p.geodesic is not None for p in protocols) or any(st.n != n for st in states)
+            or any(st.subwaypoints.shape != states[0].subwaypoints.shape for st in states)):
+        return [p.command_plan(st) for p, st in zip(protocols, states)]
+    B = len(states)
+    mode = np.where(np.stack([st.airborne for st in states]), np.stack([st.mode for st in states]), int(Mode.GROUND))
+    is_local = mode == int(Mode.LOCAL)
+    bl, il = np.nonzero(is_local)
+    locals_ = np.split(il, np.cumsum(np.bincount(bl, minlength=B))[:-1])
+    quiet = np.count_nonzero(is_local, axis=1) + np.count_nonzero(mode == int(Mode.GROUND), axis=1) == n
+    if quiet.all():  # nobody tracks or sweeps (common)
+        return [CommandPlan(loc, *_NO_TRACK) for loc in locals_]
+    bf, i_f = np.nonzero(mode == int(Mode.SCAN_YAW))
+    fixed = np.split(i_f, np.cumsum(np.bincount(bf, minlength=B))[:-1])
+    bt, it = np.nonzero(_TRACKING[mode])
+    cut = np.cumsum(np.bincount(bt, minlength=B))[:-1]
+    target = np.stack([st.target for st in states])[bt, it]
+    target_yaw = np.stack([st.target_yaw for st in states])[bt, it]
+    steer = np.ones(len(it), dtype=bool)
+    m = mode[bt, it]
+    tr = m == int(Mode.TRANSFER)
+    if tr.any():  # eq. 57, p_* = O
+        target[tr] = 0.0
+        target_yaw[tr] = transfer_yaws(np.stack([st.position for st in states])[bt[tr], it[tr]])
+    sm = m == int(Mode.SCAN_MOVE)
+    if sm.any():
+        wp = np.stack([st.wp_index for st in states])[bt[sm], it[sm]]
+        k = np.minimum(wp, states[0].subwaypoints.shape[1]) - 1
+        target[sm] = np.stack([st.subwaypoints for st in states])[bt[sm], it[sm], k]
+        target_yaw[sm] = 0.0
+        steer[sm] = False
+    parts = zip(np.split(it, cut), np.split(target, cut), np.split(target_yaw, cut), np.split(steer, cut))
+    out = []
+    for b, (track, tgt, tyaw, st_) in enumerate(parts):
+        if quiet[b]:
+            out.append(CommandPlan(locals_[b], *_NO_TRACK))
+            continue
+        fixed_cmd = np.zeros((len(fixed[b]), 4))
+        fixed_cmd[:, 3] = protocols[b].scenario.automaton.scan_yaw_rate
+        out.append(CommandPlan(locals_[b], track, tgt, tyaw, st_, fixed[b], fixed_cmd))
+    return out

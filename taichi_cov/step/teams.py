@@ -32,7 +32,7 @@ from ..domain import build_domain, build_grid
 from ..kernels.env_slabs import EnvSlab
 from ..kernels.motion import NEEDS_CLAMP, MotionBatch
 from ..kernels.pool import layout_key
-from ..protocol.hybrid import prefetch_cube_sums, settle_arrival_yaws
+from ..protocol.hybrid import command_plans, prefetch_cube_sums, settle_arrival_yaws
 from ..scenario import Scenario
 from geometry.shells import shell_scale
 
@@ -267,10 +267,14 @@ def _commands(teams: "Sequence[Simulation]", outs: list, local_commands: Sequenc
             with _limited(team):
                 team.protocol.apply_edges(team.state, team.team, e, team.field.values_at, yaws, got)
     settle_arrival_yaws(yaws)  # the entries' eq. 51 searches of all teams in one (deviation 140)
+    hybrid = [k for k, team in enumerate(teams) if team.protocol is not None]
+    plans: list = [None] * len(teams)  # the command plans of all teams in one pass (deviation 143)
+    for k, plan in zip(hybrid, command_plans([teams[k].protocol for k in hybrid], [teams[k].state for k in hybrid])):
+        plans[k] = plan
     commands, asks, tracking = [], [], []
     for k, (team, out, given, e_aug) in enumerate(zip(teams, outs, local_commands, e_augs)):
         with _limited(team):
-            cmd, ask, plan = _plan(team, out, given, e_aug)
+            cmd, ask, plan = _plan(team, out, given, e_aug, plans[k])
         commands.append(cmd)
         asks.append(ask)
         if plan is not None and len(plan.track):
@@ -289,17 +293,17 @@ def _commands(teams: "Sequence[Simulation]", outs: list, local_commands: Sequenc
     return commands
 
 
-def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None", e_aug: np.ndarray) -> tuple:
+def _plan(team: "Simulation", out: np.ndarray, given: "np.ndarray | None", e_aug: np.ndarray, plan) -> tuple:
     """Team ``team``'s commands as far as they need no plug-in, after its mode entries
     (``HybridProtocol.enter_modes``, :func:`_commands`), what its local laws are asked (a list of (role,
-    agents, views) whose rows :func:`_plugin_commands` fills) and its ``CommandPlan`` (None without a protocol):
-    :func:`_commands` adds the trackers' asks of all teams and runs the watchdogs after."""
+    agents, views) whose rows :func:`_plugin_commands` fills) and its ``CommandPlan`` (``plan``: made for all teams
+    by ``hybrid.command_plans``; None without a protocol): :func:`_commands` adds the trackers' asks of all teams
+    and runs the watchdogs after."""
     st, proto = team.state, team.protocol
     cmd = np.zeros((st.n, 4))
     if proto is None:
         local = np.flatnonzero(st.airborne)
     else:
-        plan = proto.command_plan(st)
         local = plan.local
     team.acting = np.zeros(st.n, dtype=bool)
     team.acting[local] = True

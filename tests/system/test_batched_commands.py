@@ -63,3 +63,45 @@ def test_the_tracker_views_of_all_teams_in_one_pass_are_each_teams_own_bitwise(m
     venv.close()
     assert sum(used) == seen["steps"]  # every step with a joint batch called the plug-in on it
     assert seen["steps"] > 10 and seen["teams"] > 2 * seen["steps"]  # several teams tracked at once, often
+
+
+def _plans_same(got, want) -> None:
+    for name in ("local", "track", "target", "target_yaw", "steer", "fixed", "fixed_command"):
+        assert _same(getattr(got, name), getattr(want, name)), name
+
+
+def test_the_command_plans_of_all_teams_in_one_pass_are_each_teams_own_bitwise():
+    """Deviation 143: hybrid.command_plans (masked array operations over the stacked states) is each team's
+    command_plan, on states of every mode (transfer, scan-move with sub-waypoints, sweeps, grounded)."""
+    from taichi_cov.protocol.automaton import N_MODES  # noqa: F401 - (with GROUND)
+    from taichi_cov.protocol.hybrid import command_plans
+
+    sc = small_hybrid()
+    venv = rl.vector_env(sc, 4, seed=1)
+    venv.reset(seed=1)
+    rng = np.random.default_rng(143)
+    for _ in range(3):
+        venv.step(rng.uniform(-1, 1, (4, sc.n_agents, 4)))
+    sims = [e.sim for e in venv.envs]
+    protos, states = [s.protocol for s in sims], [s.state for s in sims]
+    saved = [(st.mode.copy(), st.airborne.copy(), st.wp_index.copy(), st.position.copy()) for st in states]
+    try:
+        for trial in range(30):
+            for st in states:
+                st.mode[:] = rng.integers(0, N_MODES, st.n)
+                st.airborne[:] = rng.random(st.n) < 0.8
+                st.wp_index[:] = rng.integers(1, st.subwaypoints.shape[1] + 2, st.n)
+                st.position[:] = rng.uniform(-3, 3, (st.n, 3))
+                if trial % 3 == 0:
+                    st.position[0, :2] = 0.0  # on the axis: transfer yaw 0
+            got = command_plans(protos, states)
+            for p, st, g in zip(protos, states, got):
+                _plans_same(g, p.command_plan(st))
+        for st in states:  # everybody local or grounded: the quiet path
+            st.mode[:] = 0
+        for p, st, g in zip(protos, states, command_plans(protos, states)):
+            _plans_same(g, p.command_plan(st))
+    finally:
+        for st, (m, a, w, pos) in zip(states, saved):
+            st.mode[:], st.airborne[:], st.wp_index[:], st.position[:] = m, a, w, pos
+        venv.close()
