@@ -41,7 +41,8 @@ from .disturbances import sortie_lifespan
 from ..model.kinematics import wrap_angle
 from .partition import shell_bounds
 from .right_of_way import give_way
-from .planning import CubeBoxes, CubeSums, PlanCache, ShellBlocks, arrival_points, in_balls, sums_from_kernel
+from .planning import (CubeBoxes, CubeSums, PlanCache, ShellBlocks, arrival_points, arrival_voxels, augmented, in_balls,
+                       sums_from_kernel)
 from .planning import cube_sums as planning_sums
 from ..model.reference import Sensor
 from geometry import portable as pm
@@ -583,14 +584,16 @@ class HybridProtocol:
         st.target[i] = self.domain.clamp(W[j][None, :], float(self.body[i]))[0]
         # eq. 51 weighs h'(C* − Q̂_i), zero outside the shell: the shell's voxels within R_i of p_*
         c, r = self.avoidance_balls(st, i)
+        sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
+        if yaws is not None:  # deviation 140: Q read and the heading searched later, with the step's other plans
+            ijk, cen = arrival_voxels(self.grid, self.domain, st.target[i], spec.sensing_range, float(inner),
+                                      float(outer), self.geodesic, self.plan_cache)
+            yaws.append((st, team, i, _ArrivalRead(ijk, cen, c, r, read_q, sc.c_star, st.target[i].copy(), sensor,
+                                                   float(st.yaw[i]))))
+            return
         pts, qhat = arrival_points(self.grid, self.domain, st.target[i], spec.sensing_range, float(inner),
                                    float(outer), c, r, sc.c_star, read_q, geodesic=self.geodesic,
                                    cache=self.plan_cache)
-        sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
-        if yaws is not None:  # deviation 140: searched later, with the other plans of this step
-            yaws.append((st, team, i, ArrivalProblem(pts, qhat, sc.c_star, st.target[i].copy(), sensor,
-                                                     default=float(st.yaw[i]))))
-            return
         st.target_yaw[i] = arrival_yaw(pts, qhat, sc.c_star, st.target[i], sensor, default=float(st.yaw[i]))
 
     def _hold(self, st: AgentState, i: int) -> None:
@@ -632,7 +635,7 @@ def settle_arrival_yaws(requests: list) -> None:
     if not requests:
         return
     t0 = time.perf_counter()
-    got = arrival_yaws([r[3] for r in requests])
+    got = arrival_yaws(_read_arrivals([r[3] for r in requests]))
     for (st, _, i, _), yaw in zip(requests, got):
         st.target_yaw[i] = yaw
     share = (time.perf_counter() - t0) / len(requests)
@@ -702,3 +705,45 @@ def command_plans(protocols: "list[HybridProtocol]", states: "list[AgentState]")
         fixed_cmd[:, 3] = protocols[b].scenario.automaton.scan_yaw_rate
         out.append(CommandPlan(locals_[b], track, tgt, tyaw, st_, fixed[b], fixed_cmd))
     return out
+
+
+@dataclass(frozen=True)
+class _ArrivalRead:
+    """An eq. 51 search before Q is read: the voxels (indices, centres), the avoidance balls, the reader of Q."""
+
+    ijk: np.ndarray
+    centres: np.ndarray
+    ball_centres: np.ndarray
+    ball_radii: np.ndarray
+    read_q: object
+    c_star: float
+    p_star: np.ndarray
+    sensor: Sensor
+    default: float
+
+
+def _read_arrivals(reads: "list[_ArrivalRead]") -> "list[ArrivalProblem]":
+    """The searches' problems (:class:`ArrivalProblem`): Q read at every search's voxels, one gather for the
+    searches on environment slabs of one field (``values_at_envs``, deviation 144: each element its own read),
+    the others' through their own reader; then Q̂ (the balls) as :func:`~.planning.arrival_points` makes it."""
+    from ..kernels.env_slabs import EnvSlab
+
+    q: list = [None] * len(reads)
+    shared: dict = {}
+    for k, a in enumerate(reads):
+        slab = getattr(a.read_q, "__self__", None)
+        if isinstance(slab, EnvSlab) and getattr(a.read_q, "__func__", None) is EnvSlab.values_at:
+            shared.setdefault(id(slab.field), (slab.field, []))[1].append((k, slab.env))
+        else:
+            q[k] = a.read_q(a.ijk)
+    for field, members in shared.values():
+        ijk = np.concatenate([reads[k].ijk for k, _ in members])
+        env = np.concatenate([np.full(len(reads[k].ijk), e, dtype=np.int32) for k, e in members])
+        vals = field.values_at_envs(ijk, env)
+        a = 0
+        for k, _ in members:
+            b = a + len(reads[k].ijk)
+            q[k] = vals[a:b]
+            a = b
+    return [ArrivalProblem(a.centres, augmented(qk, a.centres, a.ball_centres, a.ball_radii, a.c_star), a.c_star,
+                           a.p_star, a.sensor, default=a.default) for a, qk in zip(reads, q)]

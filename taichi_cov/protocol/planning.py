@@ -198,14 +198,24 @@ def arrival_points(grid: Grid, domain, p_star, radius: float, inner: float, oute
     """What eq. 51 reads: the shell's domain voxels within ``radius`` of ``p_star`` — their centres (M, 3)
     and Q̂_i there (Q raised to C* in the avoidance balls) — ordered by ρ, ties in C order (the voxels from
     ``cache`` where one is given: the same arrays)."""
+    ijk, cen = arrival_voxels(grid, domain, p_star, radius, inner, outer, geodesic, cache)
+    return cen, augmented(read_q(ijk), cen, ball_centres, ball_radii, c_star)
+
+
+def arrival_voxels(grid: Grid, domain, p_star, radius: float, inner: float, outer: float, geodesic=None,
+                   cache: "PlanCache | None" = None) -> "tuple[np.ndarray, np.ndarray]":
+    """:func:`arrival_points`' voxels (indices, centres) before Q is read: from ``cache`` where one is given."""
     if cache is None:
-        ijk, cen = arrival_geometry(grid, domain, p_star, radius, inner, outer, geodesic)
-    else:
-        ijk, cen = cache.arrival(grid, domain, p_star, radius, inner, outer, geodesic)
-    q = read_q(ijk)
+        return arrival_geometry(grid, domain, p_star, radius, inner, outer, geodesic)
+    return cache.arrival(grid, domain, p_star, radius, inner, outer, geodesic)
+
+
+def augmented(q: np.ndarray, centres: np.ndarray, ball_centres: np.ndarray, ball_radii: np.ndarray,
+              c_star: float) -> np.ndarray:
+    """Q̂_i from Q at voxel centres: Q raised to C* in the avoidance balls (eq. 24)."""
     if len(ball_radii):
-        q = np.where(in_balls(cen, ball_centres, ball_radii), np.maximum(q, c_star), q)
-    return cen, q
+        q = np.where(in_balls(centres, ball_centres, ball_radii), np.maximum(q, c_star), q)
+    return q
 
 
 @dataclass(frozen=True)
