@@ -747,3 +747,26 @@ def _read_arrivals(reads: "list[_ArrivalRead]") -> "list[ArrivalProblem]":
             a = b
     return [ArrivalProblem(a.centres, augmented(qk, a.centres, a.ball_centres, a.ball_radii, a.c_star), a.c_star,
                            a.p_star, a.sensor, default=a.default) for a, qk in zip(reads, q)]
+
+
+def watchdogs(protocols: "list[HybridProtocol]", states: "list[AgentState]", teams: "list[TeamState]",
+              times: "list[float]", readers: list, yaws: "list | None" = None) -> None:
+    """:meth:`HybridProtocol.watchdog` of each team, the test "at least two global-mode agents, all slower than
+    the watchdog speed" for all teams of one size N at once over their stacked modes and speeds (deviation
+    143); a team that passes it (or whose clock went back, for the error) takes its own ``watchdog``, every
+    other team only disarms, as its ``watchdog`` would (``watchdog_update``'s quiet branch)."""
+    n = states[0].n if states else 0
+    if len(states) < 2 or any(st.n != n for st in states):
+        for p, st, tm, t, rq in zip(protocols, states, teams, times, readers):
+            p.watchdog(st, tm, t, rq, yaws=yaws)
+        return
+    glob = np.stack([st.mode for st in states]) == int(Mode.GLOBAL)
+    limit = np.array([p.scenario.automaton.watchdog_speed for p in protocols], dtype=np.float64)
+    slow = (~glob | (np.stack([st.last_speed for st in states]) < limit[:, None])).all(axis=1)
+    armed = (np.count_nonzero(glob, axis=1) >= 2) & slow
+    for b in range(len(states)):
+        tm, t = teams[b], times[b]
+        if armed[b] or not t >= tm.watchdog_last_t:
+            protocols[b].watchdog(states[b], tm, t, readers[b], yaws=yaws)
+        else:
+            tm.watchdog_since, tm.watchdog_last_t = None, t

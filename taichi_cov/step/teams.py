@@ -32,7 +32,7 @@ from ..domain import build_domain, build_grid
 from ..kernels.env_slabs import EnvSlab
 from ..kernels.motion import NEEDS_CLAMP, MotionBatch
 from ..kernels.pool import layout_key
-from ..protocol.hybrid import command_plans, prefetch_cube_sums, settle_arrival_yaws
+from ..protocol.hybrid import command_plans, prefetch_cube_sums, settle_arrival_yaws, watchdogs
 from ..scenario import Scenario
 from geometry.shells import shell_scale
 
@@ -285,9 +285,9 @@ def _commands(teams: "Sequence[Simulation]", outs: list, local_commands: Sequenc
     for (k, plan), v in zip(tracking, views):
         asks[k].append(("tracker", plan.track, v))
     replans: list = []
-    for team in teams:
-        if team.protocol is not None:
-            team.protocol.watchdog(team.state, team.team, team.time, team.field.values_at, yaws=replans)
+    hyb = [teams[k] for k in hybrid]
+    watchdogs([t.protocol for t in hyb], [t.state for t in hyb], [t.team for t in hyb], [t.time for t in hyb],
+              [t.field.values_at for t in hyb], replans)
     settle_arrival_yaws(replans)  # the watchdogs' re-plans' searches, before any plug-in or move
     _plugin_commands(teams, commands, asks, joint)
     return commands

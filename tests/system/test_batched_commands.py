@@ -105,3 +105,47 @@ def test_the_command_plans_of_all_teams_in_one_pass_are_each_teams_own_bitwise()
         for st, (m, a, w, pos) in zip(states, saved):
             st.mode[:], st.airborne[:], st.wp_index[:], st.position[:] = m, a, w, pos
         venv.close()
+
+
+def test_the_watchdogs_of_all_teams_at_once_do_what_each_teams_watchdog_does():
+    """Deviation 143: hybrid.watchdogs (the arming test over stacked modes and speeds) leaves every team's
+    watchdog clock, re-plan count and state as its own watchdog would: quiet, armed, firing."""
+    import copy
+
+    from taichi_cov.protocol.hybrid import watchdogs
+
+    sc = small_hybrid()
+    venv = rl.vector_env(sc, 4, seed=1)
+    venv.reset(seed=1)
+    rng = np.random.default_rng(8)
+    for _ in range(60):
+        venv.step(rng.uniform(-1, 1, (4, sc.n_agents, 4)))
+    sims = [e.sim for e in venv.envs]
+    hold = sc.automaton.watchdog_time
+    fired = armed = 0
+    try:
+        for trial in range(24):
+            for s in sims:
+                st = s.state
+                st.mode[:] = np.where(rng.random(st.n) < 0.7, 1, rng.integers(0, 5, st.n))
+                st.last_speed[:] = rng.uniform(0, 2.5 * sc.automaton.watchdog_speed, st.n)
+                s.team.watchdog_since = [None, s.time, s.time - 2 * hold][trial % 3]
+            keep = [(copy.deepcopy(s.state), copy.deepcopy(s.team)) for s in sims]
+            args = lambda: ([s.protocol for s in sims], [s.state for s in sims], [s.team for s in sims],  # noqa: E731
+                            [s.time for s in sims], [s.field.values_at for s in sims])
+            watchdogs(*args(), None)
+            got = [(copy.deepcopy(s.state), copy.deepcopy(s.team)) for s in sims]
+            for s, (st, tm) in zip(sims, keep):
+                s.state.__dict__.update(copy.deepcopy(st).__dict__)
+                s.team.__dict__.update(copy.deepcopy(tm).__dict__)
+                s.protocol.watchdog(s.state, s.team, s.time, s.field.values_at)
+            for s, (st, tm), (st0, tm0) in zip(sims, got, keep):
+                assert (tm.watchdog_since, tm.watchdog_last_t, tm.watchdog_replans) == \
+                    (s.team.watchdog_since, s.team.watchdog_last_t, s.team.watchdog_replans)
+                for name in ("mode", "cube", "target", "target_yaw", "wp_index"):
+                    assert _same(getattr(st, name), getattr(s.state, name)), name
+                fired += tm.watchdog_replans > tm0.watchdog_replans
+                armed += tm.watchdog_since is not None
+    finally:
+        venv.close()
+    assert fired > 2 and armed > fired  # the test met every branch
