@@ -27,8 +27,15 @@ def transfer_yaw(p) -> float:
 def transfer_yaws(p: np.ndarray) -> np.ndarray:
     """:func:`transfer_yaw` for (M, 3) positions at once: (M,)."""
     p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    if len(p) <= _FEW:  # deviation 145: a few agents, one at a time (the same operations on NumPy scalars)
+        return np.array([0.0 if x == 0.0 and y == 0.0 else wrap_angle(pm.atan2(-y, -x))
+                         for x, y in p[:, :2].tolist()], dtype=np.float64)
     at_axis = (p[:, 0] == 0.0) & (p[:, 1] == 0.0)
     return np.where(at_axis, 0.0, wrap_angle(pm.atan2(-p[:, 1], -p[:, 0])))  # eq. 57
+
+
+#: up to this many positions :func:`transfer_yaws` takes one at a time (array calls cost more for a few)
+_FEW = 4
 
 
 def actuation_increment(u: float, v: float, w: float, s: float, gamma, dt: float) -> float:

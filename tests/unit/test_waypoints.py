@@ -143,3 +143,22 @@ def test_the_arrival_yaw_sums_in_blocks_of_points_with_the_same_result(monkeypat
     whole = W.arrival_yaw(pts, q, 1.0, [0.3, -0.2, 3.1], sensor)
     monkeypatch.setattr(W, "ARRIVAL_CHUNK", 777)
     assert W.arrival_yaw(pts, q, 1.0, [0.3, -0.2, 3.1], sensor) == pytest.approx(whole, abs=1e-6)
+
+
+def test_transfer_yaws_of_a_few_agents_are_the_bits_of_the_array_path():
+    """Deviation 145: up to _FEW positions take a scalar path; the bits are the array path's (axis points too)."""
+    from geometry import portable as pm
+    from taichi_cov.model import waypoints as W
+    from taichi_cov.model.kinematics import wrap_angle
+
+    rng = np.random.default_rng(57)
+    p = rng.normal(0, 5, (400, 3))
+    p[::7, :2] = 0.0
+    p[3::11, 0] = -0.0
+    p[5::13, 1] = 0.0
+    at_axis = (p[:, 0] == 0.0) & (p[:, 1] == 0.0)
+    want = np.where(at_axis, 0.0, wrap_angle(pm.atan2(-p[:, 1], -p[:, 0])))
+    cuts = np.cumsum([0] + [1, 2, 3, 4] * 40)  # 400 positions in pieces of 1 to 4
+    got = np.concatenate([W.transfer_yaws(p[a:b]) for a, b in zip(cuts[:-1], cuts[1:])])
+    assert got.tobytes() == want.tobytes()
+    assert W.transfer_yaws(np.zeros((0, 3))).shape == (0,)
