@@ -41,12 +41,14 @@ from .disturbances import sortie_lifespan
 from ..model.kinematics import wrap_angle
 from .partition import shell_bounds, shell_bounds_batch
 from .right_of_way import give_way
-from .planning import CubeBoxes, CubeSums, PlanCache, ShellBlocks, arrival_points, in_balls, sums_from_kernel
+from .planning import (CubeBoxes, CubeSums, PlanCache, ShellBlocks, arrival_points, arrival_voxels, augmented, in_balls,
+                       sums_from_kernel)
 from .planning import cube_sums as planning_sums
 from ..model.reference import Sensor
 from geometry import portable as pm
 from .state import AgentState, TeamState
-from ..model.waypoints import actuation_increments, arrival_yaw, choose_waypoint, transfer_yaws
+from ..model.waypoints import (ArrivalProblem, actuation_increments, arrival_yaw, arrival_yaws, choose_waypoint,
+                               transfer_yaws)
 
 #: per mode code: does an agent in it fly to a target with the tracker (ζ1, ζ2, ζ3)?
 _TRACKING = np.isin(np.arange(N_MODES), (int(Mode.GLOBAL), int(Mode.TRANSFER), int(Mode.SCAN_MOVE)))
@@ -351,14 +353,49 @@ class HybridProtocol:
         run here. Every guard reads the state before any entry; the entries are then applied in agent order,
         so a plan sees the entries of lower ids.
         """
+        yaws: list = []
+        self.enter_modes(st, team, e_hat_aug, read_q, proposed, yaws)
+        settle_arrival_yaws(yaws)
+        return self.command_plan(st)
+
+    def enter_modes(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray, read_q,
+                    proposed: "np.ndarray | None" = None, yaws: "list | None" = None) -> None:
+        """The first half of :meth:`plan_commands`: the guards' edges and the mode entries in agent order. With
+        ``yaws`` (a list), the entries' eq. 51 arrival yaws are not searched here but appended to it as
+        requests, for :func:`settle_arrival_yaws` to search together with other teams' (deviation 140): no
+        entry reads another's arrival yaw, so they may wait until every entry of the step is made."""
+        self.apply_edges(st, team, self.mode_edges(st, team, e_hat_aug, proposed), read_q, yaws)
+
+    def mode_edges(self, st: AgentState, team: TeamState, e_hat_aug: np.ndarray,
+                   proposed: "np.ndarray | None" = None) -> "tuple[np.ndarray, np.ndarray, np.ndarray]":
+        """This step's mode edges from the guards (every guard reads the state before any entry): the agents
+        that change mode, in id order, their old and their new modes (see :meth:`plan_commands`)."""
         air = st.airborne.nonzero()[0]
-        if len(air):
-            old = st.mode[air]
-            new = None if proposed is None else proposed[air]
-            if new is None or new.min() < 0:
-                new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
-            for k in (new != old).nonzero()[0]:
-                self._enter(st, team, int(air[k]), Mode(int(old[k])), Mode(int(new[k])), read_q)
+        if not len(air):
+            return air, air, air
+        old = st.mode[air]
+        new = None if proposed is None else proposed[air]
+        if new is None or new.min() < 0:
+            new = next_modes(old, self.guard_input(st, team, e_hat_aug[air], air), self.guards)
+        k = (new != old).nonzero()[0]
+        return air[k], old[k], new[k]
+
+    def global_entries(self, edges: tuple) -> np.ndarray:
+        """The agents of :meth:`mode_edges`' edges that enter global coverage (each plans a waypoint)."""
+        return edges[0][edges[2] == int(Mode.GLOBAL)]
+
+    def apply_edges(self, st: AgentState, team: TeamState, edges: tuple, read_q, yaws: "list | None" = None,
+                    sums: "dict | None" = None) -> None:
+        """The entries of :meth:`mode_edges`' edges in agent order (a plan sees the entries of lower ids).
+        ``yaws``: as in :meth:`enter_modes`; ``sums``: agent -> its plan's :class:`CubeSums` computed
+        beforehand (:func:`prefetch_cube_sums`, deviation 142: they read the shell, the other agents' balls and
+        Q, which no entry changes), else computed by each plan."""
+        for i, o, n in zip(edges[0].tolist(), edges[1].tolist(), edges[2].tolist()):
+            self._enter(st, team, i, Mode(o), Mode(n), read_q, yaws, sums)
+
+    def command_plan(self, st: AgentState) -> CommandPlan:
+        """The second half of :meth:`plan_commands`, after the entries and their arrival yaws: which command
+        each agent needs (local law, tracker with its target, fixed sweep)."""
         mode = np.where(st.airborne, st.mode, int(Mode.GROUND))
         local = (mode == int(Mode.LOCAL)).nonzero()[0]
         if len(local) + np.count_nonzero(mode == int(Mode.GROUND)) == st.n:  # nobody tracks or sweeps (common)
@@ -389,27 +426,30 @@ class HybridProtocol:
                               self.scenario.global_mode.r_z_fraction)
         return CommandPlan(local, track, target, target_yaw, steer, fixed, fixed_cmd)
 
-    def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q) -> None:
+    def _enter(self, st: AgentState, team: TeamState, i: int, old: Mode, new: Mode, read_q,
+               yaws: "list | None" = None, sums: "dict | None" = None) -> None:
         st.wp_index[i], st.yaw_swept[i] = scan_counters_after(old, new, int(st.wp_index[i]), float(st.yaw_swept[i]))
         st.mode[i] = int(new)
         if new == Mode.GLOBAL:
-            self._plan_global(st, team, i, read_q)
+            self._plan_global(st, team, i, read_q, yaws=yaws, sums=None if sums is None else sums.get(i))
         elif new == Mode.SCAN_MOVE and old == Mode.GLOBAL:
             spec = self.scenario.agents[i]
             pts = sub_waypoints(st.target[i], spec.sensing_range, spec.half_angle)
             st.subwaypoints[i] = self.domain.clamp(pts, float(self.body[i]))
             st.has_subwaypoints[i] = True
 
-    def watchdog(self, st: AgentState, team: TeamState, t: float, read_q) -> bool:
+    def watchdog(self, st: AgentState, team: TeamState, t: float, read_q, yaws: "list | None" = None) -> bool:
         """The deadlock watchdog (§3.2): when every global-mode agent has halted, the local-mode agents
         switch to global coverage and the global-mode team is re-planned by priority (prioritised planning,
         Ma et al. 2016, on waypoint cubes): the lowest battery first, each agent offered only the cubes the
-        agents before it left free; an agent that was already in global mode is not sent back to its cube."""
+        agents before it left free; an agent that was already in global mode is not sent back to its cube.
+        ``yaws``: as in :meth:`enter_modes` (the re-plans' arrival yaws as requests; None: searched here)."""
         a = self.scenario.automaton
         glob = (st.mode == int(Mode.GLOBAL)).nonzero()[0]
         fire, team.watchdog_since, team.watchdog_last_t = watchdog_update(
             team.watchdog_since, team.watchdog_last_t, t, st.last_speed[glob], a.watchdog_time, a.watchdog_speed)
         if fire:
+            local: list = []
             team.watchdog_replans += 1
             for i in np.flatnonzero(st.airborne & (st.mode == int(Mode.LOCAL))):
                 st.wp_index[i], st.yaw_swept[i] = scan_counters_after(Mode.LOCAL, Mode.GLOBAL, int(st.wp_index[i]),
@@ -423,7 +463,11 @@ class HybridProtocol:
             for k in np.lexsort((team_ids, st.voltage[team_ids])):
                 i = int(team_ids[k])
                 st.cube[i] = old[k] if was_global[k] else -1
-                self._plan_global(st, team, i, read_q, exclude_current=bool(was_global[k]))
+                self._plan_global(st, team, i, read_q, exclude_current=bool(was_global[k]), yaws=local)
+            if yaws is None:
+                settle_arrival_yaws(local)
+            else:
+                yaws.extend(local)
         return fire
 
     # ------------------------------------------------------------------ global-coverage planning
@@ -479,32 +523,52 @@ class HybridProtocol:
     def cube_sums(self, st: AgentState, i: int, read_q, kernel: bool = True) -> CubeSums:
         """Per-cube sums of eq. 48 and of the truncated waypoints over agent i's shell (see :mod:`.planning`):
         by the kernel when one is attached (and ``kernel``), else in NumPy over the shell's blocks."""
+        req = self.cube_sums_request(st, i) if kernel else None
+        if req is not None:
+            base, (ranges, inner, outer, c, r, env), cubes, which, c_star = req
+            return sums_from_kernel(cubes, which, base(ranges, inner, outer, c, r, c_star, env=env))
+        inner, outer = (float(v) for v in st.shell[i])
+        c, r = self.avoidance_balls(st, i)
+        cubes = self._cube_grid(math.sqrt(2.0) * self.scenario.agents[i].sensing_range)
+        return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
+
+    def cube_sums_request(self, st: AgentState, i: int) -> "tuple | None":
+        """What :meth:`cube_sums` launches for agent i, for one launch of several plans (:func:`prefetch_cube_sums`,
+        deviation 142): (the field's ShellCubeSums, (ranges, inner, outer, ball centres, ball radii, env), the
+        cube grid, the cubes listed, C*); None without a kernel (NumPy by block)."""
+        if self._kernel is None:
+            return None
+        from ..kernels.planning import ShellCubeSums
+
         inner, outer = (float(v) for v in st.shell[i])
         c, r = self.avoidance_balls(st, i)
         side = math.sqrt(2.0) * self.scenario.agents[i].sensing_range
         cubes = self._cube_grid(side)
-        if self._kernel is not None and kernel:
-            if side not in self._boxes:
-                self._boxes[side] = CubeBoxes.of(cubes, self.domain)
-            which = self.plan_cache.select(self._boxes[side], side, inner, outer)
-            out = self._kernel(self._boxes[side].ranges[which], inner, outer, c, r, self.scenario.c_star)
-            return sums_from_kernel(cubes, which, out)
-        return planning_sums(self._shell_blocks(), cubes, inner, outer, c, r, self.scenario.c_star, read_q)
+        if side not in self._boxes:
+            self._boxes[side] = CubeBoxes.of(cubes, self.domain)
+        which = self.plan_cache.select(self._boxes[side], side, inner, outer)
+        k = self._kernel  # the field's kernel, or an environment slab's (kernels.env_slabs: the kernel, its env)
+        base, env = (k, 0) if isinstance(k, ShellCubeSums) else (k.kernel, k.env)
+        return base, (self._boxes[side].ranges[which], inner, outer, c, r, env), cubes, which, self.scenario.c_star
 
-    def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False) -> None:
-        """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage."""
+    def _plan_global(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool = False,
+                     yaws: "list | None" = None, sums: "CubeSums | None" = None) -> None:
+        """Waypoint (eq. 48–50) and arrival yaw (eq. 51) for agent i entering global coverage; with ``yaws`` (a
+        list) the arrival yaw's search is appended to it (:func:`settle_arrival_yaws`, deviation 140)."""
         t0 = time.perf_counter()
         try:
-            self._plan_waypoint(st, team, i, read_q, exclude_current)
+            self._plan_waypoint(st, team, i, read_q, exclude_current, yaws, sums)
         finally:
             team.plan_seconds += time.perf_counter() - t0
 
-    def _plan_waypoint(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool) -> None:
+    def _plan_waypoint(self, st: AgentState, team: TeamState, i: int, read_q, exclude_current: bool,
+                       yaws: "list | None" = None, sums: "CubeSums | None" = None) -> None:
         sc = self.scenario
         team.plans += 1
         spec = sc.agents[i]
         cubes = self._cube_grid(math.sqrt(2.0) * spec.sensing_range)
-        sums = self.cube_sums(st, i, read_q)
+        if sums is None:
+            sums = self.cube_sums(st, i, read_q)
         w = sums.weights(cubes, sc.c_star)  # eq. 48 on Q̂_i: +inf where D^j ∩ D_i is covered
         inner, outer = st.shell[i]
         g = sc.global_mode
@@ -535,10 +599,16 @@ class HybridProtocol:
         st.target[i] = self.domain.clamp(W[j][None, :], float(self.body[i]))[0]
         # eq. 51 weighs h'(C* − Q̂_i), zero outside the shell: the shell's voxels within R_i of p_*
         c, r = self.avoidance_balls(st, i)
+        sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
+        if yaws is not None:  # deviation 140: Q read and the heading searched later, with the step's other plans
+            ijk, cen = arrival_voxels(self.grid, self.domain, st.target[i], spec.sensing_range, float(inner),
+                                      float(outer), self.geodesic, self.plan_cache)
+            yaws.append((st, team, i, _ArrivalRead(ijk, cen, c, r, read_q, sc.c_star, st.target[i].copy(), sensor,
+                                                   float(st.yaw[i]))))
+            return
         pts, qhat = arrival_points(self.grid, self.domain, st.target[i], spec.sensing_range, float(inner),
                                    float(outer), c, r, sc.c_star, read_q, geodesic=self.geodesic,
                                    cache=self.plan_cache)
-        sensor = Sensor(spec.sensing_range, spec.half_angle, spec.mu, sc.c1_units == "normalised")
         st.target_yaw[i] = arrival_yaw(pts, qhat, sc.c_star, st.target[i], sensor, default=float(st.yaw[i]))
 
     def _hold(self, st: AgentState, i: int) -> None:
@@ -623,3 +693,147 @@ def stage_guard_rows(stage: np.ndarray, sel, batch, outer: np.ndarray, protocols
     else:
         stage["thresholds"][sel] = np.array([(p.guards.eps1, p.guards.eps2, p.guards.eps3, TWO_PI - p.guards.dpsi)
                                              for p in protocols])[:, None, :]
+def settle_arrival_yaws(requests: list) -> None:
+    """Search the eq. 51 arrival yaws that :meth:`HybridProtocol.enter_modes` / :meth:`~HybridProtocol.watchdog`
+    appended as requests ((agent state, team state, agent, :class:`ArrivalProblem`)), of one team or of many,
+    in one :func:`~taichi_cov.model.waypoints.arrival_yaws` (deviation 140), and write each agent's
+    ``target_yaw`` in place; each bitwise what :func:`arrival_yaw` alone gives. The search's time is counted in
+    the teams' ``plan_seconds``, shared by request."""
+    if not requests:
+        return
+    t0 = time.perf_counter()
+    got = arrival_yaws(_read_arrivals([r[3] for r in requests]))
+    for (st, _, i, _), yaw in zip(requests, got):
+        st.target_yaw[i] = yaw
+    share = (time.perf_counter() - t0) / len(requests)
+    for _, team, _, _ in requests:
+        team.plan_seconds += share
+
+
+def prefetch_cube_sums(requests: list) -> "list[CubeSums]":
+    """The :class:`CubeSums` of several plans' :meth:`HybridProtocol.cube_sums_request` (of one team or many; not
+    None) with one kernel launch per field and C* (deviation 142), each bitwise what its own
+    :meth:`~HybridProtocol.cube_sums` gives."""
+    out: list = [None] * len(requests)
+    groups: dict = {}
+    for k, req in enumerate(requests):
+        groups.setdefault((id(req[0]), req[4]), []).append(k)
+    for members in groups.values():
+        base, c_star = requests[members[0]][0], requests[members[0]][4]
+        rows = base.many([requests[k][1] for k in members], c_star)
+        for k, got in zip(members, rows):
+            out[k] = sums_from_kernel(requests[k][2], requests[k][3], got)
+    return out
+
+
+def command_plans(protocols: "list[HybridProtocol]", states: "list[AgentState]") -> "list[CommandPlan]":
+    """:meth:`HybridProtocol.command_plan` of each (protocol, state), bitwise, the mode bookkeeping of all the teams
+    as masked array operations over their stacked arrays (deviation 143): who is in local coverage, who tracks
+    which target, who sweeps, for every team in one pass; each team's arrays then slices. Teams of different
+    sizes, a geodesic ρ or a batch of one take their own :meth:`~HybridProtocol.command_plan`."""
+    n = states[0].n if states else 0
+    if (len(states) < 2 or any(p.geodesic is not None for p in protocols) or any(st.n != n for st in states)
+            or any(st.subwaypoints.shape != states[0].subwaypoints.shape for st in states)):
+        return [p.command_plan(st) for p, st in zip(protocols, states)]
+    B = len(states)
+    mode = np.where(np.stack([st.airborne for st in states]), np.stack([st.mode for st in states]), int(Mode.GROUND))
+    is_local = mode == int(Mode.LOCAL)
+    bl, il = np.nonzero(is_local)
+    locals_ = np.split(il, np.cumsum(np.bincount(bl, minlength=B))[:-1])
+    quiet = np.count_nonzero(is_local, axis=1) + np.count_nonzero(mode == int(Mode.GROUND), axis=1) == n
+    if quiet.all():  # nobody tracks or sweeps (common)
+        return [CommandPlan(loc, *_NO_TRACK) for loc in locals_]
+    bf, i_f = np.nonzero(mode == int(Mode.SCAN_YAW))
+    fixed = np.split(i_f, np.cumsum(np.bincount(bf, minlength=B))[:-1])
+    bt, it = np.nonzero(_TRACKING[mode])
+    cut = np.cumsum(np.bincount(bt, minlength=B))[:-1]
+    target = np.stack([st.target for st in states])[bt, it]
+    target_yaw = np.stack([st.target_yaw for st in states])[bt, it]
+    steer = np.ones(len(it), dtype=bool)
+    m = mode[bt, it]
+    tr = m == int(Mode.TRANSFER)
+    if tr.any():  # eq. 57, p_* = O
+        target[tr] = 0.0
+        target_yaw[tr] = transfer_yaws(np.stack([st.position for st in states])[bt[tr], it[tr]])
+    sm = m == int(Mode.SCAN_MOVE)
+    if sm.any():
+        wp = np.stack([st.wp_index for st in states])[bt[sm], it[sm]]
+        k = np.minimum(wp, states[0].subwaypoints.shape[1]) - 1
+        target[sm] = np.stack([st.subwaypoints for st in states])[bt[sm], it[sm], k]
+        target_yaw[sm] = 0.0
+        steer[sm] = False
+    parts = zip(np.split(it, cut), np.split(target, cut), np.split(target_yaw, cut), np.split(steer, cut))
+    out = []
+    for b, (track, tgt, tyaw, st_) in enumerate(parts):
+        if quiet[b]:
+            out.append(CommandPlan(locals_[b], *_NO_TRACK))
+            continue
+        fixed_cmd = np.zeros((len(fixed[b]), 4))
+        fixed_cmd[:, 3] = protocols[b].scenario.automaton.scan_yaw_rate
+        out.append(CommandPlan(locals_[b], track, tgt, tyaw, st_, fixed[b], fixed_cmd))
+    return out
+
+
+@dataclass(frozen=True)
+class _ArrivalRead:
+    """An eq. 51 search before Q is read: the voxels (indices, centres), the avoidance balls, the reader of Q."""
+
+    ijk: np.ndarray
+    centres: np.ndarray
+    ball_centres: np.ndarray
+    ball_radii: np.ndarray
+    read_q: object
+    c_star: float
+    p_star: np.ndarray
+    sensor: Sensor
+    default: float
+
+
+def _read_arrivals(reads: "list[_ArrivalRead]") -> "list[ArrivalProblem]":
+    """The searches' problems (:class:`ArrivalProblem`): Q read at every search's voxels, one gather for the
+    searches on environment slabs of one field (``values_at_envs``, deviation 144: each element its own read),
+    the others' through their own reader; then Q̂ (the balls) as :func:`~.planning.arrival_points` makes it."""
+    from ..kernels.env_slabs import EnvSlab
+
+    q: list = [None] * len(reads)
+    shared: dict = {}
+    for k, a in enumerate(reads):
+        slab = getattr(a.read_q, "__self__", None)
+        if isinstance(slab, EnvSlab) and getattr(a.read_q, "__func__", None) is EnvSlab.values_at:
+            shared.setdefault(id(slab.field), (slab.field, []))[1].append((k, slab.env))
+        else:
+            q[k] = a.read_q(a.ijk)
+    for field, members in shared.values():
+        ijk = np.concatenate([reads[k].ijk for k, _ in members])
+        env = np.concatenate([np.full(len(reads[k].ijk), e, dtype=np.int32) for k, e in members])
+        vals = field.values_at_envs(ijk, env)
+        a = 0
+        for k, _ in members:
+            b = a + len(reads[k].ijk)
+            q[k] = vals[a:b]
+            a = b
+    return [ArrivalProblem(a.centres, augmented(qk, a.centres, a.ball_centres, a.ball_radii, a.c_star), a.c_star,
+                           a.p_star, a.sensor, default=a.default) for a, qk in zip(reads, q)]
+
+
+def watchdogs(protocols: "list[HybridProtocol]", states: "list[AgentState]", teams: "list[TeamState]",
+              times: "list[float]", readers: list, yaws: "list | None" = None) -> None:
+    """:meth:`HybridProtocol.watchdog` of each team, the test "at least two global-mode agents, all slower than
+    the watchdog speed" for all teams of one size N at once over their stacked modes and speeds (deviation
+    143); a team that passes it (or whose clock went back, for the error) takes its own ``watchdog``, every
+    other team only disarms, as its ``watchdog`` would (``watchdog_update``'s quiet branch)."""
+    n = states[0].n if states else 0
+    if len(states) < 2 or any(st.n != n for st in states):
+        for p, st, tm, t, rq in zip(protocols, states, teams, times, readers):
+            p.watchdog(st, tm, t, rq, yaws=yaws)
+        return
+    glob = np.stack([st.mode for st in states]) == int(Mode.GLOBAL)
+    limit = np.array([p.scenario.automaton.watchdog_speed for p in protocols], dtype=np.float64)
+    slow = (~glob | (np.stack([st.last_speed for st in states]) < limit[:, None])).all(axis=1)
+    armed = (np.count_nonzero(glob, axis=1) >= 2) & slow
+    for b in range(len(states)):
+        tm, t = teams[b], times[b]
+        if armed[b] or not t >= tm.watchdog_last_t:
+            protocols[b].watchdog(states[b], tm, t, readers[b], yaws=yaws)
+        else:
+            tm.watchdog_since, tm.watchdog_last_t = None, t
