@@ -102,6 +102,11 @@ def step_teams(teams: "Sequence[Simulation]", local_commands: "Sequence[np.ndarr
 
 _UNLIMITED = contextlib.nullcontext()
 
+#: teams of one batch from which the flight-event detection and the partition run in their batch form; fewer
+#: run each team's own (the same numbers): the batch form's fixed cost (NumPy calls, ``pm.cbrt``'s vector path)
+#: is ~0.3 ms, the per-team form's ~45 µs a team (shell bounds, N = 10: equal at B ≈ 10; deviation 135)
+BATCH_MIN = 8
+
 
 def _limited(team: "Simulation"):
     """``team.plugins.time_limit()``, or a no-op context where the scenario sets no call time limit."""
@@ -152,7 +157,10 @@ def _events(teams: "Sequence[Simulation]", groups: list) -> list:
                     team.protocol.sync_schedule(team.team)  # a loss (or a restored state's losses) re-times it
             if team.protocol is not None:
                 hybrid.append(k)
-        if hybrid:
+        if hybrid and len(hybrid) < BATCH_MIN:  # a few teams: each tests its own (the same tests)
+            for k in hybrid:
+                teams[k].protocol.flight_events(teams[k].state, teams[k].team, teams[k].time)
+        elif hybrid:
             for j in _flight_events_due(teams, hybrid, batch):
                 team = teams[hybrid[j]]
                 team.protocol.flight_events(team.state, team.team, team.time)
@@ -223,7 +231,7 @@ def _partition(teams: "Sequence[Simulation]", groups: list, lost: list) -> None:
             proto = teams[k].protocol
             if proto is None:
                 continue
-            key = proto.partition_key()
+            key = proto.partition_key() if len(ks) >= BATCH_MIN else None
             if key is None:
                 proto.partition(teams[k].state, teams[k].team, teams[k].time)
             else:

@@ -102,8 +102,12 @@ def _snapshot(sim) -> dict:
     return out
 
 
-def test_a_random_batch_with_disturbances_and_agent_loss_is_bitwise_each_team_alone_with_subsets_stepped():
+def test_a_random_batch_with_disturbances_and_agent_loss_is_bitwise_each_team_alone_with_subsets_stepped(monkeypatch):
     import tomllib
+
+    from taichi_cov.step import teams as teams_module
+
+    monkeypatch.setattr(teams_module, "BATCH_MIN", 1)  # the batch forms of every stage, even for 1 to 4 teams
 
     from small_scenarios import ALL_DISTURBANCES, small_hybrid_toml
 
