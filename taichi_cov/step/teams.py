@@ -102,7 +102,7 @@ def step_teams(teams: "Sequence[Simulation]", local_commands: "Sequence[np.ndarr
 
 _UNLIMITED = contextlib.nullcontext()
 
-#: teams of one batch from which the flight-event detection and the partition run in their batch form; fewer
+#: teams of one batch from which the flight-event detection, the voltages and the partition run in their batch form; fewer
 #: run each team's own (the same numbers): the batch form's fixed cost (NumPy calls, ``pm.cbrt``'s vector path)
 #: is ~0.3 ms, the per-team form's ~45 µs a team (shell bounds, N = 10: equal at B ≈ 10; deviation 135)
 BATCH_MIN = 8
@@ -205,7 +205,9 @@ def _voltages(teams: "Sequence[Simulation]", groups: list) -> None:
     evaluation of the (element-wise) discharge curve over the (B, N) rows of the teams that share it."""
     for batch, ks, _ in groups:
         hybrid = [k for k in ks if teams[k].protocol is not None]
-        if not hybrid:
+        if len(hybrid) < BATCH_MIN:  # a few teams: each its own (HybridProtocol.voltages, the same numbers)
+            for k in hybrid:
+                teams[k].protocol.voltages(teams[k].state, teams[k].time)
             continue
         curve = teams[hybrid[0]].protocol.curve
         same = all(teams[k].protocol.curve is curve or teams[k].protocol.curve == curve for k in hybrid)
