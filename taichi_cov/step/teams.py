@@ -103,6 +103,11 @@ def step_teams(teams: "Sequence[Simulation]", local_commands: "Sequence[np.ndarr
 
 _UNLIMITED = contextlib.nullcontext()
 
+#: teams of one batch from which the flight-event detection, the voltages and the partition run in their batch form; fewer
+#: run each team's own (the same numbers): the batch form's fixed cost (NumPy calls, ``pm.cbrt``'s vector path)
+#: is ~0.3 ms, the per-team form's ~45 µs a team (shell bounds, N = 10: equal at B ≈ 10; deviation 135)
+BATCH_MIN = 8
+
 
 def _limited(team: "Simulation"):
     """``team.plugins.time_limit()``, or a no-op context where the scenario sets no call time limit."""
@@ -153,7 +158,10 @@ def _events(teams: "Sequence[Simulation]", groups: list) -> list:
                     team.protocol.sync_schedule(team.team)  # a loss (or a restored state's losses) re-times it
             if team.protocol is not None:
                 hybrid.append(k)
-        if hybrid:
+        if hybrid and len(hybrid) < BATCH_MIN:  # a few teams: each tests its own (the same tests)
+            for k in hybrid:
+                teams[k].protocol.flight_events(teams[k].state, teams[k].team, teams[k].time)
+        elif hybrid:
             for j in _flight_events_due(teams, hybrid, batch):
                 team = teams[hybrid[j]]
                 team.protocol.flight_events(team.state, team.team, team.time)
@@ -198,7 +206,9 @@ def _voltages(teams: "Sequence[Simulation]", groups: list) -> None:
     evaluation of the (element-wise) discharge curve over the (B, N) rows of the teams that share it."""
     for batch, ks, _ in groups:
         hybrid = [k for k in ks if teams[k].protocol is not None]
-        if not hybrid:
+        if len(hybrid) < BATCH_MIN:  # a few teams: each its own (HybridProtocol.voltages, the same numbers)
+            for k in hybrid:
+                teams[k].protocol.voltages(teams[k].state, teams[k].time)
             continue
         curve = teams[hybrid[0]].protocol.curve
         same = all(teams[k].protocol.curve is curve or teams[k].protocol.curve == curve for k in hybrid)
@@ -224,7 +234,7 @@ def _partition(teams: "Sequence[Simulation]", groups: list, lost: list) -> None:
             proto = teams[k].protocol
             if proto is None:
                 continue
-            key = proto.partition_key()
+            key = proto.partition_key() if len(ks) >= BATCH_MIN else None
             if key is None:
                 proto.partition(teams[k].state, teams[k].team, teams[k].time)
             else:
