@@ -62,6 +62,6 @@ for h in spacings:
             print("   ", k, np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-300)))
     for f in fs: f.load(Q0)
     foot = int(outs[0]["n_footprint"].sum())
-    steps = max(3, int(2e6 / foot))
+    steps = max(3, int(2e6 / max(foot, 1)))
     best, _ = W.time_many([(f, p, act, nb) for f in fs], steps, rounds=7)
-    print(f"   foot {foot}: base {foot/best[0]/1e6:.1f} M/s  new {foot/best[1]/1e6:.1f} M/s  ({best[0]/best[1]:.2f}x)")
+    print(f"   foot {foot}: base {foot/best[0]/1e6:.1f} M/s ({best[0]*1e3:.2f} ms)  new {foot/best[1]/1e6:.1f} M/s ({best[1]*1e3:.2f} ms)  ({best[0]/best[1]:.2f}x)")

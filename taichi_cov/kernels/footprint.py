@@ -548,9 +548,9 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         return nrow
 
     @ti.func
-    def _augmented_weight(self, px, py, pz, pxy2, inner2, outer2, nrow, row_nz: ti.template(),
-                          row_left: ti.template()):
-        """Eq. 24–25, 29, 38: 0 outside the agent's shell or inside a neighbour's ball, else 1."""
+    def _shell_weight(self, px, py, pz, pxy2, inner2, outer2):
+        """Eq. 29, 38 without a branch: 0 outside the agent's shell, else 1 (the caller applies the neighbour balls,
+        eq. 24–25, over a group of voxels: see the geometry loop of :meth:`_chunk_integrals`)."""
         real = self.real
         rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
         if ti.static(self.use_scale):
@@ -558,15 +558,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
             rho2 = rho * rho
         else:
             rho2 = pxy2 + pz * pz  # the Euclidean ρ², from the row's pxy2 (no sqrt per voxel)
-        weight = real(1.0)
-        if rho2 <= inner2 or rho2 > outer2:
-            weight = real(0.0)
-        else:
-            for l in range(nrow):
-                ez = pz - row_nz[l]
-                if ez * ez <= row_left[l]:
-                    weight = real(0.0)
-        return weight
+        return ti.select((rho2 <= inner2) | (rho2 > outer2), real(0.0), real(1.0))
 
     @ti.func
     def _chunk_integrals(self, t, dt: ti.f64, now: ti.f64):
@@ -645,6 +637,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         g_s1 = ti.Vector([0.0] * PZ, dt=real)
         g_f = ti.Vector([0.0] * PZ, dt=real)
         g_cr = ti.Vector([0.0] * PZ, dt=real)
+        g_w = ti.Vector([0.0] * PZ, dt=real)
         px64 = ti.cast(i, ti.f64) * sp[0] + c0[0]  # origin + (i + ½) h, as folded (see _LAY.centre)
         dx64 = px64 - ax64
         px = real(px64)
@@ -711,6 +704,21 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                         g_s1[kk] = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
                         g_f[kk] = ti.select(sin_ok, f2 * f2 * ti.rsqrt(ti.select(sin_ok, q2, real(1.0))), real(0.0))
                         g_cr[kk] = ti.select(sin_ok, c * ir, real(0.0))
+                    # the augmented weight (eq. 24–25, 29, 38) of the group's lanes, 0 or 1: the shell test, then the
+                    # row's neighbour balls one by one over all eight lanes (issue 35, deviation 128: per voxel it
+                    # was a data-dependent loop in the scalar pass); the voxel centres' z as the scalar loop's
+                    wv = ti.Vector([0.0] * 8, dt=real)
+                    pzv = ti.Vector([0.0] * 8, dt=real)
+                    for l in ti.static(range(8)):
+                        pz = pz0_r + ti.cast(grp * 8 + l, real) * hz_step
+                        pzv[l] = pz
+                        wv[l] = self._shell_weight(px, py, pz, pxy2, inner2, outer2)
+                    for m in range(nrow):
+                        for l in ti.static(range(8)):
+                            ez = pzv[l] - row_nz[m]
+                            wv[l] = ti.select(ez * ez <= row_left[m], real(0.0), wv[l])
+                    for l in ti.static(range(8)):
+                        g_w[grp * 8 + l] = wv[l]
                 for k in range(k0, k1 + 1):
                     dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
                     if g_ok[k - k0] != 0:  # the sphere, cone, c1 > 0 and c2 > 0 tests of the first loop
@@ -727,9 +735,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                                 s1 = g_s1[k - k0]  # ∂S/∂c1 · k1c
                                 f = g_f[k - k0]  # ∂S/∂c2 / (r sin φ)
                                 cr = g_cr[k - k0]
-                                pz = pz0_r + ti.cast(k - k0, real) * hz_step
-                                weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
-                                                                row_nz, row_left)
+                                weight = g_w[k - k0]  # the geometry loop's augmented weight
                                 dtrue = cstar_r - qv
                                 dfa = dtrue * weight
                                 w1 = 3 * dfa * dfa  # h'
