@@ -222,7 +222,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         self._host = _StepIO(np.zeros((rows, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
                              self._c_out + _PART.n_footprint, self.max_range,
-                             col["trig"])
+                             col["trig"] if self.host_trig else -1)
         recs = self._host.io.view(io)[:, 0]
         #: (N,) STAGE_IN_DTYPE view onto the kernel's I/O rows: what the epilogue reads (the caller writes it);
         #: with several environments, env 0's rows (:attr:`stage_rows` has them all)
@@ -341,7 +341,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
             raise ValueError(f"sensing_range {r_max} exceeds the field's max_range {h.max_range}")
         io[:, h.c_active] = active
         io[:, h.c_nbr:h.c_out] = neighbours
-        if h.c_trig >= 0:
+        if h.c_trig >= 0:  # SPIR-V: the host's trigonometry (elsewhere the kernel's prologue, deviation 129)
             io[:, h.c_trig:h.c_trig + _TRIG.width] = _agent_trig(agents, io[:, self._sin.roll])
         self._step(h.io, dt, now, h.last_footprint >= self.parallel_min_voxels)
         h.now = now + dt  # the same f64 sum as the update stage's tq
@@ -415,9 +415,11 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         alpha = io[a, P.half_angle]
         R = io[a, P.sensing_range]
         cy, sy, cp, spi, ca = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
-        # the host computed them (geometry.portable: the same bits on every machine, issue 34; SPIR-V has no
-        # 64-bit cos, sin, acos at all)
         T = ti.static(self._trig)
+        if ti.static(not self.host_trig):
+            self._agent_trig(io, a)
+        # geometry.portable's values (the same bits on every machine, issue 34): the host's on SPIR-V, which has no
+        # 64-bit cos, sin, acos at all, else portable_ti's here (deviation 129)
         cy, sy, cp, spi, ca = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch], \
             io[a, T.cos_alpha]
         h = ti.Vector([cy * cp, sy * cp, -spi])
@@ -487,6 +489,35 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                     if ov == 1:
                         w = ti.max(w, agi[b, _AGI.wave] + 1)
         agi[a, _AGI.wave] = w
+
+    @ti.func
+    def _agent_trig(self, io: ti.template(), a):
+        """Agent row a's :data:`~.records._TRIG` columns as the host's :func:`_agent_trig` computes them, with
+        :mod:`.portable_ti` (bitwise :mod:`geometry.portable`): ~6 µs for ten agents in the serial prologue where
+        NumPy took ~0.2 ms a step on the host (issue 35, deviation 129). Not on SPIR-V backends (no f64 trig)."""
+        P = ti.static(self._cin)
+        T = ti.static(self._trig)
+        zb = ti.bit_cast(io[a, T.zero], ti.u64)  # the run-time zero of portable_ti's fences (the host's 0.0)
+        sy, cy = _pt.sincos(io[a, P.yaw], zb)
+        sp, cp = _pt.sincos(io[a, P.pitch], zb)
+        sr, cr = _pt.sincos(io[a, self._sin.roll], zb)
+        alpha = io[a, P.half_angle]
+        io[a, T.cos_yaw] = cy
+        io[a, T.sin_yaw] = sy
+        io[a, T.cos_pitch] = cp
+        io[a, T.sin_pitch] = sp
+        io[a, T.cos_alpha] = _pt.cos(alpha, zb)
+        io[a, T.cos_roll] = cr
+        io[a, T.sin_roll] = sr
+        xb = ti.Vector([cy * cp, sy * cp, -sp])
+        for d in range(3):  # _sector_reach, one axis at a time (a run-time loop: one copy of acos and cos)
+            x = ti.min(ti.max(xb[d], -1.0), 1.0)
+            ang = _pt.acos(x, zb)
+            back = _pt._s(_pt._s(_pt._c(math.pi), ang, zb), alpha, zb)  # (π − ang) − α, unfused
+            c_hi = _pt.cos(ti.min(ti.max(0.0, ang - alpha), _pt._c(math.pi / 2)), zb)
+            c_lo = _pt.cos(ti.min(ti.max(0.0, back), _pt._c(math.pi / 2)), zb)
+            io[a, T.box_hi + d] = c_hi
+            io[a, T.box_lo + d] = c_lo
 
     @ti.func
     def _env_of(self, a):
