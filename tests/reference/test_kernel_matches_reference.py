@@ -241,3 +241,55 @@ def test_solo_and_listed_chunks_in_one_step_match_reference(arch, seed, dtype, t
     assert np.all(out["n_footprint"][~active] == 0)
     for i in idx:
         assert out["n_footprint"][i] == _reference(grid, Q0, p, i)["footprint_voxels"]
+
+
+def test_the_kernels_per_agent_trigonometry_is_the_hosts_bit_for_bit(arch):
+    """Issue 35 (deviation 129): on the CPU and CUDA the step's prologue computes each agent's cos/sin of yaw,
+    pitch and roll, cos α and the sector's reach along ±e_d with portable_ti; they are geometry.portable's bits
+    (the host's _agent_trig, which SPIR-V backends still use), at random and at edge angles (±π, ±π/2, tiny,
+    x̂_B on an axis, α near 0 and π/2)."""
+    from taichi_cov.kernels import footprint as fp
+
+    rng = np.random.default_rng(35)
+    grid, field, _, p = _setup(rng, "f32", n_agents=8)
+    T = field._trig
+    try:
+        for rnd in range(12):
+            p["yaw"] = rng.uniform(-np.pi, np.pi, 8)
+            p["pitch"] = rng.uniform(-1.5, 1.5, 8)
+            p["half_angle"] = rng.uniform(0.01, 0.5 * np.pi, 8)
+            if rnd == 0:
+                p["yaw"] = [0.0, np.pi, -np.pi, np.pi / 2, -np.pi / 2, 1e-12, -3 * np.pi / 4, 2.0]
+                p["pitch"] = [0.0, np.pi / 2, -np.pi / 2, 0.0, 1e-300, -1e-9, 0.3, 0.0]
+                p["half_angle"] = [1e-6, 0.5 * np.pi, np.pi / 4, np.pi / 3, 1.0, 0.2, 0.49 * np.pi, 1e-3]
+            field.stage_inputs["roll"] = rng.uniform(-0.6, 0.6, 8) if rnd else 0.0
+            field.footprint_step(p, np.ones(8, bool), _no_neighbours(8), dt=0.0)
+            io = field._host.io[:8]
+            got = io[:, T.cos_yaw:T.cos_yaw + fp._TRIG.width]
+            want = fp._agent_trig(p, io[:, field._sin.roll])
+            assert np.array_equal(got.view(np.uint64), want.view(np.uint64)), (rnd, np.argwhere(got != want))
+    finally:
+        K.release_field(field)
+
+
+@pytest.mark.parametrize("dtype,tol", [("f64", 1e-12), ("f32", 1e-5)])
+def test_neighbour_balls_and_shells_cut_the_augmented_sums_as_the_reference(arch, dtype, tol):
+    """Issue 35 (deviation 128): the augmented weight (shell, then each neighbour ball over a group of eight voxels
+    of a row) zeroes exactly the reference's voxels: three agents whose balls cut each other's footprints, shells
+    that cut them too; ê_i on Q̂_i and a_i0..a_i5 against the reference, ê_i on Q̂_i clearly below ê_i."""
+    rng = np.random.default_rng(7)
+    grid, field, Q0, p = _setup(rng, dtype)
+    p["position"] = [[-0.3, 0.0, 0.6], [0.3, 0.1, 0.7], [0.0, -0.4, 0.5]]
+    p["body_radius"] = [0.1, 0.15, 0.05]
+    p["sensing_range"] = [0.3, 0.25, 0.35]  # balls of R_a + r_a + r_b ≈ 0.5 m: each cuts the others' footprints
+    p["shell_inner"] = [-1.0, 0.5, 0.3]
+    p["shell_outer"] = [1e30, 0.9, 1.1]
+    out = field.footprint_step(p, np.ones(3, bool), _all_neighbours(3), dt=0.5)
+    K.release_field(field)
+    for i in range(3):
+        want = _reference(grid, Q0, p, i)
+        got = _kernel_integrals(out, p, i)
+        assert got["footprint_voxels"] == want["footprint_voxels"] or dtype == "f32"
+        assert abs(got["e_hat_aug"]) < 0.9 * abs(got["e_hat"])  # the balls and shells matter
+        for key in ("e_hat", "e_hat_aug", "a0", "a1", "a2", "a3", "a4", "a5"):
+            assert abs(got[key] - want[key]) <= tol * max(abs(want[key]), 1e-3 * abs(want["e_hat"])), key
