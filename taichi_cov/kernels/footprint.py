@@ -611,6 +611,8 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         j0 = self.chunks[t, _CH.j0]
         ag = ti.static(self.ag)
         zb = ti.bit_cast(ag[a, _AG.zero], ti.u64)  # a zero the optimiser cannot see (portable_ti)
+        zi = ti.cast(zb, self.itype)
+        touch = ti.cast(0, self.itype)
         agi = ti.static(self.agi)
         ax64 = ag[a, _AG.x]
         ay64 = ag[a, _AG.x + 1]
@@ -704,6 +706,13 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 # ti.select; masked-out voxels compute on safe values) that LLVM can vectorise (issue 35); a voxel
                 # that passes gets the values of the scalar tests' operations in their order
                 nk = k1 - k0 + 1
+                # touch the row's Q words, one per block it crosses (a cache line), before the geometry loop: the
+                # loads then overlap its arithmetic instead of stalling the Q pass (issue 35); their bits are ANDed
+                # with the run-time zero, so ``touch`` is 0 and changes nothing
+                for kb in range(k0 >> 3, (k1 >> 3) + 1):
+                    eb = self.payload_index(i, j, ti.max(kb * 8, k0))
+                    if eb >= 0:
+                        touch |= ti.bit_cast(self.q[eb + slab], self.itype) & zi
                 for grp in range((nk + 7) // 8):  # 8 lanes unrolled, lanes past k1 masked: straight-line code
                     for l in ti.static(range(8)):  # that LLVM packs into 8-wide vectors (rows shorter than 16)
                         kk = grp * 8 + l  # k − k0
@@ -803,7 +812,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 sz += ti.cast(r_gz, ti.f64) - h64[2] * f64_
                 syaw += (dx64 * yx64 + dy64 * yy64) * f64_
                 spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
-        self.chunks[t, _CH.count] = cnt
+        self.chunks[t, _CH.count] = cnt + ti.cast(touch, ti.i32)  # + 0: keeps the touches
         self.chunks[t, _CH.solo] = solo
         if solo == 1:
             self.partial[t, _PART.delta_E] = de
