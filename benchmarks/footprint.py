@@ -5,7 +5,8 @@ of a scenario at their initial poses (hemisphere-10: all ten airborne), at 1 m, 
 update is one footprint voxel (S_i > 0) of one agent. For each spacing it prints
 
 * ours: M voxel updates/s, bytes and flops per update as the kernel does them (bytes: Q read and written, 8 B,
-  plus the footprint list's 8 B written and read back for the voxels of chunks that are not solo; flops: the
+  plus the footprint list's 8 B written and read back for the voxels of chunks that are not solo; the row's
+  early touch of its Q words reads the same cache lines, no more bytes; flops: the
   voxel path's arithmetic, counted from the code: ``FLOPS_PER_UPDATE``), and the fractions of the RAM bandwidth
   and f32 peak those rates use (``--bandwidth``, ``--peak``: the issue's measured roofline by default);
 * numba (when ``numba`` is installed: ``pip install taichi-cov[bench]``): a plain Numba kernel of the same
@@ -27,11 +28,15 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 #: flops of one footprint voxel's path in ``CoverageField._chunk_integrals`` (f32 unless noted), counted from the
-#: code: offsets, r², d·x̂, sphere/cone tests 12; rsqrt (sqrt + div) and the cosine 4; the 8-term arccos
-#: (Estrin) with its sqrt 20; c1/c2 and S with its division 8; ∂S factors, sin² φ test, rsqrt, c/r 14; shell and
-#: neighbour-ball weight (one ball) 10; h', h'' and the e/ê/a0 sums 16; the four row sums 8; Q update and the
-#: exact ΔE (f64 cubes), Δcovered, Δsensed 14; block-table index 6; the row's f64 epilogue amortised ~3
-FLOPS_PER_UPDATE = 115
+#: code as it now runs (issue 35, deviations 128-129). Per lane of the vectorised geometry loop (about 1.15 lanes an
+#: update: the analytic row bounds are one voxel wider each side and rows are padded to groups of 8): offsets, r²,
+#: d·x̂, sphere/cone tests 12; rsqrt (sqrt + div) and the cosine 4; the 8-term arccos (Estrin) with its sqrt 20;
+#: c1/c2 and S with its division 14; ∂S factors, sin² φ test, rsqrt, c/r 12; the augmented weight: shell test 6
+#: and 3 a neighbour ball (hemisphere-10: about three balls meet a row) 9. Per update in the scalar Q pass: h', h''
+#: and the e/ê/a0 sums 16; the four row sums 8; S dt, the Q update and the exact ΔE (f64 cubes), Δcovered,
+#: Δsensed 20; block-table index 6; the row's f64 epilogue amortised ~3. The per-agent trigonometry (now in the
+#: kernel's prologue) is ~0 a voxel.
+FLOPS_PER_UPDATE = 140
 
 
 def _timed(fn, steps: int) -> float:

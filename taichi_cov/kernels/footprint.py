@@ -498,26 +498,34 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         P = ti.static(self._cin)
         T = ti.static(self._trig)
         zb = ti.bit_cast(io[a, T.zero], ti.u64)  # the run-time zero of portable_ti's fences (the host's 0.0)
-        sy, cy = _pt.sincos(io[a, P.yaw], zb)
-        sp, cp = _pt.sincos(io[a, P.pitch], zb)
-        sr, cr = _pt.sincos(io[a, self._sin.roll], zb)
         alpha = io[a, P.half_angle]
+        # run-time loops, so each function is inlined once (the step kernel's compile time): sin and cos of yaw,
+        # pitch, roll and α (portable's cos is sincos's), then cos of the sector's six reach angles
+        ang = ti.Vector([io[a, P.yaw], io[a, P.pitch], io[a, self._sin.roll], alpha])
+        sc = ti.Vector([0.0] * 8, dt=ti.f64)
+        for q in range(4):
+            s_, c_ = _pt.sincos(ang[q], zb)
+            sc[2 * q] = s_
+            sc[2 * q + 1] = c_
+        sy, cy, sp, cp = sc[0], sc[1], sc[2], sc[3]
         io[a, T.cos_yaw] = cy
         io[a, T.sin_yaw] = sy
         io[a, T.cos_pitch] = cp
         io[a, T.sin_pitch] = sp
-        io[a, T.cos_alpha] = _pt.cos(alpha, zb)
-        io[a, T.cos_roll] = cr
-        io[a, T.sin_roll] = sr
+        io[a, T.cos_roll] = sc[5]
+        io[a, T.sin_roll] = sc[4]
+        io[a, T.cos_alpha] = sc[7]
         xb = ti.Vector([cy * cp, sy * cp, -sp])
-        for d in range(3):  # _sector_reach, one axis at a time (a run-time loop: one copy of acos and cos)
-            x = ti.min(ti.max(xb[d], -1.0), 1.0)
-            ang = _pt.acos(x, zb)
-            back = _pt._s(_pt._s(_pt._c(math.pi), ang, zb), alpha, zb)  # (π − ang) − α, unfused
-            c_hi = _pt.cos(ti.min(ti.max(0.0, ang - alpha), _pt._c(math.pi / 2)), zb)
-            c_lo = _pt.cos(ti.min(ti.max(0.0, back), _pt._c(math.pi / 2)), zb)
-            io[a, T.box_hi + d] = c_hi
-            io[a, T.box_lo + d] = c_lo
+        for r in range(6):  # _sector_reach: axis r // 2, along +e_d (r even: ang − α) or −e_d ((π − ang) − α)
+            x = ti.min(ti.max(xb[r // 2], -1.0), 1.0)
+            ad = _pt.acos(x, zb)
+            back = _pt._s(_pt._s(_pt._c(math.pi), ad, zb), alpha, zb)  # (π − ang) − α, unfused
+            arg = ti.select(r % 2 == 0, ad - alpha, back)
+            c = _pt.cos(ti.min(ti.max(0.0, arg), _pt._c(math.pi / 2)), zb)
+            if r % 2 == 0:
+                io[a, T.box_hi + r // 2] = c
+            else:
+                io[a, T.box_lo + r // 2] = c
 
     @ti.func
     def _env_of(self, a):
@@ -709,7 +717,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 # touch the row's Q words, one per block it crosses (a cache line), before the geometry loop: the
                 # loads then overlap its arithmetic instead of stalling the Q pass (issue 35); their bits are ANDed
                 # with the run-time zero, so ``touch`` is 0 and changes nothing
-                for kb in range(k0 >> 3, (k1 >> 3) + 1):
+                for kb in range(k0 >> 3, ti.select(k0 <= k1, (k1 >> 3) + 1, k0 >> 3)):  # none for an empty row
                     eb = self.payload_index(i, j, ti.max(kb * 8, k0))
                     if eb >= 0:
                         touch |= ti.bit_cast(self.q[eb + slab], self.itype) & zi
