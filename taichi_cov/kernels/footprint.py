@@ -15,8 +15,9 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
 1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere and cone
    (analytic bounds, one voxel wider) is visited, in two loops (issue 35): the first evaluates the
    sphere and cone tests, c1, c2, S_i and its derivatives for every voxel of the range with masks and
-   ``ti.select`` and no memory read, a loop LLVM vectorises (8 f32 lanes on AVX2); the second reads Q,
-   evaluates the augmented weight and sums only where the first loop's tests pass (S_i > 0).
+   ``ti.select`` and no memory read, a loop LLVM vectorises (8 f32 lanes on AVX2), and the augmented weight
+   of each group of 8 voxels (deviation 128); the second reads Q and sums only where the first loop's tests
+   pass (S_i > 0). The row's Q words are touched before the first loop, so their loads overlap it.
    Each chunk reduces ê_i and the a_ik integrands into its own partial sums (no atomics, so the
    result does not depend on thread scheduling). A *solo* chunk, one that no other agent's footprint
    box meets (:meth:`CoverageField._chunk_is_solo`; most chunks when agents are spread out), adds
