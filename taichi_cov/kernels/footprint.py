@@ -15,8 +15,9 @@ parallel loop costs tens of µs of thread-pool wake-up, more than the work of a 
 1. over chunks in parallel: along each z-row, only the k-range inside the sensing sphere and cone
    (analytic bounds, one voxel wider) is visited, in two loops (issue 35): the first evaluates the
    sphere and cone tests, c1, c2, S_i and its derivatives for every voxel of the range with masks and
-   ``ti.select`` and no memory read, a loop LLVM vectorises (8 f32 lanes on AVX2); the second reads Q,
-   evaluates the augmented weight and sums only where the first loop's tests pass (S_i > 0).
+   ``ti.select`` and no memory read, a loop LLVM vectorises (8 f32 lanes on AVX2), and the augmented weight
+   of each group of 8 voxels (deviation 128); the second reads Q and sums only where the first loop's tests
+   pass (S_i > 0). The row's Q words are touched before the first loop, so their loads overlap it.
    Each chunk reduces ê_i and the a_ik integrands into its own partial sums (no atomics, so the
    result does not depend on thread scheduling). A *solo* chunk, one that no other agent's footprint
    box meets (:meth:`CoverageField._chunk_is_solo`; most chunks when agents are spread out), adds
@@ -222,7 +223,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         self._host = _StepIO(np.zeros((rows, io.itemsize // 8), dtype=np.float64), self.n_agents, col["agent"],
                              self._c_active, self._c_nbr, self._c_out, self._cin.sensing_range,
                              self._c_out + _PART.n_footprint, self.max_range,
-                             col["trig"])
+                             col["trig"] if self.host_trig else -1)
         recs = self._host.io.view(io)[:, 0]
         #: (N,) STAGE_IN_DTYPE view onto the kernel's I/O rows: what the epilogue reads (the caller writes it);
         #: with several environments, env 0's rows (:attr:`stage_rows` has them all)
@@ -341,7 +342,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
             raise ValueError(f"sensing_range {r_max} exceeds the field's max_range {h.max_range}")
         io[:, h.c_active] = active
         io[:, h.c_nbr:h.c_out] = neighbours
-        if h.c_trig >= 0:
+        if h.c_trig >= 0:  # SPIR-V: the host's trigonometry (elsewhere the kernel's prologue, deviation 129)
             io[:, h.c_trig:h.c_trig + _TRIG.width] = _agent_trig(agents, io[:, self._sin.roll])
         self._step(h.io, dt, now, h.last_footprint >= self.parallel_min_voxels)
         h.now = now + dt  # the same f64 sum as the update stage's tq
@@ -415,9 +416,11 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         alpha = io[a, P.half_angle]
         R = io[a, P.sensing_range]
         cy, sy, cp, spi, ca = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
-        # the host computed them (geometry.portable: the same bits on every machine, issue 34; SPIR-V has no
-        # 64-bit cos, sin, acos at all)
         T = ti.static(self._trig)
+        if ti.static(not self.host_trig):
+            self._agent_trig(io, a)
+        # geometry.portable's values (the same bits on every machine, issue 34): the host's on SPIR-V, which has no
+        # 64-bit cos, sin, acos at all, else portable_ti's here (deviation 129)
         cy, sy, cp, spi, ca = io[a, T.cos_yaw], io[a, T.sin_yaw], io[a, T.cos_pitch], io[a, T.sin_pitch], \
             io[a, T.cos_alpha]
         h = ti.Vector([cy * cp, sy * cp, -spi])
@@ -489,6 +492,43 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         agi[a, _AGI.wave] = w
 
     @ti.func
+    def _agent_trig(self, io: ti.template(), a):
+        """Agent row a's :data:`~.records._TRIG` columns as the host's :func:`_agent_trig` computes them, with
+        :mod:`.portable_ti` (bitwise :mod:`geometry.portable`): ~6 µs for ten agents in the serial prologue where
+        NumPy took ~0.2 ms a step on the host (issue 35, deviation 129). Not on SPIR-V backends (no f64 trig)."""
+        P = ti.static(self._cin)
+        T = ti.static(self._trig)
+        zb = ti.bit_cast(io[a, T.zero], ti.u64)  # the run-time zero of portable_ti's fences (the host's 0.0)
+        alpha = io[a, P.half_angle]
+        # run-time loops, so each function is inlined once (the step kernel's compile time): sin and cos of yaw,
+        # pitch, roll and α (portable's cos is sincos's), then cos of the sector's six reach angles
+        ang = ti.Vector([io[a, P.yaw], io[a, P.pitch], io[a, self._sin.roll], alpha])
+        sc = ti.Vector([0.0] * 8, dt=ti.f64)
+        for q in range(4):
+            s_, c_ = _pt.sincos(ang[q], zb)
+            sc[2 * q] = s_
+            sc[2 * q + 1] = c_
+        sy, cy, sp, cp = sc[0], sc[1], sc[2], sc[3]
+        io[a, T.cos_yaw] = cy
+        io[a, T.sin_yaw] = sy
+        io[a, T.cos_pitch] = cp
+        io[a, T.sin_pitch] = sp
+        io[a, T.cos_roll] = sc[5]
+        io[a, T.sin_roll] = sc[4]
+        io[a, T.cos_alpha] = sc[7]
+        xb = ti.Vector([cy * cp, sy * cp, -sp])
+        for r in range(6):  # _sector_reach: axis r // 2, along +e_d (r even: ang − α) or −e_d ((π − ang) − α)
+            x = ti.min(ti.max(xb[r // 2], -1.0), 1.0)
+            ad = _pt.acos(x, zb)
+            back = _pt._s(_pt._s(_pt._c(math.pi), ad, zb), alpha, zb)  # (π − ang) − α, unfused
+            arg = ti.select(r % 2 == 0, ad - alpha, back)
+            c = _pt.cos(ti.min(ti.max(0.0, arg), _pt._c(math.pi / 2)), zb)
+            if r % 2 == 0:
+                io[a, T.box_hi + r // 2] = c
+            else:
+                io[a, T.box_lo + r // 2] = c
+
+    @ti.func
     def _env_of(self, a):
         """The environment of agent row a (0 with one environment): its team's first row is env · n_agents, its
         payload slab starts at env · payload_size."""
@@ -548,9 +588,9 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         return nrow
 
     @ti.func
-    def _augmented_weight(self, px, py, pz, pxy2, inner2, outer2, nrow, row_nz: ti.template(),
-                          row_left: ti.template()):
-        """Eq. 24–25, 29, 38: 0 outside the agent's shell or inside a neighbour's ball, else 1."""
+    def _shell_weight(self, px, py, pz, pxy2, inner2, outer2):
+        """Eq. 29, 38 without a branch: 0 outside the agent's shell, else 1 (the caller applies the neighbour balls,
+        eq. 24–25, over a group of voxels: see the geometry loop of :meth:`_chunk_integrals`)."""
         real = self.real
         rho2 = real(0.0)  # ρ², compared with the shell radii's signed squares
         if ti.static(self.use_scale):
@@ -558,15 +598,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
             rho2 = rho * rho
         else:
             rho2 = pxy2 + pz * pz  # the Euclidean ρ², from the row's pxy2 (no sqrt per voxel)
-        weight = real(1.0)
-        if rho2 <= inner2 or rho2 > outer2:
-            weight = real(0.0)
-        else:
-            for l in range(nrow):
-                ez = pz - row_nz[l]
-                if ez * ez <= row_left[l]:
-                    weight = real(0.0)
-        return weight
+        return ti.select((rho2 <= inner2) | (rho2 > outer2), real(0.0), real(1.0))
 
     @ti.func
     def _chunk_integrals(self, t, dt: ti.f64, now: ti.f64):
@@ -588,6 +620,8 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         j0 = self.chunks[t, _CH.j0]
         ag = ti.static(self.ag)
         zb = ti.bit_cast(ag[a, _AG.zero], ti.u64)  # a zero the optimiser cannot see (portable_ti)
+        zi = ti.cast(zb, self.itype)
+        touch = ti.cast(0, self.itype)
         agi = ti.static(self.agi)
         ax64 = ag[a, _AG.x]
         ay64 = ag[a, _AG.x + 1]
@@ -645,6 +679,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
         g_s1 = ti.Vector([0.0] * PZ, dt=real)
         g_f = ti.Vector([0.0] * PZ, dt=real)
         g_cr = ti.Vector([0.0] * PZ, dt=real)
+        g_w = ti.Vector([0.0] * PZ, dt=real)
         px64 = ti.cast(i, ti.f64) * sp[0] + c0[0]  # origin + (i + ½) h, as folded (see _LAY.centre)
         dx64 = px64 - ax64
         px = real(px64)
@@ -680,6 +715,13 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 # ti.select; masked-out voxels compute on safe values) that LLVM can vectorise (issue 35); a voxel
                 # that passes gets the values of the scalar tests' operations in their order
                 nk = k1 - k0 + 1
+                # touch the row's Q words, one per block it crosses (a cache line), before the geometry loop: the
+                # loads then overlap its arithmetic instead of stalling the Q pass (issue 35); their bits are ANDed
+                # with the run-time zero, so ``touch`` is 0 and changes nothing
+                for kb in range(k0 >> 3, ti.select(k0 <= k1, (k1 >> 3) + 1, k0 >> 3)):  # none for an empty row
+                    eb = self.payload_index(i, j, ti.max(kb * 8, k0))
+                    if eb >= 0:
+                        touch |= ti.bit_cast(self.q[eb + slab], self.itype) & zi
                 for grp in range((nk + 7) // 8):  # 8 lanes unrolled, lanes past k1 masked: straight-line code
                     for l in ti.static(range(8)):  # that LLVM packs into 8-wide vectors (rows shorter than 16)
                         kk = grp * 8 + l  # k − k0
@@ -711,6 +753,21 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                         g_s1[kk] = f1 * f1 * k1c  # ∂S/∂c1 · k1c, with ∂c1/∂p = k1c · d
                         g_f[kk] = ti.select(sin_ok, f2 * f2 * ti.rsqrt(ti.select(sin_ok, q2, real(1.0))), real(0.0))
                         g_cr[kk] = ti.select(sin_ok, c * ir, real(0.0))
+                    # the augmented weight (eq. 24–25, 29, 38) of the group's lanes, 0 or 1: the shell test, then the
+                    # row's neighbour balls one by one over all eight lanes (issue 35, deviation 128: per voxel it
+                    # was a data-dependent loop in the scalar pass); the voxel centres' z as the scalar loop's
+                    wv = ti.Vector([0.0] * 8, dt=real)
+                    pzv = ti.Vector([0.0] * 8, dt=real)
+                    for l in ti.static(range(8)):
+                        pz = pz0_r + ti.cast(grp * 8 + l, real) * hz_step
+                        pzv[l] = pz
+                        wv[l] = self._shell_weight(px, py, pz, pxy2, inner2, outer2)
+                    for m in range(nrow):
+                        for l in ti.static(range(8)):
+                            ez = pzv[l] - row_nz[m]
+                            wv[l] = ti.select(ez * ez <= row_left[m], real(0.0), wv[l])
+                    for l in ti.static(range(8)):
+                        g_w[grp * 8 + l] = wv[l]
                 for k in range(k0, k1 + 1):
                     dz = dz0 + ti.cast(k - k0, real) * hz_step  # centre of voxel k, from the apex
                     if g_ok[k - k0] != 0:  # the sphere, cone, c1 > 0 and c2 > 0 tests of the first loop
@@ -727,9 +784,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                                 s1 = g_s1[k - k0]  # ∂S/∂c1 · k1c
                                 f = g_f[k - k0]  # ∂S/∂c2 / (r sin φ)
                                 cr = g_cr[k - k0]
-                                pz = pz0_r + ti.cast(k - k0, real) * hz_step
-                                weight = self._augmented_weight(px, py, pz, pxy2, inner2, outer2, nrow,
-                                                                row_nz, row_left)
+                                weight = g_w[k - k0]  # the geometry loop's augmented weight
                                 dtrue = cstar_r - qv
                                 dfa = dtrue * weight
                                 w1 = 3 * dfa * dfa  # h'
@@ -766,7 +821,7 @@ class CoverageField(BlockStorage, HostIO, FullPass, StepEpilogue, EnvKernels):
                 sz += ti.cast(r_gz, ti.f64) - h64[2] * f64_
                 syaw += (dx64 * yx64 + dy64 * yy64) * f64_
                 spitch += (dx64 * tx64 + dy64 * ty64) * f64_ + tz64 * ti.cast(r_fz, ti.f64)
-        self.chunks[t, _CH.count] = cnt
+        self.chunks[t, _CH.count] = cnt + ti.cast(touch, ti.i32)  # + 0: keeps the touches
         self.chunks[t, _CH.solo] = solo
         if solo == 1:
             self.partial[t, _PART.delta_E] = de
