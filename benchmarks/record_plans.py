@@ -15,17 +15,31 @@ def record(name: str, t_final: float) -> dict:
     from taichi_cov.scenario import load_scenario
     from taichi_cov.step.simulation import Simulation
 
-    rows = []
+    rows, pending = [], []
     inner = HybridProtocol._plan_global
 
-    def wrapped(self, st, team, i, read_q, exclude_current=False):
-        inner(self, st, team, i, read_q, exclude_current)
-        rows.append((i, sim.time, int(st.cube[i]), *map(float, st.target[i]), float(st.target_yaw[i])))
+    def wrapped(self, st, team, i, read_q, *args, **kwargs):
+        inner(self, st, team, i, read_q, *args, **kwargs)
+        # the arrival yaw is read at the step's end: a step's eq. 51 searches may run together after its plans
+        # (deviation 140); the cube and target are the plan's own
+        pending.append((st, i, sim.time, int(st.cube[i]), tuple(map(float, st.target[i]))))
+
+    def flush():
+        rows.extend((i, t, cube, *target, float(st.target_yaw[i])) for st, i, t, cube, target in pending)
+        pending.clear()
 
     HybridProtocol._plan_global = wrapped
     sim = Simulation(load_scenario(name))
+    clock = sim._advance_clock
+
+    def advance(*args, **kwargs):
+        flush()
+        return clock(*args, **kwargs)
+
+    sim._advance_clock = advance  # the instance's: the step's end calls it after every search of the step
     try:
         sim.run(t_final)
+        flush()
     finally:
         HybridProtocol._plan_global = inner
         sim.close()
