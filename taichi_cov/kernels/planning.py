@@ -86,89 +86,12 @@ class ShellCubeSums:
         return rmin * (1 - 1e-9) - 1e-9, rmax * (1 + 1e-9) + 1e-9
 
     @ti.kernel
-    def _sums(self, ranges: ti.types.ndarray(dtype=ti.i32, ndim=2), balls: ti.types.ndarray(dtype=ti.f64, ndim=2),
-              n_balls: ti.i32, inner: ti.f64, outer: ti.f64, c_star: ti.f64, now: ti.f64, slab: ti.i32,
-              out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
-
-        for m in range(ranges.shape[0]):
-            o, h = self._grid()
-            capped = ti.f64(0.0)
-            listed = ti.f64(0.0)
-            short = ti.f64(0.0)
-            si = ti.f64(0.0)
-            sj = ti.f64(0.0)
-            sk = ti.f64(0.0)
-            count = ti.f64(0.0)
-            i0, i1, j0, j1, k0, k1 = ranges[m, 0], ranges[m, 1], ranges[m, 2], ranges[m, 3], ranges[m, 4], ranges[m, 5]
-            for bi, bj, bk in ti.ndrange((i0 >> BLOCK_SHIFT, ((i1 - 1) >> BLOCK_SHIFT) + 1),
-                                         (j0 >> BLOCK_SHIFT, ((j1 - 1) >> BLOCK_SHIFT) + 1),
-                                         (k0 >> BLOCK_SHIFT, ((k1 - 1) >> BLOCK_SHIFT) + 1)):
-                b = self.field.block_table[bi, bj, bk]
-                if b < 0:
-                    continue
-                rmin, rmax = self._block_rho(bi, bj, bk)
-                if rmax <= inner or rmin > outer:
-                    continue
-                whole = rmin > inner and rmax <= outer  # every voxel centre of the block is in the shell
-                # the avoidance balls that reach the block's box of voxel centres
-                lo = ti.Vector([ti.f64(bi * BLOCK) * h[0] + o[0], ti.f64(bj * BLOCK) * h[1] + o[1],
-                                ti.f64(bk * BLOCK) * h[2] + o[2]])
-                hi = lo + ti.Vector([(BLOCK - 1) * h[0], (BLOCK - 1) * h[1], (BLOCK - 1) * h[2]])
-                touching = 0
-                for a in range(n_balls):
-                    d2 = ti.f64(0.0)
-                    for d in ti.static(range(3)):
-                        g = ti.max(lo[d] - balls[a, d], 0.0, balls[a, d] - hi[d])
-                        d2 += g * g
-                    if d2 <= balls[a, 3] * balls[a, 3] * (1 + 1e-9) + 1e-9:
-                        touching += 1
-                for i in range(ti.max(i0, bi * BLOCK), ti.min(i1, bi * BLOCK + BLOCK)):
-                    x = ti.f64(i) * h[0] + o[0]
-                    for j in range(ti.max(j0, bj * BLOCK), ti.min(j1, bj * BLOCK + BLOCK)):
-                        y = ti.f64(j) * h[1] + o[1]
-                        for k in range(ti.max(k0, bk * BLOCK), ti.min(k1, bk * BLOCK + BLOCK)):
-                            e = b * BLOCK_VOXELS + (((i & _M) * BLOCK + (j & _M)) * BLOCK + (k & _M))
-                            v = self.field.q[slab + e]  # slab: the environment's payload offset (issue 21)
-                            if not self.field.is_inside(v):
-                                continue
-                            z = ti.f64(k) * h[2] + o[2]
-                            if not whole:
-                                rho = self._rho(x, y, z)
-                                if rho <= inner or rho > outer:
-                                    continue
-                            count += 1.0
-                            si += ti.f64(i)
-                            sj += ti.f64(j)
-                            sk += ti.f64(k)
-                            in_ball = False
-                            if touching > 0:
-                                for a in range(n_balls):
-                                    dx = x - balls[a, 0]
-                                    dy = y - balls[a, 1]
-                                    dz = z - balls[a, 2]
-                                    if dx * dx + dy * dy + dz * dz <= balls[a, 3] * balls[a, 3]:
-                                        in_ball = True
-                            if not in_ball:
-                                q = ti.cast(self.field.decayed(-v, e, now), ti.f64)
-                                capped += ti.min(c_star, q)
-                                listed += 1.0
-                                if q < c_star:
-                                    short += 1.0
-            out[m, 0] = capped
-            out[m, 1] = listed
-            out[m, 2] = short
-            out[m, 3] = si
-            out[m, 4] = sj
-            out[m, 5] = sk
-            out[m, 6] = count
-
-    @ti.kernel
     def _sums_many(self, ranges: ti.types.ndarray(dtype=ti.i32, ndim=2), req: ti.types.ndarray(dtype=ti.i32, ndim=1),
                    shells: ti.types.ndarray(dtype=ti.f64, ndim=2), ints: ti.types.ndarray(dtype=ti.i32, ndim=2),
                    balls: ti.types.ndarray(dtype=ti.f64, ndim=2), c_star: ti.f64, now: ti.f64,
                    out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
-        # _sums for several requests in one launch (deviation 142): cube m is request req[m]'s, whose shell,
-        # slab and balls (rows ints[r, 1]:ints[r, 2] of balls) are read here; the rest is _sums' body
+        # the sums of cubes of several requests in one launch (deviation 142): cube m is request req[m]'s, whose
+        # shell, slab and balls (rows ints[r, 1]:ints[r, 2] of balls) are read here; one thread a cube
         for m in range(ranges.shape[0]):
             r = req[m]
             inner = shells[r, 0]
@@ -252,18 +175,7 @@ class ShellCubeSums:
         """(M, 7) float64 per listed cube (voxel ranges (M, 6): i0, i1, j0, j1, k0, k1): capped, listed,
         short, Σi, Σj, Σk, count over its voxels of the shell inner < ρ ≤ outer (see the module doc), on
         environment ``env``'s Q (a field of several: :mod:`.env_slabs`)."""
-        ranges = np.ascontiguousarray(ranges, dtype=np.int32).reshape(-1, 6)
-        out = np.zeros((len(ranges), len(_OUT)), dtype=np.float64)
-        if len(ranges) == 0:
-            return out
-        k = len(ball_radii)
-        balls = np.zeros((max(k, 1), 4), dtype=np.float64)
-        if k:
-            balls[:k, :3] = ball_centres
-            balls[:k, 3] = ball_radii
-        self._sums(ranges, balls, k, float(inner), float(outer), float(c_star), float(self.field.now),
-                   int(env) * self.field.payload_size, out)
-        return out
+        return self.many([(ranges, inner, outer, ball_centres, ball_radii, env)], c_star)[0]  # a launch of one
 
     def many(self, requests: "list[tuple]", c_star: float) -> "list[np.ndarray]":
         """:meth:`__call__` of several requests ((ranges, inner, outer, ball centres, ball radii, env) each) in one
