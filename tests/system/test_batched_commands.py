@@ -23,6 +23,18 @@ def _same(a, b) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
+def _stepped_envs(n: int, seed: int, action_seed: int, steps: int):
+    """The small hybrid scenario, a vector env of ``n`` teams reset with ``seed`` and stepped ``steps`` times with
+    random actions, and the action generator (it goes on drawing)."""
+    sc = small_hybrid()
+    venv = rl.vector_env(sc, n, seed=seed)
+    venv.reset(seed=seed)
+    rng = np.random.default_rng(action_seed)
+    for _ in range(steps):
+        venv.step(rng.uniform(-1, 1, (n, sc.n_agents, 4)))
+    return sc, venv, rng
+
+
 def test_the_tracker_views_of_all_teams_in_one_pass_are_each_teams_own_bitwise(monkeypatch):
     real = T._tracker_views_all
     seen = {"steps": 0, "teams": 0}
@@ -54,12 +66,7 @@ def test_the_tracker_views_of_all_teams_in_one_pass_are_each_teams_own_bitwise(m
         return got
 
     monkeypatch.setattr(PC, "_joint_call", joint_call)
-    sc = small_hybrid()
-    venv = rl.vector_env(sc, 3, seed=2)
-    venv.reset(seed=2)
-    rng = np.random.default_rng(3)
-    for _ in range(150):
-        venv.step(rng.uniform(-1, 1, (3, sc.n_agents, 4)))
+    venv = _stepped_envs(3, seed=2, action_seed=3, steps=150)[1]
     venv.close()
     assert sum(used) == seen["steps"]  # every step with a joint batch called the plug-in on it
     assert seen["steps"] > 10 and seen["teams"] > 2 * seen["steps"]  # several teams tracked at once, often
@@ -76,12 +83,7 @@ def test_the_command_plans_of_all_teams_in_one_pass_are_each_teams_own_bitwise()
     from taichi_cov.protocol.automaton import N_MODES  # noqa: F401 - (with GROUND)
     from taichi_cov.protocol.hybrid import command_plans
 
-    sc = small_hybrid()
-    venv = rl.vector_env(sc, 4, seed=1)
-    venv.reset(seed=1)
-    rng = np.random.default_rng(143)
-    for _ in range(3):
-        venv.step(rng.uniform(-1, 1, (4, sc.n_agents, 4)))
+    sc, venv, rng = _stepped_envs(4, seed=1, action_seed=143, steps=3)
     sims = [e.sim for e in venv.envs]
     protos, states = [s.protocol for s in sims], [s.state for s in sims]
     saved = [(st.mode.copy(), st.airborne.copy(), st.wp_index.copy(), st.position.copy()) for st in states]
@@ -114,12 +116,7 @@ def test_the_watchdogs_of_all_teams_at_once_do_what_each_teams_watchdog_does():
 
     from taichi_cov.protocol.hybrid import watchdogs
 
-    sc = small_hybrid()
-    venv = rl.vector_env(sc, 4, seed=1)
-    venv.reset(seed=1)
-    rng = np.random.default_rng(8)
-    for _ in range(60):
-        venv.step(rng.uniform(-1, 1, (4, sc.n_agents, 4)))
+    sc, venv, rng = _stepped_envs(4, seed=1, action_seed=8, steps=60)
     sims = [e.sim for e in venv.envs]
     hold = sc.automaton.watchdog_time
     fired = armed = 0
