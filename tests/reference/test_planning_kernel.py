@@ -15,6 +15,16 @@ from taichi_cov.kernels.planning import ShellCubeSums
 from taichi_cov.protocol.planning import CubeBoxes, ShellBlocks, cube_sums, in_balls, sums_from_kernel
 
 
+def _random_shell_and_balls(rng, grid, top: float, R: float, case: int, max_balls: int) -> tuple:
+    """A random shell (inner, outer; every fourth case open to ∂D) and up to ``max_balls`` avoidance balls in the
+    grid's box (centres, radii), drawn in the order the tests always drew them."""
+    inner = float(rng.uniform(-1, 0.8 * top))
+    outer = inner + float(rng.uniform(0.2, top)) if case % 4 else 1e30
+    centres = rng.uniform(grid.origin, grid.upper, (int(rng.integers(0, max_balls + 1)), 3))
+    radii = rng.uniform(0.2, 2.0, len(centres)) * R
+    return inner, outer, centres, radii
+
+
 @pytest.mark.parametrize("kind,decay", [("hemisphere", 0.0), ("cuboid", 0.0), ("hemisphere", 0.05)])
 def test_kernel_cube_sums_equal_numpy_and_the_eq_48_reference(arch, kind, decay):
     rng = np.random.default_rng(21)
@@ -32,10 +42,7 @@ def test_kernel_cube_sums_equal_numpy_and_the_eq_48_reference(arch, kind, decay)
         top = float(rho.max())
         finite = 0
         for case in range(12):
-            inner = float(rng.uniform(-1, 0.8 * top))
-            outer = inner + float(rng.uniform(0.2, top)) if case % 4 else 1e30
-            centres = rng.uniform(grid.origin, grid.upper, (int(rng.integers(0, 4)), 3))
-            radii = rng.uniform(0.2, 2.0, len(centres)) * R
+            inner, outer, centres, radii = _random_shell_and_balls(rng, grid, top, R, case, max_balls=3)
             which = boxes.select(inner, outer)
             got = sums_from_kernel(cubes, which, kernel(boxes.ranges[which], inner, outer, centres, radii, c_star))
             want = cube_sums(blocks, cubes, inner, outer, centres, radii, c_star, field.values_at)
@@ -73,10 +80,7 @@ def test_many_plans_sums_in_one_launch_are_each_plans_own_bitwise(arch, decay):
         top = float(shell_norm(dom, grid.centres()[grid.mask]).max())
         requests = []
         for case in range(9):
-            inner = float(rng.uniform(-1, 0.8 * top))
-            outer = inner + float(rng.uniform(0.2, top)) if case % 4 else 1e30
-            centres = rng.uniform(grid.origin, grid.upper, (int(rng.integers(0, 5)), 3))
-            radii = rng.uniform(0.2, 2.0, len(centres)) * R
+            inner, outer, centres, radii = _random_shell_and_balls(rng, grid, top, R, case, max_balls=4)
             which = boxes.select(inner, outer)
             requests.append((boxes.ranges[which], inner, outer, centres, radii, 0))
         requests.append((boxes.ranges[:0], 0.0, 1.0, np.zeros((0, 3)), np.zeros(0), 0))  # no cube listed
